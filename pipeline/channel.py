@@ -2,16 +2,21 @@
 
 A :class:`Channel` is the in-memory form of one MCAP channel: ``n`` messages, each one frame
 holding the same named values. The values are a float64 array of shape ``(n, k)`` for a
-``scalar`` schema or ``(n, k, 3)`` for a ``vector3`` schema; NaN marks a missing value (a
-marker gap) and is only allowed where the schema allows ``null``.
+``scalar`` schema, ``(n, k, 3)`` for a ``vector3`` schema or ``(n, k, rows, cols)`` for a
+``grid`` schema; NaN marks a missing value (a marker gap) and is only allowed where the schema
+allows ``null``.
 
 On disk each message is a JSON object ``{name: value, ...}`` (``{name: {"x", "y", "z"}}`` for
 vectors), validated against the channel's schema narrowed to exactly the channel's names, both
-when it is written and when it is read.
+when it is written and when it is read. A grid value (a strain map) is stored quantised: the
+base64 of its row-major little-endian integers (the schema's ``x-dtype``), value = integer x the
+channel's ``quantum`` attribute, so a 46 x 37 map takes 4.5 kB rather than 30 kB of JSON numbers.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
 import hashlib
 import json
 import math
@@ -47,9 +52,10 @@ class Channel:
         One unit per name (a single string is repeated for all names).
     log_time_ns : ndarray of int64, shape (n,)
         Time of each frame in nanoseconds of the recording's own clock (trial time).
-    values : ndarray of float64, shape (n, k) or (n, k, 3)
+    values : ndarray of float64, shape (n, k), (n, k, 3) or (n, k, rows, cols)
     attrs : mapping of str to str
-        Further channel metadata, e.g. ``sample_rate_hz`` or ``description``.
+        Further channel metadata, e.g. ``sample_rate_hz`` or ``description``; a grid channel
+        needs ``quantum`` (the value of one integer step).
     """
 
     topic: str
@@ -66,7 +72,7 @@ class Channel:
         t = np.ascontiguousarray(self.log_time_ns, dtype=np.int64)
         v = np.ascontiguousarray(self.values, dtype=np.float64)
         spec = _spec(self.schema, self.topic)
-        expected_ndim = 3 if spec.vector else 2
+        expected_ndim = 4 if spec.grid else 3 if spec.vector else 2
         if len(set(names)) != len(names):
             raise PipelineError(f"channel {self.topic}: duplicate value names")
         if len(units) != len(names):
@@ -78,10 +84,17 @@ class Channel:
                 f"allowed by schema {self.schema}")
         if (v.ndim != expected_ndim or v.shape[0] != t.shape[0] or v.shape[1] != len(names)
                 or (spec.vector and v.shape[2] != 3)):
-            want = f"(n, {len(names)}, 3)" if spec.vector else f"(n, {len(names)})"
+            want = (f"(n, {len(names)}, rows, cols)" if spec.grid else f"(n, {len(names)}, 3)" if spec.vector
+                    else f"(n, {len(names)})")
             raise PipelineError(
                 f"channel {self.topic}: values of shape {v.shape} with {t.shape[0]} times, "
                 f"schema {self.schema} needs {want}")
+        if spec.grid:
+            try:
+                quantum = float(self.attrs["quantum"])
+                assert quantum > 0
+            except (KeyError, ValueError, AssertionError):
+                raise PipelineError(f"channel {self.topic}: a grid channel needs a positive 'quantum' attribute") from None
         if t.size and np.any(np.diff(t) < 0):
             raise PipelineError(f"channel {self.topic}: times are not in increasing order")
         object.__setattr__(self, "names", names)
@@ -107,6 +120,8 @@ class Channel:
             raise PipelineError(f"channel {self.topic} has no value named {name!r}") from None
 
     def flat_columns(self) -> list[str]:
+        if self.values.ndim == 4:
+            raise PipelineError(f"channel {self.topic}: a grid channel ({self.schema}) has no table form")
         if self.values.ndim == 3:
             return [f"{n}.{a}" for n in self.names for a in _AXES]
         return list(self.names)
@@ -126,6 +141,8 @@ class Channel:
         meta = {k: str(v) for k, v in self.attrs.items()}
         meta["names"] = json.dumps(list(self.names))
         meta["units"] = json.dumps(list(self.units))
+        if self.values.ndim == 4:
+            meta["shape"] = json.dumps(list(self.values.shape[2:]))
         return meta
 
     def encode(self) -> list[bytes]:
@@ -134,7 +151,12 @@ class Channel:
         check = _validator(self.schema, self.names)
         names = self.names
         out = []
-        if spec.vector:
+        if spec.grid:
+            ints = _quantise(self.values, float(self.attrs["quantum"]), spec.dtype, self.topic)
+            for frame in ints:
+                msg = {n: base64.b64encode(g.tobytes()).decode("ascii") for n, g in zip(names, frame)}
+                out.append(_dump(check, msg, self.topic, len(out)))
+        elif spec.vector:
             for row in self.values.tolist():
                 msg = {n: (None if math.isnan(p[0]) else dict(zip(_AXES, p))) for n, p in zip(names, row)}
                 out.append(_dump(check, msg, self.topic, len(out)))
@@ -159,6 +181,8 @@ class Channel:
         spec = _spec(schema, topic)
         check = _validator(schema, names)
         n = len(messages)
+        if spec.grid:
+            return cls._decode_grid(topic, schema, spec, names, units, metadata, log_time_ns, messages, check)
         values = np.empty((n, len(names), 3) if spec.vector else (n, len(names)))
         for i, raw in enumerate(messages):
             try:
@@ -175,8 +199,41 @@ class Channel:
         attrs = {k: v for k, v in metadata.items() if k not in ("names", "units")}
         return cls(topic, schema, names, units, log_time_ns, values, attrs)
 
+    @classmethod
+    def _decode_grid(cls, topic, schema, spec, names, units, metadata, log_time_ns, messages, check) -> "Channel":
+        try:
+            shape = tuple(json.loads(metadata["shape"]))
+            quantum = float(metadata["quantum"])
+        except (KeyError, ValueError, TypeError):
+            raise PipelineError(f"channel {topic}: grid metadata lacks valid 'shape'/'quantum'") from None
+        dtype = np.dtype(spec.dtype).newbyteorder("<")
+        size = int(np.prod(shape)) * dtype.itemsize
+        values = np.empty((len(messages), len(names)) + shape)
+        for i, raw in enumerate(messages):
+            try:
+                msg = json.loads(raw)
+                check(msg)
+                blobs = [base64.b64decode(msg[k], validate=True) for k in names]
+            except (ValueError, binascii.Error) as exc:
+                raise PipelineError(f"channel {topic}: message {i} violates schema {schema}: {_why(exc)}") from None
+            for j, blob in enumerate(blobs):
+                if len(blob) != size:
+                    raise PipelineError(f"channel {topic}: message {i}: grid {names[j]} has {len(blob)} bytes, "
+                                        f"shape {list(shape)} of {spec.dtype} needs {size}")
+                values[i, j] = np.frombuffer(blob, dtype=dtype).reshape(shape) * quantum
+        attrs = {k: v for k, v in metadata.items() if k not in ("names", "units", "shape")}
+        return cls(topic, schema, names, units, log_time_ns, values, attrs)
+
     def schema_bytes(self) -> bytes:
         return schema_bytes(self.schema, self.names, self.units)
+
+
+def _quantise(values: np.ndarray, quantum: float, dtype: str, topic: str) -> np.ndarray:
+    q = np.rint(values / quantum)
+    info = np.iinfo(np.dtype(dtype))
+    if not np.isfinite(q).all() or q.min(initial=0) < info.min or q.max(initial=0) > info.max:
+        raise PipelineError(f"channel {topic}: grid values outside what {dtype} steps of {quantum} can hold")
+    return q.astype(np.dtype(dtype).newbyteorder("<"))
 
 
 def digest_bytes(*parts: bytes) -> str:
@@ -195,6 +252,8 @@ class _Spec:
     vector: bool
     units: tuple[str, ...]
     nullable: bool
+    grid: bool = False
+    dtype: str = ""  # grid values: numpy integer dtype, stored little-endian
 
 
 @cache
@@ -205,7 +264,7 @@ def _spec_by_name(schema: str) -> _Spec | None:
         return None
     value_type = doc["additionalProperties"].get("type", ())
     return _Spec(vector=doc.get("x-value") == "vector3", units=tuple(doc.get("x-units", ())),
-                 nullable="null" in value_type)
+                 nullable="null" in value_type, grid=doc.get("x-value") == "grid", dtype=doc.get("x-dtype", ""))
 
 
 def _spec(schema: str, topic: str) -> _Spec:

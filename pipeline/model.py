@@ -16,6 +16,9 @@ from pathlib import Path
 from .errors import PipelineError
 
 MODEL_NO_LOAD = "model/TSM_subject_noWeight.osim"
+ROTATOR_CUFF = ("Infraspinatus_I", "Infraspinatus_S", "Subscapularis_S", "Subscapularis_M", "Subscapularis_I",
+                "Supraspinatus_P", "Supraspinatus_A", "TeresMinor")
+GLENOHUMERAL = ("plane_elv", "shoulder_elv", "axial_rot")
 MODEL_2KG = "model/TSM_subject_2kgWeight.osim"
 
 
@@ -142,3 +145,66 @@ def load_for_rmr(path: str | os.PathLike, expected_sha256: str | None = None):
     must not rebuild it.
     """
     return _rmr_model(*_checked(path, expected_sha256))
+
+
+@dataclass
+class StrainModel:
+    """A private model prepared for tendon strain: the rotator-cuff elements have compliant
+    tendons and an activation state, so OpenSim's equilibrium splits their length between fibre
+    and tendon. ``elements`` are the eight Millard muscles, ``coordinates`` all coordinates."""
+
+    model: object
+    state: object
+    elements: list
+    coordinates: list
+
+
+def load_for_strain(path: str | os.PathLike, expected_sha256: str | None = None) -> StrainModel:
+    osim = _opensim()
+    mdl = osim.Model(_checked(path, expected_sha256)[0])
+    muscles = mdl.getMuscles()
+    for name in ROTATOR_CUFF:
+        muscle = muscles.get(name)
+        muscle.set_ignore_tendon_compliance(False)
+        muscle.set_ignore_activation_dynamics(False)
+    state = mdl.initSystem()
+    elements = [osim.Millard2012EquilibriumMuscle.safeDownCast(muscles.get(n)) for n in ROTATOR_CUFF]
+    cs = mdl.getCoordinateSet()
+    return StrainModel(mdl, state, elements, [cs.get(i) for i in range(cs.getSize())])
+
+
+def load_rotator_cuff_sliders(path: str | os.PathLike, expected_sha256: str | None = None) -> StrainModel:
+    """The eight rotator-cuff muscles, each alone on a slider whose coordinate is its
+    musculotendon length (m): the same Millard muscle (a clone: every parameter and curve) with
+    its path replaced by a straight line from ground to the slider body. OpenSim's equilibrium
+    on it gives the full model's tendon strain for a given l_MT and activation, bit for bit
+    (measured on 200 poses x 8 elements), at a tenth of the cost and with no wrapping."""
+    osim = _opensim()
+    full = osim.Model(_checked(path, expected_sha256)[0])
+    sm = osim.Model()
+    sm.setName("rotator_cuff_sliders")
+    sm.setGravity(osim.Vec3(0))
+    for name in ROTATOR_CUFF:
+        body = osim.Body(f"slider_{name}", 1.0, osim.Vec3(0), osim.Inertia(1e-3, 1e-3, 1e-3))
+        sm.addBody(body)
+        joint = osim.SliderJoint(f"slider_{name}", sm.getGround(), osim.Vec3(0), osim.Vec3(0),
+                                 body, osim.Vec3(0), osim.Vec3(0))
+        coord = joint.updCoordinate()
+        coord.setName(f"lmt_{name}")
+        coord.setRangeMin(0.0)
+        coord.setRangeMax(1.0)
+        coord.setDefaultValue(0.1)
+        sm.addJoint(joint)
+        muscle = full.getMuscles().get(name).clone()  # (safeDownCast of the clone's temporary crashes)
+        muscle.set_ignore_tendon_compliance(False)
+        muscle.set_ignore_activation_dynamics(False)
+        gp = muscle.updGeometryPath()
+        gp.updWrapSet().clearAndDestroy()
+        gp.updPathPointSet().clearAndDestroy()
+        gp.appendNewPathPoint(f"origin_{name}", sm.getGround(), osim.Vec3(0))
+        gp.appendNewPathPoint(f"insertion_{name}", body, osim.Vec3(0))
+        sm.addForce(muscle)
+    state = sm.initSystem()
+    elements = [osim.Millard2012EquilibriumMuscle.safeDownCast(sm.getMuscles().get(n)) for n in ROTATOR_CUFF]
+    coords = [sm.getCoordinateSet().get(f"lmt_{n}") for n in ROTATOR_CUFF]
+    return StrainModel(sm, state, elements, coords)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
+from . import resources as stage_resources
 from .errors import PipelineError
 from .recording import Provenance, Recording, append
 from .stage import Stage, StageContext, params_dict, params_digest
@@ -77,6 +78,8 @@ def input_digests(rec: Recording, stage: Stage) -> dict[str, str]:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing
     for topic in stage.optional_reads:
         digests[topic] = rec.info(topic).digest if topic in rec else "absent"
+    for name in stage.resources:
+        digests[f"@resource/{name}"] = stage_resources.key(name, rec.recording_metadata)
     return digests
 
 
@@ -113,7 +116,10 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
         raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
     inputs = input_digests(rec, stage)
     channels = {t: rec.read(t) for t in stage.inputs if t in rec}
-    ctx = StageContext(channels, rec.recording_metadata, progress)
+    resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
+    provided = {name: stage_resources.provide(name, rec.recording_metadata, resource_progress)
+                for name in stage.resources}
+    ctx = StageContext(channels, rec.recording_metadata, progress, provided)
     outputs = dict(stage.run(ctx, stage.params))
     if set(outputs) != set(stage.writes):
         raise PipelineError(
@@ -167,7 +173,7 @@ def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[St
 def describe(stages: Sequence[Stage]) -> list[Mapping[str, object]]:
     return [
         {"name": s.name, "reads": list(s.reads), "optional_reads": list(s.optional_reads),
-         "writes": list(s.writes), "params": params_dict(s.params), "code_version": s.code_version,
+         "resources": list(s.resources), "writes": list(s.writes), "params": params_dict(s.params), "code_version": s.code_version,
          "description": s.description}
         for s in order(stages)
     ]

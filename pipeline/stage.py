@@ -38,9 +38,11 @@ class StageContext:
     """What a running stage may see: its input channels, the recording's metadata, progress."""
 
     def __init__(self, channels: Mapping[str, Channel], meta: Mapping[str, str],
-                 progress: Callable[[int, int], None] | None = None):
+                 progress: Callable[[int, int], None] | None = None,
+                 resources: Mapping[str, Any] | None = None):
         self.channels = channels
         self.meta = meta
+        self.resources = resources or {}
         self._progress = progress or (lambda done, total: None)
 
     def progress(self, done: int, total: int) -> None:
@@ -65,6 +67,9 @@ class Stage:
     run : callable ``(StageContext, params) -> {topic: Channel}``
     optional_reads : tuple of str
         Topics used when present (e.g. the robot's elbow wrench); their absence is an input too.
+    resources : tuple of str
+        Derived data the runner provides in ``ctx.resources`` (see :mod:`pipeline.resources`),
+        e.g. the strain tables; their keys are inputs too.
     version : str
         Bump to invalidate outputs when behaviour changes in a way the source digest misses.
     """
@@ -75,6 +80,7 @@ class Stage:
     params: Any
     run: Callable[[StageContext, Any], Mapping[str, Channel]]
     optional_reads: tuple[str, ...] = ()
+    resources: tuple[str, ...] = ()
     version: str = "1"
     description: str = ""
     code_digest: str = field(default="", compare=False)

@@ -4,16 +4,28 @@ At static equilibrium a muscle's tendon strain depends only on its musculotendon
 its activation, so the 4-D table (plane of elevation x shoulder elevation x axial rotation x
 activation, per element) factors into two small ones:
 
-- ``lmt``: l_MT of each element at every pose of the grid (the full model's paths);
-- ``strain``: per element, strain (%) on a fine (l_MT, activation) grid, from a one-muscle OpenSim
-  model whose length is a slider coordinate (a clone of the element's own Millard muscle, so
-  OpenSim's own equilibrium decides the fibre/tendon split).
+- ``lmt``: l_MT of each element at every pose of the grid, the scapula and clavicle at the
+  model's default pose (the maps' definition; a robot cannot see the scapula);
+- ``strain``: per element, strain (%) on a fine (l_MT, activation) grid, from OpenSim's own
+  equilibrium on :func:`pipeline.model.load_rotator_cuff_sliders`.
 
 Strain is interpolated linearly in l_MT after clamping at 0 (below slack length the tendon carries
-no load; the kink at slack is where higher-order interpolation overshoots). Tables are cached by
-the model's digest and the grid (``$PIPELINE_CACHE``, default ``~/.cache/shoulder-strain-pipeline``).
+no load; the kink at slack is where higher-order interpolation overshoots).
 
-Not here yet: the wrapping-artefact repair of issue 5 (the paths are OpenSim's own).
+Two path models share the tables (:data:`PATH_MODELS`):
+
+- ``opensim``: OpenSim's own wrapped paths. Where a path wraps over two objects in series
+  (cylinder on the scapula, then the humeral head: both infraspinatus and the three
+  subscapularis elements), OpenSim solves the pair by up to eight alternating single-wrap
+  passes that stop when the length changes by less than 0.5 mm, and the result can switch
+  between solutions from one pose to the next: l_MT jumps by up to 65 mm within 0.25 deg.
+- ``repaired`` (default): the same lengths at every grid node where they are consistent with a
+  smooth function of the pose, and a smooth fill where they are not (:func:`repair`). Between
+  nodes, both path models are a cubic B-spline through the node values (which also skips the
+  artefacts narrower than the 4 deg grid).
+
+Tables are cached by the model's digest and the grid (``$PIPELINE_CACHE``, default
+``~/.cache/shoulder-strain-pipeline``).
 """
 
 from __future__ import annotations
@@ -21,28 +33,32 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import multiprocessing as mp
 import os
 import tempfile
-import time
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import asdict, dataclass, field
+from functools import cache
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse import linalg as sparse_linalg
 
 from . import model
 from .errors import PipelineError
 
-RC_ELEMENTS = ("Infraspinatus_I", "Infraspinatus_S", "Subscapularis_S", "Subscapularis_M", "Subscapularis_I",
-               "Supraspinatus_P", "Supraspinatus_A", "TeresMinor")
-GH_COORDINATES = ("plane_elv", "shoulder_elv", "axial_rot")
+RC_ELEMENTS = model.ROTATOR_CUFF
+GH_COORDINATES = model.GLENOHUMERAL
 MIN_ACTIVATION = 0.01  # the model muscles' minimum activation: below it strain does not change
-TABLE_VERSION = "1"
+PATH_MODELS = ("repaired", "opensim")
+TABLE_VERSION = "2"
 
 
 @dataclass(frozen=True)
 class Grid:
-    """Pose grid (deg) and the strain table's resolution."""
+    """Pose grid (deg), the strain table's resolution and the path repair's parameters."""
 
     plane_elv: tuple[float, float, float] = (-20.0, 160.0, 4.0)  # start, stop (inclusive), step
     shoulder_elv: tuple[float, float, float] = (0.0, 144.0, 4.0)
@@ -50,6 +66,8 @@ class Grid:
     activation_step: float = 0.005
     lmt_step_m: float = 0.00025  # interpolation error <= 0.005 percentage points (measured)
     lmt_margin_m: float = 0.002
+    repair_smoothing: float = 0.1  # weight of the second differences against the data (see repair)
+    repair_threshold_m: float = 0.001  # a node this far from the smooth fit is an artefact
 
     def axis(self, name: str) -> np.ndarray:
         start, stop, step = getattr(self, name)
@@ -69,11 +87,45 @@ class StrainTables:
     pe: np.ndarray  # deg
     se: np.ndarray
     ar: np.ndarray
-    lmt: np.ndarray  # (n_pe, n_se, n_ar, 8) m, float32
+    lmt: np.ndarray  # (n_pe, n_se, n_ar, 8) m, OpenSim's paths
+    lmt_repaired: np.ndarray  # (n_pe, n_se, n_ar, 8) m
+    replaced: np.ndarray  # (n_pe, n_se, n_ar, 8) bool: node value is the repair's fill
     lmt_axis: np.ndarray  # (8, n_l) m
     activations: np.ndarray  # (n_a,)
     strain: np.ndarray  # (8, n_l, n_a) %, clamped at 0, float32
     slack_length: np.ndarray  # (8,) m: tendon slack length of each element
+    _splines: dict = field(default_factory=dict, repr=False)
+
+    def nodes(self, path_model: str) -> np.ndarray:
+        if path_model == "repaired":
+            return self.lmt_repaired
+        if path_model == "opensim":
+            return self.lmt
+        raise PipelineError(f"path model {path_model!r}: expected one of {', '.join(PATH_MODELS)}")
+
+    def _spline(self, path_model: str) -> list[np.ndarray]:
+        if path_model not in self._splines:
+            nodes = self.nodes(path_model).astype(np.float64)
+            self._splines[path_model] = [ndimage.spline_filter(nodes[..., e], order=3, mode="nearest")
+                                         for e in range(len(RC_ELEMENTS))]
+        return self._splines[path_model]
+
+    def grid_index(self, gh_deg: np.ndarray) -> np.ndarray:
+        """Fractional grid indices (3, n) of poses (n, 3) in degrees (PE, SE, AR)."""
+        gh = np.atleast_2d(np.asarray(gh_deg, dtype=np.float64))
+        return np.stack([(gh[:, d] - ax[0]) / (ax[1] - ax[0]) for d, ax in enumerate((self.pe, self.se, self.ar))])
+
+    def inside(self, gh_deg: np.ndarray) -> np.ndarray:
+        gh = np.atleast_2d(gh_deg)
+        return np.all([(gh[:, d] >= ax[0] - 1e-9) & (gh[:, d] <= ax[-1] + 1e-9)
+                       for d, ax in enumerate((self.pe, self.se, self.ar))], axis=0)
+
+    def lengths(self, gh_deg: np.ndarray, path_model: str = "repaired") -> np.ndarray:
+        """l_MT (m) of the 8 elements at poses (n, 3) in degrees: the cubic B-spline through the
+        path model's node values (exact at nodes; poses outside the grid take the edge value)."""
+        idx = self.grid_index(gh_deg)
+        return np.column_stack([ndimage.map_coordinates(c, idx, order=3, prefilter=False, mode="nearest")
+                                for c in self._spline(path_model)])
 
     def strain_at(self, element: int, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
         """Strain (%) of one element at given l_MT (m) and activation (bilinear interpolation)."""
@@ -90,124 +142,213 @@ class StrainTables:
         return ((1 - wl) * ((1 - wa) * s[il, ia] + wa * s[il, ia + 1])
                 + wl * ((1 - wa) * s[il + 1, ia] + wa * s[il + 1, ia + 1]))
 
-    def layer(self, ar_deg: float, activation: np.ndarray) -> np.ndarray:
-        """The (8 + max) x n_pe x n_se strain maps at the grid's axial rotation nearest ``ar_deg``
-        and each element's activation."""
-        k = int(np.argmin(np.abs(self.ar - ar_deg)))
-        lmt = self.lmt[:, :, k, :]
-        out = np.empty((len(RC_ELEMENTS) + 1, len(self.pe), len(self.se)), dtype=np.float32)
+    def layer_index(self, ar_deg: float) -> int:
+        return int(np.argmin(np.abs(self.ar - ar_deg)))
+
+    def layer(self, ar_deg: float, activation: np.ndarray, path_model: str = "repaired",
+              out: np.ndarray | None = None) -> np.ndarray:
+        """The (8 + max) x n_pe x n_se strain maps (%) at the grid's axial rotation nearest
+        ``ar_deg`` and each element's activation (8,)."""
+        k = self.layer_index(ar_deg)
+        lmt = self.nodes(path_model)[:, :, k, :]
+        if out is None:
+            out = np.empty((len(RC_ELEMENTS) + 1, len(self.pe), len(self.se)), dtype=np.float32)
         for e in range(len(RC_ELEMENTS)):
-            out[e] = self.strain_at(e, lmt[:, :, e], np.full(lmt.shape[:2], activation[e]))
-        out[-1] = out[:-1].max(axis=0)
+            out[e] = self.strain_at(e, lmt[:, :, e], activation[e])
+        np.max(out[:-1], axis=0, out=out[-1])
         return out
 
     def nbytes(self) -> int:
-        return self.lmt.nbytes + self.strain.nbytes + self.lmt_axis.nbytes
+        return sum(a.nbytes for a in (self.lmt, self.lmt_repaired, self.replaced, self.strain, self.lmt_axis))
 
 
-# --- building ------------------------------------------------------------------------------
+# --- strain at equilibrium -----------------------------------------------------------------
 
 
-def _full_model(path: Path):
-    """The full model with compliant tendons and activation states on the rotator-cuff elements."""
-    osim = model._opensim()
-    mdl = model.load_private(path)
-    muscles = mdl.getMuscles()
-    for name in RC_ELEMENTS:
-        muscle = muscles.get(name)
-        muscle.set_ignore_tendon_compliance(False)
-        muscle.set_ignore_activation_dynamics(False)
-    state = mdl.initSystem()
-    elements = [osim.Millard2012EquilibriumMuscle.safeDownCast(muscles.get(n)) for n in RC_ELEMENTS]
-    coords = [mdl.getCoordinateSet().get(c) for c in GH_COORDINATES]
-    return mdl, state, elements, coords
+def equilibrium_strain(sliders: model.StrainModel, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
+    """Raw tendon strain (%) of the 8 elements at l_MT (8,) m and activation (8,), by OpenSim's
+    equilibrium on the slider model; negative where the tendon is slack."""
+    m, state = sliders.model, sliders.state
+    for c, value in zip(sliders.coordinates, lmt):
+        c.setValue(state, float(value), False)
+    for muscle, a in zip(sliders.elements, activation):
+        muscle.setActivation(state, float(max(a, MIN_ACTIVATION)))
+    m.equilibrateMuscles(state)
+    m.realizePosition(state)
+    return np.array([(mu.getTendonLength(state) - mu.getTendonSlackLength()) / mu.getTendonSlackLength() * 100.0
+                     for mu in sliders.elements])
 
 
 def full_model_strain(path: Path, poses_deg: np.ndarray, activations: np.ndarray) -> np.ndarray:
     """Direct evaluation: strain (%) of the 8 elements at each (pose, activation), OpenSim's own
-    equilibrium in the full model; the reference the tables are checked against."""
-    mdl, state, elements, coords = _full_model(path)
+    paths and equilibrium in the full model; the reference the tables are checked against."""
+    sm = model.load_for_strain(path)
+    by_name = {c.getName(): c for c in sm.coordinates}
+    coords = [by_name[c] for c in GH_COORDINATES]
+    acts = np.broadcast_to(np.asarray(activations, dtype=float).reshape(len(poses_deg), -1), (len(poses_deg), 8))
     out = np.empty((len(poses_deg), len(RC_ELEMENTS)))
-    for i, (pose, a) in enumerate(zip(poses_deg, activations)):
+    for i, (pose, a) in enumerate(zip(poses_deg, acts)):
         for c, v in zip(coords, pose):
-            c.setValue(state, math.radians(float(v)), False)
-        for m in elements:
-            m.setActivation(state, float(max(a, MIN_ACTIVATION)))
-        mdl.equilibrateMuscles(state)
-        mdl.realizePosition(state)
-        out[i] = [(m.getTendonLength(state) - m.getTendonSlackLength()) / m.getTendonSlackLength() * 100 for m in elements]
-    return np.maximum(out, 0.0)
-
-
-def _lmt_grid(path: Path, grid: Grid, progress) -> np.ndarray:
-    mdl, state, elements, coords = _full_model(path)
-    pe, se, ar = grid.axis("plane_elv"), grid.axis("shoulder_elv"), grid.axis("axial_rot")
-    out = np.empty((len(pe), len(se), len(ar), len(elements)), dtype=np.float32)
-    for i, vpe in enumerate(pe):
-        coords[0].setValue(state, math.radians(vpe), False)
-        for j, vse in enumerate(se):
-            coords[1].setValue(state, math.radians(vse), False)
-            for k, var in enumerate(ar):
-                coords[2].setValue(state, math.radians(var), False)
-                mdl.realizePosition(state)
-                out[i, j, k] = [m.getLength(state) for m in elements]
-        progress(i + 1, len(pe))
+            c.setValue(sm.state, math.radians(float(v)), False)
+        for m, ai in zip(sm.elements, a):
+            m.setActivation(sm.state, float(max(ai, MIN_ACTIVATION)))
+        sm.model.equilibrateMuscles(sm.state)
+        sm.model.realizePosition(sm.state)
+        out[i] = [(m.getTendonLength(sm.state) - m.getTendonSlackLength()) / m.getTendonSlackLength() * 100
+                  for m in sm.elements]
     return out
 
 
-def _slider_model(path: Path):
-    """One slider per element: its musculotendon length is the slider coordinate."""
-    osim = model._opensim()
-    full = model.load_private(path)
-    sm = osim.Model()
-    sm.setName("rotator_cuff_sliders")
-    sm.setGravity(osim.Vec3(0))
-    for name in RC_ELEMENTS:
-        body = osim.Body(f"slider_{name}", 1.0, osim.Vec3(0), osim.Inertia(1e-3, 1e-3, 1e-3))
-        sm.addBody(body)
-        joint = osim.SliderJoint(f"slider_{name}", sm.getGround(), osim.Vec3(0), osim.Vec3(0),
-                                 body, osim.Vec3(0), osim.Vec3(0))
-        coord = joint.updCoordinate()
-        coord.setName(f"lmt_{name}")
-        coord.setRangeMin(0.0)
-        coord.setRangeMax(1.0)
-        coord.setDefaultValue(0.1)
-        sm.addJoint(joint)
-        muscle = full.getMuscles().get(name).clone()  # (safeDownCast of the clone crashes)
-        muscle.set_ignore_tendon_compliance(False)
-        muscle.set_ignore_activation_dynamics(False)
-        gp = muscle.updGeometryPath()
-        gp.updWrapSet().clearAndDestroy()
-        gp.updPathPointSet().clearAndDestroy()
-        gp.appendNewPathPoint(f"origin_{name}", sm.getGround(), osim.Vec3(0))
-        gp.appendNewPathPoint(f"insertion_{name}", body, osim.Vec3(0))
-        sm.addForce(muscle)
-    state = sm.initSystem()
-    elements = [osim.Millard2012EquilibriumMuscle.safeDownCast(sm.getMuscles().get(n)) for n in RC_ELEMENTS]
-    coords = [sm.getCoordinateSet().get(f"lmt_{n}") for n in RC_ELEMENTS]
-    return sm, state, elements, coords
+# --- OpenSim path lengths --------------------------------------------------------------------
 
 
-def _strain_table(path: Path, grid: Grid, lmt: np.ndarray, progress):
-    sm, state, elements, coords = _slider_model(path)
+class PathLengths:
+    """OpenSim's l_MT of the 8 elements at glenohumeral poses (deg), girdle at its defaults."""
+
+    def __init__(self, path: str | os.PathLike):
+        osim = model._opensim()
+        self.model = model.load_private(path)
+        self.state = self.model.initSystem()
+        cs = self.model.getCoordinateSet()
+        self.coords = [cs.get(c) for c in GH_COORDINATES]
+        muscles = self.model.getMuscles()
+        self.paths = [osim.Muscle.safeDownCast(muscles.get(n)) for n in RC_ELEMENTS]
+
+    def __call__(self, poses_deg: np.ndarray) -> np.ndarray:
+        out = np.empty((len(poses_deg), len(RC_ELEMENTS)))
+        state, coords, paths = self.state, self.coords, self.paths
+        for i, pose in enumerate(np.radians(poses_deg).tolist()):
+            for c, v in zip(coords, pose):
+                c.setValue(state, v, False)
+            self.model.realizePosition(state)
+            out[i] = [m.getLength(state) for m in paths]
+        return out
+
+
+_WORKER: PathLengths | None = None
+
+
+def _init_worker(path: str) -> None:
+    global _WORKER
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    _WORKER = PathLengths(path)
+
+
+def _lengths_chunk(poses: np.ndarray) -> np.ndarray:
+    return _WORKER(poses)
+
+
+def opensim_lengths(path: Path, poses_deg: np.ndarray, progress: Callable[[int, int], None] | None = None,
+                    workers: int | None = None, chunk: int = 2048) -> np.ndarray:
+    """OpenSim's l_MT at many poses, spread over worker processes (OpenSim's wrapping is ~90 %
+    of the cost, 0.25 ms a pose, and each pose is independent)."""
+    progress = progress or (lambda done, total: None)
+    poses = np.asarray(poses_deg, dtype=np.float64)
+    chunks = [poses[i:i + chunk] for i in range(0, len(poses), chunk)]
+    if workers is None:
+        workers = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1), 4)
+    out = []
+    if workers <= 1 or len(chunks) <= 1:
+        lengths = PathLengths(path)
+        for i, c in enumerate(chunks):
+            out.append(lengths(c))
+            progress(i + 1, len(chunks))
+    else:
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(str(path),)) as pool:
+            for i, res in enumerate(pool.imap(_lengths_chunk, chunks)):
+                out.append(res)
+                progress(i + 1, len(chunks))
+    return np.concatenate(out) if out else np.empty((0, len(RC_ELEMENTS)))
+
+
+def grid_poses(grid: Grid) -> np.ndarray:
+    pe, se, ar = (grid.axis(a) for a in GH_COORDINATES)
+    return np.stack(np.meshgrid(pe, se, ar, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+# --- path repair ----------------------------------------------------------------------------
+
+
+def repair(lmt: np.ndarray, smoothing: float = 0.1, threshold_m: float = 0.001,
+           max_iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Replace wrapping artefacts in one element's l_MT grid (n_pe, n_se, n_ar) by a smooth fill.
+
+    The true l_MT of a taut path over smooth convex obstacles is a smooth function of the pose;
+    the artefacts are solutions OpenSim's alternating two-wrap iteration switches to, which
+    depart from it by 1-65 mm over a few degrees to a few tens. So: fit the smoothest function
+    f that follows the data (penalised least squares on the grid, sum w (f - y)^2 +
+    ``smoothing`` * sum over the three axes of squared second differences, in metres per grid
+    step), drop every node further than ``threshold_m`` (or 4 robust standard deviations) from f,
+    and refit with the dropped nodes weightless, until the set of dropped nodes stops changing.
+    Kept nodes keep OpenSim's value exactly; dropped nodes take f.
+
+    Returns the repaired grid and the mask of replaced nodes.
+    """
+    shape = lmt.shape
+    y = np.asarray(lmt, dtype=np.float64).ravel()
+    penalty = _second_difference_penalty(shape)
+    w = np.ones_like(y)
+    f = y.copy()
+    for _ in range(max_iterations):
+        a = sparse.diags(w) + smoothing * penalty
+        f, info = sparse_linalg.cg(a, w * y, x0=f, rtol=1e-10, maxiter=4000)
+        residual = np.abs(y - f)
+        scale = 1.4826 * np.median(residual[w > 0])
+        keep = (residual <= max(threshold_m, 4.0 * scale)).astype(np.float64)
+        if np.array_equal(keep, w):
+            break
+        w = keep
+    replaced = w == 0
+    return np.where(replaced, f, y).reshape(shape), replaced.reshape(shape)
+
+
+def _second_difference_penalty(shape: tuple[int, ...]) -> sparse.csr_matrix:
+    eye = [sparse.identity(n, format="csr") for n in shape]
+    total = None
+    for axis, n in enumerate(shape):
+        d2 = sparse.diags([np.ones(n - 2), -2 * np.ones(n - 2), np.ones(n - 2)], [0, 1, 2], shape=(n - 2, n))
+        parts = [eye[i] if i != axis else d2 for i in range(len(shape))]
+        op = parts[0]
+        for p in parts[1:]:
+            op = sparse.kron(op, p)
+        term = (op.T @ op).tocsr()
+        total = term if total is None else total + term
+    return total
+
+
+# --- building -------------------------------------------------------------------------------
+
+
+def _strain_table(path: Path, grid: Grid, lo: np.ndarray, hi: np.ndarray, progress):
+    sliders = model.load_rotator_cuff_sliders(path)
     acts = grid.activations
-    lo = lmt.reshape(-1, len(RC_ELEMENTS)).min(axis=0) - grid.lmt_margin_m
-    hi = lmt.reshape(-1, len(RC_ELEMENTS)).max(axis=0) + grid.lmt_margin_m
     n_l = int(np.ceil((hi - lo).max() / grid.lmt_step_m)) + 1
     axes = np.stack([lo[e] + grid.lmt_step_m * np.arange(n_l) for e in range(len(RC_ELEMENTS))])
     table = np.empty((len(RC_ELEMENTS), n_l, len(acts)), dtype=np.float32)
-    slack = np.array([m.getTendonSlackLength() for m in elements])
+    slack = np.array([m.getTendonSlackLength() for m in sliders.elements])
     for i in range(n_l):
-        for c, axis in zip(coords, axes):
-            c.setValue(state, float(axis[i]), False)
         for j, a in enumerate(acts):
-            for m in elements:
-                m.setActivation(state, float(max(a, MIN_ACTIVATION)))
-            sm.equilibrateMuscles(state)
-            sm.realizePosition(state)
-            table[:, i, j] = [(m.getTendonLength(state) - s0) / s0 * 100 for m, s0 in zip(elements, slack)]
+            table[:, i, j] = equilibrium_strain(sliders, axes[:, i], np.full(len(RC_ELEMENTS), a))
         progress(i + 1, n_l)
     return axes, np.maximum(table, 0.0), slack
+
+
+def build(path: Path, grid: Grid = Grid(), progress: Callable[[str, int, int], None] | None = None) -> StrainTables:
+    progress = progress or (lambda what, done, total: None)
+    pe, se, ar = (grid.axis(a) for a in GH_COORDINATES)
+    shape = (len(pe), len(se), len(ar), len(RC_ELEMENTS))
+    lmt = opensim_lengths(path, grid_poses(grid), lambda d, t: progress("musculotendon lengths", d, t)).reshape(shape)
+    repaired = np.empty_like(lmt)
+    replaced = np.zeros(shape, dtype=bool)
+    for e in range(len(RC_ELEMENTS)):
+        repaired[..., e], replaced[..., e] = repair(lmt[..., e], grid.repair_smoothing, grid.repair_threshold_m)
+        progress("path repair", e + 1, len(RC_ELEMENTS))
+    both = np.concatenate([lmt, repaired], axis=-1).reshape(-1, 2, len(RC_ELEMENTS))
+    lo = both.min(axis=(0, 1)) - grid.lmt_margin_m
+    hi = both.max(axis=(0, 1)) + grid.lmt_margin_m
+    axes, table, slack = _strain_table(path, grid, lo, hi, lambda d, t: progress("strain(l_MT, activation)", d, t))
+    return StrainTables(grid, pe, se, ar, lmt.astype(np.float32), repaired.astype(np.float32), replaced,
+                        axes, grid.activations, table, slack)
 
 
 def cache_dir() -> Path:
@@ -217,28 +358,45 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "shoulder-strain-pipeline"
 
 
+@cache
+def _code_digest() -> str:
+    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:8]
+
+
+def cache_key(model_sha: str, grid: Grid) -> str:
+    """Model, grid and this module's code: a change to how tables are built is a new table."""
+    return f"{model_sha[:16]}-{grid.digest()}-{_code_digest()}"
+
+
 def cache_path(model_sha: str, grid: Grid) -> Path:
-    return cache_dir() / "strain-tables" / f"{model_sha[:16]}-{grid.digest()}.npz"
+    return cache_dir() / "strain-tables" / f"{cache_key(model_sha, grid)}.npz"
 
 
-def build(path: Path, grid: Grid = Grid(), progress: Callable[[str, int, int], None] | None = None) -> StrainTables:
-    progress = progress or (lambda what, done, total: None)
-    lmt = _lmt_grid(path, grid, lambda d, t: progress("musculotendon lengths", d, t))
-    axes, table, slack = _strain_table(path, grid, lmt, lambda d, t: progress("strain(l_MT, activation)", d, t))
-    return StrainTables(grid, grid.axis("plane_elv"), grid.axis("shoulder_elv"), grid.axis("axial_rot"),
-                        lmt, axes, grid.activations, table, slack)
+_FIELDS = ("pe", "se", "ar", "lmt", "lmt_repaired", "replaced", "lmt_axis", "activations", "strain", "slack_length")
+
+
+def read(target: Path, grid: Grid = Grid()) -> StrainTables:
+    with np.load(target) as z:
+        return StrainTables(grid, *(z[k] for k in _FIELDS))
+
+
+_LOADED: dict[str, StrainTables] = {}
 
 
 def load_or_build(path: Path, grid: Grid = Grid(), force: bool = False,
                   progress: Callable[[str, int, int], None] | None = None) -> tuple[StrainTables, Path, bool]:
-    """The cached tables for the model file and grid (built and cached when missing)."""
+    """The cached tables for the model file and grid (built and cached when missing); kept in
+    memory for the process once loaded."""
     sha = model.sha256_file(path)
     target = cache_path(sha, grid)
+    key = str(target)
+    if not force and key in _LOADED:
+        return _LOADED[key], target, False
     if target.exists() and not force:
         try:
-            with np.load(target) as z:
-                return StrainTables(grid, z["pe"], z["se"], z["ar"], z["lmt"], z["lmt_axis"], z["activations"],
-                                    z["strain"], z["slack_length"]), target, False
+            tables = read(target, grid)
+            _LOADED[key] = tables
+            return tables, target, False
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is rebuilt
     tables = build(path, grid, progress)
@@ -246,10 +404,10 @@ def load_or_build(path: Path, grid: Grid = Grid(), force: bool = False,
     fd, tmp = tempfile.mkstemp(prefix=".strain-tables.", suffix=".npz", dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, pe=tables.pe, se=tables.se, ar=tables.ar, lmt=tables.lmt, lmt_axis=tables.lmt_axis,
-                     activations=tables.activations, strain=tables.strain, slack_length=tables.slack_length)
+            np.savez_compressed(f, **{k: getattr(tables, k) for k in _FIELDS})
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _LOADED[key] = tables
     return tables, target, True

@@ -5,7 +5,8 @@ are the channel's named values (a marker, a coordinate, a muscle). The names the
 to the channel instance (its ``names`` metadata) so that, for example, one
 ``pipeline.GeneralizedCoordinates`` schema serves the 17 coordinates of the thoracoscapular
 model and the 3 of a robot session alike. The schema's ``additionalProperties`` says what one
-value is; ``x-value`` says how the store maps it to numpy (``scalar`` or ``vector3``);
+value is; ``x-value`` says how the store maps it to numpy (``scalar``, ``vector3`` or ``grid``,
+a quantised 2-D array whose integer type is ``x-dtype``);
 ``x-units`` lists the units a channel of this type may declare.
 
 The files are stored verbatim in every recording (MCAP schema records, encoding

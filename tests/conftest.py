@@ -17,6 +17,15 @@ from pipeline.channel import Channel
 from pipeline.recording import Provenance, create
 
 
+@pytest.fixture(scope="session", autouse=True)
+def table_cache(tmp_path_factory) -> Path:
+    """One strain-table cache for the session (every CLI run inherits it), so the tables are
+    built once and never into the user's own cache."""
+    cache = tmp_path_factory.mktemp("pipeline-cache")
+    os.environ["PIPELINE_CACHE"] = str(cache)
+    return cache
+
+
 @pytest.fixture(scope="session")
 def data_root() -> Path:
     return data.root()

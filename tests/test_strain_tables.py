@@ -1,4 +1,5 @@
-"""Strain tables: the factorised table against OpenSim's own equilibrium in the full model."""
+"""Strain tables: the factorised table against OpenSim's own equilibrium in the full model, the
+path repair against OpenSim's paths, and the map figure."""
 
 import json
 
@@ -7,34 +8,65 @@ import pytest
 
 from pipeline import data, strain_tables
 
-from conftest import run_cli
+from conftest import assert_one_line_error, run_cli
+
+MODEL = "model/TSM_subject_noWeight.osim"
 
 
 @pytest.fixture(scope="module")
-def tables(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("cache")
-    result = run_cli("maps", "build", "--json", env={"PIPELINE_CACHE": str(cache)})
+def tables(table_cache):
+    result = run_cli("maps", "build", "--json", env={"PIPELINE_CACHE": str(table_cache)})
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert report["built"] and report["poses"] == [46, 37, 48] and report["activations"] == 201
+    assert report["poses"] == [46, 37, 48] and report["activations"] == 201
     assert report["megabytes"] < 50
-    again = json.loads(run_cli("maps", "build", "--json", env={"PIPELINE_CACHE": str(cache)}).stdout)
+    again = json.loads(run_cli("maps", "build", "--json", env={"PIPELINE_CACHE": str(table_cache)}).stdout)
     assert not again["built"] and again["cache"] == report["cache"]
-    with np.load(report["cache"]) as z:
-        return strain_tables.StrainTables(strain_tables.Grid(), z["pe"], z["se"], z["ar"], z["lmt"], z["lmt_axis"],
-                                          z["activations"], z["strain"], z["slack_length"])
+    return strain_tables.read(report["cache"])
 
 
-def test_table_equals_the_full_model_at_random_grid_points(tables):
+@pytest.mark.parametrize("path_model", ["opensim", "repaired"])
+def test_table_equals_the_full_model_at_random_grid_points(tables, path_model):
+    """Same path model on both sides: OpenSim's paths directly, or the repaired lengths fed to
+    OpenSim's equilibrium through the one-muscle sliders."""
     rng = np.random.default_rng(11)
     n = 2000
     i, j, k = (rng.integers(0, len(ax), n) for ax in (tables.pe, tables.se, tables.ar))
     a = tables.activations[rng.integers(0, len(tables.activations), n)]
     poses = np.column_stack([tables.pe[i], tables.se[j], tables.ar[k]])
-    direct = strain_tables.full_model_strain(data.path("model/TSM_subject_noWeight.osim"), poses, a)
-    from_table = np.column_stack([tables.strain_at(e, tables.lmt[i, j, k, e], a) for e in range(8)])
+    lmt = tables.nodes(path_model)[i, j, k].astype(float)
+    if path_model == "opensim":
+        direct = strain_tables.full_model_strain(data.path(MODEL), poses, a)
+    else:
+        from pipeline import model
+
+        sliders = model.load_rotator_cuff_sliders(data.path(MODEL))
+        direct = np.array([strain_tables.equilibrium_strain(sliders, lmt[r], np.full(8, a[r])) for r in range(n)])
+    direct = np.maximum(direct, 0.0)
+    from_table = np.column_stack([tables.strain_at(e, lmt[:, e], a) for e in range(8)])
     assert np.abs(from_table - direct).max() <= 0.02  # percentage points
     assert direct.max() > 1.0  # the comparison is not of zeros
+
+
+def test_repair_keeps_opensim_where_it_is_smooth_and_replaces_jumps(tables):
+    # The three elements without two wraps in series are never touched.
+    for e, name in enumerate(strain_tables.RC_ELEMENTS):
+        if name.startswith(("Supraspinatus", "TeresMinor")):
+            assert not tables.replaced[..., e].any(), name
+            assert np.array_equal(tables.lmt_repaired[..., e], tables.lmt[..., e])
+    kept = ~tables.replaced
+    assert np.array_equal(tables.lmt_repaired[kept], tables.lmt[kept])
+    assert kept.mean() > 0.95
+    # A known artefact: Subscapularis_I along shoulder elevation at PE 100, AR -90 jumps onto a
+    # branch 35 mm longer between SE 84 and 124 deg (0.25 deg scan); the repair stays on the
+    # smooth branch, within a few mm of the lengths either side of the jump.
+    e = strain_tables.RC_ELEMENTS.index("Subscapularis_I")
+    i, k = list(tables.pe).index(100.0), list(tables.ar).index(-90.0)
+    se = tables.se
+    line_os, line_rep = tables.lmt[i, :, k, e], tables.lmt_repaired[i, :, k, e]
+    inside = (se >= 88) & (se <= 120)
+    assert (line_os[inside] - line_rep[inside]).max() > 0.02  # OpenSim's branch is far longer there
+    assert np.abs(np.diff(line_rep)).max() < 0.004  # no jump along the repaired line (4 deg steps)
 
 
 def test_slack_tendons_have_zero_strain_and_maps_compose(tables):
@@ -47,3 +79,41 @@ def test_slack_tendons_have_zero_strain_and_maps_compose(tables):
     assert np.array_equal(layer[-1], layer[:-1].max(axis=0))
     # More activation, more tendon strain, at every pose of the layer.
     assert (tables.layer(30.0, np.full(8, 0.8))[:-1] >= layer[:-1] - 1e-6).all()
+
+
+def test_spline_path_model_is_exact_at_nodes(tables):
+    rng = np.random.default_rng(3)
+    i, j, k = (rng.integers(0, len(ax), 300) for ax in (tables.pe, tables.se, tables.ar))
+    poses = np.column_stack([tables.pe[i], tables.se[j], tables.ar[k]])
+    for path_model in ("opensim", "repaired"):
+        assert np.abs(tables.lengths(poses, path_model) - tables.nodes(path_model)[i, j, k]).max() < 1e-6
+
+
+def test_render_writes_a_labelled_png(tables, table_cache, tmp_path):
+    out = tmp_path / "map.png"
+    result = run_cli("maps", "render", "--ar", "0", "--activation", "0.3", "--element", "max", "--out", str(out),
+                     "--mark", "30,60", env={"PIPELINE_CACHE": str(table_cache)})
+    assert result.returncode == 0, result.stderr
+    from PIL import Image
+
+    image = np.asarray(Image.open(out).convert("RGB"))
+    assert image.shape[0] > 300 and len(np.unique(image.reshape(-1, 3), axis=0)) > 100  # a heat map, not blank
+    bad = run_cli("maps", "render", "--ar", "0", "--activation", "0.3", "--element", "Deltoid",
+                  env={"PIPELINE_CACHE": str(table_cache)})
+    assert_one_line_error(bad, "option --element")
+
+
+def test_wrap_census_finds_the_jumps_and_none_after_repair(tables):
+    result = run_cli("maps", "wraps", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    before, after = report["before"], report["after"]
+    assert report["lines"] == 224 and report["step_deg"] == 0.25
+    for name in ("Infraspinatus_I", "Infraspinatus_S", "Subscapularis_S", "Subscapularis_M", "Subscapularis_I"):
+        assert before[name]["steps"] > 50 and before[name]["max_mm"] > 20, name
+    for name in ("Supraspinatus_P", "Supraspinatus_A", "TeresMinor"):
+        assert before[name]["steps"] == 0 and before[name]["steps_over_0_3mm"] == 0, name
+    assert after["unexplained"] == 0
+    for name, e in after["elements"].items():
+        assert e["max_step_mm"] < 1.0, name
+        assert e["within_0_5mm_kept"] > 0.995, name

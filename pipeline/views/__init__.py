@@ -1,0 +1,1 @@
+"""What people look at: figures and viewer recordings made from recordings and tables."""
