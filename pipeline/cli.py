@@ -396,6 +396,8 @@ def cmd_stages(args) -> int:
     for s in described:
         out.print(f"[bold]{s['name']}[/bold] ({s['code_version']}): {s['description']}")
         out.print(f"  reads  {', '.join(s['reads'])}" + (f" (optional: {', '.join(s['optional_reads'])})" if s["optional_reads"] else ""))
+        if s["resources"]:
+            out.print(f"  uses   {', '.join(s['resources'])} (provided by the runner)")
         out.print(f"  writes {', '.join(s['writes'])}")
         for k, v in s["params"].items():
             out.print(f"  --set {s['name']}.{k}={json.dumps(v)}")

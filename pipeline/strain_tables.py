@@ -110,6 +110,13 @@ class StrainTables:
                                          for e in range(len(RC_ELEMENTS))]
         return self._splines[path_model]
 
+    def _layers(self, path_model: str) -> np.ndarray:
+        """Node lengths as (n_ar, 8, n_pe, n_se), contiguous per layer and element."""
+        key = ("layers", path_model)
+        if key not in self._splines:
+            self._splines[key] = np.ascontiguousarray(self.nodes(path_model).transpose(2, 3, 0, 1), dtype=np.float64)
+        return self._splines[key]
+
     def grid_index(self, gh_deg: np.ndarray) -> np.ndarray:
         """Fractional grid indices (3, n) of poses (n, 3) in degrees (PE, SE, AR)."""
         gh = np.atleast_2d(np.asarray(gh_deg, dtype=np.float64))
@@ -150,11 +157,18 @@ class StrainTables:
         """The (8 + max) x n_pe x n_se strain maps (%) at the grid's axial rotation nearest
         ``ar_deg`` and each element's activation (8,)."""
         k = self.layer_index(ar_deg)
-        lmt = self.nodes(path_model)[:, :, k, :]
+        lmt = self._layers(path_model)[k]
         if out is None:
             out = np.empty((len(RC_ELEMENTS) + 1, len(self.pe), len(self.se)), dtype=np.float32)
+        step = self.grid.activation_step
         for e in range(len(RC_ELEMENTS)):
-            out[e] = self.strain_at(e, lmt[:, :, e], activation[e])
+            # One activation for the whole layer: interpolate the table's column once, then
+            # l_MT by np.interp (the same bilinear value as strain_at, 5x faster).
+            fa = min(max(float(activation[e]), MIN_ACTIVATION, 0.0), 1.0) / step
+            ia = min(int(fa), len(self.activations) - 2)
+            wa = fa - ia
+            column = (1 - wa) * self.strain[e, :, ia] + wa * self.strain[e, :, ia + 1]
+            out[e] = np.interp(lmt[e], self.lmt_axis[e], column)
         np.max(out[:-1], axis=0, out=out[-1])
         return out
 
