@@ -20,6 +20,7 @@ from rich.table import Table
 
 from . import __version__, data
 from .errors import PipelineError
+from .recording import Recording
 
 # Where `pipeline run` with no recording, and `pipeline ingest` without --out, put recordings.
 DEFAULT_RECORDINGS = Path(os.environ.get("PIPELINE_RECORDINGS") or data.REPO_ROOT / "recordings" / "seth2019")
@@ -101,14 +102,66 @@ def cmd_run(args) -> int:
                 tasks[stage_name] = task
                 return lambda done, total: progress.update(task, completed=done, total=total)
 
-            results += runner.run(path, planned, force=args.force, progress=factory)
+            ran = runner.run(path, planned, force=args.force, progress=factory)
+            results += ran
             for task in tasks.values():
                 progress.remove_task(task)
+            if not args.no_view:
+                results += _refresh_view(path, ran, progress)
             progress.advance(overall)
     table = Table("recording", "stage", "status", "seconds", "why", title=None, box=None)
     for r in results:
         table.add_row(r.recording.name, r.stage, r.status, f"{r.seconds:.2f}" if r.status == "ran" else "-", r.reason)
     err.print(table)
+    return 0
+
+
+def _refresh_view(path: Path, ran, progress) -> list:
+    """The last step of `pipeline run`: the recording's Rerun view, rewritten when it is missing
+    or older than the recording."""
+    import time as _time
+
+    from .runner import StageResult
+    from .views import rerun_view
+
+    rrd = rerun_view.default_rrd_path(path)
+    rec = Recording.open(path)
+    if "/kinematics/q" not in rec:
+        return []
+    if rrd.exists() and rrd.stat().st_mtime >= path.stat().st_mtime and not any(r.status == "ran" for r in ran):
+        return [StageResult(rec.path, "view (.rrd)", "fresh", 0.0)]
+    task = progress.add_task(f"{path.stem} rerun view", total=None)
+    t0 = _time.perf_counter()
+    rerun_view.write_rrd(rec, rrd)
+    progress.remove_task(task)
+    return [StageResult(rec.path, "view (.rrd)", "ran", _time.perf_counter() - t0, f"wrote {rrd.name}")]
+
+
+def cmd_view(args) -> int:
+    from .views import rerun_view
+
+    rec = Recording.open(Path(args.recording))
+    with _progress() as progress:
+        task = progress.add_task(f"{rec.path.stem} rerun view", total=None)
+        summary = rerun_view.write_rrd(rec, Path(args.save) if args.save else None, args.element)
+        progress.remove_task(task)
+    err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "
+              f"map shown: {summary.element} and max)")
+    if args.no_spawn:
+        return 0
+    if args.web:
+        proc, url = rerun_view.serve_web(summary.rrd, args.web_port, args.grpc_port)
+        err.print(f"web viewer: {url}  (Ctrl-C to stop)")
+        try:
+            proc.wait()
+        except KeyboardInterrupt:
+            proc.terminate()
+        if proc.returncode not in (0, None, -15):
+            first = (proc.stderr.read() or "").strip().splitlines()[-1:] if proc.stderr else []
+            raise PipelineError(f"the Rerun web viewer stopped (exit {proc.returncode}){': ' + first[0] if first else ''}")
+        return 0
+    rerun_view.spawn_native(summary.rrd)
+    err.print("opened the Rerun viewer")
     return 0
 
 
@@ -533,6 +586,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--kinematics", choices=("ik", "reference"),
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
     r.add_argument("--frames", type=int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
+    r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
     r.set_defaults(func=cmd_run)
 
     v = sub.add_parser("validate", help="compare results with the published ones")
@@ -596,6 +650,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--channel", required=True, metavar="TOPIC")
     e.add_argument("--out", required=True, metavar="FILE.parquet|FILE.csv")
     e.set_defaults(func=cmd_export)
+
+    v = sub.add_parser("view", help="write a recording's Rerun view (.rrd) and open it")
+    v.add_argument("recording", metavar="RECORDING")
+    v.add_argument("--save", metavar="FILE.rrd", help="where to write it (default: beside the recording)")
+    v.add_argument("--element", metavar="NAME", help="the element whose map is shown beside the max "
+                                                     "(default: the one with the highest strain)")
+    v.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
+    v.add_argument("--web-port", type=int, default=9090)
+    v.add_argument("--grpc-port", type=int, default=9876)
+    v.add_argument("--no-spawn", action="store_true", help="write the file and exit")
+    v.set_defaults(func=cmd_view)
 
     mp_ = sub.add_parser("maps", help="rotator-cuff strain tables and maps")
     mp_sub = mp_.add_subparsers(dest="maps_command", required=True, parser_class=_Parser)

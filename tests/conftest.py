@@ -43,6 +43,17 @@ def ingested(tmp_path_factory, data_root):
 
 
 @pytest.fixture(scope="session")
+def processed_abd01(tmp_path_factory, table_cache):
+    """ABD01 through `pipeline run --stage all` (every stage, then its Rerun view), once."""
+    from pipeline.recording import Recording
+
+    folder = tmp_path_factory.mktemp("abd01-processed")
+    result = run_cli("run", "--stage", "all", env={"PIPELINE_RECORDINGS": str(folder)})
+    assert result.returncode == 0, result.stderr
+    return Recording.open(folder / "ABD01.mcap")
+
+
+@pytest.fixture(scope="session")
 def all_trials(tmp_path_factory, data_root):
     """All 18 trials ingested once, for the whole-dataset validations."""
     from pipeline.sources import seth2019

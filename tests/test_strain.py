@@ -18,12 +18,8 @@ MODEL = "model/TSM_subject_noWeight.osim"
 
 
 @pytest.fixture(scope="module")
-def abd01(tmp_path_factory):
-    """ABD01 through every stage, as `pipeline run --stage all` does it."""
-    folder = tmp_path_factory.mktemp("abd01")
-    result = run_cli("run", "--stage", "all", env={"PIPELINE_RECORDINGS": str(folder)})
-    assert result.returncode == 0, result.stderr
-    return Recording.open(folder / "ABD01.mcap")
+def abd01(processed_abd01):
+    return processed_abd01
 
 
 def _synthetic(path, gh_deg, activation, rate_hz=100.0):
