@@ -184,3 +184,32 @@ def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
             driver.quit()
         server.terminate()
         server.wait(timeout=20)
+
+
+def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_humerus(processed_abd01, tmp_path):
+    from pipeline.channel import Channel
+    from pipeline.recording import Provenance, Recording, append
+
+    path = tmp_path / "robot.mcap"
+    path.write_bytes(processed_abd01.path.read_bytes())
+    rec = Recording.open(path)
+    q = rec.read("/kinematics/q")
+    n = len(q)
+    wrench = np.column_stack([np.full(n, 20.0), np.linspace(-10, 10, n), np.zeros(n)])  # N, N, N m
+    rec = append(rec, [Channel("/forces/elbow_wrench", "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
+                               ("N", "N", "N m"), q.log_time_ns, wrench)],
+                 Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
+    summary = rerun_view.write_rrd(rec, tmp_path / "robot.rrd")
+    _, ent = read_rrd(summary.rrd)
+    _, origins = column(ent["/shoulder/elbow_force"], "Arrows3D:origins")
+    _, vectors = column(ent["/shoulder/elbow_force"], "Arrows3D:vectors")
+    assert len(vectors) == n
+    v = np.array([x[0] for x in vectors]) / (rerun_view.ELBOW_MM_PER_N / 1000)
+    assert np.allclose(np.linalg.norm(v, axis=1), np.hypot(wrench[:, 0], wrench[:, 1]), rtol=1e-4)
+    # Perpendicular to the humerus: the arrow has no component along elbow -> humerus bones' GH.
+    _, tr = column(ent["/shoulder/bones/humerus"], "Transform3D:translation")
+    _, rot = column(ent["/shoulder/bones/humerus"], "Transform3D:mat3x3")
+    elbow = np.array([x[0] for x in origins])
+    humerus_origin = np.array([t[0] for t in tr])  # the GH joint centre is the humerus origin in this model
+    axis = (humerus_origin - elbow) / np.linalg.norm(humerus_origin - elbow, axis=1, keepdims=True)
+    assert np.abs(np.sum(v * axis, axis=1)).max() < 0.05 * np.linalg.norm(v, axis=1).max()
