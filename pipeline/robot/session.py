@@ -1,0 +1,116 @@
+"""A robot session's calibration and the geometry between the robot and the model.
+
+Frames (all right-handed):
+- robot base: the iiwa's link 0;
+- shoulder frame: the model's ground axes at the glenohumeral centre, placed in the base by
+  ``shoulder_in_base`` and a rotation about the base x axis (``shoulder_rotation_x_deg``: 90 deg
+  turns the model's y-up into the base's z-up);
+- flange: the iiwa's flange; the brace holds the elbow centre at ``flange_to_elbow`` (flange
+  frame) and fixes the humerus axes relative to the flange (``humerus_in_flange``: the humerus
+  frame's axes, as columns, in flange coordinates);
+- elbow frame (the model's convention, as the RMR stage applies it): origin the elbow centre,
+  x_el towards the GH centre, z_el the humerus z made perpendicular to x_el, y_el = z_el x x_el.
+
+Defaults follow ../shared/docs/robot.md, except where the text is silent: the brace orientation
+(flange x along the humerus towards the shoulder, flange z into the arm from its lateral side)
+and the offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import PipelineError
+from .shoulder import rotation_x
+
+
+@dataclass(frozen=True)
+class Session:
+    shoulder_in_base: tuple[float, float, float] = (-0.9, 0.0, 0.62)  # m
+    shoulder_rotation_x_deg: float = 90.0
+    flange_to_elbow: tuple[float, float, float] = (0.0, 0.0, 0.055)  # m, flange frame
+    # Humerus axes in the flange frame (columns): x_h = flange y, y_h = flange x, z_h = -flange z.
+    humerus_in_flange: tuple[tuple[float, float, float], ...] = ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0))
+    load: str = "no-load"  # which model: "no-load" or "2kg"
+    joint_states_topic: str = "/lbr/joint_states"
+    wrench_topic: str = "/lbr/force_torque_broadcaster/wrench"
+    state_topic: str = "/lbr/state"
+    max_gap_s: float = 0.05  # a longer gap in a topic is an error
+
+    @property
+    def R_base_shoulder(self) -> np.ndarray:
+        return rotation_x(self.shoulder_rotation_x_deg)
+
+    @property
+    def R_flange_humerus(self) -> np.ndarray:
+        R = np.array(self.humerus_in_flange, dtype=float)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+            raise PipelineError("session humerus_in_flange: expected a 3 x 3 rotation matrix")
+        return R
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "Session":
+        path = Path(path)
+        try:
+            doc = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise PipelineError(f"{path}: session config not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise PipelineError(f"{path}: not valid TOML ({exc})") from None
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(doc) - set(known))
+        if unknown:
+            raise PipelineError(f"{path}: unknown session setting {unknown[0]!r} (known: {', '.join(known)})")
+        values = {}
+        for k, v in doc.items():
+            default = getattr(cls(), k)
+            values[k] = tuple(tuple(r) for r in v) if k == "humerus_in_flange" else tuple(v) if isinstance(default, tuple) else v
+        session = replace(cls(), **values)
+        session.R_flange_humerus  # validated now, not at first use
+        return session
+
+    # --- robot <-> shoulder -------------------------------------------------------------
+
+    def to_shoulder(self, p_base: np.ndarray) -> np.ndarray:
+        return self.R_base_shoulder.T @ (np.asarray(p_base) - np.asarray(self.shoulder_in_base))
+
+    def to_base(self, p_shoulder: np.ndarray) -> np.ndarray:
+        return np.asarray(self.shoulder_in_base) + self.R_base_shoulder @ np.asarray(p_shoulder)
+
+    def humerus_from_flange(self, p_flange: np.ndarray, R_flange: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(humerus rotation, elbow centre) in the shoulder frame from the flange pose in the base."""
+        R_sh = self.R_base_shoulder.T @ R_flange @ self.R_flange_humerus
+        elbow = self.to_shoulder(p_flange + R_flange @ np.asarray(self.flange_to_elbow))
+        return R_sh, elbow
+
+    def flange_from_humerus(self, R_sh: np.ndarray, elbow_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The flange pose (base) that holds the humerus at R_sh with the elbow centre at elbow_s."""
+        R_flange = self.R_base_shoulder @ R_sh @ self.R_flange_humerus.T
+        p_flange = self.to_base(elbow_s) - R_flange @ np.asarray(self.flange_to_elbow)
+        return p_flange, R_flange
+
+
+def elbow_axes(elbow: np.ndarray, gh_centre: np.ndarray, humerus_z: np.ndarray) -> np.ndarray:
+    """The elbow frame's axes as columns (x_el, y_el, z_el), in the frame of the inputs."""
+    x = (gh_centre - elbow) / np.linalg.norm(gh_centre - elbow)
+    z = humerus_z - np.dot(humerus_z, x) * x
+    z /= np.linalg.norm(z)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def wrench_on_arm_in_elbow_frame(force_on_robot: np.ndarray, torque_on_robot: np.ndarray, p_flange: np.ndarray,
+                                 elbow: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """(force_y, force_z, torque_x) of the wrench the robot applies to the arm, in the elbow frame.
+
+    The robot measures the external wrench acting on it at the flange (force, torque about the
+    flange origin, all in one frame with the positions and axes); the arm receives the opposite,
+    which about the elbow centre has the torque -tau - (p_flange - elbow) x f.
+    """
+    f_arm = -np.asarray(force_on_robot)
+    tau_arm = -np.asarray(torque_on_robot) + np.cross(np.asarray(p_flange) - np.asarray(elbow), f_arm)
+    return np.array([f_arm @ axes[:, 1], f_arm @ axes[:, 2], tau_arm @ axes[:, 0]])

@@ -1,0 +1,83 @@
+"""Glenohumeral angles from a humerus orientation, with the model's own joint definition.
+
+The robot measures the humerus (through the brace); the model needs plane_elv, shoulder_elv and
+axial_rot. Their meaning is whatever the .osim's GlenoHumeral joint makes of them (its
+SpatialTransform axes and functions), so no Euler sequence is assumed: the forward map is
+OpenSim's own (the humerus orientation in ground with the rest of the model at its default pose)
+and the inverse solves it numerically from the previous frame's angles.
+
+Frames: the *shoulder frame* is the model's ground frame moved to the glenohumeral centre; the
+session's calibration places it in the robot base.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .. import model
+from ..strain_tables import GH_COORDINATES
+from .iiwa import rotation_error
+
+
+class Glenohumeral:
+    """The model's glenohumeral joint with the girdle, thorax and elbow at their defaults."""
+
+    def __init__(self, model_file: str | Path):
+        osim = model._opensim()
+        self.model = model.load_private(model_file)
+        self.state = self.model.initSystem()
+        cs = self.model.getCoordinateSet()
+        self.coords = [cs.get(c) for c in GH_COORDINATES]
+        self.ranges = np.array([(c.getRangeMin(), c.getRangeMax()) for c in self.coords])
+        self.humerus = self.model.getBodySet().get("humerus")
+        joints = self.model.getJointSet()
+        gh_child = joints.get("GlenoHumeral").getChildFrame()
+        elbow_parent = joints.get("elbow").getParentFrame()
+        self.model.realizePosition(self.state)
+        # Both stations in the humerus frame: the joint centre and the elbow centre.
+        self.gh_in_humerus = _vec(gh_child.findTransformInBaseFrame().p())
+        self.elbow_in_humerus = _vec(elbow_parent.findTransformInBaseFrame().p())
+        self.gh_centre = self._station_in_ground(self.gh_in_humerus)  # fixed: the girdle does not move
+        self._osim = osim
+
+    def _station_in_ground(self, station: np.ndarray) -> np.ndarray:
+        return _vec(self.humerus.findStationLocationInGround(self.state, self._vec3(station)))
+
+    def _vec3(self, v):
+        return model._opensim().Vec3(*map(float, v))
+
+    def humerus_rotation(self, gh_rad: np.ndarray) -> np.ndarray:
+        """Rotation (3, 3) of the humerus frame in the model's ground at the given angles (rad)."""
+        for c, v in zip(self.coords, gh_rad):
+            c.setValue(self.state, float(v), False)
+        self.model.realizePosition(self.state)
+        r = self.humerus.getTransformInGround(self.state).R().asMat33()
+        return np.array([[r.get(i, j) for j in range(3)] for i in range(3)])
+
+    def elbow_in_shoulder(self, gh_rad: np.ndarray) -> np.ndarray:
+        """Elbow centre relative to the GH centre, in the shoulder frame (m)."""
+        R = self.humerus_rotation(gh_rad)
+        return R @ (self.elbow_in_humerus - self.gh_in_humerus)
+
+    def angles(self, R_target: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
+        """The angles (rad) whose humerus orientation is closest to ``R_target`` (shoulder frame),
+        starting from ``guess``; returns (angles, remaining rotation error in rad)."""
+        def residual(x):
+            return rotation_error(R_target, self.humerus_rotation(x))
+
+        sol = least_squares(residual, np.asarray(guess, dtype=float), method="lm", xtol=1e-14, ftol=1e-14,
+                            gtol=1e-14, max_nfev=400)
+        return sol.x, float(np.linalg.norm(sol.fun))
+
+
+def _vec(v) -> np.ndarray:
+    return np.array([v[0], v[1], v[2]], dtype=float)
+
+
+def rotation_x(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])

@@ -1,0 +1,104 @@
+"""iiwa 7 kinematics: forward kinematics against the URDF geometry, the Jacobian against finite
+differences, inverse kinematics round trips."""
+
+import numpy as np
+import pytest
+
+from pipeline.robot import iiwa
+
+
+def test_zero_pose_is_the_stacked_link_lengths():
+    p, R = iiwa.forward(np.zeros(7))
+    # With every angle 0 the arm stands straight up: the z offsets add up, the y offsets cancel.
+    assert np.allclose(p, [0.0, 0.0, 0.1475 + 0.1925 + 0.2075 + 0.1925 + 0.2075 + 0.1925 + 0.091 + 0.035])
+    assert np.allclose(R, np.eye(3))
+    # A1 turns everything about the base z axis; A2 (about y) tips the arm forward.
+    p1, _ = iiwa.forward(np.array([0.0, np.pi / 2, 0, 0, 0, 0, 0]))
+    assert np.allclose(p1, [0.2075 + 0.1925 + 0.2075 + 0.1925 + 0.091 + 0.035, 0.0, 0.1475 + 0.1925])  # along +x at A2
+
+
+def test_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.uniform(-1.5, 1.5, 7)
+        J = iiwa.jacobian(q)
+        p0, R0 = iiwa.forward(q)
+        h = 1e-7
+        for i in range(7):
+            dq = np.zeros(7)
+            dq[i] = h
+            p1, R1 = iiwa.forward(q + dq)
+            assert np.allclose((p1 - p0) / h, J[:3, i], atol=1e-5)
+            assert np.allclose(iiwa.rotation_error(R1, R0) / h, J[3:, i], atol=1e-5)
+
+
+def test_inverse_reaches_poses_and_follows_a_path_smoothly():
+    rng = np.random.default_rng(1)
+    q_true = np.array([0.3, 0.8, -0.2, -1.2, 0.4, 0.9, -0.3])
+    p, R = iiwa.forward(q_true)
+    q, ok = iiwa.inverse(p, R, q_true + rng.normal(scale=0.1, size=7))
+    p2, R2 = iiwa.forward(q)
+    assert ok and np.allclose(p2, p, atol=1e-9) and np.allclose(R2, R, atol=1e-9)
+    # Along a smooth flange path the solutions stay on one branch: small joint steps.
+    q = q_true.copy()
+    steps = []
+    for s in np.linspace(0, 0.1, 50):
+        target = p + np.array([0.0, s, -s / 2])
+        q_next, ok = iiwa.inverse(target, R, q)
+        assert ok
+        steps.append(np.abs(q_next - q).max())
+        q = q_next
+    assert max(steps) < 0.05
+
+
+def test_glenohumeral_angles_round_trip_through_the_models_own_joint():
+    from pipeline import data
+    from pipeline.robot.shoulder import Glenohumeral
+
+    gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
+    rng = np.random.default_rng(4)
+    # Across the exercises' range (SE 30-80 deg; PE and AR per exercise), from a rough guess.
+    for _ in range(20):
+        truth = np.radians([rng.uniform(-10, 100), rng.uniform(30, 80), rng.uniform(-90, 10)])
+        R = gh.humerus_rotation(truth)
+        found, err = gh.angles(R, truth + np.radians(rng.normal(scale=3, size=3)))
+        assert err < 1e-9 and np.abs(found - truth).max() < 1e-8
+    # The upper arm is the model's: GH centre to elbow centre.
+    assert 0.2 < np.linalg.norm(gh.elbow_in_humerus - gh.gh_in_humerus) < 0.35
+
+
+def test_session_geometry_round_trips_and_elbow_wrench_signs(tmp_path):
+    from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
+    from pipeline.robot.shoulder import rotation_x
+
+    s = Session()
+    R_sh = rotation_x(30.0) @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    elbow = np.array([0.05, -0.2, 0.12])
+    p_f, R_f = s.flange_from_humerus(R_sh, elbow)
+    R_back, elbow_back = s.humerus_from_flange(p_f, R_f)
+    assert np.allclose(R_back, R_sh) and np.allclose(elbow_back, elbow)
+    # The shoulder frame's y (model up) is the base's z (up).
+    assert np.allclose(s.R_base_shoulder @ [0, 1, 0], [0, 0, 1])
+    # A pure force on the robot along y_el becomes the opposite force on the arm, and a force
+    # applied off the elbow axis makes a torque about x_el of lever x force.
+    axes = elbow_axes(np.zeros(3), np.array([0.0, 0.3, 0.0]), np.array([0.0, 0.0, 1.0]))
+    assert np.allclose(axes, [[0, -1, 0], [1, 0, 0], [0, 0, 1]])  # x up the arm, y = z x x, z
+    f = 10.0 * axes[:, 1]
+    assert np.allclose(wrench_on_arm_in_elbow_frame(f, np.zeros(3), np.zeros(3), np.zeros(3), axes), [-10, 0, 0])
+    lever = 0.05 * axes[:, 2]  # flange 5 cm along z_el from the elbow centre
+    out = wrench_on_arm_in_elbow_frame(f, np.zeros(3), lever, np.zeros(3), axes)
+    assert np.allclose(out, [-10.0, 0.0, np.cross(lever, -f) @ axes[:, 0]]) and abs(out[2]) > 0.4
+    # Session files: TOML with the same names; unknown names and bad rotations are errors.
+    good = tmp_path / "s.toml"
+    good.write_text('shoulder_in_base = [-0.8, 0.1, 0.6]\nload = "2kg"\n')
+    loaded = Session.from_toml(good)
+    assert loaded.shoulder_in_base == (-0.8, 0.1, 0.6) and loaded.load == "2kg"
+    from pipeline.errors import PipelineError
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("shoulder_position = [0, 0, 0]\n")
+    with pytest.raises(PipelineError, match="unknown session setting 'shoulder_position'"):
+        Session.from_toml(bad)
+    bad.write_text("humerus_in_flange = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]\n")
+    with pytest.raises(PipelineError, match="humerus_in_flange"):
+        Session.from_toml(bad)
