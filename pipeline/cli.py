@@ -178,6 +178,92 @@ def _ensure_default_recording() -> Path:
 # --- ingest ------------------------------------------------------------------------------
 
 
+ROBOT_RECORDINGS = Path("recordings/robot")
+
+
+def _session(args):
+    from .robot.session import Session
+
+    return Session.from_toml(args.config) if getattr(args, "config", None) else Session()
+
+
+def cmd_ingest_ros2(args) -> int:
+    from .sources import ros2
+
+    out = ros2.ingest(args.bag, Path(args.out) if args.out else ROBOT_RECORDINGS, _session(args), args.overwrite)
+    rec = Recording.open(out)
+    err.print(f"{args.bag}: written {out} ({rec.recording_metadata['notes']})")
+    return 0
+
+
+def cmd_simulate_session(args) -> int:
+    from . import model as model_files
+    from .robot import simulate
+    from .robot.shoulder import Glenohumeral
+
+    session = _session(args)
+    exercises = list(simulate.EXERCISES) if args.all else [args.exercise]
+    stiffnesses = [10.0, 30.0, 50.0] if args.all else [args.stiffness]
+    if not args.all and (args.exercise is None or args.stiffness is None):
+        raise PipelineError("pipeline simulate session: give --exercise and --stiffness, or --all")
+    gh = Glenohumeral(data.path(model_files.MODEL_2KG if session.load == "2kg" else model_files.MODEL_NO_LOAD))
+    written = []
+    with _progress() as progress:
+        task = progress.add_task("simulate sessions", total=len(exercises) * len(stiffnesses))
+        for exercise in exercises:
+            for k in stiffnesses:
+                settings = simulate.Settings(exercise=exercise, stiffness=k, duration=args.duration, seed=args.seed,
+                                             **({"joint_noise_rad": 0.0, "force_noise_n": 0.0, "torque_noise_nm": 0.0,
+                                                 "wrench_filter_hz": 0.0} if args.no_noise else {}))
+                if args.all or not args.out:
+                    out = Path(args.out_dir or ROBOT_RECORDINGS / "bags") / f"{exercise}_K{k:g}.mcap"
+                else:
+                    out = Path(args.out)
+                sim = simulate.simulate(session, gh, settings)
+                simulate.write_bag(sim, session, out, settings)
+                truth = simulate.write_truth(sim, settings, session, out)
+                written.append((out, truth))
+                progress.advance(task)
+    for out, truth in written:
+        err.print(f"wrote {out} and {truth.name}")
+    return 0
+
+
+def cmd_validate_session(args) -> int:
+    from . import validate
+
+    report = validate.session(Path(args.recording), Path(args.truth))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    out.print(f"{report['recording']} against {report['truth']} ({report['frames']} frames)")
+    out.print(f"  angles: max error {report['angle_error_deg_max']:.4f} deg unfiltered "
+              f"({', '.join(f'{k} {v:.4f}' for k, v in report['angle_error_deg'].items())}), "
+              f"{report['filtered_angle_error_deg_max']:.4f} deg filtered")
+    out.print(f"  elbow wrench: force max error {report['force_error_N_max']:.4f} N (RMS {report['force_error_N_rms']:.4f}), "
+              f"torque {report['torque_error_Nm_max']:.4f} N m; peak force {report['peak_force_N']:.2f} N")
+    return 0
+
+
+def cmd_report_sessions(args) -> int:
+    from . import validate
+
+    folder = Path(args.folder) if args.folder else ROBOT_RECORDINGS
+    rows = validate.sessions_report(folder)
+    if not rows:
+        raise PipelineError(f"{folder}: no processed robot recordings (simulate, ingest ros2 and run them first)")
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    table = Table("exercise", "K (N/m)", "peak RC strain (%)", "element", "peak force (N)", "recording",
+                  title=f"robot sessions in {folder}")
+    for r in rows:
+        table.add_row(r["exercise"], f"{r['stiffness_N_per_m']:g}" if r["stiffness_N_per_m"] is not None else "?",
+                      f"{r['peak_strain_pct']:.2f}", r["peak_strain_element"], f"{r['peak_force_N']:.2f}", r["recording"])
+    out.print(table)
+    return 0
+
+
 def cmd_ingest_seth2019(args) -> int:
     from .sources import seth2019
 
@@ -611,6 +697,11 @@ def build_parser() -> argparse.ArgumentParser:
     ve.add_argument("--recordings", metavar="DIR", help=f"where the trial recordings are or go (default {DEFAULT_RECORDINGS})")
     ve.add_argument("--json", action="store_true")
     ve.set_defaults(func=cmd_validate_emg)
+    vs = v_sub.add_parser("session", help="a processed simulated robot session against the simulator's ground truth")
+    vs.add_argument("recording", metavar="RECORDING")
+    vs.add_argument("--truth", required=True, metavar="DIR_OR_FILE", help="BAG.truth.parquet, or the folder holding it")
+    vs.add_argument("--json", action="store_true")
+    vs.set_defaults(func=cmd_validate_session)
 
     b = sub.add_parser("bench", help="benchmarks: ours against the baseline in the same run")
     b_sub = b.add_subparsers(dest="what", required=True, parser_class=_Parser)
@@ -639,6 +730,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="DIR", help=f"output folder (default {DEFAULT_RECORDINGS})")
     s.add_argument("--overwrite", action="store_true", help="replace recordings made from other files")
     s.set_defaults(func=cmd_ingest_seth2019)
+
+    r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 MCAP bag")
+    r2.add_argument("bag", metavar="BAG.mcap")
+    r2.add_argument("--config", metavar="SESSION.toml", help="calibration and topic names (default: the built-in session)")
+    r2.add_argument("--out", metavar="DIR", help=f"output folder (default {ROBOT_RECORDINGS})")
+    r2.add_argument("--overwrite", action="store_true")
+    r2.set_defaults(func=cmd_ingest_ros2)
+
+    rp = sub.add_parser("report", help="summaries across recordings")
+    rp_sub = rp.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    rs = rp_sub.add_parser("sessions", help="exercise x stiffness: peak rotator-cuff strain and peak interaction force")
+    rp_folder = rs.add_argument("folder", nargs="?", metavar="FOLDER", help=f"processed robot recordings (default {ROBOT_RECORDINGS})")
+    rs.add_argument("--json", action="store_true")
+    rs.set_defaults(func=cmd_report_sessions)
+
+    sim = sub.add_parser("simulate", help="synthetic robot sessions")
+    sim_sub = sim.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    ss = sim_sub.add_parser("session", help="a 200 Hz KUKA iiwa session bag and its ground truth (BAG.truth.parquet)")
+    ss.add_argument("--exercise", choices=("abduction", "adduction", "flexion", "extension"))
+    ss.add_argument("--stiffness", type=float, metavar="K", help="positional stiffness, N/m")
+    ss.add_argument("--duration", type=float, default=10.0, metavar="S")
+    ss.add_argument("--seed", type=int, default=0)
+    ss.add_argument("--no-noise", action="store_true", help="no sensor noise and no driver filtering")
+    ss.add_argument("--config", metavar="SESSION.toml")
+    ss.add_argument("--out", metavar="BAG.mcap")
+    ss.add_argument("--all", action="store_true", help="the twelve sessions: 4 exercises x K = 10, 30, 50 N/m")
+    ss.add_argument("--out-dir", metavar="DIR", help=f"folder for --all (default {ROBOT_RECORDINGS}/bags)")
+    ss.set_defaults(func=cmd_simulate_session)
 
     i = sub.add_parser("info", help="channels, schemas, counts, time spans and provenance of a recording")
     i.add_argument("recording", metavar="RECORDING")

@@ -27,7 +27,7 @@ ALL = "all"
 class StageResult:
     recording: Path
     stage: str
-    status: str  # "ran" | "fresh"
+    status: str  # "ran" | "fresh" | "n/a" (the stage does not apply to the recording)
     seconds: float
     reason: str = ""
 
@@ -144,6 +144,10 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     rec = Recording.open(recording)
     results = []
     for stage in stages:
+        absent = [t for t in stage.applies_when if t not in rec]
+        if absent:
+            results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {absent[0]}"))
+            continue
         reason = "forced" if force else staleness(rec, stage)
         if not reason:
             results.append(StageResult(rec.path, stage.name, "fresh", 0.0))

@@ -70,6 +70,9 @@ class Stage:
     resources : tuple of str
         Derived data the runner provides in ``ctx.resources`` (see :mod:`pipeline.resources`),
         e.g. the strain tables; their keys are inputs too.
+    applies_when : tuple of str
+        Raw topics that make the stage apply: on a recording without them the stage is skipped
+        (e.g. the robot's forces stage on a motion-capture trial).
     version : str
         Bump to invalidate outputs when behaviour changes in a way the source digest misses.
     """
@@ -81,6 +84,7 @@ class Stage:
     run: Callable[[StageContext, Any], Mapping[str, Channel]]
     optional_reads: tuple[str, ...] = ()
     resources: tuple[str, ...] = ()
+    applies_when: tuple[str, ...] = ()
     version: str = "1"
     description: str = ""
     code_digest: str = field(default="", compare=False)

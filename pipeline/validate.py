@@ -187,3 +187,61 @@ def emg(folder: Path, figures: Path | None, source: str = "reference", as_publis
     report["outside_tolerance"] = outside
     report["pass"] = not outside
     return report
+
+
+def session(recording: Path, truth: Path) -> dict:
+    """A processed robot recording against the simulator's ground truth: glenohumeral angles
+    (unfiltered and filtered kinematics) and the elbow-frame wrench on the arm."""
+    import pandas as pd
+
+    from .errors import PipelineError
+
+    truth = Path(truth)
+    if truth.is_dir():
+        truth = truth / (Path(recording).stem + ".truth.parquet")
+    if not truth.is_file():
+        raise PipelineError(f"{truth}: no such truth file (the simulator writes BAG.truth.parquet beside the bag)")
+    rec = Recording.open(recording)
+    for topic in ("/kinematics/q_unfiltered", "/kinematics/q", "/forces/elbow_wrench"):
+        if topic not in rec:
+            raise PipelineError(f"{rec.path}: no channel {topic} (run `pipeline run` on it first)")
+    t = pd.read_parquet(truth)
+    q_raw, q, w = rec.read("/kinematics/q_unfiltered"), rec.read("/kinematics/q"), rec.read("/forces/elbow_wrench")
+    angles = ("plane_elv", "shoulder_elv", "axial_rot")
+    ref = np.column_stack([np.interp(q.time, t["time"], t[a]) for a in angles])
+    err_raw = np.abs(np.degrees(np.column_stack([q_raw.column(a) for a in angles])) - ref)
+    err_f = np.abs(np.degrees(np.column_stack([q.column(a) for a in angles])) - ref)
+    wref = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in ("force_y", "force_z", "torque_x")])
+    werr = np.abs(w.values - wref)
+    return {
+        "recording": str(rec.path), "truth": str(truth), "frames": len(q),
+        "angle_error_deg_max": round(float(err_raw.max()), 6),
+        "angle_error_deg": {a: round(float(err_raw[:, k].max()), 6) for k, a in enumerate(angles)},
+        "filtered_angle_error_deg_max": round(float(err_f.max()), 6),
+        "force_error_N_max": round(float(werr[:, :2].max()), 6),
+        "force_error_N_rms": round(float(np.sqrt(np.mean(werr[:, :2] ** 2))), 6),
+        "torque_error_Nm_max": round(float(werr[:, 2].max()), 6),
+        "peak_force_N": round(float(np.hypot(wref[:, 0], wref[:, 1]).max()), 4),
+    }
+
+
+def sessions_report(folder: Path) -> list[dict]:
+    """Per processed simulated session in ``folder``: exercise, stiffness, peak rotator-cuff
+    strain (and its element) and peak interaction force on the arm (elbow frame, N)."""
+    import json
+
+    rows = []
+    for path in sorted(Path(folder).glob("*.mcap")):
+        rec = Recording.open(path)
+        meta = rec.recording_metadata
+        if meta.get("dataset") != "robot" or "/strain/tendon_strain" not in rec or "/forces/elbow_wrench" not in rec:
+            continue
+        sim = json.loads(meta.get("simulation", "{}"))
+        strain = rec.read("/strain/tendon_strain")
+        w = rec.read("/forces/elbow_wrench")
+        peak = np.nanmax(strain.values, axis=0)
+        rows.append({"recording": path.name, "exercise": sim.get("exercise", "?"), "stiffness_N_per_m": sim.get("stiffness"),
+                     "peak_strain_pct": round(float(np.nanmax(peak)), 3), "peak_strain_element": strain.names[int(np.nanargmax(peak))],
+                     "peak_force_N": round(float(np.hypot(w.column("force_y"), w.column("force_z")).max()), 3)})
+    order = {"abduction": 0, "adduction": 1, "flexion": 2, "extension": 3}
+    return sorted(rows, key=lambda r: (order.get(r["exercise"], 9), r["stiffness_N_per_m"] or 0))

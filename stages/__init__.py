@@ -13,7 +13,7 @@ from pipeline.stage import Stage
 
 # Module names under stages/, in the order of the pipeline (the runner re-derives the order
 # from reads/writes; this list only decides what exists and breaks ties).
-MODULES: tuple[str, ...] = ("kinematics", "rmr", "strain", "maps")
+MODULES: tuple[str, ...] = ("kinematics", "forces", "rmr", "strain", "maps")
 
 
 def registry() -> list[Stage]:

@@ -36,6 +36,7 @@ from pipeline.errors import PipelineError
 from pipeline.stage import Stage, StageContext
 
 MARKERS = "/markers"
+ROBOT = "/robot/joint_position"  # robot sessions (ingest ros2)
 REFERENCE_IK = "/reference/ik"
 Q_UNFILTERED = "/kinematics/q_unfiltered"
 Q = "/kinematics/q"
@@ -224,9 +225,10 @@ def _fill_unsolved(q: np.ndarray, time_s: np.ndarray) -> np.ndarray:
 
 
 def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
-    if params.source not in ("ik", "reference"):
-        raise PipelineError(f"stage kinematics: unknown source {params.source!r} (ik or reference)")
-    topic = MARKERS if params.source == "ik" else REFERENCE_IK
+    if params.source not in ("ik", "reference", "robot"):
+        raise PipelineError(f"stage kinematics: unknown source {params.source!r} (ik, reference or robot)")
+    source_kind = "robot" if params.source == "ik" and ROBOT in ctx.channels and MARKERS not in ctx.channels else params.source
+    topic = {"ik": MARKERS, "reference": REFERENCE_IK, "robot": ROBOT}[source_kind]
     if topic not in ctx.channels:
         raise PipelineError(f"stage kinematics with source={params.source} needs channel {topic}, which the recording lacks")
     source = ctx.channels[topic]
@@ -239,7 +241,11 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     t_ns = source.log_time_ns[:n]
     rate = 1.0 / float(np.median(np.diff(time_s)))
 
-    if params.source == "ik":
+    if source_kind == "robot":
+        q_raw, coordinates = robot_coordinates(source.values[:n], ctx.meta, ctx.progress)
+        errors, flags, marker_names = np.zeros((n, 0)), np.zeros(n, dtype=int), ()
+        used = np.zeros(n)
+    elif source_kind == "ik":
         markers = Channel(source.topic, source.schema, source.names, source.units, t_ns, source.values[:n], source.attrs)
         q_raw, errors, flags, coordinates = solve_ik(markers, ctx.meta, params, ctx.progress)
         marker_names = markers.names
@@ -268,7 +274,7 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     gc = "pipeline.GeneralizedCoordinates"
     out = {
         Q_UNFILTERED: Channel(Q_UNFILTERED, gc, coordinates, units, t_ns, q_filled,
-                              {"sample_rate_hz": f"{rate:g}", "source": params.source,
+                              {"sample_rate_hz": f"{rate:g}", "source": source_kind,
                                "description": "inverse kinematics before filtering (unsolved frames interpolated, see flags)"}),
         Q: Channel(Q, gc, coordinates, units, t_ns, q, attrs(0, "filtered generalized coordinates")),
         QD: Channel(QD, gc, coordinates, tuple(np.where(rot, "rad/s", "m/s")), t_ns, qd, attrs(1, "generalized speeds")),
@@ -277,6 +283,37 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
         RESIDUALS: _residual_channel(t_ns, errors, used, flags, marker_names, rate),
     }
     return out
+
+
+def robot_coordinates(joints: np.ndarray, meta, progress) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The model's 17 coordinates from the iiwa's joint angles: forward kinematics to the
+    flange, the session's brace calibration to the humerus, the model's own glenohumeral joint
+    to plane_elv, shoulder_elv and axial_rot (solved from the previous frame); every other
+    coordinate at the model's default (the robot sees neither the scapula nor the thorax)."""
+    from pipeline.robot import iiwa
+    from pipeline.robot.session import Session
+    from pipeline.robot.shoulder import Glenohumeral
+
+    if "session" not in meta:
+        raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
+    session = Session.from_dict(json.loads(meta["session"]))
+    model_file = data.path(meta["model_file"])
+    gh = Glenohumeral(model_file)
+    info = model.info(model_file)
+    mdl, state = model.load(model_file, meta.get("model_sha256"))
+    cs = mdl.getCoordinateSet()
+    q = np.tile([cs.get(i).getDefaultValue() for i in range(cs.getSize())], (len(joints), 1))
+    cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
+    guess = None
+    for i, qj in enumerate(joints):
+        R_sh, _ = session.humerus_from_flange(*iiwa.forward(qj))
+        if guess is None:
+            guess = gh.coarse_angles(R_sh)
+        guess, _ = gh.angles(R_sh, guess)
+        q[i, cols] = guess
+        if i % 200 == 0:
+            progress(i + 1, len(joints))
+    return q, info.coordinates
 
 
 def _reference_residuals(ctx: StageContext, n: int):
@@ -312,9 +349,9 @@ def _residual_channel(t_ns, errors, used, flags, marker_names, rate) -> Channel:
 STAGE = Stage(
     name="kinematics",
     reads=(),
-    optional_reads=(MARKERS, REFERENCE_IK),
+    optional_reads=(MARKERS, REFERENCE_IK, ROBOT),
     writes=(Q_UNFILTERED, Q, QD, QDD, RESIDUALS),
     params=Params(),
     run=run,
-    description="OpenSim IK of the markers (or the reference IK), Butterworth low-pass, q, qd, qdd",
+    description="OpenSim IK of the markers (or the reference IK, or the robot's joints), Butterworth low-pass, q, qd, qdd",
 )

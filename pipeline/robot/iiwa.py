@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import PipelineError
+
 JOINTS = ("A1", "A2", "A3", "A4", "A5", "A6", "A7")
 ORIGINS = np.array([
     (0.0, 0.0, 0.1475),
@@ -117,3 +119,22 @@ def inverse(p_target: np.ndarray, R_target: np.ndarray, q_start: np.ndarray, q_r
                 step *= settings.max_step / biggest
         q = np.mod(q + step + math.pi, 2 * math.pi) - math.pi
     return q, False
+
+
+def inverse_from_scratch(p_target: np.ndarray, R_target: np.ndarray, restarts: int = 40, seed: int = 0,
+                         settings: IkSettings = IkSettings()) -> np.ndarray:
+    """A solution for a first pose, with no previous frame: restarts from seeded random postures
+    and keeps the one furthest from the joint limits (the most room for the motion to come)."""
+    rng = np.random.default_rng(seed)
+    best, margin = None, -np.inf
+    for _ in range(restarts):
+        q0 = rng.uniform(-0.8, 0.8, 7) * LIMITS
+        q, ok = inverse(p_target, R_target, q0, q0, settings)
+        if ok:
+            m = float(np.min(1.0 - np.abs(q) / LIMITS))
+            if m > margin:
+                best, margin = q, m
+    if best is None:
+        raise PipelineError(f"the iiwa cannot reach the flange pose at {np.round(p_target, 3).tolist()} m "
+                            f"within its joint limits (check the session's shoulder_in_base and humerus_in_flange)")
+    return best

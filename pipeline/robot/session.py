@@ -12,8 +12,8 @@ Frames (all right-handed):
   x_el towards the GH centre, z_el the humerus z made perpendicular to x_el, y_el = z_el x x_el.
 
 Defaults follow ../shared/docs/robot.md, except where the text is silent: the brace orientation
-(flange x along the humerus towards the shoulder, flange z into the arm from its lateral side)
-and the offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
+(flange x along the humerus towards the shoulder, flange z into the arm from its front) and the
+offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 """
 
 from __future__ import annotations
@@ -31,11 +31,17 @@ from .shoulder import rotation_x
 
 @dataclass(frozen=True)
 class Session:
-    shoulder_in_base: tuple[float, float, float] = (-0.9, 0.0, 0.62)  # m
+    # robot.md's (-0.9, 0, 0.62) puts abduction beyond 55 deg out of reach with this brace
+    # (measured: IK fails from t = 7.6 s of a 10 s abduction, and its 80 deg start is unreachable);
+    # 10 cm closer and 7 cm lower every exercise keeps A4 at least 59 deg from its singularity.
+    shoulder_in_base: tuple[float, float, float] = (-0.8, 0.0, 0.55)  # m
     shoulder_rotation_x_deg: float = 90.0
     flange_to_elbow: tuple[float, float, float] = (0.0, 0.0, 0.055)  # m, flange frame
-    # Humerus axes in the flange frame (columns): x_h = flange y, y_h = flange x, z_h = -flange z.
-    humerus_in_flange: tuple[tuple[float, float, float], ...] = ((0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, -1.0))
+    # Humerus axes in the flange frame (columns): the brace on the front of the upper arm, flange
+    # z pointing into the arm (z_f = -x_h), flange x along the humerus towards the shoulder
+    # (x_f = y_h). With robot.md's shoulder placement every exercise is within the iiwa's reach
+    # and joint limits this way; a brace on the lateral side is not (measured, see the tests).
+    humerus_in_flange: tuple[tuple[float, float, float], ...] = ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0))
     load: str = "no-load"  # which model: "no-load" or "2kg"
     joint_states_topic: str = "/lbr/joint_states"
     wrench_topic: str = "/lbr/force_torque_broadcaster/wrench"
@@ -54,6 +60,20 @@ class Session:
         return R
 
     @classmethod
+    def from_dict(cls, doc: dict, where: str = "session") -> "Session":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(doc) - known)
+        if unknown:
+            raise PipelineError(f"{where}: unknown session setting {unknown[0]!r} (known: {', '.join(sorted(known))})")
+        values = {}
+        for k, v in doc.items():
+            default = getattr(cls(), k)
+            values[k] = tuple(tuple(r) for r in v) if k == "humerus_in_flange" else tuple(v) if isinstance(default, tuple) else v
+        session = replace(cls(), **values)
+        session.R_flange_humerus  # validated now, not at first use
+        return session
+
+    @classmethod
     def from_toml(cls, path: str | Path) -> "Session":
         path = Path(path)
         try:
@@ -62,17 +82,7 @@ class Session:
             raise PipelineError(f"{path}: session config not found") from None
         except tomllib.TOMLDecodeError as exc:
             raise PipelineError(f"{path}: not valid TOML ({exc})") from None
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(doc) - set(known))
-        if unknown:
-            raise PipelineError(f"{path}: unknown session setting {unknown[0]!r} (known: {', '.join(known)})")
-        values = {}
-        for k, v in doc.items():
-            default = getattr(cls(), k)
-            values[k] = tuple(tuple(r) for r in v) if k == "humerus_in_flange" else tuple(v) if isinstance(default, tuple) else v
-        session = replace(cls(), **values)
-        session.R_flange_humerus  # validated now, not at first use
-        return session
+        return cls.from_dict(doc, str(path))
 
     # --- robot <-> shoulder -------------------------------------------------------------
 

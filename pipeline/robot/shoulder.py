@@ -63,6 +63,18 @@ class Glenohumeral:
         R = self.humerus_rotation(gh_rad)
         return R @ (self.elbow_in_humerus - self.gh_in_humerus)
 
+    def coarse_angles(self, R_target: np.ndarray) -> np.ndarray:
+        """A starting point for :meth:`angles` with no previous frame: the best of a 30 deg grid."""
+        best, err = None, np.inf
+        for pe in range(-30, 181, 30):
+            for se in range(10, 171, 20):
+                for ar in range(-90, 91, 30):
+                    x = np.radians([pe, se, ar])
+                    e = np.linalg.norm(rotation_error(R_target, self.humerus_rotation(x)))
+                    if e < err:
+                        best, err = x, e
+        return best
+
     def angles(self, R_target: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
         """The angles (rad) whose humerus orientation is closest to ``R_target`` (shoulder frame),
         starting from ``guess``; returns (angles, remaining rotation error in rad)."""
