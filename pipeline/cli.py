@@ -190,9 +190,11 @@ def _session(args):
 def cmd_ingest_ros2(args) -> int:
     from .sources import ros2
 
-    out = ros2.ingest(args.bag, Path(args.out) if args.out else ROBOT_RECORDINGS, _session(args), args.overwrite)
-    rec = Recording.open(out)
-    err.print(f"{args.bag}: written {out} ({rec.recording_metadata['notes']})")
+    session = _session(args)
+    for bag in args.bags:
+        out = ros2.ingest(bag, Path(args.out) if args.out else ROBOT_RECORDINGS, session, args.overwrite)
+        rec = Recording.open(out)
+        err.print(f"{bag}: written {out} ({rec.recording_metadata['notes']})")
     return 0
 
 
@@ -214,7 +216,8 @@ def cmd_simulate_session(args) -> int:
             for k in stiffnesses:
                 settings = simulate.Settings(exercise=exercise, stiffness=k, duration=args.duration, seed=args.seed,
                                              **({"joint_noise_rad": 0.0, "force_noise_n": 0.0, "torque_noise_nm": 0.0,
-                                                 "wrench_filter_hz": 0.0} if args.no_noise else {}))
+                                                 "joint_torque_noise_nm": 0.0, "wrench_filter_hz": 0.0}
+                                                if args.no_noise else {}))
                 if args.all or not args.out:
                     out = Path(args.out_dir or ROBOT_RECORDINGS / "bags") / f"{exercise}_K{k:g}.mcap"
                 else:
@@ -732,7 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_ingest_seth2019)
 
     r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 MCAP bag")
-    r2.add_argument("bag", metavar="BAG.mcap")
+    r2.add_argument("bags", nargs="+", metavar="BAG.mcap")
     r2.add_argument("--config", metavar="SESSION.toml", help="calibration and topic names (default: the built-in session)")
     r2.add_argument("--out", metavar="DIR", help=f"output folder (default {ROBOT_RECORDINGS})")
     r2.add_argument("--overwrite", action="store_true")

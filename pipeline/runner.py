@@ -144,9 +144,8 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     rec = Recording.open(recording)
     results = []
     for stage in stages:
-        absent = [t for t in stage.applies_when if t not in rec]
-        if absent:
-            results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {absent[0]}"))
+        if stage.applies_when and not any(t in rec for t in stage.applies_when):
+            results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
             continue
         reason = "forced" if force else staleness(rec, stage)
         if not reason:

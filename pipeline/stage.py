@@ -71,8 +71,8 @@ class Stage:
         Derived data the runner provides in ``ctx.resources`` (see :mod:`pipeline.resources`),
         e.g. the strain tables; their keys are inputs too.
     applies_when : tuple of str
-        Raw topics that make the stage apply: on a recording without them the stage is skipped
-        (e.g. the robot's forces stage on a motion-capture trial).
+        Raw topics that make the stage apply: on a recording with none of them the stage is
+        skipped (e.g. the robot's forces stage on a motion-capture trial).
     version : str
         Bump to invalidate outputs when behaviour changes in a way the source digest misses.
     """

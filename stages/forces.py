@@ -1,7 +1,8 @@
 """Stage ``forces``: the robot's measured wrench as the wrench on the arm in the elbow frame.
 
-For each wrench sample: the iiwa's joint angles (interpolated to the sample's time) give the
-flange pose by forward kinematics; the session's brace calibration gives the elbow centre and the
+For each wrench sample (the wrench topic, or the external joint torques through the Jacobian:
+tau = J^T w, solved for w by least squares): the iiwa's joint angles (interpolated to the
+sample's time) give the flange pose by forward kinematics; the session's brace calibration gives the elbow centre and the
 humerus; the measured external wrench on the robot (flange coordinates, about the flange origin)
 is turned into the opposite wrench on the arm about the elbow centre, and expressed in the elbow
 frame (x_el towards the GH centre, z_el the humerus z made perpendicular, y_el = z_el x x_el):
@@ -25,43 +26,59 @@ from pipeline.stage import Stage, StageContext
 
 JOINTS = "/robot/joint_position"
 WRENCH = "/robot/wrench"
+TORQUE = "/robot/external_torque"
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
 
 
 @dataclass(frozen=True)
 class Params:
-    pass
+    source: str = "auto"  # "wrench" (the wrench topic), "torque" (external joint torques via J), auto: wrench if present
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    joints, wrench = ctx.channels[JOINTS], ctx.channels[WRENCH]
+    if p.source not in ("auto", "wrench", "torque"):
+        raise PipelineError(f"option --set forces.source={p.source}: expected auto, wrench or torque")
+    joints = ctx.channels[JOINTS]
     if "session" not in ctx.meta:
         raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
+    use = p.source if p.source != "auto" else ("wrench" if WRENCH in ctx.channels else "torque")
+    source = ctx.channels.get(WRENCH if use == "wrench" else TORQUE)
+    if source is None:
+        raise PipelineError(f"stage forces with source={use} needs channel {WRENCH if use == 'wrench' else TORQUE}, "
+                            f"which the recording lacks")
     session = Session.from_dict(json.loads(ctx.meta["session"]))
-    cols = [wrench.names.index(n) for n in ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z")]
-    w = wrench.values[:, cols]
-    q = np.column_stack([np.interp(wrench.time, joints.time, joints.values[:, k]) for k in range(7)])
+    q = np.column_stack([np.interp(source.time, joints.time, joints.values[:, k]) for k in range(7)])
     gh_base = np.asarray(session.shoulder_in_base)
-    out = np.empty((len(wrench), 3))
-    for i in range(len(wrench)):
+    out = np.empty((len(source), 3))
+    for i in range(len(source)):
         p_f, R_f = iiwa.forward(q[i])
+        if use == "wrench":
+            w = source.values[i]
+            force, torque = R_f @ w[[source.names.index(n) for n in ("force_x", "force_y", "force_z")]], \
+                R_f @ w[[source.names.index(n) for n in ("torque_x", "torque_y", "torque_z")]]
+        else:
+            # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
+            # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
+            w = np.linalg.lstsq(iiwa.jacobian(q[i]).T, source.values[i], rcond=None)[0]
+            force, torque = w[:3], w[3:]
         R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
         elbow_b = session.to_base(elbow_s)
         axes = elbow_axes(elbow_b, gh_base, session.R_base_shoulder @ R_sh[:, 2])
-        out[i] = wrench_on_arm_in_elbow_frame(R_f @ w[i, :3], R_f @ w[i, 3:], p_f, elbow_b, axes)
+        out[i] = wrench_on_arm_in_elbow_frame(force, torque, p_f, elbow_b, axes)
         if i % 500 == 0:
-            ctx.progress(i + 1, len(wrench))
-    return {ELBOW_WRENCH: Channel(ELBOW_WRENCH, "pipeline.ElbowWrench", NAMES, ("N", "N", "N m"), wrench.log_time_ns, out,
-                                  {"sample_rate_hz": wrench.attrs.get("sample_rate_hz", ""), "frame": "elbow",
+            ctx.progress(i + 1, len(source))
+    return {ELBOW_WRENCH: Channel(ELBOW_WRENCH, "pipeline.ElbowWrench", NAMES, ("N", "N", "N m"), source.log_time_ns, out,
+                                  {"sample_rate_hz": source.attrs.get("sample_rate_hz", ""), "frame": "elbow", "source": use,
                                    "description": "wrench of the robot on the arm, elbow frame (x_el towards the GH centre)"})}
 
 
 STAGE = Stage(
     name="forces",
-    reads=(JOINTS, WRENCH),
+    reads=(JOINTS,),
+    optional_reads=(WRENCH, TORQUE),
     writes=(ELBOW_WRENCH,),
-    applies_when=(WRENCH,),
+    applies_when=(WRENCH, TORQUE),
     params=Params(),
     run=run,
     description="robot sessions: the measured wrench as force_y, force_z, torque_x on the arm in the elbow frame",

@@ -174,3 +174,15 @@ def test_report_sessions_shows_force_growing_with_stiffness(tmp_path):
     assert rows[50.0]["peak_force_N"] > 3 * rows[10.0]["peak_force_N"] > 0
     assert all(r["peak_strain_pct"] > 0 for r in rows.values())
     assert_one_line_error(run_cli("report", "sessions", str(tmp_path / "bags")), "no processed robot recordings")
+
+
+def test_forces_from_external_joint_torques_match_the_wrench_path(tmp_path):
+    """The same session through /lbr/state's external torques (J^T w, solved for w) gives the
+    elbow wrench the wrench topic gives."""
+    rec, _ = _session(tmp_path, "both", "--no-noise")
+    torque_run = run_cli("run", "--stage", "forces", "--no-view", "--set", "forces.source=torque", str(rec))
+    assert torque_run.returncode == 0, torque_run.stderr
+    via_torque = Recording.open(rec).read("/forces/elbow_wrench")
+    assert via_torque.attrs["source"] == "torque"
+    report = json.loads(run_cli("validate", "session", str(rec), "--truth", str(tmp_path), "--json").stdout)
+    assert report["force_error_N_max"] < 0.05 and report["torque_error_Nm_max"] < 0.005

@@ -9,7 +9,9 @@ reference, pushes back. What the bag holds is what the driver publishes:
   noise; ``effort`` holds the external joint torques J^T w;
 - ``/lbr/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped, frame ``lbr_link_ee``):
   the external wrench acting on the robot at the flange, in flange coordinates, with sensor noise
-  and the driver's first-order low-pass.
+  and the driver's first-order low-pass;
+- ``/lbr/state`` (lbr_fri_idl/LBRState, the fields robot.md lists): measured joint positions and
+  the external joint torques J^T w with their own noise.
 
 The ground truth (angles and the wrench on the arm in the elbow frame, before noise and
 filtering) goes into ``<bag>.truth.parquet``.
@@ -44,6 +46,19 @@ EXERCISES = {
     "extension": (90.0, -90.0, 80.0, 30.0),
 }
 JOINT_NAMES = tuple(f"lbr_{j}" for j in iiwa.JOINTS)
+
+# The fields of lbr_fri_idl/msg/LBRState that robot.md lists (the driver's message has more; a
+# reader decodes each bag with the definition stored in it, so a subset reads the same way).
+LBR_STATE_MSGDEF = """float64[7] measured_joint_position
+float64[7] commanded_joint_position
+float64[7] measured_torque
+float64[7] commanded_torque
+float64[7] external_torque
+float64 sample_time
+int8 session_state
+int32 time_stamp_sec
+int32 time_stamp_nano_sec
+"""
 
 JOINT_STATE_MSGDEF = """std_msgs/Header header
 string[] name
@@ -95,6 +110,7 @@ class Settings:
     joint_noise_rad: float = 2e-5  # encoder noise (1 sigma)
     force_noise_n: float = 0.3  # wrench sensor noise (1 sigma)
     torque_noise_nm: float = 0.02
+    joint_torque_noise_nm: float = 0.1  # external joint torque estimate noise (1 sigma)
     wrench_filter_hz: float = 20.0  # the driver's first-order low-pass on the wrench (0: none)
 
     def check(self) -> None:
@@ -138,7 +154,8 @@ class Simulation:
     elbow_wrench: np.ndarray  # (n, 3) force_y, force_z, torque_x on the arm, elbow frame (truth)
     joints_measured: np.ndarray
     wrench_measured: np.ndarray
-    external_torque: np.ndarray  # (n, 7) J^T w (base-frame wrench)
+    external_torque: np.ndarray  # (n, 7) J^T w (base-frame wrench), noise-free
+    external_torque_measured: np.ndarray  # with sensor noise (the driver's external_torque estimate)
 
 
 def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulation:
@@ -194,7 +211,9 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulati
         for i in range(1, n):
             measured[i] = measured[i - 1] + alpha * (measured[i] - measured[i - 1])
     joints_measured = joints + rng.normal(scale=settings.joint_noise_rad, size=joints.shape)
-    return Simulation(t, angles, joints, wrench_on_robot, elbow_wrench, joints_measured, measured, external_torque)
+    torque_measured = external_torque + rng.normal(scale=settings.joint_torque_noise_nm, size=external_torque.shape)
+    return Simulation(t, angles, joints, wrench_on_robot, elbow_wrench, joints_measured, measured, external_torque,
+                      torque_measured)
 
 
 def _stamp(t_ns: int) -> dict:
@@ -218,6 +237,7 @@ def write_bag(sim: Simulation, session: Session, out: Path, settings: Settings |
             writer = Writer(f)
             js = writer.register_msgdef("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF)
             ws = writer.register_msgdef("geometry_msgs/msg/WrenchStamped", WRENCH_STAMPED_MSGDEF)
+            ls = writer.register_msgdef("lbr_fri_idl/msg/LBRState", LBR_STATE_MSGDEF)
             if settings is not None:
                 writer.add_metadata("simulation", {k: json.dumps(v) for k, v in asdict(settings).items()})
             for i, t in enumerate(sim.time):
@@ -230,6 +250,12 @@ def write_bag(sim: Simulation, session: Session, out: Path, settings: Settings |
                 writer.write_message(session.wrench_topic, ws, {
                     "header": {"stamp": _stamp(t_ns), "frame_id": "lbr_link_ee"},
                     "wrench": {"force": dict(zip("xyz", w[:3].tolist())), "torque": dict(zip("xyz", w[3:].tolist()))}},
+                    log_time=t_ns, publish_time=t_ns, sequence=i)
+                writer.write_message(session.state_topic, ls, {
+                    "measured_joint_position": sim.joints_measured[i].tolist(), "commanded_joint_position": sim.joints[i].tolist(),
+                    "measured_torque": sim.external_torque_measured[i].tolist(), "commanded_torque": [0.0] * 7,
+                    "external_torque": sim.external_torque_measured[i].tolist(), "sample_time": 1.0 / round(1.0 / (sim.time[1] - sim.time[0])),
+                    "session_state": 4, "time_stamp_sec": int(t_ns // 1_000_000_000), "time_stamp_nano_sec": int(t_ns % 1_000_000_000)},
                     log_time=t_ns, publish_time=t_ns, sequence=i)
             writer.finish()
         os.chmod(tmp, 0o644)

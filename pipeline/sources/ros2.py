@@ -1,9 +1,12 @@
 """Robot sessions from ROS 2 MCAP bags (``ros2 bag record -s mcap``), read without ROS.
 
 Topics (names from the session config): ``/lbr/joint_states`` (sensor_msgs/JointState: the
-iiwa's joint angles) and ``/lbr/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped
-in ``lbr_link_ee``: the external wrench on the robot at the flange). Time is the messages' header
-stamps, relative to the first joint state.
+iiwa's joint angles), ``/lbr/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped in
+``lbr_link_ee``: the external wrench on the robot at the flange) and ``/lbr/state``
+(lbr_fri_idl/LBRState: measured joint positions, external joint torques). Joint angles come from
+joint_states, or from the state when there is no joint_states; the wrench topic and the external
+torques are both kept when present (the forces stage prefers the wrench). Time is the messages'
+stamps, relative to the first joint sample.
 
 What the ingest checks and reports: missing known topics and schemas that are not the expected
 message types (errors); other topics (listed, ignored); stamps that go backwards or repeat
@@ -28,22 +31,23 @@ from ..robot.iiwa import JOINTS
 from ..robot.session import Session
 
 INGEST_VERSION = "1"
-EXPECTED = {"joint_states": "sensor_msgs/msg/JointState", "wrench": "geometry_msgs/msg/WrenchStamped"}
+EXPECTED = {"joint_states": "sensor_msgs/msg/JointState", "wrench": "geometry_msgs/msg/WrenchStamped",
+            "state": "lbr_fri_idl/msg/LBRState"}
 JOINT_TOPIC = "/robot/joint_position"
 WRENCH_TOPIC = "/robot/wrench"
+TORQUE_TOPIC = "/robot/external_torque"
 
 
 def _read(bag: Path, session: Session):
     from mcap.exceptions import McapError
+    from mcap.reader import make_reader
     from mcap_ros2.reader import read_ros2_messages
 
-    wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench"}
-    seen_schemas: dict[str, str] = {}
+    wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench", session.state_topic: "state"}
+    present: dict[str, str] = {}
     others: set[str] = set()
-    rows: dict[str, list] = {"joint_states": [], "wrench": []}
+    rows: dict[str, list] = {"joint_states": [], "wrench": [], "state_joints": [], "state_torque": []}
     try:
-        from mcap.reader import make_reader
-
         with open(bag, "rb") as f:
             reader = make_reader(f)
             summary = reader.get_summary()
@@ -57,27 +61,38 @@ def _read(bag: Path, session: Session):
                 want = EXPECTED[wanted[ch.topic]]
                 if name != want:
                     raise PipelineError(f"{bag}: topic {ch.topic} has schema {name or 'none'}, expected {want}")
-                seen_schemas[ch.topic] = name
+                present[wanted[ch.topic]] = ch.topic
             else:
                 others.add(ch.topic)
-        missing = [t for t in wanted if t not in seen_schemas]
-        if missing:
-            raise PipelineError(f"{bag}: topic {missing[0]} is missing (topics: {', '.join(sorted(seen_schemas) + sorted(others)) or 'none'})")
-        for msg in read_ros2_messages(str(bag), topics=list(wanted), log_time_order=True):
+        listing = ", ".join(sorted(present.values()) + sorted(others)) or "none"
+        if "joint_states" not in present and "state" not in present:
+            raise PipelineError(f"{bag}: topic {session.joint_states_topic} is missing, and so is {session.state_topic} "
+                                f"(topics: {listing})")
+        if "wrench" not in present and "state" not in present:
+            raise PipelineError(f"{bag}: topic {session.wrench_topic} is missing, and so is {session.state_topic} "
+                                f"(external torques; topics: {listing})")
+        for msg in read_ros2_messages(str(bag), topics=list(present.values()), log_time_order=True):
             kind = wanted[msg.channel.topic]
             m = msg.ros_msg
+            if kind == "state":
+                stamp = m.time_stamp_sec * 1_000_000_000 + m.time_stamp_nano_sec
+                rows["state_joints"].append((stamp, list(m.measured_joint_position)))
+                rows["state_torque"].append((stamp, list(m.external_torque)))
+                continue
             stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
             if kind == "joint_states":
-                order = [list(m.name).index(f"lbr_{j}") if f"lbr_{j}" in m.name else list(m.name).index(j) for j in JOINTS]
+                names = list(m.name)
+                order = [names.index(f"lbr_{j}") if f"lbr_{j}" in names else names.index(j) for j in JOINTS]
                 rows[kind].append((stamp, [m.position[k] for k in order]))
             else:
                 w = m.wrench
                 rows[kind].append((stamp, [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z]))
     except PipelineError:
         raise
-    except (McapError, ValueError, KeyError, IndexError, EOFError, OSError) as exc:
-        raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
-    return rows, sorted(others), simulation
+    except (McapError, ValueError, KeyError, IndexError, EOFError, OSError, AttributeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {first})") from None
+    return rows, present, sorted(others), simulation
 
 
 def _clean(bag: Path, topic: str, rows: list, max_gap_s: float):
@@ -108,9 +123,15 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
     if not bag.is_file():
         raise PipelineError(f"{bag}: no such bag")
     session = session or Session()
-    rows, others, simulation = _read(bag, session)
-    j_t, j_v, j_report = _clean(bag, session.joint_states_topic, rows["joint_states"], session.max_gap_s)
-    w_t, w_v, w_report = _clean(bag, session.wrench_topic, rows["wrench"], session.max_gap_s)
+    rows, present, others, simulation = _read(bag, session)
+    notes = {}
+    if "joint_states" in present:
+        j_t, j_v, notes[session.joint_states_topic] = _clean(bag, session.joint_states_topic, rows["joint_states"], session.max_gap_s)
+        joint_source = session.joint_states_topic
+    else:
+        j_t, j_v, notes[session.state_topic] = _clean(bag, session.state_topic, rows["state_joints"], session.max_gap_s)
+        joint_source = session.state_topic
+    j_report = notes[joint_source]
     t0 = j_t[0]
     model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
     sha = model.sha256_file(data.path(model_file))
@@ -118,14 +139,23 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
     rate = j_report["rate_hz"]
     channels = [
         Channel(JOINT_TOPIC, "pipeline.GeneralizedCoordinates", JOINTS, "rad", j_t - t0, j_v,
-                {"sample_rate_hz": f"{rate:g}", "source_topic": session.joint_states_topic,
+                {"sample_rate_hz": f"{rate:g}", "source_topic": joint_source,
                  "description": "iiwa joint angles as measured"}),
-        Channel(WRENCH_TOPIC, "pipeline.Wrench", ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z"),
-                ("N", "N", "N", "N m", "N m", "N m"), w_t - t0, w_v,
-                {"sample_rate_hz": f"{w_report['rate_hz']:g}", "frame": "lbr_link_ee", "source_topic": session.wrench_topic,
-                 "description": "external wrench on the robot at the flange, flange coordinates"}),
     ]
-    notes = {session.joint_states_topic: j_report, session.wrench_topic: w_report}
+    if "wrench" in present:
+        w_t, w_v, w_report = _clean(bag, session.wrench_topic, rows["wrench"], session.max_gap_s)
+        notes[session.wrench_topic] = w_report
+        channels.append(Channel(WRENCH_TOPIC, "pipeline.Wrench", ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z"),
+                                ("N", "N", "N", "N m", "N m", "N m"), w_t - t0, w_v,
+                                {"sample_rate_hz": f"{w_report['rate_hz']:g}", "frame": "lbr_link_ee",
+                                 "source_topic": session.wrench_topic,
+                                 "description": "external wrench on the robot at the flange, flange coordinates"}))
+    if "state" in present:
+        s_t, s_v, s_report = _clean(bag, session.state_topic, rows["state_torque"], session.max_gap_s)
+        notes.setdefault(session.state_topic, s_report)
+        channels.append(Channel(TORQUE_TOPIC, "pipeline.JointTorques", JOINTS, "N m", s_t - t0, s_v,
+                                {"sample_rate_hz": f"{s_report['rate_hz']:g}", "source_topic": session.state_topic,
+                                 "description": "the driver's estimate of the external joint torques"}))
     meta = {"recording": {
         "dataset": "robot", "trial": bag.stem, "task": "robot session", "load": session.load,
         "model_file": model_file, "model_sha256": sha, "source_bag": bag.name, "source_bag_sha256": bag_sha,
