@@ -157,8 +157,8 @@ def cmd_view(args) -> int:
         except KeyboardInterrupt:
             proc.terminate()
         if proc.returncode not in (0, None, -15):
-            first = (proc.stderr.read() or "").strip().splitlines()[-1:] if proc.stderr else []
-            raise PipelineError(f"the Rerun web viewer stopped (exit {proc.returncode}){': ' + first[0] if first else ''}")
+            last = proc.log_path.read_text(errors="replace").strip().splitlines()[-1:] if proc.log_path.exists() else []
+            raise PipelineError(f"the Rerun web viewer stopped (exit {proc.returncode}){': ' + last[0] if last else ''}")
         return 0
     rerun_view.spawn_native(summary.rrd)
     err.print("opened the Rerun viewer")

@@ -37,6 +37,7 @@ import multiprocessing as mp
 import os
 import tempfile
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
@@ -411,7 +412,7 @@ def load_or_build(path: Path, grid: Grid = Grid(), force: bool = False,
             tables = read(target, grid)
             _LOADED[key] = tables
             return tables, target, False
-        except (OSError, KeyError, ValueError):
+        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
             pass  # a damaged cache entry is rebuilt
     tables = build(path, grid, progress)
     target.parent.mkdir(parents=True, exist_ok=True)

@@ -239,7 +239,9 @@ def sessions_report(folder: Path) -> list[dict]:
         sim = json.loads(meta.get("simulation", "{}"))
         strain = rec.read("/strain/tendon_strain")
         w = rec.read("/forces/elbow_wrench")
-        peak = np.nanmax(strain.values, axis=0)
+        peak = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0)
+        if not np.isfinite(peak).any():
+            continue  # no solved frame: nothing to report
         rows.append({"recording": path.name, "exercise": sim.get("exercise", "?"), "stiffness_N_per_m": sim.get("stiffness"),
                      "peak_strain_pct": round(float(np.nanmax(peak)), 3), "peak_strain_element": strain.names[int(np.nanargmax(peak))],
                      "peak_force_N": round(float(np.hypot(w.column("force_y"), w.column("force_z")).max()), 3)})

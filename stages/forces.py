@@ -48,6 +48,10 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         raise PipelineError(f"stage forces with source={use} needs channel {WRENCH if use == 'wrench' else TORQUE}, "
                             f"which the recording lacks")
     session = Session.from_dict(json.loads(ctx.meta["session"]))
+    period = float(np.median(np.diff(joints.time))) if len(joints) > 1 else 0.0
+    if source.time[0] < joints.time[0] - 1.5 * period or source.time[-1] > joints.time[-1] + 1.5 * period:
+        raise PipelineError(f"channel {source.topic}: {source.time[0]:.3f}..{source.time[-1]:.3f} s reaches beyond the "
+                            f"joint angles' {joints.time[0]:.3f}..{joints.time[-1]:.3f} s (clocks not aligned?)")
     q = np.column_stack([np.interp(source.time, joints.time, joints.values[:, k]) for k in range(7)])
     gh_base = np.asarray(session.shoulder_in_base)
     out = np.empty((len(source), 3))

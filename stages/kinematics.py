@@ -37,6 +37,7 @@ from pipeline.stage import Stage, StageContext
 
 MARKERS = "/markers"
 ROBOT = "/robot/joint_position"  # robot sessions (ingest ros2)
+ROBOT_ELBOW_TOLERANCE_M = 0.03  # flange-implied elbow centre vs the model's: beyond it the brace calibration is wrong
 REFERENCE_IK = "/reference/ik"
 Q_UNFILTERED = "/kinematics/q_unfiltered"
 Q = "/kinematics/q"
@@ -305,14 +306,24 @@ def robot_coordinates(joints: np.ndarray, meta, progress) -> tuple[np.ndarray, t
     q = np.tile([cs.get(i).getDefaultValue() for i in range(cs.getSize())], (len(joints), 1))
     cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
     guess = None
+    worst_rotation, worst_elbow = 0.0, 0.0
+    arm = gh.elbow_in_humerus - gh.gh_in_humerus
     for i, qj in enumerate(joints):
-        R_sh, _ = session.humerus_from_flange(*iiwa.forward(qj))
+        R_sh, elbow = session.humerus_from_flange(*iiwa.forward(qj))
         if guess is None:
             guess = gh.coarse_angles(R_sh)
-        guess, _ = gh.angles(R_sh, guess)
+        guess, residual = gh.angles(R_sh, guess)
         q[i, cols] = guess
+        # The brace calibration must agree with the model: the elbow the flange implies against
+        # the model's elbow at the fitted angles.
+        worst_rotation = max(worst_rotation, math.degrees(residual))
+        worst_elbow = max(worst_elbow, float(np.linalg.norm(elbow - R_sh @ arm)))
         if i % 200 == 0:
             progress(i + 1, len(joints))
+    if worst_rotation > 1.0 or worst_elbow > ROBOT_ELBOW_TOLERANCE_M:
+        raise PipelineError(f"channel {ROBOT}: the brace calibration does not fit the model (humerus orientation off by "
+                            f"{worst_rotation:.2f} deg, elbow centre by {worst_elbow * 1000:.1f} mm; check the session's "
+                            f"flange_to_elbow and humerus_in_flange)")
     return q, info.coordinates
 
 

@@ -186,3 +186,29 @@ def test_forces_from_external_joint_torques_match_the_wrench_path(tmp_path):
     assert via_torque.attrs["source"] == "torque"
     report = json.loads(run_cli("validate", "session", str(rec), "--truth", str(tmp_path), "--json").stdout)
     assert report["force_error_N_max"] < 0.05 and report["torque_error_Nm_max"] < 0.005
+
+
+def test_bad_sessions_and_clock_edges_are_clear_errors(tmp_path):
+    from pipeline.errors import PipelineError
+    from pipeline.robot.session import Session
+    from pipeline.robot.simulate import JOINT_STATE_MSGDEF, WRENCH_STAMPED_MSGDEF
+
+    for text, fragment in (('load = "2 kg"\n', "'load'"), ("shoulder_in_base = [0.1, 0.2]\n", "shoulder_in_base"),
+                           ("max_gap_s = -1\n", "max_gap_s")):
+        path = tmp_path / "s.toml"
+        path.write_text(text)
+        with pytest.raises(PipelineError, match=fragment):
+            Session.from_toml(path)
+    # A wrench that starts before the first joint state: the session clock starts with it.
+    js = ("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF)
+    ws = ("geometry_msgs/msg/WrenchStamped", WRENCH_STAMPED_MSGDEF)
+    times = [10**9 + i * 5_000_000 for i in range(60)]
+    q = [0.1, 0.5, 0.0, -1.2, 0.0, 0.8, 0.0]
+    bag = _bag(tmp_path, {"/lbr/joint_states": [(t + 2_000_000, _joint_msg(t + 2_000_000, q)) for t in times],
+                          "/lbr/force_torque_broadcaster/wrench": [(t, _wrench_msg(t, [0.0] * 6)) for t in times]},
+               {"/lbr/joint_states": js, "/lbr/force_torque_broadcaster/wrench": ws})
+    assert run_cli("ingest", "ros2", str(bag), "--out", str(tmp_path / "out")).returncode == 0
+    rec = Recording.open(tmp_path / "out" / "hand.mcap")
+    assert rec.read("/robot/wrench").log_time_ns[0] == 0 and rec.read("/robot/joint_position").log_time_ns[0] == 2_000_000
+    # A bag folder, as `ros2 bag record` writes it, is named as such.
+    assert_one_line_error(run_cli("ingest", "ros2", str(tmp_path / "out")), "bag folder")

@@ -68,8 +68,27 @@ class Session:
         values = {}
         for k, v in doc.items():
             default = getattr(cls(), k)
-            values[k] = tuple(tuple(r) for r in v) if k == "humerus_in_flange" else tuple(v) if isinstance(default, tuple) else v
+            try:
+                if k == "humerus_in_flange":
+                    v = tuple(tuple(float(x) for x in r) for r in v)
+                    if len(v) != 3 or any(len(r) != 3 for r in v):
+                        raise ValueError
+                elif isinstance(default, tuple):
+                    v = tuple(float(x) for x in v)
+                    if len(v) != len(default):
+                        raise ValueError
+                elif isinstance(default, float):
+                    v = float(v)
+                elif isinstance(default, str) and not isinstance(v, str):
+                    raise ValueError
+            except (TypeError, ValueError):
+                raise PipelineError(f"{where}: session setting {k!r} must look like {default!r}") from None
+            values[k] = v
         session = replace(cls(), **values)
+        if session.load not in ("no-load", "2kg"):
+            raise PipelineError(f"{where}: session setting 'load' is {session.load!r}, expected 'no-load' or '2kg'")
+        if session.max_gap_s <= 0:
+            raise PipelineError(f"{where}: session setting 'max_gap_s' must be positive")
         session.R_flange_humerus  # validated now, not at first use
         return session
 

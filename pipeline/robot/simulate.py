@@ -283,6 +283,17 @@ def write_truth(sim: Simulation, settings: Settings, session: Session, bag: Path
     table = pa.Table.from_pandas(frame, preserve_index=False)
     table = table.replace_schema_metadata({"settings": json.dumps(asdict(settings)), "session": json.dumps(asdict(session)),
                                            "units": "time s; angles deg; force N (elbow frame, on the arm); torque N m; joints rad"})
+    import os
+    import tempfile
+
     out = truth_path(bag)
-    pq.write_table(table, out)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".parquet.partial", dir=out.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return out

@@ -44,6 +44,7 @@ def _read(bag: Path, session: Session):
     from mcap_ros2.reader import read_ros2_messages
 
     wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench", session.state_topic: "state"}
+    session_frame = "lbr_link_ee"
     present: dict[str, str] = {}
     others: set[str] = set()
     rows: dict[str, list] = {"joint_states": [], "wrench": [], "state_joints": [], "state_torque": []}
@@ -75,7 +76,9 @@ def _read(bag: Path, session: Session):
             kind = wanted[msg.channel.topic]
             m = msg.ros_msg
             if kind == "state":
-                stamp = m.time_stamp_sec * 1_000_000_000 + m.time_stamp_nano_sec
+                # The controller stamps LBRState with its own clock; the bag's log time is on the
+                # ROS clock the other topics' header stamps use.
+                stamp = msg.log_time_ns
                 rows["state_joints"].append((stamp, list(m.measured_joint_position)))
                 rows["state_torque"].append((stamp, list(m.external_torque)))
                 continue
@@ -85,6 +88,9 @@ def _read(bag: Path, session: Session):
                 order = [names.index(f"lbr_{j}") if f"lbr_{j}" in names else names.index(j) for j in JOINTS]
                 rows[kind].append((stamp, [m.position[k] for k in order]))
             else:
+                if m.header.frame_id not in ("", "lbr_link_ee", session_frame):
+                    raise PipelineError(f"{bag}: topic {msg.channel.topic} is in frame {m.header.frame_id!r}, "
+                                        f"expected lbr_link_ee (the flange)")
                 w = m.wrench
                 rows[kind].append((stamp, [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z]))
     except PipelineError:
@@ -107,6 +113,8 @@ def _clean(bag: Path, topic: str, rows: list, max_gap_s: float):
     keep = np.r_[True, np.diff(stamps) > 0]
     duplicates = int((~keep).sum())
     stamps, values = stamps[keep], values[keep]
+    if len(stamps) < 2:
+        raise PipelineError(f"{bag}: topic {topic} has {len(rows)} messages but only {len(stamps)} distinct stamps")
     gaps = np.diff(stamps) / 1e9
     period = float(np.median(gaps))
     if gaps.max() > max_gap_s:
@@ -120,6 +128,8 @@ def _clean(bag: Path, topic: str, rows: list, max_gap_s: float):
 
 def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None, overwrite: bool = False) -> Path:
     bag = Path(bag)
+    if bag.is_dir():
+        raise PipelineError(f"{bag}: is a bag folder; pass its .mcap file(s): {', '.join(p.name for p in sorted(bag.glob('*.mcap'))) or 'none'}")
     if not bag.is_file():
         raise PipelineError(f"{bag}: no such bag")
     session = session or Session()
@@ -132,27 +142,33 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
         j_t, j_v, notes[session.state_topic] = _clean(bag, session.state_topic, rows["state_joints"], session.max_gap_s)
         joint_source = session.state_topic
     j_report = notes[joint_source]
-    t0 = j_t[0]
     model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
     sha = model.sha256_file(data.path(model_file))
-    bag_sha = hashlib.sha256(bag.read_bytes()).hexdigest()
+    with open(bag, "rb") as f:
+        bag_sha = hashlib.file_digest(f, "sha256").hexdigest()
     rate = j_report["rate_hz"]
+    starts = [j_t[0]]
+    if "wrench" in present:
+        w_t, w_v, w_report = _clean(bag, session.wrench_topic, rows["wrench"], session.max_gap_s)
+        notes[session.wrench_topic] = w_report
+        starts.append(w_t[0])
+    if "state" in present:
+        s_t, s_v, s_report = _clean(bag, session.state_topic, rows["state_torque"], session.max_gap_s)
+        notes.setdefault(session.state_topic, s_report)
+        starts.append(s_t[0])
+    t0 = min(starts)  # the session's clock starts with its first sample on any topic
     channels = [
         Channel(JOINT_TOPIC, "pipeline.GeneralizedCoordinates", JOINTS, "rad", j_t - t0, j_v,
                 {"sample_rate_hz": f"{rate:g}", "source_topic": joint_source,
                  "description": "iiwa joint angles as measured"}),
     ]
     if "wrench" in present:
-        w_t, w_v, w_report = _clean(bag, session.wrench_topic, rows["wrench"], session.max_gap_s)
-        notes[session.wrench_topic] = w_report
         channels.append(Channel(WRENCH_TOPIC, "pipeline.Wrench", ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z"),
                                 ("N", "N", "N", "N m", "N m", "N m"), w_t - t0, w_v,
                                 {"sample_rate_hz": f"{w_report['rate_hz']:g}", "frame": "lbr_link_ee",
                                  "source_topic": session.wrench_topic,
                                  "description": "external wrench on the robot at the flange, flange coordinates"}))
     if "state" in present:
-        s_t, s_v, s_report = _clean(bag, session.state_topic, rows["state_torque"], session.max_gap_s)
-        notes.setdefault(session.state_topic, s_report)
         channels.append(Channel(TORQUE_TOPIC, "pipeline.JointTorques", JOINTS, "N m", s_t - t0, s_v,
                                 {"sample_rate_hz": f"{s_report['rate_hz']:g}", "source_topic": session.state_topic,
                                  "description": "the driver's estimate of the external joint torques"}))

@@ -260,7 +260,8 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
                                           "/maps/threshold_crossings", "/forces/elbow_wrench") if t in recording}
     strain = ch.get("/strain/tendon_strain")
     if element is None:
-        element = RC_ELEMENTS[int(np.nanargmax(np.nanmax(strain.values, axis=0)))] if strain is not None else "max"
+        peaks = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0) if strain is not None else None
+        element = RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
     if element not in RC_ELEMENTS + ("max",):
         raise PipelineError(f"option --element: unknown element {element!r} (one of {', '.join(RC_ELEMENTS)}, max)")
     n = len(q)
@@ -269,13 +270,13 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
     model_file = data.path(meta["model_file"])
     poses = _Poses(model_file, meta.get("model_sha256"))
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd.partial", dir=out.parent)
-    os.close(fd)
-    stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{recording.metadata_digest()[:12]}")
     poses.set(q.names, q.values[0])
     look_at = poses.frame_origin(poses.gh_frame)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{recording.metadata_digest()[:12]}")
     stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd.partial", dir=out.parent)
+    os.close(fd)
     try:
         stream.save(tmp, default_blueprint=blueprint(element, look_at))
         events = _log_recording(stream, rr, recording, meta, q, ch, poses, model_file, element, t_s, frame_idx)
@@ -498,8 +499,14 @@ def serve_web(rrd: Path, web_port: int = 9090, grpc_port: int = 9876):
     import subprocess
     from urllib.parse import quote
 
-    proc = subprocess.Popen([rerun_executable(), "--serve-web", str(rrd), "--bind", "127.0.0.1",
-                             "--web-viewer-port", str(web_port), "--port", str(grpc_port), "--hide-welcome-screen"],
-                            env=viewer_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    from ..strain_tables import cache_dir
+
+    log = cache_dir() / "rerun-config" / "web-viewer.log"  # not a pipe: a full pipe would block the viewer
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as sink:
+        proc = subprocess.Popen([rerun_executable(), "--serve-web", str(rrd), "--bind", "127.0.0.1",
+                                 "--web-viewer-port", str(web_port), "--port", str(grpc_port), "--hide-welcome-screen"],
+                                env=viewer_env(), stdout=subprocess.DEVNULL, stderr=sink)
+    proc.log_path = log
     url = f"http://127.0.0.1:{web_port}/?url=" + quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
     return proc, url
