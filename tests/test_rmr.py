@@ -42,9 +42,8 @@ def test_fast_matrices_equal_the_published_construction(reference_kinematics, tr
     fd = loop.fd
     for k in frames:
         fd.set_frame(k * 0.01, q[k], qd[k])
-        active, passive = fd.muscle_multipliers()
-        fast = fd.fast_matrices(active, passive)
-        slow = fd.slow_matrices(active, passive)
+        fast = fd.fast_matrices()
+        slow = fd.slow_matrices(*fd.muscle_multipliers())
         for name, a, b in zip(("udot0", "A_acc", "F0", "A_f"), fast, slow):
             rel = np.abs(a - b).max() / np.abs(b).max()
             assert rel <= 1e-9, (trial, k, name, rel)
@@ -196,7 +195,7 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
     mdl, state = model.load_for_rmr(path)
     fd = FrameDynamics(mdl, state)
     fd.set_frame(5.0, q[k], qd[k])
-    base = fd.fast_matrices(*fd.muscle_multipliers())
+    base = fd.fast_matrices()
     dudot, dF = fd.elbow_wrench_effect(wrench)
     force, torque = fd.elbow_wrench_in_ground(wrench)
     assert np.linalg.norm(force) == pytest.approx(np.hypot(15.0, 8.0)) and np.linalg.norm(torque) == pytest.approx(1.5)
@@ -219,7 +218,7 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
             actuator.overrideActuation(state2, True)
     fd2 = FrameDynamics(other, state2)
     fd2.set_frame(5.0, q[k], qd[k])
-    with_force = fd2.fast_matrices(*fd2.muscle_multipliers())
+    with_force = fd2.fast_matrices()
     assert np.abs(base[0] + dudot - with_force[0]).max() <= 1e-9 * np.abs(with_force[0] - base[0]).max()
     assert np.abs(base[2] + dF - with_force[2]).max() <= 1e-9 * np.abs(with_force[2] - base[2]).max()
 

@@ -31,6 +31,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.stage import Stage, StageContext
 
-from .dynamics import FrameDynamics, FrameMatrices
+from .dynamics import FrameDynamics, FrameMatrices, MusclePart
 from .parallel import MatrixWorkers, default_workers
 from .solvers import SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver
 
@@ -109,6 +110,38 @@ class RmrFrameLoop:
         self.cos_theta = math.cos(self.theta_max)
         self.solver = None
         self.m_eq = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last solved frame: the next one's activations are bounded by [0, 1] only."""
+        self.a_prev, self.x_prev, self.t_prev = None, np.zeros(self.fd.n_x), None
+
+    def step(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, mats: FrameMatrices, out: "Solution",
+             k: int, started: float | None = None) -> bool:
+        """Solve the next frame (its bounds follow from the last solved frame's activations) and
+        write row ``k`` of ``out``; True when solved. Offline and live mode both call this."""
+        started = time.perf_counter() if started is None else started
+        nm, p = self.fd.n_muscles, self.p
+        if self.a_prev is None:
+            lower, upper = np.zeros(nm), np.ones(nm)
+        else:
+            lower, upper = activation_bounds(self.a_prev, t - self.t_prev, p.tau_act, p.tau_deact)
+        x, result, res, rem, F, d_unit, rank = self.frame(t, q, qd, qdd, lower, upper, self.x_prev, mats)
+        out.removed[k] = rem
+        out.gh[k, 4] = math.degrees(self.theta_max)
+        solved = result.status == SOLVED
+        if solved:
+            out.x[k] = x
+            out.residual[k] = res
+            out.gh[k, :4] = [*F, math.degrees(gh_angle(F, d_unit))]
+            self.a_prev, self.x_prev, self.t_prev = x[:nm].copy(), x, t
+        else:
+            out.x[k] = np.nan
+            out.residual[k] = np.nan
+            out.gh[k, :4] = np.nan
+        out.status[k] = [result.status, result.iterations, result.solve_time_s * 1e3,
+                         (time.perf_counter() - started) * 1e3, rank]
+        return solved
 
     def _solver(self, m_eq: int):
         if self.p.solver == "slsqp":
@@ -149,10 +182,15 @@ class RmrFrameLoop:
 
 
 def frame_matrices(fd: FrameDynamics, t: float, q: np.ndarray, qd: np.ndarray, slow: bool = False,
-                   wrench: np.ndarray | None = None) -> FrameMatrices:
+                   wrench: np.ndarray | None = None, muscles: "Callable[[], MusclePart] | None" = None) -> FrameMatrices:
+    """The frame's matrices; ``muscles``, when another process builds the frame's muscle part
+    (live mode), returns it once the skeleton part has been built here."""
     fd.set_frame(t, q, qd)
-    active, passive = fd.muscle_multipliers()
-    udot0, A_acc, F0, A_f = fd.slow_matrices(active, passive) if slow else fd.fast_matrices(active, passive)
+    if slow:
+        udot0, A_acc, F0, A_f = fd.slow_matrices(*fd.muscle_multipliers())
+    else:
+        skeleton = fd.skeleton_part()
+        udot0, A_acc, F0, A_f = fd.combine(skeleton, fd.muscle_part() if muscles is None else muscles())
     if wrench is not None and np.any(wrench):
         dudot, dF = fd.elbow_wrench_effect(wrench)
         udot0, F0 = udot0 + dudot, F0 + dF
@@ -173,6 +211,11 @@ class Solution:
     removed: np.ndarray  # (n, 17) target part outside the reachable set
     gh: np.ndarray  # (n, 5) force on the glenoid (3, ground, N), angle and limit (deg)
     status: np.ndarray  # (n, 5) status, iterations, solve ms, frame ms, rank
+
+    @classmethod
+    def empty(cls, n: int, n_x: int, n_coords: int) -> "Solution":
+        return cls(np.full((n, n_x), np.nan), np.full((n, n_coords), np.nan), np.zeros((n, n_coords)),
+                   np.full((n, 5), np.nan), np.zeros((n, 5)))
 
 
 def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
@@ -195,28 +238,12 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
         pool = MatrixWorkers.shared(data.path(meta["model_file"]), meta.get("model_sha256"), workers)
         source = pool.frames(times, q, qd, wrench)
     fd = loop.fd
-    nm = fd.n_muscles
-    sol = Solution(np.full((n, fd.n_x), np.nan), np.full((n, fd.n_coords), np.nan), np.zeros((n, fd.n_coords)),
-                   np.full((n, 5), np.nan), np.zeros((n, 5)))
-    a_prev, x_prev, t_prev = None, np.zeros(fd.n_x), None
+    sol = Solution.empty(n, fd.n_x, fd.n_coords)
+    loop.reset()
     for k in range(n):
         t0 = time.perf_counter()
-        if a_prev is None:
-            lower, upper = np.zeros(nm), np.ones(nm)
-        else:
-            lower, upper = activation_bounds(a_prev, times[k] - t_prev, p.tau_act, p.tau_deact)
         mats = next(source)
-        x, result, res, rem, F, d_unit, rank = loop.frame(float(times[k]), q[k], qd[k], qdd[k], lower, upper,
-                                                          x_prev, mats)
-        sol.removed[k] = rem
-        sol.gh[k, 4] = math.degrees(loop.theta_max)
-        if result.status == SOLVED:
-            sol.x[k] = x
-            sol.residual[k] = res
-            sol.gh[k, :4] = [*F, math.degrees(gh_angle(F, d_unit))]
-            a_prev, x_prev, t_prev = x[:nm].copy(), x, times[k]
-        sol.status[k] = [result.status, result.iterations, result.solve_time_s * 1e3,
-                         (time.perf_counter() - t0) * 1e3, rank]
+        loop.step(float(times[k]), q[k], qd[k], qdd[k], mats, sol, k, t0)
         if k % 20 == 0:
             progress(k, n)
     progress(n, n)

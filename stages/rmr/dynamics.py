@@ -44,6 +44,20 @@ class FrameMatrices(NamedTuple):
     glenoid_axis: np.ndarray  # (3,) glenoid centre minus humeral head centre
 
 
+class SkeletonPart(NamedTuple):
+    udot: np.ndarray  # (nu,) accelerations with every actuator off, mobility order
+    F0: np.ndarray  # (3,) force of the humerus on the glenoid then
+    P: np.ndarray  # (nu, nu) constrained response operator
+    J_distal: np.ndarray  # (3, nu) mass-weighted COM Jacobian of the distal bodies
+
+
+class MusclePart(NamedTuple):
+    active: np.ndarray  # (n_muscles,) N at full activation
+    passive: np.ndarray  # (n_muscles,) N
+    R: np.ndarray  # (nu, n_muscles) generalized force per unit tension, mobility order
+    F_distal: np.ndarray  # (3, n_muscles) force per unit tension on the distal bodies
+
+
 class FrameDynamics:
     """One prepared model and state, with everything the frame loop reuses."""
 
@@ -105,6 +119,7 @@ class FrameDynamics:
         self._G = osim.Matrix()
         self._J = osim.Matrix()
         self._operators_key, self._operators = None, None
+        self._no_forces = np.zeros(self.n_x)
 
     def _init_elbow_frame(self, model, bodies) -> None:
         """The elbow frame, fixed in the humerus: origin at the elbow joint centre, x_el along the
@@ -246,15 +261,20 @@ class FrameDynamics:
 
     # -- the matrices ----------------------------------------------------------------------
 
-    def fast_matrices(self, active: np.ndarray, passive: np.ndarray):
-        """(udot_0, A_acc, F_0, A_f) with one dynamics solve; coordinates in model order."""
-        osim, s, matter = self.osim, self.state, self.matter
-        self._apply(np.concatenate([passive, np.zeros(len(self.reserves))]))
-        udot0 = self._udot()
-        F0 = self._reaction()
-
+    def skeleton_part(self) -> SkeletonPart:
+        """What the frame's matrices need from the multibody alone (state set by set_frame):
+        one dynamics solve with every actuator off, and the response operators."""
+        self._apply(self._no_forces)
+        udot = self.state.getUDot().to_numpy().copy()  # mobility order
         P, J_distal = self._frame_operators()
+        return SkeletonPart(udot, self._reaction(), P, J_distal)
 
+    def muscle_part(self) -> MusclePart:
+        """What they need from the muscles (state set by set_frame): force multipliers and, per
+        unit tension, the generalized force and the force on the distal bodies. Independent of
+        :meth:`skeleton_part`, so the live runner builds the two in two processes at once."""
+        active, passive = self.muscle_multipliers()
+        s, matter = self.state, self.matter
         nm = self.n_muscles
         R = np.empty((self.nu, nm))  # generalized force per unit tension, mobility order
         F_distal = np.zeros((3, nm))  # force of unit tension on the distal bodies (ground)
@@ -269,15 +289,29 @@ class FrameDynamics:
                 F_distal[:, i] += (f.get(0), f.get(1), f.get(2))
             for b in self.muscle_bodies[i]:
                 body_forces.set(b, zero)
+        return MusclePart(active, passive, R, F_distal)
 
-        B = np.zeros((self.nu, self.n_x))
-        B[:, :nm] = R * active
+    def combine(self, skeleton: SkeletonPart, muscles: MusclePart):
+        """(udot_0, A_acc, F_0, A_f), coordinates in model order. Accelerations and the GH
+        reaction are affine in the applied forces, so the passive muscle forces enter udot_0 and
+        F_0 through the same operators as the columns do."""
+        P, J_distal = skeleton.P, skeleton.J_distal
+        nm = self.n_muscles
+        B = np.zeros((self.nu, self.n_x + 1))
+        B[:, :nm] = muscles.R * muscles.active
         B[self.reserve_u, nm + np.arange(len(self.reserves))] = self.optimal_force
-        A_udot = P @ B  # mobility order
-        A_acc = A_udot[self.u_index]
+        B[:, -1] = muscles.R @ muscles.passive
+        A_udot = P @ B  # mobility order; the last column is the passive forces' effect
         A_f = -(J_distal @ A_udot)
-        A_f[:, :nm] += F_distal * active
-        return udot0, A_acc, F0, A_f
+        A_f[:, :nm] += muscles.F_distal * muscles.active
+        A_f[:, -1] += muscles.F_distal @ muscles.passive
+        udot0 = (skeleton.udot + A_udot[:, -1])[self.u_index]
+        F0 = skeleton.F0 + A_f[:, -1]
+        return udot0, A_udot[self.u_index, :-1], F0, A_f[:, :-1]
+
+    def fast_matrices(self):
+        """(udot_0, A_acc, F_0, A_f) of the frame set by set_frame, with one dynamics solve."""
+        return self.combine(self.skeleton_part(), self.muscle_part())
 
     def slow_matrices(self, active: np.ndarray, passive: np.ndarray):
         """The same, the published way: one constrained dynamics solve per actuator."""

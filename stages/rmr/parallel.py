@@ -115,3 +115,111 @@ class MatrixWorkers:
             if proc.is_alive():
                 proc.kill()
         self.conns, self.procs = [], []
+
+
+# --- one frame in two processes (live mode) ---------------------------------------------------
+
+
+def _muscle_worker(conn, model_file: str, sha256: str | None, shm_name: str, layout: dict) -> None:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from multiprocessing import shared_memory
+
+    try:
+        from pipeline import model
+        from .dynamics import FrameDynamics
+
+        mdl, state = model.load_for_rmr(model_file, sha256)
+        fd = FrameDynamics(mdl, state)
+        shm = shared_memory.SharedMemory(name=shm_name)
+        views = _views(shm.buf, layout)
+        conn.send_bytes(b"ready")
+    except Exception as exc:  # reported to the parent as one line
+        conn.send_bytes(f"error {type(exc).__name__}: {exc}".encode())
+        return
+    try:
+        while True:
+            try:
+                msg = conn.recv_bytes()
+            except EOFError:
+                break
+            if msg == b"stop":
+                break
+            try:
+                fd.set_frame(float(views["t"][0]), views["q"], views["qd"])
+                part = fd.muscle_part()
+                for name, value in zip(("active", "passive", "R", "F_distal"), part):
+                    views[name][...] = value
+                conn.send_bytes(b"ok")
+            except Exception as exc:
+                conn.send_bytes(f"error {type(exc).__name__}: {exc}".encode())
+    finally:
+        del views
+        shm.close()
+
+
+def _views(buf, layout: dict) -> dict[str, np.ndarray]:
+    out, offset = {}, 0
+    for name, shape in layout.items():
+        count = int(np.prod(shape))
+        out[name] = np.ndarray(shape, dtype=np.float64, buffer=buf, offset=offset)
+        offset += 8 * count
+    return out
+
+
+class MusclePartWorker:
+    """A second process that builds a frame's muscle part (:meth:`FrameDynamics.muscle_part`)
+    while this one builds its skeleton part: the frame's latency is the longer of the two, not
+    their sum. The frame's inputs and the results go through shared memory; a one-byte message
+    each way says when."""
+
+    def __init__(self, model_file: Path, sha256: str | None, n_coords: int, nu: int, n_muscles: int):
+        from multiprocessing import shared_memory
+
+        self.layout = {"t": (1,), "q": (n_coords,), "qd": (n_coords,), "active": (n_muscles,),
+                       "passive": (n_muscles,), "R": (nu, n_muscles), "F_distal": (3, n_muscles)}
+        size = 8 * sum(int(np.prod(s)) for s in self.layout.values())
+        self.shm = shared_memory.SharedMemory(create=True, size=size)
+        self.views = _views(self.shm.buf, self.layout)
+        ctx = mp.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_muscle_worker, args=(child, str(model_file), sha256, self.shm.name, self.layout),
+                                daemon=True)
+        self.proc.start()
+        child.close()
+        reply = self.conn.recv_bytes() if self.conn.poll(120) else b"error: no reply in 120 s"
+        if reply != b"ready":
+            self.close()
+            raise PipelineError(f"live mode: the muscle worker could not start ({reply.decode()[6:]})")
+        self.pending = False
+
+    def submit(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
+        v = self.views
+        v["t"][0], v["q"][:], v["qd"][:] = t, q, qd
+        self.conn.send_bytes(b"go")
+        self.pending = True
+
+    def result(self):
+        """The submitted frame's MusclePart (copies: the buffers are reused next frame)."""
+        from .dynamics import MusclePart
+
+        reply = self.conn.recv_bytes()
+        self.pending = False
+        if reply != b"ok":
+            raise PipelineError(f"live mode: the muscle worker failed ({reply.decode()[6:]})")
+        v = self.views
+        return MusclePart(v["active"].copy(), v["passive"].copy(), v["R"].copy(), v["F_distal"].copy())
+
+    def close(self) -> None:
+        try:
+            self.conn.send_bytes(b"stop")
+        except (OSError, ValueError):
+            pass
+        self.proc.join(timeout=2)
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.views = {}
+        try:
+            self.shm.close()
+            self.shm.unlink()
+        except (FileNotFoundError, BufferError):
+            pass
