@@ -36,6 +36,29 @@ class Params:
     source: str = "auto"  # "wrench" (the wrench topic), "torque" (external joint torques via J), auto: wrench if present
 
 
+WRENCH_NAMES = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z")
+
+
+def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use: str,
+                 flange: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(force_y, force_z, torque_x) on the arm in the elbow frame from one sample: the joint
+    angles and either the flange wrench (force, torque; flange coordinates) or the external
+    joint torques. ``flange``: the joints' forward kinematics when already known. Offline and
+    live mode both call this."""
+    p_f, R_f = iiwa.forward(joints) if flange is None else flange
+    if use == "wrench":
+        force, torque = R_f @ measured[:3], R_f @ measured[3:6]
+    else:
+        # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
+        # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
+        w = np.linalg.lstsq(iiwa.jacobian(joints).T, measured, rcond=None)[0]
+        force, torque = w[:3], w[3:]
+    R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
+    elbow_b = session.to_base(elbow_s)
+    axes = elbow_axes(elbow_b, np.asarray(session.shoulder_in_base), session.R_base_shoulder @ R_sh[:, 2])
+    return wrench_on_arm_in_elbow_frame(force, torque, p_f, elbow_b, axes)
+
+
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     if p.source not in ("auto", "wrench", "torque"):
         raise PipelineError(f"option --set forces.source={p.source}: expected auto, wrench or torque")
@@ -53,23 +76,11 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         raise PipelineError(f"channel {source.topic}: {source.time[0]:.3f}..{source.time[-1]:.3f} s reaches beyond the "
                             f"joint angles' {joints.time[0]:.3f}..{joints.time[-1]:.3f} s (clocks not aligned?)")
     q = np.column_stack([np.interp(source.time, joints.time, joints.values[:, k]) for k in range(7)])
-    gh_base = np.asarray(session.shoulder_in_base)
     out = np.empty((len(source), 3))
+    order = [source.names.index(n) for n in WRENCH_NAMES] if use == "wrench" else None
     for i in range(len(source)):
-        p_f, R_f = iiwa.forward(q[i])
-        if use == "wrench":
-            w = source.values[i]
-            force, torque = R_f @ w[[source.names.index(n) for n in ("force_x", "force_y", "force_z")]], \
-                R_f @ w[[source.names.index(n) for n in ("torque_x", "torque_y", "torque_z")]]
-        else:
-            # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
-            # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
-            w = np.linalg.lstsq(iiwa.jacobian(q[i]).T, source.values[i], rcond=None)[0]
-            force, torque = w[:3], w[3:]
-        R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
-        elbow_b = session.to_base(elbow_s)
-        axes = elbow_axes(elbow_b, gh_base, session.R_base_shoulder @ R_sh[:, 2])
-        out[i] = wrench_on_arm_in_elbow_frame(force, torque, p_f, elbow_b, axes)
+        w = source.values[i]
+        out[i] = elbow_wrench(session, q[i], w[order] if order else w, use)
         if i % 500 == 0:
             ctx.progress(i + 1, len(source))
     return {ELBOW_WRENCH: Channel(ELBOW_WRENCH, "pipeline.ElbowWrench", NAMES, ("N", "N", "N m"), source.log_time_ns, out,

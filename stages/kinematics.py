@@ -286,45 +286,116 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     return out
 
 
-def robot_coordinates(joints: np.ndarray, meta, progress) -> tuple[np.ndarray, tuple[str, ...]]:
-    """The model's 17 coordinates from the iiwa's joint angles: forward kinematics to the
-    flange, the session's brace calibration to the humerus, the model's own glenohumeral joint
-    to plane_elv, shoulder_elv and axial_rot (solved from the previous frame); every other
-    coordinate at the model's default (the robot sees neither the scapula nor the thorax)."""
-    from pipeline.robot import iiwa
-    from pipeline.robot.session import Session
-    from pipeline.robot.shoulder import Glenohumeral
+class RobotKinematics:
+    """The model's 17 coordinates from the iiwa's joint angles, one frame at a time: forward
+    kinematics to the flange, the session's brace calibration to the humerus, the model's own
+    glenohumeral joint to plane_elv, shoulder_elv and axial_rot (solved from the previous frame);
+    every other coordinate at the model's default (the robot sees neither the scapula nor the
+    thorax). Offline (:func:`robot_coordinates`) and live mode use this same object."""
 
-    if "session" not in meta:
-        raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
-    session = Session.from_dict(json.loads(meta["session"]))
-    model_file = data.path(meta["model_file"])
-    gh = Glenohumeral(model_file)
-    info = model.info(model_file)
-    mdl, state = model.load(model_file, meta.get("model_sha256"))
-    cs = mdl.getCoordinateSet()
-    q = np.tile([cs.get(i).getDefaultValue() for i in range(cs.getSize())], (len(joints), 1))
-    cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
-    guess = None
-    worst_rotation, worst_elbow = 0.0, 0.0
-    arm = gh.elbow_in_humerus - gh.gh_in_humerus
-    for i, qj in enumerate(joints):
-        R_sh, elbow = session.humerus_from_flange(*iiwa.forward(qj))
-        if guess is None:
-            guess = gh.coarse_angles(R_sh)
-        guess, residual = gh.angles(R_sh, guess)
-        q[i, cols] = guess
+    def __init__(self, meta):
+        from pipeline.robot.session import Session
+        from pipeline.robot.shoulder import Glenohumeral
+
+        if "session" not in meta:
+            raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
+        self.session = Session.from_dict(json.loads(meta["session"]))
+        model_file = data.path(meta["model_file"])
+        self.gh = Glenohumeral(model_file)
+        info = model.info(model_file)
+        self.coordinates = info.coordinates
+        mdl, _ = model.load(model_file, meta.get("model_sha256"))
+        cs = mdl.getCoordinateSet()
+        self.defaults = np.array([cs.get(i).getDefaultValue() for i in range(cs.getSize())])
+        self.cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
+        self.arm = self.gh.elbow_in_humerus - self.gh.gh_in_humerus
+        self.guess, self.previous = None, None
+        self.flange = None  # the last frame's flange pose (base frame), for the forces
+        self.worst_rotation_deg, self.worst_elbow_m = 0.0, 0.0
+
+    def reset(self) -> None:
+        """Forget the previous frames (after a gap in the stream)."""
+        self.guess, self.previous = None, None
+
+    def __call__(self, joints: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        from pipeline.robot import iiwa
+
+        self.flange = iiwa.forward(joints)
+        R_sh, elbow = self.session.humerus_from_flange(*self.flange)
+        if self.guess is None:
+            start = self.gh.coarse_angles(R_sh)
+        elif self.previous is None:
+            start = self.guess
+        else:
+            start = 2.0 * self.guess - self.previous  # the motion is smooth at 200 Hz: extrapolate
+        self.previous = self.guess
+        self.guess, residual = self.gh.angles(R_sh, start)
+        q = self.defaults.copy() if out is None else out
+        if out is not None:
+            q[:] = self.defaults
+        q[self.cols] = self.guess
         # The brace calibration must agree with the model: the elbow the flange implies against
         # the model's elbow at the fitted angles.
-        worst_rotation = max(worst_rotation, math.degrees(residual))
-        worst_elbow = max(worst_elbow, float(np.linalg.norm(elbow - R_sh @ arm)))
+        self.worst_rotation_deg = max(self.worst_rotation_deg, math.degrees(residual))
+        self.worst_elbow_m = max(self.worst_elbow_m, float(np.linalg.norm(elbow - R_sh @ self.arm)))
+        return q
+
+    def check(self) -> None:
+        if self.worst_rotation_deg > 1.0 or self.worst_elbow_m > ROBOT_ELBOW_TOLERANCE_M:
+            raise PipelineError(f"channel {ROBOT}: the brace calibration does not fit the model (humerus orientation off by "
+                                f"{self.worst_rotation_deg:.2f} deg, elbow centre by {self.worst_elbow_m * 1000:.1f} mm; check "
+                                f"the session's flange_to_elbow and humerus_in_flange)")
+
+
+def robot_coordinates(joints: np.ndarray, meta, progress) -> tuple[np.ndarray, tuple[str, ...]]:
+    """:class:`RobotKinematics` over every frame."""
+    kin = RobotKinematics(meta)
+    q = np.empty((len(joints), len(kin.coordinates)))
+    for i, qj in enumerate(joints):
+        kin(qj, q[i])
         if i % 200 == 0:
             progress(i + 1, len(joints))
-    if worst_rotation > 1.0 or worst_elbow > ROBOT_ELBOW_TOLERANCE_M:
-        raise PipelineError(f"channel {ROBOT}: the brace calibration does not fit the model (humerus orientation off by "
-                            f"{worst_rotation:.2f} deg, elbow centre by {worst_elbow * 1000:.1f} mm; check the session's "
-                            f"flange_to_elbow and humerus_in_flange)")
-    return q, info.coordinates
+    kin.check()
+    return q, kin.coordinates
+
+
+class CausalFilter:
+    """``lowpass(method="causal")`` then ``differentiate(method="causal")`` twice, one sample at
+    a time (the live runner's; the same recurrences and start as the offline functions, so a
+    stream gives what the stage gives on the whole recording)."""
+
+    def __init__(self, sos: np.ndarray, rate_hz: float, n: int):
+        self.sos, self.dt, self.n = sos, 1.0 / rate_hz, n
+        self._zi0 = signal.sosfilt_zi(sos)[:, :, None]
+        self.reset()
+
+    def reset(self) -> None:
+        self.zi = None
+        self.count = 0
+        self.q_hist = np.zeros((2, self.n))  # q_{k-1}, q_{k-2}
+        self.qd_hist = np.zeros((2, self.n))
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.zi is None:
+            self.zi = self._zi0 * x[None, None, :]
+        y, self.zi = signal.sosfilt(self.sos, x[None, :], axis=0, zi=self.zi)
+        q = y[0]
+        qd = self._derivative(q, self.q_hist)
+        qdd = self._derivative(qd, self.qd_hist)
+        self.count += 1
+        return q, qd, qdd
+
+    def _derivative(self, x: np.ndarray, hist: np.ndarray) -> np.ndarray:
+        k = self.count
+        if k == 0:
+            d = np.zeros(self.n)
+        elif k == 1:
+            d = (x - hist[0]) / self.dt
+        else:
+            d = (BACKWARD_DIFF[0] * x + BACKWARD_DIFF[1] * hist[0] + BACKWARD_DIFF[2] * hist[1]) / self.dt
+        hist[1] = hist[0]
+        hist[0] = x
+        return d
 
 
 def _reference_residuals(ctx: StageContext, n: int):

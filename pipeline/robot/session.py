@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -48,11 +49,11 @@ class Session:
     state_topic: str = "/lbr/state"
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
 
-    @property
+    @cached_property
     def R_base_shoulder(self) -> np.ndarray:
         return rotation_x(self.shoulder_rotation_x_deg)
 
-    @property
+    @cached_property
     def R_flange_humerus(self) -> np.ndarray:
         R = np.array(self.humerus_in_flange, dtype=float)
         if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:

@@ -23,6 +23,10 @@ from ..strain_tables import GH_COORDINATES
 from .iiwa import rotation_error
 
 
+NEWTON_TOL = 1e-11  # rad of remaining rotation error (2e-9 deg)
+DIFFERENCE_STEP = 1e-7  # rad
+
+
 class Glenohumeral:
     """The model's glenohumeral joint with the girdle, thorax and elbow at their defaults."""
 
@@ -43,6 +47,7 @@ class Glenohumeral:
         self.elbow_in_humerus = _vec(elbow_parent.findTransformInBaseFrame().p())
         self.gh_centre = self._station_in_ground(self.gh_in_humerus)  # fixed: the girdle does not move
         self._osim = osim
+        self._jacobian = None  # d(rotation error)/d(angles), kept between frames
 
     def _station_in_ground(self, station: np.ndarray) -> np.ndarray:
         return _vec(self.humerus.findStationLocationInGround(self.state, self._vec3(station)))
@@ -77,13 +82,54 @@ class Glenohumeral:
 
     def angles(self, R_target: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
         """The angles (rad) whose humerus orientation is closest to ``R_target`` (shoulder frame),
-        starting from ``guess``; returns (angles, remaining rotation error in rad)."""
-        def residual(x):
-            return rotation_error(R_target, self.humerus_rotation(x))
+        starting from ``guess``; returns (angles, remaining rotation error in rad).
 
-        sol = least_squares(residual, np.asarray(guess, dtype=float), method="lm", xtol=1e-14, ftol=1e-14,
-                            gtol=1e-14, max_nfev=400)
+        Newton steps on the rotation error with the Jacobian kept from earlier frames while it
+        still contracts the error tenfold a step (between 200 Hz frames it does: one model
+        evaluation a step, 0.2 ms a frame instead of scipy's 2 ms); a forward-difference Jacobian
+        when it does not; Levenberg-Marquardt when Newton fails to converge (near the
+        singularity at zero elevation, say). Converged means NEWTON_TOL."""
+        x = np.array(guess, dtype=float)
+        r = rotation_error(R_target, self.humerus_rotation(x))
+        err = float(np.linalg.norm(r))
+        fresh = False
+        for _ in range(12):
+            if err < NEWTON_TOL:
+                return x, err
+            if self._jacobian is None:
+                self._jacobian, fresh = self._difference_jacobian(R_target, x, r), True
+            try:
+                step = np.linalg.solve(self._jacobian, -r)
+            except np.linalg.LinAlgError:
+                break
+            x_new = x + step
+            r_new = rotation_error(R_target, self.humerus_rotation(x_new))
+            err_new = float(np.linalg.norm(r_new))
+            if err_new > 0.1 * err and err_new > NEWTON_TOL:
+                if fresh:
+                    if err_new >= err:
+                        break
+                else:
+                    self._jacobian = None  # stale: recompute it at the current point
+                    continue
+            x, r, err, fresh = x_new, r_new, err_new, False
+        if err < NEWTON_TOL:
+            return x, err
+        self._jacobian = None
+
+        def residual(v):
+            return rotation_error(R_target, self.humerus_rotation(v))
+
+        sol = least_squares(residual, x, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=400)
         return sol.x, float(np.linalg.norm(sol.fun))
+
+    def _difference_jacobian(self, R_target: np.ndarray, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        J = np.empty((3, 3))
+        for j in range(3):
+            xj = x.copy()
+            xj[j] += DIFFERENCE_STEP
+            J[:, j] = (rotation_error(R_target, self.humerus_rotation(xj)) - r) / DIFFERENCE_STEP
+        return J
 
 
 def _vec(v) -> np.ndarray:
