@@ -104,11 +104,13 @@ class StrainTables:
             return self.lmt
         raise PipelineError(f"path model {path_model!r}: expected one of {', '.join(PATH_MODELS)}")
 
-    def _spline(self, path_model: str) -> list[np.ndarray]:
+    def _spline(self, path_model: str) -> np.ndarray:
+        """Cubic B-spline coefficients of the node lengths, (n_pe, n_se, n_ar, 8). The element
+        axis is filtered too, so that one interpolation call serves all eight elements: at an
+        integer position along it the spline returns that element's own 3-D spline."""
         if path_model not in self._splines:
             nodes = self.nodes(path_model).astype(np.float64)
-            self._splines[path_model] = [ndimage.spline_filter(nodes[..., e], order=3, mode="nearest")
-                                         for e in range(len(RC_ELEMENTS))]
+            self._splines[path_model] = ndimage.spline_filter(nodes, order=3, mode="nearest")
         return self._splines[path_model]
 
     def _layers(self, path_model: str) -> np.ndarray:
@@ -131,24 +133,36 @@ class StrainTables:
     def lengths(self, gh_deg: np.ndarray, path_model: str = "repaired") -> np.ndarray:
         """l_MT (m) of the 8 elements at poses (n, 3) in degrees: the cubic B-spline through the
         path model's node values (exact at nodes; poses outside the grid take the edge value)."""
-        idx = self.grid_index(gh_deg)
-        return np.column_stack([ndimage.map_coordinates(c, idx, order=3, prefilter=False, mode="nearest")
-                                for c in self._spline(path_model)])
+        idx = self.grid_index(gh_deg)  # (3, n)
+        n, n_e = idx.shape[1], len(RC_ELEMENTS)
+        coords = np.empty((4, n, n_e))
+        coords[:3] = idx[:, :, None]
+        coords[3] = np.arange(n_e)
+        out = ndimage.map_coordinates(self._spline(path_model), coords.reshape(4, -1), order=3, prefilter=False,
+                                      mode="nearest")
+        return out.reshape(n, n_e)
 
     def strain_at(self, element: int, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
         """Strain (%) of one element at given l_MT (m) and activation (bilinear interpolation)."""
-        la = self.lmt_axis[element]
-        step = la[1] - la[0]
-        fl = np.clip((np.asarray(lmt) - la[0]) / step, 0, len(la) - 1.000001)
+        e = np.full(np.shape(lmt), element)
+        return self.strain_of(e, np.asarray(lmt, dtype=float), np.asarray(activation, dtype=float))
+
+    def strain_of(self, element: np.ndarray, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
+        """Strain (%) at l_MT (m) and activation, element by element (arrays of one shape, or
+        broadcastable): bilinear in the table, as :meth:`strain_at`, for all elements at once."""
+        la0 = self.lmt_axis[element, 0]
+        step = self.lmt_axis[element, 1] - self.lmt_axis[element, 0]
+        n_l = self.lmt_axis.shape[1]
+        fl = np.clip((lmt - la0) / step, 0, n_l - 1.000001)
         il = fl.astype(int)
         wl = fl - il
-        a = np.clip(np.maximum(np.asarray(activation), MIN_ACTIVATION), 0.0, 1.0)
+        a = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0)
         fa = np.clip(a / self.grid.activation_step, 0, len(self.activations) - 1.000001)
         ia = fa.astype(int)
         wa = fa - ia
-        s = self.strain[element]
-        return ((1 - wl) * ((1 - wa) * s[il, ia] + wa * s[il, ia + 1])
-                + wl * ((1 - wa) * s[il + 1, ia] + wa * s[il + 1, ia + 1]))
+        s = self.strain
+        return ((1 - wl) * ((1 - wa) * s[element, il, ia] + wa * s[element, il, ia + 1])
+                + wl * ((1 - wa) * s[element, il + 1, ia] + wa * s[element, il + 1, ia + 1]))
 
     def layer_index(self, ar_deg: float) -> int:
         return int(np.argmin(np.abs(self.ar - ar_deg)))

@@ -79,19 +79,58 @@ def value_at_pose(tables, path_model: str, gh_deg: np.ndarray, activation: np.nd
     return out
 
 
+class CrossingTracker:
+    """Threshold crossings of each element's strain, frame after frame (offline and live)."""
+
+    def __init__(self, thresholds: np.ndarray):
+        self.thresholds = np.asarray(thresholds, dtype=float)
+        self.state = np.zeros(len(self.thresholds), dtype=bool)
+
+    def update(self, row: np.ndarray) -> list[tuple[int, float, float, float]]:
+        """Rows (element, direction, strain, threshold) of the crossings at this frame; an
+        unknown strain (NaN) keeps the element's state."""
+        known = np.isfinite(row)
+        over = np.where(known, row > self.thresholds, self.state)
+        events = [(int(e), 1.0 if over[e] else -1.0, float(row[e]), float(self.thresholds[e]))
+                  for e in np.nonzero(over != self.state)[0]]
+        self.state = over
+        return events
+
+
 def crossings(t_ns: np.ndarray, strain: np.ndarray, thresholds: np.ndarray):
     """(times, rows) of threshold crossings: rows of element, direction, strain, threshold."""
+    tracker = CrossingTracker(thresholds)
     times, rows = [], []
-    state = np.zeros(strain.shape[1], dtype=bool)
     for i, row in enumerate(strain):
-        known = np.isfinite(row)
-        over = np.where(known, row > thresholds, state)
-        changed = np.nonzero(over != state)[0]
-        for e in changed:
+        for event in tracker.update(row):
             times.append(t_ns[i])
-            rows.append((e, 1.0 if over[e] else -1.0, row[e], thresholds[e]))
-        state = over
+            rows.append(event)
     return np.array(times, dtype=np.int64), np.array(rows, dtype=float).reshape(-1, 4)
+
+
+def map_layer(tables, ar_deg: float, activation: np.ndarray, path_model: str, thresholds: np.ndarray,
+              maps: np.ndarray, unsafe: np.ndarray) -> None:
+    """One frame's maps (9, n_pe, n_se) and unsafe bit mask (n_pe, n_se), into the given arrays
+    (a frame without activations shows the passive map)."""
+    a = np.where(np.isfinite(activation), activation, MIN_ACTIVATION)
+    tables.layer(ar_deg, a, path_model, out=maps)
+    bits = (1 << np.arange(len(RC_ELEMENTS)))[:, None, None]
+    unsafe[...] = ((maps[:-1] > thresholds[:, None, None]) * bits).sum(axis=0)
+
+
+POSE_NAMES = ("plane_elv", "shoulder_elv", "axial_rot", "map_axial_rot", "map_strain_max", "strain_max",
+              "over_threshold", "outside_grid")
+POSE_UNITS = ("deg", "deg", "deg", "deg", "%", "%", "flag", "flag")
+
+
+def pose_rows(tables, path_model: str, gh_deg: np.ndarray, activation: np.ndarray, current: np.ndarray,
+              thresholds: np.ndarray) -> np.ndarray:
+    """Frames (n) on their maps: the ``/maps/pose`` values (POSE_NAMES) of each."""
+    layer_ar = tables.ar[np.abs(tables.ar[None, :] - gh_deg[:, 2:3]).argmin(axis=1)]
+    at_pose = value_at_pose(tables, path_model, gh_deg, activation)
+    current_max = np.where(np.isfinite(current).all(axis=1), np.nanmax(np.nan_to_num(current, nan=-1.0), axis=1), np.nan)
+    over_now = np.where(np.isfinite(current), current > thresholds, False).any(axis=1).astype(float)
+    return np.column_stack([gh_deg, layer_ar, at_pose, current_max, over_now, (~tables.inside(gh_deg)).astype(float)])
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
@@ -113,21 +152,13 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     frames = map_frames(q.time, p.rate_hz)
     maps = np.empty((len(frames), len(MAP_NAMES), len(tables.pe), len(tables.se)), dtype=np.float32)
     unsafe = np.empty((len(frames), 1, len(tables.pe), len(tables.se)), dtype=np.float64)
-    bits = (1 << np.arange(len(RC_ELEMENTS)))[:, None, None]
     for m, i in enumerate(frames):
-        ai = np.where(np.isfinite(a[i]), a[i], MIN_ACTIVATION)
-        tables.layer(gh_deg[i, 2], ai, path_model, out=maps[m])
-        over = maps[m, :-1] > thresholds[:, None, None]
-        unsafe[m, 0] = (over * bits).sum(axis=0)
+        map_layer(tables, gh_deg[i, 2], a[i], path_model, thresholds, maps[m], unsafe[m, 0])
         if m % 20 == 0 or m == len(frames) - 1:
             ctx.progress(m + 1, len(frames))
-    maps_f = maps.astype(np.float64)  # (a frame without activations shows the passive map)
-    layer_ar = tables.ar[np.abs(tables.ar[None, :] - gh_deg[:, 2:3]).argmin(axis=1)]
-    at_pose = value_at_pose(tables, path_model, gh_deg, a)
+    maps_f = maps.astype(np.float64)
     current = strain_ch.values
-    current_max = np.where(np.isfinite(current).all(axis=1), np.nanmax(np.nan_to_num(current, nan=-1.0), axis=1), np.nan)
-    over_now = np.where(np.isfinite(current), current > thresholds, False).any(axis=1).astype(float)
-    pose = np.column_stack([gh_deg, layer_ar, at_pose, current_max, over_now, (~tables.inside(gh_deg)).astype(float)])
+    pose = pose_rows(tables, path_model, gh_deg, a, current, thresholds)
     ev_t, ev = crossings(t, current, thresholds)
     axes = {"plane_elv_deg": json.dumps(tables.pe.tolist()), "shoulder_elv_deg": json.dumps(tables.se.tolist())}
     common = {"path_model": path_model, "threshold_pct": json.dumps(thresholds.tolist()),
@@ -140,10 +171,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         UNSAFE: Channel(UNSAFE, "pipeline.PoseMask", ("over_threshold",), "bitmask", t[frames], unsafe,
                         {**common, **axes, "quantum": "1", "bits": json.dumps(list(RC_ELEMENTS)),
                          "description": "per pose, bit e set where element e's strain is above its threshold"}),
-        POSE: Channel(POSE, "pipeline.MapPose",
-                      ("plane_elv", "shoulder_elv", "axial_rot", "map_axial_rot", "map_strain_max", "strain_max",
-                       "over_threshold", "outside_grid"),
-                      ("deg", "deg", "deg", "deg", "%", "%", "flag", "flag"), t, pose,
+        POSE: Channel(POSE, "pipeline.MapPose", POSE_NAMES, POSE_UNITS, t, pose,
                       {**common, "description": "the frame on its map: angles, layer shown, max map value at the pose, "
                                                 "max tendon strain of the frame"}),
         CROSSINGS: Channel(CROSSINGS, "pipeline.ThresholdCrossings", ("element", "direction", "strain", "threshold"),

@@ -43,6 +43,7 @@ REPAIR = "/strain/path_repair"
 class Params:
     path_model: str = "repaired"  # "repaired" or "opensim"
     girdle: str = "default"  # "default" (the maps' pose) or "frame" (measured scapula/clavicle; opensim paths only)
+    method: str = "equilibrium"  # "equilibrium" (OpenSim's, per frame) or "tables" (the strain tables: live mode's)
 
 
 def _check(p: Params) -> None:
@@ -50,6 +51,11 @@ def _check(p: Params) -> None:
         raise PipelineError(f"option --set strain.path_model={p.path_model}: expected one of {', '.join(PATH_MODELS)}")
     if p.girdle not in ("default", "frame"):
         raise PipelineError(f"option --set strain.girdle={p.girdle}: expected default or frame")
+    if p.method not in ("equilibrium", "tables"):
+        raise PipelineError(f"option --set strain.method={p.method}: expected equilibrium or tables")
+    if p.girdle == "frame" and p.method == "tables":
+        raise PipelineError("option --set strain.girdle=frame: needs strain.method=equilibrium "
+                            "(the tables hold the girdle at its default pose)")
     if p.girdle == "frame" and p.path_model != "opensim":
         raise PipelineError("option --set strain.girdle=frame: needs strain.path_model=opensim "
                             "(the repaired path model is defined with the girdle at its default pose)")
@@ -68,11 +74,17 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     gh_deg = np.degrees(q.values[:, gh_cols])
     a = act.values[:, [act.names.index(n) for n in RC_ELEMENTS]]
     model_file = data.path(ctx.meta["model_file"])
+    n = len(q)
+    if p.method == "tables":
+        strain, passive, slack, lmt, repair = (np.empty((n, len(RC_ELEMENTS))) for _ in range(5))
+        for i in range(n):
+            table_strain(tables, gh_deg[i], a[i], p.path_model, strain[i], passive[i], slack[i], lmt[i], repair[i])
+        outside = ~tables.inside(gh_deg)
+        return _channels(q, p, outside, strain, passive, slack, lmt, repair)
 
     # OpenSim's own l_MT at every frame: the opensim path model, and the reference the repair
     # is reported against.
     own = PathLengths(model_file)
-    n = len(q)
     lmt_own = np.empty((n, len(RC_ELEMENTS)))
     if p.girdle == "frame":
         coords = [own.model.getCoordinateSet().get(c) for c in q.names]
@@ -102,19 +114,46 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
             ctx.progress(i + 1, n)
     strain = np.where(np.isnan(raw), np.nan, np.maximum(raw, 0.0))
     slack = np.where(np.isnan(raw), np.nan, (raw < 0).astype(float))
+    return _channels(q, p, outside, strain, np.maximum(raw_passive, 0.0), slack, lmt, (lmt - lmt_own) * 1000.0)
+
+
+def table_strain(tables, gh_deg: np.ndarray, activation: np.ndarray, path_model: str, strain: np.ndarray,
+                 passive: np.ndarray, slack: np.ndarray, lmt: np.ndarray, repair: np.ndarray) -> None:
+    """One frame from the strain tables (``method="tables"``; live mode calls this per frame):
+    l_MT from the path model's spline at the pose (the grid's edge value beyond it), strain by
+    the table's bilinear interpolation at that l_MT and the activation (the frame's own
+    equilibrium to within 0.003 percentage points, measured), into the given rows. A table
+    strain of 0 is a slack tendon (the table holds max(strain, 0))."""
+    lmt[:] = tables.lengths(gh_deg[None, :], path_model)[0]
+    own = lmt if path_model == "opensim" else tables.lengths(gh_deg[None, :], "opensim")[0]
+    repair[:] = (lmt - own) * 1000.0
+    passive[:] = tables.strain_of(ELEMENT_INDEX, lmt, FLOOR)
+    if np.isfinite(activation).all():
+        strain[:] = tables.strain_of(ELEMENT_INDEX, lmt, activation)
+        slack[:] = strain <= 0.0
+    else:
+        strain[:] = np.nan
+        slack[:] = np.nan
+
+
+ELEMENT_INDEX = np.arange(len(RC_ELEMENTS))
+FLOOR = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
+
+
+def _channels(q: Channel, p: Params, outside: np.ndarray, strain, passive, slack, lmt, repair) -> dict[str, Channel]:
     t = q.log_time_ns
     common = {"sample_rate_hz": q.attrs.get("sample_rate_hz", ""), "path_model": p.path_model, "girdle": p.girdle,
-              "frames_outside_grid": str(int(outside.sum()))}
+              "method": p.method, "frames_outside_grid": str(int(outside.sum()))}
     return {
         STRAIN: Channel(STRAIN, "pipeline.TendonStrain", RC_ELEMENTS, "%", t, strain,
                         {**common, "description": "tendon strain at the frame's activation (0 where slack)"}),
-        PASSIVE: Channel(PASSIVE, "pipeline.TendonStrain", RC_ELEMENTS, "%", t, np.maximum(raw_passive, 0.0),
+        PASSIVE: Channel(PASSIVE, "pipeline.TendonStrain", RC_ELEMENTS, "%", t, passive,
                          {**common, "description": f"tendon strain at the minimum activation {MIN_ACTIVATION}"}),
         SLACK: Channel(SLACK, "pipeline.ElementFlags", RC_ELEMENTS, "flag", t, slack,
                        {**common, "description": "1 where the tendon is shorter than its slack length (strain shown as 0)"}),
         LENGTH: Channel(LENGTH, "pipeline.MusculotendonLength", RC_ELEMENTS, "m", t, lmt,
                         {**common, "description": "musculotendon length of the path model used"}),
-        REPAIR: Channel(REPAIR, "pipeline.MusculotendonLength", RC_ELEMENTS, "mm", t, (lmt - lmt_own) * 1000.0,
+        REPAIR: Channel(REPAIR, "pipeline.MusculotendonLength", RC_ELEMENTS, "mm", t, repair,
                         {**common, "description": "path model's l_MT minus OpenSim's own wrapped path at the frame "
                                                   "(non-zero where the wrap repair is in use)"}),
     }
