@@ -147,27 +147,8 @@ class Channel:
 
     def encode(self) -> list[bytes]:
         """One JSON message per frame, each validated against the schema."""
-        spec = _spec(self.schema, self.topic)
-        check = _validator(self.schema, self.names)
-        names = self.names
-        out = []
-        if spec.grid:
-            ints = _quantise(self.values, float(self.attrs["quantum"]), spec.dtype, self.topic)
-            for frame in ints:
-                msg = {n: base64.b64encode(g.tobytes()).decode("ascii") for n, g in zip(names, frame)}
-                out.append(_dump(check, msg, self.topic, len(out)))
-        elif spec.vector:
-            for row in self.values.tolist():
-                msg = {n: (None if math.isnan(p[0]) else dict(zip(_AXES, p))) for n, p in zip(names, row)}
-                out.append(_dump(check, msg, self.topic, len(out)))
-        else:
-            nullable = spec.nullable
-            for row in self.values.tolist():
-                msg = dict(zip(names, row))
-                if nullable:
-                    msg = {k: (None if v != v else v) for k, v in msg.items()}  # NaN -> null
-                out.append(_dump(check, msg, self.topic, len(out)))
-        return out
+        encoder = RowEncoder(self.topic, self.schema, self.names, self.attrs)
+        return [encoder.encode(row, i) for i, row in enumerate(self.values)]
 
     @classmethod
     def decode(cls, topic: str, schema: str, metadata: Mapping[str, str],
@@ -226,6 +207,31 @@ class Channel:
 
     def schema_bytes(self) -> bytes:
         return schema_bytes(self.schema, self.names, self.units)
+
+
+class RowEncoder:
+    """One frame at a time, the messages :meth:`Channel.encode` writes (a live recording
+    encodes each frame as it is computed)."""
+
+    def __init__(self, topic: str, schema: str, names: tuple[str, ...], attrs: Mapping[str, str] | None = None):
+        self.topic, self.names = topic, tuple(names)
+        self.spec = _spec(schema, topic)
+        self.check = _validator(schema, self.names)
+        self.quantum = float(attrs["quantum"]) if self.spec.grid else 0.0
+
+    def encode(self, row: np.ndarray, index: int = 0) -> bytes:
+        names, spec = self.names, self.spec
+        if spec.grid:
+            ints = _quantise(np.asarray(row)[None], self.quantum, spec.dtype, self.topic)[0]
+            msg = {n: base64.b64encode(g.tobytes()).decode("ascii") for n, g in zip(names, ints)}
+        elif spec.vector:
+            msg = {n: (None if math.isnan(p[0]) else dict(zip(_AXES, p))) for n, p in zip(names, np.asarray(row).tolist())}
+        else:
+            values = row.tolist() if isinstance(row, np.ndarray) else list(row)
+            msg = dict(zip(names, values))
+            if spec.nullable:
+                msg = {k: (None if v != v else v) for k, v in msg.items()}  # NaN -> null
+        return _dump(self.check, msg, self.topic, index)
 
 
 def _quantise(values: np.ndarray, quantum: float, dtype: str, topic: str) -> np.ndarray:

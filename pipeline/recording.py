@@ -138,8 +138,9 @@ class Recording:
     """
 
     def __init__(self, path: Path, channels: dict[str, _StoredChannel], metadata: dict[str, dict[str, str]],
-                 file_digest: str):
+                 file_digest: str, truncated: str = ""):
         self.path = path
+        self.truncated = truncated  # why the file ends early ("" for a complete recording)
         self.file_digest = file_digest  # of the file's bytes: tells whether it changed since
         self._channels = channels
         self._metadata = metadata
@@ -148,7 +149,9 @@ class Recording:
     # -- opening -------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, path: str | os.PathLike) -> "Recording":
+    def open(cls, path: str | os.PathLike, recover: bool = False) -> "Recording":
+        """Read a recording. ``recover``: also read one that ends early (a live recording whose
+        writer was killed): every record before the damage, with :attr:`truncated` saying why."""
         path = Path(path)
         try:
             data = path.read_bytes()
@@ -158,14 +161,17 @@ class Recording:
             raise PipelineError(f"{path}: is a directory, not an MCAP recording") from None
         except OSError as exc:
             raise PipelineError(f"{path}: cannot read ({exc.strerror})") from None
-        return cls._parse(path, data)
+        return cls._parse(path, data, recover)
 
     @classmethod
-    def _parse(cls, path: Path, data: bytes) -> "Recording":
+    def _parse(cls, path: Path, data: bytes, recover: bool = False) -> "Recording":
         if not data.startswith(MAGIC):
             raise PipelineError(f"{path}: not an MCAP file (bad magic bytes)")
+        truncated = ""
         if not data.endswith(MAGIC):
-            raise PipelineError(f"{path}: truncated MCAP file (no closing magic; interrupted write?)")
+            if not recover:
+                raise PipelineError(f"{path}: truncated MCAP file (no closing magic; interrupted write?)")
+            truncated = "no closing magic"
         schemas_by_id: dict[int, Schema] = {}
         chans_by_id: dict[int, McapChannel] = {}
         stored: dict[str, _StoredChannel] = {}
@@ -201,10 +207,14 @@ class Recording:
         except PipelineError:
             raise
         except (McapError, EOFError, struct.error, ValueError, KeyError, IndexError) as exc:
-            raise PipelineError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from None
+            if not recover:
+                raise PipelineError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from None
+            truncated = truncated or f"{type(exc).__name__} after the last complete record"
         if not saw_footer:
-            raise PipelineError(f"{path}: truncated MCAP file (no footer)")
-        return cls(path, stored, metadata, hashlib.sha256(data).hexdigest())
+            if not recover:
+                raise PipelineError(f"{path}: truncated MCAP file (no footer)")
+            truncated = truncated or "no footer"
+        return cls(path, stored, metadata, hashlib.sha256(data).hexdigest(), truncated)
 
     # -- what is in it -------------------------------------------------------------------
 
