@@ -3,13 +3,14 @@
 import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
 import urllib.request
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -127,42 +128,41 @@ def _bone_pixels(rgb: np.ndarray) -> int:
     return int(((r > 110) & (r - b > 12) & (r - b < 70) & (g - b > 4) & (abs(r - g) < 30)).sum())
 
 
-@pytest.mark.skipif(not (shutil.which("chromium") and shutil.which("chromedriver")),
-                    reason="needs Debian's chromium and chromium-driver (.ci/run installs them)")
-def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
+NEEDS_CHROMIUM = pytest.mark.skipif(not (shutil.which("chromium") and shutil.which("chromedriver")),
+                                    reason="needs Debian's chromium and chromium-driver (.ci/run installs them)")
+
+
+def _wait_for_http(url: str, server, deadline: float) -> None:
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=2)
+            return
+        except OSError:
+            assert server.poll() is None, server.stderr.read() if server.stderr else f"exit {server.returncode}"
+            assert time.time() < deadline, "the web viewer did not come up"
+            time.sleep(0.5)
+
+
+def _watch_in_chromium(url: str, shot: Path, deadline: float, settle: bool = True):
+    """Open the web viewer in headless chromium and screenshot it until the 3-D view shows bone,
+    the map has colour and (``settle``) two screenshots agree; (bone pixels, map colours, polls)."""
     from PIL import Image
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
-    web, grpc = _free_port(), _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "pipeline", "view", str(rrd.with_suffix(".mcap")), "--web",
-                               "--web-port", str(web), "--grpc-port", str(grpc), "--save", str(rrd)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    driver = None
-    OUTPUT.mkdir(parents=True, exist_ok=True)
-    shot = OUTPUT / "viewer-ABD01.png"
+    options = webdriver.ChromeOptions()
+    options.binary_location = shutil.which("chromium")
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
+                 f"--user-data-dir={tempfile.mkdtemp(prefix='chromium-')}", "--window-size=1600,1000"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2)
-                break
-            except OSError:
-                assert server.poll() is None, server.stderr.read()
-                assert time.time() < deadline, "the web viewer did not come up"
-                time.sleep(0.5)
-        options = webdriver.ChromeOptions()
-        options.binary_location = shutil.which("chromium")
-        for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
-                     f"--user-data-dir={tempfile.mkdtemp(prefix='chromium-')}", "--window-size=1600,1000"):
-            options.add_argument(flag)
-        driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
-        driver.get(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy")
+        driver.get(url)
         # The viewer streams the recording from its gRPC server: for the first seconds the views
         # are empty (the empty 3-D view of an early screenshot). Wait until the 3-D view shows
         # bone and the map has colour, then until two screenshots agree (loading finished).
         t0, bones, maps, previous, polls = time.time(), 0, 0, None, []
-        while time.time() < deadline + 60:
+        while time.time() < deadline:
             time.sleep(2)
             driver.save_screenshot(str(shot))
             rgb = np.asarray(Image.open(shot).convert("RGB"))
@@ -173,17 +173,59 @@ def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
             maps = len(np.unique(map_view.reshape(-1, 3) // 8, axis=0))
             settled = previous is not None and np.mean(np.abs(rgb.astype(int) - previous) > 8) < 0.002
             polls.append({"s": round(time.time() - t0, 1), "bone_pixels": bones, "map_colours": maps, "settled": bool(settled)})
-            if bones > 5000 and maps > 30 and settled:
+            if bones > 5000 and maps > 30 and (settled or not settle):
                 break
             previous = rgb.astype(int)
+        return bones, maps, polls
+    finally:
+        driver.quit()
+
+
+@NEEDS_CHROMIUM
+def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
+    web, grpc = _free_port(), _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "pipeline", "view", str(rrd.with_suffix(".mcap")), "--web",
+                               "--web-port", str(web), "--grpc-port", str(grpc), "--save", str(rrd)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    OUTPUT.mkdir(parents=True, exist_ok=True)
+    shot = OUTPUT / "viewer-ABD01.png"
+    try:
+        deadline = time.time() + 120
+        _wait_for_http(f"http://127.0.0.1:{web}/", server, deadline)
+        bones, maps, polls = _watch_in_chromium(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy",
+                                                shot, deadline + 60)
         (OUTPUT / "viewer-ABD01.json").write_text(json.dumps(polls, indent=1))
         assert bones > 5000, f"3-D view shows {bones} bone pixels; screenshot {shot}"
         assert maps > 30, f"map view has {maps} colours; screenshot {shot}"
     finally:
-        if driver is not None:
-            driver.quit()
-        server.terminate()
-        server.wait(timeout=20)
+        server.send_signal(signal.SIGINT)  # `pipeline view --web` stops its viewer on Ctrl-C (a SIGTERM would orphan it)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+    assert not _rerun_processes_on(grpc), "the web viewer outlived `pipeline view`"
+
+
+def _rerun_processes_on(port: int, wait_s: float = 10.0) -> list[int]:
+    """Pids of rerun processes still listening for SDKs on `port` (after up to wait_s)."""
+    deadline = time.time() + wait_s
+    while True:
+        found = []
+        for proc in Path("/proc").iterdir():
+            try:
+                args = (proc / "cmdline").read_bytes().split(b"\0")
+            except (OSError, ValueError):
+                continue
+            if any(a.endswith(b"rerun") for a in args[:1]) and b"--port" in args and str(port).encode() in args:
+                try:
+                    if (proc / "stat").read_text().split()[2] != "Z":
+                        found.append(int(proc.name))
+                except OSError:
+                    pass
+        if not found or time.time() > deadline:
+            return found
+        time.sleep(0.5)
 
 
 def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_humerus(processed_abd01, tmp_path):
@@ -213,3 +255,187 @@ def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_hume
     humerus_origin = np.array([t[0] for t in tr])  # the GH joint centre is the humerus origin in this model
     axis = (humerus_origin - elbow) / np.linalg.norm(humerus_origin - elbow, axis=1, keepdims=True)
     assert np.abs(np.sum(v * axis, axis=1)).max() < 0.05 * np.linalg.norm(v, axis=1).max()
+
+
+# --- live view: the same recording logged batch by batch --------------------------------------
+
+
+def _batches(rec, size=None, bounds=None):
+    """(first frame, channels) of consecutive batches of `size` frames (or between the frame
+    `bounds`), as a live session delivers them: frame-aligned channels cut by rows, the others
+    (maps, crossings) by time."""
+    from pipeline.channel import Channel
+
+    channels = {t: rec.read(t) for t in rerun_view.BATCH_TOPICS if t in rec}
+    q = channels["/kinematics/q"]
+
+    def rows(c, r):
+        return Channel(c.topic, c.schema, c.names, c.units, c.log_time_ns[r], c.values[r], c.attrs)
+
+    bounds = list(bounds) if bounds is not None else list(range(0, len(q), size)) + [len(q)]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        lo, hi = q.log_time_ns[a], q.log_time_ns[b - 1]
+        batch = {}
+        for topic, c in channels.items():
+            if topic in rerun_view.FRAME_TOPICS:
+                batch[topic] = rows(c, slice(a, b))
+            else:
+                r = np.nonzero((c.log_time_ns >= lo) & (c.log_time_ns <= hi))[0]
+                if len(r):
+                    batch[topic] = rows(c, r)
+        yield a, batch
+
+
+def _offline_element(ent) -> str:
+    return next(e.split("/")[2] for e in ent if e.startswith("/maps/") and e.endswith("/image") and e != "/maps/max/image")
+
+
+def _scalars(batches):
+    frames, values = column(batches, "Scalars:scalars")
+    return list(frames), np.array([v[0] for v in values], dtype=float)
+
+
+def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, rrd, tmp_path):
+    rec = processed_abd01
+    _, off = read_rrd(rrd)
+    element = _offline_element(off)
+    maps = rec.read("/maps/strain")
+    out = tmp_path / "live.rrd"
+    live = rerun_view.LiveView(rec.recording_metadata, "none", element=element, scene_hz=None, save=out,
+                               vmax_pct=rerun_view._auto_vmax(maps))  # the offline file's colour scale
+    q = rec.read("/kinematics/q")
+    n = len(q)
+    # 10 batches, of 1 to 461 frames, some without a map, some ending inside an interval event
+    # (ABD01: off the grid at 2.85-3.16 s and from 9.18 s, a wrap repair at 4.85-4.91 s).
+    for first, batch in _batches(rec, bounds=[0, 1, 290, 300, 301, 488, 489, 950, 1000, 1001, n]):
+        live.log(batch, first)
+    live.close()
+    assert live.scene_every == 1
+    reader, ent = read_rrd(out)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    # The same entities as offline (the events aside, which are found per batch).
+    assert set(ent) == set(off)
+    # Time series: exactly the channels, one value a frame.
+    for topic, entity in (("/rmr/activation", "/plots/activation"), ("/strain/tendon_strain", "/plots/strain")):
+        ch = rec.read(topic)
+        for name in RC_ELEMENTS:
+            frames, values = _scalars(ent[f"{entity}/{name}"])
+            assert frames == list(range(n))
+            assert np.array_equal(values, ch.column(name), equal_nan=True)
+    frames, pe = _scalars(ent["/plots/gh_angles/plane_elv"])
+    assert frames == list(range(n)) and np.array_equal(pe, np.degrees(q.column("plane_elv")))
+    # Maps: the offline file's images (same frames, same pixels) and pose markers.
+    for name in ("max", element):
+        live_frames, live_images = column(ent[f"/maps/{name}/image"], "Image:buffer")
+        off_frames, off_images = column(off[f"/maps/{name}/image"], "Image:buffer")
+        assert len(live_images) == len(off_images) == len(maps)
+        assert list(live_frames) == list(off_frames) and live_images == off_images
+        live_frames, live_pose = column(ent[f"/maps/{name}/pose"], "Points2D:positions")
+        off_frames, off_pose = column(off[f"/maps/{name}/pose"], "Points2D:positions")
+        assert len(live_pose) == len(off_pose) == n and live_pose == off_pose
+    # The 3-D scene at every frame, as offline.
+    for entity, component in (("/shoulder/bones/humerus", "Transform3D:translation"), ("/shoulder/muscles", "LineStrips3D:strips"),
+                              ("/shoulder/gh_force", "Arrows3D:vectors"), ("/shoulder/glenoid_cone", "LineStrips3D:strips")):
+        live_frames, live_values = column(ent[entity], component)
+        off_frames, off_values = column(off[entity], component)
+        assert list(live_frames) == list(off_frames) == list(range(n)) and live_values == off_values, entity
+    # Events: the offline ones (an interval spanning batches is logged once, when it ends).
+    live_frames, live_text = column(ent["/events"], "TextLog:text")
+    off_frames, off_text = column(off["/events"], "TextLog:text")
+    assert list(live_frames) == list(off_frames) and live_text == off_text
+    assert any("outside" in t[0] for t in live_text)
+    timelines = {c for b in ent["/plots/strain/Infraspinatus_I"] for c in b.schema.names if c in ("time", "frame", "log_time", "log_tick")}
+    assert timelines == {"time", "frame"}
+    # And so every row of every entity is the offline file's.
+    assert _rows(ent) == _rows(off)
+
+
+def _rows(ent) -> Counter:
+    """The multiset of (entity, frame, time, component, value digest) of all rows (static: no frame)."""
+    import hashlib
+
+    rows = Counter()
+    for entity, batches in ent.items():
+        if entity == "/__properties":  # the recording's start time
+            continue
+        for b in batches:
+            cols = {n: b.column(n).to_pylist() for n in b.schema.names if n != "rerun.controls.RowId"}
+            frames, times = cols.pop("frame", [None] * b.num_rows), cols.pop("time", [None] * b.num_rows)
+            for name, values in cols.items():
+                for f, t, v in zip(frames, times, values):
+                    if v is not None:
+                        rows[entity, f, str(t), name, hashlib.sha1(json.dumps(v, default=str).encode()).hexdigest()] += 1
+    return rows
+
+
+def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processed_abd01, tmp_path):
+    import threading
+
+    rec = processed_abd01
+    q = rec.read("/kinematics/q")
+    n, rate = len(q), float(q.attrs["sample_rate_hz"])
+    out = tmp_path / "live20.rrd"
+    live = rerun_view.LiveView(rec.recording_metadata, "none", scene_hz=20.0, save=out)
+    batches = list(_batches(rec, 10))
+    # The caller's pattern: a thread of its own calls log() with the frames since the last call.
+    worker = threading.Thread(target=lambda: [live.log(batch) for _, batch in batches])
+    worker.start()
+    worker.join()
+    live.close()
+    every = int(round(rate / 20.0))
+    assert live.scene_every == every == 5  # ABD01: 100 Hz
+    _, ent = read_rrd(out)
+    expected = list(range(0, n, every))
+    for entity, component in (("/shoulder/bones/humerus", "Transform3D:translation"), ("/shoulder/bones/scapula", "Transform3D:mat3x3"),
+                              ("/shoulder/muscles", "LineStrips3D:strips"), ("/shoulder/gh_force", "Arrows3D:vectors"),
+                              ("/shoulder/glenoid_cone", "LineStrips3D:strips")):
+        frames, _ = column(ent[entity], component)
+        assert list(frames) == expected, entity
+    # The numbers and the pose marker stay at every frame.
+    frames, values = _scalars(ent["/plots/strain/Supraspinatus_A"])
+    assert frames == list(range(n)) and np.array_equal(values, rec.read("/strain/tendon_strain").column("Supraspinatus_A"), equal_nan=True)
+    frames, _ = column(ent["/maps/max/pose"], "Points2D:positions")
+    assert list(frames) == list(range(n))
+    # The cost of one batch of 10 frames (the caller logs every ~50 ms).
+    wall, cpu = np.array(live.log_seconds) * 1000, np.array(live.log_cpu_seconds) * 1000
+    timing = {"batches": len(wall), "frames_per_batch": 10, "scene_every": every,
+              "wall_ms_p50": round(float(np.median(wall)), 2), "wall_ms_p90": round(float(np.percentile(wall, 90)), 2),
+              "wall_ms_max": round(float(wall.max()), 2), "cpu_ms_p50": round(float(np.median(cpu)), 2),
+              "cpu_ms_max": round(float(cpu.max()), 2)}
+    OUTPUT.mkdir(parents=True, exist_ok=True)
+    (OUTPUT / "live-view-timing.json").write_text(json.dumps(timing, indent=1))
+    print("LiveView.log per 10-frame batch:", timing)
+    assert timing["wall_ms_p50"] < 50  # well inside the ~50 ms between calls
+
+
+def test_live_view_rejects_bad_options(processed_abd01):
+    from pipeline.errors import PipelineError
+
+    meta = processed_abd01.recording_metadata
+    for kwargs, fragment in (({"mode": "window"}, "mode"), ({"mode": "none", "element": "Deltoid"}, "Deltoid"),
+                             ({"mode": "none", "vmax_pct": 0.0}, "vmax_pct")):
+        with pytest.raises(PipelineError, match=fragment):
+            rerun_view.LiveView(meta, **kwargs)
+
+
+@NEEDS_CHROMIUM
+def test_live_web_view_streams_to_the_browser(processed_abd01):
+    rec = processed_abd01
+    web, grpc = _free_port(), _free_port()
+    live = rerun_view.LiveView(rec.recording_metadata, "web", web_port=web, grpc_port=grpc, quiet=True)
+    assert live.url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+    OUTPUT.mkdir(parents=True, exist_ok=True)
+    shot = OUTPUT / "viewer-live-ABD01.png"
+    try:
+        for first, batch in _batches(rec, 10):  # the proxy keeps the stream for a viewer that comes later
+            if first >= 300:  # 3 s: enough to see, and the browser takes its time over many small chunks
+                break
+            live.log(batch)
+        live.stream.flush()
+        bones, maps, polls = _watch_in_chromium(live.url, shot, time.time() + 150, settle=False)
+        (OUTPUT / "viewer-live-ABD01.json").write_text(json.dumps(polls, indent=1))
+        assert bones > 5000, f"3-D view shows {bones} bone pixels; screenshot {shot}"
+        assert maps > 30, f"map view has {maps} colours; screenshot {shot}"
+    finally:
+        live.close()
+    assert live.process.poll() is not None and not _rerun_processes_on(grpc)  # close() stops the web server

@@ -22,6 +22,11 @@ Entity paths (documented in the README; colours are fixed so every recording loo
   current pose; ``/maps/legend``: the colour scale and axes (Rerun's colour-mapped images show
   no legend, so one is rendered).
 - ``/events``: infeasible frames, threshold crossings, wrap repairs in use, frames off the grid.
+
+A view is written in two parts: :func:`log_static` once (view coordinates, description, bone
+meshes) and :func:`log_batch` per batch of consecutive frames (everything timed). Offline,
+:func:`write_rrd` logs the whole recording as one batch; live, :class:`LiveView` logs the frames
+as they come, to a viewer over gRPC and/or an .rrd, the 3-D scene at a reduced rate.
 """
 
 from __future__ import annotations
@@ -31,15 +36,20 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
 from .. import data, model
+from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Recording
-from ..strain_tables import GH_COORDINATES, RC_ELEMENTS
+from ..strain_tables import GH_COORDINATES, RC_ELEMENTS, Grid
 
 APPLICATION_ID = "shoulder-strain"
 BONE_COLOR = (227, 218, 201)
@@ -255,23 +265,15 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
         raise PipelineError(f"{recording.path}: no /kinematics/q channel to view (run `pipeline run` first)")
     meta = recording.recording_metadata
     q = recording.read("/kinematics/q")
-    ch = {t: recording.read(t) for t in ("/rmr/activation", "/rmr/gh_force", "/rmr/solver", "/strain/tendon_strain",
-                                          "/strain/path_repair", "/maps/strain", "/maps/pose",
-                                          "/maps/threshold_crossings", "/forces/elbow_wrench") if t in recording}
+    ch = {t: recording.read(t) for t in BATCH_TOPICS[1:] if t in recording}
     strain = ch.get("/strain/tendon_strain")
     if element is None:
         peaks = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0) if strain is not None else None
         element = RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
-    if element not in RC_ELEMENTS + ("max",):
-        raise PipelineError(f"option --element: unknown element {element!r} (one of {', '.join(RC_ELEMENTS)}, max)")
+    _check_element(element)
     n = len(q)
-    t_s = q.time
-    frame_idx = np.arange(n)
-    model_file = data.path(meta["model_file"])
-    poses = _Poses(model_file, meta.get("model_sha256"))
-
-    poses.set(q.names, q.values[0])
-    look_at = poses.frame_origin(poses.gh_frame)
+    scene = _Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
+    look_at = scene.look_at(q.names, q.values[0])
     out.parent.mkdir(parents=True, exist_ok=True)
     stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{recording.metadata_digest()[:12]}")
     stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
@@ -279,7 +281,11 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
     os.close(fd)
     try:
         stream.save(tmp, default_blueprint=blueprint(element, look_at))
-        events = _log_recording(stream, rr, recording, meta, q, ch, poses, model_file, element, t_s, frame_idx)
+        log_static(stream, meta, recording.path.stem, scene)
+        # The whole recording is one batch: every frame gets the 3-D scene, the colour scale
+        # tops at the recording's peak map value.
+        events = log_batch(stream, {"/kinematics/q": q, **ch}, 0, element=element,
+                           vmax=_auto_vmax(ch.get("/maps/strain")), scene=scene, scene_every=1)
         stream.flush()
         stream.disconnect()
         os.chmod(tmp, 0o644)
@@ -294,175 +300,582 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
     return ViewSummary(out, n, maps, events, element)
 
 
+# The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
+# the crossings and the elbow wrench) hold one row per kinematics frame, from the batch's first.
+BATCH_TOPICS = ("/kinematics/q", "/rmr/activation", "/rmr/gh_force", "/rmr/solver", "/strain/tendon_strain",
+                "/strain/path_repair", "/maps/strain", "/maps/pose", "/maps/threshold_crossings",
+                "/forces/elbow_wrench")
+FRAME_TOPICS = tuple(t for t in BATCH_TOPICS if t not in ("/maps/strain", "/maps/threshold_crossings", "/forces/elbow_wrench"))
+
+
+def _check_element(element: str) -> None:
+    if element not in RC_ELEMENTS + ("max",):
+        raise PipelineError(f"option --element: unknown element {element!r} (one of {', '.join(RC_ELEMENTS)}, max)")
+
+
+def _auto_vmax(maps) -> float | None:
+    """The offline colour scale's top: the peak of the max map, rounded up to a whole percent."""
+    if maps is None or not len(maps):
+        return None
+    return max(1.0, math.ceil(float(maps.values[:, -1].max())))
+
+
 def _times(rr, t_s: np.ndarray, frames: np.ndarray):
     return [rr.TimeColumn("time", duration=t_s), rr.TimeColumn("frame", sequence=frames)]
 
 
-def _log_recording(stream, rr, recording, meta, q, ch, poses, model_file, element, t_s, frame_idx) -> int:
-    n = len(q)
+@dataclass
+class _Geometry:
+    """The 3-D scene's geometry at k frames."""
+
+    translations: np.ndarray  # (bodies, k, 3)
+    rotations: np.ndarray  # (bodies, k, 3, 3)
+    paths: list  # k lists of one (points, 3) array per muscle
+    head: np.ndarray  # (k, 3) humeral head centre
+    axis: np.ndarray  # (k, 3) head centre -> glenoid centre
+    elbow: np.ndarray  # (k, 3)
+    gh_centre: np.ndarray  # (k, 3)
+    humerus_z: np.ndarray  # (k, 3)
+
+
+class _Scene:
+    """The model side of the 3-D scene: the bodies that have meshes, the muscles, and the
+    geometry at given poses (an OpenSim model of its own; ~1 ms a pose)."""
+
+    def __init__(self, model_file: Path, sha: str | None = None):
+        self.model_file = Path(model_file)
+        self.poses = _Poses(self.model_file, sha)
+        with_mesh = {b for b, _, _ in self.poses.meshes}
+        self.bodies = [b for b in self.poses.bodies if b.getName() in with_mesh]
+        self.muscle_names = [m.getName() for m in self.poses.muscles]
+
+    def look_at(self, names=None, q=None) -> np.ndarray:
+        """The GH joint centre at pose q (no pose: the model's default pose)."""
+        if names is None:
+            self.poses.model.realizePosition(self.poses.state)
+        else:
+            self.poses.set(names, q)
+        return self.poses.frame_origin(self.poses.gh_frame)
+
+    def sample(self, names, rows: np.ndarray) -> _Geometry:
+        p, k = self.poses, len(rows)
+        translations = np.empty((len(self.bodies), k, 3))
+        rotations = np.empty((len(self.bodies), k, 3, 3))
+        head, axis, elbow, gh_centre, hz = (np.empty((k, 3)) for _ in range(5))
+        paths = []
+        for i, q in enumerate(rows):
+            p.set(names, q)
+            for b, body in enumerate(self.bodies):
+                translations[b, i], rotations[b, i] = p.body_pose(body)
+            paths.append(p.muscle_paths())
+            head[i], axis[i] = p.point(p.head), p.point(p.glenoid) - p.point(p.head)
+            elbow[i], gh_centre[i], hz[i] = p.frame_origin(p.elbow_frame), p.frame_origin(p.gh_frame), p.humerus_z()
+        return _Geometry(translations, rotations, paths, head, axis, elbow, gh_centre, hz)
+
+
+def log_static(stream, meta: Mapping[str, str], name: str, scene: _Scene | None) -> None:
+    """The one-time part of a view: view coordinates, the recording's description and the bone
+    meshes (static; their poses come per frame from :func:`log_batch`)."""
+    import rerun as rr
+
     stream.log("/", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)  # OpenSim: y up, x forward
     stream.log("/recording", rr.TextDocument(
-        f"{meta.get('dataset', '')} {meta.get('trial', recording.path.stem)} ({meta.get('task', '')}), "
+        f"{meta.get('dataset', '')} {meta.get('trial', name)} ({meta.get('task', '')}), "
         f"model {meta.get('model_file', '')}"), static=True)
-
-    # Bones: static meshes, per-frame body transforms. Muscles: one strip each per frame.
-    geometry = model_file.parent / "Geometry"
-    for body, mesh_file, scale in poses.meshes:
+    if scene is None:
+        return
+    geometry = scene.model_file.parent / "Geometry"
+    for body, mesh_file, scale in scene.poses.meshes:
         vertices, triangles = _mesh_arrays(geometry / mesh_file, scale)
         entity = f"/shoulder/bones/{body}/{Path(mesh_file).stem}"
         stream.log(entity, rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
                                      albedo_factor=BONE_COLOR + (255,)), static=True)
-    body_names = sorted({b for b, _, _ in poses.meshes})
-    bodies = [b for b in poses.bodies if b.getName() in body_names]
-    translations = np.empty((len(bodies), n, 3))
-    rotations = np.empty((len(bodies), n, 3, 3))
-    act = ch.get("/rmr/activation")
-    muscle_names = [m.getName() for m in poses.muscles]
-    a_cols = [act.names.index(m) for m in muscle_names] if act is not None else None
-    head, axis, elbow, gh_centre, hz = (np.empty((n, 3)) for _ in range(5))
-    paths = []
-    for i in range(n):
-        poses.set(q.names, q.values[i])
-        for b, body in enumerate(bodies):
-            translations[b, i], rotations[b, i] = poses.body_pose(body)
-        paths.append(poses.muscle_paths())
-        head[i], axis[i] = poses.point(poses.head), poses.point(poses.glenoid) - poses.point(poses.head)
-        elbow[i], gh_centre[i], hz[i] = poses.frame_origin(poses.elbow_frame), poses.frame_origin(poses.gh_frame), poses.humerus_z()
-    # The bones' transforms go first: a viewer streams the file in order, and until a body's
-    # transforms arrive its mesh is not drawn (written after the muscle paths, they left the 3-D
-    # view empty for the first ~20 s in the web viewer).
-    for b, body in enumerate(bodies):
-        stream.send_columns(f"/shoulder/bones/{body.getName()}", indexes=_times(rr, q.time, frame_idx),
-                            columns=rr.Transform3D.columns(translation=translations[b], mat3x3=rotations[b]))
-    for i, strips in enumerate(paths):
-        stream.set_time("time", duration=float(q.time[i]))
-        stream.set_time("frame", sequence=i)
-        colors = activation_colors(act.values[i, a_cols]) if act is not None else np.full((len(strips), 3), 150, np.uint8)
-        stream.log("/shoulder/muscles", rr.LineStrips3D(strips, colors=colors, radii=0.0012, labels=muscle_names))
 
-    events: list[tuple[int, str, str]] = []  # (frame, level, text)
-    gh = ch.get("/rmr/gh_force")
-    if gh is not None:
+
+@dataclass
+class BatchState:
+    """What :func:`log_batch` keeps between the batches of one stream: the static entities
+    already logged (map legend, threshold line styles), the thresholds and the map grid last
+    seen (a batch without ``/maps/strain`` places the pose marker on that grid)."""
+
+    static_logged: set[str] = field(default_factory=set)
+    thresholds: list = field(default_factory=list)
+    grid: tuple[np.ndarray, np.ndarray] | None = None  # (plane_elv_deg, shoulder_elv_deg)
+    legend: tuple | None = None  # (vmax, grid) of the legend logged
+    runs: dict = field(default_factory=dict)  # interval events still open at the last batch's end: key -> _Run
+
+
+@dataclass
+class _Run:
+    """An interval of frames (off the grid, a wrap repair in use): first and last frame and time,
+    peak value."""
+
+    start: int
+    t_start: float
+    end: int
+    t_end: float
+    peak: float = 0.0
+
+
+def _runs(state: BatchState, key, mask: np.ndarray, values: np.ndarray | None, frame_offset: int,
+          times: np.ndarray, final: bool) -> list[_Run]:
+    """The finished runs of True in a batch's mask: a run that reaches the batch's end stays open
+    (in ``state``) unless ``final``, and continues a run left open by the previous batch."""
+    done = []
+    left = state.runs.pop(key, None)
+    if left is not None and (left.end + 1 != frame_offset or not (len(mask) and mask[0])):
+        done.append(left)  # ended with the previous batch
+        left = None
+    for a, b in _intervals(mask):
+        peak = float(values[a:b + 1].max()) if values is not None else 0.0
+        run = _Run(frame_offset + a, float(times[a]), frame_offset + b, float(times[b]), peak)
+        if a == 0 and left is not None:
+            run.start, run.t_start, run.peak = left.start, left.t_start, max(left.peak, peak)
+        if b == len(mask) - 1 and not final:
+            state.runs[key] = run
+        else:
+            done.append(run)
+    return done
+
+
+def _run_text(key, run: _Run) -> str:
+    kind, name = key
+    if kind == "outside":
+        return f"{run.t_start:.2f}-{run.t_end:.2f} s: pose outside the strain-map grid (shown at the grid's edge)"
+    return (f"{run.t_start:.2f}-{run.t_end:.2f} s: wrap repair in use for {name} "
+            f"(up to {run.peak:.1f} mm from OpenSim's path)")
+
+
+def _log_legend(stream, state: BatchState, vmax: float, pe: np.ndarray, se: np.ndarray) -> None:
+    """The map legend (static), unless the one logged already shows this scale and grid."""
+    import rerun as rr
+
+    key = (float(vmax), tuple(pe.tolist()), tuple(se.tolist()))
+    if state.legend != key:
+        stream.log("/maps/legend", rr.EncodedImage(contents=_legend_png(vmax, pe, se), media_type="image/png"), static=True)
+        state.legend = key
+
+
+def log_batch(stream, channels: Mapping[str, Channel], frame_offset: int = 0, *, element: str = "max",
+              vmax: float | None = None, scene: _Scene | None = None, scene_every: int = 1,
+              state: BatchState | None = None, final: bool = True) -> int:
+    """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`) hold only
+    the batch's frames, the first of them being frame ``frame_offset`` of the recording.
+
+    Every frame gets its numbers (time series, sent as columns) and its map pose marker; the
+    3-D scene (bone transforms, muscle strips, GH force arrow and cone, elbow force) is drawn
+    at the frames whose index is a multiple of ``scene_every`` (1: every frame), and only with
+    ``scene`` and ``/kinematics/q``. Map images are drawn at the frames that have one, on a
+    colour scale from 0 to ``vmax`` (None: this batch's peak, as offline).
+
+    Events are logged with the batch that has them; an interval (pose off the grid, a wrap
+    repair in use) that reaches the batch's end is held open in ``state`` and logged, at its
+    first frame and with its whole extent, by the batch in which it ends (or, ``final``, by
+    this one: offline, a single final batch; live, ``final=False`` and a last empty final
+    batch at the end). Returns the number of events logged.
+    """
+    import rerun as rr
+
+    state = state if state is not None else BatchState()
+    q = channels.get("/kinematics/q")
+    act = channels.get("/rmr/activation")
+    gh = channels.get("/rmr/gh_force")
+    solver = channels.get("/rmr/solver")
+    strain = channels.get("/strain/tendon_strain")
+    repair = channels.get("/strain/path_repair")
+    maps = channels.get("/maps/strain")
+    pose = channels.get("/maps/pose")
+    crossings = channels.get("/maps/threshold_crossings")
+    wrench = channels.get("/forces/elbow_wrench")
+    # The frames' clock: the kinematics, else any other frame-aligned channel.
+    ref = next((c for c in (q, act, strain, pose, solver, gh, repair) if c is not None and len(c)), None)
+    t_index = {int(v): frame_offset + i for i, v in enumerate(ref.log_time_ns)} if ref is not None else {}
+    events: list[tuple[int, float, str, str]] = []  # (frame, time, level, text)
+
+    indexes: dict[str, list] = {}
+
+    def index(c) -> list:
+        """The time columns of a frame-aligned channel (built once per channel and batch)."""
+        if c.topic not in indexes:
+            indexes[c.topic] = _times(rr, c.time, frame_offset + np.arange(len(c)))
+        return indexes[c.topic]
+
+    def at(t_ns: int, own_s: float) -> tuple[int, float]:
+        """(frame, time) of a message timed t_ns: its frame (else, as offline, the batch's first)."""
+        i = t_index.get(int(t_ns), frame_offset)
+        return i, (float(ref.time[i - frame_offset]) if ref is not None else own_s)
+
+    # The 3-D scene at the scene frames. Bone transforms go first: a viewer streams the file in
+    # order, and until a body's transforms arrive its mesh is not drawn (written after the muscle
+    # paths, they left the 3-D view empty for the first ~20 s in the web viewer).
+    n = len(q) if q is not None else 0
+    local = np.arange(n)
+    sel = local[(frame_offset + local) % max(1, int(scene_every)) == 0] if scene is not None else local[:0]
+    geo = scene.sample(q.names, q.values[sel]) if len(sel) else None
+    if geo is not None:
+        scene_index = _times(rr, q.time[sel], frame_offset + sel)
+        for b, body in enumerate(scene.bodies):
+            stream.send_columns(f"/shoulder/bones/{body.getName()}", indexes=scene_index,
+                                columns=rr.Transform3D.columns(translation=geo.translations[b], mat3x3=geo.rotations[b]))
+        a_cols = [act.names.index(m) for m in scene.muscle_names] if act is not None else None
+        for k, i in enumerate(sel):
+            strips = geo.paths[k]
+            stream.set_time("time", duration=float(q.time[i]))
+            stream.set_time("frame", sequence=int(frame_offset + i))
+            colors = (activation_colors(act.values[i, a_cols]) if act is not None and i < len(act)
+                      else np.full((len(strips), 3), 150, np.uint8))
+            stream.log("/shoulder/muscles", rr.LineStrips3D(strips, colors=colors, radii=0.0012, labels=scene.muscle_names))
+
+    if gh is not None and len(gh):
         force, angle, limit = gh.values[:, :3], gh.values[:, 3], gh.values[:, 4]
-        inside = angle <= limit + 1e-9
-        color = np.where(inside[:, None], [[40, 180, 70]], [[220, 40, 40]]).astype(np.uint8)
-        stream.send_columns("/shoulder/gh_force", indexes=_times(rr, gh.time, frame_idx[:len(gh)]),
-                            columns=rr.Arrows3D.columns(origins=head[:len(gh)], vectors=np.nan_to_num(force) * FORCE_MM_PER_N / 1000,
-                                                        colors=color, radii=np.full(len(gh), 0.0015)))
-        for i in range(len(gh)):
-            stream.set_time("time", duration=float(gh.time[i]))
-            stream.set_time("frame", sequence=i)
-            lim = limit[i] if np.isfinite(limit[i]) else 0.0
-            stream.log("/shoulder/glenoid_cone", rr.LineStrips3D(_cone_strips(head[i], axis[i], math.radians(lim)),
-                                                                 colors=(90, 140, 230), radii=0.0005))
+        if geo is not None:
+            keep = sel < len(gh)
+            g = sel[keep]
+            if len(g):
+                inside = angle[g] <= limit[g] + 1e-9
+                color = np.where(inside[:, None], [[40, 180, 70]], [[220, 40, 40]]).astype(np.uint8)
+                stream.send_columns("/shoulder/gh_force", indexes=_times(rr, gh.time[g], frame_offset + g),
+                                    columns=rr.Arrows3D.columns(origins=geo.head[keep],
+                                                                vectors=np.nan_to_num(force[g]) * FORCE_MM_PER_N / 1000,
+                                                                colors=color, radii=np.full(len(g), 0.0015)))
+            for k, i in zip(np.nonzero(keep)[0], g):
+                stream.set_time("time", duration=float(gh.time[i]))
+                stream.set_time("frame", sequence=int(frame_offset + i))
+                lim = limit[i] if np.isfinite(limit[i]) else 0.0
+                stream.log("/shoulder/glenoid_cone", rr.LineStrips3D(_cone_strips(geo.head[k], geo.axis[k], math.radians(lim)),
+                                                                     colors=(90, 140, 230), radii=0.0005))
         for name, values in (("angle", angle), ("limit", limit)):
-            stream.send_columns(f"/plots/gh_cone/{name}", indexes=_times(rr, gh.time, frame_idx[:len(gh)]),
+            stream.send_columns(f"/plots/gh_cone/{name}", indexes=index(gh),
                                 columns=rr.Scalars.columns(scalars=values))
-    wrench = ch.get("/forces/elbow_wrench")
-    if wrench is not None:
-        fy, fz = (np.interp(q.time, wrench.time, wrench.values[:, wrench.names.index(c)]) for c in ("force_y", "force_z"))
-        x = gh_centre - elbow
+    if wrench is not None and len(wrench) and geo is not None:
+        ts = q.time[sel]
+        fy, fz = (np.interp(ts, wrench.time, wrench.values[:, wrench.names.index(c)]) for c in ("force_y", "force_z"))
+        x = geo.gh_centre - geo.elbow
         x /= np.linalg.norm(x, axis=1, keepdims=True)
-        z = hz - np.sum(hz * x, axis=1, keepdims=True) * x
+        z = geo.humerus_z - np.sum(geo.humerus_z * x, axis=1, keepdims=True) * x
         z /= np.linalg.norm(z, axis=1, keepdims=True)
         y = np.cross(z, x)
         f = fy[:, None] * y + fz[:, None] * z
-        stream.send_columns("/shoulder/elbow_force", indexes=_times(rr, q.time, frame_idx),
-                            columns=rr.Arrows3D.columns(origins=elbow, vectors=f * ELBOW_MM_PER_N / 1000,
-                                                        colors=np.tile([[240, 160, 20]], (n, 1)).astype(np.uint8)))
+        stream.send_columns("/shoulder/elbow_force", indexes=_times(rr, ts, frame_offset + sel),
+                            columns=rr.Arrows3D.columns(origins=geo.elbow, vectors=f * ELBOW_MM_PER_N / 1000,
+                                                        colors=np.tile([[240, 160, 20]], (len(sel), 1)).astype(np.uint8)))
 
-    # Time series.
-    for c in GH_COORDINATES:
-        stream.send_columns(f"/plots/gh_angles/{c}", indexes=_times(rr, q.time, frame_idx),
-                            columns=rr.Scalars.columns(scalars=np.degrees(q.column(c))))
-    if act is not None:
+    # Time series, every frame.
+    if n:
+        for c in GH_COORDINATES:
+            stream.send_columns(f"/plots/gh_angles/{c}", indexes=index(q),
+                                columns=rr.Scalars.columns(scalars=np.degrees(q.column(c))))
+    if act is not None and len(act):
         for m in RC_ELEMENTS + tuple(x for x in LARGER_MUSCLES if x in act.names):
-            stream.send_columns(f"/plots/activation/{m}", indexes=_times(rr, act.time, frame_idx[:len(act)]),
+            stream.send_columns(f"/plots/activation/{m}", indexes=index(act),
                                 columns=rr.Scalars.columns(scalars=act.column(m)))
-    strain = ch.get("/strain/tendon_strain")
-    crossings = ch.get("/maps/threshold_crossings")
-    if strain is not None:
+    if pose is not None:
+        state.thresholds = json.loads(pose.attrs.get("threshold_pct", "[]"))
+    if strain is not None and len(strain):
         for e in RC_ELEMENTS:
-            stream.send_columns(f"/plots/strain/{e}", indexes=_times(rr, strain.time, frame_idx[:len(strain)]),
+            stream.send_columns(f"/plots/strain/{e}", indexes=index(strain),
                                 columns=rr.Scalars.columns(scalars=strain.column(e)))
-        pose_ch = ch.get("/maps/pose")
-        thresholds = json.loads(pose_ch.attrs.get("threshold_pct", "[]")) if pose_ch is not None else []
-        if thresholds:
-            distinct = sorted(set(thresholds))
-            for k, value in enumerate(distinct):
-                name = "threshold" if len(distinct) == 1 else f"threshold_{value:g}"
-                stream.log(f"/plots/strain/{name}", rr.SeriesLines(colors=(200, 60, 60), names=f"threshold {value:g} %",
-                                                                   widths=1.0), static=True)
-                stream.send_columns(f"/plots/strain/{name}", indexes=_times(rr, strain.time, frame_idx[:len(strain)]),
-                                    columns=rr.Scalars.columns(scalars=np.full(len(strain), value)))
-    solver = ch.get("/rmr/solver")
-    if solver is not None:
+        distinct = sorted(set(state.thresholds))
+        for value in distinct:
+            name = "threshold" if len(distinct) == 1 else f"threshold_{value:g}"
+            entity = f"/plots/strain/{name}"
+            if entity not in state.static_logged:
+                stream.log(entity, rr.SeriesLines(colors=(200, 60, 60), names=f"threshold {value:g} %", widths=1.0), static=True)
+                state.static_logged.add(entity)
+            stream.send_columns(entity, indexes=index(strain),
+                                columns=rr.Scalars.columns(scalars=np.full(len(strain), value)))
+    if solver is not None and len(solver):
         for name in ("status", "iterations", "solve_time"):
-            stream.send_columns(f"/plots/solver/{name}", indexes=_times(rr, solver.time, frame_idx[:len(solver)]),
+            stream.send_columns(f"/plots/solver/{name}", indexes=index(solver),
                                 columns=rr.Scalars.columns(scalars=solver.column(name)))
-        for i in np.nonzero(solver.column("status") != 0)[0]:
-            events.append((int(i), "WARN", f"frame {i}: the RMR problem is not solved (status {int(solver.column('status')[i])})"))
+        status = solver.column("status")
+        for i in np.nonzero(status != 0)[0]:
+            events.append((frame_offset + int(i), float(ref.time[i]), "WARN",
+                           f"frame {frame_offset + int(i)}: the RMR problem is not solved (status {int(status[i])})"))
 
-    # Maps: RGB on a fixed scale, the pose marker every frame, a legend.
-    maps = ch.get("/maps/strain")
-    pose = ch.get("/maps/pose")
-    if maps is not None and pose is not None:
-        pe = np.array(json.loads(maps.attrs["plane_elv_deg"]))
-        se = np.array(json.loads(maps.attrs["shoulder_elv_deg"]))
-        vmax = max(1.0, math.ceil(float(maps.values[:, -1].max())))
-        stream.log("/maps/legend", rr.EncodedImage(contents=_legend_png(vmax, pe, se), media_type="image/png"), static=True)
-        t_index = {int(v): i for i, v in enumerate(q.log_time_ns)}
+    # Maps: RGB on a fixed scale at the frames that have one, the pose marker every frame, a legend.
+    if maps is not None:
+        state.grid = (np.array(json.loads(maps.attrs["plane_elv_deg"])), np.array(json.loads(maps.attrs["shoulder_elv_deg"])))
+    shown = {"max": None, element: None}
+    if maps is not None and len(maps):
+        pe, se = state.grid
+        top = vmax if vmax is not None else _auto_vmax(maps)
+        _log_legend(stream, state, top, pe, se)
         shown = {"max": len(maps.names) - 1, element: maps.names.index(element)}
         for m in range(len(maps)):
-            i = t_index.get(int(maps.log_time_ns[m]), 0)
+            i, _ = at(maps.log_time_ns[m], float(maps.time[m]))
             stream.set_time("time", duration=float(maps.time[m]))
-            stream.set_time("frame", sequence=i)
+            stream.set_time("frame", sequence=int(i))
             for name, j in shown.items():
                 grid = maps.values[m, j].T[::-1]  # rows: shoulder elevation from the top down
-                rgb = np.repeat(np.repeat(viridis_rgb(grid, vmax), MAP_UPSCALE, axis=0), MAP_UPSCALE, axis=1)
+                rgb = np.repeat(np.repeat(viridis_rgb(grid, top), MAP_UPSCALE, axis=0), MAP_UPSCALE, axis=1)
                 stream.log(f"/maps/{name}/image", rr.Image(rgb))
+    if pose is not None and len(pose) and state.grid is not None:
+        pe, se = state.grid
         step_pe, step_se = pe[1] - pe[0], se[1] - se[0]
         px = ((np.clip(pose.column("plane_elv"), pe[0], pe[-1]) - pe[0]) / step_pe + 0.5) * MAP_UPSCALE
         py = ((se[-1] - np.clip(pose.column("shoulder_elv"), se[0], se[-1])) / step_se + 0.5) * MAP_UPSCALE
         xy = np.column_stack([px, py])
         for name in shown:
-            stream.send_columns(f"/maps/{name}/pose", indexes=_times(rr, pose.time, frame_idx[:len(pose)]),
+            stream.send_columns(f"/maps/{name}/pose", indexes=index(pose),
                                 columns=rr.Points2D.columns(positions=xy, radii=np.full(len(pose), 2.5 * MAP_UPSCALE / 4),
                                                             colors=np.tile([[255, 40, 40]], (len(pose), 1)).astype(np.uint8)))
-        outside = pose.column("outside_grid") > 0
-        for a, b in _intervals(outside):
-            events.append((a, "INFO", f"{q.time[a]:.2f}-{q.time[b]:.2f} s: pose outside the strain-map grid "
-                                      f"(shown at the grid's edge)"))
-    if crossings is not None:
+        for run in _runs(state, ("outside", None), pose.column("outside_grid") > 0, None, frame_offset, ref.time, final):
+            events.append((run.start, run.t_start, "INFO", _run_text(("outside", None), run)))
+    if crossings is not None and len(crossings):
         names = json.loads(crossings.attrs.get("elements", "[]")) or list(RC_ELEMENTS)
-        t_index = {int(v): i for i, v in enumerate(q.log_time_ns)}
         for k in range(len(crossings)):
             e, direction, value, threshold = crossings.values[k]
-            i = t_index.get(int(crossings.log_time_ns[k]), 0)
+            i, t = at(crossings.log_time_ns[k], float(crossings.time[k]))
             word = "above" if direction > 0 else "back below"
-            events.append((i, "WARN" if direction > 0 else "INFO",
+            events.append((i, t, "WARN" if direction > 0 else "INFO",
                            f"{names[int(e)]} strain {value:.2f} % {word} its threshold {threshold:g} %"))
-    repair = ch.get("/strain/path_repair")
-    if repair is not None:
+    if repair is not None and len(repair):
         for e, name in enumerate(repair.names):
-            for a, b in _intervals(np.abs(repair.values[:, e]) > 0.5):
-                events.append((a, "INFO", f"{q.time[a]:.2f}-{q.time[b]:.2f} s: wrap repair in use for {name} "
-                                          f"(up to {np.abs(repair.values[a:b + 1, e]).max():.1f} mm from OpenSim's path)"))
+            size = np.abs(repair.values[:, e])
+            for run in _runs(state, ("repair", name), size > 0.5, size, frame_offset, ref.time, final):
+                events.append((run.start, run.t_start, "INFO", _run_text(("repair", name), run)))
+    if final:  # intervals left open by earlier batches whose channel this batch does not have
+        for key, run in sorted(state.runs.items(), key=lambda kv: kv[1].start):
+            events.append((run.start, run.t_start, "INFO", _run_text(key, run)))
+        state.runs.clear()
     events.sort(key=lambda x: x[0])
-    for i, level, text in events:
-        stream.set_time("time", duration=float(q.time[i]))
-        stream.set_time("frame", sequence=i)
+    for i, t, level, text in events:
+        stream.set_time("time", duration=t)
+        stream.set_time("frame", sequence=int(i))
         stream.log("/events", rr.TextLog(text, level=level))
     return len(events)
+
+
+# --- live view -------------------------------------------------------------------------------
+
+LIVE_VMAX_PCT = 10.0  # live colour scale top (%): the peak is not known in advance; twice the maps' default 5 % threshold
+
+
+class LiveView:
+    """A view that grows while a session runs: the same entities and layout as :func:`write_rrd`,
+    logged batch by batch (:meth:`log`) to a Rerun viewer and/or an .rrd file.
+
+    ``mode``: ``"spawn"`` starts the native viewer (``rerun --port P``, analytics off through
+    :func:`viewer_env`) and streams to it over gRPC; ``"web"`` starts ``rerun --serve-web``
+    with no file (its gRPC proxy receives the stream, its web viewer shows it: :attr:`url`);
+    ``"none"``: no viewer. ``save`` also (``"none"``: only) writes the stream to an .rrd.
+
+    The numbers go in at every frame, the 3-D scene at ``scene_hz`` (every ``scene_every``-th
+    frame, from the kinematics' ``sample_rate_hz`` or frame spacing; ``scene_hz=None``: every
+    frame), the maps at the frames that have one, on a fixed 0..``vmax_pct`` colour scale.
+
+    Thread-safe for one producer: :meth:`log` and :meth:`close` may be called from different
+    threads; :meth:`log` is meant for a thread of the caller's own, off its hot loop (it costs
+    ~1 ms per 3-D scene frame for the model poses, plus the logging calls; the sending is done
+    by Rerun's own threads and does not block).
+    """
+
+    MODES = ("spawn", "web", "none")
+
+    def __init__(self, meta: Mapping[str, str], mode: str = "spawn", element: str = "max",
+                 vmax_pct: float = LIVE_VMAX_PCT, scene_hz: float | None = 20.0, save: Path | None = None, *,
+                 scene_every: int | None = None, recording_id: str | None = None, web_port: int | None = None,
+                 grpc_port: int | None = None, quiet: bool = False, startup_timeout_s: float = 30.0):
+        import rerun as rr
+
+        if mode not in self.MODES:
+            raise PipelineError(f"live view: unknown mode {mode!r} (one of {', '.join(self.MODES)})")
+        _check_element(element)
+        if not vmax_pct > 0:
+            raise PipelineError(f"live view: vmax_pct must be positive, got {vmax_pct!r}")
+        self.mode, self.element, self.vmax = mode, element, float(vmax_pct)
+        self.scene_hz = scene_hz
+        self.scene_every = int(scene_every) if scene_every else (1 if not scene_hz else None)  # None: at the first batch
+        self.save = Path(save) if save is not None else None
+        self.url: str | None = None
+        self.process = None  # the viewer process (spawn, web)
+        self.log_seconds: deque[float] = deque(maxlen=100_000)  # wall time of each log() call
+        self.log_cpu_seconds: deque[float] = deque(maxlen=100_000)  # and its CPU time on the calling thread
+        self._lock = threading.Lock()
+        self._closed = False
+        self._next_frame = 0
+        self._state = BatchState()
+        self._state.grid = (Grid().axis("plane_elv"), Grid().axis("shoulder_elv"))  # until the first map gives its own
+        self.scene = _Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
+        look_at = self.scene.look_at()  # the model's default pose: no frame yet
+
+        sinks = []
+        try:
+            if mode in ("spawn", "web"):
+                grpc_port = grpc_port or _free_port()
+                self.process, self.url = _start_viewer(mode, grpc_port, web_port, startup_timeout_s)
+                sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
+            if self.save is not None:
+                self.save.parent.mkdir(parents=True, exist_ok=True)
+                sinks.append(rr.FileSink(str(self.save)))
+            # A flush tick near the scene rate: chunks reach the viewer every ~50 ms.
+            self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id,
+                                             batcher_config=rr.ChunkBatcherConfig(flush_tick=0.05))
+            self.stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
+            self.stream.set_sinks(*sinks, default_blueprint=blueprint(element, look_at))  # no sink: data dropped
+            log_static(self.stream, meta, meta.get("trial", "live"), self.scene)
+            # The legend now (re-drawn if the first map has another grid), and matplotlib's
+            # colour map loaded: the first batches cost what the others do.
+            _log_legend(self.stream, self._state, self.vmax, *self._state.grid)
+            viridis_rgb(np.zeros((1, 1)), self.vmax)
+        except BaseException:
+            self._stop_process()
+            raise
+        if self.url and not quiet:
+            import sys
+
+            print(f"live web viewer: {self.url}", file=sys.stderr, flush=True)
+
+    def log(self, channels: Mapping[str, Channel], frame_offset: int | None = None) -> int:
+        """Log a batch of consecutive frames (see :func:`log_batch`); ``frame_offset`` is the
+        index of the batch's first frame (None: right after the last batch). Returns the number
+        of events logged; after :meth:`close`, does nothing."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        with self._lock:
+            if self._closed:
+                return 0
+            ref = next((channels[t] for t in FRAME_TOPICS if t in channels), None)
+            if frame_offset is None:
+                frame_offset = self._next_frame
+            q = channels.get("/kinematics/q")
+            if self.scene_every is None and q is not None:
+                self.scene_every = _scene_every(q, self.scene_hz)
+            events = log_batch(self.stream, channels, frame_offset, element=self.element, vmax=self.vmax,
+                               scene=self.scene, scene_every=self.scene_every or 1, state=self._state, final=False)
+            self._next_frame = frame_offset + (len(ref) if ref is not None else 0)
+            self.log_seconds.append(time.perf_counter() - t0)
+            self.log_cpu_seconds.append(time.thread_time() - c0)
+            return events
+
+    def close(self, stop_viewer: bool | None = None) -> None:
+        """Flush and close the stream (and the .rrd). The viewer process is stopped when
+        ``stop_viewer`` (default: a web server is stopped, a native viewer window stays)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            log_batch(self.stream, {}, self._next_frame, element=self.element, state=self._state)  # open intervals
+            try:
+                self.stream.flush(timeout_sec=10.0)
+            except Exception:  # a viewer gone away: what was not sent is lost, the file is still closed
+                pass
+            self.stream.disconnect()
+            if stop_viewer if stop_viewer is not None else self.mode == "web":
+                self._stop_process()
+
+    def _stop_process(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except Exception:
+                self.process.kill()
+
+    def __enter__(self) -> "LiveView":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _scene_every(q, scene_hz: float | None) -> int | None:
+    """Frames per 3-D scene update at scene_hz, from the rate of the kinematics (None: not yet known)."""
+    if not scene_hz:
+        return 1
+    try:
+        rate = float(q.attrs["sample_rate_hz"])
+    except (KeyError, ValueError):
+        dt = np.diff(q.time)
+        if not len(dt) or not np.median(dt) > 0:
+            return None
+        rate = 1.0 / float(np.median(dt))
+    return max(1, int(round(rate / scene_hz)))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_viewer(mode: str, grpc_port: int, web_port: int | None, timeout_s: float):
+    """Start a viewer process listening for SDKs on 127.0.0.1:grpc_port; (process, web URL or None)
+    once it listens."""
+    import subprocess
+    from urllib.parse import quote
+
+    from ..strain_tables import cache_dir
+
+    log = cache_dir() / "rerun-config" / f"live-{mode}-viewer.log"  # not a pipe: a full pipe would block the viewer
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if mode == "web":
+        web_port = web_port or _free_port()
+        args = ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), "--port", str(grpc_port),
+                "--hide-welcome-screen"]
+    else:
+        args = ["--bind", "127.0.0.1", "--port", str(grpc_port), "--expect-data-soon"]
+    with open(log, "w") as sink:
+        # The native viewer is the user's window: its own session, it outlives this process.
+        proc = subprocess.Popen([rerun_executable(), *args], env=viewer_env(), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL, stderr=sink, start_new_session=mode == "spawn")
+    proc.log_path = log
+    what = "the Rerun web viewer" if mode == "web" else "the Rerun viewer"
+    try:
+        for port in (grpc_port, web_port) if mode == "web" else (grpc_port,):
+            _wait_listening(proc, port, timeout_s, what)
+        if mode == "spawn":
+            # The native viewer listens before it opens its window: one that cannot (no display,
+            # no GPU) exits a moment later; let that be an error here rather than a silent stream
+            # into nothing.
+            for _ in range(15):
+                time.sleep(0.1)
+                _wait_listening(proc, grpc_port, timeout_s, what)
+    except BaseException:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=10)
+        raise
+    url = None
+    if mode == "web":
+        url = f"http://127.0.0.1:{web_port}/?url=" + quote(f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe="")
+    return proc, url
+
+
+def _wait_listening(proc, port: int, timeout_s: float, what: str) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc.poll() is not None:
+            last = proc.log_path.read_text(errors="replace").strip().splitlines()[-1:] if proc.log_path.exists() else []
+            raise PipelineError(f"{what} stopped (exit {proc.returncode}){': ' + last[0] if last else ''}")
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            pass
+        if time.monotonic() > deadline:
+            raise PipelineError(f"{what} did not listen on port {port} within {timeout_s:g} s (log: {proc.log_path})")
+        time.sleep(0.1)
 
 
 # --- viewer processes ------------------------------------------------------------------------
 
 
 def rerun_executable() -> str:
+    """The viewer binary itself: the ``rerun`` script in the venv is a Python wrapper that runs
+    it as a child, which a terminate() of the wrapper leaves running."""
+    import importlib.util
     import shutil
     import sys
 
+    spec = importlib.util.find_spec("rerun_cli")
+    binary = Path(spec.origin).parent / "rerun" if spec is not None and spec.origin else None
+    if binary is not None and binary.is_file() and os.access(binary, os.X_OK):
+        return str(binary)
     beside = Path(sys.executable).parent / "rerun"
     found = str(beside) if beside.exists() else shutil.which("rerun")
     if not found:
