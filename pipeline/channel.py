@@ -213,10 +213,11 @@ class RowEncoder:
     """One frame at a time, the messages :meth:`Channel.encode` writes (a live recording
     encodes each frame as it is computed)."""
 
-    def __init__(self, topic: str, schema: str, names: tuple[str, ...], attrs: Mapping[str, str] | None = None):
+    def __init__(self, topic: str, schema: str, names: tuple[str, ...], attrs: Mapping[str, str] | None = None,
+                 validate: bool = True):
         self.topic, self.names = topic, tuple(names)
         self.spec = _spec(schema, topic)
-        self.check = _validator(schema, self.names)
+        self.check = _validator(schema, self.names) if validate else _no_check
         self.quantum = float(attrs["quantum"]) if self.spec.grid else 0.0
 
     def encode(self, row: np.ndarray, index: int = 0) -> bytes:
@@ -232,6 +233,10 @@ class RowEncoder:
             if spec.nullable:
                 msg = {k: (None if v != v else v) for k, v in msg.items()}  # NaN -> null
         return _dump(self.check, msg, self.topic, index)
+
+
+def _no_check(msg) -> None:
+    return None
 
 
 def _quantise(values: np.ndarray, quantum: float, dtype: str, topic: str) -> np.ndarray:

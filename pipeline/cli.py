@@ -318,8 +318,24 @@ def _info_dict(rec) -> dict:
 def cmd_info(args) -> int:
     from .recording import Recording
 
-    rec = Recording.open(args.recording)
+    from .live import journal
+
+    try:
+        rec = Recording.open(args.recording)
+    except PipelineError:
+        # A live recording whose writer was killed is read up to its last complete chunk; any
+        # other damaged file stays an error.
+        try:
+            rec = Recording.open(args.recording, recover=True)
+        except PipelineError:
+            rec = None
+        if rec is None or not journal.is_journal(rec):
+            raise
     info = _info_dict(rec)
+    if journal.is_journal(rec):
+        info["live"] = ("interrupted: the writer stopped without closing the file (" + rec.truncated + "); "
+                        f"`pipeline recover {rec.path}` finishes it") if rec.truncated else \
+            "being written by `pipeline live` (or stopped before finishing it)"
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
@@ -338,6 +354,8 @@ def cmd_info(args) -> int:
     out.print(table)
     if meta.get("notes"):
         out.print(f"notes: {meta['notes']}")
+    if info.get("live"):
+        out.print(f"live recording: {info['live']}")
     return 0
 
 
@@ -519,6 +537,174 @@ def cmd_bench_rmr(args) -> int:
         out.print(f"  {label:36s} {r['fps']:8.1f} frames/s  p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
                   f"max {r['max_ms']:7.2f} ms  solved {r['solved']}/{result['frames']}")
     out.print(f"  ratio ours/seed: {result['ratio']:.1f}")
+    return 0
+
+
+# --- live ----------------------------------------------------------------------------------
+
+
+def _live_settings(settings: Sequence[str]):
+    """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
+    on top of live mode's stage defaults (causal filter, strain from the tables)."""
+    import dataclasses
+
+    from . import runner
+    from .live.engine import LiveParams, StageParams
+    from .stage import _parse_value
+    from stages import registry
+
+    live = LiveParams()
+    stage_settings = ["kinematics.method=causal", "strain.method=tables"]
+    for item in settings:
+        key, sep, value = item.partition("=")
+        if key.startswith("live."):
+            name = key[len("live."):]
+            fields = {f.name for f in dataclasses.fields(LiveParams)}
+            if not sep or name not in fields:
+                raise PipelineError(f"option --set {item}: live mode has no parameter {name!r} (parameters: {', '.join(sorted(fields))})")
+            live = dataclasses.replace(live, **{name: _parse_value("live", name, value, getattr(live, name))})
+        else:
+            stage_settings.append(item)
+    stages = {s.name: s.params for s in runner.apply_overrides(registry(), stage_settings)}
+    return live, StageParams(**{k: stages[k] for k in ("kinematics", "forces", "rmr", "strain", "maps")})
+
+
+def _session_config(path: str | None):
+    from .robot.session import Session
+
+    return Session.from_toml(path) if path else None
+
+
+def cmd_live(args) -> int:
+    from .live.runner import run_live
+
+    live, stage_params = _live_settings(args.set or [])
+    record = Path(args.record) if args.record else None
+    if record is not None and record.exists():
+        raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
+    status = {"last": 0.0}
+
+    with _progress() as progress:
+        task = progress.add_task("live", total=None)
+
+        def on_status(s):
+            progress.update(task, description=f"live t={s['t']:.1f} s  frames {s['frames']}  skipped {s['skipped']}  "
+                                              f"latency {s['latency_ms']:.1f} ms  queue {s['queue']}")
+
+        def on_event(text):
+            progress.console.print(text, markup=False)
+
+        summary = run_live(args.source, session=_session_config(args.config), record=record, viewer=args.viewer,
+                           rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
+                           on_status=on_status, on_event=on_event)
+    report = summary.as_dict()
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    out.print(f"live from {args.source}: {report['frames']} frames in {report['seconds']:.1f} s, {report['skipped']} skipped, "
+              f"{report['dropped']} dropped, {report['out_of_order']} out of order, {report['stalls']} stalls")
+    if report["p50_ms"] is not None:
+        out.print(f"  latency arrival to result: p50 {report['p50_ms']:.2f} ms  p99 {report['p99_ms']:.2f} ms  "
+                  f"max {report['max_ms']:.2f} ms; memory {report['rss_mb_start']:.0f} -> {report['rss_mb_end']:.0f} MB")
+    if record is not None:
+        out.print(f"  recorded {record} (`pipeline run {record}` adds the offline reference; "
+                  f"`pipeline validate live {record}` compares)")
+    del status
+    return 0
+
+
+def cmd_bench_live(args) -> int:
+    from .live.runner import run_live
+
+    live, stage_params = _live_settings(args.set or [])
+    runs = [("ours", live)]
+    if args.baseline:
+        import dataclasses
+
+        # The baseline: the stages' per-frame code as it is, frame after frame in one process
+        # (no matrices ahead, no helper, no pinning).
+        runs.append(("baseline", dataclasses.replace(live, workers=0, pin_cpus=False)))
+    results = {}
+    for name, params in runs:
+        err.print(f"bench live {name}: {args.source} at rate {args.rate:g} for {args.duration:g} s "
+                  f"({'matrices ahead, muscle half in a helper process' if params.workers else 'one process, frame by frame'})")
+        summary = run_live(args.source, session=_session_config(args.config), rate=args.rate, duration=args.duration,
+                           live=params, stage_params=stage_params)
+        results[name] = summary.as_dict()
+    report = dict(results["ours"])
+    report.pop("record", None)
+    report["rate"] = args.rate
+    if "baseline" in results:
+        base = results["baseline"]
+        base.pop("record", None)
+        report["baseline"] = base
+        if report["p99_ms"] and base["p99_ms"]:
+            report["ratio_p99_baseline_over_ours"] = base["p99_ms"] / report["p99_ms"]
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    rows = [("ours", report)] + ([("baseline (frame by frame)", report["baseline"])] if "baseline" in report else [])
+    out.print(f"live on {args.source}, rate {args.rate:g}, {args.duration:g} s")
+    for label, r in rows:
+        p = "-" if r["p50_ms"] is None else f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms"
+        out.print(f"  {label:26s} frames {r['frames']}  skipped {r['skipped']}  dropped {r['dropped']}  {p}  "
+                  f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB")
+    if "ratio_p99_baseline_over_ours" in report:
+        out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
+    return 0
+
+
+def cmd_recover(args) -> int:
+    from .live import journal
+    from .live.runner import code_version
+
+    path = Path(args.recording)
+    rec = Recording.open(path, recover=True)
+    if not journal.is_journal(rec):
+        raise PipelineError(f"{path}: not an unfinished live recording (nothing to recover)")
+    live = rec.metadata.get("live", {})
+    params = json.loads(live.get("params", "{}"))
+    import hashlib
+
+    digest = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    done = journal.finish(path, live.get("code_version", code_version()), params, digest)
+    counts = {c.topic: c.count for c in done.channels()}
+    out.print(f"{path}: finished ({sum(counts.values())} messages in {len(counts)} channels"
+              + (f"; {rec.truncated}" if rec.truncated else "") + ")")
+    return 0
+
+
+def cmd_validate_live(args) -> int:
+    from . import runner
+    from .live.compare import compare
+    from stages import registry
+
+    path = Path(args.recording)
+    rec = Recording.open(path)
+    from .live import journal
+
+    if journal.is_journal(rec):
+        raise PipelineError(f"{path}: an unfinished live recording; run `pipeline recover {path}` first")
+    settings = list(args.set or [])
+    stages = runner.apply_overrides(registry(), settings)
+    with _progress() as progress:
+        def factory(stage_name):
+            task = progress.add_task(f"{path.stem} {stage_name}", total=None)
+            return lambda done, total: progress.update(task, completed=done, total=total)
+
+        runner.run(path, stages, progress=factory)
+    report = compare(Recording.open(path))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    out.print(f"{path}: live against offline ({report['kinematics_filter']} filter), {report['frames_compared']} of "
+              f"{report['frames']} frames")
+    out.print(f"  activation MAE {report['activation_mae']:.4f} (rotator cuff {report['activation_mae_rotator_cuff']:.4f}, "
+              f"max {report['activation_max_abs']:.3f})")
+    out.print(f"  tendon strain MAE {report['strain_mae_pct']:.4f} % (max {report['strain_max_abs_pct']:.3f} %)")
+    out.print(f"  lag of live: shoulder_elv {report['lag_s_shoulder_elv'] * 1000:.1f} ms, rotator-cuff activation "
+              f"{report['lag_s_rotator_cuff_activation'] * 1000:.1f} ms (filter group delay at 1 Hz "
+              f"{report['group_delay_s_at_1hz'] * 1000:.1f} ms)")
     return 0
 
 
@@ -706,6 +892,12 @@ def build_parser() -> argparse.ArgumentParser:
     vs.add_argument("--json", action="store_true")
     vs.set_defaults(func=cmd_validate_session)
 
+    vl = v_sub.add_parser("live", help="a finished live recording against the offline pipeline on its raw data")
+    vl.add_argument("recording", metavar="RECORDING")
+    vl.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="offline stage parameters")
+    vl.add_argument("--json", action="store_true")
+    vl.set_defaults(func=cmd_validate_live)
+
     b = sub.add_parser("bench", help="benchmarks: ours against the baseline in the same run")
     b_sub = b.add_subparsers(dest="what", required=True, parser_class=_Parser)
 
@@ -724,6 +916,17 @@ def build_parser() -> argparse.ArgumentParser:
     br = bench_parser("rmr", "RMR frames per second: ours (1 dynamics solve + Clarabel) vs the seed (51 + SLSQP)", 200,
                       "frames from the start (default 200)", cmd_bench_rmr)
     br.add_argument("--gh", choices=("on", "off"), default="on", help="GH stability constraint")
+
+    bl = b_sub.add_parser("live", help="live mode's latency on a replayed session: ours vs one process, same run")
+    bl.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
+    bl.add_argument("--duration", type=float, default=60.0, metavar="S")
+    bl.add_argument("--rate", type=float, default=1.0)
+    bl.add_argument("--config", metavar="SESSION.TOML")
+    bl.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+    bl.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
+                    help="also run the one-process frame loop (default on)")
+    bl.add_argument("--json", action="store_true")
+    bl.set_defaults(func=cmd_bench_live)
 
     ing = sub.add_parser("ingest", help="make recordings from a dataset")
     ing_sub = ing.add_subparsers(dest="source", required=True, parser_class=_Parser)
@@ -762,6 +965,19 @@ def build_parser() -> argparse.ArgumentParser:
     ss.add_argument("--out-dir", metavar="DIR", help=f"folder for --all (default {ROBOT_RECORDINGS}/bags)")
     ss.set_defaults(func=cmd_simulate_session)
 
+    lv = sub.add_parser("live", help="strain estimation live: frames from a robot (or a replay) to results within a frame")
+    lv.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE (a recording or a ROS 2 bag) or zenoh:[SETTINGS]")
+    lv.add_argument("--config", metavar="SESSION.TOML", help="the session's calibration (default: the recording's, or the defaults)")
+    lv.add_argument("--record", metavar="OUT.mcap", help="record inputs and results as they happen")
+    lv.add_argument("--viewer", choices=("spawn", "web", "none"), default="none", help="live Rerun viewer")
+    lv.add_argument("--rate", type=float, default=1.0, help="replay speed (1.0 = real time)")
+    lv.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (of the session's time)")
+    lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
+    lv.add_argument("--json", action="store_true")
+    lv.set_defaults(func=cmd_live)
+    rc = sub.add_parser("recover", help="finish a live recording whose writer was killed")
+    rc.add_argument("recording", metavar="RECORDING")
+    rc.set_defaults(func=cmd_recover)
     i = sub.add_parser("info", help="channels, schemas, counts, time spans and provenance of a recording")
     i.add_argument("recording", metavar="RECORDING")
     i.add_argument("--json", action="store_true", help="machine-readable output")

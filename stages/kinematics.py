@@ -385,6 +385,16 @@ class CausalFilter:
         self.count += 1
         return q, qd, qdd
 
+    def predict(self, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) the next call would return for the raw sample ``x_next``, without changing
+        the state (live mode builds the next frame's matrices from it ahead of time)."""
+        if self.zi is None or self.count < 2:
+            raise ValueError("no prediction before the third sample")
+        y, _ = signal.sosfilt(self.sos, x_next[None, :], axis=0, zi=self.zi)
+        q = y[0]
+        qd = (BACKWARD_DIFF[0] * q + BACKWARD_DIFF[1] * self.q_hist[0] + BACKWARD_DIFF[2] * self.q_hist[1]) / self.dt
+        return q, qd
+
     def _derivative(self, x: np.ndarray, hist: np.ndarray) -> np.ndarray:
         k = self.count
         if k == 0:

@@ -70,10 +70,10 @@ def value_at_pose(tables, path_model: str, gh_deg: np.ndarray, activation: np.nd
     wi, wj = fi - i0, fj - j0
     out = np.zeros(n)
     a = np.where(np.isfinite(activation), activation, np.nan)
+    elements = np.arange(len(RC_ELEMENTS))[None, :]
     for di, dj, w in ((0, 0, (1 - wi) * (1 - wj)), (1, 0, wi * (1 - wj)), (0, 1, (1 - wi) * wj), (1, 1, wi * wj)):
         lmt = nodes[i0 + di, j0 + dj, k]  # (n, 8)
-        corner = np.column_stack([tables.strain_at(e, lmt[:, e], np.nan_to_num(a[:, e], nan=MIN_ACTIVATION))
-                                  for e in range(len(RC_ELEMENTS))]).max(axis=1)
+        corner = tables.strain_of(elements, lmt, np.nan_to_num(a, nan=MIN_ACTIVATION)).max(axis=1)
         out += w * corner
     out[~np.isfinite(activation).all(axis=1)] = np.nan
     return out

@@ -118,16 +118,19 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
 
 
 def table_strain(tables, gh_deg: np.ndarray, activation: np.ndarray, path_model: str, strain: np.ndarray,
-                 passive: np.ndarray, slack: np.ndarray, lmt: np.ndarray, repair: np.ndarray) -> None:
+                 passive: np.ndarray | None, slack: np.ndarray, lmt: np.ndarray, repair: np.ndarray | None) -> None:
     """One frame from the strain tables (``method="tables"``; live mode calls this per frame):
     l_MT from the path model's spline at the pose (the grid's edge value beyond it), strain by
     the table's bilinear interpolation at that l_MT and the activation (the frame's own
     equilibrium to within 0.003 percentage points, measured), into the given rows. A table
-    strain of 0 is a slack tendon (the table holds max(strain, 0))."""
+    strain of 0 is a slack tendon (the table holds max(strain, 0)). ``passive`` and ``repair``
+    may be None when not wanted (live mode records neither)."""
     lmt[:] = tables.lengths(gh_deg[None, :], path_model)[0]
-    own = lmt if path_model == "opensim" else tables.lengths(gh_deg[None, :], "opensim")[0]
-    repair[:] = (lmt - own) * 1000.0
-    passive[:] = tables.strain_of(ELEMENT_INDEX, lmt, FLOOR)
+    if repair is not None:
+        own = lmt if path_model == "opensim" else tables.lengths(gh_deg[None, :], "opensim")[0]
+        repair[:] = (lmt - own) * 1000.0
+    if passive is not None:
+        passive[:] = tables.strain_of(ELEMENT_INDEX, lmt, FLOOR)
     if np.isfinite(activation).all():
         strain[:] = tables.strain_of(ELEMENT_INDEX, lmt, activation)
         slack[:] = strain <= 0.0

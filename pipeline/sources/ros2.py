@@ -128,6 +128,16 @@ def _clean(bag: Path, topic: str, rows: list, max_gap_s: float):
 
 def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None, overwrite: bool = False) -> Path:
     bag = Path(bag)
+    channels, meta, prov = read_session(bag, session)
+    out = Path(out_dir) / f"{bag.stem}.mcap"
+    create(out, channels, meta, prov, overwrite=overwrite)
+    return out
+
+
+def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[Channel], dict, Provenance]:
+    """The raw channels, metadata and provenance of a session bag, checked as described above
+    (what ``ingest`` writes, and what live mode replays)."""
+    bag = Path(bag)
     if bag.is_dir():
         raise PipelineError(f"{bag}: is a bag folder; pass its .mcap file(s): {', '.join(p.name for p in sorted(bag.glob('*.mcap'))) or 'none'}")
     if not bag.is_file():
@@ -184,9 +194,7 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
         settings = {k: json.loads(v) for k, v in simulation.items()}
         meta["recording"]["simulation"] = json.dumps(settings)
         meta["recording"]["task"] = f"simulated {settings.get('exercise', '')}, K = {settings.get('stiffness', '')} N/m"
-    out = Path(out_dir) / f"{bag.stem}.mcap"
     prov = Provenance("ingest.ros2", INGEST_VERSION, {"bag": bag.name, "session": asdict(session)},
                       hashlib.sha256(json.dumps(asdict(session), sort_keys=True, default=str).encode()).hexdigest()[:16],
                       {"@bag": bag_sha}, {})
-    create(out, channels, meta, prov, overwrite=overwrite)
-    return out
+    return channels, meta, prov

@@ -31,7 +31,6 @@ import json
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -40,7 +39,7 @@ from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.stage import Stage, StageContext
 
-from .dynamics import FrameDynamics, FrameMatrices, MusclePart
+from .dynamics import FrameDynamics, FrameMatrices
 from .parallel import MatrixWorkers, default_workers
 from .solvers import SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver
 
@@ -182,15 +181,12 @@ class RmrFrameLoop:
 
 
 def frame_matrices(fd: FrameDynamics, t: float, q: np.ndarray, qd: np.ndarray, slow: bool = False,
-                   wrench: np.ndarray | None = None, muscles: "Callable[[], MusclePart] | None" = None) -> FrameMatrices:
-    """The frame's matrices; ``muscles``, when another process builds the frame's muscle part
-    (live mode), returns it once the skeleton part has been built here."""
+                   wrench: np.ndarray | None = None) -> FrameMatrices:
     fd.set_frame(t, q, qd)
     if slow:
         udot0, A_acc, F0, A_f = fd.slow_matrices(*fd.muscle_multipliers())
     else:
-        skeleton = fd.skeleton_part()
-        udot0, A_acc, F0, A_f = fd.combine(skeleton, fd.muscle_part() if muscles is None else muscles())
+        udot0, A_acc, F0, A_f = fd.fast_matrices()
     if wrench is not None and np.any(wrench):
         dudot, dF = fd.elbow_wrench_effect(wrench)
         udot0, F0 = udot0 + dudot, F0 + dF

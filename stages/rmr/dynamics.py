@@ -25,6 +25,7 @@ Part of the ``rmr`` stage package.
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple
 
 import numpy as np
@@ -120,6 +121,26 @@ class FrameDynamics:
         self._J = osim.Matrix()
         self._operators_key, self._operators = None, None
         self._no_forces = np.zeros(self.n_x)
+        # The fast path brings the muscles in through their columns, never through a dynamics
+        # solve: switched off, they cost the solve nothing (their wrapped paths made up two
+        # thirds of it) and change none of its numbers. The published construction switches
+        # them on for its solves (muscles_applying).
+        self._set_muscles_apply(False)
+
+    def _set_muscles_apply(self, on: bool) -> None:
+        for m in self.muscles:
+            m.setAppliesForce(self.state, on)
+        self._muscles_apply = on
+
+    @contextlib.contextmanager
+    def muscles_applying(self):
+        """Muscles applying their (overridden) forces in dynamics solves, for the published
+        construction and for checks that drive the whole model."""
+        self._set_muscles_apply(True)
+        try:
+            yield
+        finally:
+            self._set_muscles_apply(False)
 
     def _init_elbow_frame(self, model, bodies) -> None:
         """The elbow frame, fixed in the humerus: origin at the elbow joint centre, x_el along the
@@ -161,6 +182,13 @@ class FrameDynamics:
         # Newton for the distal bodies: the external force is one more applied force on them.
         dF = -(J_distal @ dudot) + force
         return dudot[self.u_index], dF
+
+    def elbow_wrench_basis(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`elbow_wrench_effect` of each unit elbow-frame component (force_y, force_z,
+        torque_x) as columns, (17, 3) and (3, 3): the effect is linear in the wrench, so a frame's
+        matrices can be built before its wrench is known."""
+        cols = [self.elbow_wrench_effect(e) for e in np.eye(3)]
+        return np.column_stack([c[0] for c in cols]), np.column_stack([c[1] for c in cols])
 
     def _frame_operators(self) -> tuple[np.ndarray, np.ndarray]:
         """The constrained response operator P and the distal bodies' mass-weighted COM Jacobian
@@ -264,6 +292,7 @@ class FrameDynamics:
     def skeleton_part(self) -> SkeletonPart:
         """What the frame's matrices need from the multibody alone (state set by set_frame):
         one dynamics solve with every actuator off, and the response operators."""
+        assert not self._muscles_apply
         self._apply(self._no_forces)
         udot = self.state.getUDot().to_numpy().copy()  # mobility order
         P, J_distal = self._frame_operators()
@@ -317,20 +346,22 @@ class FrameDynamics:
         """The same, the published way: one constrained dynamics solve per actuator."""
         base = np.concatenate([passive, np.zeros(len(self.reserves))])
         unit = self.scale(active)
-        self._apply(base)
-        udot0, F0 = self._udot(), self._reaction()
-        A_acc = np.empty((self.n_coords, self.n_x))
-        A_f = np.empty((3, self.n_x))
-        for j in range(self.n_x):
-            forces = base.copy()
-            forces[j] += unit[j]
-            self._apply(forces)
-            A_acc[:, j] = self._udot() - udot0
-            A_f[:, j] = self._reaction() - F0
+        with self.muscles_applying():
+            self._apply(base)
+            udot0, F0 = self._udot(), self._reaction()
+            A_acc = np.empty((self.n_coords, self.n_x))
+            A_f = np.empty((3, self.n_x))
+            for j in range(self.n_x):
+                forces = base.copy()
+                forces[j] += unit[j]
+                self._apply(forces)
+                A_acc[:, j] = self._udot() - udot0
+                A_f[:, j] = self._reaction() - F0
         return udot0, A_acc, F0, A_f
 
     def evaluate(self, x: np.ndarray, active: np.ndarray, passive: np.ndarray):
         """Accelerations and GH reaction of the model driven by x (one dynamics solve)."""
         forces = np.concatenate([passive, np.zeros(len(self.reserves))]) + self.scale(active) * x
-        self._apply(forces)
-        return self._udot(), self._reaction()
+        with self.muscles_applying():
+            self._apply(forces)
+            return self._udot(), self._reaction()

@@ -117,7 +117,7 @@ class MatrixWorkers:
         self.conns, self.procs = [], []
 
 
-# --- one frame in two processes (live mode) ---------------------------------------------------
+# --- the next frame's muscle half, built before it arrives (live mode) -------------------------
 
 
 def _muscle_worker(conn, model_file: str, sha256: str | None, shm_name: str, layout: dict) -> None:
@@ -146,8 +146,7 @@ def _muscle_worker(conn, model_file: str, sha256: str | None, shm_name: str, lay
                 break
             try:
                 fd.set_frame(float(views["t"][0]), views["q"], views["qd"])
-                part = fd.muscle_part()
-                for name, value in zip(("active", "passive", "R", "F_distal"), part):
+                for name, value in zip(("active", "passive", "R", "F_distal"), fd.muscle_part()):
                     views[name][...] = value
                 conn.send_bytes(b"ok")
             except Exception as exc:
@@ -167,10 +166,9 @@ def _views(buf, layout: dict) -> dict[str, np.ndarray]:
 
 
 class MusclePartWorker:
-    """A second process that builds a frame's muscle part (:meth:`FrameDynamics.muscle_part`)
-    while this one builds its skeleton part: the frame's latency is the longer of the two, not
-    their sum. The frame's inputs and the results go through shared memory; a one-byte message
-    each way says when."""
+    """A second process that builds a pose's muscle part (:meth:`FrameDynamics.muscle_part`,
+    the larger half of a frame's matrices) while this process does other work. Inputs and
+    results go through shared memory; a short message each way says when."""
 
     def __init__(self, model_file: Path, sha256: str | None, n_coords: int, nu: int, n_muscles: int):
         from multiprocessing import shared_memory
@@ -192,14 +190,20 @@ class MusclePartWorker:
             raise PipelineError(f"live mode: the muscle worker could not start ({reply.decode()[6:]})")
         self.pending = False
 
+    def ready(self) -> bool:
+        """True when a submit would not wait (idle, or its last result is in)."""
+        return not self.pending or self.conn.poll(0)
+
     def submit(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
+        if self.pending:
+            self.result()
         v = self.views
         v["t"][0], v["q"][:], v["qd"][:] = t, q, qd
         self.conn.send_bytes(b"go")
         self.pending = True
 
     def result(self):
-        """The submitted frame's MusclePart (copies: the buffers are reused next frame)."""
+        """The submitted pose's MusclePart (copies: the buffers are reused)."""
         from .dynamics import MusclePart
 
         reply = self.conn.recv_bytes()

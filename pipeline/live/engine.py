@@ -1,0 +1,242 @@
+"""One live frame: the offline stages' own per-frame code, run causally, in this process and one
+helper process.
+
+A frame is one joint-angle sample of the robot (200 Hz). For each frame, in order:
+
+1. robot kinematics (:class:`stages.kinematics.RobotKinematics`): iiwa forward kinematics, the
+   brace calibration, the model's glenohumeral angles solved from the previous frame;
+2. the causal Butterworth filter and backward differentiators (:class:`stages.kinematics.CausalFilter`),
+   the same recurrences as ``kinematics.method=causal`` offline;
+3. the elbow wrench from the latest wrench sample (:func:`stages.forces.elbow_wrench`);
+4. the RMR frame (:meth:`stages.rmr.RmrFrameLoop.step`). Its matrices are built *before the
+   frame arrives*, from the causal filter's prediction of its pose: the muscle half by a helper
+   process (:class:`stages.rmr.parallel.MusclePartWorker`) while this one solves the previous
+   frame, the multibody half here while it waits. That is exact in all but name: the filter's
+   output depends on the newest raw sample only through its direct feed-through (4.4e-6 of it
+   for the default 4th-order 3 Hz filter at 200 Hz), so a linear extrapolation of the raw
+   samples predicts the filtered pose to ~6e-10 rad (measured; the glenohumeral angle solve
+   itself stops at 1e-10). Each frame checks: a pose more than ``prediction_tol_rad`` (or its
+   speeds more than 300 times that, in rad/s) from the prediction has its matrices built
+   afresh, here. The elbow wrench enters through its basis (the matrices are linear in it);
+   the SOCP solver is built once and updated with each frame's values;
+5. tendon strain from the strain tables (:func:`stages.strain.table_strain`, as
+   ``strain.method=tables`` offline).
+
+A *skipped* frame (the runner falls behind) does 1-3 only: the causal filter needs every sample,
+the muscle solve does not (the next solved frame's activation bounds span the gap).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import data
+from pipeline.errors import PipelineError
+from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
+from stages import forces as forces_stage
+from stages import kinematics as kin_stage
+from stages import maps as maps_stage
+from stages import rmr as rmr_stage
+from stages import strain as strain_stage
+from stages.rmr.parallel import MusclePartWorker
+
+
+@dataclass(frozen=True)
+class LiveParams:
+    """How live mode runs (``--set live.NAME=VALUE``)."""
+
+    rate_hz: float = 0.0  # the robot's sample rate; 0: the source's (a recording's or bag's), else 200
+    max_lag_ms: float = 15.0  # skip muscle solves when the oldest waiting frame arrived this long ago
+    queue_frames: int = 400  # bounded queue (2 s at 200 Hz); beyond it the oldest frames are dropped
+    wrench_wait_ms: float = 1.0  # wait this long for the wrench sample of a frame's own stamp
+    stall_s: float = 0.5  # a source silent this long is reported
+    flush_s: float = 0.5  # the live MCAP's chunks are flushed at least this often (wall clock)
+    view_hz: float = 20.0  # 3-D scene and maps in the live viewer
+    workers: int = 1  # 1: matrices built ahead from the predicted pose, the muscle half by a helper; 0: per frame
+    prediction_tol_rad: float = 1e-8  # predicted pose this close (and its speeds 300x this, rad/s): matrices used
+    pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
+
+
+@dataclass(frozen=True)
+class StageParams:
+    """The offline stages' parameters that live mode uses, with live mode's defaults."""
+
+    kinematics: kin_stage.Params = kin_stage.Params(method="causal")
+    forces: forces_stage.Params = forces_stage.Params()
+    rmr: rmr_stage.Params = rmr_stage.Params()
+    strain: strain_stage.Params = strain_stage.Params(method="tables")
+    maps: maps_stage.Params = maps_stage.Params()
+
+    def check(self) -> None:
+        if self.kinematics.method != "causal":
+            raise PipelineError("option --set kinematics.method: live mode filters causally (method=causal)")
+        if self.strain.method != "tables":
+            raise PipelineError("option --set strain.method: live mode takes strain from the tables (method=tables)")
+        if self.rmr.solver != "clarabel":
+            raise PipelineError("option --set rmr.solver: live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
+
+    def as_dict(self) -> dict:
+        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+N_COORDS = 17
+N_RC = len(RC_ELEMENTS)
+
+
+@dataclass
+class FrameResult:
+    """One frame's outputs: what the live recording and viewer get (the rest stays here)."""
+
+    q: np.ndarray
+    elbow_wrench: np.ndarray
+    skipped: bool = False
+    solved: bool = False
+    x: np.ndarray | None = None  # activations then reserve controls
+    gh: np.ndarray | None = None  # force on the glenoid (3), angle, limit
+    status: np.ndarray | None = None  # solver status row
+    strain: np.ndarray | None = None  # tendon strain of the 8 rotator-cuff elements (%)
+    ahead: bool = False  # matrices built ahead by the helper from the predicted pose
+
+
+class LiveEngine:
+    """Everything a live session reuses frame after frame: models, filter, solver, tables."""
+
+    def __init__(self, meta, params: StageParams, live: LiveParams, rate_hz: float, tables):
+        params.check()
+        self.meta, self.params, self.live = meta, params, live
+        self.kin = kin_stage.RobotKinematics(meta)
+        kp = params.kinematics
+        self.rate_hz = rate_hz
+        self.filter = kin_stage.CausalFilter(kin_stage.butter_sos(kp.filter_order, kp.cutoff_hz, rate_hz), rate_hz,
+                                             len(self.kin.coordinates))
+        self.group_delay_s = kin_stage.group_delay_s(self.filter.sos, rate_hz, "causal")
+        self.session = self.kin.session
+        self.loop = rmr_stage.RmrFrameLoop(meta, params.rmr)
+        fd = self.loop.fd
+        if self.kin.coordinates != fd.coordinate_names:
+            raise PipelineError("live mode: the model's coordinates differ between kinematics and RMR")
+        self.fd = fd
+        self.rc = [fd.actuator_names.index(n) for n in RC_ELEMENTS]
+        self.gh_cols = [self.kin.coordinates.index(c) for c in GH_COORDINATES]
+        self.tables = tables
+        self.path_model = params.strain.path_model
+        self.worker = None
+        if live.workers > 0:
+            self.worker = MusclePartWorker(data.path(meta["model_file"]), meta.get("model_sha256"), fd.n_coords,
+                                           fd.nu, fd.n_muscles)
+        self._prediction = None  # (t, q, qd) of the next frame, as predicted
+        self._ahead = None  # the multibody half at the prediction: (SkeletonPart, E_udot, E_F, glenoid axis)
+        self._q_raw_prev = None
+        self.prediction_error = float("nan")
+        self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
+        self.warm_up()
+        self._sol = rmr_stage.Solution.empty(1, fd.n_x, fd.n_coords)
+        self._zero_wrench = np.zeros(3)
+        self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
+
+    def warm_up(self) -> None:
+        """Do once, before the stream, what the first frame would otherwise pay for: the tables'
+        spline coefficients (~0.2 s), the solver's first solve, the first model realisations."""
+        fd, nm = self.fd, self.fd.n_muscles
+        q0 = self.kin.defaults.copy()
+        zeros = np.zeros(fd.n_coords)
+        mats = rmr_stage.frame_matrices(fd, 0.0, q0, zeros, wrench=np.ones(3))
+        self.loop.frame(0.0, q0, zeros, zeros, np.zeros(nm), np.ones(nm), np.zeros(fd.n_x), mats)
+        rows = self._strain_rows
+        strain_stage.table_strain(self.tables, np.degrees(q0[self.gh_cols]), np.full(N_RC, 0.1), self.path_model,
+                                  rows[0], None, rows[1], rows[2], None)
+        self.kin.gh.humerus_rotation(q0[self.gh_cols])
+        if self.worker is not None:
+            for _ in range(3):  # the helper's first muscle parts are slow too
+                self.worker.submit(0.0, q0, zeros)
+                self.worker.result()
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
+
+    def restart(self) -> None:
+        """After a gap in the stream: start the filter afresh (its state is of another time)."""
+        self.filter.reset()
+        self.kin.reset()
+        self._q_raw_prev = None
+        self._drop_prediction()
+
+    def frame(self, t_s: float, joints: np.ndarray, wrench: np.ndarray | None, torque: np.ndarray | None,
+              solve: bool = True, predict_next: bool = True) -> FrameResult:
+        """One frame. ``predict_next``: have the helper build the next frame's matrices now (the
+        runner says no when the next frame is already waiting)."""
+        q_raw = self.kin(joints)
+        if self.kin.worst_rotation_deg > 1.0 or self.kin.worst_elbow_m > kin_stage.ROBOT_ELBOW_TOLERANCE_M:
+            self.kin.check()
+        q, qd, qdd = self.filter(q_raw)
+        source = self.params.forces.source
+        if wrench is not None and source in ("auto", "wrench"):
+            elbow = forces_stage.elbow_wrench(self.session, joints, wrench, "wrench", self.kin.flange)
+        elif torque is not None and source in ("auto", "torque"):
+            elbow = forces_stage.elbow_wrench(self.session, joints, torque, "torque", self.kin.flange)
+        else:
+            elbow = self._zero_wrench
+        result = FrameResult(q, elbow)
+        mats = self._matrices_ahead(t_s, q, qd, elbow) if solve else None
+        if not solve:
+            self._drop_prediction()
+        result.ahead = mats is not None
+        if (predict_next and self.worker is not None and self.worker.ready() and self._q_raw_prev is not None
+                and self.filter.count >= 3):
+            q_next, qd_next = self.filter.predict(2.0 * q_raw - self._q_raw_prev)
+            self._prediction = (t_s + 1.0 / self.rate_hz, q_next, qd_next)
+            self.worker.submit(*self._prediction)  # its muscle half, on the other core, now
+        self._q_raw_prev = q_raw
+        if not solve:
+            result.skipped = True
+            return result
+        if mats is None:
+            mats = rmr_stage.frame_matrices(self.fd, t_s, q, qd, wrench=elbow)
+        sol = self._sol
+        result.solved = self.loop.step(t_s, q, qd, qdd, mats, sol, 0)
+        result.x, result.gh, result.status = sol.x[0].copy(), sol.gh[0].copy(), sol.status[0].copy()
+        rows = self._strain_rows
+        strain_stage.table_strain(self.tables, np.degrees(q[self.gh_cols]), result.x[self.rc], self.path_model,
+                                  rows[0], None, rows[1], rows[2], None)
+        result.strain = rows[0].copy()
+        return result
+
+    def idle(self) -> None:
+        """Work for the time between frames: the multibody half of the predicted next frame."""
+        if self._prediction is not None and self._ahead is None:
+            fd = self.fd
+            fd.set_frame(*self._prediction)
+            skeleton = fd.skeleton_part()
+            E_udot, E_F = fd.elbow_wrench_basis()
+            self._ahead = (skeleton, E_udot, E_F, fd.glenoid_axis())
+
+    def _drop_prediction(self) -> None:
+        # The helper's result, when it comes, is collected (and ignored) by the next submit.
+        self._prediction, self._ahead = None, None
+
+    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray):
+        """The frame's matrices from the prediction, if it predicted this pose (else None)."""
+        pred = self._prediction
+        if pred is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
+            self._drop_prediction()
+            return None
+        self.prediction_error = float(np.max(np.abs(q - pred[1])))
+        tol = self.live.prediction_tol_rad
+        if self.prediction_error > tol or np.max(np.abs(qd - pred[2])) > 300.0 * tol:
+            self._drop_prediction()
+            return None
+        if self._ahead is None:
+            self.idle()  # there was no time between frames: do it now
+        skeleton, E_udot, E_F, axis = self._ahead
+        udot0, A_acc, F0, A_f = self.fd.combine(skeleton, self.worker.result())
+        self._prediction, self._ahead = None, None
+        return rmr_stage.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
+
+    def provenance_params(self) -> dict:
+        return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, **self.params.as_dict()}
+

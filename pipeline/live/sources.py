@@ -1,0 +1,195 @@
+"""Where live frames come from: ``replay:FILE`` (a recording or a ROS 2 session bag, at its own
+pace) or ``zenoh:`` (the robot's ROS 2 topics over rmw_zenoh).
+
+A source calls ``on_sample(kind, stamp_ns, values, arrival_ns)`` from its own thread for every
+sample, kind one of ``joint_states`` (7 joint angles, rad), ``wrench`` (force and torque on the
+robot at the flange, flange coordinates) and ``state`` (LBRState: 7 measured joint angles, then
+7 external torques); ``arrival_ns`` is ``time.monotonic_ns()`` when the sample reached us.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import data, model
+from pipeline.errors import PipelineError
+from pipeline.recording import MAGIC, PROFILE, Recording
+from pipeline.robot.session import Session
+
+from .channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
+
+# What an ingest says about its bag, not true of a live stream of it.
+_INGEST_ONLY = ("notes", "topic_report", "ignored_topics")
+# At one stamp the force samples go first, so that a frame meets its own wrench.
+_ORDER = {"wrench": 0, "state": 1, "joint_states": 2}
+
+
+class ReplaySource:
+    """A finished session played as if it were live: samples at their recorded times, scaled by
+    ``1 / rate``; ``duration`` (s of session time) cuts it short."""
+
+    kind = "replay"
+
+    def __init__(self, path: Path, session: Session | None = None, rate: float = 1.0, duration: float | None = None):
+        if rate <= 0:
+            raise PipelineError(f"option --rate {rate}: must be positive")
+        self.path, self.rate, self.duration = Path(path), rate, duration
+        if not self.path.is_file():
+            raise PipelineError(f"option --source replay:{path}: no such file")
+        channels, self.meta = _read(self.path, session)
+        joints = channels.get(JOINT_POSITION)
+        if joints is None:
+            raise PipelineError(f"option --source replay:{path}: no robot joint angles ({JOINT_POSITION}); "
+                                f"live mode replays robot sessions")
+        self.rate_hz = float(joints.attrs.get("sample_rate_hz") or 1.0 / np.median(np.diff(joints.time)))
+        self.has_wrench = WRENCH in channels
+        self.has_torque = EXTERNAL_TORQUE in channels
+        samples = []
+        end_ns = None if duration is None else int(round(duration * 1e9)) + int(joints.log_time_ns[0])
+        for topic, kind in ((JOINT_POSITION, "joint_states"), (WRENCH, "wrench"), (EXTERNAL_TORQUE, "state")):
+            ch = channels.get(topic)
+            if ch is None:
+                continue
+            values = ch.values
+            if kind == "state":  # an LBRState carries the joint angles too
+                q = np.column_stack([np.interp(ch.time, joints.time, joints.values[:, k]) for k in range(7)])
+                values = np.hstack([q, ch.values])
+            for t, v in zip(ch.log_time_ns.tolist(), values):
+                if end_ns is None or t < end_ns:
+                    samples.append((t, _ORDER[kind], kind, v))
+        samples.sort(key=lambda s: (s[0], s[1]))
+        self.samples = samples
+        self.finished = threading.Event()
+        self._next = 0
+        self._start_ns = None
+        self.sent = 0
+
+    @property
+    def span_s(self) -> float:
+        return (self.samples[-1][0] - self.samples[0][0]) / 1e9 if self.samples else 0.0
+
+    # A replay is pulled by the frame loop rather than pushed from a thread of its own: a
+    # second Python thread would wait for the interpreter lock (held through every OpenSim
+    # call) for each sample, which showed as milliseconds of latency.
+
+    def start(self, on_sample=None) -> None:
+        self._start_ns = time.monotonic_ns() + 20_000_000  # a moment for the loop to be waiting
+        if not self.samples:
+            self.finished.set()
+
+    def _due(self, i: int) -> int:
+        return self._start_ns + int((self.samples[i][0] - self.samples[0][0]) / self.rate)
+
+    def next_due_ns(self) -> int | None:
+        """When the next sample arrives (monotonic ns), or None when all have."""
+        return self._due(self._next) if self._next < len(self.samples) else None
+
+    def pull(self, now_ns: int) -> list:
+        """The samples that have arrived by ``now_ns``, as (kind, stamp, values, arrival): the
+        arrival is when the robot would have delivered each, so lateness counts as latency."""
+        out = []
+        while self._next < len(self.samples):
+            due = self._due(self._next)
+            if due > now_ns:
+                break
+            t, _, kind, values = self.samples[self._next]
+            out.append((kind, t, values, due))
+            self._next += 1
+        self.sent += len(out)
+        if self._next >= len(self.samples):
+            self.finished.set()
+        return out
+
+    def close(self) -> None:
+        self._next = len(self.samples)
+        self.finished.set()
+
+
+class ZenohLiveSource:
+    """The robot's topics over Zenoh (rmw_zenoh key expressions, CDR payloads)."""
+
+    kind = "zenoh"
+
+    def __init__(self, spec: str, session: Session, rate_hz: float, trial: str):
+        from .zenoh_io import KeyExpressions, ZenohSource
+
+        options = _zenoh_options(spec)
+        keys = KeyExpressions.from_session(session)
+        overrides = {k: options.pop(k) for k in ("joint_states", "wrench", "state") if k in options}
+        if overrides:
+            keys = KeyExpressions(**{**asdict(keys), **overrides})
+        connect = [v for v in options.pop("connect", "").split(",") if v]
+        listen = [v for v in options.pop("listen", "").split(",") if v]
+        mode = options.pop("mode", "peer")
+        if options:
+            raise PipelineError(f"option --source {spec}: unknown setting {sorted(options)[0]!r} "
+                                f"(connect, listen, mode, joint_states, wrench, state)")
+        self.source = ZenohSource(keys, connect=connect, listen=listen, mode=mode, session=session)
+        self.rate_hz = rate_hz
+        self.has_wrench = True
+        self.has_torque = True
+        self.finished = threading.Event()  # never: a robot streams until stopped
+        self.meta = session_meta(session, trial, f"live over Zenoh ({spec})")
+        self.span_s = 0.0
+
+    def start(self, on_sample) -> None:
+        self.source.start(on_sample)
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def _zenoh_options(spec: str) -> dict[str, str]:
+    """``zenoh:`` or ``zenoh:connect=tcp/127.0.0.1:7447;joint_states=*/lbr/joint_states/**``."""
+    body = spec[len("zenoh:"):]
+    out = {}
+    for part in filter(None, body.split(";")):
+        if "=" not in part:
+            raise PipelineError(f"option --source {spec}: expected KEY=VALUE settings separated by ';', got {part!r}")
+        k, v = part.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def session_meta(session: Session, trial: str, source: str) -> dict[str, str]:
+    """The recording metadata of a live session (as ``ingest ros2`` writes for a bag)."""
+    model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
+    return {"dataset": "robot", "trial": trial, "task": "live robot session", "load": session.load,
+            "model_file": model_file, "model_sha256": model.sha256_file(data.path(model_file)),
+            "session": json.dumps(asdict(session)), "source": source}
+
+
+def _read(path: Path, session: Session | None):
+    """Raw channels and metadata of a recording (our MCAP profile) or a ROS 2 bag."""
+    with open(path, "rb") as f:
+        head = f.read(64)
+    if not head.startswith(MAGIC):
+        raise PipelineError(f"option --source replay:{path}: not an MCAP file")
+    if PROFILE.encode() in head:
+        rec = Recording.open(path)
+        channels = {t: rec.read(t) for t in (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE) if t in rec}
+        meta = {k: v for k, v in rec.recording_metadata.items() if k not in _INGEST_ONLY}
+        if session is not None:
+            meta["session"] = json.dumps(asdict(session))
+        meta["source"] = f"replay of {path.name}"
+        return channels, meta
+    from pipeline.sources import ros2
+
+    channels, meta, _ = ros2.read_session(path, session)
+    meta = {k: v for k, v in meta["recording"].items() if k not in _INGEST_ONLY}
+    meta["source"] = f"replay of {path.name}"
+    return {c.topic: c for c in channels}, meta
+
+
+def open_source(spec: str, session: Session | None, rate: float, duration: float | None, rate_hz: float, trial: str):
+    if spec.startswith("replay:"):
+        return ReplaySource(Path(spec[len("replay:"):]), session, rate, duration)
+    if spec.startswith("zenoh:"):
+        return ZenohLiveSource(spec, session or Session(), rate_hz or 200.0, trial)
+    raise PipelineError(f"option --source {spec}: expected replay:FILE or zenoh:[SETTINGS]")

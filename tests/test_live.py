@@ -1,0 +1,239 @@
+"""Live mode: a replayed simulated session through `pipeline live`, against an offline run of the
+same causal settings; the live MCAP surviving SIGKILL; overload, stalls and the bench interface."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from pipeline import runner
+from pipeline.channel import Channel
+from pipeline.live.engine import LiveParams
+from pipeline.live.runner import run_live
+from pipeline.recording import Provenance, Recording, create
+from stages import registry
+
+from conftest import assert_one_line_error, run_cli
+
+CAUSAL = ["kinematics.method=causal", "strain.method=tables"]
+# Every frame solved, however busy the machine: no skipping, a queue that holds the session.
+EVERY_FRAME = LiveParams(max_lag_ms=1e9, queue_frames=100_000)
+
+
+@pytest.fixture(scope="module")
+def session_recording(tmp_path_factory):
+    """A 4 s simulated abduction session at 200 Hz, ingested (raw robot channels only)."""
+    folder = tmp_path_factory.mktemp("live-session")
+    bag = folder / "abd.mcap"
+    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
+                     "--out", str(bag))
+    assert result.returncode == 0, result.stderr
+    result = run_cli("ingest", "ros2", str(bag), "--out", str(folder / "rec"))
+    assert result.returncode == 0, result.stderr
+    return bag, folder / "rec" / "abd.mcap"
+
+
+def _offline_causal(path):
+    runner.run(path, runner.apply_overrides(registry(), CAUSAL))
+    return Recording.open(path)
+
+
+def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings(session_recording, tmp_path):
+    bag, _ = session_recording
+    out = tmp_path / "live.mcap"
+    # No skipping (the comparison needs every frame solved), faster than real time.
+    summary = run_live(f"replay:{bag}", record=out, rate=4.0, live=EVERY_FRAME)
+    assert summary.frames == 801 and summary.skipped == 0 and summary.dropped == 0
+    rec = Recording.open(out)
+    assert rec.provenance("live") is not None and rec.provenance("ingest.live") is not None
+    assert rec.info("/robot/joint_position").raw and not rec.info("/live/rmr/activation").raw
+    rec = _offline_causal(out)
+    live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
+    assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
+    assert np.isfinite(live_a.values).all() and np.isfinite(off_a.values).all()
+    # The kinematics agree to rounding (1e-13); the SOCP then to its tolerance, which near a
+    # degenerate optimum can move an activation by ~1e-4 (measured: median 1.5e-9, max 1.5e-4).
+    diff = np.abs(live_a.values - off_a.values)
+    assert np.median(diff) < 1e-7 and diff.max() < 1e-3
+    live_s, off_s = rec.read("/live/strain/tendon_strain"), rec.read("/strain/tendon_strain")
+    diff = np.abs(live_s.values - off_s.values)
+    assert np.median(diff) < 1e-6 and diff.max() < 1e-3
+    assert live_s.values.max() > 0.5  # strains that could differ
+    live_q, off_q = rec.read("/live/kinematics/q"), rec.read("/kinematics/q")
+    assert np.abs(live_q.values - off_q.values).max() < 1e-10
+    assert np.array_equal(rec.read("/live/forces/elbow_wrench").values, rec.read("/forces/elbow_wrench").values)
+    # The maps stage's own channels, at the same instants.
+    assert len(rec.read("/live/maps/strain")) == len(rec.read("/maps/strain"))
+    frames = rec.read("/live/frames")
+    assert len(frames) == 801 and (frames.column("skipped") == 0).all()
+    assert (frames.column("latency") > 0).all()
+    # Nearly every frame's matrices were built ahead from the predicted pose, which was off by
+    # far less than the tolerance (the comparison above includes those frames).
+    ahead = frames.column("matrices_ahead") > 0
+    assert ahead.mean() > 0.9 and np.nanmax(frames.column("prediction_error")[ahead]) < 1e-8
+
+
+def test_validate_live_reports_what_causality_costs(session_recording, tmp_path):
+    bag, _ = session_recording
+    out = tmp_path / "live.mcap"
+    run_live(f"replay:{bag}", record=out, rate=4.0, live=EVERY_FRAME)
+    result = run_cli("validate", "live", str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["kinematics_filter"] == "zero_phase" and report["frames_compared"] > 700
+    # The causal filter lags: about its group delay, and the activations differ by a little.
+    assert 0.05 < report["lag_s_shoulder_elv"] < 0.3
+    assert report["lag_s_shoulder_elv"] == pytest.approx(report["group_delay_s_at_1hz"], rel=0.5)
+    assert 0 < report["activation_mae"] < 0.05 and 0 < report["strain_mae_pct"] < 1.0
+
+
+def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_second(session_recording, tmp_path):
+    _, rec_path = session_recording
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"replay:{rec_path}",
+                             "--record", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "PIPELINE_PROGRESS": ""})
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 0):
+            time.sleep(0.02)
+        assert out.exists(), "the live recording never appeared"
+        started = time.monotonic()  # the journal exists once the engine is ready and the stream starts
+        time.sleep(2.5)
+        elapsed = time.monotonic() - started
+        os.killpg(proc.pid, signal.SIGKILL)  # the whole process group: frame loop, helper and sink
+    finally:
+        proc.wait(timeout=30)
+    result = run_cli("info", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "interrupted" in result.stdout and "pipeline recover" in result.stdout
+    rec = Recording.open(out, recover=True)
+    assert rec.truncated
+    joints = rec.read("/robot/joint_position")
+    assert joints.time[-1] >= elapsed - 1.0 - 0.1, (joints.time[-1], elapsed)
+    assert len(rec.read("/live/rmr/activation")) >= 0.9 * len(joints) - 200
+    result = run_cli("recover", str(out))
+    assert result.returncode == 0, result.stderr
+    done = Recording.open(out)
+    assert not done.truncated and done.provenance("live") is not None
+    assert "interrupted" in done.metadata["live"]
+    assert len(done.read("/robot/joint_position")) == len(joints)
+
+
+def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_recording, tmp_path):
+    _, rec_path = session_recording
+    out = tmp_path / "fast.mcap"
+    live = LiveParams(max_lag_ms=5.0)
+    summary = run_live(f"replay:{rec_path}", record=out, rate=3.0, live=live)
+    # Every frame is accounted for: processed (solved or skipped) or, if even the catch-up fell
+    # behind (a busy machine), dropped by the bounded queue.
+    assert summary.frames + summary.dropped == 801 and summary.skipped > 0
+    assert summary.solved + summary.skipped == summary.frames
+    rec = Recording.open(out)
+    frames = rec.read("/live/frames")
+    skipped = frames.column("skipped") > 0
+    assert skipped.sum() == summary.skipped and frames.column("dropped_before").sum() == summary.dropped
+    status = rec.read("/live/rmr/solver").column("status")
+    assert (status[skipped] == 3).all() and np.isnan(rec.read("/live/rmr/activation").values[skipped]).all()
+    assert np.isfinite(rec.read("/live/kinematics/q").values).all()  # every processed frame was filtered
+    assert len(rec.read("/robot/joint_position")) == 801  # raw samples are recorded, dropped or not
+    # Bounded: no solved frame waited longer than the queue holds (2 s at 200 Hz).
+    assert summary.latency.max < 1000.0 * live.queue_frames / 200 + 500
+
+
+def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recording):
+    _, rec_path = session_recording
+    src = Recording.open(rec_path)
+    gap_ns = 1_500_000_000
+    channels = []
+    for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
+        ch = src.read(topic)
+        n = len(ch) // 2
+        keep = np.r_[np.arange(200), np.arange(n, n + 200)]  # 1 s, a 1.5 s silence (plus the jump), 1 s
+        t = ch.log_time_ns[keep].copy()
+        t[200:] += gap_ns
+        channels.append(Channel(topic, ch.schema, ch.names, ch.units, t, ch.values[keep],
+                                {k: v for k, v in ch.attrs.items() if k not in ("stage", "role")}))
+    gapped = tmp_path / "gapped.mcap"
+    create(gapped, channels, {"recording": dict(src.recording_metadata)}, Provenance("ingest.test", "1", {}, "0" * 16, {}, {}))
+    events = []
+    summary = run_live(f"replay:{gapped}", rate=1.0, on_event=events.append)
+    assert summary.frames == 400 and summary.stalls == 1
+    silent = [e for e in events if "silent" in e]
+    resumed = [e for e in events if "resumed" in e]
+    assert len(silent) == 1 and len(resumed) == 1, events
+
+
+def test_bench_live_prints_the_interface_json(session_recording):
+    _, rec_path = session_recording
+    result = run_cli("bench", "live", "--source", f"replay:{rec_path}", "--duration", "2", "--json", "--no-baseline")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    for key in ("frames", "skipped", "p50_ms", "p99_ms", "max_ms", "rss_mb_start", "rss_mb_end"):
+        assert key in report, key
+    assert report["frames"] == 400
+    assert 0 < report["p50_ms"] <= report["p99_ms"] <= report["max_ms"]
+    assert report["rss_mb_end"] > 100
+
+
+def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
+    _, rec_path = session_recording
+    assert_one_line_error(run_cli("live", "--source", "tcp:nowhere"), "--source", "replay:FILE")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{tmp_path / 'none.mcap'}"), "no such file")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.nope=1"), "live.nope")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "kinematics.method=zero_phase"),
+                          "kinematics.method")
+    existing = tmp_path / "exists.mcap"
+    existing.write_bytes(b"x")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--record", str(existing)), "exists")
+    assert existing.read_bytes() == b"x"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_recording, tmp_path):
+    """The robot side as rmw_zenoh would be: a publisher playing the session bag's CDR payloads on
+    loopback; `pipeline live --source zenoh:` subscribes, records, and is stopped by SIGINT."""
+    bag, _ = session_recording
+    port = _free_port()
+    out = tmp_path / "zenoh.mcap"
+    env = {**os.environ, "PIPELINE_PROGRESS": ""}
+    live = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"zenoh:connect=tcp/127.0.0.1:{port}",
+                             "--record", str(out), "--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=100000",
+                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    publisher = subprocess.run([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(bag),
+                                "--listen", f"tcp/127.0.0.1:{port}", "--rate", "1.0", "--wait", "120"],
+                               capture_output=True, text=True, env=env, timeout=300)
+    assert publisher.returncode == 0, publisher.stderr
+    time.sleep(1.0)
+    live.send_signal(signal.SIGINT)  # a clean stop, as Ctrl-C
+    stdout, stderr = live.communicate(timeout=180)
+    assert live.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["frames"] == 801 and summary["skipped"] == 0 and summary["dropped"] == 0, summary
+    rec = _offline_causal(out)
+    assert rec.metadata["live"]["source"].startswith("zenoh:")
+    assert len(rec.read("/robot/wrench")) == 801 and len(rec.read("/robot/external_torque")) > 700
+    live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
+    assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
+    # Zenoh keeps order per topic, not across topics: a frame whose wrench sample came more than
+    # live.wrench_wait_ms after its joint angles used the one before (5 ms older), which the
+    # offline run does not. Those frames are counted; the rest agree as a replay does.
+    same_wrench = np.all(rec.read("/live/forces/elbow_wrench").values == rec.read("/forces/elbow_wrench").values, axis=1)
+    assert same_wrench.mean() > 0.8, same_wrench.mean()  # measured 0.87 on a busy 2-core machine
+    diff = np.abs(live_a.values - off_a.values)
+    assert np.median(diff) < 1e-7 and np.percentile(diff, 99) < 1e-3, (np.median(diff), np.percentile(diff, 99))
+    assert diff.max() < 0.05
