@@ -23,7 +23,7 @@ from ..strain_tables import GH_COORDINATES
 from .iiwa import rotation_error
 
 
-NEWTON_TOL = 1e-11  # rad of remaining rotation error (2e-9 deg)
+NEWTON_TOL = 1e-10  # rad of remaining rotation error (6e-9 deg)
 DIFFERENCE_STEP = 1e-7  # rad
 
 
@@ -84,10 +84,10 @@ class Glenohumeral:
         """The angles (rad) whose humerus orientation is closest to ``R_target`` (shoulder frame),
         starting from ``guess``; returns (angles, remaining rotation error in rad).
 
-        Newton steps on the rotation error with the Jacobian kept from earlier frames while it
-        still contracts the error tenfold a step (between 200 Hz frames it does: one model
-        evaluation a step, 0.2 ms a frame instead of scipy's 2 ms); a forward-difference Jacobian
-        when it does not; Levenberg-Marquardt when Newton fails to converge (near the
+        Newton steps on the rotation error with the Jacobian kept from earlier frames (and
+        Broyden-updated each step) while it still contracts the error tenfold a step (between
+        200 Hz frames it does: one model evaluation a step, 0.2 ms a frame instead of scipy's
+        2 ms); a forward-difference Jacobian when it does not; Levenberg-Marquardt when Newton fails to converge (near the
         singularity at zero elevation, say). Converged means NEWTON_TOL."""
         x = np.array(guess, dtype=float)
         r = rotation_error(R_target, self.humerus_rotation(x))
@@ -112,6 +112,8 @@ class Glenohumeral:
                 else:
                     self._jacobian = None  # stale: recompute it at the current point
                     continue
+            # Broyden's update keeps the kept Jacobian consistent with the step just taken.
+            self._jacobian = self._jacobian + np.outer(r_new - r - self._jacobian @ step, step) / (step @ step)
             x, r, err, fresh = x_new, r_new, err_new, False
         if err < NEWTON_TOL:
             return x, err
