@@ -135,7 +135,6 @@ class LiveEngine:
         self.warm_up()
         self._sol = rmr_stage.Solution.empty(1, fd.n_x, fd.n_coords)
         self._zero_wrench = np.zeros(3)
-        self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
@@ -168,8 +167,8 @@ class LiveEngine:
 
     def frame(self, t_s: float, joints: np.ndarray, wrench: np.ndarray | None, torque: np.ndarray | None,
               solve: bool = True, predict_next: bool = True) -> FrameResult:
-        """One frame. ``predict_next``: have the helper build the next frame's matrices now (the
-        runner says no when the next frame is already waiting)."""
+        """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
+        policy). ``predict_next``: have the helper start on the next frame's matrices."""
         q_raw = self.kin(joints)
         if self.kin.worst_rotation_deg > 1.0 or self.kin.worst_elbow_m > kin_stage.ROBOT_ELBOW_TOLERANCE_M:
             self.kin.check()

@@ -295,6 +295,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     t0_ns = None
     last_stamp: dict[str, int] = {}
     latest_wrench, latest_torque = None, None
+    wrenches: collections.deque = collections.deque(maxlen=64)  # received, not yet older than the frames
     last_frame_stamp = None
     pending_gap = 0.0
     batch: list = []
@@ -375,7 +376,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         if stamp is None:
             continue
         if kind == "wrench":
-            latest_wrench = values
+            wrenches.append((stamp, values))
             raw(kind, stamp, values)
             continue
         if kind == "state":
@@ -389,11 +390,17 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
                 f_stamp = accept(f_kind, f_stamp, f_arrival)
                 if f_stamp is None:
                     continue
-                if f_kind == "wrench" and f_stamp <= stamp:
-                    latest_wrench = f_values
+                if f_kind == "wrench":
+                    wrenches.append((f_stamp, f_values))
                 elif f_kind == "state":
                     latest_torque = f_values[7:]
                 raw(f_kind, f_stamp, f_values)
+        # The frame's wrench: the latest sample not newer than the frame (a newer one, which
+        # Zenoh may deliver first, waits for its own frame).
+        while len(wrenches) > 1 and wrenches[1][0] <= stamp:
+            wrenches.popleft()
+        if wrenches and wrenches[0][0] <= stamp:
+            latest_wrench = wrenches[0][1]
         raw(kind, stamp, values)
         if last_frame_stamp is not None and stamp - last_frame_stamp > max_gap_ns:
             pending_gap = (stamp - last_frame_stamp) / 1e9

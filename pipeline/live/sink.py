@@ -96,7 +96,6 @@ class Sink:
 
         self.c = c
         self.tables = resources.provide("strain_tables", c.tables_meta)
-        self.journal = Journal(c.journal, c.meta, c.live_meta, c.specs, c.flush_s)
         self.gh_cols = [c.coordinates.index(x) for x in GH_COORDINATES]
         self.rc = [c.actuators.index(x) for x in RC_ELEMENTS]
         self.thresholds = np.asarray(c.thresholds, dtype=float)
@@ -124,6 +123,8 @@ class Sink:
             self.view_url = getattr(self.view, "url", "") or ""
             self._view_thread = threading.Thread(target=self._view_loop, name="live-view", daemon=True)
             self._view_thread.start()
+        # Last: a viewer that cannot start leaves no recording behind.
+        self.journal = Journal(c.journal, c.meta, c.live_meta, c.specs, c.flush_s)
 
     # -- frames ----------------------------------------------------------------------------
 

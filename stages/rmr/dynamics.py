@@ -140,7 +140,10 @@ class FrameDynamics:
         try:
             yield
         finally:
+            # The switch is a discrete state variable: the state drops to the Model stage and
+            # is realised again, as set_frame left it.
             self._set_muscles_apply(False)
+            self.model.realizeVelocity(self.state)
 
     def _init_elbow_frame(self, model, bodies) -> None:
         """The elbow frame, fixed in the humerus: origin at the elbow joint centre, x_el along the
