@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -155,7 +156,14 @@ def cmd_view(args) -> int:
         try:
             proc.wait()
         except KeyboardInterrupt:
+            # The viewer must not outlive this command: asked to stop, then made to.
             proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            return 0
         if proc.returncode not in (0, None, -15):
             last = proc.log_path.read_text(errors="replace").strip().splitlines()[-1:] if proc.log_path.exists() else []
             raise PipelineError(f"the Rerun web viewer stopped (exit {proc.returncode}){': ' + last[0] if last else ''}")
