@@ -151,6 +151,15 @@ def cmd_view(args) -> int:
     if args.no_spawn:
         return 0
     if args.web:
+        import signal
+
+        # Ctrl-C and SIGTERM both stop the viewer with this command (a shell that starts it in
+        # the background leaves SIGINT ignored, so SIGINT's handler is set here, not inherited).
+        def stop(*_):
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
         proc, url = rerun_view.serve_web(summary.rrd, args.web_port, args.grpc_port)
         err.print(f"web viewer: {url}  (Ctrl-C to stop)")
         try:
