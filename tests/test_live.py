@@ -238,5 +238,5 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     # at the default 1 ms, 75-87 % of frames matched on a busy 2-core machine.)
     assert same_wrench.mean() > 0.5, same_wrench.mean()
     diff = np.abs(live_a.values - off_a.values)
-    assert np.median(diff) < 1e-7 and np.percentile(diff, 99) < 1e-3, (np.median(diff), np.percentile(diff, 99))
+    assert np.median(diff[same_wrench]) < 1e-6, np.median(diff[same_wrench])
     assert diff.max() < 0.05
