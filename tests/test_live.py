@@ -211,13 +211,17 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     port = _free_port()
     out = tmp_path / "zenoh.mcap"
     env = {**os.environ, "PIPELINE_PROGRESS": ""}
+    # The publisher listens first: a peer that connects before anything listens backs off.
+    publisher = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(bag),
+                                  "--listen", f"tcp/127.0.0.1:{port}", "--rate", "1.0", "--wait", "240"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    time.sleep(2.0)
     live = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"zenoh:connect=tcp/127.0.0.1:{port}",
                              "--record", str(out), "--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=100000",
-                             "--set", "live.wrench_wait_ms=50",
-                             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    publisher = subprocess.run([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(bag),
-                                "--listen", f"tcp/127.0.0.1:{port}", "--rate", "1.0", "--wait", "120"],
-                               capture_output=True, text=True, env=env, timeout=300)
+                             "--set", "live.wrench_wait_ms=50", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    _, pub_err = publisher.communicate(timeout=400)
+    publisher = subprocess.CompletedProcess(publisher.args, publisher.returncode, "", pub_err)
     assert publisher.returncode == 0, publisher.stderr
     time.sleep(1.0)
     live.send_signal(signal.SIGINT)  # a clean stop, as Ctrl-C
