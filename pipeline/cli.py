@@ -599,7 +599,6 @@ def cmd_live(args) -> int:
     record = Path(args.record) if args.record else None
     if record is not None and record.exists():
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
-    status = {"last": 0.0}
 
     with _progress() as progress:
         task = progress.add_task("live", total=None)
@@ -626,7 +625,6 @@ def cmd_live(args) -> int:
     if record is not None:
         out.print(f"  recorded {record} (`pipeline run {record}` adds the offline reference; "
                   f"`pipeline validate live {record}` compares)")
-    del status
     return 0
 
 
@@ -673,7 +671,7 @@ def cmd_bench_live(args) -> int:
 
 def cmd_recover(args) -> int:
     from .live import journal
-    from .live.runner import code_version
+    from .live.runner import code_version, params_digest
 
     path = Path(args.recording)
     rec = Recording.open(path, recover=True)
@@ -681,10 +679,7 @@ def cmd_recover(args) -> int:
         raise PipelineError(f"{path}: not an unfinished live recording (nothing to recover)")
     live = rec.metadata.get("live", {})
     params = json.loads(live.get("params", "{}"))
-    import hashlib
-
-    digest = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    done = journal.finish(path, live.get("code_version", code_version()), params, digest)
+    done = journal.finish(path, live.get("code_version", code_version()), params, params_digest(params))
     counts = {c.topic: c.count for c in done.channels()}
     out.print(f"{path}: finished ({sum(counts.values())} messages in {len(counts)} channels"
               + (f"; {rec.truncated}" if rec.truncated else "") + ")")

@@ -175,6 +175,11 @@ def rss_mb() -> float:
     return total * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
+def params_digest(params: dict) -> str:
+    """The digest of live mode's parameters, as provenance records it."""
+    return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def code_version() -> str:
     """Live mode's version and a digest of its code and of the stages it runs."""
     here = Path(__file__).resolve().parent
@@ -222,7 +227,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     specs = live_channels.specs(info.coordinates, info.coordinate_units(), fd.actuator_names, fd.n_muscles, rate_hz,
                                 tables, stage_params, torque=source.has_torque, wrench=source.has_wrench)
     params = {"rate": rate, **engine.provenance_params()}
-    params_digest = hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    digest = params_digest(params)
     live_meta = {"source": source_spec, "rate": repr(rate), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                  "params": json.dumps(params, sort_keys=True, default=str), "code_version": code_version(),
                  "group_delay_s_at_1hz": repr(engine.group_delay_s)}
@@ -284,7 +289,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         from .journal import finish as finish_journal
 
         event(f"finishing {record}")
-        finish_journal(record, code_version(), params, params_digest)
+        finish_journal(record, code_version(), params, digest)
     if tmp_dir is not None:
         tmp_dir.cleanup()
     return summary
