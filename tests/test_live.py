@@ -105,7 +105,12 @@ def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_sec
         while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 0):
             time.sleep(0.02)
         assert out.exists(), "the live recording never appeared"
-        started = time.monotonic()  # the journal exists once the engine is ready and the stream starts
+        header = out.stat().st_size
+        while time.monotonic() < deadline and out.stat().st_size <= header:
+            time.sleep(0.01)
+        # The stream started before its first chunk reached the file: timing from here
+        # underestimates what was streamed, so the loss bound below is never too strict.
+        started = time.monotonic()
         time.sleep(2.5)
         elapsed = time.monotonic() - started
         os.killpg(proc.pid, signal.SIGKILL)  # the whole process group: frame loop, helper and sink
