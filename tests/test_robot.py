@@ -67,6 +67,29 @@ def test_glenohumeral_angles_round_trip_through_the_models_own_joint():
     assert 0.2 < np.linalg.norm(gh.elbow_in_humerus - gh.gh_in_humerus) < 0.35
 
 
+def test_glenohumeral_rotation_product_is_opensims_and_the_coarse_start_is_the_grid_best():
+    from pipeline import data
+    from pipeline.robot.iiwa import rotation_error
+    from pipeline.robot.shoulder import Glenohumeral
+
+    gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
+    # This model's joint is a product of axis rotations, so the fast path is the one taken...
+    assert gh._chain is not None
+    rng = np.random.default_rng(7)
+    for x in rng.uniform(gh.ranges[:, 0], gh.ranges[:, 1], size=(25, 3)):
+        # ... and it is OpenSim's own forward map, away from the poses it was checked at.
+        assert np.abs(gh.humerus_rotation(x) - gh._opensim_rotation(x)).max() < 1e-12
+    # The first frame's start: the grid pose closest to the target, by rotation angle.
+    truth = np.radians([47.0, 71.0, -38.0])
+    R = gh.humerus_rotation(truth)
+    start = gh.coarse_angles(R)
+    grid = np.radians([(pe, se, ar) for pe in range(-30, 181, 30) for se in range(10, 171, 20) for ar in range(-90, 91, 30)])
+    errors = [np.linalg.norm(rotation_error(R, gh.humerus_rotation(g))) for g in grid]
+    assert np.allclose(start, grid[int(np.argmin(errors))])
+    found, err = gh.angles(R, start)
+    assert err < 1e-9 and np.abs(found - truth).max() < 1e-8
+
+
 def test_session_geometry_round_trips_and_elbow_wrench_signs(tmp_path):
     from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
     from pipeline.robot.shoulder import rotation_x

@@ -18,9 +18,8 @@ offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -125,12 +124,17 @@ class Session:
         return p_flange, R_flange
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross's generality costs ~20 us a call, on the live frame's path twice; same arithmetic.
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def elbow_axes(elbow: np.ndarray, gh_centre: np.ndarray, humerus_z: np.ndarray) -> np.ndarray:
     """The elbow frame's axes as columns (x_el, y_el, z_el), in the frame of the inputs."""
     x = (gh_centre - elbow) / np.linalg.norm(gh_centre - elbow)
     z = humerus_z - np.dot(humerus_z, x) * x
     z /= np.linalg.norm(z)
-    return np.column_stack([x, np.cross(z, x), z])
+    return np.column_stack([x, _cross(z, x), z])
 
 
 def wrench_on_arm_in_elbow_frame(force_on_robot: np.ndarray, torque_on_robot: np.ndarray, p_flange: np.ndarray,
@@ -142,5 +146,5 @@ def wrench_on_arm_in_elbow_frame(force_on_robot: np.ndarray, torque_on_robot: np
     which about the elbow centre has the torque -tau - (p_flange - elbow) x f.
     """
     f_arm = -np.asarray(force_on_robot)
-    tau_arm = -np.asarray(torque_on_robot) + np.cross(np.asarray(p_flange) - np.asarray(elbow), f_arm)
+    tau_arm = -np.asarray(torque_on_robot) + _cross(np.asarray(p_flange) - np.asarray(elbow), f_arm)
     return np.array([f_arm @ axes[:, 1], f_arm @ axes[:, 2], tau_arm @ axes[:, 0]])

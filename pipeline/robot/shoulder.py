@@ -3,8 +3,9 @@
 The robot measures the humerus (through the brace); the model needs plane_elv, shoulder_elv and
 axial_rot. Their meaning is whatever the .osim's GlenoHumeral joint makes of them (its
 SpatialTransform axes and functions), so no Euler sequence is assumed: the forward map is
-OpenSim's own (the humerus orientation in ground with the rest of the model at its default pose)
-and the inverse solves it numerically from the previous frame's angles.
+OpenSim's own (the humerus orientation in ground with the rest of the model at its default pose),
+evaluated as the product of the joint's own axis rotations once that product is checked against
+OpenSim, and the inverse solves it numerically from the previous frame's angles.
 
 Frames: the *shoulder frame* is the model's ground frame moved to the glenohumeral centre; the
 session's calibration places it in the robot base.
@@ -48,6 +49,46 @@ class Glenohumeral:
         self.gh_centre = self._station_in_ground(self.gh_in_humerus)  # fixed: the girdle does not move
         self._osim = osim
         self._jacobian = None  # d(rotation error)/d(angles), kept between frames
+        self._chain = self._rotation_chain()
+        self._grid = None  # coarse_angles' grid: angles (n, 3) and humerus rotations (n, 3, 3)
+
+    def _rotation_chain(self):
+        """The joint's rotation as a product, if OpenSim agrees: humerus in ground =
+        A Rot(a1, q1) Rot(a2, q2) Rot(a3, q3) B, A the parent frame in ground (the girdle at
+        its defaults), a_i the SpatialTransform's rotation axes (each coordinate through a
+        linear function of slope 1, intercept 0), B the humerus in the child frame. A realise of
+        the whole model per evaluation costs 35 us, this 5 us, and the live frame's pose solve
+        takes three. Checked against OpenSim at 40 poses (within 1e-12); None (use OpenSim) when
+        the joint is of another form or the check fails."""
+        osim = model._opensim()
+        joint = osim.CustomJoint.safeDownCast(self.model.getJointSet().get("GlenoHumeral"))
+        if joint is None:
+            return None
+        spatial = joint.getSpatialTransform()
+        axes = []
+        for i, name in enumerate(GH_COORDINATES):
+            transform_axis = spatial.getTransformAxis(i)
+            function = osim.LinearFunction.safeDownCast(transform_axis.getFunction())
+            names = transform_axis.getCoordinateNamesInArray()
+            if (function is None or names.getSize() != 1 or names.get(0) != name or function.getSlope() != 1.0
+                    or function.getIntercept() != 0.0):
+                return None
+            axis = _vec(transform_axis.getAxis())
+            axes.append(axis / np.linalg.norm(axis))
+        for i in range(3, 6):  # no translation may depend on the angles
+            if spatial.getTransformAxis(i).getCoordinateNamesInArray().getSize() != 0:
+                return None
+        A = _rotation_of(joint.getParentFrame().getTransformInGround(self.state))
+        B = _rotation_of(joint.getChildFrame().findTransformInBaseFrame()).T
+        chain = (A, axes, B)
+        rng = np.random.default_rng(0)
+        for x in rng.uniform(self.ranges[:, 0], self.ranges[:, 1], size=(40, 3)):
+            R = A
+            for axis, angle in zip(axes, x):
+                R = R @ _axis_rotation(axis, float(angle))
+            if np.max(np.abs(R @ B - self._opensim_rotation(x))) > 1e-12:
+                return None
+        return chain
 
     def _station_in_ground(self, station: np.ndarray) -> np.ndarray:
         return _vec(self.humerus.findStationLocationInGround(self.state, self._vec3(station)))
@@ -57,6 +98,15 @@ class Glenohumeral:
 
     def humerus_rotation(self, gh_rad: np.ndarray) -> np.ndarray:
         """Rotation (3, 3) of the humerus frame in the model's ground at the given angles (rad)."""
+        if self._chain is not None:
+            A, axes, B = self._chain
+            R = A
+            for axis, angle in zip(axes, gh_rad):
+                R = R @ _axis_rotation(axis, float(angle))
+            return R @ B
+        return self._opensim_rotation(gh_rad)
+
+    def _opensim_rotation(self, gh_rad: np.ndarray) -> np.ndarray:
         for c, v in zip(self.coords, gh_rad):
             c.setValue(self.state, float(v), False)
         self.model.realizePosition(self.state)
@@ -69,16 +119,17 @@ class Glenohumeral:
         return R @ (self.elbow_in_humerus - self.gh_in_humerus)
 
     def coarse_angles(self, R_target: np.ndarray) -> np.ndarray:
-        """A starting point for :meth:`angles` with no previous frame: the best of a 30 deg grid."""
-        best, err = None, np.inf
-        for pe in range(-30, 181, 30):
-            for se in range(10, 171, 20):
-                for ar in range(-90, 91, 30):
-                    x = np.radians([pe, se, ar])
-                    e = np.linalg.norm(rotation_error(R_target, self.humerus_rotation(x)))
-                    if e < err:
-                        best, err = x, e
-        return best
+        """A starting point for :meth:`angles` with no previous frame: the best of a 30 deg grid.
+
+        The grid's 504 humerus orientations are computed once (35 ms) and kept: a live stream's
+        first frame, or its first after a gap, then takes a vector operation, not 504 model
+        evaluations. Closest means the largest trace of ``R_target @ R.T`` (the smallest angle)."""
+        if self._grid is None:
+            x = np.radians([(pe, se, ar) for pe in range(-30, 181, 30) for se in range(10, 171, 20)
+                            for ar in range(-90, 91, 30)])
+            self._grid = (x, np.stack([self.humerus_rotation(v) for v in x]))
+        x, R = self._grid
+        return x[int(np.argmax(np.einsum("ij,nij->n", R_target, R)))].copy()
 
     def angles(self, R_target: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, float]:
         """The angles (rad) whose humerus orientation is closest to ``R_target`` (shoulder frame),
@@ -132,6 +183,22 @@ class Glenohumeral:
             xj[j] += DIFFERENCE_STEP
             J[:, j] = (rotation_error(R_target, self.humerus_rotation(xj)) - r) / DIFFERENCE_STEP
         return J
+
+
+def _rotation_of(transform) -> np.ndarray:
+    # The transform stays referenced while its rotation is read (R() is a view into it).
+    m = transform.R().asMat33()
+    return np.array([[m.get(i, j) for j in range(3)] for i in range(3)])
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    v = 1.0 - c
+    return np.array([[c + x * x * v, x * y * v - z * s, x * z * v + y * s],
+                     [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
+                     [z * x * v - y * s, z * y * v + x * s, c + z * z * v]])
 
 
 def _vec(v) -> np.ndarray:
