@@ -33,10 +33,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import tempfile
-import warnings
 import zipfile
 from dataclasses import asdict, dataclass, field
 from functools import cache
@@ -47,7 +45,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import linalg as sparse_linalg
 
-from . import model
+from . import model, processes
 from .errors import PipelineError
 
 RC_ELEMENTS = model.ROTATOR_CUFF
@@ -259,7 +257,6 @@ _WORKER: PathLengths | None = None
 
 def _init_worker(path: str) -> None:
     global _WORKER
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     _WORKER = PathLengths(path)
 
 
@@ -283,7 +280,8 @@ def opensim_lengths(path: Path, poses_deg: np.ndarray, progress: Callable[[int, 
             out.append(lengths(c))
             progress(i + 1, len(chunks))
     else:
-        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(str(path),)) as pool:
+        with processes.single_threaded_blas(), processes.context().Pool(workers, initializer=_init_worker,
+                                                                          initargs=(str(path),)) as pool:
             for i, res in enumerate(pool.imap(_lengths_chunk, chunks)):
                 out.append(res)
                 progress(i + 1, len(chunks))

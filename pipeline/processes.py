@@ -1,0 +1,37 @@
+"""Starting helper processes: the one place that says how.
+
+Helpers are started with "spawn" (OpenSim and the BLAS thread pools do not survive a fork
+reliably). Each helper is one of several processes sharing two cores and works on small
+matrices, so its BLAS libraries (numpy's and scipy's OpenBLAS) must not start thread pools of
+their own: idle pool threads spin, on whichever core, for a while after each call. The libraries
+read ``OPENBLAS_NUM_THREADS`` once, when they load, which in a spawned child is before any of
+its code runs; so it is set here, in the parent's environment, while the child starts.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from contextlib import contextmanager
+from typing import Iterator
+
+BLAS_THREADS = "OPENBLAS_NUM_THREADS"
+
+
+def context():
+    return mp.get_context("spawn")
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Processes started in this block load their BLAS with one thread (unless the user set
+    ``OPENBLAS_NUM_THREADS``); this process's own setting is restored after."""
+    before = os.environ.get(BLAS_THREADS)
+    os.environ.setdefault(BLAS_THREADS, "1")
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(BLAS_THREADS, None)
+        else:
+            os.environ[BLAS_THREADS] = before
