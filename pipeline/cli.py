@@ -471,7 +471,7 @@ def cmd_validate_matlab(args) -> int:
 
 
 def cmd_validate_emg(args) -> int:
-    from . import emg, validate
+    from . import validate
 
     folder = Path(args.recordings) if args.recordings else DEFAULT_RECORDINGS
     figures = Path(args.figures) if args.figures else folder / "validation"
@@ -637,12 +637,12 @@ def cmd_bench_live(args) -> int:
         import dataclasses
 
         # The baseline: the stages' per-frame code as it is, frame after frame in one process
-        # (no matrices ahead, no helper, no pinning).
-        runs.append(("baseline", dataclasses.replace(live, workers=0, pin_cpus=False)))
+        # (no matrices ahead, no helper, no pinning, ordinary scheduling).
+        runs.append(("baseline", dataclasses.replace(live, workers=0, pin_cpus=False, realtime_priority=0)))
     results = {}
     for name, params in runs:
         err.print(f"bench live {name}: {args.source} at rate {args.rate:g} for {args.duration:g} s "
-                  f"({'matrices ahead, muscle half in a helper process' if params.workers else 'one process, frame by frame'})")
+                  f"({'matrices ahead in a helper process' if params.workers else 'one process, frame by frame'})")
         summary = run_live(args.source, session=_session_config(args.config), rate=args.rate, duration=args.duration,
                            live=params, stage_params=stage_params)
         results[name] = summary.as_dict()
@@ -663,7 +663,7 @@ def cmd_bench_live(args) -> int:
     for label, r in rows:
         p = "-" if r["p50_ms"] is None else f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms"
         out.print(f"  {label:26s} frames {r['frames']}  skipped {r['skipped']}  dropped {r['dropped']}  {p}  "
-                  f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB")
+                  f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB  scheduling {r['scheduling']}")
     if "ratio_p99_baseline_over_ours" in report:
         out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
     return 0
@@ -959,7 +959,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="summaries across recordings")
     rp_sub = rp.add_subparsers(dest="what", required=True, parser_class=_Parser)
     rs = rp_sub.add_parser("sessions", help="exercise x stiffness: peak rotator-cuff strain and peak interaction force")
-    rp_folder = rs.add_argument("folder", nargs="?", metavar="FOLDER", help=f"processed robot recordings (default {ROBOT_RECORDINGS})")
+    rs.add_argument("folder", nargs="?", metavar="FOLDER", help=f"processed robot recordings (default {ROBOT_RECORDINGS})")
     rs.add_argument("--json", action="store_true")
     rs.set_defaults(func=cmd_report_sessions)
 

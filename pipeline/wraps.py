@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from .strain_tables import GH_COORDINATES, RC_ELEMENTS, StrainTables, opensim_lengths
+from .strain_tables import RC_ELEMENTS, StrainTables, opensim_lengths
 
 SCAN_STEP_DEG = 0.25
 JUMP_M = 0.001

@@ -18,7 +18,6 @@ default pose too unless ``girdle=frame`` asks for the frame's measured scapula a
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -10,7 +10,6 @@ from scipy import signal
 
 from pipeline import runner
 from pipeline.channel import Channel
-from pipeline.errors import PipelineError
 from pipeline.recording import Provenance, Recording, create
 from stages import kinematics as kin
 

@@ -186,6 +186,8 @@ def test_bench_live_prints_the_interface_json(session_recording):
     assert report["frames"] == 400
     assert 0 < report["p50_ms"] <= report["p99_ms"] <= report["max_ms"]
     assert report["rss_mb_end"] > 100
+    # What scheduling it could take is reported, not assumed.
+    assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10"}
 
 
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):

@@ -1,4 +1,3 @@
-import io
 import json
 import os
 import random
@@ -16,7 +15,7 @@ from mcap.writer import Writer
 import schemas
 from pipeline.channel import Channel, schema_bytes
 from pipeline.errors import PipelineError
-from pipeline.recording import Provenance, Recording, append, create
+from pipeline.recording import Provenance, Recording, append
 
 from conftest import assert_one_line_error, make_signal_recording, run_cli
 
@@ -133,7 +132,7 @@ def test_stored_schema_must_match_the_channel(tmp_path):
     (None, "truncated MCAP file"),
 ])
 def test_non_mcap_and_truncated_files_are_one_line_errors(tmp_path, content, why):
-    good = make_signal_recording(tmp_path / "good.mcap", n=500)
+    make_signal_recording(tmp_path / "good.mcap", n=500)
     data = (tmp_path / "good.mcap").read_bytes()
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(content if content is not None else data[: len(data) // 2])

@@ -12,7 +12,6 @@ from pipeline.recording import Provenance, Recording, create
 from stages import maps as maps_stage
 from stages import strain as strain_stage
 
-from conftest import run_cli
 
 MODEL = "model/TSM_subject_noWeight.osim"
 

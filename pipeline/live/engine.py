@@ -9,9 +9,10 @@ A frame is one joint-angle sample of the robot (200 Hz). For each frame, in orde
    the same recurrences as ``kinematics.method=causal`` offline;
 3. the elbow wrench from the latest wrench sample (:func:`stages.forces.elbow_wrench`);
 4. the RMR frame (:meth:`stages.rmr.RmrFrameLoop.step`). Its matrices are built *before the
-   frame arrives*, from the causal filter's prediction of its pose: the muscle half by a helper
-   process (:class:`stages.rmr.parallel.MusclePartWorker`) while this one solves the previous
-   frame, the multibody half here while it waits. That is exact in all but name: the filter's
+   frame arrives*, from the causal filter's prediction of its pose, by a helper process
+   (:class:`stages.rmr.parallel.AheadWorker`) while this one finishes the previous frame and
+   waits for the next; this process keeps only what needs the frame's own samples. That is
+   exact in all but name: the filter's
    output depends on the newest raw sample only through its direct feed-through (4.4e-6 of it
    for the default 4th-order 3 Hz filter at 200 Hz), so a linear extrapolation of the raw
    samples predicts the filtered pose to ~6e-10 rad (measured; the glenohumeral angle solve
@@ -41,7 +42,7 @@ from stages import kinematics as kin_stage
 from stages import maps as maps_stage
 from stages import rmr as rmr_stage
 from stages import strain as strain_stage
-from stages.rmr.parallel import MusclePartWorker
+from stages.rmr.parallel import AheadWorker
 
 
 @dataclass(frozen=True)
@@ -55,9 +56,11 @@ class LiveParams:
     stall_s: float = 0.5  # a source silent this long is reported
     flush_s: float = 0.5  # the live MCAP's chunks are flushed at least this often (wall clock)
     view_hz: float = 20.0  # 3-D scene and maps in the live viewer
-    workers: int = 1  # 1: matrices built ahead from the predicted pose, the muscle half by a helper; 0: per frame
+    workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
     prediction_tol_rad: float = 1e-8  # predicted pose this close (and its speeds 300x this, rad/s): matrices used
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
+    recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
+    realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
 
 
 @dataclass(frozen=True)
@@ -125,10 +128,8 @@ class LiveEngine:
         self.path_model = params.strain.path_model
         self.worker = None
         if live.workers > 0:
-            self.worker = MusclePartWorker(data.path(meta["model_file"]), meta.get("model_sha256"), fd.n_coords,
-                                           fd.nu, fd.n_muscles)
+            self.worker = AheadWorker(data.path(meta["model_file"]), meta.get("model_sha256"), fd.n_coords, fd.n_x)
         self._prediction = None  # (t, q, qd) of the next frame, as predicted
-        self._ahead = None  # the multibody half at the prediction: (SkeletonPart, E_udot, E_F, glenoid axis)
         self._q_raw_prev = None
         self.prediction_error = float("nan")
         self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
@@ -138,7 +139,8 @@ class LiveEngine:
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
-        spline coefficients (~0.2 s), the solver's first solve, the first model realisations."""
+        spline coefficients (~0.2 s), the solver's first solve, the first model realisations, the
+        pose search's grid (35 ms)."""
         fd, nm = self.fd, self.fd.n_muscles
         q0 = self.kin.defaults.copy()
         zeros = np.zeros(fd.n_coords)
@@ -147,9 +149,9 @@ class LiveEngine:
         rows = self._strain_rows
         strain_stage.table_strain(self.tables, np.degrees(q0[self.gh_cols]), np.full(N_RC, 0.1), self.path_model,
                                   rows[0], None, rows[1], rows[2], None)
-        self.kin.gh.humerus_rotation(q0[self.gh_cols])
+        self.kin.gh.coarse_angles(np.eye(3))  # builds its grid: the first frame's pose search
         if self.worker is not None:
-            for _ in range(3):  # the helper's first muscle parts are slow too
+            for _ in range(3):  # the helper's first frames are slow too
                 self.worker.submit(0.0, q0, zeros)
                 self.worker.result()
 
@@ -189,7 +191,7 @@ class LiveEngine:
                 and self.filter.count >= 3):
             q_next, qd_next = self.filter.predict(2.0 * q_raw - self._q_raw_prev)
             self._prediction = (t_s + 1.0 / self.rate_hz, q_next, qd_next)
-            self.worker.submit(*self._prediction)  # its muscle half, on the other core, now
+            self.worker.submit(*self._prediction)  # its matrices, on the other core, now
         self._q_raw_prev = q_raw
         if not solve:
             result.skipped = True
@@ -205,18 +207,9 @@ class LiveEngine:
         result.strain = rows[0].copy()
         return result
 
-    def idle(self) -> None:
-        """Work for the time between frames: the multibody half of the predicted next frame."""
-        if self._prediction is not None and self._ahead is None:
-            fd = self.fd
-            fd.set_frame(*self._prediction)
-            skeleton = fd.skeleton_part()
-            E_udot, E_F = fd.elbow_wrench_basis()
-            self._ahead = (skeleton, E_udot, E_F, fd.glenoid_axis())
-
     def _drop_prediction(self) -> None:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.
-        self._prediction, self._ahead = None, None
+        self._prediction = None
 
     def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray):
         """The frame's matrices from the prediction, if it predicted this pose (else None)."""
@@ -229,11 +222,8 @@ class LiveEngine:
         if self.prediction_error > tol or np.max(np.abs(qd - pred[2])) > 300.0 * tol:
             self._drop_prediction()
             return None
-        if self._ahead is None:
-            self.idle()  # there was no time between frames: do it now
-        skeleton, E_udot, E_F, axis = self._ahead
-        udot0, A_acc, F0, A_f = self.fd.combine(skeleton, self.worker.result())
-        self._prediction, self._ahead = None, None
+        udot0, A_acc, F0, A_f, E_udot, E_F, axis = self.worker.result()
+        self._prediction = None
         return rmr_stage.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
 
     def provenance_params(self) -> dict:

@@ -4,7 +4,7 @@ Threads and processes:
 
 - the source's thread puts every sample into a bounded queue (:class:`SampleQueue`);
 - this process's main thread runs the frame loop (:class:`pipeline.live.engine.LiveEngine`),
-  with a helper process building the muscle half of each frame's matrices;
+  with a helper process building each frame's matrices from its predicted pose;
 - the sink process (:mod:`pipeline.live.sink`) records, draws the maps and feeds the viewer.
 
 Overload policy (stated, counted): a frame whose wait in the queue exceeds ``max_lag_ms`` while
@@ -40,7 +40,7 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline import data, model, resources
+from pipeline import data, model, processes, resources
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 
@@ -151,6 +151,7 @@ class LiveSummary:
     record: str = ""
     source: str = ""
     view_url: str = ""
+    scheduling: str = ""  # what _schedule could take: pinned, fifo:PRIORITY, or normal
     sink: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -159,7 +160,7 @@ class LiveSummary:
                 "p50_ms": lat.percentile(50), "p99_ms": lat.percentile(99), "max_ms": lat.max if lat.n else None,
                 "rss_mb_start": round(self.rss_mb_start, 1), "rss_mb_end": round(self.rss_mb_end, 1),
                 "solved": self.solved, "matrices_ahead": self.ahead, "dropped": self.dropped, "out_of_order": self.out_of_order,
-                "stalls": self.stalls, "seconds": round(self.seconds, 3), "record": self.record, "source": self.source}
+                "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3), "record": self.record, "source": self.source}
 
 
 def rss_mb() -> float:
@@ -235,11 +236,13 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
 
     config = SinkConfig(record, meta, live_meta, specs, live.flush_s, viewer, live.view_hz, save_view,
                         info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
-                        stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta))
-    ctx = mp.get_context("spawn")
+                        stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
+                        live.recorder_nice)
+    ctx = processes.context()
     conn, child = ctx.Pipe()
     sink = ctx.Process(target=sink_main, args=(child, config), name="live-sink", daemon=True)
-    sink.start()
+    with processes.single_threaded_blas():
+        sink.start()
     child.close()
     try:
         kind, body = conn.recv() if conn.poll(120) else ("error", "no reply in 120 s")
@@ -253,7 +256,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     if summary.view_url:
         event(f"viewer: {summary.view_url}")
 
-    cpus = _pin(live, engine, sink)
+    unschedule, summary.scheduling = _schedule(live, engine, sink)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     # The source's thread needs the interpreter lock for every sample; OpenSim calls keep it,
@@ -272,8 +275,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
             signal.signal(sig, handler)
         sys.setswitchinterval(switch)
         gc.unfreeze()
-        if cpus is not None:
-            os.sched_setaffinity(0, cpus)
+        unschedule()
         source.close()
         engine.close()
         summary.rss_mb_end = rss_mb()
@@ -437,8 +439,6 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         batch.append(("frame", stamp - t0_ns, result, stats))
         if len(q) == 0 or len(batch) >= 40:
             _flush(conn, batch)
-        if len(q) == 0:
-            engine.idle()
         if on_status is not None and now - last_status > 0.25:
             last_status = now
             on_status({"t": t_s, "frames": summary.frames, "skipped": summary.skipped, "latency_ms": latency,
@@ -447,24 +447,46 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     summary.seconds = time.monotonic() - started
 
 
-def _pin(live: LiveParams, engine: LiveEngine, sink) -> set | None:
-    """The frame loop's process alone on the first core, the helper and the recorder on the
-    rest: left to the scheduler, they were put on the loop's core and stalled it for ms at a
-    time. Returns the affinity to restore (None: nothing changed)."""
-    if not live.pin_cpus or not hasattr(os, "sched_setaffinity"):
-        return None
-    cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
-        return None
-    others = set(cpus[1:])
-    try:
-        for proc in (getattr(engine.worker, "proc", None), sink):
-            if proc is not None and proc.pid:
-                os.sched_setaffinity(proc.pid, others)
-        os.sched_setaffinity(0, {cpus[0]})
-    except OSError:
-        return None
-    return set(cpus)
+def _schedule(live: LiveParams, engine: LiveEngine, sink) -> tuple[Callable[[], None], str]:
+    """Put the frame loop alone on the first core, the helper and the recorder on the rest: left
+    to the scheduler, they were put on the loop's core and stalled it for ms at a time. Run the
+    loop and the helper under SCHED_FIFO, so that no ordinary process (the recorder included)
+    preempts them; both sleep between frames, so the rest of the system keeps its share (and
+    Linux caps real-time threads at 95 % of a core). Each step is taken if this system permits
+    it and skipped if not. Returns what undoes it here, and what was taken (``scheduling``)."""
+    undo: list[Callable[[], None]] = []
+    taken: list[str] = []
+    helper = getattr(getattr(engine, "worker", None), "proc", None)
+    if live.pin_cpus and hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:
+            try:
+                for proc in (helper, sink):
+                    if proc is not None and proc.pid:
+                        os.sched_setaffinity(proc.pid, set(cpus[1:]))
+                os.sched_setaffinity(0, {cpus[0]})
+                undo.append(lambda: os.sched_setaffinity(0, set(cpus)))
+                taken.append("pinned")
+            except OSError:
+                pass
+    if live.realtime_priority > 0 and hasattr(os, "SCHED_FIFO"):
+        try:
+            before = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(live.realtime_priority))
+            undo.append(lambda: os.sched_setscheduler(0, before[0], before[1]))
+            if helper is not None and helper.pid:
+                os.sched_setscheduler(helper.pid, os.SCHED_FIFO, os.sched_param(live.realtime_priority))
+            taken.append(f"fifo:{live.realtime_priority}")
+        except OSError:
+            pass
+
+    def restore() -> None:
+        for step in reversed(undo):
+            try:
+                step()
+            except OSError:
+                pass
+    return restore, " ".join(taken) or "normal"
 
 
 def _flush(conn, batch: list) -> None:

@@ -51,10 +51,16 @@ class SinkConfig:
     map_rate_hz: float
     thresholds: tuple[float, ...]
     tables_meta: dict = field(default_factory=dict)
+    nice: int = 0  # the recorder's scheduling niceness (live.recorder_nice)
 
 
 def main(conn, config: SinkConfig) -> None:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if config.nice:
+        # Before any thread starts (the journal's, the viewer's): they inherit it.
+        try:
+            os.nice(config.nice)
+        except OSError:
+            pass
     try:
         sink = Sink(config)
     except Exception as exc:  # one line for the parent to show

@@ -87,8 +87,7 @@ class FrameDynamics:
         self.max_isometric = np.array([m.getMaxIsometricForce() for m in self.muscles])
         self.optimal_force = np.array([r.getOptimalForce() for r in self.reserves])
 
-        nq, nu = self.state.getNQ(), self.state.getNU()
-        self.nu = nu
+        self.nu = nu = self.state.getNU()
         self.q_index = self._index_of(lambda c, s, v: c.setValue(s, v, False), lambda s: s.getQ())
         self.u_index = self._index_of(lambda c, s, v: c.setSpeedValue(s, v), lambda s: s.getU())
         self.q_base = self.state.getQ().to_numpy().copy()

@@ -7,20 +7,20 @@ frames k+1, k+2, ... are built by workers (frame k by worker k mod W) while the 
 solves frame k. Each worker loads its own copy of the prepared model; the results are the same
 numbers, bit for bit, as building them in the main process.
 
-Workers are started with "spawn" (OpenSim and the BLAS thread pools do not survive a fork
-reliably) and kept for the life of the process, one pool per model file.
+Workers are started by :mod:`pipeline.processes` and kept for the life of the process, one pool
+per model file.
 """
 
 from __future__ import annotations
 
 import atexit
-import multiprocessing as mp
 import os
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
+from pipeline import processes
 from pipeline.errors import PipelineError
 
 LOOKAHEAD_PER_WORKER = 4
@@ -32,7 +32,6 @@ def default_workers() -> int:
 
 
 def _worker(conn, model_file: str, sha256: str | None) -> None:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         from pipeline import model
         from .dynamics import FrameDynamics
@@ -67,12 +66,13 @@ class MatrixWorkers:
         return pool
 
     def __init__(self, model_file: Path, sha256: str | None, workers: int):
-        ctx = mp.get_context("spawn")
+        ctx = processes.context()
         self.conns, self.procs = [], []
         for _ in range(workers):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child, str(model_file), sha256), daemon=True)
-            proc.start()
+            with processes.single_threaded_blas():
+                proc.start()
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -117,11 +117,15 @@ class MatrixWorkers:
         self.conns, self.procs = [], []
 
 
-# --- the next frame's muscle half, built before it arrives (live mode) -------------------------
+# --- the next frame's matrices, built before it arrives (live mode) ----------------------------
+
+# What the helper writes for a pose: the frame's matrices without the elbow wrench, and the
+# wrench's effect per unit component (they are linear in it), so that the frame loop only adds
+# the measured wrench's share once the frame is in.
+AHEAD_OUTPUTS = ("udot0", "A_acc", "F0", "A_f", "E_udot", "E_F", "axis")
 
 
-def _muscle_worker(conn, model_file: str, sha256: str | None, shm_name: str, layout: dict) -> None:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+def _ahead_worker(conn, model_file: str, sha256: str | None, shm_name: str, layout: dict) -> None:
     from multiprocessing import shared_memory
 
     try:
@@ -146,7 +150,9 @@ def _muscle_worker(conn, model_file: str, sha256: str | None, shm_name: str, lay
                 break
             try:
                 fd.set_frame(float(views["t"][0]), views["q"], views["qd"])
-                for name, value in zip(("active", "passive", "R", "F_distal"), fd.muscle_part()):
+                skeleton = fd.skeleton_part()
+                parts = (*fd.combine(skeleton, fd.muscle_part()), *fd.elbow_wrench_basis(), fd.glenoid_axis())
+                for name, value in zip(AHEAD_OUTPUTS, parts):
                     views[name][...] = value
                 conn.send_bytes(b"ok")
             except Exception as exc:
@@ -165,29 +171,34 @@ def _views(buf, layout: dict) -> dict[str, np.ndarray]:
     return out
 
 
-class MusclePartWorker:
-    """A second process that builds a pose's muscle part (:meth:`FrameDynamics.muscle_part`,
-    the larger half of a frame's matrices) while this process does other work. Inputs and
-    results go through shared memory; a short message each way says when."""
+class AheadWorker:
+    """A second process that builds a pose's frame matrices (all but the elbow wrench's share,
+    :data:`AHEAD_OUTPUTS`) while this process does other work: live mode gives it the next
+    frame's predicted pose. Inputs and results go through shared memory; a short message each
+    way says when. The numbers are those :func:`stages.rmr.frame_matrices` gives, bit for bit."""
 
-    def __init__(self, model_file: Path, sha256: str | None, n_coords: int, nu: int, n_muscles: int):
+    def __init__(self, model_file: Path, sha256: str | None, n_coords: int, n_x: int):
         from multiprocessing import shared_memory
 
-        self.layout = {"t": (1,), "q": (n_coords,), "qd": (n_coords,), "active": (n_muscles,),
-                       "passive": (n_muscles,), "R": (nu, n_muscles), "F_distal": (3, n_muscles)}
+        self.layout = {"t": (1,), "q": (n_coords,), "qd": (n_coords,), "udot0": (n_coords,), "A_acc": (n_coords, n_x),
+                       "F0": (3,), "A_f": (3, n_x), "E_udot": (n_coords, 3), "E_F": (3, 3), "axis": (3,)}
         size = 8 * sum(int(np.prod(s)) for s in self.layout.values())
         self.shm = shared_memory.SharedMemory(create=True, size=size)
         self.views = _views(self.shm.buf, self.layout)
-        ctx = mp.get_context("spawn")
+        ctx = processes.context()
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_muscle_worker, args=(child, str(model_file), sha256, self.shm.name, self.layout),
+        self.proc = ctx.Process(target=_ahead_worker, args=(child, str(model_file), sha256, self.shm.name, self.layout),
                                 daemon=True)
-        self.proc.start()
+        with processes.single_threaded_blas():
+            self.proc.start()
         child.close()
-        reply = self.conn.recv_bytes() if self.conn.poll(120) else b"error: no reply in 120 s"
+        try:
+            reply = self.conn.recv_bytes() if self.conn.poll(120) else b"error: no reply in 120 s"
+        except EOFError:
+            reply = b"error: it exited"
         if reply != b"ready":
             self.close()
-            raise PipelineError(f"live mode: the muscle worker could not start ({reply.decode()[6:]})")
+            raise PipelineError(f"live mode: the matrix helper could not start ({reply.decode()[6:]})")
         self.pending = False
 
     def ready(self) -> bool:
@@ -202,16 +213,14 @@ class MusclePartWorker:
         self.conn.send_bytes(b"go")
         self.pending = True
 
-    def result(self):
-        """The submitted pose's MusclePart (copies: the buffers are reused)."""
-        from .dynamics import MusclePart
-
+    def result(self) -> tuple[np.ndarray, ...]:
+        """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused)."""
         reply = self.conn.recv_bytes()
         self.pending = False
         if reply != b"ok":
-            raise PipelineError(f"live mode: the muscle worker failed ({reply.decode()[6:]})")
+            raise PipelineError(f"live mode: the matrix helper failed ({reply.decode()[6:]})")
         v = self.views
-        return MusclePart(v["active"].copy(), v["passive"].copy(), v["R"].copy(), v["F_distal"].copy())
+        return tuple(v[name].copy() for name in AHEAD_OUTPUTS)
 
     def close(self) -> None:
         try:
