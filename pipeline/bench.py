@@ -162,3 +162,68 @@ def rmr(recording: Path, frames: int, repeat: int, gh: bool = True, progress: Ca
     return {"trial": meta.get("trial"), "frames": n, "repeat": repeat, "gh_constraint": gh,
             "ours": ours, "seed": seed, "ratio": ours["fps"] / seed["fps"],
             "ratios_per_run": [a["fps"] / b["fps"] for a, b in zip(runs["ours"], runs["seed"])]}
+
+
+# --- the machine's own wake-up latency: the floor under live mode's ----------------------------
+
+
+def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sleep_s: float) -> None:
+    """One core: sleep ``sleep_s`` again and again, and keep how late each wake-up is."""
+    scheduling = []
+    try:
+        os.sched_setaffinity(0, {cpu})
+        scheduling.append("pinned")
+    except (OSError, AttributeError):
+        pass
+    if realtime_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+            scheduling.append(f"fifo:{realtime_priority}")
+        except (OSError, AttributeError):
+            pass
+    bin_ms = 0.01
+    counts = np.zeros(200_000, dtype=np.int64)  # 0.01 ms bins to 2 s
+    n, worst = 0, 0.0
+    sleep_ns = int(sleep_s * 1e9)
+    end = time.monotonic_ns() + int(duration_s * 1e9)
+    while True:
+        target = time.monotonic_ns() + sleep_ns
+        if target > end:
+            break
+        time.sleep(sleep_s)
+        late_ms = (time.monotonic_ns() - target) / 1e6
+        counts[min(int(late_ms / bin_ms), len(counts) - 1)] += 1
+        worst = max(worst, late_ms)
+        n += 1
+    cumulative = np.cumsum(counts)
+
+    def percentile(p: float) -> float:
+        return min((int(np.searchsorted(cumulative, p / 100.0 * n)) + 0.5) * bin_ms, worst)
+
+    over = {f"late_over_{t}ms": int(n - cumulative[int(t / bin_ms) - 1]) for t in (5, 15)}
+    conn.send({"cpu": cpu, "wakeups": n, "p50_ms": percentile(50), "p99_ms": percentile(99), "max_ms": worst, **over,
+               "scheduling": " ".join(scheduling) or "normal"})
+
+
+def wakeups(duration_s: float, realtime_priority: int = 10, sleep_s: float = 0.001) -> dict:
+    """How late this machine wakes a thread from a ``sleep_s`` sleep, on every core at once, for
+    ``duration_s``: with nothing else running, the latency a frame loop cannot go below (a
+    virtual machine's host may hold a core for milliseconds). Under SCHED_FIFO at
+    ``realtime_priority`` where permitted, as live mode's loop runs."""
+    from . import processes
+
+    ctx = processes.context()
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    pipes, procs = [], []
+    for cpu in cpus:
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_wakeup_probe, args=(child, cpu, duration_s, realtime_priority, sleep_s), daemon=True)
+        with processes.single_threaded_blas():
+            proc.start()
+        pipes.append(parent)
+        procs.append(proc)
+    results = []
+    for parent, proc in zip(pipes, procs):
+        results.append(parent.recv() if parent.poll(duration_s + 60) else {"error": "no result"})
+        proc.join(timeout=5)
+    return {"duration_s": duration_s, "sleep_ms": sleep_s * 1e3, "cpus": results}

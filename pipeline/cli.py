@@ -669,6 +669,23 @@ def cmd_bench_live(args) -> int:
     return 0
 
 
+def cmd_bench_wakeups(args) -> int:
+    from . import bench
+
+    if args.duration <= 0:
+        raise PipelineError(f"option --duration {args.duration:g}: must be positive")
+    err.print(f"bench wakeups: a 1 ms sleeper on each core for {args.duration:g} s")
+    report = bench.wakeups(args.duration, args.realtime_priority)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    for r in report["cpus"]:
+        out.print(f"  cpu {r['cpu']}: {r['wakeups']} wake-ups, late p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
+                  f"max {r['max_ms']:.2f} ms; later than 5 ms {r['late_over_5ms']}, than 15 ms {r['late_over_15ms']}  "
+                  f"({r['scheduling']})")
+    return 0
+
+
 def cmd_recover(args) -> int:
     from .live import journal
     from .live.runner import code_version, params_digest
@@ -939,6 +956,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run the one-process frame loop (default on)")
     bl.add_argument("--json", action="store_true")
     bl.set_defaults(func=cmd_bench_live)
+
+    bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core: the floor under live latency")
+    bw.add_argument("--duration", type=float, default=60.0, metavar="S")
+    bw.add_argument("--realtime-priority", type=int, default=10, metavar="P",
+                    help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")
+    bw.add_argument("--json", action="store_true")
+    bw.set_defaults(func=cmd_bench_wakeups)
 
     ing = sub.add_parser("ingest", help="make recordings from a dataset")
     ing_sub = ing.add_subparsers(dest="source", required=True, parser_class=_Parser)

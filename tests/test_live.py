@@ -251,3 +251,18 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     diff = np.abs(live_a.values - off_a.values)
     assert np.median(diff[same_wrench]) < 1e-6, np.median(diff[same_wrench])
     assert diff.max() < 0.05
+
+
+def test_bench_wakeups_measures_every_core():
+    result = run_cli("bench", "wakeups", "--duration", "1", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    cpus = report["cpus"]
+    assert sorted(c["cpu"] for c in cpus) == sorted(os.sched_getaffinity(0))
+    for c in cpus:
+        # 1 ms sleeps for 1 s: several hundred wake-ups, each at least a little late.
+        assert 300 < c["wakeups"] <= 1000
+        assert 0 < c["p50_ms"] <= c["p99_ms"] <= c["max_ms"]
+        assert 0 <= c["late_over_15ms"] <= c["late_over_5ms"] <= c["wakeups"]
+    bad = run_cli("bench", "wakeups", "--duration", "0")
+    assert bad.returncode == 2 and "option --duration 0" in bad.stderr and "Traceback" not in bad.stderr
