@@ -167,8 +167,9 @@ def rmr(recording: Path, frames: int, repeat: int, gh: bool = True, progress: Ca
 # --- the machine's own wake-up latency: the floor under live mode's ----------------------------
 
 
-def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sleep_s: float) -> None:
-    """One core: sleep ``sleep_s`` again and again, and keep how late each wake-up is."""
+def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sleep_s: float, stop=None) -> None:
+    """One core: sleep ``sleep_s`` again and again, and keep how late each wake-up is (until
+    ``duration_s`` or ``stop``, an event, is set)."""
     scheduling = []
     try:
         os.sched_setaffinity(0, {cpu})
@@ -188,7 +189,7 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
     end = time.monotonic_ns() + int(duration_s * 1e9)
     while True:
         target = time.monotonic_ns() + sleep_ns
-        if target > end:
+        if target > end or (stop is not None and stop.is_set()):
             break
         time.sleep(sleep_s)
         late_ms = (time.monotonic_ns() - target) / 1e6
@@ -205,12 +206,21 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
                "scheduling": " ".join(scheduling) or "normal"})
 
 
-def wakeups(duration_s: float, realtime_priority: int = 10, sleep_s: float = 0.001) -> dict:
+def wakeups(duration_s: float, realtime_priority: int = 10, cpu_latency_us: int = -1, sleep_s: float = 0.001) -> dict:
     """How late this machine wakes a thread from a ``sleep_s`` sleep, on every core at once, for
     ``duration_s``: with nothing else running, the latency a frame loop cannot go below (a
     virtual machine's host may hold a core for milliseconds). Under SCHED_FIFO at
-    ``realtime_priority`` where permitted, as live mode's loop runs."""
+    ``realtime_priority`` where permitted, as live mode's loop runs; with the PM QoS CPU
+    latency held at ``cpu_latency_us`` (-1: as the system is configured)."""
     from . import processes
+    from .live.realtime import cpu_latency
+
+    with cpu_latency(cpu_latency_us) as held:
+        report = _wakeups(processes, duration_s, realtime_priority, sleep_s)
+    return {"cpu_latency_us": cpu_latency_us, "cpu_latency_held": held, **report}
+
+
+def _wakeups(processes, duration_s: float, realtime_priority: int, sleep_s: float) -> dict:
 
     ctx = processes.context()
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
@@ -227,3 +237,31 @@ def wakeups(duration_s: float, realtime_priority: int = 10, sleep_s: float = 0.0
         results.append(parent.recv() if parent.poll(duration_s + 60) else {"error": "no result"})
         proc.join(timeout=5)
     return {"duration_s": duration_s, "sleep_ms": sleep_s * 1e3, "cpus": results}
+
+
+class WakeupProbe:
+    """:func:`wakeups`' probe on one core for as long as a ``with`` block runs: beside a live
+    run, it tells whether a latency spike came with the machine holding the other core too.
+    Its priority sits below the live loop's and helper's (it must not delay them) and above
+    every ordinary process."""
+
+    def __init__(self, cpu: int, realtime_priority: int = 5, sleep_s: float = 0.001):
+        self.cpu, self.priority, self.sleep_s = cpu, realtime_priority, sleep_s
+        self.result: dict = {}
+
+    def __enter__(self) -> "WakeupProbe":
+        from . import processes
+
+        ctx = processes.context()
+        self._stop = ctx.Event()
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_wakeup_probe, args=(child, self.cpu, 1e9, self.priority, self.sleep_s, self._stop),
+                                 daemon=True)
+        with processes.single_threaded_blas():
+            self._proc.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self.result = self._conn.recv() if self._conn.poll(30) else {}
+        self._proc.join(timeout=5)

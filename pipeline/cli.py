@@ -629,6 +629,7 @@ def cmd_live(args) -> int:
 
 
 def cmd_bench_live(args) -> int:
+    from . import bench
     from .live.runner import run_live
 
     live, stage_params = _live_settings(args.set or [])
@@ -638,14 +639,17 @@ def cmd_bench_live(args) -> int:
 
         # The baseline: the stages' per-frame code as it is, frame after frame in one process
         # (no matrices ahead, no helper, no pinning, ordinary scheduling).
-        runs.append(("baseline", dataclasses.replace(live, workers=0, pin_cpus=False, realtime_priority=0)))
+        runs.append(("baseline", dataclasses.replace(live, workers=0, pin_cpus=False, realtime_priority=0,
+                                                    cpu_latency_us=-1)))
     results = {}
     for name, params in runs:
         err.print(f"bench live {name}: {args.source} at rate {args.rate:g} for {args.duration:g} s "
                   f"({'matrices ahead in a helper process' if params.workers else 'one process, frame by frame'})")
-        summary = run_live(args.source, session=_session_config(args.config), rate=args.rate, duration=args.duration,
-                           live=params, stage_params=stage_params)
-        results[name] = summary.as_dict()
+        # A probe on the last core, beside the run: whether the machine itself held a core.
+        with bench.WakeupProbe(cpu=max(os.sched_getaffinity(0))) as probe:
+            summary = run_live(args.source, session=_session_config(args.config), rate=args.rate,
+                               duration=args.duration, live=params, stage_params=stage_params)
+        results[name] = {**summary.as_dict(), "machine_wakeups": probe.result}
     report = dict(results["ours"])
     report.pop("record", None)
     report["rate"] = args.rate
@@ -664,6 +668,10 @@ def cmd_bench_live(args) -> int:
         p = "-" if r["p50_ms"] is None else f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms"
         out.print(f"  {label:26s} frames {r['frames']}  skipped {r['skipped']}  dropped {r['dropped']}  {p}  "
                   f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB  scheduling {r['scheduling']}")
+        m = r.get("machine_wakeups") or {}
+        if m:
+            out.print(f"  {'':26s} meanwhile on cpu {m['cpu']}: a 1 ms sleeper woke late by max {m['max_ms']:.1f} ms, "
+                      f"{m['late_over_5ms']} times by more than 5 ms, {m['late_over_15ms']} by more than 15 ms")
     if "ratio_p99_baseline_over_ours" in report:
         out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
     return 0
@@ -674,15 +682,22 @@ def cmd_bench_wakeups(args) -> int:
 
     if args.duration <= 0:
         raise PipelineError(f"option --duration {args.duration:g}: must be positive")
-    err.print(f"bench wakeups: a 1 ms sleeper on each core for {args.duration:g} s")
-    report = bench.wakeups(args.duration, args.realtime_priority)
+    # Side by side: the idle states as the system has them, then held as live mode holds them.
+    runs = []
+    for label, us in (("as configured", -1), ("cpu_latency 0, as live mode", 0)):
+        err.print(f"bench wakeups ({label}): a 1 ms sleeper on each core for {args.duration:g} s")
+        runs.append(bench.wakeups(args.duration, args.realtime_priority, us))
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(json.dumps({"runs": runs}, indent=2))
         return 0
-    for r in report["cpus"]:
-        out.print(f"  cpu {r['cpu']}: {r['wakeups']} wake-ups, late p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
-                  f"max {r['max_ms']:.2f} ms; later than 5 ms {r['late_over_5ms']}, than 15 ms {r['late_over_15ms']}  "
-                  f"({r['scheduling']})")
+    for run in runs:
+        held = {-1: "idle states as configured", 0: "cpu_latency 0 held" if run["cpu_latency_held"] else
+                "cpu_latency 0 not permitted"}[run["cpu_latency_us"]]
+        out.print(f"{held}:")
+        for r in run["cpus"]:
+            out.print(f"  cpu {r['cpu']}: {r['wakeups']} wake-ups, late p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
+                      f"max {r['max_ms']:.2f} ms; later than 5 ms {r['late_over_5ms']}, than 15 ms {r['late_over_15ms']}  "
+                      f"({r['scheduling']})")
     return 0
 
 
@@ -957,7 +972,8 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--json", action="store_true")
     bl.set_defaults(func=cmd_bench_live)
 
-    bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core: the floor under live latency")
+    bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core, idle states as "
+                                           "configured and as live mode holds them")
     bw.add_argument("--duration", type=float, default=60.0, metavar="S")
     bw.add_argument("--realtime-priority", type=int, default=10, metavar="P",
                     help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")

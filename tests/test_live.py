@@ -186,8 +186,12 @@ def test_bench_live_prints_the_interface_json(session_recording):
     assert report["frames"] == 400
     assert 0 < report["p50_ms"] <= report["p99_ms"] <= report["max_ms"]
     assert report["rss_mb_end"] > 100
+    # The probe beside it measured the same stretch of time, on the last core.
+    probe = report["machine_wakeups"]
+    assert probe["cpu"] == max(os.sched_getaffinity(0)) and probe["wakeups"] > 500
+    assert 0 < probe["p50_ms"] <= probe["max_ms"]
     # What scheduling it could take is reported, not assumed.
-    assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10"}
+    assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10", "cpu_latency:0"}
 
 
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
@@ -256,13 +260,15 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
 def test_bench_wakeups_measures_every_core():
     result = run_cli("bench", "wakeups", "--duration", "1", "--json")
     assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout)
-    cpus = report["cpus"]
-    assert sorted(c["cpu"] for c in cpus) == sorted(os.sched_getaffinity(0))
-    for c in cpus:
+    runs = json.loads(result.stdout)["runs"]
+    assert [r["cpu_latency_us"] for r in runs] == [-1, 0]
+    assert runs[0]["cpu_latency_held"] is False  # -1 asks nothing
+    for c in runs[0]["cpus"] + runs[1]["cpus"]:
         # 1 ms sleeps for 1 s: several hundred wake-ups, each at least a little late.
         assert 300 < c["wakeups"] <= 1000
         assert 0 < c["p50_ms"] <= c["p99_ms"] <= c["max_ms"]
         assert 0 <= c["late_over_15ms"] <= c["late_over_5ms"] <= c["wakeups"]
+    for run in runs:
+        assert sorted(c["cpu"] for c in run["cpus"]) == sorted(os.sched_getaffinity(0))
     bad = run_cli("bench", "wakeups", "--duration", "0")
     assert bad.returncode == 2 and "option --duration 0" in bad.stderr and "Traceback" not in bad.stderr

@@ -61,6 +61,7 @@ class LiveParams:
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
     realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
+    cpu_latency_us: int = 0  # PM QoS CPU latency held while live (0: idle cores poll, not halt); -1: leave it
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 
 from . import channels as live_channels
+from . import realtime
 from .engine import LiveEngine, LiveParams, StageParams
 
 LIVE_VERSION = "1"
@@ -151,7 +152,7 @@ class LiveSummary:
     record: str = ""
     source: str = ""
     view_url: str = ""
-    scheduling: str = ""  # what _schedule could take: pinned, fifo:PRIORITY, or normal
+    scheduling: str = ""  # what realtime.schedule could take: pinned, fifo:P, cpu_latency:US, or normal
     sink: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -256,7 +257,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     if summary.view_url:
         event(f"viewer: {summary.view_url}")
 
-    unschedule, summary.scheduling = _schedule(live, engine, sink)
+    unschedule, summary.scheduling = realtime.schedule(live, getattr(engine.worker, "proc", None), sink)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     # The source's thread needs the interpreter lock for every sample; OpenSim calls keep it,
@@ -445,48 +446,6 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
                        "queue": waiting})
     _flush(conn, batch)
     summary.seconds = time.monotonic() - started
-
-
-def _schedule(live: LiveParams, engine: LiveEngine, sink) -> tuple[Callable[[], None], str]:
-    """Put the frame loop alone on the first core, the helper and the recorder on the rest: left
-    to the scheduler, they were put on the loop's core and stalled it for ms at a time. Run the
-    loop and the helper under SCHED_FIFO, so that no ordinary process (the recorder included)
-    preempts them; both sleep between frames, so the rest of the system keeps its share (and
-    Linux caps real-time threads at 95 % of a core). Each step is taken if this system permits
-    it and skipped if not. Returns what undoes it here, and what was taken (``scheduling``)."""
-    undo: list[Callable[[], None]] = []
-    taken: list[str] = []
-    helper = getattr(getattr(engine, "worker", None), "proc", None)
-    if live.pin_cpus and hasattr(os, "sched_setaffinity"):
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) >= 2:
-            try:
-                for proc in (helper, sink):
-                    if proc is not None and proc.pid:
-                        os.sched_setaffinity(proc.pid, set(cpus[1:]))
-                os.sched_setaffinity(0, {cpus[0]})
-                undo.append(lambda: os.sched_setaffinity(0, set(cpus)))
-                taken.append("pinned")
-            except OSError:
-                pass
-    if live.realtime_priority > 0 and hasattr(os, "SCHED_FIFO"):
-        try:
-            before = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(live.realtime_priority))
-            undo.append(lambda: os.sched_setscheduler(0, before[0], before[1]))
-            if helper is not None and helper.pid:
-                os.sched_setscheduler(helper.pid, os.SCHED_FIFO, os.sched_param(live.realtime_priority))
-            taken.append(f"fifo:{live.realtime_priority}")
-        except OSError:
-            pass
-
-    def restore() -> None:
-        for step in reversed(undo):
-            try:
-                step()
-            except OSError:
-                pass
-    return restore, " ".join(taken) or "normal"
 
 
 def _flush(conn, batch: list) -> None:
