@@ -69,6 +69,8 @@ def schedule(live, helper, recorder) -> tuple[Callable[[], None], str]:
             undo.append(lambda: os.sched_setscheduler(0, before[0], before[1]))
             if helper is not None and helper.pid:
                 os.sched_setscheduler(helper.pid, os.SCHED_FIFO, os.sched_param(live.realtime_priority))
+                # Back to ordinary before it is stopped: its exit (freeing the model) takes 0.1 s.
+                undo.append(lambda: os.sched_setscheduler(helper.pid, os.SCHED_OTHER, os.sched_param(0)))
             taken.append(f"fifo:{live.realtime_priority}")
         except OSError:
             pass

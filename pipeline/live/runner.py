@@ -27,7 +27,6 @@ import collections
 import gc
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import signal
 import sys
@@ -164,10 +163,9 @@ class LiveSummary:
                 "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3), "record": self.record, "source": self.source}
 
 
-def rss_mb() -> float:
-    """Resident memory of this process and its children (the helper and sink), MB."""
+def rss_mb(pids: list[int]) -> float:
+    """Resident memory of these processes (live mode's: this one, the helper, the recorder), MB."""
     total = 0
-    pids = [os.getpid()] + [p.pid for p in mp.active_children()]
     for pid in pids:
         try:
             with open(f"/proc/{pid}/statm") as f:
@@ -269,9 +267,13 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     gc.collect()
     gc.freeze()
     q = SampleQueue(live.queue_frames)
+    # Live mode's own processes, both times (not whatever else this process has started).
+    live_pids = [os.getpid()] + [p.pid for p in (getattr(engine.worker, "proc", None), sink) if p is not None]
+    summary.rss_mb_start = rss_mb(live_pids)
     try:
         _loop(source, q, engine, conn, summary, live, session, stop, duration, on_status, event)
     finally:
+        summary.rss_mb_end = rss_mb(live_pids)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         sys.setswitchinterval(switch)
@@ -279,7 +281,6 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         unschedule()
         source.close()
         engine.close()
-        summary.rss_mb_end = rss_mb()
         try:
             conn.send(("end", {"frames": summary.frames, "skipped": summary.skipped, "dropped": summary.dropped,
                                "stopped_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}))
@@ -315,7 +316,6 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     last_status = started
     dropped_reported = 0
     last_solve_arrival = 0
-    summary.rss_mb_start = rss_mb()
     source.start(q.put)
 
     def raw(kind: str, stamp: int, values) -> None:
