@@ -69,14 +69,18 @@ def main(conn, config: SinkConfig) -> None:
     conn.send(("ready", sink.view_url))
     summary: dict = {}
     interrupted = ""
+    inbox: queue.Queue = queue.Queue(maxsize=INBOX_MESSAGES)
+    threading.Thread(target=_read_pipe, args=(conn, inbox), name="live-sink-pipe", daemon=True).start()
     try:
         while True:
-            if conn.poll(0.05):
-                try:
-                    message = conn.recv()
-                except (EOFError, OSError):
-                    interrupted = "the live process ended without a stop"
-                    break
+            try:
+                message = inbox.get(timeout=0.05)
+            except queue.Empty:
+                message = ()
+            if message is None:
+                interrupted = "the live process ended without a stop"
+                break
+            if message:
                 kind, body = message
                 if kind == "end":
                     summary = body
@@ -91,6 +95,27 @@ def main(conn, config: SinkConfig) -> None:
         conn.send(("closed", sink.counts()))
     except (OSError, ValueError):
         pass
+
+
+# Messages (batches of frames) read from the pipe and not yet handled. Beyond it the reader
+# waits, and so, once the pipe is full, do the frame loop's sends: memory stays bounded.
+INBOX_MESSAGES = 4000
+
+
+def _read_pipe(conn, inbox: queue.Queue) -> None:
+    """Drain the frame loop's pipe as fast as it fills. The journal's writes can wait for
+    hundreds of ms while the background fsync holds the file (at 400 frames/s the loop's sends
+    then stalled for up to 73 ms, at every flush); this thread keeps reading meanwhile. None
+    in the inbox: the pipe closed without an "end"."""
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            inbox.put(None)
+            return
+        inbox.put(message)
+        if message[0] == "end":
+            return
 
 
 class Sink:
