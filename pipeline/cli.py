@@ -7,6 +7,7 @@ and exit code 2; data goes to stdout, progress and status to stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -645,11 +646,14 @@ def cmd_bench_live(args) -> int:
     for name, params in runs:
         err.print(f"bench live {name}: {args.source} at rate {args.rate:g} for {args.duration:g} s "
                   f"({'matrices ahead in a helper process' if params.workers else 'one process, frame by frame'})")
-        # A probe on the last core, beside the run: whether the machine itself held a core.
-        with bench.WakeupProbe(cpu=max(os.sched_getaffinity(0))) as probe:
+        # A probe on each core, beside the run: whether the machine itself held a core. It
+        # runs below the loop's priority, so on the loop's core it also waits for the loop's
+        # frames (a few ms); a long wait there with none on the other core is the loop's own.
+        with contextlib.ExitStack() as stack:
+            probes = [stack.enter_context(bench.WakeupProbe(cpu)) for cpu in sorted(os.sched_getaffinity(0))]
             summary = run_live(args.source, session=_session_config(args.config), rate=args.rate,
                                duration=args.duration, live=params, stage_params=stage_params)
-        results[name] = {**summary.as_dict(), "machine_wakeups": probe.result}
+        results[name] = {**summary.as_dict(), "machine_wakeups": [p.result for p in probes]}
     report = dict(results["ours"])
     report.pop("record", None)
     report["rate"] = args.rate
@@ -668,8 +672,7 @@ def cmd_bench_live(args) -> int:
         p = "-" if r["p50_ms"] is None else f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms"
         out.print(f"  {label:26s} frames {r['frames']}  skipped {r['skipped']}  dropped {r['dropped']}  {p}  "
                   f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB  scheduling {r['scheduling']}")
-        m = r.get("machine_wakeups") or {}
-        if m:
+        for m in r.get("machine_wakeups") or []:
             out.print(f"  {'':26s} meanwhile on cpu {m['cpu']}: a 1 ms sleeper woke late by max {m['max_ms']:.1f} ms, "
                       f"{m['late_over_5ms']} times by more than 5 ms, {m['late_over_15ms']} by more than 15 ms")
     if "ratio_p99_baseline_over_ours" in report:

@@ -186,10 +186,11 @@ def test_bench_live_prints_the_interface_json(session_recording):
     assert report["frames"] == 400
     assert 0 < report["p50_ms"] <= report["p99_ms"] <= report["max_ms"]
     assert report["rss_mb_end"] > 100
-    # The probe beside it measured the same stretch of time, on the last core.
-    probe = report["machine_wakeups"]
-    assert probe["cpu"] == max(os.sched_getaffinity(0)) and probe["wakeups"] > 500
-    assert 0 < probe["p50_ms"] <= probe["max_ms"]
+    # The probes beside it measured the same stretch of time, one on each core.
+    probes = report["machine_wakeups"]
+    assert [p["cpu"] for p in probes] == sorted(os.sched_getaffinity(0))
+    for probe in probes:
+        assert probe["wakeups"] > 500 and 0 < probe["p50_ms"] <= probe["max_ms"]
     # What scheduling it could take is reported, not assumed.
     assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10", "cpu_latency:0"}
 
