@@ -30,8 +30,8 @@ FLANGE = np.array([0.0, 0.0, 0.035])
 LIMITS = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])
 
 
-def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation about a unit axis (Rodrigues)."""
+def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
     x, y, z = axis
     c, s = math.cos(angle), math.sin(angle)
     C = 1.0 - c
@@ -45,7 +45,7 @@ def forward(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p, R = np.zeros(3), np.eye(3)
     for origin, axis, angle in zip(ORIGINS, AXES, q):
         p = p + R @ origin
-        R = R @ _rot(axis, float(angle))
+        R = R @ axis_rotation(axis, float(angle))
     return p + R @ FLANGE, R
 
 
@@ -58,7 +58,7 @@ def jacobian(q: np.ndarray) -> np.ndarray:
         p = p + R @ origin
         points.append(p.copy())
         axes.append(R @ axis)
-        R = R @ _rot(axis, float(angle))
+        R = R @ axis_rotation(axis, float(angle))
     tip = p + R @ FLANGE
     J = np.empty((6, 7))
     for i, (pi, zi) in enumerate(zip(points, axes)):

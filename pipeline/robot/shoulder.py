@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 
 from .. import model
 from ..strain_tables import GH_COORDINATES
-from .iiwa import rotation_error
+from .iiwa import axis_rotation, rotation_error
 
 
 NEWTON_TOL = 1e-10  # rad of remaining rotation error (6e-9 deg)
@@ -85,7 +85,7 @@ class Glenohumeral:
         for x in rng.uniform(self.ranges[:, 0], self.ranges[:, 1], size=(40, 3)):
             R = A
             for axis, angle in zip(axes, x):
-                R = R @ _axis_rotation(axis, float(angle))
+                R = R @ axis_rotation(axis, float(angle))
             if np.max(np.abs(R @ B - self._opensim_rotation(x))) > 1e-12:
                 return None
         return chain
@@ -102,7 +102,7 @@ class Glenohumeral:
             A, axes, B = self._chain
             R = A
             for axis, angle in zip(axes, gh_rad):
-                R = R @ _axis_rotation(axis, float(angle))
+                R = R @ axis_rotation(axis, float(angle))
             return R @ B
         return self._opensim_rotation(gh_rad)
 
@@ -189,16 +189,6 @@ def _rotation_of(transform) -> np.ndarray:
     # The transform stays referenced while its rotation is read (R() is a view into it).
     m = transform.R().asMat33()
     return np.array([[m.get(i, j) for j in range(3)] for i in range(3)])
-
-
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
-    x, y, z = axis
-    c, s = math.cos(angle), math.sin(angle)
-    v = 1.0 - c
-    return np.array([[c + x * x * v, x * y * v - z * s, x * z * v + y * s],
-                     [y * x * v + z * s, c + y * y * v, y * z * v - x * s],
-                     [z * x * v - y * s, z * y * v + x * s, c + z * z * v]])
 
 
 def _vec(v) -> np.ndarray:
