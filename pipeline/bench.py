@@ -20,6 +20,7 @@ import numpy as np
 
 from . import data, model
 from .channel import Channel
+from .latency import LatencyStats
 from .recording import Recording
 
 
@@ -182,9 +183,7 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
             scheduling.append(f"fifo:{realtime_priority}")
         except (OSError, AttributeError):
             pass
-    bin_ms = 0.01
-    counts = np.zeros(200_000, dtype=np.int64)  # 0.01 ms bins to 2 s
-    n, worst = 0, 0.0
+    late = LatencyStats()
     sleep_ns = int(sleep_s * 1e9)
     end = time.monotonic_ns() + int(duration_s * 1e9)
     while True:
@@ -192,17 +191,10 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
         if target > end or (stop is not None and stop.is_set()):
             break
         time.sleep(sleep_s)
-        late_ms = (time.monotonic_ns() - target) / 1e6
-        counts[min(int(late_ms / bin_ms), len(counts) - 1)] += 1
-        worst = max(worst, late_ms)
-        n += 1
-    cumulative = np.cumsum(counts)
-
-    def percentile(p: float) -> float:
-        return min((int(np.searchsorted(cumulative, p / 100.0 * n)) + 0.5) * bin_ms, worst)
-
-    over = {f"late_over_{t}ms": int(n - cumulative[int(t / bin_ms) - 1]) for t in (5, 15)}
-    conn.send({"cpu": cpu, "wakeups": n, "p50_ms": percentile(50), "p99_ms": percentile(99), "max_ms": worst, **over,
+        late.add((time.monotonic_ns() - target) / 1e6)
+    over = {f"late_over_{t}ms": late.count_at_least(t) for t in (5, 15)}
+    conn.send({"cpu": cpu, "wakeups": late.n, "p50_ms": late.percentile(50), "p99_ms": late.percentile(99),
+               "max_ms": late.max, **over,
                "scheduling": " ".join(scheduling) or "normal"})
 
 
