@@ -173,8 +173,7 @@ class LiveEngine:
         """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
         policy). ``predict_next``: have the helper start on the next frame's matrices."""
         q_raw = self.kin(joints)
-        if self.kin.worst_rotation_deg > 1.0 or self.kin.worst_elbow_m > kin_stage.ROBOT_ELBOW_TOLERANCE_M:
-            self.kin.check()
+        self.kin.check()
         q, qd, qdd = self.filter(q_raw)
         source = self.params.forces.source
         if wrench is not None and source in ("auto", "wrench"):

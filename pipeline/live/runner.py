@@ -181,11 +181,14 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     if viewer not in ("spawn", "web", "none"):
         raise PipelineError(f"option --viewer {viewer}: expected spawn, web or none")
     stage_params.check()
+    if record is not None and Path(record).exists():  # before seconds of model loading, not after
+        raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
     event = on_event or (lambda text: None)
     trial = record.stem if record else "live"
     source = open_source(source_spec, session, rate, duration, live.rate_hz, trial)
     meta = dict(source.meta)
-    meta.setdefault("model_sha256", model.sha256_file(data.path(meta["model_file"])))
+    if "model_sha256" not in meta:
+        meta["model_sha256"] = model.sha256_file(data.path(meta["model_file"]))
     session = Session.from_dict(json.loads(meta["session"]))
     rate_hz = live.rate_hz or source.rate_hz
     tables = resources.provide("strain_tables", meta)
@@ -197,9 +200,6 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         record = Path(tmp_dir.name) / "live.mcap"
         finish = False
     record = Path(record)
-    if record.exists():
-        engine.close()
-        raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
     summary.record = str(record)
     fd = engine.fd
     info = model.info(data.path(meta["model_file"]))
@@ -207,8 +207,9 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
                                 tables, stage_params, torque=source.has_torque, wrench=source.has_wrench)
     params = {"rate": rate, **engine.provenance_params()}
     digest = params_digest(params)
+    version = code_version()  # once: the journal and the finished recording say the same
     live_meta = {"source": source_spec, "rate": repr(rate), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "params": json.dumps(params, sort_keys=True, default=str), "code_version": code_version(),
+                 "params": json.dumps(params, sort_keys=True, default=str), "code_version": version,
                  "group_delay_s_at_1hz": repr(engine.group_delay_s)}
     from .sink import SinkConfig, main as sink_main
 
@@ -272,7 +273,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         from .journal import finish as finish_journal
 
         event(f"finishing {record}")
-        finish_journal(record, code_version(), params, digest)
+        finish_journal(record, version, params, digest)
     if tmp_dir is not None:
         tmp_dir.cleanup()
     return summary

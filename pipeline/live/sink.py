@@ -212,10 +212,11 @@ class Sink:
                 # A skipped frame shows the map of the latest solved activations.
                 maps_stage.map_layer(self.tables, gh_deg[i, 2], self.latest_activation, c.path_model,
                                      self.thresholds, self.maps, self.unsafe[0])
-                j.write(live_topic("/maps/strain"), t_ns, self.maps.astype(np.float64))
+                layer = self.maps.astype(np.float64)
+                j.write(live_topic("/maps/strain"), t_ns, layer)
                 j.write(live_topic("/maps/unsafe"), t_ns, self.unsafe)
                 map_times.append(t_ns)
-                map_rows.append(self.maps.astype(np.float64))
+                map_rows.append(layer)
                 self.map_count += 1
         if self.view is not None:
             # The viewer gets batches at view_hz: each call is tens of chunks (an entity each).

@@ -80,15 +80,12 @@ class Glenohumeral:
                 return None
         A = _rotation_of(joint.getParentFrame().getTransformInGround(self.state))
         B = _rotation_of(joint.getChildFrame().findTransformInBaseFrame()).T
-        chain = (A, axes, B)
+        self._chain = (A, axes, B)
         rng = np.random.default_rng(0)
         for x in rng.uniform(self.ranges[:, 0], self.ranges[:, 1], size=(40, 3)):
-            R = A
-            for axis, angle in zip(axes, x):
-                R = R @ axis_rotation(axis, float(angle))
-            if np.max(np.abs(R @ B - self._opensim_rotation(x))) > 1e-12:
+            if np.max(np.abs(self.humerus_rotation(x) - self._opensim_rotation(x))) > 1e-12:
                 return None
-        return chain
+        return self._chain
 
     def _station_in_ground(self, station: np.ndarray) -> np.ndarray:
         return _vec(self.humerus.findStationLocationInGround(self.state, self._vec3(station)))

@@ -165,32 +165,43 @@ class FrameDynamics:
         self.elbow_axes = np.column_stack([x, np.cross(z, x), z])  # columns x_el, y_el, z_el
         self._elbow_station = self.osim.Vec3(*elbow)
 
-    def elbow_wrench_in_ground(self, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(force, torque) in ground of the elbow-frame wrench (force_y, force_z, torque_x)."""
-        R = self.model.getBodySet().get("humerus").getTransformInGround(self.state).R()
-        R = np.array([[R.get(i, j) for j in range(3)] for i in range(3)])
-        axes = R @ self.elbow_axes
+    def elbow_wrench_in_ground(self, wrench: np.ndarray, axes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(force, torque) in ground of the elbow-frame wrench (force_y, force_z, torque_x);
+        ``axes``: the elbow frame's axes in ground, when already known for this pose."""
+        axes = self._elbow_axes_in_ground() if axes is None else axes
         return wrench[0] * axes[:, 1] + wrench[1] * axes[:, 2], wrench[2] * axes[:, 0]
 
     def elbow_wrench_effect(self, wrench: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Change of (udot_0, F_0) when the elbow wrench acts on the humerus: both are affine in
         the applied generalized forces, tau = J_elbow^T [torque; force] (Simbody frame Jacobian)."""
-        s, matter = self.state, self.matter
-        force, torque = self.elbow_wrench_in_ground(np.asarray(wrench, dtype=float))
-        matter.calcFrameJacobian(s, self.humerus_index, self._elbow_station, self._J)
-        tau = self._J.to_numpy().T @ np.concatenate([torque, force])
-        P, J_distal = self._frame_operators()
-        dudot = P @ tau
-        # Newton for the distal bodies: the external force is one more applied force on them.
-        dF = -(J_distal @ dudot) + force
-        return dudot[self.u_index], dF
+        return self._wrench_effect(self.elbow_wrench_in_ground(np.asarray(wrench, dtype=float)), *self._elbow_operators())
 
     def elbow_wrench_basis(self) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`elbow_wrench_effect` of each unit elbow-frame component (force_y, force_z,
         torque_x) as columns, (17, 3) and (3, 3): the effect is linear in the wrench, so a frame's
-        matrices can be built before its wrench is known."""
-        cols = [self.elbow_wrench_effect(e) for e in np.eye(3)]
+        matrices can be built before its wrench is known. The pose's axes and operators are
+        taken once for the three."""
+        axes, operators = self._elbow_axes_in_ground(), self._elbow_operators()
+        cols = [self._wrench_effect(self.elbow_wrench_in_ground(e, axes), *operators) for e in np.eye(3)]
         return np.column_stack([c[0] for c in cols]), np.column_stack([c[1] for c in cols])
+
+    def _elbow_axes_in_ground(self) -> np.ndarray:
+        R = self.model.getBodySet().get("humerus").getTransformInGround(self.state).R()
+        R = np.array([[R.get(i, j) for j in range(3)] for i in range(3)])
+        return R @ self.elbow_axes
+
+    def _elbow_operators(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """J_elbow^T, P and J_distal of the current pose."""
+        self.matter.calcFrameJacobian(self.state, self.humerus_index, self._elbow_station, self._J)
+        Jt = self._J.to_numpy().T
+        return (Jt, *self._frame_operators())
+
+    def _wrench_effect(self, force_torque, Jt: np.ndarray, P: np.ndarray, J_distal: np.ndarray):
+        force, torque = force_torque
+        dudot = P @ (Jt @ np.concatenate([torque, force]))
+        # Newton for the distal bodies: the external force is one more applied force on them.
+        dF = -(J_distal @ dudot) + force
+        return dudot[self.u_index], dF
 
     def _frame_operators(self) -> tuple[np.ndarray, np.ndarray]:
         """The constrained response operator P and the distal bodies' mass-weighted COM Jacobian

@@ -150,8 +150,7 @@ def _ahead_worker(conn, model_file: str, sha256: str | None, shm_name: str, layo
                 break
             try:
                 fd.set_frame(float(views["t"][0]), views["q"], views["qd"])
-                skeleton = fd.skeleton_part()
-                parts = (*fd.combine(skeleton, fd.muscle_part()), *fd.elbow_wrench_basis(), fd.glenoid_axis())
+                parts = (*fd.fast_matrices(), *fd.elbow_wrench_basis(), fd.glenoid_axis())
                 for name, value in zip(AHEAD_OUTPUTS, parts):
                     views[name][...] = value
                 conn.send_bytes(b"ok")
