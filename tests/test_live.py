@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -15,8 +16,10 @@ import pytest
 
 from pipeline import runner
 from pipeline.channel import Channel
-from pipeline.live.engine import LiveParams
+from pipeline import resources
+from pipeline.live.engine import LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
+from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create
 from stages import registry
 
@@ -78,6 +81,53 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
     # far less than the tolerance (the comparison above includes those frames).
     ahead = frames.column("matrices_ahead") > 0
     assert ahead.mean() > 0.9 and np.nanmax(frames.column("prediction_error")[ahead]) < 1e-8
+
+
+def test_a_held_helper_never_holds_the_frame_loop(session_recording):
+    """The helper's core held (here the helper is stopped, SIGSTOP, for 100 frames): the loop
+    builds each frame's matrices itself, after waiting at most ``helper_wait_ms`` once, and
+    takes the helper's matrices again once it runs. The numbers are the same either way."""
+    _, rec_path = session_recording
+    src = ReplaySource(rec_path)
+    meta = dict(src.meta)
+    tables = resources.provide("strain_tables", meta)
+    live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w), src.rate_hz, tables) for w in (1, 0))
+    helper = live.worker.proc.pid
+    rows, wrench, t0 = [], None, src.samples[0][0]
+    # Should the loop wait for the stopped helper after all, this frees it, and the frame's
+    # time shows it.
+    release = threading.Timer(30.0, lambda: os.kill(helper, signal.SIGCONT))
+    try:
+        for t, _, kind, values in src.samples:
+            if kind == "wrench":
+                wrench = values
+            if kind != "joint_states":
+                continue
+            if len(rows) == 100:
+                os.kill(helper, signal.SIGSTOP)
+                release.start()
+            elif len(rows) == 200:
+                os.kill(helper, signal.SIGCONT)
+            elif len(rows) == 300:
+                break
+            start = time.monotonic()
+            r = live.frame((t - t0) / 1e9, values, wrench, None)
+            took = time.monotonic() - start
+            ref = alone.frame((t - t0) / 1e9, values, wrench, None)
+            rows.append((r.ahead, r.helper_late, took, r.x, ref.x))
+    finally:
+        release.cancel()
+        os.kill(helper, signal.SIGCONT)
+        live.close()
+        alone.close()
+    ahead = np.array([r[0] for r in rows])
+    late = np.array([r[1] for r in rows])
+    took = np.array([r[2] for r in rows])
+    assert ahead[:100].sum() > 90 and ahead[210:].mean() > 0.9
+    # Held: one frame found the helper late, and no frame waited for it.
+    assert late[100:200].sum() == 1 and ahead[101:200].sum() == 0 and took[100:200].max() < 1.0
+    diff = np.abs(np.array([r[3] for r in rows]) - np.array([r[4] for r in rows]))
+    assert np.isfinite(diff).all() and np.median(diff) < 1e-7 and diff.max() < 1e-3
 
 
 def test_validate_live_reports_what_causality_costs(session_recording, tmp_path):

@@ -29,8 +29,8 @@ WRENCH_NAMES = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque
 PREFIX = "/live"
 FRAMES = "/live/frames"
 FRAME_NAMES = ("latency", "waited", "queue", "skipped", "dropped_before", "source_gap", "matrices_ahead",
-               "prediction_error")
-FRAME_UNITS = ("ms", "ms", "count", "flag", "count", "s", "flag", "rad")
+               "prediction_error", "helper_late")
+FRAME_UNITS = ("ms", "ms", "count", "flag", "count", "s", "flag", "rad", "flag")
 
 
 @dataclass(frozen=True)
@@ -97,5 +97,6 @@ def specs(coordinates: tuple[str, ...], coordinate_units: tuple[str, ...], actua
     out.append(Spec(FRAMES, "pipeline.LiveFrame", FRAME_NAMES, FRAME_UNITS,
                     {**rate, "description": "per frame: latency from arrival to result, wait in the queue, frames "
                                             "waiting, skipped muscle solve, frames dropped before it, source silence, "
-                                            "matrices built ahead from the predicted pose, and that prediction's error"}))
+                                            "matrices built ahead from the predicted pose, that prediction's error, and "
+                                            "the helper late with them (built here)"}))
     return out

@@ -58,6 +58,7 @@ class LiveParams:
     view_hz: float = 20.0  # 3-D scene and maps in the live viewer
     workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
     prediction_tol_rad: float = 1e-8  # predicted pose this close (and its speeds 300x this, rad/s): matrices used
+    helper_wait_ms: float = 1.0  # the helper's matrices not in this long after the frame needs them: built here
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
     realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
@@ -103,6 +104,7 @@ class FrameResult:
     status: np.ndarray | None = None  # solver status row
     strain: np.ndarray | None = None  # tendon strain of the 8 rotator-cuff elements (%)
     ahead: bool = False  # matrices built ahead by the helper from the predicted pose
+    helper_late: bool = False  # the helper had not built them in time; built here instead
 
 
 class LiveEngine:
@@ -183,7 +185,7 @@ class LiveEngine:
         else:
             elbow = self._zero_wrench
         result = FrameResult(q, elbow)
-        mats = self._matrices_ahead(t_s, q, qd, elbow) if solve else None
+        mats = self._matrices_ahead(t_s, q, qd, elbow, result) if solve else None
         if not solve:
             self._drop_prediction()
         result.ahead = mats is not None
@@ -211,8 +213,9 @@ class LiveEngine:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.
         self._prediction = None
 
-    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray):
-        """The frame's matrices from the prediction, if it predicted this pose (else None)."""
+    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray, result: FrameResult):
+        """The frame's matrices from the prediction, if it predicted this pose and the helper has
+        them within ``helper_wait_ms`` (else None, and ``result.helper_late`` says which)."""
         pred = self._prediction
         if pred is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
             self._drop_prediction()
@@ -222,8 +225,17 @@ class LiveEngine:
         if self.prediction_error > tol or np.max(np.abs(qd - pred[2])) > 300.0 * tol:
             self._drop_prediction()
             return None
-        udot0, A_acc, F0, A_f, E_udot, E_F, axis = self.worker.result()
+        # Never wait long for the other core. On this VM it is sometimes held for 10-80 ms (the
+        # helper's 1.3 ms job then takes that long in its own CPU time, with no fault or switch
+        # in the guest); the loop waiting for it was every stall of over 20 ms seen in 60 s runs.
+        # Built here instead, a frame costs ~3 ms more; while the helper is busy no new
+        # prediction is submitted, so only this frame waits.
+        got = self.worker.result(self.live.helper_wait_ms / 1e3)
         self._prediction = None
+        if got is None:
+            result.helper_late = True
+            return None
+        udot0, A_acc, F0, A_f, E_udot, E_F, axis = got
         return rmr_stage.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
 
     def provenance_params(self) -> dict:

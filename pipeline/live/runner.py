@@ -119,6 +119,7 @@ class LiveSummary:
     frames: int = 0
     solved: int = 0
     ahead: int = 0  # solved frames whose matrices the helper built ahead
+    helper_late: int = 0  # solved frames whose matrices the helper had not built in time
     skipped: int = 0
     dropped: int = 0
     out_of_order: int = 0
@@ -138,7 +139,7 @@ class LiveSummary:
         return {"frames": self.frames, "skipped": self.skipped,
                 "p50_ms": lat.percentile(50), "p99_ms": lat.percentile(99), "max_ms": lat.max if lat.n else None,
                 "rss_mb_start": round(self.rss_mb_start, 1), "rss_mb_end": round(self.rss_mb_end, 1),
-                "solved": self.solved, "matrices_ahead": self.ahead, "dropped": self.dropped, "out_of_order": self.out_of_order,
+                "solved": self.solved, "matrices_ahead": self.ahead, "helper_late": self.helper_late, "dropped": self.dropped, "out_of_order": self.out_of_order,
                 "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3), "record": self.record, "source": self.source}
 
 
@@ -409,12 +410,14 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
             last_solve_arrival = arrival
             summary.solved += 1
             summary.ahead += int(result.ahead)
+            summary.helper_late += int(result.helper_late)
             summary.latency.add(latency)
         else:
             summary.skipped += 1
         summary.dropped = q.dropped_frames
         stats = np.array([latency, waited / 1e6, waiting, 0.0 if solve else 1.0, dropped_now, pending_gap,
-                          1.0 if result.ahead else 0.0, engine.prediction_error if result.ahead else np.nan])
+                          1.0 if result.ahead else 0.0, engine.prediction_error if result.ahead else np.nan,
+                          1.0 if result.helper_late else 0.0])
         dropped_reported = q.dropped_frames
         pending_gap = 0.0
         batch.append(("frame", stamp - t0_ns, result, stats))

@@ -212,8 +212,11 @@ class AheadWorker:
         self.conn.send_bytes(b"go")
         self.pending = True
 
-    def result(self) -> tuple[np.ndarray, ...]:
-        """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused)."""
+    def result(self, timeout_s: float | None = None) -> tuple[np.ndarray, ...] | None:
+        """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused), or None
+        if they are not in within ``timeout_s`` (still pending: the next submit collects them)."""
+        if timeout_s is not None and not self.conn.poll(timeout_s):
+            return None
         reply = self.conn.recv_bytes()
         self.pending = False
         if reply != b"ok":
