@@ -184,6 +184,7 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
         except (OSError, AttributeError):
             pass
     late = LatencyStats()
+    held = []  # (when it should have woken, s on the monotonic clock; how late, ms), over HELD_MS
     sleep_ns = int(sleep_s * 1e9)
     end = time.monotonic_ns() + int(duration_s * 1e9)
     while True:
@@ -191,11 +192,47 @@ def _wakeup_probe(conn, cpu: int, duration_s: float, realtime_priority: int, sle
         if target > end or (stop is not None and stop.is_set()):
             break
         time.sleep(sleep_s)
-        late.add((time.monotonic_ns() - target) / 1e6)
+        ms = (time.monotonic_ns() - target) / 1e6
+        late.add(ms)
+        if ms > HELD_MS and len(held) < MAX_HELD:
+            held.append((target / 1e9, ms))
     over = {f"late_over_{t}ms": late.count_at_least(t) for t in (5, 15)}
     conn.send({"cpu": cpu, "wakeups": late.n, "p50_ms": late.percentile(50), "p99_ms": late.percentile(99),
                "max_ms": late.max, **over,
-               "scheduling": " ".join(scheduling) or "normal"})
+               "scheduling": " ".join(scheduling) or "normal", "held": held})
+
+
+# A wake-up later than this counts as the core held from the probe (at the top priority, only
+# interrupts with the core's interrupts off, or the host not running the vCPU, hold it).
+HELD_MS = 0.5
+MAX_HELD = 50_000
+
+
+def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, gap_s: float = 0.05) -> list[dict]:
+    """Each stall of a live run (its slow or skipped frames, no more than ``gap_s`` apart) with
+    how long each core's probe was held meanwhile: a core held for most of a stall was the
+    machine's doing, not the loop's. ``slow_frames``: (arrival s, latency ms, skipped) as
+    :class:`~pipeline.live.runner.LiveSummary` keeps them; ``probes``: :class:`WakeupProbe`
+    results; ``t0_s``: where each stall's ``t_s`` counts from."""
+    groups: list[list] = []
+    for frame in sorted(slow_frames):
+        if groups and frame[0] - groups[-1][-1][0] <= gap_s:
+            groups[-1].append(frame)
+        else:
+            groups.append([frame])
+    out = []
+    for g in groups:
+        start = g[0][0]
+        end = max(a + lat / 1e3 for a, lat, _ in g)
+        held = {}
+        for p in probes:
+            # A wake-up due in the window, or due before it and still held when it began.
+            held[p["cpu"]] = round(sum(min(t + ms / 1e3, end) - max(t, start) for t, ms in p.get("held", [])
+                                       if t < end and t + ms / 1e3 > start) * 1e3, 1)
+        out.append({"t_s": round(start - t0_s, 3), "length_ms": round((end - start) * 1e3, 1),
+                    "max_ms": round(max(lat for _, lat, _ in g), 1), "frames": len(g),
+                    "skipped": sum(1 for *_, skipped in g if skipped), "cpu_held_ms": held})
+    return out
 
 
 def wakeups(duration_s: float, realtime_priority: int = 10, cpu_latency_us: int = -1, sleep_s: float = 0.001) -> dict:
@@ -226,18 +263,20 @@ def _wakeups(processes, duration_s: float, realtime_priority: int, sleep_s: floa
         procs.append(proc)
     results = []
     for parent, proc in zip(pipes, procs):
-        results.append(parent.recv() if parent.poll(duration_s + 60) else {"error": "no result"})
+        result = parent.recv() if parent.poll(duration_s + 60) else {"error": "no result"}
+        result.pop("held", None)  # for lining up with a live run's stalls; here only its count matters
+        results.append(result)
         proc.join(timeout=5)
     return {"duration_s": duration_s, "sleep_ms": sleep_s * 1e3, "cpus": results}
 
 
 class WakeupProbe:
     """:func:`wakeups`' probe on one core for as long as a ``with`` block runs: beside a live
-    run, it tells whether a latency spike came with the machine holding the other core too.
-    Its priority sits below the live loop's and helper's (it must not delay them) and above
-    every ordinary process."""
+    run, it tells whether the machine held a core while a frame was late. Its priority must be
+    above the live loop's and helper's, so that it waits for nothing of ours; its cost to them
+    is a wake-up a millisecond (a few microseconds each)."""
 
-    def __init__(self, cpu: int, realtime_priority: int = 5, sleep_s: float = 0.001):
+    def __init__(self, cpu: int, realtime_priority: int, sleep_s: float = 0.001):
         self.cpu, self.priority, self.sleep_s = cpu, realtime_priority, sleep_s
         self.result: dict = {}
 

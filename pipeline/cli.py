@@ -646,14 +646,18 @@ def cmd_bench_live(args) -> int:
     for name, params in runs:
         err.print(f"bench live {name}: {args.source} at rate {args.rate:g} for {args.duration:g} s "
                   f"({'matrices ahead in a helper process' if params.workers else 'one process, frame by frame'})")
-        # A probe on each core, beside the run: whether the machine itself held a core. It
-        # runs below the loop's priority, so on the loop's core it also waits for the loop's
-        # frames (a few ms); a long wait there with none on the other core is the loop's own.
+        # A probe on each core, beside the run, above our priorities: when a stall came, was
+        # a core held by the machine (the VM's host, interrupts) rather than by us?
+        priority = max(live.realtime_priority, 10) + 1
         with contextlib.ExitStack() as stack:
-            probes = [stack.enter_context(bench.WakeupProbe(cpu)) for cpu in sorted(os.sched_getaffinity(0))]
+            probes = [stack.enter_context(bench.WakeupProbe(cpu, priority)) for cpu in sorted(os.sched_getaffinity(0))]
             summary = run_live(args.source, session=_session_config(args.config), rate=args.rate,
                                duration=args.duration, live=params, stage_params=stage_params)
-        results[name] = {**summary.as_dict(), "machine_wakeups": [p.result for p in probes]}
+        wakeups = [p.result for p in probes]
+        stalls = bench.attribute_stalls(summary.slow_frames, wakeups, summary.started_s)
+        for w in wakeups:
+            w.pop("held", None)
+        results[name] = {**summary.as_dict(), "machine_wakeups": wakeups, "stalls": stalls}
     report = dict(results["ours"])
     report.pop("record", None)
     report["rate"] = args.rate
@@ -675,6 +679,11 @@ def cmd_bench_live(args) -> int:
         for m in r.get("machine_wakeups") or []:
             out.print(f"  {'':26s} meanwhile on cpu {m['cpu']}: a 1 ms sleeper woke late by max {m['max_ms']:.1f} ms, "
                       f"{m['late_over_5ms']} times by more than 5 ms, {m['late_over_15ms']} by more than 15 ms")
+        for st in r.get("stalls") or []:
+            if st["max_ms"] > 20 or st["skipped"]:
+                held = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in st["cpu_held_ms"].items())
+                out.print(f"  {'':26s} stall at {st['t_s']:.2f} s: {st['length_ms']:.0f} ms, max latency {st['max_ms']:.0f} ms, "
+                          f"{st['skipped']} skipped; the machine held {held} of it")
     if "ratio_p99_baseline_over_ours" in report:
         out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
     return 0

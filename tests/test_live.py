@@ -14,9 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import runner
+from pipeline import bench, resources, runner
 from pipeline.channel import Channel
-from pipeline import resources
 from pipeline.live.engine import LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
@@ -85,7 +84,7 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
 
 def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     """The helper's core held (here the helper is stopped, SIGSTOP, for 100 frames): the loop
-    builds each frame's matrices itself, after waiting at most ``helper_wait_ms`` once, and
+    builds each frame's matrices itself, once ``helper_deadline_ms`` has passed, and
     takes the helper's matrices again once it runs. The numbers are the same either way."""
     _, rec_path = session_recording
     src = ReplaySource(rec_path)
@@ -241,8 +240,40 @@ def test_bench_live_prints_the_interface_json(session_recording):
     assert [p["cpu"] for p in probes] == sorted(os.sched_getaffinity(0))
     for probe in probes:
         assert probe["wakeups"] > 500 and 0 < probe["p50_ms"] <= probe["max_ms"]
+    for stall in report["stalls"]:  # slow or skipped frames, each with the cores' held time
+        assert stall["frames"] >= 1 and stall["max_ms"] > 0 and set(stall["cpu_held_ms"]) == {str(p["cpu"]) for p in probes}
     # What scheduling it could take is reported, not assumed.
     assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10", "cpu_latency:0"}
+
+
+def test_stalls_are_lined_up_with_the_time_each_core_was_held():
+    # Frames arriving at 1.000, 1.010 and 1.030 s and done 30, 20 and 10 ms later: one stall,
+    # 1.000-1.040 s. A wake-up of cpu 0 due at 0.995 s came 25 ms late: held 1.000-1.020 of it.
+    # cpu 1's 3 ms at 1.5 s is in neither stall; the frame at 2.0 s is a stall of its own.
+    slow = [(1.010, 20.0, False), (1.000, 30.0, False), (1.030, 10.0, True), (2.000, 12.0, False)]
+    probes = [{"cpu": 0, "held": [(0.995, 25.0)]}, {"cpu": 1, "held": [(1.5, 3.0)]}]
+    first, second = bench.attribute_stalls(slow, probes, t0_s=0.5)
+    assert first["t_s"] == 0.5 and first["length_ms"] == 40.0 and first["max_ms"] == 30.0
+    assert first["frames"] == 3 and first["skipped"] == 1 and first["cpu_held_ms"] == {0: 20.0, 1: 0.0}
+    assert second["t_s"] == 1.5 and second["length_ms"] == 12.0 and second["cpu_held_ms"] == {0: 0.0, 1: 0.0}
+
+
+def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages():
+    from pipeline.live.sink import Inbox
+
+    inbox = Inbox(max_items=100)
+    inbox.put(("batch", [("frame",)] * 60))
+    inbox.put(("batch", [("frame",)] * 40))  # 100 items in two messages: full
+    third = threading.Thread(target=inbox.put, args=(("batch", [("frame",)] * 5),), daemon=True)
+    third.start()
+    third.join(0.2)
+    assert third.is_alive() and inbox.items == 100  # the reader waits (and so, then, the loop)
+    assert len(inbox.get(timeout_s=1.0)[1]) == 60
+    third.join(1.0)
+    assert not third.is_alive() and inbox.items == 45
+    assert len(inbox.get(1.0)[1]) == 40 and len(inbox.get(1.0)[1]) == 5 and inbox.get(0.01) == ()
+    inbox.put(None)
+    assert inbox.get(1.0) is None  # the pipe's end
 
 
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):

@@ -30,6 +30,7 @@ the muscle solve does not (the next solved frame's activation bounds span the ga
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,7 +59,7 @@ class LiveParams:
     view_hz: float = 20.0  # 3-D scene and maps in the live viewer
     workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
     prediction_tol_rad: float = 1e-8  # predicted pose this close (and its speeds 300x this, rad/s): matrices used
-    helper_wait_ms: float = 1.0  # the helper's matrices not in this long after the frame needs them: built here
+    helper_deadline_ms: float = 4.0  # the helper's matrices not in this long after they were asked for: built here
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
     realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
@@ -215,7 +216,8 @@ class LiveEngine:
 
     def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray, result: FrameResult):
         """The frame's matrices from the prediction, if it predicted this pose and the helper has
-        them within ``helper_wait_ms`` (else None, and ``result.helper_late`` says which)."""
+        them within ``helper_deadline_ms`` of the request (else None; ``result.helper_late``
+        says which)."""
         pred = self._prediction
         if pred is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
             self._drop_prediction()
@@ -225,12 +227,15 @@ class LiveEngine:
         if self.prediction_error > tol or np.max(np.abs(qd - pred[2])) > 300.0 * tol:
             self._drop_prediction()
             return None
-        # Never wait long for the other core. On this VM it is sometimes held for 10-80 ms (the
+        # Never wait long for the other core. On this VM it is sometimes held for 10-100 ms (the
         # helper's 1.3 ms job then takes that long in its own CPU time, with no fault or switch
-        # in the guest); the loop waiting for it was every stall of over 20 ms seen in 60 s runs.
-        # Built here instead, a frame costs ~3 ms more; while the helper is busy no new
-        # prediction is submitted, so only this frame waits.
-        got = self.worker.result(self.live.helper_wait_ms / 1e3)
+        # in the guest), and the loop waiting for it was most stalls of over 20 ms in 60 s runs.
+        # The deadline counts from the request, about 3 jobs' time: a helper that late is held,
+        # while one asked moments ago (frames back to back, at rate 2) is worth waiting for, as
+        # building the matrices here costs ~3 ms. While the helper is busy no new prediction is
+        # submitted, so only this frame waits.
+        left_ns = self.worker.submitted_ns + int(self.live.helper_deadline_ms * 1e6) - time.monotonic_ns()
+        got = self.worker.result(max(left_ns, 0) / 1e9)
         self._prediction = None
         if got is None:
             result.helper_late = True

@@ -50,6 +50,8 @@ from . import realtime
 from .engine import LiveEngine, LiveParams, StageParams
 
 LIVE_VERSION = "1"
+SLOW_FRAME_MS = 10.0
+MAX_SLOW_FRAMES = 10_000
 
 
 class SampleQueue:
@@ -133,6 +135,10 @@ class LiveSummary:
     view_url: str = ""
     scheduling: str = ""  # what realtime.schedule could take: pinned, fifo:P, cpu_latency:US, or normal
     sink: dict = field(default_factory=dict)
+    # Frames slower than SLOW_FRAME_MS or skipped, as (arrival, s on the monotonic clock;
+    # latency, ms; skipped): what `bench live` lines up with its probes of the cores.
+    slow_frames: list = field(default_factory=list)
+    started_s: float = 0.0  # when the loop started, s on the monotonic clock
 
     def as_dict(self) -> dict:
         lat = self.latency
@@ -293,7 +299,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     wrench_expected = source.has_wrench
     max_gap_ns = session.max_gap_s * 1e9
     max_lag_ns = live.max_lag_ms * 1e6
-    started = time.monotonic()
+    started = summary.started_s = time.monotonic()
     last_status = started
     dropped_reported = 0
     last_solve_arrival = 0
@@ -414,6 +420,8 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
             summary.latency.add(latency)
         else:
             summary.skipped += 1
+        if (latency > SLOW_FRAME_MS or not solve) and len(summary.slow_frames) < MAX_SLOW_FRAMES:
+            summary.slow_frames.append((arrival / 1e9, latency, not solve))
         summary.dropped = q.dropped_frames
         stats = np.array([latency, waited / 1e6, waiting, 0.0 if solve else 1.0, dropped_now, pending_gap,
                           1.0 if result.ahead else 0.0, engine.prediction_error if result.ahead else np.nan,

@@ -16,6 +16,7 @@ marked interrupted.
 
 from __future__ import annotations
 
+import collections
 import os
 import queue
 import threading
@@ -69,14 +70,11 @@ def main(conn, config: SinkConfig) -> None:
     conn.send(("ready", sink.view_url))
     summary: dict = {}
     interrupted = ""
-    inbox: queue.Queue = queue.Queue(maxsize=INBOX_MESSAGES)
+    inbox = Inbox(INBOX_ITEMS)
     threading.Thread(target=_read_pipe, args=(conn, inbox), name="live-sink-pipe", daemon=True).start()
     try:
         while True:
-            try:
-                message = inbox.get(timeout=0.05)
-            except queue.Empty:
-                message = ()
+            message = inbox.get(timeout_s=0.05)
             if message is None:
                 interrupted = "the live process ended without a stop"
                 break
@@ -97,12 +95,45 @@ def main(conn, config: SinkConfig) -> None:
         pass
 
 
-# Messages (batches of frames) read from the pipe and not yet handled. Beyond it the reader
-# waits, and so, once the pipe is full, do the frame loop's sends: memory stays bounded.
-INBOX_MESSAGES = 4000
+# Items (frames and raw samples, ~4 a frame: ~10 s at 200 Hz, ~10 MB) read from the pipe and
+# not yet handled. Beyond it the reader waits, and so, once the pipe is full, do the frame
+# loop's sends: memory stays bounded. (A bound on messages did not bound memory: a batch holds
+# 1-40 frames, more the further behind the loop is.)
+INBOX_ITEMS = 8000
 
 
-def _read_pipe(conn, inbox: queue.Queue) -> None:
+class Inbox:
+    """What the reader thread has taken from the pipe, bounded by the items it carries."""
+
+    def __init__(self, max_items: int):
+        self.max_items = max_items
+        self.messages: collections.deque = collections.deque()
+        self.items = 0
+        self.cond = threading.Condition()
+
+    def put(self, message) -> None:
+        n = len(message[1]) if message is not None and message[0] == "batch" else 1
+        with self.cond:
+            while self.items >= self.max_items:
+                self.cond.wait()
+            self.messages.append((message, n))
+            self.items += n
+            self.cond.notify_all()
+
+    def get(self, timeout_s: float):
+        """The oldest message, None for the pipe's end, () if none came in ``timeout_s``."""
+        with self.cond:
+            if not self.messages:
+                self.cond.wait(timeout_s)
+            if not self.messages:
+                return ()
+            message, n = self.messages.popleft()
+            self.items -= n
+            self.cond.notify_all()
+            return message
+
+
+def _read_pipe(conn, inbox: Inbox) -> None:
     """Drain the frame loop's pipe as fast as it fills. The journal's writes can wait for
     hundreds of ms while the background fsync holds the file (at 400 frames/s the loop's sends
     then stalled for up to 73 ms, at every flush); this thread keeps reading meanwhile. None

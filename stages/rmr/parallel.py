@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import time
 from pathlib import Path
 from typing import Iterator
 
@@ -199,6 +200,7 @@ class AheadWorker:
             self.close()
             raise PipelineError(f"live mode: the matrix helper could not start ({reply.decode()[6:]})")
         self.pending = False
+        self.submitted_ns = 0  # when the pending pose was asked for (monotonic ns)
 
     def ready(self) -> bool:
         """True when a submit would not wait (idle, or its last result is in)."""
@@ -211,6 +213,7 @@ class AheadWorker:
         v["t"][0], v["q"][:], v["qd"][:] = t, q, qd
         self.conn.send_bytes(b"go")
         self.pending = True
+        self.submitted_ns = time.monotonic_ns()
 
     def result(self, timeout_s: float | None = None) -> tuple[np.ndarray, ...] | None:
         """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused), or None
