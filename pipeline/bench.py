@@ -256,9 +256,7 @@ def _wakeups(processes, duration_s: float, realtime_priority: int, sleep_s: floa
     pipes, procs = [], []
     for cpu in cpus:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_wakeup_probe, args=(child, cpu, duration_s, realtime_priority, sleep_s), daemon=True)
-        with processes.single_threaded_blas():
-            proc.start()
+        proc = processes.start(_wakeup_probe, child, cpu, duration_s, realtime_priority, sleep_s)
         pipes.append(parent)
         procs.append(proc)
     results = []
@@ -286,10 +284,7 @@ class WakeupProbe:
         ctx = processes.context()
         self._stop = ctx.Event()
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_wakeup_probe, args=(child, self.cpu, 1e9, self.priority, self.sleep_s, self._stop),
-                                 daemon=True)
-        with processes.single_threaded_blas():
-            self._proc.start()
+        self._proc = processes.start(_wakeup_probe, child, self.cpu, 1e9, self.priority, self.sleep_s, self._stop)
         return self
 
     def __exit__(self, *exc) -> None:

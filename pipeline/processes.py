@@ -22,6 +22,15 @@ def context():
     return mp.get_context("spawn")
 
 
+def start(target, *args, name: str | None = None) -> mp.process.BaseProcess:
+    """A helper process running ``target(*args)``: spawned, a daemon (it ends with this
+    process), its BLAS single-threaded."""
+    proc = context().Process(target=target, args=args, name=name, daemon=True)
+    with single_threaded_blas():
+        proc.start()
+    return proc
+
+
 @contextmanager
 def single_threaded_blas() -> Iterator[None]:
     """Processes started in this block load their BLAS with one thread (unless the user set

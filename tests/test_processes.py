@@ -11,10 +11,8 @@ def test_helpers_start_with_single_threaded_blas_and_the_parent_keeps_its_settin
     monkeypatch.delenv(processes.BLAS_THREADS, raising=False)
     ctx = processes.context()
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_blas_threads, args=(child,))
-    with processes.single_threaded_blas():
-        proc.start()
-    assert parent.recv() == "1"
+    proc = processes.start(_blas_threads, child)
+    assert proc.daemon and parent.recv() == "1"
     proc.join(timeout=30)
     assert processes.BLAS_THREADS not in os.environ
     # A user's own setting wins, and stays.

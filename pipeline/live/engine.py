@@ -45,6 +45,8 @@ from stages import rmr as rmr_stage
 from stages import strain as strain_stage
 from stages.rmr.parallel import AheadWorker
 
+from .outputs import FrameOutputs
+
 
 @dataclass(frozen=True)
 class LiveParams:
@@ -88,24 +90,7 @@ class StageParams:
         return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
-N_COORDS = 17
 N_RC = len(RC_ELEMENTS)
-
-
-@dataclass
-class FrameResult:
-    """One frame's outputs: what the live recording and viewer get (the rest stays here)."""
-
-    q: np.ndarray
-    elbow_wrench: np.ndarray
-    skipped: bool = False
-    solved: bool = False
-    x: np.ndarray | None = None  # activations then reserve controls
-    gh: np.ndarray | None = None  # force on the glenoid (3), angle, limit
-    status: np.ndarray | None = None  # solver status row
-    strain: np.ndarray | None = None  # tendon strain of the 8 rotator-cuff elements (%)
-    ahead: bool = False  # matrices built ahead by the helper from the predicted pose
-    helper_late: bool = False  # the helper had not built them in time; built here instead
 
 
 class LiveEngine:
@@ -172,7 +157,7 @@ class LiveEngine:
         self._drop_prediction()
 
     def frame(self, t_s: float, joints: np.ndarray, wrench: np.ndarray | None, torque: np.ndarray | None,
-              solve: bool = True, predict_next: bool = True) -> FrameResult:
+              solve: bool = True, predict_next: bool = True) -> FrameOutputs:
         """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
         policy). ``predict_next``: have the helper start on the next frame's matrices."""
         q_raw = self.kin(joints)
@@ -185,7 +170,7 @@ class LiveEngine:
             elbow = forces_stage.elbow_wrench(self.session, joints, torque, "torque", self.kin.flange)
         else:
             elbow = self._zero_wrench
-        result = FrameResult(q, elbow)
+        result = FrameOutputs(q, elbow)
         mats = self._matrices_ahead(t_s, q, qd, elbow, result) if solve else None
         if not solve:
             self._drop_prediction()
@@ -214,7 +199,7 @@ class LiveEngine:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.
         self._prediction = None
 
-    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray, result: FrameResult):
+    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray, result: FrameOutputs):
         """The frame's matrices from the prediction, if it predicted this pose and the helper has
         them within ``helper_deadline_ms`` of the request (else None; ``result.helper_late``
         says which)."""

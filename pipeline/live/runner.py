@@ -226,9 +226,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
                         live.recorder_nice)
     ctx = processes.context()
     conn, child = ctx.Pipe()
-    sink = ctx.Process(target=sink_main, args=(child, config), name="live-sink", daemon=True)
-    with processes.single_threaded_blas():
-        sink.start()
+    sink = processes.start(sink_main, child, config, name="live-sink")
     child.close()
     try:
         kind, body = conn.recv() if conn.poll(120) else ("error", "no reply in 120 s")

@@ -153,7 +153,6 @@ class Sink:
     def __init__(self, c: SinkConfig):
         from pipeline import resources
 
-        from . import engine  # noqa: F401  the frames' class: unpickling the first batch would import it (1.5 s)
         from .journal import Journal
 
         self.c = c

@@ -71,9 +71,7 @@ class MatrixWorkers:
         self.conns, self.procs = [], []
         for _ in range(workers):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, str(model_file), sha256), daemon=True)
-            with processes.single_threaded_blas():
-                proc.start()
+            proc = processes.start(_worker, child, str(model_file), sha256)
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -187,10 +185,7 @@ class AheadWorker:
         self.views = _views(self.shm.buf, self.layout)
         ctx = processes.context()
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_ahead_worker, args=(child, str(model_file), sha256, self.shm.name, self.layout),
-                                daemon=True)
-        with processes.single_threaded_blas():
-            self.proc.start()
+        self.proc = processes.start(_ahead_worker, child, str(model_file), sha256, self.shm.name, self.layout)
         child.close()
         try:
             reply = self.conn.recv_bytes() if self.conn.poll(120) else b"error: no reply in 120 s"
