@@ -42,6 +42,8 @@ PROFILE = "shoulder-strain-pipeline"
 RECORDING_META = "recording"
 PROVENANCE_PREFIX = "provenance/"
 MAGIC = b"\x89MCAP0\r\n"
+# What a recording adds to each channel's attributes: which stage wrote it, raw or derived.
+OWNER_ATTRS = ("stage", "role")
 
 
 @dataclass(frozen=True)

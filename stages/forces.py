@@ -21,12 +21,10 @@ import numpy as np
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.robot import iiwa
+from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
 
-JOINTS = "/robot/joint_position"
-WRENCH = "/robot/wrench"
-TORQUE = "/robot/external_torque"
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
 
@@ -34,9 +32,6 @@ NAMES = ("force_y", "force_z", "torque_x")
 @dataclass(frozen=True)
 class Params:
     source: str = "auto"  # "wrench" (the wrench topic), "torque" (external joint torques via J), auto: wrench if present
-
-
-WRENCH_NAMES = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z")
 
 
 def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use: str,

@@ -19,7 +19,7 @@ from pipeline.channel import Channel
 from pipeline.live.engine import LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
-from pipeline.recording import Provenance, Recording, create
+from pipeline.recording import OWNER_ATTRS, Provenance, Recording, create
 from stages import registry
 
 from conftest import assert_one_line_error, run_cli
@@ -48,7 +48,7 @@ def _offline_causal(path):
 
 
 def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings(session_recording, tmp_path):
-    bag, _ = session_recording
+    bag, ingested = session_recording
     out = tmp_path / "live.mcap"
     # No skipping (the comparison needs every frame solved), faster than real time.
     summary = run_live(f"replay:{bag}", record=out, rate=4.0, live=EVERY_FRAME)
@@ -56,6 +56,15 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
     rec = Recording.open(out)
     assert rec.provenance("live") is not None and rec.provenance("ingest.live") is not None
     assert rec.info("/robot/joint_position").raw and not rec.info("/live/rmr/activation").raw
+    # The raw channels are described as the ingest of the same bag describes them (rates,
+    # source topics, frames), and hold the same samples.
+    ingest = Recording.open(ingested)
+    for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
+        live_raw, ingest_raw = rec.read(topic), ingest.read(topic)
+        own = {k: v for k, v in live_raw.attrs.items() if k not in OWNER_ATTRS}
+        assert own == {k: v for k, v in ingest_raw.attrs.items() if k not in OWNER_ATTRS}, topic
+        assert "source_topic" in own and "sample_rate_hz" in own and live_raw.attrs["stage"] == "ingest.live"
+        assert np.array_equal(live_raw.values, ingest_raw.values)
     rec = _offline_causal(out)
     live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)

@@ -41,6 +41,7 @@ import numpy as np
 
 from pipeline import data, model, processes, resources
 from pipeline.errors import PipelineError
+from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
 from pipeline.robot.session import Session
 
 from pipeline.latency import LatencyStats
@@ -211,7 +212,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     fd = engine.fd
     info = model.info(data.path(meta["model_file"]))
     specs = live_channels.specs(info.coordinates, info.coordinate_units(), fd.actuator_names, fd.n_muscles, rate_hz,
-                                tables, stage_params, torque=source.has_torque, wrench=source.has_wrench)
+                                tables, stage_params, source.raw_attrs)
     params = {"rate": rate, **engine.provenance_params()}
     digest = params_digest(params)
     version = code_version()  # once: the journal and the finished recording say the same
@@ -304,8 +305,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     source.start(q.put)
 
     def raw(kind: str, stamp: int, values) -> None:
-        topic = {"joint_states": live_channels.JOINT_POSITION, "wrench": live_channels.WRENCH,
-                 "state": live_channels.EXTERNAL_TORQUE}[kind]
+        topic = {"joint_states": JOINT_POSITION, "wrench": WRENCH, "state": EXTERNAL_TORQUE}[kind]
         batch.append(("raw", topic, stamp - t0_ns, values if kind != "state" else values[7:]))
 
     clock_offset = None  # stream clock minus arrival clock, from the first stamped sample

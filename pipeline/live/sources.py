@@ -19,10 +19,10 @@ import numpy as np
 
 from pipeline import data, model
 from pipeline.errors import PipelineError
-from pipeline.recording import MAGIC, PROFILE, Recording
+from pipeline.recording import MAGIC, OWNER_ATTRS, PROFILE, Recording
 from pipeline.robot.session import Session
 
-from .channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
+from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 
 # What an ingest says about its bag, not true of a live stream of it.
 _INGEST_ONLY = ("notes", "topic_report", "ignored_topics")
@@ -50,6 +50,9 @@ class ReplaySource:
         self.rate_hz = float(joints.attrs.get("sample_rate_hz") or 1.0 / np.median(np.diff(joints.time)))
         self.has_wrench = WRENCH in channels
         self.has_torque = EXTERNAL_TORQUE in channels
+        # As the recording or bag describes them (rates, source topics), to be recorded so again.
+        self.raw_attrs = {t: {k: v for k, v in channels[t].attrs.items() if k not in OWNER_ATTRS}
+                          for t in (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE) if t in channels}
         samples = []
         end_ns = None if duration is None else int(round(duration * 1e9)) + int(joints.log_time_ns[0])
         for topic, kind in ((JOINT_POSITION, "joint_states"), (WRENCH, "wrench"), (EXTERNAL_TORQUE, "state")):
@@ -134,6 +137,11 @@ class ZenohLiveSource:
         self.rate_hz = rate_hz
         self.has_wrench = True
         self.has_torque = True
+        # The wrench's and the state's rates are the driver's business: not known before they
+        # arrive, so not claimed.
+        self.raw_attrs = {JOINT_POSITION: RAW[JOINT_POSITION].attrs(rate_hz, session.joint_states_topic),
+                          WRENCH: RAW[WRENCH].attrs(None, session.wrench_topic),
+                          EXTERNAL_TORQUE: RAW[EXTERNAL_TORQUE].attrs(None, session.state_topic)}
         self.finished = threading.Event()  # never: a robot streams until stopped
         self.meta = session_meta(session, trial, f"live over Zenoh ({spec})")
         self.span_s = 0.0

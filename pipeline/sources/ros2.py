@@ -27,15 +27,13 @@ from .. import data, model
 from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, create
+from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 from ..robot.iiwa import JOINTS
 from ..robot.session import Session
 
 INGEST_VERSION = "1"
 EXPECTED = {"joint_states": "sensor_msgs/msg/JointState", "wrench": "geometry_msgs/msg/WrenchStamped",
             "state": "lbr_fri_idl/msg/LBRState"}
-JOINT_TOPIC = "/robot/joint_position"
-WRENCH_TOPIC = "/robot/wrench"
-TORQUE_TOPIC = "/robot/external_torque"
 
 
 def _read(bag: Path, session: Session):
@@ -167,21 +165,15 @@ def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[
         notes.setdefault(session.state_topic, s_report)
         starts.append(s_t[0])
     t0 = min(starts)  # the session's clock starts with its first sample on any topic
-    channels = [
-        Channel(JOINT_TOPIC, "pipeline.GeneralizedCoordinates", JOINTS, "rad", j_t - t0, j_v,
-                {"sample_rate_hz": f"{rate:g}", "source_topic": joint_source,
-                 "description": "iiwa joint angles as measured"}),
-    ]
+    def raw(topic, t, v, rate_hz, source_topic):
+        spec = RAW[topic]
+        return Channel(topic, spec.schema, spec.names, spec.units, t - t0, v, spec.attrs(rate_hz, source_topic))
+
+    channels = [raw(JOINT_POSITION, j_t, j_v, rate, joint_source)]
     if "wrench" in present:
-        channels.append(Channel(WRENCH_TOPIC, "pipeline.Wrench", ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z"),
-                                ("N", "N", "N", "N m", "N m", "N m"), w_t - t0, w_v,
-                                {"sample_rate_hz": f"{w_report['rate_hz']:g}", "frame": "lbr_link_ee",
-                                 "source_topic": session.wrench_topic,
-                                 "description": "external wrench on the robot at the flange, flange coordinates"}))
+        channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic))
     if "state" in present:
-        channels.append(Channel(TORQUE_TOPIC, "pipeline.JointTorques", JOINTS, "N m", s_t - t0, s_v,
-                                {"sample_rate_hz": f"{s_report['rate_hz']:g}", "source_topic": session.state_topic,
-                                 "description": "the driver's estimate of the external joint torques"}))
+        channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, s_report["rate_hz"], session.state_topic))
     meta = {"recording": {
         "dataset": "robot", "trial": bag.stem, "task": "robot session", "load": session.load,
         "model_file": model_file, "model_sha256": sha, "source_bag": bag.name, "source_bag_sha256": bag_sha,
