@@ -267,6 +267,23 @@ def test_stalls_are_lined_up_with_the_time_each_core_was_held():
     assert second["t_s"] == 1.5 and second["length_ms"] == 12.0 and second["cpu_held_ms"] == {0: 0.0, 1: 0.0}
 
 
+def test_the_sample_queue_counts_the_frames_waiting_through_puts_drops_and_takes():
+    from pipeline.live.runner import SampleQueue
+
+    q = SampleQueue(max_frames=2)  # 6 samples at most
+    kinds = ["wrench", "joint_states", "state"] * 3  # 9 samples, 3 frames: the oldest 3 dropped
+    for i, kind in enumerate(kinds):
+        q.put(kind, i, [0.0], i)
+    def scanned():
+        return sum(1 for item in q.items if item[0] == "joint_states")
+    assert q.dropped_frames == 1 and q.joint_frames_waiting() == scanned() == 2
+    assert q.get(0)[0] == "wrench" and q.joint_frames_waiting() == 2
+    assert q.get(0)[0] == "joint_states" and q.joint_frames_waiting() == scanned() == 1
+    assert [item[0] for item in q.pop_force_samples()] == ["state", "wrench", "state"]
+    assert q.joint_frames_waiting() == scanned() == 1 and len(q) == 1
+    assert q.get(0)[0] == "joint_states" and q.joint_frames_waiting() == 0 and q.get(0) is None
+
+
 def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages():
     from pipeline.live.sink import Inbox
 

@@ -65,25 +65,32 @@ class SampleQueue:
         self.items: collections.deque = collections.deque()
         self.dropped: list = []
         self.dropped_frames = 0
+        self.frames = 0  # joint samples queued: the frames waiting (counted, not scanned for)
         self.cond = threading.Condition()
         self.last_arrival = time.monotonic_ns()
 
     def put(self, kind: str, stamp_ns, values, arrival_ns: int) -> None:
         with self.cond:
             self.items.append((kind, stamp_ns, np.asarray(values, dtype=float), arrival_ns))
+            self.frames += kind == "joint_states"
             self.last_arrival = arrival_ns
             while len(self.items) > self.max_items:
                 old = self.items.popleft()
                 self.dropped.append(old)
                 if old[0] == "joint_states":
                     self.dropped_frames += 1
+                    self.frames -= 1
             self.cond.notify()
 
     def get(self, timeout: float):
         with self.cond:
             if not self.items:
                 self.cond.wait(timeout)
-            return self.items.popleft() if self.items else None
+            if not self.items:
+                return None
+            item = self.items.popleft()
+            self.frames -= item[0] == "joint_states"
+            return item
 
     def take_dropped(self) -> list:
         with self.cond:
@@ -91,8 +98,7 @@ class SampleQueue:
             return out
 
     def joint_frames_waiting(self) -> int:
-        with self.cond:
-            return sum(1 for item in self.items if item[0] == "joint_states")
+        return self.frames
 
     def wait_for_wrench(self, stamp_ns: int, timeout_s: float) -> None:
         """Until a wrench sample of at least ``stamp_ns`` is queued, or the time is up."""
