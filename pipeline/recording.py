@@ -46,6 +46,11 @@ MAGIC = b"\x89MCAP0\r\n"
 OWNER_ATTRS = ("stage", "role")
 
 
+def own_attrs(attrs) -> dict[str, str]:
+    """A channel's attributes as its producer gave them (without :data:`OWNER_ATTRS`)."""
+    return {k: v for k, v in attrs.items() if k not in OWNER_ATTRS}
+
+
 @dataclass(frozen=True)
 class ChannelInfo:
     """What a recording knows about a channel without decoding its messages."""

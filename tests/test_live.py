@@ -19,7 +19,7 @@ from pipeline.channel import Channel
 from pipeline.live.engine import LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
-from pipeline.recording import OWNER_ATTRS, Provenance, Recording, create
+from pipeline.recording import Provenance, Recording, create, own_attrs
 from stages import registry
 
 from conftest import assert_one_line_error, run_cli
@@ -61,8 +61,8 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
     ingest = Recording.open(ingested)
     for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
         live_raw, ingest_raw = rec.read(topic), ingest.read(topic)
-        own = {k: v for k, v in live_raw.attrs.items() if k not in OWNER_ATTRS}
-        assert own == {k: v for k, v in ingest_raw.attrs.items() if k not in OWNER_ATTRS}, topic
+        own = own_attrs(live_raw.attrs)
+        assert own == own_attrs(ingest_raw.attrs), topic
         assert "source_topic" in own and "sample_rate_hz" in own and live_raw.attrs["stage"] == "ingest.live"
         assert np.array_equal(live_raw.values, ingest_raw.values)
     rec = _offline_causal(out)

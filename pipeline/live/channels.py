@@ -18,11 +18,10 @@ import json
 from dataclasses import dataclass, field
 from typing import Mapping
 
-from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
+from pipeline.robot.channels import RAW
 from pipeline.strain_tables import RC_ELEMENTS
 from stages import maps as maps_stage
 
-RAW_TOPICS = (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE)
 PREFIX = "/live"
 FRAMES = "/live/frames"
 FRAME_NAMES = ("latency", "waited", "queue", "skipped", "dropped_before", "source_gap", "matrices_ahead",
@@ -52,13 +51,13 @@ def live_topic(offline: str) -> str:
 def specs(coordinates: tuple[str, ...], coordinate_units: tuple[str, ...], actuators: tuple[str, ...],
           n_muscles: int, rate_hz: float, tables, stage_params, raw_attrs: Mapping[str, Mapping[str, str]]) -> list[Spec]:
     """Every channel of a live recording, in writing order. ``raw_attrs``: the source's raw
-    channels (of :data:`RAW_TOPICS`) and their attributes."""
+    channels (of :data:`pipeline.robot.channels.RAW`) and their attributes."""
     rate = {"sample_rate_hz": f"{rate_hz:g}"}
     gc = "pipeline.GeneralizedCoordinates"
     kp, sp, mp = stage_params.kinematics, stage_params.strain, stage_params.maps
     filt = {**rate, "filter": "causal", "cutoff_hz": repr(kp.cutoff_hz), "filter_order": str(kp.filter_order)}
     out = [Spec(t, RAW[t].schema, RAW[t].names, RAW[t].units, dict(raw_attrs[t]), raw=True)
-           for t in RAW_TOPICS if t in raw_attrs]
+           for t in RAW if t in raw_attrs]
     strain_common = {**rate, "path_model": sp.path_model, "girdle": "default", "method": "tables"}
     grid_axes = {"plane_elv_deg": json.dumps(tables.pe.tolist()), "shoulder_elv_deg": json.dumps(tables.se.tolist())}
     map_common = {"path_model": sp.path_model, "threshold_pct": json.dumps(list(mp.threshold_pct)),

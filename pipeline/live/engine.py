@@ -30,7 +30,6 @@ the muscle solve does not (the next solved frame's activation bounds span the ga
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -219,8 +218,7 @@ class LiveEngine:
         # while one asked moments ago (frames back to back, at rate 2) is worth waiting for, as
         # building the matrices here costs ~3 ms. While the helper is busy no new prediction is
         # submitted, so only this frame waits.
-        left_ns = self.worker.submitted_ns + int(self.live.helper_deadline_ms * 1e6) - time.monotonic_ns()
-        got = self.worker.result(max(left_ns, 0) / 1e9)
+        got = self.worker.result(self.live.helper_deadline_ms)
         self._prediction = None
         if got is None:
             result.helper_late = True

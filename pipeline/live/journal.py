@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 
 from pipeline.channel import Channel, RowEncoder, schema_bytes
 from pipeline.errors import PipelineError
-from pipeline.recording import OWNER_ATTRS, PROFILE, PROVENANCE_PREFIX, RECORDING_META, Provenance, Recording, append, create
+from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Provenance, Recording, append, create, own_attrs
 
 from .channels import Spec
 
@@ -136,9 +136,8 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
     raw, derived = [], []
     for info in journal.channels():
         channel = journal.read(info.topic)
-        attrs = {k: v for k, v in channel.attrs.items() if k not in OWNER_ATTRS}
         channel = Channel(channel.topic, channel.schema, channel.names, channel.units, channel.log_time_ns,
-                          channel.values, attrs)
+                          channel.values, own_attrs(channel.attrs))
         (raw if info.raw else derived).append(channel)
     if not raw:
         raise PipelineError(f"{path}: the live recording holds no robot samples")

@@ -41,10 +41,9 @@ import numpy as np
 
 from pipeline import data, model, processes, resources
 from pipeline.errors import PipelineError
+from pipeline.latency import LatencyStats
 from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
 from pipeline.robot.session import Session
-
-from pipeline.latency import LatencyStats
 
 from . import channels as live_channels
 from . import realtime
@@ -301,7 +300,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     pending_gap = 0.0
     batch: list = []
     silent_since = None
-    wrench_expected = source.has_wrench
+    wrench_expected = WRENCH in source.raw_attrs
     max_gap_ns = session.max_gap_s * 1e9
     max_lag_ns = live.max_lag_ms * 1e6
     started = summary.started_s = time.monotonic()

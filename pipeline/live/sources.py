@@ -19,7 +19,7 @@ import numpy as np
 
 from pipeline import data, model
 from pipeline.errors import PipelineError
-from pipeline.recording import MAGIC, OWNER_ATTRS, PROFILE, Recording
+from pipeline.recording import MAGIC, PROFILE, Recording, own_attrs
 from pipeline.robot.session import Session
 
 from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
@@ -48,11 +48,8 @@ class ReplaySource:
             raise PipelineError(f"option --source replay:{path}: no robot joint angles ({JOINT_POSITION}); "
                                 f"live mode replays robot sessions")
         self.rate_hz = float(joints.attrs.get("sample_rate_hz") or 1.0 / np.median(np.diff(joints.time)))
-        self.has_wrench = WRENCH in channels
-        self.has_torque = EXTERNAL_TORQUE in channels
         # As the recording or bag describes them (rates, source topics), to be recorded so again.
-        self.raw_attrs = {t: {k: v for k, v in channels[t].attrs.items() if k not in OWNER_ATTRS}
-                          for t in (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE) if t in channels}
+        self.raw_attrs = {t: own_attrs(channels[t].attrs) for t in RAW if t in channels}
         samples = []
         end_ns = None if duration is None else int(round(duration * 1e9)) + int(joints.log_time_ns[0])
         for topic, kind in ((JOINT_POSITION, "joint_states"), (WRENCH, "wrench"), (EXTERNAL_TORQUE, "state")):
@@ -135,8 +132,6 @@ class ZenohLiveSource:
                                 f"(connect, listen, mode, joint_states, wrench, state)")
         self.source = ZenohSource(keys, connect=connect, listen=listen, mode=mode, session=session)
         self.rate_hz = rate_hz
-        self.has_wrench = True
-        self.has_torque = True
         # The wrench's and the state's rates are the driver's business: not known before they
         # arrive, so not claimed.
         self.raw_attrs = {JOINT_POSITION: RAW[JOINT_POSITION].attrs(rate_hz, session.joint_states_topic),
@@ -181,7 +176,7 @@ def _read(path: Path, session: Session | None):
         raise PipelineError(f"option --source replay:{path}: not an MCAP file")
     if PROFILE.encode() in head:
         rec = Recording.open(path)
-        channels = {t: rec.read(t) for t in (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE) if t in rec}
+        channels = {t: rec.read(t) for t in RAW if t in rec}
         meta = {k: v for k, v in rec.recording_metadata.items() if k not in _INGEST_ONLY}
         if session is not None:
             meta["session"] = json.dumps(asdict(session))

@@ -210,11 +210,14 @@ class AheadWorker:
         self.pending = True
         self.submitted_ns = time.monotonic_ns()
 
-    def result(self, timeout_s: float | None = None) -> tuple[np.ndarray, ...] | None:
+    def result(self, deadline_ms: float | None = None) -> tuple[np.ndarray, ...] | None:
         """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused), or None
-        if they are not in within ``timeout_s`` (still pending: the next submit collects them)."""
-        if timeout_s is not None and not self.conn.poll(timeout_s):
-            return None
+        if they are not in ``deadline_ms`` after the submit (still pending: the next submit
+        collects them)."""
+        if deadline_ms is not None:
+            left_s = (self.submitted_ns - time.monotonic_ns()) / 1e9 + deadline_ms / 1e3
+            if not self.conn.poll(max(left_s, 0.0)):
+                return None
         reply = self.conn.recv_bytes()
         self.pending = False
         if reply != b"ok":
