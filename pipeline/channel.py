@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field
 from functools import cache
 from types import MappingProxyType
-from typing import Mapping
+from typing import Any, Mapping
 
 import fastjsonschema
 import numpy as np
@@ -34,6 +34,17 @@ import schemas
 from .errors import PipelineError
 
 _AXES = ("x", "y", "z")
+
+
+def channel_metadata(attrs: Mapping[str, Any], names, units, grid_shape=None) -> dict[str, str]:
+    """An MCAP channel record's metadata: the channel's attributes as text, its value names and
+    units, and a grid channel's (plane_elv, shoulder_elv) shape."""
+    meta = {k: str(v) for k, v in attrs.items()}
+    meta["names"] = json.dumps(list(names))
+    meta["units"] = json.dumps(list(units))
+    if grid_shape is not None:
+        meta["shape"] = json.dumps([int(n) for n in grid_shape])
+    return meta
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,12 +149,8 @@ class Channel:
 
     def channel_metadata(self) -> dict[str, str]:
         """What is stored in the MCAP channel record besides topic and schema."""
-        meta = {k: str(v) for k, v in self.attrs.items()}
-        meta["names"] = json.dumps(list(self.names))
-        meta["units"] = json.dumps(list(self.units))
-        if self.values.ndim == 4:
-            meta["shape"] = json.dumps(list(self.values.shape[2:]))
-        return meta
+        return channel_metadata(self.attrs, self.names, self.units,
+                                self.values.shape[2:] if self.values.ndim == 4 else None)
 
     def encode(self) -> list[bytes]:
         """One JSON message per frame, each validated against the schema."""

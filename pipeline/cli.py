@@ -564,25 +564,21 @@ def cmd_bench_rmr(args) -> int:
 def _live_settings(settings: Sequence[str]):
     """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
     on top of live mode's stage defaults (causal filter, strain from the tables)."""
-    import dataclasses
-
     from . import runner
     from .live.engine import LiveParams, StageParams
-    from .stage import _parse_value
+    from .stage import override_params
     from stages import registry
 
-    live = LiveParams()
-    stage_settings = ["kinematics.method=causal", "strain.method=tables"]
+    live_settings, stage_settings = {}, ["kinematics.method=causal", "strain.method=tables"]
     for item in settings:
         key, sep, value = item.partition("=")
         if key.startswith("live."):
-            name = key[len("live."):]
-            fields = {f.name for f in dataclasses.fields(LiveParams)}
-            if not sep or name not in fields:
-                raise PipelineError(f"option --set {item}: live mode has no parameter {name!r} (parameters: {', '.join(sorted(fields))})")
-            live = dataclasses.replace(live, **{name: _parse_value("live", name, value, getattr(live, name))})
+            if not sep:
+                raise PipelineError(f"option --set {item}: expected live.NAME=VALUE")
+            live_settings[key[len("live."):]] = value
         else:
             stage_settings.append(item)
+    live = override_params(LiveParams(), live_settings, "live", "live mode")
     stages = {s.name: s.params for s in runner.apply_overrides(registry(), stage_settings)}
     return live, StageParams(**{k: stages[k] for k in ("kinematics", "forces", "rmr", "strain", "maps")})
 

@@ -108,15 +108,21 @@ class Stage:
         """A copy whose params have the given fields replaced (values parsed from text)."""
         if not overrides:
             return self
-        fields = {f.name: f for f in dataclasses.fields(self.params)}
-        changes = {}
-        for key, text in overrides.items():
-            if key not in fields:
-                raise PipelineError(
-                    f"option --set {self.name}.{key}: stage {self.name} has no parameter {key!r} "
-                    f"(parameters: {', '.join(fields) or 'none'})")
-            changes[key] = _parse_value(self.name, key, text, getattr(self.params, key))
-        return dataclasses.replace(self, params=dataclasses.replace(self.params, **changes))
+        return dataclasses.replace(self, params=override_params(self.params, overrides, self.name, f"stage {self.name}"))
+
+
+def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owner: str) -> Any:
+    """A copy of ``params`` (a frozen dataclass) with the named fields replaced, each value
+    parsed from text as its field's type; ``--set PREFIX.NAME=VALUE`` with an unknown NAME is
+    an error saying ``owner`` has no such parameter."""
+    fields = [f.name for f in dataclasses.fields(params)]
+    changes = {}
+    for key, text in overrides.items():
+        if key not in fields:
+            raise PipelineError(f"option --set {prefix}.{key}: {owner} has no parameter {key!r} "
+                                f"(parameters: {', '.join(fields) or 'none'})")
+        changes[key] = _parse_value(prefix, key, text, getattr(params, key))
+    return dataclasses.replace(params, **changes)
 
 
 def _source_digest(run: Callable) -> str:

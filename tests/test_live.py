@@ -306,7 +306,10 @@ def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
     _, rec_path = session_recording
     assert_one_line_error(run_cli("live", "--source", "tcp:nowhere"), "--source", "replay:FILE")
     assert_one_line_error(run_cli("live", "--source", f"replay:{tmp_path / 'none.mcap'}"), "no such file")
-    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.nope=1"), "live.nope")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.nope=1"), "live.nope",
+                          "live mode has no parameter 'nope'")
+    assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.workers=two"),
+                          "live.workers=two", "expected a int")
     assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "kinematics.method=zero_phase"),
                           "kinematics.method")
     existing = tmp_path / "exists.mcap"

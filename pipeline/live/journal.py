@@ -27,7 +27,7 @@ from typing import Mapping
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from pipeline.channel import Channel, RowEncoder, schema_bytes
+from pipeline.channel import Channel, RowEncoder, channel_metadata, schema_bytes
 from pipeline.errors import PipelineError
 from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Provenance, Recording, append, create, own_attrs
 
@@ -62,12 +62,11 @@ class Journal:
             key = (s.schema, data)
             if key not in schema_ids:
                 schema_ids[key] = self.writer.register_schema(s.schema, "jsonschema", data)
-            metadata = {k: str(v) for k, v in s.attrs.items()}
-            metadata.update(names=json.dumps(list(s.names)), units=json.dumps(list(s.units)),
-                            stage=RAW_PRODUCER if s.raw else STAGE, role="raw" if s.raw else "derived")
-            if s.schema == "pipeline.StrainMap" or s.schema == "pipeline.PoseMask":
-                metadata["shape"] = json.dumps([len(json.loads(s.attrs["plane_elv_deg"])),
-                                                len(json.loads(s.attrs["shoulder_elv_deg"]))])
+            grid = None
+            if s.schema in ("pipeline.StrainMap", "pipeline.PoseMask"):
+                grid = (len(json.loads(s.attrs["plane_elv_deg"])), len(json.loads(s.attrs["shoulder_elv_deg"])))
+            metadata = channel_metadata(s.attrs, s.names, s.units, grid)
+            metadata.update(stage=RAW_PRODUCER if s.raw else STAGE, role="raw" if s.raw else "derived")
             self.ids[s.topic] = self.writer.register_channel(s.topic, "json", schema_ids[key], metadata)
             # Not validated here but when the journal is finished (every message is read back
             # against its schema then): the encoding shares a core with the frame loop's helper.
