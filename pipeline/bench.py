@@ -211,11 +211,12 @@ MAX_HELD = 50_000
 def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, gap_s: float = 0.05) -> list[dict]:
     """Each stall of a live run (its slow or skipped frames, no more than ``gap_s`` apart) with
     how long each core's probe was held meanwhile: a core held for most of a stall was the
-    machine's doing, not the loop's. ``slow_frames``: (arrival s, latency ms, skipped) as
-    :class:`~pipeline.live.runner.LiveSummary` keeps them; ``probes``: :class:`WakeupProbe`
-    results; ``t0_s``: where each stall's ``t_s`` counts from."""
+    machine's doing, not the loop's. ``slow_frames``: :class:`~pipeline.live.runner.SlowFrame`
+    (arrival s, latency ms, skipped, and optionally phases, ms); ``probes``: :class:`WakeupProbe`
+    results; ``t0_s``: where each stall's ``t_s`` counts from. A stall's ``phases_ms`` sums its
+    frames' phases: where the loop's time went while it lasted."""
     groups: list[list] = []
-    for frame in sorted(slow_frames):
+    for frame in sorted(slow_frames, key=lambda f: f[0]):
         if groups and frame[0] - groups[-1][-1][0] <= gap_s:
             groups[-1].append(frame)
         else:
@@ -223,15 +224,19 @@ def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, g
     out = []
     for g in groups:
         start = g[0][0]
-        end = max(a + lat / 1e3 for a, lat, _ in g)
+        end = max(f[0] + f[1] / 1e3 for f in g)
         held = {}
         for p in probes:
             # A wake-up due in the window, or due before it and still held when it began.
             held[p["cpu"]] = round(sum(min(t + ms / 1e3, end) - max(t, start) for t, ms in p.get("held", [])
                                        if t < end and t + ms / 1e3 > start) * 1e3, 1)
+        phases: dict[str, float] = {}
+        for f in g:
+            for name, ms in (f[3] if len(f) > 3 else {}).items():
+                phases[name] = round(phases.get(name, 0.0) + ms, 3)
         out.append({"t_s": round(start - t0_s, 3), "length_ms": round((end - start) * 1e3, 1),
-                    "max_ms": round(max(lat for _, lat, _ in g), 1), "frames": len(g),
-                    "skipped": sum(1 for *_, skipped in g if skipped), "cpu_held_ms": held})
+                    "max_ms": round(max(f[1] for f in g), 1), "frames": len(g),
+                    "skipped": sum(1 for f in g if f[2]), "cpu_held_ms": held, "phases_ms": phases})
     return out
 
 

@@ -680,6 +680,11 @@ def cmd_bench_live(args) -> int:
                 held = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in st["cpu_held_ms"].items())
                 out.print(f"  {'':26s} stall at {st['t_s']:.2f} s: {st['length_ms']:.0f} ms, max latency {st['max_ms']:.0f} ms, "
                           f"{st['skipped']} skipped; the machine held {held} of it")
+                # Where the loop's time went (queued overlaps the rest: it is the frames' wait).
+                spent = sorted(((ms, n) for n, ms in st["phases_ms"].items() if n not in ("queued", "cpu")), reverse=True)
+                if spent:
+                    top = ", ".join(f"{n} {ms:.0f} ms" for ms, n in spent[:3])
+                    out.print(f"  {'':26s}   its frames spent most in {top} (CPU {st['phases_ms'].get('cpu', 0):.0f} ms)")
     if "ratio_p99_baseline_over_ours" in report:
         out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
     return 0

@@ -16,7 +16,7 @@ import pytest
 
 from pipeline import bench, resources, runner
 from pipeline.channel import Channel
-from pipeline.live.engine import LiveEngine, LiveParams, StageParams
+from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
@@ -121,8 +121,9 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
             start = time.monotonic()
             r = live.frame((t - t0) / 1e9, values, wrench, None)
             took = time.monotonic() - start
+            phases = live.phases_ms()
             ref = alone.frame((t - t0) / 1e9, values, wrench, None)
-            rows.append((r.ahead, r.helper_late, took, r.x, ref.x))
+            rows.append((r.ahead, r.helper_late, took, r.x, ref.x, phases))
     finally:
         release.cancel()
         os.kill(helper, signal.SIGCONT)
@@ -134,6 +135,19 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     assert ahead[:100].sum() > 90 and ahead[210:].mean() > 0.9
     # Held: one frame found the helper late, and no frame waited for it.
     assert late[100:200].sum() == 1 and ahead[101:200].sum() == 0 and took[100:200].max() < 1.0
+    # Each frame's phases account for its time; the late frame waited no longer than the
+    # helper's deadline (which counts from the request, a frame earlier) and then built its
+    # matrices here, which the frames built ahead skipped.
+    phases = [r[5] for r in rows]
+    assert list(phases[0]) == list(PHASES)
+    accounted = np.array([sum(p.values()) for p in phases]) / 1e3
+    assert np.all(accounted <= took) and np.all(took - accounted < 1e-3)
+    first_late = 100 + int(np.argmax(late[100:200]))
+    deadline = LiveParams().helper_deadline_ms
+    assert phases[first_late]["helper_wait"] < deadline + 1.0
+    built_here = np.array([p["matrices"] for p in phases])
+    assert built_here[first_late] > 0.5 and np.median(built_here[150:200]) > 0.5
+    assert np.median(built_here[:100][ahead[:100]]) < 0.05
     diff = np.abs(np.array([r[3] for r in rows]) - np.array([r[4] for r in rows]))
     assert np.isfinite(diff).all() and np.median(diff) < 1e-7 and diff.max() < 1e-3
 
@@ -259,11 +273,13 @@ def test_stalls_are_lined_up_with_the_time_each_core_was_held():
     # Frames arriving at 1.000, 1.010 and 1.030 s and done 30, 20 and 10 ms later: one stall,
     # 1.000-1.040 s. A wake-up of cpu 0 due at 0.995 s came 25 ms late: held 1.000-1.020 of it.
     # cpu 1's 3 ms at 1.5 s is in neither stall; the frame at 2.0 s is a stall of its own.
-    slow = [(1.010, 20.0, False), (1.000, 30.0, False), (1.030, 10.0, True), (2.000, 12.0, False)]
+    slow = [(1.010, 20.0, False, {"solve": 15.0, "send": 1.0}), (1.000, 30.0, False, {"solve": 2.5}),
+            (1.030, 10.0, True), (2.000, 12.0, False, {"gc": 11.0})]
     probes = [{"cpu": 0, "held": [(0.995, 25.0)]}, {"cpu": 1, "held": [(1.5, 3.0)]}]
     first, second = bench.attribute_stalls(slow, probes, t0_s=0.5)
     assert first["t_s"] == 0.5 and first["length_ms"] == 40.0 and first["max_ms"] == 30.0
     assert first["frames"] == 3 and first["skipped"] == 1 and first["cpu_held_ms"] == {0: 20.0, 1: 0.0}
+    assert first["phases_ms"] == {"solve": 17.5, "send": 1.0} and second["phases_ms"] == {"gc": 11.0}
     assert second["t_s"] == 1.5 and second["length_ms"] == 12.0 and second["cpu_held_ms"] == {0: 0.0, 1: 0.0}
 
 

@@ -30,6 +30,7 @@ the muscle solve does not (the next solved frame's activation bounds span the ga
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,10 @@ class StageParams:
 
 N_RC = len(RC_ELEMENTS)
 
+# Where a frame's time goes, in order: what :attr:`LiveEngine.marks` brackets. A stall's phases
+# say which part stretched (the runner keeps them for slow frames only).
+PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices", "solve", "strain")
+
 
 class LiveEngine:
     """Everything a live session reuses frame after frame: models, filter, solver, tables."""
@@ -124,6 +129,9 @@ class LiveEngine:
         self.warm_up()
         self._sol = rmr_stage.Solution.empty(1, fd.n_x, fd.n_coords)
         self._zero_wrench = np.zeros(3)
+        # Monotonic ns at the start of the last frame and at the end of each of its PHASES;
+        # a phase a frame did not run takes no time. A list of ints: no allocation per mark.
+        self.marks = [0] * (len(PHASES) + 1)
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
@@ -159,9 +167,13 @@ class LiveEngine:
               solve: bool = True, predict_next: bool = True) -> FrameOutputs:
         """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
         policy). ``predict_next``: have the helper start on the next frame's matrices."""
+        marks, clock = self.marks, time.monotonic_ns
+        marks[0] = clock()
         q_raw = self.kin(joints)
         self.kin.check()
+        marks[1] = clock()
         q, qd, qdd = self.filter(q_raw)
+        marks[2] = clock()
         source = self.params.forces.source
         if wrench is not None and source in ("auto", "wrench"):
             elbow = forces_stage.elbow_wrench(self.session, joints, wrench, "wrench", self.kin.flange)
@@ -170,29 +182,41 @@ class LiveEngine:
         else:
             elbow = self._zero_wrench
         result = FrameOutputs(q, elbow)
+        marks[3] = clock()
         mats = self._matrices_ahead(t_s, q, qd, elbow, result) if solve else None
         if not solve:
             self._drop_prediction()
         result.ahead = mats is not None
+        marks[4] = clock()
         if (predict_next and self.worker is not None and self.worker.ready() and self._q_raw_prev is not None
                 and self.filter.count >= 3):
             q_next, qd_next = self.filter.predict(2.0 * q_raw - self._q_raw_prev)
             self._prediction = (t_s + 1.0 / self.rate_hz, q_next, qd_next)
             self.worker.submit(*self._prediction)  # its matrices, on the other core, now
         self._q_raw_prev = q_raw
+        marks[5] = clock()
         if not solve:
+            marks[6] = marks[7] = marks[8] = marks[5]
             result.skipped = True
             return result
         if mats is None:
             mats = rmr_stage.frame_matrices(self.fd, t_s, q, qd, wrench=elbow)
+        marks[6] = clock()
         sol = self._sol
         result.solved = self.loop.step(t_s, q, qd, qdd, mats, sol, 0)
         result.x, result.gh, result.status = sol.x[0].copy(), sol.gh[0].copy(), sol.status[0].copy()
+        marks[7] = clock()
         rows = self._strain_rows
         strain_stage.table_strain(self.tables, np.degrees(q[self.gh_cols]), result.x[self.rc], self.path_model,
                                   rows[0], None, rows[1], rows[2], None)
         result.strain = rows[0].copy()
+        marks[8] = clock()
         return result
+
+    def phases_ms(self) -> dict[str, float]:
+        """The last frame's time in each of :data:`PHASES`, ms."""
+        m = self.marks
+        return {name: round((m[i + 1] - m[i]) / 1e6, 3) for i, name in enumerate(PHASES)}
 
     def _drop_prediction(self) -> None:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.

@@ -35,7 +35,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -52,6 +52,20 @@ from .engine import LiveEngine, LiveParams, StageParams
 LIVE_VERSION = "1"
 SLOW_FRAME_MS = 10.0
 MAX_SLOW_FRAMES = 10_000
+
+
+class SlowFrame(NamedTuple):
+    """A frame slower than SLOW_FRAME_MS, or skipped: what `bench live` lines up with its probes
+    of the cores, and where the frame's time went."""
+
+    arrival_s: float  # on the monotonic clock
+    latency_ms: float
+    skipped: bool
+    # ms: queued (arrival to the loop taking it: earlier frames' work, waits); since the
+    # previous frame was done, send (handing results to the recorder), wrench_wait and gc
+    # (the interpreter's collections); then the engine's PHASES, and cpu (this thread's CPU
+    # time in them: far below their sum, the thread was not running).
+    phases_ms: dict
 
 
 class SampleQueue:
@@ -122,6 +136,20 @@ class SampleQueue:
         return len(self.items)
 
 
+class GcClock:
+    """The interpreter's time in garbage collections, ns (a ``gc.callbacks`` entry)."""
+
+    def __init__(self):
+        self.total_ns = 0
+        self._start = 0
+
+    def __call__(self, phase: str, info) -> None:
+        if phase == "start":
+            self._start = time.monotonic_ns()
+        else:
+            self.total_ns += time.monotonic_ns() - self._start
+
+
 @dataclass
 class LiveSummary:
     frames: int = 0
@@ -141,9 +169,7 @@ class LiveSummary:
     view_url: str = ""
     scheduling: str = ""  # what realtime.schedule could take: pinned, fifo:P, cpu_latency:US, or normal
     sink: dict = field(default_factory=dict)
-    # Frames slower than SLOW_FRAME_MS or skipped, as (arrival, s on the monotonic clock;
-    # latency, ms; skipped): what `bench live` lines up with its probes of the cores.
-    slow_frames: list = field(default_factory=list)
+    slow_frames: list[SlowFrame] = field(default_factory=list)
     started_s: float = 0.0  # when the loop started, s on the monotonic clock
 
     def as_dict(self) -> dict:
@@ -257,13 +283,16 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     # and tables allocated would pause it for milliseconds. Frozen, they are never scanned.
     gc.collect()
     gc.freeze()
+    gc_clock = GcClock()
+    gc.callbacks.append(gc_clock)
     q = SampleQueue(live.queue_frames)
     # Live mode's own processes, both times (not whatever else this process has started).
     live_pids = [os.getpid()] + [p.pid for p in (getattr(engine.worker, "proc", None), sink) if p is not None]
     summary.rss_mb_start = rss_mb(live_pids)
     try:
-        _loop(source, q, engine, conn, summary, live, session, stop, duration, on_status, event)
+        _loop(source, q, engine, conn, summary, live, session, stop, duration, on_status, event, gc_clock)
     finally:
+        gc.callbacks.remove(gc_clock)
         summary.rss_mb_end = rss_mb(live_pids)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -291,7 +320,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
 
 
 def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary, live: LiveParams, session: Session,
-          stop: threading.Event, duration: float | None, on_status, event) -> None:
+          stop: threading.Event, duration: float | None, on_status, event, gc_clock: GcClock) -> None:
     t0_ns = None
     last_stamp: dict[str, int] = {}
     latest_wrench, latest_torque = None, None
@@ -307,6 +336,9 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     last_status = started
     dropped_reported = 0
     last_solve_arrival = 0
+    # Since the previous frame was done: ns sending to the recorder and waiting for a wrench,
+    # and the collections' total then (a slow frame's account of where its time went).
+    sent_ns, wrench_wait_ns, prev_gc_ns = 0, 0, 0
     source.start(q.put)
 
     def raw(kind: str, stamp: int, values) -> None:
@@ -329,6 +361,15 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
             return None
         last_stamp[kind] = stamp
         return stamp
+
+    def force_sample(kind: str, stamp: int, values) -> None:
+        """A wrench or robot-state sample, in order: kept for the frames it belongs to."""
+        nonlocal latest_torque
+        if kind == "wrench":
+            wrenches.append((stamp, values))
+        else:
+            latest_torque = values[7:]
+        raw(kind, stamp, values)
 
     stopping = False
     pull = getattr(source, "pull", None)  # a replay is pulled here; a robot pushes from its thread
@@ -357,7 +398,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
                 silent_since = now
                 summary.stalls += 1
                 event(f"source silent for {live.stall_s:g} s")
-            _flush(conn, batch)
+            sent_ns += _flush(conn, batch)
             continue
         if silent_since is not None:
             event(f"source resumed after {now - silent_since + live.stall_s:.1f} s")
@@ -373,26 +414,18 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         stamp = accept(kind, stamp, arrival)
         if stamp is None:
             continue
-        if kind == "wrench":
-            wrenches.append((stamp, values))
-            raw(kind, stamp, values)
-            continue
-        if kind == "state":
-            latest_torque = values[7:]
-            raw(kind, stamp, values)
+        if kind != "joint_states":
+            force_sample(kind, stamp, values)
             continue
         # A joint frame. Its own wrench sample may be a moment behind it.
         if wrench_expected and last_stamp.get("wrench", -1) < stamp:
+            wait_start = time.monotonic_ns()
             q.wait_for_wrench(stamp, live.wrench_wait_ms / 1e3)
+            wrench_wait_ns += time.monotonic_ns() - wait_start
             for f_kind, f_stamp, f_values, f_arrival in q.pop_force_samples():
                 f_stamp = accept(f_kind, f_stamp, f_arrival)
-                if f_stamp is None:
-                    continue
-                if f_kind == "wrench":
-                    wrenches.append((f_stamp, f_values))
-                elif f_kind == "state":
-                    latest_torque = f_values[7:]
-                raw(f_kind, f_stamp, f_values)
+                if f_stamp is not None:
+                    force_sample(f_kind, f_stamp, f_values)
         # The frame's wrench: the latest sample not newer than the frame (a newer one, which
         # Zenoh may deliver first, waits for its own frame).
         while len(wrenches) > 1 and wrenches[1][0] <= stamp:
@@ -411,8 +444,10 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         # was solved for max_lag_ms: results keep coming even when the queue never empties.
         solve = waiting == 0 or waited <= max_lag_ns or arrival - last_solve_arrival >= max_lag_ns
         t_s = (stamp - t0_ns) / 1e9
+        cpu_start = time.thread_time_ns()
         result = engine.frame(t_s, values, latest_wrench, latest_torque, solve=solve)
         done_ns = time.monotonic_ns()
+        cpu_ns = time.thread_time_ns() - cpu_start
         latency = (done_ns - arrival) / 1e6
         summary.frames += 1
         if solve:
@@ -424,7 +459,12 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         else:
             summary.skipped += 1
         if (latency > SLOW_FRAME_MS or not solve) and len(summary.slow_frames) < MAX_SLOW_FRAMES:
-            summary.slow_frames.append((arrival / 1e9, latency, not solve))
+            phases = {"queued": waited / 1e6, "send": sent_ns / 1e6, "wrench_wait": wrench_wait_ns / 1e6,
+                      "gc": (gc_clock.total_ns - prev_gc_ns) / 1e6}
+            phases = {k: round(v, 3) for k, v in phases.items()}
+            summary.slow_frames.append(SlowFrame(arrival / 1e9, latency, not solve,
+                                                 {**phases, **engine.phases_ms(), "cpu": round(cpu_ns / 1e6, 3)}))
+        sent_ns, wrench_wait_ns, prev_gc_ns = 0, 0, gc_clock.total_ns
         summary.dropped = q.dropped_frames
         stats = np.array([latency, waited / 1e6, waiting, 0.0 if solve else 1.0, dropped_now, pending_gap,
                           1.0 if result.ahead else 0.0, engine.prediction_error if result.ahead else np.nan,
@@ -433,7 +473,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         pending_gap = 0.0
         batch.append(("frame", stamp - t0_ns, result, stats))
         if len(q) == 0 or len(batch) >= 40:
-            _flush(conn, batch)
+            sent_ns += _flush(conn, batch)
         if on_status is not None and now - last_status > 0.25:
             last_status = now
             on_status({"t": t_s, "frames": summary.frames, "skipped": summary.skipped, "latency_ms": latency,
@@ -442,7 +482,11 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     summary.seconds = time.monotonic() - started
 
 
-def _flush(conn, batch: list) -> None:
-    if batch:
-        conn.send(("batch", list(batch)))
-        batch.clear()
+def _flush(conn, batch: list) -> int:
+    """Send the batch to the recorder; the ns it took (a full pipe blocks)."""
+    if not batch:
+        return 0
+    start = time.monotonic_ns()
+    conn.send(("batch", list(batch)))
+    batch.clear()
+    return time.monotonic_ns() - start
