@@ -208,13 +208,17 @@ HELD_MS = 0.5
 MAX_HELD = 50_000
 
 
-def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, gap_s: float = 0.05) -> list[dict]:
+def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, gap_s: float = 0.05,
+                     typical: dict | None = None) -> list[dict]:
     """Each stall of a live run (its slow or skipped frames, no more than ``gap_s`` apart) with
     how long each core's probe was held meanwhile: a core held for most of a stall was the
     machine's doing, not the loop's. ``slow_frames``: :class:`~pipeline.live.runner.SlowFrame`
     (arrival s, latency ms, skipped, and optionally phases, ms); ``probes``: :class:`WakeupProbe`
     results; ``t0_s``: where each stall's ``t_s`` counts from. A stall's ``phases_ms`` sums its
-    frames' phases: where the loop's time went while it lasted."""
+    frames' phases: where the loop's time went while it lasted. With ``typical`` (a solved
+    frame's mean time per phase, ms), ``slowdown`` is how many times longer the stall's solved
+    frames took in those phases than typical ones: about the same for every phase, the core ran
+    slowly; one phase far above, that phase's own doing."""
     groups: list[list] = []
     for frame in sorted(slow_frames, key=lambda f: f[0]):
         if groups and frame[0] - groups[-1][-1][0] <= gap_s:
@@ -234,9 +238,15 @@ def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, g
         for f in g:
             for name, ms in (f[3] if len(f) > 3 else {}).items():
                 phases[name] = round(phases.get(name, 0.0) + ms, 3)
-        out.append({"t_s": round(start - t0_s, 3), "length_ms": round((end - start) * 1e3, 1),
-                    "max_ms": round(max(f[1] for f in g), 1), "frames": len(g),
-                    "skipped": sum(1 for f in g if f[2]), "cpu_held_ms": held, "phases_ms": phases})
+        stall = {"t_s": round(start - t0_s, 3), "length_ms": round((end - start) * 1e3, 1),
+                 "max_ms": round(max(f[1] for f in g), 1), "frames": len(g),
+                 "skipped": sum(1 for f in g if f[2]), "cpu_held_ms": held, "phases_ms": phases}
+        solved = [f[3] for f in g if not f[2] and len(f) > 3]
+        if typical and solved:
+            spent = {name: sum(p.get(name, 0.0) for p in solved) for name in typical}
+            stall["slowdown"] = {name: round(spent[name] / (ms * len(solved)), 2) for name, ms in typical.items() if ms > 0}
+            stall["slowdown"]["all"] = round(sum(spent.values()) / (sum(typical.values()) * len(solved)), 2)
+        out.append(stall)
     return out
 
 

@@ -650,10 +650,12 @@ def cmd_bench_live(args) -> int:
             summary = run_live(args.source, session=_session_config(args.config), rate=args.rate,
                                duration=args.duration, live=params, stage_params=stage_params)
         wakeups = [p.result for p in probes]
-        stalls = bench.attribute_stalls(summary.slow_frames, wakeups, summary.started_s)
+        stalls = bench.attribute_stalls(summary.slow_frames, wakeups, summary.started_s,
+                                        typical=summary.typical_phases_ms)
         for w in wakeups:
             w.pop("held", None)
-        results[name] = {**summary.as_dict(), "machine_wakeups": wakeups, "stalls": stalls}
+        results[name] = {**summary.as_dict(), "machine_wakeups": wakeups, "typical_phases_ms": summary.typical_phases_ms,
+                         "stalls": stalls}
     report = dict(results["ours"])
     report.pop("record", None)
     report["rate"] = args.rate
@@ -684,7 +686,9 @@ def cmd_bench_live(args) -> int:
                 spent = sorted(((ms, n) for n, ms in st["phases_ms"].items() if n not in ("queued", "cpu")), reverse=True)
                 if spent:
                     top = ", ".join(f"{n} {ms:.0f} ms" for ms, n in spent[:3])
-                    out.print(f"  {'':26s}   its frames spent most in {top} (CPU {st['phases_ms'].get('cpu', 0):.0f} ms)")
+                    slow = st.get("slowdown", {}).get("all")
+                    out.print(f"  {'':26s}   its frames spent most in {top} (CPU {st['phases_ms'].get('cpu', 0):.0f} ms"
+                              + ("" if slow is None else f"; solved frames {slow:.1f}x a typical one's time") + ")")
     if "ratio_p99_baseline_over_ours" in report:
         out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
     return 0

@@ -265,6 +265,10 @@ def test_bench_live_prints_the_interface_json(session_recording):
         assert probe["wakeups"] > 500 and 0 < probe["p50_ms"] <= probe["max_ms"]
     for stall in report["stalls"]:  # slow or skipped frames, each with the cores' held time
         assert stall["frames"] >= 1 and stall["max_ms"] > 0 and set(stall["cpu_held_ms"]) == {str(p["cpu"]) for p in probes}
+    # A solved frame's typical phases: each present, the solve the largest of the loop's own.
+    typical = report["typical_phases_ms"]
+    assert list(typical) == list(PHASES) and all(v >= 0 for v in typical.values())
+    assert max(typical, key=typical.get) in ("solve", "matrices") and 0.1 < typical["solve"] < 20
     # What scheduling it could take is reported, not assumed.
     assert report["scheduling"] == "normal" or set(report["scheduling"].split()) <= {"pinned", "fifo:10", "cpu_latency:0"}
 
@@ -276,10 +280,14 @@ def test_stalls_are_lined_up_with_the_time_each_core_was_held():
     slow = [(1.010, 20.0, False, {"solve": 15.0, "send": 1.0}), (1.000, 30.0, False, {"solve": 2.5}),
             (1.030, 10.0, True), (2.000, 12.0, False, {"gc": 11.0})]
     probes = [{"cpu": 0, "held": [(0.995, 25.0)]}, {"cpu": 1, "held": [(1.5, 3.0)]}]
-    first, second = bench.attribute_stalls(slow, probes, t0_s=0.5)
+    first, second = bench.attribute_stalls(slow, probes, t0_s=0.5, typical={"solve": 1.0, "strain": 0.5})
     assert first["t_s"] == 0.5 and first["length_ms"] == 40.0 and first["max_ms"] == 30.0
     assert first["frames"] == 3 and first["skipped"] == 1 and first["cpu_held_ms"] == {0: 20.0, 1: 0.0}
     assert first["phases_ms"] == {"solve": 17.5, "send": 1.0} and second["phases_ms"] == {"gc": 11.0}
+    # Against typical frames (solve 1 ms, strain 0.5 ms), over the two solved frames: 17.5 ms
+    # of solving where 2 were typical, no strain where 1 was; 17.5 of 3 ms in all.
+    assert first["slowdown"] == {"solve": 8.75, "strain": 0.0, "all": 5.83}
+    assert second["slowdown"] == {"solve": 0.0, "strain": 0.0, "all": 0.0}
     assert second["t_s"] == 1.5 and second["length_ms"] == 12.0 and second["cpu_held_ms"] == {0: 0.0, 1: 0.0}
 
 

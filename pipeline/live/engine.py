@@ -132,6 +132,8 @@ class LiveEngine:
         # Monotonic ns at the start of the last frame and at the end of each of its PHASES;
         # a phase a frame did not run takes no time. A list of ints: no allocation per mark.
         self.marks = [0] * (len(PHASES) + 1)
+        self.phase_totals_ns = [0] * len(PHASES)  # over the solved frames: what a frame typically takes
+        self.solved_frames = 0
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
@@ -211,12 +213,21 @@ class LiveEngine:
                                   rows[0], None, rows[1], rows[2], None)
         result.strain = rows[0].copy()
         marks[8] = clock()
+        totals = self.phase_totals_ns
+        for i in range(len(totals)):
+            totals[i] += marks[i + 1] - marks[i]
+        self.solved_frames += 1
         return result
 
     def phases_ms(self) -> dict[str, float]:
         """The last frame's time in each of :data:`PHASES`, ms."""
         m = self.marks
         return {name: round((m[i + 1] - m[i]) / 1e6, 3) for i, name in enumerate(PHASES)}
+
+    def typical_phases_ms(self) -> dict[str, float]:
+        """A solved frame's mean time in each of :data:`PHASES` so far, ms."""
+        n = max(self.solved_frames, 1)
+        return {name: round(total / n / 1e6, 4) for name, total in zip(PHASES, self.phase_totals_ns)}
 
     def _drop_prediction(self) -> None:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.

@@ -171,6 +171,7 @@ class LiveSummary:
     sink: dict = field(default_factory=dict)
     slow_frames: list[SlowFrame] = field(default_factory=list)
     started_s: float = 0.0  # when the loop started, s on the monotonic clock
+    typical_phases_ms: dict = field(default_factory=dict)  # a solved frame's mean time per engine phase
 
     def as_dict(self) -> dict:
         lat = self.latency
@@ -480,6 +481,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
                        "queue": waiting})
     _flush(conn, batch)
     summary.seconds = time.monotonic() - started
+    summary.typical_phases_ms = engine.typical_phases_ms()
 
 
 def _flush(conn, batch: list) -> int:
