@@ -152,6 +152,31 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     assert np.isfinite(diff).all() and np.median(diff) < 1e-7 and diff.max() < 1e-3
 
 
+def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording):
+    """The frames run before the stream (live.rehearse_frames) are forgotten: an engine that
+    rehearsed gives the same numbers, to the bit, as one that did not."""
+    _, rec_path = session_recording
+    src = ReplaySource(rec_path)
+    meta = dict(src.meta)
+    tables = resources.provide("strain_tables", meta)
+    fresh, rehearsed = (LiveEngine(meta, StageParams(), LiveParams(workers=0), src.rate_hz, tables) for _ in range(2))
+    assert rehearsed.rehearse(40)
+    assert rehearsed.solved_frames == 0 and rehearsed.kin.worst_elbow_m == 0.0
+    rows, wrench, t0 = [], None, src.samples[0][0]
+    for t, _, kind, values in src.samples:
+        if kind == "wrench":
+            wrench = values
+        if kind != "joint_states":
+            continue
+        a, b = (e.frame((t - t0) / 1e9, values, wrench, None) for e in (fresh, rehearsed))
+        rows.append((a.q, b.q, a.x, b.x, a.strain, b.strain))
+        if len(rows) == 60:
+            break
+    for k in range(0, 6, 2):
+        assert np.array_equal(np.array([r[k] for r in rows]), np.array([r[k + 1] for r in rows]))
+    assert np.isfinite(np.array([r[2] for r in rows])).all()
+
+
 def test_validate_live_reports_what_causality_costs(session_recording, tmp_path):
     bag, _ = session_recording
     out = tmp_path / "live.mcap"

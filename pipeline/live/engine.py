@@ -66,6 +66,7 @@ class LiveParams:
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
     realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
     cpu_latency_us: int = 0  # PM QoS CPU latency held while live (0: idle cores poll, not halt); -1: leave it
+    rehearse_frames: int = 40  # synthetic frames run (and forgotten) on the loop's core before the stream
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,39 @@ class LiveEngine:
             for _ in range(3):  # the helper's first frames are slow too
                 self.worker.submit(0.0, q0, zeros)
                 self.worker.result()
+
+    def rehearse(self, frames: int = 40) -> bool:
+        """Run ``frames`` whole frames of a slow synthetic abduction (the helper predicting, the
+        solver solving), then forget them: the state the stream starts from is as before.
+        Called on the loop's own core at its own priority, just before the stream, so that the
+        first real frames find the code, data and caches warm there, as frames later do. False
+        if the session's robot cannot reach the pose (then nothing was run)."""
+        from pipeline.robot import iiwa
+
+        gh, session = self.kin.gh, self.session
+        t = np.arange(frames) / self.rate_hz
+        angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
+        joints = np.empty((frames, 7))
+        for i in range(frames):
+            R_sh = gh.humerus_rotation(np.radians(angles[i]))
+            p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
+            try:
+                joints[i], ok = (iiwa.inverse_from_scratch(p, R, restarts=8), True) if i == 0 else iiwa.inverse(p, R, joints[i - 1])
+            except PipelineError:
+                ok = False
+            if not ok:
+                return False
+        wrench, torque = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), np.zeros(7)
+        for i in range(frames):
+            self.frame(float(t[i]), joints[i], wrench, torque)
+        # Forget it all: filter, pose search, prediction, activation history, counts.
+        self.restart()
+        self.loop.reset()
+        self.kin.worst_rotation_deg, self.kin.worst_elbow_m = 0.0, 0.0
+        self.phase_totals_ns = [0] * len(PHASES)
+        self.solved_frames = 0
+        self.prediction_error = float("nan")
+        return True
 
     def close(self) -> None:
         if self.worker is not None:

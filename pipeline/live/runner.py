@@ -274,6 +274,10 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         event(f"viewer: {summary.view_url}")
 
     unschedule, summary.scheduling = realtime.schedule(live, getattr(engine.worker, "proc", None), sink)
+    # Warm, on the loop's core at its priority, before the first sample: in one run in ten the
+    # first frames took 2-3 times their usual time, with no core held.
+    if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
+        event("rehearsal skipped: the session's robot cannot reach its pose")
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     # The source's thread needs the interpreter lock for every sample; OpenSim calls keep it,
