@@ -8,6 +8,7 @@ file and writing a .mot (the tool does the same solve plus its file I/O), on the
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import statistics
 import sys
@@ -250,18 +251,51 @@ def attribute_stalls(slow_frames: list, probes: list[dict], t0_s: float = 0.0, g
     return out
 
 
-def wakeups(duration_s: float, realtime_priority: int = 10, cpu_latency_us: int = -1, sleep_s: float = 0.001) -> dict:
+def hold_episodes(probes: list[dict], over_ms: float, gap_s: float = 1.0) -> list[dict]:
+    """The probes' holds longer than ``over_ms``, on any core, grouped into episodes (holds no
+    more than ``gap_s`` apart): when the machine held the cores, for how long, how hard.
+    ``probes``: :class:`WakeupProbe` results (``held``: due time, s on the monotonic clock, and
+    ms late). Each episode: ``t_s`` (monotonic), ``utc`` (its wall-clock time), ``length_ms``
+    (first hold's start to last one's end), ``holds`` and ``max_ms`` per core."""
+    offset = time.time() - time.monotonic()  # the monotonic clock is the same in every process
+    holds = sorted((t, ms, p["cpu"]) for p in probes for t, ms in p.get("held", []) if ms > over_ms)
+    episodes: list[dict] = []
+    end = -math.inf
+    for t, ms, cpu in holds:
+        if t - end > gap_s:
+            episodes.append({"t_s": t, "holds": 0, "max_ms": {p["cpu"]: 0.0 for p in probes}, "_end": t})
+        e = episodes[-1]
+        e["holds"] += 1
+        e["max_ms"][cpu] = max(e["max_ms"][cpu], round(ms, 1))
+        e["_end"] = end = max(e["_end"], t + ms / 1e3)
+    for e in episodes:
+        e["length_ms"] = round((e.pop("_end") - e["t_s"]) * 1e3, 1)
+        e["utc"] = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(e["t_s"] + offset)) + f"{(e['t_s'] + offset) % 1:.1f}"[1:] + "Z"
+        e["t_s"] = round(e["t_s"], 3)
+    return episodes
+
+
+def wakeups(duration_s: float, realtime_priority: int = 10, cpu_latency_us: int = -1, sleep_s: float = 0.001,
+            holds_over_ms: float = 10.0) -> dict:
     """How late this machine wakes a thread from a ``sleep_s`` sleep, on every core at once, for
     ``duration_s``: with nothing else running, the latency a frame loop cannot go below (a
     virtual machine's host may hold a core for milliseconds). Under SCHED_FIFO at
     ``realtime_priority`` where permitted, as live mode's loop runs; with the PM QoS CPU
-    latency held at ``cpu_latency_us`` (-1: as the system is configured)."""
+    latency held at ``cpu_latency_us`` (-1: as the system is configured). ``episodes``: the
+    holds over ``holds_over_ms`` (:func:`hold_episodes`), and ``episode_interval_s`` the median
+    time between their starts (a host's periodic work shows as a steady interval)."""
     from . import processes
     from .live.realtime import cpu_latency
 
     with cpu_latency(cpu_latency_us) as held:
         report = _wakeups(processes, duration_s, realtime_priority, sleep_s)
-    return {"cpu_latency_us": cpu_latency_us, "cpu_latency_held": held, **report}
+    episodes = hold_episodes(report["cpus"], holds_over_ms)
+    for r in report["cpus"]:
+        r.pop("held", None)  # what matters of them is in the episodes
+    starts = [e["t_s"] for e in episodes]
+    interval = float(np.median(np.diff(starts))) if len(starts) > 1 else None
+    return {"cpu_latency_us": cpu_latency_us, "cpu_latency_held": held, **report, "holds_over_ms": holds_over_ms,
+            "episodes": episodes, "episode_interval_s": None if interval is None else round(interval, 2)}
 
 
 def _wakeups(processes, duration_s: float, realtime_priority: int, sleep_s: float) -> dict:
@@ -277,7 +311,6 @@ def _wakeups(processes, duration_s: float, realtime_priority: int, sleep_s: floa
     results = []
     for parent, proc in zip(pipes, procs):
         result = parent.recv() if parent.poll(duration_s + 60) else {"error": "no result"}
-        result.pop("held", None)  # for lining up with a live run's stalls; here only its count matters
         results.append(result)
         proc.join(timeout=5)
     return {"duration_s": duration_s, "sleep_ms": sleep_s * 1e3, "cpus": results}

@@ -699,11 +699,13 @@ def cmd_bench_wakeups(args) -> int:
 
     if args.duration <= 0:
         raise PipelineError(f"option --duration {args.duration:g}: must be positive")
+    if args.holds_over <= 0:
+        raise PipelineError(f"option --holds-over {args.holds_over:g}: must be positive (ms)")
     # Side by side: the idle states as the system has them, then held as live mode holds them.
     runs = []
     for label, us in (("as configured", -1), ("cpu_latency 0, as live mode", 0)):
         err.print(f"bench wakeups ({label}): a 1 ms sleeper on each core for {args.duration:g} s")
-        runs.append(bench.wakeups(args.duration, args.realtime_priority, us))
+        runs.append(bench.wakeups(args.duration, args.realtime_priority, us, holds_over_ms=args.holds_over))
     if args.json:
         print(json.dumps({"runs": runs}, indent=2))
         return 0
@@ -715,6 +717,12 @@ def cmd_bench_wakeups(args) -> int:
             out.print(f"  cpu {r['cpu']}: {r['wakeups']} wake-ups, late p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
                       f"max {r['max_ms']:.2f} ms; later than 5 ms {r['late_over_5ms']}, than 15 ms {r['late_over_15ms']}  "
                       f"({r['scheduling']})")
+        for e in run["episodes"]:
+            worst = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in e["max_ms"].items())
+            out.print(f"  held at {e['utc']}: {e['holds']} holds over {run['holds_over_ms']:g} ms in {e['length_ms']:.0f} ms, "
+                      f"longest {worst}")
+        if run["episode_interval_s"] is not None:
+            out.print(f"  median time between those episodes: {run['episode_interval_s']:.1f} s")
     return 0
 
 
@@ -994,6 +1002,8 @@ def build_parser() -> argparse.ArgumentParser:
     bw.add_argument("--duration", type=float, default=60.0, metavar="S")
     bw.add_argument("--realtime-priority", type=int, default=10, metavar="P",
                     help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")
+    bw.add_argument("--holds-over", type=float, default=10.0, metavar="MS",
+                    help="list each episode of wake-ups later than this, with its time (UTC)")
     bw.add_argument("--json", action="store_true")
     bw.set_defaults(func=cmd_bench_wakeups)
 

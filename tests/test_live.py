@@ -430,5 +430,27 @@ def test_bench_wakeups_measures_every_core():
         assert 0 <= c["late_over_15ms"] <= c["late_over_5ms"] <= c["wakeups"]
     for run in runs:
         assert sorted(c["cpu"] for c in run["cpus"]) == sorted(os.sched_getaffinity(0))
+        # Episodes of holds over 10 ms (on a quiet second, likely none), each a core's longest.
+        assert run["holds_over_ms"] == 10.0 and isinstance(run["episodes"], list)
+        for e in run["episodes"]:
+            assert e["holds"] >= 1 and max(e["max_ms"].values()) > 10.0 and e["utc"].endswith("Z")
     bad = run_cli("bench", "wakeups", "--duration", "0")
     assert bad.returncode == 2 and "option --duration 0" in bad.stderr and "Traceback" not in bad.stderr
+    assert_one_line_error(run_cli("bench", "wakeups", "--holds-over", "-1"), "option --holds-over -1", "must be positive")
+
+
+def test_holds_are_grouped_into_episodes_with_their_wall_clock_time():
+    # cpu 0 held 12 ms at 10.000 s and 30 ms at 10.100; cpu 1 20 ms at 10.050; 4 ms at 10.5 is
+    # under the threshold; then 11 ms on cpu 1 at 130.0 s, 120 s later: a second episode.
+    probes = [{"cpu": 0, "held": [(10.000, 12.0), (10.100, 30.0), (10.5, 4.0)]},
+              {"cpu": 1, "held": [(10.050, 20.0), (130.0, 11.0)]}]
+    first, second = bench.hold_episodes(probes, over_ms=10.0)
+    assert first["t_s"] == 10.0 and first["holds"] == 3 and first["length_ms"] == 130.0
+    assert first["max_ms"] == {0: 30.0, 1: 20.0}
+    assert second["t_s"] == 130.0 and second["holds"] == 1 and second["max_ms"] == {0: 0.0, 1: 11.0}
+    # The wall clock: 120 s apart there too.
+    def seconds(utc):
+        h, m, sec = utc[11:-1].split(":")
+        return int(h) * 3600 + int(m) * 60 + float(sec)
+    assert abs((seconds(second["utc"]) - seconds(first["utc"])) % 86400 - 120.0) < 0.11
+    assert bench.hold_episodes(probes, over_ms=40.0) == []
