@@ -343,12 +343,13 @@ def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages(
     third.start()
     third.join(0.2)
     assert third.is_alive() and inbox.items == 100  # the reader waits (and so, then, the loop)
-    assert len(inbox.get(timeout_s=1.0)[1]) == 60
+    # The recorder takes all that waits at once, oldest first, and the reader goes on.
+    assert [len(m[1]) for m in inbox.get_all(timeout_s=1.0)] == [60, 40] and inbox.items == 0
     third.join(1.0)
-    assert not third.is_alive() and inbox.items == 45
-    assert len(inbox.get(1.0)[1]) == 40 and len(inbox.get(1.0)[1]) == 5 and inbox.get(0.01) == ()
+    assert not third.is_alive() and inbox.items == 5
     inbox.put(None)
-    assert inbox.get(1.0) is None  # the pipe's end
+    assert [len(m[1]) if m else m for m in inbox.get_all(1.0)] == [5, None]  # None: the pipe's end
+    assert inbox.get_all(0.01) == [] and inbox.items == 0
 
 
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):

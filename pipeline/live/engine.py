@@ -64,6 +64,7 @@ class LiveParams:
     helper_deadline_ms: float = 4.0  # the helper's matrices not in this long after they were asked for: built here
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
+    recorder_every_ms: float = 20.0  # the recorder handles what has come in at most this often (0: each batch at once)
     realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
     cpu_latency_us: int = 0  # PM QoS CPU latency held while live (0: idle cores poll, not halt); -1: leave it
     rehearse_frames: int = 40  # synthetic frames run (and forgotten) on the loop's core before the stream

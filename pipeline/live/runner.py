@@ -179,7 +179,8 @@ class LiveSummary:
                 "p50_ms": lat.percentile(50), "p99_ms": lat.percentile(99), "max_ms": lat.max if lat.n else None,
                 "rss_mb_start": round(self.rss_mb_start, 1), "rss_mb_end": round(self.rss_mb_end, 1),
                 "solved": self.solved, "matrices_ahead": self.ahead, "helper_late": self.helper_late, "dropped": self.dropped, "out_of_order": self.out_of_order,
-                "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3), "record": self.record, "source": self.source}
+                "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3),
+                "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source}
 
 
 def rss_mb(pids: list[int]) -> float:
@@ -256,7 +257,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     config = SinkConfig(record, meta, live_meta, specs, live.flush_s, viewer, live.view_hz, save_view,
                         info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
                         stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
-                        live.recorder_nice)
+                        live.recorder_nice, live.recorder_every_ms / 1e3)
     ctx = processes.context()
     conn, child = ctx.Pipe()
     sink = processes.start(sink_main, child, config, name="live-sink")

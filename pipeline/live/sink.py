@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import os
 import queue
+import sys
 import threading
 import time
 import traceback
@@ -53,6 +54,11 @@ class SinkConfig:
     thresholds: tuple[float, ...]
     tables_meta: dict = field(default_factory=dict)
     nice: int = 0  # the recorder's scheduling niceness (live.recorder_nice)
+    # At most this often (s) the recorder handles what has come in (live.recorder_every_ms). At
+    # 200 Hz the loop sends every frame on its own; gathered, they cost the recorder's core less
+    # (the map rows are computed for a whole batch). The viewer gets batches at view_hz and the
+    # journal flushes at flush_s: neither notices 20 ms.
+    every_s: float = 0.0
 
 
 def main(conn, config: SinkConfig) -> None:
@@ -68,23 +74,33 @@ def main(conn, config: SinkConfig) -> None:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
     conn.send(("ready", sink.view_url))
+    # The pipe's reader thread needs the interpreter lock after every read; at the default 5 ms
+    # hand-over it waited behind the frames being handled, the pipe filled and the loop's sends
+    # blocked (52-86 ms stalls at rate 2, with the recorder's core far from busy).
+    sys.setswitchinterval(0.0005)
     summary: dict = {}
     interrupted = ""
     inbox = Inbox(INBOX_ITEMS)
     threading.Thread(target=_read_pipe, args=(conn, inbox), name="live-sink-pipe", daemon=True).start()
     try:
-        while True:
-            message = inbox.get(timeout_s=0.05)
-            if message is None:
-                interrupted = "the live process ended without a stop"
-                break
-            if message:
+        done = False
+        while not done:
+            started = time.monotonic()
+            frames: list = []
+            for message in inbox.get_all(timeout_s=0.05):
+                if message is None:
+                    interrupted, done = "the live process ended without a stop", True
+                    break
                 kind, body = message
                 if kind == "end":
-                    summary = body
+                    summary, done = body, True
                     break
-                sink.handle(body)
+                frames.extend(body)
+            if frames:
+                sink.handle(frames)
             sink.journal.maybe_flush()
+            if not done and config.every_s > 0:
+                time.sleep(max(0.0, config.every_s - (time.monotonic() - started)))  # let batches gather
     except Exception:
         interrupted = "sink failed: " + traceback.format_exc().strip().splitlines()[-1]
     finally:
@@ -97,8 +113,9 @@ def main(conn, config: SinkConfig) -> None:
 
 # Items (frames and raw samples, ~4 a frame: ~10 s at 200 Hz, ~10 MB) read from the pipe and
 # not yet handled. Beyond it the reader waits, and so, once the pipe is full, do the frame
-# loop's sends: memory stays bounded. (A bound on messages did not bound memory: a batch holds
-# 1-40 frames, more the further behind the loop is.)
+# loop's sends: memory stays bounded, at twice this with what the recorder has taken out to
+# handle. (A bound on messages did not bound memory: a batch holds 1-40 frames, more the
+# further behind the loop is.)
 INBOX_ITEMS = 8000
 
 
@@ -120,17 +137,17 @@ class Inbox:
             self.items += n
             self.cond.notify_all()
 
-    def get(self, timeout_s: float):
-        """The oldest message, None for the pipe's end, () if none came in ``timeout_s``."""
+    def get_all(self, timeout_s: float) -> list:
+        """Every message waiting, oldest first, after waiting up to ``timeout_s`` for one ([]
+        if none came; None among them for the pipe's end)."""
         with self.cond:
             if not self.messages:
                 self.cond.wait(timeout_s)
-            if not self.messages:
-                return ()
-            message, n = self.messages.popleft()
-            self.items -= n
+            out = [message for message, _ in self.messages]
+            self.messages.clear()
+            self.items = 0
             self.cond.notify_all()
-            return message
+            return out
 
 
 def _read_pipe(conn, inbox: Inbox) -> None:
@@ -186,6 +203,7 @@ class Sink:
             self._view_thread.start()
         # Last: a viewer that cannot start leaves no recording behind.
         self.journal = Journal(c.journal, c.meta, c.live_meta, c.specs, c.flush_s)
+        self._cpu_start = time.process_time()
 
     # -- frames ----------------------------------------------------------------------------
 
@@ -310,8 +328,10 @@ class Sink:
                 self.view_dropped += 1
 
     def counts(self) -> dict:
+        # cpu_s: the recorder's CPU time since it was ready, all its threads (it shares a core
+        # with the helper, so this is what it takes from that core).
         return {"frames": self.frames, "maps": self.map_count, "messages": self.journal.messages,
-                "view_batches_dropped": self.view_dropped}
+                "view_batches_dropped": self.view_dropped, "cpu_s": round(time.process_time() - self._cpu_start, 2)}
 
     def close(self, summary: dict) -> None:
         if self._view_thread is not None:
