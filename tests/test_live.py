@@ -343,13 +343,15 @@ def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages(
     third.start()
     third.join(0.2)
     assert third.is_alive() and inbox.items == 100  # the reader waits (and so, then, the loop)
-    # The recorder takes all that waits at once, oldest first, and the reader goes on.
-    assert [len(m[1]) for m in inbox.get_all(timeout_s=1.0)] == [60, 40] and inbox.items == 0
+    # The recorder takes what waits, oldest first, up to its limit (at least one message), and
+    # the reader goes on.
+    assert [len(m[1]) for m in inbox.take(timeout_s=1.0, max_items=50)] == [60] and inbox.items == 40
     third.join(1.0)
-    assert not third.is_alive() and inbox.items == 5
+    assert not third.is_alive() and inbox.items == 45
     inbox.put(None)
-    assert [len(m[1]) if m else m for m in inbox.get_all(1.0)] == [5, None]  # None: the pipe's end
-    assert inbox.get_all(0.01) == [] and inbox.items == 0
+    assert [len(m[1]) for m in inbox.take(1.0, max_items=45)] == [40, 5] and inbox.items == 1
+    assert inbox.take(1.0, max_items=45) == [None] and inbox.items == 0  # None: the pipe's end
+    assert inbox.take(0.01, max_items=45) == []
 
 
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):

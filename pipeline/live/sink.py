@@ -87,7 +87,7 @@ def main(conn, config: SinkConfig) -> None:
         while not done:
             started = time.monotonic()
             frames: list = []
-            for message in inbox.get_all(timeout_s=0.05):
+            for message in inbox.take(timeout_s=0.05, max_items=TAKE_ITEMS):
                 if message is None:
                     interrupted, done = "the live process ended without a stop", True
                     break
@@ -113,10 +113,10 @@ def main(conn, config: SinkConfig) -> None:
 
 # Items (frames and raw samples, ~4 a frame: ~10 s at 200 Hz, ~10 MB) read from the pipe and
 # not yet handled. Beyond it the reader waits, and so, once the pipe is full, do the frame
-# loop's sends: memory stays bounded, at twice this with what the recorder has taken out to
-# handle. (A bound on messages did not bound memory: a batch holds 1-40 frames, more the
-# further behind the loop is.)
+# loop's sends: memory stays bounded. (A bound on messages did not bound memory: a batch holds
+# 1-40 frames, more the further behind the loop is.)
 INBOX_ITEMS = 8000
+TAKE_ITEMS = 400  # at most this many handled at a time (~100 frames): memory stays at the inbox's bound
 
 
 class Inbox:
@@ -137,15 +137,19 @@ class Inbox:
             self.items += n
             self.cond.notify_all()
 
-    def get_all(self, timeout_s: float) -> list:
-        """Every message waiting, oldest first, after waiting up to ``timeout_s`` for one ([]
-        if none came; None among them for the pipe's end)."""
+    def take(self, timeout_s: float, max_items: int) -> list:
+        """The messages waiting, oldest first, up to ``max_items`` items (at least one message),
+        after waiting up to ``timeout_s`` for one ([] if none came; None among them for the
+        pipe's end)."""
         with self.cond:
             if not self.messages:
                 self.cond.wait(timeout_s)
-            out = [message for message, _ in self.messages]
-            self.messages.clear()
-            self.items = 0
+            out, items = [], 0
+            while self.messages and (not out or items + self.messages[0][1] <= max_items):
+                message, n = self.messages.popleft()
+                out.append(message)
+                items += n
+            self.items -= items
             self.cond.notify_all()
             return out
 
