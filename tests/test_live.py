@@ -141,7 +141,8 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     phases = [r[5] for r in rows]
     assert list(phases[0]) == list(PHASES)
     accounted = np.array([sum(p.values()) for p in phases]) / 1e3
-    assert np.all(accounted <= took) and np.all(took - accounted < 1e-3)
+    # (the median: a preemption between the call and its first mark can come at any frame)
+    assert np.all(accounted <= took) and np.median(took - accounted) < 1e-4
     first_late = 100 + int(np.argmax(late[100:200]))
     deadline = LiveParams().helper_deadline_ms
     assert phases[first_late]["helper_wait"] < deadline + 1.0

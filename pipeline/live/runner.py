@@ -50,6 +50,7 @@ from . import realtime
 from .engine import LiveEngine, LiveParams, StageParams
 
 LIVE_VERSION = "1"
+RAW_TOPIC = {"joint_states": JOINT_POSITION, "wrench": WRENCH, "state": EXTERNAL_TORQUE}  # by sample kind
 SLOW_FRAME_MS = 10.0
 MAX_SLOW_FRAMES = 10_000
 
@@ -348,8 +349,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     source.start(q.put)
 
     def raw(kind: str, stamp: int, values) -> None:
-        topic = {"joint_states": JOINT_POSITION, "wrench": WRENCH, "state": EXTERNAL_TORQUE}[kind]
-        batch.append(("raw", topic, stamp - t0_ns, values if kind != "state" else values[7:]))
+        batch.append(("raw", RAW_TOPIC[kind], stamp - t0_ns, values if kind != "state" else values[7:]))
 
     clock_offset = None  # stream clock minus arrival clock, from the first stamped sample
 
