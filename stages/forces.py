@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.robot import iiwa
+from pipeline.robot import lbr
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
@@ -40,13 +40,13 @@ def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use
     angles and either the flange wrench (force, torque; flange coordinates) or the external
     joint torques. ``flange``: the joints' forward kinematics when already known. Offline and
     live mode both call this."""
-    p_f, R_f = iiwa.forward(joints) if flange is None else flange
+    p_f, R_f = lbr.forward(joints) if flange is None else flange
     if use == "wrench":
         force, torque = R_f @ measured[:3], R_f @ measured[3:6]
     else:
         # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
         # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
-        w = np.linalg.lstsq(iiwa.jacobian(joints).T, measured, rcond=None)[0]
+        w = np.linalg.lstsq(lbr.jacobian(joints).T, measured, rcond=None)[0]
         force, torque = w[:3], w[3:]
     R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
     elbow_b = session.to_base(elbow_s)

@@ -318,9 +318,9 @@ class RobotKinematics:
         self.guess, self.previous = None, None
 
     def __call__(self, joints: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        from pipeline.robot import iiwa
+        from pipeline.robot import lbr
 
-        self.flange = iiwa.forward(joints)
+        self.flange = lbr.forward(joints)
         R_sh, elbow = self.session.humerus_from_flange(*self.flange)
         if self.guess is None:
             start = self.gh.coarse_angles(R_sh)

@@ -114,7 +114,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     50, 100, 200 N every 0.2 s, measured by the robot as the opposite wrench at its flange. From
     each step to the next the mean deltoid activation falls and pectoralis major rises (last frame
     of each step), and no activation moves faster than its dynamics allow."""
-    from pipeline.robot import iiwa
+    from pipeline.robot import lbr
     from pipeline.robot.session import Session
     from pipeline.robot.shoulder import Glenohumeral
     from pipeline.robot.simulate import JOINT_STATE_MSGDEF, WRENCH_STAMPED_MSGDEF
@@ -124,7 +124,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
     R_sh = gh.humerus_rotation(np.radians([0.0, 90.0, 60.0]))
     p_f, R_f = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
-    q = iiwa.inverse_from_scratch(p_f, R_f)
+    q = lbr.inverse_from_scratch(p_f, R_f)
     rate, steps = 200, (0.0, 20.0, 50.0, 100.0, 200.0)
     n = int(0.2 * rate) * len(steps)
     times = [10**9 + i * 5_000_000 for i in range(n)]

@@ -19,7 +19,7 @@ from pipeline.live.ros2_messages import (KINDS, LBR_STATE_MSGDEF_LBR_FRI_IDL, Ro
                                          dds_type_name, decoder, definitions_from_bag)
 from pipeline.live.zenoh_io import (PLACEHOLDER_HASH, KeyExpressions, ZenohSource, decode_attachment,
                                     encode_attachment, publish_bag, publisher_key, publisher_keys)
-from pipeline.robot.iiwa import JOINTS
+from pipeline.robot.lbr import JOINTS
 from pipeline.robot.session import Session
 from pipeline.robot.simulate import Simulation, write_bag
 

@@ -10,7 +10,7 @@ the same texts the simulated bags store), or any other definition passed in (the
 
 ``Ros2Decoder.decode(kind, payload) -> (stamp_ns, values)``, kind one of ``KINDS``:
 
-- ``joint_states`` (sensor_msgs/msg/JointState): header stamp, the 7 positions in ``iiwa.JOINTS``
+- ``joint_states`` (sensor_msgs/msg/JointState): header stamp, the 7 positions in ``lbr.JOINTS``
   order (names with or without the ``lbr_`` prefix);
 - ``wrench`` (geometry_msgs/msg/WrenchStamped, frame ``lbr_link_ee`` or empty): header stamp,
   (force x, y, z, torque x, y, z);
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
-from ..robot.iiwa import JOINTS
+from ..robot.lbr import JOINTS
 from ..robot.session import Session
 from ..robot.simulate import JOINT_STATE_MSGDEF, LBR_STATE_MSGDEF, WRENCH_STAMPED_MSGDEF
 

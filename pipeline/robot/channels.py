@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .iiwa import JOINTS
+from .lbr import JOINTS
 
 JOINT_POSITION = "/robot/joint_position"
 WRENCH = "/robot/wrench"

@@ -19,13 +19,15 @@ offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import PipelineError
+from . import lbr
+from .lbr import JOINTS
 from .shoulder import rotation_x
 
 
@@ -43,10 +45,47 @@ class Session:
     # and joint limits this way; a brace on the lateral side is not (measured, see the tests).
     humerus_in_flange: tuple[tuple[float, float, float], ...] = ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0))
     load: str = "no-load"  # which model: "no-load" or "2kg"
-    joint_states_topic: str = "/lbr/joint_states"
-    wrench_topic: str = "/lbr/force_torque_broadcaster/wrench"
-    state_topic: str = "/lbr/state"
+    robot: str = "iiwa7"  # the arm: iiwa7 (R800), iiwa14 (R820), med7 (R800) or med14 (R820)
+    # The stack's robot_name: the topics' namespace and the joint names' prefix (lbr_A1 ...).
+    robot_name: str = "lbr"
+    # Topics; empty: the stack's own names under /<robot_name>/.
+    joint_states_topic: str = ""
+    wrench_topic: str = ""
+    state_topic: str = ""
+    # The wrench topic is the driver's estimate from the external torques (dead-band, lag) unless a
+    # real force-torque sensor publishes it; only then is it the forces' default source.
+    force_torque_sensor: bool = False
+    # The stream's rate as configured (controller_manager update_rate, Hz); 0: from the stamps
+    # alone. Set, the stamps must agree with it.
+    rate_hz: float = 0.0
+    # Which lbr_fri_idl branch the driver was built with: fri-1, fri-2, or auto (a live stream's
+    # LBRState is recognised by its size; a bag is decoded by the definition it stores).
+    lbr_state: str = "auto"
+    exercise: str = ""  # what the session was (for reports): abduction, flexion, ...
+    stiffness_n_per_m: float = 0.0  # the impedance controller's positional stiffness (for reports); 0: unknown
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
+
+    def __post_init__(self):
+        ns = f"/{self.robot_name}"
+        for name, default in (("joint_states_topic", f"{ns}/joint_states"),
+                              ("wrench_topic", f"{ns}/force_torque_broadcaster/wrench"), ("state_topic", f"{ns}/state")):
+            if not getattr(self, name):
+                object.__setattr__(self, name, default)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The joints as the stack names them: ``<robot_name>_A1`` ... ``_A7``."""
+        return tuple(f"{self.robot_name}_{j}" for j in JOINTS)
+
+    @property
+    def link_ee_frame(self) -> str:
+        """The frame the driver's wrench is in: ``<robot_name>_link_ee`` (the flange)."""
+        return f"{self.robot_name}_link_ee"
+
+    @cached_property
+    def arm(self) -> "lbr.Arm":
+        """The arm's kinematics (:mod:`pipeline.robot.lbr`)."""
+        return lbr.arm(self.robot)
 
     @cached_property
     def R_base_shoulder(self) -> np.ndarray:
@@ -69,7 +108,10 @@ class Session:
         for k, v in doc.items():
             default = getattr(cls(), k)
             try:
-                if k == "humerus_in_flange":
+                if isinstance(default, bool):
+                    if not isinstance(v, bool):
+                        raise ValueError
+                elif k == "humerus_in_flange":
                     v = tuple(tuple(float(x) for x in r) for r in v)
                     if len(v) != 3 or any(len(r) != 3 for r in v):
                         raise ValueError
@@ -84,9 +126,19 @@ class Session:
             except (TypeError, ValueError):
                 raise PipelineError(f"{where}: session setting {k!r} must look like {default!r}") from None
             values[k] = v
-        session = replace(cls(), **values)
+        # Built afresh, not replaced in a default: the topics follow robot_name unless given.
+        session = cls(**values)
         if session.load not in ("no-load", "2kg"):
             raise PipelineError(f"{where}: session setting 'load' is {session.load!r}, expected 'no-load' or '2kg'")
+        if session.robot not in lbr.ARMS:
+            raise PipelineError(f"{where}: session setting 'robot' is {session.robot!r}, expected one of {', '.join(lbr.ARMS)}")
+        if session.lbr_state not in ("auto", "fri-1", "fri-2"):
+            raise PipelineError(f"{where}: session setting 'lbr_state' is {session.lbr_state!r}, expected auto, fri-1 or fri-2")
+        if not session.robot_name or not session.robot_name.replace("_", "").isalnum():
+            raise PipelineError(f"{where}: session setting 'robot_name' is {session.robot_name!r}, expected a ROS name "
+                                f"(letters, digits, _)")
+        if session.rate_hz < 0:
+            raise PipelineError(f"{where}: session setting 'rate_hz' must be positive (or 0: from the stamps)")
         if session.max_gap_s <= 0:
             raise PipelineError(f"{where}: session setting 'max_gap_s' must be positive")
         session.R_flange_humerus  # validated now, not at first use

@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 
 from .. import model
 from ..strain_tables import GH_COORDINATES
-from .iiwa import axis_rotation, rotation_error
+from .lbr import axis_rotation, rotation_error
 
 
 NEWTON_TOL = 1e-10  # rad of remaining rotation error (6e-9 deg)

@@ -34,7 +34,7 @@ import numpy as np
 from scipy import linalg
 
 from ..errors import PipelineError
-from . import iiwa
+from . import lbr
 from .session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from .shoulder import Glenohumeral
 
@@ -45,7 +45,7 @@ EXERCISES = {
     "flexion": (90.0, -90.0, 30.0, 80.0),
     "extension": (90.0, -90.0, 80.0, 30.0),
 }
-JOINT_NAMES = tuple(f"lbr_{j}" for j in iiwa.JOINTS)
+JOINT_NAMES = tuple(f"lbr_{j}" for j in lbr.JOINTS)
 
 # The fields of lbr_fri_idl/msg/LBRState that robot.md lists (the driver's message has more; a
 # reader decodes each bag with the definition stored in it, so a subset reads the same way).
@@ -153,9 +153,9 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulati
         elbow_s = R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus)
         p, R = session.flange_from_humerus(R_sh, elbow_s)
         if i == 0:
-            q = iiwa.inverse_from_scratch(p, R, seed=settings.seed)
+            q = lbr.inverse_from_scratch(p, R, seed=settings.seed)
         else:
-            q, ok = iiwa.inverse(p, R, joints[i - 1])
+            q, ok = lbr.inverse(p, R, joints[i - 1])
             if not ok:
                 raise PipelineError(f"simulate: the iiwa cannot follow the {settings.exercise} at t = {t[i]:.3f} s "
                                     f"(pose beyond reach or joint limits)")
@@ -168,15 +168,15 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulati
     v = np.gradient(p_fl, dt, axis=0)
     omega = np.zeros((n, 3))
     for i in range(1, n - 1):
-        omega[i] = iiwa.rotation_error(R_fl[i + 1], R_fl[i - 1]) / (2 * dt)
+        omega[i] = lbr.rotation_error(R_fl[i + 1], R_fl[i - 1]) / (2 * dt)
     wrench_on_robot = np.empty((n, 6))
     elbow_wrench = np.empty((n, 3))
     external_torque = np.empty((n, 7))
     for i in range(n):
-        x_err = np.concatenate([p_fl[0] - p_fl[i], iiwa.rotation_error(R_fl[0], R_fl[i])])
+        x_err = np.concatenate([p_fl[0] - p_fl[i], lbr.rotation_error(R_fl[0], R_fl[i])])
         f_arm = K @ x_err - D @ np.concatenate([v[i], omega[i]])  # the robot's wrench on the arm
         w_robot = -f_arm  # what the robot senses: the arm's reaction
-        external_torque[i] = iiwa.jacobian(joints[i]).T @ w_robot
+        external_torque[i] = lbr.jacobian(joints[i]).T @ w_robot
         wrench_on_robot[i] = np.concatenate([R_fl[i].T @ w_robot[:3], R_fl[i].T @ w_robot[3:]])
         axes = elbow_axes(elbows[i], gh_base, humerus_z[i])
         elbow_wrench[i] = wrench_on_arm_in_elbow_frame(w_robot[:3], w_robot[3:], p_fl[i], elbows[i], axes)

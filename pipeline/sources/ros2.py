@@ -28,7 +28,7 @@ from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, create
 from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
-from ..robot.iiwa import JOINTS
+from ..robot.lbr import JOINTS
 from ..robot.session import Session
 
 INGEST_VERSION = "1"

@@ -1,9 +1,10 @@
-"""KUKA LBR iiwa 7 R800 kinematics: forward kinematics, the geometric Jacobian and a smooth
-inverse kinematics for the 7-DoF arm.
+"""KUKA LBR kinematics: forward kinematics, the geometric Jacobian and a smooth inverse
+kinematics for the 7-DoF arms the lbr_fri_ros2_stack drives.
 
 Joint origins and axes are those of the public URDF (lbr_description), as listed in
 ../shared/docs/robot.md: every joint is revolute, its origin a pure translation from the previous
 link, its axis one of the link's own axes. Angles in rad, lengths in m, frames right-handed.
+An :class:`Arm` holds one model's numbers; :func:`arm` finds one by the stack's model name.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from ..errors import PipelineError
 
 JOINTS = ("A1", "A2", "A3", "A4", "A5", "A6", "A7")
+# iiwa 7 R800
 ORIGINS = np.array([
     (0.0, 0.0, 0.1475),
     (0.0, -0.0105, 0.1925),
@@ -138,3 +140,38 @@ def inverse_from_scratch(p_target: np.ndarray, R_target: np.ndarray, restarts: i
         raise PipelineError(f"the iiwa cannot reach the flange pose at {np.round(p_target, 3).tolist()} m "
                             f"within its joint limits (check the session's shoulder_in_base and humerus_in_flange)")
     return best
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One LBR model's kinematics. Methods as the module's functions, with this arm's numbers."""
+
+    name: str
+    origins: tuple  # (7, 3) m, each joint's origin in the previous link
+    axes: tuple  # (7, 3) unit axes in the joint's own link
+    flange: tuple  # (3,) m, the flange in link 7
+    limits: tuple  # (7,) rad, symmetric position limits
+
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return forward(q)
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        return jacobian(q)
+
+    def inverse(self, p_target, R_target, q_start, q_rest=None, settings: IkSettings = IkSettings()):
+        return inverse(p_target, R_target, q_start, q_rest, settings)
+
+    def inverse_from_scratch(self, p_target, R_target, restarts: int = 40, seed: int = 0,
+                             settings: IkSettings = IkSettings()):
+        return inverse_from_scratch(p_target, R_target, restarts, seed, settings)
+
+
+ARMS = {"iiwa7": Arm("iiwa7", tuple(map(tuple, ORIGINS)), tuple(map(tuple, AXES)), tuple(FLANGE), tuple(LIMITS))}
+
+
+def arm(name: str) -> Arm:
+    """The arm of the stack's model name (iiwa7, iiwa14, med7, med14)."""
+    try:
+        return ARMS[name]
+    except KeyError:
+        raise PipelineError(f"robot model {name!r}: unknown (one of {', '.join(ARMS)})") from None
