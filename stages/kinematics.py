@@ -287,11 +287,12 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
 
 
 class RobotKinematics:
-    """The model's 17 coordinates from the iiwa's joint angles, one frame at a time: forward
-    kinematics to the flange, the session's brace calibration to the humerus, the model's own
-    glenohumeral joint to plane_elv, shoulder_elv and axial_rot (solved from the previous frame);
-    every other coordinate at the model's default (the robot sees neither the scapula nor the
-    thorax). Offline (:func:`robot_coordinates`) and live mode use this same object."""
+    """The model's 17 coordinates from the arm's joint angles, one frame at a time: the forward
+    kinematics of the session's LBR model to the flange, the session's brace calibration to the
+    humerus, the model's own glenohumeral joint to plane_elv, shoulder_elv and axial_rot (solved
+    from the previous frame); every other coordinate at the model's default (the robot sees
+    neither the scapula nor the thorax). Offline (:func:`robot_coordinates`) and live mode use
+    this same object."""
 
     def __init__(self, meta):
         from pipeline.robot.session import Session
@@ -300,6 +301,7 @@ class RobotKinematics:
         if "session" not in meta:
             raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
         self.session = Session.from_dict(json.loads(meta["session"]))
+        self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame
         model_file = data.path(meta["model_file"])
         self.gh = Glenohumeral(model_file)
         info = model.info(model_file)
@@ -318,9 +320,7 @@ class RobotKinematics:
         self.guess, self.previous = None, None
 
     def __call__(self, joints: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        from pipeline.robot import lbr
-
-        self.flange = lbr.forward(joints)
+        self.flange = self.forward(joints)
         R_sh, elbow = self.session.humerus_from_flange(*self.flange)
         if self.guess is None:
             start = self.gh.coarse_angles(R_sh)

@@ -1,19 +1,22 @@
-"""iiwa 7 kinematics: forward kinematics against the URDF geometry, the Jacobian against finite
-differences, inverse kinematics round trips."""
+"""iiwa 7 kinematics (the session's default arm): forward kinematics against the URDF geometry,
+the Jacobian against finite differences, inverse kinematics round trips; the shoulder and the
+session geometry. Every LBR model against its URDF: test_lbr_models.py."""
 
 import numpy as np
 import pytest
 
 from pipeline.robot import lbr
 
+IIWA7 = lbr.arm("iiwa7")
+
 
 def test_zero_pose_is_the_stacked_link_lengths():
-    p, R = lbr.forward(np.zeros(7))
+    p, R = IIWA7.forward(np.zeros(7))
     # With every angle 0 the arm stands straight up: the z offsets add up, the y offsets cancel.
     assert np.allclose(p, [0.0, 0.0, 0.1475 + 0.1925 + 0.2075 + 0.1925 + 0.2075 + 0.1925 + 0.091 + 0.035])
     assert np.allclose(R, np.eye(3))
     # A1 turns everything about the base z axis; A2 (about y) tips the arm forward.
-    p1, _ = lbr.forward(np.array([0.0, np.pi / 2, 0, 0, 0, 0, 0]))
+    p1, _ = IIWA7.forward(np.array([0.0, np.pi / 2, 0, 0, 0, 0, 0]))
     assert np.allclose(p1, [0.2075 + 0.1925 + 0.2075 + 0.1925 + 0.091 + 0.035, 0.0, 0.1475 + 0.1925])  # along +x at A2
 
 
@@ -21,13 +24,13 @@ def test_jacobian_matches_finite_differences():
     rng = np.random.default_rng(0)
     for _ in range(5):
         q = rng.uniform(-1.5, 1.5, 7)
-        J = lbr.jacobian(q)
-        p0, R0 = lbr.forward(q)
+        J = IIWA7.jacobian(q)
+        p0, R0 = IIWA7.forward(q)
         h = 1e-7
         for i in range(7):
             dq = np.zeros(7)
             dq[i] = h
-            p1, R1 = lbr.forward(q + dq)
+            p1, R1 = IIWA7.forward(q + dq)
             assert np.allclose((p1 - p0) / h, J[:3, i], atol=1e-5)
             assert np.allclose(lbr.rotation_error(R1, R0) / h, J[3:, i], atol=1e-5)
 
@@ -35,16 +38,16 @@ def test_jacobian_matches_finite_differences():
 def test_inverse_reaches_poses_and_follows_a_path_smoothly():
     rng = np.random.default_rng(1)
     q_true = np.array([0.3, 0.8, -0.2, -1.2, 0.4, 0.9, -0.3])
-    p, R = lbr.forward(q_true)
-    q, ok = lbr.inverse(p, R, q_true + rng.normal(scale=0.1, size=7))
-    p2, R2 = lbr.forward(q)
+    p, R = IIWA7.forward(q_true)
+    q, ok = IIWA7.inverse(p, R, q_true + rng.normal(scale=0.1, size=7))
+    p2, R2 = IIWA7.forward(q)
     assert ok and np.allclose(p2, p, atol=1e-9) and np.allclose(R2, R, atol=1e-9)
     # Along a smooth flange path the solutions stay on one branch: small joint steps.
     q = q_true.copy()
     steps = []
     for s in np.linspace(0, 0.1, 50):
         target = p + np.array([0.0, s, -s / 2])
-        q_next, ok = lbr.inverse(target, R, q)
+        q_next, ok = IIWA7.inverse(target, R, q)
         assert ok
         steps.append(np.abs(q_next - q).max())
         q = q_next

@@ -161,9 +161,8 @@ class LiveEngine:
         Called on the loop's own core at its own priority, just before the stream, so that the
         first real frames find the code, data and caches warm there, as frames later do. False
         if the session's robot cannot reach the pose (then nothing was run)."""
-        from pipeline.robot import lbr
-
         gh, session = self.kin.gh, self.session
+        arm = session.arm
         t = np.arange(frames) / self.rate_hz
         angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
         joints = np.empty((frames, 7))
@@ -171,7 +170,7 @@ class LiveEngine:
             R_sh = gh.humerus_rotation(np.radians(angles[i]))
             p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
             try:
-                joints[i], ok = (lbr.inverse_from_scratch(p, R, restarts=8), True) if i == 0 else lbr.inverse(p, R, joints[i - 1])
+                joints[i], ok = (arm.inverse_from_scratch(p, R, restarts=8), True) if i == 0 else arm.inverse(p, R, joints[i - 1])
             except PipelineError:
                 ok = False
             if not ok:
