@@ -30,6 +30,7 @@ class StageResult:
     status: str  # "ran" | "fresh" | "n/a" (the stage does not apply to the recording)
     seconds: float
     reason: str = ""
+    warnings: tuple[str, ...] = ()  # what the stage handed over with ctx.warn
 
 
 def order(stages: Sequence[Stage]) -> list[Stage]:
@@ -109,8 +110,10 @@ def staleness(rec: Recording, stage: Stage) -> str:
 ProgressFactory = Callable[[str], Callable[[int, int], None]]
 
 
-def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None) -> Recording:
-    """Run one stage on a recording and append its outputs; returns the new snapshot."""
+def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
+              warnings: list[str] | None = None) -> Recording:
+    """Run one stage on a recording and append its outputs; returns the new snapshot. The
+    stage's warnings (``ctx.warn``) are added to ``warnings`` when given."""
     missing = [t for t in stage.reads if t not in rec]
     if missing:
         raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
@@ -121,6 +124,8 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
                 for name in stage.resources}
     ctx = StageContext(channels, rec.recording_metadata, progress, provided)
     outputs = dict(stage.run(ctx, stage.params))
+    if warnings is not None:
+        warnings.extend(ctx.warnings)
     if set(outputs) != set(stage.writes):
         raise PipelineError(
             f"stage {stage.name} returned channels {sorted(outputs)} but declares {sorted(stage.writes)}")
@@ -152,8 +157,9 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
             results.append(StageResult(rec.path, stage.name, "fresh", 0.0))
             continue
         t0 = time.perf_counter()
-        rec = run_stage(rec, stage, progress(stage.name) if progress else None)
-        results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason))
+        warnings: list[str] = []
+        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings)
+        results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
 
 

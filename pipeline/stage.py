@@ -44,10 +44,17 @@ class StageContext:
         self.meta = meta
         self.resources = resources or {}
         self._progress = progress or (lambda done, total: None)
+        self.warnings: list[str] = []
 
     def progress(self, done: int, total: int) -> None:
         """Report ``done`` of ``total`` units of work (frames, usually)."""
         self._progress(done, total)
+
+    def warn(self, text: str) -> None:
+        """Hand a warning to the runner (a stage prints nothing): ``pipeline run`` shows it as
+        ``warning: ...``. A stage that warns should also say it in its output's attributes,
+        which outlive the run."""
+        self.warnings.append(text)
 
 
 @dataclass(frozen=True)

@@ -226,8 +226,9 @@ def session(recording: Path, truth: Path) -> dict:
 
 
 def sessions_report(folder: Path) -> list[dict]:
-    """Per processed simulated session in ``folder``: exercise, stiffness, peak rotator-cuff
-    strain (and its element) and peak interaction force on the arm (elbow frame, N)."""
+    """Per processed robot session in ``folder``: exercise, stiffness (N/m) and robot model (the
+    recording's metadata: the session config's, or the simulator's; None when unknown), peak
+    rotator-cuff strain (and its element) and peak interaction force on the arm (elbow frame, N)."""
     import json
 
     rows = []
@@ -242,8 +243,13 @@ def sessions_report(folder: Path) -> list[dict]:
         peak = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0)
         if not np.isfinite(peak).any():
             continue  # no solved frame: nothing to report
-        rows.append({"recording": path.name, "exercise": sim.get("exercise", "?"), "stiffness_N_per_m": sim.get("stiffness"),
+        # Recordings ingested before the metadata had these keys: the simulator's record alone.
+        stiffness = meta.get("stiffness_n_per_m") or sim.get("stiffness")
+        robot = meta.get("robot") or sim.get("robot") or json.loads(meta.get("session", "{}")).get("robot")
+        rows.append({"recording": path.name, "exercise": meta.get("exercise") or sim.get("exercise") or None,
+                     "stiffness_N_per_m": float(stiffness) if stiffness not in (None, "") else None,
+                     "robot": robot or None, "force_source": w.attrs.get("source", ""),
                      "peak_strain_pct": round(float(np.nanmax(peak)), 3), "peak_strain_element": strain.names[int(np.nanargmax(peak))],
                      "peak_force_N": round(float(np.hypot(w.column("force_y"), w.column("force_z")).max()), 3)})
     order = {"abduction": 0, "adduction": 1, "flexion": 2, "extension": 3}
-    return sorted(rows, key=lambda r: (order.get(r["exercise"], 9), r["stiffness_N_per_m"] or 0))
+    return sorted(rows, key=lambda r: (order.get(r["exercise"], 9), r["stiffness_N_per_m"] or 0, r["recording"]))

@@ -1,14 +1,32 @@
 """Stage ``forces``: the robot's measured wrench as the wrench on the arm in the elbow frame.
 
-For each wrench sample (the wrench topic, or the external joint torques through the Jacobian:
-tau = J^T w, solved for w by least squares): the iiwa's joint angles (interpolated to the
-sample's time) give the flange pose by forward kinematics; the session's brace calibration gives the elbow centre and the
-humerus; the measured external wrench on the robot (flange coordinates, about the flange origin)
-is turned into the opposite wrench on the arm about the elbow centre, and expressed in the elbow
-frame (x_el towards the GH centre, z_el the humerus z made perpendicular, y_el = z_el x x_el):
-force_y, force_z and the torque about x_el. The RMR stage applies it to the model's humerus at
-the elbow every frame (the force along the humerus and the other two torques are carried by the
-joints, as in the thesis). Applies to robot recordings only.
+Source (``source``): ``auto`` takes the external joint torques of the LBRState through the arm's
+Jacobian (tau = J^T w, solved for w by least squares), as the driver's own estimator does but
+without its 10 Hz filter, dead-band and lag; the wrench topic only when the session says a real
+force-torque sensor publishes it (``force_torque_sensor = true``), or when the recording has no
+external torques. The wrench topic of the lbr_fri_ros2_stack is that estimator's output: a
+dead-band of 2 N / 0.5 N m subtracted, which shows as many exact zeros in a component (or, for a
+clipping dead-band, steps of the threshold's size). When the wrench topic is used and shows it,
+the stage warns; either way the output channel says which source it used (``source``) and what
+the wrench topic looks like (``wrench_topic``).
+
+For each sample the joint angles (interpolated to its time) give the flange pose by forward
+kinematics; the session's brace calibration gives the elbow centre and the humerus; the external
+wrench on the robot (about the flange origin) is turned into the opposite wrench on the arm about
+the elbow centre, in the elbow frame (x_el towards the GH centre, z_el the humerus z made
+perpendicular, y_el = z_el x x_el): force_y, force_z and the torque about x_el.
+
+Then it is low-passed (``cutoff_hz``, zero phase) with the design the kinematics stage uses for
+the angles the RMR stage combines it with (Butterworth, order 4, 3 Hz): the equations of motion
+then see forces and accelerations of one band. Measured why (the simulator, 0.1 N m of noise on
+each external torque, 100 Hz): unfiltered the torque route's elbow force is off by up to 1.6-2.3
+N; the arm's 7 torques determine the 6-D flange wrench with one equation to spare, so the
+noise passes almost unaveraged (ordinary least squares is already the best linear estimate for
+equal, independent noise on the joints), and only averaging over time removes it.
+
+The RMR stage applies it to the model's humerus at the elbow every frame (the force along the
+humerus and the other two torques are carried by the joints, as in the thesis). Applies to robot
+recordings only.
 """
 
 from __future__ import annotations
@@ -20,10 +38,10 @@ import numpy as np
 
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.robot import lbr
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
+from stages.kinematics import butter_sos, lowpass
 
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
@@ -31,7 +49,50 @@ NAMES = ("force_y", "force_z", "torque_x")
 
 @dataclass(frozen=True)
 class Params:
-    source: str = "auto"  # "wrench" (the wrench topic), "torque" (external joint torques via J), auto: wrench if present
+    # auto: the external joint torques, or the wrench topic when the session has a real FT sensor;
+    # "wrench" (the wrench topic) or "torque" (the external joint torques through J) to force one.
+    source: str = "auto"
+    cutoff_hz: float = 3.0  # low-pass of the elbow wrench, as the kinematics stage's (0: none)
+    filter_order: int = 4  # Butterworth order of one pass (zero phase: forward and backward)
+
+
+# The driver's FTEstimator dead-band (lbr_fri_ros2_stack): subtracted from |force| and |torque|.
+DEAD_BAND = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5)  # N, N m; in WRENCH_NAMES' order
+# A sensor's noise never gives exact zeros; a dead-band gives them whenever a component is small.
+ZERO_SHARE = 0.02
+ESTIMATE = "driver estimate (dead-band)"
+
+
+def estimator_signature(values: np.ndarray) -> str:
+    """What in a wrench series (n, 6; WRENCH_NAMES' order) shows the driver's dead-band, or ""
+    when nothing does: a component exactly 0 in at least ``ZERO_SHARE`` of the samples, or
+    jumps between 0 and about the threshold (a dead-band that clips instead of subtracting)."""
+    for k, name in enumerate(WRENCH_NAMES):
+        x = values[:, k]
+        zero = x == 0.0
+        if zero.mean() >= ZERO_SHARE:
+            return f"{name} exactly 0 in {zero.mean():.0%} of the samples"
+        edges = zero[1:] != zero[:-1]
+        jumps = np.abs(np.diff(x))[edges]
+        if len(jumps) >= 3 and np.median(jumps) >= 0.8 * DEAD_BAND[k]:
+            return f"{name} steps of {np.median(jumps):.2g} between 0 and the threshold {DEAD_BAND[k]:g}"
+    return ""
+
+
+def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
+    """(``wrench`` or ``torque``, why) for a requested source; offline and live mode both call this."""
+    if requested not in ("auto", "wrench", "torque"):
+        raise PipelineError(f"option --set forces.source={requested}: expected auto, wrench or torque")
+    if requested != "auto":
+        return requested, f"forces.source={requested}"
+    if session.force_torque_sensor:
+        if not have_wrench:
+            raise PipelineError(f"stage forces: the session says a force-torque sensor publishes {session.wrench_topic}, "
+                                f"but the recording has no {WRENCH}")
+        return "wrench", "the session's force_torque_sensor = true"
+    if have_torque:
+        return "torque", "the external joint torques (default)"
+    return "wrench", f"no external joint torques ({TORQUE}) in the recording"
 
 
 def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use: str,
@@ -40,13 +101,14 @@ def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use
     angles and either the flange wrench (force, torque; flange coordinates) or the external
     joint torques. ``flange``: the joints' forward kinematics when already known. Offline and
     live mode both call this."""
-    p_f, R_f = lbr.forward(joints) if flange is None else flange
+    arm = session.arm
+    p_f, R_f = arm.forward(joints) if flange is None else flange
     if use == "wrench":
         force, torque = R_f @ measured[:3], R_f @ measured[3:6]
     else:
         # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
         # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
-        w = np.linalg.lstsq(lbr.jacobian(joints).T, measured, rcond=None)[0]
+        w = np.linalg.lstsq(arm.jacobian(joints).T, measured, rcond=None)[0]
         force, torque = w[:3], w[3:]
     R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
     elbow_b = session.to_base(elbow_s)
@@ -55,21 +117,30 @@ def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    if p.source not in ("auto", "wrench", "torque"):
-        raise PipelineError(f"option --set forces.source={p.source}: expected auto, wrench or torque")
     joints = ctx.channels[JOINTS]
     if "session" not in ctx.meta:
         raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
-    use = p.source if p.source != "auto" else ("wrench" if WRENCH in ctx.channels else "torque")
+    session = Session.from_dict(json.loads(ctx.meta["session"]))
+    use, why = choose_source(p.source, session, WRENCH in ctx.channels, TORQUE in ctx.channels)
     source = ctx.channels.get(WRENCH if use == "wrench" else TORQUE)
     if source is None:
         raise PipelineError(f"stage forces with source={use} needs channel {WRENCH if use == 'wrench' else TORQUE}, "
                             f"which the recording lacks")
-    session = Session.from_dict(json.loads(ctx.meta["session"]))
     period = float(np.median(np.diff(joints.time))) if len(joints) > 1 else 0.0
     if source.time[0] < joints.time[0] - 1.5 * period or source.time[-1] > joints.time[-1] + 1.5 * period:
         raise PipelineError(f"channel {source.topic}: {source.time[0]:.3f}..{source.time[-1]:.3f} s reaches beyond the "
                             f"joint angles' {joints.time[0]:.3f}..{joints.time[-1]:.3f} s (clocks not aligned?)")
+    wrench_topic, warnings = "absent", []
+    if WRENCH in ctx.channels:
+        w_ch = ctx.channels[WRENCH]
+        signature = estimator_signature(w_ch.values[:, [w_ch.names.index(n) for n in WRENCH_NAMES]])
+        wrench_topic = f"{ESTIMATE}: {signature}" if signature else "no dead-band seen"
+        if signature and use == "wrench":
+            text = (f"forces: source wrench topic {w_ch.attrs.get('source_topic', WRENCH)} ({why}), which looks like the "
+                    f"driver's estimate, not a sensor ({signature}): forces within its dead-band of 2 N are cut "
+                    f"(--set forces.source=torque uses the external joint torques)")
+            ctx.warn(text)
+            warnings.append(text)
     q = np.column_stack([np.interp(source.time, joints.time, joints.values[:, k]) for k in range(7)])
     out = np.empty((len(source), 3))
     order = [source.names.index(n) for n in WRENCH_NAMES] if use == "wrench" else None
@@ -78,9 +149,18 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         out[i] = elbow_wrench(session, q[i], w[order] if order else w, use)
         if i % 500 == 0:
             ctx.progress(i + 1, len(source))
+    rate = float(source.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(source.time))))
+    filtered = "none"
+    if p.cutoff_hz > 0:
+        out = lowpass(out, butter_sos(p.filter_order, p.cutoff_hz, rate), "zero_phase")
+        filtered = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, zero phase"
+    attrs = {"sample_rate_hz": f"{rate:g}", "frame": "elbow", "source": use, "source_why": why,
+             "wrench_topic": wrench_topic, "filter": filtered,
+             "description": "wrench of the robot on the arm, elbow frame (x_el towards the GH centre)"}
+    if warnings:
+        attrs["warnings"] = json.dumps(warnings)
     return {ELBOW_WRENCH: Channel(ELBOW_WRENCH, "pipeline.ElbowWrench", NAMES, ("N", "N", "N m"), source.log_time_ns, out,
-                                  {"sample_rate_hz": source.attrs.get("sample_rate_hz", ""), "frame": "elbow", "source": use,
-                                   "description": "wrench of the robot on the arm, elbow frame (x_el towards the GH centre)"})}
+                                  attrs)}
 
 
 STAGE = Stage(
@@ -90,6 +170,7 @@ STAGE = Stage(
     writes=(ELBOW_WRENCH,),
     applies_when=(WRENCH, TORQUE),
     params=Params(),
+    version="2",
     run=run,
     description="robot sessions: the measured wrench as force_y, force_z, torque_x on the arm in the elbow frame",
 )
