@@ -261,3 +261,34 @@ def test_the_forces_use_the_sessions_arm():
         # Taken as an iiwa 7 the same torques and angles give another wrench (0.08 N off here,
         # its links 4 cm shorter): the model is the session's.
         assert np.abs(by_torque - elbow_wrench(Session(), q, torques, "torque")).max() > 0.03
+
+
+def test_a_simulated_iiwa14_session_round_trips():
+    """The simulator's iiwa 14 joints (encoder noise included) back through the kinematics stage's
+    code: the truth angles within 0.1 deg in all four exercises, at the default shoulder
+    placement (which also suits the R820s: A4 at least 64 deg from its stretched singularity)."""
+    import json
+    from dataclasses import asdict
+
+    from pipeline import data, model
+    from pipeline.robot.session import Session
+    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.robot.simulate import EXERCISES, Settings, simulate
+    from stages.kinematics import RobotKinematics, robot_coordinates
+
+    session = Session(robot="iiwa14")
+    gh = Glenohumeral(data.path(model.MODEL_NO_LOAD))
+    meta = {"session": json.dumps(asdict(session)), "model_file": model.MODEL_NO_LOAD}
+    for exercise in EXERCISES:
+        sim = simulate(session, gh, Settings(exercise=exercise, duration=4.0))
+        assert np.degrees(np.abs(sim.joints[:, 3])).min() > 45.0  # far from the stretched arm
+        q, names = robot_coordinates(sim.joints_measured, meta, lambda *a: None)
+        cols = [names.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
+        assert np.abs(np.degrees(q[:, cols]) - sim.angles_deg).max() < 0.1, exercise
+    # The same joints taken as an iiwa 7's: the orientation is the same (same axes, no turned
+    # origins), but the elbow lands 36 mm off, and the stage says so.
+    wrong = RobotKinematics({"session": json.dumps(asdict(Session(robot="iiwa7"))), "model_file": model.MODEL_NO_LOAD})
+    for joints in sim.joints_measured[::20]:
+        wrong(joints)
+    with pytest.raises(PipelineError, match="elbow centre by 3[0-9].[0-9] mm"):
+        wrong.check()
