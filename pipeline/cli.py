@@ -216,37 +216,72 @@ def cmd_ingest_ros2(args) -> int:
     return 0
 
 
-def cmd_simulate_session(args) -> int:
+def _simulation_inputs(args):
+    """(session, glenohumeral model, base settings) for `pipeline simulate ...`: the session
+    config's robot unless --robot gives one."""
+    from dataclasses import replace
+
     from . import model as model_files
     from .robot import simulate
     from .robot.shoulder import Glenohumeral
 
     session = _session(args)
+    if args.robot:
+        session = replace(session, robot=args.robot)
+    gh = Glenohumeral(data.path(model_files.MODEL_2KG if session.load == "2kg" else model_files.MODEL_NO_LOAD))
+    settings = simulate.Settings(rate_hz=args.rate_hz, fri=f"fri-{args.fri}", seed=args.seed)
+    return session, gh, settings
+
+
+def cmd_simulate_session(args) -> int:
+    from dataclasses import replace
+
+    from .robot import simulate
+
     exercises = list(simulate.EXERCISES) if args.all else [args.exercise]
     stiffnesses = [10.0, 30.0, 50.0] if args.all else [args.stiffness]
     if not args.all and (args.exercise is None or args.stiffness is None):
         raise PipelineError("pipeline simulate session: give --exercise and --stiffness, or --all")
-    gh = Glenohumeral(data.path(model_files.MODEL_2KG if session.load == "2kg" else model_files.MODEL_NO_LOAD))
+    session, gh, base = _simulation_inputs(args)
     written = []
     with _progress() as progress:
         task = progress.add_task("simulate sessions", total=len(exercises) * len(stiffnesses))
         for exercise in exercises:
             for k in stiffnesses:
-                settings = simulate.Settings(exercise=exercise, stiffness=k, duration=args.duration, seed=args.seed,
-                                             **({"joint_noise_rad": 0.0, "force_noise_n": 0.0, "torque_noise_nm": 0.0,
-                                                 "joint_torque_noise_nm": 0.0, "wrench_filter_hz": 0.0}
-                                                if args.no_noise else {}))
+                settings = replace(base, exercise=exercise, stiffness=k, duration=args.duration)
+                if args.no_noise:
+                    settings = settings.without_noise()
                 if args.all or not args.out:
                     out = Path(args.out_dir or ROBOT_RECORDINGS / "bags") / f"{exercise}_K{k:g}.mcap"
                 else:
                     out = Path(args.out)
+                settings.check()
                 sim = simulate.simulate(session, gh, settings)
-                simulate.write_bag(sim, session, out, settings)
+                simulate.write_bag(sim, session, out, settings, split_s=args.split_s if not args.all else 0.0)
                 truth = simulate.write_truth(sim, settings, session, out)
                 written.append((out, truth))
                 progress.advance(task)
     for out, truth in written:
-        err.print(f"wrote {out} and {truth.name}")
+        err.print(f"wrote {out} and {truth.name}", markup=False)
+    return 0
+
+
+def cmd_simulate_calibration(args) -> int:
+    from .robot import simulate
+
+    try:
+        center = tuple(float(c) for c in args.center.split(","))
+    except ValueError:
+        center = ()
+    if len(center) != 3:
+        raise PipelineError(f"option --center: {args.center!r}, expected X,Y,Z in m (robot base frame)")
+    session, gh, settings = _simulation_inputs(args)
+    cal = simulate.Calibration(center=center, duration=args.duration, range_deg=args.range_deg)
+    sim, session, settings = simulate.simulate_calibration(session, gh, cal, settings)
+    out = Path(args.out)
+    simulate.write_bag(sim, session, out, settings, split_s=args.split_s)
+    truth = simulate.write_truth(sim, settings, session, out)
+    err.print(f"wrote {out} and {truth.name} (shoulder centre {list(center)} m)", markup=False)
     return 0
 
 
@@ -1032,17 +1067,36 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="synthetic robot sessions")
     sim_sub = sim.add_subparsers(dest="what", required=True, parser_class=_Parser)
-    ss = sim_sub.add_parser("session", help="a 200 Hz KUKA iiwa session bag and its ground truth (BAG.truth.parquet)")
+    def simulation_options(p):
+        p.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="the controller rate (default 100 Hz)")
+        p.add_argument("--robot", choices=("iiwa7", "iiwa14", "med7", "med14"), help="the LBR model (default the config's)")
+        p.add_argument("--fri", type=int, choices=(1, 2), default=1, help="lbr_fri_idl branch of the LBRState (default 1)")
+        p.add_argument("--split-s", type=float, default=0.0, metavar="S",
+                       help="a rosbag2 folder's files split every S s (default 0: one file)")
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--config", metavar="SESSION.toml")
+
+    ss = sim_sub.add_parser("session", help="a KUKA LBR session bag as the lbr_fri_ros2_stack records it (a .mcap file "
+                                            "or a rosbag2 folder) and its ground truth (BAG.truth.parquet)")
     ss.add_argument("--exercise", choices=("abduction", "adduction", "flexion", "extension"))
     ss.add_argument("--stiffness", type=float, metavar="K", help="positional stiffness, N/m")
     ss.add_argument("--duration", type=float, default=10.0, metavar="S")
-    ss.add_argument("--seed", type=int, default=0)
-    ss.add_argument("--no-noise", action="store_true", help="no sensor noise and no driver filtering")
-    ss.add_argument("--config", metavar="SESSION.toml")
-    ss.add_argument("--out", metavar="BAG.mcap")
+    ss.add_argument("--no-noise", action="store_true",
+                    help="exact sensors and no torque filter (the driver's estimator keeps its dead-band and lag)")
+    ss.add_argument("--out", metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
     ss.add_argument("--all", action="store_true", help="the twelve sessions: 4 exercises x K = 10, 30, 50 N/m")
     ss.add_argument("--out-dir", metavar="DIR", help=f"folder for --all (default {ROBOT_RECORDINGS}/bags)")
+    simulation_options(ss)
     ss.set_defaults(func=cmd_simulate_session)
+    sc = sim_sub.add_parser("calibration", help="a shoulder calibration movement (the arm swung about the shoulder "
+                                                "with the brace on) about a known centre, and its truth")
+    sc.add_argument("--center", required=True, metavar="X,Y,Z", help="the GH centre in the robot base frame, m")
+    sc.add_argument("--out", required=True, metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
+    sc.add_argument("--duration", type=float, default=20.0, metavar="S")
+    sc.add_argument("--range-deg", type=float, default=40.0, metavar="DEG",
+                    help="elevation and plane of elevation swing, peak to peak (default 40)")
+    simulation_options(sc)
+    sc.set_defaults(func=cmd_simulate_calibration)
 
     lv = sub.add_parser("live", help="strain estimation live: frames from a robot (or a replay) to results within a frame")
     lv.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE (a recording or a ROS 2 bag) or zenoh:[SETTINGS]")

@@ -1,24 +1,56 @@
-"""A KUKA iiwa session simulator: a synthetic 200 Hz session bag, as the robot would record it.
+"""A KUKA LBR session simulator: a synthetic session bag as the lbr_fri_ros2_stack records it.
 
 The subject moves the arm along a prescribed, smooth glenohumeral trajectory; the brace makes the
 flange follow the elbow; the robot's Cartesian impedance controller, with the start pose as its
-reference, pushes back. What the bag holds is what the driver publishes:
+reference, pushes back. The robot model is the session's (``session.robot``, kinematics and
+gravity from :mod:`pipeline.robot.lbr`). What the bag holds is what the stack publishes, at
+``rate_hz`` (the controller_manager's update_rate, 100 Hz by default); its settings and the
+reasons are in the source (lbr-stack/lbr_fri_ros2_stack 218d723, lbr-stack/lbr_fri_idl fri-1
+e422bff / fri-2 a54bc11, the FRI SDK's friClientIf.h):
 
-- ``/lbr/joint_states`` (sensor_msgs/JointState): the iiwa's joint angles (inverse kinematics of
-  the 7-DoF arm, redundancy resolved smoothly by tracking from the previous frame) plus encoder
-  noise; ``effort`` holds the external joint torques J^T w;
-- ``/lbr/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped, frame ``lbr_link_ee``):
-  the external wrench acting on the robot at the flange, in flange coordinates, with sensor noise
-  and the driver's first-order low-pass;
-- ``/lbr/state`` (lbr_fri_idl/LBRState, the fields robot.md lists): measured joint positions and
-  the external joint torques J^T w with their own noise.
+- ``/<robot_name>/joint_states`` (sensor_msgs/JointState; joint_state_broadcaster): header stamp
+  the cycle's time on the ROS clock, frame_id "", names ``<robot_name>_A1`` ..; position the
+  measured joint positions (encoder noise); velocity as the driver fills it
+  (SystemInterface::compute_hw_velocity_: the measured positions' backward difference over the
+  controller's own time stamps); effort the *measured* joint torque (the ``effort`` interface is
+  ``measured_torque``), which holds gravity: gravity_torque(q) + the external torque, 10 Hz
+  filtered by the driver like the external torque.
+- ``/<robot_name>/state`` (lbr_fri_idl/LBRState of branch ``fri``, 372 bytes fri-1 / 316 fri-2;
+  lbr_state_broadcaster): sample_time 1/rate; session_state 4 COMMANDING_ACTIVE,
+  connection_quality 3 EXCELLENT, safety_state 0 NORMAL_OPERATION, operation_mode 2
+  AUTOMATIC_MODE, drive_state 2 ACTIVE (the FRI enum: 1 is TRANSITIONING), client_command_mode 1
+  POSITION (the stack's default client_command_mode), overlay_type 1 JOINT (a joint position
+  overlay), control_mode 1 CART_IMP_CONTROL_MODE (the robot application's Cartesian impedance);
+  time_stamp_sec/_nano_sec on the KUKA controller's own clock (Unix time of an unsynchronised
+  clock: ``controller_clock_offset_s`` from the ROS clock, drifting by
+  ``controller_clock_drift_ppm``); measured_joint_position; commanded_joint_position (fri-1) and
+  ipo_joint_position the impedance reference (the start pose: the client holds it); the
+  driver's filtered measured_torque and external_torque; commanded_torque the noise-free
+  measured torque (quasi-static: the controller commands what it then measures);
+  tracking_performance 1.0. No header: the bag's log time (the recorder's receive time,
+  ``receive_latency_s`` after the cycle) is its only ROS-clock time.
+- ``/<robot_name>/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped, frame
+  ``<robot_name>_link_ee``, the cycle's joint_states stamp): the driver's estimate
+  (:mod:`pipeline.robot.estimator`: damped pseudo-inverse, dead-band subtracted, one cycle late)
+  from the filtered external torques, not a sensor.
+
+Sign convention: external_torque = J^T w, w the wrench on the robot at the flange (base frame),
+as the driver's estimator reads it; KUKA's external torque is the measured torque less the
+robot's model torque, so measured = gravity_torque(q) + external (both with one noise sample:
+the external torque is computed from the measured one). The robot's own dynamics (inertia,
+Coriolis) are not modelled: the movements are slow, and the model torque removes them in the
+external torque anyway.
+
+Noise: encoder (``joint_noise_rad``) and joint torque (``joint_torque_noise_nm``) noise, both
+1 sigma. ``--no-noise`` means exact sensors and no torque filter (a driver configured with a
+cutoff above its rate); the estimator stays the driver's: its dead-band and lag remain.
 
 The ground truth (angles and the wrench on the arm in the elbow frame, before noise and
-filtering) goes into ``<bag>.truth.parquet``.
+filtering) goes into the truth file (:func:`truth_path`).
 
 Impedance law: F = K (x_ref - x) + D (0 - xdot) for the 6-D flange pose (rotation error as an
 axis-angle vector), K = diag(K_pos I, K_rot I), D by double diagonalisation with damping ratio
-``damping_ratio`` against the Cartesian inertia ``cartesian_inertia``. The iiwa's link inertias
+``damping_ratio`` against the Cartesian inertia ``cartesian_inertia``. The LBR's link inertias
 are not in robot.md, so that inertia is a stated parameter (default 4 kg, 0.05 kg m^2 about each
 axis: a typical apparent inertia of a 7 kg-class arm at its flange), not derived.
 """
@@ -27,14 +59,14 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from scipy import linalg
 
 from ..errors import PipelineError
-from . import lbr
+from . import bag_writer, estimator, lbr, messages
 from .session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from .shoulder import Glenohumeral
 
@@ -45,32 +77,24 @@ EXERCISES = {
     "flexion": (90.0, -90.0, 30.0, 80.0),
     "extension": (90.0, -90.0, 80.0, 30.0),
 }
-JOINT_NAMES = tuple(f"lbr_{j}" for j in lbr.JOINTS)
+FRI_BRANCHES = ("fri-1", "fri-2")
 
-# The fields of lbr_fri_idl/msg/LBRState that robot.md lists (the driver's message has more; a
-# reader decodes each bag with the definition stored in it, so a subset reads the same way).
-LBR_STATE_MSGDEF = """float64[7] measured_joint_position
-float64[7] commanded_joint_position
-float64[7] measured_torque
-float64[7] commanded_torque
-float64[7] external_torque
-float64 sample_time
-int8 session_state
-int32 time_stamp_sec
-int32 time_stamp_nano_sec
-"""
+# KUKA FRI enums (friClientIf.h) as a Cartesian impedance session with the stack's defaults sets them.
+SESSION_STATE_COMMANDING_ACTIVE = 4
+CONNECTION_QUALITY_EXCELLENT = 3
+SAFETY_STATE_NORMAL_OPERATION = 0
+OPERATION_MODE_AUTOMATIC = 2
+DRIVE_STATE_ACTIVE = 2
+CLIENT_COMMAND_MODE_POSITION = 1
+OVERLAY_TYPE_JOINT = 1
+CONTROL_MODE_CART_IMP = 1
 
-# ROS 2 message definitions as a bag stores them: the type's own fields, then every nested type
-# after a separator line.
-_SEPARATOR = "=" * 80 + "\n"
-_HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
-_TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
-_WRENCH = "MSG: geometry_msgs/Wrench\ngeometry_msgs/Vector3 force\ngeometry_msgs/Vector3 torque\n"
-_VECTOR3 = "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
-JOINT_STATE_MSGDEF = _SEPARATOR.join([
-    "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n", _HEADER, _TIME])
-WRENCH_STAMPED_MSGDEF = _SEPARATOR.join([
-    "std_msgs/Header header\ngeometry_msgs/Wrench wrench\n", _HEADER, _TIME, _WRENCH, _VECTOR3])
+# Kept for modules that still import them (tests/test_robot_sessions.py); the texts are messages.py's.
+JOINT_STATE_MSGDEF = messages.joined(messages.JOINT_STATE)
+WRENCH_STAMPED_MSGDEF = messages.joined(messages.WRENCH_STAMPED)
+LBR_STATE_MSGDEF = messages.definition(messages.LBR_STATE, "fri-1")
+
+START_NS = 1_700_000_000_000_000_000  # the ROS clock at the session's first cycle
 
 
 @dataclass(frozen=True)
@@ -81,30 +105,41 @@ class Settings:
     damping_ratio: float = 0.7
     cartesian_inertia: tuple[float, float] = (4.0, 0.05)  # kg, kg m^2
     duration: float = 10.0  # s
-    rate_hz: float = 200.0
+    rate_hz: float = 100.0  # the controller_manager's update_rate
+    fri: str = "fri-1"  # the lbr_fri_idl branch the driver was built with
     seed: int = 0
     sway_deg: float = 2.0  # slow sway of the two angles the exercise keeps still
     joint_noise_rad: float = 2e-5  # encoder noise (1 sigma)
-    force_noise_n: float = 0.3  # wrench sensor noise (1 sigma)
-    torque_noise_nm: float = 0.02
-    joint_torque_noise_nm: float = 0.1  # external joint torque estimate noise (1 sigma)
-    wrench_filter_hz: float = 20.0  # the driver's first-order low-pass on the wrench (0: none)
+    joint_torque_noise_nm: float = 0.1  # joint torque sensor noise (1 sigma)
+    torque_filter_hz: float = estimator.TORQUE_CUTOFF_HZ  # the driver's torque low-pass (0: none)
+    ft_damping: float = estimator.DAMPING
+    ft_thresholds: tuple[float, ...] = estimator.THRESHOLDS
+    ft_update_hz: float = estimator.UPDATE_RATE_HZ
+    controller_clock_offset_s: float = -2_678_400.123  # the KUKA clock, 31 days behind the ROS clock
+    controller_clock_drift_ppm: float = 20.0
+    receive_latency_s: float = 0.0004  # cycle -> the recorder's receive time
 
     def check(self) -> None:
-        if self.exercise not in EXERCISES:
+        if self.exercise not in EXERCISES and self.exercise != "calibration":
             raise PipelineError(f"option --exercise: unknown exercise {self.exercise!r} (one of {', '.join(EXERCISES)})")
         if self.stiffness <= 0 or self.rotational_stiffness <= 0:
             raise PipelineError("option --stiffness: must be positive")
         if self.duration < 3.0:
             raise PipelineError(f"option --duration: {self.duration} s is too short (at least 3 s: 1 s holds at both ends)")
+        if not 1.0 <= self.rate_hz <= 10_000.0:
+            raise PipelineError(f"option --rate-hz: {self.rate_hz} Hz is not a controller rate (the stack runs 100 to 1000 Hz)")
+        if self.fri not in FRI_BRANCHES:
+            raise PipelineError(f"option --fri: {self.fri!r}, expected 1 or 2")
+
+    def without_noise(self) -> "Settings":
+        return replace(self, joint_noise_rad=0.0, joint_torque_noise_nm=0.0, torque_filter_hz=0.0)
 
 
 def trajectory(settings: Settings) -> tuple[np.ndarray, np.ndarray]:
     """(time s, angles deg (n, 3)): hold 1 s, a minimum-jerk sweep of shoulder elevation, hold
     1 s; the other two angles sway by ``sway_deg`` over the session (a subject is never still)."""
     pe0, ar0, se_a, se_b = EXERCISES[settings.exercise]
-    n = int(round(settings.duration * settings.rate_hz)) + 1
-    t = np.arange(n) / settings.rate_hz
+    t = _times(settings.duration, settings.rate_hz)
     s = np.clip((t - 1.0) / (settings.duration - 2.0), 0.0, 1.0)
     blend = s ** 3 * (10 - 15 * s + 6 * s ** 2)
     se = se_a + (se_b - se_a) * blend
@@ -112,6 +147,10 @@ def trajectory(settings: Settings) -> tuple[np.ndarray, np.ndarray]:
     pe = pe0 + settings.sway_deg * np.sin(phase)
     ar = ar0 + settings.sway_deg * np.sin(phase + 1.0)
     return t, np.column_stack([pe, se, ar])
+
+
+def _times(duration: float, rate_hz: float) -> np.ndarray:
+    return np.arange(int(round(duration * rate_hz)) + 1) / rate_hz
 
 
 def damping_matrix(stiffness: np.ndarray, inertia: np.ndarray, ratio: float) -> np.ndarray:
@@ -124,21 +163,32 @@ def damping_matrix(stiffness: np.ndarray, inertia: np.ndarray, ratio: float) -> 
 
 @dataclass
 class Simulation:
-    time: np.ndarray  # (n,) s
+    time: np.ndarray  # (n,) s, from the first cycle
     angles_deg: np.ndarray  # (n, 3) truth
     joints: np.ndarray  # (n, 7) rad, noise-free
     wrench_on_robot: np.ndarray  # (n, 6) flange frame: force N, torque N m, noise-free
     elbow_wrench: np.ndarray  # (n, 3) force_y, force_z, torque_x on the arm, elbow frame (truth)
-    joints_measured: np.ndarray
-    wrench_measured: np.ndarray
-    external_torque: np.ndarray  # (n, 7) J^T w (base-frame wrench), noise-free
-    external_torque_measured: np.ndarray  # with sensor noise (the driver's external_torque estimate)
+    joints_measured: np.ndarray  # (n, 7) rad, encoder noise
+    wrench_measured: np.ndarray  # (n, 6) the driver's estimate as published (ee frame)
+    external_torque: np.ndarray  # (n, 7) J^T w (base-frame wrench on the robot), noise-free
+    external_torque_measured: np.ndarray  # (n, 7) as the driver holds it: noise, 10 Hz filter
+    # As the driver holds them; None: derived when writing (external torque, a difference, ...).
+    measured_torque: np.ndarray | None = None  # (n, 7) gravity + external, noise, filter
+    velocity: np.ndarray | None = None  # (n, 7) rad/s, the driver's backward difference
+    commanded_torque: np.ndarray | None = None  # (n, 7)
+    reference_joints: np.ndarray | None = None  # (7,) the impedance reference (commanded, ipo)
+    gravity_torque: np.ndarray | None = None  # (n, 7) of the true joints, noise-free
+    elbow_in_base: np.ndarray | None = None  # (n, 3) m, truth
+    extra: dict = field(default_factory=dict)  # what the truth file's metadata adds (calibration centre)
 
 
-def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulation:
+def simulate(session: Session, gh: Glenohumeral, settings: Settings,
+             path: tuple[np.ndarray, np.ndarray] | None = None) -> Simulation:
+    """The session along ``path`` (time s, GH angles deg), default the exercise's :func:`trajectory`."""
     settings.check()
-    t, angles = trajectory(settings)
+    t, angles = trajectory(settings) if path is None else path
     n = len(t)
+    arm = session.arm
     rng = np.random.default_rng(settings.seed)
     K = np.diag([settings.stiffness] * 3 + [settings.rotational_stiffness] * 3)
     m, j = settings.cartesian_inertia
@@ -153,11 +203,11 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulati
         elbow_s = R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus)
         p, R = session.flange_from_humerus(R_sh, elbow_s)
         if i == 0:
-            q = lbr.inverse_from_scratch(p, R, seed=settings.seed)
+            q = arm.inverse_from_scratch(p, R, seed=settings.seed)
         else:
-            q, ok = lbr.inverse(p, R, joints[i - 1])
+            q, ok = arm.inverse(p, R, joints[i - 1])
             if not ok:
-                raise PipelineError(f"simulate: the iiwa cannot follow the {settings.exercise} at t = {t[i]:.3f} s "
+                raise PipelineError(f"simulate: the {session.robot} cannot follow the {settings.exercise} at t = {t[i]:.3f} s "
                                     f"(pose beyond reach or joint limits)")
         joints[i], p_fl[i], R_fl[i] = q, p, R
         elbows[i] = session.to_base(elbow_s)
@@ -172,82 +222,183 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings) -> Simulati
     wrench_on_robot = np.empty((n, 6))
     elbow_wrench = np.empty((n, 3))
     external_torque = np.empty((n, 7))
+    gravity = np.empty((n, 7))
     for i in range(n):
         x_err = np.concatenate([p_fl[0] - p_fl[i], lbr.rotation_error(R_fl[0], R_fl[i])])
         f_arm = K @ x_err - D @ np.concatenate([v[i], omega[i]])  # the robot's wrench on the arm
         w_robot = -f_arm  # what the robot senses: the arm's reaction
-        external_torque[i] = lbr.jacobian(joints[i]).T @ w_robot
+        external_torque[i] = arm.jacobian(joints[i]).T @ w_robot
+        gravity[i] = arm.gravity_torque(joints[i])
         wrench_on_robot[i] = np.concatenate([R_fl[i].T @ w_robot[:3], R_fl[i].T @ w_robot[3:]])
         axes = elbow_axes(elbows[i], gh_base, humerus_z[i])
         elbow_wrench[i] = wrench_on_arm_in_elbow_frame(w_robot[:3], w_robot[3:], p_fl[i], elbows[i], axes)
-    noise = np.concatenate([rng.normal(scale=settings.force_noise_n, size=(n, 3)),
-                            rng.normal(scale=settings.torque_noise_nm, size=(n, 3))], axis=1)
-    measured = wrench_on_robot + noise
-    if settings.wrench_filter_hz > 0:
-        alpha = 1.0 - math.exp(-2 * math.pi * settings.wrench_filter_hz / settings.rate_hz)
-        for i in range(1, n):
-            measured[i] = measured[i - 1] + alpha * (measured[i] - measured[i - 1])
-    joints_measured = joints + rng.normal(scale=settings.joint_noise_rad, size=joints.shape)
-    torque_measured = external_torque + rng.normal(scale=settings.joint_torque_noise_nm, size=external_torque.shape)
-    return Simulation(t, angles, joints, wrench_on_robot, elbow_wrench, joints_measured, measured, external_torque,
-                      torque_measured)
+
+    # The controller: encoders and torque sensors. One sample more at the front: the cycle
+    # before the recording started, from which the driver's first velocity is differenced.
+    enc = rng.normal(scale=settings.joint_noise_rad, size=(n + 1, 7)) if settings.joint_noise_rad else np.zeros((n + 1, 7))
+    q_meas = np.vstack([joints[:1], joints]) + enc
+    torque_noise = rng.normal(scale=settings.joint_torque_noise_nm, size=(n, 7)) if settings.joint_torque_noise_nm else 0.0
+    external_raw = external_torque + torque_noise
+    measured_raw = gravity + external_raw
+
+    # The driver: torque filters (state interface), velocity, the estimator's thread.
+    ext_filter = estimator.ExponentialFilter(settings.torque_filter_hz, dt)
+    meas_filter = estimator.ExponentialFilter(settings.torque_filter_hz, dt)
+    external_f = np.array([ext_filter.step(x) for x in external_raw])
+    measured_f = np.array([meas_filter.step(x) for x in measured_raw])
+    dt_controller = dt * (1.0 + settings.controller_clock_drift_ppm * 1e-6)
+    velocity = np.diff(q_meas, axis=0) / dt_controller
+    ft = estimator.FTEstimator(arm, dt, cutoff_hz=0.0, damping=settings.ft_damping, thresholds=settings.ft_thresholds,
+                               update_every=max(1, int(round(settings.rate_hz / settings.ft_update_hz))))
+    wrench_estimate = np.array([ft.step(q_meas[i + 1], external_f[i]) for i in range(n)])
+    return Simulation(t, np.asarray(angles, dtype=float), joints, wrench_on_robot, elbow_wrench, q_meas[1:], wrench_estimate,
+                      external_torque, external_f, measured_torque=measured_f, velocity=velocity,
+                      commanded_torque=gravity + external_torque, reference_joints=joints[0].copy(),
+                      gravity_torque=gravity, elbow_in_base=elbows)
+
+
+# --- the calibration movement --------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Calibration:
+    center: tuple[float, float, float]  # m, the GH centre in the robot base frame
+    duration: float = 20.0  # s
+    range_deg: float = 40.0  # peak to peak of elevation and plane of elevation
+    plane_elv_deg: float = 30.0  # the comfortable pose the swing is about
+    shoulder_elv_deg: float = 55.0
+    axial_rot_deg: float = 0.0
+    axial_sway_deg: float = 5.0
+    stiffness: float = 5.0  # N/m: the robot compliant, following the arm
+    rotational_stiffness: float = 5.0  # N m/rad
+
+    def check(self) -> None:
+        if len(self.center) != 3 or not all(map(math.isfinite, self.center)):
+            raise PipelineError("option --center: expected X,Y,Z in m")
+        if not 0.0 < self.range_deg <= 90.0:
+            raise PipelineError(f"option --range-deg: {self.range_deg} deg, expected more than 0 and at most 90")
+        if self.duration < 5.0:
+            raise PipelineError(f"option --duration: {self.duration} s is too short for a calibration (at least 5 s)")
+
+
+def calibration_path(cal: Calibration, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hold 1 s, then elevation and plane of elevation swing over ``range_deg`` (peak to peak) at
+    two frequencies (a Lissajous figure, so the elbow covers a patch of the sphere, not one arc),
+    the amplitude faded in and out over ``fade`` s; axial rotation sways; hold 1 s."""
+    t = _times(cal.duration, rate_hz)
+    moving = cal.duration - 2.0
+    s = np.clip((t - 1.0) / moving, 0.0, 1.0)
+    fade = 1.5
+    ramp = np.clip(np.minimum(s, 1.0 - s) * moving / fade, 0.0, 1.0)
+    envelope = ramp ** 3 * (10 - 15 * ramp + 6 * ramp ** 2)  # minimum-jerk fade: smooth velocity
+    tau = s * moving
+    half = cal.range_deg / 2.0
+    cycles = max(1.0, round(moving / 6.0))  # a slow swing: about 6 s a period
+    se = cal.shoulder_elv_deg + half * envelope * np.sin(2 * math.pi * cycles * tau / moving)
+    pe = cal.plane_elv_deg + half * envelope * np.sin(2 * math.pi * (cycles + 0.5) * tau / moving)
+    ar = cal.axial_rot_deg + cal.axial_sway_deg * envelope * np.sin(2 * math.pi * tau / moving)
+    return t, np.column_stack([pe, se, ar])
+
+
+def simulate_calibration(session: Session, gh: Glenohumeral, cal: Calibration,
+                         settings: Settings) -> tuple[Simulation, Session, Settings]:
+    """The arm swung about the shoulder with the brace on, the shoulder at ``cal.center``: the
+    simulation, and the session and settings it was made with (to write the bag and truth)."""
+    cal.check()
+    session = replace(session, shoulder_in_base=tuple(float(c) for c in cal.center))
+    settings = replace(settings, exercise="calibration", stiffness=cal.stiffness, duration=cal.duration,
+                       rotational_stiffness=cal.rotational_stiffness)
+    sim = simulate(session, gh, settings, calibration_path(cal, settings.rate_hz))
+    sim.extra = {"center_m": list(map(float, cal.center)), "calibration": asdict(cal)}
+    return sim, session, settings
+
+
+# --- the bag -------------------------------------------------------------------------------
+
+def topics(session: Session, fri: str = "fri-1") -> list[bag_writer.Topic]:
+    return [bag_writer.Topic(session.joint_states_topic, messages.JOINT_STATE, messages.definition(messages.JOINT_STATE)),
+            bag_writer.Topic(session.wrench_topic, messages.WRENCH_STAMPED, messages.definition(messages.WRENCH_STAMPED)),
+            bag_writer.Topic(session.state_topic, messages.LBR_STATE, messages.definition(messages.LBR_STATE, fri))]
 
 
 def _stamp(t_ns: int) -> dict:
     return {"sec": int(t_ns // 1_000_000_000), "nanosec": int(t_ns % 1_000_000_000)}
 
 
+def bag_messages(sim: Simulation, session: Session, settings: Settings, start_ns: int = START_NS):
+    """The session's messages in receive (log-time) order, cycle by cycle."""
+    n = len(sim.time)
+    rate = 1.0 / float(np.median(np.diff(sim.time))) if n > 1 else settings.rate_hz
+    measured = sim.measured_torque if sim.measured_torque is not None else sim.external_torque_measured
+    if sim.velocity is not None:
+        velocity = sim.velocity
+    else:
+        velocity = np.gradient(sim.joints_measured, sim.time, axis=0) if n > 1 else np.zeros_like(sim.joints_measured)
+    commanded_torque = sim.commanded_torque if sim.commanded_torque is not None else measured
+    reference = sim.reference_joints if sim.reference_joints is not None else sim.joints[0]
+    latency = int(round(settings.receive_latency_s * 1e9))
+    ctrl_start = start_ns + int(round(settings.controller_clock_offset_s * 1e9))
+    drift = 1.0 + settings.controller_clock_drift_ppm * 1e-6
+    names = list(session.joint_names)
+    for i in range(n):
+        t_ns = start_ns + int(round(sim.time[i] * 1e9))
+        ctrl_ns = ctrl_start + int(round(sim.time[i] * drift * 1e9))
+        header = {"stamp": _stamp(t_ns), "frame_id": ""}
+        yield bag_writer.Message(session.joint_states_topic, {
+            "header": header, "name": names, "position": sim.joints_measured[i].tolist(),
+            "velocity": velocity[i].tolist(), "effort": measured[i].tolist()}, t_ns + latency, t_ns + latency, i)
+        w = sim.wrench_measured[i]
+        yield bag_writer.Message(session.wrench_topic, {
+            "header": {"stamp": _stamp(t_ns), "frame_id": session.link_ee_frame},
+            "wrench": {"force": dict(zip("xyz", w[:3].tolist())), "torque": dict(zip("xyz", w[3:].tolist()))}},
+            t_ns + latency + 20_000, t_ns + latency + 20_000, i)
+        state = {
+            "sample_time": 1.0 / round(rate), "session_state": SESSION_STATE_COMMANDING_ACTIVE,
+            "connection_quality": CONNECTION_QUALITY_EXCELLENT, "safety_state": SAFETY_STATE_NORMAL_OPERATION,
+            "operation_mode": OPERATION_MODE_AUTOMATIC, "drive_state": DRIVE_STATE_ACTIVE,
+            "client_command_mode": CLIENT_COMMAND_MODE_POSITION, "overlay_type": OVERLAY_TYPE_JOINT,
+            "control_mode": CONTROL_MODE_CART_IMP,
+            "time_stamp_sec": int(ctrl_ns // 1_000_000_000), "time_stamp_nano_sec": int(ctrl_ns % 1_000_000_000),
+            "measured_joint_position": sim.joints_measured[i].tolist(),
+            "measured_torque": measured[i].tolist(), "commanded_torque": commanded_torque[i].tolist(),
+            "external_torque": sim.external_torque_measured[i].tolist(), "ipo_joint_position": reference.tolist(),
+            "tracking_performance": 1.0}
+        if settings.fri == "fri-1":
+            state["commanded_joint_position"] = reference.tolist()
+        yield bag_writer.Message(session.state_topic, state, t_ns + latency + 40_000, t_ns + latency + 40_000, i)
+
+
+def simulation_record(settings: Settings, session: Session, sim: Simulation | None = None) -> dict[str, str]:
+    """The MCAP metadata record ``simulation``: the settings, the robot, and (a calibration) the centre."""
+    values = dict(asdict(settings), robot=session.robot, robot_name=session.robot_name)
+    if sim is not None and "center_m" in sim.extra:
+        values["center_m"] = sim.extra["center_m"]
+    return {k: json.dumps(v) for k, v in values.items()}
+
+
 def write_bag(sim: Simulation, session: Session, out: Path, settings: Settings | None = None,
-              start_ns: int = 1_700_000_000_000_000_000) -> None:
-    """The session as a ROS 2 MCAP bag (ros2msg schemas, CDR), written atomically. The
-    simulator's settings go into an MCAP metadata record ``simulation`` (a real bag has none)."""
-    import os
-    import tempfile
-
-    from mcap_ros2.writer import Writer
-
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".mcap.partial", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            writer = Writer(f)
-            js = writer.register_msgdef("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF)
-            ws = writer.register_msgdef("geometry_msgs/msg/WrenchStamped", WRENCH_STAMPED_MSGDEF)
-            ls = writer.register_msgdef("lbr_fri_idl/msg/LBRState", LBR_STATE_MSGDEF)
-            if settings is not None:
-                writer.add_metadata("simulation", {k: json.dumps(v) for k, v in asdict(settings).items()})
-            for i, t in enumerate(sim.time):
-                t_ns = start_ns + int(round(t * 1e9))
-                header = {"stamp": _stamp(t_ns), "frame_id": ""}
-                writer.write_message(session.joint_states_topic, js, {
-                    "header": header, "name": list(JOINT_NAMES), "position": sim.joints_measured[i].tolist(),
-                    "velocity": [], "effort": sim.external_torque[i].tolist()}, log_time=t_ns, publish_time=t_ns, sequence=i)
-                w = sim.wrench_measured[i]
-                writer.write_message(session.wrench_topic, ws, {
-                    "header": {"stamp": _stamp(t_ns), "frame_id": "lbr_link_ee"},
-                    "wrench": {"force": dict(zip("xyz", w[:3].tolist())), "torque": dict(zip("xyz", w[3:].tolist()))}},
-                    log_time=t_ns, publish_time=t_ns, sequence=i)
-                writer.write_message(session.state_topic, ls, {
-                    "measured_joint_position": sim.joints_measured[i].tolist(), "commanded_joint_position": sim.joints[i].tolist(),
-                    "measured_torque": sim.external_torque_measured[i].tolist(), "commanded_torque": [0.0] * 7,
-                    "external_torque": sim.external_torque_measured[i].tolist(), "sample_time": 1.0 / round(1.0 / (sim.time[1] - sim.time[0])),
-                    "session_state": 4, "time_stamp_sec": int(t_ns // 1_000_000_000), "time_stamp_nano_sec": int(t_ns % 1_000_000_000)},
-                    log_time=t_ns, publish_time=t_ns, sequence=i)
-            writer.finish()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+              start_ns: int = START_NS, split_s: float = 0.0) -> Path:
+    """The session as a ROS 2 bag, written atomically: ``out`` a .mcap file, or a rosbag2 folder
+    (an existing directory or a name without .mcap; ``split_s`` > 0 splits it into several
+    files). The simulator's settings go into an MCAP metadata record ``simulation`` in every file
+    (a real bag has none). Without ``settings`` (a bag from hand-made arrays), the defaults."""
+    record = simulation_record(settings, session, sim) if settings is not None else {}
+    settings = settings or Settings()
+    return bag_writer.write(Path(out), topics(session, settings.fri), bag_messages(sim, session, settings, start_ns),
+                            {"simulation": record} if record else {}, split_s)
 
 
 def truth_path(bag: Path) -> Path:
+    """``BAG.truth.parquet`` beside the bag: ``x.mcap`` -> ``x.truth.parquet``; a rosbag2 folder
+    ``x`` -> ``x.truth.parquet`` beside the folder."""
     bag = Path(bag)
-    return bag.with_name(bag.stem + ".truth.parquet")
+    name = bag.name[: -len(".mcap")] if not bag_writer.is_folder_target(bag) else bag.name
+    return bag.with_name(name + ".truth.parquet")
 
 
 def write_truth(sim: Simulation, settings: Settings, session: Session, bag: Path) -> Path:
+    import os
+    import tempfile
+
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -255,15 +406,17 @@ def write_truth(sim: Simulation, settings: Settings, session: Session, bag: Path
     frame = pd.DataFrame({"time": sim.time, "plane_elv": sim.angles_deg[:, 0], "shoulder_elv": sim.angles_deg[:, 1],
                           "axial_rot": sim.angles_deg[:, 2], "force_y": sim.elbow_wrench[:, 0],
                           "force_z": sim.elbow_wrench[:, 1], "torque_x": sim.elbow_wrench[:, 2]})
-    for k, name in enumerate(JOINT_NAMES):
+    for k, name in enumerate(session.joint_names):
         frame[name] = sim.joints[:, k]
-    table = pa.Table.from_pandas(frame, preserve_index=False)
-    table = table.replace_schema_metadata({"settings": json.dumps(asdict(settings)), "session": json.dumps(asdict(session)),
-                                           "units": "time s; angles deg; force N (elbow frame, on the arm); torque N m; joints rad"})
-    import os
-    import tempfile
-
+    if sim.elbow_in_base is not None:
+        for k, axis in enumerate("xyz"):
+            frame[f"elbow_{axis}"] = sim.elbow_in_base[:, k]
+    meta = {"settings": json.dumps(asdict(settings)), "session": json.dumps(asdict(session)),
+            "units": "time s; angles deg; force N (elbow frame, on the arm); torque N m; joints rad; elbow m (base frame)"}
+    meta.update({k: json.dumps(v) for k, v in sim.extra.items()})
+    table = pa.Table.from_pandas(frame, preserve_index=False).replace_schema_metadata(meta)
     out = truth_path(bag)
+    out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".parquet.partial", dir=out.parent)
     os.close(fd)
     try:

@@ -1,0 +1,218 @@
+"""Writing ROS 2 bags without ROS: one MCAP file, or a rosbag2 folder as ``ros2 bag record -s mcap``
+writes it.
+
+Every MCAP file has profile ``ros2``, ``ros2msg`` schemas (the stored definition texts) and
+``cdr`` messages, each channel with the ``offered_qos_profiles`` (and an empty
+``topic_type_hash``) metadata rosbag2's mcap storage gives it. A rosbag2 folder ``NAME`` holds
+``NAME_0.mcap``, ``NAME_1.mcap`` ... (split by log time every ``split_s`` seconds, as
+``--max-bag-duration`` splits) and ``metadata.yaml`` in rosbag2's format version 8 (Jazzy;
+ros2/rosbag2 rosbag2_storage/include/rosbag2_storage/yaml.hpp and bag_metadata.hpp): version,
+storage_identifier, duration, starting_time, message_count, topics_with_message_count
+(topic_metadata name/type/serialization_format/offered_qos_profiles/type_description_hash and
+message_count), compression_format/mode, relative_file_paths, files (path, starting_time,
+duration, message_count), custom_data, ros_distro. Times are log (receive) times, in ns.
+The QoS string is a YAML list with the policies as integers (version < 9): history 3 (unknown,
+which a recorder reads off the graph), depth 0, reliability 1 (reliable), durability 2
+(volatile), liveliness 1 (automatic), durations "infinite".
+
+Both are written atomically: a temporary file or folder beside the target, renamed into place;
+a failure leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from ..errors import PipelineError
+
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+RELIABLE_QOS = [{"history": 3, "depth": 0, "reliability": 1, "durability": 2, "deadline": _INFINITE,
+                 "lifespan": _INFINITE, "liveliness": 1, "liveliness_lease_duration": _INFINITE,
+                 "avoid_ros_namespace_conventions": False}]
+ROS_DISTRO = "jazzy"
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    ros_type: str  # pkg/msg/Name
+    definition: str  # the stored schema text
+    qos: tuple = ()  # offered QoS profiles (dicts); default: reliable, volatile
+
+    def qos_string(self) -> str:
+        import yaml
+
+        # Through JSON: fresh objects, so the dump has no YAML anchors for the shared durations.
+        profiles = json.loads(json.dumps(list(self.qos) or RELIABLE_QOS))
+        return yaml.safe_dump(profiles, sort_keys=False).rstrip("\n")
+
+
+@dataclass(frozen=True)
+class Message:
+    topic: str
+    data: dict  # the message's fields
+    log_time: int  # ns, the recorder's receive time
+    publish_time: int  # ns
+    sequence: int = 0
+
+
+def is_folder_target(out: Path) -> bool:
+    """A rosbag2 folder is wanted for an existing directory or a name without ``.mcap``."""
+    out = Path(out)
+    return out.is_dir() or out.suffix != ".mcap"
+
+
+class _McapFile:
+    """One ROS 2 MCAP file: schemas and channels registered as their topics first appear."""
+
+    def __init__(self, path: Path, topics: dict[str, Topic], metadata: dict[str, dict[str, str]]):
+        from mcap.writer import Writer
+        from mcap.well_known import SchemaEncoding
+        from mcap_ros2 import __version__
+        from mcap_ros2._dynamic import serialize_dynamic
+
+        self._serialize_dynamic, self._ros2 = serialize_dynamic, SchemaEncoding.ROS2
+        self.path = path
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile="ros2", library=f"pipeline bag_writer (mcap-ros2-support {__version__})")
+        for name, record in metadata.items():
+            self._writer.add_metadata(name, record)
+        self._topics = topics
+        self._channels: dict[str, tuple[int, object]] = {}
+        self.first = self.last = None
+        self.count = 0
+
+    def write(self, m: Message) -> None:
+        if m.topic not in self._channels:
+            t = self._topics[m.topic]
+            schema = self._writer.register_schema(t.ros_type, self._ros2, t.definition.encode())
+            channel = self._writer.register_channel(m.topic, "cdr", schema, metadata={
+                "offered_qos_profiles": t.qos_string(), "topic_type_hash": ""})
+            encoders = self._serialize_dynamic(t.ros_type, t.definition)
+            self._channels[m.topic] = (channel, encoders[t.ros_type])
+        channel, encode = self._channels[m.topic]
+        self._writer.add_message(channel, log_time=m.log_time, data=encode(m.data), publish_time=m.publish_time,
+                                 sequence=m.sequence)
+        self.first = m.log_time if self.first is None else min(self.first, m.log_time)
+        self.last = m.log_time if self.last is None else max(self.last, m.log_time)
+        self.count += 1
+
+    def close(self) -> None:
+        self._writer.finish()
+        self._file.close()
+
+
+def write_mcap(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
+               metadata: dict[str, dict[str, str]] | None = None) -> Path:
+    """One MCAP file holding every message (in the order given: log-time order)."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    by_name = {t.name: t for t in topics}
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".mcap.partial", dir=out.parent)
+    os.close(fd)
+    try:
+        f = _McapFile(Path(tmp), by_name, metadata or {})
+        try:
+            for m in messages:
+                f.write(m)
+        finally:
+            f.close()
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out
+
+
+def _replaceable(folder: Path) -> bool:
+    """An existing target folder may be replaced when empty or a rosbag2 folder of MCAP files."""
+    entries = list(folder.iterdir())
+    return not entries or ((folder / "metadata.yaml").is_file()
+                           and all(p.name == "metadata.yaml" or p.suffix == ".mcap" for p in entries))
+
+
+def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
+                  metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0) -> Path:
+    """A rosbag2 folder: ``out/metadata.yaml`` and ``out/<name>_<i>.mcap``, a new file whenever
+    ``split_s`` (> 0) seconds of log time have passed since the current file's first message.
+    The ``metadata`` records go into every file."""
+    import yaml
+
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and _replaceable(out)):
+        raise PipelineError(f"{out}: exists and is not a rosbag2 folder of MCAP files (refusing to replace it)")
+    if split_s < 0:
+        raise PipelineError(f"option --split-s: {split_s} must be positive (0: one file)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    topics = list(topics)
+    by_name = {t.name: t for t in topics}
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    old = None
+    try:
+        files: list[_McapFile] = []
+        counts = {t.name: 0 for t in topics}
+        current = None
+        for m in messages:
+            if current is None or (split_s > 0 and m.log_time - current.first >= split_s * 1e9):
+                if current is not None:
+                    current.close()
+                current = _McapFile(tmp / f"{out.name}_{len(files)}.mcap", by_name, metadata or {})
+                files.append(current)
+            current.write(m)
+            counts[m.topic] += 1
+        if current is None:
+            raise PipelineError(f"{out}: no messages to write")
+        current.close()
+        start = min(f.first for f in files)
+        end = max(f.last for f in files)
+        info = {
+            "version": 8,
+            "storage_identifier": "mcap",
+            "duration": {"nanoseconds": int(end - start)},
+            "starting_time": {"nanoseconds_since_epoch": int(start)},
+            "message_count": int(sum(counts.values())),
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": t.name, "type": t.ros_type, "serialization_format": "cdr",
+                                    "offered_qos_profiles": t.qos_string(), "type_description_hash": ""},
+                 "message_count": counts[t.name]} for t in topics if counts[t.name]],
+            "compression_format": "",
+            "compression_mode": "",
+            "relative_file_paths": [f.path.name for f in files],
+            "files": [{"path": f.path.name, "starting_time": {"nanoseconds_since_epoch": int(f.first)},
+                       "duration": {"nanoseconds": int(f.last - f.first)}, "message_count": f.count} for f in files],
+            "custom_data": None,
+            "ros_distro": ROS_DISTRO,
+        }
+        (tmp / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
+        for p in [tmp, *tmp.iterdir()]:
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+        if out.exists():  # replaced in two renames: the old folder stays whole until the new one is in
+            old = out.with_name(f".{out.name}.old.{os.getpid()}")
+            os.replace(out, old)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and old.exists() and not out.exists():
+            os.replace(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
+def write(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
+          metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0) -> Path:
+    """A .mcap file, or a rosbag2 folder (:func:`is_folder_target`)."""
+    if is_folder_target(out):
+        return write_rosbag2(out, topics, messages, metadata, split_s)
+    if split_s:
+        raise PipelineError(f"{out}: --split-s needs a rosbag2 folder (an --out without .mcap)")
+    return write_mcap(out, topics, messages, metadata)
