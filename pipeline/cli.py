@@ -115,6 +115,9 @@ def cmd_run(args) -> int:
     for r in results:
         table.add_row(r.recording.name, r.stage, r.status, f"{r.seconds:.2f}" if r.status == "ran" else "-", r.reason)
     err.print(table)
+    for r in results:
+        for text in getattr(r, "warnings", ()):
+            err.print(f"warning: {r.recording.name} {r.stage}: {text}", markup=False)
     return 0
 
 
@@ -208,11 +211,14 @@ def _session(args):
 def cmd_ingest_ros2(args) -> int:
     from .sources import ros2
 
-    session = _session(args)
+    # No --config: the defaults, and a simulated bag's own robot model (ros2.read_session).
+    session = _session(args) if args.config else None
     for bag in args.bags:
         out = ros2.ingest(bag, Path(args.out) if args.out else ROBOT_RECORDINGS, session, args.overwrite)
-        rec = Recording.open(out)
-        err.print(f"{bag}: written {out} ({rec.recording_metadata['notes']})")
+        meta = Recording.open(out).recording_metadata
+        err.print(f"{bag}: written {out} ({meta['notes']})", markup=False)
+        for text in json.loads(meta.get("warnings", "[]")):
+            err.print(f"warning: {bag}: {text}", markup=False)
     return 0
 
 
@@ -311,12 +317,38 @@ def cmd_report_sessions(args) -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    table = Table("exercise", "K (N/m)", "peak RC strain (%)", "element", "peak force (N)", "recording",
-                  title=f"robot sessions in {folder}")
+    table = Table("exercise", "K (N/m)", "robot", "force from", "peak RC strain (%)", "element", "peak force (N)",
+                  "recording", title=f"robot sessions in {folder}")
     for r in rows:
-        table.add_row(r["exercise"], f"{r['stiffness_N_per_m']:g}" if r["stiffness_N_per_m"] is not None else "?",
-                      f"{r['peak_strain_pct']:.2f}", r["peak_strain_element"], f"{r['peak_force_N']:.2f}", r["recording"])
+        table.add_row(r["exercise"] or "?", f"{r['stiffness_N_per_m']:g}" if r["stiffness_N_per_m"] is not None else "?",
+                      r["robot"] or "?", r["force_source"] or "?", f"{r['peak_strain_pct']:.2f}", r["peak_strain_element"],
+                      f"{r['peak_force_N']:.2f}", r["recording"])
     out.print(table)
+    return 0
+
+
+def cmd_calibrate_shoulder(args) -> int:
+    from .robot import calibration
+
+    session = _session(args) if args.config else None
+    fit, used = calibration.calibrate(Path(args.bag), session)
+    report = fit.as_dict()
+    if args.out:
+        comment = (f"pipeline calibrate shoulder {Path(args.bag).name}: residual {fit.residual_mm:.2f} mm, "
+                   f"range {fit.angle_range_deg:.0f} deg")
+        calibration.write_session_toml(args.out, fit.center_m, args.config, comment)
+        report["written"] = str(args.out)
+    for text in fit.warnings:
+        err.print(f"warning: {args.bag}: {text}", markup=False)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    c = fit.center_m
+    out.print(f"{args.bag} ({used.robot}, {fit.samples} samples): shoulder_in_base = [{c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}] m, "
+              f"radius {fit.radius_m:.4f} m, residual {fit.residual_mm:.2f} mm, range {fit.angle_range_deg:.1f} deg, "
+              f"uncertainty about {fit.center_uncertainty_mm:.2f} mm")
+    if args.out:
+        out.print(f"wrote {args.out}")
     return 0
 
 
@@ -1051,8 +1083,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help="replace recordings made from other files")
     s.set_defaults(func=cmd_ingest_seth2019)
 
-    r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 MCAP bag")
-    r2.add_argument("bags", nargs="+", metavar="BAG.mcap")
+    r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 bag: an MCAP file or a rosbag2 folder")
+    r2.add_argument("bags", nargs="+", metavar="BAG", help="BAG.mcap, or a folder with metadata.yaml and its split .mcap files")
     r2.add_argument("--config", metavar="SESSION.toml", help="calibration and topic names (default: the built-in session)")
     r2.add_argument("--out", metavar="DIR", help=f"output folder (default {ROBOT_RECORDINGS})")
     r2.add_argument("--overwrite", action="store_true")
@@ -1064,6 +1096,17 @@ def build_parser() -> argparse.ArgumentParser:
     rs.add_argument("folder", nargs="?", metavar="FOLDER", help=f"processed robot recordings (default {ROBOT_RECORDINGS})")
     rs.add_argument("--json", action="store_true")
     rs.set_defaults(func=cmd_report_sessions)
+
+    cal = sub.add_parser("calibrate", help="calibrations for robot sessions")
+    cal_sub = cal.add_subparsers(dest="what", required=True, parser_class=_Parser)
+    cs = cal_sub.add_parser("shoulder", help="the GH centre in the robot base from a calibration movement (a sphere fit of "
+                                             "the elbow positions)")
+    cs.add_argument("bag", metavar="BAG", help="BAG.mcap or a rosbag2 folder")
+    cs.add_argument("--config", metavar="SESSION.toml", help="the brace, robot model and topics (default: the built-in session)")
+    cs.add_argument("--out", metavar="SESSION.toml", help="write the session config (--config's, or a new one) with "
+                                                          "shoulder_in_base replaced")
+    cs.add_argument("--json", action="store_true")
+    cs.set_defaults(func=cmd_calibrate_shoulder)
 
     sim = sub.add_parser("simulate", help="synthetic robot sessions")
     sim_sub = sim.add_subparsers(dest="what", required=True, parser_class=_Parser)

@@ -16,9 +16,9 @@ wrench on the robot (about the flange origin) is turned into the opposite wrench
 the elbow centre, in the elbow frame (x_el towards the GH centre, z_el the humerus z made
 perpendicular, y_el = z_el x x_el): force_y, force_z and the torque about x_el.
 
-Then it is low-passed (``cutoff_hz``, zero phase) with the design the kinematics stage uses for
-the angles the RMR stage combines it with (Butterworth, order 4, 3 Hz): the equations of motion
-then see forces and accelerations of one band. Measured why (the simulator, 0.1 N m of noise on
+Then it is low-passed (``cutoff_hz``, zero phase, :func:`zero_phase_lowpass`) with the design
+the kinematics stage uses for the angles the RMR stage combines it with (Butterworth, order 4,
+3 Hz): the equations of motion then see forces and accelerations of one band. Measured why (the simulator, 0.1 N m of noise on
 each external torque, 100 Hz): unfiltered the torque route's elbow force is off by up to 1.6-2.3
 N; the arm's 7 torques determine the 6-D flange wrench with one equation to spare, so the
 noise passes almost unaveraged (ordinary least squares is already the best linear estimate for
@@ -41,7 +41,7 @@ from pipeline.errors import PipelineError
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
-from stages.kinematics import butter_sos, lowpass
+from stages.kinematics import butter_sos
 
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
@@ -77,6 +77,27 @@ def estimator_signature(values: np.ndarray) -> str:
         if len(jumps) >= 3 and np.median(jumps) >= 0.8 * DEAD_BAND[k]:
             return f"{name} steps of {np.median(jumps):.2g} between 0 and the threshold {DEAD_BAND[k]:g}"
     return ""
+
+
+def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    """Forward and backward along axis 0, each end extended by its odd reflection about the
+    straight line fitted over the filter's time scale (1 / cutoff). The usual reflection about
+    the end sample itself pins the output to that one sample, noise and all (measured: 1.03 N at
+    t = 0 of a torque-route session, 0.41 N elsewhere)."""
+    from scipy import signal
+
+    n = len(x)
+    m = min(n, max(3, int(round(rate_hz / cutoff_hz))))
+    pad = min(n - 1, 3 * m)
+
+    def end_value(values, t):
+        A = np.column_stack([np.ones(len(t)), t - t[0]])
+        return np.linalg.lstsq(A, values, rcond=None)[0][0]
+
+    first = end_value(x[:m], time_s[:m])
+    last = end_value(x[::-1][:m], time_s[::-1][:m])
+    extended = np.concatenate([2 * first - x[pad:0:-1], x, 2 * last - x[-2:-pad - 2:-1]])
+    return signal.sosfiltfilt(sos, extended, axis=0, padtype=None)[pad:pad + n]
 
 
 def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
@@ -136,7 +157,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         signature = estimator_signature(w_ch.values[:, [w_ch.names.index(n) for n in WRENCH_NAMES]])
         wrench_topic = f"{ESTIMATE}: {signature}" if signature else "no dead-band seen"
         if signature and use == "wrench":
-            text = (f"forces: source wrench topic {w_ch.attrs.get('source_topic', WRENCH)} ({why}), which looks like the "
+            text = (f"source wrench topic {w_ch.attrs.get('source_topic', WRENCH)} ({why}), which looks like the "
                     f"driver's estimate, not a sensor ({signature}): forces within its dead-band of 2 N are cut "
                     f"(--set forces.source=torque uses the external joint torques)")
             ctx.warn(text)
@@ -152,7 +173,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     rate = float(source.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(source.time))))
     filtered = "none"
     if p.cutoff_hz > 0:
-        out = lowpass(out, butter_sos(p.filter_order, p.cutoff_hz, rate), "zero_phase")
+        out = zero_phase_lowpass(out, source.time, butter_sos(p.filter_order, p.cutoff_hz, rate), rate, p.cutoff_hz)
         filtered = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, zero phase"
     attrs = {"sample_rate_hz": f"{rate:g}", "frame": "elbow", "source": use, "source_why": why,
              "wrench_topic": wrench_topic, "filter": filtered,

@@ -23,9 +23,10 @@ metadata (``warnings``, printed by ``pipeline ingest ros2``). LBRState's stored 
 matched by its field names to a branch of lbr_fri_idl (``fri-1``, ``fri-2``, else ``other``),
 and a payload whose size is not that branch's is undecodable.
 
-Time is the ROS clock: the header stamps of joint_states and wrench, and the bag's log time for
-LBRState (its ``time_stamp_sec``/``_nano_sec`` are the KUKA controller's own clock), relative to
-the session's first sample on any topic. The rate is measured from the joint stamps (median
+Time is the ROS clock: the header stamps of joint_states and wrench, and for LBRState the bag's
+log time (its ``time_stamp_sec``/``_nano_sec`` are the KUKA controller's own clock, not the
+ROS clock), less the median receive latency against the joint stamps when that is under one
+period (:func:`_to_cycle_time`); all relative to the session's first sample on any topic. The rate is measured from the joint stamps (median
 period); a configured ``rate_hz`` that differs by more than ``RATE_TOLERANCE`` is an error.
 
 What the ingest also checks and reports: schemas that are not the expected message types
@@ -325,6 +326,23 @@ def _clean(where: str, topic: str, rows: list, max_gap_s: float):
                             "dropped": max(dropped, 0), "rate_hz": round(1.0 / period, 3)}
 
 
+def _to_cycle_time(log_ns: np.ndarray, cycle_ns: np.ndarray) -> tuple[np.ndarray, float]:
+    """LBRState's log times moved onto the controller cycles' ROS-clock time: the state is
+    published in the same controller_manager update as joint_states (whose stamp is that
+    update's time) and received a transport latency later. The latency (the log time less the
+    latest joint stamp before it) is taken as its median, and only when that is under one period
+    (else the pairing is ambiguous and the log time is kept). Returns (times, latency ms)."""
+    k = np.searchsorted(cycle_ns, log_ns, side="right") - 1
+    ok = k >= 0
+    if not ok.any():
+        return log_ns, 0.0
+    latency = float(np.median(log_ns[ok] - cycle_ns[k[ok]]))
+    period = float(np.median(np.diff(cycle_ns)))
+    if not 0 <= latency < period:
+        return log_ns, 0.0
+    return log_ns - int(round(latency)), round(latency / 1e6, 4)
+
+
 def _digest(files: list[Path]) -> str:
     """sha256 of the bag's files, read in order as one stream (a single file: its own sha256)."""
     h = hashlib.sha256()
@@ -437,6 +455,8 @@ def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[
         starts.append(w_t[0])
     if "state" in present:
         s_t, s_v, s_report = _clean(where, session.state_topic, rows["state_torque"], session.max_gap_s)
+        if "joint_states" in present:
+            s_t, s_report["receive_latency_ms"] = _to_cycle_time(s_t, j_t)
         notes.setdefault(session.state_topic, s_report)
         starts.append(s_t[0])
     for topic, c in counts.items():
@@ -454,7 +474,8 @@ def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[
         channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic, frame=session.link_ee_frame))
     if "state" in present:
         channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, s_report["rate_hz"], session.state_topic, lbr_state=branch,
-                            time_axis="bag log time (ROS clock); LBRState's own stamps are the controller's clock"))
+                            time_axis="bag log time (ROS clock) less the median receive latency "
+                                      "(LBRState's own stamps are the controller's clock)"))
     model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
     bag_sha = _digest(files)
     sim = simulation or {}
