@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 
 from pipeline.errors import PipelineError
-from pipeline.live.ros2_messages import (KINDS, LBR_STATE_MSGDEF_LBR_FRI_IDL, Ros2Decoder, Ros2Encoder,
-                                         dds_type_name, decoder, definitions_from_bag)
+from pipeline.live.ros2_messages import (KINDS, DecodeError, Ros2Decoder, Ros2Encoder, dds_type_name, decoder,
+                                         definitions_from_bag)
 from pipeline.live.zenoh_io import (PLACEHOLDER_HASH, KeyExpressions, ZenohSource, decode_attachment,
                                     encode_attachment, publish_bag, publisher_key, publisher_keys)
+from pipeline.robot import messages
 from pipeline.robot.lbr import JOINTS
 from pipeline.robot.session import Session
 from pipeline.robot.simulate import Simulation, write_bag
@@ -36,12 +37,12 @@ def free_port() -> int:
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory) -> Path:
-    """A 2 s, 200 Hz session bag written by the simulator's bag writer (the same messages as
-    `pipeline simulate session`), from random numbers instead of a simulation: this is about
-    the bytes, not the biomechanics."""
+    """A 2 s, 100 Hz session bag written by the simulator's bag writer (the same messages as
+    `pipeline simulate session`: LBRState of branch fri-1), from random numbers instead of a
+    simulation: this is about the bytes, not the biomechanics."""
     rng = np.random.default_rng(7)
-    n = 401
-    t = np.arange(n) / 200.0
+    n = 201
+    t = np.arange(n) / 100.0
 
     def r(*shape):
         return rng.normal(size=(n, *shape))
@@ -147,7 +148,7 @@ def test_decoder_errors_name_the_topic():
     assert stamp == 12 and np.array_equal(values, q)
     with pytest.raises(PipelineError, match=r"topic /lbr/joint_states: joint lbr_A7 \(A7\) is missing"):
         dec.decode("joint_states", enc.joint_state(0, q[:6], names=[f"lbr_A{i}" for i in range(1, 7)]))
-    with pytest.raises(PipelineError, match="/lbr/force_torque_broadcaster/wrench is in frame 'world'"):
+    with pytest.raises(PipelineError, match="/lbr/force_torque_broadcaster/wrench: in frame 'world'"):
         dec.decode("wrench", enc.wrench(0, np.zeros(6), frame_id="world"))
     assert dec.decode("wrench", enc.wrench(3, np.arange(6.0), frame_id=""))[0] == 3
     for bad in (b"", b"\x00\x01\x00\x00\x05", b"\x00\x01\x00\x00" + b"\xff" * 40, b"\x00\x07\x00\x00" + bytes(60)):
@@ -155,13 +156,37 @@ def test_decoder_errors_name_the_topic():
             dec.decode("joint_states", bad)
     with pytest.raises(PipelineError, match="unknown message kind"):
         dec.decode("pose", b"")
-    # LBRState: the driver's field order decodes with the driver's definition, and is refused
-    # (not misread) by the repository's
-    driver = Ros2Encoder({"state": LBR_STATE_MSGDEF_LBR_FRI_IDL}).state(q, q + 10, sample_time=0.005, session_state=4)
-    stamp, values = Ros2Decoder(definitions={"state": LBR_STATE_MSGDEF_LBR_FRI_IDL}).decode("state", driver)
-    assert stamp is None and np.array_equal(values, np.r_[q, q + 10])
-    with pytest.raises(PipelineError, match="topic /lbr/state: a 316-byte LBRState, but the definition in use gives 304"):
-        dec.decode("state", driver)
+    # LBRState: both lbr_fri_idl branches, each by its own payload size (lbr_state auto), the
+    # fields where each branch has them (fri-2 has no commanded_joint_position)
+    for fri, size in (("fri-1", 372), ("fri-2", 316)):
+        payload = Ros2Encoder(fri=fri).state(q, q + 10, sample_time=0.01, session_state=4,
+                                            measured_torque=(q + 20).tolist())
+        assert len(payload) == size and dec.state_branch(payload) == fri
+        stamp, values = dec.decode("state", payload)
+        assert stamp is None and np.array_equal(values, np.r_[q, q + 10])
+        assert list(dec.message("state", payload).measured_torque) == list(q + 20)
+    fri2 = Ros2Encoder(fri="fri-2").state(q, q + 10)
+    with pytest.raises(DecodeError, match=r"topic /lbr/state: a 316-byte LBRState, but the session's lbr_state fri-1 "
+                                          r"gives 372 bytes") as info:
+        Ros2Decoder(Session(lbr_state="fri-1")).decode("state", fri2)
+    assert info.value.reason == "size"
+    # the repository's old 9-field subset (304 bytes) is neither branch: refused, not misread
+    old = Ros2Encoder({"state": "float64 sample_time\nint32 time_stamp_sec\nuint32 time_stamp_nano_sec\n"
+                                "float64[7] measured_joint_position\nfloat64[7] commanded_joint_position\n"
+                                "float64[7] measured_torque\nfloat64[7] commanded_torque\nfloat64[7] external_torque\n"
+                                "float64[7] ipo_joint_position\n"}).state(q, q)
+    with pytest.raises(DecodeError, match=r"topic /lbr/state: a 3\d\d-byte LBRState, of neither lbr_fri_idl branch "
+                                          r"\(fri-1 372, fri-2 316 bytes\)"):
+        dec.decode("state", old)
+    # another robot_name: its joint prefix and its flange frame
+    r2 = Session(robot_name="r2")
+    enc2, dec2 = Ros2Encoder(session=r2), Ros2Decoder(r2)
+    assert np.array_equal(dec2.decode("joint_states", enc2.joint_state(1, q))[1], q)
+    assert dec2.decode("wrench", enc2.wrench(2, np.arange(6.0)))[0] == 2
+    with pytest.raises(DecodeError, match=r"topic /r2/joint_states: joint r2_A1 \(A1\) is missing"):
+        dec2.decode("joint_states", enc.joint_state(0, q))
+    with pytest.raises(DecodeError, match="in frame 'lbr_link_ee', expected r2_link_ee"):
+        dec2.decode("wrench", enc.wrench(0, np.zeros(6)))
 
 
 def test_joint_state_decoding_is_fast():
@@ -265,6 +290,56 @@ def test_decoding_errors_are_counted_not_raised(bag):
     assert src.first_error.startswith("topic /lbr/joint_states: cannot decode 5 bytes as sensor_msgs/msg/JointState")
     assert src.received == dict.fromkeys(KINDS, 1)
     assert [len(got[k]) for k in KINDS] == [1, 1, 0]
+    # by topic and reason (the downstream failure is not a decoding error)
+    assert src.decode_errors == {(SESSION.joint_states_topic, "malformed"): 1, (SESSION.wrench_topic, "content"): 1,
+                                 (SESSION.joint_states_topic, "type"): 1}
+
+
+def _peer(endpoint: str):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("listen/endpoints", "[]")
+    return zenoh.open(conf)
+
+
+def test_real_size_lbr_states_of_both_branches_decode_and_other_sizes_are_counted():
+    """The driver's LBRState as its two lbr_fri_idl branches serialise it (372 and 316 bytes),
+    interleaved on one key: every sample decodes, by the branch its size says. A 304-byte one
+    (neither) is counted, with its reason, and handed to on_error."""
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rng = np.random.default_rng(3)
+    encoders = {fri: Ros2Encoder(fri=fri) for fri in messages.LBR_STATE_SIZES}
+    sent = []
+    for i in range(60):
+        fri = ("fri-1", "fri-2")[i % 2]
+        q, tau = rng.normal(size=7), rng.normal(size=7)
+        sent.append((encoders[fri].state(q, tau, sample_time=0.01, time_stamp_sec=1_700_000_000 + i), np.r_[q, tau]))
+    wrong = Ros2Encoder({"state": "float64 sample_time\nfloat64[7] measured_joint_position\n"
+                                  "float64[7] external_torque\nfloat64[22] rest\n"}).state(np.ones(7), np.ones(7))
+    got, _arrivals, on_sample = collect()
+    reported = []
+    with ZenohSource(listen=[endpoint]).start(on_sample, lambda *a: reported.append(a)) as src:
+        with _peer(endpoint) as zs:
+            st = zs.declare_publisher(publisher_keys()[SESSION.state_topic], congestion_control=zenoh.CongestionControl.BLOCK)
+            assert wait_for(lambda: st.matching_status.matching)
+            for k, (payload, _) in enumerate(sent):
+                st.put(payload)
+                if k % 20 == 0:
+                    st.put(wrong)
+            assert wait_for(lambda: src.received["state"] == 60 and src.errors == 3, 5.0), (src.received, src.errors)
+    assert [len(p) for p, _ in sent[:2]] == [372, 316] and len(wrong) not in (316, 320, 372, 376)
+    assert len(got["state"]) == 60
+    for (stamp, values), (_, want) in zip(got["state"], sent):
+        assert stamp is None and np.array_equal(values, want)
+    assert src.decode_errors == {(SESSION.state_topic, "size"): 3}
+    assert [(r[0], r[1]) for r in reported] == [(SESSION.state_topic, "size")] * 3
+    assert f"a {len(wrong)}-byte LBRState, of neither lbr_fri_idl branch (fri-1 372, fri-2 316 bytes)" in reported[0][2]
 
 
 def test_client_without_a_router_is_a_clear_error():
@@ -281,14 +356,17 @@ def test_publish_command_plays_a_bag_to_a_connecting_source(bag, expected):
                              "--rate", "4", "--duration", "1", "--wait", "20"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got, _arrivals, on_sample = collect()
+    want = {"joint_states": 101, "wrench": 100, "state": 100}
     try:
         # a peer that finds nothing listening yet keeps trying in the background
         with ZenohSource(connect=[endpoint]).start(on_sample) as src:
             out, err = proc.communicate(timeout=30)
             assert proc.returncode == 0, err
-            assert wait_for(lambda: src.received == dict.fromkeys(KINDS, 201), 5.0), src.received
+            assert wait_for(lambda: src.received == want, 5.0), src.received
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert "published 603 messages" in out
-    assert_same(got, {k: v[:201] for k, v in expected.items()})
+    # 1 s of bag (log time) at 100 Hz: 101 joint_states; the wrench and state of the last cycle
+    # were received (logged) 20 and 40 us after it, beyond the second
+    assert "published 301 messages" in out
+    assert_same(got, {k: v[:want[k]] for k, v in expected.items()})

@@ -4,23 +4,28 @@ A payload is what rmw_zenoh puts on the wire and what a ROS 2 MCAP bag stores fo
 encoding ``cdr``: the 4-byte encapsulation header (``00 01 00 00``, little-endian plain CDR)
 followed by the message. Each type is decoded by mcap-ros2-support's dynamic decoder
 (``mcap_ros2._dynamic.generate_dynamic``, a private module: the dependency pin keeps it), built once
-per type from a message definition: by default the repository's (``pipeline.robot.simulate``,
-the same texts the simulated bags store), or any other definition passed in (the driver's own
-``LBRState.msg``, or the definitions a bag stores: ``definitions_from_bag``).
+per type from a message definition: by default the stack's own (:mod:`pipeline.robot.messages`:
+the lbr_fri_idl and sensor_msgs/geometry_msgs texts, as a bag stores them), or any other
+definition passed in (the definitions a bag stores: ``definitions_from_bag``).
 
 ``Ros2Decoder.decode(kind, payload) -> (stamp_ns, values)``, kind one of ``KINDS``:
 
 - ``joint_states`` (sensor_msgs/msg/JointState): header stamp, the 7 positions in ``lbr.JOINTS``
-  order (names with or without the ``lbr_`` prefix);
-- ``wrench`` (geometry_msgs/msg/WrenchStamped, frame ``lbr_link_ee`` or empty): header stamp,
-  (force x, y, z, torque x, y, z);
-- ``state`` (lbr_fri_idl/msg/LBRState): no stamp (the message has no header; a caller uses the
-  arrival time), 14 values: measured_joint_position then external_torque.
+  order (names ``<robot_name>_A1`` .. as the session's ``joint_names``, or bare ``A1`` ..);
+- ``wrench`` (geometry_msgs/msg/WrenchStamped, frame ``<robot_name>_link_ee`` or empty): header
+  stamp, (force x, y, z, torque x, y, z);
+- ``state`` (lbr_fri_idl/msg/LBRState): no stamp (the message has no header, and its own
+  time_stamp is the KUKA controller's clock; a caller uses the arrival time), 14 values:
+  measured_joint_position then external_torque.
 
-Everything a payload can get wrong raises ``PipelineError`` naming the topic. LBRState has a
-fixed size, so a payload whose length does not match the definition (the driver's lbr_fri_idl
-version orders or adds fields differently: the repository's definition is not the driver's
-field order) is an error instead of silently shifted numbers.
+LBRState has only fixed-size fields, so a payload's length says which lbr_fri_idl branch wrote
+it (372 bytes fri-1, 316 fri-2: :func:`pipeline.robot.messages.lbr_state_variant`). With the
+session's ``lbr_state = "auto"`` both branches' decoders are built and each payload goes to the
+one its size names; ``fri-1`` or ``fri-2`` accepts that branch only. A payload of another length
+is an error naming both sizes, never silently shifted numbers.
+
+Everything a payload can get wrong raises :class:`DecodeError` (a ``PipelineError`` naming the
+topic) with a ``reason``, one of ``REASONS``: what a live source counts and records per topic.
 
 Measured on this machine (2 cores, Python 3.11, ``python -m pipeline.live.ros2_messages``, best
 of 5 x 20000): decode of a JointState (7 joints, positions and efforts) 16 us per message
@@ -36,38 +41,26 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError
+from ..robot import messages
 from ..robot.lbr import JOINTS
 from ..robot.session import Session
-from ..robot.simulate import JOINT_STATE_MSGDEF, LBR_STATE_MSGDEF, WRENCH_STAMPED_MSGDEF
 
 KINDS = ("joint_states", "wrench", "state")
-ROS_TYPES = {"joint_states": "sensor_msgs/msg/JointState", "wrench": "geometry_msgs/msg/WrenchStamped",
-             "state": "lbr_fri_idl/msg/LBRState"}
-DEFINITIONS = {"joint_states": JOINT_STATE_MSGDEF, "wrench": WRENCH_STAMPED_MSGDEF, "state": LBR_STATE_MSGDEF}
-WRENCH_FRAMES = ("", "lbr_link_ee")
+ROS_TYPES = {"joint_states": messages.JOINT_STATE, "wrench": messages.WRENCH_STAMPED, "state": messages.LBR_STATE}
+DEFINITIONS = {kind: messages.definition(t) for kind, t in ROS_TYPES.items()}  # LBRState: fri-1
 N_VALUES = {"joint_states": len(JOINTS), "wrench": 6, "state": 2 * len(JOINTS)}
+# Why a payload was not decoded (the index is what /live/decode_errors records).
+REASONS = ("not_cdr", "size", "malformed", "type", "content", "other")
 
-# lbr_fri_idl/msg/LBRState as the lbr-stack driver defines it (github.com/lbr-stack/lbr_fri_idl,
-# msg/LBRState.msg): another field order than the repository's subset, so a live driver's
-# payloads need this definition (or the one of the driver's own version), not LBR_STATE_MSGDEF.
-LBR_STATE_MSGDEF_LBR_FRI_IDL = """float64 sample_time
-int8 session_state
-int8 connection_quality
-int8 safety_state
-int8 operation_mode
-int8 drive_state
-int8 client_command_mode
-int8 overlay_type
-int8 control_mode
-uint32 time_stamp_sec
-uint32 time_stamp_nano_sec
-float64[7] measured_joint_position
-float64[7] measured_torque
-float64[7] commanded_torque
-float64[7] external_torque
-float64[7] ipo_joint_position
-float64 tracking_performance
-"""
+
+class DecodeError(PipelineError):
+    """A payload that does not decode: ``topic`` and ``reason`` (one of ``REASONS``) for the
+    counts, the message for people."""
+
+    def __init__(self, topic: str, reason: str, message: str):
+        super().__init__(f"topic {topic}: {message}")
+        self.topic, self.reason = topic, reason
+
 
 _PRIMITIVE_SIZES = {"bool": 1, "byte": 1, "char": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4,
                     "uint32": 4, "int64": 8, "uint64": 8, "float32": 4, "float64": 8}
@@ -106,39 +99,47 @@ def _fixed_size(ros_type: str, definition: str) -> int | None:
 
 
 def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dict[str, str]:
-    """The message definitions a ROS 2 MCAP bag stores for the session's three topics (only those
-    present), keyed by kind: to decode live payloads of the same driver as that bag."""
+    """The message definitions a ROS 2 bag (an MCAP file or a rosbag2 folder) stores for the
+    session's three topics (only those present), keyed by kind: to decode live payloads of the
+    same driver as that bag."""
     from mcap.reader import make_reader
+
+    from ..sources.ros2 import bag_files
 
     session = session or Session()
     wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench", session.state_topic: "state"}
     out: dict[str, str] = {}
-    try:
-        with open(bag, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except (OSError, ValueError, EOFError) as exc:
-        raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {exc})") from None
-    if summary is None:
-        raise PipelineError(f"{bag}: not a complete MCAP file (no summary: truncated?)")
-    for ch in summary.channels.values():
-        schema = summary.schemas.get(ch.schema_id)
-        kind = wanted.get(ch.topic)
-        if kind is None or schema is None:
-            continue
-        if schema.name != ROS_TYPES[kind]:
-            raise PipelineError(f"{bag}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]}")
-        out[kind] = schema.data.decode()
+    for path in bag_files(Path(bag)):
+        try:
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (OSError, ValueError, EOFError) as exc:
+            raise PipelineError(f"{path}: cannot read the bag ({type(exc).__name__}: {exc})") from None
+        if summary is None:
+            raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
+        for ch in summary.channels.values():
+            schema = summary.schemas.get(ch.schema_id)
+            kind = wanted.get(ch.topic)
+            if kind is None or schema is None or kind in out:
+                continue
+            if schema.name != ROS_TYPES[kind]:
+                raise PipelineError(f"{path}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]}")
+            out[kind] = schema.data.decode()
     return out
 
 
 class Ros2Decoder:
     """Decoders of the three message types, each built once; ``decode`` is thread-safe (no state
-    but a small cache of joint-name orders)."""
+    but a small cache of joint-name orders).
+
+    ``definitions``: texts by kind that replace the stack's (a bag's own, for instance); a given
+    LBRState definition is then the only one, its size checked as a branch's would be."""
 
     def __init__(self, session: Session | None = None, definitions: Mapping[str, str] | None = None):
         from mcap_ros2._dynamic import generate_dynamic
 
         session = session or Session()
+        self.session = session
         self.topics = {"joint_states": session.joint_states_topic, "wrench": session.wrench_topic,
                        "state": session.state_topic}
         defs = dict(DEFINITIONS)
@@ -146,16 +147,40 @@ class Ros2Decoder:
             if kind not in KINDS:
                 raise PipelineError(f"message definitions: unknown kind {kind!r} (one of {', '.join(KINDS)})")
             defs[kind] = text
+        # LBRState: the branches that may arrive, by name.
+        if definitions and "state" in definitions:
+            self.state_definitions = {"given": defs["state"]}
+        elif session.lbr_state == "auto":
+            self.state_definitions = dict(messages.LBR_STATE_DEFINITIONS)
+        else:
+            self.state_definitions = {session.lbr_state: messages.LBR_STATE_DEFINITIONS[session.lbr_state]}
+        defs["state"] = next(iter(self.state_definitions.values()))
         self.definitions = defs
-        self._raw: dict[str, Callable] = {}
-        for kind in KINDS:
+
+        def build(kind: str, text: str) -> Callable:
             ros_type = ROS_TYPES[kind]
             try:
-                self._raw[kind] = generate_dynamic(ros_type, defs[kind])[ros_type]
+                return generate_dynamic(ros_type, text)[ros_type]
             except Exception as exc:  # the vendored rosidl parser raises assorted types
                 raise PipelineError(f"topic {self.topics[kind]}: the {ros_type} definition does not parse "
                                     f"({type(exc).__name__}: {exc})") from None
-        self._state_size = _fixed_size(ROS_TYPES["state"], defs["state"])
+
+        self._raw: dict[str, Callable] = {kind: build(kind, defs[kind]) for kind in ("joint_states", "wrench")}
+        # Payload length -> (branch, its decoder). A serializer may pad the end by 4 bytes.
+        self._state_by_size: dict[int, tuple[str, Callable]] = {}
+        self.state_sizes: dict[str, int | None] = {}
+        self._state_any: tuple[str, Callable] | None = None
+        for branch, text in self.state_definitions.items():
+            fn = build("state", text)
+            size = _fixed_size(ROS_TYPES["state"], text)
+            self.state_sizes[branch] = size
+            if size is None:  # a definition with variable-size fields: no length to check
+                self._state_any = (branch, fn)
+            else:
+                for n in (size, size + 4):
+                    self._state_by_size.setdefault(n, (branch, fn))
+        self.joint_names = session.joint_names
+        self.wrench_frames = ("", session.link_ee_frame)
         self._orders: dict[tuple[str, ...], list[int]] = {}
         self._decoders = {"joint_states": self._joint_states, "wrench": self._wrench, "state": self._state}
 
@@ -172,19 +197,27 @@ class Ros2Decoder:
     def message(self, kind: str, payload: bytes):
         """The whole decoded message (a namespace of its fields), for inspection."""
         self.decoder(kind)
+        if kind == "state":
+            return self._parse("state", payload, self._state_decoder(payload)[1])
         return self._parse(kind, payload)
+
+    def state_branch(self, payload: bytes) -> str:
+        """Which LBRState branch decodes this payload (``fri-1``, ``fri-2``; ``given`` for a
+        definition passed in); DecodeError if none."""
+        return self._state_decoder(payload)[0]
 
     # -- per kind ---------------------------------------------------------------------------------
 
-    def _parse(self, kind: str, payload: bytes):
+    def _parse(self, kind: str, payload: bytes, fn: Callable | None = None):
+        topic = self.topics[kind]
         if len(payload) < 4 or payload[1] not in (0, 1):
-            raise PipelineError(f"topic {self.topics[kind]}: not a plain CDR payload ({len(payload)} bytes, "
-                                f"header {bytes(payload[:4]).hex() or 'none'})")
+            raise DecodeError(topic, "not_cdr", f"not a plain CDR payload ({len(payload)} bytes, "
+                                                f"header {bytes(payload[:4]).hex() or 'none'})")
         try:
-            return self._raw[kind](payload)
+            return (fn or self._raw[kind])(payload)
         except Exception as exc:  # struct.error, IndexError, UnicodeDecodeError, ValueError, ...
-            raise PipelineError(f"topic {self.topics[kind]}: cannot decode {len(payload)} bytes as "
-                                f"{ROS_TYPES[kind]} ({type(exc).__name__}: {exc})") from None
+            raise DecodeError(topic, "malformed", f"cannot decode {len(payload)} bytes as {ROS_TYPES[kind]} "
+                                                  f"({type(exc).__name__}: {exc})") from None
 
     def _joint_states(self, payload: bytes) -> tuple[int, np.ndarray]:
         m = self._parse("joint_states", payload)
@@ -200,12 +233,13 @@ class Ros2Decoder:
         topic = self.topics["joint_states"]
         index = {n: i for i, n in enumerate(names)}
         order = []
-        for j in JOINTS:
-            k = index.get(f"lbr_{j}", index.get(j))
+        for full, bare in zip(self.joint_names, JOINTS):
+            k = index.get(full, index.get(bare))
             if k is None:
-                raise PipelineError(f"topic {topic}: joint lbr_{j} ({j}) is missing (names: {', '.join(names) or 'none'})")
+                raise DecodeError(topic, "content", f"joint {full} ({bare}) is missing (names: {', '.join(names) or 'none'}; "
+                                                    f"the session's robot_name is {self.session.robot_name!r})")
             if k >= n_positions:
-                raise PipelineError(f"topic {topic}: {len(names)} joint names but {n_positions} positions")
+                raise DecodeError(topic, "content", f"{len(names)} joint names but {n_positions} positions")
             order.append(k)
         if len(self._orders) < 64:
             self._orders[names] = order
@@ -214,45 +248,66 @@ class Ros2Decoder:
     def _wrench(self, payload: bytes) -> tuple[int, np.ndarray]:
         m = self._parse("wrench", payload)
         frame = m.header.frame_id
-        if frame not in WRENCH_FRAMES:
-            raise PipelineError(f"topic {self.topics['wrench']} is in frame {frame!r}, expected lbr_link_ee (the flange)")
+        if frame not in self.wrench_frames:
+            raise DecodeError(self.topics["wrench"], "content",
+                              f"in frame {frame!r}, expected {self.wrench_frames[1]} (the flange)")
         f, t = m.wrench.force, m.wrench.torque
         stamp = m.header.stamp
         return stamp.sec * 1_000_000_000 + stamp.nanosec, np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
 
+    def _state_decoder(self, payload: bytes) -> tuple[str, Callable]:
+        got = self._state_by_size.get(len(payload))
+        if got is not None:
+            return got
+        if self._state_any is not None:
+            return self._state_any
+        topic, n = self.topics["state"], len(payload)
+        branches = ", ".join(f"{b} {s}" for b, s in messages.LBR_STATE_SIZES.items())
+        if "given" in self.state_definitions:
+            text = (f"a {n}-byte LBRState, but the definition in use gives {self.state_sizes['given']} bytes "
+                    f"(lbr_fri_idl branches: {branches} bytes)")
+        elif len(self.state_definitions) > 1:
+            text = f"a {n}-byte LBRState, of neither lbr_fri_idl branch ({branches} bytes)"
+        else:
+            (branch, size), = self.state_sizes.items()
+            text = (f"a {n}-byte LBRState, but the session's lbr_state {branch} gives {size} bytes ({branches} bytes; "
+                    f"lbr_state auto takes either)")
+        raise DecodeError(topic, "size", text)
+
     def _state(self, payload: bytes) -> tuple[None, np.ndarray]:
-        size = self._state_size
-        if size is not None and not size <= len(payload) <= size + 3:
-            raise PipelineError(f"topic {self.topics['state']}: a {len(payload)}-byte LBRState, but the definition in use "
-                                f"gives {size} bytes (the driver's lbr_fri_idl has other fields: pass its LBRState.msg)")
-        m = self._parse("state", payload)
+        m = self._parse("state", payload, self._state_decoder(payload)[1])
         q, tau = m.measured_joint_position, m.external_torque
         if len(q) != len(JOINTS) or len(tau) != len(JOINTS):
-            raise PipelineError(f"topic {self.topics['state']}: {len(q)} joint positions and {len(tau)} external "
-                                f"torques, expected {len(JOINTS)}")
+            raise DecodeError(self.topics["state"], "content", f"{len(q)} joint positions and {len(tau)} external "
+                                                               f"torques, expected {len(JOINTS)}")
         return None, np.array([*q, *tau], dtype=float)
 
 
 class Ros2Encoder:
-    """CDR payloads (with their header) from message dicts, by the same definitions: for test
-    publishers and for tests of the decoder. Fields left out take their zero/default value."""
+    """CDR payloads (with their header) from message dicts, by the same definitions (LBRState of
+    branch ``fri``): for test publishers and for tests of the decoder. Fields left out take
+    their zero/default value."""
 
-    def __init__(self, definitions: Mapping[str, str] | None = None):
+    def __init__(self, definitions: Mapping[str, str] | None = None, fri: str = "fri-1",
+                 session: Session | None = None):
         from mcap_ros2._dynamic import serialize_dynamic
 
-        defs = {**DEFINITIONS, **(definitions or {})}
+        self.session = session or Session()
+        defs = {**DEFINITIONS, "state": messages.LBR_STATE_DEFINITIONS[fri], **(definitions or {})}
         self._encode = {kind: serialize_dynamic(ROS_TYPES[kind], defs[kind])[ROS_TYPES[kind]] for kind in KINDS}
 
     def encode(self, kind: str, message: Mapping) -> bytes:
         return self._encode[kind](message)
 
-    def joint_state(self, stamp_ns: int, positions, names=None) -> bytes:
-        names = list(names) if names is not None else [f"lbr_{j}" for j in JOINTS]
+    def joint_state(self, stamp_ns: int, positions, names=None, velocity=(), effort=()) -> bytes:
+        names = list(names) if names is not None else list(self.session.joint_names)
         return self.encode("joint_states", {"header": {"stamp": _stamp(stamp_ns), "frame_id": ""}, "name": names,
-                                            "position": [float(v) for v in positions], "velocity": [], "effort": []})
+                                            "position": [float(v) for v in positions],
+                                            "velocity": [float(v) for v in velocity], "effort": [float(v) for v in effort]})
 
-    def wrench(self, stamp_ns: int, values, frame_id: str = "lbr_link_ee") -> bytes:
+    def wrench(self, stamp_ns: int, values, frame_id: str | None = None) -> bytes:
         v = [float(x) for x in values]
+        frame_id = self.session.link_ee_frame if frame_id is None else frame_id
         return self.encode("wrench", {"header": {"stamp": _stamp(stamp_ns), "frame_id": frame_id},
                                       "wrench": {"force": dict(zip("xyz", v[:3])), "torque": dict(zip("xyz", v[3:]))}})
 
@@ -284,10 +339,10 @@ def _benchmark(n: int = 20000) -> dict[str, float]:
     q = np.linspace(-1.0, 1.0, 7)
     payloads = {
         "joint_states": enc.encode("joint_states", {"header": {"stamp": _stamp(1_700_000_000_123_456_789), "frame_id": ""},
-                                                    "name": [f"lbr_{j}" for j in JOINTS], "position": q.tolist(),
+                                                    "name": list(Session().joint_names), "position": q.tolist(),
                                                     "velocity": [], "effort": (q * 2).tolist()}),
         "wrench": enc.wrench(1_700_000_000_123_456_789, np.arange(6.0)),
-        "state": enc.state(q, q * 3, commanded_joint_position=q.tolist(), sample_time=0.005),
+        "state": enc.state(q, q * 3, commanded_joint_position=q.tolist(), sample_time=0.01),
     }
     out = {}
     for kind, payload in payloads.items():

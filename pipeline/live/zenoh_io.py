@@ -17,9 +17,10 @@ subscribers.
   publisher uses.
 - ``ZenohSource``: a Zenoh session (peer or client, multicast scouting off: it connects only
   where it is told), one subscriber per key; every sample is decoded (``Ros2Decoder``) and handed
-  to ``on_sample(kind, stamp_ns, values, arrival_ns)``.
-- ``publish_bag``: plays a ROS 2 MCAP bag's raw payloads on the exact keys, at the bag's pace,
-  with rmw_zenoh's attachment: a stand-in robot for tests and demos.
+  to ``on_sample(kind, stamp_ns, values, arrival_ns)``; one that does not decode is counted by
+  topic and reason and handed to ``on_error`` (never dropped unsaid).
+- ``publish_bag``: plays a ROS 2 bag's raw payloads (an MCAP file or a rosbag2 folder) on the
+  exact keys, at the bag's pace, with rmw_zenoh's attachment: a stand-in robot for tests and demos.
 
 Command line: ``python -m pipeline.live.zenoh_io publish BAG --listen tcp/127.0.0.1:7447 [--rate R]``
 plays a bag; ``python -m pipeline.live.zenoh_io echo --connect tcp/127.0.0.1:7447`` prints what
@@ -44,12 +45,11 @@ import numpy as np
 
 from ..errors import PipelineError
 from ..robot.session import Session
-from .ros2_messages import KINDS, ROS_TYPES, Ros2Decoder, dds_type_name
+from .ros2_messages import KINDS, ROS_TYPES, DecodeError, Ros2Decoder, dds_type_name
 
 # Type hashes (REP-2016, RIHS01) of the standard types as rosidl generates them for Jazzy (from the
-# generated C type descriptions); LBRState's depends on the driver's lbr_fri_idl version (and the
-# simulated bags store a subset of its fields), so the publisher uses a fixed placeholder for it.
-# Subscribers here match any hash.
+# generated C type descriptions); LBRState's depends on the driver's lbr_fri_idl branch and
+# version, so the publisher uses a fixed placeholder for it. Subscribers here match any hash.
 PLACEHOLDER_HASH = "RIHS01_" + "0" * 64
 TYPE_HASHES = {
     "sensor_msgs/msg/JointState": "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e",
@@ -166,6 +166,8 @@ def _open(mode: str, connect: Iterable[str], listen: Iterable[str]):
 
 
 OnSample = Callable[[str, "int | None", np.ndarray, int], None]
+# on_error(topic, reason, message, arrival_ns): a sample that did not decode (reason: REASONS).
+OnError = Callable[[str, str, str, int], None]
 
 
 class ZenohSource:
@@ -175,9 +177,10 @@ class ZenohSource:
     gives each subscriber its own), never two at once (a lock serialises the three);
     ``arrival_ns`` is ``time.monotonic_ns()`` at the callback's entry. Samples of one topic arrive
     in the order published; across topics they may not (measured: a burst interleaves the
-    three threads out of publication order). A sample that does not decode, or
-    an exception from ``on_sample``, is counted in ``errors`` (``first_error`` keeps the first
-    message) and the subscriber goes on.
+    three threads out of publication order). A sample that does not decode is counted in
+    ``decode_errors`` by (topic, reason) and handed to ``on_error(topic, reason, message,
+    arrival_ns)`` if given; it and an exception from ``on_sample`` are counted in ``errors``
+    (``first_error`` keeps the first message), and the subscriber goes on.
 
     Counters: ``received`` (decoded samples by kind), ``missed`` (gaps in the publishers'
     attachment sequence numbers, by kind: samples lost on the way), and with
@@ -197,6 +200,7 @@ class ZenohSource:
         self.record_transit = record_transit
         self.errors = 0
         self.first_error: str | None = None
+        self.decode_errors: dict[tuple[str, str], int] = {}  # (topic, reason) -> samples not decoded
         self.received = dict.fromkeys(KINDS, 0)
         self.missed = dict.fromkeys(KINDS, 0)
         self.transit_ns: dict[str, list[int]] = {k: [] for k in KINDS}
@@ -208,7 +212,7 @@ class ZenohSource:
 
     # -- life cycle -------------------------------------------------------------------------------
 
-    def start(self, on_sample: OnSample) -> "ZenohSource":
+    def start(self, on_sample: OnSample, on_error: OnError | None = None) -> "ZenohSource":
         if self._zsession is not None:
             raise PipelineError("zenoh source: already started")
         if self._closed:
@@ -216,7 +220,8 @@ class ZenohSource:
         self._zsession = _open(self.mode, self.connect, self.listen)
         try:
             for kind, key in self.keys.items():
-                self._subscribers.append(self._zsession.declare_subscriber(key, self._callback(kind, on_sample)))
+                self._subscribers.append(self._zsession.declare_subscriber(key, self._callback(kind, on_sample,
+                                                                                               on_error)))
         except Exception as exc:
             self.close()
             raise PipelineError(f"zenoh: cannot subscribe to {key!r}: {_zenoh_error(exc)}") from None
@@ -259,7 +264,17 @@ class ZenohSource:
         if self.first_error is None:
             self.first_error = text
 
-    def _callback(self, kind: str, on_sample: OnSample):
+    def _decode_error(self, topic: str, reason: str, text: str, arrival: int, on_error: OnError | None) -> None:
+        self._error(text)
+        key = (topic, reason)
+        self.decode_errors[key] = self.decode_errors.get(key, 0) + 1
+        if on_error is not None:
+            try:
+                on_error(topic, reason, text, arrival)
+            except Exception as exc:
+                self._error(f"on_error ({topic}): {type(exc).__name__}: {exc}")
+
+    def _callback(self, kind: str, on_sample: OnSample, on_error: OnError | None = None):
         decode = self.decoder.decoder(kind)
         topic = self.decoder.topics[kind]
         want_type = dds_type_name(ROS_TYPES[kind])
@@ -276,14 +291,14 @@ class ZenohSource:
                     if self.check_type:
                         chunks = str(sample.key_expr).split("/")
                         if len(chunks) < 3 or chunks[-2] != want_type:
-                            raise PipelineError(f"topic {topic}: key {sample.key_expr} carries another type than "
-                                                f"{want_type}")
+                            raise DecodeError(topic, "type", f"key {sample.key_expr} carries another type than "
+                                                             f"{want_type}")
                     stamp, values = decode(sample.payload.to_bytes())
-                except PipelineError as exc:
-                    self._error(str(exc))
+                except DecodeError as exc:
+                    self._decode_error(topic, exc.reason, str(exc), arrival, on_error)
                     return
                 except Exception as exc:  # nothing may escape into Zenoh's thread
-                    self._error(f"topic {topic}: {type(exc).__name__}: {exc}")
+                    self._decode_error(topic, "other", f"topic {topic}: {type(exc).__name__}: {exc}", arrival, on_error)
                     return
                 att = sample.attachment
                 if att is not None:
@@ -329,7 +344,8 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
                 duration: float | None = None, stop_event: threading.Event | None = None,
                 wait_for_subscribers: float | None = None, session: Session | None = None, domain: int = 0,
                 express: bool = True) -> PublishReport:
-    """Play a ROS 2 MCAP bag's raw CDR payloads on Zenoh, paced by the bag's log times (``rate``
+    """Play a ROS 2 bag's raw CDR payloads on Zenoh (an MCAP file, or a rosbag2 folder's files in
+    order), paced by the bag's log times (``rate``
     2.0 plays twice as fast, ``math.inf`` as fast as possible), each put with an rmw_zenoh
     attachment (sequence from 1, send time, a random GID per topic).
 
@@ -343,26 +359,33 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
+    from pipeline.sources.ros2 import bag_files
+
     bag = Path(bag)
     if not (rate > 0):
         raise PipelineError(f"option --rate: {rate} is not a positive number")
     if duration is not None and not duration > 0:
         raise PipelineError(f"option --duration: {duration} is not a positive number of seconds")
-    if not bag.is_file():
+    if not bag.exists():
         raise PipelineError(f"{bag}: no such bag")
     keys = dict(keys) if keys is not None else publisher_keys(session, domain)
-    try:
-        f = open(bag, "rb")
-    except OSError as exc:
-        raise PipelineError(f"{bag}: cannot open ({exc.strerror})") from None
+    files = bag_files(bag)
+    handles = []
     zs = None
     report = PublishReport()
     try:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        if summary is None:
-            raise PipelineError(f"{bag}: not a complete MCAP file (no summary: truncated?)")
-        present = {ch.topic for ch in summary.channels.values()}
+        readers, present = [], set()
+        for path in files:
+            try:
+                handles.append(open(path, "rb"))
+            except OSError as exc:
+                raise PipelineError(f"{path}: cannot open ({exc.strerror})") from None
+            reader = make_reader(handles[-1])
+            summary = reader.get_summary()
+            if summary is None:
+                raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
+            present |= {ch.topic for ch in summary.channels.values()}
+            readers.append(reader)
         topics = [t for t in keys if t in present]
         if not topics:
             raise PipelineError(f"{bag}: none of the topics {', '.join(keys)} is in the bag "
@@ -386,7 +409,11 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
         first_log = None
         t0 = time.monotonic()
         pace = not math.isinf(rate)
-        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+        def in_order():
+            for reader in readers:  # split files follow one another in time
+                yield from reader.iter_messages(topics=topics, log_time_order=True)
+
+        for _schema, channel, message in in_order():
             if first_log is None:
                 first_log, t0 = message.log_time, time.monotonic()
             bag_t = (message.log_time - first_log) / 1e9
@@ -418,7 +445,8 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     except McapError as exc:
         raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {exc})") from None
     finally:
-        f.close()
+        for f in handles:
+            f.close()
         if zs is not None:
             zs.close()
 
@@ -466,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help="play a ROS 2 MCAP bag on Zenoh" if name == "publish"
                            else "print the rates of what arrives, and the latency")
         if name == "publish":
-            p.add_argument("bag", type=Path)
+            p.add_argument("bag", type=Path, help="a ROS 2 MCAP bag or rosbag2 folder")
             p.add_argument("--rate", type=float, default=1.0, help="playback speed (2 = twice as fast; inf: at once)")
             p.add_argument("--duration", type=float, default=None, help="seconds of bag time to play")
             p.add_argument("--wait", type=float, default=None,
