@@ -18,11 +18,14 @@ perpendicular, y_el = z_el x x_el): force_y, force_z and the torque about x_el.
 
 Then it is low-passed (``cutoff_hz``, zero phase, :func:`zero_phase_lowpass`) with the design
 the kinematics stage uses for the angles the RMR stage combines it with (Butterworth, order 4,
-3 Hz): the equations of motion then see forces and accelerations of one band. Measured why (the simulator, 0.1 N m of noise on
-each external torque, 100 Hz): unfiltered the torque route's elbow force is off by up to 1.6-2.3
-N; the arm's 7 torques determine the 6-D flange wrench with one equation to spare, so the
-noise passes almost unaveraged (ordinary least squares is already the best linear estimate for
-equal, independent noise on the joints), and only averaging over time removes it.
+3 Hz): the equations of motion then see forces and accelerations of one band. Measured why
+(`pipeline simulate session`, 10 s at 100 Hz, 0.1 N m of noise on each joint torque, the
+driver's 10 Hz filter; `validate session` force_error_N_max over the 12 exercise x K sessions):
+0.70-1.33 N unfiltered, 0.22-0.42 N filtered. The 7 torques determine the 6-D flange wrench with
+one equation to spare (the Jacobian's condition number 10-14 over an abduction; A4's torque moves
+the elbow force most, 4-4.7 N per N m), so one raw sample gives the elbow force 0.5 N of noise:
+ordinary least squares is already the best linear estimate for equal, independent joint noise,
+and only averaging over time removes it.
 
 The RMR stage applies it to the model's humerus at the elbow every frame (the force along the
 humerus and the other two torques are carried by the joints, as in the thesis). Applies to robot

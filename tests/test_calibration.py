@@ -125,3 +125,23 @@ def test_calibrate_shoulder_refuses_a_small_movement(tmp_path):
     _, q = _movement(CENTER, seconds=6.0, elevation=(40.0, 48.0), plane=(30.0, 38.0))
     bag = _calibration_bag(tmp_path / "small.mcap", q)
     assert_one_line_error(run_cli("calibrate", "shoulder", str(bag)), "small.mcap", "under 20 deg", "swing the arm further")
+
+
+def test_the_simulators_calibration_movement_gives_back_its_centre(tmp_path):
+    """`pipeline simulate calibration` (20 s, default noise, a rosbag2 folder) -> within 5 mm; its
+    12 deg movement is refused."""
+    center = (-0.82, 0.03, 0.57)
+    bag = tmp_path / "cal"
+    result = run_cli("simulate", "calibration", f"--center={','.join(map(str, center))}", "--split-s", "8",
+                     "--out", str(bag))
+    assert result.returncode == 0, result.stderr
+    result = run_cli("calibrate", "shoulder", str(bag), "--json", "--out", str(tmp_path / "s.toml"))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert np.linalg.norm(np.array(report["center_m"]) - center) < 5e-3, report
+    assert report["angle_range_deg"] > 20 and not report["warnings"]
+    assert np.allclose(Session.from_toml(tmp_path / "s.toml").shoulder_in_base, center, atol=5e-3)
+    small = tmp_path / "small.mcap"
+    assert run_cli("simulate", "calibration", f"--center={','.join(map(str, center))}", "--range-deg", "12",
+                   "--out", str(small)).returncode == 0
+    assert_one_line_error(run_cli("calibrate", "shoulder", str(small)), "small.mcap", "under 20 deg")
