@@ -339,7 +339,7 @@ def test_robot_name_is_recognised_from_the_topics_and_wrong_joint_names_are_one_
 
     bag = _raw_bag(tmp_path / "lbr2.mcap", _stack_schemas("lbr2"), _stack_messages(50, name="lbr2"))
     channels, meta, _ = ros2.read_session(bag)
-    assert meta["recording"]["robot_name"] == "lbr2"
+    assert meta["recording"]["robot_name"] == "lbr2" and meta["recording"]["robot_name_from"].startswith("the bag's topics")
     assert json.loads(meta["recording"]["session"])["state_topic"] == "/lbr2/state"
     assert len(next(c for c in channels if c.topic == "/robot/joint_position")) == 50
     assert next(c for c in channels if c.topic == "/robot/wrench").attrs["frame"] == "lbr2_link_ee"

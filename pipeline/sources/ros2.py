@@ -400,7 +400,8 @@ def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[
     where = str(bag)
     topics = _scan(files, where)
     simulation = _simulation(files)
-    session = recognise_robot_name(_session_from_simulation(session, simulation, where), topics, where)
+    configured = _session_from_simulation(session, simulation, where)
+    session = recognise_robot_name(configured, topics, where)
     wanted = {"joint_states": session.joint_states_topic, "wrench": session.wrench_topic, "state": session.state_topic}
     present, others = {}, []
     for topic, schema in sorted(topics.items()):
@@ -490,6 +491,8 @@ def read_session(bag: str | Path, session: Session | None = None) -> tuple[list[
         "ignored_topics": json.dumps(others), "start_stamp_ns": str(int(t0)),
         "exercise": exercise, "stiffness_n_per_m": f"{stiffness:g}" if stiffness > 0 else "",
         "robot": session.robot, "robot_name": session.robot_name, "lbr_state": branch, "rate_hz": f"{rate:g}",
+        "robot_name_from": "session" if session.robot_name == configured.robot_name else
+                           f"the bag's topics (the session's {configured.robot_name!r} has none)",
         "warnings": json.dumps(warnings),
         "notes": "; ".join(f"{t}: {r['messages']} messages, {r['duplicates']} duplicates, {r['backwards']} out of order, "
                            f"{r['dropped']} dropped, {r.get('undecodable', 0)} undecodable" for t, r in notes.items()),
