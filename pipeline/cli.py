@@ -668,8 +668,10 @@ def cmd_live(args) -> int:
         task = progress.add_task("live", total=None)
 
         def on_status(s):
-            progress.update(task, description=f"live t={s['t']:.1f} s  frames {s['frames']}  skipped {s['skipped']}  "
-                                              f"latency {s['latency_ms']:.1f} ms  queue {s['queue']}")
+            undecoded = f"  not decoded {s['decode_errors']}" if s.get("decode_errors") else ""
+            progress.update(task, description=f"live {s['rate_hz']:g} Hz t={s['t']:.1f} s  frames {s['frames']}  "
+                                              f"skipped {s['skipped']}  latency {s['latency_ms']:.1f} ms  "
+                                              f"queue {s['queue']}{undecoded}")
 
         def on_event(text):
             progress.console.print(text, markup=False)
@@ -681,8 +683,13 @@ def cmd_live(args) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    out.print(f"live from {args.source}: {report['frames']} frames in {report['seconds']:.1f} s, {report['skipped']} skipped, "
-              f"{report['dropped']} dropped, {report['out_of_order']} out of order, {report['stalls']} stalls")
+    rate_hz = f" at {report['rate_hz']:g} Hz" if report["rate_hz"] else ""
+    out.print(f"live from {args.source}{rate_hz}: {report['frames']} frames in {report['seconds']:.1f} s, "
+              f"{report['skipped']} skipped, {report['dropped']} dropped, {report['out_of_order']} out of order, "
+              f"{report['stalls']} stalls")
+    for topic, reasons in report["decode_errors"].items():
+        out.print(f"  {topic}: {sum(reasons.values())} samples not decoded "
+                  f"({', '.join(f'{r} {n}' for r, n in reasons.items())}; the warnings above say why)")
     if report["p50_ms"] is not None:
         out.print(f"  latency arrival to result: p50 {report['p50_ms']:.2f} ms  p99 {report['p99_ms']:.2f} ms  "
                   f"max {report['max_ms']:.2f} ms; memory {report['rss_mb_start']:.0f} -> {report['rss_mb_end']:.0f} MB")

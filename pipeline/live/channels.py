@@ -27,6 +27,11 @@ FRAMES = "/live/frames"
 FRAME_NAMES = ("latency", "waited", "queue", "skipped", "dropped_before", "source_gap", "matrices_ahead",
                "prediction_error", "helper_late")
 FRAME_UNITS = ("ms", "ms", "count", "flag", "count", "s", "flag", "rad", "flag")
+# Samples that did not decode, reported per topic at most once a second: which topic (an index
+# into the channel's "topics"), how many since its last report, why (an index into "reasons").
+DECODE_ERRORS = "/live/decode_errors"
+DECODE_ERROR_NAMES = ("topic", "count", "reason")
+DECODE_ERROR_UNITS = ("index", "count", "index")
 
 
 @dataclass(frozen=True)
@@ -49,9 +54,12 @@ def live_topic(offline: str) -> str:
 
 
 def specs(coordinates: tuple[str, ...], coordinate_units: tuple[str, ...], actuators: tuple[str, ...],
-          n_muscles: int, rate_hz: float, tables, stage_params, raw_attrs: Mapping[str, Mapping[str, str]]) -> list[Spec]:
+          n_muscles: int, rate_hz: float, tables, stage_params, raw_attrs: Mapping[str, Mapping[str, str]],
+          source_topics: tuple[str, ...] = (), reasons: tuple[str, ...] = ()) -> list[Spec]:
     """Every channel of a live recording, in writing order. ``raw_attrs``: the source's raw
-    channels (of :data:`pipeline.robot.channels.RAW`) and their attributes."""
+    channels (of :data:`pipeline.robot.channels.RAW`) and their attributes; ``rate_hz``: the
+    stream's frame rate, as recognised from its stamps; ``source_topics`` and ``reasons``: the
+    indices of :data:`DECODE_ERRORS` (the channel is there when a source decodes topics)."""
     rate = {"sample_rate_hz": f"{rate_hz:g}"}
     gc = "pipeline.GeneralizedCoordinates"
     kp, sp, mp = stage_params.kinematics, stage_params.strain, stage_params.maps
@@ -90,4 +98,9 @@ def specs(coordinates: tuple[str, ...], coordinate_units: tuple[str, ...], actua
                                             "waiting, skipped muscle solve, frames dropped before it, source silence, "
                                             "matrices built ahead from the predicted pose, that prediction's error, and "
                                             "the helper late with them (built here)"}))
+    if source_topics:
+        out.append(Spec(DECODE_ERRORS, "pipeline.DecodeErrors", DECODE_ERROR_NAMES, DECODE_ERROR_UNITS,
+                        {"topics": json.dumps(list(source_topics)), "reasons": json.dumps(list(reasons)),
+                         "description": "samples that did not decode, per topic and reason, reported at most once a "
+                                        "second per topic (count: since the previous report)"}))
     return out

@@ -1,20 +1,26 @@
 """One live frame: the offline stages' own per-frame code, run causally, in this process and one
 helper process.
 
-A frame is one joint-angle sample of the robot (200 Hz). For each frame, in order:
+A frame is one joint-angle sample of the robot, at the stream's own rate (recognised from its
+stamps, :mod:`pipeline.live.rate`: 100 Hz by the stack's default, 200, 500 or 1000 Hz as
+configured); the filter, the differentiators and the prediction are designed for that rate
+(:meth:`LiveEngine.design`). For each frame, in order:
 
 1. robot kinematics (:class:`stages.kinematics.RobotKinematics`): iiwa forward kinematics, the
    brace calibration, the model's glenohumeral angles solved from the previous frame;
 2. the causal Butterworth filter and backward differentiators (:class:`stages.kinematics.CausalFilter`),
    the same recurrences as ``kinematics.method=causal`` offline;
-3. the elbow wrench from the latest wrench sample (:func:`stages.forces.elbow_wrench`);
+3. the elbow wrench from the latest force sample of the source the forces stage would choose
+   (:func:`stages.forces.choose_source`: the external joint torques unless the session has a
+   force-torque sensor; :func:`stages.forces.elbow_wrench`), low-passed causally with the
+   stage's design (``forces.cutoff_hz``; offline it is zero phase);
 4. the RMR frame (:meth:`stages.rmr.RmrFrameLoop.step`). Its matrices are built *before the
    frame arrives*, from the causal filter's prediction of its pose, by a helper process
    (:class:`stages.rmr.parallel.AheadWorker`) while this one finishes the previous frame and
    waits for the next; this process keeps only what needs the frame's own samples. That is
    exact in all but name: the filter's
    output depends on the newest raw sample only through its direct feed-through (4.4e-6 of it
-   for the default 4th-order 3 Hz filter at 200 Hz), so a linear extrapolation of the raw
+   for the default 4th-order 3 Hz filter at 200 Hz, 6.6e-5 at 100 Hz), so a linear extrapolation of the raw
    samples predicts the filtered pose to ~6e-10 rad (measured; the glenohumeral angle solve
    itself stops at 1e-10). Each frame checks: a pose more than ``prediction_tol_rad`` (or its
    speeds more than 300 times that, in rad/s) from the prediction has its matrices built
@@ -52,15 +58,21 @@ from .outputs import FrameOutputs
 class LiveParams:
     """How live mode runs (``--set live.NAME=VALUE``)."""
 
-    rate_hz: float = 0.0  # the robot's sample rate; 0: the source's (a recording's or bag's), else 200
+    rate_hz: float = 0.0  # the robot's rate as configured, a check (2 %) of its stamps' rate; 0: the stamps'
     max_lag_ms: float = 15.0  # skip muscle solves when the oldest waiting frame arrived this long ago
-    queue_frames: int = 400  # bounded queue (2 s at 200 Hz); beyond it the oldest frames are dropped
+    queue_s: float = 2.0  # bounded queue, s of frames at the stream's rate; beyond it the oldest are dropped
+    queue_frames: int = 0  # the bound in frames instead (0: queue_s at the stream's rate)
     wrench_wait_ms: float = 1.0  # wait this long for the wrench sample of a frame's own stamp
     stall_s: float = 0.5  # a source silent this long is reported
     flush_s: float = 0.5  # the live MCAP's chunks are flushed at least this often (wall clock)
     view_hz: float = 20.0  # 3-D scene and maps in the live viewer
     workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
-    prediction_tol_rad: float = 1e-8  # predicted pose this close (and its speeds 300x this, rad/s): matrices used
+    # Predicted pose this close (and its speeds 300x this, rad/s): matrices used. The prediction
+    # is off by the filter's feed-through times the encoder noise: measured p50 6e-10 rad at 200
+    # Hz, but 5.8e-9 (max 9.9e-9) at 100 Hz, where the feed-through is 15 times larger; at 1e-8,
+    # 39 % of 100 Hz frames had their matrices built afresh. 1e-7 rad moves no activation
+    # beyond the solver's own tolerance.
+    prediction_tol_rad: float = 1e-7
     helper_deadline_ms: float = 4.0  # the helper's matrices not in this long after they were asked for: built here
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
@@ -102,16 +114,20 @@ PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices",
 class LiveEngine:
     """Everything a live session reuses frame after frame: models, filter, solver, tables."""
 
-    def __init__(self, meta, params: StageParams, live: LiveParams, rate_hz: float, tables):
+    def __init__(self, meta, params: StageParams, live: LiveParams, rate_hz: float | None, tables):
+        """``rate_hz``: the stream's rate if known (a replay's), else None until :meth:`design`
+        is called with the rate the stream's stamps show."""
         params.check()
         self.meta, self.params, self.live = meta, params, live
         self.kin = kin_stage.RobotKinematics(meta)
-        kp = params.kinematics
-        self.rate_hz = rate_hz
-        self.filter = kin_stage.CausalFilter(kin_stage.butter_sos(kp.filter_order, kp.cutoff_hz, rate_hz), rate_hz,
-                                             len(self.kin.coordinates))
-        self.group_delay_s = kin_stage.group_delay_s(self.filter.sos, rate_hz, "causal")
+        self.rate_hz: float | None = None
+        self.filter = None
+        self.wrench_filter = None
+        self.group_delay_s = float("nan")
         self.session = self.kin.session
+        # The forces' source as the offline stage chooses it (the source's topics: set_topics).
+        self.force_source, self.force_source_why = forces_stage.choose_source(params.forces.source, self.session,
+                                                                              True, True)
         self.loop = rmr_stage.RmrFrameLoop(meta, params.rmr)
         fd = self.loop.fd
         if self.kin.coordinates != fd.coordinate_names:
@@ -136,6 +152,26 @@ class LiveEngine:
         self.marks = [0] * (len(PHASES) + 1)
         self.phase_totals_ns = [0] * len(PHASES)  # over the solved frames: what a frame typically takes
         self.solved_frames = 0
+        if rate_hz is not None:
+            self.design(rate_hz)
+
+    def design(self, rate_hz: float) -> None:
+        """The causal filter and differentiators for frames at ``rate_hz``, and the elbow wrench's
+        low-pass of the forces stage's design (causal here); the state starts afresh."""
+        kp, fp = self.params.kinematics, self.params.forces
+        self.rate_hz = float(rate_hz)
+        self.filter = kin_stage.CausalFilter(kin_stage.butter_sos(kp.filter_order, kp.cutoff_hz, rate_hz), rate_hz,
+                                             len(self.kin.coordinates))
+        cutoff = getattr(fp, "cutoff_hz", 0.0)
+        self.wrench_filter = (kin_stage.CausalFilter(kin_stage.butter_sos(fp.filter_order, cutoff, rate_hz), rate_hz, 3)
+                              if cutoff > 0 else None)
+        self.group_delay_s = kin_stage.group_delay_s(self.filter.sos, rate_hz, "causal")
+        self.restart()
+
+    def set_topics(self, have_wrench: bool, have_torque: bool) -> None:
+        """Which force topics the source has: the forces' source is chosen as offline."""
+        self.force_source, self.force_source_why = forces_stage.choose_source(
+            self.params.forces.source, self.session, have_wrench, have_torque)
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
@@ -160,7 +196,9 @@ class LiveEngine:
         solver solving), then forget them: the state the stream starts from is as before.
         Called on the loop's own core at its own priority, just before the stream, so that the
         first real frames find the code, data and caches warm there, as frames later do. False
-        if the session's robot cannot reach the pose (then nothing was run)."""
+        if the session's robot cannot reach the pose (then nothing was run). At the designed rate."""
+        if self.rate_hz is None:
+            raise PipelineError("live mode: the rehearsal needs the stream's rate (LiveEngine.design)")
         gh, session = self.kin.gh, self.session
         arm = session.arm
         t = np.arange(frames) / self.rate_hz
@@ -194,7 +232,10 @@ class LiveEngine:
 
     def restart(self) -> None:
         """After a gap in the stream: start the filter afresh (its state is of another time)."""
-        self.filter.reset()
+        if self.filter is not None:
+            self.filter.reset()
+        if self.wrench_filter is not None:
+            self.wrench_filter.reset()
         self.kin.reset()
         self._q_raw_prev = None
         self._drop_prediction()
@@ -210,11 +251,11 @@ class LiveEngine:
         marks[1] = clock()
         q, qd, qdd = self.filter(q_raw)
         marks[2] = clock()
-        source = self.params.forces.source
-        if wrench is not None and source in ("auto", "wrench"):
-            elbow = forces_stage.elbow_wrench(self.session, joints, wrench, "wrench", self.kin.flange)
-        elif torque is not None and source in ("auto", "torque"):
-            elbow = forces_stage.elbow_wrench(self.session, joints, torque, "torque", self.kin.flange)
+        measured = wrench if self.force_source == "wrench" else torque
+        if measured is not None:
+            elbow = forces_stage.elbow_wrench(self.session, joints, measured, self.force_source, self.kin.flange)
+            if self.wrench_filter is not None:
+                elbow = self.wrench_filter(elbow)[0]
         else:
             elbow = self._zero_wrench
         result = FrameOutputs(q, elbow)
@@ -296,5 +337,6 @@ class LiveEngine:
         return rmr_stage.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
 
     def provenance_params(self) -> dict:
-        return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, **self.params.as_dict()}
+        return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, "forces_source": self.force_source,
+                **self.params.as_dict()}
 

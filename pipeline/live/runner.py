@@ -19,6 +19,15 @@ bounded either way. Both counts are per frame in ``/live/frames`` and in the sum
 
 A source silent for ``stall_s`` is reported (and again when it resumes); a gap longer than the
 session's ``max_gap_s`` restarts the causal filter, whose state would belong to another time.
+
+The frame rate is the stream's own (:mod:`.rate`): a replay's from its stamps at once; a robot's
+from its first joint_states stamps, which wait in the queue meanwhile (0.15 s at 100 Hz). Only
+then are the filter designed, the recording's channels opened (they carry the rate) and the
+rehearsal run, and the frames processed, the waiting ones first.
+
+A sample that does not decode is counted by topic and reason, reported on the console within a
+second (``warning: ...``, at most once a second per topic, with the count since the last), and
+recorded in ``/live/decode_errors``.
 """
 
 from __future__ import annotations
@@ -46,8 +55,10 @@ from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
 from pipeline.robot.session import Session
 
 from . import channels as live_channels
+from . import rate as stream_rate
 from . import realtime
 from .engine import LiveEngine, LiveParams, StageParams
+from .ros2_messages import REASONS
 
 LIVE_VERSION = "1"
 RAW_TOPIC = {"joint_states": JOINT_POSITION, "wrench": WRENCH, "state": EXTERNAL_TORQUE}  # by sample kind
@@ -106,6 +117,19 @@ class SampleQueue:
             self.frames -= item[0] == "joint_states"
             return item
 
+    def resize(self, max_frames: int) -> None:
+        """A new bound (the stream's rate known); a shorter queue drops its oldest at the next put."""
+        with self.cond:
+            self.max_items = 3 * max_frames
+
+    def joint_stamps(self, n: int) -> list[tuple[int, int]] | None:
+        """(stamp, arrival) of the first ``n`` joint samples waiting, or None while fewer wait."""
+        with self.cond:
+            if self.frames < n:
+                return None
+            out = [(i[1], i[3]) for i in self.items if i[0] == "joint_states"]
+            return out[:n] if len(out) >= n else None
+
     def take_dropped(self) -> list:
         with self.cond:
             out, self.dropped = self.dropped, []
@@ -135,6 +159,52 @@ class SampleQueue:
 
     def __len__(self) -> int:
         return len(self.items)
+
+
+class DecodeErrorReport:
+    """Samples that did not decode, by topic and reason: counted as they come (from the source's
+    threads), reported at most once per ``interval_s`` per topic with the count since the last
+    report (the first at once)."""
+
+    def __init__(self, interval_s: float = 1.0):
+        self.interval_ns = int(interval_s * 1e9)
+        self.lock = threading.Lock()
+        self.totals: dict[tuple[str, str], int] = {}
+        self._pending: dict[str, dict[str, list]] = {}  # topic -> reason -> [count, last text, last arrival]
+        self._last_report: dict[str, int] = {}
+        self.waiting = False  # anything not reported yet (read without the lock: a hint)
+
+    def add(self, topic: str, reason: str, text: str, arrival_ns: int) -> None:
+        with self.lock:
+            self.totals[(topic, reason)] = self.totals.get((topic, reason), 0) + 1
+            row = self._pending.setdefault(topic, {}).setdefault(reason, [0, "", 0])
+            row[0] += 1
+            row[1], row[2] = text, arrival_ns
+            self.waiting = True
+
+    def due(self, now_ns: int, force: bool = False) -> list[tuple[str, str, int, str, int]]:
+        """(topic, reason, count since the last report, latest message, its arrival) of each
+        topic whose last report is ``interval_s`` old (or that has none; all with ``force``)."""
+        if not self.waiting:
+            return []
+        out = []
+        with self.lock:
+            for topic in list(self._pending):
+                last = self._last_report.get(topic)
+                if not force and last is not None and now_ns - last < self.interval_ns:
+                    continue
+                for reason, (count, text, arrival) in self._pending.pop(topic).items():
+                    out.append((topic, reason, count, text, arrival))
+                self._last_report[topic] = now_ns
+            self.waiting = bool(self._pending)
+        return out
+
+    def by_topic(self) -> dict[str, dict[str, int]]:
+        with self.lock:
+            out: dict[str, dict[str, int]] = {}
+            for (topic, reason), n in sorted(self.totals.items()):
+                out.setdefault(topic, {})[reason] = n
+            return out
 
 
 class GcClock:
@@ -173,6 +243,8 @@ class LiveSummary:
     slow_frames: list[SlowFrame] = field(default_factory=list)
     started_s: float = 0.0  # when the loop started, s on the monotonic clock
     typical_phases_ms: dict = field(default_factory=dict)  # a solved frame's mean time per engine phase
+    rate_hz: float | None = None  # the stream's frame rate, from its stamps
+    decode_errors: dict = field(default_factory=dict)  # topic -> reason -> samples not decoded
 
     def as_dict(self) -> dict:
         lat = self.latency
@@ -181,7 +253,8 @@ class LiveSummary:
                 "rss_mb_start": round(self.rss_mb_start, 1), "rss_mb_end": round(self.rss_mb_end, 1),
                 "solved": self.solved, "matrices_ahead": self.ahead, "helper_late": self.helper_late, "dropped": self.dropped, "out_of_order": self.out_of_order,
                 "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3),
-                "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source}
+                "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source,
+                "rate_hz": self.rate_hz, "decode_errors": self.decode_errors}
 
 
 def rss_mb(pids: list[int]) -> float:
@@ -232,9 +305,9 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     if "model_sha256" not in meta:
         meta["model_sha256"] = model.sha256_file(data.path(meta["model_file"]))
     session = Session.from_dict(json.loads(meta["session"]))
-    rate_hz = live.rate_hz or source.rate_hz
     tables = resources.provide("strain_tables", meta)
-    engine = LiveEngine(meta, stage_params, live, rate_hz, tables)
+    engine = LiveEngine(meta, stage_params, live, source.rate_hz, tables)  # a robot's rate: from its stamps
+    engine.set_topics(WRENCH in source.raw_attrs, EXTERNAL_TORQUE in source.raw_attrs)
     summary = LiveSummary(source=source_spec)
     tmp_dir = None
     if record is None:
@@ -245,17 +318,13 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     summary.record = str(record)
     fd = engine.fd
     info = model.info(data.path(meta["model_file"]))
-    specs = live_channels.specs(info.coordinates, info.coordinate_units(), fd.actuator_names, fd.n_muscles, rate_hz,
-                                tables, stage_params, source.raw_attrs)
-    params = {"rate": rate, **engine.provenance_params()}
-    digest = params_digest(params)
     version = code_version()  # once: the journal and the finished recording say the same
-    live_meta = {"source": source_spec, "rate": repr(rate), "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "params": json.dumps(params, sort_keys=True, default=str), "code_version": version,
-                 "group_delay_s_at_1hz": repr(engine.group_delay_s)}
+    errors = DecodeErrorReport() if hasattr(source, "decode_errors") else None
+    decoded_topics = (session.joint_states_topic, session.wrench_topic, session.state_topic) if errors else ()
     from .sink import SinkConfig, main as sink_main
 
-    config = SinkConfig(record, meta, live_meta, specs, live.flush_s, viewer, live.view_hz, save_view,
+    # The journal's channels and metadata wait for the stream's rate (``opened`` below).
+    config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
                         info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
                         stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
                         live.recorder_nice, live.recorder_every_ms / 1e3)
@@ -276,31 +345,58 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         event(f"viewer: {summary.view_url}")
 
     unschedule, summary.scheduling = realtime.schedule(live, getattr(engine.worker, "proc", None), sink)
-    # Warm, on the loop's core at its priority, before the first sample: in one run in ten the
-    # first frames took 2-3 times their usual time, with no core held.
-    if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
-        event("rehearsal skipped: the session's robot cannot reach its pose")
+    q = SampleQueue(_queue_frames(live, max(stream_rate.STACK_RATES_HZ)))  # until the rate is known
+    opened: dict = {}
+
+    def open_recording(rate_hz: float, told_by: str) -> None:
+        """The stream's rate is known: filter designed for it, channels opened with it,
+        rehearsal at it."""
+        if engine.rate_hz != rate_hz:
+            engine.design(rate_hz)
+        if getattr(source, "rate_hz", None) != rate_hz and hasattr(source, "describe"):
+            source.describe(rate_hz)
+        summary.rate_hz = rate_hz
+        q.resize(_queue_frames(live, rate_hz))
+        specs = live_channels.specs(info.coordinates, info.coordinate_units(), fd.actuator_names, fd.n_muscles,
+                                    rate_hz, tables, stage_params, source.raw_attrs, decoded_topics, REASONS)
+        params = {"rate": rate, **engine.provenance_params()}
+        live_meta = {"source": source_spec, "rate": repr(rate), "rate_hz": repr(rate_hz), "rate_from": told_by,
+                     "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                     "params": json.dumps(params, sort_keys=True, default=str), "code_version": version,
+                     "group_delay_s_at_1hz": repr(engine.group_delay_s)}
+        conn.send(("open", (specs, live_meta)))
+        opened.update(params=params, digest=params_digest(params))
+        event(f"rate {rate_hz:g} Hz ({told_by}); causal filter group delay {engine.group_delay_s * 1e3:.1f} ms")
+        # Warm, on the loop's core at its priority, before the first frame: in one run in ten
+        # the first frames took 2-3 times their usual time, with no core held.
+        if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
+            event("rehearsal skipped: the session's robot cannot reach its pose")
+
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    # The source's thread needs the interpreter lock for every sample; OpenSim calls keep it,
-    # so hand it over at 0.5 ms rather than the default 5 ms (the sample would wait that long).
     switch = sys.getswitchinterval()
-    sys.setswitchinterval(0.0005)
-    # The frame loop allocates little that lives; a full collection of everything the models
-    # and tables allocated would pause it for milliseconds. Frozen, they are never scanned.
-    gc.collect()
-    gc.freeze()
-    gc_clock = GcClock()
-    gc.callbacks.append(gc_clock)
-    q = SampleQueue(live.queue_frames)
-    # Live mode's own processes, both times (not whatever else this process has started).
-    live_pids = [os.getpid()] + [p.pid for p in (getattr(engine.worker, "proc", None), sink) if p is not None]
-    summary.rss_mb_start = rss_mb(live_pids)
     try:
-        _loop(source, q, engine, conn, summary, live, session, stop, duration, on_status, event, gc_clock)
+        if source.rate_hz is not None:
+            open_recording(source.rate_hz, f"the stamps of {source.path.name}")
+        # The source's thread needs the interpreter lock for every sample; OpenSim calls keep it,
+        # so hand it over at 0.5 ms rather than the default 5 ms (the sample would wait that long).
+        sys.setswitchinterval(0.0005)
+        # The frame loop allocates little that lives; a full collection of everything the models
+        # and tables allocated would pause it for milliseconds. Frozen, they are never scanned.
+        gc.collect()
+        gc.freeze()
+        gc_clock = GcClock()
+        gc.callbacks.append(gc_clock)
+        # Live mode's own processes, both times (not whatever else this process has started).
+        live_pids = [os.getpid()] + [p.pid for p in (getattr(engine.worker, "proc", None), sink) if p is not None]
+        summary.rss_mb_start = rss_mb(live_pids)
+        try:
+            _loop(source, q, engine, conn, summary, live, session, stop, duration, on_status, event, gc_clock,
+                  errors, decoded_topics, open_recording)
+        finally:
+            gc.callbacks.remove(gc_clock)
+            summary.rss_mb_end = rss_mb(live_pids)
     finally:
-        gc.callbacks.remove(gc_clock)
-        summary.rss_mb_end = rss_mb(live_pids)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         sys.setswitchinterval(switch)
@@ -308,26 +404,37 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         unschedule()
         source.close()
         engine.close()
+        if errors is not None:
+            summary.decode_errors = errors.by_topic()
         try:
             conn.send(("end", {"frames": summary.frames, "skipped": summary.skipped, "dropped": summary.dropped,
+                               "decode_errors": json.dumps(summary.decode_errors),
                                "stopped_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}))
             kind, body = conn.recv() if conn.poll(60) else ("error", {})
             summary.sink = body if isinstance(body, dict) else {}
         except (OSError, EOFError):
             pass
         sink.join(timeout=30)
-    if finish:
+    if not opened:
+        event(f"no joint_states from {source_spec}: the stream's rate never showed, nothing was recorded")
+    elif finish:
         from .journal import finish as finish_journal
 
         event(f"finishing {record}")
-        finish_journal(record, version, params, digest)
+        finish_journal(record, version, opened["params"], opened["digest"])
     if tmp_dir is not None:
         tmp_dir.cleanup()
     return summary
 
 
+def _queue_frames(live: LiveParams, rate_hz: float) -> int:
+    return live.queue_frames or max(1, int(round(live.queue_s * rate_hz)))
+
+
 def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary, live: LiveParams, session: Session,
-          stop: threading.Event, duration: float | None, on_status, event, gc_clock: GcClock) -> None:
+          stop: threading.Event, duration: float | None, on_status, event, gc_clock: GcClock,
+          errors: DecodeErrorReport | None = None, decoded_topics: tuple[str, ...] = (),
+          open_recording: Callable[[float, str], None] | None = None) -> None:
     t0_ns = None
     last_stamp: dict[str, int] = {}
     latest_wrench, latest_torque = None, None
@@ -346,7 +453,24 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
     # Since the previous frame was done: ns sending to the recorder and waiting for a wrench,
     # and the collections' total then (a slow frame's account of where its time went).
     sent_ns, wrench_wait_ns, prev_gc_ns = 0, 0, 0
-    source.start(q.put)
+    error_rows: list = []  # /live/decode_errors rows (arrival, topic, count, reason) not yet written
+    configured = (("the session's rate_hz", session.rate_hz), ("live.rate_hz", live.rate_hz))
+    if errors is not None:
+        source.start(q.put, errors.add)
+    else:
+        source.start(q.put)
+
+    def report_errors(force: bool = False) -> None:
+        for topic, reason, count, text, arrival in errors.due(time.monotonic_ns(), force):
+            total = errors.totals[(topic, reason)]
+            event(f"warning: {count} sample{'s' if count != 1 else ''} not decoded ({reason}; {total} in all): {text}")
+            index = decoded_topics.index(topic) if topic in decoded_topics else -1
+            error_rows.append((arrival, index, count, REASONS.index(reason)))
+        if error_rows and engine.rate_hz is not None and t0_ns is not None and clock_offset is not None:
+            for arrival, index, count, reason in error_rows:
+                batch.append(("raw", live_channels.DECODE_ERRORS, max(0, arrival + clock_offset - t0_ns),
+                              np.array([index, count, reason], dtype=float)))
+            error_rows.clear()
 
     def raw(kind: str, stamp: int, values) -> None:
         batch.append(("raw", RAW_TOPIC[kind], stamp - t0_ns, values if kind != "state" else values[7:]))
@@ -386,6 +510,24 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
             # is bounded, so this ends). A replay stops by itself at its duration.
             stopping = True
             source.close()
+        if errors is not None and (errors.waiting or error_rows):
+            report_errors()
+        if engine.rate_hz is None:
+            # The stream's rate from its first stamps; its samples wait in the queue meanwhile.
+            first = q.joint_stamps(stream_rate.FIRST_SAMPLES)
+            if first is not None:
+                topic = session.joint_states_topic
+                rate_hz = stream_rate.recognise([t for t, _ in first], topic, configured)
+                # The stream's clock from its first frame: an LBRState (no stamp) queued before
+                # it is placed by its arrival, not dropped.
+                clock_offset = first[0][0] - first[0][1]
+                open_recording(rate_hz, f"{len(first)} stamps of {topic}")
+                started = summary.started_s = time.monotonic()
+            elif stopping:
+                break
+            else:
+                time.sleep(0.005)
+                continue
         if pull is not None:
             for sample in pull(time.monotonic_ns()):
                 q.put(*sample)
@@ -483,7 +625,10 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         if on_status is not None and now - last_status > 0.25:
             last_status = now
             on_status({"t": t_s, "frames": summary.frames, "skipped": summary.skipped, "latency_ms": latency,
-                       "queue": waiting})
+                       "queue": waiting, "rate_hz": engine.rate_hz,
+                       "decode_errors": sum(errors.totals.values()) if errors is not None else 0})
+    if errors is not None:
+        report_errors(force=True)  # what came since the last report, before the recording closes
     _flush(conn, batch)
     summary.seconds = time.monotonic() - started
     summary.typical_phases_ms = engine.typical_phases_ms()

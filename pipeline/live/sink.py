@@ -40,8 +40,8 @@ SKIPPED = 3  # /live/rmr/solver status of a frame whose muscle solve was skipped
 class SinkConfig:
     journal: Path
     meta: dict
-    live_meta: dict
-    specs: list[Spec]
+    live_meta: dict | None
+    specs: list[Spec] | None  # None: sent later ("open"), when the stream's rate is known
     flush_s: float
     viewer: str  # spawn | web | none
     view_hz: float
@@ -95,10 +95,14 @@ def main(conn, config: SinkConfig) -> None:
                 if kind == "end":
                     summary, done = body, True
                     break
+                if kind == "open":  # the channels, once the stream's rate is known
+                    sink.open_journal(*body)
+                    continue
                 frames.extend(body)
             if frames:
                 sink.handle(frames)
-            sink.journal.maybe_flush()
+            if sink.journal is not None:
+                sink.journal.maybe_flush()
             if not done and config.every_s > 0:
                 time.sleep(max(0.0, config.every_s - (time.monotonic() - started)))  # let batches gather
     except Exception:
@@ -205,9 +209,16 @@ class Sink:
             self.view_url = getattr(self.view, "url", "") or ""
             self._view_thread = threading.Thread(target=self._view_loop, name="live-view", daemon=True)
             self._view_thread.start()
-        # Last: a viewer that cannot start leaves no recording behind.
-        self.journal = Journal(c.journal, c.meta, c.live_meta, c.specs, c.flush_s)
+        # Last: a viewer that cannot start leaves no recording behind. Without specs, the
+        # journal waits for them (an "open" message: the channels carry the stream's rate).
+        self.journal = None if c.specs is None else Journal(c.journal, c.meta, c.live_meta, c.specs, c.flush_s)
         self._cpu_start = time.process_time()
+
+    def open_journal(self, specs: list[Spec], live_meta: dict) -> None:
+        from .journal import Journal
+
+        self.c.specs, self.c.live_meta = specs, live_meta
+        self.journal = Journal(self.c.journal, self.c.meta, live_meta, specs, self.c.flush_s)
 
     # -- frames ----------------------------------------------------------------------------
 
@@ -334,7 +345,7 @@ class Sink:
     def counts(self) -> dict:
         # cpu_s: the recorder's CPU time since it was ready, all its threads (it shares a core
         # with the helper, so this is what it takes from that core).
-        return {"frames": self.frames, "maps": self.map_count, "messages": self.journal.messages,
+        return {"frames": self.frames, "maps": self.map_count, "messages": self.journal.messages if self.journal else 0,
                 "view_batches_dropped": self.view_dropped, "cpu_s": round(time.process_time() - self._cpu_start, 2)}
 
     def close(self, summary: dict) -> None:
@@ -346,4 +357,5 @@ class Sink:
                 self.view.close()
             except Exception:
                 pass
-        self.journal.close({**summary, **{k: str(v) for k, v in self.counts().items()}})
+        if self.journal is not None:
+            self.journal.close({**summary, **{k: str(v) for k, v in self.counts().items()}})

@@ -5,6 +5,10 @@ A source calls ``on_sample(kind, stamp_ns, values, arrival_ns)`` from its own th
 sample, kind one of ``joint_states`` (7 joint angles, rad), ``wrench`` (force and torque on the
 robot at the flange, flange coordinates) and ``state`` (LBRState: 7 measured joint angles, then
 7 external torques); ``arrival_ns`` is ``time.monotonic_ns()`` when the sample reached us.
+
+A source's ``rate_hz`` is its frame rate from its own stamps (:func:`pipeline.live.rate.recognise`):
+a replay's at once, from all of them; a robot's None until the frame loop has seen its first
+joint_states stamps (``describe(rate_hz)`` then completes the raw channels' description).
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from pipeline.robot.session import Session
 
 from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 
+from . import rate as stream_rate
+
 # What an ingest says about its bag, not true of a live stream of it.
 _INGEST_ONLY = ("notes", "topic_report", "ignored_topics")
 # At one stamp the force samples go first, so that a frame meets its own wrench.
@@ -36,18 +42,22 @@ class ReplaySource:
 
     kind = "replay"
 
-    def __init__(self, path: Path, session: Session | None = None, rate: float = 1.0, duration: float | None = None):
+    def __init__(self, path: Path, session: Session | None = None, rate: float = 1.0, duration: float | None = None,
+                 configured_rate_hz: float = 0.0):
         if rate <= 0:
             raise PipelineError(f"option --rate {rate}: must be positive")
         self.path, self.rate, self.duration = Path(path), rate, duration
-        if not self.path.is_file():
+        if not self.path.exists():
             raise PipelineError(f"option --source replay:{path}: no such file")
         channels, self.meta = _read(self.path, session)
         joints = channels.get(JOINT_POSITION)
         if joints is None:
             raise PipelineError(f"option --source replay:{path}: no robot joint angles ({JOINT_POSITION}); "
                                 f"live mode replays robot sessions")
-        self.rate_hz = float(joints.attrs.get("sample_rate_hz") or 1.0 / np.median(np.diff(joints.time)))
+        replayed = Session.from_dict(json.loads(self.meta["session"])) if "session" in self.meta else Session()
+        topic = joints.attrs.get("source_topic", JOINT_POSITION)
+        self.rate_hz = stream_rate.recognise(joints.log_time_ns, topic, (("the session's rate_hz", replayed.rate_hz),
+                                                                         ("live.rate_hz", configured_rate_hz)))
         # As the recording or bag describes them (rates, source topics), to be recorded so again.
         self.raw_attrs = {t: own_attrs(channels[t].attrs) for t in RAW if t in channels}
         samples = []
@@ -116,7 +126,7 @@ class ZenohLiveSource:
 
     kind = "zenoh"
 
-    def __init__(self, spec: str, session: Session, rate_hz: float, trial: str):
+    def __init__(self, spec: str, session: Session, trial: str):
         from .zenoh_io import KeyExpressions, ZenohSource
 
         options = _zenoh_options(spec)
@@ -131,18 +141,29 @@ class ZenohLiveSource:
             raise PipelineError(f"option --source {spec}: unknown setting {sorted(options)[0]!r} "
                                 f"(connect, listen, mode, joint_states, wrench, state)")
         self.source = ZenohSource(keys, connect=connect, listen=listen, mode=mode, session=session)
-        self.rate_hz = rate_hz
-        # The wrench's and the state's rates are the driver's business: not known before they
-        # arrive, so not claimed.
-        self.raw_attrs = {JOINT_POSITION: RAW[JOINT_POSITION].attrs(rate_hz, session.joint_states_topic),
-                          WRENCH: RAW[WRENCH].attrs(None, session.wrench_topic),
-                          EXTERNAL_TORQUE: RAW[EXTERNAL_TORQUE].attrs(None, session.state_topic)}
+        self.session = session
+        self.rate_hz: float | None = None  # from the stream's stamps (describe)
+        self.describe(None)
         self.finished = threading.Event()  # never: a robot streams until stopped
         self.meta = session_meta(session, trial, f"live over Zenoh ({spec})")
         self.span_s = 0.0
 
-    def start(self, on_sample) -> None:
-        self.source.start(on_sample)
+    def describe(self, rate_hz: float | None) -> None:
+        """The raw channels' attributes, with the joint angles' rate once the stamps told it.
+        The wrench's and the state's rates are the driver's business: not known before they
+        arrive, so not claimed."""
+        self.rate_hz = rate_hz
+        s = self.session
+        self.raw_attrs = {JOINT_POSITION: RAW[JOINT_POSITION].attrs(rate_hz, s.joint_states_topic),
+                          WRENCH: RAW[WRENCH].attrs(None, s.wrench_topic),
+                          EXTERNAL_TORQUE: RAW[EXTERNAL_TORQUE].attrs(None, s.state_topic)}
+
+    @property
+    def decode_errors(self) -> dict[tuple[str, str], int]:
+        return self.source.decode_errors
+
+    def start(self, on_sample, on_error=None) -> None:
+        self.source.start(on_sample, on_error)
 
     def close(self) -> None:
         self.source.close()
@@ -169,10 +190,13 @@ def session_meta(session: Session, trial: str, source: str) -> dict[str, str]:
 
 
 def _read(path: Path, session: Session | None):
-    """Raw channels and metadata of a recording (our MCAP profile) or a ROS 2 bag."""
-    with open(path, "rb") as f:
-        head = f.read(64)
-    if not head.startswith(MAGIC):
+    """Raw channels and metadata of a recording (our MCAP profile) or a ROS 2 bag (an MCAP file
+    or a rosbag2 folder)."""
+    head = b""
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(64)
+    if path.is_file() and not head.startswith(MAGIC):
         raise PipelineError(f"option --source replay:{path}: not an MCAP file")
     if PROFILE.encode() in head:
         rec = Recording.open(path)
@@ -191,8 +215,9 @@ def _read(path: Path, session: Session | None):
 
 
 def open_source(spec: str, session: Session | None, rate: float, duration: float | None, rate_hz: float, trial: str):
+    """``rate_hz``: the configured frame rate (live.rate_hz; 0: none), a check of the stamps'."""
     if spec.startswith("replay:"):
-        return ReplaySource(Path(spec[len("replay:"):]), session, rate, duration)
+        return ReplaySource(Path(spec[len("replay:"):]), session, rate, duration, rate_hz)
     if spec.startswith("zenoh:"):
-        return ZenohLiveSource(spec, session or Session(), rate_hz or 200.0, trial)
+        return ZenohLiveSource(spec, session or Session(), trial)
     raise PipelineError(f"option --source {spec}: expected replay:FILE or zenoh:[SETTINGS]")
