@@ -636,7 +636,7 @@ def _live_settings(settings: Sequence[str]):
     from .stage import override_params
     from stages import registry
 
-    live_settings, stage_settings = {}, ["kinematics.method=causal", "strain.method=tables"]
+    live_settings, stage_settings = {}, ["kinematics.method=causal", "forces.method=causal", "strain.method=tables"]
     for item in settings:
         key, sep, value = item.partition("=")
         if key.startswith("live."):

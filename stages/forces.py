@@ -44,7 +44,7 @@ from pipeline.errors import PipelineError
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
-from stages.kinematics import butter_sos
+from stages.kinematics import butter_sos, lowpass
 
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
@@ -56,7 +56,10 @@ class Params:
     # "wrench" (the wrench topic) or "torque" (the external joint torques through J) to force one.
     source: str = "auto"
     cutoff_hz: float = 3.0  # low-pass of the elbow wrench, as the kinematics stage's (0: none)
-    filter_order: int = 4  # Butterworth order of one pass (zero phase: forward and backward)
+    filter_order: int = 4  # Butterworth order of one pass
+    # zero_phase: forward and backward (offline); causal: forward only, as live mode filters it
+    # frame by frame (the kinematics stage's method of the same name).
+    method: str = "zero_phase"
 
 
 # The driver's FTEstimator dead-band (lbr_fri_ros2_stack): subtracted from |force| and |torque|.
@@ -145,6 +148,8 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     if "session" not in ctx.meta:
         raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
     session = Session.from_dict(json.loads(ctx.meta["session"]))
+    if p.method not in ("zero_phase", "causal"):
+        raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase or causal")
     use, why = choose_source(p.source, session, WRENCH in ctx.channels, TORQUE in ctx.channels)
     source = ctx.channels.get(WRENCH if use == "wrench" else TORQUE)
     if source is None:
@@ -176,8 +181,12 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     rate = float(source.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(source.time))))
     filtered = "none"
     if p.cutoff_hz > 0:
-        out = zero_phase_lowpass(out, source.time, butter_sos(p.filter_order, p.cutoff_hz, rate), rate, p.cutoff_hz)
-        filtered = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, zero phase"
+        sos = butter_sos(p.filter_order, p.cutoff_hz, rate)
+        if p.method == "zero_phase":
+            out = zero_phase_lowpass(out, source.time, sos, rate, p.cutoff_hz)
+        else:
+            out = lowpass(out, sos, "causal")
+        filtered = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, {p.method.replace('_', ' ')}"
     attrs = {"sample_rate_hz": f"{rate:g}", "frame": "elbow", "source": use, "source_why": why,
              "wrench_topic": wrench_topic, "filter": filtered,
              "description": "wrench of the robot on the arm, elbow frame (x_el towards the GH centre)"}
@@ -194,7 +203,7 @@ STAGE = Stage(
     writes=(ELBOW_WRENCH,),
     applies_when=(WRENCH, TORQUE),
     params=Params(),
-    version="2",
+    version="3",
     run=run,
     description="robot sessions: the measured wrench as force_y, force_z, torque_x on the arm in the elbow frame",
 )

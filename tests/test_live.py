@@ -24,7 +24,7 @@ from stages import registry
 
 from conftest import assert_one_line_error, run_cli
 
-CAUSAL = ["kinematics.method=causal", "strain.method=tables"]
+CAUSAL = ["kinematics.method=causal", "forces.method=causal", "strain.method=tables"]
 # Every frame solved, however busy the machine: no skipping, a queue that holds the session.
 EVERY_FRAME = LiveParams(max_lag_ms=1e9, queue_frames=100_000)
 
@@ -80,26 +80,23 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
     live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
     assert np.isfinite(live_a.values).all() and np.isfinite(off_a.values).all()
-    # The kinematics agree to rounding (1e-13). The elbow wrench does not: the forces stage
-    # low-passes it zero phase offline, causally live (and live takes each frame's latest
-    # LBRState sample, offline interpolates); the activations differ by what that moves
-    # (measured, 100 Hz: median 2.0e-4, max 1.7e-2; with the same wrench both ways they agreed
-    # to the SOCP's tolerance, median 1.5e-9).
+    # The same causal settings both ways (the filter, the elbow wrench's low-pass): the same
+    # numbers, up to the SOCP's tolerance at a degenerate optimum (measured, 100 Hz: activations
+    # median 9e-10, max 1.5e-5; strain max 4e-5 percentage points).
     diff = np.abs(live_a.values - off_a.values)
     print("activation live - offline:", np.median(diff), diff.max())
-    assert np.median(diff) < 2e-3 and diff.max() < 0.05
+    assert np.median(diff) < 1e-6 and diff.max() < 1e-3
     live_s, off_s = rec.read("/live/strain/tendon_strain"), rec.read("/strain/tendon_strain")
     diff = np.abs(live_s.values - off_s.values)
     print("strain live - offline, %:", np.median(diff), diff.max())
-    assert np.median(diff) < 0.05 and diff.max() < 0.5
+    assert np.median(diff) < 1e-5 and diff.max() < 1e-2
     assert live_s.values.max() > 0.5  # strains that could differ
     live_q, off_q = rec.read("/live/kinematics/q"), rec.read("/kinematics/q")
     assert np.abs(live_q.values - off_q.values).max() < 1e-10
-    # The elbow wrench from the same source (the external torques), low-passed causally live
-    # and zero phase offline: close, not equal.
+    # The elbow wrench from the same source (the external torques), low-passed causally both ways.
     err = _elbow_wrench_difference(rec)
     print("elbow wrench live - offline, N:", np.median(err), err.max())
-    assert np.median(err) < 0.5
+    assert err.max() < 1e-9
     # The maps stage's own channels, at the same instants.
     assert len(rec.read("/live/maps/strain")) == len(rec.read("/maps/strain"))
     frames = rec.read("/live/frames")
@@ -110,9 +107,10 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
     ahead = frames.column("matrices_ahead") > 0
     print("matrices ahead:", ahead.mean(), "helper late:", (frames.column("helper_late") > 0).mean(), "prediction error p50, max:", np.nanmedian(frames.column("prediction_error")[ahead]),
           np.nanmax(frames.column("prediction_error")[ahead]))
-    # (100 Hz at rate 2: 95 % ahead from the command line, but 62-65 % in this test process,
-    # 17-19 % of frames finding the helper late, the next frame then unpredicted; at 200 Hz,
-    # before, over 90 %. Not understood yet: see the report of issue 16's live part.)
+    # (Measured, 100 Hz at rate 2 on an otherwise idle machine: 57-72 % ahead, 14-22 % of the
+    # frames finding the helper late, mostly in the first second, when the helper's job takes
+    # longer than the loop's frame; at 200 Hz, before, over 90 %. A 4 s session at 100 Hz has
+    # half the frames over which that first second is spread.)
     assert ahead.mean() > 0.5 and np.nanmax(frames.column("prediction_error")[ahead]) < LiveParams().prediction_tol_rad
 
 
@@ -126,7 +124,7 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     tables = resources.provide("strain_tables", meta)
     live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w), src.rate_hz, tables) for w in (1, 0))
     helper = live.worker.proc.pid
-    rows, wrench, t0 = [], None, src.samples[0][0]
+    rows, wrench, t0, period = [], None, src.samples[0][0], 1.0 / src.rate_hz
     # Should the loop wait for the stopped helper after all, this frees it, and the frame's
     # time shows it.
     release = threading.Timer(30.0, lambda: os.kill(helper, signal.SIGCONT))
@@ -149,6 +147,9 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
             phases = live.phases_ms()
             ref = alone.frame((t - t0) / 1e9, values, wrench, None)
             rows.append((r.ahead, r.helper_late, took, r.x, ref.x, phases))
+            # At the stream's own pace, as live: back to back, a cold helper falls behind the
+            # loop and the ahead counts measure the machine, not the fallback.
+            time.sleep(max(0.0, start + period - time.monotonic()))
     finally:
         release.cancel()
         os.kill(helper, signal.SIGCONT)
@@ -188,7 +189,7 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
     fresh, rehearsed = (LiveEngine(meta, StageParams(), LiveParams(workers=0), src.rate_hz, tables) for _ in range(2))
     assert rehearsed.rehearse(40)
     assert rehearsed.solved_frames == 0 and rehearsed.kin.worst_elbow_m == 0.0
-    rows, wrench, t0 = [], None, src.samples[0][0]
+    rows, wrench, t0, period = [], None, src.samples[0][0], 1.0 / src.rate_hz
     for t, _, kind, values in src.samples:
         if kind == "wrench":
             wrench = values

@@ -87,7 +87,7 @@ class StageParams:
     """The offline stages' parameters that live mode uses, with live mode's defaults."""
 
     kinematics: kin_stage.Params = kin_stage.Params(method="causal")
-    forces: forces_stage.Params = forces_stage.Params()
+    forces: forces_stage.Params = forces_stage.Params(method="causal")
     rmr: rmr_stage.Params = rmr_stage.Params()
     strain: strain_stage.Params = strain_stage.Params(method="tables")
     maps: maps_stage.Params = maps_stage.Params()
@@ -95,6 +95,8 @@ class StageParams:
     def check(self) -> None:
         if self.kinematics.method != "causal":
             raise PipelineError("option --set kinematics.method: live mode filters causally (method=causal)")
+        if self.forces.method != "causal":
+            raise PipelineError("option --set forces.method: live mode filters the elbow wrench causally (method=causal)")
         if self.strain.method != "tables":
             raise PipelineError("option --set strain.method: live mode takes strain from the tables (method=tables)")
         if self.rmr.solver != "clarabel":
