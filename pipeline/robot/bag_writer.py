@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
+from ..atomic import replacing
 from ..errors import PipelineError
 
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
@@ -115,20 +116,13 @@ def write_mcap(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     by_name = {t.name: t for t in topics}
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".mcap.partial", dir=out.parent)
-    os.close(fd)
-    try:
-        f = _McapFile(Path(tmp), by_name, metadata or {})
+    with replacing(out, ".mcap.partial") as tmp:
+        f = _McapFile(tmp, by_name, metadata or {})
         try:
             for m in messages:
                 f.write(m)
         finally:
             f.close()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return out
 
 

@@ -25,14 +25,13 @@ under ``MIN_RANGE_DEG`` is refused; an uncertainty above ``UNCERTAINTY_WARN_MM``
 from __future__ import annotations
 
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import replacing
 from ..errors import PipelineError
 from .session import Session
 
@@ -164,17 +163,9 @@ def write_session_toml(out: str | Path, center: np.ndarray, config: str | Path |
                 break
         lines[start:end + 1] = [line]
     new_text = "\n".join(lines) + "\n"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(new_text)
+    with replacing(out) as tmp:
+        tmp.write_text(new_text)
         check = Session.from_toml(tmp)
         if not np.allclose(check.shoulder_in_base, np.round(center, 5)):
             raise PipelineError(f"{out}: shoulder_in_base did not read back as written")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return out

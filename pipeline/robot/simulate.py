@@ -65,6 +65,7 @@ from pathlib import Path
 import numpy as np
 from scipy import linalg
 
+from ..atomic import replacing
 from ..errors import PipelineError
 from . import bag_writer, estimator, lbr, messages
 from .session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
@@ -396,9 +397,6 @@ def truth_path(bag: Path) -> Path:
 
 
 def write_truth(sim: Simulation, settings: Settings, session: Session, bag: Path) -> Path:
-    import os
-    import tempfile
-
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -416,14 +414,6 @@ def write_truth(sim: Simulation, settings: Settings, session: Session, bag: Path
     meta.update({k: json.dumps(v) for k, v in sim.extra.items()})
     table = pa.Table.from_pandas(frame, preserve_index=False).replace_schema_metadata(meta)
     out = truth_path(bag)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".parquet.partial", dir=out.parent)
-    os.close(fd)
-    try:
+    with replacing(out, ".parquet.partial") as tmp:
         pq.write_table(table, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return out
