@@ -41,6 +41,7 @@ import numpy as np
 
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
+from pipeline.robot.estimator import THRESHOLDS
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
@@ -62,8 +63,9 @@ class Params:
     method: str = "zero_phase"
 
 
-# The driver's FTEstimator dead-band (lbr_fri_ros2_stack): subtracted from |force| and |torque|.
-DEAD_BAND = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5)  # N, N m; in WRENCH_NAMES' order
+# The driver's FTEstimator dead-band (N, N m; in WRENCH_NAMES' order), as the simulator's copy
+# of the estimator has it: subtracted from |force| and |torque|.
+DEAD_BAND = THRESHOLDS
 # A sensor's noise never gives exact zeros; a dead-band gives them whenever a component is small.
 ZERO_SHARE = 0.02
 ESTIMATE = "driver estimate (dead-band)"

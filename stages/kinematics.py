@@ -359,6 +359,24 @@ def robot_coordinates(joints: np.ndarray, meta, progress) -> tuple[np.ndarray, t
     return q, kin.coordinates
 
 
+class CausalLowpass:
+    """``lowpass(method="causal")`` one sample at a time: the same recurrence and start."""
+
+    def __init__(self, sos: np.ndarray):
+        self.sos = sos
+        self._zi0 = signal.sosfilt_zi(sos)[:, :, None]
+        self.zi = None
+
+    def reset(self) -> None:
+        self.zi = None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if self.zi is None:
+            self.zi = self._zi0 * x[None, None, :]
+        y, self.zi = signal.sosfilt(self.sos, x[None, :], axis=0, zi=self.zi)
+        return y[0]
+
+
 class CausalFilter:
     """``lowpass(method="causal")`` then ``differentiate(method="causal")`` twice, one sample at
     a time (the live runner's; the same recurrences and start as the offline functions, so a
@@ -366,20 +384,21 @@ class CausalFilter:
 
     def __init__(self, sos: np.ndarray, rate_hz: float, n: int):
         self.sos, self.dt, self.n = sos, 1.0 / rate_hz, n
-        self._zi0 = signal.sosfilt_zi(sos)[:, :, None]
+        self.low = CausalLowpass(sos)
         self.reset()
 
+    @property
+    def zi(self):
+        return self.low.zi
+
     def reset(self) -> None:
-        self.zi = None
+        self.low.reset()
         self.count = 0
         self.q_hist = np.zeros((2, self.n))  # q_{k-1}, q_{k-2}
         self.qd_hist = np.zeros((2, self.n))
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if self.zi is None:
-            self.zi = self._zi0 * x[None, None, :]
-        y, self.zi = signal.sosfilt(self.sos, x[None, :], axis=0, zi=self.zi)
-        q = y[0]
+        q = self.low(x)
         qd = self._derivative(q, self.q_hist)
         qdd = self._derivative(qd, self.qd_hist)
         self.count += 1

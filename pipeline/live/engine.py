@@ -164,8 +164,8 @@ class LiveEngine:
         self.rate_hz = float(rate_hz)
         self.filter = kin_stage.CausalFilter(kin_stage.butter_sos(kp.filter_order, kp.cutoff_hz, rate_hz), rate_hz,
                                              len(self.kin.coordinates))
-        cutoff = getattr(fp, "cutoff_hz", 0.0)
-        self.wrench_filter = (kin_stage.CausalFilter(kin_stage.butter_sos(fp.filter_order, cutoff, rate_hz), rate_hz, 3)
+        cutoff = fp.cutoff_hz
+        self.wrench_filter = (kin_stage.CausalLowpass(kin_stage.butter_sos(fp.filter_order, cutoff, rate_hz))
                               if cutoff > 0 else None)
         self.group_delay_s = kin_stage.group_delay_s(self.filter.sos, rate_hz, "causal")
         self.restart()
@@ -257,7 +257,7 @@ class LiveEngine:
         if measured is not None:
             elbow = forces_stage.elbow_wrench(self.session, joints, measured, self.force_source, self.kin.flange)
             if self.wrench_filter is not None:
-                elbow = self.wrench_filter(elbow)[0]
+                elbow = self.wrench_filter(elbow)
         else:
             elbow = self._zero_wrench
         result = FrameOutputs(q, elbow)
