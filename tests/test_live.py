@@ -122,8 +122,15 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     src = ReplaySource(rec_path)
     meta = dict(src.meta)
     tables = resources.provide("strain_tables", meta)
-    live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w), src.rate_hz, tables) for w in (1, 0))
+    # A deadline within the 10 ms frame period: on a busy machine the helper's job can take a
+    # few ms, and this test is of what happens when it does not answer at all.
+    deadline = 8.0
+    live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w, helper_deadline_ms=deadline), src.rate_hz, tables)
+                   for w in (1, 0))
     helper = live.worker.proc.pid
+    # Warm, as live mode is before a stream (run_live rehearses): a new helper's first second of
+    # jobs takes longer than a frame, and the counts below would measure that instead.
+    assert live.rehearse(200)
     rows, wrench, t0, period = [], None, src.samples[0][0], 1.0 / src.rate_hz
     # Should the loop wait for the stopped helper after all, this frees it, and the frame's
     # time shows it.
@@ -170,7 +177,6 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     # (the median: a preemption between the call and its first mark can come at any frame)
     assert np.all(accounted <= took) and np.median(took - accounted) < 1e-4
     first_late = 100 + int(np.argmax(late[100:200]))
-    deadline = LiveParams().helper_deadline_ms
     assert phases[first_late]["helper_wait"] < deadline + 1.0
     built_here = np.array([p["matrices"] for p in phases])
     assert built_here[first_late] > 0.5 and np.median(built_here[150:200]) > 0.5
