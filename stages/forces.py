@@ -39,13 +39,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline import kalman
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.robot.estimator import THRESHOLDS
 from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 from pipeline.stage import Stage, StageContext
-from stages.kinematics import butter_sos, lowpass
+from stages.kinematics import CausalLowpass, butter_sos, lowpass
 
 ELBOW_WRENCH = "/forces/elbow_wrench"
 NAMES = ("force_y", "force_z", "torque_x")
@@ -58,8 +59,9 @@ class Params:
     source: str = "auto"
     cutoff_hz: float = 3.0  # low-pass of the elbow wrench, as the kinematics stage's (0: none)
     filter_order: int = 4  # Butterworth order of one pass
-    # zero_phase: forward and backward (offline); causal: forward only, as live mode filters it
-    # frame by frame (the kinematics stage's method of the same name).
+    # zero_phase: forward and backward (offline, the reference); causal: forward only; kalman: the
+    # low-delay estimator (pipeline.kalman, constant-velocity model, the session's wrench_noise
+    # and wrench_accel_psd; cutoff_hz unused), live mode's default. As the kinematics' methods.
     method: str = "zero_phase"
 
 
@@ -108,6 +110,33 @@ def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_
     return signal.sosfiltfilt(sos, extended, axis=0, padtype=None)[pad:pad + n]
 
 
+class KalmanLowpass:
+    """``method="kalman"`` one sample at a time: the wrench estimate of a constant-velocity
+    tracker (:mod:`pipeline.kalman`)."""
+
+    def __init__(self, session: Session, rate_hz: float):
+        self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3)
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.tracker(x)[0].copy()
+
+    def describe(self) -> str:
+        return self.tracker.describe()
+
+
+def live_filter(p: Params, session: Session, rate_hz: float):
+    """The per-sample elbow-wrench filter of ``p.method`` (causal or kalman; None: no filter),
+    the stage's own recurrence: live mode's."""
+    if p.method == "kalman":
+        return KalmanLowpass(session, rate_hz)
+    if p.method != "causal":
+        raise PipelineError(f"option --set forces.method={p.method}: live mode filters causally (causal or kalman)")
+    return CausalLowpass(butter_sos(p.filter_order, p.cutoff_hz, rate_hz)) if p.cutoff_hz > 0 else None
+
+
 def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
     """(``wrench`` or ``torque``, why) for a requested source; offline and live mode both call this."""
     if requested not in ("auto", "wrench", "torque"):
@@ -150,8 +179,8 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     if "session" not in ctx.meta:
         raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
     session = Session.from_dict(json.loads(ctx.meta["session"]))
-    if p.method not in ("zero_phase", "causal"):
-        raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase or causal")
+    if p.method not in ("zero_phase", "causal", "kalman"):
+        raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase, causal or kalman")
     use, why = choose_source(p.source, session, WRENCH in ctx.channels, TORQUE in ctx.channels)
     source = ctx.channels.get(WRENCH if use == "wrench" else TORQUE)
     if source is None:
@@ -182,7 +211,12 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
             ctx.progress(i + 1, len(source))
     rate = float(source.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(source.time))))
     filtered = "none"
-    if p.cutoff_hz > 0:
+    if p.method == "kalman":
+        smooth = live_filter(p, session, rate)
+        for i in range(len(out)):
+            out[i] = smooth(out[i])
+        filtered = smooth.describe()
+    elif p.cutoff_hz > 0:
         sos = butter_sos(p.filter_order, p.cutoff_hz, rate)
         if p.method == "zero_phase":
             out = zero_phase_lowpass(out, source.time, sos, rate, p.cutoff_hz)

@@ -12,9 +12,13 @@ As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, 
   sections), then central differences for qd and qdd (second order inside, one-sided at the
   ends, as MATLAB's ``gradient``).
 
-``method="causal"`` is the live counterpart: the same filter forward only (its group delay at
-1 Hz is written into the channels' ``group_delay_s_at_1hz``) and a causal three-point
-backward-difference differentiator, exact for quadratics. ``source="reference"`` takes q from the
+``method="causal"`` is the same filter forward only (its group delay at 1 Hz is written into the
+channels' ``group_delay_s_at_1hz``) and a causal three-point backward-difference
+differentiator, exact for quadratics. ``method="kalman"`` (robot sessions; live mode's default)
+is the low-delay estimator of :mod:`pipeline.kalman`: a steady-state Kalman filter on a
+constant-acceleration model per coordinate, with the noise and band of the session's settings
+(``angle_noise_rad``, ``angle_jerk_psd``), which gives q, qd and qdd from one state and lags the
+motion by none of the Butterworth's ~140 ms. ``source="reference"`` takes q from the
 recording's published IK (``/reference/ik``) instead of solving IK, so that comparisons with the
 published MATLAB solutions use identical kinematics; it is filtered the same way.
 """
@@ -29,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from pipeline import data, model
+from pipeline import data, kalman, model
 from pipeline.channel import Channel
 from pipeline.dsp import filtfilt_matlab
 from pipeline.errors import PipelineError
@@ -58,7 +62,9 @@ class Params:
     source: str = "ik"  # "ik": solve IK on /markers; "reference": the recording's published IK
     filter_order: int = 4  # Butterworth order of one pass
     cutoff_hz: float = 3.0
-    method: str = "zero_phase"  # "zero_phase" (offline) or "causal" (live counterpart)
+    # "zero_phase" (offline, the reference), "causal" (the same Butterworth forward only) or
+    # "kalman" (robot sessions: the low-delay estimator, live mode's default)
+    method: str = "zero_phase"
     frames: int = 0  # process only the first N frames (0: all), for quick checks
     scapula_weights: tuple[float, ...] = (1e-4, 1e-4, 2e-4, 1e-4)  # abduction, elevation, upward rot., winging
     ik_accuracy: float = 1e-5
@@ -262,14 +268,29 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
         raise PipelineError(f"channel {topic}: coordinates differ from the model's {ctx.meta['model_file']}")
     units = info.coordinate_units()
     q_filled = _fill_unsolved(q_raw, time_s)
-    sos = butter_sos(params.filter_order, params.cutoff_hz, rate)
-    q = lowpass(q_filled, sos, params.method)
-    qd = differentiate(q, time_s, params.method)
-    qdd = differentiate(qd, time_s, params.method)
+    if params.method == "kalman":
+        if source_kind != "robot":
+            raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
+                                f"channel {topic} is not a robot's")
+        est = KalmanFilter(_session(ctx.meta), rate, q_filled.shape[1])
+        q, qd, qdd = np.empty_like(q_filled), np.empty_like(q_filled), np.empty_like(q_filled)
+        for k in range(n):
+            q[k], qd[k], qdd[k] = est(q_filled[k])
+        design = {"design": est.tracker.describe()}
+        delay = est.tracker.group_delay_s
+    else:
+        sos = butter_sos(params.filter_order, params.cutoff_hz, rate)
+        q = lowpass(q_filled, sos, params.method)
+        qd = differentiate(q, time_s, params.method)
+        qdd = differentiate(qd, time_s, params.method)
+        design = {}
+
+        def delay(at_hz: float, derivatives: int) -> float:
+            return group_delay_s(sos, rate, params.method, derivatives, at_hz)
 
     def attrs(derivatives: int, what: str) -> dict[str, str]:
         return {"sample_rate_hz": f"{rate:g}", "description": what, "filter": params.method,
-                "group_delay_s_at_1hz": repr(group_delay_s(sos, rate, params.method, derivatives))}
+                "group_delay_s_at_1hz": repr(delay(1.0, derivatives)), **design}
 
     rot = np.array([u == "rad" for u in units])
     gc = "pipeline.GeneralizedCoordinates"
@@ -404,6 +425,17 @@ class CausalFilter:
         self.count += 1
         return q, qd, qdd
 
+    def predict_next(self, x: np.ndarray, x_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) expected at the next sample: the filter's output for the raw samples' linear
+        extrapolation (it depends on the newest sample only through its small feed-through)."""
+        return self.predict(2.0 * x - x_prev)
+
+    def group_delay_s(self, at_hz: float = 1.0) -> float:
+        return group_delay_s(self.sos, 1.0 / self.dt, "causal", 0, at_hz)
+
+    def describe(self) -> str:
+        return f"butterworth causal: group delay at 1 Hz {self.group_delay_s() * 1e3:.1f} ms"
+
     def predict(self, x_next: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(q, qd) the next call would return for the raw sample ``x_next``, without changing
         the state (live mode builds the next frame's matrices from it ahead of time)."""
@@ -425,6 +457,52 @@ class CausalFilter:
         hist[1] = hist[0]
         hist[0] = x
         return d
+
+
+class KalmanFilter:
+    """``method="kalman"`` one sample at a time, with :class:`CausalFilter`'s interface: q, qd,
+    qdd from one state (no differentiator), so a stream gives what the stage gives."""
+
+    def __init__(self, session, rate_hz: float, n: int):
+        self.tracker = kalman.KalmanTracker(2, rate_hz, session.angle_noise_rad, session.angle_jerk_psd, n)
+
+    @property
+    def count(self) -> int:
+        return self.tracker.count
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = self.tracker(x)
+        return s[0].copy(), s[1].copy(), s[2].copy()
+
+    def predict_next(self, x: np.ndarray, x_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) expected at the next sample, from the samples so far (the a-priori state)."""
+        s = self.tracker.predict()
+        return s[0], s[1]
+
+    def group_delay_s(self, at_hz: float = 1.0) -> float:
+        return self.tracker.group_delay_s(at_hz)
+
+    def describe(self) -> str:
+        return self.tracker.describe()
+
+
+def live_filter(params: Params, meta, rate_hz: float, n: int):
+    """The per-sample estimator of ``params.method`` (causal or kalman) for ``n`` coordinates at
+    ``rate_hz``: live mode's, the same recurrences as the stage's."""
+    if params.method == "kalman":
+        return KalmanFilter(_session(meta), rate_hz, n)
+    if params.method == "causal":
+        return CausalFilter(butter_sos(params.filter_order, params.cutoff_hz, rate_hz), rate_hz, n)
+    raise PipelineError(f"option --set kinematics.method={params.method}: live mode filters causally (causal or kalman)")
+
+
+def _session(meta):
+    from pipeline.robot.session import Session
+
+    return Session.from_dict(json.loads(meta["session"]))
 
 
 def _reference_residuals(ctx: StageContext, n: int):

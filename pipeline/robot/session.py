@@ -64,6 +64,16 @@ class Session:
     exercise: str = ""  # what the session was (for reports): abduction, flexion, ...
     stiffness_n_per_m: float = 0.0  # the impedance controller's positional stiffness (for reports); 0: unknown
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
+    # The low-delay estimator (pipeline.kalman; kinematics.method and forces.method "kalman", live
+    # mode's default): measurement noise and process noise. The defaults are for the stack's
+    # encoders and joint torque sensors as the simulator models them (2e-5 rad, 0.1 N m, 1 sigma).
+    angle_noise_rad: float = 5e-5  # the glenohumeral angles' noise, 1 sigma (measured 3.1-4.5e-5 rad)
+    # White jerk, rad^2/s^5: the estimate's -3 dB point 15 Hz at 100 Hz, 18 Hz at 200 Hz; within 1.3 %
+    # in gain and 3.2 ms in delay up to 2 Hz (voluntary arm movement lies below it).
+    angle_jerk_psd: float = 0.1
+    wrench_noise: float = 0.3  # N, N m: the elbow wrench from one torque sample, 1 sigma (measured 0.14-0.28)
+    # White change of force rate, N^2/s^3: -3 dB at 9.8 Hz (100 Hz), group delay 3.7 ms at 1 Hz.
+    wrench_accel_psd: float = 1000.0
 
     def __post_init__(self):
         ns = f"/{self.robot_name}"
@@ -141,6 +151,9 @@ class Session:
             raise PipelineError(f"{where}: session setting 'rate_hz' must be positive (or 0: from the stamps)")
         if session.max_gap_s <= 0:
             raise PipelineError(f"{where}: session setting 'max_gap_s' must be positive")
+        for name in ("angle_noise_rad", "angle_jerk_psd", "wrench_noise", "wrench_accel_psd"):
+            if not getattr(session, name) > 0:
+                raise PipelineError(f"{where}: session setting {name!r} must be positive")
         session.R_flange_humerus  # validated now, not at first use
         return session
 
