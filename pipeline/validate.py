@@ -196,11 +196,7 @@ def session(recording: Path, truth: Path) -> dict:
 
     from .errors import PipelineError
 
-    truth = Path(truth)
-    if truth.is_dir():
-        truth = truth / (Path(recording).stem + ".truth.parquet")
-    if not truth.is_file():
-        raise PipelineError(f"{truth}: no such truth file (the simulator writes BAG.truth.parquet beside the bag)")
+    truth = _truth_file(recording, truth)
     rec = Recording.open(recording)
     for topic in ("/kinematics/q_unfiltered", "/kinematics/q", "/forces/elbow_wrench"):
         if topic not in rec:
@@ -253,3 +249,72 @@ def sessions_report(folder: Path) -> list[dict]:
                      "peak_force_N": round(float(np.hypot(w.column("force_y"), w.column("force_z")).max()), 3)})
     order = {"abduction": 0, "adduction": 1, "flexion": 2, "extension": 3}
     return sorted(rows, key=lambda r: (order.get(r["exercise"], 9), r["stiffness_N_per_m"] or 0, r["recording"]))
+
+
+ESTIMATORS = ("zero_phase", "causal", "kalman")
+
+
+def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | None = None) -> dict:
+    """Each estimator of the kinematics and forces stages (``method``: zero_phase, the offline
+    reference; causal, the Butterworth forward only; kalman, the low-delay estimator) on one
+    robot recording's raw channels, against the simulator's truth: its group delay at 1 Hz, its
+    lag behind the zero-phase result (:func:`pipeline.live.compare.lag_s`: shoulder_elv, and the
+    elbow force's magnitude), and its errors (angles, speeds and accelerations of the three
+    glenohumeral angles against the truth's, differentiated by central differences; the elbow
+    force). Computed in memory with the stages' own code (:func:`runner.evaluate`)."""
+    import pandas as pd
+
+    from .errors import PipelineError
+    from .live.compare import lag_s
+    from stages import forces, kinematics
+
+    truth = _truth_file(recording, truth)
+    rec = Recording.open(recording)
+    if kinematics.ROBOT not in rec:
+        raise PipelineError(f"{rec.path}: no channel {kinematics.ROBOT} (not a robot recording)")
+    t = pd.read_parquet(truth)
+    raw = {topic: rec.read(topic) for topic in (kinematics.ROBOT, forces.TORQUE, forces.WRENCH) if topic in rec}
+    angles = ("plane_elv", "shoulder_elv", "axial_rot")
+    results, reference = {}, None
+    for method in ESTIMATORS:
+        if progress:
+            progress(method)
+        stages = [kinematics.STAGE.with_overrides({"method": method}), forces.STAGE.with_overrides({"method": method})]
+        out = runner.evaluate(raw, rec.recording_metadata, stages)
+        q, qd, qdd, w = (out[topic] for topic in (kinematics.Q, kinematics.QD, kinematics.QDD, forces.ELBOW_WRENCH))
+        time = q.time
+        true_q = np.radians(np.column_stack([np.interp(time, t["time"], t[a]) for a in angles]))
+        true_qd = np.gradient(true_q, time, axis=0)
+        true_qdd = np.gradient(true_qd, time, axis=0)
+        cols = [q.names.index(a) for a in angles]
+        true_w = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in ("force_y", "force_z")])
+        force = np.column_stack([w.column("force_y"), w.column("force_z")])
+        magnitude = np.hypot(force[:, 0], force[:, 1])
+        if reference is None:
+            reference = (q.column("shoulder_elv"), magnitude)
+        dt = float(np.median(np.diff(time)))
+        results[method] = {
+            "group_delay_ms_at_1hz": round(float(q.attrs["group_delay_s_at_1hz"]) * 1e3, 2),
+            "design": q.attrs.get("design", ""),
+            "lag_ms_q": round(lag_s(reference[0], q.column("shoulder_elv"), dt) * 1e3, 2),
+            "lag_ms_force": round(lag_s(reference[1], magnitude, dt) * 1e3, 2),
+            "angle_error_deg_mean": float(np.degrees(np.abs(q.values[:, cols] - true_q)).mean()),
+            "angle_error_deg_max": float(np.degrees(np.abs(q.values[:, cols] - true_q)).max()),
+            "speed_error_deg_s_rms": float(np.degrees(np.sqrt(np.mean((qd.values[:, cols] - true_qd) ** 2)))),
+            "acceleration_error_deg_s2_rms": float(np.degrees(np.sqrt(np.mean((qdd.values[:, cols] - true_qdd) ** 2)))),
+            "force_error_N_rms": float(np.sqrt(np.mean((force - true_w) ** 2))),
+            "force_filter": w.attrs.get("filter", ""),
+        }
+    return {"recording": str(rec.path), "truth": str(truth), "frames": len(raw[kinematics.ROBOT]),
+            "estimators": results}
+
+
+def _truth_file(recording: Path, truth: Path) -> Path:
+    from .errors import PipelineError
+
+    truth = Path(truth)
+    if truth.is_dir():
+        truth = truth / (Path(recording).stem + ".truth.parquet")
+    if not truth.is_file():
+        raise PipelineError(f"{truth}: no such truth file (the simulator writes BAG.truth.parquet beside the bag)")
+    return truth
