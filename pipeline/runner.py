@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
 from . import resources as stage_resources
+from .channel import Channel
 from .errors import PipelineError
 from .recording import Provenance, Recording, append
 from .stage import Stage, StageContext, params_dict, params_digest
@@ -141,6 +142,32 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
         outputs={},
     )
     return append(rec, [outputs[t] for t in stage.writes], prov)
+
+
+def evaluate(channels: Mapping[str, Channel], meta: Mapping[str, str], stages: Sequence[Stage],
+             progress: ProgressFactory | None = None) -> dict[str, Channel]:
+    """Run the stages, in the order given, on in-memory channels: each sees the channels given
+    and those the stages before it wrote, and the resources ``run_stage`` would provide for
+    ``meta`` (a recording's metadata). Returns the inputs and every stage's outputs; nothing is
+    written and no provenance is kept (a what-if, e.g. the stages on the simulator's true motion)."""
+    known = dict(channels)
+    for stage in stages:
+        missing = [t for t in stage.reads if t not in known]
+        if missing:
+            raise PipelineError(f"stage {stage.name} needs channel {missing[0]}, which is not among its inputs")
+        step = progress(stage.name) if progress else None
+        resource_progress = (lambda what, done, total: step(done, total)) if step else None
+        provided = {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
+        ctx = StageContext({t: known[t] for t in stage.inputs if t in known}, meta, step, provided)
+        outputs = dict(stage.run(ctx, stage.params))
+        if set(outputs) != set(stage.writes):
+            raise PipelineError(
+                f"stage {stage.name} returned channels {sorted(outputs)} but declares {sorted(stage.writes)}")
+        for topic, ch in outputs.items():
+            if ch.topic != topic:
+                raise PipelineError(f"stage {stage.name} returned channel {ch.topic} under topic {topic}")
+        known.update(outputs)
+    return known
 
 
 def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
