@@ -169,6 +169,7 @@ def test_bad_parameters_are_named(tmp_path, ingested):
     path.write_bytes((ingested / "ABD01.mcap").read_bytes())
     assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.cutoff_hz=80"), "cutoff_hz=80.0 must lie in (0, 50)")
     assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.method=acausal"), "unknown method 'acausal'")
+    assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.method=kalman"), "method=kalman is for robot sessions")
     assert_one_line_error(run_cli("run", str(path), "--frames", "10"), "10 frames are too few to filter")
     assert_one_line_error(run_cli("run", str(path), "--kinematics", "magic"), "--kinematics", "invalid choice")
     assert Recording.open(path).provenance("kinematics") is None
