@@ -7,18 +7,23 @@ Threads and processes:
   with a helper process building each frame's matrices from its predicted pose;
 - the sink process (:mod:`pipeline.live.sink`) records, draws the maps and feeds the viewer.
 
-Overload policy (stated, counted): a frame whose wait in the queue exceeds ``max_lag_ms`` while
-a newer frame is waiting is *skipped*: its kinematics, filter and forces still run (the causal
-filter needs every sample), its muscle solve and strain do not. The newest frame is always
-solved, and so is a frame arriving ``max_lag_ms`` or more after the last solved one, so results
-keep coming however far behind the loop is. The catch-up work per skipped frame is a fraction
-of a solved one's, so the loop soon gets back to the newest frame and the latency stays bounded
-by about ``max_lag_ms`` plus a few frames' work. If even that
-falls behind, the queue (``queue_frames``) drops its oldest samples, counted too; memory stays
-bounded either way. Both counts are per frame in ``/live/frames`` and in the summary.
+Catch-up, then overload (stated, counted): a backlog (the machine held this process, the
+frames queued meanwhile) is worked off at full speed, every frame solved, in order, its latency
+from its own arrival recorded as any other's: at ~2 ms of work per 5-10 ms frame the loop gains
+3-8 ms a frame on the newest. Only a frame whose wait in the queue exceeds ``max_lag_ms`` (the
+lag budget) while a newer frame is waiting is *skipped*: its kinematics, filter and forces
+still run (the estimator needs every sample), its muscle solve and strain do not. The
+newest frame is always solved, and so is a frame arriving ``max_lag_ms`` or more after the last
+solved one, so results keep coming however far behind the loop is. The work per skipped frame
+is a fraction of a solved one's, so the loop soon gets back to the newest frame and the latency
+stays bounded by about ``max_lag_ms`` plus a few frames' work. If even that falls behind, the
+queue (``queue_frames``) drops its oldest samples, counted too; memory stays bounded either
+way. Both counts are per frame in ``/live/frames`` and in the summary. Force samples taken
+from the queue ahead of their frames (with a frame's own wrench) wait for their frames: a
+frame in a backlog gets its own wrench and torques, not the newest.
 
 A source silent for ``stall_s`` is reported (and again when it resumes); a gap longer than the
-session's ``max_gap_s`` restarts the causal filter, whose state would belong to another time.
+session's ``max_gap_s`` restarts the estimator, whose state would belong to another time.
 
 The frame rate is the stream's own (:mod:`.rate`): a replay's from its stamps at once; a robot's
 from its first joint_states stamps, which wait in the queue meanwhile (0.15 s at 100 Hz). Only
@@ -62,13 +67,18 @@ from .ros2_messages import REASONS
 
 LIVE_VERSION = "1"
 RAW_TOPIC = {"joint_states": JOINT_POSITION, "wrench": WRENCH, "state": EXTERNAL_TORQUE}  # by sample kind
-SLOW_FRAME_MS = 10.0
+# Frames slower than this are kept (arrival, latency, phases): the frame loop's own target (p99
+# at most 5 ms), so `bench live` can tell when the latency is back under it after a host hold
+# and what the worst frame away from the holds was. Bounded: at that target ~1 % of 12,000
+# frames a minute at 200 Hz are over it, and a 130 ms hold adds ~40 more.
+SLOW_FRAME_MS = 5.0
 MAX_SLOW_FRAMES = 10_000
 
 
 class SlowFrame(NamedTuple):
     """A frame slower than SLOW_FRAME_MS, or skipped: what `bench live` lines up with its probes
-    of the cores, and where the frame's time went."""
+    of the cores (the stalls, the host's holds and the recovery after each), and where the
+    frame's time went."""
 
     arrival_s: float  # on the monotonic clock
     latency_ms: float
@@ -161,6 +171,30 @@ class SampleQueue:
         return len(self.items)
 
 
+class ForceSamples:
+    """Wrench or robot-state samples received ahead of the frames they belong to; each frame
+    takes the latest not newer than its stamp (plus ``ahead_ns``). In a backlog, taking a
+    frame's own wrench from the queue takes the later frames' samples with it; they wait here
+    for their frames rather than be used at once. Bounded as the sample queue is (``maxlen``):
+    samples beyond it belong to frames the queue dropped."""
+
+    def __init__(self, maxlen: int):
+        self.items: collections.deque = collections.deque(maxlen=maxlen)
+        self.value = None  # the last frame's (kept while no sample is old enough for a frame)
+
+    def add(self, stamp_ns: int, values) -> None:
+        self.items.append((stamp_ns, values))
+
+    def at(self, stamp_ns: int, ahead_ns: int = 0):
+        limit = stamp_ns + ahead_ns
+        items = self.items
+        while len(items) > 1 and items[1][0] <= limit:
+            items.popleft()
+        if items and items[0][0] <= limit:
+            self.value = items[0][1]
+        return self.value
+
+
 class DecodeErrorReport:
     """Samples that did not decode, by topic and reason: counted as they come (from the source's
     threads), reported at most once per ``interval_s`` per topic with the count since the last
@@ -241,6 +275,8 @@ class LiveSummary:
     scheduling: str = ""  # what realtime.schedule could take: pinned, fifo:P, cpu_latency:US, or normal
     sink: dict = field(default_factory=dict)
     slow_frames: list[SlowFrame] = field(default_factory=list)
+    slow_frames_unkept: int = 0  # slow or skipped frames past MAX_SLOW_FRAMES (not in slow_frames)
+    fast_max_ms: float = 0.0  # the worst latency of the solved frames not in slow_frames (at most SLOW_FRAME_MS)
     started_s: float = 0.0  # when the loop started, s on the monotonic clock
     typical_phases_ms: dict = field(default_factory=dict)  # a solved frame's mean time per engine phase
     rate_hz: float | None = None  # the stream's frame rate, from its stamps
@@ -254,7 +290,8 @@ class LiveSummary:
                 "solved": self.solved, "matrices_ahead": self.ahead, "helper_late": self.helper_late, "dropped": self.dropped, "out_of_order": self.out_of_order,
                 "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3),
                 "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source,
-                "rate_hz": self.rate_hz, "decode_errors": self.decode_errors}
+                "rate_hz": self.rate_hz, "decode_errors": self.decode_errors,
+                "slow_frames_unkept": self.slow_frames_unkept}
 
 
 def rss_mb(pids: list[int]) -> float:
@@ -363,10 +400,10 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         live_meta = {"source": source_spec, "rate": repr(rate), "rate_hz": repr(rate_hz), "rate_from": told_by,
                      "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                      "params": json.dumps(params, sort_keys=True, default=str), "code_version": version,
-                     "group_delay_s_at_1hz": repr(engine.group_delay_s)}
+                     "group_delay_s_at_1hz": repr(engine.group_delay_s), "estimator": engine.filter.describe()}
         conn.send(("open", (specs, live_meta)))
         opened.update(params=params, digest=params_digest(params))
-        event(f"rate {rate_hz:g} Hz ({told_by}); causal filter group delay {engine.group_delay_s * 1e3:.1f} ms")
+        event(f"rate {rate_hz:g} Hz ({told_by}); kinematics: {engine.filter.describe()}")
         # Warm, on the loop's core at its priority, before the first frame: in one run in ten
         # the first frames took 2-3 times their usual time, with no core held.
         if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
@@ -437,8 +474,10 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
           open_recording: Callable[[float, str], None] | None = None) -> None:
     t0_ns = None
     last_stamp: dict[str, int] = {}
-    latest_wrench, latest_torque = None, None
-    wrenches: collections.deque = collections.deque(maxlen=64)  # received, not yet older than the frames
+    # Received, not yet older than the frames. Bounded as the queue (its bound before the rate
+    # is known is for the fastest rate): a backlog's wrench samples are popped from the queue
+    # together, and a shorter bound (64, before) lost those of the backlog's first frames.
+    wrenches, torques = ForceSamples(q.max_items), ForceSamples(q.max_items)
     last_frame_stamp = None
     pending_gap = 0.0
     batch: list = []
@@ -476,14 +515,16 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
         batch.append(("raw", RAW_TOPIC[kind], stamp - t0_ns, values if kind != "state" else values[7:]))
 
     clock_offset = None  # stream clock minus arrival clock, from the first stamped sample
+    state_by_arrival = False  # robot-state samples stamped by their arrival (no header), not by the robot
 
     def accept(kind: str, stamp, arrival: int) -> int | None:
         """The sample's stamp if it is in order (a repeated or older stamp is dropped, counted)."""
-        nonlocal t0_ns
+        nonlocal t0_ns, state_by_arrival
         if stamp is None:  # LBRState has no header: its arrival, on the stream's clock
             if clock_offset is None:
                 return None
             stamp = arrival + clock_offset
+            state_by_arrival = True
         if t0_ns is None:
             t0_ns = stamp
         if stamp <= last_stamp.get(kind, -1) or stamp < t0_ns:
@@ -494,11 +535,7 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
 
     def force_sample(kind: str, stamp: int, values) -> None:
         """A wrench or robot-state sample, in order: kept for the frames it belongs to."""
-        nonlocal latest_torque
-        if kind == "wrench":
-            wrenches.append((stamp, values))
-        else:
-            latest_torque = values[7:]
+        (wrenches if kind == "wrench" else torques).add(stamp, values if kind == "wrench" else values[7:])
         raw(kind, stamp, values)
 
     stopping = False
@@ -575,11 +612,12 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
                 if f_stamp is not None:
                     force_sample(f_kind, f_stamp, f_values)
         # The frame's wrench: the latest sample not newer than the frame (a newer one, which
-        # Zenoh may deliver first, waits for its own frame).
-        while len(wrenches) > 1 and wrenches[1][0] <= stamp:
-            wrenches.popleft()
-        if wrenches and wrenches[0][0] <= stamp:
-            latest_wrench = wrenches[0][1]
+        # Zenoh may deliver first, or a backlog's, waits for its own frame). Over Zenoh the robot
+        # state's stamp is its arrival (no header): one stamped up to half a frame after the
+        # frame is the same controller cycle's (taken, as the latest received was before); the
+        # next cycle's, popped with a backlog's wrenches, is a frame period on and waits.
+        latest_wrench = wrenches.at(stamp)
+        latest_torque = torques.at(stamp, int(0.5e9 / engine.rate_hz) if state_by_arrival else 0)
         raw(kind, stamp, values)
         if last_frame_stamp is not None and stamp - last_frame_stamp > max_gap_ns:
             pending_gap = (stamp - last_frame_stamp) / 1e9
@@ -606,7 +644,12 @@ def _loop(source, q: SampleQueue, engine: LiveEngine, conn, summary: LiveSummary
             summary.latency.add(latency)
         else:
             summary.skipped += 1
-        if (latency > SLOW_FRAME_MS or not solve) and len(summary.slow_frames) < MAX_SLOW_FRAMES:
+        slow = latency > SLOW_FRAME_MS or not solve
+        if not slow:
+            summary.fast_max_ms = max(summary.fast_max_ms, latency)
+        elif len(summary.slow_frames) >= MAX_SLOW_FRAMES:
+            summary.slow_frames_unkept += 1
+        else:
             phases = {"queued": waited / 1e6, "send": sent_ns / 1e6, "wrench_wait": wrench_wait_ns / 1e6,
                       "gc": (gc_clock.total_ns - prev_gc_ns) / 1e6}
             phases = {k: round(v, 3) for k, v in phases.items()}
