@@ -307,6 +307,29 @@ def cmd_validate_session(args) -> int:
     return 0
 
 
+def cmd_validate_estimators(args) -> int:
+    from . import validate
+
+    with _progress() as progress:
+        task = progress.add_task("estimators", total=len(validate.ESTIMATORS))
+        report = validate.estimators(Path(args.recording), Path(args.truth),
+                                     progress=lambda m: progress.update(task, description=f"estimator {m}", advance=1))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    table = Table(title=f"{report['recording']} against {report['truth']} ({report['frames']} frames)")
+    for col in ("method", "delay at 1 Hz ms", "lag q ms", "lag force ms", "angle err deg (mean / max)",
+                "speed err deg/s rms", "accel err deg/s2 rms", "force err N rms"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for name, r in report["estimators"].items():
+        table.add_row(name, f"{r['group_delay_ms_at_1hz']:.1f}", f"{r['lag_ms_q']:.1f}", f"{r['lag_ms_force']:.1f}",
+                      f"{r['angle_error_deg_mean']:.4f} / {r['angle_error_deg_max']:.4f}",
+                      f"{r['speed_error_deg_s_rms']:.4f}", f"{r['acceleration_error_deg_s2_rms']:.3f}",
+                      f"{r['force_error_N_rms']:.3f}")
+    out.print(table)
+    return 0
+
+
 def cmd_report_sessions(args) -> int:
     from . import validate
 
@@ -630,13 +653,18 @@ def cmd_bench_rmr(args) -> int:
 
 def _live_settings(settings: Sequence[str]):
     """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
-    on top of live mode's stage defaults (causal filter, strain from the tables)."""
+    on top of live mode's stage defaults (:class:`~pipeline.live.engine.StageParams`: the
+    low-delay estimator, strain from the tables)."""
+    import dataclasses
+
     from . import runner
     from .live.engine import LiveParams, StageParams
     from .stage import override_params
     from stages import registry
 
-    live_settings, stage_settings = {}, ["kinematics.method=causal", "forces.method=causal", "strain.method=tables"]
+    defaults = StageParams()
+    live_stages = [dataclasses.replace(s, params=getattr(defaults, s.name)) for s in registry() if hasattr(defaults, s.name)]
+    live_settings, stage_settings = {}, []
     for item in settings:
         key, sep, value = item.partition("=")
         if key.startswith("live."):
@@ -646,8 +674,8 @@ def _live_settings(settings: Sequence[str]):
         else:
             stage_settings.append(item)
     live = override_params(LiveParams(), live_settings, "live", "live mode")
-    stages = {s.name: s.params for s in runner.apply_overrides(registry(), stage_settings)}
-    return live, StageParams(**{k: stages[k] for k in ("kinematics", "forces", "rmr", "strain", "maps")})
+    stages = {s.name: s.params for s in runner.apply_overrides(live_stages, stage_settings)}
+    return live, StageParams(**stages)
 
 
 def _session_config(path: str | None):
@@ -701,7 +729,7 @@ def cmd_live(args) -> int:
 
 def cmd_bench_live(args) -> int:
     from . import bench
-    from .live.runner import run_live
+    from .live.runner import SLOW_FRAME_MS, run_live
 
     live, stage_params = _live_settings(args.set or [])
     runs = [("ours", live)]
@@ -726,10 +754,15 @@ def cmd_bench_live(args) -> int:
         wakeups = [p.result for p in probes]
         stalls = bench.attribute_stalls(summary.slow_frames, wakeups, summary.started_s,
                                         typical=summary.typical_phases_ms)
+        # The host's holds of both cores, lined up with the frames around them (and the worst
+        # frame away from them): the loop is answerable for the latter, the machine for the former.
+        holds = bench.host_holds(summary.slow_frames, wakeups, summary.started_s,
+                                 summary.fast_max_ms if summary.solved else None,
+                                 end_s=summary.started_s + summary.seconds, under_ms=SLOW_FRAME_MS)
         for w in wakeups:
             w.pop("held", None)
-        results[name] = {**summary.as_dict(), "machine_wakeups": wakeups, "typical_phases_ms": summary.typical_phases_ms,
-                         "stalls": stalls}
+        results[name] = {**summary.as_dict(), **holds, "machine_wakeups": wakeups,
+                         "typical_phases_ms": summary.typical_phases_ms, "stalls": stalls}
     report = dict(results["ours"])
     report.pop("record", None)
     report["rate"] = args.rate
@@ -751,6 +784,17 @@ def cmd_bench_live(args) -> int:
         for m in r.get("machine_wakeups") or []:
             out.print(f"  {'':26s} meanwhile on cpu {m['cpu']}: a 1 ms sleeper woke late by max {m['max_ms']:.1f} ms, "
                       f"{m['late_over_5ms']} times by more than 5 ms, {m['late_over_15ms']} by more than 15 ms")
+        holds = r.get("host_holds") or []
+        if not holds:
+            out.print(f"  {'':26s} no hold of every core over {bench.MACHINE_HOLD_MS:g} ms by the host")
+        for h in holds:
+            worst = f"no frame over {SLOW_FRAME_MS:g} ms" if h["max_ms"] is None else f"max latency {h['max_ms']:.1f} ms"
+            out.print(f"  {'':26s} host held every core at {h['at_s']:.2f} s for {h['held_ms']:.0f} ms: {worst}, "
+                      f"{h['skipped']} skipped, latency under {SLOW_FRAME_MS:g} ms again {h['recovered_ms']:.0f} ms after it")
+        if r.get("max_ms_outside_holds") is not None:
+            unkept = f" ({r['slow_frames_unkept']} slow frames not kept: a lower bound)" if r.get("slow_frames_unkept") else ""
+            out.print(f"  {'':26s} max latency away from the holds (and 0.5 s after each): "
+                      f"{r['max_ms_outside_holds']:.2f} ms{unkept}")
         for st in r.get("stalls") or []:
             if st["max_ms"] > 20 or st["skipped"]:
                 held = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in st["cpu_held_ms"].items())
@@ -819,7 +863,7 @@ def cmd_recover(args) -> int:
 
 def cmd_validate_live(args) -> int:
     from . import runner
-    from .live.compare import compare
+    from .live.compare import compare, load_truth
     from stages import registry
 
     path = Path(args.recording)
@@ -828,6 +872,7 @@ def cmd_validate_live(args) -> int:
 
     if journal.is_journal(rec):
         raise PipelineError(f"{path}: an unfinished live recording; run `pipeline recover {path}` first")
+    truth = load_truth(Path(args.truth), rec) if args.truth else None  # a bad file fails before any stage runs
     settings = list(args.set or [])
     stages = runner.apply_overrides(registry(), settings)
     with _progress() as progress:
@@ -836,7 +881,8 @@ def cmd_validate_live(args) -> int:
             return lambda done, total: progress.update(task, completed=done, total=total)
 
         runner.run(path, stages, progress=factory)
-    report = compare(Recording.open(path))
+        report = compare(Recording.open(path), truth, stages,
+                         progress=lambda stage_name: factory(f"{stage_name} on the truth"))
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -845,9 +891,17 @@ def cmd_validate_live(args) -> int:
     out.print(f"  activation MAE {report['activation_mae']:.4f} (rotator cuff {report['activation_mae_rotator_cuff']:.4f}, "
               f"max {report['activation_max_abs']:.3f})")
     out.print(f"  tendon strain MAE {report['strain_mae_pct']:.4f} % (max {report['strain_max_abs_pct']:.3f} %)")
-    out.print(f"  lag of live: shoulder_elv {report['lag_s_shoulder_elv'] * 1000:.1f} ms, rotator-cuff activation "
-              f"{report['lag_s_rotator_cuff_activation'] * 1000:.1f} ms (filter group delay at 1 Hz "
+    lag = report["lag_ms"]
+    out.print(f"  lag of live: q (shoulder_elv) {lag['q']:.1f} ms, rotator-cuff activation {lag['activation']:.1f} ms, "
+              f"peak strain {lag['strain']:.1f} ms (filter group delay at 1 Hz "
               f"{report['group_delay_s_at_1hz'] * 1000:.1f} ms)")
+    for key, what in (("truth", "live"), ("offline_truth", f"offline ({report['kinematics_filter']})")):
+        if key in report:
+            e = report[key]
+            out.print(f"  {what} against the truth ({report['truth_file']}, {e['frames']} frames, strain by "
+                      f"{e['strain_method']}): activation MAE {e['activation_mae']:.4f} (rotator cuff "
+                      f"{e['activation_mae_rotator_cuff']:.4f}), peak strain error {e['strain_peak_error_pp']:.4f} pp "
+                      f"(max {e['strain_peak_error_pp_max']:.4f} pp)")
     return 0
 
 
@@ -1034,10 +1088,18 @@ def build_parser() -> argparse.ArgumentParser:
     vs.add_argument("--truth", required=True, metavar="DIR_OR_FILE", help="BAG.truth.parquet, or the folder holding it")
     vs.add_argument("--json", action="store_true")
     vs.set_defaults(func=cmd_validate_session)
+    vx = v_sub.add_parser("estimators", help="each kinematics and forces estimator (zero_phase, causal, kalman) on a robot "
+                                              "recording's raw channels: delay, lag and errors against the simulator's truth")
+    vx.add_argument("recording", metavar="RECORDING")
+    vx.add_argument("--truth", required=True, metavar="DIR_OR_FILE", help="BAG.truth.parquet, or the folder holding it")
+    vx.add_argument("--json", action="store_true")
+    vx.set_defaults(func=cmd_validate_estimators)
 
     vl = v_sub.add_parser("live", help="a finished live recording against the offline pipeline on its raw data")
     vl.add_argument("recording", metavar="RECORDING")
     vl.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="offline stage parameters")
+    vl.add_argument("--truth", metavar="DIR_OR_FILE",
+                    help="the simulator's BAG.truth.parquet (or the folder holding RECORDING's): errors against it")
     vl.add_argument("--json", action="store_true")
     vl.set_defaults(func=cmd_validate_live)
 

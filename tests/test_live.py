@@ -20,10 +20,12 @@ from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
-from stages import registry
+from stages import forces as forces_stage, kinematics as kin_stage, registry
 
 from conftest import assert_one_line_error, run_cli
 
+# Live mode's stage settings (its defaults), for the offline run that is compared with it.
+LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
 CAUSAL = ["kinematics.method=causal", "forces.method=causal", "strain.method=tables"]
 # Every frame solved, however busy the machine: no skipping, a queue that holds the session.
 EVERY_FRAME = LiveParams(max_lag_ms=1e9, queue_frames=100_000)
@@ -51,12 +53,12 @@ def _elbow_wrench_difference(rec) -> np.ndarray:
     return np.abs(live_w.values - off)
 
 
-def _offline_causal(path):
-    runner.run(path, runner.apply_overrides(registry(), CAUSAL))
+def _offline(path, settings=LIVE):
+    runner.run(path, runner.apply_overrides(registry(), settings))
     return Recording.open(path)
 
 
-def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings(session_recording, tmp_path):
+def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(session_recording, tmp_path):
     bag, ingested = session_recording
     out = tmp_path / "live.mcap"
     # No skipping (the comparison needs every frame solved), faster than real time: 200 frames/s,
@@ -76,24 +78,26 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_causal_settings
         assert own == own_attrs(ingest_raw.attrs), topic
         assert "source_topic" in own and "sample_rate_hz" in own and live_raw.attrs["stage"] == "ingest.live"
         assert np.array_equal(live_raw.values, ingest_raw.values)
-    rec = _offline_causal(out)
+    rec = _offline(out)
     live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
     assert np.isfinite(live_a.values).all() and np.isfinite(off_a.values).all()
-    # The same causal settings both ways (the filter, the elbow wrench's low-pass): the same
-    # numbers, up to the SOCP's tolerance at a degenerate optimum (measured, 100 Hz: activations
-    # median 9e-10, max 1.5e-5; strain max 4e-5 percentage points).
+    # The same settings both ways (the Kalman estimator of the angles and of the elbow wrench):
+    # the same pose and wrench, and activations that differ only as the muscle matrices' pose
+    # does: live builds them ahead at the estimator's prediction, which the frame's own sample
+    # then corrects by about the encoders' noise (measured, 100 Hz: activations median 2e-5, max
+    # 1.6e-4; strain median 1e-4, max 5e-4 percentage points).
     diff = np.abs(live_a.values - off_a.values)
     print("activation live - offline:", np.median(diff), diff.max())
-    assert np.median(diff) < 1e-6 and diff.max() < 1e-3
+    assert np.median(diff) < 2e-4 and diff.max() < 2e-3
     live_s, off_s = rec.read("/live/strain/tendon_strain"), rec.read("/strain/tendon_strain")
     diff = np.abs(live_s.values - off_s.values)
     print("strain live - offline, %:", np.median(diff), diff.max())
-    assert np.median(diff) < 1e-5 and diff.max() < 1e-2
+    assert np.median(diff) < 1e-3 and diff.max() < 1e-2
     assert live_s.values.max() > 0.5  # strains that could differ
     live_q, off_q = rec.read("/live/kinematics/q"), rec.read("/kinematics/q")
     assert np.abs(live_q.values - off_q.values).max() < 1e-10
-    # The elbow wrench from the same source (the external torques), low-passed causally both ways.
+    # The elbow wrench from the same source (the external torques), estimated the same way.
     err = _elbow_wrench_difference(rec)
     print("elbow wrench live - offline, N:", np.median(err), err.max())
     assert err.max() < 1e-9
@@ -213,7 +217,7 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
     assert np.isfinite(np.array([r[2] for r in rows])).all()
 
 
-def test_validate_live_reports_what_causality_costs(session_recording, tmp_path):
+def test_validate_live_reports_the_low_delay_estimators_lag(session_recording, tmp_path):
     bag, _ = session_recording
     out = tmp_path / "live.mcap"
     run_live(f"replay:{bag}", record=out, rate=4.0, live=EVERY_FRAME)
@@ -221,10 +225,14 @@ def test_validate_live_reports_what_causality_costs(session_recording, tmp_path)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert report["kinematics_filter"] == "zero_phase" and report["frames_compared"] > 350
-    # The causal filter lags: about its group delay, and the activations differ by a little.
-    assert 0.05 < report["lag_s_shoulder_elv"] < 0.3
-    assert report["lag_s_shoulder_elv"] == pytest.approx(report["group_delay_s_at_1hz"], rel=0.5)
-    assert 0 < report["activation_mae"] < 0.05 and 0 < report["strain_mae_pct"] < 1.0
+    # Live's Kalman estimator against the offline zero-phase filter: the pose within a frame
+    # (10 ms), the activations and the peak strain within the issue's 30 ms (the causal
+    # Butterworth lagged by ~140 ms), and the activations differ by a little.
+    lag = report["lag_ms"]
+    print("lag ms:", lag)
+    assert abs(lag["q"]) < 10 and abs(lag["activation"]) < 30 and abs(lag["strain"]) < 30
+    assert abs(report["group_delay_s_at_1hz"]) < 0.005
+    assert 0 < report["activation_mae"] < 0.02 and 0 < report["strain_mae_pct"] < 0.5
 
 
 def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_second(session_recording, tmp_path):
@@ -440,13 +448,13 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     summary = json.loads(stdout)
     assert summary["frames"] == 401 and summary["skipped"] == 0 and summary["dropped"] == 0, summary
     assert summary["rate_hz"] == 100 and summary["decode_errors"] == {}
-    rec = _offline_causal(out)
+    rec = _offline(out)
     assert rec.metadata["live"]["source"].startswith("zenoh:")
     assert len(rec.read("/robot/wrench")) == 401 and len(rec.read("/robot/external_torque")) > 350
     live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
-    # The elbow wrench: the external torques, low-passed causally live and zero phase offline
-    # (and taken live from the latest LBRState sample, which Zenoh may deliver after the frame).
+    # The elbow wrench: the external torques, estimated the same way live and offline (but taken
+    # live from the latest LBRState sample, which Zenoh may deliver after the frame).
     err = _elbow_wrench_difference(rec)
     print("elbow wrench live - offline, N:", np.median(err), err.max())
     assert np.median(err) < 0.5
@@ -518,7 +526,7 @@ def _bad_state_publisher(endpoint: str, payload: bytes, n: int, every_s: float, 
 def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate, rate_hz, tmp_path):
     """A 100 or 200 Hz session over Zenoh (the stack's real payloads, LBRState fri-1) with no
     rate configured: recognised from the stamps, the channels labelled with it, and the lag
-    against offline that of the causal filter designed for it. At 100 Hz, LBRState payloads of
+    against offline that of the causal filter (the Butterworth, asked for) designed for it. At 100 Hz, LBRState payloads of
     a wrong size come too: each counted, warned about within a second, and recorded."""
     from pipeline.live.channels import DECODE_ERRORS
     from pipeline.live.ros2_messages import REASONS, Ros2Encoder
@@ -547,7 +555,8 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     stopper = threading.Thread(target=lambda: (player.join(240), time.sleep(1.0), os.kill(os.getpid(), signal.SIGINT)),
                                daemon=True)
     stopper.start()
-    summary = run_live(f"zenoh:listen={endpoint}", record=out, live=EVERY_FRAME, on_event=on_event)
+    causal = StageParams(kinematics=kin_stage.Params(method="causal"), forces=forces_stage.Params(method="causal"))
+    summary = run_live(f"zenoh:listen={endpoint}", record=out, live=EVERY_FRAME, stage_params=causal, on_event=on_event)
     bad.join(10)
     n_frames = int(4 * rate_hz) + 1
     assert summary.rate_hz == rate_hz and summary.frames == n_frames and summary.skipped == 0, summary.as_dict()
@@ -581,9 +590,10 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     # (138.6 ms) and at 1 Hz (145.6 ms), measured to about a frame (the parabola's refinement).
     low, high = group_delay_s(sos, rate_hz, "causal", at_hz=0.01), group_delay_s(sos, rate_hz, "causal", at_hz=1.0)
     frame = 1.0 / rate_hz
-    print(f"{rate_hz} Hz: lag {report['lag_s_shoulder_elv'] * 1e3:.1f} ms, group delay {low * 1e3:.1f}-{high * 1e3:.1f} ms")
+    lag_s = report["lag_ms"]["q"] / 1e3
+    print(f"{rate_hz} Hz: lag {lag_s * 1e3:.1f} ms, group delay {low * 1e3:.1f}-{high * 1e3:.1f} ms")
     assert report["group_delay_s_at_1hz"] == pytest.approx(high, rel=1e-9)
-    assert low - frame <= report["lag_s_shoulder_elv"] <= high + frame
+    assert low - frame <= lag_s <= high + frame
 
 
 def test_bench_wakeups_measures_every_core():

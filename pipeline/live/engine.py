@@ -8,28 +8,29 @@ configured); the filter, the differentiators and the prediction are designed for
 
 1. robot kinematics (:class:`stages.kinematics.RobotKinematics`): iiwa forward kinematics, the
    brace calibration, the model's glenohumeral angles solved from the previous frame;
-2. the causal Butterworth filter and backward differentiators (:class:`stages.kinematics.CausalFilter`),
-   the same recurrences as ``kinematics.method=causal`` offline;
+2. the kinematics' estimator (:func:`stages.kinematics.live_filter`, ``kinematics.method``): by
+   default the low-delay Kalman estimator (:mod:`pipeline.kalman`, the session's noise and band),
+   or the causal Butterworth and backward differentiators; the same recurrences as the stage's
+   method of that name offline;
 3. the elbow wrench from the latest force sample of the source the forces stage would choose
    (:func:`stages.forces.choose_source`: the external joint torques unless the session has a
-   force-torque sensor; :func:`stages.forces.elbow_wrench`), low-passed causally with the
-   stage's design (``forces.cutoff_hz``; offline it is zero phase);
+   force-torque sensor; :func:`stages.forces.elbow_wrench`), estimated causally by the forces
+   stage's ``method`` (:func:`stages.forces.live_filter`: Kalman by default);
 4. the RMR frame (:meth:`stages.rmr.RmrFrameLoop.step`). Its matrices are built *before the
-   frame arrives*, from the causal filter's prediction of its pose, by a helper process
-   (:class:`stages.rmr.parallel.AheadWorker`) while this one finishes the previous frame and
-   waits for the next; this process keeps only what needs the frame's own samples. That is
-   exact in all but name: the filter's
-   output depends on the newest raw sample only through its direct feed-through (4.4e-6 of it
-   for the default 4th-order 3 Hz filter at 200 Hz, 6.6e-5 at 100 Hz), so a linear extrapolation of the raw
-   samples predicts the filtered pose to ~6e-10 rad (measured; the glenohumeral angle solve
-   itself stops at 1e-10). Each frame checks: a pose more than ``prediction_tol_rad`` (or its
-   speeds more than 300 times that, in rad/s) from the prediction has its matrices built
-   afresh, here. The elbow wrench enters through its basis (the matrices are linear in it);
-   the SOCP solver is built once and updated with each frame's values;
+   frame arrives*, at the estimator's prediction of its pose (``predict_next``: the Kalman
+   filter's a-priori state; the Butterworth's output for the raw samples' linear
+   extrapolation), by a helper process (:class:`stages.rmr.parallel.AheadWorker`) while this one
+   finishes the previous frame and waits for the next; this process keeps only what needs the
+   frame's own samples. The frame's own sample moves the estimate from the prediction by about
+   the encoders' noise (Kalman: p50 3e-5 rad, which moves activations by p50 2e-5; Butterworth:
+   below 1e-8 rad, its feed-through is small). Each frame checks: a pose more than
+   ``prediction_tol_rad`` (or its speeds more than 300 times that, in rad/s) from the prediction
+   has its matrices built afresh, here. The elbow wrench enters through its basis (the
+   matrices are linear in it); the SOCP solver is built once and updated with each frame's values;
 5. tendon strain from the strain tables (:func:`stages.strain.table_strain`, as
    ``strain.method=tables`` offline).
 
-A *skipped* frame (the runner falls behind) does 1-3 only: the causal filter needs every sample,
+A *skipped* frame (the runner falls behind) does 1-3 only: the estimator needs every sample,
 the muscle solve does not (the next solved frame's activation bounds span the gap).
 """
 
@@ -59,7 +60,10 @@ class LiveParams:
     """How live mode runs (``--set live.NAME=VALUE``)."""
 
     rate_hz: float = 0.0  # the robot's rate as configured, a check (2 %) of its stamps' rate; 0: the stamps'
-    max_lag_ms: float = 15.0  # skip muscle solves when the oldest waiting frame arrived this long ago
+    # The lag budget: past it a frame waiting behind newer ones skips its solve. After a hold of H
+    # ms the longest-waiting frame has waited H plus the frame in progress (up to ~8 ms: helper
+    # deadline, matrices here, solve): 192-208 ms measured for H = 200 at 100 and 200 Hz.
+    max_lag_ms: float = 250.0
     queue_s: float = 2.0  # bounded queue, s of frames at the stream's rate; beyond it the oldest are dropped
     queue_frames: int = 0  # the bound in frames instead (0: queue_s at the stream's rate)
     wrench_wait_ms: float = 1.0  # wait this long for the wrench sample of a frame's own stamp
@@ -67,12 +71,13 @@ class LiveParams:
     flush_s: float = 0.5  # the live MCAP's chunks are flushed at least this often (wall clock)
     view_hz: float = 20.0  # 3-D scene and maps in the live viewer
     workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
-    # Predicted pose this close (and its speeds 300x this, rad/s): matrices used. The prediction
-    # is off by the filter's feed-through times the encoder noise: measured p50 6e-10 rad at 200
-    # Hz, but 5.8e-9 (max 9.9e-9) at 100 Hz, where the feed-through is 15 times larger; at 1e-8,
-    # 39 % of 100 Hz frames had their matrices built afresh. 1e-7 rad moves no activation
-    # beyond the solver's own tolerance.
-    prediction_tol_rad: float = 1e-7
+    # Predicted pose this close (and its speeds 300x this, rad/s): the matrices built for it are
+    # used. The Kalman estimator's prediction is its a-priori state, which the sample then corrects
+    # by about the encoders' noise: p50 3e-5 rad (speeds 2e-3 rad/s), which moves activations by
+    # p50 3e-5 (the matrices are smooth in the pose). 5e-4 rad is 10 sigma of that noise: only a
+    # surprise (a restart, a knock) has its matrices built afresh. The Butterworth's predictions
+    # are off by 1e-8 rad at most.
+    prediction_tol_rad: float = 5e-4
     helper_deadline_ms: float = 4.0  # the helper's matrices not in this long after they were asked for: built here
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
     recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
@@ -82,21 +87,26 @@ class LiveParams:
     rehearse_frames: int = 40  # synthetic frames run (and forgotten) on the loop's core before the stream
 
 
+LIVE_METHODS = ("kalman", "causal")  # the stages' causal estimators: the low-delay one, and the Butterworth
+
+
 @dataclass(frozen=True)
 class StageParams:
     """The offline stages' parameters that live mode uses, with live mode's defaults."""
 
-    kinematics: kin_stage.Params = kin_stage.Params(method="causal")
-    forces: forces_stage.Params = forces_stage.Params(method="causal")
+    kinematics: kin_stage.Params = kin_stage.Params(method="kalman")
+    forces: forces_stage.Params = forces_stage.Params(method="kalman")
     rmr: rmr_stage.Params = rmr_stage.Params()
     strain: strain_stage.Params = strain_stage.Params(method="tables")
     maps: maps_stage.Params = maps_stage.Params()
 
     def check(self) -> None:
-        if self.kinematics.method != "causal":
-            raise PipelineError("option --set kinematics.method: live mode filters causally (method=causal)")
-        if self.forces.method != "causal":
-            raise PipelineError("option --set forces.method: live mode filters the elbow wrench causally (method=causal)")
+        if self.kinematics.method not in LIVE_METHODS:
+            raise PipelineError(f"option --set kinematics.method={self.kinematics.method}: live mode estimates causally "
+                                f"(kalman or causal)")
+        if self.forces.method not in LIVE_METHODS:
+            raise PipelineError(f"option --set forces.method={self.forces.method}: live mode filters the elbow wrench "
+                                f"causally (kalman or causal)")
         if self.strain.method != "tables":
             raise PipelineError("option --set strain.method: live mode takes strain from the tables (method=tables)")
         if self.rmr.solver != "clarabel":
@@ -158,16 +168,13 @@ class LiveEngine:
             self.design(rate_hz)
 
     def design(self, rate_hz: float) -> None:
-        """The causal filter and differentiators for frames at ``rate_hz``, and the elbow wrench's
-        low-pass of the forces stage's design (causal here); the state starts afresh."""
-        kp, fp = self.params.kinematics, self.params.forces
+        """The estimators for frames at ``rate_hz``: the kinematics' (:func:`stages.kinematics.live_filter`)
+        and the elbow wrench's (:func:`stages.forces.live_filter`), as the stages' methods; the
+        state starts afresh."""
         self.rate_hz = float(rate_hz)
-        self.filter = kin_stage.CausalFilter(kin_stage.butter_sos(kp.filter_order, kp.cutoff_hz, rate_hz), rate_hz,
-                                             len(self.kin.coordinates))
-        cutoff = fp.cutoff_hz
-        self.wrench_filter = (kin_stage.CausalLowpass(kin_stage.butter_sos(fp.filter_order, cutoff, rate_hz))
-                              if cutoff > 0 else None)
-        self.group_delay_s = kin_stage.group_delay_s(self.filter.sos, rate_hz, "causal")
+        self.filter = kin_stage.live_filter(self.params.kinematics, self.meta, rate_hz, len(self.kin.coordinates))
+        self.wrench_filter = forces_stage.live_filter(self.params.forces, self.session, rate_hz)
+        self.group_delay_s = self.filter.group_delay_s(1.0)
         self.restart()
 
     def set_topics(self, have_wrench: bool, have_torque: bool) -> None:
@@ -269,7 +276,7 @@ class LiveEngine:
         marks[4] = clock()
         if (predict_next and self.worker is not None and self.worker.ready() and self._q_raw_prev is not None
                 and self.filter.count >= 3):
-            q_next, qd_next = self.filter.predict(2.0 * q_raw - self._q_raw_prev)
+            q_next, qd_next = self.filter.predict_next(q_raw, self._q_raw_prev)
             self._prediction = (t_s + 1.0 / self.rate_hz, q_next, qd_next)
             self.worker.submit(*self._prediction)  # its matrices, on the other core, now
         self._q_raw_prev = q_raw
