@@ -239,6 +239,9 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     if topic not in ctx.channels:
         raise PipelineError(f"stage kinematics with source={params.source} needs channel {topic}, which the recording lacks")
     source = ctx.channels[topic]
+    if params.method == "kalman" and source_kind != "robot":
+        raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
+                            f"channel {topic} is not a robot's")
     if params.frames < 0:
         raise PipelineError(f"stage kinematics: frames={params.frames} must be 0 (all) or positive")
     n = len(source) if params.frames == 0 else min(params.frames, len(source))
@@ -269,9 +272,6 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     units = info.coordinate_units()
     q_filled = _fill_unsolved(q_raw, time_s)
     if params.method == "kalman":
-        if source_kind != "robot":
-            raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
-                                f"channel {topic} is not a robot's")
         est = KalmanFilter(_session(ctx.meta), rate, q_filled.shape[1])
         q, qd, qdd = np.empty_like(q_filled), np.empty_like(q_filled), np.empty_like(q_filled)
         for k in range(n):

@@ -11,7 +11,7 @@ from pipeline import kalman
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 
-from conftest import assert_one_line_error, run_cli
+from conftest import run_cli
 
 
 def test_the_steady_gain_is_where_the_kalman_recursion_converges():
