@@ -173,8 +173,12 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     # is slow for its first few hundred ms after (measured in fresh-clone runs: 56 % of frames
     # 210-300 ahead, all of the last 45), so the count is of its use, not of its speed.
     assert ahead[:100].sum() > 60 and ahead[200:].sum() > 20 and ahead[280:].any()
-    # Held: one frame found the helper late, and no frame waited for it.
-    assert late[100:200].sum() == 1 and ahead[101:200].sum() == 0 and took[100:200].max() < 1.0
+    # Held: the first frame found the helper late, and the next, whose pose was sent behind the
+    # late one's; then no pose was sent (two in flight) and no frame waited for it.
+    held_late = 100 + np.flatnonzero(late[100:200])
+    assert len(held_late) == 2 and held_late[1] == held_late[0] + 1 and held_late[0] <= 101
+    assert ahead[101:200].sum() == 0  # (frame 100's matrices may have been built before the stop)
+    assert took[100:200].max() < 1.0
     # Each frame's phases account for its time; the late frame waited no longer than the
     # helper's deadline (which counts from the request, a frame earlier) and then built its
     # matrices here, which the frames built ahead skipped.
@@ -188,8 +192,11 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     built_here = np.array([p["matrices"] for p in phases])
     assert built_here[first_late] > 0.5 and np.median(built_here[150:200]) > 0.5
     assert np.median(built_here[:100][ahead[:100]]) < 0.05
+    # The same numbers either way, up to the matrices' pose: ahead, the estimator's prediction
+    # (corrected by the frame's own sample by about the encoders' noise), here the estimate.
     diff = np.abs(np.array([r[3] for r in rows]) - np.array([r[4] for r in rows]))
-    assert np.isfinite(diff).all() and np.median(diff) < 1e-7 and diff.max() < 1e-3
+    print("activation ahead - here: median", np.median(diff), "max", diff.max())
+    assert np.isfinite(diff).all() and np.median(diff) < 2e-4 and diff.max() < 5e-3
 
 
 def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording):

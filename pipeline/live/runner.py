@@ -408,6 +408,14 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         # the first frames took 2-3 times their usual time, with no core held.
         if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
             event("rehearsal skipped: the session's robot cannot reach its pose")
+        # And the recorder: its journal open and its first maps done (on the helper's core)
+        # before the frames come, not while the first of them do.
+        try:
+            reply = conn.recv() if conn.poll(60) else ("error", "no reply in 60 s")
+        except EOFError:
+            reply = ("error", "it exited")
+        if reply[0] != "opened":
+            raise PipelineError(f"live mode: the recorder could not open {record} ({reply[1]})")
 
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -97,6 +97,7 @@ def main(conn, config: SinkConfig) -> None:
                     break
                 if kind == "open":  # the channels, once the stream's rate is known
                     sink.open_journal(*body)
+                    conn.send(("opened", None))  # the loop starts its stream on this
                     continue
                 frames.extend(body)
             if frames:
@@ -219,6 +220,14 @@ class Sink:
 
         self.c.specs, self.c.live_meta = specs, live_meta
         self.journal = Journal(self.c.journal, self.c.meta, live_meta, specs, self.c.flush_s)
+        # The first map layer and pose rows, computed and forgotten now: done at the stream's
+        # first frames, their first-time work (tens of ms) kept this core busy while the stream
+        # began, and the first 0.5 s of 200 Hz frames took twice their usual time.
+        n_rc = len(RC_ELEMENTS)
+        maps_stage.map_layer(self.tables, 0.0, np.full(n_rc, 0.1), self.c.path_model, self.thresholds,
+                             np.empty_like(self.maps), np.empty_like(self.unsafe[0]))
+        maps_stage.pose_rows(self.tables, self.c.path_model, np.array([[0.0, 45.0, 0.0]]), np.full((1, n_rc), 0.1),
+                             np.zeros((1, n_rc)), self.thresholds)
 
     # -- frames ----------------------------------------------------------------------------
 

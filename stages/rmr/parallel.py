@@ -194,34 +194,61 @@ class AheadWorker:
         if reply != b"ready":
             self.close()
             raise PipelineError(f"live mode: the matrix helper could not start ({reply.decode()[6:]})")
-        self.pending = False
-        self.submitted_ns = 0  # when the pending pose was asked for (monotonic ns)
+        # Poses sent whose reply has not been received: at most 2, the newest and, behind it, one
+        # the loop gave up waiting for (its reply, when it comes, is dropped). A helper late for
+        # one frame then starts on the next as soon as it is free, rather than the next frame
+        # finding it busy and building its matrices in the loop too (at 200 Hz half the frames
+        # of a slow spell did that, one late frame and one unasked after it, by turns).
+        self.in_flight = 0
+        self.submitted_ns = 0  # when the newest pose was asked for (monotonic ns)
+
+    def _collect(self, timeout_s: float | None) -> bool:
+        """Receive one reply (within ``timeout_s``; None: wait); False if none came."""
+        if timeout_s is not None and not self.conn.poll(max(timeout_s, 0.0)):
+            return False
+        reply = self.conn.recv_bytes()
+        self.in_flight -= 1
+        if reply != b"ok":
+            raise PipelineError(f"live mode: the matrix helper failed ({reply.decode()[6:]})")
+        return True
+
+    def _drop_stale(self, timeout_s: float | None) -> bool:
+        """Receive the replies of poses older than the newest; False if they did not all come."""
+        while self.in_flight > 1:
+            if not self._collect(timeout_s):
+                return False
+        return True
 
     def ready(self) -> bool:
-        """True when a submit would not wait (idle, or its last result is in)."""
-        return not self.pending or self.conn.poll(0)
+        """True when a submit would not wait (at most one pose in flight)."""
+        self._drop_stale(0.0)
+        return self.in_flight <= 1
 
     def submit(self, t: float, q: np.ndarray, qd: np.ndarray) -> None:
-        if self.pending:
-            self.result()
+        """Ask for a pose's matrices. The helper reads its inputs when it starts a pose, so they
+        may be written while it finishes an older one (whose reply is then dropped)."""
+        self._drop_stale(None)
         v = self.views
         v["t"][0], v["q"][:], v["qd"][:] = t, q, qd
         self.conn.send_bytes(b"go")
-        self.pending = True
+        self.in_flight += 1
         self.submitted_ns = time.monotonic_ns()
 
     def result(self, deadline_ms: float | None = None) -> tuple[np.ndarray, ...] | None:
-        """The submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused), or None
-        if they are not in ``deadline_ms`` after the submit (still pending: the next submit
-        collects them)."""
+        """The newest submitted pose's :data:`AHEAD_OUTPUTS` (copies: the buffers are reused), or
+        None if they are not in ``deadline_ms`` after its submit (it stays in flight: a later
+        submit drops its reply)."""
+        if self.in_flight == 0:
+            raise PipelineError("live mode: no pose was asked of the matrix helper")
+        left = None
         if deadline_ms is not None:
-            left_s = (self.submitted_ns - time.monotonic_ns()) / 1e9 + deadline_ms / 1e3
-            if not self.conn.poll(max(left_s, 0.0)):
-                return None
-        reply = self.conn.recv_bytes()
-        self.pending = False
-        if reply != b"ok":
-            raise PipelineError(f"live mode: the matrix helper failed ({reply.decode()[6:]})")
+            left = (self.submitted_ns - time.monotonic_ns()) / 1e9 + deadline_ms / 1e3
+        if not self._drop_stale(left):
+            return None
+        if deadline_ms is not None:
+            left = (self.submitted_ns - time.monotonic_ns()) / 1e9 + deadline_ms / 1e3
+        if not self._collect(left):
+            return None
         v = self.views
         return tuple(v[name].copy() for name in AHEAD_OUTPUTS)
 
