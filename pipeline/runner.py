@@ -111,19 +111,13 @@ def staleness(rec: Recording, stage: Stage) -> str:
 ProgressFactory = Callable[[str], Callable[[int, int], None]]
 
 
-def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
-              warnings: list[str] | None = None) -> Recording:
-    """Run one stage on a recording and append its outputs; returns the new snapshot. The
-    stage's warnings (``ctx.warn``) are added to ``warnings`` when given."""
-    missing = [t for t in stage.reads if t not in rec]
-    if missing:
-        raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
-    inputs = input_digests(rec, stage)
-    channels = {t: rec.read(t) for t in stage.inputs if t in rec}
+def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str],
+           progress: Callable[[int, int], None] | None, warnings: list[str] | None) -> dict[str, Channel]:
+    """The stage on its input channels, with the resources it declares for ``meta``: its outputs,
+    checked against its declaration. What ``run_stage`` and ``evaluate`` share."""
     resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
-    provided = {name: stage_resources.provide(name, rec.recording_metadata, resource_progress)
-                for name in stage.resources}
-    ctx = StageContext(channels, rec.recording_metadata, progress, provided)
+    provided = {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
+    ctx = StageContext(channels, meta, progress, provided)
     outputs = dict(stage.run(ctx, stage.params))
     if warnings is not None:
         warnings.extend(ctx.warnings)
@@ -133,6 +127,19 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     for topic, ch in outputs.items():
         if ch.topic != topic:
             raise PipelineError(f"stage {stage.name} returned channel {ch.topic} under topic {topic}")
+    return outputs
+
+
+def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
+              warnings: list[str] | None = None) -> Recording:
+    """Run one stage on a recording and append its outputs; returns the new snapshot. The
+    stage's warnings (``ctx.warn``) are added to ``warnings`` when given."""
+    missing = [t for t in stage.reads if t not in rec]
+    if missing:
+        raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
+    inputs = input_digests(rec, stage)
+    channels = {t: rec.read(t) for t in stage.inputs if t in rec}
+    outputs = _apply(stage, channels, rec.recording_metadata, progress, warnings)
     prov = Provenance(
         stage=stage.name,
         code_version=stage.code_version,
@@ -156,17 +163,7 @@ def evaluate(channels: Mapping[str, Channel], meta: Mapping[str, str], stages: S
         if missing:
             raise PipelineError(f"stage {stage.name} needs channel {missing[0]}, which is not among its inputs")
         step = progress(stage.name) if progress else None
-        resource_progress = (lambda what, done, total: step(done, total)) if step else None
-        provided = {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
-        ctx = StageContext({t: known[t] for t in stage.inputs if t in known}, meta, step, provided)
-        outputs = dict(stage.run(ctx, stage.params))
-        if set(outputs) != set(stage.writes):
-            raise PipelineError(
-                f"stage {stage.name} returned channels {sorted(outputs)} but declares {sorted(stage.writes)}")
-        for topic, ch in outputs.items():
-            if ch.topic != topic:
-                raise PipelineError(f"stage {stage.name} returned channel {ch.topic} under topic {topic}")
-        known.update(outputs)
+        known.update(_apply(stage, {t: known[t] for t in stage.inputs if t in known}, meta, step, None))
     return known
 
 
