@@ -84,6 +84,7 @@ class KalmanTracker:
         self.state = np.zeros((order + 1, n))
         self._prior = np.zeros((order + 1, n))
         self.count = 0
+        self._described: str | None = None
 
     def reset(self) -> None:
         self.state[:] = 0.0
@@ -108,14 +109,12 @@ class KalmanTracker:
 
     def response(self, f_hz: np.ndarray, derivative: int = 0) -> np.ndarray:
         """Complex frequency response from the measured signal to the estimate of its
-        ``derivative``-th derivative, at ``f_hz``."""
+        ``derivative``-th derivative, at ``f_hz``: (z I - A)^-1 z K, A = (I - K H) F."""
         m = self.order + 1
         A = (np.eye(m) - np.outer(self.gain, np.eye(m)[0])) @ self.F
-        out = []
-        for f in np.atleast_1d(np.asarray(f_hz, dtype=float)):
-            z = np.exp(2j * np.pi * f * self.dt)
-            out.append(np.linalg.solve(z * np.eye(m) - A, z * self.gain)[derivative])
-        return np.array(out)
+        z = np.exp(2j * np.pi * np.atleast_1d(np.asarray(f_hz, dtype=float)) * self.dt)
+        M = z[:, None, None] * np.eye(m) - A
+        return np.linalg.solve(M, (z[:, None] * self.gain)[:, :, None])[:, derivative, 0]
 
     def group_delay_s(self, at_hz: float = 1.0, derivative: int = 0) -> float:
         """The group delay at ``at_hz`` (s; negative: it leads) of the estimate of the signal or
@@ -131,9 +130,13 @@ class KalmanTracker:
         return float(f[np.argmax(below)]) if below.any() else 0.5 * self.rate_hz
 
     def describe(self) -> str:
-        """One line for channel attributes and live mode's start: the design and its delay."""
-        return (f"kalman order {self.order}, noise {self.noise:g}, psd {self.psd:g}, at {self.rate_hz:g} Hz: "
-                f"-3 dB at {self.bandwidth_hz():.1f} Hz, group delay at 1 Hz {self.group_delay_s() * 1e3:.1f} ms")
+        """One line for channel attributes and live mode's start: the design and its delay
+        (worked out once: the design does not change)."""
+        if self._described is None:
+            self._described = (f"kalman order {self.order}, noise {self.noise:g}, psd {self.psd:g}, at "
+                               f"{self.rate_hz:g} Hz: -3 dB at {self.bandwidth_hz():.1f} Hz, group delay at 1 Hz "
+                               f"{self.group_delay_s() * 1e3:.1f} ms")
+        return self._described
 
 
 def track(x: np.ndarray, order: int, rate_hz: float, noise: float, psd: float) -> np.ndarray:

@@ -195,8 +195,9 @@ def session(recording: Path, truth: Path) -> dict:
     import pandas as pd
 
     from .errors import PipelineError
+    from .live.compare import truth_file
 
-    truth = _truth_file(recording, truth)
+    truth = truth_file(truth, recording)
     rec = Recording.open(recording)
     for topic in ("/kinematics/q_unfiltered", "/kinematics/q", "/forces/elbow_wrench"):
         if topic not in rec:
@@ -262,17 +263,14 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
     elbow force's magnitude), and its errors (angles, speeds and accelerations of the three
     glenohumeral angles against the truth's, differentiated by central differences; the elbow
     force). Computed in memory with the stages' own code (:func:`runner.evaluate`)."""
-    import pandas as pd
-
     from .errors import PipelineError
-    from .live.compare import lag_s
+    from .live.compare import lag_s, load_truth
     from stages import forces, kinematics
 
-    truth = _truth_file(recording, truth)
     rec = Recording.open(recording)
     if kinematics.ROBOT not in rec:
         raise PipelineError(f"{rec.path}: no channel {kinematics.ROBOT} (not a robot recording)")
-    t = pd.read_parquet(truth)
+    t = load_truth(truth, rec)
     raw = {topic: rec.read(topic) for topic in (kinematics.ROBOT, forces.TORQUE, forces.WRENCH) if topic in rec}
     angles = ("plane_elv", "shoulder_elv", "axial_rot")
     results, reference = {}, None
@@ -283,11 +281,11 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
         out = runner.evaluate(raw, rec.recording_metadata, stages)
         q, qd, qdd, w = (out[topic] for topic in (kinematics.Q, kinematics.QD, kinematics.QDD, forces.ELBOW_WRENCH))
         time = q.time
-        true_q = np.radians(np.column_stack([np.interp(time, t["time"], t[a]) for a in angles]))
+        true_q = np.radians(np.column_stack([t.at(a, time) for a in angles]))
         true_qd = np.gradient(true_q, time, axis=0)
         true_qdd = np.gradient(true_qd, time, axis=0)
         cols = [q.names.index(a) for a in angles]
-        true_w = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in ("force_y", "force_z")])
+        true_w = np.column_stack([t.at(c, w.time) for c in ("force_y", "force_z")])
         force = np.column_stack([w.column("force_y"), w.column("force_z")])
         magnitude = np.hypot(force[:, 0], force[:, 1])
         if reference is None:
@@ -305,16 +303,6 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
             "force_error_N_rms": float(np.sqrt(np.mean((force - true_w) ** 2))),
             "force_filter": w.attrs.get("filter", ""),
         }
-    return {"recording": str(rec.path), "truth": str(truth), "frames": len(raw[kinematics.ROBOT]),
+    return {"recording": str(rec.path), "truth": str(t.path), "frames": len(raw[kinematics.ROBOT]),
             "estimators": results}
 
-
-def _truth_file(recording: Path, truth: Path) -> Path:
-    from .errors import PipelineError
-
-    truth = Path(truth)
-    if truth.is_dir():
-        truth = truth / (Path(recording).stem + ".truth.parquet")
-    if not truth.is_file():
-        raise PipelineError(f"{truth}: no such truth file (the simulator writes BAG.truth.parquet beside the bag)")
-    return truth

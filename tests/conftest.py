@@ -90,3 +90,15 @@ def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str) 
     assert "Traceback" not in result.stderr
     for f in fragments:
         assert f in lines[0], (f, lines[0])
+
+
+def simulated_session(folder: Path, duration_s: float = 4.0, *options: str) -> tuple[Path, Path]:
+    """A simulated abduction session (K = 30 N/m; ``options`` for `pipeline simulate session`)
+    and its ingest: (the bag, the recording). Its truth is ``folder / "abd.truth.parquet"``."""
+    bag = folder / "abd.mcap"
+    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration",
+                     f"{duration_s:g}", *options, "--out", str(bag))
+    assert result.returncode == 0, result.stderr
+    result = run_cli("ingest", "ros2", str(bag), "--out", str(folder / "rec"))
+    assert result.returncode == 0, result.stderr
+    return bag, folder / "rec" / "abd.mcap"

@@ -11,7 +11,7 @@ from pipeline import kalman
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 
-from conftest import run_cli
+from conftest import run_cli, simulated_session
 
 
 def test_the_steady_gain_is_where_the_kalman_recursion_converges():
@@ -86,13 +86,8 @@ def test_bad_designs_and_session_settings_are_one_line_errors():
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     folder = tmp_path_factory.mktemp("kalman")
-    bag = folder / "abd.mcap"
-    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "6",
-                     "--out", str(bag))
-    assert result.returncode == 0, result.stderr
-    result = run_cli("ingest", "ros2", str(bag), "--out", str(folder / "rec"))
-    assert result.returncode == 0, result.stderr
-    return folder / "rec" / "abd.mcap", folder / "abd.truth.parquet"
+    _, rec = simulated_session(folder, 6.0)
+    return rec, folder / "abd.truth.parquet"
 
 
 def test_validate_estimators_ranks_the_three_by_delay_and_error(simulated):

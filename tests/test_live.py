@@ -22,7 +22,7 @@ from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
 from stages import forces as forces_stage, kinematics as kin_stage, registry
 
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, run_cli, simulated_session
 
 # Live mode's stage settings (its defaults), for the offline run that is compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
@@ -35,14 +35,7 @@ EVERY_FRAME = LiveParams(max_lag_ms=1e9, queue_frames=100_000)
 def session_recording(tmp_path_factory):
     """A 4 s simulated abduction session at the simulator's default rate (100 Hz, as the stack's
     default), ingested (raw robot channels only)."""
-    folder = tmp_path_factory.mktemp("live-session")
-    bag = folder / "abd.mcap"
-    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
-                     "--out", str(bag))
-    assert result.returncode == 0, result.stderr
-    result = run_cli("ingest", "ros2", str(bag), "--out", str(folder / "rec"))
-    assert result.returncode == 0, result.stderr
-    return bag, folder / "rec" / "abd.mcap"
+    return simulated_session(tmp_path_factory.mktemp("live-session"), 4.0)
 
 
 def _elbow_wrench_difference(rec) -> np.ndarray:

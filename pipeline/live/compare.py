@@ -107,17 +107,23 @@ class Truth:
                                 f"not the recording's frames at {times_s[0]:.3f}-{times_s[-1]:.3f} s")
 
 
-def load_truth(truth: Path, rec: Recording) -> Truth:
-    """The truth for ``rec``: ``truth`` is the file, or a folder holding ``<REC stem>.truth.parquet``
-    (as ``validate session`` takes it). Checked against the recording's raw frames, so a bad file
-    is an error before any stage runs."""
-    import pandas as pd
-
+def truth_file(truth: Path, recording: Path) -> Path:
+    """The simulator's truth for ``recording``: ``truth`` itself, or ``<recording stem>.truth.parquet``
+    in the folder ``truth`` (every report that takes a truth finds it here)."""
     truth = Path(truth)
     if truth.is_dir():
-        truth = truth / (Path(rec.path).stem + ".truth.parquet")
+        truth = truth / (Path(recording).stem + ".truth.parquet")
     if not truth.is_file():
         raise PipelineError(f"{truth}: no such truth file (the simulator writes BAG.truth.parquet beside the bag)")
+    return truth
+
+
+def load_truth(truth: Path, rec: Recording) -> Truth:
+    """The truth for ``rec`` (:func:`truth_file`), read and checked against the recording's raw
+    frames, so a bad file is an error before any stage runs."""
+    import pandas as pd
+
+    truth = truth_file(truth, rec.path)
     try:
         table = pd.read_parquet(truth)
     except Exception as exc:  # pyarrow's errors have no common base; any means "not a truth table"
