@@ -37,12 +37,14 @@ def test_create_read_and_info(tmp_path):
         "/signal", "pipeline.GeneralizedCoordinates", 50, 0, 490_000_000)
     assert np.array_equal(again.read("/signal").values, rec.read("/signal").values)
     assert again.recording_metadata["dataset"] == "test"
-    # zstd chunks, JSON-schema schemas: a file Foxglove and the mcap CLI open as they are.
+    # zstd chunks of one channel each, protobuf frames: a file Foxglove and the mcap tooling
+    # open as they are.
     with open(tmp_path / "r.mcap", "rb") as f:
         summary = make_reader(f).get_summary()
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
-    assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-    assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+    assert all(len(c.message_index_offsets) == 1 for c in summary.chunk_indexes)
+    assert {s.encoding for s in summary.schemas.values()} == {"protobuf"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"protobuf"}
 
 
 def test_create_refuses_to_replace_a_recording(tmp_path):
@@ -55,17 +57,31 @@ def test_create_refuses_to_replace_a_recording(tmp_path):
 
 def test_append_keeps_raw_channels_byte_identical_and_replaces_own_outputs(tmp_path):
     rec = make_signal_recording(tmp_path / "r.mcap")
-    raw_before = rec._channels["/signal"].messages, rec.info("/signal").digest
+    raw_before = _chunks_of(tmp_path / "r.mcap", "/signal"), rec.info("/signal").digest
     rec = append(rec, [_derived("/d/one", 50, 1.0)], _prov("stage1", k=1))
     rec = append(rec, [_derived("/d/two", 50, 2.0)], _prov("stage2"))
     assert set(rec.topics) == {"/signal", "/d/one", "/d/two"}
     # Recomputing stage1 replaces its channel (here with another topic) and nothing else.
     rec = append(rec, [_derived("/d/one-bis", 50, 3.0)], _prov("stage1", k=2))
     assert set(rec.topics) == {"/signal", "/d/two", "/d/one-bis"}
-    assert (rec._channels["/signal"].messages, rec.info("/signal").digest) == raw_before
+    # The raw channel's chunks are copied, not re-encoded: the same compressed bytes.
+    assert (_chunks_of(tmp_path / "r.mcap", "/signal"), rec.info("/signal").digest) == raw_before
     assert rec.provenance("stage1").params == {"k": 2}
     assert rec.provenance("stage1").outputs == {"/d/one-bis": rec.info("/d/one-bis").digest}
     assert rec.info("/d/two").stage == "stage2" and not rec.info("/d/two").raw
+
+
+def _chunks_of(path, topic) -> list[bytes]:
+    """The stored (compressed) bytes of a channel's chunks."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        [cid] = [c.id for c in summary.channels.values() if c.topic == topic]
+        out = []
+        for c in summary.chunk_indexes:
+            if cid in c.message_index_offsets:
+                f.seek(c.chunk_start_offset + c.chunk_length - c.compressed_size)
+                out.append(f.read(c.compressed_size))
+        return out
 
 
 def test_a_stage_cannot_overwrite_a_raw_channel(tmp_path):
@@ -208,3 +224,75 @@ def test_sigkill_during_a_write_leaves_the_previous_recording_intact(tmp_path):
             append(Recording.open(path), [_derived("/d/x", 3, 0.0)], _prov("cleanup"))
             assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
     assert outcomes["old"] >= 1, outcomes  # at least one kill really hit a write in progress
+
+
+LEGACY = os.path.join(os.path.dirname(__file__), "data", "recording-v1.mcap")  # written by the JSON-era store
+
+
+def test_a_recording_of_the_json_era_opens_and_takes_new_stages(tmp_path):
+    import shutil
+
+    path = tmp_path / "v1.mcap"
+    shutil.copy(LEGACY, path)
+    rec = Recording.open(path)
+    assert set(rec.topics) == {"/signal", "/d/one"}
+    digest = rec.info("/signal").digest
+    signal = rec.read("/signal")  # checked against the digest that era stored
+    assert np.allclose(signal.values[:, 0], np.sin(signal.time))
+    rec = append(rec, [_derived("/d/two", 40, 2.0)], _prov("stage2"))
+    # Its channels move into chunks of their own, messages (JSON) and digests unchanged.
+    assert rec.info("/signal").digest == digest and rec.provenance("stage1").params == {"k": 1}
+    assert np.array_equal(rec.read("/signal").values, signal.values)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert all(len(c.message_index_offsets) == 1 for c in summary.chunk_indexes)
+    encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
+    assert encodings == {"/signal": "json", "/d/one": "json", "/d/two": "protobuf"}
+
+
+def test_reading_a_window_reads_only_its_chunks(tmp_path, monkeypatch):
+    from pipeline import mcap_io
+
+    monkeypatch.setattr(mcap_io, "CHUNK_BYTES", 4096)  # ~100 frames a chunk
+    rec = make_signal_recording(tmp_path / "r.mcap", n=5000)
+    whole = rec.read("/signal")
+    decompressed = []
+    real = mcap_io.FileReader._chunk_messages
+    monkeypatch.setattr(mcap_io.FileReader, "_chunk_messages",
+                        lambda self, ref, cid: decompressed.append(ref) or real(self, ref, cid))
+    part = Recording.open(tmp_path / "r.mcap").read("/signal", 10_000_000_000, 12_000_000_000)
+    assert np.array_equal(part.log_time_ns, whole.log_time_ns[1000:1200])
+    assert np.array_equal(part.values, whole.values[1000:1200])
+    assert 2 <= len(decompressed) <= 4  # of ~50 chunks
+
+
+def test_a_channel_altered_outside_the_pipeline_is_refused(tmp_path):
+    import io
+    import struct
+
+    from mcap.writer import Writer as McapWriter
+
+    make_signal_recording(tmp_path / "r.mcap", n=100)
+    # A well-formed file (valid chunks and CRCs, same schemas and metadata) with one value
+    # changed, as another tool would write it: only the stored digest can tell.
+    with open(tmp_path / "r.mcap", "rb") as f:
+        src = make_reader(f)
+        summary = src.get_summary()
+        out = io.BytesIO()
+        w = McapWriter(out)
+        w.start(profile="shoulder-strain-pipeline", library="test")
+        for s in summary.schemas.values():
+            w.register_schema(s.name, s.encoding, s.data)
+        for c in summary.channels.values():
+            w.register_channel(c.topic, c.message_encoding, c.schema_id, c.metadata)
+        for _, ch, m in src.iter_messages():
+            data = m.data if m.sequence != 7 else m.data[:1] + struct.pack("<d", 123.0) + m.data[9:]
+            w.add_message(ch.id, m.log_time, data, m.publish_time, m.sequence)
+        for meta in src.iter_metadata():
+            w.add_metadata(meta.name, meta.metadata)
+        w.finish()
+    (tmp_path / "edited.mcap").write_bytes(out.getvalue())
+    rec = Recording.open(tmp_path / "edited.mcap")
+    assert rec.read("/signal", 0, 50_000_000).values.shape == (5, 2)  # a window is not checked whole
+    with pytest.raises(PipelineError, match="edited.mcap: channel /signal: content differs from its stored digest"):
+        rec.read("/signal")
