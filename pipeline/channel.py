@@ -6,11 +6,13 @@ holding the same named values. The values are a float64 array of shape ``(n, k)`
 ``grid`` schema; NaN marks a missing value (a marker gap) and is only allowed where the schema
 allows ``null``.
 
-On disk each message is a JSON object ``{name: value, ...}`` (``{name: {"x", "y", "z"}}`` for
-vectors), validated against the channel's schema narrowed to exactly the channel's names, both
-when it is written and when it is read. A grid value (a strain map) is stored quantised: the
-base64 of its row-major little-endian integers (the schema's ``x-dtype``), value = integer x the
-channel's ``quantum`` attribute, so a 46 x 37 map takes 4.5 kB rather than 30 kB of JSON numbers.
+The schemas (``schemas/*.json``) say what a value is; on disk a recording stores each message as a
+protobuf frame (:mod:`pipeline.encoding`, written and read by :mod:`pipeline.recording`). A live
+journal, and recordings of earlier versions, hold JSON messages: an object ``{name: value, ...}``
+(``{name: {"x", "y", "z"}}`` for vectors), validated against the channel's schema narrowed to
+exactly the channel's names (:class:`RowEncoder`, :meth:`Channel.decode`). Either way a grid value
+(a strain map) is stored quantised: its row-major little-endian integers (the schema's
+``x-dtype``; base64 in JSON), value = integer x the channel's ``quantum`` attribute.
 """
 
 from __future__ import annotations

@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+
+import numpy as np
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
 from . import resources as stage_resources
 from .channel import Channel
 from .errors import PipelineError
-from .recording import Provenance, Recording, append
-from .stage import Stage, StageContext, params_dict, params_digest
+from .recording import Provenance, Recording, stage_writer
+from .stage import Stage, StageContext, Window, params_dict, params_digest
 
 ALL = "all"
 
@@ -112,15 +114,17 @@ ProgressFactory = Callable[[str], Callable[[int, int], None]]
 
 
 def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str],
-           progress: Callable[[int, int], None] | None, warnings: list[str] | None) -> dict[str, Channel]:
+           progress: Callable[[int, int], None] | None, warnings: list[str] | None,
+           provided: Mapping[str, object] | None = None, window: Window | None = None,
+           state: dict | None = None) -> dict[str, Channel]:
     """The stage on its input channels, with the resources it declares for ``meta``: its outputs,
     checked against its declaration. What ``run_stage`` and ``evaluate`` share."""
-    resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
-    provided = {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
-    ctx = StageContext(channels, meta, progress, provided)
+    if provided is None:
+        provided = _resources(stage, meta, progress)
+    ctx = StageContext(channels, meta, progress, provided, window, state)
     outputs = dict(stage.run(ctx, stage.params))
     if warnings is not None:
-        warnings.extend(ctx.warnings)
+        warnings.extend(w for w in ctx.warnings if w not in warnings)
     if set(outputs) != set(stage.writes):
         raise PipelineError(
             f"stage {stage.name} returned channels {sorted(outputs)} but declares {sorted(stage.writes)}")
@@ -130,16 +134,48 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
     return outputs
 
 
+def _resources(stage: Stage, meta: Mapping[str, str], progress) -> dict[str, object]:
+    resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
+    return {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
+
+
+def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[Window]:
+    """Where a windowed stage's windows fall on a recording: consecutive spans of ``seconds``
+    (default the stage's) of its clock channel, from the clock's first frame."""
+    spec = stage.windows
+    assert spec is not None
+    clock = rec.info(spec.clock or stage.reads[0])
+    if not clock.count:
+        return [Window(0, None, 0, True, True, 0)]
+    length = int(round((seconds or spec.seconds) * 1e9))
+    if length <= 0:
+        raise PipelineError(f"stage {stage.name}: window length {seconds} s must be positive")
+    n = (clock.end_ns - clock.start_ns) // length + 1
+    return [Window(clock.start_ns + k * length, None if k == n - 1 else clock.start_ns + (k + 1) * length, k,
+                   k == 0, k == n - 1, clock.start_ns) for k in range(n)]
+
+
+def _trim(ch: Channel, window: Window) -> Channel:
+    """A window's output without what the stage computed beyond the window."""
+    t = ch.log_time_ns
+    keep = t >= window.start_ns if not window.first else np.ones(len(t), bool)
+    if window.end_ns is not None:
+        keep &= t < window.end_ns
+    if keep.all():
+        return ch
+    return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
+
+
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
-              warnings: list[str] | None = None) -> Recording:
+              warnings: list[str] | None = None, window_s: float | None = None) -> Recording:
     """Run one stage on a recording and append its outputs; returns the new snapshot. The
-    stage's warnings (``ctx.warn``) are added to ``warnings`` when given."""
+    stage's warnings (``ctx.warn``) are added to ``warnings`` when given. A windowed stage runs
+    window by window (``window_s`` overrides its window length), its output streamed into the
+    recording as it comes."""
     missing = [t for t in stage.reads if t not in rec]
     if missing:
         raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
     inputs = input_digests(rec, stage)
-    channels = {t: rec.read(t) for t in stage.inputs if t in rec}
-    outputs = _apply(stage, channels, rec.recording_metadata, progress, warnings)
     prov = Provenance(
         stage=stage.name,
         code_version=stage.code_version,
@@ -148,7 +184,31 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
         inputs=inputs,
         outputs={},
     )
-    return append(rec, [outputs[t] for t in stage.writes], prov)
+    present = [t for t in stage.inputs if t in rec]
+    with stage_writer(rec, stage.name) as writer:
+        if stage.windows is None:
+            outputs = _apply(stage, {t: rec.read(t) for t in present}, rec.recording_metadata, progress, warnings)
+            writer.add([outputs[t] for t in stage.writes])
+        else:
+            provided = _resources(stage, rec.recording_metadata, progress)
+            spans = windows(rec, stage, window_s)
+            state: dict = {}
+            context = int(round(stage.windows.context_s * 1e9))
+            for w in spans:
+                start = None if w.first else w.start_ns - context
+                end = None if w.end_ns is None else w.end_ns + context
+                channels = {t: rec.read(t, start, end) for t in present}
+                step = _window_progress(progress, w.index, len(spans))
+                outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state)
+                writer.add([_trim(outputs[t], w) for t in stage.writes])
+                del channels, outputs
+        return writer.commit(prov)
+
+
+def _window_progress(progress, index: int, count: int):
+    if progress is None:
+        return None
+    return lambda done, total: progress(index * 1000 + (1000 * done) // max(total, 1), count * 1000)
 
 
 def evaluate(channels: Mapping[str, Channel], meta: Mapping[str, str], stages: Sequence[Stage],
@@ -168,8 +228,9 @@ def evaluate(channels: Mapping[str, Channel], meta: Mapping[str, str], stages: S
 
 
 def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
-        progress: ProgressFactory | None = None) -> list[StageResult]:
-    """Bring the given (already planned, ordered) stages up to date on one recording."""
+        progress: ProgressFactory | None = None, window_s: float | None = None) -> list[StageResult]:
+    """Bring the given (already planned, ordered) stages up to date on one recording
+    (``window_s``: the windowed stages' window length instead of their own)."""
     rec = Recording.open(recording)
     results = []
     for stage in stages:
@@ -182,7 +243,7 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
             continue
         t0 = time.perf_counter()
         warnings: list[str] = []
-        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings)
+        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s)
         results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
 

@@ -17,6 +17,15 @@ A stage module builds one :class:`Stage` and names it ``STAGE``::
 The runner gives ``run`` the channels it declared, the recording's metadata and a progress
 reporter; the stage opens no files and writes nothing itself. Its output must be a function of
 those inputs, its parameters and its code (whose digest is part of the provenance).
+
+A stage that declares :class:`Windows` is run over a long recording one window of its clock
+channel at a time, so that its memory is bounded by a window, not by the session. It sees the
+window's input channels (with ``context_s`` more on either side), :attr:`StageContext.window`,
+and :attr:`StageContext.state`, one dict kept from window to window (an activation-dynamics
+stage keeps its last solved frame there); what it returns outside the window is dropped. Its
+output must not depend on where the windows fall: the runner's tests run such stages in windows
+of a few frames and hold the result to a whole-recording run. A channel's attributes are those
+the last window returns (where totals over the session belong).
 """
 
 from __future__ import annotations
@@ -34,17 +43,55 @@ from .channel import Channel
 from .errors import PipelineError
 
 
+@dataclass(frozen=True)
+class Windows:
+    """How a stage runs over a long recording.
+
+    Parameters
+    ----------
+    seconds : float
+        Window length in seconds of the clock channel's time.
+    context_s : float
+        Input given beyond each side of the window (what a filter needs); 0 for a stage that
+        carries its state instead.
+    clock : str
+        The topic whose frames the windows split ("" : the stage's first read).
+    """
+
+    seconds: float = 60.0
+    context_s: float = 0.0
+    clock: str = ""
+
+
+@dataclass(frozen=True)
+class Window:
+    """The part of the recording a windowed stage is computing: ``[start_ns, end_ns)`` of its
+    clock (``end_ns`` None: to the end), the ``index``-th window, ``first`` and ``last``, and
+    the clock's first frame time of the whole recording (``origin_ns``: what a cadence counts from)."""
+
+    start_ns: int
+    end_ns: int | None
+    index: int
+    first: bool
+    last: bool
+    origin_ns: int
+
+
 class StageContext:
-    """What a running stage may see: its input channels, the recording's metadata, progress."""
+    """What a running stage may see: its input channels, the recording's metadata, progress;
+    for a windowed stage also the window and the state it keeps between windows."""
 
     def __init__(self, channels: Mapping[str, Channel], meta: Mapping[str, str],
                  progress: Callable[[int, int], None] | None = None,
-                 resources: Mapping[str, Any] | None = None):
+                 resources: Mapping[str, Any] | None = None,
+                 window: Window | None = None, state: dict | None = None):
         self.channels = channels
         self.meta = meta
         self.resources = resources or {}
         self._progress = progress or (lambda done, total: None)
         self.warnings: list[str] = []
+        self.window = window
+        self.state: dict = state if state is not None else {}
 
     def progress(self, done: int, total: int) -> None:
         """Report ``done`` of ``total`` units of work (frames, usually)."""
@@ -82,6 +129,8 @@ class Stage:
         skipped (e.g. the robot's forces stage on a motion-capture trial).
     version : str
         Bump to invalidate outputs when behaviour changes in a way the source digest misses.
+    windows : Windows, optional
+        Run over long recordings in windows (see the module's docstring).
     """
 
     name: str
@@ -94,6 +143,7 @@ class Stage:
     applies_when: tuple[str, ...] = ()
     version: str = "1"
     description: str = ""
+    windows: Windows | None = None
     code_digest: str = field(default="", compare=False)
 
     def __post_init__(self):

@@ -30,7 +30,7 @@ import numpy as np
 
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, Windows
 from pipeline.strain_tables import GH_COORDINATES, MIN_ACTIVATION, RC_ELEMENTS
 
 Q = "/kinematics/q"
@@ -50,12 +50,17 @@ class Params:
     threshold_pct: tuple[float, ...] = (5.0,) * len(RC_ELEMENTS)
 
 
-def map_frames(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
-    """Indices of the frames that get a map: the first frame of every 1/rate_hz period."""
+def map_frames(t_s: np.ndarray, rate_hz: float, origin_s: float | None = None,
+               last_period: int | None = None) -> tuple[np.ndarray, int | None]:
+    """Indices of the frames that get a map: the first frame of every 1/rate_hz period counted
+    from ``origin_s`` (default the first frame), and the period of the last frame. A window of
+    a session passes the session's origin and the period its previous window ended in."""
     if rate_hz <= 0 or len(t_s) == 0:
-        return np.arange(len(t_s))
-    period = np.floor((t_s - t_s[0]) * rate_hz + 1e-9).astype(np.int64)
-    return np.nonzero(np.r_[True, np.diff(period) > 0])[0]
+        return np.arange(len(t_s)), last_period
+    origin = t_s[0] if origin_s is None else origin_s
+    period = np.floor((t_s - origin) * rate_hz + 1e-9).astype(np.int64)
+    first = last_period is None or period[0] > last_period
+    return np.nonzero(np.r_[first, np.diff(period) > 0])[0], int(period[-1])
 
 
 def value_at_pose(tables, path_model: str, gh_deg: np.ndarray, activation: np.ndarray) -> np.ndarray:
@@ -97,9 +102,10 @@ class CrossingTracker:
         return events
 
 
-def crossings(t_ns: np.ndarray, strain: np.ndarray, thresholds: np.ndarray):
-    """(times, rows) of threshold crossings: rows of element, direction, strain, threshold."""
-    tracker = CrossingTracker(thresholds)
+def crossings(t_ns: np.ndarray, strain: np.ndarray, thresholds: np.ndarray, tracker: CrossingTracker | None = None):
+    """(times, rows) of threshold crossings: rows of element, direction, strain, threshold
+    (``tracker``: continue from an earlier part of the session)."""
+    tracker = tracker or CrossingTracker(thresholds)
     times, rows = [], []
     for i, row in enumerate(strain):
         for event in tracker.update(row):
@@ -149,7 +155,9 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     thresholds = np.asarray(p.threshold_pct, dtype=float)
     t = q.log_time_ns
 
-    frames = map_frames(q.time, p.rate_hz)
+    # A window of a session: map cadence and crossings continue from the window before.
+    origin = None if ctx.window is None else ctx.window.origin_ns / 1e9
+    frames, ctx.state["period"] = map_frames(q.time, p.rate_hz, origin, ctx.state.get("period"))
     maps = np.empty((len(frames), len(MAP_NAMES), len(tables.pe), len(tables.se)), dtype=np.float32)
     unsafe = np.empty((len(frames), 1, len(tables.pe), len(tables.se)), dtype=np.float64)
     for m, i in enumerate(frames):
@@ -159,7 +167,8 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     maps_f = maps.astype(np.float64)
     current = strain_ch.values
     pose = pose_rows(tables, path_model, gh_deg, a, current, thresholds)
-    ev_t, ev = crossings(t, current, thresholds)
+    tracker = ctx.state.setdefault("tracker", CrossingTracker(thresholds))
+    ev_t, ev = crossings(t, current, thresholds, tracker)
     axes = {"plane_elv_deg": json.dumps(tables.pe.tolist()), "shoulder_elv_deg": json.dumps(tables.se.tolist())}
     common = {"path_model": path_model, "threshold_pct": json.dumps(thresholds.tolist()),
               "elements": json.dumps(list(RC_ELEMENTS))}
@@ -187,5 +196,6 @@ STAGE = Stage(
     resources=("strain_tables",),
     params=Params(),
     run=run,
+    windows=Windows(seconds=30.0),  # each frame (and map) on its own; the cadence counts from the session's start
     description="active strain maps per frame (8 elements and their max), current pose, threshold crossings",
 )

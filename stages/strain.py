@@ -25,7 +25,7 @@ import numpy as np
 from pipeline import data, model
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, Windows
 from pipeline.strain_tables import (GH_COORDINATES, MIN_ACTIVATION, PATH_MODELS, RC_ELEMENTS, PathLengths,
                                      equilibrium_strain)
 
@@ -79,11 +79,13 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         for i in range(n):
             table_strain(tables, gh_deg[i], a[i], p.path_model, strain[i], passive[i], slack[i], lmt[i], repair[i])
         outside = ~tables.inside(gh_deg)
-        return _channels(q, p, outside, strain, passive, slack, lmt, repair)
+        return _channels(q, p, _outside_so_far(ctx, outside), strain, passive, slack, lmt, repair)
 
     # OpenSim's own l_MT at every frame: the opensim path model, and the reference the repair
     # is reported against.
-    own = PathLengths(model_file)
+    # The models are loaded once for the session (windows reuse them).
+    own = ctx.state.get("paths") or PathLengths(model_file)
+    ctx.state["paths"] = own
     lmt_own = np.empty((n, len(RC_ELEMENTS)))
     if p.girdle == "frame":
         coords = [own.model.getCoordinateSet().get(c) for c in q.names]
@@ -100,7 +102,8 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         # The repair has no data beyond the grid: there the path is OpenSim's own.
         lmt = np.where(outside[:, None], lmt_own, tables.lengths(gh_deg, "repaired"))
 
-    sliders = model.load_rotator_cuff_sliders(model_file, ctx.meta.get("model_sha256"))
+    sliders = ctx.state.get("sliders") or model.load_rotator_cuff_sliders(model_file, ctx.meta.get("model_sha256"))
+    ctx.state["sliders"] = sliders
     raw = np.full((n, len(RC_ELEMENTS)), np.nan)
     raw_passive = np.empty((n, len(RC_ELEMENTS)))
     floor = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
@@ -113,7 +116,14 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
             ctx.progress(i + 1, n)
     strain = np.where(np.isnan(raw), np.nan, np.maximum(raw, 0.0))
     slack = np.where(np.isnan(raw), np.nan, (raw < 0).astype(float))
-    return _channels(q, p, outside, strain, np.maximum(raw_passive, 0.0), slack, lmt, (lmt - lmt_own) * 1000.0)
+    return _channels(q, p, _outside_so_far(ctx, outside), strain, np.maximum(raw_passive, 0.0), slack, lmt,
+                     (lmt - lmt_own) * 1000.0)
+
+
+def _outside_so_far(ctx: StageContext, outside: np.ndarray) -> int:
+    """Frames off the grid up to this window's end (the last window's count is the session's)."""
+    ctx.state["outside"] = ctx.state.get("outside", 0) + int(outside.sum())
+    return ctx.state["outside"]
 
 
 def table_strain(tables, gh_deg: np.ndarray, activation: np.ndarray, path_model: str, strain: np.ndarray,
@@ -142,10 +152,10 @@ ELEMENT_INDEX = np.arange(len(RC_ELEMENTS))
 FLOOR = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
 
 
-def _channels(q: Channel, p: Params, outside: np.ndarray, strain, passive, slack, lmt, repair) -> dict[str, Channel]:
+def _channels(q: Channel, p: Params, outside: int, strain, passive, slack, lmt, repair) -> dict[str, Channel]:
     t = q.log_time_ns
     common = {"sample_rate_hz": q.attrs.get("sample_rate_hz", ""), "path_model": p.path_model, "girdle": p.girdle,
-              "method": p.method, "frames_outside_grid": str(int(outside.sum()))}
+              "method": p.method, "frames_outside_grid": str(outside)}
     return {
         STRAIN: Channel(STRAIN, "pipeline.TendonStrain", RC_ELEMENTS, "%", t, strain,
                         {**common, "description": "tendon strain at the frame's activation (0 where slack)"}),
@@ -169,4 +179,5 @@ STAGE = Stage(
     params=Params(),
     run=run,
     description="rotator-cuff tendon strain per frame (OpenSim's compliant-tendon equilibrium at the frame's l_MT and activation)",
+    windows=Windows(seconds=60.0),  # each frame on its own
 )

@@ -37,7 +37,7 @@ import numpy as np
 from pipeline import data, model
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.stage import Stage, StageContext
+from pipeline.stage import Stage, StageContext, Windows
 
 from .dynamics import FrameDynamics, FrameMatrices
 from .parallel import MatrixWorkers, default_workers
@@ -216,13 +216,14 @@ class Solution:
 
 def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
                  progress=lambda done, total: None, loop: "RmrFrameLoop | None" = None,
-                 workers: int | None = None, wrench: np.ndarray | None = None) -> Solution:
+                 workers: int | None = None, wrench: np.ndarray | None = None, reset: bool = True) -> Solution:
     """The frame loop: each frame's bounds follow from the last solved frame's activations.
 
     A frame's matrices depend only on its kinematics, not on the previous solution, so with
     ``workers`` > 0 other processes build them ahead while this one solves (the seed method
     stays in this process, as published). ``None``: one worker per core beyond this one's,
-    at least one, when the machine has two or more cores.
+    at least one, when the machine has two or more cores. ``reset=False`` continues from the
+    ``loop``'s last solved frame (the next window of a session).
     """
     n = len(times)
     loop = loop or RmrFrameLoop(meta, p)
@@ -235,7 +236,8 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
         source = pool.frames(times, q, qd, wrench)
     fd = loop.fd
     sol = Solution.empty(n, fd.n_x, fd.n_coords)
-    loop.reset()
+    if reset:
+        loop.reset()
     for k in range(n):
         t0 = time.perf_counter()
         mats = next(source)
@@ -247,20 +249,22 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    q_ch, qd_ch, qdd_ch = (ctx.channels[t] for t in (Q, QD, QDD))
-    loop = RmrFrameLoop(ctx.meta, p)
+    q_ch, qd_ch, qdd_ch = (_in_window(ctx, t) for t in (Q, QD, QDD))
+    # One frame loop for the session: a window continues from the last solved frame of the one before.
+    loop = ctx.state.get("loop") or RmrFrameLoop(ctx.meta, p)
+    ctx.state["loop"] = loop
     fd = loop.fd
     if q_ch.names != fd.coordinate_names:
         raise PipelineError(f"channel {Q}: coordinates differ from the model's")
     nm = fd.n_muscles
     wrench = None
     if ELBOW_WRENCH in ctx.channels:
-        w = ctx.channels[ELBOW_WRENCH]
+        w = ctx.channels[ELBOW_WRENCH]  # with the window's context: samples either side of its frames
         order = [w.names.index(n) for n in WRENCH_NAMES]
         # On the kinematics' clock (a robot's streams need not share sample times).
         wrench = np.column_stack([np.interp(q_ch.time, w.time, w.values[:, j]) for j in order])
     sol = solve_frames(ctx.meta, p, q_ch.time, q_ch.values, qd_ch.values, qdd_ch.values, ctx.progress, loop,
-                       wrench=wrench)
+                       wrench=wrench, reset=ctx.window is None or ctx.window.first)
     x_all, residual, removed, gh, status = sol.x, sol.residual, sol.removed, sol.gh, sol.status
     t_ns = q_ch.log_time_ns
     rate = q_ch.attrs.get("sample_rate_hz", "")
@@ -286,6 +290,19 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     }
 
 
+def _in_window(ctx: StageContext, topic: str) -> Channel:
+    """The window's own frames of a kinematics channel (the runner adds context either side,
+    which the wrench's interpolation needs and the frame loop must not solve twice)."""
+    ch, w = ctx.channels[topic], ctx.window
+    if w is None:
+        return ch
+    t = ch.log_time_ns
+    keep = np.ones(len(t), bool) if w.first else t >= w.start_ns
+    if w.end_ns is not None:
+        keep &= t < w.end_ns
+    return ch if keep.all() else Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
+
+
 STAGE = Stage(
     name="rmr",
     reads=(Q, QD, QDD),
@@ -294,4 +311,7 @@ STAGE = Stage(
     params=Params(),
     run=run,
     description="muscle activations and reserves per frame (RMR: SOCP with activation dynamics and the GH cone)",
+    # Frames in order, each bounded by the last solved one's activations: the frame loop is kept
+    # from window to window; 1 s of context gives the wrench samples either side of a window.
+    windows=Windows(seconds=60.0, context_s=1.0),
 )
