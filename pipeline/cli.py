@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import subprocess
 import sys
@@ -80,6 +81,8 @@ def cmd_run(args) -> int:
     # Shorthands the validation and quick checks use; they are ordinary kinematics parameters.
     if args.kinematics:
         settings.append(f"kinematics.source={args.kinematics}")
+    if args.window_s is not None and not (args.window_s > 0 and math.isfinite(args.window_s)):
+        raise PipelineError(f"option --window-s {args.window_s}: must be a positive number of seconds")
     if args.frames is not None:
         if args.frames < 1:
             raise PipelineError(f"option --frames {args.frames}: must be a positive number of frames")
@@ -104,7 +107,7 @@ def cmd_run(args) -> int:
                 tasks[stage_name] = task
                 return lambda done, total: progress.update(task, completed=done, total=total)
 
-            ran = runner.run(path, planned, force=args.force, progress=factory)
+            ran = runner.run(path, planned, force=args.force, progress=factory, window_s=args.window_s)
             results += ran
             for task in tasks.values():
                 progress.remove_task(task)
@@ -844,6 +847,22 @@ def cmd_bench_wakeups(args) -> int:
     return 0
 
 
+def cmd_bench_session(args) -> int:
+    from . import bench_session
+
+    report = bench_session.bench(args.duration, args.rate_hz, bag=Path(args.bag) if args.bag else None,
+                                 keep=Path(args.keep) if args.keep else None, baseline_rev=args.baseline,
+                                 progress=lambda text: err.print(text, markup=False))
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    table, lines = bench_session.table(report)
+    err.print(table)
+    for line in lines:
+        err.print(line, markup=False)
+    return 0
+
+
 def cmd_recover(args) -> int:
     from .live import journal
     from .live.runner import code_version, params_digest
@@ -1059,6 +1078,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
     r.add_argument("--frames", type=int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
     r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
+    r.add_argument("--window-s", type=float, metavar="S",
+                   help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
+                        "their own (60, 60, 30 s): memory is bounded by a window, the results do not depend on it")
     r.set_defaults(func=cmd_run)
 
     v = sub.add_parser("validate", help="compare results with the published ones")
@@ -1142,6 +1164,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="list each episode of wake-ups later than this, with its time (UTC)")
     bw.add_argument("--json", action="store_true")
     bw.set_defaults(func=cmd_bench_wakeups)
+
+    bs = b_sub.add_parser("session", help="a simulated (or given) session through every command, each in its own "
+                                          "process: wall and CPU time, peak memory, file sizes")
+    bs.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated session length, s (default 60)")
+    bs.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="controller rate, Hz (default 100)")
+    bs.add_argument("--bag", metavar="BAG", help="take this bag (BAG.mcap or a rosbag2 folder) instead of simulating")
+    bs.add_argument("--keep", metavar="DIR", help="keep the files and each command's logs in this new or empty folder")
+    bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_session)
 
     ing = sub.add_parser("ingest", help="make recordings from a dataset")
     ing_sub = ing.add_subparsers(dest="source", required=True, parser_class=_Parser)
