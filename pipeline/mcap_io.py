@@ -33,7 +33,7 @@ from mcap.records import ChunkIndex, DataEnd, Header, Metadata, MetadataIndex, S
 
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk: large enough for zstd, small for a window read
-_MESSAGE_HEAD = 31  # opcode 1, length 8, channel 2, sequence 4, log time 8, publish time 8
+MESSAGE_HEAD = 31  # opcode 1, length 8, channel 2, sequence 4, log time 8, publish time 8
 
 
 def _message_dtype(size: int) -> np.dtype:
@@ -161,7 +161,7 @@ class FileReader:
 def parse_messages(records: bytes, channel_id: int):
     """The messages of one channel in a chunk's records: a record array when the chunk is only
     fixed-size messages of that channel, else record by record."""
-    if len(records) >= _MESSAGE_HEAD and records[0] == Opcode.MESSAGE:
+    if len(records) >= MESSAGE_HEAD and records[0] == Opcode.MESSAGE:
         (length,) = struct.unpack_from("<Q", records, 1)
         step = 9 + length
         if len(records) % step == 0:
@@ -220,14 +220,17 @@ class FileWriter:
         self.counts.setdefault(channel_id, 0)
         self.out.write(_record(channel))
 
-    def write_messages(self, channel_id: int, times: np.ndarray, data, sequence0: int = 0, level: int = 3) -> None:
-        """Chunks of one channel's messages, zstd at ``level``: ``data`` a uint8 array (n, size)
-        of fixed-size messages, or a list of bytes."""
+    def write_messages(self, channel_id: int, times: np.ndarray, data, sequence0: int = 0, level: int = 3,
+                       chunk_bytes: int | None = None) -> None:
+        """Chunks of one channel's messages (about ``chunk_bytes`` uncompressed each, default
+        :data:`CHUNK_BYTES`), zstd at ``level``: ``data`` a uint8 array (n, size) of fixed-size
+        messages, or a list of bytes."""
         n = len(times)
+        size = chunk_bytes or CHUNK_BYTES
         if isinstance(data, np.ndarray):
-            per_chunk = max(1, CHUNK_BYTES // (_MESSAGE_HEAD + data.shape[1]))
+            per_chunk = max(1, size // (MESSAGE_HEAD + data.shape[1]))
         else:
-            per_chunk = max(1, CHUNK_BYTES // (_MESSAGE_HEAD + max(1, sum(map(len, data)) // max(1, n))))
+            per_chunk = max(1, size // (MESSAGE_HEAD + max(1, sum(map(len, data)) // max(1, n))))
         for a in range(0, n, per_chunk):
             b = min(n, a + per_chunk)
             self._chunk(channel_id, times[a:b], data[a:b], sequence0 + a, level)

@@ -48,12 +48,15 @@ from mcap.stream_reader import StreamReader
 from . import encoding
 from .channel import Channel, _quantise, _spec, digest_bytes
 from .errors import PipelineError
+from . import mcap_io
 from .mcap_io import MAGIC, ChunkRef, FileReader, FileWriter
 
-# zstd levels, measured on a 160 s session: floats of smooth signals compress alike at 3 and 9;
-# strain maps (integers) are 9 % smaller at 6 than at 3, for 2x a small cost.
+# zstd, measured on a 160 s session at 100 Hz: float64 frames compress alike at levels 3 and 9
+# (their low mantissa bits are noise); strain maps (integers) take 13.4 MB in 16 MB chunks at
+# level 9 against 15.5 MB in 4 MB chunks at level 6 and 17.1 MB at level 3 (1.0 s of zstd).
 ZSTD_LEVEL = 3
-GRID_ZSTD_LEVEL = 6
+GRID_ZSTD_LEVEL = 9
+GRID_CHUNK_BYTES = 16 << 20
 
 PROFILE = "shoulder-strain-pipeline"
 RECORDING_META = "recording"
@@ -529,6 +532,8 @@ class _NewChannel:
     count: int = 0
     last_ns: int | None = None
     body: _BodyDigest = field(default_factory=_BodyDigest)
+    pending: list = field(default_factory=list)  # (times, messages) not yet in a chunk
+    written: int = 0  # messages already in chunks
 
 
 class StageWriter:
@@ -571,13 +576,32 @@ class StageWriter:
             new.metadata = ch.channel_metadata()
             new.metadata.update(stage=self.stage, role=self.role)
             if len(ch):
-                before = len(self._spooled.chunk_indexes)
-                self._spooled.write_messages(new.channel_id, ch.log_time_ns, data, new.count,
-                                             level=GRID_ZSTD_LEVEL if new.grid_shape else ZSTD_LEVEL)
-                self._spool_chunks += [(i, new.channel_id) for i in range(before, len(self._spooled.chunk_indexes))]
+                new.pending.append((ch.log_time_ns, data))
                 new.body.update(ch.log_time_ns, data)
                 new.count += len(ch)
                 new.last_ns = int(ch.log_time_ns[-1])
+                self._flush(new, final=False)
+
+    def _flush(self, new: _NewChannel, final: bool) -> None:
+        """Write the channel's pending messages as whole chunks (``final``: all of them), so the
+        chunks are the same however the stage's windows fell."""
+        if not new.pending:
+            return
+        grid = new.grid_shape is not None
+        chunk_bytes = GRID_CHUNK_BYTES if grid else mcap_io.CHUNK_BYTES
+        per_chunk = max(1, chunk_bytes // (mcap_io.MESSAGE_HEAD + new.codec.message_size))
+        pending = sum(len(t) for t, _ in new.pending)
+        take = pending if final else pending // per_chunk * per_chunk
+        if not take:
+            return
+        times = np.concatenate([t for t, _ in new.pending])
+        data = np.concatenate([d for _, d in new.pending])
+        before = len(self._spooled.chunk_indexes)
+        self._spooled.write_messages(new.channel_id, times[:take], data[:take], new.written,
+                                     level=GRID_ZSTD_LEVEL if grid else ZSTD_LEVEL, chunk_bytes=chunk_bytes)
+        self._spool_chunks += [(i, new.channel_id) for i in range(before, len(self._spooled.chunk_indexes))]
+        new.written += take
+        new.pending = [(times[take:], data[take:])] if take < pending else []
 
     def _declare(self, channels: Sequence[Channel]) -> None:
         path = self.base.path
@@ -633,6 +657,8 @@ class StageWriter:
                     digests[new.topic] = new.body.channel_digest(
                         _header(new.topic, schema, encoding.MESSAGE_ENCODING, new.metadata), data)
                 self._copy_kept(w)
+                for new in self._new.values():
+                    self._flush(new, final=True)
                 self._spool.flush()
                 for i, cid in self._spool_chunks:
                     ref = _ref(self._spooled.chunk_indexes[i], cid)
