@@ -25,8 +25,10 @@ Entity paths (documented in the README; colours are fixed so every recording loo
 
 A view is written in two parts: :func:`log_static` once (view coordinates, description, bone
 meshes) and :func:`log_batch` per batch of consecutive frames (everything timed). Offline,
-:func:`write_rrd` logs the whole recording as one batch; live, :class:`LiveView` logs the frames
-as they come, to a viewer over gRPC and/or an .rrd, the 3-D scene at a reduced rate.
+:func:`write_rrd` logs the recording window by window (bounded memory; the file is the one a
+single batch gives), the 3-D scene sampled ahead in worker processes; live, :class:`LiveView`
+logs the frames as they come, to a viewer over gRPC and/or an .rrd, the 3-D scene at a reduced
+rate.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ BONE_COLOR = (227, 218, 201)
 FORCE_MM_PER_N = 0.2  # GH force arrow: 1 mm per 5 N
 ELBOW_MM_PER_N = 2.0
 MAP_UPSCALE = 4  # map pixels per grid node: large enough for the pose marker to sit on a cell
+MAP_BLOCK = 100  # maps coloured and sent at a time: 8 MB of RGB (184 x 148) per map entity
 LARGER_MUSCLES = ("DeltoideusClavicle_A", "DeltoideusScapula_M", "DeltoideusScapula_P", "PectoralisMajorClavicle_S",
                   "PectoralisMajorThorax_M", "LatissimusDorsi_M", "TeresMajor", "TrapeziusScapula_M",
                   "SerratusAnterior_M", "BIC_long", "TRIlong")
@@ -135,26 +138,31 @@ class _Poses:
         p = t.p()
         return np.array([p[0], p[1], p[2]]), np.array([[r.get(i, j) for j in range(3)] for i in range(3)])
 
-    def muscle_paths(self) -> list[np.ndarray]:
-        s, osim = self.state, self.osim
-        out = []
+    def path_points(self, out: list) -> list[int]:
+        """Append every muscle's current path (m, ground) to ``out``, as (x, y, z) tuples, muscle
+        after muscle: the path points with, between two wrap points, the arc over the wrap
+        surface. Returns the number of points of each muscle's path."""
+        s, wrap_cast = self.state, self.osim.PathWrapPoint.safeDownCast
+        lengths = []
         for m in self.muscles:
             path = m.getGeometryPath().getCurrentPath(s)
-            pts = []
+            before = len(out)
+            after_wrap = False  # the previous point is a wrap point: this one ends an arc
             for i in range(path.getSize()):
                 pt = path.get(i)
-                wrap = osim.PathWrapPoint.safeDownCast(pt)
-                if wrap is not None and i > 0 and osim.PathWrapPoint.safeDownCast(path.get(i - 1)) is not None:
+                wrap = wrap_cast(pt)
+                if wrap is not None and after_wrap:
                     # The arc over the wrap surface, stored in the wrap body's frame.
                     frame = wrap.getParentFrame()
                     arc = wrap.getWrapPath(s)
                     for k in range(arc.getSize()):
                         g = frame.findStationLocationInGround(s, arc.get(k))
-                        pts.append((g[0], g[1], g[2]))
+                        out.append((g[0], g[1], g[2]))
+                after_wrap = wrap is not None
                 g = pt.getLocationInGround(s)
-                pts.append((g[0], g[1], g[2]))
-            out.append(np.array(pts, dtype=np.float32))
-        return out
+                out.append((g[0], g[1], g[2]))
+            lengths.append(len(out) - before)
+        return lengths
 
     def point(self, marker) -> np.ndarray:
         g = marker.getLocationInGround(self.state)
@@ -169,19 +177,43 @@ class _Poses:
         return np.array([r.get(0, 2), r.get(1, 2), r.get(2, 2)])
 
 
-def _cone_strips(apex: np.ndarray, axis: np.ndarray, half_angle: float, length: float = 0.035, n: int = 24):
-    axis = axis / np.linalg.norm(axis)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+def _strips_array(points: np.ndarray, lengths: np.ndarray):
+    """Line strips as Rerun's arrow array: ``points`` (n, 3; m) the strips' points one strip after
+    the other, ``lengths`` each strip's number of points (what ``rr.LineStrips3D`` makes of a
+    list of arrays, without its loop over the strips)."""
+    import pyarrow as pa
+    from rerun.components import LineStrip3DBatch
+
+    dtype = LineStrip3DBatch._ARROW_DATATYPE
+    offsets = np.zeros(len(lengths) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1))
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.FixedSizeListArray.from_arrays(flat, type=dtype.value_type),
+                                    type=dtype)
+
+
+CONE_STRIPS = (25, 2, 2, 2, 2)  # points of the strips of a cone: the rim, then four lines from the apex to it
+
+
+def _cones(apex: np.ndarray, axis: np.ndarray, half_angle: np.ndarray, length: float = 0.035, n: int = 24) -> np.ndarray:
+    """The line strips of k stability cones: apex (k, 3; m), axis (k, 3; any length), half-angle
+    (k; rad), drawn ``length`` (m) deep; (k, n + 9, 3) points (m): the rim (n + 1 points, closed),
+    then the four lines from the apex to the rim at 0, 90, 180 and 270 deg (:data:`CONE_STRIPS`).
+    The arithmetic is that of one cone at a time, in the same order, so the points are the same
+    to the bit."""
+    k = len(apex)
+    # np.linalg.norm of one vector is sqrt(v.dot(v)): the same dot, vector by vector.
+    axis = axis / np.sqrt(np.array([a.dot(a) for a in axis]))[:, None]
+    helper = np.where((np.abs(axis[:, 0]) < 0.9)[:, None], [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
     u = np.cross(axis, helper)
-    u /= np.linalg.norm(u)
+    u /= np.sqrt(np.array([a.dot(a) for a in u]))[:, None]
     v = np.cross(axis, u)
-    r = length * math.tan(half_angle)
+    r = length * np.array([math.tan(h) for h in half_angle])  # math.tan: numpy's own tan may differ in the last bit
     phi = np.linspace(0, 2 * math.pi, n + 1)
-    rim = apex + length * axis + r * (np.outer(np.cos(phi), u) + np.outer(np.sin(phi), v))
-    strips = [rim]
-    for k in range(0, n, n // 4):
-        strips.append(np.stack([apex, rim[k]]))
-    return strips
+    rim = (apex + length * axis)[:, None, :] + r[:, None, None] * (np.cos(phi)[None, :, None] * u[:, None, :]
+                                                                   + np.sin(phi)[None, :, None] * v[:, None, :])
+    spokes = np.stack([np.broadcast_to(apex[:, None, :], (k, 4, 3)), rim[:, 0:n:n // 4]], axis=2)  # (k, 4, 2, 3)
+    return np.concatenate([rim, spokes.reshape(k, 8, 3)], axis=1)
 
 
 def _legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
@@ -256,48 +288,167 @@ def default_rrd_path(recording: Path) -> Path:
     return Path(recording).with_suffix(".rrd")
 
 
+WINDOW_S = 30.0  # recording time (s) logged at a time: the view holds one window's channels, not the session's
+
+
 def write_rrd(recording: Recording, out: Path | None = None, element: str | None = None) -> ViewSummary:
-    """Write the Rerun recording of a processed recording (atomically: temp file, then rename)."""
+    """Write the Rerun recording of a processed recording (atomically: temp file, then rename).
+
+    The session is read and logged window by window (:data:`WINDOW_S` of recording time), so
+    memory is bounded by a window, not the session; the file holds what logging the whole
+    session as one batch gives. What needs the whole session (the colour scale's top, the
+    default ``element``: the one with the highest peak strain) comes from a first pass over the
+    windows of only those channels. With more than one window, worker processes sample the 3-D
+    scene of the next window while this one logs (:class:`_SceneSampler`).
+    """
     import rerun as rr
 
     out = Path(out) if out else default_rrd_path(recording.path)
     if "/kinematics/q" not in recording:
         raise PipelineError(f"{recording.path}: no /kinematics/q channel to view (run `pipeline run` first)")
+    if element is not None:
+        _check_element(element)
     meta = recording.recording_metadata
-    q = recording.read("/kinematics/q")
-    ch = {t: recording.read(t) for t in BATCH_TOPICS[1:] if t in recording}
-    strain = ch.get("/strain/tendon_strain")
-    if element is None:
-        peaks = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0) if strain is not None else None
-        element = RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
-    _check_element(element)
-    n = len(q)
+    topics = [t for t in BATCH_TOPICS if t in recording]
+    windows = _windows(recording, WINDOW_S)
     scene = _Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
-    look_at = scene.look_at(q.names, q.values[0])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{recording.metadata_digest()[:12]}")
-    stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd.partial", dir=out.parent)
-    os.close(fd)
+    sampler = _SceneSampler(scene, min(MAX_SCENE_WORKERS, _cores() - 1) if len(windows) > 1 else 0)
     try:
-        stream.save(tmp, default_blueprint=blueprint(element, look_at))
-        log_static(stream, meta, recording.path.stem, scene)
-        # The whole recording is one batch: every frame gets the 3-D scene, the colour scale
-        # tops at the recording's peak map value.
-        events = log_batch(stream, {"/kinematics/q": q, **ch}, 0, element=element,
-                           vmax=_auto_vmax(ch.get("/maps/strain")), scene=scene, scene_every=1)
-        stream.flush()
-        stream.disconnect()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
+        # The first window's scene is under way while the first pass reads the session.
+        ahead = [_read_window(recording, ["/kinematics/q"], *windows[0])["/kinematics/q"]]
+        ahead_jobs = [sampler.submit(ahead[0].names, ahead[0].values)]
+        peak_map, peak_element = _session_peaks(recording, windows, element is None)
+        if element is None:
+            element = peak_element
+        q0 = ahead[0]
+        look_at = scene.look_at(q0.names, q0.values[0]) if len(q0) else None
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{recording.metadata_digest()[:12]}")
+        stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd.partial", dir=out.parent)
+        os.close(fd)
         try:
+            stream.save(tmp, default_blueprint=blueprint(element, look_at))
+            log_static(stream, meta, recording.path.stem, scene)
+            state, wrench = BatchState(), None
+            if "/forces/elbow_wrench" in recording:
+                wrench = _Neighbours(recording, "/forces/elbow_wrench", windows)
+            frame, events = 0, 0
+            for k, (start, end) in enumerate(windows):
+                if k + 1 < len(windows):  # the next window's scene, sampled while this one is logged
+                    q_next = _read_window(recording, ["/kinematics/q"], *windows[k + 1])["/kinematics/q"]
+                    ahead.append(q_next)
+                    ahead_jobs.append(sampler.submit(q_next.names, q_next.values))
+                q, jobs = ahead.pop(0), ahead_jobs.pop(0)
+                ch = _read_window(recording, [t for t in topics if t not in ("/kinematics/q", "/forces/elbow_wrench")], start, end)
+                if wrench is not None:
+                    ch["/forces/elbow_wrench"] = wrench.window(k)
+                # Every frame gets the 3-D scene; the colour scale tops at the session's peak map value.
+                events += log_batch(stream, {"/kinematics/q": q, **ch}, frame, element=element, vmax=peak_map,
+                                    scene=scene, scene_every=1, state=state, final=k == len(windows) - 1,
+                                    geometry=sampler.result(jobs))
+                frame += len(q)
+            stream.flush()
             stream.disconnect()
-        finally:
-            Path(tmp).unlink(missing_ok=True)
-        raise
-    maps = len(ch["/maps/strain"]) if "/maps/strain" in ch else 0
-    return ViewSummary(out, n, maps, events, element)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, out)
+        except BaseException:
+            try:
+                stream.disconnect()
+            finally:
+                Path(tmp).unlink(missing_ok=True)
+            raise
+    finally:
+        sampler.close()
+    maps = recording.info("/maps/strain").count if "/maps/strain" in recording else 0
+    return ViewSummary(out, frame, maps, events, element)
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _windows(recording: Recording, window_s: float) -> list[tuple[int | None, int | None]]:
+    """The [start, end) bounds (ns; None: open) of the windows of a view: ``window_s`` of the
+    kinematics' clock each from its first frame, the first window open at the start and the last
+    at the end, so that every message of every channel falls in exactly one."""
+    info = recording.info("/kinematics/q")
+    if not info.count:
+        return [(None, None)]
+    step = max(1, int(round(window_s * 1e9)))
+    n = max(1, math.ceil((info.end_ns - info.start_ns + 1) / step))
+    cuts = [info.start_ns + i * step for i in range(1, n)]
+    return list(zip([None, *cuts], [*cuts, None]))
+
+
+def _read_window(recording: Recording, topics, start: int | None, end: int | None) -> dict[str, Channel]:
+    return {t: recording.read(t, start, end) for t in topics}
+
+
+def _session_peaks(recording: Recording, windows, want_element: bool) -> tuple[float | None, str]:
+    """The first pass of :func:`write_rrd`, over the windows of the maps and the strains only:
+    (the colour scale's top, :func:`_auto_vmax` of the session's maps; the element with the
+    highest peak tendon strain, "max" when there is none)."""
+    top = None  # the peak of the "max" map so far (%)
+    peaks = None  # each element's peak strain so far (%)
+    for start, end in windows:
+        if "/maps/strain" in recording:
+            maps = recording.read("/maps/strain", start, end)
+            if len(maps):
+                value = float(maps.values[:, -1].max())
+                if math.isnan(value):
+                    raise PipelineError(f"{recording.path}: channel /maps/strain: NaN in the max map")
+                top = value if top is None else max(top, value)
+        if want_element and "/strain/tendon_strain" in recording:
+            strain = recording.read("/strain/tendon_strain", start, end)
+            if len(strain):
+                v = strain.values
+                window_peaks = np.where(np.isfinite(v), v, -np.inf).max(axis=0)
+                peaks = window_peaks if peaks is None else np.maximum(peaks, window_peaks)
+    vmax = None if top is None else max(1.0, math.ceil(top))
+    element = RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
+    return vmax, element
+
+
+class _Neighbours:
+    """A channel read window by window, each window's messages with the channel's last message
+    before the window and its first after it: what ``np.interp`` over the whole channel uses at
+    the window's edges (the elbow wrench, interpolated at the scene frames)."""
+
+    def __init__(self, recording: Recording, topic: str, windows):
+        self.recording, self.topic, self.windows = recording, topic, windows
+        self.before: Channel | None = None  # the last message of the windows read so far
+        self.ahead: dict[int, Channel] = {}  # a window read ahead, for its first message
+
+    def _read(self, k: int) -> Channel:
+        if k in self.ahead:
+            return self.ahead.pop(k)
+        return self.recording.read(self.topic, *self.windows[k])
+
+    def window(self, k: int) -> Channel:
+        """Window k's messages, with the neighbours (windows in increasing order)."""
+        own = self._read(k)
+        after = None
+        for j in range(k + 1, len(self.windows)):  # the next window with a message (usually the next)
+            c = self._read(j)
+            if len(c):
+                self.ahead[j] = c
+                after = _rows_of(c, slice(0, 1))
+                break
+        parts = [c for c in (self.before, own, after) if c is not None and len(c)]
+        if len(own):
+            self.before = _rows_of(own, slice(len(own) - 1, None))
+        if len(parts) <= 1:
+            return parts[0] if parts else own
+        return Channel(own.topic, own.schema, own.names, own.units, np.concatenate([c.log_time_ns for c in parts]),
+                       np.concatenate([c.values for c in parts]), own.attrs)
+
+
+def _rows_of(c: Channel, rows) -> Channel:
+    return Channel(c.topic, c.schema, c.names, c.units, c.log_time_ns[rows], c.values[rows], c.attrs)
 
 
 # The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
@@ -320,22 +471,39 @@ def _auto_vmax(maps) -> float | None:
     return max(1.0, math.ceil(float(maps.values[:, -1].max())))
 
 
-def _times(rr, t_s: np.ndarray, frames: np.ndarray):
+def _times(rr, t_s: np.ndarray, frames: np.ndarray, rounded: bool = False):
+    """The time columns of rows at times ``t_s`` (s) and ``frames``. Rerun truncates an array of
+    seconds to whole ns, but rounds the seconds of ``set_time``: ``rounded`` gives what
+    ``set_time`` gave the rows that were once logged one by one (the muscles, the cone, the map
+    images), so that their times stay what they were."""
+    if rounded:
+        t_s = np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
     return [rr.TimeColumn("time", duration=t_s), rr.TimeColumn("frame", sequence=frames)]
 
 
 @dataclass
 class _Geometry:
-    """The 3-D scene's geometry at k frames."""
+    """The 3-D scene's geometry at k frames (m: metres, in ground)."""
 
     translations: np.ndarray  # (bodies, k, 3)
     rotations: np.ndarray  # (bodies, k, 3, 3)
-    paths: list  # k lists of one (points, 3) array per muscle
+    points: np.ndarray  # (points, 3) float32: the muscle paths, frame after frame, muscle after muscle
+    lengths: np.ndarray  # (k, muscles): points of each path
     head: np.ndarray  # (k, 3) humeral head centre
     axis: np.ndarray  # (k, 3) head centre -> glenoid centre
     elbow: np.ndarray  # (k, 3)
     gh_centre: np.ndarray  # (k, 3)
     humerus_z: np.ndarray  # (k, 3)
+
+    @staticmethod
+    def concat(parts: list["_Geometry"]) -> "_Geometry":
+        """The geometry of consecutive runs of frames, as one."""
+        if len(parts) == 1:
+            return parts[0]
+        return _Geometry(np.concatenate([g.translations for g in parts], axis=1),
+                         np.concatenate([g.rotations for g in parts], axis=1),
+                         *(np.concatenate([getattr(g, f) for g in parts])
+                           for f in ("points", "lengths", "head", "axis", "elbow", "gh_centre", "humerus_z")))
 
 
 class _Scene:
@@ -343,7 +511,7 @@ class _Scene:
     geometry at given poses (an OpenSim model of its own; ~1 ms a pose)."""
 
     def __init__(self, model_file: Path, sha: str | None = None):
-        self.model_file = Path(model_file)
+        self.model_file, self.sha = Path(model_file), sha
         self.poses = _Poses(self.model_file, sha)
         with_mesh = {b for b, _, _ in self.poses.meshes}
         self.bodies = [b for b in self.poses.bodies if b.getName() in with_mesh]
@@ -358,19 +526,212 @@ class _Scene:
         return self.poses.frame_origin(self.poses.gh_frame)
 
     def sample(self, names, rows: np.ndarray) -> _Geometry:
+        """The geometry at the poses ``rows`` (k, coordinates; rad and m, in the order ``names``)."""
         p, k = self.poses, len(rows)
         translations = np.empty((len(self.bodies), k, 3))
         rotations = np.empty((len(self.bodies), k, 3, 3))
         head, axis, elbow, gh_centre, hz = (np.empty((k, 3)) for _ in range(5))
-        paths = []
+        points: list = []
+        lengths = np.zeros((k, len(p.muscles)), dtype=np.int64)
         for i, q in enumerate(rows):
             p.set(names, q)
             for b, body in enumerate(self.bodies):
                 translations[b, i], rotations[b, i] = p.body_pose(body)
-            paths.append(p.muscle_paths())
+            lengths[i] = p.path_points(points)
             head[i], axis[i] = p.point(p.head), p.point(p.glenoid) - p.point(p.head)
             elbow[i], gh_centre[i], hz[i] = p.frame_origin(p.elbow_frame), p.frame_origin(p.gh_frame), p.humerus_z()
-        return _Geometry(translations, rotations, paths, head, axis, elbow, gh_centre, hz)
+        return _Geometry(translations, rotations, np.array(points, dtype=np.float32).reshape(-1, 3), lengths,
+                         head, axis, elbow, gh_centre, hz)
+
+
+# --- the scene sampled ahead in worker processes ----------------------------------------------
+
+MAX_SCENE_WORKERS = 3  # processes that sample the 3-D scene beside this one: one per further core, at most this
+SCENE_BLOCK = 250  # frames per job: small, so that the workers and this process share even a short window
+
+
+def _worker_main() -> None:
+    """A scene worker (run by ``python -c``, so the caller's ``__main__`` is not imported again,
+    as multiprocessing's spawn would): reads a pickled ``(model_file, sha)`` on stdin, writes
+    ``"ready"`` once its model is loaded, then for each pickled ``(names, rows)`` job until stdin
+    closes writes the pickled :class:`_Geometry` (or the exception) to what was stdout. Anything
+    else written to fd 1 (OpenSim's log) goes to stderr."""
+    import pickle
+    import signal
+    import sys
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it closes stdin
+    results = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    jobs = sys.stdin.buffer
+
+    def reply(obj) -> None:
+        pickle.dump(obj, results, protocol=pickle.HIGHEST_PROTOCOL)
+        results.flush()
+
+    try:
+        model_file, sha = pickle.load(jobs)
+        scene = _Scene(Path(model_file), sha)
+        reply("ready")
+        while True:
+            names, rows = pickle.load(jobs)
+            try:
+                result = scene.sample(names, rows)
+            except Exception as exc:  # the caller samples the block itself, and meets the error there
+                result = exc
+            reply(result)
+    except (EOFError, BrokenPipeError):  # the caller is done, or gone
+        return
+
+
+class _Job:
+    """A block of poses to sample: taken by a worker or by the caller, done when ``future`` is."""
+
+    def __init__(self, names: tuple[str, ...], rows: np.ndarray):
+        from concurrent.futures import Future
+
+        self.names, self.rows = names, rows
+        self.taken = False
+        self.future: Future = Future()
+
+
+class _Worker:
+    """A scene worker process, given one job at a time (so that it never blocks on writing a
+    result while a job is written to it), and the thread that reads its results."""
+
+    def __init__(self, sampler: "_SceneSampler"):
+        import pickle
+        import subprocess
+        import sys
+
+        self.sampler = sampler
+        self.idle = False  # ready for a job: set once its model is loaded, and after each result
+        self.job: _Job | None = None
+        root = str(Path(__file__).resolve().parents[2])  # the folder that holds the pipeline package
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])]))
+        self.proc = subprocess.Popen([sys.executable, "-c", "from pipeline.views.rerun_view import _worker_main; _worker_main()"],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        try:
+            pickle.dump((str(sampler.scene.model_file), sampler.scene.sha), self.proc.stdin)
+            self.proc.stdin.flush()
+        except OSError:  # it exited at once: its reader sees the end, it never gets a job
+            pass
+        self.reader = threading.Thread(target=self._read, name="scene-worker", daemon=True)
+        self.reader.start()
+
+    def send(self, job: _Job) -> None:
+        import pickle
+
+        try:
+            pickle.dump((job.names, job.rows), self.proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self.proc.stdin.flush()
+        except (OSError, ValueError) as exc:  # the worker is gone: its reader fails the job too
+            if not job.future.done():
+                job.future.set_exception(exc)
+
+    def _read(self) -> None:
+        import pickle
+
+        while True:
+            try:
+                result = pickle.load(self.proc.stdout)
+            except Exception as exc:  # EOF: the worker exited or was killed; the caller samples its job
+                with self.sampler.lock:
+                    self.idle, job, self.job = False, self.job, None
+                if job is not None and not job.future.done():
+                    job.future.set_exception(exc)
+                return
+            with self.sampler.lock:
+                self.idle, job, self.job = True, self.job, None
+            if job is not None:
+                (job.future.set_exception if isinstance(result, BaseException) else job.future.set_result)(result)
+            self.sampler.feed(self)
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.close()  # no more jobs: the worker exits
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=10)
+        except Exception:
+            self.proc.kill()
+            self.proc.wait()
+        self.reader.join(timeout=10)
+
+
+class _SceneSampler:
+    """The 3-D scene's geometry at the poses of coming batches, sampled ahead: :meth:`submit`
+    queues the poses of a batch in blocks of :data:`SCENE_BLOCK` frames, :meth:`result` returns
+    its geometry.
+
+    ``workers`` processes (each with its own OpenSim model: the model's calls hold the GIL, so
+    threads would not run side by side) take the queued blocks one at a time while the caller
+    logs the batch before; :meth:`result` samples here the blocks no worker has taken (while the
+    workers start, or with none), or that a worker failed on (died, or raised: the error then
+    comes from here). The model is deterministic: the geometry is what :meth:`_Scene.sample`
+    gives here.
+    """
+
+    def __init__(self, scene: _Scene, workers: int):
+        self.scene = scene
+        self.lock = threading.Lock()
+        self.queue: deque[_Job] = deque()  # jobs no one has taken
+        self.workers: list[_Worker] = []
+        for _ in range(workers):
+            try:
+                self.workers.append(_Worker(self))
+            except OSError:  # no process to be had: the blocks are sampled here
+                break
+
+    def submit(self, names, rows: np.ndarray) -> list[_Job]:
+        """Queue the poses ``rows`` (k, coordinates) for sampling; the jobs for :meth:`result`."""
+        names, rows = tuple(names), np.asarray(rows)
+        jobs = [_Job(names, rows[a:a + SCENE_BLOCK]) for a in range(0, len(rows), SCENE_BLOCK)]
+        with self.lock:
+            self.queue.extend(jobs)
+        for w in self.workers:
+            self.feed(w)
+        return jobs
+
+    def feed(self, worker: _Worker) -> None:
+        """Give an idle worker the next queued job."""
+        with self.lock:
+            if not worker.idle or not self.queue:
+                return
+            job = self.queue.popleft()
+            job.taken, worker.idle, worker.job = True, False, job
+        worker.send(job)
+
+    def result(self, jobs: list[_Job]) -> _Geometry | None:
+        """The geometry of the jobs of a batch (None: no frames). The jobs no worker has taken are
+        sampled here from the last back (the workers take them from the first on), then the
+        workers' results are collected."""
+        geos: dict[int, _Geometry] = {}
+        for k in range(len(jobs) - 1, -1, -1):
+            job = jobs[k]
+            with self.lock:
+                mine = not job.taken
+                if mine:
+                    self.queue.remove(job)
+                    job.taken = True
+            if mine:
+                geos[k] = self.scene.sample(job.names, job.rows)
+        for k, job in enumerate(jobs):
+            if k not in geos:
+                try:
+                    geos[k] = job.future.result()
+                except Exception:  # the worker died or failed: the model is here too
+                    geos[k] = self.scene.sample(job.names, job.rows)
+        return _Geometry.concat([geos[k] for k in range(len(jobs))]) if jobs else None
+
+    def close(self) -> None:
+        with self.lock:
+            self.queue.clear()
+        for w in self.workers:
+            w.close()
+        self.workers = []
 
 
 def log_static(stream, meta: Mapping[str, str], name: str, scene: _Scene | None) -> None:
@@ -456,22 +817,30 @@ def _log_legend(stream, state: BatchState, vmax: float, pe: np.ndarray, se: np.n
         state.legend = key
 
 
+def scene_frames(frame_offset: int, n: int, scene_every: int) -> np.ndarray:
+    """The batch-local indexes of the frames of a batch of ``n`` frames, the first of them frame
+    ``frame_offset``, that get the 3-D scene: those whose index is a multiple of ``scene_every``."""
+    local = np.arange(n)
+    return local[(frame_offset + local) % max(1, int(scene_every)) == 0]
+
+
 def log_batch(stream, channels: Mapping[str, Channel], frame_offset: int = 0, *, element: str = "max",
               vmax: float | None = None, scene: _Scene | None = None, scene_every: int = 1,
-              state: BatchState | None = None, final: bool = True) -> int:
+              state: BatchState | None = None, final: bool = True, geometry: _Geometry | None = None) -> int:
     """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`) hold only
     the batch's frames, the first of them being frame ``frame_offset`` of the recording.
 
     Every frame gets its numbers (time series, sent as columns) and its map pose marker; the
     3-D scene (bone transforms, muscle strips, GH force arrow and cone, elbow force) is drawn
     at the frames whose index is a multiple of ``scene_every`` (1: every frame), and only with
-    ``scene`` and ``/kinematics/q``. Map images are drawn at the frames that have one, on a
-    colour scale from 0 to ``vmax`` (None: this batch's peak, as offline).
+    ``scene`` and ``/kinematics/q``; ``geometry``: the scene's geometry at those frames
+    (:func:`scene_frames`), sampled beforehand (None: sampled here). Map images are drawn at
+    the frames that have one, on a colour scale from 0 to ``vmax`` (None: this batch's peak).
 
     Events are logged with the batch that has them; an interval (pose off the grid, a wrap
     repair in use) that reaches the batch's end is held open in ``state`` and logged, at its
     first frame and with its whole extent, by the batch in which it ends (or, ``final``, by
-    this one: offline, a single final batch; live, ``final=False`` and a last empty final
+    this one: offline, the last window's batch; live, ``final=False`` and a last empty final
     batch at the end). Returns the number of events logged.
     """
     import rerun as rr
@@ -509,22 +878,25 @@ def log_batch(stream, channels: Mapping[str, Channel], frame_offset: int = 0, *,
     # order, and until a body's transforms arrive its mesh is not drawn (written after the muscle
     # paths, they left the 3-D view empty for the first ~20 s in the web viewer).
     n = len(q) if q is not None else 0
-    local = np.arange(n)
-    sel = local[(frame_offset + local) % max(1, int(scene_every)) == 0] if scene is not None else local[:0]
-    geo = scene.sample(q.names, q.values[sel]) if len(sel) else None
+    sel = scene_frames(frame_offset, n, scene_every) if scene is not None else np.arange(0)
+    geo = (geometry if geometry is not None else scene.sample(q.names, q.values[sel])) if len(sel) else None
     if geo is not None:
         scene_index = _times(rr, q.time[sel], frame_offset + sel)
         for b, body in enumerate(scene.bodies):
             stream.send_columns(f"/shoulder/bones/{body.getName()}", indexes=scene_index,
                                 columns=rr.Transform3D.columns(translation=geo.translations[b], mat3x3=geo.rotations[b]))
-        a_cols = [act.names.index(m) for m in scene.muscle_names] if act is not None else None
-        for k, i in enumerate(sel):
-            strips = geo.paths[k]
-            stream.set_time("time", duration=float(q.time[i]))
-            stream.set_time("frame", sequence=int(frame_offset + i))
-            colors = (activation_colors(act.values[i, a_cols]) if act is not None and i < len(act)
-                      else np.full((len(strips), 3), 150, np.uint8))
-            stream.log("/shoulder/muscles", rr.LineStrips3D(strips, colors=colors, radii=0.0012, labels=scene.muscle_names))
+        # One row a scene frame: every muscle's strip, its colour by activation, its name. Sent as
+        # columns: logging the frames one by one cost more than sampling them.
+        n_muscles = len(scene.muscle_names)
+        colors = np.full((len(sel), n_muscles, 3), 150, np.uint8)
+        if act is not None:
+            with_act = sel < len(act)
+            a_cols = [act.names.index(m) for m in scene.muscle_names]
+            colors[with_act] = activation_colors(act.values[sel[with_act]][:, a_cols])
+        stream.send_columns("/shoulder/muscles", indexes=_times(rr, q.time[sel], frame_offset + sel, rounded=True), columns=[
+            *rr.LineStrips3D.columns(strips=_strips_array(geo.points, geo.lengths.ravel()), colors=colors.reshape(-1, 3),
+                                     labels=scene.muscle_names * len(sel)).partition(np.full(len(sel), n_muscles)),
+            *rr.LineStrips3D.columns(radii=np.full(len(sel), 0.0012, np.float32))])
 
     if gh is not None and len(gh):
         force, angle, limit = gh.values[:, :3], gh.values[:, 3], gh.values[:, 4]
@@ -534,16 +906,18 @@ def log_batch(stream, channels: Mapping[str, Channel], frame_offset: int = 0, *,
             if len(g):
                 inside = angle[g] <= limit[g] + 1e-9
                 color = np.where(inside[:, None], [[40, 180, 70]], [[220, 40, 40]]).astype(np.uint8)
-                stream.send_columns("/shoulder/gh_force", indexes=_times(rr, gh.time[g], frame_offset + g),
+                gh_index = _times(rr, gh.time[g], frame_offset + g)
+                stream.send_columns("/shoulder/gh_force", indexes=gh_index,
                                     columns=rr.Arrows3D.columns(origins=geo.head[keep],
                                                                 vectors=np.nan_to_num(force[g]) * FORCE_MM_PER_N / 1000,
                                                                 colors=color, radii=np.full(len(g), 0.0015)))
-            for k, i in zip(np.nonzero(keep)[0], g):
-                stream.set_time("time", duration=float(gh.time[i]))
-                stream.set_time("frame", sequence=int(frame_offset + i))
-                lim = limit[i] if np.isfinite(limit[i]) else 0.0
-                stream.log("/shoulder/glenoid_cone", rr.LineStrips3D(_cone_strips(geo.head[k], geo.axis[k], math.radians(lim)),
-                                                                     colors=(90, 140, 230), radii=0.0005))
+                lim = np.where(np.isfinite(limit[g]), limit[g], 0.0)
+                cones = _cones(geo.head[keep], geo.axis[keep], np.array([math.radians(x) for x in lim]))
+                strips = _strips_array(cones.reshape(-1, 3), np.tile(CONE_STRIPS, len(g)))
+                stream.send_columns("/shoulder/glenoid_cone", indexes=_times(rr, gh.time[g], frame_offset + g, rounded=True), columns=[
+                    *rr.LineStrips3D.columns(strips=strips).partition(np.full(len(g), len(CONE_STRIPS))),
+                    *rr.LineStrips3D.columns(colors=np.tile([[90, 140, 230]], (len(g), 1)).astype(np.uint8),
+                                             radii=np.full(len(g), 0.0005, np.float32))])
         for name, values in (("angle", angle), ("limit", limit)):
             stream.send_columns(f"/plots/gh_cone/{name}", indexes=index(gh),
                                 columns=rr.Scalars.columns(scalars=values))
@@ -602,14 +976,20 @@ def log_batch(stream, channels: Mapping[str, Channel], frame_offset: int = 0, *,
         top = vmax if vmax is not None else _auto_vmax(maps)
         _log_legend(stream, state, top, pe, se)
         shown = {"max": len(maps.names) - 1, element: maps.names.index(element)}
-        for m in range(len(maps)):
-            i, _ = at(maps.log_time_ns[m], float(maps.time[m]))
-            stream.set_time("time", duration=float(maps.time[m]))
-            stream.set_time("frame", sequence=int(i))
+        frames, times = np.array([at(t, s)[0] for t, s in zip(maps.log_time_ns, maps.time)]), maps.time
+        for a in range(0, len(maps), MAP_BLOCK):  # images of a block of maps at a time: bounded memory
+            b = min(a + MAP_BLOCK, len(maps))
+            map_index = _times(rr, times[a:b], frames[a:b], rounded=True)
             for name, j in shown.items():
-                grid = maps.values[m, j].T[::-1]  # rows: shoulder elevation from the top down
-                rgb = np.repeat(np.repeat(viridis_rgb(grid, top), MAP_UPSCALE, axis=0), MAP_UPSCALE, axis=1)
-                stream.log(f"/maps/{name}/image", rr.Image(rgb))
+                grids = maps.values[a:b, j].transpose(0, 2, 1)[:, ::-1]  # rows: shoulder elevation from the top down
+                rgb = viridis_rgb(grids, top)  # each node MAP_UPSCALE x MAP_UPSCALE pixels:
+                m, h, w = rgb.shape[:3]
+                rgb = np.broadcast_to(rgb[:, :, None, :, None], (m, h, MAP_UPSCALE, w, MAP_UPSCALE, 3)).reshape(
+                    m, h * MAP_UPSCALE, w * MAP_UPSCALE, 3)
+                # The format of one image, as rr.Image gives it, repeated: the rows are what logging each gave.
+                fmt = rr.Image(rgb[0]).format.as_arrow_array()
+                stream.send_columns(f"/maps/{name}/image", indexes=map_index, columns=rr.Image.columns(
+                    buffer=rgb.reshape(b - a, -1), format=fmt.take(np.zeros(b - a, dtype=np.int64))))
     if pose is not None and len(pose) and state.grid is not None:
         pe, se = state.grid
         step_pe, step_se = pe[1] - pe[0], se[1] - se[0]

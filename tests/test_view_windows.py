@@ -1,0 +1,152 @@
+"""The Rerun view written window by window: the same file as one batch, read in bounded windows."""
+
+import time
+
+import numpy as np
+import pytest
+
+from pipeline.strain_tables import RC_ELEMENTS
+from pipeline.views import rerun_view
+
+from test_view import _rows, column, read_rrd
+
+
+class _Reads:
+    """A recording that logs its reads (topic, start, end, messages): what write_rrd asks of the
+    store, and nothing but Recording's public reading interface."""
+
+    def __init__(self, recording):
+        self._recording = recording
+        self.reads = []
+
+    def __contains__(self, topic):
+        return topic in self._recording
+
+    def read(self, topic, start_ns=None, end_ns=None):
+        c = self._recording.read(topic, start_ns, end_ns)
+        self.reads.append((topic, start_ns, end_ns, len(c)))
+        return c
+
+    def __getattr__(self, name):
+        if name in ("path", "recording_metadata", "metadata_digest", "info"):
+            return getattr(self._recording, name)
+        raise AttributeError(f"write_rrd used Recording.{name}")
+
+
+def _write(monkeypatch, rec, out, window_s, workers=rerun_view.MAX_SCENE_WORKERS, element=None):
+    monkeypatch.setattr(rerun_view, "WINDOW_S", window_s)
+    monkeypatch.setattr(rerun_view, "MAX_SCENE_WORKERS", workers)
+    reads = _Reads(rec)
+    summary = rerun_view.write_rrd(reads, out, element)
+    return summary, reads.reads
+
+
+def _events(ent):
+    frames, text = column(ent["/events"], "TextLog:text")
+    return sorted(zip(frames, (t[0] for t in text)))
+
+
+def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_path, monkeypatch):
+    rec = processed_abd01
+    q = rec.read("/kinematics/q")
+    n, rate = len(q), float(q.attrs["sample_rate_hz"])
+    one, one_reads = _write(monkeypatch, rec, tmp_path / "one.rrd", 1e6)
+    many, many_reads = _write(monkeypatch, rec, tmp_path / "many.rrd", 0.5)
+    assert {r[1:3] for r in one_reads} == {(None, None)}
+    # ABD01 (10.9 s): 22 windows of 0.5 s, each channel read once per window (the maps and strains
+    # once more, for the colour scale's top and the default element), none more than a window.
+    windows = {r[1:3] for r in many_reads if r[0] == "/kinematics/q"}
+    assert len(windows) == int(np.ceil((q.log_time_ns[-1] - q.log_time_ns[0] + 1) / 0.5e9)) == 22
+    assert all(start is not None or end is not None for _, start, end, _ in many_reads)
+    assert max(count for topic, *_, count in many_reads if topic in rerun_view.FRAME_TOPICS) <= int(0.5 * rate) + 1
+    assert sum(count for topic, *_, count in many_reads if topic == "/kinematics/q") == n
+    assert sum(count for topic, *_, count in many_reads if topic == "/maps/strain") == 2 * len(rec.read("/maps/strain"))
+    # The whole session's choices, from the first pass over the windows.
+    strain = rec.read("/strain/tendon_strain").values
+    assert many.element == one.element == RC_ELEMENTS[int(np.argmax(np.nanmax(np.where(np.isfinite(strain), strain, -np.inf), axis=0)))]
+    assert (many.frames, many.maps, many.events) == (one.frames, one.maps, one.events) == (n, len(rec.read("/maps/strain")), one.events)
+    assert one.events >= 3  # threshold crossings, a wrap repair, two spells off the grid
+    # The same rows, entity by entity (the scene of the many windows sampled by a worker process,
+    # that of the one window here).
+    _, ent_one = read_rrd(one.rrd)
+    _, ent_many = read_rrd(many.rrd)
+    assert set(ent_many) == set(ent_one)
+    assert _rows(ent_many) == _rows(ent_one)
+    # Intervals that span windows come out once, whole: off the grid at 2.85-3.16 s (across the
+    # window edge at 3.0 s) and from 9.18 s to the end (across four edges).
+    events = _events(ent_many)
+    assert events == _events(ent_one)
+    outside = [t for _, t in events if "outside" in t]
+    assert len(outside) == 2 and outside[0].startswith("2.85-3.16 s") and outside[1].startswith("9.18-")
+    frames, _ = column(ent_many["/shoulder/muscles"], "LineStrips3D:strips")
+    assert list(frames) == list(range(n))
+
+
+def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_abd01, tmp_path, monkeypatch):
+    from pipeline.channel import Channel
+    from pipeline.recording import Provenance, Recording, append
+
+    path = tmp_path / "robot.mcap"
+    path.write_bytes(processed_abd01.path.read_bytes())
+    rec = Recording.open(path)
+    q = rec.read("/kinematics/q")
+    # A wrench at another rate and phase than the frames (every 7th frame, 3 ms late), with a
+    # 2.2 s gap longer than a window: the scene frames near each window's edges, and all those
+    # in the gap, are interpolated between messages of other windows.
+    t = q.log_time_ns[::7] + 3_000_000
+    t = t[(t < 4_000_000_000) | (t > 6_200_000_000)]
+    wrench = np.column_stack([np.sin(t / 1e9) * 20, np.cos(t / 3e9) * 10, np.zeros(len(t))])
+    rec = append(rec, [Channel("/forces/elbow_wrench", "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
+                               ("N", "N", "N m"), t, wrench)],
+                 Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
+    one, _ = _write(monkeypatch, rec, tmp_path / "one.rrd", 1e6, element="TeresMinor")
+    many, reads = _write(monkeypatch, rec, tmp_path / "many.rrd", 0.5, workers=0, element="TeresMinor")
+    assert max(count for topic, *_, count in reads if topic == "/forces/elbow_wrench") <= int(0.5 * 100 / 7) + 2
+    _, ent_one = read_rrd(one.rrd)
+    _, ent_many = read_rrd(many.rrd)
+    frames, vectors = column(ent_many["/shoulder/elbow_force"], "Arrows3D:vectors")
+    assert list(frames) == list(range(len(q)))
+    _, one_vectors = column(ent_one["/shoulder/elbow_force"], "Arrows3D:vectors")
+    assert vectors == one_vectors
+    # In the gap, the force is interpolated between the messages either side of it (as the
+    # robot test: its size is that of the interpolated (force_y, force_z)).
+    i = int(np.searchsorted(q.log_time_ns, 5_000_000_000))
+    v = np.array(vectors[i][0]) / (rerun_view.ELBOW_MM_PER_N / 1000)
+    fy, fz = (np.interp(q.time[i], t / 1e9, wrench[:, k]) for k in (0, 1))
+    assert np.isclose(np.linalg.norm(v), np.hypot(fy, fz), rtol=1e-4)
+    assert _rows(ent_many) == _rows(ent_one)
+
+
+def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over(processed_abd01):
+    from pipeline import data
+
+    meta = processed_abd01.recording_metadata
+    q = processed_abd01.read("/kinematics/q")
+    rows = q.values[:2 * rerun_view.SCENE_BLOCK + 17]
+    scene = rerun_view._Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
+    here = scene.sample(q.names, rows)
+    sampler = rerun_view._SceneSampler(scene, 1)
+    fields = ("translations", "rotations", "points", "lengths", "head", "axis", "elbow", "gh_centre", "humerus_z")
+    try:
+        worker = sampler.workers[0]
+        deadline = time.monotonic() + 120
+        while not worker.idle:  # until its model is loaded
+            assert worker.proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        jobs = sampler.submit(q.names, rows)
+        assert jobs[0].taken and not jobs[-1].taken  # the worker has the first block, the rest are queued
+        geo = sampler.result(jobs)
+        assert jobs[0].future.done() and not jobs[-1].future.done()  # the last block was sampled here
+        for f in fields:
+            assert np.array_equal(getattr(geo, f), getattr(here, f)), f
+        # A worker killed with a block in hand: that block is sampled here.
+        jobs = sampler.submit(q.names, rows)
+        assert jobs[0].taken
+        worker.proc.kill()
+        geo = sampler.result(jobs)
+        assert worker.proc.wait(10) != 0 and isinstance(jobs[0].future.exception(), Exception)
+        for f in fields:
+            assert np.array_equal(getattr(geo, f), getattr(here, f)), f
+    finally:
+        sampler.close()
+    assert worker.proc.poll() is not None and not worker.reader.is_alive()
