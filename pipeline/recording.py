@@ -496,24 +496,7 @@ def _decode_frames(e: _Entry, times: np.ndarray, data) -> Channel:
         except (KeyError, ValueError):
             raise PipelineError(f"channel {topic}: grid metadata lacks a valid 'quantum'") from None
         values = values * quantum
-    else:
-        _check_values(topic, e.schema.name, spec, names, values, "message")
     return Channel(topic, e.schema.name, names, units, times, values, attrs)
-
-
-def _check_values(topic: str, schema: str, spec, names, values: np.ndarray, what: str) -> None:
-    """What the JSON schema says of numbers, vectorised: finite, NaN only where null is allowed
-    (a vector is missing as a whole)."""
-    finite = np.isfinite(values)
-    if spec.vector:
-        ok = finite.all(axis=2) | (np.isnan(values).all(axis=2) & spec.nullable)
-    else:
-        ok = finite | (np.isnan(values) & spec.nullable)
-    if not ok.all():
-        i, j = map(int, np.argwhere(~ok)[0])
-        bad = values[i, j]
-        raise PipelineError(f"channel {topic}: {what} {i} violates schema {schema}: {names[j]} is "
-                            f"{np.asarray(bad).tolist()}")
 
 
 # --- writing -----------------------------------------------------------------------------
@@ -718,12 +701,9 @@ def _ref(index, channel_id: int) -> ChunkRef:
 
 def _encode(ch: Channel, codec: encoding.FrameCodec) -> np.ndarray:
     spec = _spec(ch.schema, ch.topic)
-    if spec.grid:
-        values = _quantise(ch.values, float(ch.attrs["quantum"]), spec.dtype, ch.topic)
-    else:
-        _check_values(ch.topic, ch.schema, spec, ch.names, ch.values, "frame")
-        values = ch.values
-    return codec.encode(values)
+    # The codec checks the values as the JSON schema did: finite, NaN only where null is allowed.
+    values = _quantise(ch.values, float(ch.attrs["quantum"]), spec.dtype, ch.topic) if spec.grid else ch.values
+    return codec.encode(values, ch.topic)
 
 
 @contextlib.contextmanager
