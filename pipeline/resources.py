@@ -41,14 +41,24 @@ def _strain_tables(meta: Mapping[str, str], progress: Progress | None) -> Any:
 _REGISTRY = {"strain_tables": (_strain_tables_key, _strain_tables)}
 
 
+def _entry(name: str):
+    if name not in _REGISTRY:
+        raise PipelineError(f"unknown resource {name!r} (known: {', '.join(_REGISTRY)})")
+    return _REGISTRY[name]
+
+
+def _model_of(meta: Mapping[str, str], name: str) -> None:
+    if "model_file" not in meta:
+        raise PipelineError(f"resource {name}: the recording's metadata names no model_file (re-ingest it)")
+
+
 def key(name: str, meta: Mapping[str, str]) -> str:
-    try:
-        return _REGISTRY[name][0](meta)
-    except KeyError:
-        raise PipelineError(f"unknown resource {name!r} (known: {', '.join(_REGISTRY)})") from None
+    entry = _entry(name)  # a KeyError from the metadata is not an unknown resource
+    _model_of(meta, name)
+    return entry[0](meta)
 
 
 def provide(name: str, meta: Mapping[str, str], progress: Progress | None = None) -> Any:
-    if name not in _REGISTRY:
-        raise PipelineError(f"unknown resource {name!r} (known: {', '.join(_REGISTRY)})")
-    return _REGISTRY[name][1](meta, progress)
+    entry = _entry(name)
+    _model_of(meta, name)
+    return entry[1](meta, progress)

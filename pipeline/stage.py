@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from . import codeversion
 from .channel import Channel
 from .errors import PipelineError
 
@@ -183,9 +184,13 @@ def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owne
 
 
 def _source_digest(run: Callable) -> str:
-    """Digest of the code behind a stage: its module, or every module of its package (a stage
-    that is a package, like ``stages/rmr/``, changes when any of its files does)."""
-    module = sys.modules.get(getattr(run, "__module__", ""), None)
+    """Digest of the code behind a stage: its module and every project module it imports,
+    transitively (:mod:`pipeline.codeversion`), so editing a helper it uses makes it stale. A
+    stage defined outside the project (a test's) is digested by its own module's source."""
+    name = getattr(run, "__module__", "")
+    if codeversion.is_project_module(name):
+        return codeversion.digest(name)
+    module = sys.modules.get(name, None)
     try:
         if module is not None and hasattr(module, "__path__"):
             files = sorted(Path(module.__path__[0]).glob("*.py"))

@@ -162,3 +162,13 @@ def test_a_package_stage_digests_all_its_files(tmp_path, monkeypatch):
     for name in ("pkgstage", "pkgstage.helper"):
         sys.modules.pop(name, None)
     assert importlib.import_module("pkgstage").STAGE.code_version != first
+
+
+def test_a_resource_of_a_recording_without_a_model_says_so():
+    from pipeline import resources
+    from pipeline.errors import PipelineError
+
+    with pytest.raises(PipelineError, match="resource strain_tables: the recording's metadata names no model_file"):
+        resources.key("strain_tables", {})
+    with pytest.raises(PipelineError, match=r"unknown resource 'nope' \(known: strain_tables\)"):
+        resources.key("nope", {"model_file": "x"})

@@ -53,7 +53,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from pipeline import data, model, processes, resources
+from pipeline import codeversion, data, model, processes, resources
 from pipeline.errors import PipelineError
 from pipeline.latency import LatencyStats
 from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, WRENCH
@@ -312,15 +312,9 @@ def params_digest(params: dict) -> str:
 
 
 def code_version() -> str:
-    """Live mode's version and a digest of its code and of the stages it runs."""
-    here = Path(__file__).resolve().parent
-    stages_dir = here.parent.parent / "stages"
-    files = sorted(here.glob("*.py")) + sorted(stages_dir.glob("*.py")) + sorted((stages_dir / "rmr").glob("*.py"))
-    h = hashlib.sha256()
-    for f in files:
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return f"{LIVE_VERSION}+{h.hexdigest()[:16]}"
+    """Live mode's version and a digest of its code: this module and every project module it
+    imports, the stages' frame code included (as a stage's code version is made)."""
+    return f"{LIVE_VERSION}+{codeversion.digest(__name__)}"
 
 
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",
