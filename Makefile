@@ -5,13 +5,17 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test venv clean
+.PHONY: run test test-fast venv clean
 
 run: $(STAMP)
 	$(BIN)/pipeline run --stage all
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The quick loop: everything but the tests marked slow (pyproject.toml), no browser.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 venv: $(STAMP)
 

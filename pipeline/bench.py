@@ -449,4 +449,4 @@ def host_holds(slow_frames: list, probes: list[dict], t0_s: float, fast_max_ms: 
     outside += [f[1] for f in slow_frames if f[1] <= under_ms and not f[2] and not any(of(f, w) for w in windows)]
     if fast_max_ms is not None:
         outside.append(fast_max_ms)
-    return {"host_holds": out, "max_ms_outside_holds": round(max(outside), 2) if outside else None}
+    return {"host_holds": out, "max_ms_outside_holds": float(max(outside)) if outside else None}

@@ -18,6 +18,7 @@ def _python(code: str) -> list[str]:
     return [sys.executable, "-c", code]
 
 
+@pytest.mark.slow
 def test_bench_session_measures_every_command(tmp_path):
     folder = tmp_path / "bench"
     result = run_cli("bench", "session", "--duration", "3", "--rate-hz", "100", "--json", "--keep", str(folder))
@@ -78,6 +79,7 @@ def test_measure_reports_the_exit_code_and_last_stderr_line(tmp_path):
     assert (m.exit_code, m.stderr_tail) == (3, "last")
 
 
+@pytest.mark.slow
 def test_a_failing_command_stops_the_bench_with_one_line(tmp_path):
     bag = tmp_path / "broken.mcap"
     bag.write_bytes(b"not an mcap file")
@@ -85,6 +87,7 @@ def test_a_failing_command_stops_the_bench_with_one_line(tmp_path):
     assert_one_line_error(result, "command `ingest`", "exit code 2", "broken.mcap")
 
 
+@pytest.mark.slow
 def test_bad_options_are_one_line_errors(tmp_path):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "session.mcap").write_bytes(b"")

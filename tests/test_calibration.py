@@ -101,6 +101,7 @@ def test_a_single_plane_or_a_small_cap_is_warned_or_refused():
         calibration.fit_sphere(small)
 
 
+@pytest.mark.slow
 def test_calibrate_shoulder_recovers_the_centre_from_a_20_s_movement(tmp_path):
     session, q = _movement(CENTER)
     bag = _calibration_bag(tmp_path / "cal.mcap", q)
@@ -127,6 +128,7 @@ def test_calibrate_shoulder_refuses_a_small_movement(tmp_path):
     assert_one_line_error(run_cli("calibrate", "shoulder", str(bag)), "small.mcap", "under 20 deg", "swing the arm further")
 
 
+@pytest.mark.slow
 def test_the_simulators_calibration_movement_gives_back_its_centre(tmp_path):
     """`pipeline simulate calibration` (20 s, default noise, a rosbag2 folder) -> within 5 mm; its
     12 deg movement is refused."""

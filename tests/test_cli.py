@@ -10,6 +10,7 @@ from pipeline.recording import Recording
 from conftest import assert_one_line_error, make_signal_recording, run_cli
 
 
+@pytest.mark.slow
 def test_info_json_interface(ingested):
     result = run_cli("info", str(ingested / "ABD01.mcap"), "--json")
     assert result.returncode == 0, result.stderr
@@ -40,6 +41,7 @@ def test_export_parquet_and_csv(ingested, tmp_path):
     assert csv["gu.x"].to_numpy() == pytest.approx(rec.read("/markers").values[:, 0, 0])
 
 
+@pytest.mark.slow
 def test_bad_options_are_one_line_errors(ingested, tmp_path):
     rec = str(ingested / "ABD01.mcap")
     assert_one_line_error(run_cli("export", rec, "--channel", "/q", "--out", str(tmp_path / "x.csv")), "no channel '/q'")
@@ -52,6 +54,7 @@ def test_bad_options_are_one_line_errors(ingested, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_run_without_recording_ingests_the_default_trial(tmp_path):
     env = {"PIPELINE_RECORDINGS": str(tmp_path / "recs")}
     result = run_cli("run", "--stage", "all", env=env)
@@ -63,6 +66,7 @@ def test_run_without_recording_ingests_the_default_trial(tmp_path):
     assert (tmp_path / "recs" / "ABD01.mcap").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_run_accepts_folders(tmp_path, ingested):
     for name in ("ABD01", "SHRUG01"):
         (tmp_path / f"{name}.mcap").write_bytes((ingested / f"{name}.mcap").read_bytes())
@@ -73,6 +77,7 @@ def test_run_accepts_folders(tmp_path, ingested):
     assert_one_line_error(run_cli("run", str(tmp_path / "empty-or-missing")), "no such recording")
 
 
+@pytest.mark.slow
 def test_run_names_the_missing_channel(tmp_path):
     make_signal_recording(tmp_path / "a.mcap")
     assert_one_line_error(run_cli("run", str(tmp_path / "a.mcap")), "needs channel /markers")

@@ -29,6 +29,7 @@ def project(tmp_path_factory) -> Path:
     return copy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("helper, stale", [
     ("pipeline/dsp.py", {"kinematics", "forces"}),  # the filters
     ("pipeline/robot/session.py", {"kinematics", "forces"}),  # the brace calibration

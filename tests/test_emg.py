@@ -46,6 +46,7 @@ def test_as_published_reads_shrug01_one_column_off():
     assert shifted["Infra"].iloc[0] == emg.EXP_COLUMNS.index("SA") and shifted["time"].iloc[0] == 0.0
 
 
+@pytest.mark.slow
 def test_table_one_against_the_published_values(tmp_path, all_trials):
     result = run_cli("validate", "emg", "--json", "--as-published", "--figures", str(tmp_path / "fig"),
                      "--recordings", str(all_trials))

@@ -90,6 +90,7 @@ def simulated(tmp_path_factory):
     return rec, folder / "abd.truth.parquet"
 
 
+@pytest.mark.slow
 def test_validate_estimators_ranks_the_three_by_delay_and_error(simulated):
     rec, truth = simulated
     result = run_cli("validate", "estimators", str(rec), "--truth", str(truth), "--json")

@@ -131,6 +131,7 @@ def test_dropped_marker_gives_continuous_q_and_flagged_residuals(tmp_path, inges
     assert np.isfinite(results["dropped"].read(kin.QDD).values).all()
 
 
+@pytest.mark.slow
 def test_reference_source_filters_the_published_ik(tmp_path, ingested):
     path = tmp_path / "ABD01.mcap"
     path.write_bytes((ingested / "ABD01.mcap").read_bytes())
@@ -164,6 +165,7 @@ def test_causal_method_reports_its_delay(tmp_path, ingested):
     assert float(rec.read(kin.QD).attrs["group_delay_s_at_1hz"]) > delay
 
 
+@pytest.mark.slow
 def test_bad_parameters_are_named(tmp_path, ingested):
     path = tmp_path / "ABD01.mcap"
     path.write_bytes((ingested / "ABD01.mcap").read_bytes())
@@ -175,6 +177,7 @@ def test_bad_parameters_are_named(tmp_path, ingested):
     assert Recording.open(path).provenance("kinematics") is None
 
 
+@pytest.mark.slow
 def test_validate_ik_all_trials_within_bounds(all_trials):
     result = run_cli("validate", "ik", "--json", "--recordings", str(all_trials))
     report = json.loads(result.stdout)
@@ -193,6 +196,7 @@ def test_validate_ik_all_trials_within_bounds(all_trials):
     assert report["pass"] and result.returncode == 0
 
 
+@pytest.mark.slow
 def test_bench_kinematics_reports_both_sides(tmp_path, ingested):
     result = run_cli("bench", "kinematics", "--trial", "ABD01", "--frames", "60", "--repeat", "1", "--json",
                      "--recordings", str(ingested))

@@ -263,6 +263,7 @@ def test_the_forces_use_the_sessions_arm():
         assert np.abs(by_torque - elbow_wrench(Session(), q, torques, "torque")).max() > 0.03
 
 
+@pytest.mark.slow
 def test_a_simulated_iiwa14_session_round_trips():
     """The simulator's iiwa 14 joints (encoder noise included) back through the kinematics stage's
     code: the truth angles within 0.1 deg in all four exercises, at the default shoulder

@@ -51,6 +51,7 @@ def _offline(path, settings=LIVE):
     return Recording.open(path)
 
 
+@pytest.mark.slow
 def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(session_recording, tmp_path):
     bag, ingested = session_recording
     out = tmp_path / "live.mcap"
@@ -111,6 +112,7 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(sessio
     assert ahead.mean() > 0.5 and np.nanmax(frames.column("prediction_error")[ahead]) < LiveParams().prediction_tol_rad
 
 
+@pytest.mark.slow
 def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     """The helper's core held (here the helper is stopped, SIGSTOP, for 100 frames): the loop
     builds each frame's matrices itself, once ``helper_deadline_ms`` has passed, and
@@ -217,6 +219,7 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
     assert np.isfinite(np.array([r[2] for r in rows])).all()
 
 
+@pytest.mark.slow
 def test_validate_live_reports_the_low_delay_estimators_lag(session_recording, tmp_path):
     bag, _ = session_recording
     out = tmp_path / "live.mcap"
@@ -235,6 +238,7 @@ def test_validate_live_reports_the_low_delay_estimators_lag(session_recording, t
     assert 0 < report["activation_mae"] < 0.02 and 0 < report["strain_mae_pct"] < 0.5
 
 
+@pytest.mark.slow
 def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_second(session_recording, tmp_path):
     _, rec_path = session_recording
     out = tmp_path / "killed.mcap"
@@ -273,6 +277,7 @@ def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_sec
     assert len(done.read("/robot/joint_position")) == len(joints)
 
 
+@pytest.mark.slow
 def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_recording, tmp_path):
     _, rec_path = session_recording
     out = tmp_path / "fast.mcap"
@@ -294,6 +299,7 @@ def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_reco
     assert summary.latency.max < 1000.0 * live.queue_s + 500
 
 
+@pytest.mark.slow
 def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recording):
     _, rec_path = session_recording
     src = Recording.open(rec_path)
@@ -317,6 +323,7 @@ def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recor
     assert len(silent) == 1 and len(resumed) == 1, events
 
 
+@pytest.mark.slow
 def test_bench_live_prints_the_interface_json(session_recording):
     _, rec_path = session_recording
     result = run_cli("bench", "live", "--source", f"replay:{rec_path}", "--duration", "2", "--json", "--no-baseline")
@@ -398,6 +405,7 @@ def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages(
     assert inbox.take(0.01, max_items=45) == []
 
 
+@pytest.mark.slow
 def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
     _, rec_path = session_recording
     assert_one_line_error(run_cli("live", "--source", "tcp:nowhere"), "--source", "replay:FILE")
@@ -422,6 +430,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_recording, tmp_path):
     """The robot side as rmw_zenoh would be: a publisher playing the session bag's CDR payloads on
     loopback; `pipeline live --source zenoh:` subscribes, records, and is stopped by SIGINT."""
@@ -481,6 +490,7 @@ def bags_by_rate(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_the_rate_is_recognised_from_the_stamps_and_checked_against_configuration(bags_by_rate):
     from pipeline.errors import PipelineError
     from pipeline.live import rate as stream_rate
@@ -522,6 +532,7 @@ def _bad_state_publisher(endpoint: str, payload: bytes, n: int, every_s: float, 
             time.sleep(every_s)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rate_hz", [100, 200])
 def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate, rate_hz, tmp_path):
     """A 100 or 200 Hz session over Zenoh (the stack's real payloads, LBRState fri-1) with no
@@ -596,6 +607,7 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     assert low - frame <= lag_s <= high + frame
 
 
+@pytest.mark.slow
 def test_bench_wakeups_measures_every_core():
     result = run_cli("bench", "wakeups", "--duration", "1", "--json")
     assert result.returncode == 0, result.stderr

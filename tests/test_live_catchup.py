@@ -58,6 +58,7 @@ def _held_once(hold_s: float):
     return on_status, held
 
 
+@pytest.mark.slow
 def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samples(session_bag, tmp_path,
                                                                                      joints_before_forces):
     reference = tmp_path / "reference.mcap"
@@ -95,6 +96,7 @@ def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samp
     assert np.median(diff) < 1e-6 and diff.max() < 1e-3
 
 
+@pytest.mark.slow
 def test_past_the_lag_budget_the_same_hold_skips_solves_and_counts_them(session_bag):
     on_status, held = _held_once(2 * HOLD_S)  # longer: with a small budget a host hold only adds skips
     summary = run_live(f"replay:{session_bag}", rate=1.0, live=LiveParams(max_lag_ms=20.0), on_status=on_status)
@@ -172,6 +174,7 @@ def test_host_holds_are_the_spans_every_core_was_held_with_the_frames_around_the
     assert [h["held_ms"] for h in bench.host_holds([], probes[1:], 5.0, 4.2)["host_holds"]] == [45.0, 30.0, 100.0]
 
 
+@pytest.mark.slow
 def test_bench_live_reports_the_host_holds_and_the_worst_frame_away_from_them(session_bag):
     result = run_cli("bench", "live", "--source", f"replay:{session_bag}", "--duration", "2", "--json",
                      "--no-baseline")

@@ -182,6 +182,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sigkill_during_a_write_leaves_the_previous_recording_intact(tmp_path):
     path = tmp_path / "r.mcap"
     make_signal_recording(path)

@@ -152,6 +152,7 @@ def test_stage_channels_and_an_infeasible_frame_is_recorded(reference_kinematics
     assert rec.read(rmr.RESERVES).names[-1] == "axial_rot_actuator"
 
 
+@pytest.mark.slow
 def test_validate_matlab_and_bench_interfaces(reference_kinematics, tmp_path):
     folder = reference_kinematics["FLX21"].path.parent
     result = run_cli("validate", "matlab", "--gh", "off", "--trial", "FLX21", "--json", "--recordings", str(folder))

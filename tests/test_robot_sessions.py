@@ -31,6 +31,7 @@ def _session(tmp_path, name, *extra, run_set=()):
     return rec, json.loads(report.stdout)
 
 
+@pytest.mark.slow
 def test_round_trip_without_noise_recovers_angles_and_forces(tmp_path):
     # Unfiltered: the route itself is exact (the default low-pass would also smooth the truth's
     # own first and last samples, where the simulator's rotational velocity is 0).
@@ -43,6 +44,7 @@ def test_round_trip_without_noise_recovers_angles_and_forces(tmp_path):
     assert json.loads(meta["simulation"])["exercise"] == "flexion"
 
 
+@pytest.mark.slow
 def test_round_trip_with_default_noise_stays_within_a_degree_and_a_newton(tmp_path):
     _, report = _session(tmp_path, "noisy")
     assert report["angle_error_deg_max"] < 1.0 and report["force_error_N_max"] < 1.0
@@ -78,6 +80,7 @@ JS = (messages.JOINT_STATE, messages.definition(messages.JOINT_STATE))
 WS = (messages.WRENCH_STAMPED, messages.definition(messages.WRENCH_STAMPED))
 
 
+@pytest.mark.slow
 def test_malformed_bags_are_rejected_with_one_line(tmp_path):
     js, ws = JS, WS
     times = [10**9 + i * 5_000_000 for i in range(100)]
@@ -114,6 +117,7 @@ def test_malformed_bags_are_rejected_with_one_line(tmp_path):
     assert not (out / "cut.mcap").exists()
 
 
+@pytest.mark.slow
 def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     """Static PE, SE, AR = 0, 90, 60 deg; a force along +Y (ground) on the elbow stepping 0, 20,
     50, 100, 200 N every 0.2 s, measured by the robot as the opposite wrench at its flange. From
@@ -161,6 +165,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     assert (a[1:] >= lower - 1e-6).all() and (a[1:] <= upper + 1e-6).all()
 
 
+@pytest.mark.slow
 def test_rosbag2_folders_of_both_lbr_state_branches_run_all_stages_and_report(tmp_path):
     """Bags as the stack records them (rosbag2 folders split every 1.5 s, fri-1 and fri-2, 100 Hz,
     the estimator's wrench): ingest, `run --stage all`, the forces from the external torques
@@ -197,6 +202,7 @@ def test_rosbag2_folders_of_both_lbr_state_branches_run_all_stages_and_report(tm
     assert_one_line_error(run_cli("report", "sessions", str(tmp_path / "bags")), "no processed robot recordings")
 
 
+@pytest.mark.slow
 def test_forces_default_to_the_external_torques_and_the_estimators_wrench_is_cut(tmp_path):
     """Without noise the default (external torques through J) is within 0.05 N; the driver's
     estimate on the wrench topic, forced, loses its 2 N dead-band and says so."""
@@ -211,6 +217,7 @@ def test_forces_default_to_the_external_torques_and_the_estimators_wrench_is_cut
     assert via_wrench["force_error_N_max"] > 1.0  # the dead-band's 2 N, less what the elbow frame spreads
 
 
+@pytest.mark.slow
 def test_bad_sessions_and_clock_edges_are_clear_errors(tmp_path):
     from pipeline.errors import PipelineError
     from pipeline.robot.session import Session
@@ -358,6 +365,7 @@ def test_robot_name_is_recognised_from_the_topics_and_wrong_joint_names_are_one_
         ros2.read_session(both, Session())
 
 
+@pytest.mark.slow
 def test_undecodable_messages_are_counted_and_warned_and_too_many_are_an_error(tmp_path):
     msgs = _stack_messages(300)
     from mcap_ros2._dynamic import serialize_dynamic
@@ -382,6 +390,7 @@ def test_undecodable_messages_are_counted_and_warned_and_too_many_are_an_error(t
                           "/lbr/state", "11 of 300 messages cannot be decoded", "more than 2%")
 
 
+@pytest.mark.slow
 def test_a_rate_unlike_the_configured_one_is_an_error(tmp_path):
     bag = _raw_bag(tmp_path / "fast.mcap", _stack_schemas(), _stack_messages(100, rate_hz=200.0))
     config = tmp_path / "s.toml"
@@ -392,6 +401,7 @@ def test_a_rate_unlike_the_configured_one_is_an_error(tmp_path):
     assert run_cli("ingest", "ros2", str(bag), "--config", str(config), "--out", str(tmp_path / "out")).returncode == 0
 
 
+@pytest.mark.slow
 def test_the_estimators_dead_band_is_recognised_and_warned_when_its_wrench_is_used(tmp_path):
     from pipeline.robot.session import Session
     from stages.forces import estimator_signature

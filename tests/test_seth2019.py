@@ -138,6 +138,7 @@ def test_unknown_trial_and_missing_choice(tmp_path):
     assert_one_line_error(run_cli("ingest", "seth2019", "--out", str(tmp_path)), "--trial", "--all")
 
 
+@pytest.mark.slow
 def test_ingest_all_writes_18_recordings_that_info_lists(tmp_path):
     out = tmp_path / "all"
     result = run_cli("ingest", "seth2019", "--all", "--out", str(out))

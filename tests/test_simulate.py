@@ -309,6 +309,7 @@ def test_a_calibration_movement_swings_the_elbow_on_a_sphere_about_the_given_cen
     assert json.loads(record["center_m"]) == list(center) and json.loads(record["exercise"]) == "calibration"
 
 
+@pytest.mark.slow
 def test_cli_writes_a_split_rosbag2_folder_of_another_robot_and_fri_branch(tmp_path):
     out = tmp_path / "flex14"
     result = run_cli("simulate", "session", "--exercise", "flexion", "--stiffness", "30", "--duration", "3",

@@ -45,6 +45,7 @@ def _synthetic(path, gh_deg, activation, rate_hz=100.0):
     return create(path, channels, meta, Provenance("ingest.test", "1", {}, "0" * 16, {}, {}))
 
 
+@pytest.mark.slow
 def test_abd01_writes_strain_and_map_channels(abd01):
     for topic in strain_stage.STAGE.writes + maps_stage.STAGE.writes:
         assert topic in abd01, topic

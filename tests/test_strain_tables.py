@@ -25,6 +25,7 @@ def tables(table_cache):
     return strain_tables.read(report["cache"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path_model", ["opensim", "repaired"])
 def test_table_equals_the_full_model_at_random_grid_points(tables, path_model):
     """Same path model on both sides: OpenSim's paths directly, or the repaired lengths fed to
@@ -89,6 +90,7 @@ def test_spline_path_model_is_exact_at_nodes(tables):
         assert np.abs(tables.lengths(poses, path_model) - tables.nodes(path_model)[i, j, k]).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_render_writes_a_labelled_png(tables, table_cache, tmp_path):
     out = tmp_path / "map.png"
     result = run_cli("maps", "render", "--ar", "0", "--activation", "0.3", "--element", "max", "--out", str(out),
@@ -103,6 +105,7 @@ def test_render_writes_a_labelled_png(tables, table_cache, tmp_path):
     assert_one_line_error(bad, "option --element")
 
 
+@pytest.mark.slow
 def test_wrap_census_finds_the_jumps_and_none_after_repair(tables):
     result = run_cli("maps", "wraps", "--json")
     assert result.returncode == 0, result.stderr

@@ -62,6 +62,7 @@ def live_session(tmp_path_factory):
     return bag, folder / "abd.truth.parquet", record
 
 
+@pytest.mark.slow
 def test_evaluate_in_memory_equals_run_stage_on_a_recording(live_session, tmp_path):
     _, _, record = live_session
     work = tmp_path / "work.mcap"
@@ -99,6 +100,7 @@ def test_evaluate_in_memory_equals_run_stage_on_a_recording(live_session, tmp_pa
         runner.evaluate({"/kinematics/q": tiny["/kinematics/q"]}, meta, [stages["strain"]])
 
 
+@pytest.mark.slow
 def test_validate_live_against_the_truth(live_session):
     bag, truth, record = live_session
     # The folder form: the bag's folder holds abd.truth.parquet for the recording abd.mcap.
@@ -136,6 +138,7 @@ def test_validate_live_against_the_truth(live_session):
     assert f"peak strain error {offline['strain_peak_error_pp']:.4f} pp" in offline_line
 
 
+@pytest.mark.slow
 def test_a_bad_truth_is_a_one_line_error_naming_the_file(live_session, tmp_path):
     bag, truth, record = live_session
     missing = tmp_path / "nothing.truth.parquet"

@@ -53,6 +53,7 @@ def rrd(processed_abd01):
     return path
 
 
+@pytest.mark.slow
 def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     rec = processed_abd01
     reader, ent = read_rrd(rrd)
@@ -104,6 +105,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     assert timelines == {"time", "frame"}
 
 
+@pytest.mark.slow
 def test_view_writes_the_file_and_exits(processed_abd01, tmp_path):
     out = tmp_path / "abd01.rrd"
     result = run_cli("view", str(processed_abd01.path), "--save", str(out), "--no-spawn", "--element", "TeresMinor")
@@ -181,6 +183,7 @@ def _watch_in_chromium(url: str, shot: Path, deadline: float, settle: bool = Tru
         driver.quit()
 
 
+@pytest.mark.slow
 @NEEDS_CHROMIUM
 def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
     web, grpc = _free_port(), _free_port()
@@ -228,6 +231,7 @@ def _rerun_processes_on(port: int, wait_s: float = 10.0) -> list[int]:
         time.sleep(0.5)
 
 
+@pytest.mark.slow
 def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_humerus(processed_abd01, tmp_path):
     from pipeline.channel import Channel
     from pipeline.recording import Provenance, Recording, append
@@ -295,6 +299,7 @@ def _scalars(batches):
     return list(frames), np.array([v[0] for v in values], dtype=float)
 
 
+@pytest.mark.slow
 def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, rrd, tmp_path):
     rec = processed_abd01
     _, off = read_rrd(rrd)
@@ -368,6 +373,7 @@ def _rows(ent) -> Counter:
     return rows
 
 
+@pytest.mark.slow
 def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processed_abd01, tmp_path):
     import threading
 
@@ -418,6 +424,7 @@ def test_live_view_rejects_bad_options(processed_abd01):
             rerun_view.LiveView(meta, **kwargs)
 
 
+@pytest.mark.slow
 @NEEDS_CHROMIUM
 def test_live_web_view_streams_to_the_browser(processed_abd01):
     rec = processed_abd01

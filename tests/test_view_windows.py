@@ -46,6 +46,7 @@ def _events(ent):
     return sorted(zip(frames, (t[0] for t in text)))
 
 
+@pytest.mark.slow
 def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_path, monkeypatch):
     rec = processed_abd01
     q = rec.read("/kinematics/q")
@@ -82,6 +83,7 @@ def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_p
     assert list(frames) == list(range(n))
 
 
+@pytest.mark.slow
 def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_abd01, tmp_path, monkeypatch):
     from pipeline.channel import Channel
     from pipeline.recording import Provenance, Recording, append
@@ -117,6 +119,7 @@ def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_
     assert _rows(ent_many) == _rows(ent_one)
 
 
+@pytest.mark.slow
 def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over(processed_abd01):
     from pipeline import data
 

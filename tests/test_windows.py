@@ -48,6 +48,7 @@ def _run(path, *options):
     return Recording.open(path)
 
 
+@pytest.mark.slow
 def test_a_session_in_windows_equals_it_whole(session, tmp_path):
     whole, windowed = tmp_path / "whole.mcap", tmp_path / "windowed.mcap"
     shutil.copy(session, whole)
@@ -60,6 +61,7 @@ def test_a_session_in_windows_equals_it_whole(session, tmp_path):
     assert len(b.read("/maps/strain")) == 161  # the 20 Hz cadence counts from the session's start
 
 
+@pytest.mark.slow
 def test_abd01_in_windows_equals_it_whole(processed_abd01, ingested, tmp_path):
     path = tmp_path / "ABD01.mcap"
     shutil.copy(ingested / "ABD01.mcap", path)
@@ -68,6 +70,7 @@ def test_abd01_in_windows_equals_it_whole(processed_abd01, ingested, tmp_path):
     assert assert_same_channels(processed_abd01, windowed) == len(windowed.topics)
 
 
+@pytest.mark.slow
 def test_a_kill_in_the_middle_of_a_windowed_stage_leaves_the_recording_intact(session, tmp_path):
     path = tmp_path / "rec.mcap"
     shutil.copy(session, path)
