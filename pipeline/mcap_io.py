@@ -143,16 +143,19 @@ class FileReader:
         payload = body[40 + clen:40 + clen + size]
         if len(payload) != size:
             raise McapError("chunk cut short")
-        if compression == "zstd":
-            records = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
-        elif compression == "":
-            records = payload
-        elif compression == "lz4":
-            import lz4.frame
+        try:
+            if compression == "zstd":
+                records = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
+            elif compression == "":
+                records = payload
+            elif compression == "lz4":
+                import lz4.frame
 
-            records = lz4.frame.decompress(payload)
-        else:
-            raise McapError(f"unknown chunk compression {compression!r}")
+                records = lz4.frame.decompress(payload)
+            else:
+                raise McapError(f"unknown chunk compression {compression!r}")
+        except (zstandard.ZstdError, RuntimeError) as exc:  # lz4 raises RuntimeError
+            raise McapError(f"chunk at offset {idx.chunk_start_offset} does not decompress ({exc})") from None
         if len(records) != usize or (crc and zlib.crc32(records) != crc):
             raise McapError("chunk fails its CRC check")
         return parse_messages(records, channel_id)

@@ -297,3 +297,15 @@ def test_a_channel_altered_outside_the_pipeline_is_refused(tmp_path):
     assert rec.read("/signal", 0, 50_000_000).values.shape == (5, 2)  # a window is not checked whole
     with pytest.raises(PipelineError, match="edited.mcap: channel /signal: content differs from its stored digest"):
         rec.read("/signal")
+
+
+def test_a_damaged_compressed_chunk_is_a_one_line_error(tmp_path):
+    make_signal_recording(tmp_path / "r.mcap", n=3000)
+    data = bytearray((tmp_path / "r.mcap").read_bytes())
+    with open(tmp_path / "r.mcap", "rb") as f:
+        [chunk] = make_reader(f).get_summary().chunk_indexes
+    data[chunk.chunk_start_offset + chunk.chunk_length - chunk.compressed_size + 20] ^= 0xFF  # inside the zstd frame
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    result = run_cli("export", str(tmp_path / "bad.mcap"), "--channel", "/signal", "--out", str(tmp_path / "s.csv"))
+    assert_one_line_error(result, "bad.mcap", "/signal", "does not decompress")
+    assert not (tmp_path / "s.csv").exists()
