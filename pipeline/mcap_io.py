@@ -66,8 +66,8 @@ class ChunkRef:
 class FileReader:
     """An MCAP file opened through its summary: schemas, channels, chunk indexes, metadata."""
 
-    def __init__(self, stream: BinaryIO, name: str):
-        self.stream, self.name = stream, name
+    def __init__(self, stream: BinaryIO):
+        self.stream = stream
         stream.seek(0)
         reader = SeekingReader(stream, validate_crcs=True)
         summary = reader.get_summary()

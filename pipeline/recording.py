@@ -282,7 +282,7 @@ class Recording:
         """The recording through its summary, or None when the file has no usable summary or
         shares chunks between channels (an earlier version's layout: read whole)."""
         try:
-            reader = FileReader(stream, str(path))
+            reader = FileReader(stream)
         except (McapError, EOFError, struct.error, ValueError, KeyError, IndexError):
             return None
         if any(len(c.channels) > 1 for c in reader.chunks):

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-
-import numpy as np
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
@@ -155,17 +153,6 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
                    k == 0, k == n - 1, clock.start_ns) for k in range(n)]
 
 
-def _trim(ch: Channel, window: Window) -> Channel:
-    """A window's output without what the stage computed beyond the window."""
-    t = ch.log_time_ns
-    keep = t >= window.start_ns if not window.first else np.ones(len(t), bool)
-    if window.end_ns is not None:
-        keep &= t < window.end_ns
-    if keep.all():
-        return ch
-    return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
-
-
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
               warnings: list[str] | None = None, window_s: float | None = None) -> Recording:
     """Run one stage on a recording and append its outputs; returns the new snapshot. The
@@ -200,7 +187,7 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
                 channels = {t: rec.read(t, start, end) for t in present}
                 step = _window_progress(progress, w.index, len(spans))
                 outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state)
-                writer.add([_trim(outputs[t], w) for t in stage.writes])
+                writer.add([w.own(outputs[t]) for t in stage.writes])  # what it computed beyond the window is dropped
                 del channels, outputs
         return writer.commit(prov)
 

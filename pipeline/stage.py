@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
+
 from . import codeversion
 from .channel import Channel
 from .errors import PipelineError
@@ -77,6 +79,17 @@ class Window:
     last: bool
     origin_ns: int
 
+    def own(self, ch: Channel) -> Channel:
+        """The channel's messages that belong to this window (the first window also takes what
+        comes before the clock's start, the last what comes after its end), without the context."""
+        t = ch.log_time_ns
+        keep = np.ones(len(t), bool) if self.first else t >= self.start_ns
+        if self.end_ns is not None:
+            keep &= t < self.end_ns
+        if keep.all():
+            return ch
+        return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
+
 
 class StageContext:
     """What a running stage may see: its input channels, the recording's metadata, progress;
@@ -93,6 +106,12 @@ class StageContext:
         self.warnings: list[str] = []
         self.window = window
         self.state: dict = state if state is not None else {}
+
+    def own(self, topic: str) -> Channel:
+        """An input channel's messages in the window being computed, without the context (the
+        whole channel when the stage runs whole)."""
+        ch = self.channels[topic]
+        return ch if self.window is None else self.window.own(ch)
 
     def progress(self, done: int, total: int) -> None:
         """Report ``done`` of ``total`` units of work (frames, usually)."""

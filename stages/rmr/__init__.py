@@ -249,7 +249,9 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    q_ch, qd_ch, qdd_ch = (_in_window(ctx, t) for t in (Q, QD, QDD))
+    # The window's own frames: the runner adds context either side, which the wrench's
+    # interpolation needs and the frame loop must not solve twice.
+    q_ch, qd_ch, qdd_ch = (ctx.own(t) for t in (Q, QD, QDD))
     # One frame loop for the session: a window continues from the last solved frame of the one before.
     loop = ctx.state.get("loop") or RmrFrameLoop(ctx.meta, p)
     ctx.state["loop"] = loop
@@ -288,19 +290,6 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
                         ("code", "count", "ms", "ms", "count"), t_ns, status,
                         {**common, "status_codes": json.dumps(STATUS_NAMES)}),
     }
-
-
-def _in_window(ctx: StageContext, topic: str) -> Channel:
-    """The window's own frames of a kinematics channel (the runner adds context either side,
-    which the wrench's interpolation needs and the frame loop must not solve twice)."""
-    ch, w = ctx.channels[topic], ctx.window
-    if w is None:
-        return ch
-    t = ch.log_time_ns
-    keep = np.ones(len(t), bool) if w.first else t >= w.start_ns
-    if w.end_ns is not None:
-        keep &= t < w.end_ns
-    return ch if keep.all() else Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
 
 
 STAGE = Stage(
