@@ -18,6 +18,14 @@ from typing import Iterator
 BLAS_THREADS = "OPENBLAS_NUM_THREADS"
 
 
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def context():
     return mp.get_context("spawn")
 

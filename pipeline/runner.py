@@ -145,12 +145,10 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
     clock = rec.info(spec.clock or stage.reads[0])
     if not clock.count:
         return [Window(0, None, 0, True, True, 0)]
-    length = int(round((seconds or spec.seconds) * 1e9))
-    if length <= 0:
+    seconds = seconds or spec.seconds
+    if not seconds > 0:
         raise PipelineError(f"stage {stage.name}: window length {seconds} s must be positive")
-    n = (clock.end_ns - clock.start_ns) // length + 1
-    return [Window(clock.start_ns + k * length, None if k == n - 1 else clock.start_ns + (k + 1) * length, k,
-                   k == 0, k == n - 1, clock.start_ns) for k in range(n)]
+    return Window.split(clock.start_ns, clock.end_ns, seconds)
 
 
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,

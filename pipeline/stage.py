@@ -79,6 +79,17 @@ class Window:
     last: bool
     origin_ns: int
 
+    @classmethod
+    def split(cls, start_ns: int, end_ns: int, seconds: float) -> list["Window"]:
+        """Consecutive windows of ``seconds`` over a clock whose frames span ``[start_ns,
+        end_ns]``, from its first frame (the last window open at the end)."""
+        length = int(round(seconds * 1e9))
+        if length <= 0:
+            raise PipelineError(f"window length {seconds} s must be positive")
+        n = (end_ns - start_ns) // length + 1
+        return [cls(start_ns + k * length, None if k == n - 1 else start_ns + (k + 1) * length, k, k == 0, k == n - 1,
+                    start_ns) for k in range(n)]
+
     def own(self, ch: Channel) -> Channel:
         """The channel's messages that belong to this window (the first window also takes what
         comes before the clock's start, the last what comes after its end), without the context."""

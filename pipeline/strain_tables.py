@@ -272,7 +272,7 @@ def opensim_lengths(path: Path, poses_deg: np.ndarray, progress: Callable[[int, 
     poses = np.asarray(poses_deg, dtype=np.float64)
     chunks = [poses[i:i + chunk] for i in range(0, len(poses), chunk)]
     if workers is None:
-        workers = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1), 4)
+        workers = min(processes.cores(), 4)
     out = []
     if workers <= 1 or len(chunks) <= 1:
         lengths = PathLengths(path)

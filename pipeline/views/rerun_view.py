@@ -47,9 +47,10 @@ from typing import Mapping
 
 import numpy as np
 
-from .. import data, model
+from .. import data, model, processes
 from ..channel import Channel
 from ..errors import PipelineError
+from ..stage import Window
 from ..recording import Recording
 from ..strain_tables import GH_COORDINATES, RC_ELEMENTS, Grid
 
@@ -312,7 +313,7 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
     topics = [t for t in BATCH_TOPICS if t in recording]
     windows = _windows(recording, WINDOW_S)
     scene = _Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
-    sampler = _SceneSampler(scene, min(MAX_SCENE_WORKERS, _cores() - 1) if len(windows) > 1 else 0)
+    sampler = _SceneSampler(scene, min(MAX_SCENE_WORKERS, processes.cores() - 1) if len(windows) > 1 else 0)
     try:
         # The first window's scene is under way while the first pass reads the session.
         ahead = [_read_window(recording, ["/kinematics/q"], *windows[0])["/kinematics/q"]]
@@ -364,13 +365,6 @@ def write_rrd(recording: Recording, out: Path | None = None, element: str | None
     return ViewSummary(out, frame, maps, events, element)
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def _windows(recording: Recording, window_s: float) -> list[tuple[int | None, int | None]]:
     """The [start, end) bounds (ns; None: open) of the windows of a view: ``window_s`` of the
     kinematics' clock each from its first frame, the first window open at the start and the last
@@ -378,10 +372,7 @@ def _windows(recording: Recording, window_s: float) -> list[tuple[int | None, in
     info = recording.info("/kinematics/q")
     if not info.count:
         return [(None, None)]
-    step = max(1, int(round(window_s * 1e9)))
-    n = max(1, math.ceil((info.end_ns - info.start_ns + 1) / step))
-    cuts = [info.start_ns + i * step for i in range(1, n)]
-    return list(zip([None, *cuts], [*cuts, None]))
+    return [(None if w.first else w.start_ns, w.end_ns) for w in Window.split(info.start_ns, info.end_ns, window_s)]
 
 
 def _read_window(recording: Recording, topics, start: int | None, end: int | None) -> dict[str, Channel]:
@@ -609,9 +600,10 @@ class _Worker:
         self.idle = False  # ready for a job: set once its model is loaded, and after each result
         self.job: _Job | None = None
         root = str(Path(__file__).resolve().parents[2])  # the folder that holds the pipeline package
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])]))
-        self.proc = subprocess.Popen([sys.executable, "-c", "from pipeline.views.rerun_view import _worker_main; _worker_main()"],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        with processes.single_threaded_blas():  # as every helper: its BLAS must not spin threads
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])]))
+            self.proc = subprocess.Popen([sys.executable, "-c", "from pipeline.views.rerun_view import _worker_main; _worker_main()"],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         try:
             pickle.dump((str(sampler.scene.model_file), sampler.scene.sha), self.proc.stdin)
             self.proc.stdin.flush()

@@ -14,7 +14,6 @@ per model file.
 from __future__ import annotations
 
 import atexit
-import os
 import time
 from pathlib import Path
 from typing import Iterator
@@ -28,7 +27,7 @@ LOOKAHEAD_PER_WORKER = 4
 
 
 def default_workers() -> int:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = processes.cores()
     return max(cores - 1, 1) if cores >= 2 else 0
 
 
