@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections import Counter
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -20,6 +21,10 @@ ROTATOR_CUFF = ("Infraspinatus_I", "Infraspinatus_S", "Subscapularis_S", "Subsca
                 "Supraspinatus_P", "Supraspinatus_A", "TeresMinor")
 GLENOHUMERAL = ("plane_elv", "shoulder_elv", "axial_rot")
 MODEL_2KG = "model/TSM_subject_2kgWeight.osim"
+
+# How many times each (variant, model digest) was built in this process: a run must build each
+# once (tests hold it to that); the frame loop and the stages never rebuild one.
+LOADS: Counter = Counter()
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,7 @@ def _opensim():
 @cache
 def _load(path: str, digest: str):
     osim = _opensim()
+    LOADS["model", digest] += 1
     try:
         model = osim.Model(path)
         state = model.initSystem()
@@ -91,7 +97,9 @@ def load(path: str | os.PathLike, expected_sha256: str | None = None):
 def load_private(path: str | os.PathLike):
     """A new, unshared OpenSim model (for tools that re-initialise or edit it, e.g. the IK tool
     run as a benchmark baseline)."""
-    return _opensim().Model(_checked(path)[0])
+    path, digest = _checked(path)
+    LOADS["private", digest] += 1
+    return _opensim().Model(path)
 
 
 @cache
@@ -120,6 +128,7 @@ def info(path: str | os.PathLike) -> ModelInfo:
 @cache
 def _rmr_model(path: str, digest: str):
     osim = _opensim()
+    LOADS["rmr", digest] += 1
     model = osim.Model(path)
     muscles = model.getMuscles()
     for i in range(muscles.getSize()):
@@ -160,8 +169,15 @@ class StrainModel:
 
 
 def load_for_strain(path: str | os.PathLike, expected_sha256: str | None = None) -> StrainModel:
+    """The model prepared for tendon strain (one per file, kept for the process)."""
+    return _strain_model(*_checked(path, expected_sha256))
+
+
+@cache
+def _strain_model(path: str, digest: str) -> StrainModel:
     osim = _opensim()
-    mdl = osim.Model(_checked(path, expected_sha256)[0])
+    LOADS["strain", digest] += 1
+    mdl = osim.Model(path)
     muscles = mdl.getMuscles()
     for name in ROTATOR_CUFF:
         muscle = muscles.get(name)
@@ -178,9 +194,16 @@ def load_rotator_cuff_sliders(path: str | os.PathLike, expected_sha256: str | No
     musculotendon length (m): the same Millard muscle (a clone: every parameter and curve) with
     its path replaced by a straight line from ground to the slider body. OpenSim's equilibrium
     on it gives the full model's tendon strain for a given l_MT and activation, bit for bit
-    (measured on 200 poses x 8 elements), at a tenth of the cost and with no wrapping."""
+    (measured on 200 poses x 8 elements), at a tenth of the cost and with no wrapping. One per
+    file, kept for the process."""
+    return _sliders(*_checked(path, expected_sha256))
+
+
+@cache
+def _sliders(path: str, digest: str) -> StrainModel:
     osim = _opensim()
-    full = osim.Model(_checked(path, expected_sha256)[0])
+    LOADS["sliders", digest] += 1
+    full = osim.Model(path)
     sm = osim.Model()
     sm.setName("rotator_cuff_sliders")
     sm.setGravity(osim.Vec3(0))

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+from collections import Counter
 import hashlib
 import io
 import json
@@ -48,8 +49,13 @@ from mcap.stream_reader import StreamReader
 from . import encoding
 from .channel import Channel, _quantise, _spec, digest_bytes
 from .errors import PipelineError
+from .provenance import Provenance  # noqa: F401  (re-exported: what a commit records)
 from . import mcap_io
 from .mcap_io import MAGIC, ChunkRef, FileReader, FileWriter
+
+# How many times each topic was decoded in this process (whole or a window): one `pipeline run`
+# decodes each channel once (tests count it).
+DECODES: Counter = Counter()
 
 # zstd, measured on a 160 s session at 100 Hz: float64 frames compress alike at levels 3 and 9
 # (their low mantissa bits are noise); strain maps (integers) take 13.4 MB in 16 MB chunks at
@@ -96,39 +102,6 @@ class ChannelInfo:
     @property
     def names(self) -> list[str]:
         return json.loads(self.metadata.get("names", "[]"))
-
-
-@dataclass(frozen=True)
-class Provenance:
-    """Why a stage's channels are what they are."""
-
-    stage: str
-    code_version: str
-    params: Mapping[str, object]
-    params_digest: str
-    inputs: Mapping[str, str]  # topic (or "@recording") -> digest
-    outputs: Mapping[str, str]  # topic -> digest
-
-    def to_record(self) -> dict[str, str]:
-        return {
-            "stage": self.stage,
-            "code_version": self.code_version,
-            "params": json.dumps(self.params, sort_keys=True),
-            "params_digest": self.params_digest,
-            "inputs": json.dumps(dict(self.inputs), sort_keys=True),
-            "outputs": json.dumps(dict(self.outputs), sort_keys=True),
-        }
-
-    @classmethod
-    def from_record(cls, data: Mapping[str, str]) -> "Provenance":
-        return cls(
-            stage=data["stage"],
-            code_version=data["code_version"],
-            params=json.loads(data["params"]),
-            params_digest=data["params_digest"],
-            inputs=json.loads(data["inputs"]),
-            outputs=json.loads(data["outputs"]),
-        )
 
 
 # --- digests -------------------------------------------------------------------------------
@@ -424,6 +397,7 @@ class Recording:
         channel is also checked against the digest stored when it was written."""
         info = self.info(topic)
         e = self._entries[topic]
+        DECODES[topic] += 1
         try:
             times, data = self._source.messages(e.channel_id, start_ns, end_ns)
         except (McapError, EOFError, struct.error, ValueError) as exc:

@@ -1,15 +1,24 @@
-"""Derived data a stage needs besides channels, provided by the runner (never opened by a stage).
+"""What a stage needs besides channels, provided by the runner: a stage opens nothing.
 
 A resource is named by a stage (``Stage.resources``) and is a pure function of the recording's
-metadata: its ``key`` says which version a stage used (it goes into the stage's provenance, so a
-rebuilt resource makes the stage stale) and ``provide`` returns the object, building and caching
-it when needed.
+metadata. Its ``key`` says which version a stage used, from content (the model file's digest),
+and goes into the stage's provenance, so a stage is stale when its model changes; ``provide``
+returns the object, built once per process (:mod:`pipeline.model` keeps each prepared model).
 
+- ``model``: :class:`LoadedModel` of the recording's model (shared: do not change its topology).
+- ``rmr_model``: the model prepared for the muscle-redundancy solve (:func:`pipeline.model.load_for_rmr`).
+- ``strain_model``: the model prepared for tendon strain (:func:`pipeline.model.load_for_strain`).
+- ``strain_sliders``: the rotator-cuff sliders (:func:`pipeline.model.load_rotator_cuff_sliders`).
 - ``strain_tables``: :class:`pipeline.strain_tables.StrainTables` of the recording's model.
+
+Every :class:`LoadedModel` names its ``file`` and ``sha256`` so that worker processes can build
+the same model for themselves (:mod:`pipeline.workers`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from . import data, model
@@ -18,15 +27,37 @@ from .errors import PipelineError
 Progress = Callable[[str, int, int], None]
 
 
-def _model_file(meta: Mapping[str, str]):
+@dataclass(frozen=True)
+class LoadedModel:
+    """A model as a stage gets it: the OpenSim objects and where they came from."""
+
+    file: Path
+    sha256: str
+    info: model.ModelInfo
+    model: Any  # opensim.Model (or StrainModel for the strain variants)
+    state: Any  # its default opensim.State (None for the strain variants)
+
+
+def _model_file(meta: Mapping[str, str]) -> Path:
     return data.path(meta["model_file"])
+
+
+def _sha(meta: Mapping[str, str]) -> str:
+    return meta.get("model_sha256") or model.sha256_file(_model_file(meta))
+
+
+def _loaded(loader: Callable[[Path, str], tuple[Any, Any]]) -> Callable[[Mapping[str, str], Progress | None], LoadedModel]:
+    def provide(meta: Mapping[str, str], progress: Progress | None) -> LoadedModel:
+        path, sha = _model_file(meta), _sha(meta)
+        mdl, state = loader(path, sha)
+        return LoadedModel(path, sha, model.info(path), mdl, state)
+    return provide
 
 
 def _strain_tables_key(meta: Mapping[str, str]) -> str:
     from . import strain_tables
 
-    sha = meta.get("model_sha256") or model.sha256_file(_model_file(meta))
-    return strain_tables.cache_key(sha, strain_tables.Grid())
+    return strain_tables.cache_key(_sha(meta), strain_tables.Grid())
 
 
 def _strain_tables(meta: Mapping[str, str], progress: Progress | None) -> Any:
@@ -38,7 +69,21 @@ def _strain_tables(meta: Mapping[str, str], progress: Progress | None) -> Any:
     return tables
 
 
-_REGISTRY = {"strain_tables": (_strain_tables_key, _strain_tables)}
+def _model_key(variant: str) -> Callable[[Mapping[str, str]], str]:
+    return lambda meta: f"{variant}:{_sha(meta)}"
+
+
+_REGISTRY: dict[str, tuple[Callable[[Mapping[str, str]], str], Callable[[Mapping[str, str], Progress | None], Any]]] = {
+    "model": (_model_key("model"), _loaded(lambda p, sha: model.load(p, sha))),
+    "rmr_model": (_model_key("rmr"), _loaded(lambda p, sha: model.load_for_rmr(p, sha))),
+    "strain_model": (_model_key("strain"), _loaded(lambda p, sha: (model.load_for_strain(p, sha), None))),
+    "strain_sliders": (_model_key("sliders"), _loaded(lambda p, sha: (model.load_rotator_cuff_sliders(p, sha), None))),
+    "strain_tables": (_strain_tables_key, _strain_tables),
+}
+
+
+def known() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
 
 
 def _entry(name: str):

@@ -15,11 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
+import numpy as np
+
+from . import provenance
 from . import resources as stage_resources
 from .channel import Channel
 from .errors import PipelineError
 from .recording import Provenance, Recording, stage_writer
-from .stage import Stage, StageContext, Window, params_dict, params_digest
+from .stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
 
 ALL = "all"
 
@@ -74,7 +77,50 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
     return [s for s in ordered if s.name in needed]
 
 
-def input_digests(rec: Recording, stage: Stage) -> dict[str, str]:
+class Decoded:
+    """The channels decoded in one run, by content digest: each is decoded once, whole, and
+    windows are cut from it, as long as they fit in ``budget_bytes`` (beyond it a channel is read
+    window by window from the file, so memory stays bounded on long sessions)."""
+
+    def __init__(self, budget_bytes: int = 1 << 30):
+        self.budget = budget_bytes
+        self._have: dict[tuple[str, str], Channel] = {}
+        self._bytes = 0
+
+    def read(self, rec: Recording, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
+        info = rec.info(topic)
+        key = (topic, info.digest)
+        ch = self._have.get(key)
+        if ch is None:
+            size = _estimate_bytes(info)
+            if self._bytes + size > self.budget:
+                return rec.read(topic, start_ns, end_ns)
+            ch = self._have[key] = rec.read(topic)
+            self._bytes += size
+        return ch if start_ns is None and end_ns is None else _cut(ch, start_ns, end_ns)
+
+
+def _estimate_bytes(info) -> int:
+    per_value = 8 * (3 if info.schema == "pipeline.MarkerPositions" else 1)
+    if info.schema in ("pipeline.StrainMap", "pipeline.PoseMask"):
+        per_value *= 46 * 37  # a strain map's layer
+    return info.count * (8 + per_value * max(len(info.names), 1))
+
+
+def _cut(ch: Channel, start_ns: int | None, end_ns: int | None) -> Channel:
+    """The messages of ``ch`` timed in ``[start_ns, end_ns)`` (what ``Recording.read`` gives)."""
+    t = ch.log_time_ns
+    keep = np.ones(len(t), bool)
+    if start_ns is not None:
+        keep &= t >= start_ns
+    if end_ns is not None:
+        keep &= t < end_ns
+    if keep.all():
+        return ch
+    return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
+
+
+def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
     digests = {"@recording": rec.metadata_digest()}
     for topic in stage.reads:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing
@@ -88,6 +134,10 @@ def input_digests(rec: Recording, stage: Stage) -> dict[str, str]:
 def staleness(rec: Recording, stage: Stage) -> str:
     """Why the stage must run on this recording, or "" when it is fresh."""
     prov = rec.provenance(stage.name)
+    return _provenance_differs(rec, stage, prov) or _outputs_differ(rec, stage, prov)
+
+
+def _provenance_differs(rec: Recording, stage: Stage | Sink, prov: Provenance | None) -> str:
     if prov is None:
         return "never run"
     if prov.code_version != stage.code_version:
@@ -98,6 +148,12 @@ def staleness(rec: Recording, stage: Stage) -> str:
     changed = sorted(t for t in set(current) | set(prov.inputs) if current.get(t) != prov.inputs.get(t))
     if changed:
         return "input changed: " + ", ".join(changed)
+    return ""
+
+
+def _outputs_differ(rec: Recording, stage: Stage, prov: Provenance | None) -> str:
+    if prov is None:
+        return "never run"
     for topic, digest in prov.outputs.items():
         if topic not in rec:
             return f"output {topic} missing"
@@ -152,7 +208,8 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
 
 
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
-              warnings: list[str] | None = None, window_s: float | None = None) -> Recording:
+              warnings: list[str] | None = None, window_s: float | None = None,
+              decoded: Decoded | None = None) -> Recording:
     """Run one stage on a recording and append its outputs; returns the new snapshot. The
     stage's warnings (``ctx.warn``) are added to ``warnings`` when given. A windowed stage runs
     window by window (``window_s`` overrides its window length), its output streamed into the
@@ -170,9 +227,10 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
         outputs={},
     )
     present = [t for t in stage.inputs if t in rec]
+    decoded = decoded or Decoded(0)
     with stage_writer(rec, stage.name) as writer:
         if stage.windows is None:
-            outputs = _apply(stage, {t: rec.read(t) for t in present}, rec.recording_metadata, progress, warnings)
+            outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings)
             writer.add([outputs[t] for t in stage.writes])
         else:
             provided = _resources(stage, rec.recording_metadata, progress)
@@ -182,7 +240,7 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
             for w in spans:
                 start = None if w.first else w.start_ns - context
                 end = None if w.end_ns is None else w.end_ns + context
-                channels = {t: rec.read(t, start, end) for t in present}
+                channels = {t: decoded.read(rec, t, start, end) for t in present}
                 step = _window_progress(progress, w.index, len(spans))
                 outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state)
                 writer.add([w.own(outputs[t]) for t in stage.writes])  # what it computed beyond the window is dropped
@@ -218,6 +276,7 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     (``window_s``: the windowed stages' window length instead of their own)."""
     rec = Recording.open(recording)
     results = []
+    decoded = Decoded()
     for stage in stages:
         if stage.applies_when and not any(t in rec for t in stage.applies_when):
             results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
@@ -228,9 +287,42 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
             continue
         t0 = time.perf_counter()
         warnings: list[str] = []
-        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s)
+        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
         results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
+
+
+def sink_staleness(rec: Recording, sink: Sink, out: Path) -> str:
+    """Why the sink's file must be written again, or "" when it is fresh (its provenance, kept
+    beside it, matches; the file is there and is what that provenance says was written)."""
+    if not out.exists():
+        return "never written"
+    prov = provenance.read_sidecar(out)
+    reason = _provenance_differs(rec, sink, prov)
+    if reason:
+        return reason
+    assert prov is not None
+    if prov.outputs.get(out.name) != provenance.file_digest(out):
+        return f"{out.name} altered"
+    return ""
+
+
+def run_sink(rec: Recording, sink: Sink, out: Path, progress: Callable[[int, int], None] | None = None,
+             decoded: Decoded | None = None) -> tuple[StageResult, object]:
+    """Write the sink's file for a recording and its provenance beside it; returns the result
+    and the sink's own summary."""
+    t0 = time.perf_counter()
+    inputs = input_digests(rec, sink)
+    decoded = decoded or Decoded()
+    provided = _resources(sink, rec.recording_metadata, progress)
+    present = tuple(t for t in sink.inputs if t in rec)
+    ctx = SinkContext(lambda t, a, b: decoded.read(rec, t, a, b), rec.info, present, rec.recording_metadata,
+                      rec.path, rec.metadata_digest(), provided, progress)
+    summary = sink.write(ctx, sink.params, out)
+    prov = Provenance(sink.name, sink.code_version, params_dict(sink.params), params_digest(sink), inputs,
+                      {out.name: provenance.file_digest(out)})
+    provenance.write_sidecar(out, prov)
+    return StageResult(rec.path, sink.name, "ran", time.perf_counter() - t0, f"wrote {out.name}"), summary
 
 
 def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[Stage]:

@@ -37,13 +37,14 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import codeversion
+from . import codeversion, provenance
 from .channel import Channel
 from .errors import PipelineError
+from .provenance import params_dict
 
 
 @dataclass(frozen=True)
@@ -234,13 +235,8 @@ def _source_digest(run: Callable) -> str:
     return hashlib.sha256(source.encode()).hexdigest()[:16]
 
 
-def params_dict(params: Any) -> dict[str, Any]:
-    return json.loads(json.dumps(dataclasses.asdict(params), sort_keys=True, default=str))
-
-
 def params_digest(stage: Stage) -> str:
-    text = json.dumps({"stage": stage.name, "params": params_dict(stage.params)}, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return provenance.params_digest(stage.name, params_dict(stage.params))
 
 
 def _parse_value(stage: str, key: str, text: str, current: Any) -> Any:
@@ -265,3 +261,66 @@ def _parse_value(stage: str, key: str, text: str, current: Any) -> Any:
     except ValueError:
         raise PipelineError(f"{where}: expected a {type(current).__name__}") from None
     raise PipelineError(f"{where}: parameters of type {type(current).__name__} cannot be set from the command line")
+
+
+class SinkContext:
+    """What a running sink may see: the recording's channels, read through the runner (each
+    decoded once per run), its metadata and the resources it declared."""
+
+    def __init__(self, read: Callable[[str, int | None, int | None], Channel], info: Callable[[str], Any],
+                 topics: Sequence[str], meta: Mapping[str, str], recording_path: Path,
+                 metadata_digest: str, resources: Mapping[str, Any] | None = None,
+                 progress: Callable[[int, int], None] | None = None):
+        self._read = read
+        self.info = info  # topic -> the recording's ChannelInfo (count, start_ns, end_ns, ...)
+        self.topics = tuple(topics)  # the declared inputs present in the recording
+        self.meta = meta
+        self.recording_path = recording_path  # for names shown to the user, never opened by the sink
+        self.metadata_digest = metadata_digest
+        self.resources = resources or {}
+        self._progress = progress or (lambda done, total: None)
+
+    def read(self, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
+        """A declared input channel, or its messages in ``[start_ns, end_ns)``."""
+        if topic not in self.topics:
+            raise PipelineError(f"sink reads channel {topic}, which it did not declare or the recording lacks")
+        return self._read(topic, start_ns, end_ns)
+
+    def progress(self, done: int, total: int) -> None:
+        self._progress(done, total)
+
+
+@dataclass(frozen=True)
+class Sink:
+    """A view of a recording written to a file (the Rerun view): like a stage it declares what
+    it reads and its parameters, and its provenance decides whether the file is fresh; unlike a
+    stage it appends nothing to the recording.
+
+    ``write(ctx, params, out)`` writes ``out`` (atomically) and returns a summary for the user.
+    ``requires``: the topic whose absence makes the sink not apply (nothing to view).
+    """
+
+    name: str
+    reads: tuple[str, ...]
+    params: Any
+    write: Callable[[SinkContext, Any, Path], Any]
+    optional_reads: tuple[str, ...] = ()
+    resources: tuple[str, ...] = ()
+    requires: str = ""
+    version: str = "1"
+    description: str = ""
+    code_digest: str = field(default="", compare=False)
+
+    def __post_init__(self):
+        if not (dataclasses.is_dataclass(self.params) and self.params.__dataclass_params__.frozen):
+            raise TypeError(f"sink {self.name}: params must be a frozen dataclass instance")
+        if not self.code_digest:
+            object.__setattr__(self, "code_digest", _source_digest(self.write))
+
+    @property
+    def code_version(self) -> str:
+        return f"{self.version}+{self.code_digest}"
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self.reads + self.optional_reads
