@@ -9,6 +9,10 @@ until it is closed or its parent dies. Errors travel as one line of text:
 - the handler raises: that request's :meth:`Worker.recv` raises it, and the worker goes on;
 - the worker dies: the next :meth:`Worker.recv` raises it.
 
+A request sent with :meth:`Worker.post` is one-way (a stream of samples to a recorder): its reply
+is dropped, and an error in it ends the worker, whose last word is then that error (the parent
+sees it at its next :meth:`Worker.recv`, or from :meth:`Worker.close`).
+
 Processes are started by :mod:`pipeline.processes` (spawned, daemonic, single-threaded BLAS).
 Requests and replies are pickled over a pipe; bulk arrays that must not be copied go through
 shared memory that the caller names in the factory's arguments.
@@ -24,6 +28,7 @@ from . import processes
 from .errors import PipelineError
 
 _READY, _OK, _FAILED = "ready", "ok", "failed"
+_CALL, _POST = "call", "post"
 
 
 class WorkerError(PipelineError):
@@ -54,10 +59,16 @@ def _serve(conn: Connection, factory: str, args: tuple) -> None:
             return
         if request is None:
             return
+        kind, body = request
         try:
-            conn.send((_OK, handle(request)))
+            reply = handle(body)
         except Exception as exc:
             conn.send((_FAILED, _line(exc)))
+            if kind == _POST:
+                return
+            continue
+        if kind == _CALL:
+            conn.send((_OK, reply))
 
 
 class Worker:
@@ -105,10 +116,17 @@ class Worker:
 
     def send(self, request: Any) -> None:
         """Queue a request (the worker answers requests in the order they were sent)."""
+        self._send((_CALL, request))
+
+    def post(self, request: Any) -> None:
+        """Send a one-way request: no reply (see the module's docstring)."""
+        self._send((_POST, request))
+
+    def _send(self, message: tuple[str, Any]) -> None:
         if self.conn is None:
             raise WorkerError(f"{self.name} is closed")
         try:
-            self.conn.send(request)
+            self.conn.send(message)
         except (OSError, ValueError):
             raise self._died() from None
 
@@ -142,9 +160,18 @@ class Worker:
         code = self.proc.exitcode
         return WorkerError(f"{self.name} died" + (f" (exit code {code})" if code is not None else ""))
 
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Ask the worker to end, and make sure it has."""
+    def close(self, timeout_s: float = 2.0) -> str | None:
+        """Ask the worker to end, and make sure it has; returns the error that ended it early,
+        if one did (a failed :meth:`post`), else None."""
+        error = None
         if self.conn is not None:
+            try:
+                while self.conn.poll(0):
+                    kind, message = self.conn.recv()
+                    if kind == _FAILED:
+                        error = message
+            except (EOFError, OSError):
+                pass
             try:
                 self.conn.send(None)
             except (OSError, ValueError):
@@ -155,6 +182,7 @@ class Worker:
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join(timeout=timeout_s)
+        return error
 
     def kill(self) -> None:
         """End the worker at once (a test's way to lose one)."""

@@ -44,3 +44,17 @@ def test_a_factory_error_and_a_dead_worker_are_worker_errors():
     with pytest.raises(WorkerError, match="died"):
         w.call(2)
     w.close()
+
+
+def test_a_posted_request_gets_no_reply_and_its_error_ends_the_worker():
+    w = Worker(f"{__name__}.square_factory", 0, name="test worker")
+    w.post(4)
+    assert w.call(2) == 4  # the posted request's reply was dropped
+    w.post("boom")
+    with pytest.raises(WorkerError, match=r"failed \(RuntimeError: boom\)"):
+        w.recv()
+    assert w.close() is None
+    w = Worker(f"{__name__}.square_factory", 0, name="test worker")
+    w.post("boom")
+    w.proc.join(5)
+    assert w.close() == "RuntimeError: boom"
