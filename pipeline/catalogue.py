@@ -83,7 +83,9 @@ class ChannelSpec:
         units = units if units is not None else self.units
         if names is None or units is None:
             raise ValueError(f"channel {self.topic}: its names and units come from the model; give them")
-        return Channel(self.topic, self.schema, names, units, log_time_ns, values, dict(attrs or {}))
+        if isinstance(units, str):
+            units = (units,) * len(names)
+        return Channel(self.topic, self.schema, names, tuple(units), log_time_ns, values, dict(attrs or {}))
 
 
 def _spec(topic, schema, names, units, clock, description=""):

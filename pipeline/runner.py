@@ -78,26 +78,34 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
 
 
 class Decoded:
-    """The channels decoded in one run, by content digest: each is decoded once, whole, and
-    windows are cut from it, as long as they fit in ``budget_bytes`` (beyond it a channel is read
-    window by window from the file, so memory stays bounded on long sessions)."""
+    """Channels decoded in this process, by content digest: each is decoded once, whole, and
+    windows are cut from it. At most ``budget_bytes`` are kept (the oldest dropped first); a
+    channel larger than that is read window by window from the file, so that memory stays
+    bounded on long sessions. Keyed by digest, an entry is never stale: a changed channel has
+    another digest."""
 
-    def __init__(self, budget_bytes: int = 1 << 30):
+    def __init__(self, budget_bytes: int = 256 << 20):
         self.budget = budget_bytes
-        self._have: dict[tuple[str, str], Channel] = {}
+        self._have: dict[str, tuple[Channel, int]] = {}
         self._bytes = 0
 
     def read(self, rec: Recording, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
         info = rec.info(topic)
-        key = (topic, info.digest)
-        ch = self._have.get(key)
-        if ch is None:
+        got = self._have.get(info.digest)
+        if got is None:
             size = _estimate_bytes(info)
-            if self._bytes + size > self.budget:
+            if size > self.budget:
                 return rec.read(topic, start_ns, end_ns)
-            ch = self._have[key] = rec.read(topic)
+            while self._have and self._bytes + size > self.budget:
+                oldest = next(iter(self._have))
+                self._bytes -= self._have.pop(oldest)[1]
+            got = self._have[info.digest] = (rec.read(topic), size)
             self._bytes += size
+        ch = got[0]
         return ch if start_ns is None and end_ns is None else _cut(ch, start_ns, end_ns)
+
+
+DECODED = Decoded()  # the process's: `pipeline run` and the view it refreshes share it
 
 
 def _estimate_bytes(info) -> int:
@@ -188,7 +196,7 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
     return outputs
 
 
-def _resources(stage: Stage, meta: Mapping[str, str], progress) -> dict[str, object]:
+def _resources(stage: Stage | Sink, meta: Mapping[str, str], progress) -> dict[str, object]:
     resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
     return {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
 
@@ -199,7 +207,7 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
     spec = stage.windows
     assert spec is not None
     clock = rec.info(spec.clock or stage.reads[0])
-    if not clock.count:
+    if not clock.count or clock.start_ns is None or clock.end_ns is None:
         return [Window(0, None, 0, True, True, 0)]
     seconds = seconds or spec.seconds
     if not seconds > 0:
@@ -227,7 +235,7 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
         outputs={},
     )
     present = [t for t in stage.inputs if t in rec]
-    decoded = decoded or Decoded(0)
+    decoded = decoded or DECODED
     with stage_writer(rec, stage.name) as writer:
         if stage.windows is None:
             outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings)
@@ -276,7 +284,7 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     (``window_s``: the windowed stages' window length instead of their own)."""
     rec = Recording.open(recording)
     results = []
-    decoded = Decoded()
+    decoded = DECODED
     for stage in stages:
         if stage.applies_when and not any(t in rec for t in stage.applies_when):
             results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
@@ -313,7 +321,7 @@ def run_sink(rec: Recording, sink: Sink, out: Path, progress: Callable[[int, int
     and the sink's own summary."""
     t0 = time.perf_counter()
     inputs = input_digests(rec, sink)
-    decoded = decoded or Decoded()
+    decoded = decoded or DECODED
     provided = _resources(sink, rec.recording_metadata, progress)
     present = tuple(t for t in sink.inputs if t in rec)
     ctx = SinkContext(lambda t, a, b: decoded.read(rec, t, a, b), rec.info, present, rec.recording_metadata,

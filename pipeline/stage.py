@@ -235,7 +235,7 @@ def _source_digest(run: Callable) -> str:
     return hashlib.sha256(source.encode()).hexdigest()[:16]
 
 
-def params_digest(stage: Stage) -> str:
+def params_digest(stage: "Stage | Sink") -> str:
     return provenance.params_digest(stage.name, params_dict(stage.params))
 
 

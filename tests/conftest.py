@@ -48,7 +48,14 @@ def processed_abd01(tmp_path_factory, table_cache):
     from pipeline.recording import Recording
 
     folder = tmp_path_factory.mktemp("abd01-processed")
-    result = run_cli("run", "--stage", "all", env={"PIPELINE_RECORDINGS": str(folder)})
+    # The command as `pipeline run --stage all` runs it, and afterwards what that process built
+    # and decoded (tests/test_run_counts.py holds it to one of each).
+    code = ("import json, sys; from pipeline import cli, model, recording; code = cli.main(sys.argv[2:]); "
+            "counts = {'loads': [[list(k), v] for k, v in model.LOADS.items()], 'decodes': dict(recording.DECODES)}; "
+            "open(sys.argv[1], 'w').write(json.dumps(counts)); sys.exit(code)")
+    env = {**os.environ, "PIPELINE_RECORDINGS": str(folder)}
+    result = subprocess.run([sys.executable, "-c", code, str(folder / "counts.json"), "run", "--stage", "all"], capture_output=True, text=True,
+                            env=env, timeout=600)
     assert result.returncode == 0, result.stderr
     return Recording.open(folder / "ABD01.mcap")
 
