@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-fast venv clean
+.PHONY: run test test-fast typecheck venv clean
 
 run: $(STAMP)
 	$(BIN)/pipeline run --stage all
@@ -16,6 +16,10 @@ test: $(STAMP)
 # The quick loop: everything but the tests marked slow (pyproject.toml), no browser.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The type checker CI runs (configured in pyproject.toml: pipeline/, stages/, schemas/).
+typecheck: $(STAMP)
+	$(BIN)/mypy
 
 venv: $(STAMP)
 
