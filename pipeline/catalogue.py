@@ -94,7 +94,7 @@ def _spec(topic, schema, names, units, clock, description=""):
 
 # --- raw: from the sources --------------------------------------------------------------------
 MARKERS = _spec("/markers", "pipeline.MarkerPositions", None, "m", "source", "marker positions")
-EMG_RAW = _spec("/emg/raw", "pipeline.Emg", None, None, "source", "surface EMG as recorded")
+EMG_RAW = _spec("/emg/raw", "pipeline.EMG", None, None, "source", "surface EMG as recorded")
 REFERENCE_IK = _spec("/reference/ik", "pipeline.GeneralizedCoordinates", None, None, "source",
                      "the published inverse kinematics")
 REFERENCE_RMR = {setting: _spec(f"/reference/rmr/{setting}", "pipeline.ActuatorControls", None, None, "source",

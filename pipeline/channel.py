@@ -25,10 +25,11 @@ import math
 from dataclasses import dataclass, field
 from functools import cache
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import fastjsonschema
 import numpy as np
+import numpy.typing as npt
 import pandas as pd
 
 import schemas
@@ -38,7 +39,8 @@ from .errors import PipelineError
 _AXES = ("x", "y", "z")
 
 
-def channel_metadata(attrs: Mapping[str, Any], names, units, grid_shape=None) -> dict[str, str]:
+def channel_metadata(attrs: Mapping[str, Any], names: Sequence[str], units: Sequence[str],
+                     grid_shape: Sequence[int] | None = None) -> dict[str, str]:
     """An MCAP channel record's metadata: the channel's attributes as text, its value names and
     units, and a grid channel's (plane_elv, shoulder_elv) shape."""
     meta = {k: str(v) for k, v in attrs.items()}
@@ -49,7 +51,7 @@ def channel_metadata(attrs: Mapping[str, Any], names, units, grid_shape=None) ->
     return meta
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, init=False)
 class Channel:
     """A timed series of named values of one schema.
 
@@ -79,7 +81,20 @@ class Channel:
     values: np.ndarray
     attrs: Mapping[str, str] = field(default_factory=dict)
 
-    def __post_init__(self):
+    def __init__(self, topic: str, schema: str, names: Sequence[str], units: Sequence[str] | str,
+                 log_time_ns: npt.ArrayLike, values: npt.ArrayLike, attrs: Mapping[str, str] | None = None):
+        # Written out (not the dataclass's) so that ``units`` may be one string for all names
+        # and the arrays any array-like, while the fields hold what __post_init__ checked.
+        object.__setattr__(self, "topic", topic)
+        object.__setattr__(self, "schema", schema)
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "units", units)
+        object.__setattr__(self, "log_time_ns", log_time_ns)
+        object.__setattr__(self, "values", values)
+        object.__setattr__(self, "attrs", {} if attrs is None else attrs)
+        self.__post_init__()
+
+    def __post_init__(self) -> None:
         names = tuple(self.names)
         units = (self.units,) * len(names) if isinstance(self.units, str) else tuple(self.units)
         t = np.ascontiguousarray(self.log_time_ns, dtype=np.int64)
@@ -190,7 +205,9 @@ class Channel:
         return cls(topic, schema, names, units, log_time_ns, values, attrs)
 
     @classmethod
-    def _decode_grid(cls, topic, schema, spec, names, units, metadata, log_time_ns, messages, check) -> "Channel":
+    def _decode_grid(cls, topic: str, schema: str, spec: "_Spec", names: tuple[str, ...], units: tuple[str, ...],
+                     metadata: Mapping[str, str], log_time_ns: np.ndarray, messages: list[bytes],
+                     check: "Check") -> "Channel":
         try:
             shape = tuple(json.loads(metadata["shape"]))
             quantum = float(metadata["quantum"])
@@ -227,10 +244,11 @@ class RowEncoder:
         self.topic, self.names = topic, tuple(names)
         self.spec = _spec(schema, topic)
         self.check = _validator(schema, self.names) if validate else _no_check
-        self.quantum = float(attrs["quantum"]) if self.spec.grid else 0.0
+        self.quantum = float((attrs or {})["quantum"]) if self.spec.grid else 0.0
 
     def encode(self, row: np.ndarray, index: int = 0) -> bytes:
         names, spec = self.names, self.spec
+        msg: dict[str, Any]
         if spec.grid:
             ints = _quantise(np.asarray(row)[None], self.quantum, spec.dtype, self.topic)[0]
             msg = {n: base64.b64encode(g.tobytes()).decode("ascii") for n, g in zip(names, ints)}
@@ -244,7 +262,11 @@ class RowEncoder:
         return _dump(self.check, msg, self.topic, index)
 
 
-def _no_check(msg) -> None:
+# What checks one JSON message against its schema (raises a ValueError when it does not hold).
+Check = Callable[[Any], Any]
+
+
+def _no_check(msg: Any) -> None:
     return None
 
 
@@ -294,7 +316,7 @@ def _spec(schema: str, topic: str) -> _Spec:
     return spec
 
 
-def _narrowed(schema: str, names: tuple[str, ...], units: tuple[str, ...]) -> dict:
+def _narrowed(schema: str, names: tuple[str, ...], units: tuple[str, ...]) -> dict[str, Any]:
     """The type's schema narrowed to exactly this channel's names (with their units)."""
     doc = schemas.load(schema)
     value = doc.pop("additionalProperties")
@@ -312,11 +334,11 @@ def schema_bytes(schema: str, names: tuple[str, ...], units: tuple[str, ...]) ->
 
 
 @cache
-def _validator(schema: str, names: tuple[str, ...]):
+def _validator(schema: str, names: tuple[str, ...]) -> Check:
     return fastjsonschema.compile(_narrowed(schema, names, ("",) * len(names)))
 
 
-def _dump(check, msg: dict, topic: str, index: int) -> bytes:
+def _dump(check: Check, msg: dict[str, Any], topic: str, index: int) -> bytes:
     try:
         check(msg)
         return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()

@@ -149,7 +149,7 @@ class FrameCodec:
     """
 
     def __init__(self, schema: str, names: tuple[str, ...], value: str,
-                 grid_shape: tuple[int, int] | None = None, grid_dtype: str = "", *, nullable: bool = True):
+                 grid_shape: Sequence[int] | None = None, grid_dtype: str = "", *, nullable: bool = True):
         names = tuple(names)
         package, _, message = schema.rpartition(".")
         if not _IDENTIFIER.match(message) or not all(_IDENTIFIER.match(p) for p in package.split(".") if package):
@@ -169,7 +169,7 @@ class FrameCodec:
         self._schema_data: bytes | None = None
         if value == "grid":
             try:
-                rows, cols = (int(s) for s in grid_shape)  # type: ignore[union-attr]
+                rows, cols = (int(s) for s in grid_shape or ())  # None: a ValueError, as a wrong shape
                 assert rows > 0 and cols > 0
                 dtype = np.dtype(grid_dtype)
                 assert dtype.kind in "iu"
@@ -194,7 +194,7 @@ class FrameCodec:
         blocks: list[_Block] = []
         payload = b""
         if self.value == "grid":
-            rows, cols = self.grid_shape  # type: ignore[misc]
+            rows, cols = self._rows_cols()
             payload = _varint(rows * cols * self._wire.itemsize)
         for j in range(len(self.names)):
             wire = _WIRE_I64 if self.value == "scalar" else _WIRE_LEN
@@ -207,7 +207,7 @@ class FrameCodec:
                 at, fixed = len(head) + 1, [len(head) + o for o, _ in _VECTOR3_TAGS]
             elif self.value == "grid":
                 head += payload
-                rows, cols = self.grid_shape  # type: ignore[misc]
+                rows, cols = self._rows_cols()
                 body, at, fixed = bytearray(rows * cols * self._wire.itemsize), len(head), []
             else:
                 body, at, fixed = bytearray(8), len(head), []
@@ -249,12 +249,14 @@ class FrameCodec:
         """The values of ``block`` inside ``n`` messages (C-contiguous uint8 ``(n, size)``), as a
         strided, possibly unaligned, view of the right dtype (numpy copies such views correctly)."""
         size, offset = self.message_size, block.start + block.at
+        shape: tuple[int, ...]
+        strides: tuple[int, ...]
         if self.value == "scalar":
             shape, strides = (n, block.count), (size, block.segment)
         elif self.value == "vector3":
             shape, strides = (n, block.count, 3), (size, block.segment, 9)
         else:
-            rows, cols = self.grid_shape  # type: ignore[misc]
+            rows, cols = self._rows_cols()
             item = self._wire.itemsize
             shape, strides = (n, block.count, rows, cols), (size, block.segment, cols * item, item)
         return np.ndarray(shape, dtype=self._wire, buffer=buffer, offset=offset, strides=strides)
@@ -265,7 +267,12 @@ class FrameCodec:
             return (n, k)
         if self.value == "vector3":
             return (n, k, 3)
-        return (n, k) + self.grid_shape  # type: ignore[operator]
+        return (n, k) + self._rows_cols()
+
+    def _rows_cols(self) -> tuple[int, int]:
+        """A grid codec's (rows, cols)."""
+        assert self.grid_shape is not None, "only a grid codec has a shape"
+        return self.grid_shape
 
     def _where(self, topic: str) -> str:
         return f"channel {topic}" if topic else f"{self.schema} channel"
@@ -393,12 +400,12 @@ class FrameCodec:
     def _grid_ints(self, v: np.ndarray, where: str) -> np.ndarray:
         if v.dtype.kind not in "iu":
             raise PipelineError(f"{where}: grid values of dtype {v.dtype}, {self.schema} needs quantised "
-                                f"{self.grid_dtype.name} integers")
+                                f"{self._wire.name} integers")
         if v.dtype != self._wire and v.size:
             info = np.iinfo(self._wire)
             low, high = int(v.min()), int(v.max())
             if low < info.min or high > info.max:
-                raise PipelineError(f"{where}: grid values {low}..{high} outside what {self.grid_dtype.name} holds")
+                raise PipelineError(f"{where}: grid values {low}..{high} outside what {self._wire.name} holds")
         return v.astype(self._wire, copy=False)
 
     def _checked(self, v: np.ndarray, where: str, what: str, normalise: bool) -> np.ndarray:
@@ -456,4 +463,4 @@ def codec(schema: str, names: tuple[str, ...], grid_shape: tuple[int, int] | Non
     shape = None if grid_shape is None else tuple(int(s) for s in grid_shape)
     if spec.grid and shape is None:
         raise PipelineError(f"schema {schema}: a grid channel's codec needs its shape")
-    return FrameCodec(schema, tuple(names), value, shape, spec.dtype, nullable=spec.nullable)  # type: ignore[arg-type]
+    return FrameCodec(schema, tuple(names), value, shape, spec.dtype, nullable=spec.nullable)

@@ -20,7 +20,7 @@ import io
 import struct
 import zlib
 from dataclasses import dataclass, field
-from typing import BinaryIO, Mapping
+from typing import Any, BinaryIO, Mapping, Sequence, TypeAlias
 
 import numpy as np
 import zstandard
@@ -35,13 +35,16 @@ MAGIC = b"\x89MCAP0\r\n"
 CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk: large enough for zstd, small for a window read
 MESSAGE_HEAD = 31  # opcode 1, length 8, channel 2, sequence 4, log time 8, publish time 8
 
+# One channel's messages: a uint8 array (n, size) when they are all one size, else bytes each.
+MessageData: TypeAlias = np.ndarray | list[bytes]
+
 
 def _message_dtype(size: int) -> np.dtype:
     return np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"), ("log", "<u8"),
                      ("pub", "<u8"), ("data", "u1", (size,))])
 
 
-def _record(record) -> bytes:
+def _record(record: Any) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
     return builder.end()
@@ -108,7 +111,8 @@ class FileReader:
         self.stream.seek(ref.index.chunk_start_offset)
         return self.stream.read(ref.index.chunk_length + ref.index.message_index_length)
 
-    def messages(self, channel_id: int, start_ns: int | None = None, end_ns: int | None = None):
+    def messages(self, channel_id: int, start_ns: int | None = None,
+                 end_ns: int | None = None) -> tuple[np.ndarray, MessageData]:
         """Times and data of one channel's messages in ``[start_ns, end_ns)``, in file order:
         ``(int64 array, uint8 array (n, size))`` when every message has the same size, else
         ``(int64 array, list of bytes)``."""
@@ -116,8 +120,10 @@ class FileReader:
         if not parts:
             return np.zeros(0, np.int64), np.zeros((0, 0), np.uint8)
         times = np.concatenate([p[0] for p in parts])
-        if all(isinstance(p[1], np.ndarray) for p in parts) and len({p[1].shape[1] for p in parts}) == 1:
-            data = np.concatenate([p[1] for p in parts])
+        arrays = [p[1] for p in parts if isinstance(p[1], np.ndarray)]
+        data: MessageData
+        if len(arrays) == len(parts) and len({a.shape[1] for a in arrays}) == 1:
+            data = np.concatenate(arrays)
         else:
             data = [bytes(row) for p in parts for row in p[1]]
         keep = np.ones(len(times), bool)
@@ -130,7 +136,7 @@ class FileReader:
             data = data[keep] if isinstance(data, np.ndarray) else [d for d, k in zip(data, keep) if k]
         return times, data
 
-    def _chunk_messages(self, ref: ChunkRef, channel_id: int):
+    def _chunk_messages(self, ref: ChunkRef, channel_id: int) -> tuple[np.ndarray, MessageData]:
         idx = ref.index
         self.stream.seek(idx.chunk_start_offset)
         head = self.stream.read(9)
@@ -161,7 +167,7 @@ class FileReader:
         return parse_messages(records, channel_id)
 
 
-def parse_messages(records: bytes, channel_id: int):
+def parse_messages(records: bytes, channel_id: int) -> tuple[np.ndarray, MessageData]:
     """The messages of one channel in a chunk's records: a record array when the chunk is only
     fixed-size messages of that channel, else record by record."""
     if len(records) >= MESSAGE_HEAD and records[0] == Opcode.MESSAGE:
@@ -172,7 +178,8 @@ def parse_messages(records: bytes, channel_id: int):
             if ((rows["op"] == Opcode.MESSAGE).all() and (rows["len"] == length).all()
                     and (rows["channel"] == channel_id).all()):
                 return rows["log"].astype(np.int64), rows["data"]
-    times, data = [], []
+    times: list[int] = []
+    data: list[bytes] = []
     view, pos, n = memoryview(records), 0, len(records)
     while pos < n:
         if pos + 9 > n:
@@ -205,7 +212,7 @@ class FileWriter:
     counts: dict[int, int] = field(default_factory=dict)
     span: list[int] = field(default_factory=lambda: [0, 0])
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.out.write(MAGIC)
         self.out.write(_record(Header(profile=self.profile, library=self.library)))
         self._compressors: dict[int, zstandard.ZstdCompressor] = {}
@@ -223,7 +230,7 @@ class FileWriter:
         self.counts.setdefault(channel_id, 0)
         self.out.write(_record(channel))
 
-    def write_messages(self, channel_id: int, times: np.ndarray, data, sequence0: int = 0, level: int = 3,
+    def write_messages(self, channel_id: int, times: np.ndarray, data: MessageData, sequence0: int = 0, level: int = 3,
                        chunk_bytes: int | None = None) -> None:
         """Chunks of one channel's messages (about ``chunk_bytes`` uncompressed each, default
         :data:`CHUNK_BYTES`), zstd at ``level``: ``data`` a uint8 array (n, size) of fixed-size
@@ -238,7 +245,7 @@ class FileWriter:
             b = min(n, a + per_chunk)
             self._chunk(channel_id, times[a:b], data[a:b], sequence0 + a, level)
 
-    def _chunk(self, channel_id: int, times: np.ndarray, data, sequence0: int, level: int) -> None:
+    def _chunk(self, channel_id: int, times: np.ndarray, data: MessageData, sequence0: int, level: int) -> None:
         times = np.asarray(times, np.int64)
         n = len(times)
         if isinstance(data, np.ndarray):
@@ -250,7 +257,8 @@ class FileWriter:
             records = rows.tobytes()
             offsets = np.arange(n, dtype=np.uint64) * rows.itemsize
         else:
-            parts, offsets, pos = [], np.empty(n, np.uint64), 0
+            parts: list[bytes] = []
+            offsets, pos = np.empty(n, np.uint64), 0
             for i, (t, d) in enumerate(zip(times.tolist(), data)):
                 head = struct.pack("<BQHIQQ", Opcode.MESSAGE, 22 + len(d), channel_id, sequence0 + i, t, t)
                 parts += (head, d)
@@ -317,17 +325,19 @@ class FileWriter:
             message_count=sum(self.counts.values()), schema_count=len(self.schemas), channel_count=len(self.channels),
             attachment_count=0, metadata_count=len(self.metadata_indexes), chunk_count=len(self.chunk_indexes),
             message_start_time=self.span[0], message_end_time=self.span[1], channel_message_counts=dict(self.counts))
-        for opcode, records in ((Opcode.SCHEMA, self.schemas.values()), (Opcode.CHANNEL, self.channels.values()),
-                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self.chunk_indexes),
-                                (Opcode.METADATA_INDEX, self.metadata_indexes)):
+        sections: tuple[tuple[int, Sequence[Any]], ...] = (
+            (Opcode.SCHEMA, list(self.schemas.values())), (Opcode.CHANNEL, list(self.channels.values())),
+            (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self.chunk_indexes),
+            (Opcode.METADATA_INDEX, self.metadata_indexes))
+        for opcode, records in sections:
             data = b"".join(_record(r) for r in records)
             if data:
                 groups.append((opcode, data))
         summary = io.BytesIO()
         starts = []
-        for opcode, data in groups:
-            starts.append((opcode, summary_start + summary.tell(), len(data)))
-            summary.write(data)
+        for group_opcode, group in groups:
+            starts.append((group_opcode, summary_start + summary.tell(), len(group)))
+            summary.write(group)
         offsets_start = summary_start + summary.tell()
         for opcode, start, length in starts:
             summary.write(_record(SummaryOffset(group_opcode=opcode, group_start=start, group_length=length)))

@@ -70,3 +70,12 @@ def test_messages_violating_the_schema_are_refused_on_read(message, why):
     with pytest.raises(PipelineError, match=r"channel /q: message 1 violates schema pipeline.GeneralizedCoordinates") as info:
         Channel.decode("/q", ch.schema, ch.channel_metadata(), ch.log_time_ns, messages)
     assert why in str(info.value)
+
+
+def test_a_channel_takes_one_unit_for_all_names_and_array_likes():
+    ch = Channel("/q", "pipeline.GeneralizedCoordinates", ["a", "b"], "rad", [0, 10, 20], [[1, 2], [3, 4], [5, 6]])
+    assert ch.names == ("a", "b") and ch.units == ("rad", "rad") and dict(ch.attrs) == {}
+    assert ch.log_time_ns.dtype == np.int64 and ch.values.dtype == np.float64 and ch.values.shape == (3, 2)
+    assert not ch.values.flags.writeable
+    with pytest.raises(PipelineError, match="2 units for 3 names"):
+        Channel("/q", "pipeline.GeneralizedCoordinates", ("a", "b", "c"), ("rad", "m"), _times(1), np.zeros((1, 3)))

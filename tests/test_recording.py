@@ -309,3 +309,85 @@ def test_a_damaged_compressed_chunk_is_a_one_line_error(tmp_path):
     result = run_cli("export", str(tmp_path / "bad.mcap"), "--channel", "/signal", "--out", str(tmp_path / "s.csv"))
     assert_one_line_error(result, "bad.mcap", "/signal", "does not decompress")
     assert not (tmp_path / "s.csv").exists()
+
+
+def _protobuf_journal(path, blocks=4, per_block=200):
+    """A live journal as a writer on :class:`pipeline.mcap_io.FileWriter` leaves it: schema,
+    channel and metadata records first, then a zstd chunk of protobuf frames per flush, no
+    summary. Returns the channel and the file offset after each chunk."""
+    from pipeline import encoding, mcap_io
+    from pipeline.recording import PROFILE, RECORDING_META
+
+    n = blocks * per_block
+    ch = Channel("/robot/joint_position", "pipeline.GeneralizedCoordinates", tuple(f"A{i}" for i in range(1, 8)), "rad",
+                 np.arange(n, dtype=np.int64) * 5_000_000, np.random.default_rng(4).normal(size=(n, 7)),
+                 {"sample_rate_hz": "200"})
+    codec = encoding.codec(ch.schema, ch.names)
+    messages = codec.encode(ch.values, ch.topic)
+    ends = []
+    with open(path, "wb") as f:
+        w = mcap_io.FileWriter(f, PROFILE)
+        w.add_schema(1, ch.schema, encoding.SCHEMA_ENCODING, codec.schema_data())
+        w.add_channel(1, ch.topic, encoding.MESSAGE_ENCODING, 1, {**ch.channel_metadata(), "stage": "ingest.live",
+                                                                  "role": "raw"})
+        w.add_metadata(RECORDING_META, {"dataset": "robot", "trial": "journal"})
+        w.add_metadata("live", {"source": "replay:test", "params": "{}"})
+        for a in range(0, n, per_block):
+            w.write_messages(1, ch.log_time_ns[a:a + per_block], messages[a:a + per_block], a)
+            f.flush()
+            ends.append(f.tell())
+    return ch, ends
+
+
+@pytest.mark.parametrize("cut", ["mid-chunk", "mid-message-index"])
+def test_a_killed_protobuf_journal_reads_back_its_complete_chunks(tmp_path, cut):
+    path = tmp_path / "live.mcap"
+    ch, ends = _protobuf_journal(path)
+    data = path.read_bytes()
+    # Killed while writing the third chunk: in its compressed payload, or just after the chunk
+    # record, in its message index (the chunk itself is then complete).
+    third = ends[2] - ends[1]
+    keep = ends[1] + third // 2 if cut == "mid-chunk" else ends[2] - 5
+    path.write_bytes(data[:keep])
+    with pytest.raises(PipelineError, match="truncated MCAP file"):
+        Recording.open(path)
+    rec = Recording.open(path, recover=True)
+    assert rec.truncated
+    assert rec.recording_metadata["trial"] == "journal" and rec.metadata["live"]["source"] == "replay:test"
+    whole = 2 if cut == "mid-chunk" else 3
+    got = rec.read(ch.topic)
+    assert rec.info(ch.topic).count == len(got) == whole * 200
+    assert np.array_equal(got.log_time_ns, ch.log_time_ns[:whole * 200])
+    assert np.array_equal(got.values, ch.values[:whole * 200])
+    assert (got.names, got.units, got.attrs["sample_rate_hz"]) == (ch.names, ch.units, "200")
+    # A time window of it, as a stage reads one.
+    window = rec.read(ch.topic, 100 * 5_000_000, 300 * 5_000_000)
+    assert np.array_equal(window.values, ch.values[100:300])
+
+
+@pytest.mark.slow
+def test_pipeline_recover_finishes_a_killed_protobuf_journal(tmp_path):
+    path = tmp_path / "live.mcap"
+    ch, ends = _protobuf_journal(path)
+    data = path.read_bytes()
+    path.write_bytes(data[:ends[2] + (ends[3] - ends[2]) // 2])
+    result = run_cli("recover", str(path))
+    assert result.returncode == 0, result.stderr
+    rec = Recording.open(path)
+    assert not rec.truncated and "interrupted" in rec.metadata["live"]
+    got = rec.read(ch.topic)
+    assert np.array_equal(got.values, ch.values[:600]) and np.array_equal(got.log_time_ns, ch.log_time_ns[:600])
+
+
+def test_the_recording_api_is_one_module():
+    """pipeline.recording is the store's one API: what other modules import from it is there,
+    the same objects its parts define (one decode counter, one Provenance)."""
+    from pipeline import provenance, recording
+    from pipeline.recording import layout, snapshot, writer
+
+    for name in ("Recording", "Provenance", "create", "append", "stage_writer", "own_attrs", "PROFILE",
+                 "PROVENANCE_PREFIX", "RECORDING_META", "DECODES", "MAGIC", "ChannelInfo", "StageWriter"):
+        assert hasattr(recording, name), name
+    assert recording.DECODES is snapshot.DECODES and recording.Provenance is provenance.Provenance
+    assert recording.Recording is snapshot.Recording and recording.stage_writer is writer.stage_writer
+    assert recording.own_attrs({"a": "1", "stage": "s", "role": "raw"}) == {"a": "1"} and layout.OWNER_ATTRS == ("stage", "role")

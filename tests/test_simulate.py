@@ -327,3 +327,22 @@ def test_cli_writes_a_split_rosbag2_folder_of_another_robot_and_fri_branch(tmp_p
     assert json.loads(record["robot"]) == "iiwa14" and json.loads(record["rate_hz"]) == 100.0
     bad = run_cli("simulate", "calibration", "--center", "1,2", "--out", str(tmp_path / "c"))
     assert_one_line_error(bad, "--center")
+
+
+def test_the_robot_channels_are_the_catalogues():
+    """The robot's raw channels as the ingest and live mode record them are the catalogue's
+    specs, with the LBR's joints where the catalogue leaves the names to the source."""
+    from pipeline import catalogue
+    from pipeline.robot import channels
+
+    assert list(channels.RAW) == [s.topic for s in catalogue.ROBOT_RAW]
+    for spec in catalogue.ROBOT_RAW:
+        raw = channels.RAW[spec.topic]
+        assert (raw.topic, raw.schema) == (spec.topic, spec.schema)
+        assert raw.names == (spec.names or lbr.JOINTS) and len(raw.units) == len(raw.names)
+        assert raw.attrs(200.0, "/lbr/state")["description"] == spec.description
+    assert channels.RAW[channels.WRENCH].units == ("N", "N", "N", "N m", "N m", "N m")
+    assert channels.RAW[channels.JOINT_POSITION].units == ("rad",) * 7
+    assert channels.RAW[channels.WRENCH].attrs(None, None) == {
+        "frame": "lbr_link_ee", "description": "external wrench on the robot at the flange, flange coordinates"}
+    assert channels.WRENCH_NAMES == catalogue.WRENCH.names

@@ -27,7 +27,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Callable, Iterable
 
 from ..atomic import replacing
 from ..errors import PipelineError
@@ -44,10 +44,10 @@ class Topic:
     name: str
     ros_type: str  # pkg/msg/Name
     definition: str  # the stored schema text
-    qos: tuple = ()  # offered QoS profiles (dicts); default: reliable, volatile
+    qos: tuple[dict[str, Any], ...] = ()  # offered QoS profiles; default: reliable, volatile
 
     def qos_string(self) -> str:
-        import yaml
+        import yaml  # type: ignore[import-untyped]  # PyYAML ships no stubs (types-PyYAML is not installed)
 
         # Through JSON: fresh objects, so the dump has no YAML anchors for the shared durations.
         profiles = json.loads(json.dumps(list(self.qos) or RELIABLE_QOS))
@@ -57,7 +57,7 @@ class Topic:
 @dataclass(frozen=True)
 class Message:
     topic: str
-    data: dict  # the message's fields
+    data: dict[str, Any]  # the message's fields
     log_time: int  # ns, the recorder's receive time
     publish_time: int  # ns
     sequence: int = 0
@@ -86,8 +86,8 @@ class _McapFile:
         for name, record in metadata.items():
             self._writer.add_metadata(name, record)
         self._topics = topics
-        self._channels: dict[str, tuple[int, object]] = {}
-        self.first = self.last = None
+        self._channels: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
+        self.first = self.last = 0  # log times (ns) of its first and last message, from the first write on
         self.count = 0
 
     def write(self, m: Message) -> None:
@@ -101,8 +101,8 @@ class _McapFile:
         channel, encode = self._channels[m.topic]
         self._writer.add_message(channel, log_time=m.log_time, data=encode(m.data), publish_time=m.publish_time,
                                  sequence=m.sequence)
-        self.first = m.log_time if self.first is None else min(self.first, m.log_time)
-        self.last = m.log_time if self.last is None else max(self.last, m.log_time)
+        self.first = m.log_time if not self.count else min(self.first, m.log_time)
+        self.last = m.log_time if not self.count else max(self.last, m.log_time)
         self.count += 1
 
     def close(self) -> None:
@@ -153,7 +153,7 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
     try:
         files: list[_McapFile] = []
         counts = {t.name: 0 for t in topics}
-        current = None
+        current: _McapFile | None = None
         for m in messages:
             if current is None or (split_s > 0 and m.log_time - current.first >= split_s * 1e9):
                 if current is not None:

@@ -1,16 +1,24 @@
 """The robot's raw channels, as the ROS 2 ingest and live mode record them and the forces stage
-reads them: one description of each (topic, schema, names, units, fixed attributes)."""
+reads them: the catalogue's specs (:data:`pipeline.catalogue.ROBOT_RAW`) with what the catalogue
+leaves open filled in for the LBR (its joints A1..A7) and the attributes every recording of them
+carries.
+
+``JOINT_POSITION``, ``WRENCH`` and ``EXTERNAL_TORQUE`` are the channels' topics, ``RAW`` maps each
+to its :class:`RawChannel`.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .. import catalogue
+from ..catalogue import ChannelSpec
 from .lbr import JOINTS
 
-JOINT_POSITION = "/robot/joint_position"
-WRENCH = "/robot/wrench"
-EXTERNAL_TORQUE = "/robot/external_torque"
-WRENCH_NAMES = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z")
+JOINT_POSITION = catalogue.JOINT_POSITION.topic
+WRENCH = catalogue.WRENCH.topic
+EXTERNAL_TORQUE = catalogue.EXTERNAL_TORQUE.topic
+WRENCH_NAMES: tuple[str, ...] = catalogue.WRENCH.names or ()
 
 
 @dataclass(frozen=True)
@@ -29,12 +37,18 @@ class RawChannel:
         return {**out, **dict(self.fixed)}
 
 
+def _raw(spec: ChannelSpec, fixed: tuple[tuple[str, str], ...] = ()) -> RawChannel:
+    """A catalogue spec as recorded from the LBR: names A1..A7 where the spec leaves them to the
+    source, a unit per name, and the spec's description among the fixed attributes."""
+    names = spec.names if spec.names is not None else JOINTS
+    units = (spec.units,) * len(names) if isinstance(spec.units, str) else spec.units
+    if units is None or len(units) != len(names):
+        raise ValueError(f"channel {spec.topic}: the catalogue gives no unit per name")
+    return RawChannel(spec.topic, spec.schema, names, tuple(units), fixed + (("description", spec.description),))
+
+
 RAW = {
-    JOINT_POSITION: RawChannel(JOINT_POSITION, "pipeline.GeneralizedCoordinates", JOINTS, ("rad",) * 7,
-                               (("description", "iiwa joint angles as measured"),)),
-    WRENCH: RawChannel(WRENCH, "pipeline.Wrench", WRENCH_NAMES, ("N",) * 3 + ("N m",) * 3,
-                       (("frame", "lbr_link_ee"),
-                        ("description", "external wrench on the robot at the flange, flange coordinates"))),
-    EXTERNAL_TORQUE: RawChannel(EXTERNAL_TORQUE, "pipeline.JointTorques", JOINTS, ("N m",) * 7,
-                                (("description", "the driver's estimate of the external joint torques"),)),
+    JOINT_POSITION: _raw(catalogue.JOINT_POSITION),
+    WRENCH: _raw(catalogue.WRENCH, (("frame", "lbr_link_ee"),)),
+    EXTERNAL_TORQUE: _raw(catalogue.EXTERNAL_TORQUE),
 }

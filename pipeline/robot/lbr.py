@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -38,7 +39,7 @@ JOINTS = ("A1", "A2", "A3", "A4", "A5", "A6", "A7")
 GRAVITY = (0.0, 0.0, -9.81)  # m/s^2, base frame: link_0 stands on the floor, z up
 
 
-def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_rotation(axis: np.ndarray | Sequence[float], angle: float) -> np.ndarray:
     """Rotation by ``angle`` (rad) about the unit ``axis`` (Rodrigues)."""
     x, y, z = axis
     c, s = math.cos(angle), math.sin(angle)
@@ -179,9 +180,10 @@ class Arm:
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Geometric Jacobian (6, 7) of the flange in the base frame: rows linear velocity, then
         angular velocity."""
-        points, axes = [], []
+        points: list[list[float]] = []
+        axes: list[list[float]] = []
         tip, _ = self._frames(q.tolist() if isinstance(q, np.ndarray) else q, points, axes)
-        rows = [[], [], [], [], [], []]
+        rows: list[list[float]] = [[], [], [], [], [], []]
         for (px, py, pz), (zx, zy, zz) in zip(points, axes):
             dx, dy, dz = tip[0] - px, tip[1] - py, tip[2] - pz
             rows[0].append(zy * dz - zz * dy)
@@ -196,7 +198,9 @@ class Arm:
         """The joint torques (7,) that hold the links still against gravity ``g`` (base frame,
         m/s^2): the gradient of the links' potential energy, -sum_k m_k g . c_k. What the
         measured torque is when nothing else acts (no payload: the brace is not in the URDF)."""
-        points, axes, links = [], [], []
+        points: list[list[float]] = []
+        axes: list[list[float]] = []
+        links: list[tuple[list[float], list[list[float]]]] = []
         self._frames(q.tolist() if isinstance(q, np.ndarray) else q, points, axes, links)
         fx, fy, fz = -float(g[0]), -float(g[1]), -float(g[2])  # per kg, the force that holds a link up
         # About joint i, the links from i outwards: sum m_k (c_k - p_i) x f = (S_i - M_i p_i) x f,

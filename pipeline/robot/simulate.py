@@ -305,7 +305,8 @@ def simulate_calibration(session: Session, gh: Glenohumeral, cal: Calibration,
     """The arm swung about the shoulder with the brace on, the shoulder at ``cal.center``: the
     simulation, and the session and settings it was made with (to write the bag and truth)."""
     cal.check()
-    session = replace(session, shoulder_in_base=tuple(float(c) for c in cal.center))
+    x, y, z = (float(c) for c in cal.center)
+    session = replace(session, shoulder_in_base=(x, y, z))
     settings = replace(settings, exercise="calibration", stiffness=cal.stiffness, duration=cal.duration,
                        rotational_stiffness=cal.rotational_stiffness)
     sim = simulate(session, gh, settings, calibration_path(cal, settings.rate_hz))

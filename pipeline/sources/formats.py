@@ -273,7 +273,7 @@ def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
         except ValueError:
             raise PipelineError(f"{path}: marker task {task.get('name')} has a non-numeric weight") from None
         if apply and weight > 0:
-            weights[task.get("name")] = weight
+            weights[task.get("name") or ""] = weight
     if not weights:
         raise PipelineError(f"{path}: no applied IKMarkerTask with a positive weight")
     return weights

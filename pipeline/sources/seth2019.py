@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import data, model
+from .. import catalogue, data, model
 from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
@@ -53,10 +53,10 @@ ATTRIBUTION = (
     "Seth A, Dong M, Matias R, Delp S. Frontiers in Neurorobotics 13:90, 2019 (model and data); "
     "Belli I et al. PLOS ONE 18(11):e0295003, 2023 (RMR model variant, IK and MATLAB RMR results)")
 
-TOPIC_MARKERS = "/markers"
-TOPIC_EMG = "/emg/raw"
-TOPIC_REFERENCE_IK = "/reference/ik"
-TOPIC_REFERENCE_RMR = {"with_gh": "/reference/rmr/with_gh", "without_gh": "/reference/rmr/without_gh"}
+TOPIC_MARKERS = catalogue.MARKERS.topic
+TOPIC_EMG = catalogue.EMG_RAW.topic
+TOPIC_REFERENCE_IK = catalogue.REFERENCE_IK.topic
+TOPIC_REFERENCE_RMR = {setting: spec.topic for setting, spec in catalogue.REFERENCE_RMR.items()}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,234 @@
+"""A recording as an immutable snapshot of one file: what is in it (channels, metadata,
+provenance) and reading its channels.
+
+Opening reads the summary only (:class:`~pipeline.recording.readers.IndexedSource`); a file
+without a usable summary, or of an earlier layout, is read front to back once
+(:func:`~pipeline.recording.readers.read_stream`). The snapshot keeps its file open, so it stays
+readable when a writer replaces the file (:mod:`pipeline.recording.writer`), and remembers the
+file's identity, so a writer can tell whether the file changed since.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+from collections import Counter
+from pathlib import Path
+from typing import Any, BinaryIO, Mapping
+
+import numpy as np
+import pandas as pd
+from mcap.exceptions import McapError
+
+from .. import encoding
+from ..channel import Channel, digest_bytes
+from ..errors import PipelineError
+from ..mcap_io import MAGIC, FileReader
+from ..provenance import Provenance
+from . import frames
+from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
+from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
+from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
+
+# How many times each topic was decoded in this process (whole or a window): one `pipeline run`
+# decodes each channel once (tests count it).
+DECODES: Counter[str] = Counter()
+
+
+class Recording:
+    """An immutable snapshot of one recording file.
+
+    Open with :meth:`Recording.open`; read channels with :meth:`read` (numpy) or
+    :meth:`dataframe` (pandas). To add channels use :func:`pipeline.recording.append` or
+    :func:`pipeline.recording.stage_writer`, which write a new snapshot and return it. The
+    snapshot keeps its file open, so it stays readable when a writer replaces the file.
+    """
+
+    def __init__(self, path: Path, entries: dict[str, Entry], metadata: Mapping[str, Mapping[str, str]],
+                 source: MessageSource, identity: Identity, truncated: str = "", data: bytes | None = None):
+        self.path = path
+        self.truncated = truncated  # why the file ends early ("" for a complete recording)
+        self.identity = identity  # (device, inode, size, mtime): tells whether the file changed since
+        self._entries = entries
+        self._metadata = {k: v for k, v in metadata.items() if k != DIGESTS_META}
+        self._source = source
+        self._data = data  # the file's bytes, when it was read whole
+        stored = json.loads(metadata.get(DIGESTS_META, {}).get("digests", "{}"))
+        for prov in self.provenances():  # earlier versions kept digests in provenance only
+            for topic, digest in prov.outputs.items():
+                stored.setdefault(topic, digest)
+        self._infos = {}
+        for topic, e in entries.items():
+            digest = stored.get(topic)
+            if digest is None:
+                digest = legacy_digest(topic, e.schema, e.metadata, *source.messages(e.channel_id))
+            self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, e.start_ns, e.end_ns, dict(e.metadata),
+                                             digest)
+
+    @classmethod
+    def empty(cls, path: Path) -> "Recording":
+        """A recording with nothing in it, not on disk (what an ingest writes into)."""
+        return cls(path, {}, {}, MemorySource({}), ())
+
+    # -- opening -------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], recover: bool = False) -> "Recording":
+        """Open a recording (its summary; channels are read when asked for). ``recover``: also
+        read one that ends early (a live recording whose writer was killed): every record
+        before the damage, with :attr:`truncated` saying why."""
+        path = Path(path)
+        try:
+            stream = open(path, "rb")
+        except FileNotFoundError:
+            raise PipelineError(f"{path}: no such recording") from None
+        except IsADirectoryError:
+            raise PipelineError(f"{path}: is a directory, not an MCAP recording") from None
+        except OSError as exc:
+            raise PipelineError(f"{path}: cannot read ({exc.strerror})") from None
+        try:
+            st = os.fstat(stream.fileno())
+            identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+            if stream.read(len(MAGIC)) != MAGIC:
+                raise PipelineError(f"{path}: not an MCAP file (bad magic bytes)")
+            stream.seek(max(0, st.st_size - len(MAGIC)))
+            if stream.read(len(MAGIC)) == MAGIC and st.st_size > 2 * len(MAGIC):
+                indexed = cls._indexed(path, stream, identity)
+                if indexed is not None:
+                    return indexed
+            stream.seek(0)
+            data = stream.read()
+        except BaseException:
+            stream.close()
+            raise
+        stream.close()
+        found = read_stream(path, data, recover)
+        return cls(path, found.entries, found.metadata, MemorySource(found.messages), identity, found.truncated,
+                   data)
+
+    @classmethod
+    def _indexed(cls, path: Path, stream: BinaryIO, identity: Identity) -> "Recording | None":
+        """The recording through its summary, or None when the file has no usable summary or
+        shares chunks between channels (an earlier version's layout: read whole)."""
+        try:
+            reader = FileReader(stream)
+        except READ_ERRORS:
+            return None
+        entries = indexed_entries(path, reader)
+        if entries is None:
+            return None
+        return cls(path, entries, reader.metadata, IndexedSource(reader, stream), identity)
+
+    def close(self) -> None:
+        self._source.close()
+
+    def __enter__(self) -> "Recording":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    @property
+    def file_digest(self) -> str:
+        """SHA-256 of the file as it was read (a live journal's identity)."""
+        if self._data is None:
+            h = hashlib.sha256()
+            with open(self.path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            return h.hexdigest()
+        return hashlib.sha256(self._data).hexdigest()
+
+    # -- what is in it -------------------------------------------------------------------
+
+    def __contains__(self, topic: str) -> bool:
+        return topic in self._entries
+
+    @property
+    def topics(self) -> list[str]:
+        return list(self._entries)
+
+    def channels(self) -> list[ChannelInfo]:
+        return list(self._infos.values())
+
+    def info(self, topic: str) -> ChannelInfo:
+        try:
+            return self._infos[topic]
+        except KeyError:
+            known = ", ".join(self._entries) or "none"
+            raise PipelineError(f"{self.path}: no channel {topic!r} (channels: {known})") from None
+
+    def entry(self, topic: str) -> Entry:
+        """How the file declares a channel (its id, schema record and metadata)."""
+        return self._entries[topic]
+
+    @property
+    def source(self) -> MessageSource:
+        """Where the snapshot's messages are (a writer copies them from here)."""
+        return self._source
+
+    @property
+    def metadata(self) -> Mapping[str, Mapping[str, str]]:
+        return self._metadata
+
+    @property
+    def recording_metadata(self) -> Mapping[str, str]:
+        return self._metadata.get(RECORDING_META, {})
+
+    def metadata_digest(self) -> str:
+        return digest_bytes(json.dumps(self.recording_metadata, sort_keys=True).encode())
+
+    def provenance(self, stage: str) -> Provenance | None:
+        record = self._metadata.get(PROVENANCE_PREFIX + stage)
+        return Provenance.from_record(record) if record else None
+
+    def provenances(self) -> list[Provenance]:
+        return [Provenance.from_record(v) for k, v in self._metadata.items() if k.startswith(PROVENANCE_PREFIX)]
+
+    # -- reading -------------------------------------------------------------------------
+
+    def read(self, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
+        """Decode a channel into numpy arrays, validating every message against its schema;
+        with ``start_ns``/``end_ns``, only its messages timed in ``[start_ns, end_ns)``. A whole
+        channel is also checked against the digest stored when it was written."""
+        info = self.info(topic)
+        e = self._entries[topic]
+        DECODES[topic] += 1
+        try:
+            times, data = self._source.messages(e.channel_id, start_ns, end_ns)
+        except (McapError, EOFError, struct.error, ValueError) as exc:
+            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file "
+                                f"({type(exc).__name__}: {exc})") from None
+        try:
+            if e.message_encoding == encoding.MESSAGE_ENCODING:
+                channel = frames.decode(e, times, data)
+            else:
+                # JSON messages (a live journal's, an earlier version's): bytes each, even where
+                # they happen to be all one size (then the chunk parser gives an array).
+                messages = data if isinstance(data, list) else [bytes(row) for row in data]
+                channel = Channel.decode(topic, info.schema, e.metadata, times, messages)
+                if channel.schema_bytes() != bytes(e.schema.data):
+                    # Decoding uses this version's schema; refuse to guess when the file's
+                    # differs (a recording from another version of the project, or an edited file).
+                    raise PipelineError(f"channel {topic}: stored schema {info.schema} differs from this version's")
+        except PipelineError as exc:
+            raise PipelineError(f"{self.path}: {exc}") from None
+        if start_ns is None and end_ns is None and len(times) == info.count:
+            self._check_digest(e, info, times, data)
+        return channel
+
+    def _check_digest(self, e: Entry, info: ChannelInfo, times: np.ndarray, data: MessageData) -> None:
+        if info.digest.startswith(DIGEST_V2):
+            body = BodyDigest()
+            body.update(times, data)
+            actual = body.channel_digest(header(e.topic, e.schema, e.message_encoding, e.metadata), bytes(e.schema.data))
+        else:
+            actual = legacy_digest(e.topic, e.schema, e.metadata, times, data if isinstance(data, list) else list(data))
+        if actual != info.digest:
+            raise PipelineError(f"{self.path}: channel {e.topic}: content differs from its stored digest "
+                                "(the file was altered outside the pipeline)")
+
+    def dataframe(self, topic: str) -> pd.DataFrame:
+        return self.read(topic).to_dataframe()

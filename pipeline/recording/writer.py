@@ -1,0 +1,302 @@
+"""Writing a recording: one producer's channels (an ingest's raw ones, or a stage's derived ones)
+go in window by window and appear at once, or not at all.
+
+:func:`stage_writer` holds the recording's lock (:func:`locked`) and refuses a snapshot that is no
+longer the file on disk. Each window's messages are encoded and compressed once, into whole
+chunks in a spool file beside the recording (the same chunks however the windows fell). On
+:meth:`StageWriter.commit` a new file is assembled from the chunks already there (copied byte for
+byte, never recompressed; an earlier layout's channels each moved into their own chunks, their
+messages unchanged), the spooled chunks and the new summary, fsynced, opened to check it, and
+renamed over the old one. A reader or a crash only ever sees the old or the new recording.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping, Sequence
+
+import numpy as np
+from mcap.records import ChunkIndex, Schema
+
+from .. import encoding, mcap_io
+from ..channel import Channel
+from ..errors import PipelineError
+from ..mcap_io import ChunkRef, FileWriter
+from ..provenance import Provenance
+from . import frames
+from .digests import BodyDigest, header
+from .layout import DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, ZSTD_LEVEL
+from .snapshot import Recording
+from .readers import IndexedSource
+
+
+@dataclass
+class NewChannel:
+    """A channel being written: its declaration, its running digest, and the messages not yet
+    in a chunk."""
+
+    topic: str
+    channel_id: int
+    schema: str
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    grid_shape: tuple[int, int] | None
+    codec: encoding.FrameCodec
+    metadata: dict[str, str] = field(default_factory=dict)
+    count: int = 0
+    last_ns: int | None = None
+    body: BodyDigest = field(default_factory=BodyDigest)
+    pending: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (times, messages) not in a chunk
+    written: int = 0  # messages already in chunks
+
+
+class StageWriter:
+    """Writes one producer's channels into a recording, window after window (see
+    :func:`stage_writer`): :meth:`add` each window's channels, in time order, then
+    :meth:`commit`. Until the commit nothing of the recording changes."""
+
+    def __init__(self, recording: Recording, stage: str, role: str):
+        self.base, self.stage, self.role = recording, stage, role
+        path = recording.path
+        self.kept: list[str] = []
+        for info in recording.channels():
+            if info.stage == stage and info.metadata.get("role") == "derived" and role == "derived":
+                continue
+            self.kept.append(info.topic)
+        self._new: dict[str, NewChannel] = {}
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".spool.partial", dir=path.parent)
+        self._spool_path = Path(name)
+        self._spool = os.fdopen(fd, "w+b")
+        self._spooled = FileWriter(self._spool, PROFILE)
+        self._spool_chunks: list[tuple[int, int]] = []  # (index into chunk indexes, channel id)
+
+    def add(self, channels: Sequence[Channel]) -> None:
+        """One window of the producer's channels (the first window decides which channels)."""
+        path = self.base.path
+        if not self._new:
+            self._declare(channels)
+        topics = {ch.topic for ch in channels}
+        if topics != set(self._new):
+            raise PipelineError(f"{path}: {self.stage} wrote channels {sorted(topics)} in a window, "
+                                f"{sorted(self._new)} in the first")
+        for ch in channels:
+            new = self._new[ch.topic]
+            if (ch.schema, ch.names, ch.units) != (new.schema, new.names, new.units) or (
+                    ch.values.ndim == 4 and tuple(ch.values.shape[2:]) != new.grid_shape):
+                raise PipelineError(f"{path}: channel {ch.topic}: a window's names, units or shape differ from the first's")
+            if len(ch) and new.last_ns is not None and int(ch.log_time_ns[0]) <= new.last_ns:
+                raise PipelineError(f"{path}: channel {ch.topic}: windows overlap in time (at {int(ch.log_time_ns[0])} ns)")
+            data = frames.encode(ch, new.codec)
+            new.metadata = ch.channel_metadata()
+            new.metadata.update(stage=self.stage, role=self.role)
+            if len(ch):
+                new.pending.append((ch.log_time_ns, data))
+                new.body.update(ch.log_time_ns, data)
+                new.count += len(ch)
+                new.last_ns = int(ch.log_time_ns[-1])
+                self._flush(new, final=False)
+
+    def _flush(self, new: NewChannel, final: bool) -> None:
+        """Write the channel's pending messages as whole chunks (``final``: all of them), so the
+        chunks are the same however the stage's windows fell."""
+        if not new.pending:
+            return
+        grid = new.grid_shape is not None
+        chunk_bytes = GRID_CHUNK_BYTES if grid else mcap_io.CHUNK_BYTES
+        per_chunk = max(1, chunk_bytes // (mcap_io.MESSAGE_HEAD + new.codec.message_size))
+        pending = sum(len(t) for t, _ in new.pending)
+        take = pending if final else pending // per_chunk * per_chunk
+        if not take:
+            return
+        times = np.concatenate([t for t, _ in new.pending])
+        data = np.concatenate([d for _, d in new.pending])
+        before = len(self._spooled.chunk_indexes)
+        self._spooled.write_messages(new.channel_id, times[:take], data[:take], new.written,
+                                     level=GRID_ZSTD_LEVEL if grid else ZSTD_LEVEL, chunk_bytes=chunk_bytes)
+        self._spool_chunks += [(i, new.channel_id) for i in range(before, len(self._spooled.chunk_indexes))]
+        new.written += take
+        new.pending = [(times[take:], data[take:])] if take < pending else []
+
+    def _declare(self, channels: Sequence[Channel]) -> None:
+        path = self.base.path
+        seen = set()
+        for ch in channels:
+            if ch.topic in seen:
+                raise PipelineError(f"{path}: channel {ch.topic} written twice")
+            seen.add(ch.topic)
+            if ch.topic in self.kept:
+                owner = self.base.info(ch.topic).stage
+                raise PipelineError(
+                    f"{path}: stage {self.stage} may not write channel {ch.topic}, owned by {owner or 'the recording'}")
+        used = {self.base.entry(t).channel_id for t in self.kept}
+        free = (i for i in range(1, 1 << 16) if i not in used)
+        for ch in channels:
+            grid = (int(ch.values.shape[2]), int(ch.values.shape[3])) if ch.values.ndim == 4 else None
+            codec = encoding.codec(ch.schema, ch.names, grid)
+            self._new[ch.topic] = NewChannel(ch.topic, next(free), ch.schema, ch.names, ch.units, grid, codec)
+
+    def commit(self, provenance: Provenance, metadata: Mapping[str, Mapping[str, str]] | None = None) -> Recording:
+        """Assemble the new recording and put it in place of the old; returns it. The
+        provenance's outputs are the digests of the channels written."""
+        base, path = self.base, self.base.path
+        meta = {k: dict(v) for k, v in (metadata if metadata is not None else base.metadata).items()}
+        schema_ids: dict[tuple[str, str, bytes], int] = {}
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+        tmp = Path(tmp_name)
+        try:
+            umask = os.umask(0)  # mkstemp makes the file private; a recording gets the usual permissions
+            os.umask(umask)
+            os.fchmod(fd, 0o666 & ~umask)
+            with os.fdopen(fd, "wb") as out:
+                w = FileWriter(out, PROFILE)
+
+                def schema_id(name: str, enc: str, data: bytes) -> int:
+                    key = (name, enc, data)
+                    if key not in schema_ids:
+                        schema_ids[key] = len(schema_ids) + 1
+                        w.add_schema(schema_ids[key], name, enc, data)
+                    return schema_ids[key]
+
+                digests = {}
+                for topic in self.kept:
+                    e = base.entry(topic)
+                    w.add_channel(e.channel_id, topic, e.message_encoding,
+                                  schema_id(e.schema.name, e.schema.encoding, bytes(e.schema.data)), e.metadata)
+                    digests[topic] = base.info(topic).digest
+                for new in self._new.values():
+                    data = new.codec.schema_data()
+                    w.add_channel(new.channel_id, new.topic, encoding.MESSAGE_ENCODING,
+                                  schema_id(new.schema, encoding.SCHEMA_ENCODING, data), new.metadata)
+                    schema = Schema(id=0, name=new.schema, encoding=encoding.SCHEMA_ENCODING, data=data)
+                    digests[new.topic] = new.body.channel_digest(
+                        header(new.topic, schema, encoding.MESSAGE_ENCODING, new.metadata), data)
+                self._copy_kept(w)
+                for new in self._new.values():
+                    self._flush(new, final=True)
+                self._spool.flush()
+                for i, cid in self._spool_chunks:
+                    ref = _ref(self._spooled.chunk_indexes[i], cid)
+                    self._spool.seek(ref.index.chunk_start_offset)
+                    w.copy_chunk(self._spool.read(ref.index.chunk_length + ref.index.message_index_length), ref)
+                for new in self._new.values():
+                    w.add_count(new.channel_id, new.count)
+                prov = Provenance(provenance.stage, provenance.code_version, provenance.params,
+                                  provenance.params_digest, provenance.inputs,
+                                  {t: digests[t] for t in self._new})
+                meta[PROVENANCE_PREFIX + prov.stage] = prov.to_record()
+                meta[DIGESTS_META] = {"digests": json.dumps(digests, sort_keys=True)}
+                for name in sorted(meta):
+                    w.add_metadata(name, meta[name])
+                w.finish()
+                out.flush()
+                os.fsync(out.fileno())
+            written = Recording.open(tmp)  # what we wrote opens, before it replaces anything
+            written.close()
+            os.replace(tmp, path)
+            dir_fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dir_fd)
+            finally:
+                os.close(dir_fd)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        finally:
+            self.discard()
+        return Recording.open(path)
+
+    def _copy_kept(self, w: FileWriter) -> None:
+        base = self.base
+        kept_ids = {base.entry(t).channel_id: t for t in self.kept}
+        source = base.source
+        if isinstance(source, IndexedSource):
+            for ref in source.reader.chunks:
+                if ref.channels[0] in kept_ids:
+                    w.copy_chunk(source.reader.raw_chunk(ref), ref)
+            for cid, topic in kept_ids.items():
+                w.add_count(cid, base.info(topic).count)
+        else:  # an earlier layout: each channel into its own chunks, messages unchanged
+            for cid in kept_ids:
+                times, data = source.messages(cid)
+                if len(times):
+                    w.write_messages(cid, times, data)
+
+    def discard(self) -> None:
+        self._spool.close()
+        self._spool_path.unlink(missing_ok=True)
+
+
+def _ref(index: ChunkIndex, channel_id: int) -> ChunkRef:
+    return ChunkRef(index, (channel_id,))
+
+
+@contextlib.contextmanager
+def stage_writer(recording: Recording, stage: str, role: str = "derived") -> Iterator[StageWriter]:
+    """Write (or replace) one producer's channels: holds the recording's lock from here to the
+    commit, and refuses a snapshot that is no longer the file on disk."""
+    path = recording.path
+    with locked(path):
+        try:
+            st = os.stat(path)
+            on_disk: tuple[int, ...] | None = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+        except FileNotFoundError:
+            on_disk = None
+        if on_disk != recording.identity:
+            raise PipelineError(f"{path}: recording changed on disk while {stage} ran; run again")
+        writer = StageWriter(recording, stage, role)
+        try:
+            yield writer
+        finally:
+            writer.discard()
+
+
+def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: Mapping[str, Mapping[str, str]],
+           provenance: Provenance, *, overwrite: bool = False) -> Recording:
+    """Write a new recording of raw channels (an ingest), atomically.
+
+    Refuses to replace an existing file unless ``overwrite``: raw channels are never
+    rewritten behind the user's back.
+    """
+    path = Path(path)
+    with locked(path):
+        if path.exists() and not overwrite:
+            raise PipelineError(f"{path}: recording exists (raw channels are never rewritten; pass --overwrite to replace it)")
+        writer = StageWriter(Recording.empty(path), provenance.stage, "raw")
+        try:
+            writer.add(channels)
+            return writer.commit(provenance, metadata)
+        finally:
+            writer.discard()
+
+
+def append(recording: Recording, channels: Sequence[Channel], provenance: Provenance) -> Recording:
+    """Add (or replace) the derived channels of one stage, atomically.
+
+    Channels previously written by the same stage are dropped; every other channel is copied
+    byte for byte. A stage may not write a channel that another producer owns.
+    """
+    with stage_writer(recording, provenance.stage) as writer:
+        writer.add(channels)
+        return writer.commit(provenance)
+
+
+@contextlib.contextmanager
+def locked(path: Path) -> Iterator[None]:
+    """Serialise writers of one recording (a sidecar lock file; readers need no lock)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock_path = path.with_name(f".{path.name}.lock")
+    with open(lock_path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            # Whoever holds the lock is the only writer: any partial file is a dead writer's.
+            for stale in path.parent.glob(f".{path.name}.*.partial"):
+                stale.unlink(missing_ok=True)
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
