@@ -13,6 +13,7 @@ from collections import Counter
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 from .errors import PipelineError
 
@@ -162,10 +163,10 @@ class StrainModel:
     tendons and an activation state, so OpenSim's equilibrium splits their length between fibre
     and tendon. ``elements`` are the eight Millard muscles, ``coordinates`` all coordinates."""
 
-    model: object
-    state: object
-    elements: list
-    coordinates: list
+    model: Any  # opensim.Model
+    state: Any  # its default opensim.State (a user that changes it copies it: opensim.State(state))
+    elements: list[Any]  # opensim.Millard2012EquilibriumMuscle, in ROTATOR_CUFF order
+    coordinates: list[Any]  # opensim.Coordinate
 
 
 def load_for_strain(path: str | os.PathLike, expected_sha256: str | None = None) -> StrainModel:

@@ -129,6 +129,11 @@ def _cut(ch: Channel, start_ns: int | None, end_ns: int | None) -> Channel:
 
 
 def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
+    if isinstance(stage, Stage) and stage.check is not None:  # before any resource: name the channel
+        try:
+            stage.check(rec.topics, stage.params)
+        except PipelineError as exc:
+            raise PipelineError(f"{rec.path}: {exc}") from None
     digests = {"@recording": rec.metadata_digest()}
     for topic in stage.reads:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing

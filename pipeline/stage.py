@@ -37,7 +37,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Collection, Mapping, Sequence
 
 import numpy as np
 
@@ -163,6 +163,10 @@ class Stage:
         Bump to invalidate outputs when behaviour changes in a way the source digest misses.
     windows : Windows, optional
         Run over long recordings in windows (see the module's docstring).
+    check : callable ``(present topics, params) -> object``, optional
+        Raises a :class:`PipelineError` when the recording lacks what the stage needs with these
+        parameters (a stage whose inputs are all optional); the runner calls it before it
+        provides any resource, so the error names the missing channel, not a model.
     """
 
     name: str
@@ -176,6 +180,7 @@ class Stage:
     version: str = "1"
     description: str = ""
     windows: Windows | None = None
+    check: Callable[[Collection[str], Any], object] | None = None
     code_digest: str = field(default="", compare=False)
 
     def __post_init__(self):

@@ -39,16 +39,16 @@ import zipfile
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import linalg as sparse_linalg
 
-from . import model, processes
+from . import catalogue, model, processes
 from .errors import PipelineError
 
-RC_ELEMENTS = model.ROTATOR_CUFF
+RC_ELEMENTS = catalogue.RC_ELEMENTS  # the order of every table's element axis (model.ROTATOR_CUFF's)
 GH_COORDINATES = model.GLENOHUMERAL
 MIN_ACTIVATION = 0.01  # the model muscles' minimum activation: below it strain does not change
 PATH_MODELS = ("repaired", "opensim")
@@ -93,7 +93,7 @@ class StrainTables:
     activations: np.ndarray  # (n_a,)
     strain: np.ndarray  # (8, n_l, n_a) %, clamped at 0, float32
     slack_length: np.ndarray  # (8,) m: tendon slack length of each element
-    _splines: dict = field(default_factory=dict, repr=False)
+    _splines: dict[Any, np.ndarray] = field(default_factory=dict, repr=False)
 
     def nodes(self, path_model: str) -> np.ndarray:
         if path_model == "repaired":
@@ -210,18 +210,20 @@ def full_model_strain(path: Path, poses_deg: np.ndarray, activations: np.ndarray
     """Direct evaluation: strain (%) of the 8 elements at each (pose, activation), OpenSim's own
     paths and equilibrium in the full model; the reference the tables are checked against."""
     sm = model.load_for_strain(path)
+    # A state of its own: the shared model's default state stays at the defaults for its other users.
+    state = model._opensim().State(sm.state)
     by_name = {c.getName(): c for c in sm.coordinates}
     coords = [by_name[c] for c in GH_COORDINATES]
     acts = np.broadcast_to(np.asarray(activations, dtype=float).reshape(len(poses_deg), -1), (len(poses_deg), 8))
     out = np.empty((len(poses_deg), len(RC_ELEMENTS)))
     for i, (pose, a) in enumerate(zip(poses_deg, acts)):
         for c, v in zip(coords, pose):
-            c.setValue(sm.state, math.radians(float(v)), False)
+            c.setValue(state, math.radians(float(v)), False)
         for m, ai in zip(sm.elements, a):
-            m.setActivation(sm.state, float(max(ai, MIN_ACTIVATION)))
-        sm.model.equilibrateMuscles(sm.state)
-        sm.model.realizePosition(sm.state)
-        out[i] = [(m.getTendonLength(sm.state) - m.getTendonSlackLength()) / m.getTendonSlackLength() * 100
+            m.setActivation(state, float(max(ai, MIN_ACTIVATION)))
+        sm.model.equilibrateMuscles(state)
+        sm.model.realizePosition(state)
+        out[i] = [(m.getTendonLength(state) - m.getTendonSlackLength()) / m.getTendonSlackLength() * 100
                   for m in sm.elements]
     return out
 
@@ -230,12 +232,17 @@ def full_model_strain(path: Path, poses_deg: np.ndarray, activations: np.ndarray
 
 
 class PathLengths:
-    """OpenSim's l_MT of the 8 elements at glenohumeral poses (deg), girdle at its defaults."""
+    """OpenSim's l_MT of the 8 elements at glenohumeral poses (deg), girdle at its defaults.
 
-    def __init__(self, path: str | os.PathLike):
+    On a shared model (the strain model, :func:`pipeline.model.load_for_strain`: the paths do not
+    depend on the tendons' compliance) with a state of its own, copied from the model's default
+    state. The lengths are a function of the pose alone, whatever was computed on the model
+    before (measured: the same bits in any order of poses, and on a private copy of the model)."""
+
+    def __init__(self, mdl: Any, default_state: Any):
         osim = model._opensim()
-        self.model = model.load_private(path)
-        self.state = self.model.initSystem()
+        self.model = mdl
+        self.state = osim.State(default_state)
         cs = self.model.getCoordinateSet()
         self.coords = [cs.get(c) for c in GH_COORDINATES]
         muscles = self.model.getMuscles()
@@ -252,15 +259,22 @@ class PathLengths:
         return out
 
 
+def path_lengths(path: str | os.PathLike) -> PathLengths:
+    """:class:`PathLengths` on the strain model of the file (built once per process)."""
+    sm = model.load_for_strain(path)
+    return PathLengths(sm.model, sm.state)
+
+
 _WORKER: PathLengths | None = None
 
 
 def _init_worker(path: str) -> None:
     global _WORKER
-    _WORKER = PathLengths(path)
+    _WORKER = path_lengths(path)
 
 
 def _lengths_chunk(poses: np.ndarray) -> np.ndarray:
+    assert _WORKER is not None, "the pool's initializer builds it"
     return _WORKER(poses)
 
 
@@ -275,7 +289,7 @@ def opensim_lengths(path: Path, poses_deg: np.ndarray, progress: Callable[[int, 
         workers = min(processes.cores(), 4)
     out = []
     if workers <= 1 or len(chunks) <= 1:
-        lengths = PathLengths(path)
+        lengths = path_lengths(path)
         for i, c in enumerate(chunks):
             out.append(lengths(c))
             progress(i + 1, len(chunks))

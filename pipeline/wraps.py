@@ -47,7 +47,7 @@ def scan_lines(tables: StrainTables, step: float = SCAN_STEP_DEG) -> list[Line]:
                 poses[:, others[1]] = v
                 fixed = [np.nan] * 3
                 fixed[others[0]], fixed[others[1]] = float(u), float(v)
-                lines.append(Line(axis, tuple(fixed), poses))
+                lines.append(Line(axis, (fixed[0], fixed[1], fixed[2]), poses))
     return lines
 
 
@@ -55,7 +55,7 @@ def _locally_continuous(values: np.ndarray, half: int = 4) -> np.ndarray:
     """Samples with no step above STEP_M within +-half samples (1 deg) along the line."""
     bad = np.abs(np.diff(values)) > STEP_M
     near = np.zeros(len(values), dtype=bool)
-    for i in np.nonzero(bad)[0]:
+    for i in np.nonzero(bad)[0].tolist():
         near[max(0, i - half + 1):i + half + 1] = True
     return ~near
 

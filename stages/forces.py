@@ -1,31 +1,11 @@
 """Stage ``forces``: the robot's measured wrench as the wrench on the arm in the elbow frame.
 
-Source (``source``): ``auto`` takes the external joint torques of the LBRState through the arm's
-Jacobian (tau = J^T w, solved for w by least squares), as the driver's own estimator does but
-without its 10 Hz filter, dead-band and lag; the wrench topic only when the session says a real
-force-torque sensor publishes it (``force_torque_sensor = true``), or when the recording has no
-external torques. The wrench topic of the lbr_fri_ros2_stack is that estimator's output: a
-dead-band of 2 N / 0.5 N m subtracted, which shows as many exact zeros in a component (or, for a
-clipping dead-band, steps of the threshold's size). When the wrench topic is used and shows it,
-the stage warns; either way the output channel says which source it used (``source``) and what
-the wrench topic looks like (``wrench_topic``).
-
-For each sample the joint angles (interpolated to its time) give the flange pose by forward
-kinematics; the session's brace calibration gives the elbow centre and the humerus; the external
-wrench on the robot (about the flange origin) is turned into the opposite wrench on the arm about
-the elbow centre, in the elbow frame (x_el towards the GH centre, z_el the humerus z made
-perpendicular, y_el = z_el x x_el): force_y, force_z and the torque about x_el.
-
-Then it is low-passed (``cutoff_hz``, zero phase, :func:`zero_phase_lowpass`) with the design
-the kinematics stage uses for the angles the RMR stage combines it with (Butterworth, order 4,
-3 Hz): the equations of motion then see forces and accelerations of one band. Measured why
-(`pipeline simulate session`, 10 s at 100 Hz, 0.1 N m of noise on each joint torque, the
-driver's 10 Hz filter; `validate session` force_error_N_max over the 12 exercise x K sessions):
-0.70-1.33 N unfiltered, 0.22-0.42 N filtered. The 7 torques determine the 6-D flange wrench with
-one equation to spare (the Jacobian's condition number 10-14 over an abduction; A4's torque moves
-the elbow force most, 4-4.7 N per N m), so one raw sample gives the elbow force 0.5 N of noise:
-ordinary least squares is already the best linear estimate for equal, independent joint noise,
-and only averaging over time removes it.
+The maths is :mod:`pipeline.kernels.forces` (the source's choice, the dead-band's signature, the
+frames' alignment, the elbow wrench, the filters), which live mode runs too; this adapter reads
+the robot's channels, calls the kernels and builds the output channel, on the joint angles'
+clock (the kinematics' frames). The channel says which source it used (``source``, and why) and
+what the wrench topic looks like (``wrench_topic``); when the wrench topic is used and shows the
+driver's dead-band, the stage warns.
 
 The RMR stage applies it to the model's humerus at the elbow every frame (the force along the
 humerus and the other two torques are carried by the joints, as in the thesis). Applies to robot
@@ -35,153 +15,46 @@ recordings only.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline import kalman
+from pipeline import catalogue
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.robot.estimator import THRESHOLDS
-from pipeline.robot.channels import EXTERNAL_TORQUE as TORQUE, JOINT_POSITION as JOINTS, WRENCH, WRENCH_NAMES
-from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
+from pipeline.kernels import forces as kernel
+from pipeline.robot.session import Session
 from pipeline.stage import Stage, StageContext
-from stages.kinematics import CausalLowpass, butter_sos, lowpass
 
-ELBOW_WRENCH = "/forces/elbow_wrench"
-NAMES = ("force_y", "force_z", "torque_x")
+Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
 
-
-@dataclass(frozen=True)
-class Params:
-    # auto: the external joint torques, or the wrench topic when the session has a real FT sensor;
-    # "wrench" (the wrench topic) or "torque" (the external joint torques through J) to force one.
-    source: str = "auto"
-    cutoff_hz: float = 3.0  # low-pass of the elbow wrench, as the kinematics stage's (0: none)
-    filter_order: int = 4  # Butterworth order of one pass
-    # zero_phase: forward and backward (offline, the reference); causal: forward only; kalman: the
-    # low-delay estimator (pipeline.kalman, constant-velocity model, the session's wrench_noise
-    # and wrench_accel_psd; cutoff_hz unused), live mode's default. As the kinematics' methods.
-    method: str = "zero_phase"
+# The channels, as the catalogue names them (validate takes the topics from here).
+JOINTS = catalogue.JOINT_POSITION.topic
+WRENCH = catalogue.WRENCH.topic
+TORQUE = catalogue.EXTERNAL_TORQUE.topic
+ELBOW_WRENCH = catalogue.ELBOW_WRENCH.topic
 
 
-# The driver's FTEstimator dead-band (N, N m; in WRENCH_NAMES' order), as the simulator's copy
-# of the estimator has it: subtracted from |force| and |torque|.
-DEAD_BAND = THRESHOLDS
-# A sensor's noise never gives exact zeros; a dead-band gives them whenever a component is small.
-ZERO_SHARE = 0.02
-ESTIMATE = "driver estimate (dead-band)"
-
-
-def estimator_signature(values: np.ndarray) -> str:
-    """What in a wrench series (n, 6; WRENCH_NAMES' order) shows the driver's dead-band, or ""
-    when nothing does: a component exactly 0 in at least ``ZERO_SHARE`` of the samples, or
-    jumps between 0 and about the threshold (a dead-band that clips instead of subtracting)."""
-    for k, name in enumerate(WRENCH_NAMES):
-        x = values[:, k]
-        zero = x == 0.0
-        if zero.mean() >= ZERO_SHARE:
-            return f"{name} exactly 0 in {zero.mean():.0%} of the samples"
-        edges = zero[1:] != zero[:-1]
-        jumps = np.abs(np.diff(x))[edges]
-        if len(jumps) >= 3 and np.median(jumps) >= 0.8 * DEAD_BAND[k]:
-            return f"{name} steps of {np.median(jumps):.2g} between 0 and the threshold {DEAD_BAND[k]:g}"
-    return ""
-
-
-def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    """Forward and backward along axis 0, each end extended by its odd reflection about the
-    straight line fitted over the filter's time scale (1 / cutoff). The usual reflection about
-    the end sample itself pins the output to that one sample, noise and all (measured: 1.03 N at
-    t = 0 of a torque-route session, 0.41 N elsewhere)."""
-    from scipy import signal
-
-    n = len(x)
-    m = min(n, max(3, int(round(rate_hz / cutoff_hz))))
-    pad = min(n - 1, 3 * m)
-
-    def end_value(values, t):
-        A = np.column_stack([np.ones(len(t)), t - t[0]])
-        return np.linalg.lstsq(A, values, rcond=None)[0][0]
-
-    first = end_value(x[:m], time_s[:m])
-    last = end_value(x[::-1][:m], time_s[::-1][:m])
-    extended = np.concatenate([2 * first - x[pad:0:-1], x, 2 * last - x[-2:-pad - 2:-1]])
-    return signal.sosfiltfilt(sos, extended, axis=0, padtype=None)[pad:pad + n]
-
-
-class KalmanLowpass:
-    """``method="kalman"`` one sample at a time: the wrench estimate of a constant-velocity
-    tracker (:mod:`pipeline.kalman`)."""
-
-    def __init__(self, session: Session, rate_hz: float):
-        self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3)
-
-    def reset(self) -> None:
-        self.tracker.reset()
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.tracker(x)[0].copy()
-
-    def describe(self) -> str:
-        return self.tracker.describe()
-
-
-def live_filter(p: Params, session: Session, rate_hz: float):
-    """The per-sample elbow-wrench filter of ``p.method`` (causal or kalman; None: no filter),
-    the stage's own recurrence: live mode's."""
-    if p.method == "kalman":
-        return KalmanLowpass(session, rate_hz)
-    if p.method != "causal":
-        raise PipelineError(f"option --set forces.method={p.method}: live mode filters causally (causal or kalman)")
-    return CausalLowpass(butter_sos(p.filter_order, p.cutoff_hz, rate_hz)) if p.cutoff_hz > 0 else None
-
-
-def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
-    """(``wrench`` or ``torque``, why) for a requested source; offline and live mode both call this."""
-    if requested not in ("auto", "wrench", "torque"):
-        raise PipelineError(f"option --set forces.source={requested}: expected auto, wrench or torque")
-    if requested != "auto":
-        return requested, f"forces.source={requested}"
-    if session.force_torque_sensor:
-        if not have_wrench:
-            raise PipelineError(f"stage forces: the session says a force-torque sensor publishes {session.wrench_topic}, "
-                                f"but the recording has no {WRENCH}")
-        return "wrench", "the session's force_torque_sensor = true"
-    if have_torque:
-        return "torque", "the external joint torques (default)"
-    return "wrench", f"no external joint torques ({TORQUE}) in the recording"
-
-
-def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use: str,
-                 flange: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """(force_y, force_z, torque_x) on the arm in the elbow frame from one sample: the joint
-    angles and either the flange wrench (force, torque; flange coordinates) or the external
-    joint torques. ``flange``: the joints' forward kinematics when already known. Offline and
-    live mode both call this."""
-    arm = session.arm
-    p_f, R_f = arm.forward(joints) if flange is None else flange
-    if use == "wrench":
-        force, torque = R_f @ measured[:3], R_f @ measured[3:6]
-    else:
-        # tau = J^T w: the wrench at the flange (base frame) by least squares, as the driver's
-        # force-torque broadcaster estimates it with the Jacobian's pseudo-inverse.
-        w = np.linalg.lstsq(arm.jacobian(joints).T, measured, rcond=None)[0]
-        force, torque = w[:3], w[3:]
-    R_sh, elbow_s = session.humerus_from_flange(p_f, R_f)
-    elbow_b = session.to_base(elbow_s)
-    axes = elbow_axes(elbow_b, np.asarray(session.shoulder_in_base), session.R_base_shoulder @ R_sh[:, 2])
-    return wrench_on_arm_in_elbow_frame(force, torque, p_f, elbow_b, axes)
+def _wrench_topic(ctx: StageContext, use: str, why: str) -> tuple[str, list[str]]:
+    """What the wrench topic looks like (for the channel's attributes), and the warning when the
+    stage uses it and it is the driver's estimate."""
+    if WRENCH not in ctx.channels:
+        return "absent", []
+    w_ch = ctx.channels[WRENCH]
+    signature = kernel.estimator_signature(w_ch.values[:, [w_ch.names.index(n) for n in kernel.WRENCH_NAMES]])
+    if not (signature and use == "wrench"):
+        return (f"{kernel.ESTIMATE}: {signature}" if signature else "no dead-band seen"), []
+    text = (f"source wrench topic {w_ch.attrs.get('source_topic', WRENCH)} ({why}), which looks like the "
+            f"driver's estimate, not a sensor ({signature}): forces within its dead-band of 2 N are cut "
+            f"(--set forces.source=torque uses the external joint torques)")
+    ctx.warn(text)
+    return f"{kernel.ESTIMATE}: {signature}", [text]
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     joints = ctx.channels[JOINTS]
-    if "session" not in ctx.meta:
-        raise PipelineError("recording metadata: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
-    session = Session.from_dict(json.loads(ctx.meta["session"]))
-    if p.method not in ("zero_phase", "causal", "kalman"):
-        raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase, causal or kalman")
-    use, why = choose_source(p.source, session, WRENCH in ctx.channels, TORQUE in ctx.channels)
+    session = Session.from_metadata(ctx.meta)
+    kernel.check_method(p)
+    use, why = kernel.choose_source(p.source, session, WRENCH in ctx.channels, TORQUE in ctx.channels)
     source = ctx.channels.get(WRENCH if use == "wrench" else TORQUE)
     if source is None:
         raise PipelineError(f"stage forces with source={use} needs channel {WRENCH if use == 'wrench' else TORQUE}, "
@@ -190,46 +63,23 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     if source.time[0] < joints.time[0] - 1.5 * period or source.time[-1] > joints.time[-1] + 1.5 * period:
         raise PipelineError(f"channel {source.topic}: {source.time[0]:.3f}..{source.time[-1]:.3f} s reaches beyond the "
                             f"joint angles' {joints.time[0]:.3f}..{joints.time[-1]:.3f} s (clocks not aligned?)")
-    wrench_topic, warnings = "absent", []
-    if WRENCH in ctx.channels:
-        w_ch = ctx.channels[WRENCH]
-        signature = estimator_signature(w_ch.values[:, [w_ch.names.index(n) for n in WRENCH_NAMES]])
-        wrench_topic = f"{ESTIMATE}: {signature}" if signature else "no dead-band seen"
-        if signature and use == "wrench":
-            text = (f"source wrench topic {w_ch.attrs.get('source_topic', WRENCH)} ({why}), which looks like the "
-                    f"driver's estimate, not a sensor ({signature}): forces within its dead-band of 2 N are cut "
-                    f"(--set forces.source=torque uses the external joint torques)")
-            ctx.warn(text)
-            warnings.append(text)
-    q = np.column_stack([np.interp(source.time, joints.time, joints.values[:, k]) for k in range(7)])
-    out = np.empty((len(source), 3))
-    order = [source.names.index(n) for n in WRENCH_NAMES] if use == "wrench" else None
-    for i in range(len(source)):
-        w = source.values[i]
-        out[i] = elbow_wrench(session, q[i], w[order] if order else w, use)
+    wrench_topic, warnings = _wrench_topic(ctx, use, why)
+    values = source.values[:, [source.names.index(n) for n in kernel.WRENCH_NAMES]] if use == "wrench" else source.values
+    # One rule for offline and live: each frame takes the latest sample at or before its stamp.
+    measured = kernel.align_wrench(joints.log_time_ns, source.log_time_ns, values)
+    out = np.empty((len(joints), 3))
+    for i in range(len(joints)):
+        out[i] = kernel.elbow_wrench(session, joints.values[i], measured[i], use)
         if i % 500 == 0:
-            ctx.progress(i + 1, len(source))
-    rate = float(source.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(source.time))))
-    filtered = "none"
-    if p.method == "kalman":
-        smooth = live_filter(p, session, rate)
-        for i in range(len(out)):
-            out[i] = smooth(out[i])
-        filtered = smooth.describe()
-    elif p.cutoff_hz > 0:
-        sos = butter_sos(p.filter_order, p.cutoff_hz, rate)
-        if p.method == "zero_phase":
-            out = zero_phase_lowpass(out, source.time, sos, rate, p.cutoff_hz)
-        else:
-            out = lowpass(out, sos, "causal")
-        filtered = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, {p.method.replace('_', ' ')}"
+            ctx.progress(i + 1, len(joints))
+    rate = float(joints.attrs.get("sample_rate_hz") or 0.0) or (1.0 / float(np.median(np.diff(joints.time))))
+    out, filtered = kernel.smooth(out, joints.time, rate, p, session)
     attrs = {"sample_rate_hz": f"{rate:g}", "frame": "elbow", "source": use, "source_why": why,
              "wrench_topic": wrench_topic, "filter": filtered,
              "description": "wrench of the robot on the arm, elbow frame (x_el towards the GH centre)"}
     if warnings:
         attrs["warnings"] = json.dumps(warnings)
-    return {ELBOW_WRENCH: Channel(ELBOW_WRENCH, "pipeline.ElbowWrench", NAMES, ("N", "N", "N m"), source.log_time_ns, out,
-                                  attrs)}
+    return {ELBOW_WRENCH: catalogue.ELBOW_WRENCH.channel(joints.log_time_ns, out, attrs)}
 
 
 STAGE = Stage(

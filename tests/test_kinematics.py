@@ -1,5 +1,6 @@
 """Kinematics stage: filters against scipy's analytic response, differentiators on polynomials,
-IK with a dropped marker, the reference option, and the IK validation against reference/ik."""
+IK with a dropped marker, the reference option, ``--frames`` against a whole run, and the IK
+validation against reference/ik."""
 
 import json
 from pathlib import Path
@@ -8,8 +9,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from pipeline import runner
+from pipeline import catalogue, runner
 from pipeline.channel import Channel
+from pipeline.kernels import filters
+from pipeline.kernels import kinematics as kernel
 from pipeline.recording import Provenance, Recording, create
 from stages import kinematics as kin
 
@@ -36,8 +39,8 @@ def _fit(y, t, freqs):
 def test_filter_gain_and_phase_match_scipy_response(method):
     t = np.arange(0, 40, 1 / RATE)
     x = sum(np.sin(2 * np.pi * f * t) for f in FREQS)
-    sos = kin.butter_sos(4, 3.0, RATE)
-    y = kin.lowpass(x[:, None], sos, method)[:, 0]
+    sos = filters.butter_sos(4, 3.0, RATE)
+    y = filters.lowpass(x[:, None], sos, method)[:, 0]
     keep = slice(1000, 3000)  # away from the ends and the causal start-up
     _, h = signal.sosfreqz(sos, worN=np.array(FREQS), fs=RATE)
     for (amp, phase), hf, f in zip(_fit(y[keep], t[keep], FREQS), h, FREQS):
@@ -53,16 +56,16 @@ def test_filter_gain_and_phase_match_scipy_response(method):
 
 
 def test_causal_group_delay_is_the_phase_slope():
-    sos = kin.butter_sos(4, 3.0, RATE)
+    sos = filters.butter_sos(4, 3.0, RATE)
     f = np.array([0.999, 1.001])
     _, h = signal.sosfreqz(sos, worN=f, fs=RATE)
     phase = np.unwrap(np.angle(h))
     expected = -(phase[1] - phase[0]) / (2 * np.pi * (f[1] - f[0]))
-    assert kin.group_delay_s(sos, RATE, "causal") == pytest.approx(expected, rel=1e-3)
-    assert kin.group_delay_s(sos, RATE, "zero_phase") == 0.0
+    assert filters.group_delay_s(sos, RATE, "causal") == pytest.approx(expected, rel=1e-3)
+    assert filters.group_delay_s(sos, RATE, "zero_phase") == 0.0
     # The three-point backward difference is second-order accurate: its phase is 90 deg minus
     # w^3/4, a delay of 3 w^2 / 4 samples, next to nothing at 1 Hz.
-    extra = kin.group_delay_s(sos, RATE, "causal", derivatives=1) - expected
+    extra = filters.group_delay_s(sos, RATE, "causal", derivatives=1) - expected
     w = 2 * np.pi * 1.0 / RATE
     assert extra == pytest.approx(0.75 * w**2 / RATE, rel=0.02)
 
@@ -70,18 +73,22 @@ def test_causal_group_delay_is_the_phase_slope():
 def test_differentiators_on_polynomials():
     t = np.arange(0, 2, 0.01)
     quad = (1 + 2 * t - 3 * t**2)[:, None]
-    d = kin.differentiate(quad, t, "zero_phase")
+    d = filters.differentiate(quad, t, "zero_phase")
     assert d[1:-1, 0] == pytest.approx(2 - 6 * t[1:-1], abs=1e-10)  # central differences: exact
     assert d[0, 0] == pytest.approx((quad[1, 0] - quad[0, 0]) / 0.01)  # one-sided at the ends
-    dd = kin.differentiate(d, t, "zero_phase")
+    dd = filters.differentiate(d, t, "zero_phase")
     assert dd[2:-2, 0] == pytest.approx(-6.0, abs=1e-8)
-    c = kin.differentiate(quad, t, "causal")
+    c = filters.differentiate(quad, t, "causal")
     assert c[2:, 0] == pytest.approx(2 - 6 * t[2:], abs=1e-10)  # backward three-point: exact too
-    cc = kin.differentiate(c, t, "causal")
+    cc = filters.differentiate(c, t, "causal")
     assert cc[4:, 0] == pytest.approx(-6.0, abs=1e-8)
     cubic = (t**3)[:, None]
-    err = kin.differentiate(cubic, t, "zero_phase")[1:-1, 0] - 3 * t[1:-1] ** 2
+    err = filters.differentiate(cubic, t, "zero_phase")[1:-1, 0] - 3 * t[1:-1] ** 2
     assert np.abs(err).max() == pytest.approx(0.01**2, rel=1e-6)  # second order: h^2 f'''/6 * 6
+
+
+def _cut(ch: Channel, n: int) -> Channel:
+    return Channel(ch.topic, ch.schema, ch.names, ch.units, ch.log_time_ns[:n], ch.values[:n], ch.attrs)
 
 
 def _recording_with_markers(tmp_path, source: Recording, markers: Channel, name: str) -> Path:
@@ -109,12 +116,12 @@ def test_dropped_marker_gives_continuous_q_and_flagged_residuals(tmp_path, inges
         runner.run(path, [kin.STAGE])
         results[name] = Recording.open(path)
 
-    q_full = results["full"].read(kin.Q_UNFILTERED).values
-    q_drop = results["dropped"].read(kin.Q_UNFILTERED).values
-    res = results["dropped"].read(kin.RESIDUALS)
+    q_full = results["full"].read(catalogue.Q_UNFILTERED.topic).values
+    q_drop = results["dropped"].read(catalogue.Q_UNFILTERED.topic).values
+    res = results["dropped"].read(catalogue.MARKER_RESIDUALS.topic)
     flags = res.column("flags").astype(int)
-    assert (flags[120:140] == kin.FLAG_MARKER_MISSING).all()
-    assert (flags[200:203] == kin.FLAG_MARKER_MISSING | kin.FLAG_TOO_FEW_MARKERS).all()
+    assert (flags[120:140] == kernel.FLAG_MARKER_MISSING).all()
+    assert (flags[200:203] == kernel.FLAG_MARKER_MISSING | kernel.FLAG_TOO_FEW_MARKERS).all()
     untouched = np.ones(n, bool)
     untouched[120:140] = untouched[200:203] = False
     assert (flags[untouched] == 0).all()
@@ -128,7 +135,7 @@ def test_dropped_marker_gives_continuous_q_and_flagged_residuals(tmp_path, inges
     step_drop = np.abs(np.diff(q_drop[100:220], axis=0)).max(axis=0)
     assert (step_drop <= 3 * step_full + np.deg2rad(0.2)).all()
     assert np.rad2deg(np.abs(q_drop - q_full)[120:140]).max() < 2.0
-    assert np.isfinite(results["dropped"].read(kin.QDD).values).all()
+    assert np.isfinite(results["dropped"].read(catalogue.QDD.topic).values).all()
 
 
 @pytest.mark.slow
@@ -138,13 +145,16 @@ def test_reference_source_filters_the_published_ik(tmp_path, ingested):
     result = run_cli("run", "--stage", "kinematics", str(path), "--kinematics", "reference", "--frames", "150")
     assert result.returncode == 0, result.stderr
     rec = Recording.open(path)
-    ref = rec.read("/reference/ik").values[:150]
-    assert np.array_equal(rec.read(kin.Q_UNFILTERED).values, ref)
+    whole = rec.read("/reference/ik").values
+    ref = whole[:150]
+    assert np.array_equal(rec.read(catalogue.Q_UNFILTERED.topic).values, ref)
     # As MATLAB's filtfilt(b, a, x) did in the published pipeline: 3 (nfilt - 1) = 12 samples of
-    # odd extension (scipy's filtfilt with the same padding; its default would be 15).
+    # odd extension (scipy's filtfilt with the same padding; its default would be 15), over the
+    # whole trial, of which --frames keeps the first 150.
     b, a = signal.butter(4, 3.0, fs=100.0)
-    assert rec.read(kin.Q).values == pytest.approx(signal.filtfilt(b, a, ref, axis=0, padlen=12), abs=1e-10)
-    qd = rec.read(kin.QD)
+    assert rec.read(catalogue.Q.topic).values == pytest.approx(signal.filtfilt(b, a, whole, axis=0, padlen=12)[:150],
+                                                               abs=1e-10)
+    qd = rec.read(catalogue.QD.topic)
     assert qd.units[0] == "rad/s" and qd.units[3] == "m/s" and len(qd) == 150
     prov = rec.provenance("kinematics")
     assert prov.params["source"] == "reference" and prov.params["frames"] == 150
@@ -153,16 +163,55 @@ def test_reference_source_filters_the_published_ik(tmp_path, ingested):
     assert "fresh" in again.stderr
 
 
+def _first_frames_and_whole(tmp_path, source_path: Path, overrides: dict[str, str], frames: int):
+    runs = {}
+    for name, extra in (("whole", {}), ("first", {"frames": str(frames)})):
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(source_path.read_bytes())
+        runner.run(path, [kin.STAGE.with_overrides({**overrides, **extra})])
+        runs[name] = Recording.open(path)
+    return runs["first"], runs["whole"]
+
+
+KINEMATICS_TOPICS = (catalogue.Q_UNFILTERED, catalogue.Q, catalogue.QD, catalogue.QDD, catalogue.MARKER_RESIDUALS)
+
+
+@pytest.mark.parametrize("method", ["zero_phase", "causal"])
+def test_frames_keeps_the_first_frames_of_a_whole_run(tmp_path, ingested, method):
+    """``--frames 50`` is the first 50 frames of a whole run, not a run on 50 frames: the
+    zero-phase filter's end effects would differ by far more (checked below)."""
+    first, whole = _first_frames_and_whole(tmp_path, ingested / "ABD01.mcap", {"source": "reference", "method": method}, 50)
+    for spec in KINEMATICS_TOPICS:
+        part, full = first.read(spec.topic), whole.read(spec.topic)
+        assert len(part) == 50 and np.array_equal(part.log_time_ns, full.log_time_ns[:50])
+        assert np.allclose(part.values, full.values[:50], rtol=0, atol=1e-12, equal_nan=True), spec.topic
+        assert dict(part.attrs) == dict(full.attrs)
+    if method == "zero_phase":
+        # What filtering only the first 50 frames would have given: visibly not the same.
+        b, a = signal.butter(4, 3.0, fs=100.0)
+        short = signal.filtfilt(b, a, whole.read("/reference/ik").values[:50], axis=0, padlen=12)
+        assert np.abs(short - whole.read(catalogue.Q.topic).values[:50]).max() > 1e-4
+
+
+@pytest.mark.slow
+def test_frames_keeps_the_first_frames_of_a_whole_ik_run(tmp_path, ingested):
+    first, whole = _first_frames_and_whole(tmp_path, ingested / "ABD01.mcap", {}, 50)
+    for spec in KINEMATICS_TOPICS:
+        part, full = first.read(spec.topic), whole.read(spec.topic)
+        assert len(part) == 50
+        assert np.allclose(part.values, full.values[:50], rtol=0, atol=1e-12, equal_nan=True), spec.topic
+
+
 def test_causal_method_reports_its_delay(tmp_path, ingested):
     path = tmp_path / "ABD01.mcap"
     path.write_bytes((ingested / "ABD01.mcap").read_bytes())
     stage = kin.STAGE.with_overrides({"source": "reference", "method": "causal", "frames": "120"})
     runner.run(path, [stage])
     rec = Recording.open(path)
-    delay = float(rec.read(kin.Q).attrs["group_delay_s_at_1hz"])
-    assert delay == pytest.approx(kin.group_delay_s(kin.butter_sos(4, 3.0, 100.0), 100.0, "causal"))
+    delay = float(rec.read(catalogue.Q.topic).attrs["group_delay_s_at_1hz"])
+    assert delay == pytest.approx(filters.group_delay_s(filters.butter_sos(4, 3.0, 100.0), 100.0, "causal"))
     assert 0.05 < delay < 0.2
-    assert float(rec.read(kin.QD).attrs["group_delay_s_at_1hz"]) > delay
+    assert float(rec.read(catalogue.QD.topic).attrs["group_delay_s_at_1hz"]) > delay
 
 
 @pytest.mark.slow
@@ -172,7 +221,12 @@ def test_bad_parameters_are_named(tmp_path, ingested):
     assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.cutoff_hz=80"), "cutoff_hz=80.0 must lie in (0, 50)")
     assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.method=acausal"), "unknown method 'acausal'")
     assert_one_line_error(run_cli("run", str(path), "--set", "kinematics.method=kalman"), "method=kalman is for robot sessions")
-    assert_one_line_error(run_cli("run", str(path), "--frames", "10"), "10 frames are too few to filter")
+    # A trial too short for the filter's padding is an error (--frames keeps frames of a whole trial).
+    source = Recording.open(path)
+    short = tmp_path / "short.mcap"
+    create(short, [_cut(source.read("/reference/ik"), 20)], {"recording": dict(source.recording_metadata)},
+           Provenance("test.modified", "1", {}, "0" * 16, {}, {}))
+    assert_one_line_error(run_cli("run", str(short), "--kinematics", "reference"), "20 frames are too few to filter")
     assert_one_line_error(run_cli("run", str(path), "--kinematics", "magic"), "--kinematics", "invalid choice")
     assert Recording.open(path).provenance("kinematics") is None
 

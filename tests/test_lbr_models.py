@@ -246,7 +246,7 @@ def test_sessions_use_their_own_arm():
 
 def test_the_forces_use_the_sessions_arm():
     from pipeline.robot.session import Session
-    from stages.forces import elbow_wrench
+    from pipeline.kernels.forces import elbow_wrench
 
     q = np.array([0.2, 0.9, -0.1, -1.4, 0.3, 0.8, -0.2])
     wrench_base = np.array([3.0, -2.0, 5.0, 0.2, -0.1, 0.3])  # on the robot at the flange, base frame
@@ -275,20 +275,23 @@ def test_a_simulated_iiwa14_session_round_trips():
     from pipeline.robot.session import Session
     from pipeline.robot.shoulder import Glenohumeral
     from pipeline.robot.simulate import EXERCISES, Settings, simulate
-    from stages.kinematics import RobotKinematics, robot_coordinates
+    from pipeline import resources
+    from pipeline.kernels.kinematics import RobotKinematics, robot_coordinates
 
     session = Session(robot="iiwa14")
     gh = Glenohumeral(data.path(model.MODEL_NO_LOAD))
     meta = {"session": json.dumps(asdict(session)), "model_file": model.MODEL_NO_LOAD}
+    loaded = resources.provide("model", meta)  # what the runner gives the kinematics stage
     for exercise in EXERCISES:
         sim = simulate(session, gh, Settings(exercise=exercise, duration=4.0))
         assert np.degrees(np.abs(sim.joints[:, 3])).min() > 45.0  # far from the stretched arm
-        q, names = robot_coordinates(sim.joints_measured, meta, lambda *a: None)
+        q, names = robot_coordinates(sim.joints_measured, meta, loaded, lambda *a: None)
         cols = [names.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
         assert np.abs(np.degrees(q[:, cols]) - sim.angles_deg).max() < 0.1, exercise
     # The same joints taken as an iiwa 7's: the orientation is the same (same axes, no turned
     # origins), but the elbow lands 36 mm off, and the stage says so.
-    wrong = RobotKinematics({"session": json.dumps(asdict(Session(robot="iiwa7"))), "model_file": model.MODEL_NO_LOAD})
+    wrong = RobotKinematics({"session": json.dumps(asdict(Session(robot="iiwa7"))), "model_file": model.MODEL_NO_LOAD},
+                            loaded)
     for joints in sim.joints_measured[::20]:
         wrong(joints)
     with pytest.raises(PipelineError, match="elbow centre by 3[0-9].[0-9] mm"):

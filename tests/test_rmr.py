@@ -9,10 +9,11 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from pipeline import runner
+from pipeline import catalogue, resources, runner
+from pipeline.kernels import rmr
 from pipeline.recording import Recording
 from stages import kinematics
-import stages.rmr as rmr
+from stages import rmr as rmr_stage
 
 from conftest import assert_one_line_error, run_cli
 
@@ -31,14 +32,20 @@ def reference_kinematics(ingested, tmp_path_factory):
 
 
 def _frames(rec):
-    return [rec.read(t).values for t in (rmr.Q, rmr.QD, rmr.QDD)]
+    return [rec.read(s.topic).values for s in (catalogue.Q, catalogue.QD, catalogue.QDD)]
+
+
+def _loop(rec, p=rmr.Params()):
+    """The frame loop on the recording's model prepared for the solve, as the stage gets it."""
+    meta = rec.recording_metadata
+    return rmr.RmrFrameLoop(meta, p, resources.provide("rmr_model", meta))
 
 
 @pytest.mark.parametrize("trial, frames", [("ABD01", (0, 420, 700)), ("FLX21", (300, 500)), ("SHRUG01", (150, 260))])
 def test_fast_matrices_equal_the_published_construction(reference_kinematics, trial, frames):
     rec = reference_kinematics[trial]
     q, qd, _ = _frames(rec)
-    loop = rmr.RmrFrameLoop(rec.recording_metadata, rmr.Params())
+    loop = _loop(rec)
     fd = loop.fd
     for k in frames:
         fd.set_frame(k * 0.01, q[k], qd[k])
@@ -52,9 +59,9 @@ def test_fast_matrices_equal_the_published_construction(reference_kinematics, tr
 
 
 def test_theta_max_comes_from_the_glenoid_markers(reference_kinematics):
-    loop = rmr.RmrFrameLoop(reference_kinematics["ABD01"].recording_metadata, rmr.Params())
+    loop = _loop(reference_kinematics["ABD01"])
     assert math.degrees(loop.theta_max) == pytest.approx(19.0338, abs=1e-4)
-    assert rmr.RmrFrameLoop(reference_kinematics["ABD01"].recording_metadata, rmr.Params(theta_max_deg=20.0)).theta_max \
+    assert _loop(reference_kinematics["ABD01"], rmr.Params(theta_max_deg=20.0)).theta_max \
         == pytest.approx(math.radians(20.0))
 
 
@@ -93,8 +100,8 @@ def _cvxpy_solution(loop, q, qd, qdd, lower, upper, gh):
 def test_frame_problem_matches_cvxpy_and_the_seed(reference_kinematics, gh):
     rec = reference_kinematics["ABD01"]
     q, qd, qdd = _frames(rec)
-    ours = rmr.RmrFrameLoop(rec.recording_metadata, rmr.Params(gh_constraint=gh))
-    seed = rmr.RmrFrameLoop(rec.recording_metadata, rmr.Params(gh_constraint=gh, solver="slsqp"))
+    ours = _loop(rec, rmr.Params(gh_constraint=gh))
+    seed = _loop(rec, rmr.Params(gh_constraint=gh, solver="slsqp"))
     rng = np.random.default_rng(3)
     for k in (450, 620, 800):
         prev = rng.uniform(0.0, 0.3, 33)
@@ -120,8 +127,8 @@ def test_matches_the_published_matlab_solution(reference_kinematics, trial, gh):
     q, qd, qdd = _frames(rec)
     n = 160
     start = {"ABD01": 300, "FLX21": 250, "SHRUG01": 100}[trial]  # in the movement, not at rest
-    times = rec.read(rmr.Q).time
-    sol = rmr.solve_frames(rec.recording_metadata, rmr.Params(gh_constraint=gh), times[:start + n],
+    times = rec.read(catalogue.Q.topic).time
+    sol = rmr.solve_frames(_loop(rec, rmr.Params(gh_constraint=gh)), times[:start + n],
                            q[:start + n], qd[:start + n], qdd[:start + n])
     ref = rec.read(f"/reference/rmr/{'with_gh' if gh else 'without_gh'}").values[:start + n, :33]
     err = np.abs(sol.x[start:, :33] - ref[start:])
@@ -136,20 +143,21 @@ def test_stage_channels_and_an_infeasible_frame_is_recorded(reference_kinematics
     # Activations frozen after the first frame (time constants of 10^6 s) fix the GH force once
     # the accelerations are pinned; a 0.5 deg cone then cannot be met.
     stages = [kinematics.STAGE.with_overrides({"source": "reference", "frames": "60"}),
-              rmr.STAGE.with_overrides({"theta_max_deg": "0.5", "tau_act": "1e6", "tau_deact": "1e6"})]
+              rmr_stage.STAGE.with_overrides({"theta_max_deg": "0.5", "tau_act": "1e6", "tau_deact": "1e6"})]
     runner.run(path, runner.order(stages))
     rec = Recording.open(path)
-    status = rec.read(rmr.SOLVER)
+    status = rec.read(catalogue.SOLVER.topic)
     codes = status.column("status")
     assert len(codes) == 60 and (codes != rmr.SOLVED).any()
     bad = codes != rmr.SOLVED
-    assert np.isnan(rec.read(rmr.ACTIVATION).values[bad]).all()
+    assert np.isnan(rec.read(catalogue.ACTIVATION.topic).values[bad]).all()
     assert json.loads(status.attrs["status_codes"])[str(int(codes[bad][0]))] in ("infeasible", "failed")
-    act = rec.read(rmr.ACTIVATION)
-    assert act.names[0] == "TrapeziusScapula_M" and len(act.names) == 33 and "rmr" in rmr.ACTIVATION and "activation" in rmr.ACTIVATION
-    gh = rec.read(rmr.GH_FORCE)
+    act = rec.read(catalogue.ACTIVATION.topic)
+    assert act.names[0] == "TrapeziusScapula_M" and len(act.names) == 33 and "rmr" in catalogue.ACTIVATION.topic \
+        and "activation" in catalogue.ACTIVATION.topic
+    gh = rec.read(catalogue.GH_FORCE.topic)
     assert gh.column("limit") == pytest.approx(0.5)
-    assert rec.read(rmr.RESERVES).names[-1] == "axial_rot_actuator"
+    assert rec.read(catalogue.RESERVE_CONTROL.topic).names[-1] == "axial_rot_actuator"
 
 
 @pytest.mark.slow
@@ -174,11 +182,54 @@ def test_validate_matlab_and_bench_interfaces(reference_kinematics, tmp_path):
 def test_worker_processes_give_the_same_numbers(reference_kinematics):
     rec = reference_kinematics["FLX21"]
     q, qd, qdd = _frames(rec)
-    times = rec.read(rmr.Q).time
+    times = rec.read(catalogue.Q.topic).time
     sl = slice(200, 260)
-    serial = rmr.solve_frames(rec.recording_metadata, rmr.Params(), times[sl], q[sl], qd[sl], qdd[sl], workers=0)
-    pooled = rmr.solve_frames(rec.recording_metadata, rmr.Params(), times[sl], q[sl], qd[sl], qdd[sl], workers=2)
+    serial = rmr.solve_frames(_loop(rec), times[sl], q[sl], qd[sl], qdd[sl], workers=0)
+    pooled = rmr.solve_frames(_loop(rec), times[sl], q[sl], qd[sl], qdd[sl], workers=2)
     assert np.array_equal(serial.x, pooled.x) and np.array_equal(serial.gh, pooled.gh)
+
+
+def test_a_matrix_worker_that_dies_is_a_one_line_error_and_the_next_pool_is_new(reference_kinematics):
+    from pipeline.errors import PipelineError
+
+    rec = reference_kinematics["FLX21"]
+    q, qd, _ = _frames(rec)
+    times = rec.read(catalogue.Q.topic).time
+    prepared = resources.provide("rmr_model", rec.recording_metadata)
+    pool = rmr.MatrixWorkers.shared(prepared, 2)
+    assert len(list(pool.frames(times[:3], q[:3], qd[:3]))) == 3
+    pool.workers[1].kill()
+    with pytest.raises(PipelineError, match=r"^stage rmr: a matrix worker died .* on frame \d+$"):
+        list(pool.frames(times[:5], q[:5], qd[:5]))
+    assert not pool.alive() and rmr.MatrixWorkers.shared(prepared, 2) is not pool
+
+
+def test_the_ahead_helper_builds_the_frame_matrices_bit_for_bit(reference_kinematics):
+    """Live mode's helper: the pose's matrices as frame_matrices gives them here, and the elbow
+    wrench's share per unit component (the wrench's effect is linear in it)."""
+    rec = reference_kinematics["ABD01"]
+    q, qd, _ = _frames(rec)
+    loop = _loop(rec)
+    helper = rmr.AheadWorker(loop.rmr_model, loop.fd.n_coords, loop.fd.n_x)
+    try:
+        assert helper.ready() and helper.proc.pid
+        got = {}
+        for k in (450, 451, 700):
+            helper.submit(k * 0.01, q[k], qd[k])
+            got[k] = helper.result()
+        helper.submit(0.0, q[0], qd[0])
+        helper.submit(8.0, q[800], qd[800])  # the older pose's reply is dropped
+        got[800] = helper.result()
+        assert helper.in_flight == 0
+    finally:
+        helper.close()
+    wrench = np.array([12.0, -5.0, 0.8])
+    for k, (udot0, A_acc, F0, A_f, E_udot, E_F, axis) in got.items():
+        here = rmr.frame_matrices(loop.fd, k * 0.01, q[k], qd[k])
+        assert all(np.array_equal(a, b) for a, b in zip((udot0, A_acc, F0, A_f, axis), here)), k
+        pushed = rmr.frame_matrices(loop.fd, k * 0.01, q[k], qd[k], wrench=wrench)
+        assert np.abs(udot0 + E_udot @ wrench - pushed.udot0).max() <= 1e-9 * np.abs(E_udot @ wrench).max()
+        assert np.abs(F0 + E_F @ wrench - pushed.F0).max() <= 1e-9 * np.abs(E_F @ wrench).max()
 
 
 def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
@@ -186,15 +237,14 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
     wrench applied to the humerus as a PrescribedForce."""
     import opensim as osim
 
-    from pipeline import data, model
-    from stages.rmr.dynamics import FrameDynamics
+    from pipeline import model
 
     rec = reference_kinematics["ABD01"]
     q, qd, _ = _frames(rec)
     k, wrench = 500, np.array([15.0, -8.0, 1.5])
-    path = data.path(rec.recording_metadata["model_file"])
-    mdl, state = model.load_for_rmr(path)
-    fd = FrameDynamics(mdl, state)
+    prepared = resources.provide("rmr_model", rec.recording_metadata)
+    path = prepared.file
+    fd = rmr.FrameDynamics(prepared.model, prepared.state)
     fd.set_frame(5.0, q[k], qd[k])
     base = fd.fast_matrices()
     dudot, dF = fd.elbow_wrench_effect(wrench)
@@ -217,7 +267,7 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
         actuator = osim.ScalarActuator.safeDownCast(other.getForceSet().get(i))
         if actuator is not None:
             actuator.overrideActuation(state2, True)
-    fd2 = FrameDynamics(other, state2)
+    fd2 = rmr.FrameDynamics(other, state2)
     fd2.set_frame(5.0, q[k], qd[k])
     with_force = fd2.fast_matrices()
     assert np.abs(base[0] + dudot - with_force[0]).max() <= 1e-9 * np.abs(with_force[0] - base[0]).max()
@@ -225,7 +275,6 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
 
 
 def test_stage_applies_the_elbow_wrench_channel(reference_kinematics, tmp_path):
-    from pipeline.channel import Channel
     from pipeline.recording import append, Provenance
 
     src = reference_kinematics["ABD01"].path
@@ -236,13 +285,12 @@ def test_stage_applies_the_elbow_wrench_channel(reference_kinematics, tmp_path):
         rec = Recording.open(path)
         n = 40
         if force_y is not None:
-            q = rec.read(rmr.Q)
-            wrench = Channel(rmr.ELBOW_WRENCH, "pipeline.ElbowWrench", rmr.WRENCH_NAMES, ("N", "N", "N m"),
-                             q.log_time_ns, np.tile([force_y, 0.0, 0.0], (len(q), 1)))
+            q = rec.read(catalogue.Q.topic)
+            wrench = catalogue.ELBOW_WRENCH.channel(q.log_time_ns, np.tile([force_y, 0.0, 0.0], (len(q), 1)))
             append(rec, [wrench], Provenance("test.robot", "1", {}, "0" * 16, {}, {}))
-        stages = [kinematics.STAGE.with_overrides({"source": "reference", "frames": str(n)}), rmr.STAGE]
+        stages = [kinematics.STAGE.with_overrides({"source": "reference", "frames": str(n)}), rmr_stage.STAGE]
         runner.run(path, runner.order(stages))
-        results[name] = Recording.open(path).read(rmr.ACTIVATION).values
+        results[name] = Recording.open(path).read(catalogue.ACTIVATION.topic).values
     assert np.array_equal(results["absent"], results["zero"])
     assert np.abs(results["push"] - results["absent"]).max() > 0.01
 
@@ -250,7 +298,7 @@ def test_stage_applies_the_elbow_wrench_channel(reference_kinematics, tmp_path):
 def test_upward_elbow_force_unloads_the_deltoid_and_loads_pectoralis(reference_kinematics):
     """The thesis' appendix A check: at PE, SE, AR = 0, 90, 60 deg a growing force along +Y
     (ground) at the elbow lowers deltoid and raises pectoralis major activations."""
-    loop = rmr.RmrFrameLoop(reference_kinematics["ABD01"].recording_metadata, rmr.Params())
+    loop = _loop(reference_kinematics["ABD01"])
     fd = loop.fd
     q = np.array([fd.coords.get(i).getDefaultValue() for i in range(fd.n_coords)])
     for name, deg in (("plane_elv", 0.0), ("shoulder_elv", 90.0), ("axial_rot", 60.0)):

@@ -1,5 +1,6 @@
 """Robot sessions end to end: simulated bag -> ingest ros2 -> kinematics, forces -> compared with
-the simulator's ground truth; malformed bags; the thesis' appendix A check through the robot path."""
+the simulator's ground truth; malformed bags; the thesis' appendix A check through the robot path;
+the forces' one rule for aligning force samples to the frames."""
 
 import hashlib
 import json
@@ -125,7 +126,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     of each step), and no activation moves faster than its dynamics allow."""
     from pipeline.robot.session import Session
     from pipeline.robot.shoulder import Glenohumeral
-    from stages.rmr import activation_bounds
+    from pipeline.kernels.rmr import activation_bounds
 
     session = Session()
     gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
@@ -404,7 +405,7 @@ def test_a_rate_unlike_the_configured_one_is_an_error(tmp_path):
 @pytest.mark.slow
 def test_the_estimators_dead_band_is_recognised_and_warned_when_its_wrench_is_used(tmp_path):
     from pipeline.robot.session import Session
-    from stages.forces import estimator_signature
+    from pipeline.kernels.forces import estimator_signature
 
     rng = np.random.default_rng(0)
     n = 300
@@ -429,3 +430,57 @@ def test_the_estimators_dead_band_is_recognised_and_warned_when_its_wrench_is_us
     attrs = Recording.open(out / "est.mcap").read("/forces/elbow_wrench").attrs
     assert attrs["source"] == "wrench" and attrs["wrench_topic"].startswith("driver estimate (dead-band)")
     assert Session.from_dict(json.loads(Recording.open(out / "est.mcap").recording_metadata["session"])).force_torque_sensor
+
+
+def test_align_wrench_holds_the_latest_sample_at_or_before_each_frame():
+    from pipeline.kernels.forces import align_wrench
+
+    samples_ns = np.array([100, 200, 300])
+    values = np.array([[1.0], [2.0], [3.0]])
+    frames_ns = np.array([50, 100, 150, 199, 200, 299, 300, 1000])
+    assert align_wrench(frames_ns, samples_ns, values)[:, 0].tolist() == [1.0, 1.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0]
+    assert align_wrench(np.int64(250), samples_ns, values).tolist() == [2.0]  # one frame, as live mode asks
+    assert align_wrench(samples_ns, samples_ns, values) is not values and \
+        np.array_equal(align_wrench(samples_ns, samples_ns, values), values)  # stamps that coincide: each its own
+
+
+def _robot_channels(offset_ns: int, n: int = 120):
+    """Joint angles at 100 Hz and external torques stamped ``offset_ns`` after each joint sample."""
+    from pipeline import catalogue
+    from pipeline.robot.lbr import JOINTS
+
+    t_ns = np.arange(n, dtype=np.int64) * 10_000_000
+    phase = np.linspace(0.0, 2.0, n)[:, None]
+    joints = np.array([0.2, 0.9, -0.1, -1.4, 0.3, 0.8, -0.2]) + 0.1 * np.sin(phase + np.arange(7))
+    torque = 2.0 * np.cos(3 * phase + np.arange(7))
+    rate = {"sample_rate_hz": "100"}
+    return {catalogue.JOINT_POSITION.topic: catalogue.JOINT_POSITION.channel(t_ns, joints, rate, names=JOINTS),
+            catalogue.EXTERNAL_TORQUE.topic: catalogue.EXTERNAL_TORQUE.channel(t_ns + offset_ns, torque, rate, names=JOINTS)}
+
+
+@pytest.mark.parametrize("offset_ns", [0, 3_000_000, -4_000_000])
+def test_forces_are_on_the_frames_clock_each_frame_with_the_latest_sample(offset_ns):
+    """The forces stage computes each joint-angle frame from the force sample live mode would have
+    (the latest at or before the frame): with stamps that coincide that is the frame's own."""
+    from dataclasses import asdict
+
+    from pipeline import catalogue
+    from pipeline.kernels.forces import elbow_wrench
+    from pipeline.robot.session import Session
+    from pipeline.stage import StageContext
+    from stages import forces
+
+    session = Session()
+    channels = _robot_channels(offset_ns)
+    joints, torque = channels[catalogue.JOINT_POSITION.topic], channels[catalogue.EXTERNAL_TORQUE.topic]
+    ctx = StageContext(channels, {"session": json.dumps(asdict(session))})
+    out = forces.run(ctx, forces.Params(cutoff_hz=0.0))[catalogue.ELBOW_WRENCH.topic]
+    assert np.array_equal(out.log_time_ns, joints.log_time_ns)
+    for i in (0, 1, 57, len(joints) - 1):
+        # Stamped before its frame: the frame's own sample; after it: the one before (the first for frame 0).
+        k = i if offset_ns <= 0 else max(i - 1, 0)
+        assert torque.log_time_ns[k] <= joints.log_time_ns[i] or k == 0
+        assert np.array_equal(out.values[i], elbow_wrench(session, joints.values[i], torque.values[k], "torque"))
+    filtered = forces.run(ctx, forces.Params())[catalogue.ELBOW_WRENCH.topic]  # the low-pass on the same clock
+    assert np.array_equal(filtered.log_time_ns, joints.log_time_ns) and filtered.attrs["filter"].startswith("butterworth")
+

@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import data, model, runner, strain_tables
-from pipeline.channel import Channel
+from pipeline import catalogue, data, model, runner, strain_tables
 from pipeline.recording import Provenance, Recording, create
 from stages import maps as maps_stage
 from stages import strain as strain_stage
@@ -36,9 +35,9 @@ def _synthetic(path, gh_deg, activation, rate_hz=100.0):
         a[:, info.muscles.index(name)] = activation[:, e]
     t = np.round(np.arange(n) / rate_hz * 1e9).astype(np.int64)
     channels = [
-        Channel("/kinematics/q", "pipeline.GeneralizedCoordinates", info.coordinates, info.coordinate_units(), t, q,
-                {"sample_rate_hz": f"{rate_hz:g}"}),
-        Channel("/rmr/activation", "pipeline.ActuatorControls", info.muscles, "activation", t, a),
+        catalogue.Q.channel(t, q, {"sample_rate_hz": f"{rate_hz:g}"}, names=info.coordinates,
+                            units=info.coordinate_units()),
+        catalogue.ACTIVATION.channel(t, a, names=info.muscles),
     ]
     meta = {"recording": {"dataset": "test", "trial": "synthetic", "model_file": MODEL,
                           "model_sha256": model.sha256_file(data.path(MODEL))}}
@@ -49,15 +48,15 @@ def _synthetic(path, gh_deg, activation, rate_hz=100.0):
 def test_abd01_writes_strain_and_map_channels(abd01):
     for topic in strain_stage.STAGE.writes + maps_stage.STAGE.writes:
         assert topic in abd01, topic
-    strain = abd01.read("/strain/tendon_strain")
-    passive = abd01.read("/strain/passive_strain")
-    assert strain.names == strain_tables.RC_ELEMENTS and len(strain) == len(abd01.read("/kinematics/q"))
+    strain = abd01.read(catalogue.TENDON_STRAIN.topic)
+    passive = abd01.read(catalogue.PASSIVE_STRAIN.topic)
+    assert strain.names == strain_tables.RC_ELEMENTS and len(strain) == len(abd01.read(catalogue.Q.topic))
     # Activation only adds tendon load: active strain >= passive strain, and it is not all zero.
     assert (strain.values >= passive.values - 1e-9).all()
     assert strain.values.max() > 0.5
-    maps = abd01.read("/maps/strain")
+    maps = abd01.read(catalogue.MAP_STRAIN.topic)
     assert maps.values.shape[1:] == (9, 46, 37)
-    assert 8 <= len(maps) / abd01.read("/kinematics/q").time[-1] <= 22  # about 20 maps a second
+    assert 8 <= len(maps) / abd01.read(catalogue.Q.topic).time[-1] <= 22  # about 20 maps a second
     assert np.allclose(maps.values[:, -1], maps.values[:, :-1].max(axis=1))
     assert abd01.path.stat().st_size < 50e6
 
@@ -69,14 +68,14 @@ def test_abd01_strain_equals_opensim_equilibrium_at_sampled_frames(abd01, tmp_pa
     path.write_bytes(abd01.path.read_bytes())
     stage = strain_stage.STAGE.with_overrides({"path_model": "opensim"})
     rec = runner.run_stage(Recording.open(path), stage)
-    q, act = rec.read("/kinematics/q"), rec.read("/rmr/activation")
+    q, act = rec.read(catalogue.Q.topic), rec.read(catalogue.ACTIVATION.topic)
     rows = np.linspace(0, len(q) - 1, 25).astype(int)
     gh = np.degrees(q.values[rows][:, [q.names.index(c) for c in strain_tables.GH_COORDINATES]])
     a = act.values[rows][:, [act.names.index(n) for n in strain_tables.RC_ELEMENTS]]
     direct = np.maximum(strain_tables.full_model_strain(data.path(MODEL), gh, a), 0.0)
-    assert np.abs(rec.read("/strain/tendon_strain").values[rows] - direct).max() < 1e-6
-    repaired = abd01.read("/strain/tendon_strain").values[rows]
-    unrepaired = np.abs(abd01.read("/strain/path_repair").values[rows]) < 0.2  # mm
+    assert np.abs(rec.read(catalogue.TENDON_STRAIN.topic).values[rows] - direct).max() < 1e-6
+    repaired = abd01.read(catalogue.TENDON_STRAIN.topic).values[rows]
+    unrepaired = np.abs(abd01.read(catalogue.PATH_REPAIR.topic).values[rows]) < 0.2  # mm
     assert unrepaired.mean() > 0.8
     assert np.abs(repaired - direct)[unrepaired].max() < 0.05  # percentage points
 
@@ -86,7 +85,7 @@ def test_slack_tendons_show_zero_and_are_marked(tmp_path):
     gh = np.array([[16.0, 8.0, -70.0], [16.0, 8.0, -70.0], [60.0, 90.0, 0.0]])
     a = np.array([[0.01] * 8, [0.05] * 8, [0.3] * 8])
     rec = runner.run_stage(_synthetic(tmp_path / "s.mcap", gh, a), strain_stage.STAGE)
-    strain, slack = rec.read("/strain/tendon_strain"), rec.read("/strain/slack")
+    strain, slack = rec.read(catalogue.TENDON_STRAIN.topic), rec.read(catalogue.SLACK.topic)
     tmin = strain_tables.RC_ELEMENTS.index("TeresMinor")
     assert slack.values[0, tmin] == 1 and strain.values[0, tmin] == 0.0
     raw = strain_tables.full_model_strain(data.path(MODEL), gh[:1], a[:1])[0]
@@ -105,16 +104,16 @@ def test_map_value_at_the_pose_is_the_frames_strain(tmp_path):
     a = np.repeat(rng.choice(tables.activations[2:120], n)[:, None], 8, axis=1)
     rec = runner.run_stage(_synthetic(tmp_path / "m.mcap", gh, a), strain_stage.STAGE)
     rec = runner.run_stage(rec, maps_stage.STAGE.with_overrides({"rate_hz": "0", "threshold_pct": json.dumps([2.0] * 8)}))
-    strain = rec.read("/strain/tendon_strain").values
-    pose = rec.read("/maps/pose")
+    strain = rec.read(catalogue.TENDON_STRAIN.topic).values
+    pose = rec.read(catalogue.MAP_POSE.topic)
     assert np.abs(pose.column("map_strain_max") - strain.max(axis=1)).max() < 0.02
-    maps = rec.read("/maps/strain")
+    maps = rec.read(catalogue.MAP_STRAIN.topic)
     assert len(maps) == n
     i, j = (np.searchsorted(tables.pe, gh[:, 0]), np.searchsorted(tables.se, gh[:, 1]))
     assert np.abs(maps.values[np.arange(n), :-1, i, j] - strain).max() < 0.02
-    unsafe = rec.read("/maps/unsafe").values[np.arange(n), 0, i, j].astype(int)
+    unsafe = rec.read(catalogue.MAP_UNSAFE.topic).values[np.arange(n), 0, i, j].astype(int)
     assert ((unsafe > 0) == (strain > 2.0 + 0.02).any(axis=1))[np.abs(strain - 2.0).min(axis=1) > 0.02].all()
-    events = rec.read("/maps/threshold_crossings")
+    events = rec.read(catalogue.THRESHOLD_CROSSINGS.topic)
     over = strain > 2.0
     expected = int(over[0].sum() + np.abs(np.diff(over.astype(int), axis=0)).sum())
     assert len(events) == expected > 0

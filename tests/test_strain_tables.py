@@ -120,3 +120,33 @@ def test_wrap_census_finds_the_jumps_and_none_after_repair(tables):
     for name, e in after["elements"].items():
         assert e["max_step_mm"] < 1.0, name
         assert e["within_0_5mm_kept"] > 0.995, name
+
+
+def test_the_element_order_is_the_catalogues():
+    from pipeline import catalogue, model
+
+    assert strain_tables.RC_ELEMENTS == catalogue.RC_ELEMENTS == model.ROTATOR_CUFF
+    assert catalogue.MAP_LAYERS == catalogue.RC_ELEMENTS + ("max",)
+
+
+def test_path_lengths_on_the_shared_strain_model_are_those_of_a_private_copy():
+    """OpenSim's wrap objects seed each path from their previous call, kept in the model: the
+    lengths on the shared strain model (a state of their own) must still be a function of the
+    pose alone, in any order, and equal those of a fresh private model, bit for bit."""
+    from pipeline import model
+
+    path = data.path(MODEL)
+    # A line through a two-wrap artefact (Subscapularis_I, PE 100, AR -90) at 0.25 deg, then random poses.
+    line = np.column_stack([np.full(200, 100.0), 70.0 + 0.25 * np.arange(200), np.full(200, -90.0)])
+    rng = np.random.default_rng(7)
+    poses = np.vstack([line, np.column_stack([rng.uniform(-20, 160, 300), rng.uniform(0, 144, 300),
+                                              rng.uniform(-90, 98, 300)])])
+    sm = model.load_for_strain(path)
+    shared = strain_tables.PathLengths(sm.model, sm.state)
+    backwards = shared(poses[::-1])[::-1]
+    forwards = shared(poses)
+    private = model.load_private(path)  # a copy of its own: the reference, never shared
+    fresh = strain_tables.PathLengths(private, private.initSystem())(poses)
+    assert np.array_equal(forwards, backwards) and np.array_equal(forwards, fresh)
+    # The artefact is in it: a step no smooth path makes in 0.25 deg (at most 0.12 mm, wraps.py).
+    assert np.abs(np.diff(forwards[:200, strain_tables.RC_ELEMENTS.index("Subscapularis_I")])).max() > 0.001

@@ -18,10 +18,12 @@ offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 
 from __future__ import annotations
 
+import json
 import tomllib
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -156,6 +158,14 @@ class Session:
                 raise PipelineError(f"{where}: session setting {name!r} must be positive")
         session.R_flange_humerus  # validated now, not at first use
         return session
+
+    @classmethod
+    def from_metadata(cls, meta: Mapping[str, str]) -> "Session":
+        """The calibration a robot recording carries in its metadata (``ingest ros2`` writes it)."""
+        if "session" not in meta:
+            raise PipelineError("recording metadata: a robot recording needs its 'session' calibration "
+                                "(ingest ros2 writes it)")
+        return cls.from_dict(json.loads(meta["session"]))
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Session":

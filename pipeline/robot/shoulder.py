@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -32,9 +33,23 @@ class Glenohumeral:
     """The model's glenohumeral joint with the girdle, thorax and elbow at their defaults."""
 
     def __init__(self, model_file: str | Path):
+        """On a private copy of the model at ``model_file`` (the simulator's, the calibration's)."""
+        mdl = model.load_private(model_file)
+        self._setup(mdl, mdl.initSystem())
+
+    @classmethod
+    def of(cls, mdl: Any, default_state: Any) -> "Glenohumeral":
+        """On a model already loaded and initialised (a stage's or live mode's, shared): the
+        angles are set and realised in a copy of ``default_state`` only, so the model and its
+        default state stay as they were. Gives what a private copy gives, bit for bit."""
+        gh = cls.__new__(cls)
+        gh._setup(mdl, model._opensim().State(default_state))
+        return gh
+
+    def _setup(self, mdl: Any, state: Any) -> None:
         osim = model._opensim()
-        self.model = model.load_private(model_file)
-        self.state = self.model.initSystem()
+        self.model = mdl
+        self.state = state
         cs = self.model.getCoordinateSet()
         self.coords = [cs.get(c) for c in GH_COORDINATES]
         self.ranges = np.array([(c.getRangeMin(), c.getRangeMax()) for c in self.coords])
@@ -48,9 +63,11 @@ class Glenohumeral:
         self.elbow_in_humerus = _vec(elbow_parent.findTransformInBaseFrame().p())
         self.gh_centre = self._station_in_ground(self.gh_in_humerus)  # fixed: the girdle does not move
         self._osim = osim
-        self._jacobian = None  # d(rotation error)/d(angles), kept between frames
+        self._jacobian: np.ndarray | None = None  # d(rotation error)/d(angles), kept between frames
+        self._chain: tuple[np.ndarray, list[np.ndarray], np.ndarray] | None = None
         self._chain = self._rotation_chain()
-        self._grid = None  # coarse_angles' grid: angles (n, 3) and humerus rotations (n, 3, 3)
+        # coarse_angles' grid: angles (n, 3) and humerus rotations (n, 3, 3)
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
 
     def _rotation_chain(self):
         """The joint's rotation as a product, if OpenSim agrees: humerus in ground =

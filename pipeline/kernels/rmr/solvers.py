@@ -113,6 +113,7 @@ class ClarabelFrameSolver:
         b[m_eq:m_eq + nm] = prob.upper
         b[m_eq + nm:m_eq + 2 * nm] = -prob.lower
         if self.gh:
+            assert prob.A_f is not None and prob.F0 is not None and prob.d_unit is not None  # a GH problem has them
             # s = b - A x must lie in the cone: s = [d.F ; cos(theta) F] with F = F0 + A_f x.
             cone_rows = np.vstack([prob.d_unit @ prob.A_f, prob.cos_theta * prob.A_f])
             data[self._cone_pos] = -cone_rows

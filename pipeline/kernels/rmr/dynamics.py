@@ -20,19 +20,42 @@ that must point into the glenoid for the joint to be stable.
 
 :meth:`FrameDynamics.slow_matrices` builds the same matrices the published way, one dynamics
 solve per actuator, as the reference that tests compare against and the seed solver uses.
-Part of the ``rmr`` stage package.
+
+:func:`frame_matrices` is what the frame loop, its worker processes and live mode's helper call:
+one frame's :class:`FrameMatrices` from a :class:`FrameDynamics`. The model comes in prepared
+(:func:`pipeline.model.load_for_rmr`, as the runner's ``rmr_model`` resource provides it); this
+module opens nothing.
 """
 
 from __future__ import annotations
 
 import contextlib
-from typing import NamedTuple
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 GH_JOINT = "GlenoHumeral"
 DISTAL_BODIES = ("humerus", "ulna", "radius", "hand")
 GLENOID_CENTER, HUMHEAD_CENTER, GLENOID_EDGE = "Glenoid_Center", "HumHead_Center", "Glenoid_Edge"
+
+
+class PreparedModel(Protocol):
+    """A model as the kernels take it (what :class:`pipeline.resources.LoadedModel` is): the
+    OpenSim model and its default state, and the file and digest it was built from, which worker
+    processes use to build the same model for themselves."""
+
+    @property
+    def file(self) -> Path: ...
+
+    @property
+    def sha256(self) -> str: ...
+
+    @property
+    def model(self) -> Any: ...
+
+    @property
+    def state(self) -> Any: ...
 
 
 class FrameMatrices(NamedTuple):
@@ -378,3 +401,19 @@ class FrameDynamics:
         with self.muscles_applying():
             self._apply(forces)
             return self._udot(), self._reaction()
+
+
+def frame_matrices(fd: FrameDynamics, t: float, q: np.ndarray, qd: np.ndarray, slow: bool = False,
+                   wrench: np.ndarray | None = None) -> FrameMatrices:
+    """The frame's linearisation at (t, q, qd): the fast construction, or the published one
+    (``slow``); the elbow wrench (force_y, force_z, torque_x, elbow frame), when given and not
+    zero, enters udot_0 and F_0."""
+    fd.set_frame(t, q, qd)
+    if slow:
+        udot0, A_acc, F0, A_f = fd.slow_matrices(*fd.muscle_multipliers())
+    else:
+        udot0, A_acc, F0, A_f = fd.fast_matrices()
+    if wrench is not None and np.any(wrench):
+        dudot, dF = fd.elbow_wrench_effect(wrench)
+        udot0, F0 = udot0 + dudot, F0 + dF
+    return FrameMatrices(udot0, A_acc, F0, A_f, fd.glenoid_axis())

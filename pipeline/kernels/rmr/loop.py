@@ -1,4 +1,4 @@
-"""Stage ``rmr``: the Rapid Muscle Redundancy solve, frame by frame.
+"""The RMR frame loop: each frame's SOCP, bounded by the last solved frame's activations.
 
 The method of Belli et al. (PLOS ONE 2023), ../shared/docs/rmr-method.md: for each frame, the
 muscle activations a (33) and reserve controls c (17) that minimise sum w x^2 while the model
@@ -9,12 +9,12 @@ frame.
 How this implementation decides what the published text leaves open:
 
 - The problem is solved exactly as the convex SOCP it is (Clarabel), not by SQP.
-- The matrices come from one dynamics solve per frame (:mod:`stages.rmr.dynamics`); tests hold
-  them to the published 51-solve construction.
+- The matrices come from one dynamics solve per frame (:mod:`.dynamics`); tests hold them to
+  the published 51-solve construction.
 - The model's AC point constraint leaves the 17 acceleration rows with rank 14, and filtered
   accelerations are not consistent with it. The targets are projected onto the reachable set
   (orthogonally, in coordinate units) and the independent combinations of rows are enforced;
-  the removed part is written per frame (``/rmr/acceleration_removed``).
+  the removed part is kept per frame (:attr:`Solution.removed`).
 - With the arm hanging (metadata ``arm_hanging``) the plane_elv and axial_rot rows are left out
   of the acceleration constraint, as published. The method text also locks the two
   coordinates, but the published MATLAB code sets the lock after the model's last
@@ -23,35 +23,27 @@ How this implementation decides what the published text leaves open:
   so the coordinates follow the kinematics as they did there.
 - A frame the solver cannot solve is recorded as such (status), with NaN activations, and the
   next frame starts from the last solved one's bounds.
+
+The offline stage (:mod:`stages.rmr`) and live mode both run frames through
+:meth:`RmrFrameLoop.step`. The model comes in prepared (the runner's ``rmr_model`` resource); the
+loop opens nothing, and worker processes build their own copy from its file and digest
+(:mod:`.workers`).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
+from typing import Callable, Iterator, Mapping
 
 import numpy as np
 
-from pipeline import data, model
-from pipeline.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.stage import Stage, StageContext, Windows
 
-from .dynamics import FrameDynamics, FrameMatrices
-from .parallel import MatrixWorkers, default_workers
-from .solvers import SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver
-
-Q, QD, QDD = "/kinematics/q", "/kinematics/qd", "/kinematics/qdd"
-ACTIVATION = "/rmr/activation"
-RESERVES = "/rmr/reserve_control"
-GH_FORCE = "/rmr/gh_force"
-RESIDUAL = "/rmr/acceleration_residual"
-REMOVED = "/rmr/acceleration_removed"
-SOLVER = "/rmr/solver"
-ELBOW_WRENCH = "/forces/elbow_wrench"  # written by the robot sessions' forces stage (issue 7)
-WRENCH_NAMES = ("force_y", "force_z", "torque_x")  # elbow frame, N, N, N m
+from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
+from .solvers import SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver
+from .workers import MatrixWorkers, default_workers
 
 FREE_RESERVES = ("ground_thorax_rot_x", "ground_thorax_rot_y", "ground_thorax_rot_z",
                  "ground_thorax_tx", "ground_thorax_ty", "ground_thorax_tz", "elbow_flexion", "pro_sup")
@@ -85,15 +77,47 @@ def weights(fd: FrameDynamics, p: Params) -> np.ndarray:
     return w
 
 
-class RmrFrameLoop:
-    """Everything per recording that the frame loop reuses (model, solver, buffers)."""
+def gh_angle(F: np.ndarray, d_unit: np.ndarray) -> float:
+    """Angle (rad) between the force the humerus puts on the glenoid and the glenoid axis."""
+    return float(np.arccos(np.clip(d_unit @ F / max(np.linalg.norm(F), 1e-12), -1.0, 1.0)))
 
-    def __init__(self, meta, p: Params):
+
+@dataclass
+class Solution:
+    """Per-frame results of :func:`solve_frames` (NaN where a frame has no solution)."""
+
+    x: np.ndarray  # (n, 50) activations then reserve controls
+    residual: np.ndarray  # (n, 17) achieved minus target acceleration
+    removed: np.ndarray  # (n, 17) target part outside the reachable set
+    gh: np.ndarray  # (n, 5) force on the glenoid (3, ground, N), angle and limit (deg)
+    status: np.ndarray  # (n, 5) status, iterations, solve ms, frame ms, rank
+
+    @classmethod
+    def empty(cls, n: int, n_x: int, n_coords: int) -> "Solution":
+        return cls(np.full((n, n_x), np.nan), np.full((n, n_coords), np.nan), np.zeros((n, n_coords)),
+                   np.full((n, 5), np.nan), np.zeros((n, 5)))
+
+
+class RmrFrameLoop:
+    """Everything per recording that the frame loop reuses (model, solver, buffers).
+
+    Parameters
+    ----------
+    meta : mapping
+        The recording's metadata (``arm_hanging``).
+    p : Params
+    rmr_model : PreparedModel
+        The model prepared for the solve (the ``rmr_model`` resource, a
+        :class:`pipeline.resources.LoadedModel`); shared, only a state of the loop's own changes.
+    """
+
+    def __init__(self, meta: Mapping[str, str], p: Params, rmr_model: PreparedModel):
         if p.solver not in ("clarabel", "slsqp"):
             raise PipelineError(f"stage rmr: unknown solver {p.solver!r} (clarabel or slsqp)")
         hanging = meta.get("arm_hanging") == "true"
-        mdl, state = model.load_for_rmr(data.path(meta["model_file"]), meta.get("model_sha256"))
-        self.fd = fd = FrameDynamics(mdl, state)
+        self.rmr_model = rmr_model
+        mdl = rmr_model.model
+        self.fd = fd = FrameDynamics(mdl, rmr_model.state)
         self.p = p
         self.w = weights(fd, p)
         left_out = set(p.hanging_free_rows) if hanging else set()
@@ -107,15 +131,17 @@ class RmrFrameLoop:
             mdl.realizePosition(fd.state)
             self.theta_max = fd.glenoid_cone_angle()
         self.cos_theta = math.cos(self.theta_max)
-        self.solver = None
-        self.m_eq = None
+        self.solver: ClarabelFrameSolver | None = None
+        self.m_eq: int | None = None
         self.reset()
 
     def reset(self) -> None:
         """Forget the last solved frame: the next one's activations are bounded by [0, 1] only."""
-        self.a_prev, self.x_prev, self.t_prev = None, np.zeros(self.fd.n_x), None
+        self.a_prev: np.ndarray | None = None
+        self.x_prev: np.ndarray = np.zeros(self.fd.n_x)
+        self.t_prev: float = 0.0
 
-    def step(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, mats: FrameMatrices, out: "Solution",
+    def step(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, mats: FrameMatrices, out: Solution,
              k: int, started: float | None = None) -> bool:
         """Solve the next frame (its bounds follow from the last solved frame's activations) and
         write row ``k`` of ``out``; True when solved. Offline and live mode both call this."""
@@ -142,7 +168,7 @@ class RmrFrameLoop:
                          (time.perf_counter() - started) * 1e3, rank]
         return solved
 
-    def _solver(self, m_eq: int):
+    def _solver(self, m_eq: int) -> ClarabelFrameSolver | SlsqpFrameSolver:
         if self.p.solver == "slsqp":
             return SlsqpFrameSolver(self.fd.n_x, self.fd.n_muscles, self.p.gh_constraint)
         if self.solver is None or self.m_eq != m_eq:
@@ -154,9 +180,12 @@ class RmrFrameLoop:
         """The frame's linearisation, here in this process (the seed: the published way)."""
         return frame_matrices(self.fd, t, q, qd, slow=self.p.solver == "slsqp", wrench=wrench)
 
-    def frame(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, lower, upper, x_prev,
-              mats: FrameMatrices | None = None):
-        """Solve one frame; ``mats`` when a worker has already built its matrices."""
+    def frame(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+              x_prev: np.ndarray | None, mats: FrameMatrices | None = None
+              ) -> tuple[np.ndarray, FrameResult, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Solve one frame; ``mats`` when a worker has already built its matrices. Returns x, the
+        solver's result, the acceleration residual, the removed target part, the GH force, the
+        glenoid axis (unit) and the rank of the acceleration rows."""
         fd, p = self.fd, self.p
         udot0, A_acc, F0, A_f, d = mats if mats is not None else self.matrices(t, q, qd)
         d_unit = d / np.linalg.norm(d)
@@ -173,50 +202,20 @@ class RmrFrameLoop:
         prob = FrameProblem(self.w, U_r.T @ A_r, b_eq, lower, upper,
                             A_f if p.gh_constraint else None, F0, d_unit, self.cos_theta)
         solver = self._solver(rank)
-        result = solver.solve(prob, x_prev) if p.solver == "slsqp" else solver.solve(prob)
+        if isinstance(solver, SlsqpFrameSolver):
+            assert x_prev is not None, "the seed solver starts from the previous frame's solution"
+            result = solver.solve(prob, x_prev)
+        else:
+            result = solver.solve(prob)
         x = result.x
         udot = udot0 + A_acc @ x
         F = F0 + A_f @ x
         return x, result, udot - qdd, removed, F, d_unit, rank
 
 
-def frame_matrices(fd: FrameDynamics, t: float, q: np.ndarray, qd: np.ndarray, slow: bool = False,
-                   wrench: np.ndarray | None = None) -> FrameMatrices:
-    fd.set_frame(t, q, qd)
-    if slow:
-        udot0, A_acc, F0, A_f = fd.slow_matrices(*fd.muscle_multipliers())
-    else:
-        udot0, A_acc, F0, A_f = fd.fast_matrices()
-    if wrench is not None and np.any(wrench):
-        dudot, dF = fd.elbow_wrench_effect(wrench)
-        udot0, F0 = udot0 + dudot, F0 + dF
-    return FrameMatrices(udot0, A_acc, F0, A_f, fd.glenoid_axis())
-
-
-def gh_angle(F: np.ndarray, d_unit: np.ndarray) -> float:
-    """Angle (rad) between the force the humerus puts on the glenoid and the glenoid axis."""
-    return float(np.arccos(np.clip(d_unit @ F / max(np.linalg.norm(F), 1e-12), -1.0, 1.0)))
-
-
-@dataclass
-class Solution:
-    """Per-frame results of :func:`solve_frames` (NaN where a frame has no solution)."""
-
-    x: np.ndarray  # (n, 50) activations then reserve controls
-    residual: np.ndarray  # (n, 17) achieved minus target acceleration
-    removed: np.ndarray  # (n, 17) target part outside the reachable set
-    gh: np.ndarray  # (n, 5) force on the glenoid (3, ground, N), angle and limit (deg)
-    status: np.ndarray  # (n, 5) status, iterations, solve ms, frame ms, rank
-
-    @classmethod
-    def empty(cls, n: int, n_x: int, n_coords: int) -> "Solution":
-        return cls(np.full((n, n_x), np.nan), np.full((n, n_coords), np.nan), np.zeros((n, n_coords)),
-                   np.full((n, 5), np.nan), np.zeros((n, 5)))
-
-
-def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
-                 progress=lambda done, total: None, loop: "RmrFrameLoop | None" = None,
-                 workers: int | None = None, wrench: np.ndarray | None = None, reset: bool = True) -> Solution:
+def solve_frames(loop: RmrFrameLoop, times: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                 progress: Callable[[int, int], None] = lambda done, total: None, workers: int | None = None,
+                 wrench: np.ndarray | None = None, reset: bool = True) -> Solution:
     """The frame loop: each frame's bounds follow from the last solved frame's activations.
 
     A frame's matrices depend only on its kinematics, not on the previous solution, so with
@@ -226,13 +225,14 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
     ``loop``'s last solved frame (the next window of a session).
     """
     n = len(times)
-    loop = loop or RmrFrameLoop(meta, p)
+    p = loop.p
     if workers is None:
         workers = default_workers()
+    source: Iterator[FrameMatrices]
     if p.solver == "slsqp" or workers <= 0 or n < 2:
         source = (loop.matrices(float(times[k]), q[k], qd[k], None if wrench is None else wrench[k]) for k in range(n))
     else:
-        pool = MatrixWorkers.shared(data.path(meta["model_file"]), meta.get("model_sha256"), workers)
+        pool = MatrixWorkers.shared(loop.rmr_model, workers)
         source = pool.frames(times, q, qd, wrench)
     fd = loop.fd
     sol = Solution.empty(n, fd.n_x, fd.n_coords)
@@ -246,61 +246,3 @@ def solve_frames(meta, p: Params, times: np.ndarray, q: np.ndarray, qd: np.ndarr
             progress(k, n)
     progress(n, n)
     return sol
-
-
-def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    # The window's own frames: the runner adds context either side, which the wrench's
-    # interpolation needs and the frame loop must not solve twice.
-    q_ch, qd_ch, qdd_ch = (ctx.own(t) for t in (Q, QD, QDD))
-    # One frame loop for the session: a window continues from the last solved frame of the one before.
-    loop = ctx.state.get("loop") or RmrFrameLoop(ctx.meta, p)
-    ctx.state["loop"] = loop
-    fd = loop.fd
-    if q_ch.names != fd.coordinate_names:
-        raise PipelineError(f"channel {Q}: coordinates differ from the model's")
-    nm = fd.n_muscles
-    wrench = None
-    if ELBOW_WRENCH in ctx.channels:
-        w = ctx.channels[ELBOW_WRENCH]  # with the window's context: samples either side of its frames
-        order = [w.names.index(n) for n in WRENCH_NAMES]
-        # On the kinematics' clock (a robot's streams need not share sample times).
-        wrench = np.column_stack([np.interp(q_ch.time, w.time, w.values[:, j]) for j in order])
-    sol = solve_frames(ctx.meta, p, q_ch.time, q_ch.values, qd_ch.values, qdd_ch.values, ctx.progress, loop,
-                       wrench=wrench, reset=ctx.window is None or ctx.window.first)
-    x_all, residual, removed, gh, status = sol.x, sol.residual, sol.removed, sol.gh, sol.status
-    t_ns = q_ch.log_time_ns
-    rate = q_ch.attrs.get("sample_rate_hz", "")
-    common = {"sample_rate_hz": rate, "solver": p.solver}
-    coords, units = q_ch.names, qdd_ch.units
-    return {
-        ACTIVATION: Channel(ACTIVATION, "pipeline.ActuatorControls", fd.actuator_names[:nm], "activation", t_ns,
-                            x_all[:, :nm], {**common, "description": "muscle activations (NaN where the frame is not solved)"}),
-        RESERVES: Channel(RESERVES, "pipeline.ActuatorControls", fd.actuator_names[nm:], "control", t_ns,
-                          x_all[:, nm:], {**common, "description": "reserve actuator controls (times optimal force)",
-                                          "optimal_force": json.dumps(fd.optimal_force.tolist())}),
-        GH_FORCE: Channel(GH_FORCE, "pipeline.GlenohumeralReaction", ("force_x", "force_y", "force_z", "angle", "limit"),
-                          ("N", "N", "N", "deg", "deg"), t_ns, gh,
-                          {**common, "frame": "ground", "gh_constraint": str(p.gh_constraint).lower(),
-                           "description": "force of the humerus on the glenoid, and its angle to the glenoid axis"}),
-        RESIDUAL: Channel(RESIDUAL, "pipeline.CoordinateErrors", coords, units, t_ns, residual,
-                          {**common, "description": "achieved minus target acceleration"}),
-        REMOVED: Channel(REMOVED, "pipeline.CoordinateErrors", coords, units, t_ns, removed,
-                         {**common, "description": "part of the target acceleration outside the reachable set (projected out)"}),
-        SOLVER: Channel(SOLVER, "pipeline.SolverStatus", ("status", "iterations", "solve_time", "frame_time", "rank"),
-                        ("code", "count", "ms", "ms", "count"), t_ns, status,
-                        {**common, "status_codes": json.dumps(STATUS_NAMES)}),
-    }
-
-
-STAGE = Stage(
-    name="rmr",
-    reads=(Q, QD, QDD),
-    optional_reads=(ELBOW_WRENCH,),
-    writes=(ACTIVATION, RESERVES, GH_FORCE, RESIDUAL, REMOVED, SOLVER),
-    params=Params(),
-    run=run,
-    description="muscle activations and reserves per frame (RMR: SOCP with activation dynamics and the GH cone)",
-    # Frames in order, each bounded by the last solved one's activations: the frame loop is kept
-    # from window to window; 1 s of context gives the wrench samples either side of a window.
-    windows=Windows(seconds=60.0, context_s=1.0),
-)

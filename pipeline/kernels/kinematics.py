@@ -1,0 +1,370 @@
+"""The kinematics' maths: markers (or a robot's joints) -> model coordinates -> q, qd, qdd.
+
+As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, "Inputs"):
+
+- IK with OpenSim's own solver (``InverseKinematicsSolver``, accuracy 1e-5 as the IK tool), the
+  marker weights of the dataset's IKSetup_2019.xml (recorded in the recording's metadata by the
+  ingest) and four weak scapula coordinate tasks that hold the scapula rhythm plausible.
+  A marker that is missing in a frame is left out of that frame; a frame with fewer than
+  ``min_markers`` markers is not solved: it is flagged and its q interpolated between solved
+  neighbours (the flag says so);
+- a 4th-order Butterworth low-pass at 3 Hz, zero phase (forward-backward, second-order
+  sections), then central differences for qd and qdd (second order inside, one-sided at the
+  ends, as MATLAB's ``gradient``) (:mod:`pipeline.kernels.filters`).
+
+``method="causal"`` is the same filter forward only (its group delay at 1 Hz goes into the
+channels' ``group_delay_s_at_1hz``) and a causal three-point backward-difference
+differentiator, exact for quadratics. ``method="kalman"`` (robot sessions; live mode's default)
+is the low-delay estimator of :mod:`pipeline.kalman`: a steady-state Kalman filter on a
+constant-acceleration model per coordinate, with the noise and band of the session's settings
+(``angle_noise_rad``, ``angle_jerk_psd``), which gives q, qd and qdd from one state and lags the
+motion by none of the Butterworth's ~140 ms.
+
+A robot's joints become coordinates through :class:`RobotKinematics`, one frame at a time,
+offline (:func:`robot_coordinates`) and in live mode alike; the causal estimators run one
+sample at a time too (:func:`live_filter`), with the recurrences of the whole-series methods.
+
+No I/O here: the model comes in as an argument (:class:`Model`: a
+:class:`pipeline.resources.LoadedModel`), the recording's metadata as a mapping.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from pipeline import catalogue, kalman
+from pipeline.channel import Channel
+from pipeline.errors import PipelineError
+from pipeline.model import ModelInfo
+
+from .filters import CausalFilter, butter_sos, differentiate, group_delay_s, lowpass
+
+if TYPE_CHECKING:
+    from pipeline.robot.session import Session
+
+Progress = Callable[[int, int], None]
+
+SCAPULA_COORDINATES = ("scapula_abduction", "scapula_elevation", "scapula_upward_rot", "scapula_winging")
+ROBOT_ELBOW_TOLERANCE_M = 0.03  # flange-implied elbow centre vs the model's: beyond it the brace calibration is wrong
+
+# Bits of the residual channel's ``flags``.
+FLAG_MARKER_MISSING = 1  # solved without one or more markers
+FLAG_TOO_FEW_MARKERS = 2  # not solved: q interpolated
+FLAG_SOLVER_FAILED = 4  # the solver threw: q interpolated
+
+
+@dataclass(frozen=True)
+class Params:
+    source: str = "ik"  # "ik": solve IK on /markers; "reference": the recording's published IK
+    filter_order: int = 4  # Butterworth order of one pass
+    cutoff_hz: float = 3.0
+    # "zero_phase" (offline, the reference), "causal" (the same Butterworth forward only) or
+    # "kalman" (robot sessions: the low-delay estimator, live mode's default)
+    method: str = "zero_phase"
+    # Keep only the first N frames (0: all), for quick checks. The whole trial is still solved
+    # and filtered, so those frames have the values of a whole run (a zero-phase filter's output
+    # near frame N depends on the frames after it).
+    frames: int = 0
+    scapula_weights: tuple[float, ...] = (1e-4, 1e-4, 2e-4, 1e-4)  # abduction, elevation, upward rot., winging
+    ik_accuracy: float = 1e-5
+    min_markers: int = 6  # fewer markers in a frame: not solved, flagged
+
+
+class Model(Protocol):
+    """What the kinematics take of a loaded model (:class:`pipeline.resources.LoadedModel`)."""
+
+    @property
+    def info(self) -> ModelInfo: ...
+
+    @property
+    def model(self) -> Any: ...  # opensim.Model, initialised (shared: its topology is not changed)
+
+    @property
+    def state(self) -> Any: ...  # its default opensim.State (copied, never changed)
+
+
+# --- inverse kinematics ------------------------------------------------------------------
+
+
+def _coordinate_q_index(osim: Any, mdl: Any, state: Any) -> np.ndarray:
+    """Where each coordinate (model order) sits in the state's Q vector."""
+    probe = osim.State(state)
+    coords = mdl.getCoordinateSet()
+    for i in range(coords.getSize()):
+        coords.get(i).setValue(probe, 1000.0 + i, False)
+    q = probe.getQ().to_numpy()
+    return np.array([int(np.flatnonzero(q == 1000.0 + i)[0]) for i in range(coords.getSize())])
+
+
+def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Params, progress: Progress,
+             frame_end_times: list[float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...]]:
+    """OpenSim IK of every frame: q (n, coordinates), per-marker errors (n, markers), flags.
+
+    ``model``: the recording's model; ``meta``: the recording's metadata (the marker weights).
+    Frame k is solved from frame k - 1's solution, so the IK of the first N frames does not
+    depend on the frames after them. ``frame_end_times``, when given, receives
+    ``time.perf_counter()`` after each frame (benchmarks).
+    """
+    import opensim as osim
+
+    mdl, default_state = model.model, model.state
+    info = model.info
+    weights = json.loads(meta.get("ik_marker_weights", "{}"))
+    if not weights:
+        raise PipelineError("stage kinematics: the recording's metadata has no ik_marker_weights (re-ingest it)")
+    unknown = [m for m in markers.names if m not in info.markers]
+    if unknown:
+        raise PipelineError(f"channel {markers.topic}: marker {unknown[0]} is not in the model {meta['model_file']}")
+    if len(params.scapula_weights) != len(SCAPULA_COORDINATES):
+        raise PipelineError(f"stage kinematics: scapula_weights needs {len(SCAPULA_COORDINATES)} values")
+
+    table = osim.TimeSeriesTableVec3()
+    table.setColumnLabels(list(markers.names))
+    for t, row in zip(markers.time.tolist(), markers.values.tolist()):
+        table.appendRow(t, osim.RowVectorVec3([osim.Vec3(*p) for p in row]))
+    weight_set = osim.SetMarkerWeights()
+    for name in markers.names:
+        weight_set.cloneAndAppend(osim.MarkerWeight(name, float(weights.get(name, 0.0))))
+    coordinate_tasks = osim.SimTKArrayCoordinateReference()
+    coords = mdl.getCoordinateSet()
+    for name, w in zip(SCAPULA_COORDINATES, params.scapula_weights):
+        ref = osim.CoordinateReference(name, osim.Constant(coords.get(name).getDefaultValue()))
+        ref.setWeight(float(w))
+        coordinate_tasks.push_back(ref)
+    solver = osim.InverseKinematicsSolver(mdl, osim.MarkersReference(table, weight_set), coordinate_tasks, math.inf)
+    solver.setAccuracy(params.ik_accuracy)
+
+    n, n_markers = len(markers), len(markers.names)
+    q_index = _coordinate_q_index(osim, mdl, default_state)
+    solver_order = None
+    present = ~np.isnan(markers.values[:, :, 0])
+    q = np.full((n, len(q_index)), np.nan)
+    errors = np.full((n, n_markers), np.nan)
+    flags = np.where(present.all(axis=1), 0, FLAG_MARKER_MISSING)
+    state = osim.State(default_state)
+    marker_errors = osim.SimTKArrayDouble()
+    assembled = False
+    times = markers.time.tolist()
+    for k in range(n):
+        if present[k].sum() < params.min_markers:
+            flags[k] |= FLAG_TOO_FEW_MARKERS
+            continue
+        state.setTime(times[k])
+        try:
+            if not assembled:
+                solver.assemble(state)
+                assembled = True
+            else:
+                solver.track(state)
+        except RuntimeError:
+            flags[k] |= FLAG_SOLVER_FAILED
+            continue
+        q[k] = state.getQ().to_numpy()[q_index]
+        solver.computeCurrentMarkerErrors(marker_errors)
+        if solver_order is None:
+            names = [solver.getMarkerNameForIndex(i) for i in range(solver.getNumMarkersInUse())]
+            solver_order = np.array([names.index(m) for m in markers.names])
+        errors[k] = np.array([marker_errors.getElt(i) for i in range(marker_errors.size())])[solver_order]
+        if frame_end_times is not None:
+            frame_end_times.append(time.perf_counter())
+        if k % 50 == 0:
+            progress(k, n)
+    progress(n, n)
+    errors[~present] = np.nan  # the solver reports 0 for a marker it did not see
+    return q, errors, flags, info.coordinates
+
+
+def fill_unsolved(q: np.ndarray, time_s: np.ndarray) -> np.ndarray:
+    """q with each unsolved frame (NaN) interpolated between its solved neighbours."""
+    solved = ~np.isnan(q[:, 0])
+    if not solved.any():
+        raise PipelineError("stage kinematics: no frame could be solved (too few markers in every frame)")
+    if solved.all():
+        return q
+    out = q.copy()
+    for j in range(q.shape[1]):
+        out[~solved, j] = np.interp(time_s[~solved], time_s[solved], q[solved, j])
+    return out
+
+
+def residuals(errors: np.ndarray, used: np.ndarray, flags: np.ndarray, marker_names: tuple[str, ...]
+              ) -> tuple[tuple[str, ...], tuple[str, ...], np.ndarray]:
+    """(names, units, values) of the residual channel: per frame the RMS and largest error over
+    the markers seen, which is worst, how many were present (``used``), the flags and every
+    marker's error."""
+    seen = ~np.isnan(errors)
+    counts = seen.sum(axis=1)
+    sum_sq = np.sum(np.where(seen, errors, 0.0) ** 2, axis=1)
+    rms = np.where(counts > 0, np.sqrt(sum_sq / np.maximum(counts, 1)), np.nan)
+    masked = np.where(seen, errors, -np.inf)
+    worst = np.where(counts > 0, np.argmax(masked, axis=1), -1) if errors.shape[1] else np.full(len(counts), -1)
+    max_err = np.where(counts > 0, masked.max(axis=1), np.nan) if errors.shape[1] else np.full(len(counts), np.nan)
+    names = ("rms", "max", "worst_marker", "markers_used", "flags") + tuple(f"error.{m}" for m in marker_names)
+    units = ("m", "m", "index", "count", "flags") + ("m",) * len(marker_names)
+    values = np.column_stack([rms, max_err, worst, used, flags, errors]) if len(marker_names) else \
+        np.column_stack([rms, max_err, worst, used, flags])
+    return names, units, values
+
+
+# --- filtering -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Filtered:
+    """q, qd, qdd of every frame and how they were estimated."""
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    design: dict[str, str]  # the estimator's design for the channels' attributes ({} for the Butterworth)
+    delay: Callable[[float, int], float]  # group delay (s) at a frequency (Hz), after n derivatives
+
+
+def estimate(q_filled: np.ndarray, time_s: np.ndarray, rate_hz: float, params: Params,
+             meta: Mapping[str, str]) -> Filtered:
+    """``params.method`` over the whole series (frames along axis 0)."""
+    if params.method == "kalman":
+        est = KalmanFilter(_session(meta), rate_hz, q_filled.shape[1])
+        q, qd, qdd = np.empty_like(q_filled), np.empty_like(q_filled), np.empty_like(q_filled)
+        for k in range(len(q_filled)):
+            q[k], qd[k], qdd[k] = est(q_filled[k])
+        return Filtered(q, qd, qdd, {"design": est.tracker.describe()}, est.tracker.group_delay_s)
+    sos = butter_sos(params.filter_order, params.cutoff_hz, rate_hz)
+    q = lowpass(q_filled, sos, params.method)
+    qd = differentiate(q, time_s, params.method)
+    qdd = differentiate(qd, time_s, params.method)
+
+    def delay(at_hz: float, derivatives: int) -> float:
+        return group_delay_s(sos, rate_hz, params.method, derivatives, at_hz)
+
+    return Filtered(q, qd, qdd, {}, delay)
+
+
+class KalmanFilter:
+    """``method="kalman"`` one sample at a time, with :class:`CausalFilter`'s interface: q, qd,
+    qdd from one state (no differentiator), so a stream gives what the stage gives."""
+
+    def __init__(self, session: Session, rate_hz: float, n: int):
+        self.tracker = kalman.KalmanTracker(2, rate_hz, session.angle_noise_rad, session.angle_jerk_psd, n)
+
+    @property
+    def count(self) -> int:
+        return self.tracker.count
+
+    def reset(self) -> None:
+        self.tracker.reset()
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = self.tracker(x)
+        return s[0].copy(), s[1].copy(), s[2].copy()
+
+    def predict_next(self, x: np.ndarray, x_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q, qd) expected at the next sample, from the samples so far (the a-priori state)."""
+        s = self.tracker.predict()
+        return s[0], s[1]
+
+    def group_delay_s(self, at_hz: float = 1.0) -> float:
+        return self.tracker.group_delay_s(at_hz)
+
+    def describe(self) -> str:
+        return self.tracker.describe()
+
+
+def live_filter(params: Params, meta: Mapping[str, str], rate_hz: float, n: int) -> KalmanFilter | CausalFilter:
+    """The per-sample estimator of ``params.method`` (causal or kalman) for ``n`` coordinates at
+    ``rate_hz``: live mode's, the same recurrences as the stage's."""
+    if params.method == "kalman":
+        return KalmanFilter(_session(meta), rate_hz, n)
+    if params.method == "causal":
+        return CausalFilter(butter_sos(params.filter_order, params.cutoff_hz, rate_hz), rate_hz, n)
+    raise PipelineError(f"option --set kinematics.method={params.method}: live mode filters causally (causal or kalman)")
+
+
+def _session(meta: Mapping[str, str]) -> Session:
+    from pipeline.robot.session import Session
+
+    return Session.from_metadata(meta)
+
+
+# --- a robot's joints ----------------------------------------------------------------------
+
+
+class RobotKinematics:
+    """The model's 17 coordinates from the arm's joint angles, one frame at a time: the forward
+    kinematics of the session's LBR model to the flange, the session's brace calibration to the
+    humerus, the model's own glenohumeral joint to plane_elv, shoulder_elv and axial_rot (solved
+    from the previous frame); every other coordinate at the model's default (the robot sees
+    neither the scapula nor the thorax). Offline (:func:`robot_coordinates`) and live mode use
+    this same object.
+
+    ``meta``: the recording's metadata (its ``session`` calibration); ``model``: the recording's
+    model (the glenohumeral angles are solved on a copy of its default state)."""
+
+    def __init__(self, meta: Mapping[str, str], model: Model):
+        from pipeline.robot.session import Session
+        from pipeline.robot.shoulder import Glenohumeral
+
+        self.session = Session.from_metadata(meta)
+        self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame
+        self.gh = Glenohumeral.of(model.model, model.state)
+        info = model.info
+        self.coordinates = info.coordinates
+        cs = model.model.getCoordinateSet()
+        self.defaults = np.array([cs.get(i).getDefaultValue() for i in range(cs.getSize())])
+        self.cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
+        self.arm = self.gh.elbow_in_humerus - self.gh.gh_in_humerus
+        self.guess: np.ndarray | None = None
+        self.previous: np.ndarray | None = None
+        self.flange: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's flange pose (base frame), for the forces
+        self.worst_rotation_deg, self.worst_elbow_m = 0.0, 0.0
+
+    def reset(self) -> None:
+        """Forget the previous frames (after a gap in the stream)."""
+        self.guess, self.previous = None, None
+
+    def __call__(self, joints: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        self.flange = self.forward(joints)
+        R_sh, elbow = self.session.humerus_from_flange(*self.flange)
+        if self.guess is None:
+            start = self.gh.coarse_angles(R_sh)
+        elif self.previous is None:
+            start = self.guess
+        else:
+            start = 2.0 * self.guess - self.previous  # the motion is smooth at 200 Hz: extrapolate
+        self.previous = self.guess
+        self.guess, residual = self.gh.angles(R_sh, start)
+        q = self.defaults.copy() if out is None else out
+        if out is not None:
+            q[:] = self.defaults
+        q[self.cols] = self.guess
+        # The brace calibration must agree with the model: the elbow the flange implies against
+        # the model's elbow at the fitted angles.
+        self.worst_rotation_deg = max(self.worst_rotation_deg, math.degrees(residual))
+        self.worst_elbow_m = max(self.worst_elbow_m, float(np.linalg.norm(elbow - R_sh @ self.arm)))
+        return q
+
+    def check(self) -> None:
+        if self.worst_rotation_deg > 1.0 or self.worst_elbow_m > ROBOT_ELBOW_TOLERANCE_M:
+            raise PipelineError(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
+                                f"(humerus orientation off by {self.worst_rotation_deg:.2f} deg, elbow centre by "
+                                f"{self.worst_elbow_m * 1000:.1f} mm; check the session's flange_to_elbow and "
+                                f"humerus_in_flange)")
+
+
+def robot_coordinates(joints: np.ndarray, meta: Mapping[str, str], model: Model, progress: Progress
+                      ) -> tuple[np.ndarray, tuple[str, ...]]:
+    """:class:`RobotKinematics` over every frame."""
+    kin = RobotKinematics(meta, model)
+    q = np.empty((len(joints), len(kin.coordinates)))
+    for i, qj in enumerate(joints):
+        kin(qj, q[i])
+        if i % 200 == 0:
+            progress(i + 1, len(joints))
+    kin.check()
+    return q, kin.coordinates
