@@ -1,3 +1,5 @@
+"""``python -m pipeline``: the ``pipeline`` command."""
+
 import sys
 
 from .cli import main

@@ -10,21 +10,32 @@ there, and how a solver splits it is decided by round-off. OpenSim 4.6 (the stag
 tool alike, bit for bit) then departs from the published split by up to 4 deg in each while
 the sum agrees within 0.8 deg. For those trials the two are therefore judged by the RMS of
 their sum against the axial_rot bound; their own RMS is still reported.
+
+``matlab``: activations against the published MATLAB RMR, on the reference kinematics.
+``emg``: the thesis' Table I, activations against the EMG envelopes (:mod:`pipeline.emg`).
+``session``, ``estimators``, ``sessions_report``: robot sessions against the simulator's truth,
+and across a folder. ``live``: a live recording against the offline pipeline on its raw data.
+
+Each returns a report (a JSON-ready dict); the CLI (:mod:`pipeline.cli.validate`) renders it.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from . import runner
+from . import catalogue, runner
 from .recording import Recording
 
 IK_BOUND_DEG = 0.6
 IK_BOUNDS_DEG = {"axial_rot": 1.5}
 HANGING_PAIR = ("plane_elv", "axial_rot")
+IK_BOUNDS_TEXT = ("0.6 deg RMS for every rotational coordinate, 1.5 deg for axial_rot; arm hanging (shrug): "
+                  "plane_elv + axial_rot (pe+ar) within 1.5 deg instead of each (see pipeline/validate.py)")
+# The three glenohumeral angles the robot sessions are judged by.
+GH_ANGLES = ("plane_elv", "shoulder_elv", "axial_rot")
 
 
 def ensure_recording(trial: str, folder: Path) -> Path:
@@ -32,6 +43,21 @@ def ensure_recording(trial: str, folder: Path) -> Path:
 
     path, _ = seth2019.ingest(trial, folder)  # "unchanged" when it exists from the same files
     return path
+
+
+def ik_trials(given: Sequence[str] | None) -> list[str]:
+    """The trials ``ik`` compares: those given (by any spelling the dataset knows), else all 18."""
+    from .sources import seth2019
+
+    return [seth2019.trial(t).name for t in given] if given else list(seth2019.TRIALS)
+
+
+def matlab_trials(given: Sequence[str] | None) -> list[str]:
+    """The trials ``matlab`` compares: those given, else every one with a MATLAB solution (the
+    solutions exist for repetitions 1 and 2)."""
+    from .sources import seth2019
+
+    return [seth2019.trial(t).name for t in given] if given else [t for t in seth2019.TRIALS if t[-1] in "12"]
 
 
 def ik(trials: Sequence[str], folder: Path, progress: Callable[[str], None] | None = None) -> dict:
@@ -45,14 +71,17 @@ def ik(trials: Sequence[str], folder: Path, progress: Callable[[str], None] | No
         path = ensure_recording(trial, folder)
         runner.run(path, [stage])
         rec = Recording.open(path)
-        ours = rec.read(kinematics.Q_UNFILTERED)
-        ref = rec.read(kinematics.REFERENCE_IK)
+        ours = rec.read(catalogue.Q_UNFILTERED.topic)
+        ref = rec.read(catalogue.REFERENCE_IK.topic)
         n = min(len(ours), len(ref))
         diff = ours.values[:n] - ref.values[:n]
         rms = np.sqrt(np.mean(diff**2, axis=0))
-        residuals = rec.read(kinematics.RESIDUALS)
+        residuals = rec.read(catalogue.MARKER_RESIDUALS.topic)
         hanging = rec.recording_metadata.get("arm_hanging") == "true"
-        rms_deg, rms_mm, failures, combined = {}, {}, [], {}
+        rms_deg: dict[str, float] = {}
+        rms_mm: dict[str, float] = {}
+        failures: list[str] = []
+        combined: dict[str, float] = {}
         for name, unit, value in zip(ours.names, ours.units, rms):
             if unit == "rad":
                 rms_deg[name] = round(float(np.rad2deg(value)), 4)
@@ -96,7 +125,7 @@ def matlab(trials: Sequence[str], folder: Path, gh: bool, progress: Callable[[st
     import stages.rmr as rmr
 
     setting = "with_gh" if gh else "without_gh"
-    topic = f"/reference/rmr/{setting}"
+    topic = catalogue.REFERENCE_RMR[setting].topic
     stages = [kinematics.STAGE.with_overrides({"source": "reference"}),
               rmr.STAGE.with_overrides({"gh_constraint": str(gh).lower()})]
     report: dict = {"gh_constraint": gh, "bounds": MATLAB_BOUNDS, "trials": {}}
@@ -106,14 +135,14 @@ def matlab(trials: Sequence[str], folder: Path, gh: bool, progress: Callable[[st
             continue
         runner.run(path, runner.order(stages))
         rec = Recording.open(path)
-        ours = rec.read(rmr.ACTIVATION)
+        ours = rec.read(catalogue.ACTIVATION.topic)
         ref = rec.read(topic)
         n = min(len(ours), len(ref))
         err = np.abs(ours.values[:n] - ref.values[:n, : len(ours.names)])
         per_muscle = np.nanmean(err, axis=0)
         worst = int(np.nanargmax(per_muscle))
-        status = rec.read(rmr.SOLVER).column("status")
-        row = {
+        status = rec.read(catalogue.SOLVER.topic).column("status")
+        row: dict[str, Any] = {
             "frames": n,
             "mae": float(np.nanmean(err)),
             "worst_muscle": ours.names[worst],
@@ -127,6 +156,19 @@ def matlab(trials: Sequence[str], folder: Path, gh: bool, progress: Callable[[st
             progress(trial)
     report["pass"] = bool(report["trials"]) and all(r["pass"] for r in report["trials"].values())
     return report
+
+
+MATLAB_SETTINGS = {"on": (True,), "off": (False,), "both": (True, False)}
+
+
+def matlab_settings(trials: Sequence[str], folder: Path, gh: str,
+                    progress: Callable[[str], None] | None = None) -> dict:
+    """:func:`matlab` for each GH setting of ``gh`` (``on``, ``off`` or ``both``): the report of
+    each (``settings``: ``with_gh``, ``without_gh``) and whether every one passed."""
+    reports = {}
+    for on in MATLAB_SETTINGS[gh]:
+        reports["with_gh" if on else "without_gh"] = matlab(trials, folder, on, progress=progress)
+    return {"settings": reports, "pass": all(r["pass"] for r in reports.values())}
 
 
 # --- against EMG (the thesis' Table I) -------------------------------------------------------
@@ -160,10 +202,10 @@ def emg(folder: Path, figures: Path | None, source: str = "reference", as_publis
             runner.run(path, stages)
             rec = Recording.open(path)
             meta = rec.recording_metadata
-            raw = rec.dataframe("/emg/raw")
+            raw = rec.dataframe(catalogue.EMG_RAW.topic)
             if as_published and "no header" in meta.get("notes", ""):
                 raw = emg_protocol.as_published(raw)
-            reps.append({"activation": rec.dataframe(rmr.ACTIVATION), "emg": raw,
+            reps.append({"activation": rec.dataframe(catalogue.ACTIVATION.topic), "emg": raw,
                          "phases": tuple(float(meta[k]) for k in ("phase_start_s", "phase_peak_s", "phase_end_s"))})
             if progress:
                 progress(trial)
@@ -199,16 +241,17 @@ def session(recording: Path, truth: Path) -> dict:
 
     truth = truth_file(truth, recording)
     rec = Recording.open(recording)
-    for topic in ("/kinematics/q_unfiltered", "/kinematics/q", "/forces/elbow_wrench"):
+    topics = (catalogue.Q_UNFILTERED.topic, catalogue.Q.topic, catalogue.ELBOW_WRENCH.topic)
+    for topic in topics:
         if topic not in rec:
             raise PipelineError(f"{rec.path}: no channel {topic} (run `pipeline run` on it first)")
     t = pd.read_parquet(truth)
-    q_raw, q, w = rec.read("/kinematics/q_unfiltered"), rec.read("/kinematics/q"), rec.read("/forces/elbow_wrench")
-    angles = ("plane_elv", "shoulder_elv", "axial_rot")
+    q_raw, q, w = (rec.read(topic) for topic in topics)
+    angles = GH_ANGLES
     ref = np.column_stack([np.interp(q.time, t["time"], t[a]) for a in angles])
     err_raw = np.abs(np.degrees(np.column_stack([q_raw.column(a) for a in angles])) - ref)
     err_f = np.abs(np.degrees(np.column_stack([q.column(a) for a in angles])) - ref)
-    wref = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in ("force_y", "force_z", "torque_x")])
+    wref = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in catalogue.ELBOW_WRENCH_NAMES])
     werr = np.abs(w.values - wref)
     return {
         "recording": str(rec.path), "truth": str(truth), "frames": len(q),
@@ -232,11 +275,12 @@ def sessions_report(folder: Path) -> list[dict]:
     for path in sorted(Path(folder).glob("*.mcap")):
         rec = Recording.open(path)
         meta = rec.recording_metadata
-        if meta.get("dataset") != "robot" or "/strain/tendon_strain" not in rec or "/forces/elbow_wrench" not in rec:
+        if meta.get("dataset") != "robot" or catalogue.TENDON_STRAIN.topic not in rec \
+                or catalogue.ELBOW_WRENCH.topic not in rec:
             continue
         sim = json.loads(meta.get("simulation", "{}"))
-        strain = rec.read("/strain/tendon_strain")
-        w = rec.read("/forces/elbow_wrench")
+        strain = rec.read(catalogue.TENDON_STRAIN.topic)
+        w = rec.read(catalogue.ELBOW_WRENCH.topic)
         peak = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0)
         if not np.isfinite(peak).any():
             continue  # no solved frame: nothing to report
@@ -267,19 +311,22 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
     from .live.compare import lag_s, load_truth
     from stages import forces, kinematics
 
+    joints = catalogue.JOINT_POSITION.topic
     rec = Recording.open(recording)
-    if kinematics.ROBOT not in rec:
-        raise PipelineError(f"{rec.path}: no channel {kinematics.ROBOT} (not a robot recording)")
+    if joints not in rec:
+        raise PipelineError(f"{rec.path}: no channel {joints} (not a robot recording)")
     t = load_truth(truth, rec)
-    raw = {topic: rec.read(topic) for topic in (kinematics.ROBOT, forces.TORQUE, forces.WRENCH) if topic in rec}
-    angles = ("plane_elv", "shoulder_elv", "axial_rot")
-    results, reference = {}, None
+    raw = {topic: rec.read(topic) for topic in (joints, catalogue.EXTERNAL_TORQUE.topic, catalogue.WRENCH.topic)
+           if topic in rec}
+    angles = GH_ANGLES
+    results: dict[str, dict] = {}
+    reference = None
     for method in ESTIMATORS:
         if progress:
             progress(method)
         stages = [kinematics.STAGE.with_overrides({"method": method}), forces.STAGE.with_overrides({"method": method})]
         out = runner.evaluate(raw, rec.recording_metadata, stages)
-        q, qd, qdd, w = (out[topic] for topic in (kinematics.Q, kinematics.QD, kinematics.QDD, forces.ELBOW_WRENCH))
+        q, qd, qdd, w = (out[spec.topic] for spec in (catalogue.Q, catalogue.QD, catalogue.QDD, catalogue.ELBOW_WRENCH))
         time = q.time
         true_q = np.radians(np.column_stack([t.at(a, time) for a in angles]))
         true_qd = np.gradient(true_q, time, axis=0)
@@ -303,6 +350,28 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
             "force_error_N_rms": float(np.sqrt(np.mean((force - true_w) ** 2))),
             "force_filter": w.attrs.get("filter", ""),
         }
-    return {"recording": str(rec.path), "truth": str(t.path), "frames": len(raw[kinematics.ROBOT]),
+    return {"recording": str(rec.path), "truth": str(t.path), "frames": len(raw[joints]),
             "estimators": results}
 
+
+
+def live(recording: Path, truth: Path | None, settings: Sequence[str],
+         progress: Callable[[str], Callable[[int, int], None]] | None = None) -> dict:
+    """A finished live recording against the offline pipeline on its raw data: the offline
+    stages (the registry's, with ``settings``: ``STAGE.PARAM=VALUE``) brought up to date on it,
+    then :func:`pipeline.live.compare.compare`, against the simulator's ``truth`` too when
+    given. ``progress``: a runner progress factory (stage name -> callback)."""
+    from stages import registry
+
+    from .errors import PipelineError
+    from .live import journal
+    from .live.compare import compare, load_truth
+
+    rec = Recording.open(recording)
+    if journal.is_journal(rec):
+        raise PipelineError(f"{recording}: an unfinished live recording; run `pipeline recover {recording}` first")
+    truth_data = load_truth(truth, rec) if truth else None  # a bad file fails before any stage runs
+    stages = runner.apply_overrides(registry(), settings)
+    runner.run(recording, stages, progress=progress)
+    on_truth = None if progress is None else (lambda stage_name: progress(f"{stage_name} on the truth"))
+    return compare(Recording.open(recording), truth_data, stages, progress=on_truth)

@@ -1,3 +1,4 @@
+import argparse
 import json
 
 import numpy as np
@@ -8,6 +9,33 @@ import pytest
 from pipeline.recording import Recording
 
 from conftest import assert_one_line_error, make_signal_recording, run_cli
+
+
+COMMANDS = ["run", "validate", "bench", "ingest", "report", "calibrate", "simulate", "live", "recover", "info",
+            "export", "view", "maps", "stages", "data"]
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    actions = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return dict(actions[0].choices) if actions else {}
+
+
+def test_every_command_is_registered_in_order_and_runs_a_function():
+    """Each command group's module registers its commands; `pipeline --help` lists them in the
+    same order as ever, and every leaf command names the function that runs it."""
+    from pipeline.cli import build_parser
+
+    top = _subcommands(build_parser())
+    assert list(top) == COMMANDS
+    leaves, todo = [], list(top.items())
+    while todo:
+        name, parser = todo.pop()
+        children = _subcommands(parser)
+        todo += [(f"{name} {child}", p) for child, p in children.items()]
+        if not children:
+            leaves.append(name)
+            assert callable(parser.get_default("func")), name
+    assert {"validate ik", "bench wakeups", "ingest ros2", "maps render", "data fetch", "view"} <= set(leaves)
 
 
 @pytest.mark.slow

@@ -1,0 +1,208 @@
+"""``pipeline bench ...``: benchmarks, ours against the baseline in the same run.
+
+The measurements are :mod:`pipeline.bench`'s (and :mod:`pipeline.bench_session`'s); this module
+checks the options, hands over progress lines and renders each report (``--json``: as it is).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Callable
+
+from ..errors import PipelineError
+from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
+
+
+def _bench_recording(args: argparse.Namespace) -> Path:
+    """Checks the common bench options and returns the trial's recording (ingested if missing)."""
+    from .. import validate
+    from ..sources import seth2019
+
+    if args.repeat < 1 or args.frames < 0:
+        raise PipelineError("options --repeat and --frames: --repeat must be >= 1 and --frames >= 0")
+    trial = seth2019.trial(args.trial).name
+    return validate.ensure_recording(trial, recordings_folder(args.recordings))
+
+
+def cmd_bench_kinematics(args: argparse.Namespace) -> int:
+    from .. import bench
+
+    path = _bench_recording(args)
+    result = bench.kinematics(path, args.frames, args.repeat, progress=lambda text: err.print(text))
+    if args.json:
+        print_json(result)
+        return 0
+    o, b = result["ours"], result["baseline"]
+    out.print(f"kinematics on {result['trial']}, {result['frames']} frames, median of {result['repeat']} runs")
+    out.print(f"  ours (stage solver loop):       {o['fps']:7.1f} frames/s   p50 {o['p50_ms']:.2f} ms  p99 {o['p99_ms']:.2f} ms  max {o['max_ms']:.2f} ms")
+    out.print(f"  baseline (InverseKinematicsTool): {b['fps']:7.1f} frames/s")
+    out.print(f"  ratio ours/baseline: {result['ratio']:.2f}")
+    return 0
+
+
+def cmd_bench_rmr(args: argparse.Namespace) -> int:
+    from .. import bench
+
+    path = _bench_recording(args)
+    result = bench.rmr(path, args.frames, args.repeat, gh=args.gh == "on", progress=lambda text: err.print(text))
+    if args.json:
+        print_json(result)
+        return 0
+    out.print(f"rmr on {result['trial']}, {result['frames']} frames, GH constraint {args.gh}, median of {result['repeat']} runs")
+    for name, label in (("ours", "ours (1 dynamics solve + Clarabel)"), ("seed", "seed (51 dynamics solves + SLSQP)")):
+        r = result[name]
+        out.print(f"  {label:36s} {r['fps']:8.1f} frames/s  p50 {r['p50_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  "
+                  f"max {r['max_ms']:7.2f} ms  solved {r['solved']}/{result['frames']}")
+    out.print(f"  ratio ours/seed: {result['ratio']:.1f}")
+    return 0
+
+
+def cmd_bench_live(args: argparse.Namespace) -> int:
+    from .. import bench
+    from .live import live_settings
+
+    live, stage_params = live_settings(args.set or [])
+    report = bench.live(args.source, args.duration, args.rate, live, stage_params, config=args.config,
+                        baseline=args.baseline, progress=lambda text: err.print(text))
+    if args.json:
+        print_json(report)
+        return 0
+    print_live(args.source, args.rate, args.duration, report)
+    return 0
+
+
+def print_live(source: str, rate: float, duration: float, report: dict) -> None:
+    from .. import bench
+    from ..live.runner import SLOW_FRAME_MS
+
+    rows = [("ours", report)] + ([("baseline (frame by frame)", report["baseline"])] if "baseline" in report else [])
+    out.print(f"live on {source}, rate {rate:g}, {duration:g} s")
+    for label, r in rows:
+        p = "-" if r["p50_ms"] is None else f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms"
+        out.print(f"  {label:26s} frames {r['frames']}  skipped {r['skipped']}  dropped {r['dropped']}  {p}  "
+                  f"memory {r['rss_mb_start']:.0f} -> {r['rss_mb_end']:.0f} MB  scheduling {r['scheduling']}")
+        for m in r.get("machine_wakeups") or []:
+            out.print(f"  {'':26s} meanwhile on cpu {m['cpu']}: a 1 ms sleeper woke late by max {m['max_ms']:.1f} ms, "
+                      f"{m['late_over_5ms']} times by more than 5 ms, {m['late_over_15ms']} by more than 15 ms")
+        holds = r.get("host_holds") or []
+        if not holds:
+            out.print(f"  {'':26s} no hold of every core over {bench.MACHINE_HOLD_MS:g} ms by the host")
+        for h in holds:
+            worst = f"no frame over {SLOW_FRAME_MS:g} ms" if h["max_ms"] is None else f"max latency {h['max_ms']:.1f} ms"
+            out.print(f"  {'':26s} host held every core at {h['at_s']:.2f} s for {h['held_ms']:.0f} ms: {worst}, "
+                      f"{h['skipped']} skipped, latency under {SLOW_FRAME_MS:g} ms again {h['recovered_ms']:.0f} ms after it")
+        if r.get("max_ms_outside_holds") is not None:
+            unkept = f" ({r['slow_frames_unkept']} slow frames not kept: a lower bound)" if r.get("slow_frames_unkept") else ""
+            out.print(f"  {'':26s} max latency away from the holds (and 0.5 s after each): "
+                      f"{r['max_ms_outside_holds']:.2f} ms{unkept}")
+        for st in r.get("stalls") or []:
+            if st["max_ms"] > 20 or st["skipped"]:
+                held = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in st["cpu_held_ms"].items())
+                out.print(f"  {'':26s} stall at {st['t_s']:.2f} s: {st['length_ms']:.0f} ms, max latency {st['max_ms']:.0f} ms, "
+                          f"{st['skipped']} skipped; the machine held {held} of it")
+                # Where the loop's time went (queued overlaps the rest: it is the frames' wait).
+                spent = sorted(((ms, n) for n, ms in st["phases_ms"].items() if n not in ("queued", "cpu")), reverse=True)
+                if spent:
+                    top = ", ".join(f"{n} {ms:.0f} ms" for ms, n in spent[:3])
+                    slow = st.get("slowdown", {}).get("all")
+                    out.print(f"  {'':26s}   its frames spent most in {top} (CPU {st['phases_ms'].get('cpu', 0):.0f} ms"
+                              + ("" if slow is None else f"; solved frames {slow:.1f}x a typical one's time") + ")")
+    if "ratio_p99_baseline_over_ours" in report:
+        out.print(f"  p99 ratio baseline/ours: {report['ratio_p99_baseline_over_ours']:.2f}")
+
+
+def cmd_bench_wakeups(args: argparse.Namespace) -> int:
+    from .. import bench
+
+    if args.duration <= 0:
+        raise PipelineError(f"option --duration {args.duration:g}: must be positive")
+    if args.holds_over <= 0:
+        raise PipelineError(f"option --holds-over {args.holds_over:g}: must be positive (ms)")
+    runs = bench.side_by_side(args.duration, args.realtime_priority, args.holds_over, progress=lambda text: err.print(text))
+    if args.json:
+        print_json({"runs": runs})
+        return 0
+    for run in runs:
+        held = {-1: "idle states as configured", 0: "cpu_latency 0 held" if run["cpu_latency_held"] else
+                "cpu_latency 0 not permitted"}[run["cpu_latency_us"]]
+        out.print(f"{held}:")
+        for r in run["cpus"]:
+            out.print(f"  cpu {r['cpu']}: {r['wakeups']} wake-ups, late p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  "
+                      f"max {r['max_ms']:.2f} ms; later than 5 ms {r['late_over_5ms']}, than 15 ms {r['late_over_15ms']}  "
+                      f"({r['scheduling']})")
+        for e in run["episodes"]:
+            worst = ", ".join(f"cpu {c} {ms:.0f} ms" for c, ms in e["max_ms"].items())
+            out.print(f"  held at {e['utc']}: {e['holds']} holds over {run['holds_over_ms']:g} ms in {e['length_ms']:.0f} ms, "
+                      f"longest {worst}")
+        if run["episode_interval_s"] is not None:
+            out.print(f"  median time between those episodes: {run['episode_interval_s']:.1f} s")
+    return 0
+
+
+def cmd_bench_session(args: argparse.Namespace) -> int:
+    from .. import bench_session
+
+    report = bench_session.bench(args.duration, args.rate_hz, bag=Path(args.bag) if args.bag else None,
+                                 keep=Path(args.keep) if args.keep else None, baseline_rev=args.baseline,
+                                 progress=lambda text: err.print(text, markup=False))
+    if args.json:
+        print_json(report)
+        return 0
+    table, lines = bench_session.table(report)
+    err.print(table)
+    for line in lines:
+        err.print(line, markup=False)
+    return 0
+
+
+def register(sub: Subparsers) -> None:
+    b_sub = group(sub, "bench", "benchmarks: ours against the baseline in the same run", "what")
+
+    def bench_parser(name: str, text: str, frames: int, frames_help: str,
+                     func: Callable[[argparse.Namespace], int]) -> argparse.ArgumentParser:
+        parser = b_sub.add_parser(name, help=text)
+        parser.add_argument("--trial", default="ABD01", metavar="TRIAL")
+        parser.add_argument("--frames", type=int, default=frames, metavar="N", help=frames_help)
+        parser.add_argument("--repeat", type=int, default=3, metavar="R", help="runs of each (the median run is reported)")
+        parser.add_argument("--recordings", metavar="DIR", help=f"where the trial recording is or goes (default {DEFAULT_RECORDINGS})")
+        parser.add_argument("--json", action="store_true")
+        parser.set_defaults(func=func)
+        return parser
+
+    bench_parser("kinematics", "IK frames per second: the stage's solver loop vs OpenSim's IK tool", 0,
+                 "first N frames (default all)", cmd_bench_kinematics)
+    br = bench_parser("rmr", "RMR frames per second: ours (1 dynamics solve + Clarabel) vs the seed (51 + SLSQP)", 200,
+                      "frames from the start (default 200)", cmd_bench_rmr)
+    br.add_argument("--gh", choices=("on", "off"), default="on", help="GH stability constraint")
+
+    bl = b_sub.add_parser("live", help="live mode's latency on a replayed session: ours vs one process, same run")
+    bl.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
+    bl.add_argument("--duration", type=float, default=60.0, metavar="S")
+    bl.add_argument("--rate", type=float, default=1.0)
+    bl.add_argument("--config", metavar="SESSION.TOML")
+    bl.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+    bl.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
+                    help="also run the one-process frame loop (default on)")
+    bl.add_argument("--json", action="store_true")
+    bl.set_defaults(func=cmd_bench_live)
+
+    bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core, idle states as "
+                                           "configured and as live mode holds them")
+    bw.add_argument("--duration", type=float, default=60.0, metavar="S")
+    bw.add_argument("--realtime-priority", type=int, default=10, metavar="P",
+                    help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")
+    bw.add_argument("--holds-over", type=float, default=10.0, metavar="MS",
+                    help="list each episode of wake-ups later than this, with its time (UTC)")
+    bw.add_argument("--json", action="store_true")
+    bw.set_defaults(func=cmd_bench_wakeups)
+
+    bs = b_sub.add_parser("session", help="a simulated (or given) session through every command, each in its own "
+                                          "process: wall and CPU time, peak memory, file sizes")
+    bs.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated session length, s (default 60)")
+    bs.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="controller rate, Hz (default 100)")
+    bs.add_argument("--bag", metavar="BAG", help="take this bag (BAG.mcap or a rosbag2 folder) instead of simulating")
+    bs.add_argument("--keep", metavar="DIR", help="keep the files and each command's logs in this new or empty folder")
+    bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_session)

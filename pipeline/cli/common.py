@@ -1,0 +1,135 @@
+"""What every command module of the CLI shares: the two consoles, the progress display, the
+argument parser that keeps usage errors to one line, where recordings are by default, and the
+error handling that turns every failure into one line and an exit code.
+
+Data goes to stdout (``out``, :func:`print_json`), progress and status to stderr (``err``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .. import data
+from ..errors import PipelineError
+
+if TYPE_CHECKING:
+    from ..robot.session import Session
+
+# Where `pipeline run` with no recording, and `pipeline ingest` without --out, put recordings.
+DEFAULT_RECORDINGS = Path(os.environ.get("PIPELINE_RECORDINGS") or data.REPO_ROOT / "recordings" / "seth2019")
+DEFAULT_TRIAL = "ABD01"
+# Where robot sessions go (simulated bags, ingested ROS 2 recordings) unless --out says otherwise.
+ROBOT_RECORDINGS = Path("recordings/robot")
+
+# What each command module's ``register`` receives: the subparsers of its parent command.
+Subparsers = argparse._SubParsersAction
+
+
+def _console(stderr: bool) -> Console:
+    # Off a terminal (CI logs, pipes) rich would wrap at 80 columns: errors must stay one line
+    # and tables readable, so give it room and let long lines be long.
+    probe = Console(stderr=stderr)
+    width = None if probe.is_terminal else 200
+    return Console(stderr=stderr, highlight=False, soft_wrap=True, width=width)
+
+
+err = _console(stderr=True)
+out = _console(stderr=False)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit code 2 like every other error."""
+
+    def error(self, message: str) -> NoReturn:  # noqa: D401 - argparse API
+        err.print(f"error: {self.prog}: {message} (see `{self.prog} --help`)", markup=False)
+        raise SystemExit(2)
+
+
+def group(sub: Subparsers, name: str, help_text: str, dest: str) -> Subparsers:
+    """A command with subcommands of its own (``pipeline validate ik``, ...); ``dest`` names
+    the chosen subcommand in the parsed arguments."""
+    parser = sub.add_parser(name, help=help_text)
+    return parser.add_subparsers(dest=dest, required=True, parser_class=Parser)
+
+
+def progress() -> Progress:
+    """The progress display on stderr: shown on a terminal (or with $PIPELINE_PROGRESS set)."""
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=err, transient=False, disable=not err.is_terminal and not os.environ.get("PIPELINE_PROGRESS"))
+
+
+def print_json(value: Any) -> None:
+    print(json.dumps(value, indent=2))
+
+
+def recordings(args_paths: Sequence[str]) -> list[Path]:
+    """The recordings a command was given: files as they are, folders as their .mcap files."""
+    paths: list[Path] = []
+    for item in args_paths:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(p.glob("*.mcap"))
+            if not found:
+                raise PipelineError(f"{p}: folder holds no .mcap recordings")
+            paths += found
+        elif p.exists():
+            paths.append(p)
+        else:
+            raise PipelineError(f"{p}: no such recording")
+    return paths
+
+
+def recordings_folder(option: str | None) -> Path:
+    """``--recordings DIR`` (or ``--out DIR``), else the default recordings folder."""
+    return Path(option) if option else DEFAULT_RECORDINGS
+
+
+def ensure_default_recording() -> Path:
+    """The default trial's recording, ingested first when it is missing."""
+    from ..sources import seth2019
+
+    path = DEFAULT_RECORDINGS / f"{DEFAULT_TRIAL}.mcap"
+    if not path.exists():
+        err.print(f"ingesting the default trial {DEFAULT_TRIAL} into {path}")
+        seth2019.ingest(DEFAULT_TRIAL, DEFAULT_RECORDINGS)
+    return path
+
+
+def session_config(path: str | None) -> Session | None:
+    """``--config SESSION.toml`` as a robot :class:`~pipeline.robot.session.Session`, or None."""
+    from ..robot.session import Session
+
+    return Session.from_toml(path) if path else None
+
+
+def session(args: argparse.Namespace) -> Session:
+    """``--config``'s session, or the built-in one."""
+    from ..robot.session import Session
+
+    return Session.from_toml(args.config) if getattr(args, "config", None) else Session()
+
+
+def dispatch(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespace) -> int:
+    """Run a command: a user error is one line and exit code 2, an interrupt 130, a bug one line
+    and exit code 1 (its traceback with $PIPELINE_DEBUG set)."""
+    try:
+        return int(func(args) or 0)
+    except PipelineError as exc:
+        err.print(f"error: {exc}", markup=False)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        err.print("interrupted: recordings are left as they were before the interrupted write")
+        return 130
+    except Exception as exc:  # a bug, not bad input: still one line unless asked for more
+        if os.environ.get("PIPELINE_DEBUG"):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        err.print(f"internal error: {type(exc).__name__}: {first} (set PIPELINE_DEBUG=1 for the traceback)", markup=False)
+        return 1

@@ -1,0 +1,162 @@
+"""``pipeline info``: a recording's channels, schemas, counts, time spans and provenance, and
+``pipeline export``: one channel as a table (time in s, one column per value).
+
+:func:`info_dict` (what ``info --json`` prints) and :func:`export_channel` (the atomic table
+write) are the commands' work; the rest is rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from rich.table import Table
+
+from ..errors import PipelineError
+from ..recording import Recording
+from .common import Subparsers, err, out, print_json
+
+
+def info_dict(rec: Recording) -> dict[str, Any]:
+    """Every channel of ``rec`` (topic, schema, count, span, stage, parameter digest, role,
+    names, units, rate, digest), its metadata and every provenance record."""
+    channels = []
+    for c in rec.channels():
+        prov = rec.provenance(c.stage) if c.stage else None
+        channels.append({
+            "topic": c.topic,
+            "schema": c.schema,
+            "count": c.count,
+            "start": None if c.start_ns is None else c.start_ns / 1e9,
+            "end": None if c.end_ns is None else c.end_ns / 1e9,
+            "stage": c.stage,
+            "params_digest": prov.params_digest if prov else None,
+            "role": c.metadata.get("role", "raw"),
+            "names": c.names,
+            "units": json.loads(c.metadata.get("units", "[]")),
+            "sample_rate_hz": float(c.metadata["sample_rate_hz"]) if "sample_rate_hz" in c.metadata else None,
+            "digest": c.digest,
+        })
+    return {
+        "path": str(rec.path),
+        "channels": channels,
+        "metadata": dict(rec.recording_metadata),
+        "provenance": [{"stage": p.stage, "code_version": p.code_version, "params": p.params,
+                        "params_digest": p.params_digest, "inputs": dict(p.inputs), "outputs": dict(p.outputs)}
+                       for p in rec.provenances()],
+    }
+
+
+def _open(path: str) -> Recording:
+    """The recording, or a live recording whose writer was killed, read up to its last complete
+    chunk; any other damaged file stays an error."""
+    from ..live import journal
+
+    try:
+        return Recording.open(path)
+    except PipelineError:
+        try:
+            rec = Recording.open(path, recover=True)
+        except PipelineError:
+            rec = None
+        if rec is None or not journal.is_journal(rec):
+            raise
+        return rec
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from ..live import journal
+
+    rec = _open(args.recording)
+    info = info_dict(rec)
+    if journal.is_journal(rec):
+        info["live"] = ("interrupted: the writer stopped without closing the file (" + rec.truncated + "); "
+                        f"`pipeline recover {rec.path}` finishes it") if rec.truncated else \
+            "being written by `pipeline live` (or stopped before finishing it)"
+    if args.json:
+        print_json(info)
+        return 0
+    print_info(rec, info)
+    return 0
+
+
+def print_info(rec: Recording, info: dict[str, Any]) -> None:
+    meta = info["metadata"]
+    title = f"{rec.path}"
+    if meta:
+        title += f"  ({meta.get('dataset', '')} {meta.get('trial', '')}: {meta.get('movement', '')}, {meta.get('load_kg', '?')} kg)"
+    table = Table("topic", "schema", "count", "start s", "end s", "rate Hz", "stage", "params", title=title,
+                  title_justify="left", box=None)
+    for c in info["channels"]:
+        table.add_row(c["topic"], c["schema"], str(c["count"]),
+                      "-" if c["start"] is None else f"{c['start']:.3f}",
+                      "-" if c["end"] is None else f"{c['end']:.3f}",
+                      "-" if c["sample_rate_hz"] is None else f"{c['sample_rate_hz']:g}",
+                      c["stage"], (c["params_digest"] or "-")[:12])
+    out.print(table)
+    if meta.get("notes"):
+        out.print(f"notes: {meta['notes']}")
+    if info.get("live"):
+        out.print(f"live recording: {info['live']}")
+
+
+def table_format(target: Path) -> str:
+    """The table format ``target``'s suffix names (``.parquet`` or ``.csv``)."""
+    suffix = target.suffix.lower()
+    if suffix not in (".parquet", ".csv"):
+        raise PipelineError(f"option --out {target}: unknown format {suffix or '(none)'}; use .parquet or .csv")
+    return suffix
+
+
+def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
+    """Write channel ``topic`` of ``rec`` to ``target`` (.parquet, with the channel's topic,
+    schema, units and recording in its metadata, or .csv at full precision), atomically: a
+    failure leaves no file. Returns (rows, columns)."""
+    suffix = table_format(target)
+    frame = rec.dataframe(topic)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
+    os.close(fd)
+    try:
+        if suffix == ".parquet":
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            table = pa.Table.from_pandas(frame, preserve_index=False)
+            info = rec.info(topic)
+            table = table.replace_schema_metadata({
+                b"topic": info.topic.encode(), b"schema": info.schema.encode(),
+                b"units": info.metadata.get("units", "[]").encode(), b"recording": str(rec.path).encode()})
+            pq.write_table(table, tmp, compression="zstd")
+        else:
+            frame.to_csv(tmp, index=False, float_format="%.17g")
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return len(frame), frame.shape[1]
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    target = Path(args.out)
+    table_format(target)  # a bad --out is its error, before the recording is opened
+    rows, columns = export_channel(Recording.open(args.recording), args.channel, target)
+    err.print(f"wrote {rows} rows x {columns} columns of {args.channel} to {target}")
+    return 0
+
+
+def register(sub: Subparsers) -> None:
+    i = sub.add_parser("info", help="channels, schemas, counts, time spans and provenance of a recording")
+    i.add_argument("recording", metavar="RECORDING")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=cmd_info)
+
+    e = sub.add_parser("export", help="write one channel as a table (time in s, one column per value)")
+    e.add_argument("recording", metavar="RECORDING")
+    e.add_argument("--channel", required=True, metavar="TOPIC")
+    e.add_argument("--out", required=True, metavar="FILE.parquet|FILE.csv")
+    e.set_defaults(func=cmd_export)

@@ -1,0 +1,127 @@
+"""``pipeline live``: strain estimation frame by frame on a robot's stream (or a replay), and
+``pipeline recover``: finish a live recording whose writer was killed.
+
+Live mode itself is :mod:`pipeline.live`; this module turns ``--set`` into live mode's and the
+stages' parameters (:func:`live_settings`, which ``pipeline bench live`` shares), shows the
+running status and renders the summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..errors import PipelineError
+from .common import Subparsers, out, print_json, session_config
+from .common import progress as progress_display
+
+
+def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
+    """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
+    on top of live mode's stage defaults (:class:`~pipeline.live.engine.StageParams`: the
+    low-delay estimator, strain from the tables)."""
+    from stages import registry
+
+    from .. import runner
+    from ..live.engine import LiveParams, StageParams
+    from ..stage import override_params
+
+    defaults = StageParams()
+    live_stages = [dataclasses.replace(s, params=getattr(defaults, s.name)) for s in registry() if hasattr(defaults, s.name)]
+    live_overrides: dict[str, str] = {}
+    stage_settings: list[str] = []
+    for item in settings:
+        key, sep, value = item.partition("=")
+        if key.startswith("live."):
+            if not sep:
+                raise PipelineError(f"option --set {item}: expected live.NAME=VALUE")
+            live_overrides[key[len("live."):]] = value
+        else:
+            stage_settings.append(item)
+    live = override_params(LiveParams(), live_overrides, "live", "live mode")
+    stages = {s.name: s.params for s in runner.apply_overrides(live_stages, stage_settings)}
+    return live, StageParams(**stages)
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    from ..live.runner import run_live
+
+    live, stage_params = live_settings(args.set or [])
+    record = Path(args.record) if args.record else None
+    if record is not None and record.exists():
+        raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
+
+    with progress_display() as progress:
+        task = progress.add_task("live", total=None)
+
+        def on_status(s: dict) -> None:
+            undecoded = f"  not decoded {s['decode_errors']}" if s.get("decode_errors") else ""
+            progress.update(task, description=f"live {s['rate_hz']:g} Hz t={s['t']:.1f} s  frames {s['frames']}  "
+                                              f"skipped {s['skipped']}  latency {s['latency_ms']:.1f} ms  "
+                                              f"queue {s['queue']}{undecoded}")
+
+        def on_event(text: str) -> None:
+            progress.console.print(text, markup=False)
+
+        summary = run_live(args.source, session=session_config(args.config), record=record, viewer=args.viewer,
+                           rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
+                           on_status=on_status, on_event=on_event)
+    report = summary.as_dict()
+    if args.json:
+        print_json(report)
+        return 0
+    print_summary(args.source, record, report)
+    return 0
+
+
+def print_summary(source: str, record: Path | None, report: dict) -> None:
+    rate_hz = f" at {report['rate_hz']:g} Hz" if report["rate_hz"] else ""
+    out.print(f"live from {source}{rate_hz}: {report['frames']} frames in {report['seconds']:.1f} s, "
+              f"{report['skipped']} skipped, {report['dropped']} dropped, {report['out_of_order']} out of order, "
+              f"{report['stalls']} stalls")
+    for topic, reasons in report["decode_errors"].items():
+        out.print(f"  {topic}: {sum(reasons.values())} samples not decoded "
+                  f"({', '.join(f'{r} {n}' for r, n in reasons.items())}; the warnings above say why)")
+    if report["p50_ms"] is not None:
+        out.print(f"  latency arrival to result: p50 {report['p50_ms']:.2f} ms  p99 {report['p99_ms']:.2f} ms  "
+                  f"max {report['max_ms']:.2f} ms; memory {report['rss_mb_start']:.0f} -> {report['rss_mb_end']:.0f} MB")
+    if record is not None:
+        out.print(f"  recorded {record} (`pipeline run {record}` adds the offline reference; "
+                  f"`pipeline validate live {record}` compares)")
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from ..live import journal
+    from ..live.runner import code_version, params_digest
+    from ..recording import Recording
+
+    path = Path(args.recording)
+    rec = Recording.open(path, recover=True)
+    if not journal.is_journal(rec):
+        raise PipelineError(f"{path}: not an unfinished live recording (nothing to recover)")
+    live = rec.metadata.get("live", {})
+    params = json.loads(live.get("params", "{}"))
+    done = journal.finish(path, live.get("code_version", code_version()), params, params_digest(params))
+    counts = {c.topic: c.count for c in done.channels()}
+    out.print(f"{path}: finished ({sum(counts.values())} messages in {len(counts)} channels"
+              + (f"; {rec.truncated}" if rec.truncated else "") + ")")
+    return 0
+
+
+def register(sub: Subparsers) -> None:
+    lv = sub.add_parser("live", help="strain estimation live: frames from a robot (or a replay) to results within a frame")
+    lv.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE (a recording or a ROS 2 bag) or zenoh:[SETTINGS]")
+    lv.add_argument("--config", metavar="SESSION.TOML", help="the session's calibration (default: the recording's, or the defaults)")
+    lv.add_argument("--record", metavar="OUT.mcap", help="record inputs and results as they happen")
+    lv.add_argument("--viewer", choices=("spawn", "web", "none"), default="none", help="live Rerun viewer")
+    lv.add_argument("--rate", type=float, default=1.0, help="replay speed (1.0 = real time)")
+    lv.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (of the session's time)")
+    lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
+    lv.add_argument("--json", action="store_true")
+    lv.set_defaults(func=cmd_live)
+    rc = sub.add_parser("recover", help="finish a live recording whose writer was killed")
+    rc.add_argument("recording", metavar="RECORDING")
+    rc.set_defaults(func=cmd_recover)

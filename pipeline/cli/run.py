@@ -1,0 +1,132 @@
+"""``pipeline run``: bring stages up to date on recordings (then refresh each one's Rerun view),
+and ``pipeline stages``: what is registered.
+
+The command turns its shorthands (``--kinematics``, ``--frames``) into ordinary stage parameters,
+plans the stages, and hands each recording to :func:`pipeline.runner.run`; what ran and why is
+one table on stderr, followed by the stages' warnings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Sequence, cast
+
+from rich.table import Table
+
+from ..errors import PipelineError
+from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
+from .common import progress as progress_display
+from .common import recordings
+
+if TYPE_CHECKING:
+    from ..runner import StageResult
+
+
+def stage_settings(args: argparse.Namespace) -> list[str]:
+    """``--set`` with the shorthands the validation and quick checks use appended: they are
+    ordinary kinematics parameters."""
+    settings = list(args.set or [])
+    if args.kinematics:
+        settings.append(f"kinematics.source={args.kinematics}")
+    if args.window_s is not None and not (args.window_s > 0 and math.isfinite(args.window_s)):
+        raise PipelineError(f"option --window-s {args.window_s}: must be a positive number of seconds")
+    if args.frames is not None:
+        if args.frames < 1:
+            raise PipelineError(f"option --frames {args.frames}: must be a positive number of frames")
+        settings.append(f"kinematics.frames={args.frames}")
+    return settings
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from stages import registry
+
+    from .. import runner
+    from .view import refresh_view
+
+    stages = runner.apply_overrides(registry(), stage_settings(args))
+    planned = runner.plan(stages, args.stage)
+    paths = recordings(args.recordings) if args.recordings else [ensure_default_recording()]
+    if not planned:
+        err.print(f"no stages registered yet: {len(paths)} recording(s) left as they are")
+        return 0
+    results: list[StageResult] = []
+    with progress_display() as progress:
+        overall = progress.add_task("recordings", total=len(paths))
+        for path in paths:
+            tasks: dict[str, Any] = {}
+
+            def factory(stage_name: str, _path: Path = path) -> Callable[[int, int], None]:
+                task = progress.add_task(f"{_path.stem} {stage_name}", total=None)
+                tasks[stage_name] = task
+                return lambda done, total: progress.update(task, completed=done, total=total)
+
+            ran = runner.run(path, planned, force=args.force, progress=factory, window_s=args.window_s)
+            results += ran
+            for task in tasks.values():
+                progress.remove_task(task)
+            if not args.no_view:
+                results += refresh_view(path, ran, progress)
+            progress.advance(overall)
+    print_results(results)
+    return 0
+
+
+def print_results(results: Sequence[StageResult]) -> None:
+    """What ran, what was fresh and why, then every warning the stages handed over."""
+    table = Table("recording", "stage", "status", "seconds", "why", title=None, box=None)
+    for r in results:
+        table.add_row(r.recording.name, r.stage, r.status, f"{r.seconds:.2f}" if r.status == "ran" else "-", r.reason)
+    err.print(table)
+    for r in results:
+        for text in getattr(r, "warnings", ()):
+            err.print(f"warning: {r.recording.name} {r.stage}: {text}", markup=False)
+
+
+def cmd_stages(args: argparse.Namespace) -> int:
+    from stages import registry
+
+    from .. import runner
+
+    described = runner.describe(registry())
+    if args.json:
+        print_json(described)
+        return 0
+    if not described:
+        out.print("no stages registered yet")
+    for s in described:
+        reads, optional = cast(list[str], s["reads"]), cast(list[str], s["optional_reads"])
+        resources, writes = cast(list[str], s["resources"]), cast(list[str], s["writes"])
+        out.print(f"[bold]{s['name']}[/bold] ({s['code_version']}): {s['description']}")
+        out.print(f"  reads  {', '.join(reads)}" + (f" (optional: {', '.join(optional)})" if optional else ""))
+        if resources:
+            out.print(f"  uses   {', '.join(resources)} (provided by the runner)")
+        out.print(f"  writes {', '.join(writes)}")
+        for k, v in cast(dict[str, Any], s["params"]).items():
+            out.print(f"  --set {s['name']}.{k}={json.dumps(v)}")
+    return 0
+
+
+def register(sub: Subparsers) -> None:
+    r = sub.add_parser("run", help="bring stages up to date on recordings")
+    r.add_argument("recordings", nargs="*", metavar="RECORDING",
+                   help=f"recording files or folders (default: {DEFAULT_RECORDINGS}/{DEFAULT_TRIAL}.mcap, ingested when missing)")
+    r.add_argument("--stage", default="all", help="stage to bring up to date (with whatever it needs upstream), or 'all'")
+    r.add_argument("--force", action="store_true", help="recompute even fresh stages")
+    r.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="override a stage parameter")
+    r.add_argument("--kinematics", choices=("ik", "reference"),
+                   help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
+    r.add_argument("--frames", type=int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
+    r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
+    r.add_argument("--window-s", type=float, metavar="S",
+                   help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
+                        "their own (60, 60, 30 s): memory is bounded by a window, the results do not depend on it")
+    r.set_defaults(func=cmd_run)
+
+
+def register_stages(sub: Subparsers) -> None:
+    st = sub.add_parser("stages", help="the registered stages, their channels and parameters")
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=cmd_stages)

@@ -1,0 +1,115 @@
+"""``pipeline simulate ...``: synthetic robot sessions (a KUKA LBR bag as the lbr_fri_ros2_stack
+records it, and its ground truth) and shoulder calibration movements, by
+:mod:`pipeline.robot.simulate`."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ..errors import PipelineError
+from .common import ROBOT_RECORDINGS, Subparsers, err, group, session
+from .common import progress as progress_display
+
+
+def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """(session, glenohumeral model, base settings) for `pipeline simulate ...`: the session
+    config's robot unless --robot gives one."""
+    from .. import data
+    from .. import model as model_files
+    from ..robot import simulate
+    from ..robot.shoulder import Glenohumeral
+
+    config = session(args)
+    if args.robot:
+        config = replace(config, robot=args.robot)
+    gh = Glenohumeral(data.path(model_files.MODEL_2KG if config.load == "2kg" else model_files.MODEL_NO_LOAD))
+    settings = simulate.Settings(rate_hz=args.rate_hz, fri=f"fri-{args.fri}", seed=args.seed)
+    return config, gh, settings
+
+
+def cmd_simulate_session(args: argparse.Namespace) -> int:
+    from ..robot import simulate
+
+    exercises = list(simulate.EXERCISES) if args.all else [args.exercise]
+    stiffnesses = [10.0, 30.0, 50.0] if args.all else [args.stiffness]
+    if not args.all and (args.exercise is None or args.stiffness is None):
+        raise PipelineError("pipeline simulate session: give --exercise and --stiffness, or --all")
+    config, gh, base = _simulation_inputs(args)
+    written = []
+    with progress_display() as progress:
+        task = progress.add_task("simulate sessions", total=len(exercises) * len(stiffnesses))
+        for exercise in exercises:
+            for k in stiffnesses:
+                settings = replace(base, exercise=exercise, stiffness=k, duration=args.duration)
+                if args.no_noise:
+                    settings = settings.without_noise()
+                if args.all or not args.out:
+                    out = Path(args.out_dir or ROBOT_RECORDINGS / "bags") / f"{exercise}_K{k:g}.mcap"
+                else:
+                    out = Path(args.out)
+                settings.check()
+                sim = simulate.simulate(config, gh, settings)
+                simulate.write_bag(sim, config, out, settings, split_s=args.split_s if not args.all else 0.0)
+                truth = simulate.write_truth(sim, settings, config, out)
+                written.append((out, truth))
+                progress.advance(task)
+    for out, truth in written:
+        err.print(f"wrote {out} and {truth.name}", markup=False)
+    return 0
+
+
+def cmd_simulate_calibration(args: argparse.Namespace) -> int:
+    from ..robot import simulate
+
+    try:
+        center = tuple(float(c) for c in args.center.split(","))
+    except ValueError:
+        center = ()
+    if len(center) != 3:
+        raise PipelineError(f"option --center: {args.center!r}, expected X,Y,Z in m (robot base frame)")
+    config, gh, settings = _simulation_inputs(args)
+    cal = simulate.Calibration(center=center, duration=args.duration, range_deg=args.range_deg)
+    sim, config, settings = simulate.simulate_calibration(config, gh, cal, settings)
+    out = Path(args.out)
+    simulate.write_bag(sim, config, out, settings, split_s=args.split_s)
+    truth = simulate.write_truth(sim, settings, config, out)
+    err.print(f"wrote {out} and {truth.name} (shoulder centre {list(center)} m)", markup=False)
+    return 0
+
+
+def _simulation_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="the controller rate (default 100 Hz)")
+    p.add_argument("--robot", choices=("iiwa7", "iiwa14", "med7", "med14"), help="the LBR model (default the config's)")
+    p.add_argument("--fri", type=int, choices=(1, 2), default=1, help="lbr_fri_idl branch of the LBRState (default 1)")
+    p.add_argument("--split-s", type=float, default=0.0, metavar="S",
+                   help="a rosbag2 folder's files split every S s (default 0: one file)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", metavar="SESSION.toml")
+
+
+def register(sub: Subparsers) -> None:
+    sim_sub = group(sub, "simulate", "synthetic robot sessions", "what")
+    ss = sim_sub.add_parser("session", help="a KUKA LBR session bag as the lbr_fri_ros2_stack records it (a .mcap file "
+                                            "or a rosbag2 folder) and its ground truth (BAG.truth.parquet)")
+    ss.add_argument("--exercise", choices=("abduction", "adduction", "flexion", "extension"))
+    ss.add_argument("--stiffness", type=float, metavar="K", help="positional stiffness, N/m")
+    ss.add_argument("--duration", type=float, default=10.0, metavar="S")
+    ss.add_argument("--no-noise", action="store_true",
+                    help="exact sensors and no torque filter (the driver's estimator keeps its dead-band and lag)")
+    ss.add_argument("--out", metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
+    ss.add_argument("--all", action="store_true", help="the twelve sessions: 4 exercises x K = 10, 30, 50 N/m")
+    ss.add_argument("--out-dir", metavar="DIR", help=f"folder for --all (default {ROBOT_RECORDINGS}/bags)")
+    _simulation_options(ss)
+    ss.set_defaults(func=cmd_simulate_session)
+    sc = sim_sub.add_parser("calibration", help="a shoulder calibration movement (the arm swung about the shoulder "
+                                                "with the brace on) about a known centre, and its truth")
+    sc.add_argument("--center", required=True, metavar="X,Y,Z", help="the GH centre in the robot base frame, m")
+    sc.add_argument("--out", required=True, metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
+    sc.add_argument("--duration", type=float, default=20.0, metavar="S")
+    sc.add_argument("--range-deg", type=float, default=40.0, metavar="DEG",
+                    help="elevation and plane of elevation swing, peak to peak (default 40)")
+    _simulation_options(sc)
+    sc.set_defaults(func=cmd_simulate_calibration)
