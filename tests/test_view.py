@@ -16,8 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline import runner
+from pipeline.errors import PipelineError
 from pipeline.strain_tables import RC_ELEMENTS
-from pipeline.views import rerun_view
+from pipeline.views import sink, style
+from pipeline.views.batch import BATCH_TOPICS, FRAME_TOPICS, auto_vmax
+from pipeline.views.live import LiveView
 
 from conftest import assert_one_line_error, run_cli
 
@@ -48,7 +52,7 @@ def column(batches, name, timeline="frame"):
 
 @pytest.fixture(scope="module")
 def rrd(processed_abd01):
-    path = rerun_view.default_rrd_path(processed_abd01.path)
+    path = sink.default_rrd_path(processed_abd01.path)
     assert path.exists()  # `pipeline run` writes it as its last step
     return path
 
@@ -74,7 +78,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     _, colors = column(ent["/shoulder/muscles"], "LineStrips3D:colors")
     k = int(np.nanargmax(act.values.max(axis=0)))
     i = int(np.nanargmax(act.values[:, k]))
-    expected = rerun_view.activation_colors(act.values[i])
+    expected = style.activation_colors(act.values[i])
     packed = (expected[:, 0].astype(np.uint32) << 24) | (expected[:, 1].astype(np.uint32) << 16) | (expected[:, 2].astype(np.uint32) << 8) | 255
     assert list(colors[i]) == packed.tolist()
     # Time series equal the channels.
@@ -117,6 +121,112 @@ def test_view_writes_the_file_and_exits(processed_abd01, tmp_path):
                                   "--element", "Deltoid"), "option --element", "Deltoid")
     assert not (tmp_path / "x.rrd").exists()
     assert_one_line_error(run_cli("view", str(tmp_path / "missing.mcap"), "--no-spawn"), "missing.mcap")
+
+
+# --- the view as a sink: its freshness from provenance -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def pose_recording(tmp_path_factory):
+    """A recording with only /kinematics/q (six frames of the model's default pose): all the view
+    needs, made in a second without running the stages."""
+    from pipeline import catalogue, data, model
+    from pipeline.recording import Provenance, create
+
+    model_file = data.path(data.SENTINEL)
+    info = model.info(model_file)
+    osim_model, state = model.load(model_file)
+    coords = osim_model.getCoordinateSet()
+    pose = np.array([coords.get(i).getValue(state) for i in range(coords.getSize())])
+    q = catalogue.Q.channel(np.arange(6, dtype=np.int64) * 10_000_000, np.tile(pose, (6, 1)), {"sample_rate_hz": "100"},
+                            names=info.coordinates, units=info.coordinate_units())
+    path = tmp_path_factory.mktemp("pose") / "pose.mcap"
+    create(path, [q], {"recording": {"dataset": "test", "trial": "pose", "model_file": data.SENTINEL}},
+           Provenance("ingest.test", "1", {}, "0" * 16, {}, {}))
+    return path
+
+
+def test_the_view_is_fresh_by_its_provenance(pose_recording, tmp_path):
+    import dataclasses
+
+    from pipeline import provenance
+    from pipeline.recording import Recording
+
+    rec = Recording.open(pose_recording)
+    out = tmp_path / "pose.rrd"
+    assert runner.sink_staleness(rec, sink.VIEW, out) == "never written"
+    result, summary = runner.run_sink(rec, sink.VIEW, out)
+    assert (result.stage, result.status, summary.frames, summary.element) == ("view", "ran", 6, "max")
+    prov = provenance.read_sidecar(out)
+    assert prov is not None and prov.code_version == sink.VIEW.code_version and prov.params == {"element": None}
+    assert prov.inputs["/kinematics/q"] == rec.info("/kinematics/q").digest and prov.inputs["/rmr/activation"] == "absent"
+    assert prov.inputs["@resource/model"].startswith("model:")
+    assert runner.sink_staleness(rec, sink.VIEW, out) == ""
+    # Another element shown is another view; a file altered since is no longer the one written.
+    teres = dataclasses.replace(sink.VIEW, params=sink.ViewParams(element="TeresMinor"))
+    assert runner.sink_staleness(rec, teres, out) == "parameters changed"
+    out.write_bytes(out.read_bytes() + b"\0")
+    assert runner.sink_staleness(rec, sink.VIEW, out) == "pose.rrd altered"
+    with pytest.raises(PipelineError, match="option --element"):
+        sink.ViewParams(element="Deltoid")
+
+
+REFRESH = """
+import json, sys
+from pathlib import Path
+from rich.progress import Progress
+from pipeline import runner
+from pipeline.cli.view import refresh_view
+from pipeline.recording import Recording
+from pipeline.views.sink import VIEW, default_rrd_path
+path = Path(sys.argv[1])
+reason = runner.sink_staleness(Recording.open(path), VIEW, default_rrd_path(path))
+with Progress(disable=True) as progress:
+    rows = refresh_view(path, [], progress)
+print(json.dumps({"reason": reason, "rows": [[r.stage, r.status] for r in rows], "code": VIEW.code_version}))
+"""
+
+
+@pytest.mark.slow
+def test_editing_a_module_the_view_imports_makes_it_stale(pose_recording, tmp_path):
+    """In a copy of the project (as test_code_version): `pipeline run`'s view step writes the view,
+    leaves it fresh the second time, writes it again once a module of the view's import closure
+    is edited, and not for an edit of one outside it (live mode's view)."""
+    import shutil
+
+    from pipeline import data
+
+    root = Path(__file__).resolve().parents[1]
+    copy = tmp_path / "project"
+    for package in ("pipeline", "stages", "schemas"):
+        shutil.copytree(root / package, copy / package, ignore=shutil.ignore_patterns("__pycache__"))
+    recording = tmp_path / "pose.mcap"
+    shutil.copy(pose_recording, recording)
+    env = dict(os.environ, PYTHONPATH=str(copy), PIPELINE_DATA=str(data.root()))
+
+    def refresh() -> dict:
+        result = subprocess.run([sys.executable, "-c", REFRESH, str(recording)], cwd=copy, env=env, capture_output=True,
+                                text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+    # The copy really is what runs: its view's code version is this checkout's (read now, not at
+    # this session's import: the checkout may have changed since).
+    version = subprocess.run([sys.executable, "-c", "from pipeline.views.sink import VIEW; print(VIEW.code_version)"],
+                             cwd=root, capture_output=True, text=True, timeout=120)
+    first = refresh()
+    assert first["code"] == version.stdout.strip(), version.stderr
+    assert (first["reason"], first["rows"]) == ("never written", [["view (.rrd)", "ran"]])
+    assert refresh()["rows"] == [["view (.rrd)", "fresh"]]
+    for edited, stale in (("pipeline/views/live.py", False), ("pipeline/views/scene.py", True)):
+        path = copy / edited
+        path.write_text(path.read_text() + "\n# an edit\n")
+        after = refresh()
+        if stale:
+            assert after["reason"].startswith("code changed") and after["rows"] == [["view (.rrd)", "ran"]], edited
+            assert refresh()["rows"] == [["view (.rrd)", "fresh"]]
+        else:
+            assert (after["reason"], after["rows"], after["code"]) == ("", [["view (.rrd)", "fresh"]], first["code"]), edited
 
 
 def _free_port() -> int:
@@ -245,12 +355,12 @@ def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_hume
     rec = append(rec, [Channel("/forces/elbow_wrench", "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
                                ("N", "N", "N m"), q.log_time_ns, wrench)],
                  Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
-    summary = rerun_view.write_rrd(rec, tmp_path / "robot.rrd")
+    _, summary = runner.run_sink(rec, sink.VIEW, tmp_path / "robot.rrd")
     _, ent = read_rrd(summary.rrd)
     _, origins = column(ent["/shoulder/elbow_force"], "Arrows3D:origins")
     _, vectors = column(ent["/shoulder/elbow_force"], "Arrows3D:vectors")
     assert len(vectors) == n
-    v = np.array([x[0] for x in vectors]) / (rerun_view.ELBOW_MM_PER_N / 1000)
+    v = np.array([x[0] for x in vectors]) / (style.ELBOW_MM_PER_N / 1000)
     assert np.allclose(np.linalg.norm(v, axis=1), np.hypot(wrench[:, 0], wrench[:, 1]), rtol=1e-4)
     # Perpendicular to the humerus: the arrow has no component along elbow -> humerus bones' GH.
     _, tr = column(ent["/shoulder/bones/humerus"], "Transform3D:translation")
@@ -270,7 +380,7 @@ def _batches(rec, size=None, bounds=None):
     (maps, crossings) by time."""
     from pipeline.channel import Channel
 
-    channels = {t: rec.read(t) for t in rerun_view.BATCH_TOPICS if t in rec}
+    channels = {t: rec.read(t) for t in BATCH_TOPICS if t in rec}
     q = channels["/kinematics/q"]
 
     def rows(c, r):
@@ -281,7 +391,7 @@ def _batches(rec, size=None, bounds=None):
         lo, hi = q.log_time_ns[a], q.log_time_ns[b - 1]
         batch = {}
         for topic, c in channels.items():
-            if topic in rerun_view.FRAME_TOPICS:
+            if topic in FRAME_TOPICS:
                 batch[topic] = rows(c, slice(a, b))
             else:
                 r = np.nonzero((c.log_time_ns >= lo) & (c.log_time_ns <= hi))[0]
@@ -306,8 +416,8 @@ def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, 
     element = _offline_element(off)
     maps = rec.read("/maps/strain")
     out = tmp_path / "live.rrd"
-    live = rerun_view.LiveView(rec.recording_metadata, "none", element=element, scene_hz=None, save=out,
-                               vmax_pct=rerun_view._auto_vmax(maps))  # the offline file's colour scale
+    live = LiveView(rec.recording_metadata, "none", element=element, scene_hz=None, save=out,
+                    vmax_pct=auto_vmax(maps))  # the offline file's colour scale
     q = rec.read("/kinematics/q")
     n = len(q)
     # 10 batches, of 1 to 461 frames, some without a map, some ending inside an interval event
@@ -381,7 +491,7 @@ def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processe
     q = rec.read("/kinematics/q")
     n, rate = len(q), float(q.attrs["sample_rate_hz"])
     out = tmp_path / "live20.rrd"
-    live = rerun_view.LiveView(rec.recording_metadata, "none", scene_hz=20.0, save=out)
+    live = LiveView(rec.recording_metadata, "none", scene_hz=20.0, save=out)
     batches = list(_batches(rec, 10))
     # The caller's pattern: a thread of its own calls log() with the frames since the last call.
     worker = threading.Thread(target=lambda: [live.log(batch) for _, batch in batches])
@@ -421,7 +531,7 @@ def test_live_view_rejects_bad_options(processed_abd01):
     for kwargs, fragment in (({"mode": "window"}, "mode"), ({"mode": "none", "element": "Deltoid"}, "Deltoid"),
                              ({"mode": "none", "vmax_pct": 0.0}, "vmax_pct")):
         with pytest.raises(PipelineError, match=fragment):
-            rerun_view.LiveView(meta, **kwargs)
+            LiveView(meta, **kwargs)
 
 
 @pytest.mark.slow
@@ -429,7 +539,7 @@ def test_live_view_rejects_bad_options(processed_abd01):
 def test_live_web_view_streams_to_the_browser(processed_abd01):
     rec = processed_abd01
     web, grpc = _free_port(), _free_port()
-    live = rerun_view.LiveView(rec.recording_metadata, "web", web_port=web, grpc_port=grpc, quiet=True)
+    live = LiveView(rec.recording_metadata, "web", web_port=web, grpc_port=grpc, quiet=True)
     assert live.url == f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
     OUTPUT.mkdir(parents=True, exist_ok=True)
     shot = OUTPUT / "viewer-live-ABD01.png"

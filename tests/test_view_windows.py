@@ -1,43 +1,41 @@
 """The Rerun view written window by window: the same file as one batch, read in bounded windows."""
 
+import dataclasses
 import time
 
 import numpy as np
 import pytest
 
+from pipeline import runner
 from pipeline.strain_tables import RC_ELEMENTS
-from pipeline.views import rerun_view
+from pipeline.views import sampler as scene_sampler
+from pipeline.views import sink, style
+from pipeline.views.batch import FRAME_TOPICS
 
 from test_view import _rows, column, read_rrd
 
 
-class _Reads:
-    """A recording that logs its reads (topic, start, end, messages): what write_rrd asks of the
-    store, and nothing but Recording's public reading interface."""
+class _Reads(runner.Decoded):
+    """The runner's reader with no budget (every read is one of the recording), logging the reads
+    (topic, start, end, messages): what the view asks of the store. The view sees the recording
+    only through its SinkContext, which reads through this."""
 
-    def __init__(self, recording):
-        self._recording = recording
+    def __init__(self):
+        super().__init__(budget_bytes=0)
         self.reads = []
 
-    def __contains__(self, topic):
-        return topic in self._recording
-
-    def read(self, topic, start_ns=None, end_ns=None):
-        c = self._recording.read(topic, start_ns, end_ns)
+    def read(self, rec, topic, start_ns=None, end_ns=None):
+        c = super().read(rec, topic, start_ns, end_ns)
         self.reads.append((topic, start_ns, end_ns, len(c)))
         return c
 
-    def __getattr__(self, name):
-        if name in ("path", "recording_metadata", "metadata_digest", "info"):
-            return getattr(self._recording, name)
-        raise AttributeError(f"write_rrd used Recording.{name}")
 
-
-def _write(monkeypatch, rec, out, window_s, workers=rerun_view.MAX_SCENE_WORKERS, element=None):
-    monkeypatch.setattr(rerun_view, "WINDOW_S", window_s)
-    monkeypatch.setattr(rerun_view, "MAX_SCENE_WORKERS", workers)
-    reads = _Reads(rec)
-    summary = rerun_view.write_rrd(reads, out, element)
+def _write(monkeypatch, rec, out, window_s, workers=sink.MAX_SCENE_WORKERS, element=None):
+    monkeypatch.setattr(sink, "WINDOW_S", window_s)
+    monkeypatch.setattr(sink, "MAX_SCENE_WORKERS", workers)
+    reads = _Reads()
+    view = dataclasses.replace(sink.VIEW, params=sink.ViewParams(element=element))
+    _, summary = runner.run_sink(rec, view, out, decoded=reads)
     return summary, reads.reads
 
 
@@ -59,7 +57,7 @@ def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_p
     windows = {r[1:3] for r in many_reads if r[0] == "/kinematics/q"}
     assert len(windows) == int(np.ceil((q.log_time_ns[-1] - q.log_time_ns[0] + 1) / 0.5e9)) == 22
     assert all(start is not None or end is not None for _, start, end, _ in many_reads)
-    assert max(count for topic, *_, count in many_reads if topic in rerun_view.FRAME_TOPICS) <= int(0.5 * rate) + 1
+    assert max(count for topic, *_, count in many_reads if topic in FRAME_TOPICS) <= int(0.5 * rate) + 1
     assert sum(count for topic, *_, count in many_reads if topic == "/kinematics/q") == n
     assert sum(count for topic, *_, count in many_reads if topic == "/maps/strain") == 2 * len(rec.read("/maps/strain"))
     # The whole session's choices, from the first pass over the windows.
@@ -113,7 +111,7 @@ def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_
     # In the gap, the force is interpolated between the messages either side of it (as the
     # robot test: its size is that of the interpolated (force_y, force_z)).
     i = int(np.searchsorted(q.log_time_ns, 5_000_000_000))
-    v = np.array(vectors[i][0]) / (rerun_view.ELBOW_MM_PER_N / 1000)
+    v = np.array(vectors[i][0]) / (style.ELBOW_MM_PER_N / 1000)
     fy, fz = (np.interp(q.time[i], t / 1e9, wrench[:, k]) for k in (0, 1))
     assert np.isclose(np.linalg.norm(v), np.hypot(fy, fz), rtol=1e-4)
     assert _rows(ent_many) == _rows(ent_one)
@@ -122,19 +120,20 @@ def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_
 @pytest.mark.slow
 def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over(processed_abd01):
     from pipeline import data
+    from pipeline.views.scene import Scene
 
     meta = processed_abd01.recording_metadata
     q = processed_abd01.read("/kinematics/q")
-    rows = q.values[:2 * rerun_view.SCENE_BLOCK + 17]
-    scene = rerun_view._Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
+    rows = q.values[:2 * scene_sampler.SCENE_BLOCK + 17]
+    scene = Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
     here = scene.sample(q.names, rows)
-    sampler = rerun_view._SceneSampler(scene, 1)
+    sampler = scene_sampler.SceneSampler(scene, 1)
     fields = ("translations", "rotations", "points", "lengths", "head", "axis", "elbow", "gh_centre", "humerus_z")
     try:
         worker = sampler.workers[0]
         deadline = time.monotonic() + 120
         while not worker.idle:  # until its model is loaded
-            assert worker.proc.poll() is None and time.monotonic() < deadline
+            assert worker.proc.is_alive() and time.monotonic() < deadline
             time.sleep(0.05)
         jobs = sampler.submit(q.names, rows)
         assert jobs[0].taken and not jobs[-1].taken  # the worker has the first block, the rest are queued
@@ -147,9 +146,10 @@ def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over
         assert jobs[0].taken
         worker.proc.kill()
         geo = sampler.result(jobs)
-        assert worker.proc.wait(10) != 0 and isinstance(jobs[0].future.exception(), Exception)
+        worker.proc.join(10)
+        assert worker.proc.exitcode != 0 and isinstance(jobs[0].future.exception(), Exception)
         for f in fields:
             assert np.array_equal(getattr(geo, f), getattr(here, f)), f
     finally:
         sampler.close()
-    assert worker.proc.poll() is not None and not worker.reader.is_alive()
+    assert not worker.proc.is_alive() and not sampler.dispatcher.is_alive()

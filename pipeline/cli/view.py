@@ -1,0 +1,109 @@
+"""``pipeline view`` and the view step of ``pipeline run``: a recording's Rerun view (.rrd),
+written by the view sink (:data:`pipeline.views.sink.VIEW`) with its provenance beside it, and
+opened in the native or the web viewer."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import subprocess
+from pathlib import Path
+from typing import Any, Sequence
+
+from rich.progress import Progress
+
+from .. import runner
+from ..errors import PipelineError
+from ..recording import Recording
+from ..runner import StageResult
+from ..views import viewer
+from ..views.sink import VIEW, ViewParams, ViewSummary, default_rrd_path
+from .common import Subparsers, err, progress as _progress
+
+ROW = "view (.rrd)"  # the view's row in `pipeline run`'s table
+
+
+def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[StageResult, ViewSummary]:
+    task = progress.add_task(f"{rec.path.stem} rerun view", total=None)
+    result, summary = runner.run_sink(rec, sink, out, lambda done, total: progress.update(task, completed=done, total=total))
+    progress.remove_task(task)
+    assert isinstance(summary, ViewSummary)
+    return result, summary
+
+
+def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> list[StageResult]:
+    """The last step of `pipeline run`: the recording's Rerun view beside it, written again when
+    its provenance says it is stale (its code, its parameters or a channel it shows changed; a
+    stage in ``ran`` that changed a channel shows there). A recording with nothing to view
+    (no kinematics) gets no row."""
+    rec = Recording.open(path)
+    if VIEW.requires not in rec:
+        return []
+    out = default_rrd_path(path)
+    if not runner.sink_staleness(rec, VIEW, out):
+        return [StageResult(rec.path, ROW, "fresh", 0.0)]
+    result, _ = _write(rec, VIEW, out, progress)
+    return [dataclasses.replace(result, stage=ROW)]
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    rec = Recording.open(Path(args.recording))
+    if VIEW.requires not in rec:
+        raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
+    sink = dataclasses.replace(VIEW, params=ViewParams(element=args.element))  # an unknown element is refused here
+    out = Path(args.save) if args.save else default_rrd_path(rec.path)
+    with _progress() as progress:
+        _, summary = _write(rec, sink, out, progress)
+    err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "
+              f"map shown: {summary.element} and max)")
+    if args.no_spawn:
+        return 0
+    if args.web:
+        return _serve(summary.rrd, args.web_port, args.grpc_port)
+    viewer.spawn_native(summary.rrd)
+    err.print("opened the Rerun viewer")
+    return 0
+
+
+def _serve(rrd: Path, web_port: int, grpc_port: int) -> int:
+    """Serve the web viewer until Ctrl-C or SIGTERM, which stop it with this command."""
+
+    # A shell that starts this in the background leaves SIGINT ignored, so SIGINT's handler is
+    # set here, not inherited.
+    def stop(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    proc, url = viewer.serve_web(rrd, web_port, grpc_port)
+    err.print(f"web viewer: {url}  (Ctrl-C to stop)")
+    try:
+        proc.wait()
+    except KeyboardInterrupt:
+        # The viewer must not outlive this command: asked to stop, then made to.
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return 0
+    if proc.returncode not in (0, None, -15):
+        last = viewer.last_log_line(proc)
+        raise PipelineError(f"the Rerun web viewer stopped (exit {proc.returncode}){': ' + last if last else ''}")
+    return 0
+
+
+def register(subparsers: Subparsers) -> None:
+    """Add the ``view`` command to ``pipeline``'s subcommands."""
+    v = subparsers.add_parser("view", help="write a recording's Rerun view (.rrd) and open it")
+    v.add_argument("recording", metavar="RECORDING")
+    v.add_argument("--save", metavar="FILE.rrd", help="where to write it (default: beside the recording)")
+    v.add_argument("--element", metavar="NAME", help="the element whose map is shown beside the max "
+                                                     "(default: the one with the highest strain)")
+    v.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
+    v.add_argument("--web-port", type=int, default=9090)
+    v.add_argument("--grpc-port", type=int, default=9876)
+    v.add_argument("--no-spawn", action="store_true", help="write the file and exit")
+    v.set_defaults(func=cmd_view)

@@ -1,0 +1,279 @@
+"""Logging a view: :func:`log_static` once (view coordinates, description, bone meshes), then
+:func:`log_batch` per batch of consecutive frames (everything timed), one function per kind of
+data: the 3-D scene (:mod:`pipeline.views.shapes`), the time series, the strain maps and their
+pose marker, the events (:mod:`pipeline.views.events`). Offline and live log through the same
+functions, so that a live view holds what the offline file holds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Hashable, Mapping
+
+import numpy as np
+
+from .. import catalogue
+from ..channel import Channel
+from ..strain_tables import GH_COORDINATES, RC_ELEMENTS
+from . import events as ev
+from . import shapes
+from .scene import Geometry, Scene, mesh_arrays
+from .style import BONE_COLOR, LARGER_MUSCLES, MAP_BLOCK, MAP_UPSCALE, legend_png, viridis_rgb
+from .timeline import scene_frames, times
+
+# The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
+# the crossings and the elbow wrench) hold one row per kinematics frame, from the batch's first.
+BATCH_TOPICS = tuple(s.topic for s in (
+    catalogue.Q, catalogue.ACTIVATION, catalogue.GH_FORCE, catalogue.SOLVER, catalogue.TENDON_STRAIN,
+    catalogue.PATH_REPAIR, catalogue.MAP_STRAIN, catalogue.MAP_POSE, catalogue.THRESHOLD_CROSSINGS,
+    catalogue.ELBOW_WRENCH))
+FRAME_TOPICS = tuple(t for t in BATCH_TOPICS if t not in (
+    catalogue.MAP_STRAIN.topic, catalogue.THRESHOLD_CROSSINGS.topic, catalogue.ELBOW_WRENCH.topic))
+
+
+@dataclass
+class BatchState:
+    """What :func:`log_batch` keeps between the batches of one stream: the static entities
+    already logged (map legend, threshold line styles), the thresholds and the map grid last
+    seen (a batch without ``/maps/strain`` places the pose marker on that grid)."""
+
+    static_logged: set[str] = field(default_factory=set)
+    thresholds: list = field(default_factory=list)
+    grid: tuple[np.ndarray, np.ndarray] | None = None  # (plane_elv_deg, shoulder_elv_deg)
+    legend: tuple | None = None  # (vmax, grid) of the legend logged
+    runs: dict[Hashable, ev.Run] = field(default_factory=dict)  # interval events still open at the last batch's end
+
+
+def auto_vmax(maps: Channel | None) -> float | None:
+    """The offline colour scale's top: the peak of the max map, rounded up to a whole percent."""
+    if maps is None or not len(maps):
+        return None
+    return max(1.0, math.ceil(float(maps.values[:, -1].max())))
+
+
+def log_static(stream: Any, meta: Mapping[str, str], name: str, scene: Scene | None) -> None:
+    """The one-time part of a view: view coordinates, the recording's description and the bone
+    meshes (static; their poses come per frame from :func:`log_batch`)."""
+    import rerun as rr
+
+    stream.log("/", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)  # OpenSim: y up, x forward
+    stream.log("/recording", rr.TextDocument(
+        f"{meta.get('dataset', '')} {meta.get('trial', name)} ({meta.get('task', '')}), "
+        f"model {meta.get('model_file', '')}"), static=True)
+    if scene is None:
+        return
+    geometry = scene.model_file.parent / "Geometry"
+    for body, mesh_file, scale in scene.poses.meshes:
+        vertices, triangles = mesh_arrays(geometry / mesh_file, scale)
+        entity = f"/shoulder/bones/{body}/{Path(mesh_file).stem}"
+        stream.log(entity, rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
+                                     albedo_factor=BONE_COLOR + (255,)), static=True)
+
+
+def log_legend(stream: Any, state: BatchState, vmax: float, pe: np.ndarray, se: np.ndarray) -> None:
+    """The map legend (static), unless the one logged already shows this scale and grid."""
+    import rerun as rr
+
+    key = (float(vmax), tuple(pe.tolist()), tuple(se.tolist()))
+    if state.legend != key:
+        stream.log("/maps/legend", rr.EncodedImage(contents=legend_png(vmax, pe, se), media_type="image/png"), static=True)
+        state.legend = key
+
+
+class _Clock:
+    """A batch's frames: their clock (the kinematics, else any other frame-aligned channel), the
+    time columns of its channels (built once per channel and batch), and the frame of a message."""
+
+    def __init__(self, frame_offset: int, ref: Channel | None):
+        self.frame_offset, self.ref = frame_offset, ref
+        self.t_index = {int(v): frame_offset + i for i, v in enumerate(ref.log_time_ns)} if ref is not None else {}
+        self._indexes: dict[str, list] = {}
+
+    def index(self, c: Channel) -> list:
+        """The time columns of a frame-aligned channel."""
+        if c.topic not in self._indexes:
+            self._indexes[c.topic] = times(c.time, self.frame_offset + np.arange(len(c)))
+        return self._indexes[c.topic]
+
+    def at(self, t_ns: int, own_s: float) -> tuple[int, float]:
+        """(frame, time) of a message timed t_ns: its frame (else, as offline, the batch's first)."""
+        i = self.t_index.get(int(t_ns), self.frame_offset)
+        return i, (float(self.ref.time[i - self.frame_offset]) if self.ref is not None else own_s)
+
+    @property
+    def time(self) -> np.ndarray:
+        assert self.ref is not None, "a batch with frame-aligned channels has a clock"
+        return self.ref.time
+
+
+def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 0, *, element: str = "max",
+              vmax: float | None = None, scene: Scene | None = None, scene_every: int = 1,
+              state: BatchState | None = None, final: bool = True, geometry: Geometry | None = None) -> int:
+    """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`) hold only
+    the batch's frames, the first of them being frame ``frame_offset`` of the recording.
+
+    Every frame gets its numbers (time series, sent as columns) and its map pose marker; the
+    3-D scene (bone transforms, muscle strips, GH force arrow and cone, elbow force) is drawn
+    at the frames whose index is a multiple of ``scene_every`` (1: every frame), and only with
+    ``scene`` and ``/kinematics/q``; ``geometry``: the scene's geometry at those frames
+    (:func:`scene_frames`), sampled beforehand (None: sampled here). Map images are drawn at
+    the frames that have one, on a colour scale from 0 to ``vmax`` (None: this batch's peak).
+
+    Events are logged with the batch that has them; an interval (pose off the grid, a wrap
+    repair in use) that reaches the batch's end is held open in ``state`` and logged, at its
+    first frame and with its whole extent, by the batch in which it ends (or, ``final``, by
+    this one: offline, the last window's batch; live, ``final=False`` and a last empty final
+    batch at the end). Returns the number of events logged.
+    """
+    state = state if state is not None else BatchState()
+    q = channels.get(catalogue.Q.topic)
+    act = channels.get(catalogue.ACTIVATION.topic)
+    gh = channels.get(catalogue.GH_FORCE.topic)
+    solver = channels.get(catalogue.SOLVER.topic)
+    strain = channels.get(catalogue.TENDON_STRAIN.topic)
+    repair = channels.get(catalogue.PATH_REPAIR.topic)
+    maps = channels.get(catalogue.MAP_STRAIN.topic)
+    pose = channels.get(catalogue.MAP_POSE.topic)
+    crossings = channels.get(catalogue.THRESHOLD_CROSSINGS.topic)
+    wrench = channels.get(catalogue.ELBOW_WRENCH.topic)
+    clock = _Clock(frame_offset, next((c for c in (q, act, strain, pose, solver, gh, repair) if c is not None and len(c)), None))
+    events: list[ev.Event] = []
+
+    # The 3-D scene at the scene frames (its geometry sampled here unless given).
+    sel, geo = np.arange(0), None
+    if scene is not None and q is not None:
+        sel = scene_frames(frame_offset, len(q), scene_every)
+        if len(sel):
+            geo = geometry if geometry is not None else scene.sample(q.names, q.values[sel])
+            shapes.log_bodies(stream, scene, q, act, sel, frame_offset, geo)
+    if gh is not None and len(gh):
+        if geo is not None:
+            shapes.log_gh_force(stream, gh, sel, frame_offset, geo)
+        _log_gh_cone(stream, clock, gh)
+    if wrench is not None and len(wrench) and geo is not None and q is not None:
+        shapes.log_elbow_force(stream, wrench, q, sel, frame_offset, geo)
+
+    # Time series, every frame.
+    if q is not None and len(q):
+        _log_gh_angles(stream, clock, q)
+    if act is not None and len(act):
+        _log_activation(stream, clock, act)
+    if pose is not None:
+        state.thresholds = json.loads(pose.attrs.get("threshold_pct", "[]"))
+    if strain is not None and len(strain):
+        _log_strain(stream, clock, strain, state)
+    if solver is not None and len(solver):
+        _log_solver(stream, clock, solver)
+        events += ev.solver_events(solver.column("status"), frame_offset, clock.time)
+
+    # Maps: RGB on a fixed scale at the frames that have one, the pose marker every frame, a legend.
+    shown = _log_maps(stream, clock, maps, state, element, vmax)
+    if pose is not None and len(pose) and state.grid is not None:
+        _log_pose(stream, clock, pose, state.grid, shown)
+        events += ev.outside_events(state.runs, pose.column("outside_grid") > 0, frame_offset, clock.time, final)
+    if crossings is not None and len(crossings):
+        events += ev.crossing_events(crossings, clock.at)
+    if repair is not None and len(repair):
+        events += ev.repair_events(state.runs, repair, frame_offset, clock.time, final)
+    if final:  # intervals left open by earlier batches whose channel this batch does not have
+        events += ev.closing_events(state.runs)
+    return ev.log_events(stream, events)
+
+
+def _scalars(stream: Any, entity: str, index: list, values: np.ndarray) -> None:
+    import rerun as rr
+
+    stream.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=values))
+
+
+def _log_gh_cone(stream: Any, clock: _Clock, gh: Channel) -> None:
+    """The GH force's angle to the glenoid axis and the cone's limit (deg)."""
+    for name, values in (("angle", gh.values[:, 3]), ("limit", gh.values[:, 4])):
+        _scalars(stream, f"/plots/gh_cone/{name}", clock.index(gh), values)
+
+
+def _log_gh_angles(stream: Any, clock: _Clock, q: Channel) -> None:
+    for c in GH_COORDINATES:
+        _scalars(stream, f"/plots/gh_angles/{c}", clock.index(q), np.degrees(q.column(c)))
+
+
+def _log_activation(stream: Any, clock: _Clock, act: Channel) -> None:
+    """The rotator cuff's activations and those of the larger muscles the model has."""
+    for m in RC_ELEMENTS + tuple(x for x in LARGER_MUSCLES if x in act.names):
+        _scalars(stream, f"/plots/activation/{m}", clock.index(act), act.column(m))
+
+
+def _log_strain(stream: Any, clock: _Clock, strain: Channel, state: BatchState) -> None:
+    """Each element's tendon strain, and a line at each threshold of the maps (styled once)."""
+    import rerun as rr
+
+    for e in RC_ELEMENTS:
+        _scalars(stream, f"/plots/strain/{e}", clock.index(strain), strain.column(e))
+    distinct = sorted(set(state.thresholds))
+    for value in distinct:
+        name = "threshold" if len(distinct) == 1 else f"threshold_{value:g}"
+        entity = f"/plots/strain/{name}"
+        if entity not in state.static_logged:
+            stream.log(entity, rr.SeriesLines(colors=(200, 60, 60), names=f"threshold {value:g} %", widths=1.0), static=True)
+            state.static_logged.add(entity)
+        _scalars(stream, entity, clock.index(strain), np.full(len(strain), value))
+
+
+def _log_solver(stream: Any, clock: _Clock, solver: Channel) -> None:
+    for name in ("status", "iterations", "solve_time"):
+        _scalars(stream, f"/plots/solver/{name}", clock.index(solver), solver.column(name))
+
+
+def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchState, element: str,
+              vmax: float | None) -> dict[str, int | None]:
+    """The batch's maps (``element``'s and the max) as images, each grid node MAP_UPSCALE x
+    MAP_UPSCALE pixels, a block of maps at a time (bounded memory); the legend. Returns the maps
+    shown: name -> layer (None: no map in this batch)."""
+    import rerun as rr
+
+    if maps is not None:
+        state.grid = (np.array(json.loads(maps.attrs["plane_elv_deg"])), np.array(json.loads(maps.attrs["shoulder_elv_deg"])))
+    shown: dict[str, int | None] = {"max": None, element: None}
+    if maps is None or not len(maps) or state.grid is None:
+        return shown
+    pe, se = state.grid
+    top = vmax if vmax is not None else auto_vmax(maps)
+    assert top is not None  # the batch has maps
+    log_legend(stream, state, top, pe, se)
+    shown = {"max": len(maps.names) - 1, element: maps.names.index(element)}
+    frames, map_times = np.array([clock.at(t, s)[0] for t, s in zip(maps.log_time_ns, maps.time)]), maps.time
+    for a in range(0, len(maps), MAP_BLOCK):
+        b = min(a + MAP_BLOCK, len(maps))
+        map_index = times(map_times[a:b], frames[a:b], rounded=True)
+        for name, j in shown.items():
+            grids = maps.values[a:b, j].transpose(0, 2, 1)[:, ::-1]  # rows: shoulder elevation from the top down
+            rgb = viridis_rgb(grids, top)
+            m, h, w = rgb.shape[:3]
+            rgb = np.broadcast_to(rgb[:, :, None, :, None], (m, h, MAP_UPSCALE, w, MAP_UPSCALE, 3)).reshape(
+                m, h * MAP_UPSCALE, w * MAP_UPSCALE, 3)
+            # The format of one image, as rr.Image gives it, repeated: the rows are what logging each gave.
+            image_format = rr.Image(rgb[0]).format
+            assert image_format is not None
+            fmt = image_format.as_arrow_array()
+            stream.send_columns(f"/maps/{name}/image", indexes=map_index, columns=rr.Image.columns(
+                buffer=rgb.reshape(b - a, -1), format=fmt.take(np.zeros(b - a, dtype=np.int64))))
+    return shown
+
+
+def _log_pose(stream: Any, clock: _Clock, pose: Channel, grid: tuple[np.ndarray, np.ndarray],
+              shown: Mapping[str, int | None]) -> None:
+    """The pose marker on each shown map, every frame (clipped to the grid's edge)."""
+    import rerun as rr
+
+    pe, se = grid
+    step_pe, step_se = pe[1] - pe[0], se[1] - se[0]
+    px = ((np.clip(pose.column("plane_elv"), pe[0], pe[-1]) - pe[0]) / step_pe + 0.5) * MAP_UPSCALE
+    py = ((se[-1] - np.clip(pose.column("shoulder_elv"), se[0], se[-1])) / step_se + 0.5) * MAP_UPSCALE
+    xy = np.column_stack([px, py])
+    for name in shown:
+        stream.send_columns(f"/maps/{name}/pose", indexes=clock.index(pose),
+                            columns=rr.Points2D.columns(positions=xy, radii=np.full(len(pose), 2.5 * MAP_UPSCALE / 4),
+                                                        colors=np.tile([[255, 40, 40]], (len(pose), 1)).astype(np.uint8)))

@@ -1,0 +1,104 @@
+"""How a view looks: its fixed colours and scales, the colour maps, the map legend and the saved
+layout (blueprint). Fixed, so that every recording's view looks alike and two views compare."""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import numpy as np
+
+from ..errors import PipelineError
+from ..strain_tables import RC_ELEMENTS
+
+APPLICATION_ID = "shoulder-strain"
+BONE_COLOR = (227, 218, 201)
+FORCE_MM_PER_N = 0.2  # GH force arrow: 1 mm per 5 N
+ELBOW_MM_PER_N = 2.0
+MAP_UPSCALE = 4  # map pixels per grid node: large enough for the pose marker to sit on a cell
+MAP_BLOCK = 100  # maps coloured and sent at a time: 8 MB of RGB (184 x 148) per map entity
+LARGER_MUSCLES = ("DeltoideusClavicle_A", "DeltoideusScapula_M", "DeltoideusScapula_P", "PectoralisMajorClavicle_S",
+                  "PectoralisMajorThorax_M", "LatissimusDorsi_M", "TeresMajor", "TrapeziusScapula_M",
+                  "SerratusAnterior_M", "BIC_long", "TRIlong")
+ELEMENTS = RC_ELEMENTS + ("max",)  # the maps a view can show beside the max
+
+
+def check_element(element: str) -> None:
+    """Refuse a map name the view cannot show (before anything is written)."""
+    if element not in ELEMENTS:
+        raise PipelineError(f"option --element: unknown element {element!r} (one of {', '.join(RC_ELEMENTS)}, max)")
+
+
+def activation_colors(a: np.ndarray) -> np.ndarray:
+    """RGB (uint8) for activations 0..1: light grey at 0, red at 1 (NaN: dark grey)."""
+    a = np.asarray(a, dtype=float)
+    low, high = np.array([175.0, 175.0, 190.0]), np.array([220.0, 30.0, 30.0])
+    t = np.clip(np.nan_to_num(a, nan=0.0), 0.0, 1.0)[..., None]
+    rgb = low + (high - low) * t
+    rgb[np.isnan(a)] = (90.0, 90.0, 90.0)
+    return rgb.astype(np.uint8)
+
+
+def viridis_rgb(values: np.ndarray, vmax: float) -> np.ndarray:
+    """RGB (uint8) of strain values (%) on the viridis scale from 0 to ``vmax``."""
+    from matplotlib import colormaps
+
+    return (colormaps["viridis"](np.clip(values / vmax, 0.0, 1.0))[..., :3] * 255).astype(np.uint8)
+
+
+def legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
+    """The map legend as a PNG: the colour scale 0..``vmax`` (%) and the grid's axes (deg).
+    Rerun's colour-mapped images show no legend, so one is rendered."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(4.0, 1.5), dpi=100)
+    ax = fig.add_axes((0.06, 0.62, 0.88, 0.2))
+    ax.imshow(np.linspace(0, vmax, 256)[None, :], aspect="auto", cmap="viridis", extent=(0, vmax, 0, 1))
+    ax.set_yticks([])
+    ax.set_title("tendon strain (%)", fontsize=11, pad=3)
+    ax.tick_params(labelsize=10)
+    fig.text(0.06, 0.2, f"x: plane of elevation {pe[0]:g} to {pe[-1]:g} deg", fontsize=9)
+    fig.text(0.06, 0.05, f"y: shoulder elevation {se[0]:g} to {se[-1]:g} deg (up); red: current pose", fontsize=9)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def blueprint(element: str, look_at: np.ndarray | None = None) -> Any:
+    """The saved layout: the 3-D shoulder, the time series, the two strain maps (``element``'s
+    and the max), their legend and the events; the camera aimed at ``look_at`` (m, ground)."""
+    import rerun.blueprint as rrb
+
+    eye = None
+    if look_at is not None:
+        # From the front, right and a little above the shoulder (OpenSim: x anterior, y up, z right).
+        eye = rrb.EyeControls3D(position=look_at + np.array([0.42, 0.08, 0.5]), look_target=look_at + np.array([0.0, -0.12, 0.0]),
+                                eye_up=(0.0, 1.0, 0.0))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="shoulder", origin="/shoulder", eye_controls=eye),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="glenohumeral angles (deg)", origin="/plots/gh_angles"),
+                rrb.TimeSeriesView(name="activation", origin="/plots/activation"),
+                rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain"),
+                rrb.TimeSeriesView(name="GH force angle vs cone limit (deg)", origin="/plots/gh_cone"),
+                rrb.TimeSeriesView(name="solver", origin="/plots/solver"),
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(name=f"strain map: {element}", origin=f"/maps/{element}"),
+                rrb.Spatial2DView(name="strain map: max of the 8", origin="/maps/max"),
+                rrb.Spatial2DView(name="strain scale", origin="/maps/legend"),
+                rrb.TextLogView(name="events", origin="/events"),
+                row_shares=[4, 4, 1.8, 3],
+            ),
+            column_shares=[4, 3, 2.2],
+        ),
+        rrb.TimePanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        auto_views=False,
+    )
