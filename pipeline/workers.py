@@ -47,6 +47,13 @@ def _resolve(factory: str) -> Callable[..., Callable[[Any], Any]]:
 
 def _serve(conn: Connection, factory: str, args: tuple) -> None:
     try:
+        _serve_requests(conn, factory, args)
+    except (EOFError, OSError):  # the parent closed the pipe, or is gone: nobody to answer
+        return
+
+
+def _serve_requests(conn: Connection, factory: str, args: tuple) -> None:
+    try:
         handle = _resolve(factory)(*args)
     except Exception as exc:
         conn.send((_FAILED, _line(exc)))

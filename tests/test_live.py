@@ -14,13 +14,14 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import bench, resources, runner
+from pipeline import bench, catalogue, resources, runner
 from pipeline.channel import Channel
+from pipeline.kernels import forces as forces_kernel, kinematics as kin_kernel
 from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
 from pipeline.live.runner import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
-from stages import forces as forces_stage, kinematics as kin_stage, registry
+from stages import registry
 
 from conftest import assert_one_line_error, run_cli, simulated_session
 
@@ -126,7 +127,7 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     deadline = 8.0
     live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w, helper_deadline_ms=deadline), src.rate_hz, tables)
                    for w in (1, 0))
-    helper = live.worker.proc.pid
+    helper = live.helper_process().pid
     # Warm, as live mode is before a stream (run_live rehearses): a new helper's first second of
     # jobs takes longer than a frame, and the counts below would measure that instead.
     assert live.rehearse(200)
@@ -368,7 +369,7 @@ def test_stalls_are_lined_up_with_the_time_each_core_was_held():
 
 
 def test_the_sample_queue_counts_the_frames_waiting_through_puts_drops_and_takes():
-    from pipeline.live.runner import SampleQueue
+    from pipeline.live.queues import SampleQueue
 
     q = SampleQueue(max_frames=2)  # 6 samples at most
     kinds = ["wrench", "joint_states", "state"] * 3  # 9 samples, 3 frames: the oldest 3 dropped
@@ -384,8 +385,50 @@ def test_the_sample_queue_counts_the_frames_waiting_through_puts_drops_and_takes
     assert q.get(0)[0] == "joint_states" and q.joint_frames_waiting() == 0 and q.get(0) is None
 
 
+def test_a_journal_cut_in_a_chunk_keeps_its_complete_chunks(tmp_path):
+    """The journal is written as every recording is (FileWriter, protobuf frames, a chunk per
+    channel per flush): a file cut in the middle of a chunk reads back, with recover=True, as
+    the chunks before it; closed, it holds everything and its summary."""
+    from pipeline.live.channels import Spec
+    from pipeline.live.journal import Journal, is_journal
+
+    joints = Spec.of(catalogue.JOINT_POSITION, {"sample_rate_hz": "100"}, [f"A{i}" for i in range(1, 8)], raw=True)
+    gh = Spec.of(catalogue.GH_FORCE.live, {"frame": "ground"})
+    unsafe = Spec.of(catalogue.MAP_UNSAFE.live, {"quantum": "1", "plane_elv_deg": "[0, 4]",
+                                                 "shoulder_elv_deg": "[0, 4, 8]"}, grid_shape=(2, 3))
+    path = tmp_path / "journal.mcap"
+    journal = Journal(path, {"trial": "t"}, {"source": "test"}, [joints, gh, unsafe], flush_s=0.5)
+
+    def write(frames):
+        for k in frames:
+            t = k * 10_000_000
+            journal.write(joints.topic, t, np.arange(7) * 0.1 + k)
+            journal.write(gh.topic, t, np.array([1.0, 2.0, 3.0, np.nan if k % 7 == 0 else 4.0, 5.0]))
+            journal.write(unsafe.topic, t, np.full((1, 2, 3), float(k % 4)))
+
+    write(range(50))
+    journal.flush()
+    write(range(50, 100))
+    journal.flush()
+    complete = path.stat().st_size
+    write(range(100, 150))
+    journal.flush()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:complete + 40])  # within the third flush's first chunk
+    rec = Recording.open(cut, recover=True)
+    assert rec.truncated and is_journal(rec)
+    assert {t: rec.info(t).count for t in rec.topics} == {joints.topic: 100, gh.topic: 100, unsafe.topic: 100}
+    assert np.array_equal(rec.read(joints.topic).values[99], np.arange(7) * 0.1 + 99)
+    assert np.isnan(rec.read(gh.topic).values[0, 3]) and rec.read(gh.topic).values[1, 3] == 4.0
+    assert (rec.read(unsafe.topic).values[3] == 3.0).all()
+    journal.close({"frames": "150"})
+    rec = Recording.open(path, recover=True)
+    assert not rec.truncated and rec.info(joints.topic).count == 150
+    assert rec.metadata["live/summary"] == {"frames": "150"} and rec.metadata["live"] == {"source": "test"}
+
+
 def test_the_recorders_inbox_is_bounded_by_the_frames_it_holds_not_its_messages():
-    from pipeline.live.sink import Inbox
+    from pipeline.live.recorder import Inbox
 
     inbox = Inbox(max_items=100)
     inbox.put(("batch", [("frame",)] * 60))
@@ -539,10 +582,9 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     rate configured: recognised from the stamps, the channels labelled with it, and the lag
     against offline that of the causal filter (the Butterworth, asked for) designed for it. At 100 Hz, LBRState payloads of
     a wrong size come too: each counted, warned about within a second, and recorded."""
-    from pipeline.live.channels import DECODE_ERRORS
+    from pipeline.kernels.filters import butter_sos, group_delay_s
     from pipeline.live.ros2_messages import REASONS, Ros2Encoder
-    from pipeline.live.zenoh_io import publish_bag
-    from stages.kinematics import butter_sos, group_delay_s
+    from pipeline.live.zenoh_publish import publish_bag
 
     bag = bags_by_rate[rate_hz]
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -566,7 +608,7 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     stopper = threading.Thread(target=lambda: (player.join(240), time.sleep(1.0), os.kill(os.getpid(), signal.SIGINT)),
                                daemon=True)
     stopper.start()
-    causal = StageParams(kinematics=kin_stage.Params(method="causal"), forces=forces_stage.Params(method="causal"))
+    causal = StageParams(kinematics=kin_kernel.Params(method="causal"), forces=forces_kernel.Params(method="causal"))
     summary = run_live(f"zenoh:listen={endpoint}", record=out, live=EVERY_FRAME, stage_params=causal, on_event=on_event)
     bad.join(10)
     n_frames = int(4 * rate_hz) + 1
@@ -577,7 +619,7 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     for topic in ("/robot/joint_position", "/live/kinematics/q", "/live/rmr/activation", "/live/frames"):
         assert rec.read(topic).attrs["sample_rate_hz"] == str(rate_hz), topic
     assert rec.metadata["live"]["rate_hz"] == repr(float(rate_hz))
-    errors = rec.read(DECODE_ERRORS)
+    errors = rec.read(catalogue.DECODE_ERRORS.topic)
     warnings = [(t, e) for t, e in events if e.startswith("warning:")]
     if n_wrong:
         assert summary.decode_errors == {"/lbr/state": {"size": n_wrong}}

@@ -14,7 +14,8 @@ import pytest
 from pipeline import bench
 from pipeline.live import sources
 from pipeline.live.engine import LiveParams
-from pipeline.live.runner import SLOW_FRAME_MS, ForceSamples, run_live
+from pipeline.live.queues import ForceSamples
+from pipeline.live.runner import SLOW_FRAME_MS, run_live
 from pipeline.recording import Recording
 
 from conftest import run_cli

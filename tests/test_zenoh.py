@@ -18,7 +18,8 @@ from pipeline.errors import PipelineError
 from pipeline.live.ros2_messages import (KINDS, DecodeError, Ros2Decoder, Ros2Encoder, dds_type_name, decoder,
                                          definitions_from_bag)
 from pipeline.live.zenoh_io import (PLACEHOLDER_HASH, KeyExpressions, ZenohSource, decode_attachment,
-                                    encode_attachment, publish_bag, publisher_key, publisher_keys)
+                                    encode_attachment, publisher_key, publisher_keys)
+from pipeline.live.zenoh_publish import publish_bag
 from pipeline.robot import messages
 from pipeline.robot.lbr import JOINTS
 from pipeline.robot.session import Session

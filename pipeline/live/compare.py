@@ -36,6 +36,10 @@ Each block: ``activation_mae`` (mean |a - a_true| over all muscles and frames),
 ``activation_mae_rotator_cuff`` (the eight RC elements), ``strain_peak_error_pp`` (mean over the
 frames of |peak RC strain - true peak RC strain|, percentage points) and
 ``strain_peak_error_pp_max`` (its largest).
+
+The one place of live mode that imports ``stages``: the comparison runs the offline stages
+(``stages.registry()``, through :func:`pipeline.runner.evaluate`) on the truth; live mode's own
+frames go through the kernels only (``tests/test_architecture.py`` allows this crossing alone).
 """
 
 from __future__ import annotations
@@ -44,25 +48,27 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline import data, model
+from pipeline import catalogue, resources
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
-from pipeline.robot.channels import JOINT_POSITION  # the raw frames the offline kinematics computes q at
 from pipeline.stage import Stage
 from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
 
-from .channels import live_topic
-
-Q, QD, QDD = "/kinematics/q", "/kinematics/qd", "/kinematics/qdd"
-ACTIVATION, STRAIN, ELBOW_WRENCH = "/rmr/activation", "/strain/tendon_strain", "/forces/elbow_wrench"
-WRENCH_NAMES = ("force_y", "force_z", "torque_x")  # elbow frame, N, N, N m
+Q, QD, QDD = catalogue.Q.topic, catalogue.QD.topic, catalogue.QDD.topic
+ACTIVATION, STRAIN, ELBOW_WRENCH = catalogue.ACTIVATION.topic, catalogue.TENDON_STRAIN.topic, catalogue.ELBOW_WRENCH.topic
+JOINT_POSITION = catalogue.JOINT_POSITION.topic  # the raw frames the offline kinematics computes q at
+WRENCH_NAMES = catalogue.ELBOW_WRENCH_NAMES  # elbow frame, N, N, N m
 TRUTH_COLUMNS = ("time", *GH_COORDINATES, *WRENCH_NAMES)  # s, deg, N, N m
 COVER_TOL_S = 1e-6  # the truth's and the recording's clocks agree to rounding
+
+
+def _live(topic: str) -> str:
+    return catalogue.spec(topic).live.topic
 
 
 def lag_s(reference: np.ndarray, delayed: np.ndarray, dt: float, max_lag_s: float = 0.5) -> float:
@@ -74,7 +80,7 @@ def lag_s(reference: np.ndarray, delayed: np.ndarray, dt: float, max_lag_s: floa
     n = len(reference)
     lags = np.arange(-m, m + 1)
     cost = np.full(len(lags), np.inf)
-    for j, k in enumerate(lags):
+    for j, k in enumerate(range(-m, m + 1)):
         a = reference[max(0, -k):n - max(0, k)]
         b = delayed[max(0, k):n - max(0, -k)]
         ok = np.isfinite(a) & np.isfinite(b)
@@ -169,8 +175,7 @@ def truth_results(rec: Recording, truth: Truth, offline_strain: Stage, rmr: Stag
     t = q_off.time
     truth.check_covers(t)
     meta = rec.recording_metadata
-    mdl, _ = model.load(data.path(meta["model_file"]), meta.get("model_sha256"))
-    cs = mdl.getCoordinateSet()
+    cs = resources.provide("model", meta).model.getCoordinateSet()
     if tuple(cs.get(i).getName() for i in range(cs.getSize())) != q_off.names:
         raise PipelineError(f"{rec.path}: channel {Q}: coordinates differ from the model's {meta['model_file']}")
     q = np.tile([cs.get(i).getDefaultValue() for i in range(cs.getSize())], (len(t), 1))
@@ -230,13 +235,13 @@ def compare(rec: Recording, truth: Truth | None = None, stages: Sequence[Stage] 
     ``progress``: a runner progress factory for those truth stages."""
     needed = [Q, ACTIVATION, STRAIN]
     for topic in needed:
-        if topic not in rec or live_topic(topic) not in rec:
-            missing = topic if topic not in rec else live_topic(topic)
+        if topic not in rec or _live(topic) not in rec:
+            missing = topic if topic not in rec else _live(topic)
             raise PipelineError(f"{rec.path}: no channel {missing} (a finished live recording, processed with "
                                 f"`pipeline run`, has both)")
-    q_off, q_live = rec.read(Q), rec.read(live_topic(Q))
-    a_off, a_live = rec.read(ACTIVATION), rec.read(live_topic(ACTIVATION))
-    s_off, s_live = rec.read(STRAIN), rec.read(live_topic(STRAIN))
+    q_off, q_live = rec.read(Q), rec.read(_live(Q))
+    a_off, a_live = rec.read(ACTIVATION), rec.read(_live(ACTIVATION))
+    s_off, s_live = rec.read(STRAIN), rec.read(_live(STRAIN))
     # Everything on the offline frames: a live recording may have skipped (NaN) or dropped some.
     grid = q_off.log_time_ns
     names, s_names = a_live.names, s_live.names
@@ -257,7 +262,7 @@ def compare(rec: Recording, truth: Truth | None = None, stages: Sequence[Stage] 
     }
     err = np.abs(A_live[both] - A_off[both])
     s_err = np.abs(S_live[s_both] - S_off[s_both])
-    report = {
+    report: dict[str, Any] = {
         "recording": str(rec.path),
         "frames": int(common.sum()),
         "frames_compared": int(both.sum()),

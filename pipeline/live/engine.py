@@ -6,20 +6,23 @@ stamps, :mod:`pipeline.live.rate`: 100 Hz by the stack's default, 200, 500 or 10
 configured); the filter, the differentiators and the prediction are designed for that rate
 (:meth:`LiveEngine.design`). For each frame, in order:
 
-1. robot kinematics (:class:`stages.kinematics.RobotKinematics`): iiwa forward kinematics, the
-   brace calibration, the model's glenohumeral angles solved from the previous frame;
-2. the kinematics' estimator (:func:`stages.kinematics.live_filter`, ``kinematics.method``): by
+1. robot kinematics (:class:`pipeline.kernels.kinematics.RobotKinematics`): iiwa forward
+   kinematics, the brace calibration, the model's glenohumeral angles solved from the previous
+   frame;
+2. the kinematics' estimator (:func:`pipeline.kernels.kinematics.live_filter`,
+   ``kinematics.method``): by
    default the low-delay Kalman estimator (:mod:`pipeline.kalman`, the session's noise and band),
    or the causal Butterworth and backward differentiators; the same recurrences as the stage's
    method of that name offline;
 3. the elbow wrench from the latest force sample of the source the forces stage would choose
-   (:func:`stages.forces.choose_source`: the external joint torques unless the session has a
-   force-torque sensor; :func:`stages.forces.elbow_wrench`), estimated causally by the forces
-   stage's ``method`` (:func:`stages.forces.live_filter`: Kalman by default);
-4. the RMR frame (:meth:`stages.rmr.RmrFrameLoop.step`). Its matrices are built *before the
+   (:func:`pipeline.kernels.forces.choose_source`: the external joint torques unless the session
+   has a force-torque sensor; :func:`pipeline.kernels.forces.elbow_wrench`), estimated causally
+   by the forces stage's ``method`` (:func:`pipeline.kernels.forces.live_filter`: Kalman by
+   default);
+4. the RMR frame (:meth:`pipeline.kernels.rmr.RmrFrameLoop.step`). Its matrices are built *before the
    frame arrives*, at the estimator's prediction of its pose (``predict_next``: the Kalman
    filter's a-priori state; the Butterworth's output for the raw samples' linear
-   extrapolation), by a helper process (:class:`stages.rmr.parallel.AheadWorker`) while this one
+   extrapolation), by a helper process (:class:`pipeline.kernels.rmr.AheadWorker`) while this one
    finishes the previous frame and waits for the next; this process keeps only what needs the
    frame's own samples. The frame's own sample moves the estimate from the prediction by about
    the encoders' noise (Kalman: p50 3e-5 rad, which moves activations by p50 2e-5; Butterworth:
@@ -27,11 +30,14 @@ configured); the filter, the differentiators and the prediction are designed for
    ``prediction_tol_rad`` (or its speeds more than 300 times that, in rad/s) from the prediction
    has its matrices built afresh, here. The elbow wrench enters through its basis (the
    matrices are linear in it); the SOCP solver is built once and updated with each frame's values;
-5. tendon strain from the strain tables (:func:`stages.strain.table_strain`, as
+5. tendon strain from the strain tables (:func:`pipeline.kernels.strain.table_strain`, as
    ``strain.method=tables`` offline).
 
 A *skipped* frame (the runner falls behind) does 1-3 only: the estimator needs every sample,
 the muscle solve does not (the next solved frame's activation bounds span the gap).
+
+The kernels are the offline stages' own code (``stages/`` are adapters over them); the models
+and tables come from :mod:`pipeline.resources`, provided once, here, when the engine is built.
 """
 
 from __future__ import annotations
@@ -39,18 +45,18 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline import data
+from pipeline import resources
 from pipeline.errors import PipelineError
+from pipeline.kernels import forces as forces_kernel
+from pipeline.kernels import kinematics as kin_kernel
+from pipeline.kernels import maps as maps_kernel
+from pipeline.kernels import rmr as rmr_kernel
+from pipeline.kernels import strain as strain_kernel
 from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
-from stages import forces as forces_stage
-from stages import kinematics as kin_stage
-from stages import maps as maps_stage
-from stages import rmr as rmr_stage
-from stages import strain as strain_stage
-from stages.rmr.parallel import AheadWorker
 
 from .outputs import FrameOutputs
 
@@ -92,13 +98,14 @@ LIVE_METHODS = ("kalman", "causal")  # the stages' causal estimators: the low-de
 
 @dataclass(frozen=True)
 class StageParams:
-    """The offline stages' parameters that live mode uses, with live mode's defaults."""
+    """The offline stages' parameters that live mode uses (the kernels' own ``Params``, which
+    the stages take too), with live mode's defaults."""
 
-    kinematics: kin_stage.Params = kin_stage.Params(method="kalman")
-    forces: forces_stage.Params = forces_stage.Params(method="kalman")
-    rmr: rmr_stage.Params = rmr_stage.Params()
-    strain: strain_stage.Params = strain_stage.Params(method="tables")
-    maps: maps_stage.Params = maps_stage.Params()
+    kinematics: kin_kernel.Params = kin_kernel.Params(method="kalman")
+    forces: forces_kernel.Params = forces_kernel.Params(method="kalman")
+    rmr: rmr_kernel.Params = rmr_kernel.Params()
+    strain: strain_kernel.Params = strain_kernel.Params(method="tables")
+    maps: maps_kernel.Params = maps_kernel.Params()
 
     def check(self) -> None:
         if self.kinematics.method not in LIVE_METHODS:
@@ -112,7 +119,7 @@ class StageParams:
         if self.rmr.solver != "clarabel":
             raise PipelineError("option --set rmr.solver: live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
@@ -124,40 +131,47 @@ PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices",
 
 
 class LiveEngine:
-    """Everything a live session reuses frame after frame: models, filter, solver, tables."""
+    """Everything a live session reuses frame after frame: models, filter, solver, tables.
 
-    def __init__(self, meta, params: StageParams, live: LiveParams, rate_hz: float | None, tables):
-        """``rate_hz``: the stream's rate if known (a replay's), else None until :meth:`design`
-        is called with the rate the stream's stamps show."""
+    ``meta``: the recording's metadata (its model and session); ``rate_hz``: the stream's rate
+    if known (a replay's), else None until :meth:`design` is called with the rate the stream's
+    stamps show; ``tables``: the strain tables (default: the ``strain_tables`` resource)."""
+
+    def __init__(self, meta: Mapping[str, str], params: StageParams, live: LiveParams, rate_hz: float | None,
+                 tables: Any = None):
         params.check()
         self.meta, self.params, self.live = meta, params, live
-        self.kin = kin_stage.RobotKinematics(meta)
+        # The models and tables, provided once for the session (each resource is built once per
+        # process): the kinematics' model, the one prepared for the muscle solve.
+        self.model: resources.LoadedModel = resources.provide("model", meta)
+        self.rmr_model: resources.LoadedModel = resources.provide("rmr_model", meta)
+        self.tables = tables if tables is not None else resources.provide("strain_tables", meta)
+        self.kin = kin_kernel.RobotKinematics(meta, self.model)
         self.rate_hz: float | None = None
-        self.filter = None
-        self.wrench_filter = None
+        self.filter: kin_kernel.KalmanFilter | kin_kernel.CausalFilter | None = None
+        self.wrench_filter: Any = None
         self.group_delay_s = float("nan")
         self.session = self.kin.session
         # The forces' source as the offline stage chooses it (the source's topics: set_topics).
-        self.force_source, self.force_source_why = forces_stage.choose_source(params.forces.source, self.session,
-                                                                              True, True)
-        self.loop = rmr_stage.RmrFrameLoop(meta, params.rmr)
+        self.force_source, self.force_source_why = forces_kernel.choose_source(params.forces.source, self.session,
+                                                                               True, True)
+        self.loop = rmr_kernel.RmrFrameLoop(meta, params.rmr, self.rmr_model)
         fd = self.loop.fd
         if self.kin.coordinates != fd.coordinate_names:
             raise PipelineError("live mode: the model's coordinates differ between kinematics and RMR")
         self.fd = fd
         self.rc = [fd.actuator_names.index(n) for n in RC_ELEMENTS]
         self.gh_cols = [self.kin.coordinates.index(c) for c in GH_COORDINATES]
-        self.tables = tables
         self.path_model = params.strain.path_model
-        self.worker = None
+        self.worker: rmr_kernel.AheadWorker | None = None
         if live.workers > 0:
-            self.worker = AheadWorker(data.path(meta["model_file"]), meta.get("model_sha256"), fd.n_coords, fd.n_x)
-        self._prediction = None  # (t, q, qd) of the next frame, as predicted
-        self._q_raw_prev = None
+            self.worker = rmr_kernel.AheadWorker(self.rmr_model, fd.n_coords, fd.n_x)
+        self._prediction: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, q, qd) of the next frame, as predicted
+        self._q_raw_prev: np.ndarray | None = None
         self.prediction_error = float("nan")
         self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
         self.warm_up()
-        self._sol = rmr_stage.Solution.empty(1, fd.n_x, fd.n_coords)
+        self._sol = rmr_kernel.Solution.empty(1, fd.n_x, fd.n_coords)
         self._zero_wrench = np.zeros(3)
         # Monotonic ns at the start of the last frame and at the end of each of its PHASES;
         # a phase a frame did not run takes no time. A list of ints: no allocation per mark.
@@ -168,18 +182,28 @@ class LiveEngine:
             self.design(rate_hz)
 
     def design(self, rate_hz: float) -> None:
-        """The estimators for frames at ``rate_hz``: the kinematics' (:func:`stages.kinematics.live_filter`)
-        and the elbow wrench's (:func:`stages.forces.live_filter`), as the stages' methods; the
+        """The estimators for frames at ``rate_hz``: the kinematics' (:func:`pipeline.kernels.kinematics.live_filter`)
+        and the elbow wrench's (:func:`pipeline.kernels.forces.live_filter`), as the stages' methods; the
         state starts afresh."""
         self.rate_hz = float(rate_hz)
-        self.filter = kin_stage.live_filter(self.params.kinematics, self.meta, rate_hz, len(self.kin.coordinates))
-        self.wrench_filter = forces_stage.live_filter(self.params.forces, self.session, rate_hz)
+        self.filter = kin_kernel.live_filter(self.params.kinematics, self.meta, rate_hz, len(self.kin.coordinates))
+        self.wrench_filter = forces_kernel.live_filter(self.params.forces, self.session, rate_hz)
         self.group_delay_s = self.filter.group_delay_s(1.0)
         self.restart()
 
+    def describe_filter(self) -> str:
+        """The kinematics' estimator, in words (once designed)."""
+        if self.filter is None:
+            raise PipelineError("live mode: the estimator needs the stream's rate (LiveEngine.design)")
+        return self.filter.describe()
+
+    def helper_process(self) -> Any:
+        """The matrix helper's process (None without one)."""
+        return self.worker.worker.proc if self.worker is not None else None
+
     def set_topics(self, have_wrench: bool, have_torque: bool) -> None:
         """Which force topics the source has: the forces' source is chosen as offline."""
-        self.force_source, self.force_source_why = forces_stage.choose_source(
+        self.force_source, self.force_source_why = forces_kernel.choose_source(
             self.params.forces.source, self.session, have_wrench, have_torque)
 
     def warm_up(self) -> None:
@@ -189,11 +213,11 @@ class LiveEngine:
         fd, nm = self.fd, self.fd.n_muscles
         q0 = self.kin.defaults.copy()
         zeros = np.zeros(fd.n_coords)
-        mats = rmr_stage.frame_matrices(fd, 0.0, q0, zeros, wrench=np.ones(3))
+        mats = rmr_kernel.frame_matrices(fd, 0.0, q0, zeros, wrench=np.ones(3))
         self.loop.frame(0.0, q0, zeros, zeros, np.zeros(nm), np.ones(nm), np.zeros(fd.n_x), mats)
         rows = self._strain_rows
-        strain_stage.table_strain(self.tables, np.degrees(q0[self.gh_cols]), np.full(N_RC, 0.1), self.path_model,
-                                  rows[0], None, rows[1], rows[2], None)
+        strain_kernel.table_strain(self.tables, np.degrees(q0[self.gh_cols]), np.full(N_RC, 0.1), self.path_model,
+                                   rows[0], None, rows[1], rows[2], None)
         self.kin.gh.coarse_angles(np.eye(3))  # builds its grid: the first frame's pose search
         if self.worker is not None:
             for _ in range(3):  # the helper's first frames are slow too
@@ -235,8 +259,16 @@ class LiveEngine:
         return True
 
     def close(self) -> None:
-        if self.worker is not None:
-            self.worker.close()
+        worker = self.worker
+        if worker is not None:
+            # The last frame asked for the next one's matrices: take that reply first (waiting
+            # at most a second), so the helper does not send it into a closed pipe.
+            if worker.in_flight:
+                try:
+                    worker.result(1000.0)
+                except PipelineError:
+                    pass
+            worker.close()
             self.worker = None
 
     def restart(self) -> None:
@@ -253,16 +285,19 @@ class LiveEngine:
               solve: bool = True, predict_next: bool = True) -> FrameOutputs:
         """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
         policy). ``predict_next``: have the helper start on the next frame's matrices."""
+        estimator, rate_hz = self.filter, self.rate_hz
+        if estimator is None or rate_hz is None:
+            raise PipelineError("live mode: a frame needs the stream's rate (LiveEngine.design)")
         marks, clock = self.marks, time.monotonic_ns
         marks[0] = clock()
         q_raw = self.kin(joints)
         self.kin.check()
         marks[1] = clock()
-        q, qd, qdd = self.filter(q_raw)
+        q, qd, qdd = estimator(q_raw)
         marks[2] = clock()
         measured = wrench if self.force_source == "wrench" else torque
         if measured is not None:
-            elbow = forces_stage.elbow_wrench(self.session, joints, measured, self.force_source, self.kin.flange)
+            elbow = forces_kernel.elbow_wrench(self.session, joints, measured, self.force_source, self.kin.flange)
             if self.wrench_filter is not None:
                 elbow = self.wrench_filter(elbow)
         else:
@@ -274,11 +309,12 @@ class LiveEngine:
             self._drop_prediction()
         result.ahead = mats is not None
         marks[4] = clock()
-        if (predict_next and self.worker is not None and self.worker.ready() and self._q_raw_prev is not None
-                and self.filter.count >= 3):
-            q_next, qd_next = self.filter.predict_next(q_raw, self._q_raw_prev)
-            self._prediction = (t_s + 1.0 / self.rate_hz, q_next, qd_next)
-            self.worker.submit(*self._prediction)  # its matrices, on the other core, now
+        worker = self.worker
+        if (predict_next and worker is not None and worker.ready() and self._q_raw_prev is not None
+                and estimator.count >= 3):
+            q_next, qd_next = estimator.predict_next(q_raw, self._q_raw_prev)
+            self._prediction = (t_s + 1.0 / rate_hz, q_next, qd_next)
+            worker.submit(*self._prediction)  # its matrices, on the other core, now
         self._q_raw_prev = q_raw
         marks[5] = clock()
         if not solve:
@@ -286,15 +322,15 @@ class LiveEngine:
             result.skipped = True
             return result
         if mats is None:
-            mats = rmr_stage.frame_matrices(self.fd, t_s, q, qd, wrench=elbow)
+            mats = rmr_kernel.frame_matrices(self.fd, t_s, q, qd, wrench=elbow)
         marks[6] = clock()
         sol = self._sol
         result.solved = self.loop.step(t_s, q, qd, qdd, mats, sol, 0)
         result.x, result.gh, result.status = sol.x[0].copy(), sol.gh[0].copy(), sol.status[0].copy()
         marks[7] = clock()
         rows = self._strain_rows
-        strain_stage.table_strain(self.tables, np.degrees(q[self.gh_cols]), result.x[self.rc], self.path_model,
-                                  rows[0], None, rows[1], rows[2], None)
+        strain_kernel.table_strain(self.tables, np.degrees(q[self.gh_cols]), result.x[self.rc], self.path_model,
+                                   rows[0], None, rows[1], rows[2], None)
         result.strain = rows[0].copy()
         marks[8] = clock()
         totals = self.phase_totals_ns
@@ -317,12 +353,14 @@ class LiveEngine:
         # The helper's result, when it comes, is collected (and ignored) by the next submit.
         self._prediction = None
 
-    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray, result: FrameOutputs):
+    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray,
+                        result: FrameOutputs) -> rmr_kernel.FrameMatrices | None:
         """The frame's matrices from the prediction, if it predicted this pose and the helper has
         them within ``helper_deadline_ms`` of the request (else None; ``result.helper_late``
         says which)."""
-        pred = self._prediction
-        if pred is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
+        pred, worker = self._prediction, self.worker
+        assert self.rate_hz is not None
+        if pred is None or worker is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
             self._drop_prediction()
             return None
         self.prediction_error = float(np.max(np.abs(q - pred[1])))
@@ -337,15 +375,14 @@ class LiveEngine:
         # while one asked moments ago (frames back to back, at rate 2) is worth waiting for, as
         # building the matrices here costs ~3 ms. While the helper is busy no new prediction is
         # submitted, so only this frame waits.
-        got = self.worker.result(self.live.helper_deadline_ms)
+        got = worker.result(self.live.helper_deadline_ms)
         self._prediction = None
         if got is None:
             result.helper_late = True
             return None
         udot0, A_acc, F0, A_f, E_udot, E_F, axis = got
-        return rmr_stage.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
+        return rmr_kernel.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
 
-    def provenance_params(self) -> dict:
+    def provenance_params(self) -> dict[str, Any]:
         return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, "forces_source": self.force_source,
                 **self.params.as_dict()}
-

@@ -1,11 +1,12 @@
 """The live recording on disk: an MCAP file written as frames arrive, and its finishing.
 
-While live, the file is a *journal*: schemas and channels first, the recording's metadata, then
-zstd chunks of messages, each written through to the file at least every ``flush_s`` seconds
-(and fsynced in the background). A writer
-killed at any moment leaves a file whose complete chunks :meth:`Recording.open(recover=True)`
-reads, so a crash loses at most the last ``flush_s`` of data (``pipeline info`` shows such a
-file; ``pipeline recover`` finishes it).
+While live, the file is a *journal*, written by the one MCAP writer of the project
+(:class:`pipeline.mcap_io.FileWriter`) in the recordings' own encoding (protobuf frames,
+:mod:`pipeline.encoding`): schemas and channels first, the recording's metadata, then zstd
+chunks, each of one channel's messages, written through to the file at least every ``flush_s``
+seconds (and fsynced in the background). A writer killed at any moment leaves a file whose
+complete chunks :meth:`Recording.open(recover=True)` reads, so a crash loses at most the last
+``flush_s`` of data (``pipeline info`` shows such a file; ``pipeline recover`` finishes it).
 
 Finishing (a clean stop, or ``pipeline recover``) rewrites the journal, atomically, into the
 form of every other recording: the raw channels as an ingest writes them (producer
@@ -17,7 +18,6 @@ robot session.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import threading
 import time
@@ -25,21 +25,56 @@ from pathlib import Path
 from typing import Mapping
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
-from pipeline.channel import Channel, RowEncoder, channel_metadata, schema_bytes
+from pipeline import encoding
+from pipeline.channel import Channel, channel_metadata
 from pipeline.errors import PipelineError
-from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Provenance, Recording, append, create, own_attrs
+from pipeline.mcap_io import FileWriter
+from pipeline.provenance import Provenance
+from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, append, create, own_attrs
 
 from .channels import Spec
 
 LIVE_META = "live"  # metadata record: how the session ran (written at the start, completed at the stop)
 RAW_PRODUCER = "ingest.live"
 STAGE = "live"
+LIBRARY = "shoulder-strain-pipeline live"
+
+
+class _Channel:
+    """One journal channel: its id, its codec, and the rows not yet in a chunk."""
+
+    def __init__(self, channel_id: int, spec: Spec):
+        self.id = channel_id
+        self.topic = spec.topic
+        self.codec = encoding.codec(spec.schema, spec.names, spec.grid_shape)
+        self.quantum = float(spec.attrs["quantum"]) if spec.grid_shape is not None else 0.0
+        self.times: list[int] = []
+        self.rows: list[np.ndarray] = []
+        self.written = 0  # messages already in chunks (the next one's sequence number)
+
+    def frames(self) -> np.ndarray:
+        """The pending rows as protobuf frames (checked as every recording's are)."""
+        values = np.stack(self.rows)
+        if self.quantum:
+            values = _quantised(values, self.quantum, self.codec, self.topic)
+        return self.codec.encode(values, self.topic)
+
+
+def _quantised(values: np.ndarray, quantum: float, codec: encoding.FrameCodec, topic: str) -> np.ndarray:
+    """A grid's values as the integers of ``quantum`` steps its channel stores (as a recording
+    quantises them)."""
+    steps = np.rint(values / quantum)
+    assert codec.grid_dtype is not None
+    info = np.iinfo(codec.grid_dtype)
+    if not np.isfinite(steps).all() or steps.min(initial=0) < info.min or steps.max(initial=0) > info.max:
+        raise PipelineError(f"channel {topic}: grid values outside what {codec.grid_dtype} steps of {quantum} can hold")
+    return steps.astype(codec.grid_dtype)
 
 
 class Journal:
-    """Writes one live recording, message by message (one process: the sink's)."""
+    """Writes one live recording, message by message (one process: the recorder's). Messages
+    wait in memory until the next :meth:`flush`, which writes each channel's as its chunks."""
 
     def __init__(self, path: Path, meta: Mapping[str, str], live_meta: Mapping[str, str], specs: list[Spec],
                  flush_s: float):
@@ -50,43 +85,35 @@ class Journal:
             self._file = open(self.path, "xb")
         except FileExistsError:
             raise PipelineError(f"option --record {self.path}: the file exists (a recording is never overwritten)") from None
-        # Chunks close on time (flush), not size: a large size keeps one chunk per flush.
-        self.writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=64 * 1024 * 1024)
-        self.writer.start(profile=PROFILE, library="shoulder-strain-pipeline live")
-        self.ids: dict[str, int] = {}
-        self.encoders: dict[str, RowEncoder] = {}
-        self.sequence: dict[str, int] = {}
+        self.writer = FileWriter(self._file, PROFILE, library=LIBRARY)
+        self.channels: dict[str, _Channel] = {}
         schema_ids: dict[tuple[str, bytes], int] = {}
-        for s in specs:
-            data = schema_bytes(s.schema, s.names, s.units)
+        for channel_id, s in enumerate(specs, start=1):
+            channel = _Channel(channel_id, s)
+            data = channel.codec.schema_data()
             key = (s.schema, data)
             if key not in schema_ids:
-                schema_ids[key] = self.writer.register_schema(s.schema, "jsonschema", data)
-            grid = None
-            if s.schema in ("pipeline.StrainMap", "pipeline.PoseMask"):
-                grid = (len(json.loads(s.attrs["plane_elv_deg"])), len(json.loads(s.attrs["shoulder_elv_deg"])))
-            metadata = channel_metadata(s.attrs, s.names, s.units, grid)
+                schema_ids[key] = len(schema_ids) + 1
+                self.writer.add_schema(schema_ids[key], s.schema, encoding.SCHEMA_ENCODING, data)
+            metadata = channel_metadata(s.attrs, s.names, s.units, s.grid_shape)
             metadata.update(stage=RAW_PRODUCER if s.raw else STAGE, role="raw" if s.raw else "derived")
-            self.ids[s.topic] = self.writer.register_channel(s.topic, "json", schema_ids[key], metadata)
-            # Not validated here but when the journal is finished (every message is read back
-            # against its schema then): the encoding shares a core with the frame loop's helper.
-            self.encoders[s.topic] = RowEncoder(s.topic, s.schema, s.names, s.attrs, validate=False)
-            self.sequence[s.topic] = 0
+            self.writer.add_channel(channel_id, s.topic, encoding.MESSAGE_ENCODING, schema_ids[key], metadata)
+            self.channels[s.topic] = channel
         self.writer.add_metadata(RECORDING_META, dict(meta))
         self.writer.add_metadata(LIVE_META, dict(live_meta))
         self._closing = False
         self._sync = threading.Event()
         self._sync_thread = threading.Thread(target=self._syncer, name="journal-fsync", daemon=True)
         self._sync_thread.start()
-        self.writer.flush()  # the channel records reach the file before the first second is over
+        self._file.flush()  # the channel records reach the file before the first second is over
         self._last_flush = time.monotonic()
         self.messages = 0
 
     def write(self, topic: str, t_ns: int, row: np.ndarray) -> None:
-        seq = self.sequence[topic]
-        data = self.encoders[topic].encode(row, seq)
-        self.writer.add_message(self.ids[topic], log_time=int(t_ns), data=data, publish_time=int(t_ns), sequence=seq)
-        self.sequence[topic] = seq + 1
+        # A copy: the recorder reuses some of its buffers (the unsafe-pose mask) for the next row.
+        channel = self.channels[topic]
+        channel.times.append(int(t_ns))
+        channel.rows.append(np.array(row, dtype=np.float64))
         self.messages += 1
 
     def maybe_flush(self, now: float | None = None) -> bool:
@@ -97,12 +124,23 @@ class Journal:
         return True
 
     def flush(self) -> None:
-        # Written through to the operating system, which keeps it if this process is killed;
-        # the fsync (for a crash of the machine) goes to a thread: on this VM's disk it can take
-        # hundreds of ms, and the sink must keep reading the frame loop's pipe meanwhile.
-        self.writer.flush()
+        """Each channel's waiting messages as complete chunks, written through to the operating
+        system (which keeps them if this process is killed); the fsync (for a crash of the
+        machine) goes to a thread: on this VM's disk it can take hundreds of ms, and the
+        recorder must keep reading the frame loop's pipe meanwhile."""
+        self._write_pending()
+        self._file.flush()
         self._last_flush = time.monotonic()
         self._sync.set()
+
+    def _write_pending(self) -> None:
+        for channel in self.channels.values():
+            if not channel.rows:
+                continue
+            times = np.asarray(channel.times, dtype=np.int64)
+            self.writer.write_messages(channel.id, times, channel.frames(), channel.written)
+            channel.written += len(times)
+            channel.times, channel.rows = [], []
 
     def _syncer(self) -> None:
         while not self._closing:
@@ -117,6 +155,7 @@ class Journal:
         self._closing = True
         self._sync.set()
         self._sync_thread.join(timeout=30)
+        self._write_pending()
         self.writer.add_metadata(LIVE_META + "/summary", dict(summary))
         self.writer.finish()
         self._file.flush()
@@ -132,7 +171,8 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
         raise PipelineError(f"{path}: not a live recording (no '{LIVE_META}' metadata)")
     if RECORDING_META not in journal.metadata:
         raise PipelineError(f"{path}: the live recording lost its metadata (killed before the first flush?)")
-    raw, derived = [], []
+    raw: list[Channel] = []
+    derived: list[Channel] = []
     for info in journal.channels():
         channel = journal.read(info.topic)
         channel = Channel(channel.topic, channel.schema, channel.names, channel.units, channel.log_time_ns,

@@ -77,7 +77,11 @@ def schedule(live, helper, recorder) -> tuple[Callable[[], None], str]:
     held = cpu_latency(live.cpu_latency_us)
     if held.__enter__():
         taken.append(f"cpu_latency:{live.cpu_latency_us}")
-    undo.append(lambda: held.__exit__(None, None, None))
+
+    def release() -> None:
+        held.__exit__(None, None, None)
+
+    undo.append(release)
 
     def restore() -> None:
         for step in reversed(undo):

@@ -93,8 +93,11 @@ def _fixed_size(ros_type: str, definition: str) -> int | None:
         size = _PRIMITIVE_SIZES.get(t.type) if t.is_primitive_type() else None
         if size is None or (t.is_array and not t.is_fixed_size_array()):
             return None
+        count = t.array_size if t.is_array else 1
+        if count is None:
+            return None
         offset += -offset % size
-        offset += size * (t.array_size if t.is_array else 1)
+        offset += size * count
     return 4 + offset
 
 

@@ -21,14 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import data, model
+from pipeline import catalogue, data, model
 from pipeline.errors import PipelineError
 from pipeline.recording import MAGIC, PROFILE, Recording, own_attrs
+from pipeline.robot.channels import RAW
 from pipeline.robot.session import Session
 
-from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
-
 from . import rate as stream_rate
+
+JOINT_POSITION, WRENCH, EXTERNAL_TORQUE = (s.topic for s in catalogue.ROBOT_RAW)
 
 # What an ingest says about its bag, not true of a live stream of it.
 _INGEST_ONLY = ("notes", "topic_report", "ignored_topics")
@@ -77,7 +78,7 @@ class ReplaySource:
         self.samples = samples
         self.finished = threading.Event()
         self._next = 0
-        self._start_ns = None
+        self._start_ns: int | None = None
         self.sent = 0
 
     @property
@@ -94,7 +95,9 @@ class ReplaySource:
             self.finished.set()
 
     def _due(self, i: int) -> int:
-        return self._start_ns + int((self.samples[i][0] - self.samples[0][0]) / self.rate)
+        start = self._start_ns
+        assert start is not None, "a replay is pulled once started"
+        return start + int((self.samples[i][0] - self.samples[0][0]) / self.rate)
 
     def next_due_ns(self) -> int | None:
         """When the next sample arrives (monotonic ns), or None when all have."""
@@ -208,10 +211,10 @@ def _read(path: Path, session: Session | None):
         return channels, meta
     from pipeline.sources import ros2
 
-    channels, meta, _ = ros2.read_session(path, session)
-    meta = {k: v for k, v in meta["recording"].items() if k not in _INGEST_ONLY}
+    bag_channels, bag_meta, _ = ros2.read_session(path, session)
+    meta = {k: v for k, v in bag_meta["recording"].items() if k not in _INGEST_ONLY}
     meta["source"] = f"replay of {path.name}"
-    return {c.topic: c for c in channels}, meta
+    return {c.topic: c for c in bag_channels}, meta
 
 
 def open_source(spec: str, session: Session | None, rate: float, duration: float | None, rate_hz: float, trial: str):

@@ -19,27 +19,27 @@ subscribers.
   where it is told), one subscriber per key; every sample is decoded (``Ros2Decoder``) and handed
   to ``on_sample(kind, stamp_ns, values, arrival_ns)``; one that does not decode is counted by
   topic and reason and handed to ``on_error`` (never dropped unsaid).
-- ``publish_bag``: plays a ROS 2 bag's raw payloads (an MCAP file or a rosbag2 folder) on the
-  exact keys, at the bag's pace, with rmw_zenoh's attachment: a stand-in robot for tests and demos.
+- ``publish_bag`` (:mod:`.zenoh_publish`): plays a ROS 2 bag's raw payloads (an MCAP file or a
+  rosbag2 folder) on the exact keys, at the bag's pace, with rmw_zenoh's attachment: a stand-in
+  robot for tests and demos.
 
-Command line: ``python -m pipeline.live.zenoh_io publish BAG --listen tcp/127.0.0.1:7447 [--rate R]``
-plays a bag; ``python -m pipeline.live.zenoh_io echo --connect tcp/127.0.0.1:7447`` prints what
-arrives (rates, errors, and the publish-to-callback latency from the attachments' send times).
+Command line (:func:`pipeline.live.zenoh_publish.main`): ``python -m pipeline.live.zenoh_io publish
+BAG --listen tcp/127.0.0.1:7447 [--rate R]`` plays a bag; ``python -m pipeline.live.zenoh_io echo
+--connect tcp/127.0.0.1:7447`` prints what arrives (rates, errors, and the publish-to-callback
+latency from the attachments' send times).
 """
 
 from __future__ import annotations
 
 import json
-import math
-import os
 import re
 import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -154,7 +154,8 @@ def _zenoh_error(exc: BaseException) -> str:
     return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", " ".join(str(exc).split()))
 
 
-def _open(mode: str, connect: Iterable[str], listen: Iterable[str]):
+def open_session(mode: str, connect: Iterable[str], listen: Iterable[str]) -> Any:
+    """A Zenoh session of :func:`zenoh_config`'s (a one-line error when it cannot open)."""
     import zenoh
 
     conf = zenoh_config(mode, connect, listen)
@@ -206,7 +207,7 @@ class ZenohSource:
         self.transit_ns: dict[str, list[int]] = {k: [] for k in KINDS}
         self._last_seq: dict[tuple[str, bytes], int] = {}
         self._lock = threading.RLock()  # re-entrant: on_sample may call close()
-        self._zsession = None
+        self._zsession: Any = None  # a zenoh.Session once started
         self._subscribers: list = []
         self._closed = False
 
@@ -217,7 +218,7 @@ class ZenohSource:
             raise PipelineError("zenoh source: already started")
         if self._closed:
             raise PipelineError("zenoh source: closed")
-        self._zsession = _open(self.mode, self.connect, self.listen)
+        self._zsession = open_session(self.mode, self.connect, self.listen)
         try:
             for kind, key in self.keys.items():
                 self._subscribers.append(self._zsession.declare_subscriber(key, self._callback(kind, on_sample,
@@ -320,208 +321,7 @@ class ZenohSource:
         return on_zenoh_sample
 
 
-# -- the bag player -------------------------------------------------------------------------------
-
-
-def _matched(publisher) -> bool:
-    # eclipse-zenoh 1.10's stub says bool, but the property is a MatchingStatus object, which is
-    # always truthy: the answer is its .matching.
-    status = publisher.matching_status
-    return bool(getattr(status, "matching", status))
-
-
-@dataclass
-class PublishReport:
-    messages: dict[str, int] = field(default_factory=dict)  # by topic
-    seconds: float = 0.0  # wall time of the playback (after the wait for subscribers)
-    bag_seconds: float = 0.0  # bag time played
-    max_late_s: float = 0.0  # the most a put was behind its schedule
-    stopped: bool = False  # by stop_event
-
-
-def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: float = 1.0, *,
-                listen: Iterable[str] = (), connect: Iterable[str] = (), mode: str = "peer",
-                duration: float | None = None, stop_event: threading.Event | None = None,
-                wait_for_subscribers: float | None = None, session: Session | None = None, domain: int = 0,
-                express: bool = True) -> PublishReport:
-    """Play a ROS 2 bag's raw CDR payloads on Zenoh (an MCAP file, or a rosbag2 folder's files in
-    order), paced by the bag's log times (``rate``
-    2.0 plays twice as fast, ``math.inf`` as fast as possible), each put with an rmw_zenoh
-    attachment (sequence from 1, send time, a random GID per topic).
-
-    ``keys``: bag topic -> exact key (default ``publisher_keys(session, domain)``: the session's
-    three topics; a topic not in the bag is skipped). ``wait_for_subscribers``: seconds to wait
-    until every key has a matching subscriber before the first put (PipelineError if not); None
-    starts at once. ``duration``: seconds of bag time to play. ``stop_event`` ends the playback
-    early. Puts block rather than drop when the network is congested (a test wants every sample).
-    """
-    import zenoh
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
-    from pipeline.sources.ros2 import bag_files
-
-    bag = Path(bag)
-    if not (rate > 0):
-        raise PipelineError(f"option --rate: {rate} is not a positive number")
-    if duration is not None and not duration > 0:
-        raise PipelineError(f"option --duration: {duration} is not a positive number of seconds")
-    if not bag.exists():
-        raise PipelineError(f"{bag}: no such bag")
-    keys = dict(keys) if keys is not None else publisher_keys(session, domain)
-    files = bag_files(bag)
-    handles = []
-    zs = None
-    report = PublishReport()
-    try:
-        readers, present = [], set()
-        for path in files:
-            try:
-                handles.append(open(path, "rb"))
-            except OSError as exc:
-                raise PipelineError(f"{path}: cannot open ({exc.strerror})") from None
-            reader = make_reader(handles[-1])
-            summary = reader.get_summary()
-            if summary is None:
-                raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
-            present |= {ch.topic for ch in summary.channels.values()}
-            readers.append(reader)
-        topics = [t for t in keys if t in present]
-        if not topics:
-            raise PipelineError(f"{bag}: none of the topics {', '.join(keys)} is in the bag "
-                                f"(topics: {', '.join(sorted(present)) or 'none'})")
-        zs = _open(mode, connect, listen)
-        publishers = {t: zs.declare_publisher(keys[t], congestion_control=zenoh.CongestionControl.BLOCK,
-                                              express=express) for t in topics}
-        gids = {t: os.urandom(16) for t in topics}
-        seqs = dict.fromkeys(topics, 0)
-        report.messages = dict.fromkeys(topics, 0)
-        if wait_for_subscribers is not None:
-            deadline = time.monotonic() + wait_for_subscribers
-            while not all(_matched(p) for p in publishers.values()):
-                if stop_event is not None and stop_event.is_set():
-                    report.stopped = True
-                    return report
-                if time.monotonic() > deadline:
-                    waiting = [keys[t] for t, p in publishers.items() if not _matched(p)]
-                    raise PipelineError(f"zenoh: no subscriber for {', '.join(waiting)} within {wait_for_subscribers:g} s")
-                time.sleep(0.002)
-        first_log = None
-        t0 = time.monotonic()
-        pace = not math.isinf(rate)
-        def in_order():
-            for reader in readers:  # split files follow one another in time
-                yield from reader.iter_messages(topics=topics, log_time_order=True)
-
-        for _schema, channel, message in in_order():
-            if first_log is None:
-                first_log, t0 = message.log_time, time.monotonic()
-            bag_t = (message.log_time - first_log) / 1e9
-            if duration is not None and bag_t > duration:
-                break
-            if pace:
-                late = time.monotonic() - (t0 + bag_t / rate)
-                if late < 0:
-                    if stop_event is not None:
-                        if stop_event.wait(-late):
-                            report.stopped = True
-                            break
-                    else:
-                        time.sleep(-late)
-                elif late > report.max_late_s:
-                    report.max_late_s = late
-            if stop_event is not None and stop_event.is_set():
-                report.stopped = True
-                break
-            topic = channel.topic
-            seqs[topic] += 1
-            publishers[topic].put(message.data, attachment=encode_attachment(seqs[topic], time.time_ns(), gids[topic]))
-            report.messages[topic] += 1
-            report.bag_seconds = bag_t
-        report.seconds = time.monotonic() - t0
-        for p in publishers.values():
-            p.undeclare()
-        return report
-    except McapError as exc:
-        raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {exc})") from None
-    finally:
-        for f in handles:
-            f.close()
-        if zs is not None:
-            zs.close()
-
-
-# -- command line ---------------------------------------------------------------------------------
-
-
-def _echo(args) -> int:
-    t_end = time.monotonic() + args.seconds if args.seconds else math.inf
-    src = ZenohSource(KeyExpressions.from_session(Session(), args.domain), connect=args.connect, listen=args.listen,
-                      mode=args.mode, record_transit=True)
-    last = {}
-
-    def on_sample(kind, stamp_ns, values, arrival_ns):
-        last[kind] = values
-
-    with src.start(on_sample):
-        before = dict(src.received)
-        try:
-            while time.monotonic() < t_end:
-                time.sleep(min(1.0, max(0.0, t_end - time.monotonic())))
-                now = dict(src.received)
-                rates = ", ".join(f"{k} {now[k] - before[k]}/s" for k in KINDS)
-                print(f"{rates}; errors {src.errors}; missed {sum(src.missed.values())}", flush=True)
-                before = now
-        except KeyboardInterrupt:
-            pass
-    for kind in KINDS:
-        t = np.array(src.transit_ns[kind], dtype=float) / 1e3
-        if len(t):
-            print(f"{kind}: {src.received[kind]} samples, publish-to-callback latency p50 {np.percentile(t, 50):.0f} us, "
-                  f"p99 {np.percentile(t, 99):.0f} us, max {t.max():.0f} us")
-    if src.first_error:
-        print(f"first error: {src.first_error}")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m pipeline.live.zenoh_io",
-                                     description="ROS 2 robot topics over Zenoh (rmw_zenoh key expressions), without ROS")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name in ("publish", "echo"):
-        p = sub.add_parser(name, help="play a ROS 2 MCAP bag on Zenoh" if name == "publish"
-                           else "print the rates of what arrives, and the latency")
-        if name == "publish":
-            p.add_argument("bag", type=Path, help="a ROS 2 MCAP bag or rosbag2 folder")
-            p.add_argument("--rate", type=float, default=1.0, help="playback speed (2 = twice as fast; inf: at once)")
-            p.add_argument("--duration", type=float, default=None, help="seconds of bag time to play")
-            p.add_argument("--wait", type=float, default=None,
-                           help="seconds to wait for a subscriber on every topic before playing")
-            p.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID of the keys (default 0)")
-        else:
-            p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: never)")
-            p.add_argument("--domain", type=int, default=None, help="only this ROS_DOMAIN_ID (default: any)")
-        p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-        p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
-        p.add_argument("--mode", choices=("peer", "client"), default="peer")
-    args = parser.parse_args(argv)
-    try:
-        if args.command == "echo":
-            return _echo(args)
-        report = publish_bag(args.bag, rate=args.rate, listen=args.listen, connect=args.connect, mode=args.mode,
-                             duration=args.duration, wait_for_subscribers=args.wait, domain=args.domain)
-        total = sum(report.messages.values())
-        print(f"published {total} messages ({', '.join(f'{t} {n}' for t, n in report.messages.items())}) "
-              f"in {report.seconds:.2f} s; at most {report.max_late_s * 1e3:.1f} ms behind schedule", flush=True)
-        return 0
-    except PipelineError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
-
-
 if __name__ == "__main__":
+    from pipeline.live.zenoh_publish import main
+
     sys.exit(main())
