@@ -136,8 +136,35 @@ class StageContext:
         self.warnings.append(text)
 
 
+class _Declared:
+    """What a stage and a sink share: frozen parameters, a code version, declared inputs."""
+
+    name: str
+    params: Any
+    version: str
+    code_digest: str
+    reads: tuple[str, ...]
+    optional_reads: tuple[str, ...]
+
+    def _declare(self, kind: str, entry: Callable) -> None:
+        frozen = getattr(getattr(self.params, "__dataclass_params__", None), "frozen", False)
+        if not (dataclasses.is_dataclass(self.params) and frozen):
+            raise TypeError(f"{kind} {self.name}: params must be a frozen dataclass instance")
+        hash(self.params)  # frozen and hashable: every field must be hashable too
+        if not self.code_digest:
+            object.__setattr__(self, "code_digest", _source_digest(entry))
+
+    @property
+    def code_version(self) -> str:
+        return f"{self.version}+{self.code_digest}"
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        return self.reads + self.optional_reads
+
+
 @dataclass(frozen=True)
-class Stage:
+class Stage(_Declared):
     """A registered transform.
 
     Parameters
@@ -184,19 +211,7 @@ class Stage:
     code_digest: str = field(default="", compare=False)
 
     def __post_init__(self):
-        if not (dataclasses.is_dataclass(self.params) and self.params.__dataclass_params__.frozen):
-            raise TypeError(f"stage {self.name}: params must be a frozen dataclass instance")
-        hash(self.params)  # frozen and hashable: every field must be hashable too
-        if not self.code_digest:
-            object.__setattr__(self, "code_digest", _source_digest(self.run))
-
-    @property
-    def code_version(self) -> str:
-        return f"{self.version}+{self.code_digest}"
-
-    @property
-    def inputs(self) -> tuple[str, ...]:
-        return self.reads + self.optional_reads
+        self._declare("stage", self.run)
 
     def with_overrides(self, overrides: Mapping[str, str]) -> "Stage":
         """A copy whose params have the given fields replaced (values parsed from text)."""
@@ -296,7 +311,7 @@ class SinkContext:
 
 
 @dataclass(frozen=True)
-class Sink:
+class Sink(_Declared):
     """A view of a recording written to a file (the Rerun view): like a stage it declares what
     it reads and its parameters, and its provenance decides whether the file is fresh; unlike a
     stage it appends nothing to the recording.
@@ -317,15 +332,4 @@ class Sink:
     code_digest: str = field(default="", compare=False)
 
     def __post_init__(self):
-        if not (dataclasses.is_dataclass(self.params) and self.params.__dataclass_params__.frozen):
-            raise TypeError(f"sink {self.name}: params must be a frozen dataclass instance")
-        if not self.code_digest:
-            object.__setattr__(self, "code_digest", _source_digest(self.write))
-
-    @property
-    def code_version(self) -> str:
-        return f"{self.version}+{self.code_digest}"
-
-    @property
-    def inputs(self) -> tuple[str, ...]:
-        return self.reads + self.optional_reads
+        self._declare("sink", self.write)

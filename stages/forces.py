@@ -50,6 +50,9 @@ def _wrench_topic(ctx: StageContext, use: str, why: str) -> tuple[str, list[str]
     return f"{kernel.ESTIMATE}: {signature}", [text]
 
 
+CLOCK_SLACK_S = 0.25
+
+
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     joints = ctx.channels[JOINTS]
     session = Session.from_metadata(ctx.meta)
@@ -60,7 +63,11 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         raise PipelineError(f"stage forces with source={use} needs channel {WRENCH if use == 'wrench' else TORQUE}, "
                             f"which the recording lacks")
     period = float(np.median(np.diff(joints.time))) if len(joints) > 1 else 0.0
-    if source.time[0] < joints.time[0] - 1.5 * period or source.time[-1] > joints.time[-1] + 1.5 * period:
+    # Samples beyond the frames are harmless (each frame holds the latest one at or before it),
+    # but far beyond them the two clocks are not one: a stream stamped on arrival overruns by a
+    # few periods when its publisher falls behind; misaligned clocks are off by seconds.
+    slack = max(1.5 * period, CLOCK_SLACK_S)
+    if source.time[0] < joints.time[0] - slack or source.time[-1] > joints.time[-1] + slack:
         raise PipelineError(f"channel {source.topic}: {source.time[0]:.3f}..{source.time[-1]:.3f} s reaches beyond the "
                             f"joint angles' {joints.time[0]:.3f}..{joints.time[-1]:.3f} s (clocks not aligned?)")
     wrench_topic, warnings = _wrench_topic(ctx, use, why)

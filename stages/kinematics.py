@@ -75,6 +75,8 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     time_s = source.time
     t_ns = source.log_time_ns
     rate = 1.0 / float(np.median(np.diff(time_s)))
+    if params.method != "kalman":  # a bad filter is said before the IK, not after it
+        kernel.check_filter(params, rate)
     model = ctx.resources["model"]
 
     marker_names: tuple[str, ...]

@@ -83,15 +83,13 @@ def test_bad_options_are_one_line_errors(ingested, tmp_path):
 
 
 @pytest.mark.slow
-def test_run_without_recording_ingests_the_default_trial(tmp_path):
-    env = {"PIPELINE_RECORDINGS": str(tmp_path / "recs")}
-    result = run_cli("run", "--stage", "all", env=env)
-    assert result.returncode == 0, result.stderr
-    rec = Recording.open(tmp_path / "recs" / "ABD01.mcap")
-    assert rec.recording_metadata["trial"] == "ABD01"
-    before = (tmp_path / "recs" / "ABD01.mcap").read_bytes()
-    assert run_cli("run", "--stage", "all", env=env).returncode == 0
-    assert (tmp_path / "recs" / "ABD01.mcap").read_bytes() == before
+def test_run_without_recording_ingests_the_default_trial(processed_abd01):
+    # processed_abd01 is `pipeline run --stage all` with no recording named, into its own folder.
+    folder = processed_abd01.path.parent
+    assert processed_abd01.recording_metadata["trial"] == "ABD01"
+    before = processed_abd01.path.read_bytes()
+    assert run_cli("run", "--stage", "all", env={"PIPELINE_RECORDINGS": str(folder)}).returncode == 0
+    assert processed_abd01.path.read_bytes() == before
 
 
 @pytest.mark.slow

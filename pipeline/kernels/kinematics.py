@@ -226,6 +226,14 @@ class Filtered:
     delay: Callable[[float, int], float]  # group delay (s) at a frequency (Hz), after n derivatives
 
 
+def check_filter(params: Params, rate_hz: float) -> None:
+    """Raise the error :func:`estimate` would raise for a bad filter design or method, before
+    any frame is solved."""
+    if params.method not in ("zero_phase", "causal", "kalman"):
+        raise PipelineError(f"stage kinematics: unknown method {params.method!r} (zero_phase or causal)")
+    butter_sos(params.filter_order, params.cutoff_hz, rate_hz)
+
+
 def estimate(q_filled: np.ndarray, time_s: np.ndarray, rate_hz: float, params: Params,
              meta: Mapping[str, str]) -> Filtered:
     """``params.method`` over the whole series (frames along axis 0)."""
