@@ -50,6 +50,12 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def opensim():
+    """The opensim module, loaded the one way the project loads it (its log file off, its level
+    warn). Nothing else imports opensim (tests/test_architecture.py)."""
+    return _opensim()
+
+
 def _opensim():
     try:
         import opensim

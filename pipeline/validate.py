@@ -11,6 +11,14 @@ tool alike, bit for bit) then departs from the published split by up to 4 deg in
 the sum agrees within 0.8 deg. For those trials the two are therefore judged by the RMS of
 their sum against the axial_rot bound; their own RMS is still reported.
 
+The same holds on the low frames of every trial: below shoulder_elv 20 deg (the reference's)
+the IK is flat along plane_elv and axial_rot, and at its accuracy (1e-5) it stops where
+round-off leaves it, so the split between the two depends on the BLAS kernels the CPU picks
+(FLX02's plane_elv RMS over all frames is 0.50, 0.64 or 0.69 deg with OpenSim's Prescott,
+Haswell/Zen or Sandybridge kernels; measured 2026-12-18 with ``OPENBLAS_CORETYPE``). So on
+the frames below :data:`SINGULAR_ELEVATION_DEG` the two are judged by their sum, on the others
+one by one; the RMS of each over all frames is still reported.
+
 ``matlab``: activations against the published MATLAB RMR, on the reference kinematics.
 ``emg``: the thesis' Table I, activations against the EMG envelopes (:mod:`pipeline.emg`).
 ``session``, ``estimators``, ``sessions_report``: robot sessions against the simulator's truth,
@@ -32,8 +40,10 @@ from .recording import Recording
 IK_BOUND_DEG = 0.6
 IK_BOUNDS_DEG = {"axial_rot": 1.5}
 HANGING_PAIR = ("plane_elv", "axial_rot")
-IK_BOUNDS_TEXT = ("0.6 deg RMS for every rotational coordinate, 1.5 deg for axial_rot; arm hanging (shrug): "
-                  "plane_elv + axial_rot (pe+ar) within 1.5 deg instead of each (see pipeline/validate.py)")
+SINGULAR_ELEVATION_DEG = 20.0  # below it (reference shoulder_elv) only plane_elv + axial_rot is judged
+IK_BOUNDS_TEXT = ("0.6 deg RMS for every rotational coordinate, 1.5 deg for axial_rot; arm hanging (shrug), and "
+                  "frames below shoulder_elv 20 deg: plane_elv + axial_rot (pe+ar) within 1.5 deg instead of each "
+                  "(see pipeline/validate.py)")
 # The three glenohumeral angles the robot sessions are judged by.
 GH_ANGLES = ("plane_elv", "shoulder_elv", "axial_rot")
 
@@ -82,16 +92,28 @@ def ik(trials: Sequence[str], folder: Path, progress: Callable[[str], None] | No
         rms_mm: dict[str, float] = {}
         failures: list[str] = []
         combined: dict[str, float] = {}
+        elevated: dict[str, float] = {}
+        # The frames where plane_elv and axial_rot are each defined (all of none, arm hanging).
+        high = np.zeros(n, bool) if hanging else \
+            np.rad2deg(ref.values[:n, ref.names.index("shoulder_elv")]) >= SINGULAR_ELEVATION_DEG
+        pair_cols = [ours.names.index(c) for c in HANGING_PAIR]
         for name, unit, value in zip(ours.names, ours.units, rms):
             if unit == "rad":
                 rms_deg[name] = round(float(np.rad2deg(value)), 4)
                 bound = IK_BOUNDS_DEG.get(name, IK_BOUND_DEG)
-                if not (hanging and name in HANGING_PAIR) and not rms_deg[name] <= bound:
-                    failures.append(f"{name} {rms_deg[name]:.3f} > {bound} deg")
+                judged = rms_deg[name]
+                if name in HANGING_PAIR:
+                    col = diff[high, ours.names.index(name)]
+                    judged = elevated[name] = round(float(np.rad2deg(np.sqrt(np.mean(col**2)))), 4) if len(col) else 0.0
+                    if not len(col):  # arm hanging: the pair is judged by its sum alone
+                        del elevated[name]
+                if not judged <= bound:
+                    failures.append(f"{name} {judged:.3f} > {bound} deg" +
+                                    ("" if judged == rms_deg[name] else f" (frames at shoulder_elv >= {SINGULAR_ELEVATION_DEG:g} deg)"))
             else:
                 rms_mm[name] = round(float(value * 1e3), 4)
-        if hanging:
-            pair = diff[:, [ours.names.index(c) for c in HANGING_PAIR]].sum(axis=1)
+        if (~high).any():
+            pair = diff[~high][:, pair_cols].sum(axis=1)
             key = "+".join(HANGING_PAIR)
             combined[key] = round(float(np.rad2deg(np.sqrt(np.mean(pair**2)))), 4)
             if not combined[key] <= IK_BOUNDS_DEG["axial_rot"]:
@@ -101,7 +123,9 @@ def ik(trials: Sequence[str], folder: Path, progress: Callable[[str], None] | No
             "rms_deg": rms_deg,
             "rms_mm": rms_mm,
             "arm_hanging": hanging,
-            "rms_deg_combined": combined,
+            "rms_deg_combined": combined,  # of plane_elv + axial_rot, on the frames below SINGULAR_ELEVATION_DEG
+            "rms_deg_elevated": elevated,  # of each, on the others
+            "singular_frames": int((~high).sum()),
             "marker_rms_mm_mean": round(float(np.nanmean(residuals.column("rms")) * 1e3), 3),
             "pass": not failures,
             "failures": failures,

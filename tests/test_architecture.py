@@ -122,3 +122,17 @@ def test_no_stage_or_kernel_loads_a_model():
 def test_modules_are_small_enough_to_read_in_one_sitting(name, path):
     lines = len(path.read_text().splitlines())
     assert lines <= MAX_LINES, f"{path.relative_to(ROOT)} has {lines} lines (at most {MAX_LINES})"
+
+
+def test_only_the_model_module_imports_opensim():
+    """OpenSim is loaded one way (pipeline.model.opensim: its log file off, so that no load writes
+    into the dataset); a module importing it directly could load it first."""
+    found = []
+    for name, path in MODULES:
+        if name == "pipeline.model":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            found += [f"{path.relative_to(ROOT)}:{node.lineno}" for n in names if n.split(".")[0] == "opensim"]
+    assert not found, "\n".join(found)

@@ -241,11 +241,18 @@ def test_validate_ik_all_trials_within_bounds(all_trials):
     for trial, row in report["trials"].items():
         assert set(row["rms_deg"]) >= {"plane_elv", "shoulder_elv", "axial_rot", "scapula_upward_rot"}
         for coord, value in row["rms_deg"].items():
-            if row["arm_hanging"] and coord in ("plane_elv", "axial_rot"):
-                continue
+            if coord in ("plane_elv", "axial_rot"):
+                # Judged one by one only where shoulder_elv >= 20 deg (none with the arm hanging),
+                # below it by their sum (pipeline/validate.py says why).
+                if row["arm_hanging"]:
+                    continue
+                value = row["rms_deg_elevated"][coord]
             assert value <= (1.5 if coord == "axial_rot" else 0.6), (trial, coord, value)
         if row["arm_hanging"]:
+            assert row["singular_frames"] == row["frames"], trial
+        if row["singular_frames"]:
             assert row["rms_deg_combined"]["plane_elv+axial_rot"] <= 1.5, trial
+        assert row["pass"], trial
         assert row["rms_mm"]["ground_thorax_tx"] < 1.0
     assert report["pass"] and result.returncode == 0
 

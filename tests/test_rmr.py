@@ -235,7 +235,9 @@ def test_the_ahead_helper_builds_the_frame_matrices_bit_for_bit(reference_kinema
 def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
     """The analytic effect of the elbow wrench equals OpenSim's own dynamics with the same
     wrench applied to the humerus as a PrescribedForce."""
-    import opensim as osim
+    from pipeline.model import opensim
+
+    osim = opensim()
 
     from pipeline import model
 

@@ -90,7 +90,9 @@ def kinematics(recording: Path, frames: int, repeat: int, progress: Callable[[st
 
 def _ik_tool(meta: Any, markers: Channel, params: Any) -> float:
     """Seconds OpenSim's InverseKinematicsTool takes on the same frames, set up as the stage."""
-    import opensim as osim
+    from pipeline.model import opensim
+
+    osim = opensim()
 
     from ..kernels import kinematics as kin
 

@@ -111,7 +111,9 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
     depend on the frames after them. ``frame_end_times``, when given, receives
     ``time.perf_counter()`` after each frame (benchmarks).
     """
-    import opensim as osim
+    from pipeline.model import opensim
+
+    osim = opensim()
 
     mdl, default_state = model.model, model.state
     info = model.info

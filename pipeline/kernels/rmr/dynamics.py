@@ -86,7 +86,9 @@ class FrameDynamics:
     """One prepared model and state, with everything the frame loop reuses."""
 
     def __init__(self, model, default_state):
-        import opensim as osim
+        from pipeline.model import opensim
+
+        osim = opensim()
 
         self.osim = osim
         self.model = model
