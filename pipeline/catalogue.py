@@ -185,5 +185,5 @@ def spec(topic: str) -> ChannelSpec:
 
 def offline_topic(topic: str) -> str:
     """A live result's topic without the live prefix (others unchanged)."""
-    return topic[len(LIVE_PREFIX):] if topic.startswith(LIVE_PREFIX + "/") and topic in ALL and \
-        topic[len(LIVE_PREFIX):] in ALL else topic
+    offline = topic[len(LIVE_PREFIX):]
+    return offline if topic.startswith(LIVE_PREFIX + "/") and offline in ALL else topic

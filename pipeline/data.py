@@ -137,3 +137,12 @@ def fetch(dest: Path | None = None, base_url: str | None = None,
         if progress:
             progress(item)
     return dest
+
+
+def cache_dir() -> Path:
+    """The project's cache folder (strain tables, the viewers' settings and logs):
+    ``$PIPELINE_CACHE``, else the user's cache folder."""
+    base = os.environ.get("PIPELINE_CACHE")
+    if base:
+        return Path(base).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "shoulder-strain-pipeline"

@@ -94,6 +94,12 @@ def _checked(path: str | os.PathLike, expected_sha256: str | None = None) -> tup
     return str(path.resolve()), digest
 
 
+def verify(path: str | os.PathLike, expected_sha256: str | None = None) -> str:
+    """The model file's sha256, or a one-line error when it is missing or differs from what the
+    recording says it was made with (nothing is loaded)."""
+    return _checked(path, expected_sha256)[1]
+
+
 def load(path: str | os.PathLike, expected_sha256: str | None = None):
     """The initialised OpenSim model at ``path`` and its default state (shared, do not mutate
     the model's topology; stages that change properties must copy with ``opensim.Model(model)``).

@@ -64,7 +64,7 @@ def _strain_tables(meta: Mapping[str, str], progress: Progress | None) -> Any:
     from . import strain_tables
 
     path = _model_file(meta)
-    model.load(path, meta.get("model_sha256"))  # the recording's model, digest checked
+    model.verify(path, meta.get("model_sha256"))  # the recording's model (the tables load it only to build)
     tables, _, _ = strain_tables.load_or_build(path, progress=progress)
     return tables
 

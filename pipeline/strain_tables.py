@@ -46,6 +46,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import linalg as sparse_linalg
 
 from . import catalogue, model, processes
+from .data import cache_dir
 from .errors import PipelineError
 
 RC_ELEMENTS = catalogue.RC_ELEMENTS  # the order of every table's element axis (model.ROTATOR_CUFF's)
@@ -390,13 +391,6 @@ def build(path: Path, grid: Grid = Grid(), progress: Callable[[str, int, int], N
     axes, table, slack = _strain_table(path, grid, lo, hi, lambda d, t: progress("strain(l_MT, activation)", d, t))
     return StrainTables(grid, pe, se, ar, lmt.astype(np.float32), repaired.astype(np.float32), replaced,
                         axes, grid.activations, table, slack)
-
-
-def cache_dir() -> Path:
-    base = os.environ.get("PIPELINE_CACHE")
-    if base:
-        return Path(base).expanduser()
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "shoulder-strain-pipeline"
 
 
 @cache

@@ -9,7 +9,7 @@ import dataclasses
 import signal
 import subprocess
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 from rich.progress import Progress
 
@@ -17,14 +17,20 @@ from .. import runner
 from ..errors import PipelineError
 from ..recording import Recording
 from ..runner import StageResult
-from ..views import viewer
-from ..views.sink import VIEW, ViewParams, ViewSummary, default_rrd_path
 from .common import Subparsers, err, progress as _progress
+
+if TYPE_CHECKING:
+    from ..views.sink import ViewSummary
+
+# The view's modules (Rerun, the scene, scipy through the tables) load when a view is written,
+# not at every command's start.
 
 ROW = "view (.rrd)"  # the view's row in `pipeline run`'s table
 
 
 def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[StageResult, ViewSummary]:
+    from ..views.sink import ViewSummary
+
     task = progress.add_task(f"{rec.path.stem} rerun view", total=None)
     result, summary = runner.run_sink(rec, sink, out, lambda done, total: progress.update(task, completed=done, total=total))
     progress.remove_task(task)
@@ -37,6 +43,8 @@ def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> 
     its provenance says it is stale (its code, its parameters or a channel it shows changed; a
     stage in ``ran`` that changed a channel shows there). A recording with nothing to view
     (no kinematics) gets no row."""
+    from ..views.sink import VIEW, default_rrd_path
+
     rec = Recording.open(path)
     if VIEW.requires not in rec:
         return []
@@ -48,6 +56,9 @@ def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> 
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    from ..views import viewer
+    from ..views.sink import VIEW, ViewParams, default_rrd_path
+
     rec = Recording.open(Path(args.recording))
     if VIEW.requires not in rec:
         raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
@@ -68,6 +79,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def _serve(rrd: Path, web_port: int, grpc_port: int) -> int:
     """Serve the web viewer until Ctrl-C or SIGTERM, which stop it with this command."""
+    from ..views import viewer
+
 
     # A shell that starts this in the background leaves SIGINT ignored, so SIGINT's handler is
     # set here, not inherited.

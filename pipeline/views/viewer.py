@@ -13,7 +13,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from ..errors import PipelineError
-from ..strain_tables import cache_dir
+from ..data import cache_dir
 
 
 class ViewerProcess(subprocess.Popen):
