@@ -14,3 +14,13 @@ class PipelineError(Exception):
     def __init__(self, message: str):
         # Keep it to one line whatever the caller passed in.
         super().__init__(" ".join(str(message).split()))
+
+
+def unreadable(path: object, exc: OSError, missing: str, directory: str | None = None) -> PipelineError:
+    """The one-line error for a file that cannot be opened: ``missing`` when it does not exist,
+    ``directory`` when it is a folder (if the reader says so), else the system's reason."""
+    if isinstance(exc, FileNotFoundError):
+        return PipelineError(f"{path}: {missing}")
+    if isinstance(exc, IsADirectoryError) and directory:
+        return PipelineError(f"{path}: {directory}")
+    return PipelineError(f"{path}: cannot read ({exc.strerror})")

@@ -24,7 +24,7 @@ from mcap.exceptions import McapError
 
 from .. import encoding
 from ..channel import Channel, digest_bytes
-from ..errors import PipelineError
+from ..errors import PipelineError, unreadable
 from ..mcap_io import MAGIC, FileReader
 from ..provenance import Provenance
 from . import frames
@@ -82,12 +82,8 @@ class Recording:
         path = Path(path)
         try:
             stream = open(path, "rb")
-        except FileNotFoundError:
-            raise PipelineError(f"{path}: no such recording") from None
-        except IsADirectoryError:
-            raise PipelineError(f"{path}: is a directory, not an MCAP recording") from None
         except OSError as exc:
-            raise PipelineError(f"{path}: cannot read ({exc.strerror})") from None
+            raise unreadable(path, exc, "no such recording", "is a directory, not an MCAP recording") from None
         try:
             st = os.fstat(stream.fileno())
             identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)

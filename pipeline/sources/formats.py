@@ -14,18 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PipelineError
+from ..errors import PipelineError, unreadable
 
 
 def _read_lines(path: Path) -> list[str]:
     try:
         text = Path(path).read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise PipelineError(f"{path}: file not found") from None
     except UnicodeDecodeError:
         raise PipelineError(f"{path}: not a text file") from None
     except OSError as exc:
-        raise PipelineError(f"{path}: cannot read ({exc.strerror})") from None
+        raise unreadable(path, exc, "file not found") from None
     return text.splitlines()
 
 
