@@ -47,7 +47,7 @@ def test_lag_s_recovers_a_known_shift_in_sign_and_size(rate_hz, shift_s):
 @pytest.fixture(scope="module")
 def live_session(tmp_path_factory):
     """A 6 s simulated abduction (K = 10 N/m, 100 Hz) and its truth, recorded live at 4 times
-    its pace with every frame solved. The live recording has the bag's stem, so the bag's
+    its pace with every frame solved and none dropped. The live recording has the bag's stem, so the bag's
     folder is a --truth folder for it."""
     folder = tmp_path_factory.mktemp("validate-live")
     bag = folder / "abd.mcap"
@@ -56,8 +56,11 @@ def live_session(tmp_path_factory):
     assert result.returncode == 0, result.stderr
     (folder / "live").mkdir()
     record = folder / "live" / "abd.mcap"
+    # Every frame solved and none dropped: at 4 times the pace a frame has 2.5 ms, about what it
+    # takes here, so after a hold of the machine the queue must be free to grow (a bounded one
+    # dropped 75 frames once, which moved the measured lag).
     result = run_cli("live", "--source", f"replay:{bag}", "--record", str(record), "--rate", "4",
-                     "--set", "live.max_lag_ms=1e9")
+                     "--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=1000000")
     assert result.returncode == 0, result.stderr
     return bag, folder / "abd.truth.parquet", record
 
