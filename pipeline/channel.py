@@ -25,16 +25,18 @@ import math
 from dataclasses import dataclass, field
 from functools import cache
 from types import MappingProxyType
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import fastjsonschema
 import numpy as np
 import numpy.typing as npt
-import pandas as pd
 
 import schemas
 
 from .errors import PipelineError
+
+if TYPE_CHECKING:  # pandas costs a command 0.4 s to import: only the table form needs it
+    import pandas as pd
 
 _AXES = ("x", "y", "z")
 
@@ -159,6 +161,8 @@ class Channel:
 
         Vector values become three columns, ``<name>.x``, ``<name>.y``, ``<name>.z``.
         """
+        import pandas as pd
+
         flat = self.values.reshape(len(self), -1)
         frame = pd.DataFrame(flat, columns=self.flat_columns())
         frame.insert(0, "time", self.time)

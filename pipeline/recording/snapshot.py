@@ -16,10 +16,9 @@ import os
 import struct
 from collections import Counter
 from pathlib import Path
-from typing import Any, BinaryIO, Mapping
+from typing import TYPE_CHECKING, Any, BinaryIO, Mapping
 
 import numpy as np
-import pandas as pd
 from mcap.exceptions import McapError
 
 from .. import encoding
@@ -31,6 +30,9 @@ from . import frames
 from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
 from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
 from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
+
+if TYPE_CHECKING:  # pandas costs a command 0.4 s to import: only the table form needs it
+    import pandas as pd
 
 # How many times each topic was decoded in this process (whole or a window): one `pipeline run`
 # decodes each channel once (tests count it).
