@@ -30,6 +30,8 @@ Tables are cached by the model's digest and the grid (``$PIPELINE_CACHE``, defau
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import math
@@ -39,7 +41,7 @@ import zipfile
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from scipy import ndimage, sparse
@@ -427,15 +429,44 @@ def load_or_build(path: Path, grid: Grid = Grid(), force: bool = False,
     key = str(target)
     if not force and key in _LOADED:
         return _LOADED[key], target, False
-    if target.exists() and not force:
-        try:
-            tables = read(target, grid)
-            _LOADED[key] = tables
-            return tables, target, False
-        except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-            pass  # a damaged cache entry is rebuilt
-    tables = build(path, grid, progress)
-    target.parent.mkdir(parents=True, exist_ok=True)
+    cached = None if force else _read_cached(target, grid)
+    if cached is None:
+        # Processes that need the same tables at once (the workers of a study, a test run's)
+        # build them once: the others wait for the cache folder's lock and read the result.
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with _folder_locked(target.parent):
+            cached = None if force else _read_cached(target, grid)
+            if cached is None:
+                tables = build(path, grid, progress)
+                _write(tables, target)
+                _LOADED[key] = tables
+                return tables, target, True
+    _LOADED[key] = cached
+    return cached, target, False
+
+
+def _read_cached(target: Path, grid: Grid) -> StrainTables | None:
+    if not target.exists():
+        return None
+    try:
+        return read(target, grid)
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None  # a damaged cache entry is rebuilt
+
+
+@contextlib.contextmanager
+def _folder_locked(folder: Path) -> Iterator[None]:
+    """An exclusive lock on the folder itself (no lock file to leave behind); the kernel drops it
+    when its holder dies."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _write(tables: StrainTables, target: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=".strain-tables.", suffix=".npz", dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as f:
@@ -444,5 +475,3 @@ def load_or_build(path: Path, grid: Grid = Grid(), force: bool = False,
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    _LOADED[key] = tables
-    return tables, target, True

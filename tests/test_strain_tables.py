@@ -150,3 +150,32 @@ def test_path_lengths_on_the_shared_strain_model_are_those_of_a_private_copy():
     assert np.array_equal(forwards, backwards) and np.array_equal(forwards, fresh)
     # The artefact is in it: a step no smooth path makes in 0.25 deg (at most 0.12 mm, wraps.py).
     assert np.abs(np.diff(forwards[:200, strain_tables.RC_ELEMENTS.index("Subscapularis_I")])).max() > 0.001
+
+
+def test_processes_asking_for_the_same_tables_at_once_build_them_once(tmp_path, monkeypatch):
+    """A study's workers (or a test run's) share one cache: whoever takes the folder's lock first
+    builds, the others wait and read what it wrote; a forced build still builds."""
+    import threading
+
+    monkeypatch.setenv("PIPELINE_CACHE", str(tmp_path))
+    monkeypatch.setattr(strain_tables, "_LOADED", {})  # as separate processes: nothing in memory
+    grid = strain_tables.Grid(plane_elv=(0.0, 8.0, 4.0), shoulder_elv=(20.0, 28.0, 4.0), axial_rot=(0.0, 8.0, 4.0),
+                              activation_step=0.25)
+    builds, real_build = [], strain_tables.build
+    monkeypatch.setattr(strain_tables, "build", lambda *a, **k: builds.append(1) or real_build(*a, **k))
+    got: list = []
+
+    def ask():
+        strain_tables._LOADED.clear()
+        got.append(strain_tables.load_or_build(data.path(MODEL), grid))
+
+    threads = [threading.Thread(target=ask) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(builds) == 1 and sorted(built for _, _, built in got) == [False, False, True]
+    assert all(np.array_equal(tables.strain, got[0][0].strain) for tables, _, _ in got)
+    assert list(tmp_path.rglob("*")) == [tmp_path / "strain-tables", got[0][1]]  # no lock or partial file left
+    strain_tables._LOADED.clear()
+    assert strain_tables.load_or_build(data.path(MODEL), grid, force=True)[2] and len(builds) == 2
