@@ -71,7 +71,7 @@ class FrameLoop:
         self.sent_ns, self.wrench_wait_ns, self.prev_gc_ns = 0, 0, 0
         self.error_rows: list[tuple[int, int, int, int]] = []  # decode errors (arrival, topic, count, reason) not yet written
         self.configured = (("the session's rate_hz", session.rate_hz), ("live.rate_hz", live.rate_hz))
-        self.clock_offset: int | None = None  # stream clock minus arrival clock, from the first stamped sample
+        self.clock_offset: int | None = None  # stream clock minus arrival clock, from the latest joint sample
         self.state_by_arrival = False  # robot-state samples stamped by their arrival (no header), not by the robot
         self.stopping = False
         self.pull = getattr(source, "pull", None)  # a replay is pulled here; a robot pushes from its thread
@@ -127,7 +127,10 @@ class FrameLoop:
                 self.raw(old[0], stamp, old[2])
         dropped_now = q.dropped_frames - self.dropped_reported
         kind, stamp, values, arrival = item
-        if self.clock_offset is None and stamp is not None:
+        if stamp is not None and (kind == "joint_states" or self.clock_offset is None):
+            # The robot stamps a cycle's joint states; its LBRState (no header) comes from the
+            # same cycle: placed by the latest joint sample, not the first, so that a sender
+            # falling behind (every arrival later than its stamp) moves both streams alike.
             self.clock_offset = stamp - arrival
         stamp = self.accept(kind, stamp, arrival)
         if stamp is None:
@@ -182,7 +185,8 @@ class FrameLoop:
         if stamp is None:  # LBRState has no header: its arrival, on the stream's clock
             if self.clock_offset is None:
                 return None
-            stamp = arrival + self.clock_offset
+            # Kept in order when the latest joint sample came late (its offset smaller).
+            stamp = max(arrival + self.clock_offset, self.last_stamp.get(kind, -1) + 1)
             self.state_by_arrival = True
         if self.t0_ns is None:
             self.t0_ns = stamp
