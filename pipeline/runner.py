@@ -10,6 +10,8 @@ reproduces the same channels leaves its downstream fresh (early cut-off).
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,8 +112,9 @@ DECODED = Decoded()  # the process's: `pipeline run` and the view it refreshes s
 
 def _estimate_bytes(info) -> int:
     per_value = 8 * (3 if info.schema == "pipeline.MarkerPositions" else 1)
-    if info.schema in ("pipeline.StrainMap", "pipeline.PoseMask"):
-        per_value *= 46 * 37  # a strain map's layer
+    if "plane_elv_deg" in info.metadata:  # a map: each named value is a layer of the pose grid
+        axes = (json.loads(info.metadata.get(a, "[]")) for a in ("plane_elv_deg", "shoulder_elv_deg"))
+        per_value *= math.prod(max(len(a), 1) for a in axes)
     return info.count * (8 + per_value * max(len(info.names), 1))
 
 

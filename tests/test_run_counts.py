@@ -18,3 +18,14 @@ def test_a_run_builds_each_model_and_decodes_each_channel_once(processed_abd01):
     decodes = counts["decodes"]
     assert "/kinematics/q" in decodes and "/rmr/activation" in decodes
     assert {t: n for t, n in decodes.items() if n != 1} == {}
+
+
+@pytest.mark.slow
+def test_the_decode_cache_sizes_a_channel_as_its_decoded_values(processed_abd01):
+    from pipeline import runner
+
+    rec = processed_abd01
+    for topic in ("/markers", "/kinematics/q", "/maps/strain", "/maps/unsafe"):
+        ch = rec.read(topic)
+        decoded = ch.values.nbytes + ch.log_time_ns.nbytes
+        assert 0.9 * decoded <= runner._estimate_bytes(rec.info(topic)) <= 1.1 * decoded, topic
