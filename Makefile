@@ -5,17 +5,27 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-fast typecheck venv clean
+.PHONY: run test test-fast regression typecheck venv clean
 
 run: $(STAMP)
 	$(BIN)/pipeline run --stage all
 
+# The suite on one pytest-xdist worker per core, then the tests marked alone by themselves
+# (pyproject.toml says which and why). Both parts run, and either failing fails the target; they
+# share one folder for the run's session data (strain tables, ingested trials).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	@shared=$$(mktemp -d); trap 'rm -rf "$$shared"' EXIT; status=0; \
+	PIPELINE_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -n auto -m "not alone and not regression" || status=1; \
+	PIPELINE_TEST_SHARED=$$shared $(BIN)/python -m pytest -q -m "alone and not regression" || status=1; \
+	exit $$status
 
-# The quick loop: everything but the tests marked slow (pyproject.toml), no browser.
+# The quick loop: everything but the tests marked slow or alone, on every core, no browser.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n auto -m "not slow and not alone and not regression"
+
+# The whole-dataset regression against the published values (CI runs it after make test).
+regression: $(STAMP)
+	$(BIN)/python -m pytest -q -n auto -m regression
 
 # The type checker CI runs (configured in pyproject.toml: pipeline/, stages/, schemas/).
 typecheck: $(STAMP)

@@ -4,10 +4,14 @@ there rather than skipping."""
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -17,11 +21,48 @@ from pipeline.channel import Channel
 from pipeline.recording import Provenance, create
 
 
+def _run_folder(tmp_path_factory) -> Path | None:
+    """The folder the processes of one test run share: ``$PIPELINE_TEST_SHARED`` (`make test`
+    sets it for both its parts), else that of one `pytest -n N` run's workers, else None."""
+    if os.environ.get("PIPELINE_TEST_SHARED"):
+        return Path(os.environ["PIPELINE_TEST_SHARED"])
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return None
+    return tmp_path_factory.getbasetemp().parent
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    with open(path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+def shared(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
+    """A session fixture's folder, made by ``build`` once for the whole run: by the first worker
+    that asks when the suite runs in parallel (the others wait for it), else in this process."""
+    run = _run_folder(tmp_path_factory)
+    if run is None:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    folder, done = run / name, run / f"{name}.done"
+    with _locked(run / f"{name}.lock"):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session", autouse=True)
 def table_cache(tmp_path_factory) -> Path:
-    """One strain-table cache for the session (every CLI run inherits it), so the tables are
-    built once and never into the user's own cache."""
-    cache = tmp_path_factory.mktemp("pipeline-cache")
+    """One strain-table cache for the run (every CLI run inherits it, and parallel workers share
+    it), so the tables are built once and never into the user's own cache."""
+    run = _run_folder(tmp_path_factory)
+    cache = tmp_path_factory.mktemp("pipeline-cache") if run is None else run / "pipeline-cache"
+    cache.mkdir(exist_ok=True)
     os.environ["PIPELINE_CACHE"] = str(cache)
     return cache
 
@@ -36,10 +77,10 @@ def ingested(tmp_path_factory, data_root):
     """A folder with ABD01, ABD21, ABD03 and SHRUG01/02 ingested once for the session."""
     from pipeline.sources import seth2019
 
-    out = tmp_path_factory.mktemp("seth2019")
-    for trial in ("ABD01", "ABD21", "ABD03", "SHRUG01", "SHRUG02"):
-        seth2019.ingest(trial, out)
-    return out
+    def build(out: Path) -> None:
+        for trial in ("ABD01", "ABD21", "ABD03", "SHRUG01", "SHRUG02"):
+            seth2019.ingest(trial, out)
+    return shared(tmp_path_factory, "seth2019", build)
 
 
 @pytest.fixture(scope="session")
@@ -47,28 +88,34 @@ def processed_abd01(tmp_path_factory, table_cache):
     """ABD01 through `pipeline run --stage all` (every stage, then its Rerun view), once."""
     from pipeline.recording import Recording
 
-    folder = tmp_path_factory.mktemp("abd01-processed")
-    # The command as `pipeline run --stage all` runs it, and afterwards what that process built
-    # and decoded (tests/test_run_counts.py holds it to one of each).
-    code = ("import json, sys; from pipeline import cli, model, recording; code = cli.main(sys.argv[2:]); "
-            "counts = {'loads': [[list(k), v] for k, v in model.LOADS.items()], 'decodes': dict(recording.DECODES)}; "
-            "open(sys.argv[1], 'w').write(json.dumps(counts)); sys.exit(code)")
-    env = {**os.environ, "PIPELINE_RECORDINGS": str(folder)}
-    result = subprocess.run([sys.executable, "-c", code, str(folder / "counts.json"), "run", "--stage", "all"], capture_output=True, text=True,
-                            env=env, timeout=600)
-    assert result.returncode == 0, result.stderr
-    return Recording.open(folder / "ABD01.mcap")
+    def build(folder: Path) -> None:
+        # The command as `pipeline run --stage all` runs it, and afterwards what that process
+        # built and decoded (tests/test_run_counts.py holds it to one of each).
+        code = ("import json, sys; from pipeline import cli, model, recording; code = cli.main(sys.argv[2:]); "
+                "counts = {'loads': [[list(k), v] for k, v in model.LOADS.items()], 'decodes': dict(recording.DECODES)}; "
+                "open(sys.argv[1], 'w').write(json.dumps(counts)); sys.exit(code)")
+        env = {**os.environ, "PIPELINE_RECORDINGS": str(folder)}
+        result = subprocess.run([sys.executable, "-c", code, str(folder / "counts.json"), "run", "--stage", "all"],
+                                capture_output=True, text=True, env=env, timeout=600)
+        assert result.returncode == 0, result.stderr
+    return Recording.open(shared(tmp_path_factory, "abd01-processed", build) / "ABD01.mcap")
 
 
 @pytest.fixture(scope="session")
-def all_trials(tmp_path_factory, data_root):
-    """All 18 trials ingested once, for the whole-dataset validations."""
+def all_trials_ingested(tmp_path_factory, data_root):
     from pipeline.sources import seth2019
 
-    out = tmp_path_factory.mktemp("seth2019-all")
-    for trial in seth2019.TRIALS:
-        seth2019.ingest(trial, out)
-    return out
+    def build(out: Path) -> None:
+        for trial in seth2019.TRIALS:
+            seth2019.ingest(trial, out)
+    return shared(tmp_path_factory, "seth2019-all", build)
+
+
+@pytest.fixture
+def all_trials(all_trials_ingested, tmp_path):
+    """All 18 trials, ingested once for the run, in a folder of the test's own (the
+    whole-dataset validations run stages into them, each with its own settings)."""
+    return Path(shutil.copytree(all_trials_ingested, tmp_path / "seth2019-all"))
 
 
 def make_signal_recording(path: Path, n: int = 50, rate_hz: float = 100.0, seed: int = 0):

@@ -32,9 +32,10 @@ def test_bench_session_measures_every_command(tmp_path):
     assert list(report["commands"]) == names
     for name, c in report["commands"].items():
         assert c["wall_s"] > 0 and c["cpu_s"] > 0, name
-        # Every command is an interpreter with numpy and the project loaded; the launcher's
-        # own ~10 MB is the floor, so this is the command's memory, not the bench's.
-        assert c["peak_rss_mb"] > 50 and c["peak_tree_mb"] > 50, (name, c)
+        # Every command is an interpreter with numpy and the project loaded (`info`, the
+        # lightest, 46 MB); the launcher's own ~10 MB is the floor, so this is the command's
+        # memory, not the bench's.
+        assert c["peak_rss_mb"] > 30 and c["peak_tree_mb"] > 30, (name, c)
         assert c["per_session_s"] == pytest.approx(c["wall_s"] / 3.0, rel=1e-3)
 
     recording = folder / "session.mcap"

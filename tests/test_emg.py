@@ -47,6 +47,7 @@ def test_as_published_reads_shrug01_one_column_off():
 
 
 @pytest.mark.slow
+@pytest.mark.regression
 def test_table_one_against_the_published_values(tmp_path, all_trials):
     result = run_cli("validate", "emg", "--json", "--as-published", "--figures", str(tmp_path / "fig"),
                      "--recordings", str(all_trials))

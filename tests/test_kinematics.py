@@ -3,6 +3,7 @@ IK with a dropped marker, the reference option, ``--frames`` against a whole run
 validation against reference/ik."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from pipeline.channel import Channel
 from pipeline.kernels import filters
 from pipeline.kernels import kinematics as kernel
 from pipeline.recording import Provenance, Recording, create
+from pipeline.sources import seth2019
 from stages import kinematics as kin
 
 from conftest import assert_one_line_error, run_cli
@@ -232,12 +234,25 @@ def test_bad_parameters_are_named(tmp_path, ingested):
 
 
 @pytest.mark.slow
+@pytest.mark.regression
 def test_validate_ik_all_trials_within_bounds(all_trials):
-    result = run_cli("validate", "ik", "--json", "--recordings", str(all_trials))
+    _validate_ik_within_bounds(all_trials, [])
+
+
+@pytest.mark.slow
+def test_validate_ik_of_a_raised_and_a_hanging_arm_within_bounds(ingested, tmp_path):
+    # The suite's share of the regression above: an elevated arm and one hanging (singular).
+    for trial in ("ABD21", "SHRUG01"):
+        shutil.copy(ingested / f"{trial}.mcap", tmp_path / f"{trial}.mcap")
+    _validate_ik_within_bounds(tmp_path, ["ABD21", "SHRUG01"])
+
+
+def _validate_ik_within_bounds(folder: Path, trials: list[str]) -> None:
+    result = run_cli("validate", "ik", "--json", "--recordings", str(folder), *(f"--trial={t}" for t in trials))
     report = json.loads(result.stdout)
-    assert set(report["trials"]) == {
-        "ABD01", "ABD02", "ABD03", "ABD21", "ABD22", "ABD23", "FLX01", "FLX02", "FLX03", "FLX21", "FLX22", "FLX23",
-        "SHRUG01", "SHRUG02", "SHRUG03", "SHRUG21", "SHRUG22", "SHRUG23"}
+    assert set(report["trials"]) == set(trials or seth2019.TRIALS)
+    assert any(row["arm_hanging"] for row in report["trials"].values()) and not all(
+        row["arm_hanging"] for row in report["trials"].values())
     for trial, row in report["trials"].items():
         assert set(row["rms_deg"]) >= {"plane_elv", "shoulder_elv", "axial_rot", "scapula_upward_rot"}
         for coord, value in row["rms_deg"].items():

@@ -113,6 +113,7 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(sessio
     assert ahead.mean() > 0.5 and np.nanmax(frames.column("prediction_error")[ahead]) < LiveParams().prediction_tol_rad
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     """The helper's core held (here the helper is stopped, SIGSTOP, for 100 frames): the loop
@@ -239,6 +240,7 @@ def test_validate_live_reports_the_low_delay_estimators_lag(session_recording, t
     assert 0 < report["activation_mae"] < 0.02 and 0 < report["strain_mae_pct"] < 0.5
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_second(session_recording, tmp_path):
     _, rec_path = session_recording
@@ -278,6 +280,7 @@ def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_sec
     assert len(done.read("/robot/joint_position")) == len(joints)
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_recording, tmp_path):
     _, rec_path = session_recording
@@ -300,6 +303,7 @@ def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_reco
     assert summary.latency.max < 1000.0 * live.queue_s + 500
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recording):
     _, rec_path = session_recording
@@ -324,6 +328,7 @@ def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recor
     assert len(silent) == 1 and len(resumed) == 1, events
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_live_prints_the_interface_json(session_recording):
     _, rec_path = session_recording
@@ -473,6 +478,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_recording, tmp_path):
     """The robot side as rmw_zenoh would be: a publisher playing the session bag's CDR payloads on
@@ -575,6 +581,7 @@ def _bad_state_publisher(endpoint: str, payload: bytes, n: int, every_s: float, 
             time.sleep(every_s)
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 @pytest.mark.parametrize("rate_hz", [100, 200])
 def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate, rate_hz, tmp_path):
@@ -649,6 +656,7 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     assert low - frame <= lag_s <= high + frame
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_wakeups_measures_every_core():
     result = run_cli("bench", "wakeups", "--duration", "1", "--json")

@@ -59,6 +59,7 @@ def _held_once(hold_s: float):
     return on_status, held
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samples(session_bag, tmp_path,
                                                                                      joints_before_forces):
@@ -76,13 +77,17 @@ def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samp
     assert (frames.column("skipped") == 0).all()
     assert (rec.read("/live/rmr/solver").column("status") != 3).all()
     assert np.isfinite(rec.read("/live/rmr/activation").values).all()
-    # The catch-up's latency, per frame: the first frame after the hold waited through it,
-    # each later one less (they arrived later, the loop gaining ~8 ms a frame at 100 Hz).
+    # The catch-up's latency, per frame: the first frame after the hold waited through it, the
+    # later ones less (they arrived later; the loop gains a period less its frame time in a
+    # backlog, where the helper cannot build ahead: 1.5-8 ms a frame at 100 Hz on the machines
+    # it ran on), so the latency falls along the backlog, if not at every frame.
     after = t > held["t_s"] + 1e-6
     first = int(np.argmax(after))
     assert latency[first] > 0.8 * HOLD_S * 1e3
     backlog = (t > held["t_s"]) & (t <= held["t_s"] + HOLD_S)
-    assert backlog.sum() >= 8 and latency[first] > latency[backlog][-1] + 40.0
+    n_backlog = int(backlog.sum())
+    gain_ms = -np.polyfit(np.arange(n_backlog), latency[backlog], 1)[0]
+    assert n_backlog >= 8 and gain_ms > 0.5, np.round(latency[backlog], 1)
     # Back under a generous bound soon after (the criterion, 5 ms within 0.5 s, is the
     # benchmark's: this machine is shared while tests run).
     settled = t > held["t_s"] + HOLD_S + 0.5
@@ -97,6 +102,7 @@ def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samp
     assert np.median(diff) < 1e-6 and diff.max() < 1e-3
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_past_the_lag_budget_the_same_hold_skips_solves_and_counts_them(session_bag):
     on_status, held = _held_once(2 * HOLD_S)  # longer: with a small budget a host hold only adds skips
@@ -175,6 +181,7 @@ def test_host_holds_are_the_spans_every_core_was_held_with_the_frames_around_the
     assert [h["held_ms"] for h in bench.host_holds([], probes[1:], 5.0, 4.2)["host_holds"]] == [45.0, 30.0, 100.0]
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_bench_live_reports_the_host_holds_and_the_worst_frame_away_from_them(session_bag):
     result = run_cli("bench", "live", "--source", f"replay:{session_bag}", "--duration", "2", "--json",

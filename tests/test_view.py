@@ -293,6 +293,7 @@ def _watch_in_chromium(url: str, shot: Path, deadline: float, settle: bool = Tru
         driver.quit()
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 @NEEDS_CHROMIUM
 def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
@@ -483,6 +484,7 @@ def _rows(ent) -> Counter:
     return rows
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processed_abd01, tmp_path):
     import threading
@@ -534,6 +536,7 @@ def test_live_view_rejects_bad_options(processed_abd01):
             LiveView(meta, **kwargs)
 
 
+@pytest.mark.alone
 @pytest.mark.slow
 @NEEDS_CHROMIUM
 def test_live_web_view_streams_to_the_browser(processed_abd01):

@@ -227,6 +227,7 @@ def wait_for(cond, timeout=10.0):
     return True
 
 
+@pytest.mark.alone
 def test_loopback_delivers_every_sample_as_the_bag_has_it(bag, expected):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     got, arrivals, on_sample = collect()
@@ -350,6 +351,7 @@ def test_client_without_a_router_is_a_clear_error():
         ZenohSource(mode="router")
 
 
+@pytest.mark.alone
 def test_publish_command_plays_a_bag_to_a_connecting_source(bag, expected):
     """The command line in another process, listening; the source connects (the live-mode set-up)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
