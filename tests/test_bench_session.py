@@ -19,6 +19,7 @@ def _python(code: str) -> list[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.regression
 def test_bench_session_measures_every_command(tmp_path):
     folder = tmp_path / "bench"
     result = run_cli("bench", "session", "--duration", "3", "--rate-hz", "100", "--json", "--keep", str(folder))

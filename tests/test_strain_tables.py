@@ -106,6 +106,7 @@ def test_render_writes_a_labelled_png(tables, table_cache, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.regression
 def test_wrap_census_finds_the_jumps_and_none_after_repair(tables):
     result = run_cli("maps", "wraps", "--json")
     assert result.returncode == 0, result.stderr
