@@ -29,7 +29,9 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel as McapChannel
-from mcap.records import ChunkIndex, DataEnd, Header, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset
+from mcap.records import (Attachment, AttachmentIndex, ChunkIndex, DataEnd, Header, Metadata, MetadataIndex, Schema,
+                          Statistics, SummaryOffset)
+from mcap.stream_reader import StreamReader
 
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk: large enough for zstd, small for a window read
@@ -67,7 +69,8 @@ class ChunkRef:
 
 
 class FileReader:
-    """An MCAP file opened through its summary: schemas, channels, chunk indexes, metadata."""
+    """An MCAP file opened through its summary: schemas, channels, chunk indexes, metadata,
+    attachment indexes (an attachment's bytes are read when asked for)."""
 
     def __init__(self, stream: BinaryIO):
         self.stream = stream
@@ -82,6 +85,7 @@ class FileReader:
         self.chunks = [ChunkRef(c, tuple(sorted(c.message_index_offsets))) for c in summary.chunk_indexes]
         self.chunks.sort(key=lambda c: (c.start_ns, c.index.chunk_start_offset))
         self.metadata: dict[str, dict[str, str]] = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        self.attachments: dict[str, AttachmentIndex] = {a.name: a for a in summary.attachment_indexes}
         counts = dict(summary.statistics.channel_message_counts) if summary.statistics else {}
         if self.chunks and not all(c.channels for c in self.chunks):
             raise McapError("chunk indexes without message indexes")
@@ -105,6 +109,16 @@ class FileReader:
         if any(len(c.channels) > 1 and channel_id in c.channels for c in self.chunks):
             return None
         return self._spans.get(channel_id)
+
+    def attachment(self, name: str) -> Attachment:
+        """The attachment called ``name`` (its CRC checked)."""
+        index = self.attachments[name]
+        self.stream.seek(index.offset)
+        raw = self.stream.read(index.length)
+        record = next(iter(StreamReader(io.BytesIO(raw), skip_magic=True, validate_crcs=True).records), None)
+        if not isinstance(record, Attachment) or record.name != name:
+            raise McapError(f"attachment index of {name!r} points at no such attachment (offset {index.offset})")
+        return record
 
     def raw_chunk(self, ref: ChunkRef) -> bytes:
         """The chunk record and its message index records, as stored."""
@@ -200,7 +214,7 @@ def parse_messages(records: bytes, channel_id: int) -> tuple[np.ndarray, Message
 @dataclass
 class FileWriter:
     """Writes an MCAP file front to back: header, schema and channel records, chunks (built
-    here, or copied from another file), metadata, then the summary and footer."""
+    here, or copied from another file), attachments, metadata, then the summary and footer."""
 
     out: BinaryIO
     profile: str
@@ -209,6 +223,7 @@ class FileWriter:
     channels: dict[int, McapChannel] = field(default_factory=dict)
     chunk_indexes: list[ChunkIndex] = field(default_factory=list)
     metadata_indexes: list[MetadataIndex] = field(default_factory=list)
+    attachment_indexes: list[AttachmentIndex] = field(default_factory=list)
     counts: dict[int, int] = field(default_factory=dict)
     span: list[int] = field(default_factory=lambda: [0, 0])
 
@@ -312,6 +327,15 @@ class FileWriter:
         for cid, n in counts.items():
             self.counts[cid] = self.counts.get(cid, 0) + n
 
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """A file kept in the recording (``log_time_ns``: when it was added; also its create time)."""
+        record = _record(Attachment(create_time=log_time_ns, log_time=log_time_ns, name=name, media_type=media_type,
+                                    data=data))
+        self.attachment_indexes.append(AttachmentIndex(
+            offset=self.out.tell(), length=len(record), log_time=log_time_ns, create_time=log_time_ns,
+            data_size=len(data), name=name, media_type=media_type))
+        self.out.write(record)
+
     def add_metadata(self, name: str, metadata: Mapping[str, str]) -> None:
         data = _record(Metadata(name=name, metadata=dict(metadata)))
         self.metadata_indexes.append(MetadataIndex(offset=self.out.tell(), length=len(data), name=name))
@@ -323,12 +347,12 @@ class FileWriter:
         groups: list[tuple[int, bytes]] = []
         stats = Statistics(
             message_count=sum(self.counts.values()), schema_count=len(self.schemas), channel_count=len(self.channels),
-            attachment_count=0, metadata_count=len(self.metadata_indexes), chunk_count=len(self.chunk_indexes),
+            attachment_count=len(self.attachment_indexes), metadata_count=len(self.metadata_indexes), chunk_count=len(self.chunk_indexes),
             message_start_time=self.span[0], message_end_time=self.span[1], channel_message_counts=dict(self.counts))
         sections: tuple[tuple[int, Sequence[Any]], ...] = (
             (Opcode.SCHEMA, list(self.schemas.values())), (Opcode.CHANNEL, list(self.channels.values())),
             (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, self.chunk_indexes),
-            (Opcode.METADATA_INDEX, self.metadata_indexes))
+            (Opcode.ATTACHMENT_INDEX, self.attachment_indexes), (Opcode.METADATA_INDEX, self.metadata_indexes))
         for opcode, records in sections:
             data = b"".join(_record(r) for r in records)
             if data:

@@ -84,6 +84,30 @@ def _chunks_of(path, topic) -> list[bytes]:
         return out
 
 
+def test_attachments_are_kept_through_every_commit_and_read_by_other_tools(tmp_path):
+    from pipeline.recording import stage_writer
+
+    rec = make_signal_recording(tmp_path / "r.mcap")
+    model = b"<OpenSimDocument>" + bytes(range(256)) * 100 + b"</OpenSimDocument>"
+    with stage_writer(rec, "model") as w:
+        w.attach("model.osim", "application/xml", model, 5)
+        rec = w.commit(_prov("model"))
+    rec = append(rec, [_derived("/d/one", 50, 1.0)], _prov("stage1"))  # a later commit copies it
+    again = Recording.open(tmp_path / "r.mcap")
+    assert again.attachments == ("model.osim",)
+    a = again.attachment("model.osim")
+    assert (a.data, a.media_type, a.log_time) == (model, "application/xml", 5)
+    with open(tmp_path / "r.mcap", "rb") as f:  # the reference reader finds it too
+        [other] = list(make_reader(f).iter_attachments())
+    assert other.data == model and other.name == "model.osim"
+    with stage_writer(again, "model") as w:  # replaced by name, never duplicated
+        w.attach("model.osim", "application/xml", b"<new/>")
+        again = w.commit(_prov("model"))
+    assert again.attachments == ("model.osim",) and again.attachment("model.osim").data == b"<new/>"
+    with pytest.raises(PipelineError, match="no attachment 'other.osim'"):
+        again.attachment("other.osim")
+
+
 def test_a_stage_cannot_overwrite_a_raw_channel(tmp_path):
     rec = make_signal_recording(tmp_path / "r.mcap")
     before = (tmp_path / "r.mcap").read_bytes()

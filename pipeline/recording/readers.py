@@ -21,7 +21,7 @@ from typing import BinaryIO, Protocol
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Channel as McapChannel
-from mcap.records import Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from ..errors import PipelineError
@@ -105,6 +105,7 @@ class Stream:
 
     entries: dict[str, Entry] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, Attachment] = field(default_factory=dict)
     messages: dict[int, tuple[list[int], list[bytes]]] = field(default_factory=dict)
     truncated: str = ""  # why the file ends early ("" for a complete one)
 
@@ -145,6 +146,8 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
                 datas.append(bytes(record.data))
             elif isinstance(record, Metadata):
                 found.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                found.attachments[record.name] = record
             elif isinstance(record, Footer):
                 saw_footer = True
     except PipelineError:

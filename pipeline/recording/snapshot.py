@@ -16,10 +16,11 @@ import os
 import struct
 from collections import Counter
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO, Mapping
+from typing import TYPE_CHECKING, Any, BinaryIO, Callable, Mapping
 
 import numpy as np
 from mcap.exceptions import McapError
+from mcap.records import Attachment
 
 from .. import encoding
 from ..channel import Channel, digest_bytes
@@ -39,6 +40,10 @@ if TYPE_CHECKING:  # pandas costs a command 0.4 s to import: only the table form
 DECODES: Counter[str] = Counter()
 
 
+def _kept(attachment: Attachment) -> Callable[[], Attachment]:
+    return lambda: attachment
+
+
 class Recording:
     """An immutable snapshot of one recording file.
 
@@ -49,8 +54,10 @@ class Recording:
     """
 
     def __init__(self, path: Path, entries: dict[str, Entry], metadata: Mapping[str, Mapping[str, str]],
-                 source: MessageSource, identity: Identity, truncated: str = "", data: bytes | None = None):
+                 source: MessageSource, identity: Identity, truncated: str = "", data: bytes | None = None,
+                 attachments: Mapping[str, Callable[[], Attachment]] | None = None):
         self.path = path
+        self._attachments = dict(attachments or {})  # name -> how to read it
         self.truncated = truncated  # why the file ends early ("" for a complete recording)
         self.identity = identity  # (device, inode, size, mtime): tells whether the file changed since
         self._entries = entries
@@ -104,7 +111,7 @@ class Recording:
         stream.close()
         found = read_stream(path, data, recover)
         return cls(path, found.entries, found.metadata, MemorySource(found.messages), identity, found.truncated,
-                   data)
+                   data, {name: _kept(a) for name, a in found.attachments.items()})
 
     @classmethod
     def _indexed(cls, path: Path, stream: BinaryIO, identity: Identity) -> "Recording | None":
@@ -117,7 +124,8 @@ class Recording:
         entries = indexed_entries(path, reader)
         if entries is None:
             return None
-        return cls(path, entries, reader.metadata, IndexedSource(reader, stream), identity)
+        attachments = {name: (lambda name=name: reader.attachment(name)) for name in reader.attachments}
+        return cls(path, entries, reader.metadata, IndexedSource(reader, stream), identity, attachments=attachments)
 
     def close(self) -> None:
         self._source.close()
@@ -170,6 +178,20 @@ class Recording:
     @property
     def metadata(self) -> Mapping[str, Mapping[str, str]]:
         return self._metadata
+
+    @property
+    def attachments(self) -> tuple[str, ...]:
+        """The names of the files kept in the recording (e.g. its model, :mod:`pipeline.model_input`)."""
+        return tuple(self._attachments)
+
+    def attachment(self, name: str) -> Attachment:
+        """One kept file: its name, media type, time and bytes (its CRC checked)."""
+        if name not in self._attachments:
+            raise PipelineError(f"{self.path}: no attachment {name!r} (attachments: {', '.join(self._attachments) or 'none'})")
+        try:
+            return self._attachments[name]()
+        except READ_ERRORS as exc:
+            raise PipelineError(f"{self.path}: attachment {name!r} is damaged ({type(exc).__name__}: {exc})") from None
 
     @property
     def recording_metadata(self) -> Mapping[str, str]:

@@ -75,6 +75,18 @@ class StageWriter:
         self._spool = os.fdopen(fd, "w+b")
         self._spooled = FileWriter(self._spool, PROFILE)
         self._spool_chunks: list[tuple[int, int]] = []  # (index into chunk indexes, channel id)
+        self._attach: dict[str, tuple[str, bytes, int]] = {}  # attachments added or replaced
+        self._detach: set[str] = set()
+
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """Keep a file in the recording (replacing one of that name) from the commit on."""
+        self._attach[name] = (media_type, bytes(data), int(log_time_ns))
+        self._detach.discard(name)
+
+    def detach(self, name: str) -> None:
+        """Leave a kept file out of the recording from the commit on (nothing when there is none)."""
+        self._attach.pop(name, None)
+        self._detach.add(name)
 
     def add(self, channels: Sequence[Channel]) -> None:
         """One window of the producer's channels (the first window decides which channels)."""
@@ -186,6 +198,12 @@ class StageWriter:
                     w.copy_chunk(self._spool.read(ref.index.chunk_length + ref.index.message_index_length), ref)
                 for new in self._new.values():
                     w.add_count(new.channel_id, new.count)
+                for name in base.attachments:  # copied as they are, unless replaced
+                    if name not in self._attach and name not in self._detach:
+                        a = base.attachment(name)
+                        w.add_attachment(a.name, a.media_type, a.data, a.log_time)
+                for name, (media_type, data, log_time) in self._attach.items():
+                    w.add_attachment(name, media_type, data, log_time)
                 prov = Provenance(provenance.stage, provenance.code_version, provenance.params,
                                   provenance.params_digest, provenance.inputs,
                                   {t: digests[t] for t in self._new})
