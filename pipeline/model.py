@@ -67,7 +67,21 @@ def _opensim():
     # the pipeline reports what matters itself.
     opensim.Logger.removeFileSink()
     opensim.Logger.setLevelString("warn")
+    _geometry_search_path(opensim)
     return opensim
+
+
+@cache
+def _geometry_search_path(opensim) -> None:
+    # A scaled or perturbed model is kept without the dataset's Geometry folder beside it (the
+    # model store, a study's folder); its meshes are the dataset's, which OpenSim is told where
+    # to find, or it warns of each missing mesh at every load.
+    from . import data
+
+    try:
+        opensim.ModelVisualizer.addDirToGeometrySearchPaths(str(data.root() / "model" / "Geometry"))
+    except PipelineError:
+        pass  # no dataset: no meshes to find
 
 
 @cache

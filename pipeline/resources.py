@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from . import data, model
+from . import model, model_input
 from .errors import PipelineError
 
 Progress = Callable[[str, int, int], None]
@@ -39,7 +39,7 @@ class LoadedModel:
 
 
 def _model_file(meta: Mapping[str, str]) -> Path:
-    return data.path(meta["model_file"])
+    return model_input.path_of(meta)
 
 
 def _sha(meta: Mapping[str, str]) -> str:

@@ -19,7 +19,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import provenance
+from . import model_input, provenance
 from . import resources as stage_resources
 from .channel import Channel
 from .errors import PipelineError
@@ -291,6 +291,7 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     """Bring the given (already planned, ordered) stages up to date on one recording
     (``window_s``: the windowed stages' window length instead of their own)."""
     rec = Recording.open(recording)
+    model_input.materialise(rec)  # an attached model into the store, where the resources find it
     results = []
     decoded = DECODED
     for stage in stages:
@@ -328,6 +329,7 @@ def run_sink(rec: Recording, sink: Sink, out: Path, progress: Callable[[int, int
     """Write the sink's file for a recording and its provenance beside it; returns the result
     and the sink's own summary."""
     t0 = time.perf_counter()
+    model_input.materialise(rec)
     inputs = input_digests(rec, sink)
     decoded = decoded or DECODED
     provided = _resources(sink, rec.recording_metadata, progress)

@@ -49,6 +49,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     stages = runner.apply_overrides(registry(), stage_settings(args))
     planned = runner.plan(stages, args.stage)
     paths = recordings(args.recordings) if args.recordings else [ensure_default_recording()]
+    if args.model:
+        assign_model(paths, args.model)
     if not planned:
         err.print(f"no stages registered yet: {len(paths)} recording(s) left as they are")
         return 0
@@ -72,6 +74,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress.advance(overall)
     print_results(results)
     return 0
+
+
+def assign_model(paths: Sequence[Path], option: str) -> None:
+    """``--model``: make it every recording's model (checked against each before any changes)."""
+    from .. import model_input
+    from ..recording import Recording
+
+    file = model_input.resolve(option)
+    for path in paths:
+        with Recording.open(path) as rec:
+            model_input.check_for(rec, file)
+    for path in paths:
+        with Recording.open(path) as rec:
+            model_input.assign(rec, file)
 
 
 def print_results(results: Sequence[StageResult]) -> None:
@@ -119,6 +135,9 @@ def register(sub: Subparsers) -> None:
     r.add_argument("--kinematics", choices=("ik", "reference"),
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
     r.add_argument("--frames", type=int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
+    r.add_argument("--model", metavar="FILE.osim|no-load|2kg",
+                   help="make this the recordings' model (kept in each recording unless it is the dataset's); "
+                        "what depends on the model is recomputed")
     r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
     r.add_argument("--window-s", type=float, metavar="S",
                    help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "

@@ -364,7 +364,8 @@ class RobotKinematics:
             raise PipelineError(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
                                 f"(humerus orientation off by {self.worst_rotation_deg:.2f} deg, elbow centre by "
                                 f"{self.worst_elbow_m * 1000:.1f} mm; check the session's flange_to_elbow and "
-                                f"humerus_in_flange)")
+                                f"humerus_in_flange, and that the model's upper arm is the patient's: "
+                                f"`pipeline model scale --upper-arm-length`)")
 
 
 def robot_coordinates(joints: np.ndarray, meta: Mapping[str, str], model: Model, progress: Progress

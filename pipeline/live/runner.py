@@ -54,7 +54,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from pipeline import catalogue, data, model, provenance
+from pipeline import catalogue, model, model_input, provenance
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 
@@ -100,7 +100,7 @@ class _Session:
         self.live, self.stage_params, self.event = live, stage_params, event
         meta = dict(source.meta)
         if "model_sha256" not in meta:
-            meta["model_sha256"] = model.sha256_file(data.path(meta["model_file"]))
+            meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
         self.session = Session.from_dict(json.loads(meta["session"]))
         self.engine = LiveEngine(meta, stage_params, live, source.rate_hz)  # a robot's rate: from its stamps

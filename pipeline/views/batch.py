@@ -65,7 +65,7 @@ def log_static(stream: Any, meta: Mapping[str, str], name: str, scene: Scene | N
         f"model {meta.get('model_file', '')}"), static=True)
     if scene is None:
         return
-    geometry = scene.model_file.parent / "Geometry"
+    geometry = scene.geometry_dir
     for body, mesh_file, scale in scene.poses.meshes:
         vertices, triangles = mesh_arrays(geometry / mesh_file, scale)
         entity = f"/shoulder/bones/{body}/{Path(mesh_file).stem}"

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .. import catalogue, data
+from .. import catalogue, model_input
 from ..channel import Channel
 from ..errors import PipelineError
 from ..strain_tables import Grid
@@ -74,7 +74,7 @@ class LiveView:
         grid = (Grid().axis("plane_elv"), Grid().axis("shoulder_elv"))
         self._state.grid = grid  # until the first map gives its own
         # Live mode has no sink context: the model is found from the session's metadata.
-        self.scene = Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
+        self.scene = Scene(model_input.path_of(meta), meta.get("model_sha256"))
         look_at = self.scene.look_at()  # the model's default pose: no frame yet
 
         sinks: list[Any] = []

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .. import model
+from .. import data, model
 
 
 def mesh_arrays(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,6 +147,13 @@ class Scene:
         with_mesh = {b for b, _, _ in self.poses.meshes}
         self.bodies = [b for b in self.poses.bodies if b.getName() in with_mesh]
         self.muscle_names = [m.getName() for m in self.poses.muscles]
+
+    @property
+    def geometry_dir(self) -> Path:
+        """Where the model's bone meshes are: beside it, else the dataset's (a scaled or
+        perturbed model, kept in the model store, names the dataset's meshes and scales them)."""
+        beside = self.model_file.parent / "Geometry"
+        return beside if beside.is_dir() else data.root() / "model" / "Geometry"
 
     def look_at(self, names: Sequence[str] | None = None, q: np.ndarray | None = None) -> np.ndarray:
         """The GH joint centre at pose q (no pose: the model's default pose)."""

@@ -1,0 +1,146 @@
+"""The model as an input of a recording: which musculoskeletal model its stages use.
+
+A recording names its model in its ``recording`` metadata:
+
+- ``model_file``: a file of the dataset (``model/TSM_subject_noWeight.osim``), or
+  ``attachment:model.osim`` for a model kept *in* the recording (an MCAP attachment: a scaled or
+  perturbed, patient-specific model travels with the recording it belongs to);
+- ``model_sha256``: the file's digest, which keys every model resource, so a changed model makes
+  exactly what depends on it stale (:mod:`pipeline.resources`);
+- ``model_name``: the name the user gave the file (shown, never used to find it).
+
+OpenSim reads a model from a file, so an attached model is written once, by digest, into the
+project's model store (``<cache>/models/<sha256>.osim``) before a stage needs it
+(:func:`materialise`). The store is a cache: a recording restores its model to it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from . import data, model
+from .errors import PipelineError
+
+ATTACHMENT = "model.osim"
+ATTACHED = f"attachment:{ATTACHMENT}"
+MEDIA_TYPE = "application/vnd.opensim.osim+xml"
+DATASET_MODELS = {"no-load": model.MODEL_NO_LOAD, "2kg": model.MODEL_2KG}
+GH_MARKERS = ("Glenoid_Center", "HumHead_Center", "Glenoid_Edge")  # the stability cone's (rmr)
+
+
+def store() -> Path:
+    return data.cache_dir() / "models"
+
+
+def path_of(meta: Mapping[str, str]) -> Path:
+    """The model file a recording's metadata names (an attached model: its copy in the store,
+    which :func:`materialise` writes)."""
+    if "model_file" not in meta:
+        raise PipelineError("the recording's metadata names no model_file (re-ingest it)")
+    if meta["model_file"] == ATTACHED:
+        sha = meta.get("model_sha256", "")
+        p = store() / f"{sha}.osim"
+        if not sha or not p.is_file():
+            raise PipelineError(f"attached model {meta.get('model_name', ATTACHMENT)} ({sha[:12]}) is not in the "
+                                f"model store {store()}: `pipeline run` on its recording restores it")
+        return p
+    return data.path(meta["model_file"])
+
+
+def materialise(recording) -> None:
+    """Put a recording's attached model into the store (a no-op for a dataset model, or when the
+    store has it already). ``recording``: a :class:`pipeline.recording.Recording`."""
+    meta = recording.recording_metadata
+    if meta.get("model_file") != ATTACHED:
+        return
+    sha = meta.get("model_sha256", "")
+    target = store() / f"{sha}.osim"
+    if target.is_file() and model.sha256_file(target) == sha:
+        return
+    content = recording.attachment(ATTACHMENT).data
+    _write_store(content, sha, f"{recording.path}: attachment {ATTACHMENT}")
+
+
+def _write_store(content: bytes, sha: str, what: str) -> Path:
+    if hashlib.sha256(content).hexdigest() != sha:
+        raise PipelineError(f"{what}: digest differs from the recording's model_sha256 {sha[:12]}")
+    folder = store()
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / f"{sha}.osim"
+    fd, tmp = tempfile.mkstemp(prefix=f".{sha[:12]}.", suffix=".partial", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(content)
+        os.replace(tmp, target)  # content-addressed: concurrent writers write the same bytes
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return target
+
+
+def resolve(value: str, option: str = "--model") -> Path:
+    """An option naming a model: a dataset model's short name (no-load, 2kg) or a .osim file."""
+    if value in DATASET_MODELS:
+        return data.path(DATASET_MODELS[value])
+    p = Path(value)
+    if p.is_dir():
+        raise PipelineError(f"option {option} {value}: is a folder, not an .osim file")
+    if not p.is_file():
+        raise PipelineError(f"option {option} {value}: no such file (an .osim file, or one of {', '.join(DATASET_MODELS)})")
+    return p
+
+
+def check_usable(path: Path, markers: Sequence[str] = (), coordinates: Sequence[str] | None = None) -> model.ModelInfo:
+    """The model's names, or a one-line error naming what the stages need and it lacks: the
+    generic model's coordinates (the kinematics, the robot's mapping and the maps are written in
+    them), the rotator-cuff elements (strain), the glenohumeral markers (the stability cone) and
+    the recording's own markers (IK)."""
+    info = model.info(path)
+    wanted = tuple(coordinates) if coordinates is not None else model.info(data.path(model.MODEL_NO_LOAD)).coordinates
+    lacks = [f"coordinate {c}" for c in wanted if c not in info.coordinates]
+    lacks += [f"rotator-cuff element {m}" for m in model.ROTATOR_CUFF if m not in info.muscles]
+    lacks += [f"marker {m}" for m in (*GH_MARKERS, *markers) if m not in info.markers]
+    if lacks:
+        more = f" (and {len(lacks) - 3} more)" if len(lacks) > 3 else ""
+        raise PipelineError(f"{path}: the stages cannot use this model: it has no {', '.join(lacks[:3])}{more}")
+    return info
+
+
+def check_for(recording, path: Path) -> model.ModelInfo:
+    """:func:`check_usable` for one recording: with the markers its IK needs."""
+    from .catalogue import MARKERS
+
+    return check_usable(path, recording.info(MARKERS.topic).names if MARKERS.topic in recording else ())
+
+
+def assign(recording, path: Path):
+    """Make ``path`` the recording's model; returns the new snapshot (the same one when it is its
+    model already). A dataset model is named by its path in the dataset; any other is attached.
+    The raw channels are copied byte for byte; every stage that uses the model becomes stale
+    (its digest is in the recording's metadata and in every model resource's key)."""
+    from .provenance import Provenance
+    from .recording import stage_writer
+
+    meta = dict(recording.recording_metadata)
+    sha = model.sha256_file(path)
+    check_for(recording, path)
+    if meta.get("model_sha256") == sha:
+        return recording
+    dataset_name = next((rel for rel in DATASET_MODELS.values() if model.sha256_file(data.path(rel)) == sha), None)
+    meta.update(model_file=dataset_name or ATTACHED, model_sha256=sha, model_name=Path(path).name)
+    records = {k: dict(v) for k, v in recording.metadata.items()}
+    records["recording"] = meta
+    prov = Provenance("model", "1", {"model_name": Path(path).name}, sha[:16], {"@model": sha}, {})
+    with stage_writer(recording, "model") as writer:
+        if dataset_name is None:
+            writer.attach(ATTACHMENT, MEDIA_TYPE, Path(path).read_bytes(), time.time_ns())
+        else:
+            writer.detach(ATTACHMENT)
+        new = writer.commit(prov, records)
+    materialise(new)
+    return new
