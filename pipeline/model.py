@@ -10,10 +10,11 @@ from __future__ import annotations
 import hashlib
 import os
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from .errors import PipelineError
 
@@ -258,3 +259,15 @@ def _sliders(path: str, digest: str) -> StrainModel:
     elements = [osim.Millard2012EquilibriumMuscle.safeDownCast(sm.getMuscles().get(n)) for n in ROTATOR_CUFF]
     coords = [sm.getCoordinateSet().get(f"lmt_{n}") for n in ROTATOR_CUFF]
     return StrainModel(sm, state, elements, coords)
+
+
+@contextmanager
+def released() -> Iterator[None]:
+    """Forget, on leaving, every model built in the block: a study's worker builds each
+    perturbed model for one task only, and would otherwise keep hundreds of them (``_opensim``,
+    the engine itself, stays)."""
+    try:
+        yield
+    finally:
+        for built in (_load, _info, _rmr_model, _strain_model, _sliders):
+            built.cache_clear()

@@ -18,8 +18,13 @@ from typing import Iterator
 BLAS_THREADS = "OPENBLAS_NUM_THREADS"
 
 
+_LIMIT: int | None = None  # set by :func:`limited`
+
+
 def cores() -> int:
-    """The cores this process may run on."""
+    """The cores this process may use: those it may run on, or fewer inside :func:`limited`."""
+    if _LIMIT is not None:
+        return _LIMIT
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -52,3 +57,16 @@ def single_threaded_blas() -> Iterator[None]:
             os.environ.pop(BLAS_THREADS, None)
         else:
             os.environ[BLAS_THREADS] = before
+
+
+@contextmanager
+def limited(n: int) -> Iterator[None]:
+    """Inside the block, :func:`cores` says ``n``: whatever sizes its helpers by the cores starts
+    that many (``n`` = 1: none). A study's worker is one core of a cluster that runs one task per
+    core, so its tasks must not start helpers of their own."""
+    global _LIMIT
+    before, _LIMIT = _LIMIT, n
+    try:
+        yield
+    finally:
+        _LIMIT = before

@@ -25,7 +25,6 @@ if TYPE_CHECKING:
 # The view's modules (Rerun, the scene, scipy through the tables) load when a view is written,
 # not at every command's start.
 
-ROW = "view (.rrd)"  # the view's row in `pipeline run`'s table
 
 
 def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[StageResult, ViewSummary]:
@@ -39,20 +38,17 @@ def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[St
 
 
 def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> list[StageResult]:
-    """The last step of `pipeline run`: the recording's Rerun view beside it, written again when
-    its provenance says it is stale (its code, its parameters or a channel it shows changed; a
-    stage in ``ran`` that changed a channel shows there). A recording with nothing to view
-    (no kinematics) gets no row."""
-    from ..views.sink import VIEW, default_rrd_path
+    """The last step of `pipeline run`: the recording's Rerun view beside it when stale
+    (:func:`pipeline.views.sink.refresh`; a stage in ``ran`` that changed a channel shows there).
+    A recording with nothing to view (no kinematics) gets no row."""
+    from ..views.sink import refresh
 
-    rec = Recording.open(path)
-    if VIEW.requires not in rec:
-        return []
-    out = default_rrd_path(path)
-    if not runner.sink_staleness(rec, VIEW, out):
-        return [StageResult(rec.path, ROW, "fresh", 0.0)]
-    result, _ = _write(rec, VIEW, out, progress)
-    return [dataclasses.replace(result, stage=ROW)]
+    task = progress.add_task(f"{path.stem} rerun view", total=None)
+    try:
+        result = refresh(path, lambda done, total: progress.update(task, completed=done, total=total))
+    finally:
+        progress.remove_task(task)
+    return [] if result is None else [result]
 
 
 def cmd_view(args: argparse.Namespace) -> int:

@@ -223,3 +223,26 @@ VIEW = Sink(
     requires=Q,
     description="the Rerun view (.rrd): the shoulder, the muscles and the strain maps on one timeline",
 )
+
+
+VIEW_ROW = "view (.rrd)"  # the view's row among a run's stage results
+
+
+def refresh(path: Path, progress=None):
+    """The last step of a run: the recording's Rerun view beside it, written again when its
+    provenance says it is stale (its code, its parameters or a channel it shows changed).
+    Returns the view's :class:`pipeline.runner.StageResult`, or None for a recording with
+    nothing to view (no kinematics). ``progress(done, total)``, when given, follows the writing."""
+    import dataclasses
+
+    from .. import runner
+    from ..recording import Recording
+
+    rec = Recording.open(path)
+    if VIEW.requires not in rec:
+        return None
+    out = default_rrd_path(path)
+    if not runner.sink_staleness(rec, VIEW, out):
+        return runner.StageResult(rec.path, VIEW_ROW, "fresh", 0.0)
+    result, _ = runner.run_sink(rec, VIEW, out, progress)
+    return dataclasses.replace(result, stage=VIEW_ROW)
