@@ -178,3 +178,37 @@ def plot_task(curves: TaskCurves, task: str, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_model_band(curves: list[TaskCurves], task: str, path) -> None:
+    """A model-uncertainty study's task figure: per muscle, the range across models of the
+    repetitions' mean activation (band) and its mean across models (line), EMG in grey
+    (``curves``: one per model, the same trials)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per_model = np.array([c.estimate.mean(axis=0) for c in curves])  # (models, points, muscles)
+    ref = curves[0]
+    fig, axes = plt.subplots(3, 4, figsize=(13, 8), sharex=True)
+    for j, (name, *_rest) in enumerate(TABLE_I):
+        ax = axes.flat[j]
+        ax.plot(ref.emg_grid, ref.emg.mean(axis=0)[:, j], color="0.55", lw=1.2, label="EMG")
+        ax.fill_between(ref.grid, per_model[:, :, j].min(axis=0), per_model[:, :, j].max(axis=0),
+                        color="tab:orange", alpha=0.35, lw=0, label=f"range of {len(curves)} models")
+        ax.plot(ref.grid, per_model[:, :, j].mean(axis=0), color="tab:orange", lw=1.4, label="mean of models")
+        ax.set_title(name, fontsize=10)
+        ax.set_ylim(bottom=0)
+        ax.axvline(100, color="0.7", lw=0.6, ls=":")
+    axes.flat[-1].axis("off")
+    axes.flat[0].legend(fontsize=8, loc="upper left")
+    for ax in axes[-1]:
+        ax.set_xlabel("movement (%)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("activation")
+    fig.suptitle(f"{task}: activations across {len(curves)} perturbed models (mean of three repetitions; EMG grey); "
+                 "Seth et al. 2019 data, CC BY 4.0")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -24,6 +24,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
                "pipeline.sources", "pipeline.live", "pipeline.views", "pipeline.cli"),
     "pipeline.live": ("pipeline.cli", "stages"),
     "pipeline.views": ("pipeline.cli", "pipeline.live", "stages"),
+    "pipeline.study": ("pipeline.cli", "pipeline.live"),
     "pipeline.recording": ("pipeline.runner", "pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli",
                            "stages"),
     "pipeline.mcap_io": ("pipeline.recording", "pipeline.runner", "pipeline.kernels", "pipeline.live",

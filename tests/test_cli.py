@@ -12,7 +12,7 @@ from conftest import assert_one_line_error, make_signal_recording, run_cli
 
 
 COMMANDS = ["run", "validate", "bench", "ingest", "report", "calibrate", "simulate", "live", "recover", "info",
-            "export", "view", "maps", "model", "stages", "data"]
+            "export", "view", "maps", "model", "study", "stages", "data"]
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

@@ -15,13 +15,13 @@ import argparse
 from typing import Callable, Sequence
 
 from .. import __version__
-from . import bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, validate, view
+from . import bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, study, validate, view
 from .common import Parser, Subparsers, dispatch
 
 # In `pipeline --help`'s order.
 REGISTER: tuple[Callable[[Subparsers], None], ...] = (
     run.register, validate.register, bench.register, ingest.register, report.register, calibrate.register,
-    simulate.register, live.register, info.register, view.register, maps.register, model.register, run.register_stages,
+    simulate.register, live.register, info.register, view.register, maps.register, model.register, study.register, run.register_stages,
     data.register,
 )
 

@@ -156,6 +156,29 @@ def cmd_bench_session(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_study(args: argparse.Namespace) -> int:
+    from .. import processes
+    from ..bench.study import study
+    from .study import settings_of
+
+    workers = args.workers or processes.cores()
+    if workers < 2:
+        raise PipelineError(f"option --workers {workers}: the parallel run needs at least 2 (the other run has 1)")
+    report = study(settings_of(args), workers, keep=Path(args.keep) if args.keep else None,
+                   progress=lambda text: err.print(text, markup=False))
+    if args.json:
+        print_json(report)
+        return 0 if report["tables_identical"] else 1
+    one = report["one_worker"]
+    out.print(f"study: {report['settings']['models']} models x {len(report['settings']['trials'])} trials, "
+              f"{report['tasks']} tasks, {report['frames']} frames solved")
+    out.print(f"  1 worker:   {one['wall_s']:8.1f} s  {one['frames_per_s']:7.1f} frames/s")
+    out.print(f"  {report['workers']} workers:  {report['wall_s']:8.1f} s  {report['frames_per_s']:7.1f} frames/s  "
+              f"speed-up {report['speedup_vs_one_worker']:.2f}x")
+    out.print("  tables identical" if report["tables_identical"] else "  TABLES DIFFER between the two runs")
+    return 0 if report["tables_identical"] else 1
+
+
 def register(sub: Subparsers) -> None:
     b_sub = group(sub, "bench", "benchmarks: ours against the baseline in the same run", "what")
 
@@ -206,3 +229,16 @@ def register(sub: Subparsers) -> None:
     bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_session)
+
+    bt = b_sub.add_parser("study", help="the model-uncertainty study on one local worker and on several: speed-up, "
+                                        "identical tables")
+    bt.add_argument("--models", type=int, default=2, metavar="M", help="models to keep (default 2)")
+    bt.add_argument("--trials", nargs="+", default=["ABD01", "FLX01"], metavar="TRIAL", help="default ABD01 FLX01; all for every trial")
+    bt.add_argument("--seed", type=int, default=0, metavar="S")
+    bt.add_argument("--max-radius", type=float, default=0.01, metavar="M")
+    bt.add_argument("--max-rmse", type=float, default=0.01, metavar="M")
+    bt.add_argument("--gh", choices=("on", "off"), default="on")
+    bt.add_argument("--workers", type=int, metavar="N", help="the parallel run's local workers (default: one per core)")
+    bt.add_argument("--keep", metavar="DIR", help="keep both study folders here")
+    bt.add_argument("--json", action="store_true")
+    bt.set_defaults(func=cmd_bench_study)

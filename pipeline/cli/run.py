@@ -54,6 +54,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not planned:
         err.print(f"no stages registered yet: {len(paths)} recording(s) left as they are")
         return 0
+    if args.scheduler is not None:
+        print_results(run_on_cluster(paths, planned, args))
+        return 0
     results: list[StageResult] = []
     with progress_display() as progress:
         overall = progress.add_task("recordings", total=len(paths))
@@ -74,6 +77,33 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress.advance(overall)
     print_results(results)
     return 0
+
+
+def run_on_cluster(paths: Sequence[Path], planned: Sequence, args: argparse.Namespace) -> list[StageResult]:
+    """``--scheduler``: one Dask task per recording (:mod:`pipeline.study.execute`); a recording
+    whose task failed twice is an error naming it, after the others are done."""
+    from ..study import execute, tasks
+    from .study import study_progress
+
+    execute.check_scheduler(args.scheduler)
+    results: list[StageResult] = []
+    failed: list[tuple[Path, str]] = []
+    with execute.connect(args.scheduler, args.workers) as client, study_progress("recordings") as progress:
+        queue = execute.Tasks(client, progress)
+        for i, path in enumerate(paths):
+            queue.submit(tasks.run_recording, tasks.RunTask(str(path.resolve()), tuple(planned), args.force, args.window_s,
+                                                            not args.no_view), key=f"run-{i}-{path.stem}", tag=path)
+        for path, outcome in queue:
+            if outcome.failed:
+                failed.append((path, outcome.error))
+            else:
+                results += outcome.value
+    if failed:
+        print_results(results)
+        path, error = failed[0]
+        raise PipelineError(f"{path}: {error.removeprefix('PipelineError: ')}" +
+                            (f" (and {len(failed) - 1} more recordings failed)" if len(failed) > 1 else ""))
+    return results
 
 
 def assign_model(paths: Sequence[Path], option: str) -> None:
@@ -142,6 +172,10 @@ def register(sub: Subparsers) -> None:
     r.add_argument("--window-s", type=float, metavar="S",
                    help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
                         "their own (60, 60, 30 s): memory is bounded by a window, the results do not depend on it")
+    r.add_argument("--scheduler", metavar="local|tcp://HOST:PORT",
+                   help="run the recordings as tasks on a Dask cluster, one per recording (local: a LocalCluster "
+                        "on this machine); without it they run here, one after another")
+    r.add_argument("--workers", type=int, metavar="N", help="with --scheduler local: worker processes (default: one per core)")
     r.set_defaults(func=cmd_run)
 
 
