@@ -36,6 +36,7 @@ def study(settings, workers: int, keep: Path | None = None, progress: Callable[[
     return {
         "tasks": many["tasks"],
         "frames": many["frames"],
+        "frames_screened": many["frames_screened"],
         "workers": many["workers"],
         "wall_s": many["wall_s"],
         "frames_per_s": round(many["frames"] / many["wall_s"], 2),

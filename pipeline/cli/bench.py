@@ -171,7 +171,7 @@ def cmd_bench_study(args: argparse.Namespace) -> int:
         return 0 if report["tables_identical"] else 1
     one = report["one_worker"]
     out.print(f"study: {report['settings']['models']} models x {len(report['settings']['trials'])} trials, "
-              f"{report['tasks']} tasks, {report['frames']} frames solved")
+              f"{report['tasks']} tasks, {report['frames_screened']} frames screened, {report['frames']} solved")
     out.print(f"  1 worker:   {one['wall_s']:8.1f} s  {one['frames_per_s']:7.1f} frames/s")
     out.print(f"  {report['workers']} workers:  {report['wall_s']:8.1f} s  {report['frames_per_s']:7.1f} frames/s  "
               f"speed-up {report['speedup_vs_one_worker']:.2f}x")

@@ -74,8 +74,8 @@ def print_report(report: dict) -> None:
     s = report["settings"]
     out.print(f"{report['models_accepted']} models kept of {report['draws']} drawn ({report['models_rejected']} rejected: "
               f"mean marker RMS > {s['max_rmse_m'] * 1e3:g} mm), {len(s['trials'])} trials, GH constraint "
-              f"{'on' if s['gh_constraint'] else 'off'}: {report['tasks']} tasks, {report['frames']} frames solved "
-              f"in {report['wall_s']:.1f} s on {report['workers']} workers")
+              f"{'on' if s['gh_constraint'] else 'off'}: {report['tasks']} tasks, {report['frames_screened']} frames screened, "
+              f"{report['frames']} solved in {report['wall_s']:.1f} s on {report['workers']} workers")
     if report["sd_of_mean_activation"]:
         table = Table("muscle", "SD across models of the mean activation", box=None,
                       title="largest model uncertainty", title_justify="left")

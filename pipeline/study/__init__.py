@@ -79,7 +79,8 @@ def perturb(settings: Settings, out: Path, client, overwrite: bool = False,
         "figures": [str(p) for p in figure_paths],
         "failed": result.failures,
         "tasks": result.task_count,
-        "frames": int(sum(len(s.time_s) for s in result.solved.values())),
+        "frames": int(sum(len(s.time_s) for s in result.solved.values())),  # solved (IK and RMR)
+        "frames_screened": result.draws.frames,  # IK of every draw on every trial
         "unsolved_frames": int(sum(s.unsolved_frames for s in result.solved.values())),
         "workers": result.workers,
         "wall_s": round(result.wall_s, 3),

@@ -61,6 +61,7 @@ class Draws:
 
     settings: Settings
     rms: dict[int, dict[str, float]] = field(default_factory=dict)
+    frames: int = 0  # frames screened (IK)
     failed: set[int] = field(default_factory=set)
     started: int = 0  # draws 0 .. started-1 have been started
 
@@ -144,6 +145,7 @@ def run(settings: Settings, out: Path, bases: dict[str, Path], load_kg: dict[str
                 draws.failed.add(d)
             else:
                 draws.rms.setdefault(d, {})[trial] = outcome.value.marker_rms_m
+                draws.frames += outcome.value.frames
             if d in announced or not draws.decided(d):
                 pass
             elif draws.passed(d):
