@@ -16,7 +16,6 @@ gets every task back as done or failed.
 from __future__ import annotations
 
 import logging
-import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
@@ -139,15 +138,3 @@ def _one_line(exc: BaseException | None) -> str:
         return "cancelled"
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
-
-
-class Eta:
-    """Time left from the mean time per finished task so far (tasks are of similar size)."""
-
-    def __init__(self) -> None:
-        self.start = time.perf_counter()
-
-    def left_s(self, finished: int, total: int) -> float | None:
-        if not finished:
-            return None
-        return (time.perf_counter() - self.start) / finished * (total - finished)
