@@ -158,3 +158,35 @@ def test_a_smaller_and_a_larger_patient_solve_a_session_with_their_own_strains_a
             a, b = results[name][topic], results["generic"][topic]
             assert np.array_equal(np.isnan(a), np.isnan(b)) or topic == catalogue.MAP_STRAIN.topic
             assert not np.allclose(a, b, atol=1e-3, equal_nan=True), (name, topic)
+
+
+def test_a_model_named_in_the_session_settings_is_the_ingested_recordings_model(tmp_path):
+    bag = tmp_path / "abd.mcap"
+    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3",
+                     "--out", str(bag))
+    assert result.returncode == 0, result.stderr
+    (tmp_path / "models").mkdir()
+    _scale(tmp_path / "models" / "patient.osim", "--mass", "50")
+    config = tmp_path / "session.toml"
+    config.write_text('model = "models/patient.osim"\n')  # relative to the session file's folder
+    result = run_cli("ingest", "ros2", str(bag), "--config", str(config), "--out", str(tmp_path / "rec"))
+    assert result.returncode == 0, result.stderr
+    rec = Recording.open(tmp_path / "rec" / "abd.mcap")
+    meta = rec.recording_metadata
+    assert meta["model_file"] == model_input.ATTACHED and meta["model_name"] == "patient.osim"
+    assert meta["model_sha256"] == model.sha256_file(tmp_path / "models" / "patient.osim")
+    assert rec.attachment(model_input.ATTACHMENT).data == (tmp_path / "models" / "patient.osim").read_bytes()
+    assert rec.provenance("model").inputs["@model"] == meta["model_sha256"]
+    # A model the stages cannot use, or none at the path: one line, and no recording written.
+    bad = tmp_path / "models" / "bad.osim"
+    bad.write_text(data.path(GENERIC).read_text().replace('name="TeresMinor"', 'name="TeresMinor_renamed"'))
+    for text, fragments in (('model = "models/bad.osim"\n', ("bad.osim", "rotator-cuff element TeresMinor")),
+                            ('model = "nowhere.osim"\n', (str(config), "'model'", "no such file"))):
+        config.write_text(text)
+        result = run_cli("ingest", "ros2", str(bag), "--config", str(config), "--out", str(tmp_path / "other"))
+        assert_one_line_error(result, *fragments)
+        assert not (tmp_path / "other").exists() or not any((tmp_path / "other").iterdir())
+    # Live mode cannot keep the model in its recording, so it says so instead of ignoring it.
+    config.write_text('model = "models/patient.osim"\n')
+    result = run_cli("live", "--source", f"replay:{bag}", "--config", str(config), "--viewer", "none", "--duration", "1")
+    assert_one_line_error(result, "session setting 'model'", "live mode")

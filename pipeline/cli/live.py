@@ -54,6 +54,12 @@ def cmd_live(args: argparse.Namespace) -> int:
     if record is not None and record.exists():
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
 
+    session = session_config(args.config)
+    if session is not None and session.model:
+        # A live recording is a journal, which cannot carry the model as a recording does (an
+        # attachment); a recording must name a model it can be solved with again.
+        raise PipelineError(f"{args.config}: session setting 'model': live mode solves with the dataset's model for "
+                            f"'load'; a patient's model goes in afterwards (ingest ros2 --config, or pipeline run --model)")
     with progress_display() as progress:
         task = progress.add_task("live", total=None)
 
@@ -66,7 +72,7 @@ def cmd_live(args: argparse.Namespace) -> int:
         def on_event(text: str) -> None:
             progress.console.print(text, markup=False)
 
-        summary = run_live(args.source, session=session_config(args.config), record=record, viewer=args.viewer,
+        summary = run_live(args.source, session=session, record=record, viewer=args.viewer,
                            rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
                            on_status=on_status, on_event=on_event)
     report = summary.as_dict()

@@ -47,6 +47,10 @@ class Session:
     # and joint limits this way; a brace on the lateral side is not (measured, see the tests).
     humerus_in_flange: tuple[tuple[float, float, float], ...] = ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0))
     load: str = "no-load"  # which model: "no-load" or "2kg"
+    # The patient's own model (an .osim file, e.g. from `pipeline model scale`; in a session file,
+    # relative to the file's folder): ingest makes it the recording's model instead of the
+    # dataset's one for ``load``. Empty: the dataset's.
+    model: str = ""
     robot: str = "iiwa7"  # the arm: iiwa7 (R800), iiwa14 (R820), med7 (R800) or med14 (R820)
     # The stack's robot_name: the topics' namespace and the joint names' prefix (lbr_A1 ...).
     robot_name: str = "lbr"
@@ -176,7 +180,13 @@ class Session:
             raise PipelineError(f"{path}: session config not found") from None
         except tomllib.TOMLDecodeError as exc:
             raise PipelineError(f"{path}: not valid TOML ({exc})") from None
-        return cls.from_dict(doc, str(path))
+        session = cls.from_dict(doc, str(path))
+        if session.model:
+            file = (path.parent / session.model).resolve()  # an absolute path stays as it is
+            if not file.is_file():
+                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: no such file ({file})")
+            object.__setattr__(session, "model", str(file))
+        return session
 
     # --- robot <-> shoulder -------------------------------------------------------------
 

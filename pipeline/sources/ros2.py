@@ -42,10 +42,10 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
-from .. import data, model
+from .. import data, model, model_input
 from ..channel import Channel
 from ..errors import PipelineError
-from ..recording import Provenance, create
+from ..recording import Provenance, Recording, create
 from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 from ..robot.lbr import JOINTS
 from ..robot.session import Session
@@ -192,9 +192,13 @@ def recording_name(bag: str | Path) -> str:
 
 def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None, overwrite: bool = False) -> Path:
     bag = Path(bag)
+    if session is not None and session.model:  # checked before anything is written
+        model_input.check_usable(Path(session.model))
     channels, meta, prov = read_session(bag, session)
     out = Path(out_dir) / f"{recording_name(bag)}.mcap"
     create(out, channels, meta, prov, overwrite=overwrite)
+    if session is not None and session.model:
+        model_input.assign(Recording.open(out), Path(session.model))  # nothing when it is the model already
     return out
 
 
