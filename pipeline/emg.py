@@ -23,6 +23,7 @@ published numbers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -149,8 +150,8 @@ def task_mae(curves: TaskCurves) -> np.ndarray:
     return np.abs(est - emg_on_grid).mean(axis=0)
 
 
-def plot_task(curves: TaskCurves, task: str, path) -> None:
-    """Mean +- SD of the three repetitions per muscle, EMG in grey (the thesis' Fig. 6)."""
+def _muscle_figure(draw: Callable[[Any, int], None], title: str, path) -> None:
+    """One panel per Table I muscle (``draw(ax, j)`` fills panel j), on the movement's % grid."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -159,56 +160,47 @@ def plot_task(curves: TaskCurves, task: str, path) -> None:
     fig, axes = plt.subplots(3, 4, figsize=(13, 8), sharex=True)
     for j, (name, *_rest) in enumerate(TABLE_I):
         ax = axes.flat[j]
+        draw(ax, j)
+        ax.set_title(name, fontsize=10)
+        ax.set_ylim(bottom=0)
+        ax.axvline(100, color="0.7", lw=0.6, ls=":")
+    axes.flat[-1].axis("off")
+    axes.flat[0].legend(fontsize=8, loc="upper left")
+    for ax in axes[-1]:
+        ax.set_xlabel("movement (%)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("activation")
+    fig.suptitle(f"{title}; Seth et al. 2019 data, CC BY 4.0")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_task(curves: TaskCurves, task: str, path) -> None:
+    """Mean +- SD of the three repetitions per muscle, EMG in grey (the thesis' Fig. 6)."""
+    def draw(ax, j: int) -> None:
         e_mean, e_sd = curves.emg.mean(axis=0)[:, j], curves.emg.std(axis=0)[:, j]
         ax.fill_between(curves.emg_grid, e_mean - e_sd, e_mean + e_sd, color="0.85", lw=0)
         ax.plot(curves.emg_grid, e_mean, color="0.45", lw=1.2, label="EMG")
         m, sd = curves.estimate.mean(axis=0)[:, j], curves.estimate.std(axis=0)[:, j]
         ax.fill_between(curves.grid, m - sd, m + sd, color="tab:blue", alpha=0.25, lw=0)
         ax.plot(curves.grid, m, color="tab:blue", lw=1.5, label="RMR (ours)")
-        ax.set_title(name, fontsize=10)
-        ax.set_ylim(bottom=0)
-        ax.axvline(100, color="0.7", lw=0.6, ls=":")
-    axes.flat[-1].axis("off")
-    axes.flat[0].legend(fontsize=8, loc="upper left")
-    for ax in axes[-1]:
-        ax.set_xlabel("movement (%)")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("activation")
-    fig.suptitle(f"{task}: mean +- SD of three repetitions (EMG grey); Seth et al. 2019 data, CC BY 4.0")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+
+    _muscle_figure(draw, f"{task}: mean +- SD of three repetitions (EMG grey)", path)
 
 
 def plot_model_band(curves: list[TaskCurves], task: str, path) -> None:
     """A model-uncertainty study's task figure: per muscle, the range across models of the
     repetitions' mean activation (band) and its mean across models (line), EMG in grey
     (``curves``: one per model, the same trials)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     per_model = np.array([c.estimate.mean(axis=0) for c in curves])  # (models, points, muscles)
     ref = curves[0]
-    fig, axes = plt.subplots(3, 4, figsize=(13, 8), sharex=True)
-    for j, (name, *_rest) in enumerate(TABLE_I):
-        ax = axes.flat[j]
+
+    def draw(ax, j: int) -> None:
         ax.plot(ref.emg_grid, ref.emg.mean(axis=0)[:, j], color="0.55", lw=1.2, label="EMG")
         ax.fill_between(ref.grid, per_model[:, :, j].min(axis=0), per_model[:, :, j].max(axis=0),
                         color="tab:orange", alpha=0.35, lw=0, label=f"range of {len(curves)} models")
         ax.plot(ref.grid, per_model[:, :, j].mean(axis=0), color="tab:orange", lw=1.4, label="mean of models")
-        ax.set_title(name, fontsize=10)
-        ax.set_ylim(bottom=0)
-        ax.axvline(100, color="0.7", lw=0.6, ls=":")
-    axes.flat[-1].axis("off")
-    axes.flat[0].legend(fontsize=8, loc="upper left")
-    for ax in axes[-1]:
-        ax.set_xlabel("movement (%)")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("activation")
-    fig.suptitle(f"{task}: activations across {len(curves)} perturbed models (mean of three repetitions; EMG grey); "
-                 "Seth et al. 2019 data, CC BY 4.0")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+
+    _muscle_figure(draw, f"{task}: activations across {len(curves)} perturbed models (mean of three repetitions; "
+                         "EMG grey)", path)

@@ -71,7 +71,7 @@ def bag_files(bag: Path) -> list[Path]:
 
 
 def _files_from_metadata(bag: Path, meta_path: Path) -> list[Path]:
-    import yaml  # type: ignore[import-untyped]  # PyYAML ships no stubs (types-PyYAML is not installed)
+    import yaml  # type: ignore[import-untyped, unused-ignore]  # PyYAML ships no stubs (types-PyYAML is not installed)
 
     try:
         doc = yaml.safe_load(meta_path.read_text())
