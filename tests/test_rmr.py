@@ -324,3 +324,20 @@ def test_upward_elbow_force_unloads_the_deltoid_and_loads_pectoralis(reference_k
     deltoid_sum, pectoralis_sum = np.array(levels).T
     assert (np.diff(deltoid_sum) < 0).all() and deltoid_sum[-1] < 0.1 * deltoid_sum[0]
     assert (np.diff(pectoralis_sum) >= 0).all() and pectoralis_sum[-1] > 0.2
+
+
+def test_a_frame_whose_dynamics_are_not_finite_is_unsolved_and_the_next_one_is_solved(reference_kinematics):
+    # A perturbed model's IK once reached a pose where one actuator's column of the acceleration
+    # matrix was NaN (draw 22 of the seed-1 study, ABD03 at 4.9 s): that frame is "failed", not
+    # the whole trial's solve.
+    rec = reference_kinematics["ABD01"]
+    q, qd, qdd = _frames(rec)
+    loop = _loop(rec)
+    mats = [loop.matrices(0.01 * k, q[k], qd[k]) for k in range(3)]
+    udot0, A_acc, F0, A_f, d = mats[1]
+    A_acc = A_acc.copy()
+    A_acc[:, 5] = np.nan
+    mats[1] = type(mats[1])(udot0, A_acc, F0, A_f, d)  # a FrameMatrices (named tuple)
+    results = [loop.frame(0.01 * k, q[k], qd[k], qdd[k], np.zeros(33), np.ones(33), None, mats[k]) for k in range(3)]
+    assert [r[1].status for r in results] == [rmr.SOLVED, rmr.FAILED, rmr.SOLVED]
+    assert np.isnan(results[1][0]).all() and np.isfinite(results[2][0]).all()

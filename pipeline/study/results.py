@@ -135,12 +135,16 @@ def figures(table: "pd.DataFrame", bases: dict[str, Path], folder: Path) -> list
             phases.append(tuple(float(meta[k]) for k in ("phase_start_s", "phase_peak_s", "phase_end_s")))
         curves = []
         for _, rows in table[table["trial"].isin(trials)].groupby("model", observed=True):
+            if rows["trial"].nunique() < len(trials):  # a failed task: the model is left out of this figure
+                continue
             reps = []
             for trial, raw, ph in zip(sorted(trials), reps_emg, phases):
                 wide = rows[rows["trial"] == trial].pivot(index="time", columns="muscle", values="activation")
                 wide.columns = wide.columns.astype(str)
                 reps.append({"activation": wide.reset_index(), "emg": raw, "phases": ph})
             curves.append(emg.task_curves(reps))
+        if not curves:
+            continue
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"{task}.png"
         emg.plot_model_band(curves, task, path)

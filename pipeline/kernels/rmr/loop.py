@@ -42,7 +42,7 @@ import numpy as np
 from pipeline.errors import PipelineError
 
 from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
-from .solvers import SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver
+from .solvers import FAILED, SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver
 from .workers import MatrixWorkers, default_workers
 
 FREE_RESERVES = ("ground_thorax_rot_x", "ground_thorax_rot_y", "ground_thorax_rot_z",
@@ -193,6 +193,13 @@ class RmrFrameLoop:
         rows = self.rows
         A_r = A_acc[rows]
         t_r = qdd[rows] - udot0[rows]
+        if not (np.isfinite(A_r).all() and np.isfinite(t_r).all() and np.isfinite(A_f).all() and np.isfinite(F0).all()):
+            # The model gave no dynamics at this pose (a muscle path with no length, seen on a
+            # perturbed model's IK): the frame has no solution, which its status says; the
+            # frames after it are bounded by the last solved one, as after any unsolved frame.
+            nan = np.full(fd.n_coords, np.nan)
+            return (np.full(fd.n_x, np.nan), FrameResult(np.full(fd.n_x, np.nan), FAILED, 0, 0.0), nan, nan,
+                    np.full(3, np.nan), d_unit, 0)
         U, S, _ = np.linalg.svd(A_r, full_matrices=False)
         rank = int(np.sum(S > p.rank_tol * S[0]))
         U_r = U[:, :rank]
