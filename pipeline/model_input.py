@@ -17,13 +17,11 @@ project's model store (``<cache>/models/<sha256>.osim``) before a stage needs it
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from . import data, model
+from . import atomic, data, model
 from .errors import PipelineError
 
 ATTACHMENT = "model.osim"
@@ -69,17 +67,9 @@ def materialise(recording) -> None:
 def _write_store(content: bytes, sha: str, what: str) -> Path:
     if hashlib.sha256(content).hexdigest() != sha:
         raise PipelineError(f"{what}: digest differs from the recording's model_sha256 {sha[:12]}")
-    folder = store()
-    folder.mkdir(parents=True, exist_ok=True)
-    target = folder / f"{sha}.osim"
-    fd, tmp = tempfile.mkstemp(prefix=f".{sha[:12]}.", suffix=".partial", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(content)
-        os.replace(tmp, target)  # content-addressed: concurrent writers write the same bytes
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    target = store() / f"{sha}.osim"
+    with atomic.replacing(target) as tmp:  # content-addressed: concurrent writers write the same bytes
+        tmp.write_bytes(content)
     return target
 
 

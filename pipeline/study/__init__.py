@@ -62,10 +62,7 @@ def perturb(settings: Settings, out: Path, client, overwrite: bool = False,
     _prepare_folder(out, settings, overwrite)
     bases = {t: seth2019.ingest(t, out / "base")[0] for t in settings.trials}
     result = driver.run(settings, out, bases, driver.trial_loads(settings.trials), client, on_progress, on_draw)
-    paths = results.write(result, out)
-    import pandas as pd
-
-    table = pd.read_parquet(paths["table"])
+    paths, table = results.write(result, out)
     figure_paths = results.figures(table, bases, out / "figures") if figures and len(table) else []
     sd = results.sd_of_mean_activation(table) if result.settings.models > 1 and len(table) else None
     report = {

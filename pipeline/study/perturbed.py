@@ -15,15 +15,13 @@ is reproducible from its seed whatever the number of workers.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .. import model, model_input
+from .. import atomic, model, model_input
 from ..errors import PipelineError
 
 UNPERTURBED = model_input.GH_MARKERS
@@ -69,15 +67,8 @@ def write(generic: Path, out: Path, markers: Sequence[str], shift: np.ndarray) -
         loc = m.get_location()
         m.set_location(osim.Vec3(loc.get(0) + float(d[0]), loc.get(1) + float(d[1]), loc.get(2) + float(d[2])))
     mdl.finalizeConnections()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
-    os.close(fd)
-    try:
-        mdl.printToXML(tmp)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic.replacing(out) as tmp:
+        mdl.printToXML(str(tmp))
     return out
 
 

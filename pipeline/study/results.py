@@ -16,12 +16,12 @@
 from __future__ import annotations
 
 import csv
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from .. import atomic
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -75,18 +75,12 @@ def summary(table: "pd.DataFrame") -> "pd.DataFrame":
 
 
 def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic.replacing(path) as tmp:
+        write(str(tmp))
 
 
-def write(result: "Result", out: Path) -> dict[str, Path]:
-    """Write the tables into ``out``; returns their paths by name."""
+def write(result: "Result", out: Path) -> tuple[dict[str, Path], "pd.DataFrame"]:
+    """Write the tables into ``out``; returns their paths by name and the activation table."""
     table = activations(result)
     summ = summary(table)
     paths = {"table": out / TABLE, "summary": out / SUMMARY, "draws": out / DRAWS}
@@ -104,7 +98,7 @@ def write(result: "Result", out: Path) -> dict[str, Path]:
                 w.writerow([d, f"{rms:.6g}", d in kept, kept.get(d, ""), d in result.draws.failed])
 
     _atomic(paths["draws"], draws_csv)
-    return paths
+    return paths, table
 
 
 def sd_of_mean_activation(table: "pd.DataFrame") -> "pd.Series":
@@ -116,7 +110,7 @@ def sd_of_mean_activation(table: "pd.DataFrame") -> "pd.Series":
 
 def figures(table: "pd.DataFrame", bases: dict[str, Path], folder: Path) -> list[Path]:
     """One figure per task with all three repetitions in the table (see the module's docstring)."""
-    from .. import catalogue, emg
+    from .. import atomic, catalogue, emg
     from ..recording import Recording
     from ..sources import seth2019
 

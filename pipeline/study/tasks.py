@@ -17,15 +17,13 @@ filesystem every worker shares.
 
 from __future__ import annotations
 
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .. import catalogue, model, model_input, processes, runner
+from .. import atomic, catalogue, model, model_input, processes, runner
 from ..recording import Recording
 
 
@@ -70,15 +68,8 @@ def _prepare(task: Task) -> Path:
     """The task's recording, made on first use: the base recording's bytes, then the model."""
     path = Path(task.recording)
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-        os.close(fd)
-        try:
+        with atomic.replacing(path) as tmp:
             shutil.copyfile(task.base, tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
     rec = Recording.open(path)
     model_input.assign(rec, Path(task.model_file))  # no-op when it is the recording's model already
     return path
