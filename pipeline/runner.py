@@ -10,12 +10,15 @@ reproduces the same channels leaves its downstream fresh (early cut-off).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -23,7 +26,7 @@ from . import model_input, provenance
 from . import resources as stage_resources
 from .channel import Channel
 from .errors import PipelineError
-from .recording import Provenance, Recording, stage_writer
+from .recording import Provenance, Recording, locked, stage_writer
 from .stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
 
 ALL = "all"
@@ -289,24 +292,79 @@ def evaluate(channels: Mapping[str, Channel], meta: Mapping[str, str], stages: S
 def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
         progress: ProgressFactory | None = None, window_s: float | None = None) -> list[StageResult]:
     """Bring the given (already planned, ordered) stages up to date on one recording
-    (``window_s``: the windowed stages' window length instead of their own)."""
+    (``window_s``: the windowed stages' window length instead of their own).
+
+    All or nothing: each stage commits its channels as it finishes (so a killed run leaves the
+    last committed recording, complete), but when a later stage fails the recording is put back
+    as it was before the run and the error says so. A run that cannot succeed (a stage needing a
+    channel that neither the recording nor an earlier stage provides) fails before any stage
+    runs."""
     rec = Recording.open(recording)
     model_input.materialise(rec)  # an attached model into the store, where the resources find it
-    results = []
+    preflight(rec, stages)
+    results: list[StageResult] = []
     decoded = DECODED
-    for stage in stages:
-        if stage.applies_when and not any(t in rec for t in stage.applies_when):
-            results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
-            continue
-        reason = "forced" if force else staleness(rec, stage)
-        if not reason:
-            results.append(StageResult(rec.path, stage.name, "fresh", 0.0))
-            continue
-        t0 = time.perf_counter()
-        warnings: list[str] = []
-        rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
-        results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
+    with _before_run(rec.path) as committed:
+        for stage in stages:
+            if stage.applies_when and not any(t in rec for t in stage.applies_when):
+                results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
+                continue
+            reason = "forced" if force else staleness(rec, stage)
+            if not reason:
+                results.append(StageResult(rec.path, stage.name, "fresh", 0.0))
+                continue
+            t0 = time.perf_counter()
+            warnings: list[str] = []
+            rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
+            committed.append(stage.name)
+            results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
+
+
+def preflight(rec: Recording, stages: Sequence[Stage]) -> None:
+    """Refuse a run that must fail on a missing channel, before any stage spends time or
+    commits: each stage that applies needs its channels from the recording or the stages
+    before it (and its own check passes on them)."""
+    topics = set(rec.topics)
+    for stage in stages:
+        if stage.applies_when and not any(t in topics for t in stage.applies_when):
+            continue
+        missing = [t for t in stage.reads if t not in topics]
+        if missing:
+            raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks "
+                                "and no stage of this run writes")
+        if stage.check is not None:
+            try:
+                stage.check(topics, stage.params)
+            except PipelineError as exc:
+                raise PipelineError(f"{rec.path}: {exc}") from None
+        topics |= set(stage.writes)
+
+
+@contextlib.contextmanager
+def _before_run(path: Path) -> Iterator[list[str]]:
+    """Keep the recording as it is (a hard link to its bytes: stage commits replace the file,
+    never write into it) until the block ends; when it raises after a stage committed, put
+    that recording back. Yields the list the block adds committed stages' names to."""
+    keep = path.with_name(f".{path.name}.before-run")
+    keep.unlink(missing_ok=True)  # a killed run's; the recording itself is complete either way
+    try:
+        os.link(path, keep)
+    except OSError:  # a filesystem without hard links
+        shutil.copyfile(path, keep)
+    committed: list[str] = []
+    try:
+        yield committed
+    except BaseException as exc:
+        if committed:
+            with locked(path):
+                os.replace(keep, path)
+            if isinstance(exc, PipelineError):
+                raise PipelineError(f"{exc} (the recording is as it was before this run: its commits of "
+                                    f"{', '.join(committed)} were undone)") from None
+        raise
+    finally:
+        keep.unlink(missing_ok=True)
 
 
 def sink_staleness(rec: Recording, sink: Sink, out: Path) -> str:

@@ -172,3 +172,33 @@ def test_a_resource_of_a_recording_without_a_model_says_so():
         resources.key("strain_tables", {})
     with pytest.raises(PipelineError, match=r"unknown resource 'nope' \(known: model, rmr_model, strain_model, strain_sliders, strain_tables\)"):
         resources.key("nope", {"model_file": "x"})
+
+
+def _fails(ctx, p: OffsetParams):
+    raise PipelineError("stage offset: the offset is not allowed today")
+
+
+def test_a_run_that_fails_at_a_later_stage_leaves_the_recording_as_it_was(tmp_path):
+    path = tmp_path / "r.mcap"
+    make_signal_recording(path)
+    before = path.read_bytes()
+    failing = Stage("offset", reads=("/test/scaled",), writes=("/test/offset",), params=OffsetParams(), run=_fails)
+    with pytest.raises(PipelineError, match=r"not allowed today \(the recording is as it was before this run: "
+                                            r"its commits of scale were undone\)"):
+        runner.run(path, runner.order([SCALE, failing]))
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != ".r.mcap.lock") == ["r.mcap"]
+    # The same run without the failing stage commits as before.
+    assert _statuses(runner.run(path, [SCALE])) == {"scale": "ran"}
+    assert "/test/scaled" in Recording.open(path)
+
+
+def test_a_run_that_cannot_succeed_fails_before_any_stage_runs(tmp_path):
+    path = tmp_path / "r.mcap"
+    make_signal_recording(path)
+    before = path.read_bytes()
+    lonely = Stage("offset", reads=("/test/nowhere",), writes=("/test/offset",), params=OffsetParams(), run=offset)
+    with pytest.raises(PipelineError, match="stage offset needs channel /test/nowhere, which the recording lacks "
+                                            "and no stage of this run writes"):
+        runner.run(path, runner.order([SCALE, lonely]))
+    assert path.read_bytes() == before
