@@ -187,7 +187,7 @@ def test_a_run_that_fails_at_a_later_stage_leaves_the_recording_as_it_was(tmp_pa
                                             r"its commits of scale were undone\)"):
         runner.run(path, runner.order([SCALE, failing]))
     assert path.read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir() if p.name != ".r.mcap.lock") == ["r.mcap"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]  # no lock, no copy left
     # The same run without the failing stage commits as before.
     assert _statuses(runner.run(path, [SCALE])) == {"scale": "ran"}
     assert "/test/scaled" in Recording.open(path)
@@ -202,3 +202,29 @@ def test_a_run_that_cannot_succeed_fails_before_any_stage_runs(tmp_path):
                                             "and no stage of this run writes"):
         runner.run(path, runner.order([SCALE, lonely]))
     assert path.read_bytes() == before
+
+
+def test_the_writers_lock_excludes_and_leaves_no_file(tmp_path):
+    import threading
+    import time as _time
+
+    from pipeline.recording import locked
+
+    path = tmp_path / "r.mcap"
+    inside, overlaps = [0], [0]
+
+    def writer():
+        for _ in range(20):
+            with locked(path):
+                inside[0] += 1
+                overlaps[0] += inside[0] > 1
+                _time.sleep(0.0005)
+                inside[0] -= 1
+
+    threads = [threading.Thread(target=writer) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert overlaps[0] == 0
+    assert list(tmp_path.iterdir()) == []

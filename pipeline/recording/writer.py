@@ -309,12 +309,28 @@ def locked(path: Path) -> Iterator[None]:
     """Serialise writers of one recording (a sidecar lock file; readers need no lock)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     lock_path = path.with_name(f".{path.name}.lock")
-    with open(lock_path, "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    fd = _lock(lock_path)
+    try:
+        # Whoever holds the lock is the only writer: any partial file is a dead writer's.
+        for stale in path.parent.glob(f".{path.name}.*.partial"):
+            stale.unlink(missing_ok=True)
+        yield
+    finally:
+        # Nothing is left beside the recording. Removed while held: a process waiting on this
+        # file finds, once it has the lock, that the name no longer points at it, and retries.
+        lock_path.unlink(missing_ok=True)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def _lock(lock_path: Path) -> int:
+    """An exclusive lock on the file at ``lock_path`` (made when missing), still that name's file."""
+    while True:
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(fd, fcntl.LOCK_EX)
         try:
-            # Whoever holds the lock is the only writer: any partial file is a dead writer's.
-            for stale in path.parent.glob(f".{path.name}.*.partial"):
-                stale.unlink(missing_ok=True)
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+            if os.stat(lock_path).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
