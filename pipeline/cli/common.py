@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -174,9 +175,47 @@ def session(args: argparse.Namespace) -> Session:
     return Session.from_toml(args.config) if getattr(args, "config", None) else Session()
 
 
+LOG_NAME = "pipeline.log"
+
+
+def log_warnings() -> Path:
+    """Send Python's warnings (numpy's floating-point ones, a library's deprecation) to the
+    project's log (``pipeline.log`` in the cache folder, opened at the first one) instead of the
+    terminal: a command's output is its data, its progress and at most one error line. With
+    $PIPELINE_DEBUG set they are shown as they come. Returns the log's path."""
+    path = data.cache_dir() / LOG_NAME
+    if os.environ.get("PIPELINE_DEBUG"):
+        return path
+    logging.captureWarnings(True)
+    logger = logging.getLogger("py.warnings")
+    logger.propagate = False  # never logging's last-resort handler, which prints to stderr
+    if not any(isinstance(h, _LazyFile) for h in logger.handlers):
+        logger.addHandler(_LazyFile(path))
+    return path
+
+
+class _LazyFile(logging.Handler):
+    """Appends records to a file made (with its folder) at the first record; a log that cannot
+    be written is dropped rather than turning a warning into a failure."""
+
+    def __init__(self, path: Path):
+        super().__init__(logging.WARNING)
+        self.path = path
+        self.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(self.format(record).replace("\n", " ") + "\n")
+        except OSError:
+            pass
+
+
 def dispatch(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespace) -> int:
     """Run a command: a user error is one line and exit code 2, an interrupt 130, a bug one line
-    and exit code 1 (its traceback with $PIPELINE_DEBUG set)."""
+    and exit code 1 (its traceback with $PIPELINE_DEBUG set). Warnings go to the log."""
+    log_warnings()
     try:
         return int(func(args) or 0)
     except PipelineError as exc:

@@ -1,0 +1,27 @@
+"""What a user sees when something goes wrong: one line, and no noise before it."""
+
+import warnings
+
+import numpy as np
+
+from pipeline.cli.common import dispatch
+from pipeline.errors import PipelineError
+
+
+def test_warnings_go_to_the_log_not_the_terminal(capfd, tmp_path, monkeypatch):
+    monkeypatch.setenv("PIPELINE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("PIPELINE_DEBUG", raising=False)
+
+    def command(args):
+        with np.errstate(all="warn"):
+            np.log(np.zeros(1))
+        warnings.warn("a library's deprecation")
+        raise PipelineError("x.trc:3: 'abc' is not a number")
+
+    assert dispatch(command, None) == 2
+    captured = capfd.readouterr()
+    assert captured.out == ""
+    assert captured.err == "error: x.trc:3: 'abc' is not a number\n"
+    log = (tmp_path / "cache" / "pipeline.log").read_text()
+    assert "RuntimeWarning: divide by zero encountered in log" in log
+    assert "UserWarning: a library's deprecation" in log
