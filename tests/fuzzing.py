@@ -1,0 +1,727 @@
+"""Hostile input from a seed: damaged dataset files, recordings, ROS 2 bags, session files and
+options, each run through a command that reads it.
+
+Every case is input that is wrong beyond doubt (a cut row, ``inf`` as a time, a flipped byte in
+a compressed chunk, a string where a number belongs), so the one acceptable outcome is the
+project's promise: exit code 2, one line on stderr that starts ``error:`` and names the input
+(the file, the option or the setting), no traceback, nothing on stdout, and the case's folder
+exactly as it was (no output left, no input changed). Anything else is counted by kind:
+``internal error``, ``hang``, ``accepted`` (exit 0), ``noise`` (more than the one line),
+``unnamed``, ``touched``, ``exit N``.
+
+Commands run in-process (``pipeline.cli.main``) in a few long-lived worker processes, so each
+case costs its command's work, not an interpreter's start; a worker that overruns a case's
+time limit is killed (the case is a hang) and replaced. Standard output and error are captured
+at the file-descriptor level, so OpenSim's and numpy's own prints count too.
+
+    python -m tests.fuzzing --cases 300 --seed 0      # the counts, and each failure
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import random
+import shutil
+import struct
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+CLEAN = "clean"
+TIMEOUT_S = 60.0
+TRIAL = "ABD01"
+SHORT_S = 1.0  # the fuzz dataset's trial: the first second of ABD01, its headers made to agree
+
+
+@dataclass(frozen=True)
+class Case:
+    kind: str  # family/damage, e.g. "trc/time-inf"
+    argv: tuple[str, ...]
+    names: tuple[str, ...]  # the error line must name one of these
+    cwd: str  # the case's folder, which must be left as it was
+    env: tuple[tuple[str, str], ...] = ()
+
+
+@dataclass
+class Outcome:
+    case: Case
+    verdict: str
+    code: int | None
+    err: str
+    seconds: float
+
+
+# --- running a command in-process, captured ------------------------------------------------
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    """Every entry under ``folder``: a file by its bytes' digest, a link by its target, a folder,
+    a FIFO by its kind (never opened)."""
+    seen = {}
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            p = Path(root, name)
+            rel = str(p.relative_to(folder))
+            if p.is_symlink():
+                seen[rel] = "link:" + os.readlink(p)
+            elif p.is_dir():
+                seen[rel] = "dir"
+            elif p.is_file():
+                seen[rel] = hashlib.sha1(p.read_bytes()).hexdigest()
+            else:
+                seen[rel] = "special"
+    return seen
+
+
+@contextlib.contextmanager
+def _captured() -> Iterator[list[str]]:
+    """fds 1 and 2 into files for the block; yields [stdout, stderr] filled in at its end."""
+    got = ["", ""]
+    sys.stdout.flush(), sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    files = [tempfile.TemporaryFile(), tempfile.TemporaryFile()]
+    os.dup2(files[0].fileno(), 1), os.dup2(files[1].fileno(), 2)
+    try:
+        yield got
+    finally:
+        sys.stdout.flush(), sys.stderr.flush()
+        os.dup2(saved[0], 1), os.dup2(saved[1], 2)
+        for i, f in enumerate(files):
+            f.seek(0)
+            got[i] = f.read().decode("utf-8", "replace")
+            f.close()
+        os.close(saved[0]), os.close(saved[1])
+
+
+def run_case(case: Case) -> tuple[int | None, str, str]:
+    """The command of ``case`` in this process: exit code, stdout, stderr."""
+    from pipeline.cli import main
+
+    old_env = {k: os.environ.get(k) for k, _ in case.env}
+    old_cwd = os.getcwd()
+    os.environ.update(dict(case.env))
+    os.chdir(case.cwd)
+    code: int | None
+    try:
+        with _captured() as got:
+            try:
+                code = main(list(case.argv))
+            except SystemExit as exc:  # argparse's usage errors
+                code = exc.code if isinstance(exc.code, int) else 1
+            except BaseException:  # escaped the CLI's handler: shown as it would be
+                import traceback
+
+                traceback.print_exc()
+                code = 1
+    finally:
+        os.chdir(old_cwd)
+        for k, v in old_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return code, got[0], got[1]
+
+
+def verdict(case: Case, code: int | None, out: str, err: str, before: dict, after: dict) -> str:
+    text = out + err
+    lines = [line for line in err.splitlines() if line.strip()]
+    if code is None:
+        return "hang"
+    if "Traceback (most recent call last)" in text:
+        return "traceback"
+    if "internal error" in text:
+        return "internal error"
+    if code == 0:
+        return "accepted"
+    if code != 2:
+        return f"exit {code}"
+    if len(lines) != 1 or out.strip():
+        return "noise"
+    if not lines[0].startswith("error: ") or not any(n in lines[0] for n in case.names):
+        return "unnamed"
+    if before != after:
+        return "touched"
+    return CLEAN
+
+
+def _worker(conn) -> None:
+    os.environ.setdefault("PIPELINE_PROGRESS", "")
+    while True:
+        case = conn.recv()
+        if case is None:
+            return
+        before = _snapshot(Path(case.cwd))
+        t0 = time.perf_counter()
+        code, out, err = run_case(case)
+        seconds = time.perf_counter() - t0
+        after = _snapshot(Path(case.cwd))
+        conn.send(Outcome(case, verdict(case, code, out, err, before, after), code, (err + out).strip(), seconds))
+
+
+class Pool:
+    """Worker processes, each running cases one at a time; one that overruns is replaced."""
+
+    def __init__(self, workers: int, timeout_s: float = TIMEOUT_S):
+        self.ctx = mp.get_context("spawn")
+        self.timeout_s = timeout_s
+        self.slots = [self._start() for _ in range(workers)]
+
+    def _start(self):
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(target=_worker, args=(child,))  # not daemonic: live mode starts processes
+        proc.start()
+        return [proc, parent, None, 0.0]  # process, pipe, case in hand, when it was sent
+
+    def run(self, cases: Sequence[Case], on_outcome: Callable[[Outcome], None] | None = None) -> list[Outcome]:
+        todo, outcomes = list(cases), []
+        while todo or any(s[2] for s in self.slots):
+            for s in self.slots:
+                if s[2] is None and todo:
+                    s[2], s[3] = todo.pop(0), time.monotonic()
+                    s[1].send(s[2])
+            for i, s in enumerate(self.slots):
+                if s[2] is None:
+                    continue
+                if s[1].poll(0.02):
+                    try:
+                        o = s[1].recv()
+                    except EOFError:  # the worker died (a crash in an engine)
+                        o = Outcome(s[2], "crash", None, "worker process died", time.monotonic() - s[3])
+                        self.slots[i] = self._start()
+                    else:
+                        s[2] = None
+                    outcomes.append(o)
+                    if on_outcome:
+                        on_outcome(o)
+                elif time.monotonic() - s[3] > self.timeout_s:
+                    o = Outcome(s[2], "hang", None, f"no end after {self.timeout_s:.0f} s", self.timeout_s)
+                    s[0].kill()
+                    s[0].join()
+                    self.slots[i] = self._start()
+                    outcomes.append(o)
+                    if on_outcome:
+                        on_outcome(o)
+        return outcomes
+
+    def close(self) -> None:
+        for proc, pipe, _, _ in self.slots:
+            with contextlib.suppress(OSError):
+                pipe.send(None)
+            proc.join(5)
+            if proc.is_alive():
+                proc.kill()
+
+
+# --- the bases: a short dataset, recordings, a bag, a session file --------------------------
+
+
+@dataclass
+class Bases:
+    root: Path
+    dataset: Path  # the short dataset (symlinks but for the trial's own three files)
+    files: dict[str, str]  # the trial's files relative to the dataset: markers, emg, ik
+    recordings: list[Path]
+    bag: Path
+    session: dict  # a session file's settings, all given
+    cache: Path
+
+
+def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
+    """``dst`` laid out like the dataset in ``src``: symlinks, but the trial's markers, EMG and
+    reference IK cut to their first :data:`SHORT_S` s with their headers made to agree."""
+    for p in src.rglob("*"):
+        if p.is_file():
+            (dst / p.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+            (dst / p.relative_to(src)).symlink_to(p)
+    for key in ("markers", "emg", "ik"):
+        (dst / files[key]).unlink()
+    trc = (src / files["markers"]).read_text().splitlines()
+    rate = float(trc[2].split("\t")[0])
+    n = int(SHORT_S * rate)
+    head = trc[2].split("\t")
+    head[2] = head[7] = str(n)
+    (dst / files["markers"]).write_text("\n".join(trc[:2] + ["\t".join(head)] + trc[3:5 + n]) + "\n")
+    exp = (src / files["emg"]).read_text().splitlines()
+    at = next(i for i, line in enumerate(exp) if line.startswith("Frame #"))
+    emg_rate = float(next(line for line in exp if "Measurement rate" in line).split("\t")[0])
+    exp = [f"{SHORT_S:.3f}\t// Data capture period" if "Data capture period" in line else line for line in exp]
+    (dst / files["emg"]).write_text("\n".join(exp[:at + 1 + int(SHORT_S * emg_rate)]) + "\n")
+    mot = (src / files["ik"]).read_text().splitlines()
+    end = next(i for i, line in enumerate(mot) if line.strip().lower() == "endheader")
+    mot = [f"nRows={n}" if line.startswith("nRows=") else line for line in mot]
+    (dst / files["ik"]).write_text("\n".join(mot[:end + 2 + n]) + "\n")
+
+
+def build_bases(root: Path) -> Bases:
+    """The inputs every case damages a copy of, made once (about 10 s)."""
+    from pipeline import data
+    from pipeline.robot.session import Session
+    from pipeline.sources import seth2019
+
+    root.mkdir(parents=True, exist_ok=True)
+    cache = Path(os.environ.get("PIPELINE_CACHE") or root / "cache")
+    os.environ["PIPELINE_CACHE"] = str(cache)
+    t = seth2019.trial(TRIAL)
+    files = {k: t.files()[k] for k in ("markers", "emg", "ik")}
+    dataset = root / "dataset"
+    if not dataset.exists():
+        _short_trial(data.root(), dataset, files)
+    base = root / "base"
+    base.mkdir(exist_ok=True)
+    rec = base / f"{TRIAL}.mcap"
+    bag = base / "session.mcap"
+    robot = base / "robot"
+    old = os.environ.get("PIPELINE_DATA")
+    os.environ["PIPELINE_DATA"] = str(dataset)
+    try:
+        if not rec.exists():
+            _cli(["ingest", "seth2019", "--trial", TRIAL, "--out", str(base)])
+        if not bag.exists():
+            _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--out", str(bag)])
+        if not (robot / "session.mcap").exists():
+            _cli(["ingest", "ros2", str(bag), "--out", str(robot)])
+    finally:
+        if old is None:
+            os.environ.pop("PIPELINE_DATA")
+        else:
+            os.environ["PIPELINE_DATA"] = old
+    defaults = dataclasses.asdict(Session())
+    session = {k: list(map(list, v)) if k == "humerus_in_flange" else (list(v) if isinstance(v, tuple) else v)
+               for k, v in defaults.items()}
+    return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache)
+
+
+def _cli(argv: list[str]) -> None:
+    from pipeline.cli import main
+
+    code = main(argv)
+    if code:
+        raise RuntimeError(f"making a fuzz base failed: pipeline {' '.join(argv)} exited {code}")
+
+
+# --- damage ---------------------------------------------------------------------------------
+
+
+def _toml(settings: dict) -> str:
+    def value(v) -> str:
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, float):
+            return {"nan": "nan", "inf": "inf", "-inf": "-inf"}.get(repr(v), repr(v))
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+        return str(v)
+
+    return "".join(f"{k} = {value(v)}\n" for k, v in settings.items())
+
+
+def _field_lines(lines: list[str], first: int, sep: str | None) -> list[tuple[int, list[str]]]:
+    return [(i, lines[i].split(sep)) for i in range(first, len(lines)) if lines[i].strip()]
+
+
+def _replace_field(lines: list[str], i: int, j: int, text: str, sep: str | None) -> list[str]:
+    parts = lines[i].split(sep)
+    parts[j] = text
+    return lines[:i] + [(sep or "\t").join(parts)] + lines[i + 1:]
+
+
+class TextDamage:
+    """Damage to one tab- or space-separated text file of the dataset, each sure to be wrong."""
+
+    def __init__(self, fmt: str, lines: list[str]):
+        self.fmt, self.lines = fmt, lines
+        self.sep = None if fmt == "mot" else "\t"
+        if fmt == "trc":
+            self.first = 5
+        elif fmt == "exp":
+            self.first = next(i for i, line in enumerate(lines) if line.startswith("Frame #")) + 1
+        else:
+            self.first = next(i for i, line in enumerate(lines) if line.strip().lower() == "endheader") + 2
+        self.rows = _field_lines(lines, self.first, self.sep)
+        self.width = len(self.rows[0][1])
+        # Columns holding values (not the frame number or time), and the time column if any.
+        self.time_col = {"trc": 1, "exp": None, "mot": 0}[fmt]
+        self.value_cols = list(range({"trc": 2, "exp": 1, "mot": 1}[fmt], self.width))
+        if fmt == "exp":  # a trailing tab leaves an empty last field
+            self.value_cols = [j for j in self.value_cols if self.rows[0][1][j].strip()]
+
+    def kinds(self) -> list[str]:
+        common = ["cut-mid-row", "not-a-number", "value-non-finite", "empty", "binary", "utf-16", "folder", "fifo",
+                  "row-too-long"]
+        return common + {"trc": ["time-non-finite", "time-backwards", "rate", "num-markers", "units", "no-magic",
+                                 "value-huge"],
+                         "exp": ["rate", "capture-period", "value-huge", "rows-missing"],
+                         "mot": ["time-non-finite", "time-backwards", "n-columns", "n-rows", "no-endheader"]}[self.fmt]
+
+    def make(self, kind: str, rng: random.Random) -> bytes | str:
+        """The damaged file's bytes, or "folder" / "fifo" for a file that is neither."""
+        lines, sep = self.lines, self.sep
+        i, parts = rng.choice(self.rows[1:-1])
+        if kind in ("folder", "fifo"):
+            return kind
+        if kind == "empty":
+            return b""
+        if kind == "binary":
+            return bytes([0x89, 0xff, 0xfe, 0x00]) + rng.randbytes(200)
+        if kind == "utf-16":
+            return "\n".join(lines).encode("utf-16")
+        if kind == "cut-mid-row":
+            # Keep the row's first fields and cut after a separator, so the row is short.
+            k = rng.randrange(1, len([p for p in parts if p.strip()]) - 1)
+            text = (sep or " ").join(parts[:k]) + (sep or " ")
+            return ("\n".join(lines[:i] + [text])).encode()
+        if kind == "row-too-long":
+            return "\n".join(lines[:i] + [lines[i] + (sep or " ") + "1.0" + (sep or " ") + "2.0"] + lines[i + 1:]).encode()
+        if kind == "not-a-number":
+            j = rng.choice(self.value_cols + ([self.time_col] if self.time_col is not None else []))
+            return "\n".join(_replace_field(lines, i, j, rng.choice(["abc", "1,5", "--", "1.2.3", "0x1G", "1e"]), sep)).encode()
+        if kind == "value-non-finite":
+            bad = ["inf", "-inf", "1e999", "Infinity"] + (["nan", "NaN"] if self.fmt != "trc" else [])
+            return "\n".join(_replace_field(lines, i, rng.choice(self.value_cols), rng.choice(bad), sep)).encode()
+        if kind == "value-huge":
+            return "\n".join(_replace_field(lines, i, rng.choice(self.value_cols), rng.choice(["1e308", "-1e308", "1e300"]),
+                                            sep)).encode()
+        if kind == "time-non-finite":
+            assert self.time_col is not None
+            return "\n".join(_replace_field(lines, i, self.time_col, rng.choice(["inf", "-inf", "nan", "1e300"]), sep)).encode()
+        if kind == "time-backwards":
+            j, _ = rng.choice(self.rows[1:-1])
+            k = j + 1 if j + 1 < len(lines) and lines[j + 1].strip() else j - 1
+            swapped = list(lines)
+            swapped[j], swapped[k] = lines[k], lines[j]  # one pair of rows out of order
+            if self.fmt == "trc":  # the frame numbers too, so that only time is wrong
+                a, b = swapped[j].split("\t"), swapped[k].split("\t")
+                a[0], b[0] = b[0], a[0]
+                swapped[j], swapped[k] = "\t".join(a), "\t".join(b)
+            return "\n".join(swapped).encode()
+        if kind == "rows-missing":  # fewer samples than the header's capture period
+            return "\n".join(lines[:self.first + len(self.rows) // 2]).encode()
+        if self.fmt == "trc":
+            head = lines[2].split("\t")
+            if kind == "rate":
+                head[0] = rng.choice(["0", "-100", "nan", "inf", "abc", ""])
+            elif kind == "num-markers":
+                head[3] = rng.choice([str(int(head[3]) + 1), "x", "-1", "0"])
+            elif kind == "units":
+                head[4] = rng.choice(["furlongs", "", "MM "])
+            elif kind == "no-magic":
+                return "\n".join(lines[1:]).encode()
+            return "\n".join(lines[:2] + ["\t".join(head)] + lines[3:]).encode()
+        if self.fmt == "exp":
+            key = {"rate": "Measurement rate", "capture-period": "Data capture period"}[kind]
+            bad = ["0", "-5", "nan", "inf", "abc"] if kind == "rate" else ["-1", "nan", "inf", "abc"]
+            value = rng.choice(bad)
+            return "\n".join(f"{value}\t// {key}" if key in line else line for line in lines).encode()
+        if kind == "n-columns":
+            value = rng.choice(["abc", str(self.width + 1), "-3"])
+            return "\n".join(f"nColumns={value}" if l.startswith("nColumns=") else l for l in lines).encode()
+        if kind == "n-rows":
+            value = rng.choice(["abc", str(len(self.rows) + 5), "1.5"])
+            return "\n".join(f"nRows={value}" if l.startswith("nRows=") else l for l in lines).encode()
+        if kind == "no-endheader":
+            return "\n".join(l for l in lines if l.strip().lower() != "endheader").encode()
+        raise ValueError(kind)
+
+
+def _chunks(data: bytes) -> list[tuple[int, int, int]]:
+    """(start, length, compressed size) of each chunk, from the file's summary."""
+    import io
+
+    from mcap.reader import SeekingReader
+
+    summary = SeekingReader(io.BytesIO(data)).get_summary()
+    assert summary is not None
+    return [(c.chunk_start_offset, c.chunk_length, c.compressed_size) for c in summary.chunk_indexes]
+
+
+def _summary_start(data: bytes) -> int:
+    # The footer: opcode, length, summary start, summary offset start, crc, then the magic.
+    return struct.unpack_from("<Q", data, len(data) - 8 - 20 - 9 + 9)[0]
+
+
+BINARY_KINDS = ["truncated", "chunk-byte", "summary-byte", "no-footer", "no-magic", "zeroed", "empty", "text", "folder",
+                "fifo", "header-byte"]
+
+
+def damage_binary(data: bytes, kind: str, rng: random.Random) -> bytes | str:
+    if kind in ("folder", "fifo"):
+        return kind
+    if kind == "truncated":
+        return data[:rng.randrange(9, len(data) - 1)]
+    if kind == "chunk-byte":
+        # A byte of one chunk's compressed payload: the chunk no longer decompresses or fails
+        # its CRC, whichever the flip makes it.
+        start, length, size = rng.choice([c for c in _chunks(data) if c[2] > 16])
+        at = start + length - rng.randrange(1, size)
+        return data[:at] + bytes([data[at] ^ (1 << rng.randrange(8))]) + data[at + 1:]
+    if kind == "summary-byte":
+        lo = _summary_start(data)
+        at = rng.randrange(lo, len(data) - 8 - 4)
+        return data[:at] + bytes([data[at] ^ (1 << rng.randrange(8))]) + data[at + 1:]
+    if kind == "header-byte":
+        at = rng.randrange(0, 8)
+        return data[:at] + bytes([data[at] ^ 0x40]) + data[at + 1:]
+    if kind == "no-footer":
+        return data[:-(8 + 29)]
+    if kind == "no-magic":
+        return data[:-8]
+    if kind == "zeroed":
+        start, length, _ = rng.choice(_chunks(data))
+        at = rng.randrange(start, start + length - 64)
+        return data[:at] + bytes(64) + data[at + 64:]
+    if kind == "empty":
+        return b""
+    if kind == "text":
+        return b"this is not an MCAP file\n" * 10
+    raise ValueError(kind)
+
+
+def _place(target: Path, content: bytes | str) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if content == "folder":
+        target.mkdir()
+    elif content == "fifo":
+        os.mkfifo(target)
+    else:
+        assert isinstance(content, bytes)
+        target.write_bytes(content)
+
+
+# --- the cases ------------------------------------------------------------------------------
+
+
+def _dataset_case(b: Bases, folder: Path, key: str, content: bytes | str) -> tuple[Path, dict[str, str]]:
+    """A dataset folder of symlinks to the short dataset, with the trial's ``key`` file replaced."""
+    ds = folder / "dataset"
+    for rel in ("model", "reference", "markers", "emg"):
+        src = b.dataset / rel
+        for p in src.rglob("*"):
+            if p.is_file() or p.is_symlink():
+                q = ds / p.relative_to(b.dataset)
+                q.parent.mkdir(parents=True, exist_ok=True)
+                q.symlink_to(p.resolve() if p.is_symlink() else p)
+    target = ds / b.files[key]
+    target.unlink()
+    _place(target, content)
+    return target, {"PIPELINE_DATA": str(ds)}
+
+
+def _recording_commands(path: str, folder: Path) -> list[tuple[str, ...]]:
+    return [("info", path), ("info", "--json", path), ("export", path, "--channel", "/markers", "--out", "t.csv"),
+            ("run", path, "--stage", "kinematics", "--frames", "3", "--no-view"),
+            ("view", path, "--save", "v.rrd", "--no-spawn"),
+            ("live", "--source", f"replay:{path}", "--duration", "0.3", "--viewer", "none")]
+
+
+OPTIONS: list[tuple[tuple[str, ...], str]] = [
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "nan", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "-1", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "0", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--seed", "-1", "--out", "s.mcap"), "--seed"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "nan", "--out", "s.mcap"), "--stiffness"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--rate-hz", "0", "--out", "s.mcap"), "--rate-hz"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--rate-hz", "inf", "--out", "s.mcap"), "--rate-hz"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--split-s", "-1", "--out", "s"), "--split-s"),
+    (("live", "--source", "replay:{bag}", "--duration", "-1", "--viewer", "none"), "--duration"),
+    (("live", "--source", "replay:{bag}", "--duration", "nan", "--viewer", "none"), "--duration"),
+    (("live", "--source", "replay:{bag}", "--rate", "0", "--viewer", "none"), "--rate"),
+    (("live", "--source", "nowhere:{bag}", "--viewer", "none"), "--source"),
+    (("run", "{rec}", "--set", "rmr.tau_act=nan", "--no-view"), "tau_act"),
+    (("run", "{rec}", "--set", "rmr.tau_act=-1", "--no-view"), "tau_act"),
+    (("run", "{rec}", "--set", "rmr.tau_act=0", "--no-view"), "tau_act"),
+    (("run", "{rec}", "--set", "rmr.nope=1", "--no-view"), "nope"),
+    (("run", "{rec}", "--set", "kinematics.cutoff_hz=abc", "--no-view"), "cutoff_hz"),
+    (("run", "{rec}", "--frames", "-3", "--no-view"), "--frames"),
+    (("run", "{rec}", "--window-s", "nan", "--no-view"), "--window-s"),
+    (("run", "{rec}", "--stage", "nope", "--no-view"), "--stage"),
+    (("run", "{rec}", "--model", "nowhere.osim", "--no-view"), "nowhere.osim"),
+    (("maps", "render", "--out", "{dir}"), "--out"),
+    (("maps", "render", "--mark", "abc", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--mark", "nan,10", "--out", "m.png"), "--mark"),
+    (("view", "{rec}", "--save", "{dir}", "--no-spawn"), "--save"),
+    (("export", "{rec}", "--channel", "/markers", "--out", "{dir}"), "--out"),
+    (("export", "{rec}", "--channel", "/nope", "--out", "x.csv"), "/nope"),
+    (("info", "{dir}"), "{dir}"),
+    (("info", "missing.mcap"), "missing.mcap"),
+    (("ingest", "seth2019", "--trial", "NOPE", "--out", "o"), "NOPE"),
+    (("study", "perturb", "--models", "0", "--seed", "1", "--out", "s"), "--models"),
+    (("study", "perturb", "--models", "2", "--seed", "1", "--max-radius", "nan", "--out", "s"), "--max-radius"),
+]
+
+
+def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
+    """``n`` cases drawn from ``seed``, each in its own folder under ``work`` (made here)."""
+    rng = random.Random(seed)
+    text = {key: TextDamage(fmt, (b.dataset / b.files[key]).read_text().splitlines())
+            for key, fmt in (("markers", "trc"), ("emg", "exp"), ("ik", "mot"))}
+    weights = {"trc": 0.2, "exp": 0.12, "mot": 0.12, "recording": 0.22, "bag": 0.14, "toml": 0.12, "option": 0.08}
+    families = rng.choices(list(weights), list(weights.values()), k=n)
+    options = list(OPTIONS)
+    rng.shuffle(options)
+    cases = []
+    for index, family in enumerate(families):
+        folder = work / f"case-{index:04d}"
+        folder.mkdir(parents=True)
+        env = [("PIPELINE_DATA", str(b.dataset))]
+        if family in ("trc", "exp", "mot"):
+            key = {"trc": "markers", "exp": "emg", "mot": "ik"}[family]
+            kind = rng.choice(text[key].kinds())
+            target, extra = _dataset_case(b, folder, key, text[key].make(kind, rng))
+            env = list(extra.items())
+            argv: tuple[str, ...] = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
+            names = (target.name,)
+        elif family in ("recording", "bag"):
+            kind = rng.choice(BINARY_KINDS)
+            src = rng.choice(b.recordings) if family == "recording" else b.bag
+            target = folder / src.name
+            _place(target, damage_binary(src.read_bytes(), kind, rng))
+            if family == "recording":
+                argv = rng.choice(_recording_commands(target.name, folder))
+            else:
+                argv = rng.choice([("ingest", "ros2", target.name, "--out", "out"),
+                                   ("live", "--source", f"replay:{target.name}", "--duration", "0.3", "--viewer", "none")])
+            names = (target.name,)
+        elif family == "toml":
+            kind, content, key = _damage_toml(b.session, rng)
+            target = folder / "session.toml"
+            _place(target, content)
+            shutil.copyfile(b.bag, folder / "bag.mcap")
+            argv = rng.choice([("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--config", "session.toml", "--duration", "3", "--out", "s.mcap"),
+                               ("ingest", "ros2", "bag.mcap", "--config", "session.toml", "--out", "out"),
+                               ("live", "--source", "replay:bag.mcap", "--config", "session.toml", "--duration", "0.3",
+                                "--viewer", "none")])
+            names = (target.name,) if not key else (key,)
+        else:
+            if not options:
+                options = list(OPTIONS)
+            template, name = options.pop()
+            (folder / "adir").mkdir()
+            shutil.copyfile(b.recordings[0], folder / "rec.mcap")
+            shutil.copyfile(b.bag, folder / "bag.mcap")
+            fill = {"{bag}": "bag.mcap", "{rec}": "rec.mcap", "{dir}": "adir"}
+            argv = tuple(fill.get(a, a).replace("{bag}", "bag.mcap") for a in template)
+            kind = " ".join(template)
+            names = (fill.get(name, name),)
+        cases.append(Case(f"{family}/{kind}", argv, names, str(folder), tuple(env)))
+    return cases
+
+
+def _damage_toml(settings: dict, rng: random.Random) -> tuple[str, bytes | str, str]:
+    """(kind, content, the key the error must name or "" for the file)."""
+    kind = rng.choice(["wrong-type", "non-finite", "unknown-key", "wrong-length", "syntax", "binary", "utf-16", "folder",
+                       "bool-for-number", "out-of-range"])
+    doc = dict(settings)
+    numbers = [k for k, v in doc.items() if isinstance(v, float)]
+    if kind == "wrong-type":
+        key = rng.choice(list(doc))
+        v = doc[key]
+        doc[key] = {"str": 1.5, "float": "0.05", "bool": "yes", "list": "1, 2, 3"}[type(v).__name__]
+    elif kind == "bool-for-number":
+        key = rng.choice(numbers)
+        doc[key] = True
+    elif kind == "non-finite":
+        key = rng.choice(numbers + ["shoulder_in_base", "flange_to_elbow"])
+        bad = rng.choice([float("nan"), float("inf"), float("-inf")])
+        doc[key] = [0.0, bad, 0.0] if isinstance(doc[key], list) else bad
+    elif kind == "out-of-range":
+        key = rng.choice(["max_gap_s", "rate_hz", "angle_noise_rad", "wrench_noise", "angle_jerk_psd", "wrench_accel_psd",
+                          "stiffness_n_per_m"])
+        doc[key] = rng.choice([-1.0, -0.05]) if key != "max_gap_s" else rng.choice([-1.0, 0.0])
+    elif kind == "unknown-key":
+        key = "max_gap"
+        doc[key] = 0.05
+    elif kind == "wrong-length":
+        key = rng.choice(["shoulder_in_base", "flange_to_elbow", "humerus_in_flange"])
+        doc[key] = doc[key][:2]
+    else:
+        text = _toml(doc)
+        if kind == "syntax":
+            return kind, text[: rng.randrange(10, len(text) // 2)].encode() + b" = = [\n", ""
+        if kind == "binary":
+            return kind, b"\x00\xff\xfe" + rng.randbytes(100), ""
+        if kind == "utf-16":
+            return kind, text.encode("utf-16"), ""
+        return kind, "folder", ""
+    return kind, _toml(doc).encode(), key
+
+
+# --- the whole run --------------------------------------------------------------------------
+
+
+@dataclass
+class Report:
+    outcomes: list[Outcome] = field(default_factory=list)
+
+    def counts(self) -> dict[str, int]:
+        c: dict[str, int] = {}
+        for o in self.outcomes:
+            c[o.verdict] = c.get(o.verdict, 0) + 1
+        return dict(sorted(c.items(), key=lambda kv: (kv[0] != CLEAN, kv[0])))
+
+    def failures(self) -> list[Outcome]:
+        return [o for o in self.outcomes if o.verdict != CLEAN]
+
+    def families(self) -> dict[str, tuple[int, int]]:
+        f: dict[str, list[int]] = {}
+        for o in self.outcomes:
+            got = f.setdefault(o.case.kind.split("/")[0], [0, 0])
+            got[0] += 1
+            got[1] += o.verdict == CLEAN
+        return {k: (v[0], v[1]) for k, v in sorted(f.items())}
+
+
+def fuzz(n: int, seed: int, root: Path, workers: int = 2, timeout_s: float = TIMEOUT_S,
+         on_outcome: Callable[[Outcome], None] | None = None) -> Report:
+    bases = build_bases(root / "bases")
+    work = root / f"cases-{seed}"
+    shutil.rmtree(work, ignore_errors=True)
+    cases = draw_cases(bases, n, seed, work)
+    pool = Pool(workers, timeout_s)
+    try:
+        return Report(pool.run(cases, on_outcome))
+    finally:
+        pool.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tests.fuzzing", description=__doc__.splitlines()[0])
+    p.add_argument("--cases", type=int, default=300)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--root", help="where the bases and cases go (default: a temporary folder)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.root or tmp)
+        t0 = time.perf_counter()
+        report = fuzz(args.cases, args.seed, root, args.workers,
+                      on_outcome=None if args.json else lambda o: o.verdict != CLEAN and print(
+                          f"{o.verdict:15s} {o.case.kind:40s} pipeline {' '.join(o.case.argv)}\n    {o.err[:300]}",
+                          flush=True))
+        wall = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps({"cases": len(report.outcomes), "seed": args.seed, "wall_s": round(wall, 1),
+                          "counts": report.counts(), "families": report.families()}, indent=2))
+    else:
+        print(f"{len(report.outcomes)} cases (seed {args.seed}) in {wall:.0f} s: {report.counts()}")
+        for fam, (tried, clean) in report.families().items():
+            print(f"  {fam:10s} {clean}/{tried} clean")
+    return 0 if not report.failures() else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
