@@ -1,29 +1,78 @@
 """Readers for the text and MATLAB files of motion-capture datasets.
 
 Each reader returns plain numpy arrays and raises :class:`PipelineError` with the file, the line
-and what is wrong on anything it cannot read unambiguously (a missing or truncated file, a wrong
-column count, a non-number). Oddities that the published data really has and that do not make
-the data ambiguous (a header frame count that disagrees with the rows) are returned as notes.
+and what is wrong on anything it cannot read unambiguously: a missing file or one that is not a
+regular file (a folder, a named pipe: refused before opening, so a pipe cannot block), an empty,
+binary, UTF-16 or otherwise non-UTF-8 file, a truncated file, a wrong column count, a header
+value or a field that is not a number, a value that is not finite (inf, and NaN except where a
+reader says it is a gap), a time that does not increase, a rate that is not positive, and a
+value beyond the physical bound the reader names. Oddities that the published data really has
+and that do not make the data ambiguous (a header frame count that disagrees with the rows) are
+returned as notes.
 """
 
 from __future__ import annotations
 
+import codecs
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 
 from ..errors import PipelineError, unreadable
 
+# Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
+# trial and keeps times well inside the int64 nanoseconds recordings store (9.2e9 s), so an
+# absurd time is the reader's error and not an overflow later.
+MAX_TIME_S = 1e6
+# Recordings keep times in whole nanoseconds; a faster rate could not be told apart in time.
+MAX_RATE_HZ = 1e9
+
+
+def regular_file(path: Path, missing: str = "file not found") -> None:
+    """Refuse a path that is not a regular file, before anything opens it (a named pipe would
+    block the open, a device would never end)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: {missing}") from None
+    except OSError as exc:
+        raise unreadable(path, exc, missing) from None
+    if not stat.S_ISREG(mode):
+        kind = ("a folder" if stat.S_ISDIR(mode) else "a named pipe (FIFO)" if stat.S_ISFIFO(mode)
+                else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode)
+                else "not a file")
+        raise PipelineError(f"{path}: is {kind}, not a regular file")
+
+
+def _line_of(data: bytes, offset: int) -> int:
+    return data.count(b"\n", 0, offset) + 1
+
 
 def _read_lines(path: Path) -> list[str]:
+    regular_file(path)
     try:
-        text = Path(path).read_text(encoding="utf-8", errors="strict")
-    except UnicodeDecodeError:
-        raise PipelineError(f"{path}: not a text file") from None
+        data = Path(path).read_bytes()
     except OSError as exc:
         raise unreadable(path, exc, "file not found") from None
+    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise PipelineError(f"{path}: is UTF-16 text (byte-order mark); expected UTF-8")
+    # UTF-8 text never holds NUL bytes; binary files and UTF-16 without a byte-order mark do.
+    nul = data.find(b"\0")
+    if nul >= 0:
+        raise PipelineError(f"{path}:{_line_of(data, nul)}: NUL byte: a binary or UTF-16 file, not UTF-8 text")
+    try:
+        text = data.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors) is harmless
+    except UnicodeDecodeError as exc:
+        offset = exc.start + (3 if data.startswith(codecs.BOM_UTF8) else 0)
+        raise PipelineError(
+            f"{path}:{_line_of(data, offset)}: byte 0x{data[offset]:02x} is not UTF-8 text; a binary file?") from None
+    if not text.strip():
+        raise PipelineError(f"{path}: empty file")
     return text.splitlines()
 
 
@@ -36,16 +85,110 @@ def _fields(line: str, expected: int) -> list[str]:
     return parts
 
 
-def _number(text: str, path: Path, line_no: int, blank_is_nan: bool) -> float:
+def _number(text: str, path: Path, line_no: int, blank_is_nan: bool, column: str) -> float:
     text = text.strip()
     if not text:
         if blank_is_nan:
             return math.nan
-        raise PipelineError(f"{path}:{line_no}: empty value")
+        raise PipelineError(f"{path}:{line_no}: empty value ({column})")
     try:
         return float(text)
     except ValueError:
-        raise PipelineError(f"{path}:{line_no}: {text!r} is not a number") from None
+        raise PipelineError(f"{path}:{line_no}: {text!r} is not a number ({column})") from None
+
+
+def _header_number(text: str, key: str, path: Path, line_no: int) -> float:
+    """A header's number: finite, else the error names the key and the line."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a finite number")
+    return value
+
+
+def _header_count(text: str, key: str, path: Path, line_no: int, minimum: int = 0) -> int:
+    """A header's whole number of at least ``minimum`` (a count: frames, rows, columns, markers)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a whole number") from None
+    if value < minimum:
+        raise PipelineError(f"{path}:{line_no}: header {key}={value} must be at least {minimum}")
+    return value
+
+
+def _header_rate(text: str, key: str, path: Path, line_no: int) -> float:
+    rate = _header_number(text, key, path, line_no)
+    if not 0 < rate <= MAX_RATE_HZ:
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a rate in (0, {MAX_RATE_HZ:g}] Hz")
+    return rate
+
+
+@dataclass
+class _Table:
+    """Rows of numbers of a text file, with the line of each row for the messages."""
+
+    data: np.ndarray  # (rows, columns)
+    line_nos: list[int]
+    fields: list[list[str]]
+
+
+def _table(path: Path, lines: list[str], start: int, names: Sequence[str], split: Callable[[str], list[str]],
+           expected: str, blank_is_nan: Sequence[bool]) -> _Table:
+    """The rows from line ``start`` (0-based) on, each of ``len(names)`` numbers; blank lines are
+    skipped, a blank field is NaN in the columns ``blank_is_nan`` marks and an error elsewhere."""
+    width = len(names)
+    rows, line_nos, fields = [], [], []
+    for i, line in enumerate(lines[start:], start=start + 1):
+        if not line.strip():
+            continue
+        parts = split(line)
+        if len(parts) != width:
+            raise PipelineError(f"{path}:{i}: {len(parts)} columns, expected {width}{expected}; truncated?")
+        rows.append([_number(p, path, i, blank, name) for p, blank, name in zip(parts, blank_is_nan, names)])
+        line_nos.append(i)
+        fields.append(parts)
+    if not rows:
+        raise PipelineError(f"{path}: no data rows")
+    return _Table(np.asarray(rows, dtype=float), line_nos, fields)
+
+
+def _check_finite(table: _Table, path: Path, names: Sequence[str], nan_ok: np.ndarray | None = None) -> None:
+    """Every value finite, except NaN in the columns ``nan_ok`` marks (gaps)."""
+    bad = ~np.isfinite(table.data)
+    if nan_ok is not None:
+        bad &= ~(np.isnan(table.data) & nan_ok)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise PipelineError(
+            f"{path}:{table.line_nos[r]}: {table.fields[r][c].strip()!r} is not a finite number ({names[c]})")
+
+
+def _check_bound(table: _Table, path: Path, names: Sequence[str], first: int, values: np.ndarray,
+                 bound: float, why: str) -> None:
+    """|value| <= bound for ``values``, the table's columns from ``first`` on in the unit of
+    ``bound`` (NaN passes); ``why`` completes the message "FILE:LINE: 'TEXT' (COLUMN) is WHY"."""
+    bad = np.abs(values) > bound
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        c += first
+        raise PipelineError(f"{path}:{table.line_nos[r]}: {table.fields[r][c].strip()!r} ({names[c]}) is {why}")
+
+
+def _check_time(time: np.ndarray, table: _Table, path: Path, column: int) -> None:
+    """Times (finite already) within MAX_TIME_S and strictly increasing."""
+    beyond = np.abs(time) > MAX_TIME_S
+    if beyond.any():
+        r = int(np.argmax(beyond))
+        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} is beyond "
+                            f"{MAX_TIME_S:g} s; not a time of a capture")
+    step = np.diff(time) <= 0
+    if step.any():
+        r = int(np.argmax(step)) + 1
+        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} does not increase "
+                            f"(the row before is at {table.fields[r - 1][column].strip()!r})")
 
 
 # --- TRC ---------------------------------------------------------------------------------
@@ -61,10 +204,24 @@ class MarkerTrajectories:
 
 
 _UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+# Optical capture volumes are a few metres across (the largest halls some tens of metres) and
+# this dataset's markers lie within 0.4 m of its origin, so a coordinate beyond 100 m is no
+# motion-capture coordinate but a damaged value; one such value makes inverse kinematics fail
+# slowly on every frame after it, so the reader refuses it.
+MAX_COORDINATE_M = 100.0
 
 
 def read_trc(path: str | Path) -> MarkerTrajectories:
-    """Read a TRC marker file (tab-separated, ``PathFileType 4``) into metres."""
+    """Read a TRC marker file (tab-separated, ``PathFileType 4``) into metres.
+
+    The header's ``DataRate`` must be a positive finite rate, ``NumMarkers`` a whole number (at
+    least 1) that matches the marker names, ``NumFrames`` a whole number (a disagreement with the
+    rows is a note: the published data has one). ``Frame#`` and ``Time`` must be finite, times
+    within :data:`MAX_TIME_S` and increasing. A marker field that is blank or an explicit ``nan``
+    (OpenSim's TRC writer writes NaN for a missing marker) is a gap, and a marker with any
+    coordinate missing is missing as a whole; ``inf`` is never accepted, and a coordinate beyond
+    :data:`MAX_COORDINATE_M` after unit scaling is refused.
+    """
     path = Path(path)
     lines = _read_lines(path)
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
@@ -75,12 +232,9 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     for key in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if key not in header:
             raise PipelineError(f"{path}:2: TRC header lacks {key}")
-    try:
-        rate = float(header["DataRate"])
-        n_frames = int(header["NumFrames"])
-        n_markers = int(header["NumMarkers"])
-    except ValueError:
-        raise PipelineError(f"{path}:3: TRC header values are not numbers") from None
+    rate = _header_rate(header["DataRate"], "DataRate", path, 3)
+    n_frames = _header_count(header["NumFrames"], "NumFrames", path, 3)
+    n_markers = _header_count(header["NumMarkers"], "NumMarkers", path, 3, minimum=1)
     unit = header["Units"]
     if unit not in _UNIT_SCALE:
         raise PipelineError(f"{path}:3: unknown marker unit {unit!r} (expected mm, cm or m)")
@@ -93,28 +247,22 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     if len(set(names)) != len(names):
         raise PipelineError(f"{path}:4: duplicate marker names")
     expected = 2 + 3 * n_markers
-    rows = []
-    for i, line in enumerate(lines[5:], start=6):
-        if not line.strip():
-            continue
-        parts = _fields(line, expected)
-        if len(parts) != expected:
-            raise PipelineError(
-                f"{path}:{i}: {len(parts)} columns, expected {expected} (Frame#, Time, 3 x {n_markers} markers); truncated?")
-        rows.append([_number(p, path, i, blank_is_nan=j >= 2) for j, p in enumerate(parts)])
-    if not rows:
-        raise PipelineError(f"{path}: no data rows")
-    data = np.asarray(rows)
+    columns = ["Frame#", "Time"] + [f"marker {n} {axis}, {unit}" for n in names for axis in "XYZ"]
+    table = _table(path, lines, 5, columns, lambda line: _fields(line, expected),
+                   f" (Frame#, Time, 3 x {n_markers} markers)", [j >= 2 for j in range(expected)])
+    data = table.data
+    _check_finite(table, path, columns, nan_ok=np.arange(expected) >= 2)
     time = data[:, 1]
-    if np.any(np.diff(time) <= 0):
-        bad = int(np.argmax(np.diff(time) <= 0)) + 1
-        raise PipelineError(f"{path}: time does not increase at data row {bad + 1}")
-    positions = data[:, 2:].reshape(len(rows), n_markers, 3) * _UNIT_SCALE[unit]
+    _check_time(time, table, path, 1)
+    scaled = data[:, 2:] * _UNIT_SCALE[unit]
+    _check_bound(table, path, columns, 2, scaled, MAX_COORDINATE_M,
+                 f"beyond {MAX_COORDINATE_M:g} m: not a motion-capture coordinate")
+    positions = scaled.reshape(len(data), n_markers, 3)
     # A marker is missing as a whole; a partial triple is as missing as an empty one.
     positions[np.isnan(positions).any(axis=2)] = math.nan
     notes = []
-    if len(rows) != n_frames:
-        notes.append(f"{path.name}: header NumFrames={n_frames} but the file has {len(rows)} rows; the rows are used")
+    if len(data) != n_frames:
+        notes.append(f"{path.name}: header NumFrames={n_frames} but the file has {len(data)} rows; the rows are used")
     return MarkerTrajectories(names, time, positions, rate, notes)
 
 
@@ -130,8 +278,22 @@ class EmgSamples:
     notes: list[str] = field(default_factory=list)
 
 
+# The Seth 2019 exports hold the amplifier's output in volts at a +-10 V converter (the largest
+# |sample| of the 18 trials is 9.9997, the converter's full scale). A million is a hundred times
+# any surface-EMG reading in any unit an export uses (at the electrode under 1e4 uV; amplified,
+# under 1e4 mV), so a larger sample is a damaged value, and one that the EMG stage's squares and
+# filters would turn into inf.
+MAX_EMG_SAMPLE = 1e6
+
+
 def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: float) -> EmgSamples:
     """Read an EMG text export: 9 header lines, a ``Frame #`` column header, tab-separated rows.
+
+    The header's ``Measurement rate`` must be a positive finite rate and its ``Data capture
+    period`` (when present) a positive finite duration within :data:`MAX_TIME_S`; a file with
+    fewer rows than the two make is truncated. Every field (frame numbers and samples) must be a
+    finite number, samples within +-:data:`MAX_EMG_SAMPLE`; a blank field is an error (an EMG
+    sample has no gaps).
 
     One file of the Seth 2019 set (shrug01.exp) was exported without header and frame column; it
     is read with ``default_columns`` and ``default_rate_hz`` when its column count matches them
@@ -141,44 +303,50 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     lines = _read_lines(path)
     header_at = next((i for i, l in enumerate(lines[:40]) if l.startswith("Frame #")), None)
     notes = []
+    duration: float | None = None
     if header_at is None:
         columns = list(default_columns)
         rate = default_rate_hz
         start = 0
         has_frame = False
-        if not lines or len(_fields(lines[0], len(columns))) != len(columns):
+        if len(_fields(lines[0], len(columns))) != len(columns):
             raise PipelineError(f"{path}: no 'Frame #' header and rows are not {len(columns)} EMG columns")
         notes.append(f"{path.name}: no header; read as {len(columns)} columns in the dataset's order at {rate:g} Hz")
-        duration = None
     else:
         columns = [c.strip() for c in lines[header_at].split("\t")[1:] if c.strip()]
-        meta = {l.split("//")[-1].strip(): l.split("\t")[0].strip() for l in lines[:header_at] if "//" in l}
-        try:
-            rate = float(meta["Measurement rate"])
-            duration = float(meta["Data capture period"]) if "Data capture period" in meta else None
-        except (KeyError, ValueError):
-            raise PipelineError(f"{path}: header lacks a numeric 'Measurement rate'") from None
+        if not columns:
+            raise PipelineError(f"{path}:{header_at + 1}: the 'Frame #' header names no EMG channel")
+        # Header lines are "VALUE<tab>// KEY"; the line of each key is kept for the messages.
+        meta = {l.split("//")[-1].strip(): (l.split("\t")[0].strip(), i + 1)
+                for i, l in enumerate(lines[:header_at]) if "//" in l}
+        if "Measurement rate" not in meta:
+            raise PipelineError(f"{path}: header lacks a 'Measurement rate'")
+        text, line_no = meta["Measurement rate"]
+        rate = _header_rate(text, "Measurement rate", path, line_no)
+        if "Data capture period" in meta:
+            text, line_no = meta["Data capture period"]
+            duration = _header_number(text, "Data capture period", path, line_no)
+            if not 0 < duration <= MAX_TIME_S:
+                raise PipelineError(
+                    f"{path}:{line_no}: header Data capture period {text!r} is not a duration in (0, {MAX_TIME_S:g}] s")
         start = header_at + 1
         has_frame = True
     width = len(columns) + has_frame
-    rows = []
-    for i, line in enumerate(lines[start:], start=start + 1):
-        if not line.strip():
-            continue
-        parts = _fields(line, width)
-        if len(parts) != width:
-            raise PipelineError(f"{path}:{i}: {len(parts)} columns, expected {width}; truncated?")
-        rows.append([_number(p, path, i, blank_is_nan=False) for p in parts])
-    if not rows:
-        raise PipelineError(f"{path}: no data rows")
-    data = np.asarray(rows)
-    samples = data[:, 1:] if has_frame else data
+    names = (["Frame #"] if has_frame else []) + [f"channel {c}" for c in columns]
+    table = _table(path, lines, start, names, lambda line: _fields(line, width), "", [False] * width)
+    _check_finite(table, path, names)
+    samples = table.data[:, 1:] if has_frame else table.data
+    _check_bound(table, path, names, int(has_frame), samples, MAX_EMG_SAMPLE,
+                 f"beyond +-{MAX_EMG_SAMPLE:g}: not an EMG sample in any unit")
+    n = len(samples)
     if duration is not None:
         expected = int(round(duration * rate))
-        if len(rows) < expected:
+        if n < expected:
             raise PipelineError(
-                f"{path}: truncated: header says {duration:g} s at {rate:g} Hz ({expected} samples), file has {len(rows)}")
-    time = np.arange(len(rows)) / rate
+                f"{path}: truncated: header says {duration:g} s at {rate:g} Hz ({expected} samples), file has {n}")
+    if (n - 1) / rate > MAX_TIME_S:
+        raise PipelineError(f"{path}: {n} samples at {rate:g} Hz last beyond {MAX_TIME_S:g} s; not a capture")
+    time = np.arange(n) / rate
     return EmgSamples(columns, time, samples, rate, notes)
 
 
@@ -194,82 +362,97 @@ class MotionTable:
 
 
 def read_mot(path: str | Path) -> MotionTable:
-    """Read an OpenSim motion/storage text file (header, ``endheader``, column names, rows)."""
+    """Read an OpenSim motion/storage text file (header, ``endheader``, column names, rows).
+
+    The header's ``nRows`` and ``nColumns``, when present, must be whole numbers that match the
+    file, and ``inDegrees`` ``yes`` or ``no``. Every value must be a finite number (a motion has
+    no gaps), times within :data:`MAX_TIME_S` and increasing.
+    """
     path = Path(path)
     lines = _read_lines(path)
     try:
         end = next(i for i, l in enumerate(lines) if l.strip().lower() == "endheader")
     except StopIteration:
         raise PipelineError(f"{path}: not an OpenSim motion file (no 'endheader')") from None
-    header = {}
-    for line in lines[:end]:
+    header: dict[str, tuple[str, int]] = {}  # key: (value, line)
+    for i, line in enumerate(lines[:end], start=1):
         key, sep, value = line.partition("=")
         if sep:
-            header[key.strip()] = value.strip()
+            header[key.strip()] = (value.strip(), i)
+    counts = {key: _header_count(header[key][0], key, path, header[key][1])
+              for key in ("nRows", "nColumns") if key in header}
+    in_degrees = header.get("inDegrees", ("no", 0))
+    if in_degrees[0].lower() not in ("yes", "no"):
+        raise PipelineError(f"{path}:{in_degrees[1]}: header inDegrees {in_degrees[0]!r} is neither 'yes' nor 'no'")
     if end + 1 >= len(lines):
         raise PipelineError(f"{path}: truncated: no column names after 'endheader'")
     columns = lines[end + 1].split()
     if not columns or columns[0].lower() != "time":
         raise PipelineError(f"{path}:{end + 2}: first column must be 'time'")
-    if "nColumns" in header and int(header["nColumns"]) != len(columns):
-        raise PipelineError(f"{path}: header says {header['nColumns']} columns, column line has {len(columns)}")
-    rows = []
-    for i, line in enumerate(lines[end + 2:], start=end + 3):
-        if not line.strip():
-            continue
-        parts = line.split()
-        if len(parts) != len(columns):
-            raise PipelineError(f"{path}:{i}: {len(parts)} columns, expected {len(columns)}; truncated?")
-        rows.append([_number(p, path, i, blank_is_nan=False) for p in parts])
-    if "nRows" in header and int(header["nRows"]) != len(rows):
-        raise PipelineError(f"{path}: truncated: header says {header['nRows']} rows, file has {len(rows)}")
-    if not rows:
-        raise PipelineError(f"{path}: no data rows")
-    data = np.asarray(rows)
-    return MotionTable(columns[1:], data[:, 0], data[:, 1:], header.get("inDegrees", "no").lower() == "yes")
+    if "nColumns" in counts and counts["nColumns"] != len(columns):
+        raise PipelineError(f"{path}:{header['nColumns'][1]}: header says nColumns={counts['nColumns']}, "
+                            f"the column line has {len(columns)}")
+    table = _table(path, lines, end + 2, columns, str.split, "", [False] * len(columns))
+    if "nRows" in counts and counts["nRows"] != len(table.data):
+        said = f"header says nRows={counts['nRows']}, the file has {len(table.data)} rows"
+        raise PipelineError(f"{path}:{header['nRows'][1]}: " + (f"truncated: {said}" if len(table.data) < counts["nRows"] else said))
+    _check_finite(table, path, columns)
+    time = table.data[:, 0]
+    _check_time(time, table, path, 0)
+    return MotionTable(columns[1:], time, table.data[:, 1:], in_degrees[0].lower() == "yes")
 
 
 # --- MATLAB ------------------------------------------------------------------------------
 
 
 def read_mat(path: str | Path, variable: str) -> np.ndarray:
-    """One numeric variable of a MATLAB v5 .mat file."""
+    """One numeric variable of a MATLAB v5 .mat file, as real numbers (finiteness is the
+    caller's to judge: what a value may be depends on what it is)."""
     from scipy.io import loadmat
 
     path = Path(path)
-    if not path.is_file():
-        raise PipelineError(f"{path}: file not found")
+    regular_file(path)
     try:
         content = loadmat(path, variable_names=[variable])
     except Exception as exc:  # scipy raises several types for damaged files
         raise PipelineError(f"{path}: not a readable MATLAB file ({type(exc).__name__})") from None
     if variable not in content:
         raise PipelineError(f"{path}: has no variable {variable!r}")
-    value = np.asarray(content[variable], dtype=float)
-    return value
+    raw = content[variable]
+    # A struct, cell, text or complex variable converts to float wrongly or not at all.
+    if not isinstance(raw, np.ndarray) or raw.dtype.kind not in "biuf":
+        kind = getattr(getattr(raw, "dtype", None), "kind", "")
+        what = {"c": "complex", "U": "text", "S": "text", "O": "a cell or struct", "V": "a struct"}.get(kind, "not numeric")
+        raise PipelineError(f"{path}: variable {variable!r} is {what}, expected real numbers")
+    return np.asarray(raw, dtype=float)
 
 
 # --- OpenSim IK setup --------------------------------------------------------------------
 
 
 def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
-    """Weights of the applied marker tasks of an OpenSim InverseKinematicsTool setup file."""
+    """Weights of the applied marker tasks of an OpenSim InverseKinematicsTool setup file (each
+    a finite number; the tasks with a positive weight are the applied ones)."""
     import xml.etree.ElementTree as ET
 
     path = Path(path)
-    if not path.is_file():
-        raise PipelineError(f"{path}: file not found")
+    regular_file(path)
     try:
         tree = ET.parse(path)
     except ET.ParseError as exc:
         raise PipelineError(f"{path}: not valid XML ({exc})") from None
+    except OSError as exc:
+        raise unreadable(path, exc, "file not found") from None
     weights = {}
     for task in tree.iter("IKMarkerTask"):
         apply = (task.findtext("apply") or "true").strip().lower() == "true"
+        text = (task.findtext("weight") or "0").strip()
         try:
-            weight = float((task.findtext("weight") or "0").strip())
+            weight = float(text)
         except ValueError:
-            raise PipelineError(f"{path}: marker task {task.get('name')} has a non-numeric weight") from None
+            raise PipelineError(f"{path}: marker task {task.get('name')} has a non-numeric weight {text!r}") from None
+        if not math.isfinite(weight):
+            raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, not a finite number")
         if apply and weight > 0:
             weights[task.get("name") or ""] = weight
     if not weights:
