@@ -1,14 +1,20 @@
 import hashlib
+import io
 import json
+import os
+import subprocess
+import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.io import loadmat, savemat
 
 from pipeline import data
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 from pipeline.sources import seth2019
-from pipeline.sources.formats import read_mot
+from pipeline.sources.formats import read_exp, read_mot, read_trc
 
 from conftest import assert_one_line_error, run_cli
 
@@ -133,6 +139,82 @@ def test_bad_source_files_are_one_line_errors_and_write_nothing(tmp_path, data_r
     assert not out.exists() or not list(out.glob("*.mcap"))
 
 
+def _mat(content: dict) -> bytes:
+    buffer = io.BytesIO()
+    savemat(buffer, content)
+    return buffer.getvalue()
+
+
+def _timings_nan(data_root):
+    matrix = loadmat(data_root / "reference/timings_matrix_experiments.mat")["timings_matrix"].copy()
+    matrix[0, 1] = np.nan  # ABD01's end
+    return _mat({"timings_matrix": matrix})
+
+
+RMR_ABD01 = "reference/rmr_matlab/with_gh/muscle_activations_Seth2019_experiment_ABD01.mat"
+
+
+def _rmr_frequency_zero(data_root):
+    return _mat({"xsol": loadmat(data_root / RMR_ABD01)["xsol"], "frequency_solution": 0.0})
+
+
+def _text(rel, old, new):
+    return lambda data_root: (data_root / rel).read_text().replace(old, new, 1).encode()
+
+
+# Each damage a hostile tester found, one per reader, through the real command.
+@pytest.mark.parametrize("rel, damage, fragments", [
+    # Was `internal error: argument out of range` when times became int64 nanoseconds.
+    ("markers/ABD01.trc", _text("markers/ABD01.trc", "\n50\t0.5\t", "\n50\tinf\t"), [":56: 'inf' is not a finite number (Time)"]),
+    ("markers/ABD01.trc", _text("markers/ABD01.trc", "\n50\t0.5\t", "\n50\t1e300\t"), [":56: time '1e300' is beyond"]),
+    # Was accepted, then inverse kinematics failed slowly on every later frame.
+    ("markers/ABD01.trc", _text("markers/ABD01.trc", "\n50\t0.5\t-75.244\t", "\n50\t0.5\t1e308\t"),
+     [":56: '1e308' (marker gu X, mm) is beyond 100 m"]),
+    # Was caught only as "channel /markers: frame 50 violates its schema" (no file, no line).
+    ("markers/ABD01.trc", _text("markers/ABD01.trc", "\n50\t0.5\t-75.244\t", "\n50\t0.5\tinf\t"),
+     [":56: 'inf' is not a finite number (marker gu X, mm)"]),
+    ("markers/ABD01.trc", _text("markers/ABD01.trc", "\n100\t100\t1091", "\n0\t100\t1091"), [":3: header DataRate '0'"]),
+    ("emg/abd01.exp", _text("emg/abd01.exp", "1000.000\t// Measurement rate", "NaN\t// Measurement rate"),
+     [":4: header Measurement rate 'NaN' is not a finite number"]),
+    ("emg/abd01.exp", _text("emg/abd01.exp", "10.910\t// Data capture period", "-10.910\t// Data capture period"),
+     [":5: header Data capture period '-10.910'"]),
+    ("emg/abd01.exp", _text("emg/abd01.exp", "\n2\t-0.786438\t", "\n2\t1e308\t"), [":12: '1e308' (channel AD) is beyond"]),
+    ("emg/abd01.exp", "fifo", ["is a named pipe (FIFO), not a regular file"]),
+    ("reference/ik/ABD01.mot", _text("reference/ik/ABD01.mot", "nColumns=18", "nColumns=abc"),
+     [":4: header nColumns 'abc' is not a whole number"]),
+    ("reference/ik/ABD01.mot", _text("reference/ik/ABD01.mot", "nRows=1091", "nRows=abc"), [":3: header nRows 'abc'"]),
+    ("reference/ik/ABD01.mot", "folder", ["is a folder, not a regular file"]),
+    ("reference/timings_matrix_experiments.mat", _timings_nan, ["timings_matrix row 1 (trial ABD01)", "not all finite"]),
+    (RMR_ABD01, _rmr_frequency_zero, ["frequency_solution 0.0 is not a rate"]),
+])
+def test_damaged_files_are_one_line_errors_naming_the_file(tmp_path, data_root, rel, damage, fragments):
+    root = fake_root(tmp_path, data_root, {rel: None if isinstance(damage, str) else damage(data_root)})
+    if damage == "fifo":
+        os.mkfifo(root / rel)
+    elif damage == "folder":
+        (root / rel).mkdir()
+    out = tmp_path / "out"
+    # Its own timeout: a reader that opened the pipe would wait for a writer for ever.
+    result = subprocess.run([sys.executable, "-m", "pipeline", "ingest", "seth2019", "--trial", "ABD01", "--out", str(out)],
+                            capture_output=True, text=True, env={**os.environ, data.ENV_VAR: str(root)}, timeout=120)
+    assert_one_line_error(result, f"error: {root / rel}", *fragments)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_readers_accept_all_18_published_trials(data_root):
+    for name in seth2019.TRIALS:
+        files = seth2019.Trial(name).files()
+        markers = read_trc(data_root / files["markers"])
+        emg = read_exp(data_root / files["emg"], seth2019.EMG_COLUMNS, seth2019.EMG_RATE_HZ)
+        ik = read_mot(data_root / files["ik"])
+        assert markers.positions.shape[1:] == (9, 3) and not np.isnan(markers.positions).any(), name
+        assert emg.samples.shape[1] == 14 and np.abs(emg.samples).max() < 10, name
+        assert len(ik.time) == len(markers.time) and np.all(np.diff(ik.time) > 0), name
+        start, end, peak = seth2019._phase_times(seth2019.Trial(name), data_root / files["timings"], markers.time,
+                                                 data_root / files["markers"])
+        assert 0 < start < peak < end < markers.time[-1], name
+
+
 def test_unknown_trial_and_missing_choice(tmp_path):
     assert_one_line_error(run_cli("ingest", "seth2019", "--trial", "ABD04", "--out", str(tmp_path)), "unknown trial 'ABD04'")
     assert_one_line_error(run_cli("ingest", "seth2019", "--out", str(tmp_path)), "--trial", "--all")
@@ -152,3 +234,64 @@ def test_ingest_all_writes_18_recordings_that_info_lists(tmp_path):
         assert topics["/markers"]["count"] == topics["/reference/ik"]["count"]
         assert topics["/emg/raw"]["end"] == pytest.approx(topics["/markers"]["end"], abs=0.011)
         assert info["metadata"]["trial"] == trial
+
+
+def refused(read, path, *fragments):
+    with pytest.raises(PipelineError) as info:
+        read(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"{path}"), message
+    for f in fragments:
+        assert f in message, (f, message)
+
+
+# --- what seth2019 computes from what the readers return -----------------------------------
+
+
+def _timings(tmp_path, row):
+    path = tmp_path / "timings.mat"
+    matrix = np.tile([1.0, 3.0, 2.0], (len(seth2019.TRIALS), 1))
+    matrix[0] = row
+    savemat(path, {"timings_matrix": matrix})
+    return path
+
+
+@pytest.mark.parametrize("row, fragments", [
+    ([np.nan, 3.0, 2.0], ["row 1 (trial ABD01): phase times nan, 3.0, 2.0 are not all finite numbers"]),
+    ([1.0, np.inf, 2.0], ["are not all finite numbers"]),
+    ([2.0, 3.0, 1.0], ["row 1 (trial ABD01): phase times are not start < peak < end"]),
+    ([1.0, 30.0, 2.0], ["phase times 1 to 30 s lie outside the trial's marker time 0 to 10 s"]),
+])
+def test_phase_times_are_finite_ordered_and_within_the_trial(tmp_path, row, fragments):
+    path = _timings(tmp_path, row)
+    refused(lambda p: seth2019._phase_times(seth2019.Trial("ABD01"), p, np.linspace(0, 10, 11), tmp_path / "m.trc"),
+            path, *fragments)
+
+
+INFO = SimpleNamespace(actuators=("m1", "m2", "r1"), muscles=("m1", "m2"))
+
+
+@pytest.mark.parametrize("freq, xsol, fragments", [
+    (0.0, np.zeros((3, 4)), ["frequency_solution 0.0 is not a rate in (0, 1e+09] Hz"]),
+    (np.nan, np.zeros((3, 4)), ["frequency_solution nan is not a rate"]),
+    (-100.0, np.zeros((3, 4)), ["frequency_solution -100.0 is not a rate"]),
+    (np.zeros(0), np.zeros((3, 4)), ["frequency_solution has 0 values, expected one"]),
+    (1e-300, np.zeros((3, 4)), ["3 frames at frequency_solution 1e-300 Hz last beyond 1e+06 s"]),
+    (100.0, np.array([[0, 0, 0, 0], [0, np.inf, 0, 0]]), ["xsol frame 2 column 2 is inf, not a finite number"]),
+    (100.0, np.zeros((3, 5)), ["xsol has shape (3, 5), expected (frames, 4)"]),
+])
+def test_rmr_reference_rate_and_values(tmp_path, freq, xsol, fragments):
+    path = tmp_path / "rmr.mat"
+    savemat(path, {"xsol": xsol, "frequency_solution": freq})
+    refused(lambda p: seth2019._reference_rmr(p, "rmr.mat", "/reference/rmr/with_gh", INFO, "with_gh"), path, *fragments)
+
+
+def test_times_closer_than_a_nanosecond_are_the_files_error(tmp_path):
+    refused(lambda p: seth2019._ns(np.array([0.0, 1e-10, 1.0]), p), tmp_path / "x.trc",
+            "times 0.0 s and 1e-10 s (data rows 1 and 2) are less than 1 ns apart")
+
+
+def test_a_reference_motion_of_one_row_has_no_rate(tmp_path):
+    motion = SimpleNamespace(columns=["q"], time=np.array([0.0]), values=np.zeros((1, 1)), in_degrees=False)
+    refused(lambda p: seth2019._reference_ik(seth2019.Trial("ABD01"), motion, SimpleNamespace(coordinates=("q",)), p, "x.mot"),
+            tmp_path / "x.mot", "one row; a reference motion needs two or more for its rate")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ from .. import catalogue, data, model
 from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
-from .formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
+from .formats import MAX_RATE_HZ, MAX_TIME_S, read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc, regular_file
 
 SOURCE = "ingest.seth2019"
 VERSION = "1"
@@ -111,20 +112,37 @@ def code_version() -> str:
     return f"{VERSION}+{hashlib.sha256(source.encode()).hexdigest()[:16]}"
 
 
-def _ns(time_s: np.ndarray) -> np.ndarray:
-    return np.round(np.asarray(time_s) * 1e9).astype(np.int64)
+def _ns(time_s: np.ndarray, path: Path) -> np.ndarray:
+    """Times in whole nanoseconds, as recordings keep them. The readers bound the times, so this
+    cannot overflow; times closer than a nanosecond would merge, and that is the file's error."""
+    ns = np.round(np.asarray(time_s, dtype=float) * 1e9).astype(np.int64)
+    merged = np.diff(ns) <= 0
+    if merged.any():
+        i = int(np.argmax(merged)) + 1
+        raise PipelineError(f"{path}: times {float(time_s[i - 1])!r} s and {float(time_s[i])!r} s (data rows {i} and {i + 1}) "
+                            "are less than 1 ns apart; recordings keep whole nanoseconds")
+    return ns
+
+
+def _digest(path: Path, t: Trial) -> str:
+    regular_file(path, f"file not found (needed for trial {t.name})")  # before opening: a pipe would block
+    return model.sha256_file(path)
+
+
+def _present(t: Trial, root: Path) -> dict[str, str]:
+    """The trial's files that ingest reads: all but the optional MATLAB ones that are absent. A
+    path that exists but is no regular file (a folder, a pipe) counts as present, so that it is
+    an error rather than a reference silently left out."""
+    return {k: v for k, v in t.files().items() if not k.startswith("rmr_") or os.path.lexists(root / v)}
 
 
 def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]], Provenance]:
     """Read a trial's files and make its channels, metadata and ingest provenance (no writing)."""
     files = t.files()
-    present = {k: v for k, v in files.items() if not k.startswith("rmr_") or (root / v).is_file()}
+    present = _present(t, root)
     digests = {}
     for key, rel in present.items():
-        p = root / rel
-        if not p.is_file():
-            raise PipelineError(f"{p}: file not found (needed for trial {t.name})")
-        digests[rel] = model.sha256_file(p)
+        digests[rel] = _digest(root / rel, t)
 
     notes: list[str] = []
     markers = read_trc(root / files["markers"])
@@ -139,10 +157,10 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
     info = model.info(root / files["model"])
 
     channels = [
-        Channel(TOPIC_MARKERS, "pipeline.MarkerPositions", tuple(markers.names), "m", _ns(markers.time),
+        Channel(TOPIC_MARKERS, "pipeline.MarkerPositions", tuple(markers.names), "m", _ns(markers.time, root / files["markers"]),
                 markers.positions, {"sample_rate_hz": f"{markers.rate_hz:g}", "source": files["markers"],
                                     "description": "skin-marker trajectories, lab frame"}),
-        Channel(TOPIC_EMG, "pipeline.EMG", tuple(emg.names), "raw", _ns(emg.time), emg.samples,
+        Channel(TOPIC_EMG, "pipeline.EMG", tuple(emg.names), "raw", _ns(emg.time, root / files["emg"]), emg.samples,
                 {"sample_rate_hz": f"{emg.rate_hz:g}", "source": files["emg"],
                  "description": "surface EMG as recorded (divide by MVC to normalise)"}),
         _reference_ik(t, ik, info, root / files["ik"], files["ik"]),
@@ -152,12 +170,7 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
         if rel in digests:
             channels.append(_reference_rmr(root / rel, rel, topic, info, setting))
 
-    timings = read_mat(root / files["timings"], "timings_matrix")
-    if timings.shape != (len(TRIALS), 3):
-        raise PipelineError(f"{root / files['timings']}: timings_matrix is {timings.shape}, expected ({len(TRIALS)}, 3)")
-    start, end, peak = timings[TRIALS.index(t.name)]
-    if not (start < peak < end):
-        raise PipelineError(f"{root / files['timings']}: trial {t.name} phase times are not start < peak < end")
+    start, end, peak = _phase_times(t, root / files["timings"], markers.time, root / files["markers"])
 
     meta = {
         "dataset": "seth2019",
@@ -190,31 +203,63 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
     return channels, {"recording": meta}, prov
 
 
+def _phase_times(t: Trial, path: Path, marker_time: np.ndarray, markers_path: Path) -> tuple[float, float, float]:
+    """The trial's (start, end, peak) from the timings matrix: finite, start < peak < end, and
+    within the trial's marker time (the stages cut the trial's frames at them)."""
+    timings = read_mat(path, "timings_matrix")
+    if timings.shape != (len(TRIALS), 3):
+        raise PipelineError(f"{path}: timings_matrix is {timings.shape}, expected ({len(TRIALS)}, 3)")
+    start, end, peak = (float(v) for v in timings[TRIALS.index(t.name)])
+    row = f"{path}: timings_matrix row {TRIALS.index(t.name) + 1} (trial {t.name})"
+    if not all(np.isfinite([start, end, peak])):
+        raise PipelineError(f"{row}: phase times {start!r}, {end!r}, {peak!r} are not all finite numbers")
+    if not (start < peak < end):
+        raise PipelineError(f"{row}: phase times are not start < peak < end")
+    if start < marker_time[0] or end > marker_time[-1]:
+        raise PipelineError(f"{row}: phase times {start:g} to {end:g} s lie outside the trial's marker time "
+                            f"{marker_time[0]:g} to {marker_time[-1]:g} s ({markers_path})")
+    return start, end, peak
+
+
 def _reference_ik(t: Trial, ik, info: model.ModelInfo, path: Path, rel: str) -> Channel:
     missing = [c for c in info.coordinates if c not in ik.columns]
     if missing:
         raise PipelineError(f"{path}: no column for model coordinate {missing[0]}")
+    if len(ik.time) < 2:
+        raise PipelineError(f"{path}: one row; a reference motion needs two or more for its rate")
     values = ik.values[:, [ik.columns.index(c) for c in info.coordinates]].copy()
     if ik.in_degrees:
         rot = np.asarray(info.rotational)
         values[:, rot] = np.deg2rad(values[:, rot])
     return Channel(TOPIC_REFERENCE_IK, "pipeline.GeneralizedCoordinates", info.coordinates,
-                   info.coordinate_units(), _ns(ik.time), values,
+                   info.coordinate_units(), _ns(ik.time, path), values,
                    {"sample_rate_hz": f"{1.0 / np.median(np.diff(ik.time)):g}", "source": rel,
                     "description": "published inverse-kinematics solution (Belli et al. 2023)"})
 
 
 def _reference_rmr(path: Path, rel: str, topic: str, info: model.ModelInfo, setting: str) -> Channel:
     xsol = read_mat(path, "xsol")
-    freq = float(read_mat(path, "frequency_solution").ravel()[0])
+    freq_values = read_mat(path, "frequency_solution")
+    if freq_values.size != 1:
+        raise PipelineError(f"{path}: frequency_solution has {freq_values.size} values, expected one")
+    freq = float(freq_values.ravel()[0])
+    if not 0 < freq <= MAX_RATE_HZ:  # also refuses NaN
+        raise PipelineError(f"{path}: frequency_solution {freq!r} is not a rate in (0, {MAX_RATE_HZ:g}] Hz")
     n_act = len(info.actuators)
     # xsol has the model's actuators (muscles, then reserves) and one extra column: the mean of
     # the three serratus anterior elements, which is derived and left out.
-    if xsol.ndim != 2 or xsol.shape[1] != n_act + 1:
+    if xsol.ndim != 2 or xsol.shape[1] != n_act + 1 or not len(xsol):
         raise PipelineError(f"{path}: xsol has shape {xsol.shape}, expected (frames, {n_act + 1})")
+    if (len(xsol) - 1) / freq > MAX_TIME_S:
+        raise PipelineError(f"{path}: {len(xsol)} frames at frequency_solution {freq:g} Hz last beyond {MAX_TIME_S:g} s")
+    bad = ~np.isfinite(xsol)
+    if bad.any():
+        frame, column = np.argwhere(bad)[0]
+        raise PipelineError(f"{path}: xsol frame {frame + 1} column {column + 1} is {float(xsol[frame, column])!r}, "
+                            "not a finite number")
     n_mus = len(info.muscles)
     units = ("activation",) * n_mus + ("control",) * (n_act - n_mus)
-    return Channel(topic, "pipeline.ActuatorControls", info.actuators, units, _ns(np.arange(len(xsol)) / freq),
+    return Channel(topic, "pipeline.ActuatorControls", info.actuators, units, _ns(np.arange(len(xsol)) / freq, path),
                    xsol[:, :n_act], {"sample_rate_hz": f"{freq:g}", "source": rel,
                                      "description": f"published MATLAB RMR solution, {setting.replace('_', ' ')}"})
 
@@ -230,9 +275,9 @@ def ingest(name: str, out_dir: Path, *, overwrite: bool = False) -> tuple[Path, 
     out = Path(out_dir) / f"{t.name}.mcap"
     if out.exists() and not overwrite:
         existing = Recording.open(out).provenance(SOURCE)
-        files = {rel for k, rel in t.files().items() if not k.startswith("rmr_") or (root / rel).is_file()}
+        files = set(_present(t, root).values())
         if existing and existing.code_version == code_version() and set(existing.inputs) == files and all(
-                model.sha256_file(root / rel) == d for rel, d in existing.inputs.items()):
+                _digest(root / rel, t) == d for rel, d in existing.inputs.items()):
             return out, "unchanged"
         raise PipelineError(
             f"{out}: exists and was ingested from other files or by another ingest version; "
