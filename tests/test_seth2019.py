@@ -201,6 +201,18 @@ def test_damaged_files_are_one_line_errors_naming_the_file(tmp_path, data_root, 
     assert not out.exists() or not any(out.iterdir())
 
 
+def test_reingest_check_refuses_a_pipe_before_hashing_it(tmp_path, data_root, ingested):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "ABD01.mcap").write_bytes(before := (ingested / "ABD01.mcap").read_bytes())
+    root = fake_root(tmp_path, data_root, {"markers/ABD01.trc": None})
+    os.mkfifo(root / "markers/ABD01.trc")
+    result = subprocess.run([sys.executable, "-m", "pipeline", "ingest", "seth2019", "--trial", "ABD01", "--out", str(out)],
+                            capture_output=True, text=True, env={**os.environ, data.ENV_VAR: str(root)}, timeout=120)
+    assert_one_line_error(result, f"error: {root / 'markers/ABD01.trc'}: is a named pipe (FIFO), not a regular file")
+    assert (out / "ABD01.mcap").read_bytes() == before
+
+
 def test_readers_accept_all_18_published_trials(data_root):
     for name in seth2019.TRIALS:
         files = seth2019.Trial(name).files()
