@@ -30,6 +30,7 @@ import pandas as pd
 from scipy import signal
 
 from .dsp import filtfilt_matlab
+from .errors import PipelineError
 
 # Table I: name, EMG column, model element(s), MVC.
 TABLE_I = (
@@ -67,11 +68,15 @@ PUBLISHED = {
 }
 TASKS = ("ABD_0kg", "ABD_2kg", "FLX_0kg", "FLX_2kg", "SHRUG_0kg", "SHRUG_2kg")
 SMOOTH_SAMPLES = 30
+HIGH_PASS_HZ = 100.0  # the envelope's high-pass, as the published analysis filtered
 
 
 def envelope(raw: np.ndarray, rate_hz: float, mvc: float, subtract_minimum: bool) -> np.ndarray:
     """Normalised linear envelope of one raw EMG channel."""
-    hp = signal.butter(4, 100.0, btype="high", fs=rate_hz, output="sos")
+    if not rate_hz > 2 * HIGH_PASS_HZ:
+        raise PipelineError(f"channel /emg: a {rate_hz:g} Hz EMG cannot take the envelope's {HIGH_PASS_HZ:g} Hz "
+                            f"high-pass (it needs a rate above {2 * HIGH_PASS_HZ:g} Hz)")
+    hp = signal.butter(4, HIGH_PASS_HZ, btype="high", fs=rate_hz, output="sos")
     lp = signal.butter(2, 2.5, btype="low", fs=rate_hz, output="sos")
     x = signal.sosfilt(hp, raw / mvc)
     x = np.abs(x)
