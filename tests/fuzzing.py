@@ -256,6 +256,16 @@ def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
     emg_rate = float(next(line for line in exp if "Measurement rate" in line).split("\t")[0])
     exp = [f"{SHORT_S:.3f}\t// Data capture period" if "Data capture period" in line else line for line in exp]
     (dst / files["emg"]).write_text("\n".join(exp[:at + 1 + int(SHORT_S * emg_rate)]) + "\n")
+    # The trial's movement phases inside its first second, so that they agree with the markers.
+    from scipy.io import loadmat, savemat
+
+    from pipeline.sources import seth2019
+
+    timings_file = dst / "reference/timings_matrix_experiments.mat"
+    timings = loadmat(src / "reference/timings_matrix_experiments.mat")["timings_matrix"].astype(float)
+    timings[seth2019.TRIALS.index(TRIAL)] = (0.1 * SHORT_S, 0.9 * SHORT_S, 0.5 * SHORT_S)  # start, end, peak
+    timings_file.unlink()
+    savemat(timings_file, {"timings_matrix": timings})
     mot = (src / files["ik"]).read_text().splitlines()
     end = next(i for i, line in enumerate(mot) if line.strip().lower() == "endheader")
     mot = [f"nRows={n}" if line.startswith("nRows=") else line for line in mot]

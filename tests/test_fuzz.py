@@ -1,0 +1,58 @@
+"""The fuzz run of tests/fuzzing.py in the suite: seeded damage of every kind of input, each
+case an exit code 2 with one line naming the input, no traceback, nothing touched."""
+
+import pytest
+
+import fuzzing
+
+CASES = 300
+SEED = 2026
+
+
+@pytest.mark.slow
+def test_hostile_input_gets_one_clean_line_and_touches_nothing(tmp_path):
+    report = fuzzing.fuzz(CASES, SEED, tmp_path, workers=2)
+    print(f"{len(report.outcomes)} cases: {report.counts()} by family {report.families()}")
+    assert len(report.outcomes) == CASES
+    failures = [f"{o.verdict}: {o.case.kind}: pipeline {' '.join(o.case.argv)}: {o.err[:200]}"
+                for o in report.failures()]
+    assert not failures, "\n".join(failures)
+
+
+def test_the_fuzz_judge_tells_a_clean_error_from_each_failure(tmp_path):
+    case = fuzzing.Case("trc/x", ("ingest",), ("ABD01.trc",), str(tmp_path))
+    same = {"a": "1"}
+    judge = lambda code, err, after=same, out="": fuzzing.verdict(case, code, out, err, same, after)  # noqa: E731
+    assert judge(2, "error: /d/markers/ABD01.trc:7: 'abc' is not a number\n") == fuzzing.CLEAN
+    assert judge(2, "error: channel /markers: frame 5 violates its schema\n") == "unnamed"
+    assert judge(2, "RuntimeWarning: overflow\nerror: ABD01.trc:7: bad\n") == "noise"
+    assert judge(1, "internal error: ValueError: x (set PIPELINE_DEBUG=1 for the traceback)\n") == "internal error"
+    assert judge(0, "") == "accepted"
+    assert judge(None, "") == "hang"
+    assert judge(2, "error: ABD01.trc:7: bad\n", {"a": "2"}) == "touched"
+    assert judge(1, "Traceback (most recent call last):\n  File ...\n") == "traceback"
+
+
+def test_text_damage_is_wrong_beyond_doubt(tmp_path):
+    """Each kind of text damage makes the reader refuse the file (the fuzz cases' premise)."""
+    import random
+
+    from pipeline.errors import PipelineError
+    from pipeline.sources.formats import read_exp, read_mot, read_trc
+    from pipeline.sources.seth2019 import EMG_COLUMNS, EMG_RATE_HZ
+
+    bases = fuzzing.build_bases(tmp_path / "bases")
+    readers = {"markers": ("trc", read_trc), "emg": ("exp", lambda p: read_exp(p, list(EMG_COLUMNS), EMG_RATE_HZ)),
+               "ik": ("mot", read_mot)}
+    rng = random.Random(3)
+    for key, (fmt, read) in readers.items():
+        damage = fuzzing.TextDamage(fmt, (bases.dataset / bases.files[key]).read_text().splitlines())
+        read(bases.dataset / bases.files[key])  # the undamaged short file reads
+        for kind in damage.kinds():
+            if kind in ("folder", "fifo"):
+                continue
+            f = tmp_path / f"{kind}.{fmt}"
+            for _ in range(3):
+                f.write_bytes(damage.make(kind, rng))
+                with pytest.raises(PipelineError, match=f.name):
+                    read(f)
