@@ -315,7 +315,12 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
                 continue
             t0 = time.perf_counter()
             warnings: list[str] = []
-            rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
+            try:
+                rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
+            except PipelineError as exc:
+                if str(rec.path) in str(exc):
+                    raise
+                raise PipelineError(f"{rec.path}: {exc}") from None  # which recording, when many run
             committed.append(stage.name)
             results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results

@@ -12,6 +12,7 @@ from scipy import signal
 
 from pipeline import catalogue, runner
 from pipeline.channel import Channel
+from pipeline.errors import PipelineError
 from pipeline.kernels import filters
 from pipeline.kernels import kinematics as kernel
 from pipeline.recording import Provenance, Recording, create
@@ -281,3 +282,15 @@ def test_bench_kinematics_reports_both_sides(tmp_path, ingested):
     assert report["frames"] == 60 and report["ours"]["fps"] > 0 and report["baseline"]["fps"] > 0
     assert report["ratio"] == pytest.approx(report["ours"]["fps"] / report["baseline"]["fps"])
     assert report["ours"]["p50_ms"] <= report["ours"]["p99_ms"] <= report["ours"]["max_ms"]
+
+
+def test_a_marker_beyond_any_capture_volume_is_refused_before_ik(ingested):
+    source = Recording.open(ingested / "ABD01.mcap")
+    markers = source.read("/markers")
+    values = markers.values[:40].copy()
+    values[17, markers.names.index("gu"), 1] = 1e308  # what a damaged file once slipped through
+    far = Channel("/markers", markers.schema, markers.names, markers.units, markers.log_time_ns[:40], values)
+    with pytest.raises(PipelineError, match=r"channel /markers: marker gu at frame 17 \(t = 0\.170 s\) is 1e\+308 m "
+                                            r"from the origin, beyond 100 m"):
+        runner.evaluate({"/markers": far, "/reference/ik": source.read("/reference/ik")},
+                        source.recording_metadata, [kin.STAGE])

@@ -57,6 +57,13 @@ ROBOT_ELBOW_TOLERANCE_M = 0.03  # flange-implied elbow centre vs the model's: be
 FLAG_MARKER_MISSING = 1  # solved without one or more markers
 FLAG_TOO_FEW_MARKERS = 2  # not solved: q interpolated
 FLAG_SOLVER_FAILED = 4  # the solver threw: q interpolated
+# Where IK gives up: a frame that fails is interpolated, but this many failing in a row means the
+# markers are not a pose of the model (a unit or a label wrong, values damaged), and each failing
+# frame costs the solver its whole iteration budget: stop and say so rather than grind on.
+MAX_FAILED_IN_A_ROW = 25
+# Marker coordinates beyond this (m, from the lab origin) are no capture volume's (the readers
+# refuse them in files; a recording's channel is checked here, before the solver sees it).
+MAX_MARKER_M = 100.0
 
 
 @dataclass(frozen=True)
@@ -126,6 +133,13 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
     if len(params.scapula_weights) != len(SCAPULA_COORDINATES):
         raise PipelineError(f"stage kinematics: scapula_weights needs {len(SCAPULA_COORDINATES)} values")
 
+    far = np.abs(np.nan_to_num(markers.values, nan=0.0)) > MAX_MARKER_M
+    if far.any():
+        k, m, _ = np.argwhere(far)[0]
+        raise PipelineError(f"channel {markers.topic}: marker {markers.names[m]} at frame {k} (t = {markers.time[k]:.3f} s) "
+                            f"is {np.abs(markers.values[k, m]).max():.3g} m from the origin, beyond {MAX_MARKER_M:g} m: "
+                            "not a motion-capture coordinate")
+
     table = osim.TimeSeriesTableVec3()
     table.setColumnLabels(list(markers.names))
     for t, row in zip(markers.time.tolist(), markers.values.tolist()):
@@ -152,6 +166,7 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
     state = osim.State(default_state)
     marker_errors = osim.SimTKArrayDouble()
     assembled = False
+    failed_in_a_row = 0
     times = markers.time.tolist()
     for k in range(n):
         if present[k].sum() < params.min_markers:
@@ -166,7 +181,15 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
                 solver.track(state)
         except RuntimeError:
             flags[k] |= FLAG_SOLVER_FAILED
+            failed_in_a_row += 1
+            if failed_in_a_row >= MAX_FAILED_IN_A_ROW:
+                first = k - failed_in_a_row + 1
+                raise PipelineError(
+                    f"channel {markers.topic}: IK failed on {failed_in_a_row} frames in a row from frame {first} "
+                    f"(t = {times[first]:.3f} s): the markers are not a pose of the model {meta.get('model_file', '')} "
+                    "(check their units and names)") from None
             continue
+        failed_in_a_row = 0
         q[k] = state.getQ().to_numpy()[q_index]
         solver.computeCurrentMarkerErrors(marker_errors)
         if solver_order is None:
