@@ -19,15 +19,17 @@ offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 from __future__ import annotations
 
 import json
+import math
+import re
 import tomllib
 from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import PipelineError
+from ..errors import PipelineError, unreadable
 from . import lbr
 from .lbr import JOINTS
 from .shoulder import rotation_x
@@ -115,53 +117,24 @@ class Session:
         return R
 
     @classmethod
-    def from_dict(cls, doc: dict, where: str = "session") -> "Session":
+    def from_dict(cls, doc: Mapping[str, object], where: str = "session") -> "Session":
+        """A session from its settings (a session file's, or a recording's metadata), each checked
+        against :data:`SETTINGS`: the first wrong one is a one-line error naming ``where`` (the
+        file) and the setting."""
         known = {f.name for f in fields(cls)}
+        if not isinstance(doc, Mapping):
+            raise PipelineError(f"{where}: expected session settings (NAME = VALUE), got {_shown(doc)}")
         unknown = sorted(set(doc) - known)
         if unknown:
             raise PipelineError(f"{where}: unknown session setting {unknown[0]!r} (known: {', '.join(sorted(known))})")
-        values = {}
-        for k, v in doc.items():
-            default = getattr(cls(), k)
+        values: dict[str, Any] = {}
+        for key, value in doc.items():
             try:
-                if isinstance(default, bool):
-                    if not isinstance(v, bool):
-                        raise ValueError
-                elif k == "humerus_in_flange":
-                    v = tuple(tuple(float(x) for x in r) for r in v)
-                    if len(v) != 3 or any(len(r) != 3 for r in v):
-                        raise ValueError
-                elif isinstance(default, tuple):
-                    v = tuple(float(x) for x in v)
-                    if len(v) != len(default):
-                        raise ValueError
-                elif isinstance(default, float):
-                    v = float(v)
-                elif isinstance(default, str) and not isinstance(v, str):
-                    raise ValueError
-            except (TypeError, ValueError):
-                raise PipelineError(f"{where}: session setting {k!r} must look like {default!r}") from None
-            values[k] = v
+                values[key] = SETTINGS[key].parse(value)
+            except _Bad as bad:
+                raise PipelineError(f"{where}: session setting {key!r}{bad}") from None
         # Built afresh, not replaced in a default: the topics follow robot_name unless given.
-        session = cls(**values)
-        if session.load not in ("no-load", "2kg"):
-            raise PipelineError(f"{where}: session setting 'load' is {session.load!r}, expected 'no-load' or '2kg'")
-        if session.robot not in lbr.ARMS:
-            raise PipelineError(f"{where}: session setting 'robot' is {session.robot!r}, expected one of {', '.join(lbr.ARMS)}")
-        if session.lbr_state not in ("auto", "fri-1", "fri-2"):
-            raise PipelineError(f"{where}: session setting 'lbr_state' is {session.lbr_state!r}, expected auto, fri-1 or fri-2")
-        if not session.robot_name or not session.robot_name.replace("_", "").isalnum():
-            raise PipelineError(f"{where}: session setting 'robot_name' is {session.robot_name!r}, expected a ROS name "
-                                f"(letters, digits, _)")
-        if session.rate_hz < 0:
-            raise PipelineError(f"{where}: session setting 'rate_hz' must be positive (or 0: from the stamps)")
-        if session.max_gap_s <= 0:
-            raise PipelineError(f"{where}: session setting 'max_gap_s' must be positive")
-        for name in ("angle_noise_rad", "angle_jerk_psd", "wrench_noise", "wrench_accel_psd"):
-            if not getattr(session, name) > 0:
-                raise PipelineError(f"{where}: session setting {name!r} must be positive")
-        session.R_flange_humerus  # validated now, not at first use
-        return session
+        return cls(**values)
 
     @classmethod
     def from_metadata(cls, meta: Mapping[str, str]) -> "Session":
@@ -174,13 +147,7 @@ class Session:
     @classmethod
     def from_toml(cls, path: str | Path) -> "Session":
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise PipelineError(f"{path}: session config not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise PipelineError(f"{path}: not valid TOML ({exc})") from None
-        session = cls.from_dict(doc, str(path))
+        session = cls.from_dict(_read_toml(path), str(path))
         if session.model:
             file = (path.parent / session.model).resolve()  # an absolute path stays as it is
             if not file.is_file():
@@ -207,6 +174,150 @@ class Session:
         R_flange = self.R_base_shoulder @ R_sh @ self.R_flange_humerus.T
         p_flange = self.to_base(elbow_s) - R_flange @ np.asarray(self.flange_to_elbow)
         return p_flange, R_flange
+
+
+def _read_toml(path: Path) -> dict:
+    """A session file's settings; a file that is missing, a folder, not UTF-8 text or not TOML
+    is a one-line error naming it (and the line, where TOML says which)."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise unreadable(path, exc, "session config not found", "is a folder, not a session config (SESSION.toml)") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        utf16 = raw[:2] in (b"\xff\xfe", b"\xfe\xff")
+        raise PipelineError(f"{path}: not a session config: {'UTF-16' if utf16 else 'binary or non-UTF-8'} text "
+                            f"(a TOML file is UTF-8)") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        # tomllib says "... (at line L, column C)": the line goes where every error puts it.
+        found = re.search(r"\(at line (\d+), column \d+\)$", str(exc))
+        where = f"{path}:{found.group(1)}" if found else str(path)
+        reason = str(exc)[:found.start()].strip() if found else str(exc)
+        raise PipelineError(f"{where}: not valid TOML ({reason})") from None
+
+
+# --- the session settings' types and ranges --------------------------------------------
+
+
+class _Bad(Exception):
+    """What is wrong with a setting's value, as the rest of its one-line error (after the key)."""
+
+
+def _shown(value: object) -> str:
+    kinds = {bool: "a boolean", str: "a string", list: "a list", dict: "a table"}
+    kind = next((k for t, k in kinds.items() if isinstance(value, t)), type(value).__name__)
+    return f"{kind} {value!r}" if not isinstance(value, dict) else kind
+
+
+def _number(value: object) -> float:
+    # bool is an int in Python, and TOML's true is never meant as 1.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _Bad(f": expected a number, got {_shown(value)}")
+    if not math.isfinite(value):
+        raise _Bad(f": {value} is not a finite number")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Number:
+    """A finite number, at least ``minimum`` (above it when ``above``)."""
+
+    minimum: float | None = None
+    above: bool = False
+    note: str = ""  # what the boundary value means, for the error
+
+    def parse(self, value: object) -> float:
+        x = _number(value)
+        if self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum):
+            bound = "positive" if self.above and self.minimum == 0 else (
+                f"above {self.minimum:g}" if self.above else f"at least {self.minimum:g}")
+            raise _Bad(f" must be {bound}{self.note}, got {x:g}")
+        return x
+
+
+@dataclass(frozen=True)
+class Vector:
+    """``size`` finite numbers."""
+
+    size: int
+
+    def parse(self, value: object) -> tuple[float, ...]:
+        if not isinstance(value, (list, tuple)) or len(value) != self.size:
+            raise _Bad(f": expected {self.size} numbers [x, y, z], got {_shown(value)}")
+        try:
+            return tuple(_number(x) for x in value)
+        except _Bad as bad:
+            raise _Bad(f": {value!r}{bad}") from None
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """A 3 x 3 rotation matrix, its rows as lists."""
+
+    def parse(self, value: object) -> tuple[tuple[float, ...], ...]:
+        if not isinstance(value, (list, tuple)) or len(value) != 3:
+            raise _Bad(f": expected a 3 x 3 rotation matrix (3 rows of 3 numbers), got {_shown(value)}")
+        rows = tuple(Vector(3).parse(row) for row in value)
+        R = np.array(rows)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+            raise _Bad(": expected a 3 x 3 rotation matrix (orthonormal, determinant +1)")
+        return rows
+
+
+@dataclass(frozen=True)
+class Flag:
+    def parse(self, value: object) -> bool:
+        if not isinstance(value, bool):
+            raise _Bad(f": expected true or false, got {_shown(value)}")
+        return value
+
+
+@dataclass(frozen=True)
+class Text:
+    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name (letters, digits, _)."""
+
+    choices: tuple[str, ...] = ()
+    ros_name: bool = False
+
+    def parse(self, value: object) -> str:
+        if not isinstance(value, str):
+            raise _Bad(f": expected a string, got {_shown(value)}")
+        if self.choices and value not in self.choices:
+            raise _Bad(f" is {value!r}, expected one of {', '.join(self.choices)}")
+        if self.ros_name and not (value and value.replace("_", "").isalnum()):
+            raise _Bad(f" is {value!r}, expected a ROS name (letters, digits, _)")
+        return value
+
+
+# Every session setting's type and range: what a session file and a recording's metadata are
+# checked against (Session.from_dict). A setting added to Session needs its row here.
+SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
+    "shoulder_in_base": Vector(3),
+    "shoulder_rotation_x_deg": Number(),
+    "flange_to_elbow": Vector(3),
+    "humerus_in_flange": Rotation(),
+    "load": Text(choices=("no-load", "2kg")),
+    "model": Text(),
+    "robot": Text(choices=tuple(lbr.ARMS)),
+    "robot_name": Text(ros_name=True),
+    "joint_states_topic": Text(),
+    "wrench_topic": Text(),
+    "state_topic": Text(),
+    "force_torque_sensor": Flag(),
+    "rate_hz": Number(minimum=0, note=" (or 0: from the stamps)"),
+    "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
+    "exercise": Text(),
+    "stiffness_n_per_m": Number(minimum=0, note=" (or 0: unknown)"),
+    "max_gap_s": Number(minimum=0, above=True),
+    "angle_noise_rad": Number(minimum=0, above=True),
+    "angle_jerk_psd": Number(minimum=0, above=True),
+    "wrench_noise": Number(minimum=0, above=True),
+    "wrench_accel_psd": Number(minimum=0, above=True),
+}
+assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
