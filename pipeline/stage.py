@@ -34,6 +34,7 @@ import dataclasses
 import hashlib
 import inspect
 import json
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,7 +231,7 @@ def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owne
         if key not in fields:
             raise PipelineError(f"option --set {prefix}.{key}: {owner} has no parameter {key!r} "
                                 f"(parameters: {', '.join(fields) or 'none'})")
-        changes[key] = _parse_value(prefix, key, text, getattr(params, key))
+        changes[key] = _parse_value(prefix, key, text, getattr(params, key), _range(params, prefix, key))
     return dataclasses.replace(params, **changes)
 
 
@@ -259,7 +260,75 @@ def params_digest(stage: "Stage | Sink") -> str:
     return provenance.params_digest(stage.name, params_dict(stage.params))
 
 
-def _parse_value(stage: str, key: str, text: str, current: Any) -> Any:
+# The ranges of the stages' and live mode's numeric parameters (``--set OWNER.NAME=VALUE``), by
+# OWNER.NAME: (minimum, whether the minimum itself is excluded). Every number must be finite; one
+# listed here must also be in its range (a time constant of 0 divides by 0, a negative weight
+# rewards what it should cost). A Params dataclass may declare a field's range itself, as
+# ``field(default=..., metadata={"minimum": 0.0, "above": True})``, which wins over this table.
+RANGES: dict[str, tuple[float, bool]] = {
+    # kinematics (pipeline.kernels.kinematics.Params)
+    "kinematics.filter_order": (0, True),
+    "kinematics.cutoff_hz": (0, True),
+    "kinematics.frames": (0, False),  # 0: all
+    "kinematics.scapula_weights": (0, False),
+    "kinematics.ik_accuracy": (0, True),
+    "kinematics.min_markers": (0, False),
+    # forces (pipeline.kernels.forces.Params)
+    "forces.cutoff_hz": (0, False),  # 0: no low-pass
+    "forces.filter_order": (0, True),
+    # rmr (pipeline.kernels.rmr.loop.Params)
+    "rmr.theta_max_deg": (0, False),  # 0: the model's glenoid cone
+    "rmr.muscle_weight": (0, False),
+    "rmr.girdle_reserve_weight": (0, False),
+    "rmr.free_reserve_weight": (0, False),
+    "rmr.tau_act": (0, True),
+    "rmr.tau_deact": (0, True),
+    "rmr.rank_tol": (0, False),
+    # maps (pipeline.kernels.maps.Params)
+    "maps.rate_hz": (0, False),  # 0: every frame
+    "maps.quantum_pct": (0, True),
+    "maps.threshold_pct": (0, False),
+    # live mode (pipeline.live.engine.LiveParams)
+    "live.rate_hz": (0, False),  # 0: the stamps'
+    "live.max_lag_ms": (0, True),
+    "live.queue_s": (0, True),
+    "live.queue_frames": (0, False),  # 0: queue_s
+    "live.wrench_wait_ms": (0, False),
+    "live.stall_s": (0, True),
+    "live.flush_s": (0, True),
+    "live.view_hz": (0, True),
+    "live.workers": (0, False),
+    "live.prediction_tol_rad": (0, False),
+    "live.helper_deadline_ms": (0, True),
+    "live.recorder_every_ms": (0, False),  # 0: each batch at once
+    "live.realtime_priority": (0, False),  # 0: off
+    "live.cpu_latency_us": (-1, False),  # -1: leave it
+    "live.rehearse_frames": (0, False),
+}
+
+
+def _range(params: Any, prefix: str, key: str) -> tuple[float, bool] | None:
+    """A parameter's declared range: its field's metadata, else :data:`RANGES`."""
+    meta = next(f.metadata for f in dataclasses.fields(params) if f.name == key)
+    if "minimum" in meta:
+        return float(meta["minimum"]), bool(meta.get("above", False))
+    return RANGES.get(f"{prefix}.{key}")
+
+
+def _number_in_range(value: object, bounds: tuple[float, bool] | None) -> str:
+    """What is wrong with one number of a parameter ("" when nothing is)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{json.dumps(value)} is not a number"
+    if not math.isfinite(value):
+        return f"{value} is not a finite number"
+    if bounds is not None:
+        minimum, above = bounds
+        if value < minimum or (above and value == minimum):
+            return f"{value:g} is not {'above' if above else 'at least'} {minimum:g}"
+    return ""
+
+
+def _parse_value(stage: str, key: str, text: str, current: Any, bounds: tuple[float, bool] | None = None) -> Any:
     where = f"option --set {stage}.{key}={text}"
     try:
         if isinstance(current, bool):
@@ -267,20 +336,42 @@ def _parse_value(stage: str, key: str, text: str, current: Any) -> Any:
             if lowered not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
                 raise ValueError
             return lowered in ("true", "1", "yes", "on")
-        if isinstance(current, int):
-            return int(text)
-        if isinstance(current, float):
-            return float(text)
+        if isinstance(current, (int, float)):
+            value: Any = int(text) if isinstance(current, int) else float(text)
+            wrong = _number_in_range(value, bounds)
+            if wrong:
+                raise PipelineError(f"{where}: {wrong}")
+            return value
         if isinstance(current, str):
             return text
         if isinstance(current, tuple):
             value = json.loads(text)
-            return tuple(value) if isinstance(value, list) else (value,)
+            value = tuple(value) if isinstance(value, list) else (value,)
+            return _tuple_like(where, value, current, bounds)
         if current is None:
             return json.loads(text)
     except ValueError:
-        raise PipelineError(f"{where}: expected a {type(current).__name__}") from None
+        # The type's name, as the message has always said it, and what it means.
+        kind = {int: "an int (a whole number)", float: "a float (a number)"}.get(type(current),
+                                                                                f"a {type(current).__name__}")
+        raise PipelineError(f"{where}: expected {kind}") from None
     raise PipelineError(f"{where}: parameters of type {type(current).__name__} cannot be set from the command line")
+
+
+def _tuple_like(where: str, value: tuple, current: tuple, bounds: tuple[float, bool] | None) -> tuple:
+    """A tuple parameter's new value, its items of the default's kind: finite numbers (in the
+    parameter's range) for a tuple of numbers, strings for one of strings."""
+    if current and all(isinstance(x, str) for x in current):
+        if not all(isinstance(x, str) for x in value):
+            raise PipelineError(f"{where}: expected a list of strings")
+        return value
+    if current and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in current):
+        for x in value:
+            wrong = _number_in_range(x, bounds)
+            if wrong:
+                raise PipelineError(f"{where}: {wrong}")
+        return tuple(float(x) for x in value)
+    return value
 
 
 class SinkContext:
