@@ -123,10 +123,15 @@ class Settings:
     def check(self) -> None:
         if self.exercise not in EXERCISES and self.exercise != "calibration":
             raise PipelineError(f"option --exercise: unknown exercise {self.exercise!r} (one of {', '.join(EXERCISES)})")
-        if self.stiffness <= 0 or self.rotational_stiffness <= 0:
+        # Written as "not (good)" so that a nan, which compares false with everything, fails too.
+        if not (math.isfinite(self.stiffness) and self.stiffness > 0 and self.rotational_stiffness > 0):
             raise PipelineError("option --stiffness: must be positive")
-        if self.duration < 3.0:
+        if not math.isfinite(self.duration):
+            raise PipelineError(f"option --duration: {self.duration} is not a finite number")
+        if not self.duration >= 3.0:
             raise PipelineError(f"option --duration: {self.duration} s is too short (at least 3 s: 1 s holds at both ends)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise PipelineError(f"option --seed: {self.seed!r}, expected a whole number of at least 0")
         if not 1.0 <= self.rate_hz <= 10_000.0:
             raise PipelineError(f"option --rate-hz: {self.rate_hz} Hz is not a controller rate (the stack runs 100 to 1000 Hz)")
         if self.fri not in FRI_BRANCHES:
@@ -277,7 +282,9 @@ class Calibration:
             raise PipelineError("option --center: expected X,Y,Z in m")
         if not 0.0 < self.range_deg <= 90.0:
             raise PipelineError(f"option --range-deg: {self.range_deg} deg, expected more than 0 and at most 90")
-        if self.duration < 5.0:
+        if not math.isfinite(self.duration):
+            raise PipelineError(f"option --duration: {self.duration} is not a finite number")
+        if not self.duration >= 5.0:
             raise PipelineError(f"option --duration: {self.duration} s is too short for a calibration (at least 5 s)")
 
 
@@ -309,6 +316,7 @@ def simulate_calibration(session: Session, gh: Glenohumeral, cal: Calibration,
     session = replace(session, shoulder_in_base=(x, y, z))
     settings = replace(settings, exercise="calibration", stiffness=cal.stiffness, duration=cal.duration,
                        rotational_stiffness=cal.rotational_stiffness)
+    settings.check()
     sim = simulate(session, gh, settings, calibration_path(cal, settings.rate_hz))
     sim.extra = {"center_m": list(map(float, cal.center)), "calibration": asdict(cal)}
     return sim, session, settings
