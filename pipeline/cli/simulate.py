@@ -5,13 +5,15 @@ records it, and its ground truth) and shoulder calibration movements, by
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from ..errors import PipelineError
-from .common import ROBOT_RECORDINGS, Subparsers, err, group, session
+from .common import ROBOT_RECORDINGS, Subparsers, err, group, non_negative, non_negative_int, positive, session
 from .common import progress as progress_display
+from .outputs import file_target, folder_target, new_outputs
 
 
 def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
@@ -30,6 +32,20 @@ def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     return config, gh, settings
 
 
+def _bag_outputs(option: str, out: Path, overwrite: bool) -> list[Path]:
+    """The bag and the truth beside it, checked before anything is simulated: ``out`` may be a
+    .mcap file or a rosbag2 folder, and neither it nor its truth is replaced without --overwrite."""
+    from ..robot import bag_writer, simulate
+
+    if out.exists() and not out.is_dir() and bag_writer.is_folder_target(out):
+        raise PipelineError(f"option {option} {out}: is a file, expected BAG.mcap or a rosbag2 folder")
+    truth = simulate.truth_path(out)
+    file_target(option, truth, "a file for the bag's truth")
+    outputs = [out, truth]
+    new_outputs(option, outputs, overwrite)
+    return outputs
+
+
 def cmd_simulate_session(args: argparse.Namespace) -> int:
     from ..robot import simulate
 
@@ -37,25 +53,33 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
     stiffnesses = [10.0, 30.0, 50.0] if args.all else [args.stiffness]
     if not args.all and (args.exercise is None or args.stiffness is None):
         raise PipelineError("pipeline simulate session: give --exercise and --stiffness, or --all")
+    option = "--out-dir" if args.all or not args.out else "--out"
+    folder = Path(args.out_dir or ROBOT_RECORDINGS / "bags")
+    if option == "--out-dir":
+        folder_target("--out-dir", folder)
+    outs = []
+    for exercise in exercises:
+        for k in stiffnesses:
+            out = folder / f"{exercise}_K{k:g}.mcap" if option == "--out-dir" else Path(args.out)
+            _bag_outputs(option, out, args.overwrite)  # every output checked before any work
+            outs.append((exercise, k, out))
     config, gh, base = _simulation_inputs(args)
+    runs = []
+    for exercise, k, out in outs:
+        settings = replace(base, exercise=exercise, stiffness=k, duration=args.duration)
+        if args.no_noise:
+            settings = settings.without_noise()
+        settings.check()  # every run's settings checked before the first bag is written
+        runs.append((settings, out))
     written = []
     with progress_display() as progress:
-        task = progress.add_task("simulate sessions", total=len(exercises) * len(stiffnesses))
-        for exercise in exercises:
-            for k in stiffnesses:
-                settings = replace(base, exercise=exercise, stiffness=k, duration=args.duration)
-                if args.no_noise:
-                    settings = settings.without_noise()
-                if args.all or not args.out:
-                    out = Path(args.out_dir or ROBOT_RECORDINGS / "bags") / f"{exercise}_K{k:g}.mcap"
-                else:
-                    out = Path(args.out)
-                settings.check()
-                sim = simulate.simulate(config, gh, settings)
-                simulate.write_bag(sim, config, out, settings, split_s=args.split_s if not args.all else 0.0)
-                truth = simulate.write_truth(sim, settings, config, out)
-                written.append((out, truth))
-                progress.advance(task)
+        task = progress.add_task("simulate sessions", total=len(runs))
+        for settings, out in runs:
+            sim = simulate.simulate(config, gh, settings)
+            simulate.write_bag(sim, config, out, settings, split_s=args.split_s if not args.all else 0.0)
+            truth = simulate.write_truth(sim, settings, config, out)
+            written.append((out, truth))
+            progress.advance(task)
     for out, truth in written:
         err.print(f"wrote {out} and {truth.name}", markup=False)
     return 0
@@ -70,10 +94,13 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
         center = ()
     if len(center) != 3:
         raise PipelineError(f"option --center: {args.center!r}, expected X,Y,Z in m (robot base frame)")
+    if not all(math.isfinite(c) for c in center):
+        raise PipelineError(f"option --center: {args.center!r}, expected finite X,Y,Z in m (robot base frame)")
+    out = Path(args.out)
+    _bag_outputs("--out", out, args.overwrite)
     config, gh, settings = _simulation_inputs(args)
     cal = simulate.Calibration(center=center, duration=args.duration, range_deg=args.range_deg)
     sim, config, settings = simulate.simulate_calibration(config, gh, cal, settings)
-    out = Path(args.out)
     simulate.write_bag(sim, config, out, settings, split_s=args.split_s)
     truth = simulate.write_truth(sim, settings, config, out)
     err.print(f"wrote {out} and {truth.name} (shoulder centre {list(center)} m)", markup=False)
@@ -81,13 +108,14 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
 
 
 def _simulation_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="the controller rate (default 100 Hz)")
+    p.add_argument("--rate-hz", type=positive, default=100.0, metavar="R", help="the controller rate (default 100 Hz)")
     p.add_argument("--robot", choices=("iiwa7", "iiwa14", "med7", "med14"), help="the LBR model (default the config's)")
     p.add_argument("--fri", type=int, choices=(1, 2), default=1, help="lbr_fri_idl branch of the LBRState (default 1)")
-    p.add_argument("--split-s", type=float, default=0.0, metavar="S",
+    p.add_argument("--split-s", type=non_negative, default=0.0, metavar="S",
                    help="a rosbag2 folder's files split every S s (default 0: one file)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="the noise's seed (default 0)")
     p.add_argument("--config", metavar="SESSION.toml")
+    p.add_argument("--overwrite", action="store_true", help="replace the bag and its truth when they exist")
 
 
 def register(sub: Subparsers) -> None:
@@ -95,8 +123,8 @@ def register(sub: Subparsers) -> None:
     ss = sim_sub.add_parser("session", help="a KUKA LBR session bag as the lbr_fri_ros2_stack records it (a .mcap file "
                                             "or a rosbag2 folder) and its ground truth (BAG.truth.parquet)")
     ss.add_argument("--exercise", choices=("abduction", "adduction", "flexion", "extension"))
-    ss.add_argument("--stiffness", type=float, metavar="K", help="positional stiffness, N/m")
-    ss.add_argument("--duration", type=float, default=10.0, metavar="S")
+    ss.add_argument("--stiffness", type=positive, metavar="K", help="positional stiffness, N/m")
+    ss.add_argument("--duration", type=positive, default=10.0, metavar="S")
     ss.add_argument("--no-noise", action="store_true",
                     help="exact sensors and no torque filter (the driver's estimator keeps its dead-band and lag)")
     ss.add_argument("--out", metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
@@ -108,8 +136,8 @@ def register(sub: Subparsers) -> None:
                                                 "with the brace on) about a known centre, and its truth")
     sc.add_argument("--center", required=True, metavar="X,Y,Z", help="the GH centre in the robot base frame, m")
     sc.add_argument("--out", required=True, metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
-    sc.add_argument("--duration", type=float, default=20.0, metavar="S")
-    sc.add_argument("--range-deg", type=float, default=40.0, metavar="DEG",
+    sc.add_argument("--duration", type=positive, default=20.0, metavar="S")
+    sc.add_argument("--range-deg", type=positive, default=40.0, metavar="DEG",
                     help="elevation and plane of elevation swing, peak to peak (default 40)")
     _simulation_options(sc)
     sc.set_defaults(func=cmd_simulate_calibration)
