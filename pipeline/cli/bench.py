@@ -12,6 +12,8 @@ from typing import Callable
 
 from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
+from .common import non_negative, non_negative_int, positive, positive_int
+from .outputs import folder_target
 
 
 def _bench_recording(args: argparse.Namespace) -> Path:
@@ -144,7 +146,7 @@ def cmd_bench_session(args: argparse.Namespace) -> int:
     from .. import bench_session
 
     report = bench_session.bench(args.duration, args.rate_hz, bag=Path(args.bag) if args.bag else None,
-                                 keep=Path(args.keep) if args.keep else None, baseline_rev=args.baseline,
+                                 keep=folder_target("--keep", args.keep) if args.keep else None, baseline_rev=args.baseline,
                                  progress=lambda text: err.print(text, markup=False))
     if args.json:
         print_json(report)
@@ -164,7 +166,7 @@ def cmd_bench_study(args: argparse.Namespace) -> int:
     workers = args.workers or processes.cores()
     if workers < 2:
         raise PipelineError(f"option --workers {workers}: the parallel run needs at least 2 (the other run has 1)")
-    report = study(settings_of(args), workers, keep=Path(args.keep) if args.keep else None,
+    report = study(settings_of(args), workers, keep=folder_target("--keep", args.keep) if args.keep else None,
                    progress=lambda text: err.print(text, markup=False))
     if args.json:
         print_json(report)
@@ -186,8 +188,8 @@ def register(sub: Subparsers) -> None:
                      func: Callable[[argparse.Namespace], int]) -> argparse.ArgumentParser:
         parser = b_sub.add_parser(name, help=text)
         parser.add_argument("--trial", default="ABD01", metavar="TRIAL")
-        parser.add_argument("--frames", type=int, default=frames, metavar="N", help=frames_help)
-        parser.add_argument("--repeat", type=int, default=3, metavar="R", help="runs of each (the median run is reported)")
+        parser.add_argument("--frames", type=non_negative_int, default=frames, metavar="N", help=frames_help)
+        parser.add_argument("--repeat", type=positive_int, default=3, metavar="R", help="runs of each (the median run is reported)")
         parser.add_argument("--recordings", metavar="DIR", help=f"where the trial recording is or goes (default {DEFAULT_RECORDINGS})")
         parser.add_argument("--json", action="store_true")
         parser.set_defaults(func=func)
@@ -201,8 +203,8 @@ def register(sub: Subparsers) -> None:
 
     bl = b_sub.add_parser("live", help="live mode's latency on a replayed session: ours vs one process, same run")
     bl.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
-    bl.add_argument("--duration", type=float, default=60.0, metavar="S")
-    bl.add_argument("--rate", type=float, default=1.0)
+    bl.add_argument("--duration", type=positive, default=60.0, metavar="S")
+    bl.add_argument("--rate", type=positive, default=1.0)
     bl.add_argument("--config", metavar="SESSION.TOML")
     bl.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
     bl.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
@@ -212,18 +214,18 @@ def register(sub: Subparsers) -> None:
 
     bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core, idle states as "
                                            "configured and as live mode holds them")
-    bw.add_argument("--duration", type=float, default=60.0, metavar="S")
-    bw.add_argument("--realtime-priority", type=int, default=10, metavar="P",
+    bw.add_argument("--duration", type=positive, default=60.0, metavar="S")
+    bw.add_argument("--realtime-priority", type=non_negative_int, default=10, metavar="P",
                     help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")
-    bw.add_argument("--holds-over", type=float, default=10.0, metavar="MS",
+    bw.add_argument("--holds-over", type=positive, default=10.0, metavar="MS",
                     help="list each episode of wake-ups later than this, with its time (UTC)")
     bw.add_argument("--json", action="store_true")
     bw.set_defaults(func=cmd_bench_wakeups)
 
     bs = b_sub.add_parser("session", help="a simulated (or given) session through every command, each in its own "
                                           "process: wall and CPU time, peak memory, file sizes")
-    bs.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated session length, s (default 60)")
-    bs.add_argument("--rate-hz", type=float, default=100.0, metavar="R", help="controller rate, Hz (default 100)")
+    bs.add_argument("--duration", type=positive, default=60.0, metavar="S", help="simulated session length, s (default 60)")
+    bs.add_argument("--rate-hz", type=positive, default=100.0, metavar="R", help="controller rate, Hz (default 100)")
     bs.add_argument("--bag", metavar="BAG", help="take this bag (BAG.mcap or a rosbag2 folder) instead of simulating")
     bs.add_argument("--keep", metavar="DIR", help="keep the files and each command's logs in this new or empty folder")
     bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")
@@ -232,13 +234,13 @@ def register(sub: Subparsers) -> None:
 
     bt = b_sub.add_parser("study", help="the model-uncertainty study on one local worker and on several: speed-up, "
                                         "identical tables")
-    bt.add_argument("--models", type=int, default=2, metavar="M", help="models to keep (default 2)")
+    bt.add_argument("--models", type=positive_int, default=2, metavar="M", help="models to keep (default 2)")
     bt.add_argument("--trials", nargs="+", default=["ABD01", "FLX01"], metavar="TRIAL", help="default ABD01 FLX01; all for every trial")
-    bt.add_argument("--seed", type=int, default=0, metavar="S")
-    bt.add_argument("--max-radius", type=float, default=0.01, metavar="M")
-    bt.add_argument("--max-rmse", type=float, default=0.01, metavar="M")
+    bt.add_argument("--seed", type=non_negative_int, default=0, metavar="S")
+    bt.add_argument("--max-radius", type=non_negative, default=0.01, metavar="M")
+    bt.add_argument("--max-rmse", type=positive, default=0.01, metavar="M")
     bt.add_argument("--gh", choices=("on", "off"), default="on")
-    bt.add_argument("--workers", type=int, metavar="N", help="the parallel run's local workers (default: one per core)")
+    bt.add_argument("--workers", type=positive_int, metavar="N", help="the parallel run's local workers (default: one per core)")
     bt.add_argument("--keep", metavar="DIR", help="keep both study folders here")
     bt.add_argument("--json", action="store_true")
     bt.set_defaults(func=cmd_bench_study)

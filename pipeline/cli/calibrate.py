@@ -8,12 +8,15 @@ import argparse
 from pathlib import Path
 
 from .common import Subparsers, err, group, out, print_json, session
+from .outputs import file_target
 
 
 def cmd_calibrate_shoulder(args: argparse.Namespace) -> int:
     from ..robot import calibration
 
     config = session(args) if args.config else None
+    if args.out:
+        file_target("--out", args.out, "a session config file (SESSION.toml)")
     fit, used = calibration.calibrate(Path(args.bag), config)
     report = fit.as_dict()
     if args.out:

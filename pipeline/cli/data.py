@@ -9,6 +9,7 @@ from pathlib import Path
 from .. import data
 from .common import Subparsers, err, group
 from .common import progress as progress_display
+from .outputs import folder_target
 
 
 def cmd_data_where(args: argparse.Namespace) -> int:
@@ -20,7 +21,7 @@ def cmd_data_fetch(args: argparse.Namespace) -> int:
     files = data.remote_files()
     with progress_display() as progress:
         task = progress.add_task("fetch dataset", total=len(files))
-        dest = data.fetch(Path(args.dest) if args.dest else None, args.base_url,
+        dest = data.fetch(folder_target("--dest", args.dest) if args.dest else None, args.base_url,
                           progress=lambda item: progress.advance(task))
     err.print(f"dataset complete in {dest} ({len(files)} files, sha256 verified)")
     return 0

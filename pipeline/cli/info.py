@@ -19,6 +19,7 @@ from rich.table import Table
 from ..errors import PipelineError
 from ..recording import Recording
 from .common import Subparsers, err, out, print_json
+from .outputs import file_target
 
 
 def info_dict(rec: Recording) -> dict[str, Any]:
@@ -142,7 +143,7 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    target = Path(args.out)
+    target = file_target("--out", args.out, "a .parquet or .csv file")
     table_format(target)  # a bad --out is its error, before the recording is opened
     rows, columns = export_channel(Recording.open(args.recording), args.channel, target)
     err.print(f"wrote {rows} rows x {columns} columns of {args.channel} to {target}")

@@ -12,6 +12,7 @@ from ..errors import PipelineError
 from ..recording import Recording
 from .common import DEFAULT_RECORDINGS, ROBOT_RECORDINGS, Subparsers, err, group, recordings_folder, session
 from .common import progress as progress_display
+from .outputs import folder_target
 
 
 def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
@@ -21,7 +22,7 @@ def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
     if args.all == bool(args.trial):
         raise PipelineError("pipeline ingest seth2019: give --trial T (repeatable) or --all")
     trials = list(seth2019.TRIALS) if args.all else [seth2019.trial(t).name for t in args.trial]
-    out_dir = recordings_folder(args.out)
+    out_dir = folder_target("--out", recordings_folder(args.out))
     data.root()  # fail before any work when the dataset is missing
     with progress_display() as progress:
         task = progress.add_task("ingest seth2019", total=len(trials))
@@ -37,8 +38,9 @@ def cmd_ingest_ros2(args: argparse.Namespace) -> int:
 
     # No --config: the defaults, and a simulated bag's own robot model (ros2.read_session).
     config = session(args) if args.config else None
+    folder = folder_target("--out", args.out) if args.out else ROBOT_RECORDINGS
     for bag in args.bags:
-        out = ros2.ingest(bag, Path(args.out) if args.out else ROBOT_RECORDINGS, config, args.overwrite)
+        out = ros2.ingest(bag, folder, config, args.overwrite)
         meta = Recording.open(out).recording_metadata
         err.print(f"{bag}: written {out} ({meta['notes']})", markup=False)
         for text in json.loads(meta.get("warnings", "[]")):

@@ -5,6 +5,7 @@ a PNG (:mod:`pipeline.strain_tables`, :mod:`pipeline.wraps`, :mod:`pipeline.view
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -12,8 +13,9 @@ from typing import Any
 from rich.table import Table
 
 from ..errors import PipelineError
-from .common import Subparsers, err, group, out, print_json
+from .common import Subparsers, err, finite, group, out, print_json
 from .common import progress as progress_display
+from .outputs import file_target
 
 
 def _model_for(args: argparse.Namespace) -> Path:
@@ -96,6 +98,9 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
         raise PipelineError(f"option --element: unknown element {args.element!r} (one of {', '.join(names)})")
     if not 0.0 <= args.activation <= 1.0:
         raise PipelineError(f"option --activation: {args.activation} is outside 0..1")
+    mark = _pose(args.mark) if args.mark else None
+    if args.out:
+        _png_target(Path(args.out))
     _, tables, _, _ = _tables(args)
     if not tables.ar[0] - 2 <= args.ar <= tables.ar[-1] + 2:
         raise PipelineError(f"option --ar: {args.ar} deg is outside the grid's axial rotation "
@@ -104,7 +109,6 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
     e = names.index(args.element)
     k = tables.layer_index(args.ar)
     target = Path(args.out or f"strain-map_{args.element}_ar{tables.ar[k]:g}_a{args.activation:g}.png")
-    mark = _pose(args.mark) if args.mark else None
     what = "max over the 8 rotator-cuff elements" if args.element == "max" else args.element
     strain_map.render(layer[e], tables.pe, tables.se, target, mark=mark, threshold=args.threshold,
                       title=f"{what}\naxial rotation {tables.ar[k]:g} deg, activation {args.activation:g}, "
@@ -115,8 +119,22 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
 
 def _pose(text: str) -> tuple[float, float]:
     """``--mark PE,SE`` (deg); values past the second are ignored, as the map draws only those."""
-    values = tuple(float(v) for v in text.split(","))
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) < 2 or not all(math.isfinite(v) for v in values):
+        raise PipelineError(f"option --mark {text!r}: expected PE,SE (two finite angles in deg)")
     return values[0], values[1]
+
+
+def _png_target(target: Path) -> Path:
+    """``--out FILE.png``: the map is written to exactly this path, so it must name a .png file
+    (the plotting library would add .png to any other name, a folder's too)."""
+    file_target("--out", target, "a .png file")
+    if target.suffix.lower() != ".png":
+        raise PipelineError(f"option --out {target}: must name a .png file")
+    return target
 
 
 def register(sub: Subparsers) -> None:
@@ -131,12 +149,12 @@ def register(sub: Subparsers) -> None:
     mw.add_argument("--json", action="store_true")
     mw.set_defaults(func=cmd_maps_wraps)
     mr = mp_sub.add_parser("render", help="draw one strain map as a PNG")
-    mr.add_argument("--ar", type=float, required=True, metavar="DEG", help="axial rotation (nearest grid layer)")
-    mr.add_argument("--activation", type=float, required=True, metavar="A", help="activation of every element, 0..1")
+    mr.add_argument("--ar", type=finite, required=True, metavar="DEG", help="axial rotation (nearest grid layer)")
+    mr.add_argument("--activation", type=finite, required=True, metavar="A", help="activation of every element, 0..1")
     mr.add_argument("--element", default="max", metavar="NAME|max")
     mr.add_argument("--out", metavar="FILE.png")
     mr.add_argument("--mark", metavar="PE,SE", help="mark a pose (deg)")
-    mr.add_argument("--threshold", type=float, metavar="PCT", help="draw the contour of this strain")
+    mr.add_argument("--threshold", type=finite, metavar="PCT", help="draw the contour of this strain")
     mr.add_argument("--path-model", choices=("repaired", "opensim"), default="repaired")
     mr.add_argument("--model", choices=("no-load", "2kg"), default="no-load")
     mr.set_defaults(func=cmd_maps_render)

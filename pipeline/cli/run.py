@@ -19,7 +19,7 @@ from rich.table import Table
 from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
 from .common import progress as progress_display
-from .common import recordings
+from .common import non_negative_int, positive, positive_int, recordings
 
 if TYPE_CHECKING:
     from ..runner import StageResult
@@ -164,18 +164,18 @@ def register(sub: Subparsers) -> None:
     r.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="override a stage parameter")
     r.add_argument("--kinematics", choices=("ik", "reference"),
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
-    r.add_argument("--frames", type=int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
+    r.add_argument("--frames", type=non_negative_int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
     r.add_argument("--model", metavar="FILE.osim|no-load|2kg",
                    help="make this the recordings' model (kept in each recording unless it is the dataset's); "
                         "what depends on the model is recomputed")
     r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
-    r.add_argument("--window-s", type=float, metavar="S",
+    r.add_argument("--window-s", type=positive, metavar="S",
                    help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
                         "their own (60, 60, 30 s): memory is bounded by a window, the results do not depend on it")
     r.add_argument("--scheduler", metavar="local|tcp://HOST:PORT",
                    help="run the recordings as tasks on a Dask cluster, one per recording (local: a LocalCluster "
                         "on this machine); without it they run here, one after another")
-    r.add_argument("--workers", type=int, metavar="N", help="with --scheduler local: worker processes (default: one per core)")
+    r.add_argument("--workers", type=positive_int, metavar="N", help="with --scheduler local: worker processes (default: one per core)")
     r.set_defaults(func=cmd_run)
 
 

@@ -17,6 +17,7 @@ from rich.table import Table
 from .. import data
 from .common import DEFAULT_RECORDINGS, Subparsers, group, out, print_json, recordings_folder
 from .common import progress as progress_display
+from .outputs import folder_target
 
 
 def cmd_validate_ik(args: argparse.Namespace) -> int:
@@ -85,7 +86,7 @@ def cmd_validate_emg(args: argparse.Namespace) -> int:
     from .. import validate
 
     folder = recordings_folder(args.recordings)
-    figures = Path(args.figures) if args.figures else folder / "validation"
+    figures = folder_target("--figures", args.figures) if args.figures else folder / "validation"
     data.root()
     with progress_display() as progress:
         task = progress.add_task("validate emg", total=18)

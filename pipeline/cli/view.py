@@ -17,7 +17,8 @@ from .. import runner
 from ..errors import PipelineError
 from ..recording import Recording
 from ..runner import StageResult
-from .common import Subparsers, err, progress as _progress
+from .common import Subparsers, err, positive_int, progress as _progress
+from .outputs import file_target
 
 if TYPE_CHECKING:
     from ..views.sink import ViewSummary
@@ -59,7 +60,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     if VIEW.requires not in rec:
         raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
     sink = dataclasses.replace(VIEW, params=ViewParams(element=args.element))  # an unknown element is refused here
-    out = Path(args.save) if args.save else default_rrd_path(rec.path)
+    out = file_target("--save", args.save, "an .rrd file") if args.save else default_rrd_path(rec.path)
     with _progress() as progress:
         _, summary = _write(rec, sink, out, progress)
     err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "
@@ -104,6 +105,14 @@ def _serve(rrd: Path, web_port: int, grpc_port: int) -> int:
     return 0
 
 
+def _port(text: str) -> int:
+    """A TCP port, 1..65535 (argparse's one-line usage error otherwise)."""
+    value = positive_int(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"{text} is not a port (1..65535)")
+    return value
+
+
 def register(subparsers: Subparsers) -> None:
     """Add the ``view`` command to ``pipeline``'s subcommands."""
     v = subparsers.add_parser("view", help="write a recording's Rerun view (.rrd) and open it")
@@ -112,7 +121,7 @@ def register(subparsers: Subparsers) -> None:
     v.add_argument("--element", metavar="NAME", help="the element whose map is shown beside the max "
                                                      "(default: the one with the highest strain)")
     v.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
-    v.add_argument("--web-port", type=int, default=9090)
-    v.add_argument("--grpc-port", type=int, default=9876)
+    v.add_argument("--web-port", type=_port, default=9090)
+    v.add_argument("--grpc-port", type=_port, default=9876)
     v.add_argument("--no-spawn", action="store_true", help="write the file and exit")
     v.set_defaults(func=cmd_view)
