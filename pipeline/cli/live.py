@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..errors import PipelineError
-from .common import Subparsers, out, print_json, session_config
+from .common import Subparsers, out, positive, print_json, session_config
 from .common import progress as progress_display
+from .outputs import file_target
 
 
 def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
@@ -50,7 +51,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     from ..live.runner import run_live
 
     live, stage_params = live_settings(args.set or [])
-    record = Path(args.record) if args.record else None
+    record = file_target("--record", args.record, "a new .mcap file") if args.record else None
     if record is not None and record.exists():
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
 
@@ -72,9 +73,19 @@ def cmd_live(args: argparse.Namespace) -> int:
         def on_event(text: str) -> None:
             progress.console.print(text, markup=False)
 
-        summary = run_live(args.source, session=session, record=record, viewer=args.viewer,
-                           rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
-                           on_status=on_status, on_event=on_event)
+        try:
+            summary = run_live(args.source, session=session, record=record, viewer=args.viewer,
+                               rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
+                               on_status=on_status, on_event=on_event)
+        except Exception:
+            # A failure this process handles leaves no half-made recording (it would block a rerun
+            # and `pipeline info` would call it "being written"). A killed run cannot get here:
+            # its journal stays, for `pipeline recover`.
+            if record is not None:
+                from ..live import journal
+
+                journal.discard_own(record)
+            raise
     report = summary.as_dict()
     if args.json:
         print_json(report)
@@ -123,8 +134,8 @@ def register(sub: Subparsers) -> None:
     lv.add_argument("--config", metavar="SESSION.TOML", help="the session's calibration (default: the recording's, or the defaults)")
     lv.add_argument("--record", metavar="OUT.mcap", help="record inputs and results as they happen")
     lv.add_argument("--viewer", choices=("spawn", "web", "none"), default="none", help="live Rerun viewer")
-    lv.add_argument("--rate", type=float, default=1.0, help="replay speed (1.0 = real time)")
-    lv.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (of the session's time)")
+    lv.add_argument("--rate", type=positive, default=1.0, help="replay speed (1.0 = real time)")
+    lv.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (of the session's time)")
     lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
     lv.add_argument("--json", action="store_true")
     lv.set_defaults(func=cmd_live)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
 import threading
 import time
 from pathlib import Path
@@ -36,6 +37,9 @@ from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recor
 from .channels import Spec
 
 LIVE_META = "live"  # metadata record: how the session ran (written at the start, completed at the stop)
+# Metadata record: which process's recorder wrote the journal (host, pid of the live process), so
+# that a live run that fails removes its own recording and never another run's.
+WRITER_META = "live/writer"
 RAW_PRODUCER = "ingest.live"
 STAGE = "live"
 LIBRARY = "shoulder-strain-pipeline live"
@@ -101,6 +105,8 @@ class Journal:
             self.channels[s.topic] = channel
         self.writer.add_metadata(RECORDING_META, dict(meta))
         self.writer.add_metadata(LIVE_META, dict(live_meta))
+        # The recorder is a process the live process started (spawned): its parent is the writer.
+        self.writer.add_metadata(WRITER_META, writer_record(os.getppid()))
         self._closing = False
         self._sync = threading.Event()
         self._sync_thread = threading.Thread(target=self._syncer, name="journal-fsync", daemon=True)
@@ -191,6 +197,29 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
     inputs = {c.topic: rec.info(c.topic).digest for c in raw}
     inputs["@recording"] = rec.metadata_digest()
     return append(rec, derived, Provenance(STAGE, code_version, params, params_digest, inputs, {}))
+
+
+def writer_record(pid: int) -> dict[str, str]:
+    return {"host": socket.gethostname(), "pid": str(pid)}
+
+
+def discard_own(path: Path) -> bool:
+    """Remove the live recording at ``path`` (a journal, or one half finished) when this process's
+    live run wrote it, with its lock and partial files: what a live run that failed leaves behind.
+    Anything else at ``path`` (another run's recording, a file that is no recording) is kept.
+    Whether it removed one."""
+    path = Path(path)
+    try:
+        rec = Recording.open(path, recover=True)
+        mine = rec.metadata.get(WRITER_META) == writer_record(os.getpid())
+    except (PipelineError, OSError):
+        mine = False
+    if mine:
+        path.unlink(missing_ok=True)
+        path.with_name(f".{path.name}.lock").unlink(missing_ok=True)
+        for partial in path.parent.glob(f".{path.name}.*.partial"):
+            partial.unlink(missing_ok=True)
+    return mine
 
 
 def is_journal(rec: Recording) -> bool:
