@@ -207,7 +207,9 @@ class _Bad(Exception):
 
 
 def _shown(value: object) -> str:
-    kinds = {bool: "a boolean", str: "a string", list: "a list", dict: "a table"}
+    if isinstance(value, bool):
+        return f"a boolean ({str(value).lower()})"  # as the file says it
+    kinds = {str: "a string", list: "a list", dict: "a table"}
     kind = next((k for t, k in kinds.items() if isinstance(value, t)), type(value).__name__)
     return f"{kind} {value!r}" if not isinstance(value, dict) else kind
 
@@ -232,8 +234,10 @@ class Number:
     def parse(self, value: object) -> float:
         x = _number(value)
         if self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum):
-            bound = "positive" if self.above and self.minimum == 0 else (
-                f"above {self.minimum:g}" if self.above else f"at least {self.minimum:g}")
+            if self.minimum == 0:
+                bound = "positive" if self.above else "0 or more"
+            else:
+                bound = f"above {self.minimum:g}" if self.above else f"at least {self.minimum:g}"
             raise _Bad(f" must be {bound}{self.note}, got {x:g}")
         return x
 
@@ -307,10 +311,10 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "wrench_topic": Text(),
     "state_topic": Text(),
     "force_torque_sensor": Flag(),
-    "rate_hz": Number(minimum=0, note=" (or 0: from the stamps)"),
+    "rate_hz": Number(minimum=0, note=" (0: from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
     "exercise": Text(),
-    "stiffness_n_per_m": Number(minimum=0, note=" (or 0: unknown)"),
+    "stiffness_n_per_m": Number(minimum=0, note=" (0: unknown)"),
     "max_gap_s": Number(minimum=0, above=True),
     "angle_noise_rad": Number(minimum=0, above=True),
     "angle_jerk_psd": Number(minimum=0, above=True),
