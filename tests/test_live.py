@@ -461,7 +461,7 @@ def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
     assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.nope=1"), "live.nope",
                           "live mode has no parameter 'nope'")
     assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "live.workers=two"),
-                          "live.workers=two", "expected a int")
+                          "live.workers=two", "expected an int")
     assert_one_line_error(run_cli("live", "--source", f"replay:{rec_path}", "--set", "kinematics.method=zero_phase"),
                           "kinematics.method")
     existing = tmp_path / "exists.mcap"
