@@ -675,9 +675,9 @@ def test_bench_wakeups_measures_every_core():
         assert run["holds_over_ms"] == 10.0 and isinstance(run["episodes"], list)
         for e in run["episodes"]:
             assert e["holds"] >= 1 and max(e["max_ms"].values()) > 10.0 and e["utc"].endswith("Z")
-    bad = run_cli("bench", "wakeups", "--duration", "0")
-    assert bad.returncode == 2 and "option --duration 0" in bad.stderr and "Traceback" not in bad.stderr
-    assert_one_line_error(run_cli("bench", "wakeups", "--holds-over", "-1"), "option --holds-over -1", "must be positive")
+    # The parser's one-line usage errors (the options' types), before any measuring.
+    assert_one_line_error(run_cli("bench", "wakeups", "--duration", "0"), "argument --duration: 0 is not above 0")
+    assert_one_line_error(run_cli("bench", "wakeups", "--holds-over", "-1"), "argument --holds-over: -1 is not above 0")
 
 
 def test_holds_are_grouped_into_episodes_with_their_wall_clock_time():

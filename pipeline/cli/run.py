@@ -19,7 +19,7 @@ from rich.table import Table
 from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
 from .common import progress as progress_display
-from .common import non_negative_int, positive, positive_int, recordings
+from .common import positive, positive_int, recordings
 
 if TYPE_CHECKING:
     from ..runner import StageResult
@@ -164,7 +164,7 @@ def register(sub: Subparsers) -> None:
     r.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="override a stage parameter")
     r.add_argument("--kinematics", choices=("ik", "reference"),
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
-    r.add_argument("--frames", type=non_negative_int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
+    r.add_argument("--frames", type=positive_int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")
     r.add_argument("--model", metavar="FILE.osim|no-load|2kg",
                    help="make this the recordings' model (kept in each recording unless it is the dataset's); "
                         "what depends on the model is recomputed")
