@@ -14,7 +14,8 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from ..errors import PipelineError
-from .common import Subparsers, err, group, out, print_json
+from .common import Subparsers, err, group, out, positive_int, print_json
+from .outputs import folder_target
 
 
 def _metres(value: float, option: str) -> float:
@@ -54,7 +55,7 @@ def cmd_study_perturb(args: argparse.Namespace) -> int:
     settings = settings_of(args)
     execute.check_scheduler(args.scheduler)
     data.root()  # the dataset is found before a cluster starts
-    outdir = Path(args.out)
+    outdir = folder_target("--out", args.out)
     with execute.connect(args.scheduler, args.workers) as client, study_progress("study perturb") as progress:
         report = study.perturb(settings, outdir, client, args.overwrite, progress,
                                on_draw=None if args.json else lambda line: err.print(line, markup=False))
@@ -107,4 +108,4 @@ def register(sub: Subparsers) -> None:
 def add_scheduler(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", default="local", metavar="local|tcp://HOST:PORT",
                    help="local: a Dask LocalCluster on this machine (default); else a running scheduler's address")
-    p.add_argument("--workers", type=int, metavar="N", help="with --scheduler local: worker processes (default: one per core)")
+    p.add_argument("--workers", type=positive_int, metavar="N", help="with --scheduler local: worker processes (default: one per core)")
