@@ -195,7 +195,7 @@ class Channel:
         values = np.empty((n, len(names), 3) if spec.vector else (n, len(names)))
         for i, raw in enumerate(messages):
             try:
-                msg = json.loads(raw)
+                msg = _loads(raw)
                 check(msg)
             except ValueError as exc:  # JSONDecodeError and JsonSchemaValueException
                 raise PipelineError(
@@ -222,7 +222,7 @@ class Channel:
         values = np.empty((len(messages), len(names)) + shape)
         for i, raw in enumerate(messages):
             try:
-                msg = json.loads(raw)
+                msg = _loads(raw)
                 check(msg)
                 blobs = [base64.b64decode(msg[k], validate=True) for k in names]
             except (ValueError, binascii.Error) as exc:
@@ -340,6 +340,32 @@ def schema_bytes(schema: str, names: tuple[str, ...], units: tuple[str, ...]) ->
 @cache
 def _validator(schema: str, names: tuple[str, ...]) -> Check:
     return fastjsonschema.compile(_narrowed(schema, names, ("",) * len(names)))
+
+
+def _no_constant(token: str) -> float:
+    raise ValueError(f"{token} is not a JSON number (a missing value is null, where the schema allows it)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:40]} is not a finite number")
+    return value
+
+
+def _finite_int(text: str) -> int:
+    value = int(text)  # (more than 4300 digits: a ValueError of its own)
+    try:
+        float(value)
+    except OverflowError:
+        raise ValueError(f"{text[:20]}... ({len(text)} digits) is beyond any finite double") from None
+    return value
+
+
+def _loads(raw: bytes) -> Any:
+    """A JSON message as the schemas mean it: Python's json reads NaN, Infinity and 1e999 (as
+    infinity) too; a recorded message holds finite numbers, and null where a value is missing."""
+    return json.loads(raw, parse_constant=_no_constant, parse_float=_finite_float, parse_int=_finite_int)
 
 
 def _dump(check: Check, msg: dict[str, Any], topic: str, index: int) -> bytes:

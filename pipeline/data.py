@@ -60,9 +60,21 @@ def root() -> Path:
         f"run `pipeline data fetch` (downloads about 33 MB) or set {ENV_VAR}")
 
 
+def inside(relative: str) -> bool:
+    """Whether a path relative to the dataset folder stays in it: not absolute, no ``..`` above
+    the folder (lexically: a dataset made of symlinks, as a copy to try a damaged file is, is the
+    dataset's own business), no NUL. Paths read from files (a recording's ``model_file``) are
+    checked with this before they are followed."""
+    if not relative or "\0" in relative or os.path.isabs(relative):
+        return False
+    return os.path.normpath(relative).split(os.sep)[0] != ".."
+
+
 def path(relative: str) -> Path:
     """A file of the dataset by its path in the dataset folder, e.g. ``markers/ABD01.trc``."""
     folder = root()
+    if not inside(relative):
+        raise PipelineError(f"{relative!r}: not a path inside the dataset folder {folder} (relative, without '..')")
     p = folder / relative
     if not p.is_file():
         raise PipelineError(f"{p}: missing from the dataset in {folder} (re-fetch with `pipeline data fetch`)")

@@ -33,10 +33,14 @@ from mcap.records import (Attachment, AttachmentIndex, ChunkIndex, DataEnd, Head
                           Statistics, SummaryOffset)
 from mcap.stream_reader import StreamReader
 
-MAGIC = b"\x89MCAP0\r\n"
+from .mcap_scan import (MAGIC, MAX_RECORD_BYTES, PARSE_ERRORS, ChunkError, check_summary_crc, decompress_chunk,
+                        split_chunk)
+
+__all__ = ["CHUNK_BYTES", "MAGIC", "MESSAGE_HEAD", "PARSE_ERRORS", "ChunkRef", "FileReader", "FileWriter", "MessageData",
+           "parse_messages"]
+
 CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk: large enough for zstd, small for a window read
 MESSAGE_HEAD = 31  # opcode 1, length 8, channel 2, sequence 4, log time 8, publish time 8
-
 # One channel's messages: a uint8 array (n, size) when they are all one size, else bytes each.
 MessageData: TypeAlias = np.ndarray | list[bytes]
 
@@ -74,6 +78,7 @@ class FileReader:
 
     def __init__(self, stream: BinaryIO):
         self.stream = stream
+        check_summary_crc(stream)
         stream.seek(0)
         reader = SeekingReader(stream, validate_crcs=True)
         summary = reader.get_summary()
@@ -152,33 +157,22 @@ class FileReader:
 
     def _chunk_messages(self, ref: ChunkRef, channel_id: int) -> tuple[np.ndarray, MessageData]:
         idx = ref.index
-        self.stream.seek(idx.chunk_start_offset)
+        at = idx.chunk_start_offset
+        self.stream.seek(at)
         head = self.stream.read(9)
         if len(head) < 9 or head[0] != Opcode.CHUNK:
-            raise McapError(f"chunk index points at no chunk (offset {idx.chunk_start_offset})")
-        body = self.stream.read(struct.unpack_from("<Q", head, 1)[0])
-        start, end, usize, crc, clen = struct.unpack_from("<QQQII", body, 0)
-        compression = body[32:32 + clen].decode()
-        (size,) = struct.unpack_from("<Q", body, 32 + clen)
-        payload = body[40 + clen:40 + clen + size]
-        if len(payload) != size:
-            raise McapError("chunk cut short")
+            raise ChunkError(at, "is not where the chunk index says (no chunk record there)")
+        (length,) = struct.unpack_from("<Q", head, 1)
+        if length > MAX_RECORD_BYTES:
+            raise ChunkError(at, f"claims {length} bytes (damaged header)")
+        body = self.stream.read(length)
+        compression, payload, usize, crc = split_chunk(body, at)
         try:
-            if compression == "zstd":
-                records = zstandard.ZstdDecompressor().decompress(payload, max_output_size=usize)
-            elif compression == "":
-                records = payload
-            elif compression == "lz4":
-                import lz4.frame
-
-                records = lz4.frame.decompress(payload)
-            else:
-                raise McapError(f"unknown chunk compression {compression!r}")
-        except (zstandard.ZstdError, RuntimeError) as exc:  # lz4 raises RuntimeError
-            raise McapError(f"chunk at offset {idx.chunk_start_offset} does not decompress ({exc})") from None
-        if len(records) != usize or (crc and zlib.crc32(records) != crc):
-            raise McapError("chunk fails its CRC check")
-        return parse_messages(records, channel_id)
+            return parse_messages(decompress_chunk(compression, payload, usize, crc, at), channel_id)
+        except ChunkError:
+            raise
+        except McapError as exc:
+            raise ChunkError(at, str(exc)) from None
 
 
 def parse_messages(records: bytes, channel_id: int) -> tuple[np.ndarray, MessageData]:
@@ -197,11 +191,11 @@ def parse_messages(records: bytes, channel_id: int) -> tuple[np.ndarray, Message
     view, pos, n = memoryview(records), 0, len(records)
     while pos < n:
         if pos + 9 > n:
-            raise McapError("record cut short in chunk")
+            raise McapError("holds a record cut short")
         op = records[pos]
         (length,) = struct.unpack_from("<Q", records, pos + 1)
         if pos + 9 + length > n:
-            raise McapError("record cut short in chunk")
+            raise McapError("holds a record cut short")
         if op == Opcode.MESSAGE:
             cid, _, log_time = struct.unpack_from("<HIQ", records, pos + 9)
             if cid == channel_id:

@@ -17,6 +17,7 @@ project's model store (``<cache>/models/<sha256>.osim``) before a stage needs it
 from __future__ import annotations
 
 import hashlib
+import re
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -25,10 +26,11 @@ from . import atomic, data, model
 from .errors import PipelineError
 
 ATTACHMENT = "model.osim"
-ATTACHED = f"attachment:{ATTACHMENT}"
+ATTACHED = f"attachment:{ATTACHMENT}"  # pipeline.recording.layout's ATTACHED_PREFIX + the name
 MEDIA_TYPE = "application/vnd.opensim.osim+xml"
 DATASET_MODELS = {"no-load": model.MODEL_NO_LOAD, "2kg": model.MODEL_2KG}
 GH_MARKERS = ("Glenoid_Center", "HumHead_Center", "Glenoid_Edge")  # the stability cone's (rmr)
+_SHA256 = re.compile(r"[0-9a-f]{64}\Z")
 
 
 def store() -> Path:
@@ -43,7 +45,9 @@ def path_of(meta: Mapping[str, str]) -> Path:
     if meta["model_file"] == ATTACHED:
         sha = meta.get("model_sha256", "")
         p = store() / f"{sha}.osim"
-        if not sha or not p.is_file():
+        if not _SHA256.match(sha):  # it names a file in the store: a crafted value must not leave it
+            raise PipelineError(f"the recording's model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
+        if not p.is_file():
             raise PipelineError(f"attached model {meta.get('model_name', ATTACHMENT)} ({sha[:12]}) is not in the "
                                 f"model store {store()}: `pipeline run` on its recording restores it")
         return p
@@ -57,6 +61,8 @@ def materialise(recording) -> None:
     if meta.get("model_file") != ATTACHED:
         return
     sha = meta.get("model_sha256", "")
+    if not _SHA256.match(sha):
+        raise PipelineError(f"{recording.path}: metadata recording.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
     target = store() / f"{sha}.osim"
     if target.is_file() and model.sha256_file(target) == sha:
         return

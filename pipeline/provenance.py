@@ -44,18 +44,32 @@ class Provenance:
         }
 
     @classmethod
-    def from_record(cls, data: Mapping[str, str]) -> "Provenance":
+    def from_record(cls, data: Mapping[str, str], where: str = "") -> "Provenance":
+        """The provenance a record holds (as :meth:`to_record` wrote it), checked: a damaged or
+        crafted record is a one-line error (``where``: the file and record it came from)."""
+        if not isinstance(data, Mapping):
+            raise PipelineError(f"{where or 'provenance record'}: not an object of fields")
+        where = where or f"provenance record {data.get('stage', '?')!r}"
         try:
-            return cls(
-                stage=data["stage"],
-                code_version=data["code_version"],
-                params=json.loads(data["params"]),
-                params_digest=data["params_digest"],
-                inputs=json.loads(data["inputs"]),
-                outputs=json.loads(data["outputs"]),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise PipelineError(f"provenance record {data.get('stage', '?')!r} is damaged ({type(exc).__name__}: {exc})") from None
+            fields = {k: data[k] for k in ("stage", "code_version", "params", "params_digest", "inputs", "outputs")}
+        except KeyError as exc:
+            raise PipelineError(f"{where}: no {exc.args[0]!r}") from None
+        decoded = {}
+        for key in ("params", "inputs", "outputs"):
+            try:
+                decoded[key] = json.loads(fields[key])
+            except (TypeError, ValueError) as exc:
+                raise PipelineError(f"{where}: {key} is not valid JSON ({exc})") from None
+            if not isinstance(decoded[key], dict):
+                raise PipelineError(f"{where}: {key} is not a JSON object")
+        for key in ("inputs", "outputs"):  # name -> digest
+            if not all(isinstance(v, str) for v in decoded[key].values()):
+                raise PipelineError(f"{where}: {key} is not an object of name -> digest")
+        for key in ("stage", "code_version", "params_digest"):
+            if not isinstance(fields[key], str):
+                raise PipelineError(f"{where}: {key} is not text")
+        return cls(stage=fields["stage"], code_version=fields["code_version"], params=decoded["params"],
+                   params_digest=fields["params_digest"], inputs=decoded["inputs"], outputs=decoded["outputs"])
 
 
 def params_dict(params: Any) -> dict[str, Any]:

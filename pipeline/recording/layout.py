@@ -14,6 +14,12 @@ PROFILE = "shoulder-strain-pipeline"
 RECORDING_META = "recording"
 PROVENANCE_PREFIX = "provenance/"
 DIGESTS_META = "channel_digests"
+# The metadata record a live recording writes first (pipeline.live.journal's LIVE_META): a file
+# that has it and is damaged or cut short is a live journal, which `pipeline recover` finishes.
+JOURNAL_META = "live"
+# A recording's metadata names a file kept in it (an MCAP attachment) as ATTACHED_PREFIX + its
+# name (pipeline.model_input: ``attachment:model.osim``), any other file by its path in the dataset.
+ATTACHED_PREFIX = "attachment:"
 # What a recording adds to each channel's attributes: which stage wrote it, raw or derived.
 OWNER_ATTRS = ("stage", "role")
 

@@ -12,25 +12,22 @@ library's), with their JSON or protobuf messages.
 
 from __future__ import annotations
 
-import io
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Protocol
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Channel as McapChannel
 from mcap.records import Attachment, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
 from ..errors import PipelineError
-from ..mcap_io import MAGIC, FileReader
+from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
+from ..mcap_scan import first_line, walk
 from .digests import MessageData
-from .layout import Entry
+from .layout import JOURNAL_META, Entry
 
 # What a damaged or cut-short MCAP file raises while it is parsed.
-READ_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError, IndexError)
+READ_ERRORS = PARSE_ERRORS
 
 
 class MessageSource(Protocol):
@@ -113,17 +110,15 @@ class Stream:
 def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
     """Every record of an MCAP file's bytes, in file order (chunks decompressed, their CRCs
     checked). ``recover``: a file that ends early or is damaged gives the records before the
-    damage, with :attr:`Stream.truncated` saying why; else it is a :class:`PipelineError`."""
+    damage, with :attr:`Stream.truncated` saying why; else it is a :class:`PipelineError` naming
+    the file and where the damage is (a damaged chunk: its offset)."""
     found = Stream()
-    if not data.endswith(MAGIC):
-        if not recover:
-            raise PipelineError(f"{path}: truncated MCAP file (no closing magic; interrupted write?)")
-        found.truncated = "no closing magic"
     schemas_by_id: dict[int, Schema] = {}
     by_id: dict[int, Entry] = {}
     saw_footer = False
+    damage = ""
     try:
-        for record in StreamReader(io.BytesIO(data), validate_crcs=True).records:
+        for _, record in walk(data):
             if isinstance(record, Schema):
                 schemas_by_id[record.id] = record
             elif isinstance(record, McapChannel):
@@ -153,15 +148,32 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
     except PipelineError:
         raise
     except READ_ERRORS as exc:
-        if not recover:
-            raise PipelineError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from None
-        found.truncated = found.truncated or f"{type(exc).__name__} after the last complete record"
-    if not saw_footer:
-        if not recover:
-            raise PipelineError(f"{path}: truncated MCAP file (no footer)")
-        found.truncated = found.truncated or "no footer"
+        damage = f"{first_line(exc)}"
+    if not data.endswith(MAGIC):
+        why = "no closing magic; interrupted write?"
+    elif damage:
+        why = damage
+    elif not saw_footer:
+        why = "no footer"
+    else:
+        return _counted(found, by_id)
+    if not recover:
+        kind = "corrupt or truncated MCAP file" if why == damage else "truncated MCAP file"
+        raise PipelineError(f"{path}: {kind} ({why}){_hint(path, found)}")
+    found.truncated = f"{damage}; the records before it kept" if damage else why
+    return _counted(found, by_id)
+
+
+def _counted(found: Stream, by_id: dict[int, Entry]) -> Stream:
     for cid, e in by_id.items():
         times = found.messages[cid][0]
         e.count = len(times)
         e.start_ns, e.end_ns = (times[0], times[-1]) if times else (None, None)
     return found
+
+
+def _hint(path: Path, found: Stream) -> str:
+    """What to do about a damaged file: a live recording keeps what came before the damage."""
+    if JOURNAL_META in found.metadata:
+        return f"; `pipeline recover {path}` keeps its complete chunks"
+    return ""

@@ -13,21 +13,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import struct
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Callable, Mapping
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Attachment
 
 from .. import encoding
 from ..channel import Channel, digest_bytes
-from ..errors import PipelineError, unreadable
+from ..errors import PipelineError
 from ..mcap_io import MAGIC, FileReader
+from ..mcap_scan import first_line, open_regular
 from ..provenance import Provenance
-from . import frames
+from . import checks, frames
 from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
 from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
 from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
@@ -64,7 +63,8 @@ class Recording:
         self._metadata = {k: v for k, v in metadata.items() if k != DIGESTS_META}
         self._source = source
         self._data = data  # the file's bytes, when it was read whole
-        stored = json.loads(metadata.get(DIGESTS_META, {}).get("digests", "{}"))
+        checks.metadata(path, metadata, entries)
+        stored = dict(checks.digests(path, metadata))
         for prov in self.provenances():  # earlier versions kept digests in provenance only
             for topic, digest in prov.outputs.items():
                 stored.setdefault(topic, digest)
@@ -89,10 +89,7 @@ class Recording:
         read one that ends early (a live recording whose writer was killed): every record
         before the damage, with :attr:`truncated` saying why."""
         path = Path(path)
-        try:
-            stream = open(path, "rb")
-        except OSError as exc:
-            raise unreadable(path, exc, "no such recording", "is a directory, not an MCAP recording") from None
+        stream = open_regular(path, "no such recording", "is a directory, not an MCAP recording")
         try:
             st = os.fstat(stream.fileno())
             identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
@@ -202,10 +199,11 @@ class Recording:
 
     def provenance(self, stage: str) -> Provenance | None:
         record = self._metadata.get(PROVENANCE_PREFIX + stage)
-        return Provenance.from_record(record) if record else None
+        return Provenance.from_record(record, f"{self.path}: metadata {PROVENANCE_PREFIX + stage}") if record else None
 
     def provenances(self) -> list[Provenance]:
-        return [Provenance.from_record(v) for k, v in self._metadata.items() if k.startswith(PROVENANCE_PREFIX)]
+        return [Provenance.from_record(v, f"{self.path}: metadata {k}") for k, v in self._metadata.items()
+                if k.startswith(PROVENANCE_PREFIX)]
 
     # -- reading -------------------------------------------------------------------------
 
@@ -218,9 +216,8 @@ class Recording:
         DECODES[topic] += 1
         try:
             times, data = self._source.messages(e.channel_id, start_ns, end_ns)
-        except (McapError, EOFError, struct.error, ValueError) as exc:
-            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file "
-                                f"({type(exc).__name__}: {exc})") from None
+        except READ_ERRORS as exc:
+            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file ({first_line(exc)})") from None
         try:
             if e.message_encoding == encoding.MESSAGE_ENCODING:
                 channel = frames.decode(e, times, data)

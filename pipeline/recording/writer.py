@@ -104,7 +104,10 @@ class StageWriter:
                 raise PipelineError(f"{path}: channel {ch.topic}: a window's names, units or shape differ from the first's")
             if len(ch) and new.last_ns is not None and int(ch.log_time_ns[0]) <= new.last_ns:
                 raise PipelineError(f"{path}: channel {ch.topic}: windows overlap in time (at {int(ch.log_time_ns[0])} ns)")
-            data = frames.encode(ch, new.codec)
+            try:  # the values as the schema allows them (no infinity; NaN only where it means missing)
+                data = frames.encode(ch, new.codec)
+            except PipelineError as exc:
+                raise PipelineError(f"{path}: {exc}") from None
             new.metadata = ch.channel_metadata()
             new.metadata.update(stage=self.stage, role=self.role)
             if len(ch):
