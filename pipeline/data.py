@@ -61,10 +61,11 @@ def root() -> Path:
 
 
 def inside(relative: str) -> bool:
-    """Whether a path relative to the dataset folder stays in it: not absolute, no ``..`` above
-    the folder (lexically: a dataset made of symlinks, as a copy to try a damaged file is, is the
-    dataset's own business), no NUL. Paths read from files (a recording's ``model_file``) are
-    checked with this before they are followed."""
+    """Whether a path relative to a folder (the dataset's, a rosbag2 bag's) stays in it: not
+    absolute, no ``..`` above the folder, no NUL. Lexically: a folder made of symlinks (a copy
+    of the dataset to try a damaged file) is the folder's own business. Paths read from files (a
+    recording's ``model_file``, a bag's ``relative_file_paths``) are checked with this before
+    they are followed."""
     if not relative or "\0" in relative or os.path.isabs(relative):
         return False
     return os.path.normpath(relative).split(os.sep)[0] != ".."

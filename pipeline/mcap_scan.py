@@ -140,13 +140,11 @@ def walk(data: bytes | memoryview, start: int = len(MAGIC)) -> Iterator[tuple[in
     view = memoryview(data)
     pos, n = start, len(view)
     while pos < n:
-        if pos + 9 > n:
-            raise EOFError(f"record at offset {pos} cut short")
         op = view[pos]
-        (length,) = struct.unpack_from("<Q", view, pos + 1)
+        (length,) = struct.unpack_from("<Q", view, pos + 1) if pos + 9 <= n else (n,)
         end = pos + 9 + length
         if end > n:
-            raise EOFError(f"record at offset {pos} (opcode {op:#04x}, {length} bytes) runs past the end of the file")
+            raise EOFError(f"the file ends at byte {n}, inside the record at offset {pos} (cut short?)")
         body = view[pos + 9:end]
         if op == Opcode.CHUNK:
             compression, payload, usize, crc = split_chunk(body, pos)
@@ -161,6 +159,7 @@ def walk(data: bytes | memoryview, start: int = len(MAGIC)) -> Iterator[tuple[in
             if isinstance(record, Footer):
                 return
         pos = end
+    raise EOFError(f"the file ends at byte {n} without a footer (cut short?)")
 
 
 def _chunk_records(records: bytes, offset: int) -> Iterator[Any]:

@@ -49,6 +49,9 @@ KINDS = ("joint_states", "wrench", "state")
 ROS_TYPES = {"joint_states": messages.JOINT_STATE, "wrench": messages.WRENCH_STAMPED, "state": messages.LBR_STATE}
 DEFINITIONS = {kind: messages.definition(t) for kind, t in ROS_TYPES.items()}  # LBRState: fri-1
 N_VALUES = {"joint_states": len(JOINTS), "wrench": 6, "state": 2 * len(JOINTS)}
+VALUE_NAMES = {"joint_states": tuple(f"position {j}" for j in JOINTS),
+               "wrench": ("force.x", "force.y", "force.z", "torque.x", "torque.y", "torque.z"),
+               "state": (*(f"measured_joint_position {j}" for j in JOINTS), *(f"external_torque {j}" for j in JOINTS))}
 # Why a payload was not decoded (the index is what /live/decode_errors records).
 REASONS = ("not_cdr", "size", "malformed", "type", "content", "other")
 
@@ -107,6 +110,7 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
     same driver as that bag."""
     from mcap.reader import make_reader
 
+    from ..sources import ros2_bag
     from ..sources.ros2 import bag_files
 
     session = session or Session()
@@ -114,10 +118,10 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
     out: dict[str, str] = {}
     for path in bag_files(Path(bag)):
         try:
-            with open(path, "rb") as f:
+            with ros2_bag.open_file(path) as f:
                 summary = make_reader(f).get_summary()
-        except (OSError, ValueError, EOFError) as exc:
-            raise PipelineError(f"{path}: cannot read the bag ({type(exc).__name__}: {exc})") from None
+        except ros2_bag.PARSE_ERRORS as exc:
+            raise ros2_bag.read_error(path, exc) from None
         if summary is None:
             raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
         for ch in summary.channels.values():
@@ -127,7 +131,10 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
                 continue
             if schema.name != ROS_TYPES[kind]:
                 raise PipelineError(f"{path}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]}")
-            out[kind] = schema.data.decode()
+            try:
+                out[kind] = schema.data.decode()
+            except UnicodeDecodeError:
+                raise PipelineError(f"{path}: topic {ch.topic}: its stored {schema.name} definition is not text") from None
     return out
 
 
@@ -230,7 +237,8 @@ class Ros2Decoder:
             order = self._order(names, len(m.position))
         position = m.position
         stamp = m.header.stamp
-        return stamp.sec * 1_000_000_000 + stamp.nanosec, np.array([position[k] for k in order], dtype=float)
+        values = np.array([position[k] for k in order], dtype=float)
+        return stamp.sec * 1_000_000_000 + stamp.nanosec, self._finite("joint_states", values)
 
     def _order(self, names: tuple[str, ...], n_positions: int) -> list[int]:
         topic = self.topics["joint_states"]
@@ -256,7 +264,8 @@ class Ros2Decoder:
                               f"in frame {frame!r}, expected {self.wrench_frames[1]} (the flange)")
         f, t = m.wrench.force, m.wrench.torque
         stamp = m.header.stamp
-        return stamp.sec * 1_000_000_000 + stamp.nanosec, np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
+        values = np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)
+        return stamp.sec * 1_000_000_000 + stamp.nanosec, self._finite("wrench", values)
 
     def _state_decoder(self, payload: bytes) -> tuple[str, Callable]:
         got = self._state_by_size.get(len(payload))
@@ -283,7 +292,15 @@ class Ros2Decoder:
         if len(q) != len(JOINTS) or len(tau) != len(JOINTS):
             raise DecodeError(self.topics["state"], "content", f"{len(q)} joint positions and {len(tau)} external "
                                                                f"torques, expected {len(JOINTS)}")
-        return None, np.array([*q, *tau], dtype=float)
+        return None, self._finite("state", np.array([*q, *tau], dtype=float))
+
+    def _finite(self, kind: str, values: np.ndarray) -> np.ndarray:
+        """``values``, unless one is NaN or infinite: a joint angle, force or torque is never
+        missing (the raw channels' schemas allow no null), so such a payload is refused."""
+        if np.isfinite(values).all():
+            return values
+        k = int(np.flatnonzero(~np.isfinite(values))[0])
+        raise DecodeError(self.topics[kind], "content", f"value {VALUE_NAMES[kind][k]} is {values[k]} (not a finite number)")
 
 
 class Ros2Encoder:

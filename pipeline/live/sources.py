@@ -55,14 +55,21 @@ class ReplaySource:
         if joints is None:
             raise PipelineError(f"option --source replay:{path}: no robot joint angles ({JOINT_POSITION}); "
                                 f"live mode replays robot sessions")
-        replayed = Session.from_dict(json.loads(self.meta["session"])) if "session" in self.meta else Session()
+        replayed = _replayed_session(self.path, self.meta)
         topic = joints.attrs.get("source_topic", JOINT_POSITION)
-        self.rate_hz = stream_rate.recognise(joints.log_time_ns, topic, (("the session's rate_hz", replayed.rate_hz),
-                                                                         ("live.rate_hz", configured_rate_hz)))
+        try:
+            self.rate_hz = stream_rate.recognise(joints.log_time_ns, topic, (("the session's rate_hz", replayed.rate_hz),
+                                                                             ("live.rate_hz", configured_rate_hz)))
+        except PipelineError as exc:
+            raise PipelineError(f"{self.path}: {exc}") from None
+        _one_clock(self.path, joints, channels)
         # As the recording or bag describes them (rates, source topics), to be recorded so again.
         self.raw_attrs = {t: own_attrs(channels[t].attrs) for t in RAW if t in channels}
         samples = []
-        end_ns = None if duration is None else int(round(duration * 1e9)) + int(joints.log_time_ns[0])
+        # Cut at the duration after the first sample of any channel: then no stamp, however far
+        # from the others, makes the replay wait longer than it was asked to last.
+        first_ns = min(int(c.log_time_ns[0]) for c in channels.values() if len(c))
+        end_ns = None if duration is None else int(round(duration * 1e9)) + first_ns
         for topic, kind in ((JOINT_POSITION, "joint_states"), (WRENCH, "wrench"), (EXTERNAL_TORQUE, "state")):
             ch = channels.get(topic)
             if ch is None:
@@ -190,6 +197,30 @@ def session_meta(session: Session, trial: str, source: str) -> dict[str, str]:
     return {"dataset": "robot", "trial": trial, "task": "live robot session", "load": session.load,
             "model_file": model_file, "model_sha256": model.sha256_file(data.path(model_file)),
             "session": json.dumps(asdict(session)), "source": source}
+
+
+def _replayed_session(path: Path, meta: dict[str, str]) -> Session:
+    """The session the replayed recording (or bag) was made with (its metadata ``session``)."""
+    if "session" not in meta:
+        return Session()
+    try:
+        doc = json.loads(meta["session"])
+    except ValueError:
+        raise PipelineError(f"{path}: metadata recording.session is not valid JSON") from None
+    if not isinstance(doc, dict):
+        raise PipelineError(f"{path}: metadata recording.session is not a JSON object")
+    return Session.from_dict(doc, f"{path}: metadata recording.session")
+
+
+def _one_clock(path: Path, joints, channels: dict) -> None:
+    """Refuse a replay whose channels do not overlap the joint angles in time (one's clock is not
+    the others'): it would wait out the difference between them, however long."""
+    lo, hi = int(joints.log_time_ns[0]), int(joints.log_time_ns[-1])
+    for topic, ch in channels.items():
+        if len(ch) and (int(ch.log_time_ns[-1]) < lo or int(ch.log_time_ns[0]) > hi):
+            raise PipelineError(f"{path}: channel {topic} spans {ch.log_time_ns[0] / 1e9:.3f} .. "
+                                f"{ch.log_time_ns[-1] / 1e9:.3f} s and {JOINT_POSITION} {lo / 1e9:.3f} .. {hi / 1e9:.3f} s: "
+                                f"they do not overlap (not one session's clock)")
 
 
 def _read(path: Path, session: Session | None):

@@ -59,9 +59,9 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     early. Puts block rather than drop when the network is congested (a test wants every sample).
     """
     import zenoh
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
+    from pipeline.sources import ros2_bag
     from pipeline.sources.ros2 import bag_files
 
     bag = Path(bag)
@@ -79,12 +79,12 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     try:
         readers, present = [], set()
         for path in files:
+            handles.append(ros2_bag.open_file(path))
+            reader = make_reader(handles[-1], validate_crcs=True)
             try:
-                handles.append(open(path, "rb"))
-            except OSError as exc:
-                raise PipelineError(f"{path}: cannot open ({exc.strerror})") from None
-            reader = make_reader(handles[-1])
-            summary = reader.get_summary()
+                summary = reader.get_summary()
+            except ros2_bag.PARSE_ERRORS as exc:
+                raise ros2_bag.read_error(path, exc) from None
             if summary is None:
                 raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
             present |= {ch.topic for ch in summary.channels.values()}
@@ -113,8 +113,11 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
         t0 = time.monotonic()
         pace = not math.isinf(rate)
         def in_order():
-            for reader in readers:  # split files follow one another in time
-                yield from reader.iter_messages(topics=topics, log_time_order=True)
+            for path, reader in zip(files, readers):  # split files follow one another in time
+                try:  # (only the reading: what the loop does with a message is not thrown in here)
+                    yield from reader.iter_messages(topics=topics, log_time_order=True)
+                except ros2_bag.PARSE_ERRORS as exc:  # a damaged chunk, a cut record
+                    raise ros2_bag.read_error(path, exc) from None
 
         for _schema, channel, message in in_order():
             if first_log is None:
@@ -145,8 +148,6 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
         for p in publishers.values():
             p.undeclare()
         return report
-    except McapError as exc:
-        raise PipelineError(f"{bag}: cannot read the bag ({type(exc).__name__}: {exc})") from None
     finally:
         for f in handles:
             f.close()

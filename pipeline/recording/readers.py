@@ -17,14 +17,15 @@ from pathlib import Path
 from typing import BinaryIO, Protocol
 
 import numpy as np
+from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
-from mcap.records import Attachment, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, DataEnd, Footer, Message, Metadata, Schema
 
 from ..errors import PipelineError
 from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
-from ..mcap_scan import first_line, walk
+from ..mcap_scan import FOOTER_BYTES, first_line, walk
 from .digests import MessageData
-from .layout import JOURNAL_META, Entry
+from .layout import JOURNAL_META, PROVENANCE_PREFIX, Entry
 
 # What a damaged or cut-short MCAP file raises while it is parsed.
 READ_ERRORS = PARSE_ERRORS
@@ -116,7 +117,7 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
     schemas_by_id: dict[int, Schema] = {}
     by_id: dict[int, Entry] = {}
     saw_footer = False
-    damage = ""
+    damage = cut = ""
     try:
         for _, record in walk(data):
             if isinstance(record, Schema):
@@ -143,25 +144,37 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
                 found.metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Attachment):
                 found.attachments[record.name] = record
+            elif isinstance(record, DataEnd):
+                # The summary after it repeats what was read (it is read when it passes its CRC):
+                # a damaged one is passed over, the footer only looked for.
+                saw_footer = _ends_with_footer(data)
+                break
             elif isinstance(record, Footer):
                 saw_footer = True
     except PipelineError:
         raise
+    except EOFError as exc:  # the file ends inside a record, or before its footer: cut short
+        cut = first_line(exc)
     except READ_ERRORS as exc:
-        damage = f"{first_line(exc)}"
-    if not data.endswith(MAGIC):
-        why = "no closing magic; interrupted write?"
-    elif damage:
+        damage = first_line(exc)
+    if damage:
         why = damage
-    elif not saw_footer:
+    elif not data.endswith(MAGIC):
+        why = "no closing magic; interrupted write?"
+    elif cut or not saw_footer:
         why = "no footer"
     else:
         return _counted(found, by_id)
     if not recover:
-        kind = "corrupt or truncated MCAP file" if why == damage else "truncated MCAP file"
+        kind = "corrupt or truncated MCAP file" if damage else "truncated MCAP file"
         raise PipelineError(f"{path}: {kind} ({why}){_hint(path, found)}")
-    found.truncated = f"{damage}; the records before it kept" if damage else why
+    found.truncated = f"{damage}; the records before it kept" if damage else cut or why
     return _counted(found, by_id)
+
+
+def _ends_with_footer(data: bytes) -> bool:
+    at = len(data) - len(MAGIC) - FOOTER_BYTES
+    return at >= len(MAGIC) and data[at] == Opcode.FOOTER and data.endswith(MAGIC)
 
 
 def _counted(found: Stream, by_id: dict[int, Entry]) -> Stream:
@@ -173,7 +186,8 @@ def _counted(found: Stream, by_id: dict[int, Entry]) -> Stream:
 
 
 def _hint(path: Path, found: Stream) -> str:
-    """What to do about a damaged file: a live recording keeps what came before the damage."""
-    if JOURNAL_META in found.metadata:
+    """What to do about a damaged file: an unfinished live recording (the stage that finishes one
+    is also called ``live``) keeps what came before the damage."""
+    if JOURNAL_META in found.metadata and PROVENANCE_PREFIX + JOURNAL_META not in found.metadata:
         return f"; `pipeline recover {path}` keeps its complete chunks"
     return ""

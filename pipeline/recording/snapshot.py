@@ -70,11 +70,18 @@ class Recording:
                 stored.setdefault(topic, digest)
         self._infos = {}
         for topic, e in entries.items():
-            digest = stored.get(topic)
-            if digest is None:
-                digest = legacy_digest(topic, e.schema, e.metadata, *source.messages(e.channel_id))
+            digest = stored.get(topic) or self._legacy_digest(e)
             self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, e.start_ns, e.end_ns, dict(e.metadata),
                                              digest)
+
+    def _legacy_digest(self, e: Entry) -> str:
+        """The digest of a channel whose file stored none (an earlier version's): its messages'."""
+        try:
+            times, data = self._source.messages(e.channel_id)
+        except READ_ERRORS as exc:
+            raise PipelineError(f"{self.path}: channel {e.topic}: corrupt or truncated MCAP file "
+                                f"({first_line(exc)})") from None
+        return legacy_digest(e.topic, e.schema, e.metadata, times, data)
 
     @classmethod
     def empty(cls, path: Path) -> "Recording":
@@ -238,6 +245,11 @@ class Recording:
 
     def _check_digest(self, e: Entry, info: ChannelInfo, times: np.ndarray, data: MessageData) -> None:
         if info.digest.startswith(DIGEST_V2):
+            if (isinstance(data, list) and data and e.message_encoding == encoding.MESSAGE_ENCODING
+                    and len({len(d) for d in data}) == 1):
+                # Frames read one by one (a front-to-back read, when the summary is damaged) are
+                # digested as the writer digested them: as one array of fixed-size messages.
+                data = np.frombuffer(b"".join(data), np.uint8).reshape(len(data), -1)
             body = BodyDigest()
             body.update(times, data)
             actual = body.channel_digest(header(e.topic, e.schema, e.message_encoding, e.metadata), bytes(e.schema.data))

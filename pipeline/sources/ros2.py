@@ -70,8 +70,9 @@ Counts: TypeAlias = dict[str, dict[str, Any]]  # per topic: messages, undecodabl
 
 
 def _read(files: list[Path], where: str, session: Session, present: dict[str, str]) -> tuple[Rows, Counts, set[str]]:
-    """Rows per kind, and per topic the count of messages and of undecodable ones."""
-    from mcap.exceptions import McapError
+    """Every message of the session's topics, decoded (the undecodable counted, with the index
+    of the first in its file); a value that is not finite is an error naming the file, the topic
+    and the message (no raw channel's schema allows one)."""
     from mcap.reader import make_reader
 
     kinds = {topic: kind for kind, topic in present.items()}
@@ -82,13 +83,16 @@ def _read(files: list[Path], where: str, session: Session, present: dict[str, st
     branches: set[str] = set()
     for path in files:
         decoders = ros2_bag.Decoders()
+        index = dict.fromkeys(kinds, -1)  # the message's index in its topic, in this file
         try:
-            with open(path, "rb") as f:
-                for schema, channel, message in make_reader(f).iter_messages(topics=list(kinds), log_time_order=True):
+            with ros2_bag.open_file(path) as f:
+                for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(
+                        topics=list(kinds), log_time_order=True):
                     topic = channel.topic
                     kind = kinds[topic]
                     count = counts[topic]
                     count["messages"] += 1
+                    index[topic] += 1
                     row: Any  # a kind's values: LBRState's (joints, torques), the others' list
                     try:
                         m = decoders.decode(schema, channel, message)
@@ -110,8 +114,10 @@ def _read(files: list[Path], where: str, session: Session, present: dict[str, st
                         raise
                     except Exception as exc:  # the payload, not our code: count it, never drop it silently
                         count["undecodable"] += 1
-                        count["reason"] = count["reason"] or f"{type(exc).__name__}: {first_line(exc)}"[:160]
+                        count["reason"] = count["reason"] or (f"{path.name} message {index[topic]}: "
+                                                              f"{type(exc).__name__}: {first_line(exc)}")[:200]
                         continue
+                    _check_finite(path, topic, index[topic], kind, row, names)
                     if kind == "state":
                         # The controller stamps LBRState with its own clock; the log time is on the
                         # ROS clock the other topics' header stamps use.
@@ -122,9 +128,33 @@ def _read(files: list[Path], where: str, session: Session, present: dict[str, st
                         rows[kind].append((stamp, row))
         except PipelineError:
             raise
-        except (McapError, ValueError, KeyError, EOFError, OSError) as exc:
-            raise PipelineError(f"{path}: cannot read the bag ({type(exc).__name__}: {first_line(exc)})") from None
+        except ros2_bag.PARSE_ERRORS as exc:  # a damaged chunk, a cut record (the library's readers raise all sorts)
+            raise ros2_bag.read_error(path, exc) from None
     return rows, counts, branches
+
+
+_WRENCH_FIELDS = ("force.x", "force.y", "force.z", "torque.x", "torque.y", "torque.z")
+
+
+def _check_finite(path: Path, topic: str, index: int, kind: str, row: Any, joints: tuple[str, ...]) -> None:
+    """Refuse a message with a value that is not a finite number (NaN, infinity): a joint angle,
+    a force or a torque is never missing in a raw channel (their schemas allow no null)."""
+    try:
+        values = np.asarray(row[0] + row[1] if kind == "state" else row, dtype=float)
+    except (TypeError, ValueError):
+        values = np.array([np.nan])
+    bad = np.flatnonzero(~np.isfinite(values))
+    if not bad.size:
+        return
+    k = int(bad[0])
+    if kind == "state":
+        field = (f"measured_joint_position[{k}]" if k < len(JOINTS) else f"external_torque[{k - len(JOINTS)}]")
+    elif kind == "joint_states":
+        field = f"position of {joints[k]}" if k < len(joints) else "a position"
+    else:
+        field = f"wrench.{_WRENCH_FIELDS[k]}" if k < len(_WRENCH_FIELDS) else "a wrench value"
+    value = values[k] if values.size > k else "?"
+    raise PipelineError(f"{path}: topic {topic}: message {index}: {field} is {value} (not a finite number)")
 
 
 def _joint_order(found: tuple[str, ...], names: tuple[str, ...], topic: str, where: str) -> list[int]:
@@ -165,6 +195,18 @@ def _clean(where: str, topic: str, rows: list[tuple[int, Any]],
     dropped = int(np.sum(np.round(gaps / period) - 1)) if period > 0 else 0
     return stamps, values, {"messages": len(rows), "backwards": backwards, "duplicates": duplicates,
                             "dropped": max(dropped, 0), "rate_hz": round(1.0 / period, 3)}
+
+
+def _one_clock(where: str, joint_topic: str, joints: np.ndarray, others: dict[str, np.ndarray], max_gap_s: float) -> None:
+    """Refuse topics whose stamps do not overlap the joint angles' (within the session's
+    max_gap_s): stamped by another clock, or not of this session; a replay of them would wait
+    for the difference in time, however long."""
+    slack = int(max_gap_s * 1e9)
+    for topic, t in others.items():
+        if t[-1] < joints[0] - slack or t[0] > joints[-1] + slack:
+            raise PipelineError(f"{where}: topic {topic} is stamped {t[0] / 1e9:.3f} .. {t[-1] / 1e9:.3f} s and "
+                                f"{joint_topic} {joints[0] / 1e9:.3f} .. {joints[-1] / 1e9:.3f} s (ROS clock): they do "
+                                f"not overlap, so they are not one session's (stamped by different clocks?)")
 
 
 def _to_cycle_time(log_ns: np.ndarray, cycle_ns: np.ndarray) -> tuple[np.ndarray, float]:
@@ -288,6 +330,10 @@ def read_session(bag: str | Path,
     for topic, c in counts.items():
         if topic in notes:
             notes[topic]["undecodable"] = c["undecodable"]
+    spans = {session.wrench_topic: w_t if "wrench" in present else None,
+             session.state_topic: s_t if "state" in present else None}
+    _one_clock(where, joint_source, j_t, {t: v for t, v in spans.items() if v is not None and t != joint_source},
+               session.max_gap_s)
     t0 = min(starts)  # the session's clock starts with its first sample on any topic
 
     def raw(topic: str, t: np.ndarray, v: np.ndarray, rate_hz: float, source_topic: str, **extra: str) -> Channel:

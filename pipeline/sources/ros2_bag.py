@@ -13,12 +13,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
+from .. import data
 from ..errors import PipelineError
 from ..mcap_io import MAGIC as MCAP_MAGIC
+from ..mcap_scan import PARSE_ERRORS, find_damage, open_regular
 from ..robot import messages
 from ..robot.session import Session
 
@@ -29,6 +32,23 @@ def first_line(exc: BaseException) -> str:
     """The first line of an exception's message ("" when it has none)."""
     text = str(exc).strip()
     return text.splitlines()[0] if text else ""
+
+
+def open_file(path: Path) -> BinaryIO:
+    """One of a bag's files, opened (a regular file only: a FIFO would never end the read)."""
+    return open_regular(path, "no such file")
+
+
+def read_error(path: Path, exc: BaseException) -> PipelineError:
+    """The one-line error for a bag file the mcap library's readers failed on: they report a
+    damaged chunk as a zstandard or struct error, so the file is read again, chunk by chunk, to
+    name the damage and where it is (a chunk: its offset and the topics of its messages)."""
+    try:
+        with open_file(path) as f:
+            where = find_damage(f)
+    except (PipelineError, OSError):
+        where = None
+    return PipelineError(f"{path}: cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")
 
 
 # --- the bag's files -------------------------------------------------------------------------
@@ -46,12 +66,12 @@ def bag_files(bag: Path) -> list[Path]:
     if bag.is_file():
         return [bag]
     if not bag.is_dir():
-        raise PipelineError(f"{bag}: no such bag")
+        raise PipelineError(f"{bag}: not a regular file or a rosbag2 folder" if bag.exists() else f"{bag}: no such bag")
     meta_path = bag / "metadata.yaml"
     if meta_path.is_file():
         files = _files_from_metadata(bag, meta_path)
     else:
-        found = sorted(bag.glob("*.mcap"))
+        found = sorted(p for p in bag.glob("*.mcap") if p.is_file())
         numbered = {}
         for p in found:
             m = re.fullmatch(re.escape(bag.name) + r"_(\d+)\.mcap", p.name)
@@ -64,7 +84,7 @@ def bag_files(bag: Path) -> list[Path]:
                                 f"at a time, or restore metadata.yaml (ros2 bag reindex)")
         files = [numbered[k] for k in sorted(numbered)]
     for p in files:
-        with open(p, "rb") as f:
+        with open_file(p) as f:
             if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                 raise PipelineError(f"{p}: listed in the bag {bag.name} but not an MCAP file")
     return files
@@ -74,9 +94,12 @@ def _files_from_metadata(bag: Path, meta_path: Path) -> list[Path]:
     import yaml  # type: ignore[import-untyped, unused-ignore]  # PyYAML ships no stubs (types-PyYAML is not installed)
 
     try:
-        doc = yaml.safe_load(meta_path.read_text())
-    except yaml.YAMLError as exc:
+        with open_regular(meta_path, "no such file") as f:
+            doc = yaml.safe_load(f.read().decode())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise PipelineError(f"{meta_path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    except OSError as exc:
+        raise PipelineError(f"{meta_path}: cannot read ({exc.strerror})") from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise PipelineError(f"{meta_path}: no rosbag2_bagfile_information (not a rosbag2 metadata file)")
@@ -90,7 +113,11 @@ def _files_from_metadata(bag: Path, meta_path: Path) -> list[Path]:
     paths = info.get("relative_file_paths")
     if not isinstance(paths, list) or not paths:
         raise PipelineError(f"{meta_path}: relative_file_paths lists no files")
-    files = [bag / str(p) for p in paths]
+    for p in paths:  # a path read from a file: followed only inside the bag's folder
+        if not isinstance(p, str) or not data.inside(p):
+            raise PipelineError(f"{meta_path}: relative_file_paths lists {p!r}, which is not a path inside the bag "
+                                f"folder {bag} (relative, without '..')")
+    files = [bag / p for p in paths]
     missing = [p.name for p in files if not p.is_file()]
     if missing:
         raise PipelineError(f"{meta_path}: lists {missing[0]}, which is not in {bag}"
@@ -100,16 +127,15 @@ def _files_from_metadata(bag: Path, meta_path: Path) -> list[Path]:
 
 def scan(files: list[Path], where: str) -> dict[str, str]:
     """topic -> schema name over every file (each split file has its own schema records)."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
     topics: dict[str, str] = {}
     for path in files:
         try:
-            with open(path, "rb") as f:
+            with open_file(path) as f:
                 summary = make_reader(f).get_summary()
-        except (McapError, ValueError, EOFError, OSError) as exc:
-            raise PipelineError(f"{path}: cannot read the bag ({type(exc).__name__}: {first_line(exc)})") from None
+        except PARSE_ERRORS as exc:
+            raise read_error(path, exc) from None
         if summary is None:
             raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
         for ch in summary.channels.values():
@@ -132,15 +158,36 @@ def digest(files: list[Path]) -> str:
 
 
 def simulation(files: list[Path]) -> dict[str, Any] | None:
-    """The simulator's settings (its MCAP metadata record ``simulation``), when the bag has one."""
+    """The simulator's settings (its MCAP metadata record ``simulation``), when the bag has one,
+    checked where the ingest uses them (robot, exercise, stiffness)."""
     from mcap.reader import make_reader
 
     for p in files:
-        with open(p, "rb") as f:
-            for m in make_reader(f).iter_metadata():
-                if m.name == "simulation":
-                    return {k: json.loads(v) for k, v in m.metadata.items()}
+        try:
+            with open_file(p) as f:
+                records = [m for m in make_reader(f).iter_metadata() if m.name == "simulation"]
+        except PARSE_ERRORS as exc:
+            raise read_error(p, exc) from None
+        for m in records:
+            settings = {}
+            for key, text in m.metadata.items():
+                try:
+                    settings[key] = json.loads(text)
+                except ValueError:
+                    raise PipelineError(f"{p}: metadata simulation.{key} is not valid JSON") from None
+            _check_simulation(p, settings)
+            return settings
     return None
+
+
+def _check_simulation(path: Path, settings: dict[str, Any]) -> None:
+    for key in ("robot", "exercise"):
+        if not isinstance(settings.get(key, ""), str):
+            raise PipelineError(f"{path}: metadata simulation.{key} is not text")
+    stiffness = settings.get("stiffness", 0.0)
+    if stiffness is not None and (isinstance(stiffness, bool) or not isinstance(stiffness, (int, float))
+                                  or not math.isfinite(stiffness) or stiffness < 0):
+        raise PipelineError(f"{path}: metadata simulation.stiffness {stiffness!r} is not a non-negative number")
 
 
 # --- definitions ------------------------------------------------------------------------------
