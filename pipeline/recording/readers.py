@@ -12,25 +12,23 @@ library's), with their JSON or protobuf messages.
 
 from __future__ import annotations
 
-import io
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Protocol
 
 import numpy as np
-from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
-from mcap.records import Attachment, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, DataEnd, Footer, Message, Metadata, Schema
 
 from ..errors import PipelineError
-from ..mcap_io import MAGIC, FileReader
+from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
+from ..mcap_scan import FOOTER_BYTES, first_line, walk
 from .digests import MessageData
-from .layout import Entry
+from .layout import JOURNAL_META, PROVENANCE_PREFIX, Entry
 
 # What a damaged or cut-short MCAP file raises while it is parsed.
-READ_ERRORS = (McapError, EOFError, struct.error, ValueError, KeyError, IndexError)
+READ_ERRORS = PARSE_ERRORS
 
 
 class MessageSource(Protocol):
@@ -113,17 +111,15 @@ class Stream:
 def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
     """Every record of an MCAP file's bytes, in file order (chunks decompressed, their CRCs
     checked). ``recover``: a file that ends early or is damaged gives the records before the
-    damage, with :attr:`Stream.truncated` saying why; else it is a :class:`PipelineError`."""
+    damage, with :attr:`Stream.truncated` saying why; else it is a :class:`PipelineError` naming
+    the file and where the damage is (a damaged chunk: its offset)."""
     found = Stream()
-    if not data.endswith(MAGIC):
-        if not recover:
-            raise PipelineError(f"{path}: truncated MCAP file (no closing magic; interrupted write?)")
-        found.truncated = "no closing magic"
     schemas_by_id: dict[int, Schema] = {}
     by_id: dict[int, Entry] = {}
     saw_footer = False
+    damage = cut = ""
     try:
-        for record in StreamReader(io.BytesIO(data), validate_crcs=True).records:
+        for _, record in walk(data):
             if isinstance(record, Schema):
                 schemas_by_id[record.id] = record
             elif isinstance(record, McapChannel):
@@ -148,20 +144,50 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
                 found.metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Attachment):
                 found.attachments[record.name] = record
+            elif isinstance(record, DataEnd):
+                # The summary after it repeats what was read (it is read when it passes its CRC):
+                # a damaged one is passed over, the footer only looked for.
+                saw_footer = _ends_with_footer(data)
+                break
             elif isinstance(record, Footer):
                 saw_footer = True
     except PipelineError:
         raise
+    except EOFError as exc:  # the file ends inside a record, or before its footer: cut short
+        cut = first_line(exc)
     except READ_ERRORS as exc:
-        if not recover:
-            raise PipelineError(f"{path}: corrupt or truncated MCAP file ({type(exc).__name__}: {exc})") from None
-        found.truncated = found.truncated or f"{type(exc).__name__} after the last complete record"
-    if not saw_footer:
-        if not recover:
-            raise PipelineError(f"{path}: truncated MCAP file (no footer)")
-        found.truncated = found.truncated or "no footer"
+        damage = first_line(exc)
+    if damage:
+        why = damage
+    elif not data.endswith(MAGIC):
+        why = "no closing magic; interrupted write?"
+    elif cut or not saw_footer:
+        why = "no footer"
+    else:
+        return _counted(found, by_id)
+    if not recover:
+        kind = "corrupt or truncated MCAP file" if damage else "truncated MCAP file"
+        raise PipelineError(f"{path}: {kind} ({why}){_hint(path, found)}")
+    found.truncated = f"{damage}; the records before it kept" if damage else cut or why
+    return _counted(found, by_id)
+
+
+def _ends_with_footer(data: bytes) -> bool:
+    at = len(data) - len(MAGIC) - FOOTER_BYTES
+    return at >= len(MAGIC) and data[at] == Opcode.FOOTER and data.endswith(MAGIC)
+
+
+def _counted(found: Stream, by_id: dict[int, Entry]) -> Stream:
     for cid, e in by_id.items():
         times = found.messages[cid][0]
         e.count = len(times)
         e.start_ns, e.end_ns = (times[0], times[-1]) if times else (None, None)
     return found
+
+
+def _hint(path: Path, found: Stream) -> str:
+    """What to do about a damaged file: an unfinished live recording (the stage that finishes one
+    is also called ``live``) keeps what came before the damage."""
+    if JOURNAL_META in found.metadata and PROVENANCE_PREFIX + JOURNAL_META not in found.metadata:
+        return f"; `pipeline recover {path}` keeps its complete chunks"
+    return ""

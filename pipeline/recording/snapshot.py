@@ -13,21 +13,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import struct
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO, Callable, Mapping
 
 import numpy as np
-from mcap.exceptions import McapError
 from mcap.records import Attachment
 
 from .. import encoding
 from ..channel import Channel, digest_bytes
-from ..errors import PipelineError, unreadable
+from ..errors import PipelineError
 from ..mcap_io import MAGIC, FileReader
+from ..mcap_scan import first_line, open_regular
 from ..provenance import Provenance
-from . import frames
+from . import checks, frames
 from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
 from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
 from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
@@ -64,17 +63,25 @@ class Recording:
         self._metadata = {k: v for k, v in metadata.items() if k != DIGESTS_META}
         self._source = source
         self._data = data  # the file's bytes, when it was read whole
-        stored = json.loads(metadata.get(DIGESTS_META, {}).get("digests", "{}"))
+        checks.metadata(path, metadata, entries)
+        stored = dict(checks.digests(path, metadata))
         for prov in self.provenances():  # earlier versions kept digests in provenance only
             for topic, digest in prov.outputs.items():
                 stored.setdefault(topic, digest)
         self._infos = {}
         for topic, e in entries.items():
-            digest = stored.get(topic)
-            if digest is None:
-                digest = legacy_digest(topic, e.schema, e.metadata, *source.messages(e.channel_id))
+            digest = stored.get(topic) or self._legacy_digest(e)
             self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, e.start_ns, e.end_ns, dict(e.metadata),
                                              digest)
+
+    def _legacy_digest(self, e: Entry) -> str:
+        """The digest of a channel whose file stored none (an earlier version's): its messages'."""
+        try:
+            times, data = self._source.messages(e.channel_id)
+        except READ_ERRORS as exc:
+            raise PipelineError(f"{self.path}: channel {e.topic}: corrupt or truncated MCAP file "
+                                f"({first_line(exc)})") from None
+        return legacy_digest(e.topic, e.schema, e.metadata, times, data)
 
     @classmethod
     def empty(cls, path: Path) -> "Recording":
@@ -89,10 +96,7 @@ class Recording:
         read one that ends early (a live recording whose writer was killed): every record
         before the damage, with :attr:`truncated` saying why."""
         path = Path(path)
-        try:
-            stream = open(path, "rb")
-        except OSError as exc:
-            raise unreadable(path, exc, "no such recording", "is a directory, not an MCAP recording") from None
+        stream = open_regular(path, "no such recording", "is a directory, not an MCAP recording")
         try:
             st = os.fstat(stream.fileno())
             identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
@@ -202,10 +206,11 @@ class Recording:
 
     def provenance(self, stage: str) -> Provenance | None:
         record = self._metadata.get(PROVENANCE_PREFIX + stage)
-        return Provenance.from_record(record) if record else None
+        return Provenance.from_record(record, f"{self.path}: metadata {PROVENANCE_PREFIX + stage}") if record else None
 
     def provenances(self) -> list[Provenance]:
-        return [Provenance.from_record(v) for k, v in self._metadata.items() if k.startswith(PROVENANCE_PREFIX)]
+        return [Provenance.from_record(v, f"{self.path}: metadata {k}") for k, v in self._metadata.items()
+                if k.startswith(PROVENANCE_PREFIX)]
 
     # -- reading -------------------------------------------------------------------------
 
@@ -218,9 +223,8 @@ class Recording:
         DECODES[topic] += 1
         try:
             times, data = self._source.messages(e.channel_id, start_ns, end_ns)
-        except (McapError, EOFError, struct.error, ValueError) as exc:
-            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file "
-                                f"({type(exc).__name__}: {exc})") from None
+        except READ_ERRORS as exc:
+            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file ({first_line(exc)})") from None
         try:
             if e.message_encoding == encoding.MESSAGE_ENCODING:
                 channel = frames.decode(e, times, data)
@@ -241,6 +245,11 @@ class Recording:
 
     def _check_digest(self, e: Entry, info: ChannelInfo, times: np.ndarray, data: MessageData) -> None:
         if info.digest.startswith(DIGEST_V2):
+            if (isinstance(data, list) and data and e.message_encoding == encoding.MESSAGE_ENCODING
+                    and len({len(d) for d in data}) == 1):
+                # Frames read one by one (a front-to-back read, when the summary is damaged) are
+                # digested as the writer digested them: as one array of fixed-size messages.
+                data = np.frombuffer(b"".join(data), np.uint8).reshape(len(data), -1)
             body = BodyDigest()
             body.update(times, data)
             actual = body.channel_digest(header(e.topic, e.schema, e.message_encoding, e.metadata), bytes(e.schema.data))
