@@ -1,5 +1,5 @@
-"""Reading an MCAP file that may be damaged: opening only regular files, decompressing a chunk
-with its offset named when it fails, walking every record of a file front to back
+"""Reading an MCAP file that may be damaged: decompressing a chunk with its offset named when it
+fails, walking every record of a file front to back
 (:func:`walk`, the reader of files without a usable summary), checking the summary against the
 footer's CRC, and finding the damage the mcap library's own readers report only as a
 zstandard or struct error (:func:`find_damage`). Every failure is one :class:`McapError` (a
@@ -10,8 +10,6 @@ damaged chunk: :class:`ChunkError`, with its offset) that a caller turns into a 
 from __future__ import annotations
 
 import io
-import os
-import stat
 import struct
 import zlib
 from pathlib import Path
@@ -24,7 +22,6 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 
-from .errors import PipelineError, unreadable
 
 MAGIC = b"\x89MCAP0\r\n"
 FOOTER_BYTES = 29  # opcode 1, length 8, summary start 8, summary offset start 8, summary CRC 4
@@ -44,27 +41,6 @@ class ChunkError(McapError):
     def __init__(self, offset: int, what: str):
         super().__init__(f"chunk at offset {offset} {what}")
         self.offset = offset
-
-
-def open_regular(path: Path, missing: str, directory: str | None = None) -> BinaryIO:
-    """``path`` opened for reading, refused (one line naming it) unless it is a regular file: a
-    FIFO or a device would block the read, or never end it. Opened without blocking, then
-    checked, so a FIFO is never waited on."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except OSError as exc:
-        raise unreadable(path, exc, missing, directory) from None
-    try:
-        mode = os.fstat(fd).st_mode
-        if stat.S_ISDIR(mode) and directory:
-            raise PipelineError(f"{path}: {directory}")
-        if not stat.S_ISREG(mode):
-            raise PipelineError(f"{path}: not a regular file")
-        os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
 
 
 def decompress_chunk(compression: str, payload: bytes, uncompressed_size: int, crc: int, offset: int) -> bytes:

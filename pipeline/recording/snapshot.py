@@ -24,7 +24,8 @@ from .. import encoding
 from ..channel import Channel, digest_bytes
 from ..errors import PipelineError
 from ..mcap_io import MAGIC, FileReader
-from ..mcap_scan import first_line, open_regular
+from ..inputs import open_regular
+from ..mcap_scan import first_line
 from ..provenance import Provenance
 from . import checks, frames
 from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest

@@ -29,7 +29,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import PipelineError, unreadable
+from ..errors import PipelineError
+from ..inputs import read_regular
 from . import lbr
 from .lbr import JOINTS
 from .shoulder import rotation_x
@@ -179,10 +180,7 @@ class Session:
 def _read_toml(path: Path) -> dict:
     """A session file's settings; a file that is missing, a folder, not UTF-8 text or not TOML
     is a one-line error naming it (and the line, where TOML says which)."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise unreadable(path, exc, "session config not found", "is a folder, not a session config (SESSION.toml)") from None
+    raw = read_regular(path, "session config not found", "is a folder, not a session config (SESSION.toml)")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import codecs
 import math
-import os
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -24,6 +22,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import PipelineError, unreadable
+from ..inputs import regular_file
 
 # Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
 # trial and keeps times well inside the int64 nanoseconds recordings store (9.2e9 s), so an
@@ -31,22 +30,6 @@ from ..errors import PipelineError, unreadable
 MAX_TIME_S = 1e6
 # Recordings keep times in whole nanoseconds; a faster rate could not be told apart in time.
 MAX_RATE_HZ = 1e9
-
-
-def regular_file(path: Path, missing: str = "file not found") -> None:
-    """Refuse a path that is not a regular file, before anything opens it (a named pipe would
-    block the open, a device would never end)."""
-    try:
-        mode = os.stat(path).st_mode
-    except FileNotFoundError:
-        raise PipelineError(f"{path}: {missing}") from None
-    except OSError as exc:
-        raise unreadable(path, exc, missing) from None
-    if not stat.S_ISREG(mode):
-        kind = ("a folder" if stat.S_ISDIR(mode) else "a named pipe (FIFO)" if stat.S_ISFIFO(mode)
-                else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode)
-                else "not a file")
-        raise PipelineError(f"{path}: is {kind}, not a regular file")
 
 
 def _line_of(data: bytes, offset: int) -> int:

@@ -21,7 +21,8 @@ from typing import Any, BinaryIO
 from .. import data
 from ..errors import PipelineError
 from ..mcap_io import MAGIC as MCAP_MAGIC
-from ..mcap_scan import PARSE_ERRORS, find_damage, open_regular
+from ..inputs import open_regular
+from ..mcap_scan import PARSE_ERRORS, find_damage
 from ..robot import messages
 from ..robot.session import Session
 

@@ -34,7 +34,8 @@ from .. import catalogue, data, model
 from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
-from .formats import MAX_RATE_HZ, MAX_TIME_S, read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc, regular_file
+from ..inputs import regular_file
+from .formats import MAX_RATE_HZ, MAX_TIME_S, read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
 
 SOURCE = "ingest.seth2019"
 VERSION = "1"
