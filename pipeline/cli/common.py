@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
 import os
+import time
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence
 
@@ -180,36 +181,25 @@ LOG_NAME = "pipeline.log"
 
 def log_warnings() -> Path:
     """Send Python's warnings (numpy's floating-point ones, a library's deprecation) to the
-    project's log (``pipeline.log`` in the cache folder, opened at the first one) instead of the
+    project's log (``pipeline.log`` in the cache folder, made at the first one) instead of the
     terminal: a command's output is its data, its progress and at most one error line. With
     $PIPELINE_DEBUG set they are shown as they come. Returns the log's path."""
     path = data.cache_dir() / LOG_NAME
     if os.environ.get("PIPELINE_DEBUG"):
         return path
-    logging.captureWarnings(True)
-    logger = logging.getLogger("py.warnings")
-    logger.propagate = False  # never logging's last-resort handler, which prints to stderr
-    if not any(isinstance(h, _LazyFile) for h in logger.handlers):
-        logger.addHandler(_LazyFile(path))
-    return path
 
-
-class _LazyFile(logging.Handler):
-    """Appends records to a file made (with its folder) at the first record; a log that cannot
-    be written is dropped rather than turning a warning into a failure."""
-
-    def __init__(self, path: Path):
-        super().__init__(logging.WARNING)
-        self.path = path
-        self.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            with open(self.path, "a", encoding="utf-8") as f:
-                f.write(self.format(record).replace("\n", " ") + "\n")
+    def to_log(message, category, filename, lineno, file=None, line=None) -> None:
+        text = warnings.formatwarning(message, category, filename, lineno, line)
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
+        try:  # a log that cannot be written is dropped: a warning never becomes a failure
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "a", encoding="utf-8") as f:
+                f.write(f"{stamp} {' '.join(text.split())}\n")
         except OSError:
             pass
+
+    warnings.showwarning = to_log
+    return path
 
 
 def dispatch(func: Callable[[argparse.Namespace], int | None], args: argparse.Namespace) -> int:
