@@ -130,6 +130,18 @@ class FileReader:
         self.stream.seek(ref.index.chunk_start_offset)
         return self.stream.read(ref.index.chunk_length + ref.index.message_index_length)
 
+    def checked_chunk(self, ref: ChunkRef) -> bytes:
+        """:meth:`raw_chunk`, once its records decompress to its size and CRC: a damaged chunk
+        is a :class:`ChunkError`, never copied on into another file as if it were sound."""
+        raw = self.raw_chunk(ref)
+        at = ref.index.chunk_start_offset
+        if len(raw) < 9 or raw[0] != Opcode.CHUNK:
+            raise ChunkError(at, "is not where the chunk index says (no chunk record there)")
+        (length,) = struct.unpack_from("<Q", raw, 1)
+        compression, payload, usize, crc = split_chunk(memoryview(raw)[9:9 + length], at)
+        decompress_chunk(compression, payload, usize, crc, at)
+        return raw
+
     def messages(self, channel_id: int, start_ns: int | None = None,
                  end_ns: int | None = None) -> tuple[np.ndarray, MessageData]:
         """Times and data of one channel's messages in ``[start_ns, end_ns)``, in file order:

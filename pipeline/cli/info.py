@@ -73,6 +73,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     from ..live import journal
 
     rec = _open(args.recording)
+    rec.verify()  # every chunk, not only those a channel read would touch
     info = info_dict(rec)
     if journal.is_journal(rec):
         info["live"] = ("interrupted: the writer stopped without closing the file (" + rec.truncated + "); "

@@ -215,6 +215,21 @@ class Recording:
 
     # -- reading -------------------------------------------------------------------------
 
+    def verify(self) -> None:
+        """Check every chunk of the file against its CRC without decoding a message (what
+        ``pipeline info`` does, so that a damaged chunk of any channel is found, not only of
+        the channels a command happens to read). A file read front to back was checked whole
+        when it was opened."""
+        if not isinstance(self._source, IndexedSource):
+            return
+        reader = self._source.reader
+        for ref in reader.chunks:
+            try:
+                reader.checked_chunk(ref)
+            except READ_ERRORS as exc:
+                topics = ", ".join(reader.channels[c].topic for c in ref.channels if c in reader.channels)
+                raise PipelineError(f"{self.path}: channel {topics}: {exc}") from None
+
     def read(self, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
         """Decode a channel into numpy arrays, validating every message against its schema;
         with ``start_ns``/``end_ns``, only its messages timed in ``[start_ns, end_ns)``. A whole

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Iterator, Mapping, Sequence
 
 import numpy as np
+from mcap.exceptions import McapError
 from mcap.records import ChunkIndex, Schema
 
 from .. import encoding, mcap_io
@@ -239,7 +240,12 @@ class StageWriter:
         if isinstance(source, IndexedSource):
             for ref in source.reader.chunks:
                 if ref.channels[0] in kept_ids:
-                    w.copy_chunk(source.reader.raw_chunk(ref), ref)
+                    try:
+                        raw = source.reader.checked_chunk(ref)
+                    except McapError as exc:
+                        raise PipelineError(f"{base.path}: channel {kept_ids[ref.channels[0]]}: {exc}; the recording is "
+                                            "left as it is (a damaged chunk is not copied on)") from None
+                    w.copy_chunk(raw, ref)
             for cid, topic in kept_ids.items():
                 w.add_count(cid, base.info(topic).count)
         else:  # an earlier layout: each channel into its own chunks, messages unchanged
