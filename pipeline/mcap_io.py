@@ -11,7 +11,9 @@ A recording keeps every chunk to the messages of **one channel**, so that
 
 Files written by other tools (one chunk holding many channels, JSON messages of varying length)
 are read too, record by record. The layout follows the MCAP specification (mcap.dev/spec); the
-summary records are serialised with the reference library's record classes.
+summary records are serialised with the reference library's record classes. A damaged file is
+one :class:`McapError` naming where (:mod:`pipeline.mcap_scan`: a chunk that does not
+decompress or fails its CRC by its offset, a summary that fails the footer's CRC).
 """
 
 from __future__ import annotations
