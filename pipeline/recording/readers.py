@@ -189,5 +189,5 @@ def _hint(path: Path, found: Stream) -> str:
     """What to do about a damaged file: an unfinished live recording (the stage that finishes one
     is also called ``live``) keeps what came before the damage."""
     if JOURNAL_META in found.metadata and PROVENANCE_PREFIX + JOURNAL_META not in found.metadata:
-        return f"; `pipeline recover {path}` keeps its complete chunks"
+        return f"; `pipeline recover {path}` keeps the chunks before the damage"
     return ""
