@@ -300,6 +300,7 @@ def build_bases(root: Path) -> Bases:
             _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--out", str(bag)])
         if not (robot / "session.mcap").exists():
             _cli(["ingest", "ros2", str(bag), "--out", str(robot)])
+        _cli(["maps", "build"])  # the strain tables, built once (cached), so a case never waits for them
     finally:
         if old is None:
             os.environ.pop("PIPELINE_DATA")
@@ -559,9 +560,11 @@ OPTIONS: list[tuple[tuple[str, ...], str]] = [
     (("run", "{rec}", "--window-s", "nan", "--no-view"), "--window-s"),
     (("run", "{rec}", "--stage", "nope", "--no-view"), "--stage"),
     (("run", "{rec}", "--model", "nowhere.osim", "--no-view"), "nowhere.osim"),
-    (("maps", "render", "--out", "{dir}"), "--out"),
-    (("maps", "render", "--mark", "abc", "--out", "m.png"), "--mark"),
-    (("maps", "render", "--mark", "nan,10", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--out", "{dir}"), "--out"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--mark", "abc", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--mark", "nan,10", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--ar", "nan", "--activation", "0.1", "--out", "m.png"), "--ar"),
+    (("maps", "render", "--ar", "0", "--activation", "1.5", "--out", "m.png"), "--activation"),
     (("view", "{rec}", "--save", "{dir}", "--no-spawn"), "--save"),
     (("export", "{rec}", "--channel", "/markers", "--out", "{dir}"), "--out"),
     (("export", "{rec}", "--channel", "/nope", "--out", "x.csv"), "/nope"),
@@ -595,7 +598,9 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             argv: tuple[str, ...] = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
             names = (target.name,)
         elif family in ("recording", "bag"):
-            kind = rng.choice(BINARY_KINDS)
+            # A recording's damaged summary is passed over (the file is read front to back, its
+            # data section checked), so for recordings that damage is not wrong beyond doubt.
+            kind = rng.choice([k for k in BINARY_KINDS if family == "bag" or k != "summary-byte"])
             src = rng.choice(b.recordings) if family == "recording" else b.bag
             target = folder / src.name
             _place(target, damage_binary(src.read_bytes(), kind, rng))

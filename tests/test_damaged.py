@@ -148,10 +148,10 @@ def test_a_damaged_recording_is_one_line_for_info_and_export(abd01, tmp_path, ki
                 ("export", str(bad), "--channel", channel, "--out", str(tmp_path / "x.csv"))]
     for command in commands:
         result = run_cli(*command)
-        if kind == "summary" or command[0] == "info" and kind in ("chunk", "nan", "inf"):
+        if kind == "summary" or command[0] == "info" and kind in ("nan", "inf"):
             # A summary failing its CRC is passed over: the file is read front to back, its data
-            # section sound. And info reads the summary only: messages are read, and checked,
-            # by the commands that need them.
+            # section sound. And info checks every chunk's CRC but decodes no message: values
+            # are checked by the commands that read them.
             assert result.returncode == 0, result.stderr
             continue
         assert_one_line_error(result, str(bad), *names)

@@ -56,11 +56,12 @@ def cmd_view(args: argparse.Namespace) -> int:
     from ..views import viewer
     from ..views.sink import VIEW, ViewParams, default_rrd_path
 
+    save = file_target("--save", args.save, "an .rrd file") if args.save else None  # options before the file's work
     rec = Recording.open(Path(args.recording))
     if VIEW.requires not in rec:
         raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
     sink = dataclasses.replace(VIEW, params=ViewParams(element=args.element))  # an unknown element is refused here
-    out = file_target("--save", args.save, "an .rrd file") if args.save else default_rrd_path(rec.path)
+    out = save or default_rrd_path(rec.path)
     with _progress() as progress:
         _, summary = _write(rec, sink, out, progress)
     err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "

@@ -18,11 +18,13 @@ import re
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from mcap.exceptions import McapError
+
 from .. import data
 from ..errors import PipelineError
 from ..mcap_io import MAGIC as MCAP_MAGIC
 from ..inputs import open_regular
-from ..mcap_scan import PARSE_ERRORS, find_damage
+from ..mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage
 from ..robot import messages
 from ..robot.session import Session
 
@@ -36,8 +38,21 @@ def first_line(exc: BaseException) -> str:
 
 
 def open_file(path: Path) -> BinaryIO:
-    """One of a bag's files, opened (a regular file only: a FIFO would never end the read)."""
-    return open_regular(path, "no such file")
+    """One of a bag's files, opened (a regular file only: a FIFO would never end the read), its
+    summary checked against the footer's CRC: the mcap library's readers find messages through
+    the summary's indexes and take its schemas and counts as they are, so a damaged one is
+    refused here rather than trusted (the raw data of a session is never guessed at)."""
+    f = open_regular(path, "no such file")
+    try:
+        check_summary_crc(f)
+        f.seek(0)
+    except McapError as exc:
+        f.close()
+        raise PipelineError(f"{path}: cannot read the bag ({exc})") from None
+    except BaseException:
+        f.close()
+        raise
+    return f
 
 
 def read_error(path: Path, exc: BaseException) -> PipelineError:
