@@ -146,7 +146,9 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
 def cmd_export(args: argparse.Namespace) -> int:
     target = file_target("--out", args.out, "a .parquet or .csv file")
     table_format(target)  # a bad --out is its error, before the recording is opened
-    rows, columns = export_channel(Recording.open(args.recording), args.channel, target)
+    rec = Recording.open(args.recording)
+    rec.verify()  # a table from a damaged file is not written, whichever chunk the damage is in
+    rows, columns = export_channel(rec, args.channel, target)
     err.print(f"wrote {rows} rows x {columns} columns of {args.channel} to {target}")
     return 0
 
