@@ -258,24 +258,22 @@ def emg(folder: Path, figures: Path | None, source: str = "reference", as_publis
 def session(recording: Path, truth: Path) -> dict:
     """A processed robot recording against the simulator's ground truth: glenohumeral angles
     (unfiltered and filtered kinematics) and the elbow-frame wrench on the arm."""
-    import pandas as pd
-
     from .errors import PipelineError
-    from .live.compare import truth_file
+    from .live.compare import load_truth
 
-    truth = truth_file(truth, recording)
     rec = Recording.open(recording)
     topics = (catalogue.Q_UNFILTERED.topic, catalogue.Q.topic, catalogue.ELBOW_WRENCH.topic)
     for topic in topics:
         if topic not in rec:
             raise PipelineError(f"{rec.path}: no channel {topic} (run `pipeline run` on it first)")
-    t = pd.read_parquet(truth)
+    t = load_truth(Path(truth), rec)  # read and checked: a damaged table is one line naming it
+    truth = t.path
     q_raw, q, w = (rec.read(topic) for topic in topics)
     angles = GH_ANGLES
-    ref = np.column_stack([np.interp(q.time, t["time"], t[a]) for a in angles])
+    ref = np.column_stack([t.at(a, q.time) for a in angles])
     err_raw = np.abs(np.degrees(np.column_stack([q_raw.column(a) for a in angles])) - ref)
     err_f = np.abs(np.degrees(np.column_stack([q.column(a) for a in angles])) - ref)
-    wref = np.column_stack([np.interp(w.time, t["time"], t[c]) for c in catalogue.ELBOW_WRENCH_NAMES])
+    wref = np.column_stack([t.at(c, w.time) for c in catalogue.ELBOW_WRENCH_NAMES])
     werr = np.abs(w.values - wref)
     return {
         "recording": str(rec.path), "truth": str(truth), "frames": len(q),

@@ -25,3 +25,20 @@ def test_warnings_go_to_the_log_not_the_terminal(capfd, tmp_path, monkeypatch):
     log = (tmp_path / "cache" / "pipeline.log").read_text()
     assert "RuntimeWarning: divide by zero encountered in log" in log
     assert "UserWarning: a library's deprecation" in log
+
+
+def test_a_damaged_truth_table_is_one_line_naming_it(tmp_path):
+    import pytest
+
+    from pipeline.live.compare import load_truth
+    from pipeline.recording import Recording
+
+    from conftest import make_signal_recording
+
+    rec_path = tmp_path / "s.mcap"
+    make_signal_recording(rec_path)
+    rec = Recording.open(rec_path)
+    truth = tmp_path / "s.truth.parquet"
+    truth.write_bytes(b"PAR1" + bytes(100) + b"PAR1")
+    with pytest.raises(PipelineError, match=r"s\.truth\.parquet: not a readable parquet table"):
+        load_truth(truth, rec)
