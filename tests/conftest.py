@@ -136,6 +136,20 @@ def run_cli(*args: str, env: dict | None = None, cwd: Path | None = None) -> sub
                           env=full_env, cwd=cwd, timeout=600)
 
 
+def refused(read, path, *fragments) -> str:
+    """``read(path)`` raises the one-line PipelineError that starts with the path and holds
+    each fragment; returns its message."""
+    from pipeline.errors import PipelineError
+
+    with pytest.raises(PipelineError) as info:
+        read(path)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(f"{path}"), message
+    for f in fragments:
+        assert f in message, (f, message)
+    return message
+
+
 def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
     assert result.returncode == 2, (result.returncode, result.stderr)
     lines = result.stderr.strip().splitlines()

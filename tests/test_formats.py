@@ -12,6 +12,8 @@ from scipy.io import savemat
 from pipeline.errors import PipelineError
 from pipeline.sources.formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
 
+from conftest import refused
+
 EMG = ["AD", "MD"]
 
 # Line 6 is the first data row of a TRC, line 10 of an .exp and line 6 of a .mot (4 without header).
@@ -43,14 +45,6 @@ def mot(tmp_path, rows=("0.00\t1.0\t2.0", "0.01\t1.5\t2.5"), header=("nRows=2", 
     return path
 
 
-def refused(read, path, *fragments):
-    with pytest.raises(PipelineError) as info:
-        read(path)
-    message = str(info.value)
-    assert "\n" not in message and message.startswith(f"{path}"), message
-    for f in fragments:
-        assert f in message, (f, message)
-    return message
 
 
 def read_emg(path):

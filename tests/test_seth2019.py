@@ -16,7 +16,7 @@ from pipeline.recording import Recording
 from pipeline.sources import seth2019
 from pipeline.sources.formats import read_exp, read_mot, read_trc
 
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, refused, run_cli
 
 
 def _sha(path):
@@ -248,13 +248,6 @@ def test_ingest_all_writes_18_recordings_that_info_lists(tmp_path):
         assert info["metadata"]["trial"] == trial
 
 
-def refused(read, path, *fragments):
-    with pytest.raises(PipelineError) as info:
-        read(path)
-    message = str(info.value)
-    assert "\n" not in message and message.startswith(f"{path}"), message
-    for f in fragments:
-        assert f in message, (f, message)
 
 
 # --- what seth2019 computes from what the readers return -----------------------------------

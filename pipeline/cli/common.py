@@ -80,36 +80,32 @@ def finite(text: str) -> float:
     return _float(text)
 
 
+def _at_least_zero(value, text: str, above: bool):
+    if above and value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not above 0")
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} is negative")
+    return value
+
+
 def positive(text: str) -> float:
     """A finite number above 0."""
-    value = _float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not above 0")
-    return value
+    return _at_least_zero(_float(text), text, above=True)
 
 
 def non_negative(text: str) -> float:
     """A finite number of at least 0."""
-    value = _float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} is negative")
-    return value
+    return _at_least_zero(_float(text), text, above=False)
 
 
 def positive_int(text: str) -> int:
     """A whole number above 0."""
-    value = _int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not above 0")
-    return value
+    return _at_least_zero(_int(text), text, above=True)
 
 
 def non_negative_int(text: str) -> int:
     """A whole number of at least 0 (a seed, a count that may be none)."""
-    value = _int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} is negative")
-    return value
+    return _at_least_zero(_int(text), text, above=False)
 
 
 def group(sub: Subparsers, name: str, help_text: str, dest: str) -> Subparsers:
