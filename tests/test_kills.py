@@ -11,7 +11,9 @@ import time
 
 import pytest
 
+from pipeline import runner
 from pipeline.recording import Recording
+from stages import registry
 
 from conftest import run_cli, simulated_session
 
@@ -68,10 +70,15 @@ def test_a_killed_run_leaves_the_previous_recording_or_a_complete_newer_one(tmp_
         assert all(now[t] == before[t] for t in raw)  # raw channels never change
     print("kills:", outcomes, f"(an uninterrupted run takes {full:.1f} s)")
     assert sum(outcomes.values()) == RUN_KILLS
-    # The next run finishes the job from whatever the kill left.
+    # The next run finishes the job from whatever the kill left: every stage fresh after it.
     result = run_cli("run", str(path), "--stage", "all", "--no-view")
     assert result.returncode == 0, result.stderr
-    assert _digests(path) == after
+    now = _digests(path)
+    assert all(now[t] in (before[t], after[t]) for t in now)
+    rec = Recording.open(path)
+    stale = {s.name: runner.staleness(rec, s) for s in runner.plan(registry(), "all")
+             if not s.applies_when or any(t in rec for t in s.applies_when)}
+    assert not any(stale.values()), stale
     assert sorted(p.name for p in path.parent.iterdir() if p.name.startswith(".")) == []
 
 
