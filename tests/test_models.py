@@ -181,7 +181,9 @@ def test_a_model_named_in_the_session_settings_is_the_ingested_recordings_model(
     bad = tmp_path / "models" / "bad.osim"
     bad.write_text(data.path(GENERIC).read_text().replace('name="TeresMinor"', 'name="TeresMinor_renamed"'))
     for text, fragments in (('model = "models/bad.osim"\n', ("bad.osim", "rotator-cuff element TeresMinor")),
-                            ('model = "nowhere.osim"\n', (str(config), "'model'", "no such file"))):
+                            ('model = "nowhere.osim"\n', (str(config), "'model'", "no such file")),
+                            ('model = "../elsewhere/patient.osim"\n', (str(config), "'model'",
+                                                                         "leaves the session file's folder"))):
         config.write_text(text)
         result = run_cli("ingest", "ros2", str(bag), "--config", str(config), "--out", str(tmp_path / "other"))
         assert_one_line_error(result, *fragments)

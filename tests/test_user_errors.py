@@ -42,3 +42,19 @@ def test_a_damaged_truth_table_is_one_line_naming_it(tmp_path):
     truth.write_bytes(b"PAR1" + bytes(100) + b"PAR1")
     with pytest.raises(PipelineError, match=r"s\.truth\.parquet: not a readable parquet table"):
         load_truth(truth, rec)
+
+
+def test_a_session_files_model_path_stays_in_its_folder(tmp_path):
+    import pytest
+
+    from pipeline.robot.session import Session
+
+    (tmp_path / "outside.osim").write_text("<OpenSimDocument/>")
+    (tmp_path / "s").mkdir()
+    config = tmp_path / "s" / "session.toml"
+    config.write_text('model = "../outside.osim"\n')
+    with pytest.raises(PipelineError, match=r"session\.toml: session setting 'model' '\.\./outside\.osim' leaves the "
+                                            r"session file's folder"):
+        Session.from_toml(config)
+    config.write_text(f'model = "{tmp_path / "outside.osim"}"\n')  # an absolute path is the user's own choice
+    assert Session.from_toml(config).model == str(tmp_path / "outside.osim")

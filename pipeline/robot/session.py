@@ -150,7 +150,13 @@ class Session:
         path = Path(path)
         session = cls.from_dict(_read_toml(path), str(path))
         if session.model:
-            file = (path.parent / session.model).resolve()  # an absolute path stays as it is
+            # A relative path is the session folder's and must stay in it (a shared session file
+            # cannot send a reader elsewhere with ../); an absolute one is taken as written.
+            folder = path.parent.resolve()
+            file = (folder / session.model).resolve()
+            if not Path(session.model).is_absolute() and not file.is_relative_to(folder):
+                raise PipelineError(f"{path}: session setting 'model' {session.model!r} leaves the session file's folder "
+                                    f"({file}); give a path inside it, or an absolute one")
             if not file.is_file():
                 raise PipelineError(f"{path}: session setting 'model' {session.model!r}: no such file ({file})")
             object.__setattr__(session, "model", str(file))
