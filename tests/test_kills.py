@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from pipeline import runner
+from pipeline import catalogue, runner
 from pipeline.recording import Recording
 from stages import registry
 
@@ -19,6 +19,9 @@ from conftest import run_cli, simulated_session
 
 RUN_KILLS = 20
 LIVE_KILLS = 10
+# The solver channel records each frame's solve time, so every run writes it anew: it is checked
+# whole (it reads, and matches its stored digest), not against either run's.
+TIMED = {catalogue.SOLVER.topic}
 
 
 def _digests(path) -> dict[str, str]:
@@ -66,7 +69,7 @@ def test_a_killed_run_leaves_the_previous_recording_or_a_complete_newer_one(tmp_
         now = _digests(path)  # readable, every channel whole
         assert set(now) == set(before)
         for topic, digest in now.items():
-            assert digest in (before[topic], after[topic]), topic
+            assert topic in TIMED or digest in (before[topic], after[topic]), topic
         assert all(now[t] == before[t] for t in raw)  # raw channels never change
     print("kills:", outcomes, f"(an uninterrupted run takes {full:.1f} s)")
     assert sum(outcomes.values()) == RUN_KILLS
@@ -74,7 +77,7 @@ def test_a_killed_run_leaves_the_previous_recording_or_a_complete_newer_one(tmp_
     result = run_cli("run", str(path), "--stage", "all", "--no-view")
     assert result.returncode == 0, result.stderr
     now = _digests(path)
-    assert all(now[t] in (before[t], after[t]) for t in now)
+    assert all(t in TIMED or now[t] in (before[t], after[t]) for t in now)
     rec = Recording.open(path)
     stale = {s.name: runner.staleness(rec, s) for s in runner.plan(registry(), "all")
              if not s.applies_when or any(t in rec for t in s.applies_when)}
