@@ -300,6 +300,8 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     channel that neither the recording nor an earlier stage provides) fails before any stage
     runs."""
     rec = Recording.open(recording)
+    with locked(rec.path):
+        pass  # the lock's holder clears what a killed writer left beside the file (its spool, its lock)
     model_input.materialise(rec)  # an attached model into the store, where the resources find it
     preflight(rec, stages)
     results: list[StageResult] = []

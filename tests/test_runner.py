@@ -228,3 +228,13 @@ def test_the_writers_lock_excludes_and_leaves_no_file(tmp_path):
         t.join()
     assert overlaps[0] == 0
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_run_clears_what_a_killed_writer_left_even_when_every_stage_is_fresh(tmp_path):
+    path = tmp_path / "r.mcap"
+    make_signal_recording(path)
+    runner.run(path, [SCALE])
+    (tmp_path / ".r.mcap.x1y2.spool.partial").write_bytes(b"half a chunk")  # as a SIGKILL leaves them
+    (tmp_path / ".r.mcap.lock").touch()
+    assert _statuses(runner.run(path, [SCALE])) == {"scale": "fresh"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]
