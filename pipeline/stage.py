@@ -45,6 +45,7 @@ import numpy as np
 from . import codeversion, provenance
 from .channel import Channel
 from .errors import PipelineError
+from .numbers import parse_decimal, parse_int
 from .provenance import params_dict
 
 
@@ -337,7 +338,7 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: tuple[fl
                 raise ValueError
             return lowered in ("true", "1", "yes", "on")
         if isinstance(current, (int, float)):
-            value: Any = int(text) if isinstance(current, int) else float(text)
+            value: Any = parse_int(text) if isinstance(current, int) else parse_decimal(text)
             wrong = _number_in_range(value, bounds)
             if wrong:
                 raise PipelineError(f"{where}: {wrong}")

@@ -269,4 +269,9 @@ def test_ik_setup_weight_is_finite(tmp_path, weight):
     path = tmp_path / "ik.xml"
     path.write_text(f"<OpenSimDocument><IKMarkerTask name='gu'><apply>true</apply><weight>{weight}</weight>"
                     "</IKMarkerTask></OpenSimDocument>")
-    refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', not a finite number")
+    refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', which is not a finite number")
+
+
+@pytest.mark.parametrize("text", ["1_0", "\u0661\u0662", "\uff11\uff12"])
+def test_trc_value_in_other_digits_is_refused(tmp_path, text):
+    refused(read_trc, trc(tmp_path, [TRC_ROWS[0][:-1] + text] + TRC_ROWS[1:]), f"{text!r} is not a number")

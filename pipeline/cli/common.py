@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 import warnings
@@ -21,6 +20,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from .. import data
 from ..errors import PipelineError
+from ..numbers import NotANumber, parse_float, parse_int
 
 if TYPE_CHECKING:
     from ..robot.session import Session
@@ -60,19 +60,16 @@ class Parser(argparse.ArgumentParser):
 
 def _float(text: str) -> float:
     try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
-    return value
+        return parse_float(text)
+    except NotANumber as wrong:
+        raise argparse.ArgumentTypeError(f"{text!r} {wrong}") from None
 
 
 def _int(text: str) -> int:
     try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        return parse_int(text)
+    except NotANumber as wrong:
+        raise argparse.ArgumentTypeError(f"{text!r} {wrong}") from None
 
 
 def finite(text: str) -> float:

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import PipelineError, unreadable
 from ..inputs import regular_file
+from ..numbers import NotANumber, parse_decimal, parse_float, parse_int
 
 # Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
 # trial and keeps times well inside the int64 nanoseconds recordings store (9.2e9 s), so an
@@ -75,28 +76,25 @@ def _number(text: str, path: Path, line_no: int, blank_is_nan: bool, column: str
             return math.nan
         raise PipelineError(f"{path}:{line_no}: empty value ({column})")
     try:
-        return float(text)
-    except ValueError:
-        raise PipelineError(f"{path}:{line_no}: {text!r} is not a number ({column})") from None
+        return parse_decimal(text)
+    except NotANumber as wrong:
+        raise PipelineError(f"{path}:{line_no}: {text!r} {wrong} ({column})") from None
 
 
 def _header_number(text: str, key: str, path: Path, line_no: int) -> float:
     """A header's number: finite, else the error names the key and the line."""
     try:
-        value = float(text)
-    except ValueError:
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a finite number")
-    return value
+        return parse_float(text)
+    except NotANumber as wrong:
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} {wrong}") from None
 
 
 def _header_count(text: str, key: str, path: Path, line_no: int, minimum: int = 0) -> int:
     """A header's whole number of at least ``minimum`` (a count: frames, rows, columns, markers)."""
     try:
-        value = int(text)
-    except ValueError:
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a whole number") from None
+        value = parse_int(text)
+    except NotANumber as wrong:
+        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} {wrong}") from None
     if value < minimum:
         raise PipelineError(f"{path}:{line_no}: header {key}={value} must be at least {minimum}")
     return value
@@ -431,11 +429,9 @@ def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
         apply = (task.findtext("apply") or "true").strip().lower() == "true"
         text = (task.findtext("weight") or "0").strip()
         try:
-            weight = float(text)
-        except ValueError:
-            raise PipelineError(f"{path}: marker task {task.get('name')} has a non-numeric weight {text!r}") from None
-        if not math.isfinite(weight):
-            raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, not a finite number")
+            weight = parse_float(text)
+        except NotANumber as wrong:
+            raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, which {wrong}") from None
         if apply and weight > 0:
             weights[task.get("name") or ""] = weight
     if not weights:
