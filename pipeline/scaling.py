@@ -57,6 +57,16 @@ class Static:
     t1: float
 
 
+# What a person can measure (option: minimum, maximum, unit): a child to the heaviest adults,
+# a toddler's arm to the longest; beyond them the number is a typing mistake (or mm for m).
+RANGES: dict[str, tuple[float, float, str]] = {
+    "--mass": (1.0, 500.0, "kg"),
+    "--height": (0.5, 2.75, "m"),
+    "--upper-arm-length": (0.1, 0.6, "m (glenohumeral centre to elbow centre)"),
+    "--forearm-length": (0.08, 0.5, "m (elbow centre to wrist centre)"),
+}
+
+
 @dataclass(frozen=True)
 class Patient:
     """What is known of the patient (None: not known); lengths in m, mass in kg."""
@@ -70,8 +80,13 @@ class Patient:
     def check(self) -> None:
         for name, value in (("--mass", self.mass_kg), ("--height", self.height_m),
                             ("--upper-arm-length", self.upper_arm_m), ("--forearm-length", self.forearm_m)):
-            if value is not None and not (math.isfinite(value) and value > 0):
+            if value is None:
+                continue
+            if not (math.isfinite(value) and value > 0):
                 raise PipelineError(f"option {name} {value}: must be a positive number")
+            low, high, unit = RANGES[name]
+            if not low <= value <= high:
+                raise PipelineError(f"option {name} {value:g}: must be {low:g} to {high:g} {unit}")
         if self.static is not None and not (math.isfinite(self.static.t0) and math.isfinite(self.static.t1)
                                             and self.static.t0 < self.static.t1):
             raise PipelineError(f"option --time-range {self.static.t0},{self.static.t1}: must be T0,T1 with T0 < T1")
@@ -164,7 +179,15 @@ def _measure(osim, mdl, static: Static) -> dict[str, float]:
             bs.setAxisNames(axes)
             m.getBodyScaleSet().cloneAndAppend(bs)
         scaler.addMeasurement(m)
-    markers = osim.MarkerData(str(static.trc))
+    # The project's reader first: a damaged .trc is its FILE:LINE error, not OpenSim's exception.
+    from .sources.formats import read_trc
+
+    read_trc(static.trc)
+    try:
+        markers = osim.MarkerData(str(static.trc))
+    except RuntimeError as exc:  # what the project's reader accepts and OpenSim's does not
+        raise PipelineError(f"{static.trc}: OpenSim cannot read the marker file "
+                            f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__})") from None
     first, last = markers.getStartFrameTime(), markers.getLastFrameTime()
     if static.t0 < first - 1e-9 or static.t1 > last + 1e-9:
         raise PipelineError(f"{static.trc}: option --time-range {static.t0},{static.t1} is outside the file's "

@@ -261,76 +261,68 @@ def params_digest(stage: "Stage | Sink") -> str:
     return provenance.params_digest(stage.name, params_dict(stage.params))
 
 
-# The ranges of the stages' and live mode's numeric parameters (``--set OWNER.NAME=VALUE``), by
-# OWNER.NAME: (minimum, whether the minimum itself is excluded). Every number must be finite; one
-# listed here must also be in its range (a time constant of 0 divides by 0, a negative weight
-# rewards what it should cost). A Params dataclass may declare a field's range itself, as
-# ``field(default=..., metadata={"minimum": 0.0, "above": True})``, which wins over this table.
-RANGES: dict[str, tuple[float, bool]] = {
-    # kinematics (pipeline.kernels.kinematics.Params)
-    "kinematics.filter_order": (0, True),
-    "kinematics.cutoff_hz": (0, True),
-    "kinematics.frames": (0, False),  # 0: all
-    "kinematics.scapula_weights": (0, False),
-    "kinematics.ik_accuracy": (0, True),
-    "kinematics.min_markers": (0, False),
-    # forces (pipeline.kernels.forces.Params)
-    "forces.cutoff_hz": (0, False),  # 0: no low-pass
-    "forces.filter_order": (0, True),
-    # rmr (pipeline.kernels.rmr.loop.Params)
-    "rmr.theta_max_deg": (0, False),  # 0: the model's glenoid cone
-    "rmr.muscle_weight": (0, False),
-    "rmr.girdle_reserve_weight": (0, False),
-    "rmr.free_reserve_weight": (0, False),
-    "rmr.tau_act": (0, True),
-    "rmr.tau_deact": (0, True),
-    "rmr.rank_tol": (0, False),
-    # maps (pipeline.kernels.maps.Params)
-    "maps.rate_hz": (0, False),  # 0: every frame
-    "maps.quantum_pct": (0, True),
-    "maps.threshold_pct": (0, False),
-    # live mode (pipeline.live.engine.LiveParams)
-    "live.rate_hz": (0, False),  # 0: the stamps'
-    "live.max_lag_ms": (0, True),
-    "live.queue_s": (0, True),
-    "live.queue_frames": (0, False),  # 0: queue_s
-    "live.wrench_wait_ms": (0, False),
-    "live.stall_s": (0, True),
-    "live.flush_s": (0, True),
-    "live.view_hz": (0, True),
-    "live.workers": (0, False),
-    "live.prediction_tol_rad": (0, False),
-    "live.helper_deadline_ms": (0, True),
-    "live.recorder_every_ms": (0, False),  # 0: each batch at once
-    "live.realtime_priority": (0, False),  # 0: off
-    "live.cpu_latency_us": (-1, False),  # -1: leave it
-    "live.rehearse_frames": (0, False),
-}
+# A parameter's range is declared next to it, in its Params dataclass, as field metadata:
+#     filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})
+# ``minimum`` / ``maximum``: the bounds of a number (of each item of a tuple of numbers);
+# ``above``: the minimum itself excluded; ``choices``: the values a string (or each item of a
+# tuple of strings) may take; ``length``: how many items a tuple must have. Every number must be
+# finite, and one with a range in it (a time constant of 0 divides by 0, a negative weight
+# rewards what it should cost, an order of 100000 or a priority of 1000 is a typing mistake).
+RANGE_KEYS = ("minimum", "above", "maximum", "choices", "length")
+# Ranges of parameters whose dataclass is not the project's (by OWNER.NAME), in the same form;
+# the project's own are all in their fields' metadata.
+RANGES: dict[str, Mapping[str, Any]] = {}
 
 
-def _range(params: Any, prefix: str, key: str) -> tuple[float, bool] | None:
+def _range(params: Any, prefix: str, key: str) -> Mapping[str, Any] | None:
     """A parameter's declared range: its field's metadata, else :data:`RANGES`."""
     meta = next(f.metadata for f in dataclasses.fields(params) if f.name == key)
-    if "minimum" in meta:
-        return float(meta["minimum"]), bool(meta.get("above", False))
+    if any(k in meta for k in RANGE_KEYS):
+        return meta
     return RANGES.get(f"{prefix}.{key}")
 
 
-def _number_in_range(value: object, bounds: tuple[float, bool] | None) -> str:
+def ranges(params: Any, prefix: str) -> dict[str, Mapping[str, Any]]:
+    """Every declared range of ``params``' fields, by ``PREFIX.NAME``."""
+    found = {f"{prefix}.{f.name}": _range(params, prefix, f.name) for f in dataclasses.fields(params)}
+    return {k: v for k, v in found.items() if v is not None}
+
+
+def _number_in_range(value: object, bounds: Mapping[str, Any] | None) -> str:
     """What is wrong with one number of a parameter ("" when nothing is)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return f"{json.dumps(value)} is not a number"
     if not math.isfinite(value):
         return f"{value} is not a finite number"
-    if bounds is not None:
-        minimum, above = bounds
-        if value < minimum or (above and value == minimum):
-            return f"{value:g} is not {'above' if above else 'at least'} {minimum:g}"
+    if bounds is None:
+        return ""
+    minimum, maximum, above = bounds.get("minimum"), bounds.get("maximum"), bool(bounds.get("above", False))
+    shown = str(value) if isinstance(value, int) else f"{value:g}"
+    if minimum is not None and (value < minimum or (above and value == minimum)):
+        return f"{shown} is not {'above' if above else 'at least'} {minimum:g}" + _span(bounds)
+    if maximum is not None and value > maximum:
+        return f"{shown} is above the maximum {maximum:g}" + _span(bounds)
     return ""
 
 
-def _parse_value(stage: str, key: str, text: str, current: Any, bounds: tuple[float, bool] | None = None) -> Any:
-    where = f"option --set {stage}.{key}={text}"
+def _span(bounds: Mapping[str, Any]) -> str:
+    """`` (expected MIN..MAX)`` for a range with both ends, else ""."""
+    minimum, maximum = bounds.get("minimum"), bounds.get("maximum")
+    if minimum is None or maximum is None:
+        return ""
+    return f" (expected {'above ' if bounds.get('above') else ''}{minimum:g} to {maximum:g})"
+
+
+def _choice(value: str, bounds: Mapping[str, Any] | None) -> str:
+    """What is wrong with a string parameter's value ("" when nothing is)."""
+    choices = (bounds or {}).get("choices")
+    if choices and value not in choices:
+        return f"{value!r} is not one of {', '.join(choices)}"
+    return ""
+
+
+def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[str, Any] | None = None) -> Any:
+    where = f"option --set {stage}.{key}={text if len(text) <= 60 else text[:60] + '...'}"
     try:
         if isinstance(current, bool):
             lowered = text.strip().lower()
@@ -344,13 +336,16 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: tuple[fl
                 raise PipelineError(f"{where}: {wrong}")
             return value
         if isinstance(current, str):
+            wrong = _choice(text, bounds)
+            if wrong:
+                raise PipelineError(f"{where}: {wrong}")
             return text
         if isinstance(current, tuple):
-            value = json.loads(text)
+            value = _json(where, text, current)
             value = tuple(value) if isinstance(value, list) else (value,)
             return _tuple_like(where, value, current, bounds)
         if current is None:
-            return json.loads(text)
+            return _json(where, text, current)
     except ValueError:
         # The type's name, as the message has always said it, and what it means.
         kind = {int: "an int (a whole number)", float: "a float (a number)"}.get(type(current),
@@ -359,12 +354,30 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: tuple[fl
     raise PipelineError(f"{where}: parameters of type {type(current).__name__} cannot be set from the command line")
 
 
-def _tuple_like(where: str, value: tuple, current: tuple, bounds: tuple[float, bool] | None) -> tuple:
+def _json(where: str, text: str, current: Any) -> Any:
+    """A --set value written as JSON; nesting deep enough to exhaust the parser's stack is not
+    a list of numbers (or of strings) either."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        kind = "strings" if current and all(isinstance(x, str) for x in current) else "numbers"
+        raise PipelineError(f"{where}: expected a list of {kind} (not nested lists)") from None
+
+
+def _tuple_like(where: str, value: tuple, current: tuple, bounds: Mapping[str, Any] | None) -> tuple:
     """A tuple parameter's new value, its items of the default's kind: finite numbers (in the
-    parameter's range) for a tuple of numbers, strings for one of strings."""
+    parameter's range) for a tuple of numbers, strings (of its choices) for one of strings, as
+    many as its declared length."""
+    length = (bounds or {}).get("length")
+    if length is not None and len(value) != length:
+        raise PipelineError(f"{where}: expected a list of {length} values, got {len(value)}")
     if current and all(isinstance(x, str) for x in current):
         if not all(isinstance(x, str) for x in value):
             raise PipelineError(f"{where}: expected a list of strings")
+        for x in value:
+            wrong = _choice(x, bounds)
+            if wrong:
+                raise PipelineError(f"{where}: {wrong}")
         return value
     if current and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in current):
         for x in value:

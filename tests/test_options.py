@@ -16,7 +16,7 @@ from pipeline.cli.live import live_settings
 from pipeline.errors import PipelineError
 from pipeline.robot import simulate
 from pipeline.robot.session import SETTINGS, Session
-from pipeline.stage import RANGES
+from pipeline.stage import ranges
 from stages import registry
 
 from conftest import assert_one_line_error, run_cli
@@ -233,10 +233,10 @@ def test_simulation_settings_refuse_nan_and_negative_seeds():
     ("rmr.tau_deact=inf", "inf is not a finite number"),
     ("rmr.muscle_weight=-1", "-1 is not at least 0"),
     ("kinematics.cutoff_hz=0", "0 is not above 0"),
-    ("kinematics.filter_order=0", "0 is not above 0"),
+    ("kinematics.filter_order=0", "0 is not at least 1"),
     ("kinematics.frames=1.5", "expected an int"),
     ("kinematics.scapula_weights=[1e-4, NaN, 1e-4, 1e-4]", "nan is not a finite number"),
-    ("maps.threshold_pct=[\"a\"]", "\"a\" is not a number"),
+    ("maps.threshold_pct=[\"a\", 5, 5, 5, 5, 5, 5, 5]", "\"a\" is not a number"),
     ("forces.cutoff_hz=-3", "-3 is not at least 0"),
     ("live.max_lag_ms=nan", "nan is not a finite number"),
     ("live.flush_s=0", "0 is not above 0"),
@@ -264,11 +264,18 @@ def test_every_ranged_parameter_exists_and_its_default_is_in_range():
     from pipeline.stage import _number_in_range
 
     params = {s.name: s.params for s in registry()} | {"live": LiveParams()}
-    for key, bounds in RANGES.items():
+    declared = {k: v for owner, p in params.items() for k, v in ranges(p, owner).items()}
+    assert len(declared) > 40  # the stages' and live mode's numbers and choices
+    for key, bounds in declared.items():
         owner, name = key.split(".")
         value = getattr(params[owner], name)
         for x in value if isinstance(value, tuple) else (value,):
-            assert _number_in_range(x, bounds) == "", key
+            if isinstance(x, str):
+                assert x in bounds.get("choices", (x,)), key
+            else:
+                assert _number_in_range(x, bounds) == "", key
+        if "length" in bounds:
+            assert len(value) == bounds["length"], key
 
 
 # --- a failing live run leaves nothing ------------------------------------------------------

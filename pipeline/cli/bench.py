@@ -12,7 +12,8 @@ from typing import Callable
 
 from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
-from .common import non_negative_int, positive, positive_int
+from .common import between, non_negative_int, positive, positive_int
+from .live import MAX_SPEED, MIN_SPEED
 from .outputs import folder_target
 
 
@@ -204,7 +205,8 @@ def register(sub: Subparsers) -> None:
     bl = b_sub.add_parser("live", help="live mode's latency on a replayed session: ours vs one process, same run")
     bl.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
     bl.add_argument("--duration", type=positive, default=60.0, metavar="S")
-    bl.add_argument("--rate", type=positive, default=1.0)
+    bl.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
+                    help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
     bl.add_argument("--config", metavar="SESSION.TOML")
     bl.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
     bl.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,

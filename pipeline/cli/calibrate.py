@@ -8,7 +8,7 @@ import argparse
 from pathlib import Path
 
 from .common import Subparsers, err, group, out, print_json, session
-from .outputs import file_target
+from .outputs import file_target, not_an_input
 
 
 def cmd_calibrate_shoulder(args: argparse.Namespace) -> int:
@@ -17,6 +17,8 @@ def cmd_calibrate_shoulder(args: argparse.Namespace) -> int:
     config = session(args) if args.config else None
     if args.out:
         file_target("--out", args.out, "a session config file (SESSION.toml)")
+        # --out may be --config (its shoulder_in_base replaced), never the bag
+        not_an_input("--out", args.out, [Path(args.bag)])
     fit, used = calibration.calibrate(Path(args.bag), config)
     report = fit.as_dict()
     if args.out:

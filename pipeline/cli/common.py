@@ -105,6 +105,29 @@ def non_negative_int(text: str) -> int:
     return _at_least_zero(_int(text), text, above=False)
 
 
+def between(minimum: float, maximum: float, *, above: bool = False, unit: str = "",
+            integer: bool = False, zero: bool = False) -> Callable[[str], float]:
+    """An option value type: a finite number in ``[minimum, maximum]`` (``above``: the minimum
+    itself excluded; ``zero``: 0 allowed too, as "off" or "none"), whole with ``integer``. The
+    bounds are physical or practical limits (a rate no device has, a duration no memory holds
+    are typing mistakes), named with ``unit`` in the parser's one-line error."""
+    low = "above" if above else "at least"
+    what = f"{low} {minimum:g} and at most {maximum:g}{' ' + unit if unit else ''}"
+    if zero:
+        what = f"0 or {what}"
+
+    def check(text: str) -> float:
+        value = _int(text) if integer else _float(text)
+        if zero and value == 0:
+            return value
+        if value < minimum or (above and value == minimum) or value > maximum:
+            raise argparse.ArgumentTypeError(f"{text} is out of range (expected {what})")
+        return value
+
+    check.__name__ = "int" if integer else "float"
+    return check
+
+
 def group(sub: Subparsers, name: str, help_text: str, dest: str) -> Subparsers:
     """A command with subcommands of its own (``pipeline validate ik``, ...); ``dest`` names
     the chosen subcommand in the parsed arguments."""

@@ -19,7 +19,7 @@ from rich.table import Table
 from ..errors import PipelineError
 from ..recording import Recording
 from .common import Subparsers, err, out, print_json
-from .outputs import file_target
+from .outputs import file_target, not_an_input
 
 
 def info_dict(rec: Recording) -> dict[str, Any]:
@@ -146,6 +146,7 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
 def cmd_export(args: argparse.Namespace) -> int:
     target = file_target("--out", args.out, "a .parquet or .csv file")
     table_format(target)  # a bad --out is its error, before the recording is opened
+    not_an_input("--out", target, [Path(args.recording)])
     rec = Recording.open(args.recording)
     rec.verify()  # a table from a damaged file is not written, whichever chunk the damage is in
     rows, columns = export_channel(rec, args.channel, target)

@@ -12,7 +12,7 @@ from ..errors import PipelineError
 from ..recording import Recording
 from .common import DEFAULT_RECORDINGS, ROBOT_RECORDINGS, Subparsers, err, group, recordings_folder, session
 from .common import progress as progress_display
-from .outputs import folder_target
+from .outputs import folder_target, not_an_input
 
 
 def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
@@ -39,6 +39,9 @@ def cmd_ingest_ros2(args: argparse.Namespace) -> int:
     # No --config: the defaults, and a simulated bag's own robot model (ros2.read_session).
     config = session(args) if args.config else None
     folder = folder_target("--out", args.out) if args.out else ROBOT_RECORDINGS
+    for bag in args.bags:
+        # the recording is FOLDER/BAG-NAME.mcap: never the bag itself
+        not_an_input("--out", Path(folder) / f"{ros2.recording_name(bag)}.mcap", [Path(bag)])
     for bag in args.bags:
         out = ros2.ingest(bag, folder, config, args.overwrite)
         meta = Recording.open(out).recording_metadata

@@ -15,9 +15,14 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..errors import PipelineError
-from .common import Subparsers, out, positive, print_json, session_config
+from .common import Subparsers, between, out, positive, print_json, session_config
 from .common import progress as progress_display
 from .outputs import file_target
+
+
+# Replay speeds: below 1/100 a 10 s session takes a quarter of an hour (1e-300 never ends);
+# above 100 the frames come faster than any solve, and all but the newest are skipped.
+MIN_SPEED, MAX_SPEED = 0.01, 100.0
 
 
 def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
@@ -47,10 +52,26 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
     return live, StageParams(**stages)
 
 
+def _replay_folder(spec: str) -> None:
+    """``--source replay:FOLDER``: the folder must be a rosbag2 bag; its error names the option
+    (the reader's own names only the folder, which reads as a problem with a file in it)."""
+    from ..sources.ros2_bag import bag_files
+
+    path = Path(spec[len("replay:"):]) if spec.startswith("replay:") else None
+    if path is None or not path.is_dir():
+        return
+    try:
+        bag_files(path)
+    except PipelineError as exc:
+        text = str(exc).removeprefix(f"{path}: ")
+        raise PipelineError(f"option --source {spec}: {text}") from None
+
+
 def cmd_live(args: argparse.Namespace) -> int:
     from ..live.runner import run_live
 
     live, stage_params = live_settings(args.set or [])
+    _replay_folder(args.source)
     record = file_target("--record", args.record, "a new .mcap file") if args.record else None
     if record is not None and record.exists():
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
@@ -134,7 +155,8 @@ def register(sub: Subparsers) -> None:
     lv.add_argument("--config", metavar="SESSION.TOML", help="the session's calibration (default: the recording's, or the defaults)")
     lv.add_argument("--record", metavar="OUT.mcap", help="record inputs and results as they happen")
     lv.add_argument("--viewer", choices=("spawn", "web", "none"), default="none", help="live Rerun viewer")
-    lv.add_argument("--rate", type=positive, default=1.0, help="replay speed (1.0 = real time)")
+    lv.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
+                    help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
     lv.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (of the session's time)")
     lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
     lv.add_argument("--json", action="store_true")

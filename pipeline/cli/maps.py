@@ -5,7 +5,6 @@ a PNG (:mod:`pipeline.strain_tables`, :mod:`pipeline.wraps`, :mod:`pipeline.view
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -13,7 +12,8 @@ from typing import Any
 from rich.table import Table
 
 from ..errors import PipelineError
-from .common import Subparsers, err, finite, group, out, print_json
+from ..numbers import NotANumber, parse_float
+from .common import Subparsers, between, err, finite, group, out, print_json
 from .common import progress as progress_display
 from .outputs import file_target
 
@@ -105,6 +105,8 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
     if not tables.ar[0] - 2 <= args.ar <= tables.ar[-1] + 2:
         raise PipelineError(f"option --ar: {args.ar} deg is outside the grid's axial rotation "
                             f"{tables.ar[0]:g}..{tables.ar[-1]:g} deg")
+    if mark is not None:
+        _on_the_map(args.mark, mark, tables)
     layer = tables.layer(args.ar, np.full(len(strain_tables.RC_ELEMENTS), args.activation), args.path_model)
     e = names.index(args.element)
     k = tables.layer_index(args.ar)
@@ -118,14 +120,23 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
 
 
 def _pose(text: str) -> tuple[float, float]:
-    """``--mark PE,SE`` (deg); values past the second are ignored, as the map draws only those."""
+    """``--mark PE,SE`` (deg): exactly two numbers (a third is a mistake, not a rotation the
+    map could show)."""
     try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
+        values = tuple(parse_float(v) for v in text.split(","))
+    except NotANumber:
         values = ()
-    if len(values) < 2 or not all(math.isfinite(v) for v in values):
+    if len(values) != 2:
         raise PipelineError(f"option --mark {text!r}: expected PE,SE (two finite angles in deg)")
     return values[0], values[1]
+
+
+def _on_the_map(text: str, mark: tuple[float, float], tables: Any) -> None:
+    """A marked pose must lie on the map: inside its plane of elevation and elevation range."""
+    for name, value, axis in (("plane of elevation", mark[0], tables.pe), ("elevation", mark[1], tables.se)):
+        if not axis[0] <= value <= axis[-1]:
+            raise PipelineError(f"option --mark {text!r}: {name} {value:g} deg is outside the map's "
+                                f"{axis[0]:g}..{axis[-1]:g} deg")
 
 
 def _png_target(target: Path) -> Path:
@@ -153,8 +164,10 @@ def register(sub: Subparsers) -> None:
     mr.add_argument("--activation", type=finite, required=True, metavar="A", help="activation of every element, 0..1")
     mr.add_argument("--element", default="max", metavar="NAME|max")
     mr.add_argument("--out", metavar="FILE.png")
-    mr.add_argument("--mark", metavar="PE,SE", help="mark a pose (deg)")
-    mr.add_argument("--threshold", type=finite, metavar="PCT", help="draw the contour of this strain")
+    mr.add_argument("--mark", metavar="PE,SE", help="mark a pose (deg, on the map: inside its plane of elevation and "
+                                                    "elevation range)")
+    mr.add_argument("--threshold", type=between(0.0, 100.0, above=True, unit="%"), metavar="PCT",
+                    help="draw the contour of this strain (above 0, at most 100 %%)")
     mr.add_argument("--path-model", choices=("repaired", "opensim"), default="repaired")
     mr.add_argument("--model", choices=("no-load", "2kg"), default="no-load")
     mr.set_defaults(func=cmd_maps_render)

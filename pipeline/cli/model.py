@@ -11,6 +11,7 @@ from rich.table import Table
 
 from ..errors import PipelineError
 from .common import Subparsers, err, group, out, print_json
+from .outputs import file_target, not_an_input
 
 
 def _time_range(text: str | None) -> tuple[float, float] | None:
@@ -32,8 +33,7 @@ def cmd_model_scale(args: argparse.Namespace) -> int:
     out_path = Path(args.out)
     if out_path.suffix != ".osim":
         raise PipelineError(f"option --out {args.out}: must name an .osim file")
-    if out_path.is_dir():
-        raise PipelineError(f"option --out {args.out}: is a folder, not an .osim file")
+    file_target("--out", out_path, "an .osim file")
     if out_path.exists() and not args.overwrite:
         raise PipelineError(f"option --out {args.out}: exists (pass --overwrite to replace it)")
     span = _time_range(args.time_range)
@@ -46,7 +46,9 @@ def cmd_model_scale(args: argparse.Namespace) -> int:
         assert span is not None
         static = scaling.Static(Path(args.static), *span)
     patient = scaling.Patient(args.mass, args.height, args.upper_arm_length, args.forearm_length, static)
+    patient.check()  # before the models are looked at
     generic = model_input.resolve(args.generic, "--from")
+    not_an_input("--out", out_path, [generic] + ([static.trc] if static else []))
     model_input.check_usable(generic)
     done = scaling.scale(generic, out_path, patient)
     report = {
@@ -78,11 +80,11 @@ def register(sub: Subparsers) -> None:
     sc.add_argument("--out", required=True, metavar="FILE.osim", help="the scaled model to write")
     sc.add_argument("--from", dest="generic", default="no-load", metavar="no-load|2kg|FILE.osim",
                     help="the model to scale (default: the dataset's unloaded model)")
-    sc.add_argument("--mass", type=float, metavar="KG", help="body mass: every body's mass times mass / the generic subject's")
-    sc.add_argument("--height", type=float, metavar="M", help="height: every body by height / the generic subject's")
+    sc.add_argument("--mass", type=float, metavar="KG", help="body mass, 1 to 500 kg: every body's mass times mass / the generic subject's")
+    sc.add_argument("--height", type=float, metavar="M", help="height, 0.5 to 2.75 m: every body by height / the generic subject's")
     sc.add_argument("--upper-arm-length", type=float, metavar="M",
-                    help="glenohumeral centre to elbow centre (a robot session's `pipeline calibrate shoulder` radius_m)")
-    sc.add_argument("--forearm-length", type=float, metavar="M", help="elbow centre to wrist centre")
+                    help="glenohumeral centre to elbow centre, 0.1 to 0.6 m (a robot session's `pipeline calibrate shoulder` radius_m)")
+    sc.add_argument("--forearm-length", type=float, metavar="M", help="elbow centre to wrist centre, 0.08 to 0.5 m")
     sc.add_argument("--static", metavar="TRC", help="a static marker pose (.trc, the dataset's markers) to measure the bodies on")
     sc.add_argument("--time-range", metavar="T0,T1", help="the static pose's seconds to average over")
     sc.add_argument("--overwrite", action="store_true", help="replace --out when it exists")

@@ -1,7 +1,8 @@
 """Checks of the paths a command is told to write (``--out``, ``--save``, ``--record`` ...), made
 before any work: a folder where a file is expected, a file where a folder is, or an existing
-recording that only ``--overwrite`` may replace, is the one-line error naming the option, and
-nothing is written.
+recording that only ``--overwrite`` may replace, a path through a file (``f/out.csv`` where
+``f`` is a file), or an output that is one of the command's inputs, is the one-line error naming
+the option, and nothing is written.
 """
 
 from __future__ import annotations
@@ -11,18 +12,32 @@ from pathlib import Path
 from ..errors import PipelineError
 
 
+def through_folders(option: str, path: Path) -> None:
+    """Every folder on the way to ``path`` that exists must be a folder: a writer would make the
+    missing ones and fail on a file among them only after the work (FileExistsError)."""
+    for parent in reversed(path.parents):
+        if parent.exists() and not parent.is_dir():
+            raise PipelineError(f"option {option} {path}: {parent} is a file, not a folder")
+        if not parent.exists():
+            return  # the rest is made by the writer
+
+
 def file_target(option: str, path: str | Path, expected: str = "a file") -> Path:
     """``path`` for an option that names a file to write: a folder there is an error (a writer
-    would fail on it half-way, or write beside it under another name)."""
+    would fail on it half-way, or write beside it under another name), and so is a file among
+    the folders on its way."""
     path = Path(path)
+    through_folders(option, path)
     if path.is_dir():
         raise PipelineError(f"option {option} {path}: is a folder, expected {expected}")
     return path
 
 
 def folder_target(option: str, path: str | Path) -> Path:
-    """``path`` for an option that names a folder to write into: a file there is an error."""
+    """``path`` for an option that names a folder to write into: a file there, or among the
+    folders on its way, is an error."""
     path = Path(path)
+    through_folders(option, path)
     if path.exists() and not path.is_dir():
         raise PipelineError(f"option {option} {path}: is a file, expected a folder")
     return path
@@ -43,3 +58,21 @@ def new_outputs(option: str, paths: list[Path], overwrite: bool) -> None:
     for path in paths:
         if occupied(path):
             raise PipelineError(f"option {option}: {path} exists (pass --overwrite to replace it)")
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and a.samefile(b)
+    except OSError:
+        return a.resolve() == b.resolve()
+
+
+def not_an_input(option: str, path: str | Path, inputs: list[Path] | tuple[Path, ...]) -> Path:
+    """``path``, which must not be one of the command's inputs: writing it would replace the
+    file the command reads (``calibrate shoulder cal.mcap --out cal.mcap``)."""
+    path = Path(path)
+    for source in inputs:
+        source = Path(source)
+        if _same(path, source):
+            raise PipelineError(f"option {option} {path}: is the input {source} (an input is never overwritten)")
+    return path

@@ -19,7 +19,11 @@ from rich.table import Table
 from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
 from .common import progress as progress_display
-from .common import positive, positive_int, recordings
+from .common import between, positive_int, recordings
+
+# --window-s: a tenth of a second is 10 frames at 100 Hz (shorter windows multiply the runner's
+# work per frame, and 1e-300 s rounds to no window at all); a day is more than any session.
+MIN_WINDOW_S, MAX_WINDOW_S = 0.1, 86400.0
 
 if TYPE_CHECKING:
     from ..runner import StageResult
@@ -29,6 +33,13 @@ def stage_settings(args: argparse.Namespace) -> list[str]:
     """``--set`` with the shorthands the validation and quick checks use appended: they are
     ordinary kinematics parameters."""
     settings = list(args.set or [])
+    keys = {item.partition("=")[0].strip() for item in settings}
+    # A shorthand and a --set of the same parameter: which one was meant is not known (and the
+    # one that lost would never be checked).
+    for option, given, key in (("--kinematics", args.kinematics, "kinematics.source"),
+                               ("--frames", args.frames, "kinematics.frames")):
+        if given is not None and key in keys:
+            raise PipelineError(f"options {option} and --set {key}: give one of them (they set the same parameter)")
     if args.kinematics:
         settings.append(f"kinematics.source={args.kinematics}")
     if args.window_s is not None and not (args.window_s > 0 and math.isfinite(args.window_s)):
@@ -169,9 +180,10 @@ def register(sub: Subparsers) -> None:
                    help="make this the recordings' model (kept in each recording unless it is the dataset's); "
                         "what depends on the model is recomputed")
     r.add_argument("--no-view", action="store_true", help="do not write the Rerun view (.rrd) beside each recording")
-    r.add_argument("--window-s", type=positive, metavar="S",
-                   help="run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
-                        "their own (60, 60, 30 s): memory is bounded by a window, the results do not depend on it")
+    r.add_argument("--window-s", type=between(MIN_WINDOW_S, MAX_WINDOW_S, unit="s"), metavar="S",
+                   help=f"run the windowed stages (rmr, strain, maps) in windows of S s of recording time instead of "
+                        f"their own (60, 60, 30 s), {MIN_WINDOW_S:g} to {MAX_WINDOW_S:g} s: memory is bounded by a "
+                        f"window, the results do not depend on it")
     r.add_argument("--scheduler", metavar="local|tcp://HOST:PORT",
                    help="run the recordings as tasks on a Dask cluster, one per recording (local: a LocalCluster "
                         "on this machine); without it they run here, one after another")

@@ -11,9 +11,28 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PipelineError
-from .common import ROBOT_RECORDINGS, Subparsers, err, group, non_negative, non_negative_int, positive, session
+from .common import ROBOT_RECORDINGS, Subparsers, between, err, group, non_negative_int, session
 from .common import progress as progress_display
-from .outputs import file_target, folder_target, new_outputs
+from .outputs import file_target, folder_target, new_outputs, not_an_input, through_folders
+
+
+# The bounds of the simulator's options: a session longer than an hour (360000 samples a joint
+# at 100 Hz) is a typing mistake that would fill the memory; split files shorter than a second
+# hold a few messages each; KUKA's Cartesian impedance controller takes 0 to 5000 N/m; a
+# shoulder farther than 2 m from the base is out of any reach of the robot with an arm in it.
+MAX_DURATION_S = 3600.0
+MIN_SPLIT_S = 1.0
+MAX_STIFFNESS = 5000.0
+MAX_CENTER_M = 2.0
+
+
+def _not_the_config(option: str, out: Path, args: argparse.Namespace) -> None:
+    """The bag (or its truth) is never the session config it was simulated with."""
+    from ..robot import simulate
+
+    if getattr(args, "config", None):
+        for path in (out, simulate.truth_path(out)):
+            not_an_input(option, path, [Path(args.config)])
 
 
 def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
@@ -37,6 +56,7 @@ def _bag_outputs(option: str, out: Path, overwrite: bool) -> list[Path]:
     .mcap file or a rosbag2 folder, and neither it nor its truth is replaced without --overwrite."""
     from ..robot import bag_writer, simulate
 
+    through_folders(option, out)
     if out.exists() and not out.is_dir() and bag_writer.is_folder_target(out):
         raise PipelineError(f"option {option} {out}: is a file, expected BAG.mcap or a rosbag2 folder")
     truth = simulate.truth_path(out)
@@ -62,6 +82,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
         for k in stiffnesses:
             out = folder / f"{exercise}_K{k:g}.mcap" if option == "--out-dir" else Path(args.out)
             _bag_outputs(option, out, args.overwrite)  # every output checked before any work
+            _not_the_config(option, out, args)
             outs.append((exercise, k, out))
     config, gh, base = _simulation_inputs(args)
     runs = []
@@ -96,8 +117,13 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
         raise PipelineError(f"option --center: {args.center!r}, expected X,Y,Z in m (robot base frame)")
     if not all(math.isfinite(c) for c in center):
         raise PipelineError(f"option --center: {args.center!r}, expected finite X,Y,Z in m (robot base frame)")
+    if math.dist(center, (0.0, 0.0, 0.0)) > MAX_CENTER_M:
+        raise PipelineError(f"option --center: {args.center!r} is {math.dist(center, (0.0, 0.0, 0.0)):.3g} m from the "
+                            f"robot base, expected at most {MAX_CENTER_M:g} m (the LBR reaches 0.8 to 0.82 m, the arm adds "
+                            f"less than 1 m)")
     out = Path(args.out)
     _bag_outputs("--out", out, args.overwrite)
+    _not_the_config("--out", out, args)
     config, gh, settings = _simulation_inputs(args)
     cal = simulate.Calibration(center=center, duration=args.duration, range_deg=args.range_deg)
     sim, config, settings = simulate.simulate_calibration(config, gh, cal, settings)
@@ -108,11 +134,13 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
 
 
 def _simulation_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rate-hz", type=positive, default=100.0, metavar="R", help="the controller rate (default 100 Hz)")
+    p.add_argument("--rate-hz", type=between(1.0, 10_000.0, unit="Hz"), default=100.0, metavar="R",
+                   help="the controller rate, 1 to 10000 Hz (default 100 Hz; the stack runs 100 to 1000 Hz)")
     p.add_argument("--robot", choices=("iiwa7", "iiwa14", "med7", "med14"), help="the LBR model (default the config's)")
     p.add_argument("--fri", type=int, choices=(1, 2), default=1, help="lbr_fri_idl branch of the LBRState (default 1)")
-    p.add_argument("--split-s", type=non_negative, default=0.0, metavar="S",
-                   help="a rosbag2 folder's files split every S s (default 0: one file)")
+    p.add_argument("--split-s", type=between(MIN_SPLIT_S, MAX_DURATION_S, unit="s", zero=True), default=0.0, metavar="S",
+                   help=f"a rosbag2 folder's files split every S s, 0 or {MIN_SPLIT_S:g} to {MAX_DURATION_S:g} s "
+                        f"(default 0: one file)")
     p.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="the noise's seed (default 0)")
     p.add_argument("--config", metavar="SESSION.toml")
     p.add_argument("--overwrite", action="store_true", help="replace the bag and its truth when they exist")
@@ -123,8 +151,11 @@ def register(sub: Subparsers) -> None:
     ss = sim_sub.add_parser("session", help="a KUKA LBR session bag as the lbr_fri_ros2_stack records it (a .mcap file "
                                             "or a rosbag2 folder) and its ground truth (BAG.truth.parquet)")
     ss.add_argument("--exercise", choices=("abduction", "adduction", "flexion", "extension"))
-    ss.add_argument("--stiffness", type=positive, metavar="K", help="positional stiffness, N/m")
-    ss.add_argument("--duration", type=positive, default=10.0, metavar="S")
+    ss.add_argument("--stiffness", type=between(0.0, MAX_STIFFNESS, above=True, unit="N/m"), metavar="K",
+                    help=f"positional stiffness, above 0 and at most {MAX_STIFFNESS:g} N/m (the LBR's Cartesian "
+                         f"impedance limit)")
+    ss.add_argument("--duration", type=between(0.0, MAX_DURATION_S, above=True, unit="s"), default=10.0, metavar="S",
+                    help=f"seconds of session, at most {MAX_DURATION_S:g} (default 10)")
     ss.add_argument("--no-noise", action="store_true",
                     help="exact sensors and no torque filter (the driver's estimator keeps its dead-band and lag)")
     ss.add_argument("--out", metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
@@ -134,10 +165,12 @@ def register(sub: Subparsers) -> None:
     ss.set_defaults(func=cmd_simulate_session)
     sc = sim_sub.add_parser("calibration", help="a shoulder calibration movement (the arm swung about the shoulder "
                                                 "with the brace on) about a known centre, and its truth")
-    sc.add_argument("--center", required=True, metavar="X,Y,Z", help="the GH centre in the robot base frame, m")
+    sc.add_argument("--center", required=True, metavar="X,Y,Z",
+                    help=f"the GH centre in the robot base frame, m (at most {MAX_CENTER_M:g} m from the base)")
     sc.add_argument("--out", required=True, metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
-    sc.add_argument("--duration", type=positive, default=20.0, metavar="S")
-    sc.add_argument("--range-deg", type=positive, default=40.0, metavar="DEG",
+    sc.add_argument("--duration", type=between(0.0, MAX_DURATION_S, above=True, unit="s"), default=20.0, metavar="S",
+                    help=f"seconds of calibration movement, at most {MAX_DURATION_S:g} (default 20)")
+    sc.add_argument("--range-deg", type=between(0.0, 90.0, above=True, unit="deg"), default=40.0, metavar="DEG",
                     help="elevation and plane of elevation swing, peak to peak (default 40)")
     _simulation_options(sc)
     sc.set_defaults(func=cmd_simulate_calibration)

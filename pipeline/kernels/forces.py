@@ -39,7 +39,7 @@ per-sample filters of live mode (:func:`live_filter`), run over the series.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import signal
@@ -59,13 +59,14 @@ METHODS = ("zero_phase", "causal", "kalman")
 class Params:
     # auto: the external joint torques, or the wrench topic when the session has a real FT sensor;
     # "wrench" (the wrench topic) or "torque" (the external joint torques through J) to force one.
-    source: str = "auto"
-    cutoff_hz: float = 3.0  # low-pass of the elbow wrench, as the kinematics stage's (0: none)
-    filter_order: int = 4  # Butterworth order of one pass
+    source: str = field(default="auto", metadata={"choices": ("auto", "wrench", "torque")})
+    # low-pass of the elbow wrench, as the kinematics stage's (0: none)
+    cutoff_hz: float = field(default=3.0, metadata={"minimum": 0, "maximum": 500.0})
+    filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})  # Butterworth order of one pass
     # zero_phase: forward and backward (offline, the reference); causal: forward only; kalman: the
     # low-delay estimator (pipeline.kalman, constant-velocity model, the session's wrench_noise
     # and wrench_accel_psd; cutoff_hz unused), live mode's default. As the kinematics' methods.
-    method: str = "zero_phase"
+    method: str = field(default="zero_phase", metadata={"choices": ("zero_phase", "causal", "kalman")})
 
 
 # The driver's FTEstimator dead-band (N, N m; in WRENCH_NAMES' order), as the simulator's copy

@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
 
 import numpy as np
@@ -68,19 +68,26 @@ MAX_MARKER_M = 100.0
 
 @dataclass(frozen=True)
 class Params:
-    source: str = "ik"  # "ik": solve IK on /markers; "reference": the recording's published IK
-    filter_order: int = 4  # Butterworth order of one pass
-    cutoff_hz: float = 3.0
+    # "ik": solve IK on /markers; "reference": the recording's published IK; "robot": the joint angles
+    source: str = field(default="ik", metadata={"choices": ("ik", "reference", "robot")})
+    # Butterworth order of one pass: above 8 the sections lose precision and the filter needs more
+    # frames than a trial has (6 x order + 3)
+    filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})
+    # Hz; below the data's Nyquist rate too, which only the data knows (checked when the filter is made)
+    cutoff_hz: float = field(default=3.0, metadata={"minimum": 0, "above": True, "maximum": 500.0})
     # "zero_phase" (offline, the reference), "causal" (the same Butterworth forward only) or
     # "kalman" (robot sessions: the low-delay estimator, live mode's default)
-    method: str = "zero_phase"
+    method: str = field(default="zero_phase", metadata={"choices": ("zero_phase", "causal", "kalman")})
     # Keep only the first N frames (0: all), for quick checks. The whole trial is still solved
     # and filtered, so those frames have the values of a whole run (a zero-phase filter's output
     # near frame N depends on the frames after it).
-    frames: int = 0
-    scapula_weights: tuple[float, ...] = (1e-4, 1e-4, 2e-4, 1e-4)  # abduction, elevation, upward rot., winging
-    ik_accuracy: float = 1e-5
-    min_markers: int = 6  # fewer markers in a frame: not solved, flagged
+    frames: int = field(default=0, metadata={"minimum": 0})  # a number past the trial's end: all
+    # abduction, elevation, upward rotation, winging: one weight each
+    scapula_weights: tuple[float, ...] = field(default=(1e-4, 1e-4, 2e-4, 1e-4),
+                                               metadata={"minimum": 0, "maximum": 1e6, "length": 4})
+    ik_accuracy: float = field(default=1e-5, metadata={"minimum": 0, "above": True, "maximum": 1.0})
+    # fewer markers in a frame: not solved, flagged
+    min_markers: int = field(default=6, metadata={"minimum": 0, "maximum": 1000})
 
 
 class Model(Protocol):

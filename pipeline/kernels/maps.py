@@ -23,7 +23,7 @@ No I/O: the strain tables come in as an argument.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,9 +34,14 @@ from pipeline.strain_tables import MIN_ACTIVATION, StrainTables
 
 @dataclass(frozen=True)
 class Params:
-    rate_hz: float = 20.0  # maps per second of recording time (0: every frame)
-    quantum_pct: float = 0.001  # storage step of map values
-    threshold_pct: tuple[float, ...] = (5.0,) * len(RC_ELEMENTS)
+    # maps per second of recording time (0: every frame)
+    rate_hz: float = field(default=20.0, metadata={"minimum": 0, "maximum": 1000.0})
+    # storage step of map values: below 1e-6 % the stored integers overflow
+    quantum_pct: float = field(default=0.001, metadata={"minimum": 1e-6, "maximum": 1.0})
+    # one strain threshold (%) per rotator-cuff element
+    threshold_pct: tuple[float, ...] = field(default=(5.0,) * len(RC_ELEMENTS),
+                                             metadata={"minimum": 0, "above": True, "maximum": 100.0,
+                                                       "length": len(RC_ELEMENTS)})
 
 
 def check(p: Params) -> None:

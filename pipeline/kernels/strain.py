@@ -25,7 +25,7 @@ in as arguments.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
@@ -40,9 +40,11 @@ FLOOR = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
 
 @dataclass(frozen=True)
 class Params:
-    path_model: str = "repaired"  # "repaired" or "opensim"
-    girdle: str = "default"  # "default" (the maps' pose) or "frame" (measured scapula/clavicle; opensim paths only)
-    method: str = "equilibrium"  # "equilibrium" (OpenSim's, per frame) or "tables" (the strain tables: live mode's)
+    path_model: str = field(default="repaired", metadata={"choices": PATH_MODELS})  # "repaired" or "opensim"
+    # "default" (the maps' pose) or "frame" (measured scapula/clavicle; opensim paths only)
+    girdle: str = field(default="default", metadata={"choices": ("default", "frame")})
+    # "equilibrium" (OpenSim's, per frame) or "tables" (the strain tables: live mode's)
+    method: str = field(default="equilibrium", metadata={"choices": ("equilibrium", "tables")})
 
 
 def check(p: Params) -> None:

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
@@ -65,32 +65,48 @@ from .outputs import FrameOutputs
 class LiveParams:
     """How live mode runs (``--set live.NAME=VALUE``)."""
 
-    rate_hz: float = 0.0  # the robot's rate as configured, a check (2 %) of its stamps' rate; 0: the stamps'
+    # the robot's rate as configured, a check (2 %) of its stamps' rate; 0: the stamps'. Hz, at most
+    # 10 kHz (the stack runs 100 to 1000 Hz)
+    rate_hz: float = field(default=0.0, metadata={"minimum": 0, "maximum": 10_000.0})
     # The lag budget: past it a frame waiting behind newer ones skips its solve. After a hold of H
     # ms the longest-waiting frame has waited H plus the frame in progress (up to ~8 ms: helper
     # deadline, matrices here, solve): 192-208 ms measured for H = 200 at 100 and 200 Hz.
-    max_lag_ms: float = 250.0
-    queue_s: float = 2.0  # bounded queue, s of frames at the stream's rate; beyond it the oldest are dropped
-    queue_frames: int = 0  # the bound in frames instead (0: queue_s at the stream's rate)
-    wrench_wait_ms: float = 1.0  # wait this long for the wrench sample of a frame's own stamp
-    stall_s: float = 0.5  # a source silent this long is reported
-    flush_s: float = 0.5  # the live MCAP's chunks are flushed at least this often (wall clock)
-    view_hz: float = 20.0  # 3-D scene and maps in the live viewer
-    workers: int = 1  # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here
+    # At most 1e9 ms: "never skip" (a replay that solves every frame).
+    max_lag_ms: float = field(default=250.0, metadata={"minimum": 0, "above": True, "maximum": 1e9})
+    # bounded queue, s of frames at the stream's rate; beyond it the oldest are dropped
+    queue_s: float = field(default=2.0, metadata={"minimum": 0, "above": True, "maximum": 3600.0})
+    # the bound in frames instead (0: queue_s at the stream's rate); 1e7 is close to 3 h at 1 kHz
+    queue_frames: int = field(default=0, metadata={"minimum": 0, "maximum": 10_000_000})
+    # wait this long for the wrench sample of a frame's own stamp
+    wrench_wait_ms: float = field(default=1.0, metadata={"minimum": 0, "maximum": 1000.0})
+    stall_s: float = field(default=0.5, metadata={"minimum": 0, "above": True, "maximum": 3600.0})  # a source silent this long is reported
+    # the live MCAP's chunks are flushed at least this often (wall clock)
+    flush_s: float = field(default=0.5, metadata={"minimum": 0, "above": True, "maximum": 3600.0})
+    view_hz: float = field(default=20.0, metadata={"minimum": 0, "above": True, "maximum": 1000.0})  # 3-D scene and maps in the live viewer
+    # 1: matrices built ahead from the predicted pose by a helper process; 0: per frame, here. The
+    # engine has one helper: a larger number would be taken as 1 without saying so.
+    workers: int = field(default=1, metadata={"minimum": 0, "maximum": 1})
     # Predicted pose this close (and its speeds 300x this, rad/s): the matrices built for it are
     # used. The Kalman estimator's prediction is its a-priori state, which the sample then corrects
     # by about the encoders' noise: p50 3e-5 rad (speeds 2e-3 rad/s), which moves activations by
     # p50 3e-5 (the matrices are smooth in the pose). 5e-4 rad is 10 sigma of that noise: only a
     # surprise (a restart, a knock) has its matrices built afresh. The Butterworth's predictions
     # are off by 1e-8 rad at most.
-    prediction_tol_rad: float = 5e-4
-    helper_deadline_ms: float = 4.0  # the helper's matrices not in this long after they were asked for: built here
+    prediction_tol_rad: float = field(default=5e-4, metadata={"minimum": 0, "maximum": 3.1416})  # at most pi
+    # the helper's matrices not in this long after they were asked for: built here
+    helper_deadline_ms: float = field(default=4.0, metadata={"minimum": 0, "above": True, "maximum": 1000.0})
     pin_cpus: bool = True  # frame loop alone on one core, helper and recorder on the others (Linux)
-    recorder_nice: int = 10  # the recorder yields its core to the helper (it buffers; the helper is on the clock)
-    recorder_every_ms: float = 20.0  # the recorder handles what has come in at most this often (0: each batch at once)
-    realtime_priority: int = 10  # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted); 0: off
-    cpu_latency_us: int = 0  # PM QoS CPU latency held while live (0: idle cores poll, not halt); -1: leave it
-    rehearse_frames: int = 40  # synthetic frames run (and forgotten) on the loop's core before the stream
+    # the recorder yields its core to the helper (it buffers; the helper is on the clock); a nice value
+    recorder_nice: int = field(default=10, metadata={"minimum": -20, "maximum": 19})
+    # the recorder handles what has come in at most this often (0: each batch at once)
+    recorder_every_ms: float = field(default=20.0, metadata={"minimum": 0, "maximum": 10_000.0})
+    # frame loop and helper at this SCHED_FIFO priority (Linux, if permitted; SCHED_FIFO's are 1 to 99); 0: off
+    realtime_priority: int = field(default=10, metadata={"minimum": 0, "maximum": 99})
+    # PM QoS CPU latency held while live (0: idle cores poll, not halt); -1: leave it
+    cpu_latency_us: int = field(default=0, metadata={"minimum": -1, "maximum": 1_000_000})
+    # synthetic frames run (and forgotten) on the loop's core before the stream: 40 are enough to
+    # warm it; 10000 are about a minute, beyond which a rehearsal delays the start for nothing
+    rehearse_frames: int = field(default=40, metadata={"minimum": 0, "maximum": 10_000})
 
 
 LIVE_METHODS = ("kalman", "causal")  # the stages' causal estimators: the low-delay one, and the Butterworth

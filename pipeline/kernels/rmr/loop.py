@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterator, Mapping
 
 import numpy as np
@@ -52,15 +52,21 @@ FREE_RESERVES = ("ground_thorax_rot_x", "ground_thorax_rot_y", "ground_thorax_ro
 @dataclass(frozen=True)
 class Params:
     gh_constraint: bool = True
-    theta_max_deg: float = 0.0  # 0: the glenoid cone of the model's markers in its default pose (19.03 deg)
-    muscle_weight: float = 1.0
-    girdle_reserve_weight: float = 10.0  # clavicle, scapula and glenohumeral reserves
-    free_reserve_weight: float = 0.0  # thorax, elbow and pro_sup: parts the study does not analyse
-    tau_act: float = 0.010  # s
-    tau_deact: float = 0.040  # s
-    solver: str = "clarabel"  # "clarabel" (exact SOCP) or "slsqp" (the seed method, 51 solves a frame)
+    # a cone's half angle, deg; 0: the glenoid cone of the model's markers in its default pose (19.03 deg)
+    theta_max_deg: float = field(default=0.0, metadata={"minimum": 0, "maximum": 90.0})
+    muscle_weight: float = field(default=1.0, metadata={"minimum": 0, "maximum": 1e6})
+    # clavicle, scapula and glenohumeral reserves
+    girdle_reserve_weight: float = field(default=10.0, metadata={"minimum": 0, "maximum": 1e6})
+    # thorax, elbow and pro_sup: parts the study does not analyse
+    free_reserve_weight: float = field(default=0.0, metadata={"minimum": 0, "maximum": 1e6})
+    # s; up to 1e6 s: activations held where they are (a test of the solver without dynamics)
+    tau_act: float = field(default=0.010, metadata={"minimum": 0, "above": True, "maximum": 1e6})
+    tau_deact: float = field(default=0.040, metadata={"minimum": 0, "above": True, "maximum": 1e6})  # s
+    # "clarabel" (exact SOCP) or "slsqp" (the seed method, 51 solves a frame)
+    solver: str = field(default="clarabel", metadata={"choices": ("clarabel", "slsqp")})
     hanging_free_rows: tuple[str, ...] = ("plane_elv", "axial_rot")  # rows left out with the arm hanging
-    rank_tol: float = 1e-9  # relative singular-value cut for the acceleration rows
+    # relative singular-value cut for the acceleration rows: 1e-2 already drops real rows
+    rank_tol: float = field(default=1e-9, metadata={"minimum": 0, "maximum": 1e-2})
 
 
 def activation_bounds(a_prev: np.ndarray, dt: float, tau_act: float, tau_deact: float):
