@@ -297,12 +297,16 @@ def _number_in_range(value: object, bounds: Mapping[str, Any] | None) -> str:
     if bounds is None:
         return ""
     minimum, maximum, above = bounds.get("minimum"), bounds.get("maximum"), bool(bounds.get("above", False))
-    shown = str(value) if isinstance(value, int) else f"{value:g}"
     if minimum is not None and (value < minimum or (above and value == minimum)):
-        return f"{shown} is not {'above' if above else 'at least'} {minimum:g}" + _span(bounds)
+        return f"{_shown(value)} is not {'above' if above else 'at least'} {_shown(minimum)}" + _span(bounds)
     if maximum is not None and value > maximum:
-        return f"{shown} is above the maximum {maximum:g}" + _span(bounds)
+        return f"{_shown(value)} is above the maximum {_shown(maximum)}" + _span(bounds)
     return ""
+
+
+def _shown(x: float) -> str:
+    """A number as the user would write it: a whole one in full, another in %g."""
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 def _span(bounds: Mapping[str, Any]) -> str:
@@ -310,7 +314,7 @@ def _span(bounds: Mapping[str, Any]) -> str:
     minimum, maximum = bounds.get("minimum"), bounds.get("maximum")
     if minimum is None or maximum is None:
         return ""
-    return f" (expected {'above ' if bounds.get('above') else ''}{minimum:g} to {maximum:g})"
+    return f" (expected {'above ' if bounds.get('above') else ''}{_shown(minimum)} to {_shown(maximum)})"
 
 
 def _choice(value: str, bounds: Mapping[str, Any] | None) -> str:

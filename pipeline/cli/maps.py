@@ -99,14 +99,14 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
     if not 0.0 <= args.activation <= 1.0:
         raise PipelineError(f"option --activation: {args.activation} is outside 0..1")
     mark = _pose(args.mark) if args.mark else None
+    if mark is not None:
+        _on_the_map(args.mark, mark, strain_tables.Grid())  # the tables' grid, known before they are loaded
     if args.out:
         _png_target(Path(args.out))
     _, tables, _, _ = _tables(args)
     if not tables.ar[0] - 2 <= args.ar <= tables.ar[-1] + 2:
         raise PipelineError(f"option --ar: {args.ar} deg is outside the grid's axial rotation "
                             f"{tables.ar[0]:g}..{tables.ar[-1]:g} deg")
-    if mark is not None:
-        _on_the_map(args.mark, mark, tables)
     layer = tables.layer(args.ar, np.full(len(strain_tables.RC_ELEMENTS), args.activation), args.path_model)
     e = names.index(args.element)
     k = tables.layer_index(args.ar)
@@ -131,9 +131,10 @@ def _pose(text: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
-def _on_the_map(text: str, mark: tuple[float, float], tables: Any) -> None:
-    """A marked pose must lie on the map: inside its plane of elevation and elevation range."""
-    for name, value, axis in (("plane of elevation", mark[0], tables.pe), ("elevation", mark[1], tables.se)):
+def _on_the_map(text: str, mark: tuple[float, float], grid: Any) -> None:
+    """A marked pose must lie on the map: inside its grid's plane of elevation and elevation."""
+    for name, value, axis in (("plane of elevation", mark[0], grid.axis("plane_elv")),
+                              ("elevation", mark[1], grid.axis("shoulder_elv"))):
         if not axis[0] <= value <= axis[-1]:
             raise PipelineError(f"option --mark {text!r}: {name} {value:g} deg is outside the map's "
                                 f"{axis[0]:g}..{axis[-1]:g} deg")

@@ -1,0 +1,253 @@
+"""Options and --set values out of their physical or practical range, outputs through a file,
+and outputs onto an input: each is the one-line error naming the option (exit code 2), before any
+work, and nothing is written. The CLI runs in this process (``main([...])``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pipeline import runner
+from pipeline.cli import main
+from pipeline.cli.live import live_settings
+from pipeline.errors import PipelineError
+from stages import registry
+
+
+def cli_error(capsys, *argv: str) -> str:
+    """Run ``pipeline ARGV`` here; its one stderr line, which must be an error with exit code 2."""
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse's usage error
+        code = exc.code
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert code == 2, (code, captured.err)
+    assert len(lines) == 1 and lines[0].startswith("error: "), captured.err
+    assert "Traceback" not in captured.err and "internal error" not in captured.err
+    return lines[0]
+
+
+def listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+SESSION = ["simulate", "session", "--exercise", "abduction", "--stiffness", "30"]
+
+
+# --- option values: upper bounds as well as lower ones -----------------------------------------
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["live", "--source", "replay:x.mcap", "--rate", "1e-300"], "argument --rate: 1e-300 is out of range"),
+    (["live", "--source", "replay:x.mcap", "--rate", "1e308"], "argument --rate: 1e308 is out of range"),
+    (["bench", "live", "--source", "replay:x", "--rate", "1e-300"], "argument --rate"),
+    ([*SESSION, "--duration", "1e7", "--out", "x.mcap"], "argument --duration: 1e7 is out of range"),
+    ([*SESSION, "--duration", "1e308", "--out", "x.mcap"], "argument --duration: 1e308 is out of range"),
+    ([*SESSION, "--split-s", "1e-300", "--out", "x"], "argument --split-s: 1e-300 is out of range"),
+    ([*SESSION, "--rate-hz", "1e308", "--out", "x.mcap"], "argument --rate-hz"),
+    (["simulate", "session", "--exercise", "abduction", "--stiffness", "1e308", "--out", "x.mcap"],
+     "argument --stiffness: 1e308 is out of range"),
+    (["simulate", "calibration", "--center=-0.8,0,0.5", "--duration", "1e9", "--out", "c.mcap"], "argument --duration"),
+    (["simulate", "calibration", "--center=-0.8,0,0.5", "--range-deg", "1e308", "--out", "c.mcap"], "argument --range-deg"),
+    (["run", "--window-s", "1e-300"], "argument --window-s: 1e-300 is out of range"),
+    (["run", "--window-s", "1e308"], "argument --window-s"),
+    (["maps", "render", "--ar", "0", "--activation", "0.5", "--threshold", "-5"], "argument --threshold: -5 is out of range"),
+    (["maps", "render", "--ar", "0", "--activation", "0.5", "--threshold", "1e308"], "argument --threshold"),
+])
+def test_an_option_beyond_its_range_is_the_parsers_error_naming_it(capsys, argv, fragment):
+    assert fragment in cli_error(capsys, *argv)
+
+
+def test_in_range_values_still_parse():
+    from pipeline.cli.common import between
+
+    assert between(0.0, 3600.0, above=True)("3600") == 3600.0
+    assert between(1.0, 3600.0, zero=True)("0") == 0.0
+    assert between(0.01, 100.0)("0.01") == 0.01
+
+
+def test_a_shoulder_centre_beyond_the_robots_reach_is_refused(capsys, tmp_path):
+    out = tmp_path / "c.mcap"
+    line = cli_error(capsys, "simulate", "calibration", "--center", "1e308,0,0", "--out", str(out))
+    assert "option --center" in line and "at most 2 m" in line
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("mark, fragment", [
+    ("1,2,3", "option --mark '1,2,3': expected PE,SE"),
+    ("1e308,0", "option --mark '1e308,0': plane of elevation 1e+308 deg is outside the map's"),
+    ("0,-1e308", "elevation -1e+308 deg is outside the map's"),
+])
+def test_a_map_mark_must_be_two_angles_on_the_map(capsys, tmp_path, mark, fragment):
+    out = tmp_path / "m.png"
+    assert fragment in cli_error(capsys, "maps", "render", "--ar", "0", "--activation", "0.5", "--mark", mark,
+                                 "--out", str(out))
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("options, fragment", [
+    (("--mass", "1e308"), "option --mass 1e+308: must be 1 to 500 kg"),
+    (("--height", "170"), "option --height 170: must be 0.5 to 2.75 m"),
+    (("--upper-arm-length", "1e300"), "option --upper-arm-length 1e+300: must be 0.1 to 0.6 m"),
+    (("--forearm-length", "250"), "option --forearm-length 250: must be 0.08 to 0.5 m"),
+])
+def test_a_patient_out_of_a_persons_range_is_refused(capsys, tmp_path, options, fragment):
+    assert fragment in cli_error(capsys, "model", "scale", "--out", str(tmp_path / "p.osim"), *options)
+    assert listing(tmp_path) == []
+
+
+def test_a_damaged_static_trc_is_the_readers_error_not_opensims(capsys, tmp_path):
+    trc = tmp_path / "g.trc"
+    trc.write_text("garbage\nnot a trc\n\n\n\n\n")
+    line = cli_error(capsys, "model", "scale", "--out", str(tmp_path / "p.osim"), "--static", str(trc),
+                     "--time-range", "0,1")
+    assert line.startswith(f"error: {trc}") and "OpenSim" not in line and "RuntimeError" not in line
+    assert listing(tmp_path) == ["g.trc"]
+
+
+def test_a_replay_folder_that_is_not_a_bag_names_source(capsys, tmp_path):
+    (tmp_path / "other.mcap").write_bytes(b"x")
+    line = cli_error(capsys, "live", "--source", f"replay:{tmp_path}", "--duration", "1")
+    assert line.startswith(f"error: option --source replay:{tmp_path}: a bag folder without metadata.yaml"), line
+
+
+# --- --set: maxima, choices, lengths, nesting ----------------------------------------------------
+
+
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+@pytest.mark.parametrize("setting, fragment", [
+    ("kinematics.source=bogus", "'bogus' is not one of ik, reference, robot"),
+    ("kinematics.method=bogus", "'bogus' is not one of zero_phase, causal, kalman"),
+    ("strain.path_model=bogus", "'bogus' is not one of repaired, opensim"),
+    ("rmr.solver=bogus", "'bogus' is not one of clarabel, slsqp"),
+    ("forces.source=bogus", "'bogus' is not one of auto, wrench, torque"),
+    ("rmr.theta_max_deg=1e308", "is above the maximum 90"),
+    ("rmr.theta_max_deg=91", "91 is above the maximum 90"),
+    ("rmr.rank_tol=1e308", "is above the maximum 0.01"),
+    ("maps.quantum_pct=1e-300", "1e-300 is not at least 1e-06"),
+    ("kinematics.filter_order=100000", "100000 is above the maximum 8"),
+    ("kinematics.cutoff_hz=1e308", "is above the maximum 500"),
+    ("kinematics.scapula_weights=[]", "expected a list of 4 values, got 0"),
+    ("kinematics.scapula_weights=[1, 2, 3, 4, 5]", "expected a list of 4 values, got 5"),
+    (f"kinematics.scapula_weights={DEEP}", "expected a list of numbers"),
+    ("maps.threshold_pct=[]", "expected a list of 8 values, got 0"),
+    ("maps.threshold_pct=[0, 5, 5, 5, 5, 5, 5, 5]", "0 is not above 0"),
+    ("rmr.hanging_free_rows=" + DEEP, "expected a list of strings"),
+])
+def test_a_set_value_beyond_its_range_or_choices_is_refused(setting, fragment):
+    key = setting.partition("=")[0]
+    for apply in (lambda: runner.apply_overrides(registry(), [setting]), lambda: live_settings([setting])):
+        with pytest.raises(PipelineError) as exc:
+            apply()
+        message = str(exc.value)
+        assert message.startswith(f"option --set {key}="), message
+        assert fragment in message and len(message) < 300 and "\n" not in message, message
+
+
+@pytest.mark.parametrize("setting, fragment", [
+    ("live.workers=64", "64 is above the maximum 1"),
+    ("live.realtime_priority=1000", "1000 is above the maximum 99"),
+    ("live.queue_frames=99999999999999", "99999999999999 is above the maximum 10000000"),
+    ("live.rehearse_frames=100000000", "100000000 is above the maximum 10000"),
+    ("live.rate_hz=1e308", "is above the maximum 10000"),
+    ("live.recorder_nice=100", "100 is above the maximum 19"),
+])
+def test_a_live_parameter_beyond_its_range_is_refused(setting, fragment):
+    key = setting.partition("=")[0]
+    with pytest.raises(PipelineError) as exc:
+        live_settings([setting])
+    assert str(exc.value).startswith(f"option --set {key}=") and fragment in str(exc.value), str(exc.value)
+
+
+def test_a_shorthand_and_a_set_of_the_same_parameter_are_refused(capsys):
+    # Otherwise the --set value is replaced by the shorthand's without being looked at.
+    line = cli_error(capsys, "run", "x.mcap", "--kinematics", "reference", "--set", "kinematics.source=bogus")
+    assert "options --kinematics and --set kinematics.source" in line
+
+
+def test_ranges_are_declared_in_the_params_dataclasses():
+    import dataclasses
+
+    from pipeline.kernels.kinematics import Params
+    from pipeline.live.engine import LiveParams
+    from pipeline.stage import RANGES
+
+    meta = {f.name: f.metadata for f in dataclasses.fields(Params)}
+    assert meta["filter_order"]["maximum"] == 8 and "ik" in meta["source"]["choices"]
+    assert {f.name: f.metadata for f in dataclasses.fields(LiveParams)}["realtime_priority"]["maximum"] == 99
+    assert RANGES == {}  # nothing left in the table beside them
+
+
+# --- outputs: through a file, onto an input ------------------------------------------------------
+
+
+def _file(tmp_path: Path) -> Path:
+    f = tmp_path / "f"
+    f.write_text("a file")
+    return f
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["export", "x.mcap", "--channel", "/markers", "--out", "{f}/o.csv"], "--out"),
+    (["export", "x.mcap", "--channel", "/markers", "--out", "{f}/deeper/o.parquet"], "--out"),
+    (["calibrate", "shoulder", "cal.mcap", "--out", "{f}/n.toml"], "--out"),
+    (["maps", "render", "--ar", "0", "--activation", "0.5", "--out", "{f}/m.png"], "--out"),
+    (["model", "scale", "--out", "{f}/p.osim"], "--out"),
+    (["ingest", "seth2019", "--trial", "ABD01", "--out", "{f}/sub"], "--out"),
+    (["ingest", "ros2", "s.mcap", "--out", "{f}/sub"], "--out"),
+    ([*SESSION, "--duration", "3", "--out", "{f}/x.mcap"], "--out"),
+    (["simulate", "session", "--all", "--out-dir", "{f}/bags"], "--out-dir"),
+    (["simulate", "calibration", "--center=-0.8,0,0.5", "--out", "{f}/c.mcap"], "--out"),
+    (["live", "--source", "replay:s.mcap", "--record", "{f}/x.mcap"], "--record"),
+])
+def test_an_output_whose_folder_is_a_file_is_refused_before_any_work(capsys, tmp_path, argv, option):
+    f = _file(tmp_path)
+    argv = [a.replace("{f}", str(f)) for a in argv]
+    line = cli_error(capsys, *argv)
+    assert line.startswith(f"error: option {option} {f}/") and f"{f} is a file, not a folder" in line, line
+    assert listing(tmp_path) == ["f"] and f.read_text() == "a file"
+
+
+def test_calibrate_never_writes_over_its_bag(capsys, tmp_path):
+    bag = tmp_path / "cal.mcap"
+    bag.write_bytes(b"the bag")
+    line = cli_error(capsys, "calibrate", "shoulder", str(bag), "--out", str(bag))
+    assert f"option --out {bag}: is the input {bag}" in line
+    assert bag.read_bytes() == b"the bag"
+
+
+def test_ingest_ros2_never_writes_over_its_bag(capsys, tmp_path):
+    bag = tmp_path / "s.mcap"
+    bag.write_bytes(b"the bag")
+    for extra in ([], ["--overwrite"]):
+        line = cli_error(capsys, "ingest", "ros2", str(bag), "--out", str(tmp_path), *extra)
+        assert f"option --out {bag}: is the input {bag}" in line
+    assert bag.read_bytes() == b"the bag" and listing(tmp_path) == ["s.mcap"]
+
+
+def test_model_scale_never_writes_over_the_model_it_scales(capsys, tmp_path):
+    generic = tmp_path / "g.osim"
+    generic.write_text("<OpenSimDocument/>")
+    line = cli_error(capsys, "model", "scale", "--from", str(generic), "--out", str(generic), "--overwrite")
+    assert f"option --out {generic}: is the input" in line
+    assert generic.read_text() == "<OpenSimDocument/>"
+
+
+def test_export_never_writes_over_its_recording(capsys, tmp_path):
+    rec = tmp_path / "r.csv"
+    rec.write_text("not a recording, but the file export was given")
+    line = cli_error(capsys, "export", str(rec), "--channel", "/markers", "--out", str(rec))
+    assert f"option --out {rec}: is the input {rec}" in line
+
+
+def test_simulate_never_writes_over_its_session_config(capsys, tmp_path):
+    config = tmp_path / "s.mcap"  # a session config with a bag's name: the bag would replace it
+    config.write_text("max_gap_s = 0.1\n")
+    line = cli_error(capsys, *SESSION, "--duration", "3", "--config", str(config), "--out", str(config),
+                     "--overwrite")
+    assert f"option --out {config}: is the input {config}" in line
+    assert config.read_text() == "max_gap_s = 0.1\n"
