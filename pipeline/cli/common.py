@@ -162,9 +162,13 @@ def recordings(args_paths: Sequence[str]) -> list[Path]:
     return paths
 
 
-def recordings_folder(option: str | None) -> Path:
-    """``--recordings DIR`` (or ``--out DIR``), else the default recordings folder."""
-    return Path(option) if option else DEFAULT_RECORDINGS
+def recordings_folder(option: str | None, name: str = "--recordings") -> Path:
+    """``--recordings DIR`` (or ``--out DIR``, ``name`` saying which), else the default
+    recordings folder; a file there, or on the way to it, is the error naming the option
+    (recordings are written into it)."""
+    from .outputs import folder_target
+
+    return folder_target(name, option) if option else DEFAULT_RECORDINGS
 
 
 def ensure_default_recording() -> Path:

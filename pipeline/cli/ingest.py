@@ -22,7 +22,7 @@ def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
     if args.all == bool(args.trial):
         raise PipelineError("pipeline ingest seth2019: give --trial T (repeatable) or --all")
     trials = list(seth2019.TRIALS) if args.all else [seth2019.trial(t).name for t in args.trial]
-    out_dir = folder_target("--out", recordings_folder(args.out))
+    out_dir = folder_target("--out", recordings_folder(args.out, "--out"))
     data.root()  # fail before any work when the dataset is missing
     with progress_display() as progress:
         task = progress.add_task("ingest seth2019", total=len(trials))

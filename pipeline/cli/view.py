@@ -18,7 +18,7 @@ from ..errors import PipelineError
 from ..recording import Recording
 from ..runner import StageResult
 from .common import Subparsers, err, positive_int, progress as _progress
-from .outputs import file_target
+from .outputs import file_target, not_an_input
 
 if TYPE_CHECKING:
     from ..views.sink import ViewSummary
@@ -57,6 +57,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     from ..views.sink import VIEW, ViewParams, default_rrd_path
 
     save = file_target("--save", args.save, "an .rrd file") if args.save else None  # options before the file's work
+    if save is not None:
+        not_an_input("--save", save, [Path(args.recording)])
     rec = Recording.open(Path(args.recording))
     if VIEW.requires not in rec:
         raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
