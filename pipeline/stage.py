@@ -269,17 +269,12 @@ def params_digest(stage: "Stage | Sink") -> str:
 # finite, and one with a range in it (a time constant of 0 divides by 0, a negative weight
 # rewards what it should cost, an order of 100000 or a priority of 1000 is a typing mistake).
 RANGE_KEYS = ("minimum", "above", "maximum", "choices", "length")
-# Ranges of parameters whose dataclass is not the project's (by OWNER.NAME), in the same form;
-# the project's own are all in their fields' metadata.
-RANGES: dict[str, Mapping[str, Any]] = {}
 
 
 def _range(params: Any, prefix: str, key: str) -> Mapping[str, Any] | None:
-    """A parameter's declared range: its field's metadata, else :data:`RANGES`."""
+    """A parameter's declared range (its field's metadata), or None for one without."""
     meta = next(f.metadata for f in dataclasses.fields(params) if f.name == key)
-    if any(k in meta for k in RANGE_KEYS):
-        return meta
-    return RANGES.get(f"{prefix}.{key}")
+    return meta if any(k in meta for k in RANGE_KEYS) else None
 
 
 def ranges(params: Any, prefix: str) -> dict[str, Mapping[str, Any]]:
@@ -317,11 +312,11 @@ def _span(bounds: Mapping[str, Any]) -> str:
     return f" (expected {'above ' if bounds.get('above') else ''}{_shown(minimum)} to {_shown(maximum)})"
 
 
-def _choice(value: str, bounds: Mapping[str, Any] | None) -> str:
+def _choice(key: str, value: str, bounds: Mapping[str, Any] | None) -> str:
     """What is wrong with a string parameter's value ("" when nothing is)."""
     choices = (bounds or {}).get("choices")
     if choices and value not in choices:
-        return f"{value!r} is not one of {', '.join(choices)}"
+        return f"unknown {key} {value!r} (one of {', '.join(choices)})"
     return ""
 
 
@@ -340,14 +335,14 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[
                 raise PipelineError(f"{where}: {wrong}")
             return value
         if isinstance(current, str):
-            wrong = _choice(text, bounds)
+            wrong = _choice(key, text, bounds)
             if wrong:
                 raise PipelineError(f"{where}: {wrong}")
             return text
         if isinstance(current, tuple):
             value = _json(where, text, current)
             value = tuple(value) if isinstance(value, list) else (value,)
-            return _tuple_like(where, value, current, bounds)
+            return _tuple_like(where, key, value, current, bounds)
         if current is None:
             return _json(where, text, current)
     except ValueError:
@@ -368,7 +363,7 @@ def _json(where: str, text: str, current: Any) -> Any:
         raise PipelineError(f"{where}: expected a list of {kind} (not nested lists)") from None
 
 
-def _tuple_like(where: str, value: tuple, current: tuple, bounds: Mapping[str, Any] | None) -> tuple:
+def _tuple_like(where: str, key: str, value: tuple, current: tuple, bounds: Mapping[str, Any] | None) -> tuple:
     """A tuple parameter's new value, its items of the default's kind: finite numbers (in the
     parameter's range) for a tuple of numbers, strings (of its choices) for one of strings, as
     many as its declared length."""
@@ -379,7 +374,7 @@ def _tuple_like(where: str, value: tuple, current: tuple, bounds: Mapping[str, A
         if not all(isinstance(x, str) for x in value):
             raise PipelineError(f"{where}: expected a list of strings")
         for x in value:
-            wrong = _choice(x, bounds)
+            wrong = _choice(key, x, bounds)
             if wrong:
                 raise PipelineError(f"{where}: {wrong}")
         return value

@@ -120,11 +120,11 @@ DEEP = "[" * 100_000 + "]" * 100_000
 
 
 @pytest.mark.parametrize("setting, fragment", [
-    ("kinematics.source=bogus", "'bogus' is not one of ik, reference, robot"),
-    ("kinematics.method=bogus", "'bogus' is not one of zero_phase, causal, kalman"),
-    ("strain.path_model=bogus", "'bogus' is not one of repaired, opensim"),
-    ("rmr.solver=bogus", "'bogus' is not one of clarabel, slsqp"),
-    ("forces.source=bogus", "'bogus' is not one of auto, wrench, torque"),
+    ("kinematics.source=bogus", "unknown source 'bogus' (one of ik, reference, robot)"),
+    ("kinematics.method=bogus", "unknown method 'bogus' (one of zero_phase, causal, kalman)"),
+    ("strain.path_model=bogus", "unknown path_model 'bogus' (one of repaired, opensim)"),
+    ("rmr.solver=bogus", "unknown solver 'bogus' (one of clarabel, slsqp)"),
+    ("forces.source=bogus", "unknown source 'bogus' (one of auto, wrench, torque)"),
     ("rmr.theta_max_deg=1e308", "is above the maximum 90"),
     ("rmr.theta_max_deg=91", "91 is above the maximum 90"),
     ("rmr.rank_tol=1e308", "is above the maximum 0.01"),
@@ -174,12 +174,20 @@ def test_ranges_are_declared_in_the_params_dataclasses():
 
     from pipeline.kernels.kinematics import Params
     from pipeline.live.engine import LiveParams
-    from pipeline.stage import RANGES
+    from pipeline.stage import override_params
 
     meta = {f.name: f.metadata for f in dataclasses.fields(Params)}
     assert meta["filter_order"]["maximum"] == 8 and "ik" in meta["source"]["choices"]
     assert {f.name: f.metadata for f in dataclasses.fields(LiveParams)}["realtime_priority"]["maximum"] == 99
-    assert RANGES == {}  # nothing left in the table beside them
+
+    # Any frozen dataclass declares them the same way, and --set honours them.
+    @dataclasses.dataclass(frozen=True)
+    class Own:
+        k: float = dataclasses.field(default=1.0, metadata={"minimum": 0.5, "maximum": 2.0})
+
+    assert override_params(Own(), {"k": "2"}, "own", "own").k == 2.0
+    with pytest.raises(PipelineError, match=r"option --set own\.k=3: 3 is above the maximum 2 \(expected 0\.5 to 2\)"):
+        override_params(Own(), {"k": "3"}, "own", "own")
 
 
 # --- outputs: through a file, onto an input ------------------------------------------------------
