@@ -60,6 +60,19 @@ def test_an_option_beyond_its_range_is_the_parsers_error_naming_it(capsys, argv,
     assert fragment in cli_error(capsys, *argv)
 
 
+@pytest.mark.parametrize("options, fragment", [
+    (["--models", "999999999999999999999999999999"], "option --models 999999999999999999999999999999: at most 100000"),
+    (["--models", "2", "--max-radius", "1e308"], "option --max-radius 1e+308: at most 0.1 m"),
+    (["--models", "2", "--max-rmse", "1e308"], "option --max-rmse 1e+308: at most 0.1 m"),
+])
+def test_a_study_beyond_its_bounds_is_refused_before_the_dataset_or_a_cluster(capsys, tmp_path, monkeypatch, options,
+                                                                             fragment):
+    monkeypatch.setenv("PIPELINE_DATA", str(tmp_path / "nowhere"))  # the bound comes first
+    line = cli_error(capsys, "study", "perturb", "--seed", "1", "--out", str(tmp_path / "st"), *options)
+    assert fragment in line, line
+    assert listing(tmp_path) == []
+
+
 def test_in_range_values_still_parse():
     from pipeline.cli.common import between
 

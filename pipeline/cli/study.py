@@ -18,18 +18,30 @@ from .common import Subparsers, err, group, out, positive_int, print_json
 from .outputs import folder_target
 
 
-def _metres(value: float, option: str) -> float:
+# The study's bounds: the published study drew offsets of up to 1 cm and kept models within 1 cm
+# RMS; 10 cm is past any marker's placement error (and a radius near 1e308 m overflows the
+# draw's norm, which is then redrawn for ever). 100000 models is years of cluster time.
+MAX_RADIUS_M = 0.1
+MAX_RMSE_M = 0.1
+MAX_MODELS = 100_000
+
+
+def _metres(value: float, option: str, maximum: float) -> float:
     if not math.isfinite(value):
         raise PipelineError(f"option {option} {value}: must be a finite distance in metres")
+    if value > maximum:
+        raise PipelineError(f"option {option} {value:g}: at most {maximum:g} m")
     return value
 
 
 def settings_of(args: argparse.Namespace):
     from .. import study
 
+    if args.models > MAX_MODELS:
+        raise PipelineError(f"option --models {args.models}: at most {MAX_MODELS}")
     s = study.Settings(models=args.models, seed=args.seed, trials=study.trials(args.trials),
-                       max_radius_m=_metres(args.max_radius, "--max-radius"),
-                       max_rmse_m=_metres(args.max_rmse, "--max-rmse"), gh_constraint=args.gh == "on")
+                       max_radius_m=_metres(args.max_radius, "--max-radius", MAX_RADIUS_M),
+                       max_rmse_m=_metres(args.max_rmse, "--max-rmse", MAX_RMSE_M), gh_constraint=args.gh == "on")
     s.check()
     return s
 
@@ -91,11 +103,12 @@ def print_report(report: dict) -> None:
 def register(sub: Subparsers) -> None:
     study_sub = group(sub, "study", "studies over many models and trials, on a Dask cluster", "what")
     p = study_sub.add_parser("perturb", help="the published model-uncertainty study: perturbed markers, IK and RMR on every trial")
-    p.add_argument("--models", type=int, required=True, metavar="N", help="models to keep")
+    p.add_argument("--models", type=int, required=True, metavar="N", help=f"models to keep (at most {MAX_MODELS})")
     p.add_argument("--seed", type=int, required=True, metavar="S", help="the draws' seed (a study is reproducible from it)")
-    p.add_argument("--max-radius", type=float, default=0.01, metavar="M", help="largest marker offset (m; default 0.01)")
+    p.add_argument("--max-radius", type=float, default=0.01, metavar="M", help=f"largest marker offset (m, at most {MAX_RADIUS_M:g}; default 0.01)")
     p.add_argument("--max-rmse", type=float, default=0.01, metavar="M",
-                   help="a model is kept when its mean IK marker RMS over the trials is at most this (m; default 0.01)")
+                   help=f"a model is kept when its mean IK marker RMS over the trials is at most this "
+                        f"(m, at most {MAX_RMSE_M:g}; default 0.01)")
     p.add_argument("--trials", nargs="+", metavar="TRIAL", help="the trials (default: all)")
     p.add_argument("--gh", choices=("on", "off"), default="on", help="the glenohumeral stability constraint (default on)")
     add_scheduler(p)
