@@ -40,21 +40,25 @@ SESSION = ["simulate", "session", "--exercise", "abduction", "--stiffness", "30"
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["live", "--source", "replay:x.mcap", "--rate", "1e-300"], "argument --rate: 1e-300 is out of range"),
-    (["live", "--source", "replay:x.mcap", "--rate", "1e308"], "argument --rate: 1e308 is out of range"),
+    (["live", "--source", "replay:x.mcap", "--rate", "1e-300"], "argument --rate: 1e-300 is not at least 0.01 (expected at least 0.01 and at most 100)"),
+    (["live", "--source", "replay:x.mcap", "--rate", "1e308"], "argument --rate: 1e308 is above the maximum 100"),
     (["bench", "live", "--source", "replay:x", "--rate", "1e-300"], "argument --rate"),
-    ([*SESSION, "--duration", "1e7", "--out", "x.mcap"], "argument --duration: 1e7 is out of range"),
-    ([*SESSION, "--duration", "1e308", "--out", "x.mcap"], "argument --duration: 1e308 is out of range"),
-    ([*SESSION, "--split-s", "1e-300", "--out", "x"], "argument --split-s: 1e-300 is out of range"),
+    ([*SESSION, "--duration", "1e7", "--out", "x.mcap"], "argument --duration: 1e7 is above the maximum 3600 (expected above 0 and at most 3600 s)"),
+    ([*SESSION, "--duration", "1e308", "--out", "x.mcap"], "argument --duration: 1e308 is above the maximum 3600"),
+    ([*SESSION, "--split-s", "1e-300", "--out", "x"], "argument --split-s: 1e-300 is not at least 1 (expected 0 or at least 1 and at most 3600 s)"),
     ([*SESSION, "--rate-hz", "1e308", "--out", "x.mcap"], "argument --rate-hz"),
     (["simulate", "session", "--exercise", "abduction", "--stiffness", "1e308", "--out", "x.mcap"],
-     "argument --stiffness: 1e308 is out of range"),
+     "argument --stiffness: 1e308 is above the maximum 5000"),
     (["simulate", "calibration", "--center=-0.8,0,0.5", "--duration", "1e9", "--out", "c.mcap"], "argument --duration"),
     (["simulate", "calibration", "--center=-0.8,0,0.5", "--range-deg", "1e308", "--out", "c.mcap"], "argument --range-deg"),
-    (["run", "--window-s", "1e-300"], "argument --window-s: 1e-300 is out of range"),
+    (["run", "--window-s", "1e-300"], "argument --window-s: 1e-300 is not at least 0.1"),
     (["run", "--window-s", "1e308"], "argument --window-s"),
-    (["maps", "render", "--ar", "0", "--activation", "0.5", "--threshold", "-5"], "argument --threshold: -5 is out of range"),
+    (["maps", "render", "--ar", "0", "--activation", "0.5", "--threshold", "-5"], "argument --threshold: -5 is not above 0"),
     (["maps", "render", "--ar", "0", "--activation", "0.5", "--threshold", "1e308"], "argument --threshold"),
+    (["bench", "session", "--duration", "1e308"], "argument --duration: 1e308 is above the maximum 3600"),
+    (["bench", "session", "--rate-hz", "1e308"], "argument --rate-hz"),
+    (["bench", "wakeups", "--duration", "1e308"], "argument --duration: 1e308 is above the maximum 86400"),
+    (["bench", "wakeups", "--realtime-priority", "1000"], "argument --realtime-priority: 1000 is above the maximum 99"),
 ])
 def test_an_option_beyond_its_range_is_the_parsers_error_naming_it(capsys, argv, fragment):
     assert fragment in cli_error(capsys, *argv)

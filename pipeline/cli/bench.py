@@ -14,6 +14,7 @@ from ..errors import PipelineError
 from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
 from .common import between, non_negative_int, positive, positive_int
 from .live import MAX_SPEED, MIN_SPEED
+from .simulate import MAX_DURATION_S
 from .outputs import folder_target
 
 
@@ -216,18 +217,21 @@ def register(sub: Subparsers) -> None:
 
     bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core, idle states as "
                                            "configured and as live mode holds them")
-    bw.add_argument("--duration", type=positive, default=60.0, metavar="S")
-    bw.add_argument("--realtime-priority", type=non_negative_int, default=10, metavar="P",
-                    help="SCHED_FIFO priority, as live mode's loop (0: ordinary scheduling)")
-    bw.add_argument("--holds-over", type=positive, default=10.0, metavar="MS",
+    bw.add_argument("--duration", type=between(0.0, 86_400.0, above=True, unit="s"), default=60.0, metavar="S",
+                    help="seconds to measure, at most a day (default 60)")
+    bw.add_argument("--realtime-priority", type=between(0, 99, integer=True), default=10, metavar="P",
+                    help="SCHED_FIFO priority (1 to 99), as live mode's loop (0: ordinary scheduling)")
+    bw.add_argument("--holds-over", type=between(0.0, 60_000.0, above=True, unit="ms"), default=10.0, metavar="MS",
                     help="list each episode of wake-ups later than this, with its time (UTC)")
     bw.add_argument("--json", action="store_true")
     bw.set_defaults(func=cmd_bench_wakeups)
 
     bs = b_sub.add_parser("session", help="a simulated (or given) session through every command, each in its own "
                                           "process: wall and CPU time, peak memory, file sizes")
-    bs.add_argument("--duration", type=positive, default=60.0, metavar="S", help="simulated session length, s (default 60)")
-    bs.add_argument("--rate-hz", type=positive, default=100.0, metavar="R", help="controller rate, Hz (default 100)")
+    bs.add_argument("--duration", type=between(0.0, MAX_DURATION_S, above=True, unit="s"), default=60.0, metavar="S",
+                    help=f"simulated session length, s, at most {MAX_DURATION_S:g} (default 60)")
+    bs.add_argument("--rate-hz", type=between(1.0, 10_000.0, unit="Hz"), default=100.0, metavar="R",
+                    help="controller rate, 1 to 10000 Hz (default 100)")
     bs.add_argument("--bag", metavar="BAG", help="take this bag (BAG.mcap or a rosbag2 folder) instead of simulating")
     bs.add_argument("--keep", metavar="DIR", help="keep the files and each command's logs in this new or empty folder")
     bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")

@@ -120,8 +120,10 @@ def between(minimum: float, maximum: float, *, above: bool = False, unit: str = 
         value = _int(text) if integer else _float(text)
         if zero and value == 0:
             return value
-        if value < minimum or (above and value == minimum) or value > maximum:
-            raise argparse.ArgumentTypeError(f"{text} is out of range (expected {what})")
+        if value < minimum or (above and value == minimum):
+            raise argparse.ArgumentTypeError(f"{text} is not {low} {minimum:g} (expected {what})")
+        if value > maximum:
+            raise argparse.ArgumentTypeError(f"{text} is above the maximum {maximum:g} (expected {what})")
         return value
 
     check.__name__ = "int" if integer else "float"
