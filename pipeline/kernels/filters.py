@@ -24,9 +24,15 @@ BACKWARD_DIFF = np.array([1.5, -2.0, 0.5])
 
 
 def butter_sos(order: int, cutoff_hz: float, rate_hz: float) -> np.ndarray:
-    """Second-order sections of a Butterworth low-pass."""
-    if not 0 < cutoff_hz < rate_hz / 2:
-        raise PipelineError(f"stage kinematics: cutoff_hz={cutoff_hz} must lie in (0, {rate_hz / 2:g}) Hz for {rate_hz:g} Hz data")
+    """Second-order sections of a Butterworth low-pass.
+
+    ``rate_hz`` is measured from the stamps (1 / median step), so 100 Hz data may say
+    100.000000000002 Hz: the Nyquist check allows for that rounding, else a cutoff of exactly
+    half the rate would pass and make a filter with its pole on the unit circle."""
+    nyquist = rate_hz / 2
+    if not 0 < cutoff_hz < nyquist * (1 - 1e-9):
+        raise PipelineError(f"stage kinematics: cutoff_hz={cutoff_hz} must lie in (0, {nyquist:.6g}) Hz for "
+                            f"{rate_hz:.6g} Hz data (--set kinematics.cutoff_hz)")
     if order < 1:
         raise PipelineError(f"stage kinematics: filter_order={order} must be at least 1")
     return signal.butter(order, cutoff_hz, btype="low", fs=rate_hz, output="sos")
