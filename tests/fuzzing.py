@@ -372,11 +372,53 @@ class TextDamage:
 
     def kinds(self) -> list[str]:
         common = ["cut-mid-row", "not-a-number", "value-non-finite", "empty", "binary", "utf-16", "folder", "fifo",
-                  "row-too-long"]
+                  "row-too-long", "value-python-number", "header-python-number", "header-key-twice"]
         return common + {"trc": ["time-non-finite", "time-backwards", "rate", "num-markers", "units", "no-magic",
-                                 "value-huge"],
-                         "exp": ["rate", "capture-period", "value-huge", "rows-missing"],
-                         "mot": ["time-non-finite", "time-backwards", "n-columns", "n-rows", "no-endheader"]}[self.fmt]
+                                 "value-huge", "time-negative"],
+                         "exp": ["rate", "capture-period", "value-huge", "rows-missing", "channel-twice"],
+                         "mot": ["time-non-finite", "time-backwards", "n-columns", "n-rows", "no-endheader",
+                                 "value-huge"]}[self.fmt]
+
+    def _header_python_number(self, rng: random.Random) -> bytes:
+        """A numeric header value written in a form only Python's float()/int() take, the number unchanged."""
+        lines = list(self.lines)
+        if self.fmt == "trc":
+            head = lines[2].split("\t")
+            j = rng.choice([0, 2, 3])  # DataRate, NumFrames, NumMarkers: the ones a reader reads
+            head[j] = python_number(head[j], rng)
+            lines[2] = "\t".join(head)
+        elif self.fmt == "exp":
+            key = rng.choice(["Measurement rate", "Data capture period"])
+            i = next(i for i, line in enumerate(lines) if key in line)
+            value, rest = lines[i].split("\t", 1)
+            lines[i] = python_number(value, rng) + "\t" + rest
+        else:
+            key = rng.choice(["nRows=", "nColumns="])
+            i = next(i for i, line in enumerate(lines) if line.startswith(key))
+            lines[i] = key + python_number(lines[i][len(key):], rng)
+        return "\n".join(lines).encode()
+
+    def _header_key_twice(self, rng: random.Random) -> bytes:
+        """A header key given twice, with two different values: which one holds is anyone's guess."""
+        lines = list(self.lines)
+        if self.fmt == "trc":
+            keys, values = lines[1].split("\t"), lines[2].split("\t")
+            at = next(j for j in range(len(keys)) if not keys[j].strip())  # the first free slot after the keys
+            key, value = rng.choice([("DataRate", "50"), ("NumFrames", str(int(values[2]) + 7)), ("NumMarkers", "8"),
+                                     ("Units", "m")])
+            if at >= len(values):
+                values += [""] * (at + 1 - len(values))
+            keys[at], values[at] = key, value
+            lines[1], lines[2] = "\t".join(keys), "\t".join(values)
+        elif self.fmt == "exp":
+            key, value = rng.choice([("Measurement rate", "500.000"), ("Data capture period", "2.000")])
+            i = next(i for i, line in enumerate(lines) if key in line)
+            lines.insert(i + rng.choice([0, 1]), f"{value}\t// {key}")
+        else:
+            i = next(i for i, line in enumerate(lines) if line.startswith("nRows="))
+            key, value = rng.choice([("nRows=", str(len(self.rows) + 3)), ("inDegrees=", "no")])
+            lines.insert(i + 1, key + value)
+        return "\n".join(lines).encode()
 
     def make(self, kind: str, rng: random.Random) -> bytes | str:
         """The damaged file's bytes, or "folder" / "fifo" for a file that is neither."""
@@ -404,8 +446,28 @@ class TextDamage:
             bad = ["inf", "-inf", "1e999", "Infinity"] + (["nan", "NaN"] if self.fmt != "trc" else [])
             return "\n".join(_replace_field(lines, i, rng.choice(self.value_cols), rng.choice(bad), sep)).encode()
         if kind == "value-huge":
-            return "\n".join(_replace_field(lines, i, rng.choice(self.value_cols), rng.choice(["1e308", "-1e308", "1e300"]),
-                                            sep)).encode()
+            huge = ["1e308", "-1e308", "1e300"] + (["99999999999999999999"] if self.fmt == "mot" else [])
+            return "\n".join(_replace_field(lines, i, rng.choice(self.value_cols), rng.choice(huge), sep)).encode()
+        if kind == "value-python-number":  # the same number, in a form only Python's float() takes
+            cols = [j for j in self.value_cols + ([self.time_col] if self.time_col is not None else [])
+                    if j < len(parts) and any(c.isdigit() for c in parts[j])]
+            j = rng.choice(cols)
+            return "\n".join(_replace_field(lines, i, j, python_number(parts[j].strip(), rng), sep)).encode()
+        if kind == "header-python-number":
+            return self._header_python_number(rng)
+        if kind == "header-key-twice":
+            return self._header_key_twice(rng)
+        if kind == "time-negative":  # the first frame before the capture started
+            assert self.time_col is not None
+            j, _ = self.rows[0]
+            return "\n".join(_replace_field(lines, j, self.time_col, rng.choice(["-5", "-0.01", "-1e-3"]), sep)).encode()
+        if kind == "channel-twice":  # one EMG channel's name given to another: two columns, one name
+            at = self.first - 1
+            names = lines[at].split("\t")
+            named = [j for j in range(1, len(names)) if names[j].strip()]
+            a, b = rng.sample(named, 2)
+            names[a] = names[b]
+            return "\n".join(lines[:at] + ["\t".join(names)] + lines[at + 1:]).encode()
         if kind == "time-non-finite":
             assert self.time_col is not None
             return "\n".join(_replace_field(lines, i, self.time_col, rng.choice(["inf", "-inf", "nan", "1e300"]), sep)).encode()
@@ -446,6 +508,18 @@ class TextDamage:
         if kind == "no-endheader":
             return "\n".join(l for l in lines if l.strip().lower() != "endheader").encode()
         raise ValueError(kind)
+
+
+def python_number(text: str, rng: random.Random) -> str:
+    """``text`` (a number) with its digits grouped by ``_`` or written in Arabic-Indic or full-width digits: the
+    same number to Python's float() and int(), but not a number in a data file or an option."""
+    pairs = [k for k in range(1, len(text)) if text[k - 1].isdigit() and text[k].isdigit()]
+    form = rng.choice(["underscore", "arabic-indic", "full-width"] if pairs else ["arabic-indic", "full-width"])
+    if form == "underscore":
+        k = rng.choice(pairs)
+        return text[:k] + "_" + text[k:]
+    zero = 0x0660 if form == "arabic-indic" else 0xFF10
+    return "".join(chr(zero + int(c)) if c.isdigit() else c for c in text)
 
 
 def _chunks(data: bytes) -> list[tuple[int, int, int]]:
