@@ -195,7 +195,7 @@ class Pool:
                 if s[1].poll(0.02):
                     try:
                         o = s[1].recv()
-                    except EOFError:  # the worker died (a crash in an engine)
+                    except (EOFError, OSError):  # the worker died (a crash in an engine)
                         o = Outcome(s[2], "crash", None, "worker process died", time.monotonic() - s[3])
                         self.slots[i] = self._start()
                     else:
@@ -234,6 +234,8 @@ class Bases:
     bag: Path
     session: dict  # a session file's settings, all given
     cache: Path
+    bag_folder: Path  # a rosbag2 folder: metadata.yaml and its split .mcap files
+    calibration: Path  # a shoulder calibration bag
 
 
 def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
@@ -291,6 +293,8 @@ def build_bases(root: Path) -> Bases:
     rec = base / f"{TRIAL}.mcap"
     bag = base / "session.mcap"
     robot = base / "robot"
+    bag_folder = base / "bagdir"
+    calibration = base / "cal.mcap"
     old = os.environ.get("PIPELINE_DATA")
     os.environ["PIPELINE_DATA"] = str(dataset)
     try:
@@ -300,6 +304,11 @@ def build_bases(root: Path) -> Bases:
             _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--out", str(bag)])
         if not (robot / "session.mcap").exists():
             _cli(["ingest", "ros2", str(bag), "--out", str(robot)])
+        if not bag_folder.exists():
+            _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--split-s",
+                  "1.5", "--out", str(bag_folder)])
+        if not calibration.exists():
+            _cli(["simulate", "calibration", "--center=-0.8,0,0.55", "--duration", "5", "--out", str(calibration)])
         _cli(["maps", "build"])  # the strain tables, built once (cached), so a case never waits for them
     finally:
         if old is None:
@@ -309,7 +318,7 @@ def build_bases(root: Path) -> Bases:
     defaults = dataclasses.asdict(Session())
     session = {k: list(map(list, v)) if k == "humerus_in_flange" else (list(v) if isinstance(v, tuple) else v)
                for k, v in defaults.items()}
-    return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache)
+    return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache, bag_folder, calibration)
 
 
 def _cli(argv: list[str]) -> None:
@@ -539,7 +548,13 @@ def _summary_start(data: bytes) -> int:
 
 
 BINARY_KINDS = ["truncated", "chunk-byte", "summary-byte", "no-footer", "no-magic", "zeroed", "empty", "text", "folder",
-                "fifo", "header-byte"]
+                "fifo", "header-byte", "chunk-replaced", "appended-to-itself"]
+# A recording's summary is passed over (the file is read front to back, its data section checked),
+# so damage to it is not wrong beyond doubt there; a bag's is read.
+BAG_ONLY_KINDS = {"summary-byte"}
+# A recording carries its channels' digests, so a chunk swapped for another or a second copy after
+# the end is wrong beyond doubt; a bag is taken as the recorder wrote it (kinds left for recordings).
+RECORDING_ONLY_KINDS = {"chunk-replaced", "appended-to-itself"}
 
 
 def damage_binary(data: bytes, kind: str, rng: random.Random) -> bytes | str:
@@ -572,7 +587,146 @@ def damage_binary(data: bytes, kind: str, rng: random.Random) -> bytes | str:
         return b""
     if kind == "text":
         return b"this is not an MCAP file\n" * 10
+    if kind == "chunk-replaced":  # one chunk record in place of another, each valid on its own
+        chunks = _chunks(data)
+        (a, a_len, _), (b, b_len, _) = rng.sample(chunks, 2)
+        return data[:a] + data[b:b + b_len] + data[a + a_len:]
+    if kind == "appended-to-itself":
+        return data + data
     raise ValueError(kind)
+
+
+DEEP_JSON = "[" * 100000 + "]" * 100000  # nested beyond any parser's recursion
+
+
+def rewrite_recording(data: bytes, meta: Callable[[str, dict], None] | None = None,
+                      channel: Callable[[str, dict], None] | None = None,
+                      extra: Sequence[tuple[str, dict]] = ()) -> bytes:
+    """``data`` written again as a valid MCAP file, its records as they were but for what ``meta``
+    (a metadata record's name and its map, changed in place), ``channel`` (a topic and its
+    channel metadata) and ``extra`` (metadata records added) change: crafted, not broken."""
+    import io
+
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    reader = make_reader(io.BytesIO(data))
+    header = reader.get_header()
+    out = io.BytesIO()
+    writer = Writer(out, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
+    writer.start(profile=header.profile, library=header.library)
+    summary = reader.get_summary()
+    assert summary is not None
+    schemas = {sid: writer.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in summary.schemas.items()}
+    channels = {}
+    for cid, ch in summary.channels.items():
+        md = dict(ch.metadata)
+        if channel:
+            channel(ch.topic, md)
+        channels[cid] = writer.register_channel(ch.topic, ch.message_encoding, schemas.get(ch.schema_id, 0), md)
+    for _, ch, msg in reader.iter_messages(log_time_order=False):
+        writer.add_message(channels[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+    for record in reader.iter_metadata():
+        md = dict(record.metadata)
+        if meta:
+            meta(record.name, md)
+        writer.add_metadata(record.name, md)
+    for name, md in extra:
+        writer.add_metadata(name, md)
+    for a in reader.iter_attachments():
+        writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+    writer.finish()
+    return out.getvalue()
+
+
+def _set(record: str, key: str, value: str) -> Callable[[str, dict], None]:
+    def change(name: str, md: dict) -> None:
+        if name == record:
+            md[key] = value
+    return change
+
+
+def _metadata_value_byte(data: bytes, key: str, rng: random.Random) -> bytes:
+    """One structural character (``{ } [ ] " : ,``) of the JSON text under ``key`` in a metadata
+    record, its bit 6 flipped: the text is no longer JSON (MCAP keeps no CRC over metadata, so
+    only the reader's parse can tell)."""
+    k = struct.pack("<I", len(key)) + key.encode()
+    found = data.find(k)
+    while True:  # the same bytes as a value (a trial named "session") come first: the key is the one before JSON
+        at = found + len(k)
+        (n,) = struct.unpack_from("<I", data, at)
+        value = data[at + 4:at + 4 + n]
+        if value[:1] in (b"{", b"["):
+            break
+        found = data.index(k, found + 1)
+    spots = [at + 4 + j for j, c in enumerate(value) if chr(c) in '{}[]":,']
+    hit = rng.choice(spots)
+    return data[:hit] + bytes([data[hit] ^ 0x40]) + data[hit + 1:]
+
+
+CRAFTED_KINDS = ["ik-weights-not-json", "ik-weights-not-object", "ik-weights-bad-weight", "ik-weights-deep",
+                 "session-not-json", "session-deep", "live-params-not-object", "names-deep", "names-short",
+                 "units-short", "rate-extreme", "marker-rate-not-number", "metadata-byte"]
+
+
+def craft_recording(b: Bases, kind: str, rng: random.Random) -> tuple[Path, bytes, list[tuple[str, ...]]]:
+    """A recording whose metadata (the JSON in its strings, its channels' names, units and rates) is
+    crafted wrong: (the recording it came from, its bytes, the commands that read what is wrong)."""
+    rec, robot = b.recordings
+    name = rec.name
+    kinematics = ("run", name, "--stage", "kinematics", "--frames", "3", "--no-view")
+    if kind.startswith("ik-weights"):
+        value = {"ik-weights-not-json": rng.choice(["{bad json", '{"ij": 1.0,', "#"]),
+                 "ik-weights-not-object": rng.choice(["[1, 2]", '"weights"', "5", "null"]),
+                 "ik-weights-deep": DEEP_JSON}.get(kind)
+        if value is None:  # one marker's weight not a weight
+            weights = json.loads(_metadata(rec, "recording")["ik_marker_weights"])
+            weights[rng.choice(list(weights))] = "@"
+            value = json.dumps(weights).replace('"@"', rng.choice(['"a"', "NaN", "-1", "Infinity", "null", "1e308"]))
+        return rec, rewrite_recording(rec.read_bytes(), _set("recording", "ik_marker_weights", value)), [kinematics]
+    if kind.startswith("session"):
+        name = robot.name
+        value = rng.choice(["{bad", '{"rate_hz": 100,', "[1, 2]"]) if kind == "session-not-json" else DEEP_JSON
+        commands = [("run", name, "--stage", "kinematics", "--frames", "3", "--no-view"),
+                    ("live", "--source", f"replay:{name}", "--duration", "0.3", "--viewer", "none")]
+        return robot, rewrite_recording(robot.read_bytes(), _set("recording", "session", value)), commands
+    if kind == "live-params-not-object":  # recover must refuse it and leave the file as it was
+        params = rng.choice(["{bad", "[1]", "5", '"x"'])
+        return rec, rewrite_recording(rec.read_bytes(), extra=[("live", {"params": params, "code_version": "x"})]), \
+            [("recover", name)]
+    if kind == "marker-rate-not-number":
+        value = rng.choice(["abc", "", "1_00", "\u0661\u0660\u0660"])
+        return rec, rewrite_recording(rec.read_bytes(), _set("recording", "marker_rate_hz", value)), [kinematics]
+    if kind == "metadata-byte":
+        src, key = rng.choice([(rec, "ik_marker_weights"), (robot, "session")])
+        commands = [("run", src.name, "--stage", "kinematics", "--frames", "3", "--no-view")]
+        if src is robot:
+            commands.append(("live", "--source", f"replay:{src.name}", "--duration", "0.3", "--viewer", "none"))
+        return src, _metadata_value_byte(src.read_bytes(), key, rng), commands
+    # A channel's own metadata: every command that opens the channel reads it.
+    topic = rng.choice(["/markers", "/emg/raw", "/reference/ik"])
+
+    def change(t: str, md: dict) -> None:
+        if t != topic:
+            return
+        if kind == "names-deep":
+            md["names"] = DEEP_JSON
+        elif kind == "names-short":
+            md["names"] = json.dumps(json.loads(md["names"])[:rng.randrange(0, 3)])
+        elif kind == "units-short":
+            md["units"] = json.dumps(json.loads(md["units"])[:1])
+        else:
+            md["sample_rate_hz"] = rng.choice(["1e-300", "1e308"])
+
+    commands = [("info", name), ("info", "--json", name), ("export", name, "--channel", topic, "--out", "t.csv")]
+    return rec, rewrite_recording(rec.read_bytes(), channel=change), commands
+
+
+def _metadata(path: Path, record: str) -> dict:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return next(dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == record)
 
 
 def _place(target: Path, content: bytes | str) -> None:
@@ -599,20 +753,21 @@ def _dataset_case(b: Bases, folder: Path, key: str, content: bytes | str) -> tup
                 q = ds / p.relative_to(b.dataset)
                 q.parent.mkdir(parents=True, exist_ok=True)
                 q.symlink_to(p.resolve() if p.is_symlink() else p)
-    target = ds / b.files[key]
+    target = ds / b.files.get(key, key)  # a trial's file by its key, or any dataset file by its path
     target.unlink()
     _place(target, content)
     return target, {"PIPELINE_DATA": str(ds)}
 
 
 def _recording_commands(path: str, folder: Path) -> list[tuple[str, ...]]:
-    return [("info", path), ("info", "--json", path), ("export", path, "--channel", "/markers", "--out", "t.csv"),
+    channel = "/markers" if path == f"{TRIAL}.mcap" else "/robot/joint_position"  # one the recording has
+    return [("info", path), ("info", "--json", path), ("export", path, "--channel", channel, "--out", "t.csv"),
             ("run", path, "--stage", "kinematics", "--frames", "3", "--no-view"),
             ("view", path, "--save", "v.rrd", "--no-spawn"),
             ("live", "--source", f"replay:{path}", "--duration", "0.3", "--viewer", "none")]
 
 
-OPTIONS: list[tuple[tuple[str, ...], str]] = [
+OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "nan", "--out", "s.mcap"), "--duration"),
     (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "-1", "--out", "s.mcap"), "--duration"),
     (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "0", "--out", "s.mcap"), "--duration"),
@@ -647,7 +802,90 @@ OPTIONS: list[tuple[tuple[str, ...], str]] = [
     (("ingest", "seth2019", "--trial", "NOPE", "--out", "o"), "NOPE"),
     (("study", "perturb", "--models", "0", "--seed", "1", "--out", "s"), "--models"),
     (("study", "perturb", "--models", "2", "--seed", "1", "--max-radius", "nan", "--out", "s"), "--max-radius"),
+    # Numbers Python's float()/int() take but an option must not: 1_0, Arabic-Indic and full-width digits.
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "1_0", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "\uff13\uff10", "--out", "s.mcap"), "--stiffness"),
+    (("live", "--source", "replay:{bag}", "--rate", "\u0661", "--duration", "0.3", "--viewer", "none"), "--rate"),
+    (("run", "{rec}", "--frames", "\uff13", "--no-view"), "--frames"),
+    (("run", "{rec}", "--set", "rmr.tau_act=0.0_1", "--no-view"), "tau_act"),
+    (("run", "{rec}", "--set", "kinematics.cutoff_hz=\u0666", "--no-view"), "cutoff_hz"),
+    (("maps", "render", "--ar", "\u0660", "--activation", "0.1", "--out", "m.png"), "--ar"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--mark", "1_0,10", "--out", "m.png"), "--mark"),
+    (("study", "perturb", "--models", "1_0", "--seed", "1", "--out", "s"), "--models"),
+    # Magnitudes no physical quantity has, where a range belongs.
+    (("live", "--source", "replay:{bag}", "--rate", "1e-300", "--duration", "0.3", "--viewer", "none"), "--rate"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "1e308", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "99999999999999999999", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "1e-300", "--out", "s.mcap"), "--duration"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--rate-hz", "1e308", "--out", "s.mcap"), "--rate-hz"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--rate-hz", "1e-300", "--out", "s.mcap"), "--rate-hz"),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--split-s", "1e-300", "--out", "s"), "--split-s"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--window-s", "1e-300", "--no-view"), "--window-s"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "rmr.theta_max_deg=1e308", "--no-view"), "theta_max_deg"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "maps.quantum_pct=1e-300", "--no-view"), "quantum_pct"),
+    (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.filter_order=99999999999999999999", "--no-view"), "filter_order"),
+    (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.workers=99999999999999999999"), "workers"),
+    (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.rehearse_frames=99999999999999999999"), "rehearse_frames"),
+    (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.realtime_priority=99999999999999999999"), "realtime_priority"),
+    (("model", "scale", "--out", "p.osim", "--mass", "1e308"), "--mass"),
+    (("model", "scale", "--out", "p.osim", "--mass", "1e-300"), "--mass"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--mark", "1e308,0", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--mark", "0,99999999999999999999", "--out", "m.png"), "--mark"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--threshold", "1e308", "--out", "m.png"), "--threshold"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--threshold", "99999999999999999999", "--out", "m.png"), "--threshold"),
+    # --set choices that are no choice, and list values nested past any parser.
+    (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.source=bogus", "--no-view"), "source"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "strain.path_model=bogus", "--no-view"), "path_model"),
+    (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.scapula_weights={deep}", "--no-view"), "scapula_weights"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "maps.threshold_pct={deep}", "--no-view"), "threshold_pct"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "rmr.hanging_free_rows={deep}", "--no-view"), "hanging_free_rows"),
+    # An output whose folder is a file, an output that is the command's own input, a replay of a folder that is no bag.
+    (("export", "{rec}", "--channel", "/markers", "--out", "{file}/o.csv"), ("--out", "{file}/o.csv")),
+    (("export", "{rec}", "--channel", "/markers", "--out", "{file}/o.parquet"), ("--out", "{file}/o.parquet")),
+    (("calibrate", "shoulder", "{cal}", "--out", "{file}/n.toml"), ("--out", "{file}/n.toml")),
+    (("calibrate", "shoulder", "{cal}", "--out", "{cal}"), "--out"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--out", "{file}/m.png"), ("--out", "{file}/m.png")),
+    (("model", "scale", "--out", "{file}/p.osim"), ("--out", "{file}/p.osim")),
+    (("ingest", "seth2019", "--trial", TRIAL, "--out", "{file}/sub"), ("--out", "{file}/sub")),
+    (("ingest", "ros2", "{bag}", "--out", "{file}/sub"), ("--out", "{file}/sub")),
+    (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--out", "{file}/x.mcap"), ("--out", "{file}/x.mcap")),
+    (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--record", "{file}/x.mcap"), ("--record", "{file}/x.mcap")),
+    (("live", "--source", "replay:.", "--duration", "0.3", "--viewer", "none"), ("--source", "replay:.")),
 ]
+
+
+def _fill(text: str) -> str:
+    """An option template's placeholders: the files each option case's folder holds."""
+    for key, value in {"{bag}": "bag.mcap", "{rec}": "rec.mcap", "{dir}": "adir", "{file}": "afile", "{cal}": "cal.mcap",
+                       "{deep}": DEEP_JSON}.items():
+        text = text.replace(key, value)
+    return text
+
+
+def _damage_dataset_file(b: Bases, rng: random.Random) -> tuple[str, str, bytes]:
+    """(kind, the dataset file, its content): the model or the IK setup, each valid XML but wrong."""
+    setup = "markers/IKSetup_2019.xml"
+    kind = rng.choice(["osim-other-xml", "ik-setup-weight-huge"])
+    if kind == "osim-other-xml":  # another of the dataset's XML files where the model belongs
+        return kind, "model/TSM_subject_noWeight.osim", (b.dataset / setup).read_bytes()
+    text = (b.dataset / setup).read_text()
+    spots = [i for i in range(len(text)) if text.startswith("<weight>", i)]
+    at = rng.choice(spots) + len("<weight>")
+    end = text.index("</weight>", at)
+    return kind, setup, (text[:at] + rng.choice(["1e308", "99999999999999999999", "1e300"]) + text[end:]).encode()
+
+
+def _damage_bag_yaml(rng: random.Random) -> tuple[str, str]:
+    """A bag folder's metadata.yaml nested past any parser's recursion."""
+    kind = rng.choice(["deep-flow-list", "deep-block-map", "deep-flow-map"])
+    if kind == "deep-flow-list":
+        depth = rng.choice([5000, 100000])
+        return kind, "rosbag2_bagfile_information: " + "[" * depth + "]" * depth + "\n"
+    if kind == "deep-flow-map":
+        depth = rng.choice([3000, 50000])
+        return kind, "rosbag2_bagfile_information: " + "{a: " * depth + "1" + "}" * depth + "\n"
+    depth = rng.choice([1200, 2000])  # each level one space deeper: a few MB at most
+    return kind, "".join(" " * i + f"k{i}:\n" for i in range(depth)) + " " * depth + "v: 1\n"
 
 
 def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
@@ -655,7 +893,8 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
     rng = random.Random(seed)
     text = {key: TextDamage(fmt, (b.dataset / b.files[key]).read_text().splitlines())
             for key, fmt in (("markers", "trc"), ("emg", "exp"), ("ik", "mot"))}
-    weights = {"trc": 0.2, "exp": 0.12, "mot": 0.12, "recording": 0.22, "bag": 0.14, "toml": 0.12, "option": 0.08}
+    weights = {"trc": 0.17, "exp": 0.1, "mot": 0.1, "recording": 0.18, "bag": 0.11, "toml": 0.1, "option": 0.12,
+               "crafted": 0.07, "dataset": 0.03, "bagdir": 0.02}
     families = rng.choices(list(weights), list(weights.values()), k=n)
     options = list(OPTIONS)
     rng.shuffle(options)
@@ -672,9 +911,8 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             argv: tuple[str, ...] = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
             names = (target.name,)
         elif family in ("recording", "bag"):
-            # A recording's damaged summary is passed over (the file is read front to back, its
-            # data section checked), so for recordings that damage is not wrong beyond doubt.
-            kind = rng.choice([k for k in BINARY_KINDS if family == "bag" or k != "summary-byte"])
+            kind = rng.choice([k for k in BINARY_KINDS
+                               if k not in (RECORDING_ONLY_KINDS if family == "bag" else BAG_ONLY_KINDS)])
             src = rng.choice(b.recordings) if family == "recording" else b.bag
             target = folder / src.name
             _place(target, damage_binary(src.read_bytes(), kind, rng))
@@ -692,29 +930,76 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             argv = rng.choice([("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--config", "session.toml", "--duration", "3", "--out", "s.mcap"),
                                ("ingest", "ros2", "bag.mcap", "--config", "session.toml", "--out", "out"),
                                ("live", "--source", "replay:bag.mcap", "--config", "session.toml", "--duration", "0.3",
-                                "--viewer", "none")])
+                                "--viewer", "none"),
+                               ("calibrate", "shoulder", "cal.mcap", "--config", "session.toml", "--out", "new.toml")])
+            if argv[0] == "calibrate":
+                shutil.copyfile(b.calibration, folder / "cal.mcap")
             names = (target.name,) if not key else (key,)
-        else:
+        elif family == "option":
             if not options:
                 options = list(OPTIONS)
             template, name = options.pop()
             (folder / "adir").mkdir()
+            (folder / "afile").write_text("a file, not a folder\n")
             shutil.copyfile(b.recordings[0], folder / "rec.mcap")
             shutil.copyfile(b.bag, folder / "bag.mcap")
-            fill = {"{bag}": "bag.mcap", "{rec}": "rec.mcap", "{dir}": "adir"}
-            argv = tuple(fill.get(a, a).replace("{bag}", "bag.mcap") for a in template)
+            if any("{cal}" in a for a in template):
+                shutil.copyfile(b.calibration, folder / "cal.mcap")
+            argv = tuple(_fill(a) for a in template)
             kind = " ".join(template)
-            names = (fill.get(name, name),)
+            names = tuple(_fill(n) for n in ((name,) if isinstance(name, str) else name))
+        elif family == "crafted":
+            kind = rng.choice(CRAFTED_KINDS)
+            src, content, commands = craft_recording(b, kind, rng)
+            target = folder / src.name
+            _place(target, content)
+            argv = rng.choice(commands)
+            names = (target.name,)
+        elif family == "dataset":
+            kind, rel, content = _damage_dataset_file(b, rng)
+            target, extra = _dataset_case(b, folder, rel, content)
+            env = list(extra.items())
+            argv = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
+            names = (target.name,)
+        elif family == "bagdir":
+            kind, content = _damage_bag_yaml(rng)
+            target = folder / b.bag_folder.name
+            shutil.copytree(b.bag_folder, target)
+            (target / "metadata.yaml").write_text(content)
+            argv = rng.choice([("ingest", "ros2", target.name, "--out", "out"),
+                               ("live", "--source", f"replay:{target.name}", "--duration", "0.3", "--viewer", "none")])
+            names = ("metadata.yaml",)
+        else:
+            raise ValueError(family)
         cases.append(Case(f"{family}/{kind}", argv, names, str(folder), tuple(env)))
     return cases
+
+
+# (setting, value): sizes beyond any session's, each given where a range belongs.
+MAGNITUDES: list[tuple[str, float | int]] = [
+    ("rate_hz", 1e308), ("rate_hz", 1e-300), ("rate_hz", 99999999999999999999), ("max_gap_s", 1e-300),
+    ("angle_jerk_psd", 1e308), ("angle_jerk_psd", 1e-300), ("wrench_accel_psd", 1e308), ("wrench_accel_psd", 1e-300),
+    ("angle_noise_rad", 1e308), ("angle_noise_rad", 1e-300), ("shoulder_in_base", 1e308), ("shoulder_in_base", 1e300),
+    ("flange_to_elbow", 1e308), ("flange_to_elbow", 99999999999999999999), ("shoulder_rotation_x_deg", 1e308),
+    ("shoulder_rotation_x_deg", 99999999999999999999)]
 
 
 def _damage_toml(settings: dict, rng: random.Random) -> tuple[str, bytes | str, str]:
     """(kind, content, the key the error must name or "" for the file)."""
     kind = rng.choice(["wrong-type", "non-finite", "unknown-key", "wrong-length", "syntax", "binary", "utf-16", "folder",
-                       "bool-for-number", "out-of-range"])
+                       "bool-for-number", "out-of-range", "magnitude", "deep-array", "deep-table"])
     doc = dict(settings)
     numbers = [k for k, v in doc.items() if isinstance(v, float)]
+    if kind == "magnitude":  # no physical quantity of the session is this large or this small
+        key, bad = rng.choice(MAGNITUDES)
+        doc[key] = [0.0, bad, 0.0] if isinstance(doc[key], list) else bad
+        return kind, _toml(doc).encode(), key
+    if kind in ("deep-array", "deep-table"):  # a setting's value nested past any parser's recursion
+        key = rng.choice(["shoulder_in_base", "flange_to_elbow", "humerus_in_flange"])
+        depth = rng.choice([3000, 5000, 100000])
+        value = "[" * depth + "]" * depth if kind == "deep-array" else "{ a = " * depth + "1" + " }" * depth
+        text = "".join(line for line in _toml(doc).splitlines(True) if not line.startswith(key + " "))
+        return kind, (text + f"{key} = {value}\n").encode(), "session.toml"
     if kind == "wrong-type":
         key = rng.choice(list(doc))
         v = doc[key]

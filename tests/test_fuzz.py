@@ -56,3 +56,41 @@ def test_text_damage_is_wrong_beyond_doubt(tmp_path):
                 f.write_bytes(damage.make(kind, rng))
                 with pytest.raises(PipelineError, match=f.name):
                     read(f)
+
+
+def test_python_only_numbers_are_the_same_number_to_python(tmp_path):
+    """The premise of the 1_0 / Arabic-Indic / full-width damage: only the form is wrong."""
+    import random
+
+    rng = random.Random(1)
+    for text in ("100", "-0.0123", "1000.000", "9", "-8.669"):
+        for _ in range(10):
+            form = fuzzing.python_number(text, rng)
+            assert form != text and float(form) == float(text)
+            assert not form.isascii() or "_" in form
+
+
+def test_crafted_recordings_are_valid_mcap_but_for_what_was_crafted(tmp_path):
+    """An unchanged rewrite of a recording is taken as a recording (so a refusal of a crafted one
+    is for its crafted metadata), and a flipped metadata byte leaves text that is not JSON."""
+    import json
+    import random
+
+    from pipeline.cli import main
+
+    bases = fuzzing.build_bases(tmp_path / "bases")
+    rec = bases.recordings[0]
+    same = tmp_path / rec.name
+    same.write_bytes(fuzzing.rewrite_recording(rec.read_bytes()))
+    assert main(["info", str(same)]) == 0
+    assert fuzzing._metadata(same, "recording") == fuzzing._metadata(rec, "recording")
+    rng = random.Random(2)
+    for src, key in ((rec, "ik_marker_weights"), (bases.recordings[1], "session")):
+        flipped = tmp_path / f"flipped-{src.name}"
+        for _ in range(5):
+            flipped.write_bytes(fuzzing._metadata_value_byte(src.read_bytes(), key, rng))
+            with pytest.raises(ValueError):
+                json.loads(fuzzing._metadata(flipped, "recording")[key])
+    for kind in fuzzing.CRAFTED_KINDS:  # every kind is made, and names a command
+        src, content, commands = fuzzing.craft_recording(bases, kind, rng)
+        assert content != src.read_bytes() and commands
