@@ -99,7 +99,8 @@ def _captured() -> Iterator[list[str]]:
             f.seek(0)
             got[i] = f.read().decode("utf-8", "replace")
             f.close()
-        os.close(saved[0]), os.close(saved[1])
+        os.close(saved[0])
+        os.close(saved[1])
 
 
 def run_case(case: Case) -> tuple[int | None, str, str]:
@@ -474,8 +475,8 @@ class TextDamage:
             at = self.first - 1
             names = lines[at].split("\t")
             named = [j for j in range(1, len(names)) if names[j].strip()]
-            a, b = rng.sample(named, 2)
-            names[a] = names[b]
+            renamed, kept = rng.sample(named, 2)
+            names[renamed] = names[kept]
             return "\n".join(lines[:at] + ["\t".join(names)] + lines[at + 1:]).encode()
         if kind == "time-non-finite":
             assert self.time_col is not None
@@ -674,7 +675,7 @@ def craft_recording(b: Bases, kind: str, rng: random.Random) -> tuple[Path, byte
     crafted wrong: (the recording it came from, its bytes, the commands that read what is wrong)."""
     rec, robot = b.recordings
     name = rec.name
-    kinematics = ("run", name, "--stage", "kinematics", "--frames", "3", "--no-view")
+    kinematics: tuple[str, ...] = ("run", name, "--stage", "kinematics", "--frames", "3", "--no-view")
     if kind.startswith("ik-weights"):
         value = {"ik-weights-not-json": rng.choice(["{bad json", '{"ij": 1.0,', "#"]),
                  "ik-weights-not-object": rng.choice(["[1, 2]", '"weights"', "5", "null"]),
@@ -687,8 +688,8 @@ def craft_recording(b: Bases, kind: str, rng: random.Random) -> tuple[Path, byte
     if kind.startswith("session"):
         name = robot.name
         value = rng.choice(["{bad", '{"rate_hz": 100,', "[1, 2]"]) if kind == "session-not-json" else DEEP_JSON
-        commands = [("run", name, "--stage", "kinematics", "--frames", "3", "--no-view"),
-                    ("live", "--source", f"replay:{name}", "--duration", "0.3", "--viewer", "none")]
+        commands: list[tuple[str, ...]] = [("run", name, "--stage", "kinematics", "--frames", "3", "--no-view"),
+                                           ("live", "--source", f"replay:{name}", "--duration", "0.3", "--viewer", "none")]
         return robot, rewrite_recording(robot.read_bytes(), _set("recording", "session", value)), commands
     if kind == "live-params-not-object":  # recover must refuse it and leave the file as it was
         params = rng.choice(["{bad", "[1]", "5", '"x"'])
@@ -909,7 +910,7 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             target, extra = _dataset_case(b, folder, key, text[key].make(kind, rng))
             env = list(extra.items())
             argv: tuple[str, ...] = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
-            names = (target.name,)
+            names: tuple[str, ...] = (target.name,)
         elif family in ("recording", "bag"):
             kind = rng.choice([k for k in BINARY_KINDS
                                if k not in (RECORDING_ONLY_KINDS if family == "bag" else BAG_ONLY_KINDS)])
@@ -935,7 +936,7 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             if argv[0] == "calibrate":
                 shutil.copyfile(b.calibration, folder / "cal.mcap")
             names = (target.name,) if not key else (key,)
-        elif family == "option":
+        elif family == "option":  # names: the one or more an error may name
             if not options:
                 options = list(OPTIONS)
             template, name = options.pop()
@@ -1057,6 +1058,14 @@ class Report:
             got[1] += o.verdict == CLEAN
         return {k: (v[0], v[1]) for k, v in sorted(f.items())}
 
+    def kinds(self) -> dict[str, dict[str, int]]:
+        """Each kind's verdicts: the counts a merge is checked against, kind by kind."""
+        k: dict[str, dict[str, int]] = {}
+        for o in self.outcomes:
+            got = k.setdefault(o.case.kind, {})
+            got[o.verdict] = got.get(o.verdict, 0) + 1
+        return dict(sorted(k.items()))
+
 
 def fuzz(n: int, seed: int, root: Path, workers: int = 2, timeout_s: float = TIMEOUT_S,
          on_outcome: Callable[[Outcome], None] | None = None) -> Report:
@@ -1071,6 +1080,11 @@ def fuzz(n: int, seed: int, root: Path, workers: int = 2, timeout_s: float = TIM
         pool.close()
 
 
+def _print_failure(o: Outcome) -> None:
+    if o.verdict != CLEAN:
+        print(f"{o.verdict:15s} {o.case.kind:40s} pipeline {' '.join(o.case.argv)}\n    {o.err[:300]}", flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tests.fuzzing", description=__doc__.splitlines()[0])
     p.add_argument("--cases", type=int, default=300)
@@ -1082,14 +1096,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(args.root or tmp)
         t0 = time.perf_counter()
-        report = fuzz(args.cases, args.seed, root, args.workers,
-                      on_outcome=None if args.json else lambda o: o.verdict != CLEAN and print(
-                          f"{o.verdict:15s} {o.case.kind:40s} pipeline {' '.join(o.case.argv)}\n    {o.err[:300]}",
-                          flush=True))
+        report = fuzz(args.cases, args.seed, root, args.workers, on_outcome=None if args.json else _print_failure)
         wall = time.perf_counter() - t0
     if args.json:
         print(json.dumps({"cases": len(report.outcomes), "seed": args.seed, "wall_s": round(wall, 1),
-                          "counts": report.counts(), "families": report.families()}, indent=2))
+                          "counts": report.counts(), "families": report.families(), "kinds": report.kinds()},
+                         indent=2, ensure_ascii=False))
     else:
         print(f"{len(report.outcomes)} cases (seed {args.seed}) in {wall:.0f} s: {report.counts()}")
         for fam, (tried, clean) in report.families().items():
