@@ -1,8 +1,11 @@
-"""Hostile input from a seed: damaged dataset files, recordings, ROS 2 bags, session files and
-options, each run through a command that reads it.
+"""Hostile input from a seed: damaged dataset files, recordings (broken, or valid MCAP with crafted
+metadata), ROS 2 bags and bag folders, session files and options, each run through a command that
+reads it.
 
 Every case is input that is wrong beyond doubt (a cut row, ``inf`` as a time, a flipped byte in
-a compressed chunk, a string where a number belongs), so the one acceptable outcome is the
+a compressed chunk, a string where a number belongs, ``1_0`` or full-width digits where a number
+belongs, a rate of 1e-300 Hz, JSON nested 100000 deep, an output under a file), so the one
+acceptable outcome is the
 project's promise: exit code 2, one line on stderr that starts ``error:`` and names the input
 (the file, the option or the setting), no traceback, nothing on stdout, and the case's folder
 exactly as it was (no output left, no input changed). Anything else is counted by kind:
