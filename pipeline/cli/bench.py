@@ -240,11 +240,11 @@ def register(sub: Subparsers) -> None:
 
     bt = b_sub.add_parser("study", help="the model-uncertainty study on one local worker and on several: speed-up, "
                                         "identical tables")
-    bt.add_argument("--models", type=int, default=2, metavar="M", help="models to keep (default 2)")
+    bt.add_argument("--models", type=positive_int, default=2, metavar="M", help="models to keep (default 2)")
     bt.add_argument("--trials", nargs="+", default=["ABD01", "FLX01"], metavar="TRIAL", help="default ABD01 FLX01; all for every trial")
-    bt.add_argument("--seed", type=int, default=0, metavar="S")
-    bt.add_argument("--max-radius", type=float, default=0.01, metavar="M")
-    bt.add_argument("--max-rmse", type=float, default=0.01, metavar="M")
+    bt.add_argument("--seed", type=non_negative_int, default=0, metavar="S")
+    bt.add_argument("--max-radius", type=positive, default=0.01, metavar="M")
+    bt.add_argument("--max-rmse", type=positive, default=0.01, metavar="M")
     bt.add_argument("--gh", choices=("on", "off"), default="on")
     bt.add_argument("--workers", type=positive_int, metavar="N", help="the parallel run's local workers (default: one per core)")
     bt.add_argument("--keep", metavar="DIR", help="keep both study folders here")

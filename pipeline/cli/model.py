@@ -10,7 +10,7 @@ from pathlib import Path
 from rich.table import Table
 
 from ..errors import PipelineError
-from .common import Subparsers, err, group, out, print_json
+from .common import Subparsers, err, finite, group, out, print_json
 from .outputs import file_target, not_an_input
 
 
@@ -80,11 +80,11 @@ def register(sub: Subparsers) -> None:
     sc.add_argument("--out", required=True, metavar="FILE.osim", help="the scaled model to write")
     sc.add_argument("--from", dest="generic", default="no-load", metavar="no-load|2kg|FILE.osim",
                     help="the model to scale (default: the dataset's unloaded model)")
-    sc.add_argument("--mass", type=float, metavar="KG", help="body mass, 1 to 500 kg: every body's mass times mass / the generic subject's")
-    sc.add_argument("--height", type=float, metavar="M", help="height, 0.5 to 2.75 m: every body by height / the generic subject's")
-    sc.add_argument("--upper-arm-length", type=float, metavar="M",
+    sc.add_argument("--mass", type=finite, metavar="KG", help="body mass, 1 to 500 kg: every body's mass times mass / the generic subject's")
+    sc.add_argument("--height", type=finite, metavar="M", help="height, 0.5 to 2.75 m: every body by height / the generic subject's")
+    sc.add_argument("--upper-arm-length", type=finite, metavar="M",
                     help="glenohumeral centre to elbow centre, 0.1 to 0.6 m (a robot session's `pipeline calibrate shoulder` radius_m)")
-    sc.add_argument("--forearm-length", type=float, metavar="M", help="elbow centre to wrist centre, 0.08 to 0.5 m")
+    sc.add_argument("--forearm-length", type=finite, metavar="M", help="elbow centre to wrist centre, 0.08 to 0.5 m")
     sc.add_argument("--static", metavar="TRC", help="a static marker pose (.trc, the dataset's markers) to measure the bodies on")
     sc.add_argument("--time-range", metavar="T0,T1", help="the static pose's seconds to average over")
     sc.add_argument("--overwrite", action="store_true", help="replace --out when it exists")
