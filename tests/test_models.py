@@ -64,7 +64,8 @@ def test_a_static_pose_of_the_models_own_subject_measures_it_close_to_one(tmp_pa
 
 @pytest.mark.parametrize("options, fragment", [
     (("--mass", "-3"), "option --mass -3.0: must be a positive number"),
-    (("--height", "nan"), "option --height nan: must be a positive number"),
+    (("--height", "nan"), "argument --height: 'nan' is not a finite number"),
+    (("--mass", "7_0"), "argument --mass: '7_0' is not a number"),
     (("--static", "ABD01.trc"), "options --static and --time-range go together"),
     (("--time-range", "1,0", "--static", "x.trc"), "option --time-range '1,0': expected T0,T1 with T0 < T1"),
     (("--from", "nothere.osim"), "option --from nothere.osim: no such file"),

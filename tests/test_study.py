@@ -104,7 +104,7 @@ def test_the_kept_models_are_the_first_passing_draws_whatever_order_tasks_finish
 def test_study_options_are_checked_before_anything_starts(tmp_path):
     out = tmp_path / "study"
     for args, fragment in (
-        (["--models", "0"], "--models 0"),
+        (["--models", "0"], "--models: 0 is not above 0"), (["--models", "1_0"], "--models: '1_0' is not a whole number"),
         (["--models", "2", "--max-radius", "nan"], "--max-radius nan"),
         (["--models", "2", "--max-rmse", "0"], "--max-rmse 0"),
         (["--models", "2", "--trials", "ABD99"], "ABD99"),

@@ -14,7 +14,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from ..errors import PipelineError
-from .common import Subparsers, err, group, non_negative_int, out, positive, positive_int, print_json
+from .common import Subparsers, err, group, non_negative_int, out, positive_int, print_json
 from .outputs import folder_target
 
 
@@ -105,8 +105,8 @@ def register(sub: Subparsers) -> None:
     p = study_sub.add_parser("perturb", help="the published model-uncertainty study: perturbed markers, IK and RMR on every trial")
     p.add_argument("--models", type=positive_int, required=True, metavar="N", help=f"models to keep (at most {MAX_MODELS})")
     p.add_argument("--seed", type=non_negative_int, required=True, metavar="S", help="the draws' seed (a study is reproducible from it)")
-    p.add_argument("--max-radius", type=positive, default=0.01, metavar="M", help=f"largest marker offset (m, at most {MAX_RADIUS_M:g}; default 0.01)")
-    p.add_argument("--max-rmse", type=positive, default=0.01, metavar="M",
+    p.add_argument("--max-radius", type=float, default=0.01, metavar="M", help=f"largest marker offset (m, at most {MAX_RADIUS_M:g}; default 0.01)")
+    p.add_argument("--max-rmse", type=float, default=0.01, metavar="M",
                    help=f"a model is kept when its mean IK marker RMS over the trials is at most this "
                         f"(m, at most {MAX_RMSE_M:g}; default 0.01)")
     p.add_argument("--trials", nargs="+", metavar="TRIAL", help="the trials (default: all)")
