@@ -98,11 +98,36 @@ def _load(path: str, digest: str):
     return model, state
 
 
+def _model_document(path: Path) -> None:
+    """The file is an OpenSim model document: its root <OpenSimDocument> holds a <Model> first
+    (or the root is <Model>, as very old files have it). OpenSim itself loads any other XML (an
+    IK setup, a marker set) as an empty model without complaint, which fails later far from the
+    file; only the first two elements are read."""
+    import xml.etree.ElementTree as ET
+
+    tags = []
+    try:
+        with open(path, "rb") as f:
+            for _, element in ET.iterparse(f, events=("start",)):
+                tags.append(element.tag)
+                if len(tags) == 2 or tags[0] == "Model":
+                    break
+    except ET.ParseError as exc:
+        raise PipelineError(f"{path}: not an OpenSim model (not valid XML: {exc})") from None
+    except OSError as exc:
+        raise PipelineError(f"{path}: cannot read the model file ({exc.strerror or exc})") from None
+    if tags[:1] == ["Model"] or tags[:2] == ["OpenSimDocument", "Model"]:
+        return
+    found = " > ".join(f"<{t}>" for t in tags) or "no element"
+    raise PipelineError(f"{path}: not an OpenSim model (expected <OpenSimDocument> holding a <Model>, found {found})")
+
+
 def _checked(path: str | os.PathLike, expected_sha256: str | None = None) -> tuple[str, str]:
     """The model file's resolved path and sha256, or a one-line error."""
     path = Path(path)
     if not path.is_file():
         raise PipelineError(f"{path}: model file not found")
+    _model_document(path)
     digest = sha256_file(path)
     if expected_sha256 and digest != expected_sha256:
         raise PipelineError(f"{path}: model digest {digest[:12]} differs from the recording's {expected_sha256[:12]}")

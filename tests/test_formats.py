@@ -101,7 +101,8 @@ def test_trc_reads_metres_and_gaps(tmp_path):
     # Later an int64-nanosecond overflow ("argument out of range"), now the reader's error.
     ("1e300", [":7: time '1e300' is beyond 1e+06 s"]),
     ("0", [":7: time '0' does not increase (the row before is at '0')"]),
-    ("-1", [":7: time '-1' does not increase"]),
+    # Recordings keep unsigned nanoseconds: a negative time was a struct.error at the writer.
+    ("-1", [":7: time '-1' is before 0 s"]),
     ("", [":7: empty value (Time)"]),
 ])
 def test_trc_times_are_finite_and_increase(tmp_path, field, fragments):
@@ -169,7 +170,10 @@ def test_exp_reads_samples_and_time(tmp_path):
     ({"rate": "0"}, [":3: header Measurement rate '0' is not a rate in (0, 1e+09] Hz"]),
     ({"rate": "-1000"}, [":3: header Measurement rate '-1000' is not a rate"]),
     ({"rate": "abc"}, [":3: header Measurement rate 'abc' is not a number"]),
-    ({"rate": "1e-300"}, ["3 samples at 1e-300 Hz last beyond 1e+06 s"]),
+    ({"rate": "1e-300"}, [":3: header Measurement rate '1e-300' is below 100 Hz: not a surface-EMG sampling rate"]),
+    ({"rate": "0.5"}, [":3: header Measurement rate '0.5' is below 100 Hz"]),
+    # 3 rows where the header makes 2: the rate or the period is wrong (exp_rate_half's kind).
+    ({"rate": "500", "period": "0.002"}, [":3: header says 0.002 s at 500 Hz (1 samples), the file has 3"]),
     ({"period": "-10.910"}, [":4: header Data capture period '-10.910' is not a duration in (0, 1e+06] s"]),
     ({"period": "0"}, [":4: header Data capture period '0' is not a duration"]),
     ({"period": "nan"}, [":4: header Data capture period 'nan' is not a finite number"]),
@@ -275,3 +279,67 @@ def test_ik_setup_weight_is_finite(tmp_path, weight):
 @pytest.mark.parametrize("text", ["1_0", "\u0661\u0662", "\uff11\uff12"])
 def test_trc_value_in_other_digits_is_refused(tmp_path, text):
     refused(read_trc, trc(tmp_path, [TRC_ROWS[0][:-1] + text] + TRC_ROWS[1:]), f"{text!r} is not a number")
+
+
+# --- what the hostile run of round 21 found accepted or crashing ------------------------------
+
+
+def _edit(path, old, new):
+    text = path.read_text()
+    assert old in text, old
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("damage, fragments", [
+    # A second DataRate (100 then 50): which one is the rate?
+    (lambda p: _edit(_edit(p, "Units\n", "Units\tDataRate\n"), "mm\n", "mm\t50\n"), [":2: header key 'DataRate' given twice"]),
+    (lambda p: _edit(p, "\tij\t", "\tgu\t"), [":4: marker name 'gu' given twice"]),
+    (lambda p: _edit(p, "\n100\t100\t", "\n1e-300\t100\t"), [":3: header DataRate '1e-300' is below 1 Hz"]),
+    (lambda p: _edit(p, "\n100\t100\t", "\n50\t100\t"), [":3: header DataRate '50' disagrees with the times: they step by 0.01 s"]),
+    (lambda p: _edit(p, "\t3\t2\tmm", "\t" + "1" + "0" * 30 + "\t2\tmm"), [":3: header NumFrames=1000000000000000000000000000000 but the file has 3 rows"]),
+    (lambda p: _edit(p, "\n1\t0.01\t", "\n1e308\t0.01\t"), [":7: Frame# '1e308' is not a frame number"]),
+    (lambda p: _edit(p, "\n1\t0.01\t", "\n1.5\t0.01\t"), [":7: Frame# '1.5' is not a frame number"]),
+    (lambda p: _edit(p, "\n2\t0.02\t", "\n1\t0.02\t"), [":8: Frame# '1' does not increase"]),
+    # Was a struct.error ("argument out of range") when the recording was written.
+    (lambda p: _edit(p, "\n0\t0\t", "\n0\t-5\t"), [":6: time '-5' is before 0 s"]),
+])
+def test_trc_header_and_frames_that_cannot_be_the_capture_are_refused(tmp_path, damage, fragments):
+    refused(read_trc, damage(trc(tmp_path)), *fragments)
+
+
+def test_trc_small_frame_count_disagreement_is_still_a_note(tmp_path):
+    # The published SHRUG02 says 462 frames and has 444 rows.
+    assert read_trc(trc(tmp_path, frames="22")).notes
+
+
+@pytest.mark.parametrize("damage, fragments", [
+    (lambda p: _edit(p, "// Data capture period\n", "// Data capture period\n1\t// Measurement rate\n"),
+     [":5: header 'Measurement rate' given twice (first on line 3)"]),
+    # Was "channel /emg/raw: duplicate value names", naming neither the file nor the column.
+    (lambda p: _edit(p, "Frame #\tAD\tMD", "Frame #\tAD\tAD"), [":9: channel name 'AD' given twice"]),
+    (lambda p: _edit(p, "\n2\t0.5", "\n0\t0.5"), [":12: Frame # '0' does not increase (the row before is frame '1')"]),
+])
+def test_exp_header_channels_and_frames_are_each_once(tmp_path, damage, fragments):
+    refused(read_emg, damage(exp(tmp_path)), *fragments)
+
+
+@pytest.mark.parametrize("header, rows, fragments", [
+    (("nRows=2", "nRows=2"), ("0.00\t1.0\t2.0", "0.01\t1.5\t2.5"), [":3: header key 'nRows' given twice (first on line 2)"]),
+    ((), ("0.00\t1.0\t2.0", "0.01\t1e308\t2.5"), [":5: '1e308' (a) is beyond +-10000: not a joint angle"]),
+    ((), ("0.00\t1.0\t2.0", "0.01\t1.0\t-1e5"), [":5: '-1e5' (b) is beyond +-10000"]),
+    ((), ("-0.01\t1.0\t2.0", "0.01\t1.0\t2.0"), [":4: time '-0.01' is before 0 s"]),
+])
+def test_mot_header_keys_once_and_values_bounded(tmp_path, header, rows, fragments):
+    refused(read_mot, mot(tmp_path, rows=rows, header=header), *fragments)
+
+
+@pytest.mark.parametrize("weight, ok", [("1e308", False), ("1e7", False), ("1e6", True), ("0.5", True)])
+def test_ik_setup_weight_is_bounded(tmp_path, weight, ok):
+    path = tmp_path / "ik.xml"
+    path.write_text(f"<OpenSimDocument><IKMarkerTask name='gu'><apply>true</apply><weight>{weight}</weight>"
+                    "</IKMarkerTask></OpenSimDocument>")
+    if ok:
+        assert read_ik_marker_weights(path) == {"gu": float(weight)}
+    else:
+        refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', beyond 1e+06")

@@ -31,6 +31,18 @@ from ..numbers import NotANumber, parse_decimal, parse_float, parse_int
 MAX_TIME_S = 1e6
 # Recordings keep times in whole nanoseconds; a faster rate could not be told apart in time.
 MAX_RATE_HZ = 1e9
+# A frame number counts frames from the start of a capture: a billion is 115 days at 100 Hz.
+MAX_FRAME = 1e9
+
+
+def _unique_keys(path: Path, keys: Sequence[tuple[str, int]], what: str) -> None:
+    """Each header key (with its line) once: a second one would silently win or lose."""
+    seen: dict[str, int] = {}
+    for key, line_no in keys:
+        if key in seen:
+            first = "" if seen[key] == line_no else f" (first on line {seen[key]})"
+            raise PipelineError(f"{path}:{line_no}: {what} {key!r} given twice{first}")
+        seen[key] = line_no
 
 
 def _line_of(data: bytes, offset: int) -> int:
@@ -159,17 +171,38 @@ def _check_bound(table: _Table, path: Path, names: Sequence[str], first: int, va
 
 
 def _check_time(time: np.ndarray, table: _Table, path: Path, column: int) -> None:
-    """Times (finite already) within MAX_TIME_S and strictly increasing."""
+    """Times (finite already) from 0 to MAX_TIME_S and strictly increasing (recordings keep
+    times as unsigned nanoseconds from the capture's start)."""
     beyond = np.abs(time) > MAX_TIME_S
     if beyond.any():
         r = int(np.argmax(beyond))
         raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} is beyond "
                             f"{MAX_TIME_S:g} s; not a time of a capture")
+    before = time < 0
+    if before.any():
+        r = int(np.argmax(before))
+        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} is before 0 s; "
+                            "a capture's times count from its start")
     step = np.diff(time) <= 0
     if step.any():
         r = int(np.argmax(step)) + 1
         raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} does not increase "
                             f"(the row before is at {table.fields[r - 1][column].strip()!r})")
+
+
+def _check_frames(table: _Table, path: Path, name: str) -> None:
+    """Frame numbers (column 0, finite already): whole numbers in [0, MAX_FRAME], increasing."""
+    frames = table.data[:, 0]
+    bad = (frames < 0) | (frames > MAX_FRAME) | (frames != np.round(frames))
+    if bad.any():
+        r = int(np.argmax(bad))
+        raise PipelineError(f"{path}:{table.line_nos[r]}: {name} {table.fields[r][0].strip()!r} is not a frame number "
+                            f"(a whole number from 0 to {MAX_FRAME:g})")
+    step = np.diff(frames) <= 0
+    if step.any():
+        r = int(np.argmax(step)) + 1
+        raise PipelineError(f"{path}:{table.line_nos[r]}: {name} {table.fields[r][0].strip()!r} does not increase "
+                            f"(the row before is frame {table.fields[r - 1][0].strip()!r})")
 
 
 # --- TRC ---------------------------------------------------------------------------------
@@ -190,6 +223,15 @@ _UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 # motion-capture coordinate but a damaged value; one such value makes inverse kinematics fail
 # slowly on every frame after it, so the reader refuses it.
 MAX_COORDINATE_M = 100.0
+# Optical capture runs at tens to thousands of frames a second; below one a second it does not
+# follow a movement, so such a DataRate is a damaged header, not a capture rate.
+MIN_MARKER_RATE_HZ = 1.0
+# How far the header's NumFrames may be from the rows: the published set's worst is 18 rows of
+# 444 (SHRUG02; a note). Beyond 10 % (20 rows for a short trial), the header or the rows are
+# damaged (rows lost, a count overwritten) and the file is refused.
+FRAME_COUNT_SLACK = 0.1
+# The times' step and the header's DataRate agree within this share (exporters round the times).
+RATE_AGREEMENT = 0.01
 
 
 def read_trc(path: str | Path) -> MarkerTrajectories:
@@ -209,11 +251,15 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
         raise PipelineError(f"{path}: not a TRC file (no 'PathFileType' header)")
     keys = [k.strip() for k in lines[1].split("\t")]
     vals = [v.strip() for v in lines[2].split("\t")]
+    _unique_keys(path, [(k, 2) for k in keys if k], "header key")
     header = {k: v for k, v in zip(keys, vals) if k}
     for key in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if key not in header:
             raise PipelineError(f"{path}:2: TRC header lacks {key}")
     rate = _header_rate(header["DataRate"], "DataRate", path, 3)
+    if rate < MIN_MARKER_RATE_HZ:
+        raise PipelineError(f"{path}:3: header DataRate {header['DataRate']!r} is below {MIN_MARKER_RATE_HZ:g} Hz: "
+                            "not a motion-capture rate")
     n_frames = _header_count(header["NumFrames"], "NumFrames", path, 3)
     n_markers = _header_count(header["NumMarkers"], "NumMarkers", path, 3, minimum=1)
     unit = header["Units"]
@@ -225,16 +271,17 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     names = [n.strip() for n in name_fields[2:] if n.strip()]
     if len(names) != n_markers:
         raise PipelineError(f"{path}:4: header says {n_markers} markers, column header names {len(names)}")
-    if len(set(names)) != len(names):
-        raise PipelineError(f"{path}:4: duplicate marker names")
+    _unique_keys(path, [(n, 4) for n in names], "marker name")
     expected = 2 + 3 * n_markers
     columns = ["Frame#", "Time"] + [f"marker {n} {axis}, {unit}" for n in names for axis in "XYZ"]
     table = _table(path, lines, 5, columns, lambda line: _fields(line, expected),
                    f" (Frame#, Time, 3 x {n_markers} markers)", [j >= 2 for j in range(expected)])
     data = table.data
     _check_finite(table, path, columns, nan_ok=np.arange(expected) >= 2)
+    _check_frames(table, path, "Frame#")
     time = data[:, 1]
     _check_time(time, table, path, 1)
+    _check_rate(time, rate, table, path, header["DataRate"])
     scaled = data[:, 2:] * _UNIT_SCALE[unit]
     _check_bound(table, path, columns, 2, scaled, MAX_COORDINATE_M,
                  f"beyond {MAX_COORDINATE_M:g} m: not a motion-capture coordinate")
@@ -242,9 +289,23 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     # A marker is missing as a whole; a partial triple is as missing as an empty one.
     positions[np.isnan(positions).any(axis=2)] = math.nan
     notes = []
+    if abs(len(data) - n_frames) > max(20, FRAME_COUNT_SLACK * len(data)):
+        raise PipelineError(f"{path}:3: header NumFrames={n_frames} but the file has {len(data)} rows "
+                            f"(more than {FRAME_COUNT_SLACK:.0%} apart: rows lost, or a damaged header)")
     if len(data) != n_frames:
         notes.append(f"{path.name}: header NumFrames={n_frames} but the file has {len(data)} rows; the rows are used")
     return MarkerTrajectories(names, time, positions, rate, notes)
+
+
+def _check_rate(time: np.ndarray, rate: float, table: _Table, path: Path, text: str) -> None:
+    """The header's rate is the times' (their median step): else one of them is damaged, and
+    the recording would say a rate its stamps do not have."""
+    if len(time) < 2:
+        return
+    step = float(np.median(np.diff(time)))
+    if abs(step * rate - 1) > RATE_AGREEMENT:
+        raise PipelineError(f"{path}:3: header DataRate {text!r} disagrees with the times: they step by {step:g} s "
+                            f"({1 / step:g} Hz)")
 
 
 # --- EMG export (.exp) -------------------------------------------------------------------
@@ -265,6 +326,12 @@ class EmgSamples:
 # under 1e4 mV), so a larger sample is a damaged value, and one that the EMG stage's squares and
 # filters would turn into inf.
 MAX_EMG_SAMPLE = 1e6
+# Surface EMG carries content up to 400-500 Hz and is sampled at 1-2 kHz (this set: 1000 Hz); a
+# rate below 100 Hz cannot hold it, so such a Measurement rate is a damaged header.
+MIN_EMG_RATE_HZ = 100.0
+# The rows and the header's period x rate agree exactly in the published set; beyond 1 % (or 1
+# sample) more rows than the header makes, its rate or period is wrong.
+SAMPLE_COUNT_SLACK = 0.01
 
 
 def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: float) -> EmgSamples:
@@ -285,6 +352,7 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     header_at = next((i for i, l in enumerate(lines[:40]) if l.startswith("Frame #")), None)
     notes = []
     duration: float | None = None
+    rate_line = 0
     if header_at is None:
         columns = list(default_columns)
         rate = default_rate_hz
@@ -297,13 +365,21 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
         columns = [c.strip() for c in lines[header_at].split("\t")[1:] if c.strip()]
         if not columns:
             raise PipelineError(f"{path}:{header_at + 1}: the 'Frame #' header names no EMG channel")
+        # Two columns of one name: which is the muscle? (The channel would refuse it later, without the file.)
+        _unique_keys(path, [(c, header_at + 1) for c in columns], "channel name")
         # Header lines are "VALUE<tab>// KEY"; the line of each key is kept for the messages.
-        meta = {l.split("//")[-1].strip(): (l.split("\t")[0].strip(), i + 1)
-                for i, l in enumerate(lines[:header_at]) if "//" in l}
+        keyed = [(l.split("//")[-1].strip(), l.split("\t")[0].strip(), i + 1)
+                 for i, l in enumerate(lines[:header_at]) if "//" in l]
+        _unique_keys(path, [(key, line_no) for key, _, line_no in keyed], "header")
+        meta = {key: (value, line_no) for key, value, line_no in keyed}
         if "Measurement rate" not in meta:
             raise PipelineError(f"{path}: header lacks a 'Measurement rate'")
         text, line_no = meta["Measurement rate"]
+        rate_line = line_no
         rate = _header_rate(text, "Measurement rate", path, line_no)
+        if rate < MIN_EMG_RATE_HZ:
+            raise PipelineError(f"{path}:{line_no}: header Measurement rate {text!r} is below {MIN_EMG_RATE_HZ:g} Hz: "
+                                "not a surface-EMG sampling rate")
         if "Data capture period" in meta:
             text, line_no = meta["Data capture period"]
             duration = _header_number(text, "Data capture period", path, line_no)
@@ -316,6 +392,8 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     names = (["Frame #"] if has_frame else []) + [f"channel {c}" for c in columns]
     table = _table(path, lines, start, names, lambda line: _fields(line, width), "", [False] * width)
     _check_finite(table, path, names)
+    if has_frame:
+        _check_frames(table, path, "Frame #")
     samples = table.data[:, 1:] if has_frame else table.data
     _check_bound(table, path, names, int(has_frame), samples, MAX_EMG_SAMPLE,
                  f"beyond +-{MAX_EMG_SAMPLE:g}: not an EMG sample in any unit")
@@ -325,6 +403,10 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
         if n < expected:
             raise PipelineError(
                 f"{path}: truncated: header says {duration:g} s at {rate:g} Hz ({expected} samples), file has {n}")
+        if n > expected + max(1, SAMPLE_COUNT_SLACK * expected):
+            raise PipelineError(
+                f"{path}:{rate_line}: header says {duration:g} s at {rate:g} Hz ({expected} samples), "
+                f"the file has {n}: its Measurement rate or Data capture period is wrong")
     if (n - 1) / rate > MAX_TIME_S:
         raise PipelineError(f"{path}: {n} samples at {rate:g} Hz last beyond {MAX_TIME_S:g} s; not a capture")
     time = np.arange(n) / rate
@@ -342,6 +424,12 @@ class MotionTable:
     in_degrees: bool
 
 
+# A motion's coordinates are joint angles (degrees or radians) and translations (metres): ten
+# thousand is 28 turns in degrees, 1600 in radians, 10 km; beyond it a value is damaged, and one
+# such value would turn to inf in the stages' derivatives and filters.
+MAX_MOTION_VALUE = 1e4
+
+
 def read_mot(path: str | Path) -> MotionTable:
     """Read an OpenSim motion/storage text file (header, ``endheader``, column names, rows).
 
@@ -355,11 +443,10 @@ def read_mot(path: str | Path) -> MotionTable:
         end = next(i for i, l in enumerate(lines) if l.strip().lower() == "endheader")
     except StopIteration:
         raise PipelineError(f"{path}: not an OpenSim motion file (no 'endheader')") from None
-    header: dict[str, tuple[str, int]] = {}  # key: (value, line)
-    for i, line in enumerate(lines[:end], start=1):
-        key, sep, value = line.partition("=")
-        if sep:
-            header[key.strip()] = (value.strip(), i)
+    keyed = [(key.strip(), value.strip(), i) for i, (key, sep, value) in
+             enumerate((line.partition("=") for line in lines[:end]), start=1) if sep]
+    _unique_keys(path, [(key, i) for key, _, i in keyed], "header key")
+    header = {key: (value, i) for key, value, i in keyed}  # key: (value, line)
     counts = {key: _header_count(header[key][0], key, path, header[key][1])
               for key in ("nRows", "nColumns") if key in header}
     in_degrees = header.get("inDegrees", ("no", 0))
@@ -380,6 +467,8 @@ def read_mot(path: str | Path) -> MotionTable:
     _check_finite(table, path, columns)
     time = table.data[:, 0]
     _check_time(time, table, path, 0)
+    _check_bound(table, path, columns, 1, table.data[:, 1:], MAX_MOTION_VALUE,
+                 f"beyond +-{MAX_MOTION_VALUE:g}: not a joint angle (deg, rad) nor a translation (m)")
     return MotionTable(columns[1:], time, table.data[:, 1:], in_degrees[0].lower() == "yes")
 
 
@@ -411,9 +500,16 @@ def read_mat(path: str | Path, variable: str) -> np.ndarray:
 # --- OpenSim IK setup --------------------------------------------------------------------
 
 
+# IK weights are relative (the published setup's are 0.5 and 1); a million times one
+# marker over another is no weighting but a damaged value, and 1e308 overflows the squared
+# residuals to inf.
+MAX_IK_WEIGHT = 1e6
+
+
 def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
     """Weights of the applied marker tasks of an OpenSim InverseKinematicsTool setup file (each
-    a finite number; the tasks with a positive weight are the applied ones)."""
+    a finite number up to :data:`MAX_IK_WEIGHT`; the tasks with a positive weight are the
+    applied ones)."""
     import xml.etree.ElementTree as ET
 
     path = Path(path)
@@ -432,6 +528,9 @@ def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
             weight = parse_float(text)
         except NotANumber as wrong:
             raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, which {wrong}") from None
+        if abs(weight) > MAX_IK_WEIGHT:
+            raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, beyond {MAX_IK_WEIGHT:g} "
+                                "(weights are relative: the published ones are 0.5 and 1)")
         if apply and weight > 0:
             weights[task.get("name") or ""] = weight
     if not weights:
