@@ -54,18 +54,37 @@ def process_covariance(order: int, dt: float, psd: float) -> np.ndarray:
     return Q
 
 
-def steady_gain(order: int, dt: float, noise: float, psd: float) -> np.ndarray:
-    """The steady-state Kalman gain (order + 1,) for a measurement of the signal alone."""
+# What the noise and the psd are called where they are set, for the errors; a caller passes
+# the session settings' names (angle_noise_rad, angle_jerk_psd; wrench_noise, wrench_accel_psd).
+NAMES = ("noise", "psd")
+
+
+def steady_gain(order: int, dt: float, noise: float, psd: float, names: tuple[str, str] = NAMES) -> np.ndarray:
+    """The steady-state Kalman gain (order + 1,) for a measurement of the signal alone. A design
+    the Riccati equation has no finite solution for (a noise or psd so far out that the
+    covariances overflow or vanish in double precision) is a one-line error naming ``names``."""
     if order not in (1, 2, 3):
         raise PipelineError(f"kalman: order {order} must be 1, 2 or 3")
     if not (noise > 0 and psd > 0 and dt > 0):
-        raise PipelineError(f"kalman: noise ({noise:g}), psd ({psd:g}) and the period ({dt:g} s) must be positive")
+        raise PipelineError(f"kalman: {names[0]} ({noise:g}), {names[1]} ({psd:g}) and the period ({dt:g} s) "
+                            "must be positive")
     F, Q = transition(order, dt), process_covariance(order, dt, psd)
     H = np.zeros((1, order + 1))
     H[0, 0] = 1.0
     R = np.array([[noise * noise]])
-    P = linalg.solve_discrete_are(F.T, H.T, Q, R)  # the a-priori covariance
-    return (P @ H.T / (H @ P @ H.T + R))[:, 0]
+    unsolved = (f"kalman order {order} at {1 / dt:g} Hz: {names[0]} {noise:g} with {names[1]} {psd:g} has no "
+                "steady-state gain (the Riccati equation has no finite solution); set them to the sensors' values")
+    if not (np.all(np.isfinite(Q)) and np.isfinite(R[0, 0]) and R[0, 0] > 0 and np.any(Q > 0)):
+        raise PipelineError(unsolved)
+    with np.errstate(all="ignore"):
+        try:
+            P = linalg.solve_discrete_are(F.T, H.T, Q, R)  # the a-priori covariance
+        except (np.linalg.LinAlgError, ValueError):
+            raise PipelineError(unsolved) from None
+        gain = (P @ H.T / (H @ P @ H.T + R))[:, 0]
+    if not np.all(np.isfinite(gain)):
+        raise PipelineError(unsolved)
+    return gain
 
 
 class KalmanTracker:
@@ -75,11 +94,11 @@ class KalmanTracker:
     channel. The first sample starts the state at rest (its derivatives zero), as the causal
     Butterworth starts in the steady state of its first sample."""
 
-    def __init__(self, order: int, rate_hz: float, noise: float, psd: float, n: int):
+    def __init__(self, order: int, rate_hz: float, noise: float, psd: float, n: int, names: tuple[str, str] = NAMES):
         self.order, self.rate_hz, self.noise, self.psd, self.n = order, float(rate_hz), float(noise), float(psd), n
         self.dt = 1.0 / self.rate_hz
         self.F = transition(order, self.dt)
-        self.gain = steady_gain(order, self.dt, noise, psd)
+        self.gain = steady_gain(order, self.dt, noise, psd, names)
         # The a-posteriori state, and a scratch row: no allocation per sample beyond the outputs.
         self.state = np.zeros((order + 1, n))
         self._prior = np.zeros((order + 1, n))

@@ -102,7 +102,7 @@ class _Session:
         if "model_sha256" not in meta:
             meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
-        self.session = Session.from_dict(json.loads(meta["session"]))
+        self.session = Session.from_metadata(meta, getattr(source, "path", source_spec))
         self.engine = LiveEngine(meta, stage_params, live, source.rate_hz)  # a robot's rate: from its stamps
         self.engine.set_topics(catalogue.WRENCH.topic in source.raw_attrs,
                                catalogue.EXTERNAL_TORQUE.topic in source.raw_attrs)

@@ -203,13 +203,7 @@ def _replayed_session(path: Path, meta: dict[str, str]) -> Session:
     """The session the replayed recording (or bag) was made with (its metadata ``session``)."""
     if "session" not in meta:
         return Session()
-    try:
-        doc = json.loads(meta["session"])
-    except ValueError:
-        raise PipelineError(f"{path}: metadata recording.session is not valid JSON") from None
-    if not isinstance(doc, dict):
-        raise PipelineError(f"{path}: metadata recording.session is not a JSON object")
-    return Session.from_dict(doc, f"{path}: metadata recording.session")
+    return Session.from_metadata(meta, path)
 
 
 def _one_clock(path: Path, joints, channels: dict) -> None:

@@ -133,13 +133,11 @@ def fit_sphere(points: np.ndarray, where: str = "calibration") -> SphereFit:
 def calibrate(bag: str | Path, session: Session | None = None) -> tuple[SphereFit, Session]:
     """The sphere fit of a calibration bag (file or rosbag2 folder), and the session it used
     (its robot model and robot_name as the ingest recognised them)."""
-    import json
-
     from ..sources import ros2
     from .channels import JOINT_POSITION
 
     channels, meta, _ = ros2.read_session(bag, session)
-    used = Session.from_dict(json.loads(meta["recording"]["session"]))
+    used = Session.from_metadata(meta["recording"], bag)
     joints = next(c for c in channels if c.topic == JOINT_POSITION)
     return fit_sphere(elbow_points(used, joints.values), str(bag)), used
 

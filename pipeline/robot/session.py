@@ -138,12 +138,23 @@ class Session:
         return cls(**values)
 
     @classmethod
-    def from_metadata(cls, meta: Mapping[str, str]) -> "Session":
-        """The calibration a robot recording carries in its metadata (``ingest ros2`` writes it)."""
+    def from_metadata(cls, meta: Mapping[str, str], source: str | Path | None = None) -> "Session":
+        """The calibration a robot recording carries in its metadata (``ingest ros2`` writes it):
+        the one place its JSON is parsed, so that text which is not JSON, too deeply nested or
+        not an object is a one-line error naming ``source`` (the recording) and the key."""
+        where = f"{source}: metadata recording.session" if source else "metadata recording.session"
         if "session" not in meta:
-            raise PipelineError("recording metadata: a robot recording needs its 'session' calibration "
-                                "(ingest ros2 writes it)")
-        return cls.from_dict(json.loads(meta["session"]))
+            raise PipelineError(f"{where}: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
+        text = meta["session"]
+        try:
+            doc = json.loads(text)
+        except (ValueError, TypeError):
+            raise PipelineError(f"{where}: not valid JSON") from None
+        except RecursionError:
+            raise PipelineError(f"{where}: JSON nested too deeply to be session settings") from None
+        if not isinstance(doc, dict):
+            raise PipelineError(f"{where}: expected a JSON object of session settings, got {_shown(doc)[:80]}")
+        return cls.from_dict(doc, where)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Session":
@@ -195,6 +206,10 @@ def _read_toml(path: Path) -> dict:
                             f"(a TOML file is UTF-8)") from None
     try:
         return tomllib.loads(text)
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively: x = [[[[... a few thousand
+        # deep exhausts Python's stack. No session setting nests more than two deep.
+        raise PipelineError(f"{path}: not a session config: arrays or tables nested too deeply") from None
     except tomllib.TOMLDecodeError as exc:
         # tomllib says "... (at line L, column C)": the line goes where every error puts it.
         found = re.search(r"\(at line (\d+), column \d+\)$", str(exc))
@@ -229,36 +244,68 @@ def _number(value: object) -> float:
 
 @dataclass(frozen=True)
 class Number:
-    """A finite number, at least ``minimum`` (above it when ``above``)."""
+    """A finite number, at least ``minimum`` (above it when ``above``) and at most ``maximum``;
+    with ``or_zero``, 0 too (a setting whose 0 means "not given"). The range is what is physical
+    (what the sensors, the stack and the estimator can have), so an absurd value is refused where
+    it is written, not as an overflow or an unsolvable filter later."""
 
     minimum: float | None = None
     above: bool = False
-    note: str = ""  # what the boundary value means, for the error
+    note: str = ""  # what the range means, for the error
+    maximum: float | None = None
+    or_zero: bool = False
+    unit: str = ""
 
     def parse(self, value: object) -> float:
         x = _number(value)
-        if self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum):
-            if self.minimum == 0:
-                bound = "positive" if self.above else "0 or more"
-            else:
-                bound = f"above {self.minimum:g}" if self.above else f"at least {self.minimum:g}"
-            raise _Bad(f" must be {bound}{self.note}, got {x:g}")
+        if self.or_zero and x == 0:
+            return x
+        low = self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum)
+        if low or (self.maximum is not None and x > self.maximum):
+            raise _Bad(f" must be {self._range(x)}{self.note}, got {x:g}")
         return x
+
+    def _range(self, x: float) -> str:
+        if self.minimum is None or self.maximum is None:
+            if self.maximum is not None:
+                return f"at most {self.maximum:g}"
+            if self.minimum == 0:
+                return "positive" if self.above else "0 or more"
+            return f"{'above' if self.above else 'at least'} {self.minimum:g}"
+        span = f"{'above' if self.above else 'from'} {self.minimum:g} to {self.maximum:g}{self.unit}"
+        # Below 0 (or at it, where 0 is not allowed) the sign is the first thing wrong.
+        if self.or_zero:
+            return f"0 or more (0, or {span})" if x < 0 else f"0, or {span}"
+        if self.minimum == 0 and not self.above and x < 0:
+            return f"0 or more ({span})"
+        if self.minimum >= 0 and x <= 0:
+            return f"positive ({span})"
+        return span
 
 
 @dataclass(frozen=True)
 class Vector:
-    """``size`` finite numbers."""
+    """``size`` finite numbers; with ``max_norm``, a position at most that far from the origin
+    (m: a few metres from the robot base for the shoulder, a brace's size for the elbow offset)."""
 
     size: int
+    max_norm: float | None = None
+    note: str = ""
 
     def parse(self, value: object) -> tuple[float, ...]:
         if not isinstance(value, (list, tuple)) or len(value) != self.size:
             raise _Bad(f": expected {self.size} numbers [x, y, z], got {_shown(value)}")
         try:
-            return tuple(_number(x) for x in value)
+            x = tuple(_number(v) for v in value)
         except _Bad as bad:
             raise _Bad(f": {value!r}{bad}") from None
+        if self.max_norm is not None:
+            with np.errstate(over="ignore"):
+                norm = float(np.linalg.norm(x))
+            if not norm <= self.max_norm:
+                far = f"{norm:g} m from the origin" if math.isfinite(norm) else "far from the origin"
+                raise _Bad(f": {list(x)} is {far}, beyond {self.max_norm:g} m{self.note}")
+        return x
 
 
 @dataclass(frozen=True)
@@ -302,10 +349,17 @@ class Text:
 
 # Every session setting's type and range: what a session file and a recording's metadata are
 # checked against (Session.from_dict). A setting added to Session needs its row here.
+# The ranges (../shared/docs/robot.md): the iiwa reaches 0.80-0.82 m and the upper arm is 0.32 m,
+# so a shoulder beyond 2 m of the base cannot wear the brace; the brace and sensor are 0.055 m,
+# so an elbow beyond 0.5 m of the flange is no brace; the stack runs at 100 to 1000 Hz (10 kHz
+# allows for any rig); an angle is within one turn either way. The estimator's noises and psds
+# span many decades around the stack's sensors (encoders 2e-5 rad, torques 0.1 N m) and the
+# steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
+# the covariances overflow or vanish in double precision.
 SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
-    "shoulder_in_base": Vector(3),
-    "shoulder_rotation_x_deg": Number(),
-    "flange_to_elbow": Vector(3),
+    "shoulder_in_base": Vector(3, max_norm=2.0, note=" (the shoulder must be within the arm's reach of the base)"),
+    "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
+    "flange_to_elbow": Vector(3, max_norm=0.5, note=" (the brace holds the elbow near the flange)"),
     "humerus_in_flange": Rotation(),
     "load": Text(choices=("no-load", "2kg")),
     "model": Text(),
@@ -315,15 +369,16 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "wrench_topic": Text(),
     "state_topic": Text(),
     "force_torque_sensor": Flag(),
-    "rate_hz": Number(minimum=0, note=" (0: from the stamps)"),
+    "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (0: from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
     "exercise": Text(),
-    "stiffness_n_per_m": Number(minimum=0, note=" (0: unknown)"),
-    "max_gap_s": Number(minimum=0, above=True),
-    "angle_noise_rad": Number(minimum=0, above=True),
-    "angle_jerk_psd": Number(minimum=0, above=True),
-    "wrench_noise": Number(minimum=0, above=True),
-    "wrench_accel_psd": Number(minimum=0, above=True),
+    "stiffness_n_per_m": Number(minimum=0, maximum=1e5, unit=" N/m", note=" (0: unknown)"),
+    # A gap shorter than a sample period at the stack's fastest rate (1 ms) is every step.
+    "max_gap_s": Number(minimum=1e-3, maximum=3600, unit=" s"),
+    "angle_noise_rad": Number(minimum=1e-8, maximum=0.1, unit=" rad"),
+    "angle_jerk_psd": Number(minimum=1e-6, maximum=1e6, unit=" rad^2/s^5"),
+    "wrench_noise": Number(minimum=1e-3, maximum=100, unit=" N, N m"),
+    "wrench_accel_psd": Number(minimum=1e-3, maximum=1e9, unit=" N^2/s^3"),
 }
 assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"
 

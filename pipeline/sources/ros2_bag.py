@@ -116,6 +116,10 @@ def _files_from_metadata(bag: Path, meta_path: Path) -> list[Path]:
         raise PipelineError(f"{meta_path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     except OSError as exc:
         raise PipelineError(f"{meta_path}: cannot read ({exc.strerror})") from None
+    except RecursionError:
+        # PyYAML composes nested collections recursively: a few thousand levels exhaust Python's
+        # stack. rosbag2's metadata nests four deep.
+        raise PipelineError(f"{meta_path}: not a rosbag2 metadata file (YAML nested too deeply)") from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise PipelineError(f"{meta_path}: no rosbag2_bagfile_information (not a rosbag2 metadata file)")

@@ -1,0 +1,90 @@
+"""Session settings have physical ranges (a session file's absurd value is refused where it is
+written, naming the file and the key), a session file or a recording's session JSON that cannot
+be parsed is one line naming it, and the estimator's design that has no solution names its
+settings. What the hostile run of round 21 found crashing or accepted."""
+
+import json
+
+import pytest
+
+from pipeline import kalman
+from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
+
+
+@pytest.mark.parametrize("text, fragment", [
+    # Was an OverflowError in `ingest ros2` (max_gap_s x rate to an int).
+    ("max_gap_s = 1e308", "'max_gap_s' must be from 0.001 to 3600 s, got 1e+308"),
+    # Was an error naming the bag ("a gap of 0.010 s ... longer than max_gap_s"), not the setting.
+    ("max_gap_s = 1e-300", "'max_gap_s' must be from 0.001 to 3600 s, got 1e-300"),
+    ("rate_hz = 1e308", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
+    ("rate_hz = 99999999999999999999", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
+    ("rate_hz = 0.5", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
+    ("angle_noise_rad = 1e-300", "'angle_noise_rad' must be from 1e-08 to 0.1 rad"),
+    # Were LinAlgError ("Failed to find a finite solution") in live mode.
+    ("angle_jerk_psd = 1e308", "'angle_jerk_psd' must be from 1e-06 to 1e+06"),
+    ("wrench_accel_psd = 1e-300", "'wrench_accel_psd' must be from 0.001 to 1e+09"),
+    ("wrench_noise = 1e9", "'wrench_noise' must be from 0.001 to 100"),
+    ("stiffness_n_per_m = 1e308", "'stiffness_n_per_m' must be from 0 to 100000 N/m"),
+    # Were 'unreachable pose' errors (simulate) or accepted (ingest, calibrate), or 3 lines in live.
+    ("shoulder_in_base = [1e308, 0.0, 0.0]", "'shoulder_in_base': [1e+308, 0.0, 0.0] is far from the origin, beyond 2 m"),
+    ("shoulder_in_base = [-2.5, 0.0, 0.0]", "'shoulder_in_base': [-2.5, 0.0, 0.0] is 2.5 m from the origin, beyond 2 m"),
+    ("flange_to_elbow = [0.0, 0.0, 1e300]", "'flange_to_elbow': [0.0, 0.0, 1e+300] is far from the origin, beyond 0.5 m"),
+    ("shoulder_rotation_x_deg = 1e308", "'shoulder_rotation_x_deg' must be from -360 to 360 deg"),
+])
+def test_a_setting_beyond_its_physical_range_names_the_file_and_key(tmp_path, text, fragment):
+    path = tmp_path / "s.toml"
+    path.write_text(text + "\n")
+    with pytest.raises(PipelineError) as info:
+        Session.from_toml(path)
+    assert str(info.value).startswith(f"{path}: session setting ") and fragment in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("doc", [
+    {"rate_hz": 0}, {"rate_hz": 1000}, {"max_gap_s": 0.001}, {"shoulder_in_base": [-0.9, 0.0, 0.62]},
+    {"shoulder_rotation_x_deg": -360}, {"angle_noise_rad": 2e-5}, {"wrench_accel_psd": 1e9},
+])
+def test_physical_values_at_and_inside_the_ranges_are_taken(doc):
+    Session.from_dict(doc)
+
+
+@pytest.mark.parametrize("text", ["x = " + "[" * 5000 + "]" * 5000, "x = " + "{a = " * 3000 + "1" + "}" * 3000])
+def test_a_session_file_nested_too_deeply_is_one_line_naming_it(tmp_path, text):
+    # tomllib's recursion: was a RecursionError in ingest, simulate, calibrate and live.
+    path = tmp_path / "s.toml"
+    path.write_text(text + "\n")
+    with pytest.raises(PipelineError, match="not a session config: arrays or tables nested too deeply") as info:
+        Session.from_toml(path)
+    assert str(info.value).startswith(f"{path}: ")
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("{bad", "not valid JSON"),
+    ("[" * 100000 + "]" * 100000, "JSON nested too deeply"),
+    ("[1, 2]", "expected a JSON object of session settings, got a list"),
+    (json.dumps({"max_gap_s": 1e308}), "session setting 'max_gap_s' must be from 0.001"),
+])
+def test_a_recordings_session_json_is_parsed_in_one_guarded_place(text, fragment):
+    with pytest.raises(PipelineError) as info:
+        Session.from_metadata({"session": text}, "rec.mcap")
+    message = str(info.value)
+    assert message.startswith("rec.mcap: metadata recording.session") and fragment in message, message
+
+
+@pytest.mark.parametrize("order, noise, psd", [(2, 5e-5, 1e308), (1, 0.3, 1e-300), (2, 1e-300, 0.1)])
+def test_a_kalman_design_without_a_solution_names_its_settings(order, noise, psd):
+    # Was LinAlgError ("Failed to find a finite solution") from scipy's Riccati solver.
+    with pytest.raises(PipelineError, match="the_noise .* with the_psd .* has no steady-state gain"):
+        kalman.KalmanTracker(order, 100.0, noise, psd, 3, names=("the_noise", "the_psd"))
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 10000.0])
+@pytest.mark.parametrize("key", ["angle", "wrench"])
+def test_the_estimator_solves_over_the_whole_range_of_its_settings(rate_hz, key):
+    ranges = {"angle": (2, "angle_noise_rad", "angle_jerk_psd"), "wrench": (1, "wrench_noise", "wrench_accel_psd")}
+    from pipeline.robot.session import SETTINGS
+
+    order, noise, psd = ranges[key]
+    for n in (SETTINGS[noise].minimum, SETTINGS[noise].maximum):
+        for p in (SETTINGS[psd].minimum, SETTINGS[psd].maximum):
+            assert kalman.steady_gain(order, 1 / rate_hz, n, p).shape == (order + 1,)
