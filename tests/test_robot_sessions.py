@@ -484,3 +484,16 @@ def test_forces_are_on_the_frames_clock_each_frame_with_the_latest_sample(offset
     filtered = forces.run(ctx, forces.Params())[catalogue.ELBOW_WRENCH.topic]  # the low-pass on the same clock
     assert np.array_equal(filtered.log_time_ns, joints.log_time_ns) and filtered.attrs["filter"].startswith("butterworth")
 
+
+
+def test_a_max_gap_shorter_than_the_sample_period_names_the_setting(tmp_path):
+    # max_gap_s 1e-300 once named the bag's first step as "a gap"; now the range refuses it in the
+    # session file, and a value within it but below the stream's period names the setting.
+    from pipeline.errors import PipelineError
+    from pipeline.robot.session import Session
+    from pipeline.sources import ros2
+
+    bag = _raw_bag(tmp_path / "s.mcap", _stack_schemas(), _stack_messages(20))
+    with pytest.raises(PipelineError, match=r"samples every 0\.0100 s, longer than the session's max_gap_s 0\.005 s: "
+                                            r"set max_gap_s in the session file"):
+        ros2.read_session(bag, Session.from_dict({"max_gap_s": 0.005}))

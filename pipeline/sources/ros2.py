@@ -188,6 +188,9 @@ def _clean(where: str, topic: str, rows: list[tuple[int, Any]],
         raise PipelineError(f"{where}: topic {topic} has {len(rows)} messages but only {len(stamps)} distinct stamps")
     gaps = np.diff(stamps) / 1e9
     period = float(np.median(gaps))
+    if period > max_gap_s:  # every step a "gap": the setting is what is wrong, not the stream
+        raise PipelineError(f"{where}: topic {topic} samples every {period:.4f} s, longer than the session's "
+                            f"max_gap_s {max_gap_s:g} s: set max_gap_s in the session file above the sample period")
     if gaps.max() > max_gap_s:
         i = int(np.argmax(gaps))
         raise PipelineError(f"{where}: topic {topic} has a gap of {gaps[i]:.3f} s at t = {(stamps[i] - stamps[0]) / 1e9:.3f} s "
