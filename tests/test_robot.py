@@ -128,3 +128,56 @@ def test_session_geometry_round_trips_and_elbow_wrench_signs(tmp_path):
     bad.write_text("humerus_in_flange = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]\n")
     with pytest.raises(PipelineError, match="humerus_in_flange"):
         Session.from_toml(bad)
+
+
+# --- what the hostile run of round 21 found: session values and models in the simulator -------
+
+
+@pytest.mark.parametrize("center, fragment", [
+    ((1e308, 0.0, 0.0), "option --center: [1e+308, 0.0, 0.0] is far from the robot base, beyond 2 m"),
+    ((0.0, 3.0, 0.0), "option --center: [0.0, 3.0, 0.0] is 3 m from the robot base, beyond 2 m"),
+])
+def test_a_calibration_centre_beyond_reach_is_the_options_error(center, fragment):
+    # Was "the iiwa7 cannot reach the flange pose at [inf, ...]" after the model was loaded.
+    from pipeline.errors import PipelineError
+    from pipeline.robot import simulate
+
+    with pytest.raises(PipelineError) as info:
+        simulate.Calibration(center=center).check()
+    assert str(info.value).startswith(fragment), str(info.value)
+
+
+@pytest.mark.parametrize("content, fragment", [
+    (b"<OpenSimDocument><Model><BodySet>garbage", "OpenSim cannot load the model"),
+    (b"<OpenSimDocument><InverseKinematicsTool/></OpenSimDocument>", "not an OpenSim model"),
+    (b"not xml at all", "not an OpenSim model (not valid XML"),
+])
+def test_simulate_reads_the_sessions_own_model_and_refuses_one_it_cannot(tmp_path, content, fragment):
+    # `simulate session` with model = "garbage.osim" wrote a bag from the dataset's model.
+    from types import SimpleNamespace
+
+    from pipeline.errors import PipelineError
+    from pipeline.robot import simulate
+    from pipeline.robot.session import Session
+
+    bad = tmp_path / "garbage.osim"
+    bad.write_bytes(content)
+    settings = simulate.Settings(exercise="abduction", stiffness=30.0, duration=3.0)
+    with pytest.raises(PipelineError) as info:
+        simulate.simulate(Session(model=str(bad)), SimpleNamespace(model_file=None), settings)
+    assert str(info.value).startswith(f"{bad}: ") and fragment in str(info.value), str(info.value)
+
+
+def test_a_first_pose_out_of_reach_names_the_session_settings():
+    from pipeline import data
+    from pipeline.errors import PipelineError
+    from pipeline.robot import simulate
+    from pipeline.robot.session import Session
+    from pipeline.robot.shoulder import Glenohumeral
+
+    gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
+    settings = simulate.Settings(exercise="abduction", stiffness=30.0, duration=3.0)
+    with pytest.raises(PipelineError, match=r"cannot reach the abduction's first pose: the flange at .* follows from the "
+                                            r"session's shoulder_in_base \[1\.9, 0\.0, 0\.0\] m, shoulder_rotation_x_deg 90, "
+                                            r"flange_to_elbow"):
+        simulate.simulate(Session(shoulder_in_base=(1.9, 0.0, 0.0)), gh, settings)

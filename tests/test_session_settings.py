@@ -27,9 +27,9 @@ from pipeline.robot.session import Session
     ("wrench_noise = 1e9", "'wrench_noise' must be from 0.001 to 100"),
     ("stiffness_n_per_m = 1e308", "'stiffness_n_per_m' must be from 0 to 100000 N/m"),
     # Were 'unreachable pose' errors (simulate) or accepted (ingest, calibrate), or 3 lines in live.
-    ("shoulder_in_base = [1e308, 0.0, 0.0]", "'shoulder_in_base': [1e+308, 0.0, 0.0] is far from the origin, beyond 2 m"),
-    ("shoulder_in_base = [-2.5, 0.0, 0.0]", "'shoulder_in_base': [-2.5, 0.0, 0.0] is 2.5 m from the origin, beyond 2 m"),
-    ("flange_to_elbow = [0.0, 0.0, 1e300]", "'flange_to_elbow': [0.0, 0.0, 1e+300] is far from the origin, beyond 0.5 m"),
+    ("shoulder_in_base = [1e308, 0.0, 0.0]", "'shoulder_in_base': [1e+308, 0.0, 0.0] is far from the robot base, beyond 2 m"),
+    ("shoulder_in_base = [-2.5, 0.0, 0.0]", "'shoulder_in_base': [-2.5, 0.0, 0.0] is 2.5 m from the robot base, beyond 2 m"),
+    ("flange_to_elbow = [0.0, 0.0, 1e300]", "'flange_to_elbow': [0.0, 0.0, 1e+300] is far from the flange, beyond 0.5 m"),
     ("shoulder_rotation_x_deg = 1e308", "'shoulder_rotation_x_deg' must be from -360 to 360 deg"),
 ])
 def test_a_setting_beyond_its_physical_range_names_the_file_and_key(tmp_path, text, fragment):

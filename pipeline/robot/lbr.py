@@ -264,7 +264,8 @@ class Arm:
                     best, margin = q, m
         if best is None:
             raise PipelineError(f"the {self.name} cannot reach the flange pose at {np.round(p_target, 3).tolist()} m "
-                                f"within its joint limits (check the session's shoulder_in_base and humerus_in_flange)")
+                                f"within its joint limits (check the session's shoulder_in_base, shoulder_rotation_x_deg, "
+                                f"flange_to_elbow and humerus_in_flange)")
         return best
 
 

@@ -291,6 +291,7 @@ class Vector:
     size: int
     max_norm: float | None = None
     note: str = ""
+    origin: str = "the origin"  # what the position is from, for the error
 
     def parse(self, value: object) -> tuple[float, ...]:
         if not isinstance(value, (list, tuple)) or len(value) != self.size:
@@ -303,7 +304,7 @@ class Vector:
             with np.errstate(over="ignore"):
                 norm = float(np.linalg.norm(x))
             if not norm <= self.max_norm:
-                far = f"{norm:g} m from the origin" if math.isfinite(norm) else "far from the origin"
+                far = f"{norm:g} m from {self.origin}" if math.isfinite(norm) else f"far from {self.origin}"
                 raise _Bad(f": {list(x)} is {far}, beyond {self.max_norm:g} m{self.note}")
         return x
 
@@ -357,9 +358,9 @@ class Text:
 # steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
 # the covariances overflow or vanish in double precision.
 SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
-    "shoulder_in_base": Vector(3, max_norm=2.0, note=" (the shoulder must be within the arm's reach of the base)"),
+    "shoulder_in_base": Vector(3, max_norm=2.0, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
     "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
-    "flange_to_elbow": Vector(3, max_norm=0.5, note=" (the brace holds the elbow near the flange)"),
+    "flange_to_elbow": Vector(3, max_norm=0.5, origin="the flange", note=" (the brace holds the elbow near it)"),
     "humerus_in_flange": Rotation(),
     "load": Text(choices=("no-load", "2kg")),
     "model": Text(),

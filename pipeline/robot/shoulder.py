@@ -36,6 +36,7 @@ class Glenohumeral:
         """On a private copy of the model at ``model_file`` (the simulator's, the calibration's)."""
         mdl = model.load_private(model_file)
         self._setup(mdl, mdl.initSystem())
+        self.model_file: str | None = str(Path(model_file).resolve())  # what the simulator's arm is
 
     @classmethod
     def of(cls, mdl: Any, default_state: Any) -> "Glenohumeral":
@@ -44,6 +45,7 @@ class Glenohumeral:
         default state stay as they were. Gives what a private copy gives, bit for bit."""
         gh = cls.__new__(cls)
         gh._setup(mdl, model._opensim().State(default_state))
+        gh.model_file = None
         return gh
 
     def _setup(self, mdl: Any, state: Any) -> None:

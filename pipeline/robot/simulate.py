@@ -60,6 +60,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field, replace
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -68,7 +69,7 @@ from scipy import linalg
 from ..atomic import replacing
 from ..errors import PipelineError
 from . import bag_writer, estimator, lbr, messages
-from .session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
+from .session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
 from .shoulder import Glenohumeral
 
 EXERCISES = {
@@ -188,10 +189,44 @@ class Simulation:
     extra: dict = field(default_factory=dict)  # what the truth file's metadata adds (calibration centre)
 
 
+def _first_pose(session: Session, settings: Settings, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The arm's posture at the movement's first pose; out of reach, the error says which of the
+    session's settings placed the flange there (they are the user's to correct, not the arm)."""
+    try:
+        return session.arm.inverse_from_scratch(p, R, seed=settings.seed)
+    except PipelineError:
+        raise PipelineError(
+            f"simulate: the {session.robot} cannot reach the {settings.exercise or 'movement'}'s first pose: the flange "
+            f"at {np.round(p, 3).tolist()} m ({float(np.linalg.norm(p)):.2f} m from the base) follows from the "
+            f"session's shoulder_in_base {list(session.shoulder_in_base)} m, shoulder_rotation_x_deg "
+            f"{session.shoulder_rotation_x_deg:g}, flange_to_elbow {list(session.flange_to_elbow)} m and "
+            f"humerus_in_flange; check them") from None
+
+
+def _patients_arm(session: Session, gh: Glenohumeral) -> Glenohumeral:
+    """The arm of the session's own model when it names one (``model``), else ``gh``: ingest
+    makes that model the bag's recording's, so the simulated arm must be it for the truth to be
+    the recording's. Checked as ingest checks it, so a model that cannot be read is refused here
+    (naming the file), not after the bag is written."""
+    if not session.model or gh.model_file == str(Path(session.model).resolve()):
+        return gh
+    return _arm_of(str(Path(session.model).resolve()))
+
+
+@cache
+def _arm_of(path: str) -> Glenohumeral:
+    from .. import model_input
+
+    model_input.check_usable(Path(path))
+    return Glenohumeral(path)
+
+
 def simulate(session: Session, gh: Glenohumeral, settings: Settings,
              path: tuple[np.ndarray, np.ndarray] | None = None) -> Simulation:
-    """The session along ``path`` (time s, GH angles deg), default the exercise's :func:`trajectory`."""
+    """The session along ``path`` (time s, GH angles deg), default the exercise's :func:`trajectory`;
+    the arm is the session's own model when it names one (:func:`_patients_arm`)."""
     settings.check()
+    gh = _patients_arm(session, gh)
     t, angles = trajectory(settings) if path is None else path
     n = len(t)
     arm = session.arm
@@ -209,7 +244,7 @@ def simulate(session: Session, gh: Glenohumeral, settings: Settings,
         elbow_s = R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus)
         p, R = session.flange_from_humerus(R_sh, elbow_s)
         if i == 0:
-            q = arm.inverse_from_scratch(p, R, seed=settings.seed)
+            q = _first_pose(session, settings, p, R)
         else:
             q, ok = arm.inverse(p, R, joints[i - 1])
             if not ok:
@@ -280,6 +315,11 @@ class Calibration:
     def check(self) -> None:
         if len(self.center) != 3 or not all(map(math.isfinite, self.center)):
             raise PipelineError("option --center: expected X,Y,Z in m")
+        # The centre becomes the session's shoulder_in_base: the same range (within the arm's reach).
+        try:
+            SETTINGS["shoulder_in_base"].parse(list(self.center))
+        except _Bad as bad:
+            raise PipelineError(f"option --center{bad}") from None
         if not 0.0 < self.range_deg <= 90.0:
             raise PipelineError(f"option --range-deg: {self.range_deg} deg, expected more than 0 and at most 90")
         if not math.isfinite(self.duration):
