@@ -88,3 +88,22 @@ def test_the_estimator_solves_over_the_whole_range_of_its_settings(rate_hz, key)
     for n in (SETTINGS[noise].minimum, SETTINGS[noise].maximum):
         for p in (SETTINGS[psd].minimum, SETTINGS[psd].maximum):
             assert kalman.steady_gain(order, 1 / rate_hz, n, p).shape == (order + 1,)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ('robot_name = "7lbr"', "'robot_name' is '7lbr', expected a ROS name"),
+    ('robot_name = "\u00e9\u00e9"', "'robot_name' is '\u00e9\u00e9', expected a ROS name"),
+    ('joint_states_topic = "not a topic"', "'joint_states_topic' is 'not a topic', expected a ROS topic"),
+    ('wrench_topic = "lbr/wrench"', "'wrench_topic' is 'lbr/wrench', expected a ROS topic"),
+    ('state_topic = "/lbr//state"', "'state_topic' is '/lbr//state', expected a ROS topic"),
+])
+def test_names_and_topics_are_what_ros_2_allows(tmp_path, text, fragment):
+    path = tmp_path / "s.toml"
+    path.write_text(text + "\n", encoding="utf-8")
+    with pytest.raises(PipelineError, match=fragment):
+        Session.from_toml(path)
+
+
+def test_the_stacks_names_and_topics_are_taken():
+    s = Session.from_dict({"robot_name": "lbr_2", "joint_states_topic": "/r1/joint_states", "wrench_topic": ""})
+    assert s.joint_states_topic == "/r1/joint_states" and s.wrench_topic == "/lbr_2/force_torque_broadcaster/wrench"

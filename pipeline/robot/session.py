@@ -331,20 +331,30 @@ class Flag:
         return value
 
 
+# ROS 2's name tokens: ASCII letters, digits and _, not starting with a digit; a topic is an
+# absolute name of such tokens. Another name is no topic the stack can have published.
+_ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+
+
 @dataclass(frozen=True)
 class Text:
-    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name (letters, digits, _)."""
+    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name token; with
+    ``topic``, empty (the stack's default) or an absolute ROS topic name."""
 
     choices: tuple[str, ...] = ()
     ros_name: bool = False
+    topic: bool = False
 
     def parse(self, value: object) -> str:
         if not isinstance(value, str):
             raise _Bad(f": expected a string, got {_shown(value)}")
         if self.choices and value not in self.choices:
             raise _Bad(f" is {value!r}, expected one of {', '.join(self.choices)}")
-        if self.ros_name and not (value and value.replace("_", "").isalnum()):
-            raise _Bad(f" is {value!r}, expected a ROS name (letters, digits, _)")
+        if self.ros_name and not re.fullmatch(_ROS_TOKEN, value):
+            raise _Bad(f" is {value[:80]!r}, expected a ROS name (ASCII letters, digits, _; not starting with a digit)")
+        if self.topic and value and not re.fullmatch(f"(/{_ROS_TOKEN})+", value):
+            raise _Bad(f" is {value[:80]!r}, expected a ROS topic (/NAME/..., each NAME ASCII letters, digits, _; "
+                       "not starting with a digit), or empty for the stack's own")
         return value
 
 
@@ -366,9 +376,9 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "model": Text(),
     "robot": Text(choices=tuple(lbr.ARMS)),
     "robot_name": Text(ros_name=True),
-    "joint_states_topic": Text(),
-    "wrench_topic": Text(),
-    "state_topic": Text(),
+    "joint_states_topic": Text(topic=True),
+    "wrench_topic": Text(topic=True),
+    "state_topic": Text(topic=True),
     "force_torque_sensor": Flag(),
     "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (0: from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
