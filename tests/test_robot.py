@@ -2,6 +2,8 @@
 the Jacobian against finite differences, inverse kinematics round trips; the shoulder and the
 session geometry. Every LBR model against its URDF: test_lbr_models.py."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -181,3 +183,30 @@ def test_a_first_pose_out_of_reach_names_the_session_settings():
                                             r"session's shoulder_in_base \[1\.9, 0\.0, 0\.0\] m, shoulder_rotation_x_deg 90, "
                                             r"flange_to_elbow"):
         simulate.simulate(Session(shoulder_in_base=(1.9, 0.0, 0.0)), gh, settings)
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"duration": 1e308}, "option --duration: 1e+308 s is beyond 3600 s"),  # was an OverflowError
+    ({"duration": 1e7}, "option --duration: 1e+07 s is beyond 3600 s"),  # was a hang
+    ({"stiffness": 1e308}, "option --stiffness: 1e+308 N/m is beyond 100000 N/m"),
+])
+def test_simulation_settings_beyond_a_session_are_the_options_errors(change, fragment):
+    from dataclasses import replace
+
+    from pipeline.errors import PipelineError
+    from pipeline.robot import simulate
+
+    with pytest.raises(PipelineError, match=re.escape(fragment)):
+        replace(simulate.Settings(), **change).check()
+    with pytest.raises(PipelineError, match="option --duration: 1e\\+07 s is beyond 3600 s"):
+        simulate.Calibration(center=(-0.8, 0.0, 0.55), duration=1e7).check()
+
+
+@pytest.mark.parametrize("split_s", [1e-300, 0.5])
+def test_a_split_below_a_second_is_refused_before_any_file(tmp_path, split_s):
+    from pipeline.errors import PipelineError
+    from pipeline.robot import bag_writer
+
+    with pytest.raises(PipelineError, match=f"option --split-s: {split_s:g} s is shorter than 1 s"):
+        bag_writer.write_rosbag2(tmp_path / "bag", [], iter(()), split_s=split_s)
+    assert list(tmp_path.iterdir()) == []

@@ -133,6 +133,11 @@ def _replaceable(folder: Path) -> bool:
                            and all(p.name == "metadata.yaml" or p.suffix == ".mcap" for p in entries))
 
 
+# rosbag2's --max-bag-duration counts whole seconds; a split below a second is a file or so per
+# message (1e-300 s: one each), no bag anyone records.
+MIN_SPLIT_S = 1.0
+
+
 def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
                   metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0) -> Path:
     """A rosbag2 folder: ``out/metadata.yaml`` and ``out/<name>_<i>.mcap``, a new file whenever
@@ -145,6 +150,9 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
         raise PipelineError(f"{out}: exists and is not a rosbag2 folder of MCAP files (refusing to replace it)")
     if split_s < 0:
         raise PipelineError(f"option --split-s: {split_s} must be positive (0: one file)")
+    if split_s and not split_s >= MIN_SPLIT_S:
+        raise PipelineError(f"option --split-s: {split_s:g} s is shorter than {MIN_SPLIT_S:g} s (0: one file); "
+                            "rosbag2 splits by whole seconds")
     out.parent.mkdir(parents=True, exist_ok=True)
     topics = list(topics)
     by_name = {t.name: t for t in topics}

@@ -97,6 +97,11 @@ WRENCH_STAMPED_MSGDEF = messages.joined(messages.WRENCH_STAMPED)
 LBR_STATE_MSGDEF = messages.definition(messages.LBR_STATE, "fri-1")
 
 START_NS = 1_700_000_000_000_000_000  # the ROS clock at the session's first cycle
+# An exercise or a calibration lasts seconds to minutes; an hour at 100 Hz is 360 000 poses to
+# solve (minutes of work). Longer is no session, and 1e308 s was an OverflowError, 1e7 s a hang.
+MAX_DURATION_S = 3600.0
+# KUKA's Cartesian impedance allows up to 5000 N/m; the session setting's range is the same bound.
+MAX_STIFFNESS = 1e5
 
 
 @dataclass(frozen=True)
@@ -127,10 +132,15 @@ class Settings:
         # Written as "not (good)" so that a nan, which compares false with everything, fails too.
         if not (math.isfinite(self.stiffness) and self.stiffness > 0 and self.rotational_stiffness > 0):
             raise PipelineError("option --stiffness: must be positive")
+        if not self.stiffness <= MAX_STIFFNESS:
+            raise PipelineError(f"option --stiffness: {self.stiffness:g} N/m is beyond {MAX_STIFFNESS:g} N/m "
+                                "(the robot's Cartesian impedance goes to 5000 N/m)")
         if not math.isfinite(self.duration):
             raise PipelineError(f"option --duration: {self.duration} is not a finite number")
         if not self.duration >= 3.0:
             raise PipelineError(f"option --duration: {self.duration} s is too short (at least 3 s: 1 s holds at both ends)")
+        if not self.duration <= MAX_DURATION_S:
+            raise PipelineError(f"option --duration: {self.duration:g} s is beyond {MAX_DURATION_S:g} s (a session)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise PipelineError(f"option --seed: {self.seed!r}, expected a whole number of at least 0")
         if not 1.0 <= self.rate_hz <= 10_000.0:
@@ -326,6 +336,8 @@ class Calibration:
             raise PipelineError(f"option --duration: {self.duration} is not a finite number")
         if not self.duration >= 5.0:
             raise PipelineError(f"option --duration: {self.duration} s is too short for a calibration (at least 5 s)")
+        if not self.duration <= MAX_DURATION_S:
+            raise PipelineError(f"option --duration: {self.duration:g} s is beyond {MAX_DURATION_S:g} s (a calibration)")
 
 
 def calibration_path(cal: Calibration, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
