@@ -300,3 +300,20 @@ def test_a_reference_motion_of_one_row_has_no_rate(tmp_path):
     motion = SimpleNamespace(columns=["q"], time=np.array([0.0]), values=np.zeros((1, 1)), in_degrees=False)
     refused(lambda p: seth2019._reference_ik(seth2019.Trial("ABD01"), motion, SimpleNamespace(coordinates=("q",)), p, "x.mot"),
             tmp_path / "x.mot", "one row; a reference motion needs two or more for its rate")
+
+
+@pytest.mark.parametrize("old, new, fragment", [
+    ("\tMD\t", "\tXX\t", ":9: channel 'XX' is not one of the set's 14 EMG channels"),
+    ("\tTric\t", "\t", ":9: channel 'Tric' is missing of the set's 14 EMG channels"),
+])
+def test_an_export_without_the_sets_emg_channels_is_refused(tmp_path, data_root, old, new, fragment):
+    # A renamed channel (hostile round 21, exp_renamed_channel) left its muscle out unnoticed.
+    lines = (data_root / "emg/abd01.exp").read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("Frame #"))
+    lines[at] = lines[at].replace(old, new, 1)
+    if old == "\tTric\t":  # a column fewer in every row too
+        lines[at + 1:] = [line.rstrip("\t").rsplit("\t", 1)[0] for line in lines[at + 1:]]
+    root = fake_root(tmp_path, data_root, {"emg/abd01.exp": "\n".join(lines).encode() + b"\n"})
+    with pytest.raises(PipelineError) as info:
+        seth2019.build(seth2019.Trial("ABD01"), root)
+    assert str(info.value).startswith(f"{root / 'emg/abd01.exp'}:9: ") and fragment in str(info.value), str(info.value)

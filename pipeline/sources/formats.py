@@ -318,6 +318,7 @@ class EmgSamples:
     samples: np.ndarray  # (n, channels), as recorded
     rate_hz: float
     notes: list[str] = field(default_factory=list)
+    header_line: int = 0  # the 'Frame #' line naming the channels (0: none, the names are the defaults)
 
 
 # The Seth 2019 exports hold the amplifier's output in volts at a +-10 V converter (the largest
@@ -410,7 +411,7 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     if (n - 1) / rate > MAX_TIME_S:
         raise PipelineError(f"{path}: {n} samples at {rate:g} Hz last beyond {MAX_TIME_S:g} s; not a capture")
     time = np.arange(n) / rate
-    return EmgSamples(columns, time, samples, rate, notes)
+    return EmgSamples(columns, time, samples, rate, notes, header_at + 1 if header_at is not None else 0)
 
 
 # --- OpenSim .mot / .sto -----------------------------------------------------------------

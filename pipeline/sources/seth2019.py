@@ -150,6 +150,7 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
     notes += markers.notes
     emg = read_exp(root / files["emg"], EMG_COLUMNS, EMG_RATE_HZ)
     notes += emg.notes
+    _dataset_channels(emg.names, f"{root / files['emg']}:{emg.header_line}")
     ik = read_mot(root / files["ik"])
     marker_weights = read_ik_marker_weights(root / files["ik_setup"])
     missing_weight = [m for m in markers.names if m not in marker_weights]
@@ -202,6 +203,16 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
                       params_digest=hashlib.sha256(t.name.encode()).hexdigest()[:16],
                       inputs=dict(sorted(digests.items())), outputs={})
     return channels, {"recording": meta}, prov
+
+
+def _dataset_channels(names: list[str], path: str) -> None:
+    """Every export of the set has the same 14 channels (Table I maps them to muscles by name):
+    a channel renamed or missing would leave its muscle out of the validation without a word."""
+    unknown = [n for n in names if n not in EMG_COLUMNS]
+    missing = [c for c in EMG_COLUMNS if c not in names]
+    if unknown or missing:
+        what = f"channel {unknown[0]!r} is not one of the set's" if unknown else f"channel {missing[0]!r} is missing of the set's"
+        raise PipelineError(f"{path}: {what} {len(EMG_COLUMNS)} EMG channels ({', '.join(EMG_COLUMNS)})")
 
 
 def _phase_times(t: Trial, path: Path, marker_time: np.ndarray, markers_path: Path) -> tuple[float, float, float]:
