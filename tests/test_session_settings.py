@@ -17,9 +17,9 @@ from pipeline.robot.session import Session
     ("max_gap_s = 1e308", "'max_gap_s' must be from 0.001 to 3600 s, got 1e+308"),
     # Was an error naming the bag ("a gap of 0.010 s ... longer than max_gap_s"), not the setting.
     ("max_gap_s = 1e-300", "'max_gap_s' must be from 0.001 to 3600 s, got 1e-300"),
-    ("rate_hz = 1e308", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
-    ("rate_hz = 99999999999999999999", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
-    ("rate_hz = 0.5", "'rate_hz' must be 0, or from 1 to 10000 Hz"),
+    ("rate_hz = 1e308", "'rate_hz' must be 0 (from the stamps) or from 1 to 10000 Hz"),
+    ("rate_hz = 99999999999999999999", "'rate_hz' must be 0 (from the stamps) or from 1 to 10000 Hz"),
+    ("rate_hz = 0.5", "'rate_hz' must be 0 (from the stamps) or from 1 to 10000 Hz"),
     ("angle_noise_rad = 1e-300", "'angle_noise_rad' must be from 1e-08 to 0.1 rad"),
     # Were LinAlgError ("Failed to find a finite solution") in live mode.
     ("angle_jerk_psd = 1e308", "'angle_jerk_psd' must be from 1e-06 to 1e+06"),

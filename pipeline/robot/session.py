@@ -262,7 +262,7 @@ class Number:
             return x
         low = self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum)
         if low or (self.maximum is not None and x > self.maximum):
-            raise _Bad(f" must be {self._range(x)}{self.note}, got {x:g}")
+            raise _Bad(f" must be {self._range(x)}{'' if self.or_zero else self.note}, got {x:g}")
         return x
 
     def _range(self, x: float) -> str:
@@ -274,8 +274,8 @@ class Number:
             return f"{'above' if self.above else 'at least'} {self.minimum:g}"
         span = f"{'above' if self.above else 'from'} {self.minimum:g} to {self.maximum:g}{self.unit}"
         # Below 0 (or at it, where 0 is not allowed) the sign is the first thing wrong.
-        if self.or_zero:
-            return f"0 or more (0, or {span})" if x < 0 else f"0, or {span}"
+        if self.or_zero:  # the note says what 0 means
+            return f"0 or more: 0{self.note} or {span}" if x < 0 else f"0{self.note} or {span}"
         if self.minimum == 0 and not self.above and x < 0:
             return f"0 or more ({span})"
         if self.minimum >= 0 and x <= 0:
@@ -380,7 +380,7 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "wrench_topic": Text(topic=True),
     "state_topic": Text(topic=True),
     "force_torque_sensor": Flag(),
-    "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (0: from the stamps)"),
+    "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
     "exercise": Text(),
     "stiffness_n_per_m": Number(minimum=0, maximum=1e5, unit=" N/m", note=" (0: unknown)"),
