@@ -107,3 +107,12 @@ def test_names_and_topics_are_what_ros_2_allows(tmp_path, text, fragment):
 def test_the_stacks_names_and_topics_are_taken():
     s = Session.from_dict({"robot_name": "lbr_2", "joint_states_topic": "/r1/joint_states", "wrench_topic": ""})
     assert s.joint_states_topic == "/r1/joint_states" and s.wrench_topic == "/lbr_2/force_torque_broadcaster/wrench"
+
+
+@pytest.mark.parametrize("text, fragment", [("{bad", "not valid JSON"), ("[" * 100000, "JSON nested too deeply")])
+def test_live_replay_takes_the_session_through_the_guarded_parse(tmp_path, text, fragment):
+    # live/sources.py parsed it itself (without the depth guard); runner.py and calibration.py unguarded.
+    from pipeline.live.sources import _replayed_session
+
+    with pytest.raises(PipelineError, match=f"^{tmp_path / 's.mcap'}: metadata recording.session: {fragment}"):
+        _replayed_session(tmp_path / "s.mcap", {"session": text})
