@@ -7,8 +7,10 @@ binary, UTF-16 or otherwise non-UTF-8 file, a truncated file, a wrong column cou
 value or a field that is not a number, a value that is not finite (inf, and NaN except where a
 reader says it is a gap), a time that does not increase, a rate that is not positive, and a
 value beyond the physical bound the reader names. Oddities that the published data really has
-and that do not make the data ambiguous (a header frame count that disagrees with the rows) are
-returned as notes.
+and that do not make the data ambiguous (a header frame count a few rows off the rows) are
+returned as notes. A header key given twice, frame numbers that are not whole or do not
+increase, and header values the rows contradict (a rate unlike the times' step, a frame or
+sample count far from the rows) are refused: which of the two is right cannot be known.
 """
 
 from __future__ import annotations
@@ -237,10 +239,11 @@ RATE_AGREEMENT = 0.01
 def read_trc(path: str | Path) -> MarkerTrajectories:
     """Read a TRC marker file (tab-separated, ``PathFileType 4``) into metres.
 
-    The header's ``DataRate`` must be a positive finite rate, ``NumMarkers`` a whole number (at
-    least 1) that matches the marker names, ``NumFrames`` a whole number (a disagreement with the
-    rows is a note: the published data has one). ``Frame#`` and ``Time`` must be finite, times
-    within :data:`MAX_TIME_S` and increasing. A marker field that is blank or an explicit ``nan``
+    The header's ``DataRate`` must be a finite rate of at least :data:`MIN_MARKER_RATE_HZ` that
+    the times step by, ``NumMarkers`` a whole number (at least 1) that matches the marker names,
+    ``NumFrames`` a whole number within :data:`FRAME_COUNT_SLACK` of the rows (a smaller
+    disagreement is a note: the published data has some); each key once. ``Frame#`` must be
+    whole increasing numbers, ``Time`` from 0 to :data:`MAX_TIME_S` and increasing. A marker field that is blank or an explicit ``nan``
     (OpenSim's TRC writer writes NaN for a missing marker) is a gap, and a marker with any
     coordinate missing is missing as a whole; ``inf`` is never accepted, and a coordinate beyond
     :data:`MAX_COORDINATE_M` after unit scaling is refused.
