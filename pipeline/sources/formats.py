@@ -341,9 +341,11 @@ SAMPLE_COUNT_SLACK = 0.01
 def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: float) -> EmgSamples:
     """Read an EMG text export: 9 header lines, a ``Frame #`` column header, tab-separated rows.
 
-    The header's ``Measurement rate`` must be a positive finite rate and its ``Data capture
-    period`` (when present) a positive finite duration within :data:`MAX_TIME_S`; a file with
-    fewer rows than the two make is truncated. Every field (frame numbers and samples) must be a
+    The header's ``Measurement rate`` must be a finite rate of at least :data:`MIN_EMG_RATE_HZ`
+    and its ``Data capture period`` (when present) a positive finite duration within
+    :data:`MAX_TIME_S`; a file with fewer rows than the two make is truncated, one with more
+    (beyond :data:`SAMPLE_COUNT_SLACK`) has a wrong rate or period. Each header key and channel
+    name once; frame numbers whole and increasing. Every field (frame numbers and samples) must be a
     finite number, samples within +-:data:`MAX_EMG_SAMPLE`; a blank field is an error (an EMG
     sample has no gaps).
 
@@ -438,8 +440,9 @@ def read_mot(path: str | Path) -> MotionTable:
     """Read an OpenSim motion/storage text file (header, ``endheader``, column names, rows).
 
     The header's ``nRows`` and ``nColumns``, when present, must be whole numbers that match the
-    file, and ``inDegrees`` ``yes`` or ``no``. Every value must be a finite number (a motion has
-    no gaps), times within :data:`MAX_TIME_S` and increasing.
+    file, and ``inDegrees`` ``yes`` or ``no``; each key once. Every value must be a finite number
+    (a motion has no gaps) within +-:data:`MAX_MOTION_VALUE`, times from 0 to :data:`MAX_TIME_S`
+    and increasing.
     """
     path = Path(path)
     lines = _read_lines(path)
