@@ -334,7 +334,7 @@ def test_mot_header_keys_once_and_values_bounded(tmp_path, header, rows, fragmen
     refused(read_mot, mot(tmp_path, rows=rows, header=header), *fragments)
 
 
-@pytest.mark.parametrize("weight, ok", [("1e308", False), ("1e7", False), ("1e6", True), ("0.5", True)])
+@pytest.mark.parametrize("weight, ok", [("1e308", False), ("1e7", False), ("-1", False), ("1e6", True), ("0.5", True)])
 def test_ik_setup_weight_is_bounded(tmp_path, weight, ok):
     path = tmp_path / "ik.xml"
     path.write_text(f"<OpenSimDocument><IKMarkerTask name='gu'><apply>true</apply><weight>{weight}</weight>"
@@ -342,4 +342,5 @@ def test_ik_setup_weight_is_bounded(tmp_path, weight, ok):
     if ok:
         assert read_ik_marker_weights(path) == {"gu": float(weight)}
     else:
-        refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', beyond 1e+06")
+        refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', " +
+                ("which is negative" if weight == "-1" else "beyond 1e+06"))

@@ -535,7 +535,10 @@ def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
             weight = parse_float(text)
         except NotANumber as wrong:
             raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, which {wrong}") from None
-        if abs(weight) > MAX_IK_WEIGHT:
+        if weight < 0:  # OpenSim takes it as "not applied", which then reads as a missing task
+            raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, which is negative "
+                                "(0 leaves a marker out)")
+        if weight > MAX_IK_WEIGHT:
             raise PipelineError(f"{path}: marker task {task.get('name')} has weight {text!r}, beyond {MAX_IK_WEIGHT:g} "
                                 "(weights are relative: the published ones are 0.5 and 1)")
         if apply and weight > 0:
