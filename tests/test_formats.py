@@ -344,3 +344,10 @@ def test_ik_setup_weight_is_bounded(tmp_path, weight, ok):
     else:
         refused(read_ik_marker_weights, path, f"marker task gu has weight '{weight}', " +
                 ("which is negative" if weight == "-1" else "beyond 1e+06"))
+
+
+def test_mot_column_given_twice_names_it(tmp_path):
+    # Was "no column for model coordinate ..." (the other one), not the name given twice.
+    path = mot(tmp_path, header=())
+    path.write_text(path.read_text().replace("time\ta\tb", "time\ta\ta"))
+    refused(read_mot, path, ":3: column 'a' given twice")

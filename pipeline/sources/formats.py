@@ -464,6 +464,7 @@ def read_mot(path: str | Path) -> MotionTable:
     columns = lines[end + 1].split()
     if not columns or columns[0].lower() != "time":
         raise PipelineError(f"{path}:{end + 2}: first column must be 'time'")
+    _unique_keys(path, [(c, end + 2) for c in columns], "column")
     if "nColumns" in counts and counts["nColumns"] != len(columns):
         raise PipelineError(f"{path}:{header['nColumns'][1]}: header says nColumns={counts['nColumns']}, "
                             f"the column line has {len(columns)}")
