@@ -116,3 +116,17 @@ def test_live_replay_takes_the_session_through_the_guarded_parse(tmp_path, text,
 
     with pytest.raises(PipelineError, match=f"^{tmp_path / 's.mcap'}: metadata recording.session: {fragment}"):
         _replayed_session(tmp_path / "s.mcap", {"session": text})
+
+
+def test_a_utf8_byte_order_mark_is_harmless(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_bytes(b"\xef\xbb\xbfmax_gap_s = 0.08\n")  # was "s.toml:1: not valid TOML (Invalid statement)"
+    assert Session.from_toml(path).max_gap_s == 0.08
+
+
+@pytest.mark.parametrize("model, fragment", [(".", "is a folder, not a model file"), ("/dev/null", "is not a regular file")])
+def test_a_model_that_is_no_file_says_what_it_is(tmp_path, model, fragment):
+    path = tmp_path / "s.toml"
+    path.write_text(f'model = "{model}"\n')
+    with pytest.raises(PipelineError, match=f"^{path}: session setting 'model' '{model}': {fragment}"):
+        Session.from_toml(path)

@@ -169,7 +169,9 @@ class Session:
                 raise PipelineError(f"{path}: session setting 'model' {session.model!r} leaves the session file's folder "
                                     f"({file}); give a path inside it, or an absolute one")
             if not file.is_file():
-                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: no such file ({file})")
+                what = ("is a folder, not a model file" if file.is_dir() else "is not a regular file"
+                        if file.exists() else "no such file")
+                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: {what} ({file})")
             object.__setattr__(session, "model", str(file))
         return session
 
@@ -199,7 +201,7 @@ def _read_toml(path: Path) -> dict:
     is a one-line error naming it (and the line, where TOML says which)."""
     raw = read_regular(path, "session config not found", "is a folder, not a session config (SESSION.toml)")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors) is harmless
     except UnicodeDecodeError:
         utf16 = raw[:2] in (b"\xff\xfe", b"\xfe\xff")
         raise PipelineError(f"{path}: not a session config: {'UTF-16' if utf16 else 'binary or non-UTF-8'} text "
