@@ -138,12 +138,23 @@ class Session:
         return cls(**values)
 
     @classmethod
-    def from_metadata(cls, meta: Mapping[str, str]) -> "Session":
-        """The calibration a robot recording carries in its metadata (``ingest ros2`` writes it)."""
+    def from_metadata(cls, meta: Mapping[str, str], source: str | Path | None = None) -> "Session":
+        """The calibration a robot recording carries in its metadata (``ingest ros2`` writes it):
+        the one place its JSON is parsed, so that text which is not JSON, too deeply nested or
+        not an object is a one-line error naming ``source`` (the recording) and the key."""
+        where = f"{source}: metadata recording.session" if source else "metadata recording.session"
         if "session" not in meta:
-            raise PipelineError("recording metadata: a robot recording needs its 'session' calibration "
-                                "(ingest ros2 writes it)")
-        return cls.from_dict(json.loads(meta["session"]))
+            raise PipelineError(f"{where}: a robot recording needs its 'session' calibration (ingest ros2 writes it)")
+        text = meta["session"]
+        try:
+            doc = json.loads(text)
+        except (ValueError, TypeError):
+            raise PipelineError(f"{where}: not valid JSON") from None
+        except RecursionError:
+            raise PipelineError(f"{where}: JSON nested too deeply to be session settings") from None
+        if not isinstance(doc, dict):
+            raise PipelineError(f"{where}: expected a JSON object of session settings, got {_shown(doc)[:80]}")
+        return cls.from_dict(doc, where)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "Session":
@@ -158,7 +169,9 @@ class Session:
                 raise PipelineError(f"{path}: session setting 'model' {session.model!r} leaves the session file's folder "
                                     f"({file}); give a path inside it, or an absolute one")
             if not file.is_file():
-                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: no such file ({file})")
+                what = ("is a folder, not a model file" if file.is_dir() else "is not a regular file"
+                        if file.exists() else "no such file")
+                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: {what} ({file})")
             object.__setattr__(session, "model", str(file))
         return session
 
@@ -188,13 +201,17 @@ def _read_toml(path: Path) -> dict:
     is a one-line error naming it (and the line, where TOML says which)."""
     raw = read_regular(path, "session config not found", "is a folder, not a session config (SESSION.toml)")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors) is harmless
     except UnicodeDecodeError:
         utf16 = raw[:2] in (b"\xff\xfe", b"\xfe\xff")
         raise PipelineError(f"{path}: not a session config: {'UTF-16' if utf16 else 'binary or non-UTF-8'} text "
                             f"(a TOML file is UTF-8)") from None
     try:
         return tomllib.loads(text)
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively: x = [[[[... a few thousand
+        # deep exhausts Python's stack. No session setting nests more than two deep.
+        raise PipelineError(f"{path}: not a session config: arrays or tables nested too deeply") from None
     except tomllib.TOMLDecodeError as exc:
         # tomllib says "... (at line L, column C)": the line goes where every error puts it.
         found = re.search(r"\(at line (\d+), column \d+\)$", str(exc))
@@ -229,36 +246,69 @@ def _number(value: object) -> float:
 
 @dataclass(frozen=True)
 class Number:
-    """A finite number, at least ``minimum`` (above it when ``above``)."""
+    """A finite number, at least ``minimum`` (above it when ``above``) and at most ``maximum``;
+    with ``or_zero``, 0 too (a setting whose 0 means "not given"). The range is what is physical
+    (what the sensors, the stack and the estimator can have), so an absurd value is refused where
+    it is written, not as an overflow or an unsolvable filter later."""
 
     minimum: float | None = None
     above: bool = False
-    note: str = ""  # what the boundary value means, for the error
+    note: str = ""  # what the range means, for the error
+    maximum: float | None = None
+    or_zero: bool = False
+    unit: str = ""
 
     def parse(self, value: object) -> float:
         x = _number(value)
-        if self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum):
-            if self.minimum == 0:
-                bound = "positive" if self.above else "0 or more"
-            else:
-                bound = f"above {self.minimum:g}" if self.above else f"at least {self.minimum:g}"
-            raise _Bad(f" must be {bound}{self.note}, got {x:g}")
+        if self.or_zero and x == 0:
+            return x
+        low = self.minimum is not None and (x <= self.minimum if self.above else x < self.minimum)
+        if low or (self.maximum is not None and x > self.maximum):
+            raise _Bad(f" must be {self._range(x)}{'' if self.or_zero else self.note}, got {x:g}")
         return x
+
+    def _range(self, x: float) -> str:
+        if self.minimum is None or self.maximum is None:
+            if self.maximum is not None:
+                return f"at most {self.maximum:g}"
+            if self.minimum == 0:
+                return "positive" if self.above else "0 or more"
+            return f"{'above' if self.above else 'at least'} {self.minimum:g}"
+        span = f"{'above' if self.above else 'from'} {self.minimum:g} to {self.maximum:g}{self.unit}"
+        # Below 0 (or at it, where 0 is not allowed) the sign is the first thing wrong.
+        if self.or_zero:  # the note says what 0 means
+            return f"0 or more: 0{self.note} or {span}" if x < 0 else f"0{self.note} or {span}"
+        if self.minimum == 0 and not self.above and x < 0:
+            return f"0 or more ({span})"
+        if self.minimum >= 0 and x <= 0:
+            return f"positive ({span})"
+        return span
 
 
 @dataclass(frozen=True)
 class Vector:
-    """``size`` finite numbers."""
+    """``size`` finite numbers; with ``max_norm``, a position at most that far from the origin
+    (m: a few metres from the robot base for the shoulder, a brace's size for the elbow offset)."""
 
     size: int
+    max_norm: float | None = None
+    note: str = ""
+    origin: str = "the origin"  # what the position is from, for the error
 
     def parse(self, value: object) -> tuple[float, ...]:
         if not isinstance(value, (list, tuple)) or len(value) != self.size:
             raise _Bad(f": expected {self.size} numbers [x, y, z], got {_shown(value)}")
         try:
-            return tuple(_number(x) for x in value)
+            x = tuple(_number(v) for v in value)
         except _Bad as bad:
             raise _Bad(f": {value!r}{bad}") from None
+        if self.max_norm is not None:
+            with np.errstate(over="ignore"):
+                norm = float(np.linalg.norm(x))
+            if not norm <= self.max_norm:
+                far = f"{norm:g} m from {self.origin}" if math.isfinite(norm) else f"far from {self.origin}"
+                raise _Bad(f": {list(x)} is {far}, beyond {self.max_norm:g} m{self.note}")
+        return x
 
 
 @dataclass(frozen=True)
@@ -283,47 +333,65 @@ class Flag:
         return value
 
 
+# ROS 2's name tokens: ASCII letters, digits and _, not starting with a digit; a topic is an
+# absolute name of such tokens. Another name is no topic the stack can have published.
+_ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+
+
 @dataclass(frozen=True)
 class Text:
-    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name (letters, digits, _)."""
+    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name token; with
+    ``topic``, empty (the stack's default) or an absolute ROS topic name."""
 
     choices: tuple[str, ...] = ()
     ros_name: bool = False
+    topic: bool = False
 
     def parse(self, value: object) -> str:
         if not isinstance(value, str):
             raise _Bad(f": expected a string, got {_shown(value)}")
         if self.choices and value not in self.choices:
             raise _Bad(f" is {value!r}, expected one of {', '.join(self.choices)}")
-        if self.ros_name and not (value and value.replace("_", "").isalnum()):
-            raise _Bad(f" is {value!r}, expected a ROS name (letters, digits, _)")
+        if self.ros_name and not re.fullmatch(_ROS_TOKEN, value):
+            raise _Bad(f" is {value[:80]!r}, expected a ROS name (ASCII letters, digits, _; not starting with a digit)")
+        if self.topic and value and not re.fullmatch(f"(/{_ROS_TOKEN})+", value):
+            raise _Bad(f" is {value[:80]!r}, expected a ROS topic (/NAME/..., each NAME ASCII letters, digits, _; "
+                       "not starting with a digit), or empty for the stack's own")
         return value
 
 
 # Every session setting's type and range: what a session file and a recording's metadata are
 # checked against (Session.from_dict). A setting added to Session needs its row here.
+# The ranges (../shared/docs/robot.md): the iiwa reaches 0.80-0.82 m and the upper arm is 0.32 m,
+# so a shoulder beyond 2 m of the base cannot wear the brace; the brace and sensor are 0.055 m,
+# so an elbow beyond 0.5 m of the flange is no brace; the stack runs at 100 to 1000 Hz (10 kHz
+# allows for any rig); an angle is within one turn either way. The estimator's noises and psds
+# span many decades around the stack's sensors (encoders 2e-5 rad, torques 0.1 N m) and the
+# steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
+# the covariances overflow or vanish in double precision.
 SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
-    "shoulder_in_base": Vector(3),
-    "shoulder_rotation_x_deg": Number(),
-    "flange_to_elbow": Vector(3),
+    "shoulder_in_base": Vector(3, max_norm=2.0, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
+    "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
+    "flange_to_elbow": Vector(3, max_norm=0.5, origin="the flange", note=" (the brace holds the elbow near it)"),
     "humerus_in_flange": Rotation(),
     "load": Text(choices=("no-load", "2kg")),
     "model": Text(),
     "robot": Text(choices=tuple(lbr.ARMS)),
     "robot_name": Text(ros_name=True),
-    "joint_states_topic": Text(),
-    "wrench_topic": Text(),
-    "state_topic": Text(),
+    "joint_states_topic": Text(topic=True),
+    "wrench_topic": Text(topic=True),
+    "state_topic": Text(topic=True),
     "force_torque_sensor": Flag(),
-    "rate_hz": Number(minimum=0, note=" (0: from the stamps)"),
+    "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
     "exercise": Text(),
-    "stiffness_n_per_m": Number(minimum=0, note=" (0: unknown)"),
-    "max_gap_s": Number(minimum=0, above=True),
-    "angle_noise_rad": Number(minimum=0, above=True),
-    "angle_jerk_psd": Number(minimum=0, above=True),
-    "wrench_noise": Number(minimum=0, above=True),
-    "wrench_accel_psd": Number(minimum=0, above=True),
+    "stiffness_n_per_m": Number(minimum=0, maximum=1e5, unit=" N/m", note=" (0: unknown)"),
+    # A gap shorter than a sample period at the stack's fastest rate (1 ms) is every step.
+    "max_gap_s": Number(minimum=1e-3, maximum=3600, unit=" s"),
+    "angle_noise_rad": Number(minimum=1e-8, maximum=0.1, unit=" rad"),
+    "angle_jerk_psd": Number(minimum=1e-6, maximum=1e6, unit=" rad^2/s^5"),
+    "wrench_noise": Number(minimum=1e-3, maximum=100, unit=" N, N m"),
+    "wrench_accel_psd": Number(minimum=1e-3, maximum=1e9, unit=" N^2/s^3"),
 }
 assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"
 
