@@ -203,16 +203,28 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
     src = ReplaySource(rec_path)
     meta = dict(src.meta)
     tables = resources.provide("strain_tables", meta)
-    fresh, rehearsed = (LiveEngine(meta, StageParams(), LiveParams(workers=0), src.rate_hz, tables) for _ in range(2))
+    fresh, rehearsed, stopped = (LiveEngine(meta, StageParams(), LiveParams(workers=0), src.rate_hz, tables)
+                                 for _ in range(3))
     assert rehearsed.rehearse(40)
     assert rehearsed.solved_frames == 0 and rehearsed.kin.worst_elbow_m == 0.0
+
+    class StopAfter:  # SIGTERM arriving at the rehearsal's 50th frame
+        calls = 0
+
+        def is_set(self):
+            self.calls += 1
+            return self.calls > 50
+
+    stop = StopAfter()
+    assert stopped.rehearse(10_000, stop) and stop.calls < 60  # not 10,000 frames: it stopped
     rows, wrench, t0, period = [], None, src.samples[0][0], 1.0 / src.rate_hz
     for t, _, kind, values in src.samples:
         if kind == "wrench":
             wrench = values
         if kind != "joint_states":
             continue
-        a, b = (e.frame((t - t0) / 1e9, values, wrench, None) for e in (fresh, rehearsed))
+        a, b, c = (e.frame((t - t0) / 1e9, values, wrench, None) for e in (fresh, rehearsed, stopped))
+        assert np.array_equal(a.x, c.x) and np.array_equal(a.strain, c.strain)
         rows.append((a.q, b.q, a.x, b.x, a.strain, b.strain))
         if len(rows) == 60:
             break

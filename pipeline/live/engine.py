@@ -43,6 +43,7 @@ and tables come from :mod:`pipeline.resources`, provided once, here, when the en
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -240,12 +241,14 @@ class LiveEngine:
                 self.worker.submit(0.0, q0, zeros)
                 self.worker.result()
 
-    def rehearse(self, frames: int = 40) -> bool:
+    def rehearse(self, frames: int = 40, stop: threading.Event | None = None) -> bool:
         """Run ``frames`` whole frames of a slow synthetic abduction (the helper predicting, the
         solver solving), then forget them: the state the stream starts from is as before.
         Called on the loop's own core at its own priority, just before the stream, so that the
         first real frames find the code, data and caches warm there, as frames later do. False
-        if the session's robot cannot reach the pose (then nothing was run). At the designed rate."""
+        if the session's robot cannot reach the pose (then nothing was run). At the designed rate.
+        A set ``stop`` (SIGINT/SIGTERM) ends it at the next frame: a user who stops live mode
+        while it warms up is not kept waiting for the rehearsal."""
         if self.rate_hz is None:
             raise PipelineError("live mode: the rehearsal needs the stream's rate (LiveEngine.design)")
         gh, session = self.kin.gh, self.session
@@ -254,6 +257,9 @@ class LiveEngine:
         angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
         joints = np.empty((frames, 7))
         for i in range(frames):
+            if stop is not None and stop.is_set():
+                frames = i
+                break
             R_sh = gh.humerus_rotation(np.radians(angles[i]))
             p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
             try:
@@ -264,6 +270,8 @@ class LiveEngine:
                 return False
         wrench, torque = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), np.zeros(7)
         for i in range(frames):
+            if stop is not None and stop.is_set():
+                break
             self.frame(float(t[i]), joints[i], wrench, torque)
         # Forget it all: filter, pose search, prediction, activation history, counts.
         self.restart()

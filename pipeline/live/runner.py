@@ -127,6 +127,7 @@ class _Session:
             event(f"viewer: {self.summary.view_url}")
         self.q = SampleQueue(_queue_frames(live, max(stream_rate.STACK_RATES_HZ)))  # until the rate is known
         self.opened: dict = {}
+        self.stop = threading.Event()  # set by SIGINT/SIGTERM while run() runs
 
     def open_recording(self, rate_hz: float, told_by: str) -> None:
         """The stream's rate is known: filter designed for it, channels opened with it,
@@ -153,7 +154,7 @@ class _Session:
         self.event(f"rate {rate_hz:g} Hz ({told_by}); kinematics: {describe}")
         # Warm, on the loop's core at its priority, before the first frame: in one run in ten
         # the first frames took 2-3 times their usual time, with no core held.
-        if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames):
+        if live.rehearse_frames > 0 and not engine.rehearse(live.rehearse_frames, self.stop):
             self.event("rehearsal skipped: the session's robot cannot reach its pose")
         # And the recorder: its journal open and its first maps done (on the helper's core)
         # before the frames come, not while the first of them do.
@@ -161,8 +162,7 @@ class _Session:
 
     def run(self, duration: float | None, on_status: Callable[[dict], None] | None) -> None:
         """The frame loop, with the process set up for it (signals, interpreter, collections)."""
-        engine, summary = self.engine, self.summary
-        stop = threading.Event()
+        engine, summary, stop = self.engine, self.summary, self.stop
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         switch = sys.getswitchinterval()
         unschedule, summary.scheduling = realtime.schedule(self.live, engine.helper_process(), self.recorder.proc)
