@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import socket
 import threading
 import time
@@ -32,7 +33,7 @@ from pipeline.channel import Channel, channel_metadata
 from pipeline.errors import PipelineError
 from pipeline.mcap_io import FileWriter
 from pipeline.provenance import Provenance
-from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, append, create, own_attrs
+from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, append, create, locked, own_attrs
 
 from .channels import Spec
 
@@ -171,32 +172,65 @@ class Journal:
 
 def finish(path: Path, code_version: str, params: Mapping[str, object], params_digest: str) -> Recording:
     """Rewrite a (complete or interrupted) journal as a recording of the usual form, in place
-    and atomically; returns it. An interrupted one says so in its ``live`` metadata."""
-    journal = Recording.open(path, recover=True)
-    if LIVE_META not in journal.metadata:
-        raise PipelineError(f"{path}: not a live recording (no '{LIVE_META}' metadata)")
-    if RECORDING_META not in journal.metadata:
-        raise PipelineError(f"{path}: the live recording lost its metadata (killed before the first flush?)")
-    raw: list[Channel] = []
-    derived: list[Channel] = []
-    for info in journal.channels():
-        channel = journal.read(info.topic)
-        channel = Channel(channel.topic, channel.schema, channel.names, channel.units, channel.log_time_ns,
-                          channel.values, own_attrs(channel.attrs))
-        (raw if info.raw else derived).append(channel)
-    if not raw:
-        raise PipelineError(f"{path}: the live recording holds no robot samples")
-    meta = {k: dict(v) for k, v in journal.metadata.items() if not k.startswith(PROVENANCE_PREFIX)}
-    live = dict(meta.get(LIVE_META, {}))
-    if journal.truncated:
-        live["interrupted"] = f"the writer stopped without closing the file ({journal.truncated}); recovered"
-    meta[LIVE_META] = live
-    raw_digest = hashlib.sha256(journal.file_digest.encode()).hexdigest()[:16]
-    ingest = Provenance(RAW_PRODUCER, "1", {"source": live.get("source", "")}, raw_digest, {"@live": journal.file_digest}, {})
-    rec = create(path, raw, meta, ingest, overwrite=True)
-    inputs = {c.topic: rec.info(c.topic).digest for c in raw}
-    inputs["@recording"] = rec.metadata_digest()
-    return append(rec, derived, Provenance(STAGE, code_version, params, params_digest, inputs, {}))
+    and atomically; returns it. An interrupted one says so in its ``live`` metadata.
+
+    Everything is read and checked before anything is written, and the two commits (the raw
+    channels, then live mode's results) go to a file beside the journal that replaces it only
+    once both are done: a refusal leaves the journal as it was, and names it, never the file
+    being assembled."""
+    path = Path(path)
+    if not isinstance(params, Mapping):
+        raise PipelineError(f"{path}: metadata {LIVE_META}.params is not a JSON object")
+    with locked(path):
+        journal = Recording.open(path, recover=True)
+        if LIVE_META not in journal.metadata:
+            raise PipelineError(f"{path}: not a live recording (no '{LIVE_META}' metadata)")
+        if not is_journal(journal):
+            raise PipelineError(f"{path}: a finished recording, not an unfinished live one (nothing to recover)")
+        if RECORDING_META not in journal.metadata:
+            raise PipelineError(f"{path}: the live recording lost its metadata (killed before the first flush?)")
+        raw: list[Channel] = []
+        derived: list[Channel] = []
+        for info in journal.channels():
+            channel = journal.read(info.topic)
+            channel = Channel(channel.topic, channel.schema, channel.names, channel.units, channel.log_time_ns,
+                              channel.values, own_attrs(channel.attrs))
+            (raw if info.raw else derived).append(channel)
+        if not raw:
+            raise PipelineError(f"{path}: the live recording holds no robot samples")
+        meta = {k: dict(v) for k, v in journal.metadata.items() if not k.startswith(PROVENANCE_PREFIX)}
+        live = dict(meta.get(LIVE_META, {}))
+        if journal.truncated:
+            live["interrupted"] = f"the writer stopped without closing the file ({journal.truncated}); recovered"
+        meta[LIVE_META] = live
+        file_digest = journal.file_digest
+        journal.close()
+        ingest = Provenance(RAW_PRODUCER, "1", {"source": live.get("source", "")},
+                            hashlib.sha256(file_digest.encode()).hexdigest()[:16], {"@live": file_digest}, {})
+        # Removed by the lock above when this process dies before the rename (a stale partial file).
+        work = path.with_name(f".{path.name}.finish.partial")
+        try:
+            rec = create(work, raw, meta, ingest, overwrite=True)
+            inputs = {c.topic: rec.info(c.topic).digest for c in raw}
+            inputs["@recording"] = rec.metadata_digest()
+            append(rec, derived, Provenance(STAGE, code_version, dict(params), params_digest, inputs, {})).close()
+            rec.close()
+            os.replace(work, path)
+        except PipelineError as exc:
+            # The files being assembled (this one, and each commit's beside it) are not the user's.
+            raise PipelineError(re.sub(r"\S*" + re.escape(work.name) + r"[^\s:]*", str(path), str(exc))) from None
+        finally:
+            work.unlink(missing_ok=True)
+        _sync_folder(path.parent)
+    return Recording.open(path)
+
+
+def _sync_folder(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def writer_record(pid: int) -> dict[str, str]:
@@ -223,5 +257,8 @@ def discard_own(path: Path) -> bool:
 
 
 def is_journal(rec: Recording) -> bool:
-    """A live recording not yet finished (interrupted, or still being written)."""
-    return LIVE_META in rec.metadata and PROVENANCE_PREFIX + STAGE not in rec.metadata
+    """A live recording not yet finished (interrupted, or still being written): it has live
+    metadata and no producer's provenance but, at most, the raw channels' of a finish that was
+    stopped half-way (any other producer's makes it a recording of another kind)."""
+    producers = {k[len(PROVENANCE_PREFIX):] for k in rec.metadata if k.startswith(PROVENANCE_PREFIX)}
+    return LIVE_META in rec.metadata and producers <= {RAW_PRODUCER}
