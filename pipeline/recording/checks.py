@@ -19,7 +19,8 @@ kind of value its readers take:
   keys every model resource, :mod:`pipeline.model_input`);
 - the ``live`` record's ``params`` (a JSON object: the live run's parameters).
 
-Provenance records are checked as they are read (:meth:`pipeline.provenance.Provenance.from_record`).
+Each record is then checked against the digest the writer stored of it, where it stored one
+(:func:`metadata_digests`: MCAP gives metadata no CRC). Provenance records are checked as they are read (:meth:`pipeline.provenance.Provenance.from_record`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from typing import Callable, Mapping
 
 from .. import data, encoding
 from ..errors import PipelineError
+from .digests import metadata_digest
 from .layout import ATTACHED_PREFIX, DIGESTS_META, JOURNAL_META, RECORDING_META, Entry
 
 _SHA256 = re.compile(r"[0-9a-f]{64}\Z")
@@ -206,6 +208,29 @@ def digests(path: Path, metadata: Mapping[str, Mapping[str, str]]) -> Mapping[st
     if not isinstance(stored, dict) or not all(isinstance(v, str) for v in stored.values()):
         raise PipelineError(f"{path}: metadata {DIGESTS_META}.digests is not an object of topic -> digest")
     return stored
+
+
+def metadata_digests(path: Path, records: Mapping[str, Mapping[str, str]]) -> None:
+    """Each metadata record as it was written: the digests the writer stored of them (a file of
+    an earlier version stored none), see :mod:`pipeline.recording.digests`."""
+    text = records.get(DIGESTS_META, {}).get("metadata")
+    if text is None:
+        return
+    try:
+        stored = parse_json(text)
+    except _Bad as exc:
+        raise PipelineError(f"{path}: metadata {DIGESTS_META}.metadata {exc}") from None
+    if not isinstance(stored, dict) or not all(isinstance(v, str) for v in stored.values()):
+        raise PipelineError(f"{path}: metadata {DIGESTS_META}.metadata is not an object of record -> digest")
+    for name in sorted(set(records) - {DIGESTS_META} | set(stored)):
+        if name not in records:
+            raise PipelineError(f"{path}: metadata record {name} is missing (the file was altered outside the pipeline)")
+        if name not in stored:
+            raise PipelineError(f"{path}: metadata record {name} was not written with the recording (the file was "
+                                "altered outside the pipeline)")
+        if metadata_digest(records[name]) != stored[name]:
+            raise PipelineError(f"{path}: metadata record {name} differs from its stored digest (the file was altered "
+                                "outside the pipeline)")
 
 
 def metadata(path: Path, records: Mapping[str, Mapping[str, str]], entries: Mapping[str, Entry]) -> None:

@@ -6,6 +6,11 @@ metadata), the schema's bytes and the messages in order, each with its time and 
 messages fall into chunks does not change it, so it can be computed as they stream in, window by
 window (:class:`BodyDigest`). Recordings of earlier versions stored another digest
 (:func:`legacy_digest`), which their channels keep.
+
+MCAP gives a metadata record no CRC: a flipped byte in the ``recording`` record would be read as
+the truth. So the ``channel_digests`` record also keeps, under ``metadata``, a digest of each
+other metadata record (:func:`metadata_digests`), checked when the file is opened; a file of an
+earlier version, without it, opens as it did (its metadata checked for form only).
 """
 
 from __future__ import annotations
@@ -56,3 +61,13 @@ def legacy_digest(topic: str, schema: Schema, metadata: Mapping[str, str], times
     packed = np.asarray(times, dtype="<i8").tobytes()
     head = json.dumps([topic, schema.name, dict(metadata)], sort_keys=True).encode()
     return digest_bytes(head, bytes(schema.data), packed, *(bytes(m) for m in messages))
+
+
+def metadata_digest(record: Mapping[str, str]) -> str:
+    """The digest of one metadata record (its keys and values)."""
+    return digest_bytes(json.dumps(dict(record), sort_keys=True).encode())
+
+
+def metadata_digests(records: Mapping[str, Mapping[str, str]], skip: str) -> dict[str, str]:
+    """Each metadata record's digest by name, but ``skip`` (the record that keeps them)."""
+    return {name: metadata_digest(record) for name, record in records.items() if name != skip}

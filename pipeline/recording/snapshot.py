@@ -69,6 +69,8 @@ class Recording:
         for prov in self.provenances():  # earlier versions kept digests in provenance only
             for topic, digest in prov.outputs.items():
                 stored.setdefault(topic, digest)
+        # After the checks of form (a crafted value is named by its key): a damaged record by its name.
+        checks.metadata_digests(path, metadata)
         self._infos = {}
         for topic, e in entries.items():
             digest = stored.get(topic) or self._legacy_digest(e)

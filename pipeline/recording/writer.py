@@ -31,7 +31,7 @@ from ..errors import PipelineError
 from ..mcap_io import ChunkRef, FileWriter
 from ..provenance import Provenance
 from . import frames
-from .digests import BodyDigest, header
+from .digests import BodyDigest, header, metadata_digests
 from .layout import DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, ZSTD_LEVEL
 from .snapshot import Recording
 from .readers import IndexedSource
@@ -212,7 +212,9 @@ class StageWriter:
                                   provenance.params_digest, provenance.inputs,
                                   {t: digests[t] for t in self._new})
                 meta[PROVENANCE_PREFIX + prov.stage] = prov.to_record()
-                meta[DIGESTS_META] = {"digests": json.dumps(digests, sort_keys=True)}
+                meta.pop(DIGESTS_META, None)
+                meta[DIGESTS_META] = {"digests": json.dumps(digests, sort_keys=True),
+                                      "metadata": json.dumps(metadata_digests(meta, DIGESTS_META), sort_keys=True)}
                 for name in sorted(meta):
                     w.add_metadata(name, meta[name])
                 w.finish()
