@@ -157,6 +157,45 @@ def _chunk_records(records: bytes, offset: int) -> Iterator[Any]:
         pos += 9 + length
 
 
+# What a summary section holds (and its summary offset records): anything else between the
+# summary's start and the footer is another file's records (two files joined end to end).
+SUMMARY_OPS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX,
+                         Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET})
+
+
+def check_summary_records(stream: BinaryIO, summary_start: int, footer_at: int) -> None:
+    """The summary section runs, record after record, from ``summary_start`` to the footer and
+    holds only summary records: reading record heads only (a few bytes each)."""
+    pos = summary_start
+    while pos < footer_at:
+        stream.seek(pos)
+        head = stream.read(9)
+        if len(head) < 9:
+            break
+        op, length = struct.unpack("<BQ", head)
+        if op not in SUMMARY_OPS:
+            raise McapError(f"the summary section (offset {summary_start}) holds a record of opcode {op:#x} at "
+                            f"offset {pos}: not a summary record (data appended to the file, or two files joined?)")
+        pos += 9 + length
+    if pos != footer_at:
+        raise McapError(f"the summary section (offset {summary_start}) does not end at the footer (offset "
+                        f"{footer_at}): its records run to offset {pos}")
+
+
+def footer_end(data: bytes | memoryview, start: int) -> int:
+    """Where the footer after ``start`` (the end of the data end record) ends, walking record
+    heads; -1 when there is none (the file is cut short)."""
+    view = memoryview(data)
+    pos, n = start, len(view)
+    while pos + 9 <= n:
+        op = view[pos]
+        (length,) = struct.unpack_from("<Q", view, pos + 1)
+        if op == Opcode.FOOTER:
+            return pos + 9 + length
+        pos += 9 + length
+    return -1
+
+
 def check_summary_crc(stream: BinaryIO) -> None:
     """Refuse a summary section that fails the footer's CRC (a damaged chunk index would send
     reads to the wrong place; a damaged count would be shown as it is)."""
@@ -169,10 +208,13 @@ def check_summary_crc(stream: BinaryIO) -> None:
     op, length, summary_start, _, crc = struct.unpack("<BQQQI", footer)
     if op != Opcode.FOOTER or length != FOOTER_BYTES - 9:
         raise McapError("no footer")
-    if not crc or not summary_start:
+    if not summary_start:
         return
     if not len(MAGIC) <= summary_start <= at:
         raise McapError(f"footer points at a summary section at offset {summary_start}, outside the file")
+    check_summary_records(stream, summary_start, at)
+    if not crc:
+        return
     stream.seek(summary_start)
     summary = stream.read(at - summary_start)
     if zlib.crc32(footer[:-4], zlib.crc32(summary)) != crc:

@@ -12,6 +12,8 @@ library's), with their JSON or protobuf messages.
 
 from __future__ import annotations
 
+import struct
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Protocol
@@ -23,7 +25,7 @@ from mcap.records import Attachment, DataEnd, Footer, Message, Metadata, Schema
 
 from ..errors import PipelineError
 from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
-from ..mcap_scan import FOOTER_BYTES, first_line, walk
+from ..mcap_scan import FOOTER_BYTES, first_line, footer_end, walk
 from .digests import MessageData
 from .layout import JOURNAL_META, PROVENANCE_PREFIX, Entry
 
@@ -119,7 +121,7 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
     saw_footer = False
     damage = cut = ""
     try:
-        for _, record in walk(data):
+        for at, record in walk(data):
             if isinstance(record, Schema):
                 schemas_by_id[record.id] = record
             elif isinstance(record, McapChannel):
@@ -148,6 +150,10 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
                 # The summary after it repeats what was read (it is read when it passes its CRC):
                 # a damaged one is passed over, the footer only looked for.
                 saw_footer = _ends_with_footer(data)
+                end = footer_end(data, at + 9 + struct.unpack_from("<Q", data, at + 1)[0])
+                if saw_footer and end != len(data) - len(MAGIC):
+                    damage = (f"{len(data) - len(MAGIC) - end} bytes after the file's end (its footer ends at offset {end}; data appended "
+                              "to the file, or two files joined?)")
                 break
             elif isinstance(record, Footer):
                 saw_footer = True
