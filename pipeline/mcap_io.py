@@ -140,7 +140,15 @@ class FileReader:
         if len(raw) < 9 or raw[0] != Opcode.CHUNK:
             raise ChunkError(at, "is not where the chunk index says (no chunk record there)")
         (length,) = struct.unpack_from("<Q", raw, 1)
-        compression, payload, usize, crc = split_chunk(memoryview(raw)[9:9 + length], at)
+        body = memoryview(raw)[9:9 + length]
+        compression, payload, usize, crc = split_chunk(body, at)
+        _agrees(ref, length, body, compression, len(payload), usize)
+        for cid, offset in ref.index.message_index_offsets.items():
+            i = offset - at
+            if not (0 <= i <= len(raw) - 11 and raw[i] == Opcode.MESSAGE_INDEX
+                    and struct.unpack_from("<H", raw, i + 9)[0] == cid):
+                raise ChunkError(at, f"has no message index of channel {cid} at offset {offset}, where the chunk "
+                                     "index says")
         decompress_chunk(compression, payload, usize, crc, at)
         return raw
 
@@ -181,12 +189,28 @@ class FileReader:
             raise ChunkError(at, f"claims {length} bytes (damaged header)")
         body = self.stream.read(length)
         compression, payload, usize, crc = split_chunk(body, at)
+        _agrees(ref, length, body, compression, len(payload), usize)
         try:
             return parse_messages(decompress_chunk(compression, payload, usize, crc, at), channel_id)
         except ChunkError:
             raise
         except McapError as exc:
             raise ChunkError(at, str(exc)) from None
+
+
+def _agrees(ref: ChunkRef, length: int, body: bytes | memoryview, compression: str, compressed: int,
+            usize: int) -> None:
+    """The chunk record found where the chunk index points is the one it indexes: the same
+    length, time span, compression and sizes (a chunk of the same size put in another's place
+    passes its own CRC)."""
+    idx, at = ref.index, ref.index.chunk_start_offset
+    start, end = struct.unpack_from("<QQ", body, 0)
+    if (9 + length, start, end, compression, compressed, usize) != (
+            idx.chunk_length, idx.message_start_time, idx.message_end_time, idx.compression, idx.compressed_size,
+            idx.uncompressed_size):
+        raise ChunkError(at, f"is not the chunk its index describes (messages {start}..{end} ns, {compressed} bytes; "
+                             f"the index says {idx.message_start_time}..{idx.message_end_time} ns, "
+                             f"{idx.compressed_size} bytes)")
 
 
 def parse_messages(records: bytes, channel_id: int) -> tuple[np.ndarray, MessageData]:

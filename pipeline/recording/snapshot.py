@@ -218,11 +218,17 @@ class Recording:
     # -- reading -------------------------------------------------------------------------
 
     def verify(self) -> None:
-        """Check every chunk of the file against its CRC without decoding a message (what
+        """Check every chunk of the file against its CRC and its index without decoding a message (what
         ``pipeline info`` does, so that a damaged chunk of any channel is found, not only of
         the channels a command happens to read). A file read front to back was checked whole
         when it was opened."""
         if not isinstance(self._source, IndexedSource):
+            # Its chunks were checked as it was read; what they hold is checked against the
+            # digests (a chunk put in another's place, of another channel's or time's messages,
+            # passes its own CRC): the messages are in memory, and digesting decodes none.
+            for topic, e in self._entries.items():
+                times, data = self._source.messages(e.channel_id)
+                self._check_digest(e, self._infos[topic], np.asarray(times, dtype=np.int64), data)
             return
         reader = self._source.reader
         for ref in reader.chunks:
