@@ -167,9 +167,17 @@ def check_summary_records(stream: BinaryIO, summary_start: int, footer_at: int) 
     """The summary section runs, record after record, from ``summary_start`` to the footer and
     holds only summary records: reading record heads only (a few bytes each)."""
     pos = summary_start
+    # A summary is small (kilobytes for an hour's session): read at once, else head by head.
+    whole = footer_at - summary_start <= 16 << 20
+    if whole:
+        stream.seek(summary_start)
+        section = stream.read(footer_at - summary_start)
     while pos < footer_at:
-        stream.seek(pos)
-        head = stream.read(9)
+        if whole:
+            head = section[pos - summary_start:pos - summary_start + 9]
+        else:
+            stream.seek(pos)
+            head = stream.read(9)
         if len(head) < 9:
             break
         op, length = struct.unpack("<BQ", head)
