@@ -48,6 +48,20 @@ IK_BOUNDS_TEXT = ("0.6 deg RMS for every rotational coordinate, 1.5 deg for axia
 GH_ANGLES = ("plane_elv", "shoulder_elv", "axial_rot")
 
 
+def _phases(rec: Recording) -> tuple[float, float, float]:
+    """A trial's movement phases (start, peak, end, s) from its metadata (numbers, checked
+    when the recording opened; a recording without them is named, not a KeyError)."""
+    from .errors import PipelineError
+    from .recording import RECORDING_META
+
+    keys = ("phase_start_s", "phase_peak_s", "phase_end_s")
+    meta = rec.recording_metadata
+    missing = [k for k in keys if k not in meta]
+    if missing:
+        raise PipelineError(f"{rec.path}: metadata {RECORDING_META}.{missing[0]} is missing (re-ingest the trial)")
+    start, peak, end = (float(meta[k]) for k in keys)
+    return start, peak, end
+
 def ensure_recording(trial: str, folder: Path) -> Path:
     from .sources import seth2019
 
@@ -230,7 +244,7 @@ def emg(folder: Path, figures: Path | None, source: str = "reference", as_publis
             if as_published and "no header" in meta.get("notes", ""):
                 raw = emg_protocol.as_published(raw)
             reps.append({"activation": rec.dataframe(catalogue.ACTIVATION.topic), "emg": raw,
-                         "phases": tuple(float(meta[k]) for k in ("phase_start_s", "phase_peak_s", "phase_end_s"))})
+                         "phases": _phases(rec)})
             if progress:
                 progress(trial)
         curves = emg_protocol.task_curves(reps)
