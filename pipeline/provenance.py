@@ -60,6 +60,8 @@ class Provenance:
                 decoded[key] = json.loads(fields[key])
             except (TypeError, ValueError) as exc:
                 raise PipelineError(f"{where}: {key} is not valid JSON ({exc})") from None
+            except RecursionError:  # a crafted value thousands of levels deep
+                raise PipelineError(f"{where}: {key} is nested too deeply to be a stage's record") from None
             if not isinstance(decoded[key], dict):
                 raise PipelineError(f"{where}: {key} is not a JSON object")
         for key in ("inputs", "outputs"):  # name -> digest

@@ -180,3 +180,8 @@ def test_recover_of_a_recording_that_is_no_journal_changes_nothing(good, tmp_pat
     assert ".partial" not in message
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]
+
+
+def test_a_provenance_record_nested_too_deeply_is_refused(good, tmp_path):
+    bad = crafted(good, tmp_path / "bad.mcap", key("provenance/ingest.test", "params", "[" * 100000 + "]" * 100000))
+    refused(Recording.open, bad, "metadata provenance/ingest.test: params is nested too deeply")
