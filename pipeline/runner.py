@@ -420,7 +420,11 @@ def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[St
             raise PipelineError(f"option --set {item!r}: expected STAGE.PARAM=VALUE")
         if stage_name not in names:
             raise PipelineError(f"option --set {item!r}: unknown stage {stage_name!r}")
-        by_stage.setdefault(stage_name, {})[field] = value
+        given = by_stage.setdefault(stage_name, {})
+        if field in given:
+            # One of the two would go unchecked and unused: say so rather than pick one.
+            raise PipelineError(f"option --set {key} given twice ({given[field]!r} and {value!r})")
+        given[field] = value
     return [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
 
 

@@ -276,3 +276,14 @@ def test_simulate_never_writes_over_its_session_config(capsys, tmp_path):
                      "--overwrite")
     assert f"option --out {config}: is the input {config}" in line
     assert config.read_text() == "max_gap_s = 0.1\n"
+
+
+@pytest.mark.parametrize("settings", [["rmr.tau_act=0.01", "rmr.tau_act=0.02"], ["live.max_lag_ms=50", "live.max_lag_ms=9"]])
+def test_a_set_key_given_twice_is_refused(settings):
+    # Otherwise the first value would be neither checked nor used, without a word.
+    key = settings[0].partition("=")[0]
+    with pytest.raises(PipelineError, match=f"option --set {key} given twice"):
+        live_settings(settings)
+    if not key.startswith("live."):
+        with pytest.raises(PipelineError, match=f"option --set {key} given twice"):
+            runner.apply_overrides(registry(), settings)

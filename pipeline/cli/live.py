@@ -44,7 +44,10 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
         if key.startswith("live."):
             if not sep:
                 raise PipelineError(f"option --set {item}: expected live.NAME=VALUE")
-            live_overrides[key[len("live."):]] = value
+            name = key[len("live."):]
+            if name in live_overrides:
+                raise PipelineError(f"option --set {key} given twice ({live_overrides[name]!r} and {value!r})")
+            live_overrides[name] = value
         else:
             stage_settings.append(item)
     live = override_params(LiveParams(), live_overrides, "live", "live mode")

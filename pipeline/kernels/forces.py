@@ -168,7 +168,8 @@ class KalmanLowpass:
     tracker (:mod:`pipeline.kalman`)."""
 
     def __init__(self, session: Session, rate_hz: float):
-        self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3)
+        self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3,
+                                            names=("wrench_noise", "wrench_accel_psd"))
 
     def reset(self) -> None:
         self.tracker.reset()

@@ -291,7 +291,8 @@ class KalmanFilter:
     qdd from one state (no differentiator), so a stream gives what the stage gives."""
 
     def __init__(self, session: Session, rate_hz: float, n: int):
-        self.tracker = kalman.KalmanTracker(2, rate_hz, session.angle_noise_rad, session.angle_jerk_psd, n)
+        self.tracker = kalman.KalmanTracker(2, rate_hz, session.angle_noise_rad, session.angle_jerk_psd, n,
+                                            names=("angle_noise_rad", "angle_jerk_psd"))
 
     @property
     def count(self) -> int:
