@@ -873,7 +873,10 @@ def _damage_dataset_file(b: Bases, rng: random.Random) -> tuple[str, str, bytes]
     if kind == "osim-other-xml":  # another of the dataset's XML files where the model belongs
         return kind, "model/TSM_subject_noWeight.osim", (b.dataset / setup).read_bytes()
     text = (b.dataset / setup).read_text()
-    spots = [i for i in range(len(text)) if text.startswith("<weight>", i)]
+    # A marker task's weight: the coordinate tasks' weights are not read (the project's IK
+    # takes the marker weights only), so damage there changes nothing the pipeline uses.
+    spots = [i for i in range(len(text)) if text.startswith("<weight>", i)
+             and text.rfind("<IKMarkerTask", 0, i) > text.rfind("<IKCoordinateTask", 0, i)]
     at = rng.choice(spots) + len("<weight>")
     end = text.index("</weight>", at)
     return kind, setup, (text[:at] + rng.choice(["1e308", "99999999999999999999", "1e300"]) + text[end:]).encode()

@@ -15,197 +15,17 @@ sample count far from the rows) are refused: which of the two is right cannot be
 
 from __future__ import annotations
 
-import codecs
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
 from ..errors import PipelineError, unreadable
 from ..inputs import regular_file
-from ..numbers import NotANumber, parse_decimal, parse_float, parse_int
-
-# Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
-# trial and keeps times well inside the int64 nanoseconds recordings store (9.2e9 s), so an
-# absurd time is the reader's error and not an overflow later.
-MAX_TIME_S = 1e6
-# Recordings keep times in whole nanoseconds; a faster rate could not be told apart in time.
-MAX_RATE_HZ = 1e9
-# A frame number counts frames from the start of a capture: a billion is 115 days at 100 Hz.
-MAX_FRAME = 1e9
-
-
-def _unique_keys(path: Path, keys: Sequence[tuple[str, int]], what: str) -> None:
-    """Each header key (with its line) once: a second one would silently win or lose."""
-    seen: dict[str, int] = {}
-    for key, line_no in keys:
-        if key in seen:
-            first = "" if seen[key] == line_no else f" (first on line {seen[key]})"
-            raise PipelineError(f"{path}:{line_no}: {what} {key!r} given twice{first}")
-        seen[key] = line_no
-
-
-def _line_of(data: bytes, offset: int) -> int:
-    return data.count(b"\n", 0, offset) + 1
-
-
-def _read_lines(path: Path) -> list[str]:
-    regular_file(path)
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise unreadable(path, exc, "file not found") from None
-    if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
-        raise PipelineError(f"{path}: is UTF-16 text (byte-order mark); expected UTF-8")
-    # UTF-8 text never holds NUL bytes; binary files and UTF-16 without a byte-order mark do.
-    nul = data.find(b"\0")
-    if nul >= 0:
-        raise PipelineError(f"{path}:{_line_of(data, nul)}: NUL byte: a binary or UTF-16 file, not UTF-8 text")
-    try:
-        text = data.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors) is harmless
-    except UnicodeDecodeError as exc:
-        offset = exc.start + (3 if data.startswith(codecs.BOM_UTF8) else 0)
-        raise PipelineError(
-            f"{path}:{_line_of(data, offset)}: byte 0x{data[offset]:02x} is not UTF-8 text; a binary file?") from None
-    if not text.strip():
-        raise PipelineError(f"{path}: empty file")
-    return text.splitlines()
-
-
-def _fields(line: str, expected: int) -> list[str]:
-    parts = line.split("\t")
-    # Exporters end rows with a tab; drop empty trailing fields beyond the expected count only,
-    # because a trailing empty field inside the count is a gap.
-    while len(parts) > expected and parts[-1].strip() == "":
-        parts.pop()
-    return parts
-
-
-def _number(text: str, path: Path, line_no: int, blank_is_nan: bool, column: str) -> float:
-    text = text.strip()
-    if not text:
-        if blank_is_nan:
-            return math.nan
-        raise PipelineError(f"{path}:{line_no}: empty value ({column})")
-    try:
-        return parse_decimal(text)
-    except NotANumber as wrong:
-        raise PipelineError(f"{path}:{line_no}: {text!r} {wrong} ({column})") from None
-
-
-def _header_number(text: str, key: str, path: Path, line_no: int) -> float:
-    """A header's number: finite, else the error names the key and the line."""
-    try:
-        return parse_float(text)
-    except NotANumber as wrong:
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} {wrong}") from None
-
-
-def _header_count(text: str, key: str, path: Path, line_no: int, minimum: int = 0) -> int:
-    """A header's whole number of at least ``minimum`` (a count: frames, rows, columns, markers)."""
-    try:
-        value = parse_int(text)
-    except NotANumber as wrong:
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} {wrong}") from None
-    if value < minimum:
-        raise PipelineError(f"{path}:{line_no}: header {key}={value} must be at least {minimum}")
-    return value
-
-
-def _header_rate(text: str, key: str, path: Path, line_no: int) -> float:
-    rate = _header_number(text, key, path, line_no)
-    if not 0 < rate <= MAX_RATE_HZ:
-        raise PipelineError(f"{path}:{line_no}: header {key} {text!r} is not a rate in (0, {MAX_RATE_HZ:g}] Hz")
-    return rate
-
-
-@dataclass
-class _Table:
-    """Rows of numbers of a text file, with the line of each row for the messages."""
-
-    data: np.ndarray  # (rows, columns)
-    line_nos: list[int]
-    fields: list[list[str]]
-
-
-def _table(path: Path, lines: list[str], start: int, names: Sequence[str], split: Callable[[str], list[str]],
-           expected: str, blank_is_nan: Sequence[bool]) -> _Table:
-    """The rows from line ``start`` (0-based) on, each of ``len(names)`` numbers; blank lines are
-    skipped, a blank field is NaN in the columns ``blank_is_nan`` marks and an error elsewhere."""
-    width = len(names)
-    rows, line_nos, fields = [], [], []
-    for i, line in enumerate(lines[start:], start=start + 1):
-        if not line.strip():
-            continue
-        parts = split(line)
-        if len(parts) != width:
-            raise PipelineError(f"{path}:{i}: {len(parts)} columns, expected {width}{expected}; truncated?")
-        rows.append([_number(p, path, i, blank, name) for p, blank, name in zip(parts, blank_is_nan, names)])
-        line_nos.append(i)
-        fields.append(parts)
-    if not rows:
-        raise PipelineError(f"{path}: no data rows")
-    return _Table(np.asarray(rows, dtype=float), line_nos, fields)
-
-
-def _check_finite(table: _Table, path: Path, names: Sequence[str], nan_ok: np.ndarray | None = None) -> None:
-    """Every value finite, except NaN in the columns ``nan_ok`` marks (gaps)."""
-    bad = ~np.isfinite(table.data)
-    if nan_ok is not None:
-        bad &= ~(np.isnan(table.data) & nan_ok)
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise PipelineError(
-            f"{path}:{table.line_nos[r]}: {table.fields[r][c].strip()!r} is not a finite number ({names[c]})")
-
-
-def _check_bound(table: _Table, path: Path, names: Sequence[str], first: int, values: np.ndarray,
-                 bound: float, why: str) -> None:
-    """|value| <= bound for ``values``, the table's columns from ``first`` on in the unit of
-    ``bound`` (NaN passes); ``why`` completes the message "FILE:LINE: 'TEXT' (COLUMN) is WHY"."""
-    bad = np.abs(values) > bound
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        c += first
-        raise PipelineError(f"{path}:{table.line_nos[r]}: {table.fields[r][c].strip()!r} ({names[c]}) is {why}")
-
-
-def _check_time(time: np.ndarray, table: _Table, path: Path, column: int) -> None:
-    """Times (finite already) from 0 to MAX_TIME_S and strictly increasing (recordings keep
-    times as unsigned nanoseconds from the capture's start)."""
-    beyond = np.abs(time) > MAX_TIME_S
-    if beyond.any():
-        r = int(np.argmax(beyond))
-        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} is beyond "
-                            f"{MAX_TIME_S:g} s; not a time of a capture")
-    before = time < 0
-    if before.any():
-        r = int(np.argmax(before))
-        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} is before 0 s; "
-                            "a capture's times count from its start")
-    step = np.diff(time) <= 0
-    if step.any():
-        r = int(np.argmax(step)) + 1
-        raise PipelineError(f"{path}:{table.line_nos[r]}: time {table.fields[r][column].strip()!r} does not increase "
-                            f"(the row before is at {table.fields[r - 1][column].strip()!r})")
-
-
-def _check_frames(table: _Table, path: Path, name: str) -> None:
-    """Frame numbers (column 0, finite already): whole numbers in [0, MAX_FRAME], increasing."""
-    frames = table.data[:, 0]
-    bad = (frames < 0) | (frames > MAX_FRAME) | (frames != np.round(frames))
-    if bad.any():
-        r = int(np.argmax(bad))
-        raise PipelineError(f"{path}:{table.line_nos[r]}: {name} {table.fields[r][0].strip()!r} is not a frame number "
-                            f"(a whole number from 0 to {MAX_FRAME:g})")
-    step = np.diff(frames) <= 0
-    if step.any():
-        r = int(np.argmax(step)) + 1
-        raise PipelineError(f"{path}:{table.line_nos[r]}: {name} {table.fields[r][0].strip()!r} does not increase "
-                            f"(the row before is frame {table.fields[r - 1][0].strip()!r})")
-
+from ..numbers import NotANumber, parse_float
+from . import text_table as tt
+from .text_table import MAX_TIME_S
 
 # --- TRC ---------------------------------------------------------------------------------
 
@@ -249,22 +69,22 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     :data:`MAX_COORDINATE_M` after unit scaling is refused.
     """
     path = Path(path)
-    lines = _read_lines(path)
+    lines = tt.read_lines(path)
     if len(lines) < 5 or not lines[0].startswith("PathFileType"):
         raise PipelineError(f"{path}: not a TRC file (no 'PathFileType' header)")
     keys = [k.strip() for k in lines[1].split("\t")]
     vals = [v.strip() for v in lines[2].split("\t")]
-    _unique_keys(path, [(k, 2) for k in keys if k], "header key")
+    tt.unique_keys(path, [(k, 2) for k in keys if k], "header key")
     header = {k: v for k, v in zip(keys, vals) if k}
     for key in ("DataRate", "NumFrames", "NumMarkers", "Units"):
         if key not in header:
             raise PipelineError(f"{path}:2: TRC header lacks {key}")
-    rate = _header_rate(header["DataRate"], "DataRate", path, 3)
+    rate = tt.header_rate(header["DataRate"], "DataRate", path, 3)
     if rate < MIN_MARKER_RATE_HZ:
         raise PipelineError(f"{path}:3: header DataRate {header['DataRate']!r} is below {MIN_MARKER_RATE_HZ:g} Hz: "
                             "not a motion-capture rate")
-    n_frames = _header_count(header["NumFrames"], "NumFrames", path, 3)
-    n_markers = _header_count(header["NumMarkers"], "NumMarkers", path, 3, minimum=1)
+    n_frames = tt.header_count(header["NumFrames"], "NumFrames", path, 3)
+    n_markers = tt.header_count(header["NumMarkers"], "NumMarkers", path, 3, minimum=1)
     unit = header["Units"]
     if unit not in _UNIT_SCALE:
         raise PipelineError(f"{path}:3: unknown marker unit {unit!r} (expected mm, cm or m)")
@@ -274,19 +94,19 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     names = [n.strip() for n in name_fields[2:] if n.strip()]
     if len(names) != n_markers:
         raise PipelineError(f"{path}:4: header says {n_markers} markers, column header names {len(names)}")
-    _unique_keys(path, [(n, 4) for n in names], "marker name")
+    tt.unique_keys(path, [(n, 4) for n in names], "marker name")
     expected = 2 + 3 * n_markers
     columns = ["Frame#", "Time"] + [f"marker {n} {axis}, {unit}" for n in names for axis in "XYZ"]
-    table = _table(path, lines, 5, columns, lambda line: _fields(line, expected),
+    table = tt.table(path, lines, 5, columns, lambda line: tt.fields(line, expected),
                    f" (Frame#, Time, 3 x {n_markers} markers)", [j >= 2 for j in range(expected)])
     data = table.data
-    _check_finite(table, path, columns, nan_ok=np.arange(expected) >= 2)
-    _check_frames(table, path, "Frame#")
+    tt.check_finite(table, path, columns, nan_ok=np.arange(expected) >= 2)
+    tt.check_frames(table, path, "Frame#")
     time = data[:, 1]
-    _check_time(time, table, path, 1)
+    tt.check_time(time, table, path, 1)
     _check_rate(time, rate, table, path, header["DataRate"])
     scaled = data[:, 2:] * _UNIT_SCALE[unit]
-    _check_bound(table, path, columns, 2, scaled, MAX_COORDINATE_M,
+    tt.check_bound(table, path, columns, 2, scaled, MAX_COORDINATE_M,
                  f"beyond {MAX_COORDINATE_M:g} m: not a motion-capture coordinate")
     positions = scaled.reshape(len(data), n_markers, 3)
     # A marker is missing as a whole; a partial triple is as missing as an empty one.
@@ -300,7 +120,7 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     return MarkerTrajectories(names, time, positions, rate, notes)
 
 
-def _check_rate(time: np.ndarray, rate: float, table: _Table, path: Path, text: str) -> None:
+def _check_rate(time: np.ndarray, rate: float, table: tt.Table, path: Path, text: str) -> None:
     """The header's rate is the times' (their median step): else one of them is damaged, and
     the recording would say a rate its stamps do not have."""
     if len(time) < 2:
@@ -354,7 +174,7 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     exactly, and the fact is returned as a note.
     """
     path = Path(path)
-    lines = _read_lines(path)
+    lines = tt.read_lines(path)
     header_at = next((i for i, l in enumerate(lines[:40]) if l.startswith("Frame #")), None)
     notes = []
     duration: float | None = None
@@ -364,7 +184,7 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
         rate = default_rate_hz
         start = 0
         has_frame = False
-        if len(_fields(lines[0], len(columns))) != len(columns):
+        if len(tt.fields(lines[0], len(columns))) != len(columns):
             raise PipelineError(f"{path}: no 'Frame #' header and rows are not {len(columns)} EMG columns")
         notes.append(f"{path.name}: no header; read as {len(columns)} columns in the dataset's order at {rate:g} Hz")
     else:
@@ -372,23 +192,23 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
         if not columns:
             raise PipelineError(f"{path}:{header_at + 1}: the 'Frame #' header names no EMG channel")
         # Two columns of one name: which is the muscle? (The channel would refuse it later, without the file.)
-        _unique_keys(path, [(c, header_at + 1) for c in columns], "channel name")
+        tt.unique_keys(path, [(c, header_at + 1) for c in columns], "channel name")
         # Header lines are "VALUE<tab>// KEY"; the line of each key is kept for the messages.
         keyed = [(l.split("//")[-1].strip(), l.split("\t")[0].strip(), i + 1)
                  for i, l in enumerate(lines[:header_at]) if "//" in l]
-        _unique_keys(path, [(key, line_no) for key, _, line_no in keyed], "header")
+        tt.unique_keys(path, [(key, line_no) for key, _, line_no in keyed], "header")
         meta = {key: (value, line_no) for key, value, line_no in keyed}
         if "Measurement rate" not in meta:
             raise PipelineError(f"{path}: header lacks a 'Measurement rate'")
         text, line_no = meta["Measurement rate"]
         rate_line = line_no
-        rate = _header_rate(text, "Measurement rate", path, line_no)
+        rate = tt.header_rate(text, "Measurement rate", path, line_no)
         if rate < MIN_EMG_RATE_HZ:
             raise PipelineError(f"{path}:{line_no}: header Measurement rate {text!r} is below {MIN_EMG_RATE_HZ:g} Hz: "
                                 "not a surface-EMG sampling rate")
         if "Data capture period" in meta:
             text, line_no = meta["Data capture period"]
-            duration = _header_number(text, "Data capture period", path, line_no)
+            duration = tt.header_number(text, "Data capture period", path, line_no)
             if not 0 < duration <= MAX_TIME_S:
                 raise PipelineError(
                     f"{path}:{line_no}: header Data capture period {text!r} is not a duration in (0, {MAX_TIME_S:g}] s")
@@ -396,12 +216,12 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
         has_frame = True
     width = len(columns) + has_frame
     names = (["Frame #"] if has_frame else []) + [f"channel {c}" for c in columns]
-    table = _table(path, lines, start, names, lambda line: _fields(line, width), "", [False] * width)
-    _check_finite(table, path, names)
+    table = tt.table(path, lines, start, names, lambda line: tt.fields(line, width), "", [False] * width)
+    tt.check_finite(table, path, names)
     if has_frame:
-        _check_frames(table, path, "Frame #")
+        tt.check_frames(table, path, "Frame #")
     samples = table.data[:, 1:] if has_frame else table.data
-    _check_bound(table, path, names, int(has_frame), samples, MAX_EMG_SAMPLE,
+    tt.check_bound(table, path, names, int(has_frame), samples, MAX_EMG_SAMPLE,
                  f"beyond +-{MAX_EMG_SAMPLE:g}: not an EMG sample in any unit")
     n = len(samples)
     if duration is not None:
@@ -445,16 +265,16 @@ def read_mot(path: str | Path) -> MotionTable:
     and increasing.
     """
     path = Path(path)
-    lines = _read_lines(path)
+    lines = tt.read_lines(path)
     try:
         end = next(i for i, l in enumerate(lines) if l.strip().lower() == "endheader")
     except StopIteration:
         raise PipelineError(f"{path}: not an OpenSim motion file (no 'endheader')") from None
     keyed = [(key.strip(), value.strip(), i) for i, (key, sep, value) in
              enumerate((line.partition("=") for line in lines[:end]), start=1) if sep]
-    _unique_keys(path, [(key, i) for key, _, i in keyed], "header key")
+    tt.unique_keys(path, [(key, i) for key, _, i in keyed], "header key")
     header = {key: (value, i) for key, value, i in keyed}  # key: (value, line)
-    counts = {key: _header_count(header[key][0], key, path, header[key][1])
+    counts = {key: tt.header_count(header[key][0], key, path, header[key][1])
               for key in ("nRows", "nColumns") if key in header}
     in_degrees = header.get("inDegrees", ("no", 0))
     if in_degrees[0].lower() not in ("yes", "no"):
@@ -464,18 +284,18 @@ def read_mot(path: str | Path) -> MotionTable:
     columns = lines[end + 1].split()
     if not columns or columns[0].lower() != "time":
         raise PipelineError(f"{path}:{end + 2}: first column must be 'time'")
-    _unique_keys(path, [(c, end + 2) for c in columns], "column")
+    tt.unique_keys(path, [(c, end + 2) for c in columns], "column")
     if "nColumns" in counts and counts["nColumns"] != len(columns):
         raise PipelineError(f"{path}:{header['nColumns'][1]}: header says nColumns={counts['nColumns']}, "
                             f"the column line has {len(columns)}")
-    table = _table(path, lines, end + 2, columns, str.split, "", [False] * len(columns))
+    table = tt.table(path, lines, end + 2, columns, str.split, "", [False] * len(columns))
     if "nRows" in counts and counts["nRows"] != len(table.data):
         said = f"header says nRows={counts['nRows']}, the file has {len(table.data)} rows"
         raise PipelineError(f"{path}:{header['nRows'][1]}: " + (f"truncated: {said}" if len(table.data) < counts["nRows"] else said))
-    _check_finite(table, path, columns)
+    tt.check_finite(table, path, columns)
     time = table.data[:, 0]
-    _check_time(time, table, path, 0)
-    _check_bound(table, path, columns, 1, table.data[:, 1:], MAX_MOTION_VALUE,
+    tt.check_time(time, table, path, 0)
+    tt.check_bound(table, path, columns, 1, table.data[:, 1:], MAX_MOTION_VALUE,
                  f"beyond +-{MAX_MOTION_VALUE:g}: not a joint angle (deg, rad) nor a translation (m)")
     return MotionTable(columns[1:], time, table.data[:, 1:], in_degrees[0].lower() == "yes")
 

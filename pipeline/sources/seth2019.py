@@ -35,7 +35,8 @@ from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
 from ..inputs import regular_file
-from .formats import MAX_RATE_HZ, MAX_TIME_S, read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
+from .formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
+from .text_table import MAX_RATE_HZ, MAX_TIME_S
 
 SOURCE = "ingest.seth2019"
 VERSION = "1"
