@@ -188,7 +188,7 @@ def test_a_first_pose_out_of_reach_names_the_session_settings():
 @pytest.mark.parametrize("change, fragment", [
     ({"duration": 1e308}, "option --duration: 1e+308 s is beyond 3600 s"),  # was an OverflowError
     ({"duration": 1e7}, "option --duration: 1e+07 s is beyond 3600 s"),  # was a hang
-    ({"stiffness": 1e308}, "option --stiffness: 1e+308 N/m is beyond 100000 N/m"),
+    ({"stiffness": 1e308}, "option --stiffness: 1e+308 N/m is beyond 5000 N/m"),
 ])
 def test_simulation_settings_beyond_a_session_are_the_options_errors(change, fragment):
     from dataclasses import replace

@@ -25,7 +25,7 @@ from pipeline.robot.session import Session
     ("angle_jerk_psd = 1e308", "'angle_jerk_psd' must be from 1e-06 to 1e+06"),
     ("wrench_accel_psd = 1e-300", "'wrench_accel_psd' must be from 0.001 to 1e+09"),
     ("wrench_noise = 1e9", "'wrench_noise' must be from 0.001 to 100"),
-    ("stiffness_n_per_m = 1e308", "'stiffness_n_per_m' must be from 0 to 100000 N/m"),
+    ("stiffness_n_per_m = 1e308", "'stiffness_n_per_m' must be from 0 to 5000 N/m"),
     # Were 'unreachable pose' errors (simulate) or accepted (ingest, calibrate), or 3 lines in live.
     ("shoulder_in_base = [1e308, 0.0, 0.0]", "'shoulder_in_base': [1e+308, 0.0, 0.0] is far from the robot base, beyond 2 m"),
     ("shoulder_in_base = [-2.5, 0.0, 0.0]", "'shoulder_in_base': [-2.5, 0.0, 0.0] is 2.5 m from the robot base, beyond 2 m"),

@@ -11,19 +11,14 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PipelineError
+from ..robot.limits import MAX_DURATION_S, MIN_SPLIT_S
+from ..robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
+from ..robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
 from .common import ROBOT_RECORDINGS, Subparsers, between, err, group, non_negative_int, session
 from .common import progress as progress_display
 from .outputs import file_target, folder_target, new_outputs, not_an_input, through_folders
 
 
-# The bounds of the simulator's options: a session longer than an hour (360000 samples a joint
-# at 100 Hz) is a typing mistake that would fill the memory; split files shorter than a second
-# hold a few messages each; KUKA's Cartesian impedance controller takes 0 to 5000 N/m; a
-# shoulder farther than 2 m from the base is out of any reach of the robot with an arm in it.
-MAX_DURATION_S = 3600.0
-MIN_SPLIT_S = 1.0
-MAX_STIFFNESS = 5000.0
-MAX_CENTER_M = 2.0
 
 
 def _not_the_config(option: str, out: Path, args: argparse.Namespace) -> None:

@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable
 
 from ..atomic import replacing
 from ..errors import PipelineError
+from .limits import MIN_SPLIT_S  # rosbag2's --max-bag-duration counts whole seconds
 
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
 RELIABLE_QOS = [{"history": 3, "depth": 0, "reliability": 1, "durability": 2, "deadline": _INFINITE,
@@ -133,9 +134,6 @@ def _replaceable(folder: Path) -> bool:
                            and all(p.name == "metadata.yaml" or p.suffix == ".mcap" for p in entries))
 
 
-# rosbag2's --max-bag-duration counts whole seconds; a split below a second is a file or so per
-# message (1e-300 s: one each), no bag anyone records.
-MIN_SPLIT_S = 1.0
 
 
 def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message],

@@ -33,6 +33,7 @@ from ..errors import PipelineError
 from ..inputs import read_regular
 from . import lbr
 from .lbr import JOINTS
+from .limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
 from .shoulder import rotation_x
 
 
@@ -370,9 +371,9 @@ class Text:
 # steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
 # the covariances overflow or vanish in double precision.
 SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
-    "shoulder_in_base": Vector(3, max_norm=2.0, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
+    "shoulder_in_base": Vector(3, max_norm=MAX_SHOULDER_FROM_BASE_M, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
     "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
-    "flange_to_elbow": Vector(3, max_norm=0.5, origin="the flange", note=" (the brace holds the elbow near it)"),
+    "flange_to_elbow": Vector(3, max_norm=MAX_ELBOW_FROM_FLANGE_M, origin="the flange", note=" (the brace holds the elbow near it)"),
     "humerus_in_flange": Rotation(),
     "load": Text(choices=("no-load", "2kg")),
     "model": Text(),
@@ -385,7 +386,7 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
     "exercise": Text(),
-    "stiffness_n_per_m": Number(minimum=0, maximum=1e5, unit=" N/m", note=" (0: unknown)"),
+    "stiffness_n_per_m": Number(minimum=0, maximum=MAX_STIFFNESS_N_PER_M, unit=" N/m", note=" (0: unknown)"),
     # A gap shorter than a sample period at the stack's fastest rate (1 ms) is every step.
     "max_gap_s": Number(minimum=1e-3, maximum=3600, unit=" s"),
     "angle_noise_rad": Number(minimum=1e-8, maximum=0.1, unit=" rad"),

@@ -69,6 +69,8 @@ from scipy import linalg
 from ..atomic import replacing
 from ..errors import PipelineError
 from . import bag_writer, estimator, lbr, messages
+from .limits import MAX_DURATION_S
+from .limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
 from .session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
 from .shoulder import Glenohumeral
 
@@ -97,11 +99,6 @@ WRENCH_STAMPED_MSGDEF = messages.joined(messages.WRENCH_STAMPED)
 LBR_STATE_MSGDEF = messages.definition(messages.LBR_STATE, "fri-1")
 
 START_NS = 1_700_000_000_000_000_000  # the ROS clock at the session's first cycle
-# An exercise or a calibration lasts seconds to minutes; an hour at 100 Hz is 360 000 poses to
-# solve (minutes of work). Longer is no session, and 1e308 s was an OverflowError, 1e7 s a hang.
-MAX_DURATION_S = 3600.0
-# KUKA's Cartesian impedance allows up to 5000 N/m; the session setting's range is the same bound.
-MAX_STIFFNESS = 1e5
 
 
 @dataclass(frozen=True)
