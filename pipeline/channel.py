@@ -195,7 +195,7 @@ class Channel:
         values = np.empty((n, len(names), 3) if spec.vector else (n, len(names)))
         for i, raw in enumerate(messages):
             try:
-                msg = _loads(raw)
+                msg = strict_json(raw)
                 check(msg)
             except ValueError as exc:  # JSONDecodeError and JsonSchemaValueException
                 raise PipelineError(
@@ -222,7 +222,7 @@ class Channel:
         values = np.empty((len(messages), len(names)) + shape)
         for i, raw in enumerate(messages):
             try:
-                msg = _loads(raw)
+                msg = strict_json(raw)
                 check(msg)
                 blobs = [base64.b64decode(msg[k], validate=True) for k in names]
             except (ValueError, binascii.Error) as exc:
@@ -362,9 +362,10 @@ def _finite_int(text: str) -> int:
     return value
 
 
-def _loads(raw: bytes) -> Any:
-    """A JSON message as the schemas mean it: Python's json reads NaN, Infinity and 1e999 (as
-    infinity) too; a recorded message holds finite numbers, and null where a value is missing."""
+def strict_json(raw: bytes | str) -> Any:
+    """JSON as the recordings mean it (messages and metadata values alike): Python's json reads
+    NaN, Infinity and 1e999 (as infinity) too; a recording holds finite numbers, and null where
+    a value is missing. Raises ValueError (RecursionError for nesting past the interpreter's)."""
     return json.loads(raw, parse_constant=_no_constant, parse_float=_finite_float, parse_int=_finite_int)
 
 

@@ -91,7 +91,7 @@ CASES = [
     (key("recording", "session", DEEP), "metadata recording.session is nested deeper than"),
     (key("recording", "marker_rate_hz", "abc"), "metadata recording.marker_rate_hz 'abc' is not a rate"),
     (key("recording", "marker_rate_hz", "1e-300"), "metadata recording.marker_rate_hz '1e-300' is not a rate"),
-    (key("recording", "phase_peak_s", "x"), "metadata recording.phase_peak_s 'x' is not a finite number"),
+    (key("recording", "phase_peak_s", "x"), "metadata recording.phase_peak_s 'x' is not a number"),
     (key("live", "params", "[1]"), "metadata live.params is not a JSON object"),
     (key("live", "params", "{bad"), "metadata live.params is not valid JSON"),
     (channel("/one", names=DEEP), "channel /one: metadata names is nested deeper than"),

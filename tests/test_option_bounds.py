@@ -9,28 +9,13 @@ from pathlib import Path
 import pytest
 
 from pipeline import runner
-from pipeline.cli import main
 from pipeline.cli.live import live_settings
 from pipeline.errors import PipelineError
 from stages import registry
 
-
-def cli_error(capsys, *argv: str) -> str:
-    """Run ``pipeline ARGV`` here; its one stderr line, which must be an error with exit code 2."""
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:  # argparse's usage error
-        code = exc.code
-    captured = capsys.readouterr()
-    lines = captured.err.strip().splitlines()
-    assert code == 2, (code, captured.err)
-    assert len(lines) == 1 and lines[0].startswith("error: "), captured.err
-    assert "Traceback" not in captured.err and "internal error" not in captured.err
-    return lines[0]
+from conftest import cli_error, listing
 
 
-def listing(folder: Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
 
 
 SESSION = ["simulate", "session", "--exercise", "abduction", "--stiffness", "30"]

@@ -32,7 +32,9 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 from .. import data, encoding
+from ..channel import strict_json
 from ..errors import PipelineError
+from ..numbers import NotANumber, parse_float
 from .digests import metadata_digest
 from .layout import ATTACHED_PREFIX, DIGESTS_META, JOURNAL_META, RECORDING_META, Entry
 
@@ -47,22 +49,11 @@ class _Bad(ValueError):
     """A metadata value is not what its readers take (the message says what it is instead)."""
 
 
-def _no_constant(token: str) -> float:
-    raise ValueError(f"{token} is not a JSON number")
-
-
-def _finite_float(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value):
-        raise ValueError(f"{text[:40]} is not a finite number")
-    return value
-
-
 def parse_json(text: str) -> object:
     """One strict JSON parse of a metadata value: finite numbers only, nesting bounded (a
     crafted value 100000 levels deep is refused, never a RecursionError later)."""
     try:
-        value = json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
+        value = strict_json(text)
     except RecursionError:
         raise _Bad(f"is nested deeper than {MAX_DEPTH} levels") from None
     except ValueError as exc:
@@ -121,16 +112,14 @@ def marker_weights(text: str) -> None:
 
 def finite(text: str) -> None:
     try:
-        ok = math.isfinite(float(text))
-    except ValueError:
-        ok = False
-    if not ok:
-        raise _Bad(f"{text[:40]!r} is not a finite number")
+        parse_float(text)
+    except NotANumber as wrong:
+        raise _Bad(f"{text[:40]!r} {wrong}") from None
 
 
 def rate(text: str) -> None:
     try:
-        value = float(text)
+        value = parse_float(text)
         ok = MIN_RATE_HZ <= value <= MAX_RATE_HZ
     except ValueError:
         ok = False
@@ -157,8 +146,8 @@ def shape(text: str) -> None:
 
 def positive(text: str) -> None:
     try:
-        ok = math.isfinite(float(text)) and float(text) > 0
-    except ValueError:
+        ok = parse_float(text) > 0
+    except NotANumber:
         ok = False
     if not ok:
         raise _Bad(f"{text[:40]!r} is not a positive number")
