@@ -306,7 +306,7 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     preflight(rec, stages)
     results: list[StageResult] = []
     decoded = DECODED
-    with _before_run(rec.path) as committed:
+    with _before_run(rec.path) as rollback:
         for stage in stages:
             if stage.applies_when and not any(t in rec for t in stage.applies_when):
                 results.append(StageResult(rec.path, stage.name, "n/a", 0.0, f"no {' or '.join(stage.applies_when)}"))
@@ -317,13 +317,14 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
                 continue
             t0 = time.perf_counter()
             warnings: list[str] = []
+            rollback.before_stage()
             try:
                 rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
             except PipelineError as exc:
                 if str(rec.path) in str(exc):
                     raise
                 raise PipelineError(f"{rec.path}: {exc}") from None  # which recording, when many run
-            committed.append(stage.name)
+            rollback.committed.append(stage.name)
             results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
 
@@ -348,30 +349,45 @@ def preflight(rec: Recording, stages: Sequence[Stage]) -> None:
         topics |= set(stage.writes)
 
 
+class _Rollback:
+    """The recording as it was before a run, kept (a hard link to its bytes: stage commits
+    replace the file, never write into it) from just before the run's first stage, so that a run
+    whose every stage is fresh neither links nor copies anything."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.keep = path.with_name(f".{path.name}.before-run")
+        self.kept = False
+        self.committed: list[str] = []  # the stages that committed, in order
+
+    def before_stage(self) -> None:
+        if self.kept:
+            return
+        try:
+            os.link(self.path, self.keep)
+        except OSError:  # a filesystem without hard links
+            shutil.copyfile(self.path, self.keep)
+        self.kept = True
+
+
 @contextlib.contextmanager
-def _before_run(path: Path) -> Iterator[list[str]]:
-    """Keep the recording as it is (a hard link to its bytes: stage commits replace the file,
-    never write into it) until the block ends; when it raises after a stage committed, put
-    that recording back. Yields the list the block adds committed stages' names to."""
-    keep = path.with_name(f".{path.name}.before-run")
-    keep.unlink(missing_ok=True)  # a killed run's; the recording itself is complete either way
+def _before_run(path: Path) -> Iterator[_Rollback]:
+    """Until the block ends, be able to put the recording back: when it raises after a stage
+    committed, the recording kept before the first stage replaces the one the commits made."""
+    rollback = _Rollback(path)
+    rollback.keep.unlink(missing_ok=True)  # a killed run's; the recording itself is complete either way
     try:
-        os.link(path, keep)
-    except OSError:  # a filesystem without hard links
-        shutil.copyfile(path, keep)
-    committed: list[str] = []
-    try:
-        yield committed
+        yield rollback
     except BaseException as exc:
-        if committed:
+        if rollback.committed:
             with locked(path):
-                os.replace(keep, path)
+                os.replace(rollback.keep, path)
             if isinstance(exc, PipelineError):
                 raise PipelineError(f"{exc} (the recording is as it was before this run: its commits of "
-                                    f"{', '.join(committed)} were undone)") from None
+                                    f"{', '.join(rollback.committed)} were undone)") from None
         raise
     finally:
-        keep.unlink(missing_ok=True)
+        rollback.keep.unlink(missing_ok=True)
 
 
 def sink_staleness(rec: Recording, sink: Sink, out: Path) -> str:

@@ -64,8 +64,11 @@ def test_second_run_skips_and_parameter_change_recomputes_downstream(tmp_path):
 
     assert _statuses(runner.run(path, stages)) == {"scale": "ran", "offset": "ran"}
     first = path.read_bytes()
-    assert _statuses(runner.run(path, stages)) == {"scale": "fresh", "offset": "fresh"}
-    assert path.read_bytes() == first  # a fresh run writes nothing
+    links = []
+    with pytest.MonkeyPatch.context() as mp:  # nor keeps a copy to roll back to: there is nothing to undo
+        mp.setattr(runner.os, "link", lambda *a: links.append(a))
+        assert _statuses(runner.run(path, stages)) == {"scale": "fresh", "offset": "fresh"}
+    assert path.read_bytes() == first and links == []  # a fresh run writes nothing
 
     # A downstream parameter: only that stage.
     changed = runner.plan(runner.apply_overrides(REGISTRY, ["offset.offset=5"]), "all")
