@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PipelineError, unreadable
-from ..inputs import regular_file
+from ..inputs import open_regular
 from ..numbers import NotANumber, parse_float
 from . import text_table as tt
 from .text_table import MAX_TIME_S
@@ -309,11 +309,11 @@ def read_mat(path: str | Path, variable: str) -> np.ndarray:
     from scipy.io import loadmat
 
     path = Path(path)
-    regular_file(path)
-    try:
-        content = loadmat(path, variable_names=[variable])
-    except Exception as exc:  # scipy raises several types for damaged files
-        raise PipelineError(f"{path}: not a readable MATLAB file ({type(exc).__name__})") from None
+    with open_regular(path) as f:
+        try:
+            content = loadmat(f, variable_names=[variable])
+        except Exception as exc:  # scipy raises several types for damaged files
+            raise PipelineError(f"{path}: not a readable MATLAB file ({type(exc).__name__})") from None
     if variable not in content:
         raise PipelineError(f"{path}: has no variable {variable!r}")
     raw = content[variable]
@@ -341,13 +341,13 @@ def read_ik_marker_weights(path: str | Path) -> dict[str, float]:
     import xml.etree.ElementTree as ET
 
     path = Path(path)
-    regular_file(path)
-    try:
-        tree = ET.parse(path)
-    except ET.ParseError as exc:
-        raise PipelineError(f"{path}: not valid XML ({exc})") from None
-    except OSError as exc:
-        raise unreadable(path, exc, "file not found") from None
+    with open_regular(path) as f:
+        try:
+            tree = ET.parse(f)
+        except ET.ParseError as exc:
+            raise PipelineError(f"{path}: not valid XML ({exc})") from None
+        except OSError as exc:
+            raise unreadable(path, exc, "file not found") from None
     weights = {}
     for task in tree.iter("IKMarkerTask"):
         apply = (task.findtext("apply") or "true").strip().lower() == "true"

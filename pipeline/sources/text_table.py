@@ -16,8 +16,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..errors import PipelineError, unreadable
-from ..inputs import regular_file
+from ..errors import PipelineError
+from ..inputs import read_regular
 from ..numbers import NotANumber, parse_decimal, parse_float, parse_int
 
 # Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
@@ -45,11 +45,7 @@ def line_of(data: bytes, offset: int) -> int:
 
 
 def read_lines(path: Path) -> list[str]:
-    regular_file(path)
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise unreadable(path, exc, "file not found") from None
+    data = read_regular(path)  # opened once: checked to be a regular file, then read
     if data.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
         raise PipelineError(f"{path}: is UTF-16 text (byte-order mark); expected UTF-8")
     # UTF-8 text never holds NUL bytes; binary files and UTF-16 without a byte-order mark do.
