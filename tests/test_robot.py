@@ -167,7 +167,7 @@ def test_simulate_reads_the_sessions_own_model_and_refuses_one_it_cannot(tmp_pat
     settings = simulate.Settings(exercise="abduction", stiffness=30.0, duration=3.0)
     with pytest.raises(PipelineError) as info:
         simulate.simulate(Session(model=str(bad)), SimpleNamespace(model_file=None), settings)
-    assert str(info.value).startswith(f"{bad}: ") and fragment in str(info.value), str(info.value)
+    assert str(info.value).startswith(f"session setting 'model': {bad}: ") and fragment in str(info.value), str(info.value)
 
 
 def test_a_first_pose_out_of_reach_names_the_session_settings():

@@ -224,7 +224,10 @@ def _patients_arm(session: Session, gh: Glenohumeral) -> Glenohumeral:
 def _arm_of(path: str) -> Glenohumeral:
     from .. import model_input
 
-    model_input.check_usable(Path(path))
+    try:
+        model_input.check_usable(Path(path))
+    except PipelineError as exc:
+        raise PipelineError(f"session setting 'model': {exc}") from None
     return Glenohumeral(path)
 
 

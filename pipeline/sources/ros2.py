@@ -238,7 +238,10 @@ def recording_name(bag: str | Path) -> str:
 def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None, overwrite: bool = False) -> Path:
     bag = Path(bag)
     if session is not None and session.model:  # checked before anything is written
-        model_input.check_usable(Path(session.model))
+        try:
+            model_input.check_usable(Path(session.model))
+        except PipelineError as exc:
+            raise PipelineError(f"session setting 'model': {exc}") from None
     channels, meta, prov = read_session(bag, session)
     out = Path(out_dir) / f"{recording_name(bag)}.mcap"
     create(out, channels, meta, prov, overwrite=overwrite)
