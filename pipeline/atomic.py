@@ -8,14 +8,19 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from .errors import PipelineError
+
 
 @contextmanager
 def replacing(out: str | Path, suffix: str = ".partial") -> Iterator[Path]:
     """A temporary path beside ``out`` to write to; renamed onto ``out`` (mode 0644) when the
     block ends normally, removed when it raises."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=suffix, dir=out.parent)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=suffix, dir=out.parent)
+    except OSError as exc:  # a read-only place, /proc, a name too long for the file system
+        raise PipelineError(f"{out}: cannot be written there ({exc.strerror or exc})") from None
     os.close(fd)
     try:
         yield Path(tmp)

@@ -58,3 +58,42 @@ def test_a_session_files_model_path_stays_in_its_folder(tmp_path):
         Session.from_toml(config)
     config.write_text(f'model = "{tmp_path / "outside.osim"}"\n')  # an absolute path is the user's own choice
     assert Session.from_toml(config).model == str(tmp_path / "outside.osim")
+
+
+def _export_error(capsys, tmp_path, out) -> str:
+    from conftest import cli_error, make_signal_recording
+
+    if not (tmp_path / "r.mcap").exists():
+        make_signal_recording(tmp_path / "r.mcap")
+    return cli_error(capsys, "export", str(tmp_path / "r.mcap"), "--channel", "/signal", "--out", str(out))
+
+
+def test_an_output_through_a_dangling_or_looping_link_is_refused(capsys, tmp_path):
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    for link in ("dangling", "loop"):
+        line = _export_error(capsys, tmp_path, tmp_path / link / "o.csv")
+        assert f"{tmp_path / link} is a symbolic link to nothing" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling", "loop", "r.mcap"]
+
+
+def test_a_place_the_system_will_not_write_is_named_in_one_line(capsys, tmp_path):
+    # /proc takes no new files; a 300-character name is too long for the file system.
+    assert _export_error(capsys, tmp_path, "/proc/o.csv") == \
+        "error: /proc/o.csv: cannot be written there (No such file or directory)"
+    long_name = tmp_path / ("a" * 300 + ".csv")
+    assert "File name too long" in _export_error(capsys, tmp_path, long_name)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.mcap"]
+
+
+def test_an_os_error_naming_a_file_is_a_user_error_not_a_bug(capsys):
+    def unreadable(args):
+        raise PermissionError(13, "Permission denied", "/root/secret.mcap")
+
+    def bug(args):
+        raise OSError("no file in it")
+
+    assert dispatch(unreadable, None) == 2
+    assert capsys.readouterr().err == "error: /root/secret.mcap: Permission denied\n"
+    assert dispatch(bug, None) == 1
+    assert capsys.readouterr().err.startswith("internal error: OSError: no file in it")

@@ -236,9 +236,20 @@ def dispatch(func: Callable[[argparse.Namespace], int | None], args: argparse.Na
     except KeyboardInterrupt:
         err.print("interrupted: recordings are left as they were before the interrupted write")
         return 130
+    except OSError as exc:
+        if exc.filename is None or os.environ.get("PIPELINE_DEBUG"):
+            return _internal(exc)
+        # A path the system would not create, read or write (permissions, a full disk, a name
+        # too long, /proc): the path and the system's reason. Writers leave nothing behind.
+        err.print(f"error: {exc.filename}: {exc.strerror or exc}", markup=False)
+        return 2
     except Exception as exc:  # a bug, not bad input: still one line unless asked for more
-        if os.environ.get("PIPELINE_DEBUG"):
-            raise
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        err.print(f"internal error: {type(exc).__name__}: {first} (set PIPELINE_DEBUG=1 for the traceback)", markup=False)
-        return 1
+        return _internal(exc)
+
+
+def _internal(exc: Exception) -> int:
+    if os.environ.get("PIPELINE_DEBUG"):
+        raise exc
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    err.print(f"internal error: {type(exc).__name__}: {first} (set PIPELINE_DEBUG=1 for the traceback)", markup=False)
+    return 1

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from rich.table import Table
 
+from ..atomic import replacing
 from ..errors import PipelineError
 from ..recording import Recording
 from .common import Subparsers, err, out, print_json
@@ -120,10 +119,7 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
     failure leaves no file. Returns (rows, columns)."""
     suffix = table_format(target)
     frame = rec.dataframe(topic)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
-    os.close(fd)
-    try:
+    with replacing(target) as tmp:
         if suffix == ".parquet":
             import pyarrow as pa
             import pyarrow.parquet as pq
@@ -136,10 +132,6 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
             pq.write_table(table, tmp, compression="zstd")
         else:
             frame.to_csv(tmp, index=False, float_format="%.17g")
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return len(frame), frame.shape[1]
 
 

@@ -16,6 +16,8 @@ def through_folders(option: str, path: Path) -> None:
     """Every folder on the way to ``path`` that exists must be a folder: a writer would make the
     missing ones and fail on a file among them only after the work (FileExistsError)."""
     for parent in reversed(path.parents):
+        if parent.is_symlink() and not parent.exists():
+            raise PipelineError(f"option {option} {path}: {parent} is a symbolic link to nothing (dangling, or a loop)")
         if parent.exists() and not parent.is_dir():
             raise PipelineError(f"option {option} {path}: {parent} is a file, not a folder")
         if not parent.exists():

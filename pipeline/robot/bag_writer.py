@@ -48,7 +48,7 @@ class Topic:
     qos: tuple[dict[str, Any], ...] = ()  # offered QoS profiles; default: reliable, volatile
 
     def qos_string(self) -> str:
-        import yaml  # type: ignore[import-untyped]  # PyYAML ships no stubs (types-PyYAML is not installed)
+        import yaml  # type: ignore[import-untyped, unused-ignore]  # PyYAML ships no stubs (types-PyYAML is not installed)
 
         # Through JSON: fresh objects, so the dump has no YAML anchors for the shared durations.
         profiles = json.loads(json.dumps(list(self.qos) or RELIABLE_QOS))
