@@ -497,3 +497,25 @@ def test_a_max_gap_shorter_than_the_sample_period_names_the_setting(tmp_path):
     with pytest.raises(PipelineError, match=r"samples every 0\.0100 s, longer than the session's max_gap_s 0\.005 s: "
                                             r"set max_gap_s in the session file"):
         ros2.read_session(bag, Session.from_dict({"max_gap_s": 0.005}))
+
+
+def test_a_definition_that_does_not_parse_is_one_line_once_not_a_print_per_message(tmp_path):
+    # The vendored rosidl parser prints every bad line to stderr before it raises, for every
+    # message it is asked to decode: 300 lines of noise before the error.
+    from mcap.writer import Writer
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    schemas = _stack_schemas()
+    encode = {t: serialize_dynamic(*s)[s[0]] for t, s in schemas.items()}
+    stored = dict(schemas, **{"/lbr/joint_states": (JS[0], JS[1].replace("float64[] position", "float64[ position"))})
+    bag = tmp_path / "bad_definition.mcap"
+    with open(bag, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        ids = {t: w.register_channel(t, "cdr", w.register_schema(s[0], "ros2msg", s[1].encode())) for t, s in stored.items()}
+        for seq, (topic, t_ns, msg) in enumerate(_stack_messages(100)):
+            w.add_message(ids[topic], log_time=t_ns, data=encode[topic](msg), publish_time=t_ns, sequence=seq)
+        w.finish()
+    assert_one_line_error(run_cli("ingest", "ros2", str(bag), "--out", str(tmp_path / "out")),
+                          "/lbr/joint_states", "100 of 100 messages cannot be decoded", "InvalidResourceName")
+    assert not (tmp_path / "out").exists()

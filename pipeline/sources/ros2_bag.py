@@ -10,8 +10,10 @@ to a branch of lbr_fri_idl (:func:`lbr_state_branch`). What the ingest makes of 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import re
@@ -247,11 +249,22 @@ class Decoders:
 
         self.factory = DecoderFactory()
         self.branches: dict[int, str] = {}
+        self.failed: dict[int, Exception] = {}  # schema id -> why its definition does not parse
 
     def decode(self, schema: Any, channel: Any, message: Any) -> Any:
         """The message decoded (mcap_ros2's dynamic message object); a ValueError when it cannot
-        be (no decoder, or an LBRState payload not of its branch's size)."""
-        decoder = self.factory.decoder_for(channel.message_encoding, schema)
+        be (no decoder, a definition that does not parse, or an LBRState payload not of its
+        branch's size)."""
+        if schema.id in self.failed:
+            raise self.failed[schema.id].with_traceback(None)
+        try:
+            # The vendored rosidl parser prints each bad line to stderr before it raises: the
+            # reason goes into the one-line error instead, and once per schema, not per message.
+            with contextlib.redirect_stderr(io.StringIO()):
+                decoder = self.factory.decoder_for(channel.message_encoding, schema)
+        except Exception as exc:  # the parser raises its own exception types
+            self.failed[schema.id] = exc
+            raise
         if decoder is None:
             raise ValueError(f"no ROS 2 decoder for encoding {channel.message_encoding!r}, schema encoding "
                              f"{getattr(schema, 'encoding', None)!r}")
