@@ -115,6 +115,7 @@ def walk(data: bytes | memoryview, start: int = len(MAGIC)) -> Iterator[tuple[in
     when the file has one. The first damage raises :class:`McapError` naming its offset."""
     view = memoryview(data)
     pos, n = start, len(view)
+    defined: dict[tuple[int, int], bytes] = {}
     while pos < n:
         op = view[pos]
         (length,) = struct.unpack_from("<Q", view, pos + 1) if pos + 9 <= n else (n,)
@@ -124,9 +125,12 @@ def walk(data: bytes | memoryview, start: int = len(MAGIC)) -> Iterator[tuple[in
         body = view[pos + 9:end]
         if op == Opcode.CHUNK:
             compression, payload, usize, crc = split_chunk(body, pos)
-            for record in _chunk_records(decompress_chunk(compression, payload, usize, crc, pos), pos):
+            for record in _chunk_records(decompress_chunk(compression, payload, usize, crc, pos), pos, defined):
                 yield pos, record
         else:
+            wrong = _one_definition(defined, op, bytes(body)) if op in (Opcode.SCHEMA, Opcode.CHANNEL) else ""
+            if wrong:
+                raise McapError(f"the record at offset {pos} {wrong}")
             record = _parse_record(op, body, f"record at offset {pos}")
             if isinstance(record, DataEnd) and record.data_section_crc and zlib.crc32(view[:pos]) != record.data_section_crc:
                 raise McapError(f"data section fails its CRC check (data end record at offset {pos})")
@@ -138,7 +142,7 @@ def walk(data: bytes | memoryview, start: int = len(MAGIC)) -> Iterator[tuple[in
     raise EOFError(f"the file ends at byte {n} without a footer (cut short?)")
 
 
-def _chunk_records(records: bytes, offset: int) -> Iterator[Any]:
+def _chunk_records(records: bytes, offset: int, defined: dict[tuple[int, int], bytes]) -> Iterator[Any]:
     view, pos, n = memoryview(records), 0, len(records)
     while pos < n:
         if pos + 9 > n:
@@ -147,6 +151,10 @@ def _chunk_records(records: bytes, offset: int) -> Iterator[Any]:
         (length,) = struct.unpack_from("<Q", view, pos + 1)
         if pos + 9 + length > n:
             raise ChunkError(offset, f"holds a record cut short (at {pos} of its {n} bytes)")
+        wrong = _one_definition(defined, op, bytes(view[pos + 9:pos + 9 + length])) \
+            if op in (Opcode.SCHEMA, Opcode.CHANNEL) else ""
+        if wrong:
+            raise ChunkError(offset, wrong)
         if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
             try:
                 yield _parse_record(op, view[pos + 9:pos + 9 + length], "record")
@@ -163,10 +171,25 @@ SUMMARY_OPS = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.CHUNK_INDEX, Opco
                          Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET})
 
 
+def _one_definition(defined: dict[tuple[int, int], bytes], op: int, body: bytes) -> str:
+    """A schema or channel id means one thing in a file: a writer may repeat its record (in the
+    summary, in each chunk), never give the id a second meaning, which a reader would take as
+    the last one and file one topic's messages under another's name or schema. What is wrong,
+    or "" when nothing is."""
+    if len(body) < 2:
+        return ""  # cut short: the record's reader says so
+    key = (op, int.from_bytes(body[:2], "little"))
+    if defined.setdefault(key, body) != body:
+        return f"gives {'schema' if op == Opcode.SCHEMA else 'channel'} id {key[1]} a second, different definition"
+    return ""
+
+
 def check_summary_records(stream: BinaryIO, summary_start: int, footer_at: int) -> None:
     """The summary section runs, record after record, from ``summary_start`` to the footer and
-    holds only summary records: reading record heads only (a few bytes each)."""
+    holds only summary records, each schema and channel id defined once: reading record heads
+    only (a few bytes each), and the schema and channel records."""
     pos = summary_start
+    defined: dict[tuple[int, int], bytes] = {}
     # A summary is small (kilobytes for an hour's session): read at once, else head by head.
     whole = footer_at - summary_start <= 16 << 20
     if whole:
@@ -181,6 +204,14 @@ def check_summary_records(stream: BinaryIO, summary_start: int, footer_at: int) 
         if len(head) < 9:
             break
         op, length = struct.unpack("<BQ", head)
+        if op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            if whole:
+                body = bytes(section[pos - summary_start + 9:pos - summary_start + 9 + length])
+            else:
+                body = stream.read(length)
+            wrong = _one_definition(defined, op, body)
+            if wrong:
+                raise McapError(f"the summary section's record at offset {pos} {wrong}")
         if op not in SUMMARY_OPS:
             raise McapError(f"the summary section (offset {summary_start}) holds a record of opcode {op:#x} at "
                             f"offset {pos}: not a summary record (data appended to the file, or two files joined?)")

@@ -430,3 +430,31 @@ def test_a_cut_cdr_message_is_counted_with_its_index(bag, tmp_path):
     _, meta, _ = ros2.read_session(bad)
     [warning] = json.loads(meta["recording"]["warnings"])
     assert f"topic {WRENCH}: 1 of 301" in warning and "bad.mcap message 7" in warning
+
+
+def test_a_channel_id_given_a_second_meaning_is_refused(tmp_path):
+    # A reader takes the last definition: one topic's messages would be read as another's.
+    src = tmp_path / "r.mcap"
+    make_signal_recording(src)
+    with open(src, "rb") as f:
+        r = FileReader(f)
+        out = io.BytesIO()
+        w = FileWriter(out, layout.PROFILE)
+        for s in r.schemas.values():
+            w.add_schema(s.id, s.name, s.encoding, s.data)
+        for c in r.channels.values():
+            w.add_channel(c.id, c.topic, c.message_encoding, c.schema_id, c.metadata)
+            w.add_channel(c.id, "/elsewhere", c.message_encoding, c.schema_id, c.metadata)
+        for ref in r.chunks:
+            w.copy_chunk(r.raw_chunk(ref), ref)
+        for kind, records in r.metadata.items():
+            w.add_metadata(kind, records)
+        w.finish()
+    bad = tmp_path / "twice.mcap"
+    bad.write_bytes(out.getvalue())
+    with pytest.raises(mcap_scan.McapError, match=r"the record at offset \d+ gives channel id \d+ a second, different"):
+        list(mcap_scan.walk(bad.read_bytes()))
+    # (An indexed file is read by its summary, which defines each id once: the data section's
+    # records are read, and so checked, when a file is read front to back.)
+    # The same record twice, as writers repeat them, is one definition.
+    assert list(mcap_scan.walk(src.read_bytes()))
