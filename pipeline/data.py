@@ -14,6 +14,7 @@ of files, their sources and checksums is ``pipeline/dataset.json``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -139,13 +140,19 @@ def fetch(dest: Path | None = None, base_url: str | None = None,
         target = dest / item.path
         url = url_for(base_url, item)
         downloader = _file_url_downloader if url.startswith("file:") else None
+        missing = [p for p in (target.parent, *target.parent.parents) if not p.exists()]
         try:
             pooch.retrieve(url, known_hash=f"sha256:{item.sha256}", fname=target.name,
                            path=target.parent, downloader=downloader, progressbar=False)
-        except ValueError:  # pooch's checksum mismatch (it has removed the download)
-            raise PipelineError(
-                f"{item.path}: download from {url} failed its sha256 check (expected {item.sha256[:16]}...)") from None
-        except Exception as exc:  # network, HTTP and file errors of the downloaders
+        except Exception as exc:
+            # The files already verified stay (a fetch resumes); the folders made for this one go.
+            for folder in missing:
+                with contextlib.suppress(OSError):
+                    folder.rmdir()  # only if empty
+            if isinstance(exc, ValueError):  # pooch's checksum mismatch (it has removed the download)
+                raise PipelineError(f"{item.path}: download from {url} failed its sha256 check "
+                                    f"(expected {item.sha256[:16]}...)") from None
+            # network, HTTP and file errors of the downloaders
             raise PipelineError(f"{item.path}: cannot download {url} ({type(exc).__name__}: {exc})") from None
         if progress:
             progress(item)

@@ -70,3 +70,11 @@ def test_fetch_from_a_local_mirror_verifies_checksums(tmp_path, data_root, monke
     result = run_cli("data", "fetch", "--dest", str(tmp_path / "fetched2"), "--base-url", mirror.as_uri())
     assert_one_line_error(result, bad.path, "sha256")
     assert not (tmp_path / "fetched2" / bad.path).exists()
+
+
+def test_a_fetch_that_cannot_start_leaves_no_folders(tmp_path):
+    # The files a fetch verified stay for the next one; the folders made for a failed one do not.
+    dest = tmp_path / "dest"
+    result = run_cli("data", "fetch", "--dest", str(dest), "--base-url", (tmp_path / "no-mirror").as_uri())
+    assert_one_line_error(result, "cannot download")
+    assert list(tmp_path.iterdir()) == []
