@@ -130,3 +130,13 @@ def test_a_model_that_is_no_file_says_what_it_is(tmp_path, model, fragment):
     path.write_text(f'model = "{model}"\n')
     with pytest.raises(PipelineError, match=f"^{path}: session setting 'model' '{model}': {fragment}"):
         Session.from_toml(path)
+
+
+def test_two_kinds_of_message_on_one_topic_is_a_contradiction(tmp_path):
+    from pipeline.robot.session import Session
+
+    path = tmp_path / "s.toml"
+    path.write_text('joint_states_topic = "/lbr/force_torque_broadcaster/wrench"\n')
+    with pytest.raises(PipelineError, match=r"s.toml: session settings 'joint_states_topic' and 'wrench_topic' are both "
+                                            r"'/lbr/force_torque_broadcaster/wrench'"):
+        Session.from_toml(path)

@@ -130,7 +130,8 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
             if kind is None or schema is None or kind in out:
                 continue
             if schema.name != ROS_TYPES[kind]:
-                raise PipelineError(f"{path}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]}")
+                raise PipelineError(f"{path}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]} "
+                                    f"(the session's {kind}_topic)")
             try:
                 out[kind] = schema.data.decode()
             except UnicodeDecodeError:

@@ -136,7 +136,14 @@ class Session:
             except _Bad as bad:
                 raise PipelineError(f"{where}: session setting {key!r}{bad}") from None
         # Built afresh, not replaced in a default: the topics follow robot_name unless given.
-        return cls(**values)
+        session = cls(**values)
+        topics = ("joint_states_topic", "wrench_topic", "state_topic")
+        for i, a in enumerate(topics):
+            for b in topics[i + 1:]:
+                if getattr(session, a) == getattr(session, b):
+                    raise PipelineError(f"{where}: session settings {a!r} and {b!r} are both {getattr(session, a)!r}: "
+                                        "one topic holds one kind of message")
+        return session
 
     @classmethod
     def from_metadata(cls, meta: Mapping[str, str], source: str | Path | None = None) -> "Session":

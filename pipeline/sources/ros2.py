@@ -283,7 +283,8 @@ def read_session(bag: str | Path,
             others.append(topic)
             continue
         if schema != EXPECTED[kind]:
-            raise PipelineError(f"{where}: topic {topic} has schema {schema or 'none'}, expected {EXPECTED[kind]}")
+            raise PipelineError(f"{where}: topic {topic} has schema {schema or 'none'}, expected {EXPECTED[kind]} "
+                                f"(the session's {kind}_topic)")
         present[kind] = topic
     listing = ", ".join(sorted(topics)) or "none"
     if "joint_states" not in present and "state" not in present:
