@@ -42,6 +42,17 @@ def test_a_damaged_truth_table_is_one_line_naming_it(tmp_path):
     truth.write_bytes(b"PAR1" + bytes(100) + b"PAR1")
     with pytest.raises(PipelineError, match=r"s\.truth\.parquet: not a readable parquet table"):
         load_truth(truth, rec)
+    # A readable table whose column holds text, lists or records where numbers belong.
+    import pandas as pd
+
+    from pipeline.live.compare import TRUTH_COLUMNS
+
+    for odd in (["abc", "def"], [[1.0], [2.0]], [{"a": 1}, {"a": 2}]):
+        table = pd.DataFrame({c: [0.0, 0.01] for c in TRUTH_COLUMNS})
+        table["time"] = odd
+        table.to_parquet(truth)
+        with pytest.raises(PipelineError, match=r"s\.truth\.parquet: column time holds \w+ values, not numbers"):
+            load_truth(truth, rec)
 
 
 def test_a_session_files_model_path_stays_in_its_folder(tmp_path):

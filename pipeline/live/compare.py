@@ -138,7 +138,11 @@ def load_truth(truth: Path, rec: Recording) -> Truth:
     missing = [c for c in TRUTH_COLUMNS if c not in table.columns]
     if missing:
         raise PipelineError(f"{truth}: no column {', '.join(missing)} (a simulator's truth has {', '.join(TRUTH_COLUMNS)})")
-    columns = {c: table[c].to_numpy(dtype=float) for c in TRUTH_COLUMNS}
+    columns = {}
+    for c in TRUTH_COLUMNS:
+        if not pd.api.types.is_numeric_dtype(table[c]) or pd.api.types.is_bool_dtype(table[c]):
+            raise PipelineError(f"{truth}: column {c} holds {table[c].dtype} values, not numbers")
+        columns[c] = table[c].to_numpy(dtype=float)
     bad = [c for c, v in columns.items() if not np.isfinite(v).all()]
     if bad or len(table) < 2:
         raise PipelineError(f"{truth}: " + (f"column {bad[0]} is not finite throughout" if bad else "fewer than 2 rows"))
