@@ -108,3 +108,33 @@ def test_an_os_error_naming_a_file_is_a_user_error_not_a_bug(capsys):
     assert capsys.readouterr().err == "error: /root/secret.mcap: Permission denied\n"
     assert dispatch(bug, None) == 1
     assert capsys.readouterr().err.startswith("internal error: OSError: no file in it")
+
+
+def test_the_truth_of_another_simulated_session_is_refused(tmp_path):
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    import pytest
+
+    from pipeline.channel import Channel
+    from pipeline.live.compare import TRUTH_COLUMNS, load_truth
+    from pipeline.provenance import Provenance
+    from pipeline.recording import Recording, create
+
+    ch = Channel("/signal", "pipeline.GeneralizedCoordinates", ("a",), ("rad",), np.array([0, 10_000_000]),
+                 np.zeros((2, 1)), {"sample_rate_hz": "100"})
+    simulation = {"exercise": "abduction", "stiffness": 30.0, "seed": 0}
+    create(tmp_path / "s.mcap", [ch], {"recording": {"dataset": "test", "simulation": json.dumps(simulation)}},
+           Provenance("ingest.test", "1", {}, "0" * 16, {}, {}))
+    rec = Recording.open(tmp_path / "s.mcap")
+    table = pa.table({c: [0.0, 0.01] for c in TRUTH_COLUMNS})
+    for settings, refused in (({"exercise": "flexion", "stiffness": 30.0}, "its exercise is 'flexion', the recording "
+                                                                          "s.mcap's 'abduction'"),
+                              ({"exercise": "abduction", "stiffness": 30.0, "seed": 0}, None)):
+        pq.write_table(table.replace_schema_metadata({"settings": json.dumps(settings)}), tmp_path / "s.truth.parquet")
+        if refused:
+            with pytest.raises(PipelineError, match="s.truth.parquet: the truth of another session: " + refused):
+                load_truth(tmp_path / "s.truth.parquet", rec)
+        else:
+            assert len(load_truth(tmp_path / "s.truth.parquet", rec).time_s) == 2

@@ -135,6 +135,7 @@ def load_truth(truth: Path, rec: Recording) -> Truth:
     except Exception as exc:  # pyarrow's errors have no common base; any means "not a truth table"
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise PipelineError(f"{truth}: not a readable parquet table ({first})") from None
+    _same_session(truth, rec)
     missing = [c for c in TRUTH_COLUMNS if c not in table.columns]
     if missing:
         raise PipelineError(f"{truth}: no column {', '.join(missing)} (a simulator's truth has {', '.join(TRUTH_COLUMNS)})")
@@ -154,6 +155,24 @@ def load_truth(truth: Path, rec: Recording) -> Truth:
         info = rec.info(JOINT_POSITION)
         out.check_covers(np.array([info.start_ns, info.end_ns]) / 1e9)
     return out
+
+
+def _same_session(truth: Path, rec: Recording) -> None:
+    """A simulator's truth and bag both keep its settings: those of another session (flexion
+    against an abduction's recording) would be compared as if they were the same movement."""
+    import pyarrow.parquet as pq
+
+    try:
+        said = json.loads((pq.read_schema(truth).metadata or {}).get(b"settings", b"{}"))
+        recorded = json.loads(rec.recording_metadata.get("simulation", "{}"))
+    except (ValueError, TypeError, AttributeError):
+        return  # a truth or a recording that does not say: its columns are what is checked
+    if not isinstance(said, dict) or not isinstance(recorded, dict):
+        return
+    for key in ("exercise", "stiffness", "seed", "duration", "rate_hz"):
+        if key in said and key in recorded and said[key] != recorded[key]:
+            raise PipelineError(f"{truth}: the truth of another session: its {key} is {said[key]!r}, the recording "
+                                f"{rec.path.name}'s {recorded[key]!r}")
 
 
 def _with_params(stage: Stage, given: object, where: str) -> Stage:
