@@ -18,7 +18,9 @@ def replacing(out: str | Path, suffix: str = ".partial") -> Iterator[Path]:
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=suffix, dir=out.parent)
+        # The name's first 200 characters: the temporary name adds about 20 to it, and a file
+        # system takes 255, so a long name the system allows is not refused for its temporary.
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name[:200]}.", suffix=suffix, dir=out.parent)
     except OSError as exc:  # a read-only place, /proc, a name too long for the file system
         raise PipelineError(f"{out}: cannot be written there ({exc.strerror or exc})") from None
     os.close(fd)

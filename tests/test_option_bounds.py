@@ -272,3 +272,15 @@ def test_a_set_key_given_twice_is_refused(settings):
     if not key.startswith("live."):
         with pytest.raises(PipelineError, match=f"option --set {key} given twice"):
             runner.apply_overrides(registry(), settings)
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["view", "r.mcap", "--save", "v.txt", "--no-spawn"], "option --save v.txt: expected an .rrd file, a name ending in .rrd"),
+    (["calibrate", "shoulder", "cal.mcap", "--out", "n.mcap"], "option --out n.mcap: expected a session config file"),
+    (["simulate", "calibration", "--center=-0.8,0,0.5", "--range-deg", "1e-300", "--out", "c.mcap"],
+     "argument --range-deg: 1e-300 is not at least 5"),
+])
+def test_an_output_named_for_another_format_or_a_still_calibration_is_refused(capsys, tmp_path, monkeypatch, argv, fragment):
+    monkeypatch.chdir(tmp_path)
+    assert fragment in cli_error(capsys, *argv)
+    assert listing(tmp_path) == []

@@ -140,3 +140,13 @@ def test_two_kinds_of_message_on_one_topic_is_a_contradiction(tmp_path):
     with pytest.raises(PipelineError, match=r"s.toml: session settings 'joint_states_topic' and 'wrench_topic' are both "
                                             r"'/lbr/force_torque_broadcaster/wrench'"):
         Session.from_toml(path)
+
+
+@pytest.mark.parametrize("text", ['exercise = "abduction\\nrm -rf"', 'exercise = "a\\u0000b"', f'exercise = "{"x" * 5000}"'])
+def test_a_name_with_a_line_break_a_nul_or_a_megabyte_is_refused(tmp_path, text):
+    from pipeline.robot.session import Session
+
+    path = tmp_path / "s.toml"
+    path.write_text(text + "\n")
+    with pytest.raises(PipelineError, match=r"s.toml: session setting 'exercise' is .*expected printable text"):
+        Session.from_toml(path)

@@ -16,7 +16,7 @@ def cmd_calibrate_shoulder(args: argparse.Namespace) -> int:
 
     config = session(args) if args.config else None
     if args.out:
-        file_target("--out", args.out, "a session config file (SESSION.toml)")
+        file_target("--out", args.out, "a session config file (SESSION.toml)", ".toml")
         # --out may be --config (its shoulder_in_base replaced), never the bag
         not_an_input("--out", args.out, [Path(args.bag)])
     fit, used = calibration.calibrate(Path(args.bag), config)

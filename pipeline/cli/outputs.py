@@ -24,14 +24,16 @@ def through_folders(option: str, path: Path) -> None:
             return  # the rest is made by the writer
 
 
-def file_target(option: str, path: str | Path, expected: str = "a file") -> Path:
+def file_target(option: str, path: str | Path, expected: str = "a file", suffix: str | None = None) -> Path:
     """``path`` for an option that names a file to write: a folder there is an error (a writer
     would fail on it half-way, or write beside it under another name), and so is a file among
-    the folders on its way."""
+    the folders on its way, and (``suffix`` given) a name that says another format."""
     path = Path(path)
     through_folders(option, path)
     if path.is_dir():
         raise PipelineError(f"option {option} {path}: is a folder, expected {expected}")
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise PipelineError(f"option {option} {path}: expected {expected}, a name ending in {suffix}")
     return path
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PipelineError
-from ..robot.limits import MAX_DURATION_S, MIN_SPLIT_S
+from ..robot.limits import MAX_DURATION_S, MIN_RANGE_DEG, MIN_SPLIT_S
 from ..robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
 from ..robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
 from .common import ROBOT_RECORDINGS, Subparsers, between, err, group, non_negative_int, session
@@ -165,7 +165,7 @@ def register(sub: Subparsers) -> None:
     sc.add_argument("--out", required=True, metavar="BAG", help="BAG.mcap, or a folder: a rosbag2 folder")
     sc.add_argument("--duration", type=between(0.0, MAX_DURATION_S, above=True, unit="s"), default=20.0, metavar="S",
                     help=f"seconds of calibration movement, at most {MAX_DURATION_S:g} (default 20)")
-    sc.add_argument("--range-deg", type=between(0.0, 90.0, above=True, unit="deg"), default=40.0, metavar="DEG",
-                    help="elevation and plane of elevation swing, peak to peak (default 40)")
+    sc.add_argument("--range-deg", type=between(MIN_RANGE_DEG, 90.0, unit="deg"), default=40.0, metavar="DEG",
+                    help=f"elevation and plane of elevation swing, peak to peak, {MIN_RANGE_DEG:g} to 90 (default 40)")
     _simulation_options(sc)
     sc.set_defaults(func=cmd_simulate_calibration)

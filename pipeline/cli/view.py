@@ -56,7 +56,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from ..views import viewer
     from ..views.sink import VIEW, ViewParams, default_rrd_path
 
-    save = file_target("--save", args.save, "an .rrd file") if args.save else None  # options before the file's work
+    save = file_target("--save", args.save, "an .rrd file", ".rrd") if args.save else None  # options before the file's work
     if save is not None:
         not_an_input("--save", save, [Path(args.recording)])
     rec = Recording.open(Path(args.recording))

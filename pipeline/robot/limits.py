@@ -14,3 +14,6 @@ MAX_STIFFNESS_N_PER_M = 5000.0
 MAX_SHOULDER_FROM_BASE_M = 2.0
 # The brace holds the elbow close to the flange.
 MAX_ELBOW_FROM_FLANGE_M = 0.5
+# A calibration's swing, peak to peak: the sphere fit needs the elbow to move over an arc (a swing
+# of 1e-300 deg is a still arm, whose centre no fit can find).
+MIN_RANGE_DEG = 5.0

@@ -346,10 +346,14 @@ class Flag:
 _ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
 
 
+MAX_TEXT = 4096  # PATH_MAX: the model setting is a path
+
+
 @dataclass(frozen=True)
 class Text:
-    """A string; with ``choices``, one of them; with ``ros_name``, a ROS name token; with
-    ``topic``, empty (the stack's default) or an absolute ROS topic name."""
+    """A string (printable, at most MAX_TEXT characters); with ``choices``, one of them; with
+    ``ros_name``, a ROS name token; with ``topic``, empty (the stack's default) or an absolute
+    ROS topic name."""
 
     choices: tuple[str, ...] = ()
     ros_name: bool = False
@@ -358,6 +362,10 @@ class Text:
     def parse(self, value: object) -> str:
         if not isinstance(value, str):
             raise _Bad(f": expected a string, got {_shown(value)}")
+        if not value.isprintable() or len(value) > MAX_TEXT:
+            # A name is shown in reports and kept in recordings: a line break, a NUL or a
+            # megabyte in it is no name.
+            raise _Bad(f" is {value[:80]!r}, expected printable text of at most {MAX_TEXT} characters")
         if self.choices and value not in self.choices:
             raise _Bad(f" is {value!r}, expected one of {', '.join(self.choices)}")
         if self.ros_name and not re.fullmatch(_ROS_TOKEN, value):

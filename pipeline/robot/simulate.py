@@ -69,7 +69,7 @@ from scipy import linalg
 from ..atomic import replacing
 from ..errors import PipelineError
 from . import bag_writer, estimator, lbr, messages
-from .limits import MAX_DURATION_S
+from .limits import MAX_DURATION_S, MIN_RANGE_DEG
 from .limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
 from .session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
 from .shoulder import Glenohumeral
@@ -330,8 +330,8 @@ class Calibration:
             SETTINGS["shoulder_in_base"].parse(list(self.center))
         except _Bad as bad:
             raise PipelineError(f"option --center{bad}") from None
-        if not 0.0 < self.range_deg <= 90.0:
-            raise PipelineError(f"option --range-deg: {self.range_deg} deg, expected more than 0 and at most 90")
+        if not MIN_RANGE_DEG <= self.range_deg <= 90.0:
+            raise PipelineError(f"option --range-deg: {self.range_deg} deg, expected {MIN_RANGE_DEG:g} to 90")
         if not math.isfinite(self.duration):
             raise PipelineError(f"option --duration: {self.duration} is not a finite number")
         if not self.duration >= 5.0:

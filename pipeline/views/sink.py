@@ -100,7 +100,10 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
         out.parent.mkdir(parents=True, exist_ok=True)
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{meta.get('trial', out.stem)}-{ctx.metadata_digest[:12]}")
         stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=".rrd.partial", dir=out.parent)
+        try:  # a name of up to 255 characters is the user's; its temporary takes 20 more
+            fd, tmp = tempfile.mkstemp(prefix=f".{out.stem[:200]}.", suffix=".rrd.partial", dir=out.parent)
+        except OSError as exc:  # a read-only place, /proc, ...
+            raise PipelineError(f"{out}: cannot be written there ({exc.strerror or exc})") from None
         os.close(fd)
         try:
             stream.save(tmp, default_blueprint=blueprint(element, look_at))
