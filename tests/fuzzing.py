@@ -855,6 +855,12 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--out", "{file}/x.mcap"), ("--out", "{file}/x.mcap")),
     (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--record", "{file}/x.mcap"), ("--record", "{file}/x.mcap")),
     (("live", "--source", "replay:.", "--duration", "0.3", "--viewer", "none"), ("--source", "replay:.")),
+    # A place the system will not write, a name for another format, a calibration that does not move.
+    (("export", "{rec}", "--channel", "/markers", "--out", "/proc/o.csv"), "/proc/o.csv"),
+    (("maps", "render", "--ar", "0", "--activation", "0.1", "--out", "/proc/m.png"), "/proc/m.png"),
+    (("view", "{rec}", "--save", "{file}.txt", "--no-spawn"), ("--save", ".txt")),
+    (("calibrate", "shoulder", "{cal}", "--out", "{file}.mcap"), ("--out", ".mcap")),
+    (("simulate", "calibration", "--center=-0.8,0,0.55", "--range-deg", "1e-300", "--out", "c.mcap"), "--range-deg"),
 ]
 
 

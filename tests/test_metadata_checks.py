@@ -168,7 +168,8 @@ def test_messages_changed_in_a_file_read_front_to_back_are_refused_by_verify(goo
         for m in r.iter_metadata():
             w.add_metadata(m.name, dict(m.metadata))
         w.finish()
-    refused(lambda p: Recording.open(p).verify(), bad, "content differs from its stored digest")
+    # Already when it is opened: a stage reading other channels would otherwise commit on it.
+    refused(Recording.open, bad, "content differs from its stored digest")
 
 
 @pytest.mark.parametrize("live", [{"params": "[1]", "code_version": "x"}, {}], ids=["params-list", "empty"])

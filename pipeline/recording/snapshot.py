@@ -106,7 +106,8 @@ class Recording:
             if stream.read(len(MAGIC)) != MAGIC:
                 raise PipelineError(f"{path}: not an MCAP file (bad magic bytes)")
             stream.seek(max(0, st.st_size - len(MAGIC)))
-            if stream.read(len(MAGIC)) == MAGIC and st.st_size > 2 * len(MAGIC):
+            complete = stream.read(len(MAGIC)) == MAGIC and st.st_size > 2 * len(MAGIC)
+            if complete:
                 indexed = cls._indexed(path, stream, identity)
                 if indexed is not None:
                     return indexed
@@ -117,8 +118,15 @@ class Recording:
             raise
         stream.close()
         found = read_stream(path, data, recover)
-        return cls(path, found.entries, found.metadata, MemorySource(found.messages), identity, found.truncated,
-                   data, {name: _kept(a) for name, a in found.attachments.items()})
+        rec = cls(path, found.entries, found.metadata, MemorySource(found.messages), identity, found.truncated,
+                  data, {name: _kept(a) for name, a in found.attachments.items()})
+        if complete and not recover:
+            # A finished file whose summary cannot be used: its chunks passed their CRCs as they
+            # were read, but a chunk put in another's place passes its own; every channel is held
+            # to its stored digest now (the messages are in memory), not only those a command reads,
+            # so no stage commits on top of it.
+            rec.verify()
+        return rec
 
     @classmethod
     def _indexed(cls, path: Path, stream: BinaryIO, identity: Identity) -> "Recording | None":
