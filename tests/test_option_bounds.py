@@ -226,8 +226,12 @@ def test_calibrate_never_writes_over_its_bag(capsys, tmp_path):
     bag = tmp_path / "cal.mcap"
     bag.write_bytes(b"the bag")
     line = cli_error(capsys, "calibrate", "shoulder", str(bag), "--out", str(bag))
-    assert f"option --out {bag}: is the input {bag}" in line
-    assert bag.read_bytes() == b"the bag"
+    assert f"option --out {bag}: expected a session config file (SESSION.toml), a name ending in .toml" in line
+    odd = tmp_path / "cal.toml"  # a bag by any name
+    odd.write_bytes(b"the bag")
+    line = cli_error(capsys, "calibrate", "shoulder", str(odd), "--out", str(odd))
+    assert f"option --out {odd}: is the input {odd}" in line
+    assert bag.read_bytes() == odd.read_bytes() == b"the bag"
 
 
 def test_ingest_ros2_never_writes_over_its_bag(capsys, tmp_path):
