@@ -186,3 +186,26 @@ def test_recover_of_a_recording_that_is_no_journal_changes_nothing(good, tmp_pat
 def test_a_provenance_record_nested_too_deeply_is_refused(good, tmp_path):
     bad = crafted(good, tmp_path / "bad.mcap", key("provenance/ingest.test", "params", "[" * 100000 + "]" * 100000))
     refused(Recording.open, bad, "metadata provenance/ingest.test: params is nested too deeply")
+
+
+def test_a_channel_added_outside_the_pipeline_is_refused(good, tmp_path):
+    # A recording's every channel has its digest beside the others; one without was put in by
+    # something else (here the mcap library's writer, copying the file and adding a channel).
+    bad = tmp_path / "bad.mcap"
+    with open(good, "rb") as f, open(bad, "wb") as o:
+        r = make_reader(f)
+        w = Writer(o, compression=CompressionType.ZSTD)
+        w.start(profile=layout.PROFILE, library="test")
+        ids: dict[int, int] = {}
+        for schema, chan, msg in r.iter_messages(log_time_order=False):
+            if chan.id not in ids:
+                ids[chan.id] = w.register_channel(chan.topic, chan.message_encoding,
+                                                  w.register_schema(schema.name, schema.encoding, schema.data),
+                                                  dict(chan.metadata))
+            w.add_message(ids[chan.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        extra = w.register_channel("/extra/json", "json", w.register_schema("extra", "jsonschema", b'{"type": "object"}'))
+        w.add_message(extra, 0, b"[1, 2, 3]", 0, 0)
+        for m in r.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        w.finish()
+    refused(Recording.open, bad, "channel /extra/json has no stored digest: the pipeline did not write it")

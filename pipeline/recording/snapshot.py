@@ -73,6 +73,11 @@ class Recording:
         checks.metadata_digests(path, metadata)
         self._infos = {}
         for topic, e in entries.items():
+            if topic not in stored and DIGESTS_META in metadata and not truncated:
+                # Every channel a commit writes has its digest kept with the others: one without
+                # was added to the file by something else, whatever it holds.
+                raise PipelineError(f"{path}: channel {topic} has no stored digest: the pipeline did not write "
+                                    "it (the file was altered outside the pipeline)")
             digest = stored.get(topic) or self._legacy_digest(e)
             self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, e.start_ns, e.end_ns, dict(e.metadata),
                                              digest)
