@@ -150,9 +150,10 @@ def test_a_chunk_that_is_not_the_one_its_index_describes_is_refused_by_verify(go
     refused(lambda p: Recording.open(p).verify(), bad, f"chunk at offset {chunk.chunk_start_offset} is not the chunk")
 
 
-def test_messages_changed_in_a_file_read_front_to_back_are_refused_by_verify(good, tmp_path):
-    """The mcap library's writer shares chunks between channels: such a file is read whole."""
-    bad = tmp_path / "bad.mcap"
+def _library_copy(good: Path, bad: Path, data_of=lambda k, data: data, more=None) -> None:
+    """``good`` written again by the mcap library's writer (which shares chunks between channels:
+    such a file is read whole), message ``k``'s bytes as ``data_of(k, data)`` gives them and
+    ``more(writer)`` adding what it will before the file is finished."""
     with open(good, "rb") as f, open(bad, "wb") as o:
         r = make_reader(f)
         w = Writer(o, compression=CompressionType.ZSTD)
@@ -163,11 +164,18 @@ def test_messages_changed_in_a_file_read_front_to_back_are_refused_by_verify(goo
                 ids[chan.id] = w.register_channel(chan.topic, chan.message_encoding,
                                                   w.register_schema(schema.name, schema.encoding, schema.data),
                                                   dict(chan.metadata))
-            data = msg.data if k != 5 else msg.data[:-1] + bytes([msg.data[-1] ^ 1])
-            w.add_message(ids[chan.id], msg.log_time, data, msg.publish_time, msg.sequence)
+            w.add_message(ids[chan.id], msg.log_time, data_of(k, msg.data), msg.publish_time, msg.sequence)
+        if more is not None:
+            more(w)
         for m in r.iter_metadata():
             w.add_metadata(m.name, dict(m.metadata))
         w.finish()
+
+
+def test_messages_changed_in_a_file_read_front_to_back_are_refused_by_verify(good, tmp_path):
+    """The mcap library's writer shares chunks between channels: such a file is read whole."""
+    bad = tmp_path / "bad.mcap"
+    _library_copy(good, bad, lambda k, data: data if k != 5 else data[:-1] + bytes([data[-1] ^ 1]))
     # Already when it is opened: a stage reading other channels would otherwise commit on it.
     refused(Recording.open, bad, "content differs from its stored digest")
 
@@ -192,20 +200,10 @@ def test_a_channel_added_outside_the_pipeline_is_refused(good, tmp_path):
     # A recording's every channel has its digest beside the others; one without was put in by
     # something else (here the mcap library's writer, copying the file and adding a channel).
     bad = tmp_path / "bad.mcap"
-    with open(good, "rb") as f, open(bad, "wb") as o:
-        r = make_reader(f)
-        w = Writer(o, compression=CompressionType.ZSTD)
-        w.start(profile=layout.PROFILE, library="test")
-        ids: dict[int, int] = {}
-        for schema, chan, msg in r.iter_messages(log_time_order=False):
-            if chan.id not in ids:
-                ids[chan.id] = w.register_channel(chan.topic, chan.message_encoding,
-                                                  w.register_schema(schema.name, schema.encoding, schema.data),
-                                                  dict(chan.metadata))
-            w.add_message(ids[chan.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+
+    def extra_channel(w) -> None:
         extra = w.register_channel("/extra/json", "json", w.register_schema("extra", "jsonschema", b'{"type": "object"}'))
         w.add_message(extra, 0, b"[1, 2, 3]", 0, 0)
-        for m in r.iter_metadata():
-            w.add_metadata(m.name, dict(m.metadata))
-        w.finish()
+
+    _library_copy(good, bad, more=extra_channel)
     refused(Recording.open, bad, "channel /extra/json has no stored digest: the pipeline did not write it")

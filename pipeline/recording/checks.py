@@ -187,30 +187,31 @@ CHANNEL_KEYS: dict[str, Callable[[str], None]] = {
 }
 
 
-def digests(path: Path, metadata: Mapping[str, Mapping[str, str]]) -> Mapping[str, str]:
-    """The channel digests the recording stored (none for an earlier version's file)."""
-    text = metadata.get(DIGESTS_META, {}).get("digests", "{}")
+def _digest_map(path: Path, records: Mapping[str, Mapping[str, str]], key: str, of: str) -> dict[str, str] | None:
+    """The ``channel_digests`` record's ``key``: a JSON object of ``of`` -> digest (None when absent)."""
+    text = records.get(DIGESTS_META, {}).get(key)
+    if text is None:
+        return None
     try:
         stored = parse_json(text)
     except _Bad as exc:
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.digests {exc}") from None
+        raise PipelineError(f"{path}: metadata {DIGESTS_META}.{key} {exc}") from None
     if not isinstance(stored, dict) or not all(isinstance(v, str) for v in stored.values()):
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.digests is not an object of topic -> digest")
+        raise PipelineError(f"{path}: metadata {DIGESTS_META}.{key} is not an object of {of} -> digest")
     return stored
+
+
+def digests(path: Path, metadata: Mapping[str, Mapping[str, str]]) -> Mapping[str, str]:
+    """The channel digests the recording stored (none for an earlier version's file)."""
+    return _digest_map(path, metadata, "digests", "topic") or {}
 
 
 def metadata_digests(path: Path, records: Mapping[str, Mapping[str, str]]) -> None:
     """Each metadata record as it was written: the digests the writer stored of them (a file of
     an earlier version stored none), see :mod:`pipeline.recording.digests`."""
-    text = records.get(DIGESTS_META, {}).get("metadata")
-    if text is None:
+    stored = _digest_map(path, records, "metadata", "record")
+    if stored is None:
         return
-    try:
-        stored = parse_json(text)
-    except _Bad as exc:
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.metadata {exc}") from None
-    if not isinstance(stored, dict) or not all(isinstance(v, str) for v in stored.values()):
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.metadata is not an object of record -> digest")
     for name in sorted(set(records) - {DIGESTS_META} | set(stored)):
         if name not in records:
             raise PipelineError(f"{path}: metadata record {name} is missing (the file was altered outside the pipeline)")
