@@ -42,22 +42,36 @@ def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     if args.robot:
         config = replace(config, robot=args.robot)
     gh = Glenohumeral(data.path(model_files.MODEL_2KG if config.load == "2kg" else model_files.MODEL_NO_LOAD))
-    settings = simulate.Settings(rate_hz=args.rate_hz, fri=f"fri-{args.fri}", seed=args.seed)
+    from ..robot.stack import RELEASES
+
+    rate = args.rate_hz if args.rate_hz is not None else RELEASES[args.stack].rate_hz
+    settings = simulate.Settings(rate_hz=rate, fri=f"fri-{args.fri}", seed=args.seed, stack=args.stack)
     return config, gh, settings
 
 
-def _bag_outputs(option: str, out: Path, overwrite: bool) -> list[Path]:
+def _plain_mcap(args: argparse.Namespace) -> bool:
+    return (args.storage, args.compression) == ("mcap", "none")
+
+
+def _bag_outputs(option: str, out: Path, args: argparse.Namespace) -> list[Path]:
     """The bag and the truth beside it, checked before anything is simulated: ``out`` may be a
-    .mcap file or a rosbag2 folder, and neither it nor its truth is replaced without --overwrite."""
+    .mcap file or a rosbag2 folder (sqlite3 and compressed bags: a folder only), and neither it
+    nor its truth is replaced without --overwrite."""
     from ..robot import bag_writer, simulate
 
     through_folders(option, out)
     if out.exists() and not out.is_dir() and bag_writer.is_folder_target(out):
         raise PipelineError(f"option {option} {out}: is a file, expected BAG.mcap or a rosbag2 folder")
+    if not _plain_mcap(args) and not bag_writer.is_folder_target(out):
+        raise PipelineError(f"option {option} {out}: a --storage {args.storage} --compression {args.compression} bag is "
+                            f"a rosbag2 folder (as ros2 bag record writes it): give a folder name without .mcap")
+    if not _plain_mcap(args) and args.split_s:
+        raise PipelineError(f"option --split-s: split files are written for uncompressed MCAP bags only "
+                            f"(not --storage {args.storage} --compression {args.compression})")
     truth = simulate.truth_path(out)
     file_target(option, truth, "a file for the bag's truth")
     outputs = [out, truth]
-    new_outputs(option, outputs, overwrite)
+    new_outputs(option, outputs, args.overwrite)
     return outputs
 
 
@@ -75,8 +89,9 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
     outs = []
     for exercise in exercises:
         for k in stiffnesses:
-            out = folder / f"{exercise}_K{k:g}.mcap" if option == "--out-dir" else Path(args.out)
-            _bag_outputs(option, out, args.overwrite)  # every output checked before any work
+            name = f"{exercise}_K{k:g}" + (".mcap" if _plain_mcap(args) else "")
+            out = folder / name if option == "--out-dir" else Path(args.out)
+            _bag_outputs(option, out, args)  # every output checked before any work
             _not_the_config(option, out, args)
             outs.append((exercise, k, out))
     config, gh, base = _simulation_inputs(args)
@@ -92,7 +107,8 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
         task = progress.add_task("simulate sessions", total=len(runs))
         for settings, out in runs:
             sim = simulate.simulate(config, gh, settings)
-            simulate.write_bag(sim, config, out, settings, split_s=args.split_s if not args.all else 0.0)
+            simulate.write_bag(sim, config, out, settings, split_s=args.split_s if not args.all else 0.0,
+                               storage=args.storage, compression=args.compression)
             truth = simulate.write_truth(sim, settings, config, out)
             written.append((out, truth))
             progress.advance(task)
@@ -117,20 +133,29 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
                             f"robot base, expected at most {MAX_CENTER_M:g} m (the LBR reaches 0.8 to 0.82 m, the arm adds "
                             f"less than 1 m)")
     out = Path(args.out)
-    _bag_outputs("--out", out, args.overwrite)
+    _bag_outputs("--out", out, args)
     _not_the_config("--out", out, args)
     config, gh, settings = _simulation_inputs(args)
     cal = simulate.Calibration(center=center, duration=args.duration, range_deg=args.range_deg)
     sim, config, settings = simulate.simulate_calibration(config, gh, cal, settings)
-    simulate.write_bag(sim, config, out, settings, split_s=args.split_s)
+    simulate.write_bag(sim, config, out, settings, split_s=args.split_s, storage=args.storage,
+                       compression=args.compression)
     truth = simulate.write_truth(sim, settings, config, out)
     err.print(f"wrote {out} and {truth.name} (shoulder centre {list(center)} m)", markup=False)
     return 0
 
 
 def _simulation_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rate-hz", type=between(1.0, 10_000.0, unit="Hz"), default=100.0, metavar="R",
-                   help="the controller rate, 1 to 10000 Hz (default 100 Hz; the stack runs 100 to 1000 Hz)")
+    p.add_argument("--rate-hz", type=between(1.0, 10_000.0, unit="Hz"), default=None, metavar="R",
+                   help="the controller rate, 1 to 10000 Hz (default the --stack's: 100 Hz rolling, 200 Hz "
+                        "humble-v2.1.2; the stack runs 100 to 1000 Hz)")
+    p.add_argument("--stack", choices=("rolling", "humble-v2.1.2"), default="rolling",
+                   help="the lbr_fri_ros2_stack whose conventions the bag has: joint names, wrench frame, "
+                        "default rate (default rolling)")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                   help="rosbag2 storage (default mcap; Humble records sqlite3 unless told -s mcap)")
+    p.add_argument("--compression", choices=("none", "message", "file"), default="none",
+                   help="rosbag2 zstd compression mode (default none); sqlite3 and compressed bags are folders")
     p.add_argument("--robot", choices=("iiwa7", "iiwa14", "med7", "med14"), help="the LBR model (default the config's)")
     p.add_argument("--fri", type=int, choices=(1, 2), default=1, help="lbr_fri_idl branch of the LBRState (default 1)")
     p.add_argument("--split-s", type=between(MIN_SPLIT_S, MAX_DURATION_S, unit="s", zero=True), default=0.0, metavar="S",

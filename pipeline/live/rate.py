@@ -16,8 +16,8 @@ from collections.abc import Iterable
 import numpy as np
 
 from pipeline.errors import PipelineError
+from pipeline.robot.limits import STACK_RATES_HZ
 
-STACK_RATES_HZ = (100.0, 200.0, 500.0, 1000.0)
 TOLERANCE = 0.02  # relative
 # 16 stamps: 0.15 s at 100 Hz before the first frame is filtered; 15 intervals give the median
 # to within a cycle's jitter.

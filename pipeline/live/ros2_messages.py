@@ -108,34 +108,21 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
     """The message definitions a ROS 2 bag (an MCAP file or a rosbag2 folder) stores for the
     session's three topics (only those present), keyed by kind: to decode live payloads of the
     same driver as that bag."""
-    from mcap.reader import make_reader
-
-    from ..sources import ros2_bag
-    from ..sources.ros2 import bag_files
+    from ..sources import bag_storage
 
     session = session or Session()
     wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench", session.state_topic: "state"}
     out: dict[str, str] = {}
-    for path in bag_files(Path(bag)):
-        try:
-            with ros2_bag.open_file(path) as f:
-                summary = make_reader(f).get_summary()
-        except ros2_bag.PARSE_ERRORS as exc:
-            raise ros2_bag.read_error(path, exc) from None
-        if summary is None:
-            raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
-        for ch in summary.channels.values():
-            schema = summary.schemas.get(ch.schema_id)
-            kind = wanted.get(ch.topic)
-            if kind is None or schema is None or kind in out:
+    with bag_storage.Bag(Path(bag)) as stored:
+        for topic, ros_type in stored.topics.items():
+            kind = wanted.get(topic)
+            if kind is None:
                 continue
-            if schema.name != ROS_TYPES[kind]:
-                raise PipelineError(f"{path}: topic {ch.topic} has schema {schema.name}, expected {ROS_TYPES[kind]} "
+            if ros_type != ROS_TYPES[kind]:
+                raise PipelineError(f"{bag}: topic {topic} has schema {ros_type}, expected {ROS_TYPES[kind]} "
                                     f"(the session's {kind}_topic)")
-            try:
-                out[kind] = schema.data.decode()
-            except UnicodeDecodeError:
-                raise PipelineError(f"{path}: topic {ch.topic}: its stored {schema.name} definition is not text") from None
+            if stored.definitions.get(topic):  # a bag that stores none: the stack's own serve
+                out[kind] = stored.definitions[topic]
     return out
 
 

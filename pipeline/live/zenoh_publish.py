@@ -59,10 +59,8 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     early. Puts block rather than drop when the network is congested (a test wants every sample).
     """
     import zenoh
-    from mcap.reader import make_reader
 
-    from pipeline.sources import ros2_bag
-    from pipeline.sources.ros2 import bag_files
+    from pipeline.sources import bag_storage
 
     bag = Path(bag)
     if not (rate > 0):
@@ -72,23 +70,11 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
     if not bag.exists():
         raise PipelineError(f"{bag}: no such bag")
     keys = dict(keys) if keys is not None else publisher_keys(session, domain)
-    files = bag_files(bag)
-    handles = []
+    stored = bag_storage.Bag(bag)  # any storage and compression: the payloads go out as recorded
     zs = None
     report = PublishReport()
     try:
-        readers, present = [], set()
-        for path in files:
-            handles.append(ros2_bag.open_file(path))
-            reader = make_reader(handles[-1], validate_crcs=True)
-            try:
-                summary = reader.get_summary()
-            except ros2_bag.PARSE_ERRORS as exc:
-                raise ros2_bag.read_error(path, exc) from None
-            if summary is None:
-                raise PipelineError(f"{path}: not a complete MCAP file (no summary: truncated?)")
-            present |= {ch.topic for ch in summary.channels.values()}
-            readers.append(reader)
+        present = set(stored.topics)
         topics = [t for t in keys if t in present]
         if not topics:
             raise PipelineError(f"{bag}: none of the topics {', '.join(keys)} is in the bag "
@@ -112,14 +98,7 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
         first_log = None
         t0 = time.monotonic()
         pace = not math.isinf(rate)
-        def in_order():
-            for path, reader in zip(files, readers):  # split files follow one another in time
-                try:  # (only the reading: what the loop does with a message is not thrown in here)
-                    yield from reader.iter_messages(topics=topics, log_time_order=True)
-                except ros2_bag.PARSE_ERRORS as exc:  # a damaged chunk, a cut record
-                    raise ros2_bag.read_error(path, exc) from None
-
-        for _schema, channel, message in in_order():
+        for message in stored.messages(topics):
             if first_log is None:
                 first_log, t0 = message.log_time, time.monotonic()
             bag_t = (message.log_time - first_log) / 1e9
@@ -139,7 +118,7 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
             if stop_event is not None and stop_event.is_set():
                 report.stopped = True
                 break
-            topic = channel.topic
+            topic = message.topic
             seqs[topic] += 1
             publishers[topic].put(message.data, attachment=encode_attachment(seqs[topic], time.time_ns(), gids[topic]))
             report.messages[topic] += 1
@@ -149,8 +128,7 @@ def publish_bag(bag: str | Path, keys: Mapping[str, str] | None = None, rate: fl
             p.undeclare()
         return report
     finally:
-        for f in handles:
-            f.close()
+        stored.close()
         if zs is not None:
             zs.close()
 

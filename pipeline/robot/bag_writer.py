@@ -38,6 +38,9 @@ RELIABLE_QOS = [{"history": 3, "depth": 0, "reliability": 1, "durability": 2, "d
                  "lifespan": _INFINITE, "liveliness": 1, "liveliness_lease_duration": _INFINITE,
                  "avoid_ros_namespace_conventions": False}]
 ROS_DISTRO = "jazzy"
+# A folder's metadata.yaml custom_data key for the simulator's settings (JSON): where a bag of any
+# storage keeps them (an MCAP file also has its metadata record ``simulation``).
+SIMULATION_KEY = "pipeline.simulation"
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,7 @@ class Topic:
     ros_type: str  # pkg/msg/Name
     definition: str  # the stored schema text
     qos: tuple[dict[str, Any], ...] = ()  # offered QoS profiles; default: reliable, volatile
+    type_hash: str = ""  # RIHS01_..., as Jazzy and later store it ("" as Humble and Iron's mcap plugin)
 
     def qos_string(self) -> str:
         import yaml  # type: ignore[import-untyped, unused-ignore]  # PyYAML ships no stubs (types-PyYAML is not installed)
@@ -96,7 +100,7 @@ class _McapFile:
             t = self._topics[m.topic]
             schema = self._writer.register_schema(t.ros_type, self._ros2, t.definition.encode())
             channel = self._writer.register_channel(m.topic, "cdr", schema, metadata={
-                "offered_qos_profiles": t.qos_string(), "topic_type_hash": ""})
+                "offered_qos_profiles": t.qos_string(), "topic_type_hash": t.type_hash})
             encoders = self._serialize_dynamic(t.ros_type, t.definition)
             self._channels[m.topic] = (channel, encoders[t.ros_type])
         channel, encode = self._channels[m.topic]
@@ -127,17 +131,18 @@ def write_mcap(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
     return out
 
 
-def _replaceable(folder: Path) -> bool:
-    """An existing target folder may be replaced when empty or a rosbag2 folder of MCAP files."""
+def _replaceable(folder: Path, suffixes: tuple[str, ...] = (".mcap", ".db3", ".zstd")) -> bool:
+    """An existing target folder may be replaced when empty or a rosbag2 folder of bag files."""
     entries = list(folder.iterdir())
     return not entries or ((folder / "metadata.yaml").is_file()
-                           and all(p.name == "metadata.yaml" or p.suffix == ".mcap" for p in entries))
+                           and all(p.name == "metadata.yaml" or p.suffix in suffixes for p in entries))
 
 
 
 
 def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
-                  metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0) -> Path:
+                  metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0,
+                  custom_data: dict[str, str] | None = None, ros_distro: str = ROS_DISTRO) -> Path:
     """A rosbag2 folder: ``out/metadata.yaml`` and ``out/<name>_<i>.mcap``, a new file whenever
     ``split_s`` (> 0) seconds of log time have passed since the current file's first message.
     The ``metadata`` records go into every file."""
@@ -181,15 +186,15 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
             "message_count": int(sum(counts.values())),
             "topics_with_message_count": [
                 {"topic_metadata": {"name": t.name, "type": t.ros_type, "serialization_format": "cdr",
-                                    "offered_qos_profiles": t.qos_string(), "type_description_hash": ""},
+                                    "offered_qos_profiles": t.qos_string(), "type_description_hash": t.type_hash},
                  "message_count": counts[t.name]} for t in topics if counts[t.name]],
             "compression_format": "",
             "compression_mode": "",
             "relative_file_paths": [f.path.name for f in files],
             "files": [{"path": f.path.name, "starting_time": {"nanoseconds_since_epoch": int(f.first)},
                        "duration": {"nanoseconds": int(f.last - f.first)}, "message_count": f.count} for f in files],
-            "custom_data": None,
-            "ros_distro": ROS_DISTRO,
+            "custom_data": dict(custom_data) if custom_data else None,
+            "ros_distro": ros_distro,
         }
         (tmp / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
         for p in [tmp, *tmp.iterdir()]:
@@ -209,10 +214,96 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
 
 
 def write(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
-          metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0) -> Path:
-    """A .mcap file, or a rosbag2 folder (:func:`is_folder_target`)."""
+          metadata: dict[str, dict[str, str]] | None = None, split_s: float = 0.0,
+          storage: str = "mcap", compression: str = "none", custom_data: dict[str, str] | None = None,
+          ros_distro: str = ROS_DISTRO) -> Path:
+    """A .mcap file, or a rosbag2 folder (:func:`is_folder_target`); sqlite3 storage or a
+    compressed bag is a rosbag2 folder written by rosbags (:func:`write_rosbags`)."""
+    if (storage, compression) != ("mcap", "none"):
+        if not is_folder_target(out):
+            raise PipelineError(f"option --out {out}: a {storage} bag{'' if compression == 'none' else ', ' + compression + '-compressed,'} "
+                                f"is a rosbag2 folder (as ros2 bag record writes it): give a folder name")
+        if split_s:
+            raise PipelineError(f"option --split-s: split files are written for uncompressed MCAP bags only "
+                                f"(not --storage {storage} --compression {compression})")
+        return write_rosbags(out, topics, messages, storage, compression, custom_data, ros_distro)
     if is_folder_target(out):
-        return write_rosbag2(out, topics, messages, metadata, split_s)
+        return write_rosbag2(out, topics, messages, metadata, split_s, custom_data, ros_distro)
     if split_s:
         raise PipelineError(f"{out}: --split-s needs a rosbag2 folder (an --out without .mcap)")
     return write_mcap(out, topics, messages, metadata)
+
+
+def write_rosbags(out: Path, topics: Iterable[Topic], messages: Iterable[Message], storage: str, compression: str,
+                  custom_data: dict[str, str] | None = None, ros_distro: str = ROS_DISTRO) -> Path:
+    """A rosbag2 folder in ``storage`` (mcap or sqlite3), zstd-``compression`` none, message or
+    file, written by rosbags' Writer (rosbag2 format version 9): the library a lab's own tools
+    use without ROS, so that what the simulator writes in these forms is rosbag2's, not ours."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and _replaceable(out)):
+        raise PipelineError(f"{out}: exists and is not a rosbag2 folder (refusing to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    by_name = {t.name: t for t in topics}
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    tmp = staging / out.name  # rosbags names the files after the folder, as rosbag2 does
+    old = None
+    try:
+        plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
+        writer = Writer(tmp, version=9, storage_plugin=plugin)
+        if compression != "none":
+            writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+        for key, value in (custom_data or {}).items():
+            writer.set_custom_data(key, value)
+        writer.open()
+        try:
+            connections: dict[str, tuple[Any, Callable[[Any], bytes]]] = {}
+            count = 0
+            for m in messages:
+                if m.topic not in connections:
+                    t = by_name[m.topic]
+                    conn = writer.add_connection(t.name, t.ros_type, msgdef=t.definition, rihs01=t.type_hash,
+                                                 offered_qos_profiles=_qos(t))
+                    connections[m.topic] = (conn, serialize_dynamic(t.ros_type, t.definition)[t.ros_type])
+                conn, encode = connections[m.topic]
+                writer.write(conn, m.log_time, encode(m.data))
+                count += 1
+            if not count:
+                raise PipelineError(f"{out}: no messages to write")
+        finally:
+            writer.close()
+        _set_distro(tmp / "metadata.yaml", ros_distro)
+        for p in [tmp, *tmp.iterdir()]:
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+        if out.exists():  # replaced in two renames: the old folder stays whole until the new one is in
+            old = out.with_name(f".{out.name}.old.{os.getpid()}")
+            os.replace(out, old)
+        os.replace(tmp, out)
+    except BaseException:
+        if old is not None and old.exists() and not out.exists():
+            os.replace(old, out)
+        raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return out
+
+
+def _qos(t: Topic) -> list[Any]:
+    """rosbags' QoS records for a topic's offered profiles."""
+    from rosbags.rosbag2.metadata import parse_qos
+
+    return list(parse_qos(t.qos_string()))
+
+
+def _set_distro(meta_path: Path, ros_distro: str) -> None:
+    """rosbags writes ``ros_distro: rosbags``; a bag from a lab's recorder names its distribution."""
+    import yaml
+
+    doc = yaml.safe_load(meta_path.read_text())
+    doc["rosbag2_bagfile_information"]["ros_distro"] = ros_distro
+    meta_path.write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -17,3 +17,6 @@ MAX_ELBOW_FROM_FLANGE_M = 0.5
 # A calibration's swing, peak to peak: the sphere fit needs the elbow to move over an arc (a swing
 # of 1e-300 deg is a still arm, whose centre no fit can find).
 MIN_RANGE_DEG = 5.0
+# The controller_manager's update rates the lbr_fri_ros2_stack runs (FRI send periods 10, 5, 2
+# and 1 ms): 100 Hz is rolling's default, 200 Hz the releases', 500 Hz the demos'.
+STACK_RATES_HZ = (100.0, 200.0, 500.0, 1000.0)

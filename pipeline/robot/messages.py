@@ -18,6 +18,8 @@ encapsulation header included).
 
 from __future__ import annotations
 
+from functools import cache
+
 JOINT_STATE = "sensor_msgs/msg/JointState"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 LBR_STATE = "lbr_fri_idl/msg/LBRState"
@@ -97,3 +99,20 @@ def lbr_state_variant(payload_size: int) -> str | None:
         if payload_size in (size, size + 4):
             return name
     return None
+
+
+@cache
+def type_hash(ros_type: str, fri: str = "fri-1") -> str:
+    """The type's RIHS01 hash (REP-2011's type description hash, which Jazzy and later put in a
+    bag's metadata and in rmw_zenoh's keys), computed by rosbags' type system from the
+    definitions here (LBRState of branch ``fri``); for the standard types it equals what rosidl
+    generates (a test holds JointState's and WrenchStamped's to Jazzy's)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.EMPTY)
+    types: dict = {}
+    for name in (*_OWN, LBR_STATE):
+        text = _OWN[name][0] if name in _OWN else LBR_STATE_DEFINITIONS[fri]
+        types.update(get_types_from_msg(text, name))
+    store.register(types)
+    return store.hash_rihs01(ros_type)

@@ -58,6 +58,12 @@ class Session:
     robot: str = "iiwa7"  # the arm: iiwa7 (R800), iiwa14 (R820), med7 (R800) or med14 (R820)
     # The stack's robot_name: the topics' namespace and the joint names' prefix (lbr_A1 ...).
     robot_name: str = "lbr"
+    # The seven joint names as the driver publishes them; empty: the stack's, with the
+    # <robot_name>_ prefix (rolling since 2024-10) or without it (A1 ..: every release tag).
+    joints: tuple[str, ...] = ()
+    # The frame of the driver's wrench; empty: the stack's, <robot_name>_link_ee (rolling) or
+    # <robot_name>/link_ee (the releases' lbr_controllers.yaml).
+    wrench_frame: str = ""
     # Topics; empty: the stack's own names under /<robot_name>/.
     joint_states_topic: str = ""
     wrench_topic: str = ""
@@ -94,13 +100,29 @@ class Session:
 
     @property
     def joint_names(self) -> tuple[str, ...]:
-        """The joints as the stack names them: ``<robot_name>_A1`` ... ``_A7``."""
-        return tuple(f"{self.robot_name}_{j}" for j in JOINTS)
+        """The joints as the session names them, else as the stack's rolling branch does:
+        ``<robot_name>_A1`` ... ``_A7``."""
+        return self.joints or tuple(f"{self.robot_name}_{j}" for j in JOINTS)
+
+    @property
+    def joint_name_sets(self) -> tuple[tuple[str, ...], ...]:
+        """The joint names a JointState of this session may carry, in order of preference: the
+        session's, else the stack's with the prefix (rolling) and without it (releases)."""
+        return (self.joints,) if self.joints else (self.joint_names, JOINTS)
 
     @property
     def link_ee_frame(self) -> str:
-        """The frame the driver's wrench is in: ``<robot_name>_link_ee`` (the flange)."""
-        return f"{self.robot_name}_link_ee"
+        """The frame the driver's wrench is in: the session's, else rolling's
+        ``<robot_name>_link_ee`` (the flange)."""
+        return self.wrench_frame or f"{self.robot_name}_link_ee"
+
+    @property
+    def wrench_frames(self) -> tuple[str, ...]:
+        """Every frame name the flange has in this session's wrench: the session's, else the
+        stack's two spellings; "" (no frame given) is taken as the flange too."""
+        if self.wrench_frame:
+            return (self.wrench_frame, "")
+        return (f"{self.robot_name}_link_ee", f"{self.robot_name}/link_ee", "")
 
     @cached_property
     def arm(self) -> "lbr.Arm":
@@ -358,6 +380,7 @@ class Text:
     choices: tuple[str, ...] = ()
     ros_name: bool = False
     topic: bool = False
+    frame: bool = False  # a tf frame name: ROS name tokens joined by /
 
     def parse(self, value: object) -> str:
         if not isinstance(value, str):
@@ -370,10 +393,29 @@ class Text:
             raise _Bad(f" is {value!r}, expected one of {', '.join(self.choices)}")
         if self.ros_name and not re.fullmatch(_ROS_TOKEN, value):
             raise _Bad(f" is {value[:80]!r}, expected a ROS name (ASCII letters, digits, _; not starting with a digit)")
+        if self.frame and value and not re.fullmatch(f"{_ROS_TOKEN}(/{_ROS_TOKEN})*", value):
+            raise _Bad(f" is {value[:80]!r}, expected a frame name (NAME or NAME/NAME..., each NAME ASCII letters, "
+                       "digits, _), or empty for the stack's own")
         if self.topic and value and not re.fullmatch(f"(/{_ROS_TOKEN})+", value):
             raise _Bad(f" is {value[:80]!r}, expected a ROS topic (/NAME/..., each NAME ASCII letters, digits, _; "
                        "not starting with a digit), or empty for the stack's own")
         return value
+
+
+@dataclass(frozen=True)
+class Names:
+    """``size`` distinct ROS names (the joints, in the order A1 .. A7), or none: the stack's."""
+
+    size: int
+
+    def parse(self, value: object) -> tuple[str, ...]:
+        if not isinstance(value, (list, tuple)) or len(value) not in (0, self.size):
+            raise _Bad(f": expected {self.size} joint names [\"A1\", ..., \"A7\"] (or [] for the stack's), "
+                       f"got {_shown(value)}")
+        names = tuple(Text(ros_name=True).parse(v) for v in value)
+        if len(set(names)) != len(names):
+            raise _Bad(f": {list(names)} names a joint twice")
+        return names
 
 
 # Every session setting's type and range: what a session file and a recording's metadata are
@@ -385,7 +427,7 @@ class Text:
 # span many decades around the stack's sensors (encoders 2e-5 rad, torques 0.1 N m) and the
 # steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
 # the covariances overflow or vanish in double precision.
-SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
+SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names] = {
     "shoulder_in_base": Vector(3, max_norm=MAX_SHOULDER_FROM_BASE_M, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
     "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
     "flange_to_elbow": Vector(3, max_norm=MAX_ELBOW_FROM_FLANGE_M, origin="the flange", note=" (the brace holds the elbow near it)"),
@@ -394,6 +436,8 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text] = {
     "model": Text(),
     "robot": Text(choices=tuple(lbr.ARMS)),
     "robot_name": Text(ros_name=True),
+    "joints": Names(len(JOINTS)),
+    "wrench_frame": Text(frame=True),
     "joint_states_topic": Text(topic=True),
     "wrench_topic": Text(topic=True),
     "state_topic": Text(topic=True),

@@ -72,6 +72,7 @@ from . import bag_writer, estimator, lbr, messages
 from .limits import MAX_DURATION_S, MIN_RANGE_DEG
 from .limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
 from .session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
+from .stack import RELEASES
 from .shoulder import Glenohumeral
 
 EXERCISES = {
@@ -111,6 +112,7 @@ class Settings:
     duration: float = 10.0  # s
     rate_hz: float = 100.0  # the controller_manager's update_rate
     fri: str = "fri-1"  # the lbr_fri_idl branch the driver was built with
+    stack: str = "rolling"  # the lbr_fri_ros2_stack release whose conventions the bag has (robot.stack)
     seed: int = 0
     sway_deg: float = 2.0  # slow sway of the two angles the exercise keeps still
     joint_noise_rad: float = 2e-5  # encoder noise (1 sigma)
@@ -144,6 +146,8 @@ class Settings:
             raise PipelineError(f"option --rate-hz: {self.rate_hz} Hz is not a controller rate (the stack runs 100 to 1000 Hz)")
         if self.fri not in FRI_BRANCHES:
             raise PipelineError(f"option --fri: {self.fri!r}, expected 1 or 2")
+        if self.stack not in RELEASES:
+            raise PipelineError(f"option --stack: {self.stack!r}, expected one of {', '.join(RELEASES)}")
 
     def without_noise(self) -> "Settings":
         return replace(self, joint_noise_rad=0.0, joint_torque_noise_nm=0.0, torque_filter_hz=0.0)
@@ -377,9 +381,10 @@ def simulate_calibration(session: Session, gh: Glenohumeral, cal: Calibration,
 # --- the bag -------------------------------------------------------------------------------
 
 def topics(session: Session, fri: str = "fri-1") -> list[bag_writer.Topic]:
-    return [bag_writer.Topic(session.joint_states_topic, messages.JOINT_STATE, messages.definition(messages.JOINT_STATE)),
-            bag_writer.Topic(session.wrench_topic, messages.WRENCH_STAMPED, messages.definition(messages.WRENCH_STAMPED)),
-            bag_writer.Topic(session.state_topic, messages.LBR_STATE, messages.definition(messages.LBR_STATE, fri))]
+    return [bag_writer.Topic(topic, ros_type, messages.definition(ros_type, fri), type_hash=messages.type_hash(ros_type, fri))
+            for topic, ros_type in ((session.joint_states_topic, messages.JOINT_STATE),
+                                    (session.wrench_topic, messages.WRENCH_STAMPED),
+                                    (session.state_topic, messages.LBR_STATE))]
 
 
 def _stamp(t_ns: int) -> dict:
@@ -400,7 +405,9 @@ def bag_messages(sim: Simulation, session: Session, settings: Settings, start_ns
     latency = int(round(settings.receive_latency_s * 1e9))
     ctrl_start = start_ns + int(round(settings.controller_clock_offset_s * 1e9))
     drift = 1.0 + settings.controller_clock_drift_ppm * 1e-6
-    names = list(session.joint_names)
+    release = RELEASES[settings.stack]
+    names = list(session.joints or release.joint_names(session.robot_name))
+    frame = session.wrench_frame or release.frame(session.robot_name)
     for i in range(n):
         t_ns = start_ns + int(round(sim.time[i] * 1e9))
         ctrl_ns = ctrl_start + int(round(sim.time[i] * drift * 1e9))
@@ -410,7 +417,7 @@ def bag_messages(sim: Simulation, session: Session, settings: Settings, start_ns
             "velocity": velocity[i].tolist(), "effort": measured[i].tolist()}, t_ns + latency, t_ns + latency, i)
         w = sim.wrench_measured[i]
         yield bag_writer.Message(session.wrench_topic, {
-            "header": {"stamp": _stamp(t_ns), "frame_id": session.link_ee_frame},
+            "header": {"stamp": _stamp(t_ns), "frame_id": frame},
             "wrench": {"force": dict(zip("xyz", w[:3].tolist())), "torque": dict(zip("xyz", w[3:].tolist()))}},
             t_ns + latency + 20_000, t_ns + latency + 20_000, i)
         state = {
@@ -438,15 +445,19 @@ def simulation_record(settings: Settings, session: Session, sim: Simulation | No
 
 
 def write_bag(sim: Simulation, session: Session, out: Path, settings: Settings | None = None,
-              start_ns: int = START_NS, split_s: float = 0.0) -> Path:
+              start_ns: int = START_NS, split_s: float = 0.0, storage: str = "mcap", compression: str = "none") -> Path:
     """The session as a ROS 2 bag, written atomically: ``out`` a .mcap file, or a rosbag2 folder
     (an existing directory or a name without .mcap; ``split_s`` > 0 splits it into several
-    files). The simulator's settings go into an MCAP metadata record ``simulation`` in every file
-    (a real bag has none). Without ``settings`` (a bag from hand-made arrays), the defaults."""
+    files; sqlite3 ``storage`` and zstd ``compression`` message or file are folders too). The
+    simulator's settings go into an MCAP metadata record ``simulation`` in every file and into a
+    folder's metadata.yaml custom_data (a real bag has neither). Without ``settings`` (a bag from
+    hand-made arrays), the defaults."""
     record = simulation_record(settings, session, sim) if settings is not None else {}
     settings = settings or Settings()
+    custom = {bag_writer.SIMULATION_KEY: json.dumps({k: json.loads(v) for k, v in record.items()})} if record else None
     return bag_writer.write(Path(out), topics(session, settings.fri), bag_messages(sim, session, settings, start_ns),
-                            {"simulation": record} if record else {}, split_s)
+                            {"simulation": record} if record else {}, split_s, storage, compression, custom,
+                            RELEASES[settings.stack].ros_distro)
 
 
 def truth_path(bag: Path) -> Path:

@@ -1,8 +1,11 @@
-"""Robot sessions from ROS 2 bags as ``ros2 bag record -s mcap`` writes them, read without ROS:
-the raw robot channels of a session, checked, with the recording's metadata and provenance.
+"""Robot sessions from ROS 2 bags as rosbag2 records them, read without ROS: the raw robot
+channels of a session, checked, with the recording's metadata and provenance.
 
-A bag is one .mcap file or a rosbag2 folder whose split files are read as one stream
-(:func:`pipeline.sources.ros2_bag.bag_files`, which also says which folders are taken).
+A bag is a .mcap or .db3 file or a rosbag2 folder, compressed or not, whose split files are read
+as one stream (:mod:`pipeline.sources.bag_storage`, which also says which folders are taken).
+The stack's conventions of every release and of rolling are read: joint names with and without
+the ``<robot_name>_`` prefix, the wrench frame as ``<robot_name>_link_ee`` or
+``<robot_name>/link_ee`` (or as the session's ``joints`` and ``wrench_frame`` say), any rate.
 
 Topics (the stack's, under ``/<robot_name>/``; names from the session config):
 ``joint_states`` (sensor_msgs/JointState: the joint angles; its ``effort`` is the *measured*
@@ -48,8 +51,9 @@ from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
 from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 from ..robot.lbr import JOINTS
+from ..robot.limits import STACK_RATES_HZ
 from ..robot.session import Session
-from . import ros2_bag
+from . import bag_storage, ros2_bag
 from .ros2_bag import EXPECTED, MCAP_MAGIC, bag_files, definition_fields, first_line, lbr_state_branch, recognise_robot_name
 
 __all__ = ["EXPECTED", "INGEST_VERSION", "MCAP_MAGIC", "RATE_TOLERANCE", "UNDECODABLE_LIMIT", "bag_files",
@@ -69,68 +73,89 @@ Rows: TypeAlias = dict[str, list[tuple[int, Any]]]
 Counts: TypeAlias = dict[str, dict[str, Any]]  # per topic: messages, undecodable, the first reason
 
 
-def _read(files: list[Path], where: str, session: Session, present: dict[str, str]) -> tuple[Rows, Counts, set[str]]:
+def _read(bag: ros2_bag.bag_storage.Bag, where: str, session: Session,
+          present: dict[str, str]) -> tuple[Rows, Counts, set[str], dict[str, str]]:
     """Every message of the session's topics, decoded (the undecodable counted, with the index
-    of the first in its file); a value that is not finite is an error naming the file, the topic
-    and the message (no raw channel's schema allows one)."""
-    from mcap.reader import make_reader
-
+    of the first in its file); a value that is not finite, or a joint angle beyond the arm's
+    limits, is an error naming the file, the topic and the message. Also the stack's conventions
+    seen (``joint_names``: the names of the first JointState; ``wrench_frame``: the first
+    wrench's frame; ``unexpected_frame``: the first that is not the session's flange, whose
+    meaning depends on the force source, :func:`read_session`)."""
     kinds = {topic: kind for kind, topic in present.items()}
     names = session.joint_names
+    frames = session.wrench_frames
+    limits = session.arm.limits + JOINT_LIMIT_SLACK_RAD
     orders: dict[tuple[str, ...], list[int]] = {}
     rows: Rows = {"joint_states": [], "wrench": [], "state_joints": [], "state_torque": []}
     counts: Counts = {t: {"messages": 0, "undecodable": 0, "reason": ""} for t in kinds}
     branches: set[str] = set()
-    for path in files:
-        decoders = ros2_bag.Decoders()
-        index = dict.fromkeys(kinds, -1)  # the message's index in its topic, in this file
+    seen: dict[str, Any] = {}
+    decoders, current, index = ros2_bag.Decoders(), None, dict.fromkeys(kinds, -1)
+    for msg in bag.messages(kinds):
+        if msg.file != current:  # schema ids are per file; indices count in each file
+            decoders, current, index = ros2_bag.Decoders(), msg.file, dict.fromkeys(kinds, -1)
+        topic = msg.topic
+        kind = kinds[topic]
+        count = counts[topic]
+        count["messages"] += 1
+        index[topic] += 1
+        row: Any  # a kind's values: LBRState's (joints, torques), the others' list
         try:
-            with ros2_bag.open_file(path) as f:
-                for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(
-                        topics=list(kinds), log_time_order=True):
-                    topic = channel.topic
-                    kind = kinds[topic]
-                    count = counts[topic]
-                    count["messages"] += 1
-                    index[topic] += 1
-                    row: Any  # a kind's values: LBRState's (joints, torques), the others' list
-                    try:
-                        m = decoders.decode(schema, channel, message)
-                        if kind == "state":
-                            branches.add(decoders.branch(schema))
-                            row = (list(m.measured_joint_position), list(m.external_torque))
-                        elif kind == "joint_states":
-                            key = tuple(m.name)
-                            if key not in orders:
-                                orders[key] = _joint_order(key, names, topic, where)
-                            row = [m.position[k] for k in orders[key]]
-                        else:
-                            if m.header.frame_id not in ("", session.link_ee_frame):
-                                raise PipelineError(f"{where}: topic {topic} is in frame {m.header.frame_id!r}, expected "
-                                                    f"{session.link_ee_frame} (the flange)")
-                            w = m.wrench
-                            row = [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z]
-                    except PipelineError:
-                        raise
-                    except Exception as exc:  # the payload, not our code: count it, never drop it silently
-                        count["undecodable"] += 1
-                        count["reason"] = count["reason"] or (f"{path.name} message {index[topic]}: "
-                                                              f"{type(exc).__name__}: {first_line(exc)}")[:200]
-                        continue
-                    _check_finite(path, topic, index[topic], kind, row, names)
-                    if kind == "state":
-                        # The controller stamps LBRState with its own clock; the log time is on the
-                        # ROS clock the other topics' header stamps use.
-                        rows["state_joints"].append((message.log_time, row[0]))
-                        rows["state_torque"].append((message.log_time, row[1]))
-                    else:
-                        stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-                        rows[kind].append((stamp, row))
+            if msg.damage:
+                raise ValueError(msg.damage)
+            m = decoders.decode(msg.schema, msg.encoding, msg.data)
+            if kind == "state":
+                branches.add(decoders.branch(msg.schema))
+                row = (list(m.measured_joint_position), list(m.external_torque))
+            elif kind == "joint_states":
+                key = tuple(m.name)
+                if key not in orders:
+                    orders[key] = _joint_order(key, session, topic, where)
+                    seen.setdefault("joint_names", [key[k] for k in orders[key]])
+                row = [m.position[k] for k in orders[key]]
+            else:
+                seen.setdefault("wrench_frame", m.header.frame_id)
+                if m.header.frame_id not in frames:
+                    seen.setdefault("unexpected_frame", m.header.frame_id)
+                w = m.wrench
+                row = [w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z]
         except PipelineError:
             raise
-        except ros2_bag.PARSE_ERRORS as exc:  # a damaged chunk, a cut record (the library's readers raise all sorts)
-            raise ros2_bag.read_error(path, exc) from None
-    return rows, counts, branches
+        except Exception as exc:  # the payload, not our code: count it, never drop it silently
+            count["undecodable"] += 1
+            count["reason"] = count["reason"] or (f"{msg.file.name} message {index[topic]}: "
+                                                  f"{type(exc).__name__}: {first_line(exc)}")[:200]
+            continue
+        _check_finite(msg.file, topic, index[topic], kind, row, names)
+        if kind != "wrench":
+            _check_joint_limits(msg.file, topic, index[topic], row[0] if kind == "state" else row, limits, session)
+        if kind == "state":
+            # The controller stamps LBRState with its own clock; the log time is on the
+            # ROS clock the other topics' header stamps use.
+            rows["state_joints"].append((msg.log_time, row[0]))
+            rows["state_torque"].append((msg.log_time, row[1]))
+        else:
+            stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+            rows[kind].append((stamp, row))
+    return rows, counts, branches, seen
+
+
+# Measured joint positions stay within the URDF's limits (KUKA's software limits stop the arm a
+# few degrees inside them); beyond them by more than a degree, a value is not a measurement.
+JOINT_LIMIT_SLACK_RAD = np.radians(1.0)
+
+
+def _check_joint_limits(path: Path, topic: str, index: int, q: Any, limits: np.ndarray, session: Session) -> None:
+    values = np.asarray(q, dtype=float)
+    if values.shape != limits.shape:
+        return  # a count other than seven is the joint order's error
+    beyond = np.flatnonzero(np.abs(values) > limits)
+    if beyond.size:
+        k = int(beyond[0])
+        raise PipelineError(f"{path}: topic {topic}: message {index}: joint {JOINTS[k]} is at {values[k]:.6g} rad, "
+                            f"beyond the {session.robot}'s limit of +-{np.degrees(limits[k] - JOINT_LIMIT_SLACK_RAD):g} "
+                            f"deg (lbr_description's joint_limits.yaml): not a measured position (is the session's "
+                            f"robot right?)")
 
 
 _WRENCH_FIELDS = ("force.x", "force.y", "force.z", "torque.x", "torque.y", "torque.z")
@@ -157,18 +182,15 @@ def _check_finite(path: Path, topic: str, index: int, kind: str, row: Any, joint
     raise PipelineError(f"{path}: topic {topic}: message {index}: {field} is {value} (not a finite number)")
 
 
-def _joint_order(found: tuple[str, ...], names: tuple[str, ...], topic: str, where: str) -> list[int]:
-    """Indices of A1..A7 in a JointState's names: ``<robot_name>_A1`` .., or bare ``A1`` .."""
-    order = []
-    for full, bare in zip(names, JOINTS):
-        if full in found:
-            order.append(found.index(full))
-        elif bare in found:
-            order.append(found.index(bare))
-        else:
-            raise PipelineError(f"{where}: topic {topic} has no joint {full} (names: {', '.join(found) or 'none'}; "
-                                f"set robot_name in the session config)")
-    return order
+def _joint_order(found: tuple[str, ...], session: Session, topic: str, where: str) -> list[int]:
+    """Indices of A1..A7 in a JointState's names: the first of the session's name sets
+    (``<robot_name>_A1`` .., or bare ``A1`` ..; or the session's ``joints``) it carries whole."""
+    for names in session.joint_name_sets:
+        if all(n in found for n in names):
+            return [found.index(n) for n in names]
+    missing = next(n for n in session.joint_name_sets[0] if n not in found)
+    hint = "the session's joints" if session.joints else "set robot_name, or joints, in the session config"
+    raise PipelineError(f"{where}: topic {topic} has no joint {missing} (names: {', '.join(found) or 'none'}; {hint})")
 
 
 def _clean(where: str, topic: str, rows: list[tuple[int, Any]],
@@ -229,10 +251,33 @@ def _to_cycle_time(log_ns: np.ndarray, cycle_ns: np.ndarray) -> tuple[np.ndarray
     return log_ns - int(round(latency)), round(latency / 1e6, 4)
 
 
+def _conventions(seen: dict[str, Any], rate_hz: float) -> dict[str, Any]:
+    """Which of the stack's conventions the bag shows: the joint names (``<robot_name>_A1`` on
+    rolling since 2024-10, ``A1`` in every release tag), the wrench frame (``<robot_name>_link_ee``
+    on rolling, ``<robot_name>/link_ee`` in the releases) and the controller rate (100 Hz rolling's
+    default, 200 Hz humble-v2.1.2's; FRI send periods 1, 2, 5, 10 ms)."""
+    out: dict[str, Any] = {}
+    hints = set()
+    if "joint_names" in seen:
+        names = seen["joint_names"]
+        out["joint_names"] = "bare" if tuple(names) == JOINTS else "prefixed" if names[0].endswith("_A1") else "session"
+        hints.add({"bare": "release", "prefixed": "rolling"}.get(out["joint_names"], ""))
+    if "wrench_frame" in seen:
+        frame = out["wrench_frame"] = seen["wrench_frame"]
+        hints.add("release" if frame.endswith("/link_ee") else "rolling" if frame.endswith("_link_ee") else "")
+    stack = min(STACK_RATES_HZ, key=lambda r: abs(rate_hz - r) / r)
+    if abs(rate_hz - stack) <= RATE_TOLERANCE * stack:
+        out["fri_send_period_ms"] = 1000.0 / stack
+    hints.discard("")
+    out["stack"] = ("rolling (2024-10 on)" if hints == {"rolling"} else "a release tag (humble-v2.1.2 or earlier)"
+                    if hints == {"release"} else "mixed conventions" if hints else "unknown")
+    return out
+
+
 def recording_name(bag: str | Path) -> str:
     """A bag's recording name: the file's stem, or the rosbag2 folder's name."""
     bag = Path(bag)
-    return bag.name if bag.is_dir() else bag.stem
+    return bag.name if bag.is_dir() else Path(bag.name.removesuffix(".zstd")).stem
 
 
 def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None, overwrite: bool = False) -> Path:
@@ -268,10 +313,16 @@ def read_session(bag: str | Path,
     checked as described above (what ``ingest`` writes, and what live mode replays).
     ``session`` None: the defaults, with the robot model of a simulated bag."""
     bag = Path(bag)
-    files = bag_files(bag)
     where = str(bag)
-    topics = ros2_bag.scan(files, where)
-    simulation = ros2_bag.simulation(files)
+    with bag_storage.Bag(bag) as stored:
+        return _read_session(stored, bag, where, session)
+
+
+def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
+                  session: Session | None) -> tuple[list[Channel], dict[str, dict[str, str]], Provenance]:
+    files = list(stored.files)
+    topics = stored.topics
+    simulation = ros2_bag.simulation(stored)
     configured = _session_from_simulation(session, simulation, where)
     session = recognise_robot_name(configured, topics, where)
     wanted = {"joint_states": session.joint_states_topic, "wrench": session.wrench_topic, "state": session.state_topic}
@@ -293,8 +344,24 @@ def read_session(bag: str | Path,
     if "wrench" not in present and "state" not in present:
         raise PipelineError(f"{where}: topic {session.wrench_topic} is missing, and so is {session.state_topic} "
                             f"(external torques; topics: {listing})")
-    rows, counts, branches = _read(files, where, session, present)
+    rows, counts, branches, seen = _read(stored, where, session, present)
     warnings = []
+    if "unexpected_frame" in seen:
+        frame = seen["unexpected_frame"]
+        text = (f"topic {session.wrench_topic} is in frame {frame!r}, expected {' or '.join(session.wrench_frames[:-1])} "
+                f"(the flange)")
+        if "state" not in present or session.force_torque_sensor:  # the forces' only or chosen source
+            raise PipelineError(f"{where}: {text}; set wrench_frame in the session config if that is the flange")
+        # The forces come from the external torques: a wrench in a frame not known to be the
+        # flange is left out (not guessed at), and the rest of the session is read.
+        warnings.append(f"{text}: not ingested, the forces come from {session.state_topic} (set wrench_frame in the "
+                        f"session config if that frame is the flange)")
+        del present["wrench"]
+        others.append(session.wrench_topic)
+    shipped = sorted(t for t in present.values() if t in stored.shipped_definitions)
+    if shipped:
+        warnings.append(f"the bag stores no message definition for {', '.join(shipped)} (rosbag2's sqlite3 storage "
+                        f"before Iron): decoded with the stack's own")
     for topic, c in counts.items():
         if c["undecodable"]:
             share = c["undecodable"] / max(c["messages"], 1)
@@ -350,7 +417,8 @@ def read_session(bag: str | Path,
 
     channels = [raw(JOINT_POSITION, j_t, j_v, rate, joint_source)]
     if "wrench" in present:
-        channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic, frame=session.link_ee_frame))
+        channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic,
+                            frame=seen.get("wrench_frame") or session.link_ee_frame))
     if "state" in present:
         channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, s_report["rate_hz"], session.state_topic, lbr_state=branch,
                             time_axis="bag log time (ROS clock) less the median receive latency "
@@ -371,6 +439,7 @@ def read_session(bag: str | Path,
         "robot": session.robot, "robot_name": session.robot_name, "lbr_state": branch, "rate_hz": f"{rate:g}",
         "robot_name_from": "session" if session.robot_name == configured.robot_name else
                            f"the bag's topics (the session's {configured.robot_name!r} has none)",
+        "storage": stored.layout.describe(), "stack_conventions": json.dumps(_conventions(seen, rate)),
         "warnings": json.dumps(warnings),
         "notes": "; ".join(f"{t}: {r['messages']} messages, {r['duplicates']} duplicates, {r['backwards']} out of order, "
                            f"{r['dropped']} dropped, {r.get('undecodable', 0)} undecodable" for t, r in notes.items()),
