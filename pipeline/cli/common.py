@@ -25,8 +25,11 @@ from ..numbers import NotANumber, parse_float, parse_int
 if TYPE_CHECKING:
     from ..robot.session import Session
 
-# Where `pipeline run` with no recording, and `pipeline ingest` without --out, put recordings.
-DEFAULT_RECORDINGS = Path(os.environ.get("PIPELINE_RECORDINGS") or data.REPO_ROOT / "recordings" / "seth2019")
+# Where `pipeline run` with no recording, and `pipeline ingest` without --out, put recordings
+# (the help texts show it; commands take it from default_recordings(), which checks it).
+RECORDINGS_ENV = "PIPELINE_RECORDINGS"
+REPO_RECORDINGS = data.REPO_ROOT / "recordings" / "seth2019"
+DEFAULT_RECORDINGS = Path(os.environ.get(RECORDINGS_ENV) or REPO_RECORDINGS)
 DEFAULT_TRIAL = "ABD01"
 # Where robot sessions go (simulated bags, ingested ROS 2 recordings) unless --out says otherwise.
 ROBOT_RECORDINGS = Path("recordings/robot")
@@ -149,9 +152,13 @@ def print_json(value: Any) -> None:
 
 def recordings(args_paths: Sequence[str]) -> list[Path]:
     """The recordings a command was given: files as they are, folders as their .mcap files."""
+    from ..sources import bag_storage
+
     paths: list[Path] = []
     for item in args_paths:
         p = Path(item)
+        if bag_storage.is_bag(p):
+            raise bag_storage.ingest_first(p)
         if p.is_dir():
             found = sorted(p.glob("*.mcap"))
             if not found:
@@ -170,17 +177,57 @@ def recordings_folder(option: str | None, name: str = "--recordings") -> Path:
     (recordings are written into it)."""
     from .outputs import folder_target
 
-    return folder_target(name, option) if option else DEFAULT_RECORDINGS
+    return folder_target(name, option) if option else default_recordings()
+
+
+def default_recordings() -> Path:
+    """The recordings folder when no option names one: ``$PIPELINE_RECORDINGS``, else the
+    repository's ``recordings/seth2019``. Commands read and write recordings there, so a value
+    that is no folder this user can use is the error naming the variable, before any work
+    (the system's own error would name neither the variable nor what is wrong with it)."""
+    value = os.environ.get(RECORDINGS_ENV)
+    if not value:
+        return REPO_RECORDINGS
+    folder = Path(value)
+    try:
+        wrong = _unusable_folder(folder)
+    except OSError as exc:  # a folder on the way this user may not look into
+        wrong = f"cannot be looked up ({exc.strerror})"
+    if wrong:
+        raise PipelineError(f"${RECORDINGS_ENV}={value}: {wrong} (it names the folder recordings are kept in; "
+                            f"unset, they are kept in {REPO_RECORDINGS})")
+    return folder
+
+
+def _unusable_folder(folder: Path) -> str:
+    """What makes ``folder`` unusable for reading and writing recordings ("" when nothing does):
+    a file or a dangling link there or on the way to it, or no permission to write where it is
+    or is to be made."""
+    for p in [*reversed(folder.parents), folder]:
+        at = "" if p == folder else f"{p} on the way "
+        if p.is_symlink() and not p.exists():
+            return f"{at}is a symbolic link to nothing (dangling, or a loop)"
+        if p.exists() and not p.is_dir():
+            return f"{at}is a file, not a folder"
+        if not p.exists():  # made by the first recording written
+            parent = p.parent
+            if not os.access(parent, os.W_OK | os.X_OK):
+                return f"does not exist, and {parent} is not a folder this user may write in"
+            return ""
+    if not os.access(folder, os.R_OK | os.W_OK | os.X_OK):
+        return "is a folder this user may not read and write"
+    return ""
 
 
 def ensure_default_recording() -> Path:
     """The default trial's recording, ingested first when it is missing."""
     from ..sources import seth2019
 
-    path = DEFAULT_RECORDINGS / f"{DEFAULT_TRIAL}.mcap"
+    folder = default_recordings()
+    path = folder / f"{DEFAULT_TRIAL}.mcap"
     if not path.exists():
         err.print(f"ingesting the default trial {DEFAULT_TRIAL} into {path}")
-        seth2019.ingest(DEFAULT_TRIAL, DEFAULT_RECORDINGS)
+        seth2019.ingest(DEFAULT_TRIAL, folder)
     return path
 
 

@@ -59,7 +59,12 @@ def cmd_view(args: argparse.Namespace) -> int:
     save = file_target("--save", args.save, "an .rrd file", ".rrd") if args.save else None  # options before the file's work
     if save is not None:
         not_an_input("--save", save, [Path(args.recording)])
+    from ..sources import bag_storage
+
+    if bag_storage.is_bag(Path(args.recording)):
+        raise bag_storage.ingest_first(Path(args.recording))
     rec = Recording.open(Path(args.recording))
+    rec.verify()  # a view of a damaged file is not written, whichever channel the damage is in
     if VIEW.requires not in rec:
         raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
     sink = dataclasses.replace(VIEW, params=ViewParams(element=args.element))  # an unknown element is refused here

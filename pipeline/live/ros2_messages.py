@@ -11,8 +11,10 @@ definition passed in (the definitions a bag stores: ``definitions_from_bag``).
 ``Ros2Decoder.decode(kind, payload) -> (stamp_ns, values)``, kind one of ``KINDS``:
 
 - ``joint_states`` (sensor_msgs/msg/JointState): header stamp, the 7 positions in ``lbr.JOINTS``
-  order (names ``<robot_name>_A1`` .. as the session's ``joint_names``, or bare ``A1`` ..);
-- ``wrench`` (geometry_msgs/msg/WrenchStamped, frame ``<robot_name>_link_ee`` or empty): header
+  order (names ``<robot_name>_A1`` .. as rolling has them, bare ``A1`` .. as the releases do, or
+  the session's ``joints``);
+- ``wrench`` (geometry_msgs/msg/WrenchStamped, frame ``<robot_name>_link_ee`` (rolling),
+  ``<robot_name>/link_ee`` (the releases), the session's ``wrench_frame``, or empty): header
   stamp, (force x, y, z, torque x, y, z);
 - ``state`` (lbr_fri_idl/msg/LBRState): no stamp (the message has no header, and its own
   time_stamp is the KUKA controller's clock; a caller uses the arrival time), 14 values:
@@ -178,7 +180,7 @@ class Ros2Decoder:
                 for n in (size, size + 4):
                     self._state_by_size.setdefault(n, (branch, fn))
         self.joint_names = session.joint_names
-        self.wrench_frames = ("", session.link_ee_frame)
+        self.wrench_frames = session.wrench_frames
         self._orders: dict[tuple[str, ...], list[int]] = {}
         self._decoders = {"joint_states": self._joint_states, "wrench": self._wrench, "state": self._state}
 
@@ -231,15 +233,16 @@ class Ros2Decoder:
     def _order(self, names: tuple[str, ...], n_positions: int) -> list[int]:
         topic = self.topics["joint_states"]
         index = {n: i for i, n in enumerate(names)}
-        order = []
-        for full, bare in zip(self.joint_names, JOINTS):
-            k = index.get(full, index.get(bare))
-            if k is None:
-                raise DecodeError(topic, "content", f"joint {full} ({bare}) is missing (names: {', '.join(names) or 'none'}; "
-                                                    f"the session's robot_name is {self.session.robot_name!r})")
-            if k >= n_positions:
-                raise DecodeError(topic, "content", f"{len(names)} joint names but {n_positions} positions")
-            order.append(k)
+        wanted = next((s for s in self.session.joint_name_sets if all(n in index for n in s)), None)
+        if wanted is None:
+            first = self.session.joint_name_sets[0]
+            k = next(i for i, n in enumerate(first) if n not in index)
+            missing = first[k] if self.session.joints else f"{first[k]} ({JOINTS[k]})"
+            raise DecodeError(topic, "content", f"joint {missing} is missing (names: {', '.join(names) or 'none'}; "
+                                                f"the session's robot_name is {self.session.robot_name!r})")
+        order = [index[n] for n in wanted]
+        if max(order) >= n_positions:
+            raise DecodeError(topic, "content", f"{len(names)} joint names but {n_positions} positions")
         if len(self._orders) < 64:
             self._orders[names] = order
         return order
@@ -249,7 +252,7 @@ class Ros2Decoder:
         frame = m.header.frame_id
         if frame not in self.wrench_frames:
             raise DecodeError(self.topics["wrench"], "content",
-                              f"in frame {frame!r}, expected {self.wrench_frames[1]} (the flange)")
+                              f"in frame {frame!r}, expected {' or '.join(self.wrench_frames[:-1])} (the flange)")
         f, t = m.wrench.force, m.wrench.torque
         stamp = m.header.stamp
         values = np.array([f.x, f.y, f.z, t.x, t.y, t.z], dtype=float)

@@ -6,9 +6,11 @@ sample, kind one of ``joint_states`` (7 joint angles, rad), ``wrench`` (force an
 robot at the flange, flange coordinates) and ``state`` (LBRState: 7 measured joint angles, then
 7 external torques); ``arrival_ns`` is ``time.monotonic_ns()`` when the sample reached us.
 
-A source's ``rate_hz`` is its frame rate from its own stamps (:func:`pipeline.live.rate.recognise`):
-a replay's at once, from all of them; a robot's None until the frame loop has seen its first
-joint_states stamps (``describe(rate_hz)`` then completes the raw channels' description).
+A source's ``clock`` is what its stamps count from (:class:`pipeline.recording.clock.Clock`: a
+replay's from its recording's epoch, a robot's are ROS time). Its ``rate_hz`` is its frame rate
+from its own stamps (:func:`pipeline.live.rate.recognise`): a replay's at once, from all of
+them; a robot's None until the frame loop has seen its first joint_states stamps
+(``describe(rate_hz)`` then completes the raw channels' description).
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import catalogue, data, model
+from pipeline import catalogue, data, model, model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import MAGIC, PROFILE, Recording, own_attrs
+from pipeline.recording.clock import ROS_TIME, Clock, of_source
 from pipeline.robot.channels import RAW
 from pipeline.robot.session import Session
 
@@ -51,6 +54,8 @@ class ReplaySource:
         if not self.path.exists():
             raise PipelineError(f"option --source replay:{path}: no such file")
         channels, self.meta = _read(self.path, session)
+        # What the replayed session times count from (the bag's first stamp, on the ROS clock).
+        self.clock = of_source(self.meta, str(self.path))
         joints = channels.get(JOINT_POSITION)
         if joints is None:
             raise PipelineError(f"option --source replay:{path}: no robot joint angles ({JOINT_POSITION}); "
@@ -152,6 +157,7 @@ class ZenohLiveSource:
                                 f"(connect, listen, mode, joint_states, wrench, state)")
         self.source = ZenohSource(keys, connect=connect, listen=listen, mode=mode, session=session)
         self.session = session
+        self.clock = Clock(0, ROS_TIME)  # the messages' header stamps: ROS time itself
         self.rate_hz: float | None = None  # from the stream's stamps (describe)
         self.describe(None)
         self.finished = threading.Event()  # never: a robot streams until stopped
@@ -224,10 +230,13 @@ def _read(path: Path, session: Session | None):
     if path.is_file():
         with open(path, "rb") as f:
             head = f.read(64)
-    if path.is_file() and not head.startswith(MAGIC):
-        raise PipelineError(f"option --source replay:{path}: not an MCAP file")
-    if PROFILE.encode() in head:
+    from pipeline.sources import bag_storage
+
+    if path.is_file() and not head.startswith(MAGIC) and bag_storage.sniff(path) not in ("sqlite3", "zstd"):
+        raise PipelineError(f"option --source replay:{path}: {bag_storage.sniff(path)}, not a recording or a ROS 2 bag")
+    if head.startswith(MAGIC) and PROFILE.encode() in head:
         rec = Recording.open(path)
+        model_input.materialise(rec)  # a model it keeps, where the stages find it (as `pipeline run` does)
         channels = {t: rec.read(t) for t in RAW if t in rec}
         meta = {k: v for k, v in rec.recording_metadata.items() if k not in _INGEST_ONLY}
         if session is not None:

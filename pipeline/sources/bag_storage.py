@@ -40,6 +40,7 @@ from mcap.records import Schema
 from .. import data
 from ..errors import PipelineError
 from ..inputs import open_regular
+from ..recording.layout import PROFILE as RECORDING_PROFILE
 from ..robot import messages
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -123,6 +124,9 @@ def layout(bag: Path) -> Layout:
 
 def _single_file(path: Path) -> Layout:
     kind = sniff(path)
+    if kind == "mcap" and mcap_profile(path) == RECORDING_PROFILE:
+        raise PipelineError(f"{path}: a recording of this pipeline (already ingested), not a ROS 2 bag: "
+                            f"`pipeline run {path}` processes it")
     if kind in STORAGES:
         return Layout(path, (path,), kind, "none")
     if kind == "zstd":
@@ -423,3 +427,36 @@ def _mcap_messages(stored: Path, path: Path, topics: Collection[str]) -> Iterato
         raise
     except PARSE_ERRORS as exc:  # a damaged chunk, a cut record (the library's readers raise all sorts)
         raise read_error(path, exc, stored) from None
+
+
+def mcap_profile(path: Path) -> str | None:
+    """The profile of an MCAP file's header (``ros2`` for a ROS 2 bag), None if it has none."""
+    with open_regular(path, "no such file") as f:
+        head = f.read(4096)
+    # magic, then the Header record: opcode 0x01, u64 length, profile as u32 length + bytes.
+    if not head.startswith(MCAP_MAGIC) or head[8:9] != b"\x01" or len(head) < 21:
+        return None
+    size = int.from_bytes(head[17:21], "little")
+    profile = head[21:21 + size]
+    return profile.decode(errors="replace") if len(profile) == size else None
+
+
+def is_bag(path: Path) -> bool:
+    """Whether ``path`` is a ROS 2 bag, not a recording: a folder with metadata.yaml or rosbag2's
+    split files, a sqlite3 or zstd file, or an MCAP file of profile ``ros2``."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            return (path / "metadata.yaml").is_file() or any(
+                re.fullmatch(re.escape(path.name) + r"_0\.(mcap|db3)(\.zstd)?", p.name) for p in path.iterdir())
+        if not path.is_file():
+            return False
+        kind = sniff(path)
+        return kind in ("sqlite3", "zstd") or (kind == "mcap" and mcap_profile(path) == "ros2")
+    except (OSError, PipelineError):
+        return False
+
+
+def ingest_first(path: Path) -> PipelineError:
+    """The error for a bag given where a recording belongs."""
+    return PipelineError(f"{path}: this is a ROS 2 bag, not a recording: run `pipeline ingest ros2 {path}` first")
