@@ -60,8 +60,10 @@ def register(sub: Subparsers) -> None:
     s.add_argument("--overwrite", action="store_true", help="replace recordings made from other files")
     s.set_defaults(func=cmd_ingest_seth2019)
 
-    r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 bag: an MCAP file or a rosbag2 folder")
-    r2.add_argument("bags", nargs="+", metavar="BAG", help="BAG.mcap, or a folder with metadata.yaml and its split .mcap files")
+    r2 = ing_sub.add_parser("ros2", help="a robot session recorded as a ROS 2 bag: MCAP or sqlite3 storage, "
+                                          "uncompressed or zstd-compressed, a file or a rosbag2 folder")
+    r2.add_argument("bags", nargs="+", metavar="BAG", help="BAG.mcap or BAG.db3 (or either .zstd), or a rosbag2 folder "
+                                                            "(metadata.yaml and its split files)")
     r2.add_argument("--config", metavar="SESSION.toml", help="calibration and topic names (default: the built-in session)")
     r2.add_argument("--out", metavar="DIR", help=f"output folder (default {ROBOT_RECORDINGS})")
     r2.add_argument("--overwrite", action="store_true")

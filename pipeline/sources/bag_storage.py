@@ -5,7 +5,7 @@ rosbag2 writes two storages and two compression modes, and a lab meets all four 
 - **MCAP** (``-s mcap``; the default from Jazzy on), read with the ``mcap`` library, Foxglove's
   reference reader: summary CRC checked, chunks CRC-checked as they are read, a damaged chunk
   named with its offset and topics (:func:`pipeline.sources.ros2_bag.read_error`).
-- **sqlite3** (``.db3``; Humble's and Iron's default), read with ``rosbags``' storage reader, the
+- **sqlite3** (``.db3``; Humble's default), read with ``rosbags``' storage reader, the
   maintained pure-Python implementation of rosbag2's formats: it knows every schema version of
   the database (Humble's stores no message definitions, later ones a ``message_definitions``
   table), which a hand-written reader would have to track release by release.
