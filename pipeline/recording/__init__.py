@@ -4,6 +4,8 @@ its one API (everything here is what other modules import); its modules are the 
 - :mod:`.layout`: the names a recording file uses (metadata records, owner attributes,
   compression settings) and what is known of a channel without reading it;
 - :mod:`.digests`: a channel's content digest, as this layout and earlier ones store it;
+- :mod:`.clock`: when the session happened (its epoch: the file's log times are on the source's
+  clock, the channels' times count from the session's start);
 - :mod:`.readers`: where a snapshot's messages are (chunks read on demand, or every message of a
   file read front to back: a live journal, possibly cut short, or an earlier layout);
 - :mod:`.frames`: protobuf frames to and from :class:`pipeline.channel.Channel`;

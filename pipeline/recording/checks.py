@@ -13,7 +13,8 @@ kind of value its readers take:
   view's ``threshold_pct`` and ``elements``, where it has them;
 - the ``recording`` record: ``ik_marker_weights`` (marker -> finite positive weight), ``session``
   and ``simulation`` (JSON objects), the rates, phases and other numbers its readers convert,
-  its JSON lists; ``model_file`` names a file *inside* the dataset folder
+  its JSON lists, its epoch (``epoch_ns``, and the robot ingest's ``start_stamp_ns``: a time in
+  ns, :mod:`pipeline.recording.clock`); ``model_file`` names a file *inside* the dataset folder
   (:func:`pipeline.data.inside`) or one of the recording's attachments (``attachment:NAME``),
   and ``model_sha256`` is a SHA-256 in hex (it names the model's file in the model store and
   keys every model resource, :mod:`pipeline.model_input`);
@@ -35,6 +36,7 @@ from .. import data, encoding
 from ..channel import strict_json
 from ..errors import PipelineError
 from ..numbers import NotANumber, parse_float
+from . import clock
 from .digests import metadata_digest
 from .layout import ATTACHED_PREFIX, DIGESTS_META, JOURNAL_META, RECORDING_META, Entry
 
@@ -127,6 +129,13 @@ def rate(text: str) -> None:
         raise _Bad(f"{text[:40]!r} is not a rate in Hz from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g}")
 
 
+def ns_time(text: str) -> None:
+    try:
+        clock.parse_ns(text)
+    except ValueError as exc:
+        raise _Bad(str(exc)) from None
+
+
 def optional(kind: Callable[[str], None]) -> Callable[[str], None]:
     """A value that may also be empty (unknown)."""
     return lambda text: None if text == "" else kind(text)
@@ -172,6 +181,8 @@ RECORDING_KEYS: dict[str, Callable[[str], None]] = {
     "phase_end_s": finite,
     "load_kg": finite,
     "stiffness_n_per_m": optional(finite),
+    clock.EPOCH_KEY: ns_time,
+    clock.ROS_START_KEY: ns_time,
 }
 LIVE_KEYS: dict[str, Callable[[str], None]] = {"params": json_object}
 CHANNEL_KEYS: dict[str, Callable[[str], None]] = {

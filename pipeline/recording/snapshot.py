@@ -27,7 +27,7 @@ from ..mcap_io import MAGIC, FileReader
 from ..inputs import open_regular
 from ..mcap_scan import first_line
 from ..provenance import Provenance
-from . import checks, frames
+from . import checks, clock, frames
 from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
 from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
 from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
@@ -71,6 +71,9 @@ class Recording:
                 stored.setdefault(topic, digest)
         # After the checks of form (a crafted value is named by its key): a damaged record by its name.
         checks.metadata_digests(path, metadata)
+        # Read once: the file keeps log times on the source's clock, this snapshot gives session time.
+        self.clock = clock.of_recording(metadata.get(RECORDING_META, {}))
+        epoch = self.clock.epoch_ns
         self._infos = {}
         for topic, e in entries.items():
             if topic not in stored and DIGESTS_META in metadata and not truncated:
@@ -79,8 +82,8 @@ class Recording:
                 raise PipelineError(f"{path}: channel {topic} has no stored digest: the pipeline did not write "
                                     "it (the file was altered outside the pipeline)")
             digest = stored.get(topic) or self._legacy_digest(e)
-            self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, e.start_ns, e.end_ns, dict(e.metadata),
-                                             digest)
+            self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, None if e.start_ns is None else e.start_ns - epoch,
+                                             None if e.end_ns is None else e.end_ns - epoch, dict(e.metadata), digest)
 
     def _legacy_digest(self, e: Entry) -> str:
         """The digest of a channel whose file stored none (an earlier version's): its messages'."""
@@ -251,25 +254,34 @@ class Recording:
                 topics = ", ".join(reader.channels[c].topic for c in ref.channels if c in reader.channels)
                 raise PipelineError(f"{self.path}: channel {topics}: {exc}") from None
 
+    @property
+    def epoch_ns(self) -> int:
+        """The source clock's time of session time 0 (0: a recording that kept no clock)."""
+        return self.clock.epoch_ns
+
     def read(self, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
         """Decode a channel into numpy arrays, validating every message against its schema;
-        with ``start_ns``/``end_ns``, only its messages timed in ``[start_ns, end_ns)``. A whole
-        channel is also checked against the digest stored when it was written."""
+        with ``start_ns``/``end_ns``, only its messages timed in ``[start_ns, end_ns)``. Times
+        are session time (the file's log times less :attr:`epoch_ns`). A whole channel is also
+        checked against the digest stored when it was written (of the log times as stored)."""
         info = self.info(topic)
         e = self._entries[topic]
         DECODES[topic] += 1
+        epoch = self.clock.epoch_ns
         try:
-            times, data = self._source.messages(e.channel_id, start_ns, end_ns)
+            times, data = self._source.messages(e.channel_id, None if start_ns is None else start_ns + epoch,
+                                                None if end_ns is None else end_ns + epoch)
         except READ_ERRORS as exc:
             raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file ({first_line(exc)})") from None
+        session_times = times - epoch if epoch else times
         try:
             if e.message_encoding == encoding.MESSAGE_ENCODING:
-                channel = frames.decode(e, times, data)
+                channel = frames.decode(e, session_times, data)
             else:
                 # JSON messages (a live journal's, an earlier version's): bytes each, even where
                 # they happen to be all one size (then the chunk parser gives an array).
                 messages = data if isinstance(data, list) else [bytes(row) for row in data]
-                channel = Channel.decode(topic, info.schema, e.metadata, times, messages)
+                channel = Channel.decode(topic, info.schema, e.metadata, session_times, messages)
                 if channel.schema_bytes() != bytes(e.schema.data):
                     # Decoding uses this version's schema; refuse to guess when the file's
                     # differs (a recording from another version of the project, or an edited file).

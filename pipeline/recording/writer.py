@@ -30,9 +30,9 @@ from ..channel import Channel
 from ..errors import PipelineError
 from ..mcap_io import ChunkRef, FileWriter
 from ..provenance import Provenance
-from . import frames
+from . import clock, frames
 from .digests import BodyDigest, header, metadata_digests
-from .layout import DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, ZSTD_LEVEL
+from .layout import DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, RECORDING_META, ZSTD_LEVEL
 from .snapshot import Recording
 from .readers import IndexedSource
 
@@ -53,7 +53,7 @@ class NewChannel:
     count: int = 0
     last_ns: int | None = None
     body: BodyDigest = field(default_factory=BodyDigest)
-    pending: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (times, messages) not in a chunk
+    pending: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (log times, messages) not in a chunk
     written: int = 0  # messages already in chunks
 
 
@@ -64,6 +64,9 @@ class StageWriter:
 
     def __init__(self, recording: Recording, stage: str, role: str):
         self.base, self.stage, self.role = recording, stage, role
+        # The channels' session times go in as log times on the recording's clock (the chunks
+        # kept are copied as they are, on it already).
+        self.clock = recording.clock
         path = recording.path
         self.kept: list[str] = []
         for info in recording.channels():
@@ -79,9 +82,12 @@ class StageWriter:
         self._attach: dict[str, tuple[str, bytes, int]] = {}  # attachments added or replaced
         self._detach: set[str] = set()
 
-    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
-        """Keep a file in the recording (replacing one of that name) from the commit on."""
-        self._attach[name] = (media_type, bytes(data), int(log_time_ns))
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """Keep a file in the recording (replacing one of that name) from the commit on;
+        ``log_time_ns``: when it was added, on the recording's clock (Unix ns; None: the
+        session's start)."""
+        when = self.clock.epoch_ns if log_time_ns is None else int(log_time_ns)
+        self._attach[name] = (media_type, bytes(data), when)
         self._detach.discard(name)
 
     def detach(self, name: str) -> None:
@@ -112,11 +118,23 @@ class StageWriter:
             new.metadata = ch.channel_metadata()
             new.metadata.update(stage=self.stage, role=self.role)
             if len(ch):
-                new.pending.append((ch.log_time_ns, data))
-                new.body.update(ch.log_time_ns, data)
+                log_times = self._log_times(ch)
+                new.pending.append((log_times, data))
+                new.body.update(log_times, data)
                 new.count += len(ch)
                 new.last_ns = int(ch.log_time_ns[-1])
                 self._flush(new, final=False)
+
+    def _log_times(self, ch: Channel) -> np.ndarray:
+        """A window's session times as the file's log times (the epoch added), which MCAP
+        keeps unsigned and this store below 2**63."""
+        epoch = self.clock.epoch_ns
+        first, last = int(ch.log_time_ns[0]) + epoch, int(ch.log_time_ns[-1]) + epoch
+        if first < 0 or last > clock.MAX_NS:
+            raise PipelineError(f"{self.base.path}: channel {ch.topic}: times {int(ch.log_time_ns[0])} .. "
+                                f"{int(ch.log_time_ns[-1])} ns from the session's start at {epoch} ns fall outside "
+                                f"the log times an MCAP file keeps (0 to {clock.MAX_NS} ns)")
+        return ch.log_time_ns + epoch if epoch else ch.log_time_ns
 
     def _flush(self, new: NewChannel, final: bool) -> None:
         """Write the channel's pending messages as whole chunks (``final``: all of them), so the
@@ -162,6 +180,10 @@ class StageWriter:
         provenance's outputs are the digests of the channels written."""
         base, path = self.base, self.base.path
         meta = {k: dict(v) for k, v in (metadata if metadata is not None else base.metadata).items()}
+        if clock.of_recording(meta.get(RECORDING_META, {})) != self.clock:
+            # The chunks kept, and those written, are on this clock: other metadata would move them.
+            raise PipelineError(f"{path}: {self.stage} gave metadata of another epoch than the recording's "
+                                f"({self.clock.epoch_ns} ns, {self.clock.name or 'none'})")
         schema_ids: dict[tuple[str, str, bytes], int] = {}
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
         tmp = Path(tmp_name)
@@ -287,7 +309,8 @@ def stage_writer(recording: Recording, stage: str, role: str = "derived") -> Ite
 
 def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: Mapping[str, Mapping[str, str]],
            provenance: Provenance, *, overwrite: bool = False) -> Recording:
-    """Write a new recording of raw channels (an ingest), atomically.
+    """Write a new recording of raw channels (an ingest), atomically, its log times on the
+    source's clock (:func:`pipeline.recording.clock.of_source`: kept in the ``recording`` record).
 
     Refuses to replace an existing file unless ``overwrite``: raw channels are never
     rewritten behind the user's back.
@@ -296,10 +319,15 @@ def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: 
     with locked(path):
         if path.exists() and not overwrite:
             raise PipelineError(f"{path}: recording exists (raw channels are never rewritten; pass --overwrite to replace it)")
+        source_clock = clock.of_source(metadata.get(RECORDING_META, {}), str(path))
+        records = {k: dict(v) for k, v in metadata.items()}
+        if source_clock.known:
+            records[RECORDING_META] = {**records.get(RECORDING_META, {}), **source_clock.record()}
         writer = StageWriter(Recording.empty(path), provenance.stage, "raw")
+        writer.clock = source_clock
         try:
             writer.add(channels)
-            return writer.commit(provenance, metadata)
+            return writer.commit(provenance, records)
         finally:
             writer.discard()
 
