@@ -60,14 +60,46 @@ def materialise(recording) -> None:
     meta = recording.recording_metadata
     if meta.get("model_file") != ATTACHED:
         return
-    sha = meta.get("model_sha256", "")
-    if not _SHA256.match(sha):
-        raise PipelineError(f"{recording.path}: metadata recording.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
+    sha = _digest_of(recording)
     target = store() / f"{sha}.osim"
     if target.is_file() and model.sha256_file(target) == sha:
         return
     content = recording.attachment(ATTACHMENT).data
     _write_store(content, sha, f"{recording.path}: attachment {ATTACHMENT}")
+
+
+def attached(recording) -> bytes | None:
+    """The model a recording keeps (its attachment, checked against ``model_sha256``), or None
+    when it names a dataset model: what a rewrite of the recording must carry over."""
+    if recording.recording_metadata.get("model_file") != ATTACHED:
+        return None
+    sha = _digest_of(recording)
+    content = recording.attachment(ATTACHMENT).data
+    if hashlib.sha256(content).hexdigest() != sha:
+        raise PipelineError(f"{recording.path}: attachment {ATTACHMENT}: digest differs from the recording's "
+                            f"model_sha256 {sha[:12]}")
+    return content
+
+
+def stored(meta: Mapping[str, str]) -> bytes | None:
+    """The model that metadata naming an attached model means, from the store (checked against
+    ``model_sha256``), or None for a dataset model: what a recording written from that metadata
+    attaches (a live journal, whose model went into the store before the session, :func:`naming`)."""
+    if meta.get("model_file") != ATTACHED:
+        return None
+    path = path_of(meta)
+    content = path.read_bytes()
+    if hashlib.sha256(content).hexdigest() != meta["model_sha256"]:
+        raise PipelineError(f"{path}: the model store's copy differs from its digest (remove it; "
+                            f"`pipeline run` on a recording that keeps the model restores it)")
+    return content
+
+
+def _digest_of(recording) -> str:
+    sha = recording.recording_metadata.get("model_sha256", "")
+    if not _SHA256.match(sha):
+        raise PipelineError(f"{recording.path}: metadata recording.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
+    return sha
 
 
 def _write_store(content: bytes, sha: str, what: str) -> Path:
@@ -114,6 +146,25 @@ def check_for(recording, path: Path) -> model.ModelInfo:
     return check_usable(path, recording.info(MARKERS.topic).names if MARKERS.topic in recording else ())
 
 
+def _dataset_name(sha: str) -> str | None:
+    """The dataset's path of the model with this digest, if it is one of the dataset's."""
+    return next((rel for rel in DATASET_MODELS.values() if model.sha256_file(data.path(rel)) == sha), None)
+
+
+def naming(path: Path) -> dict[str, str]:
+    """The ``recording`` metadata that makes the model at ``path`` a recording's (``model_file``,
+    ``model_sha256``, ``model_name``): a dataset model by its path in the dataset; any other as
+    the recording's attachment, put into the store now, where the stages find it. The model is
+    checked first (:func:`check_usable`, a robot session's: no markers)."""
+    check_usable(path)
+    content = Path(path).read_bytes()  # once: the digest is of the bytes the store keeps
+    sha = hashlib.sha256(content).hexdigest()
+    dataset_name = _dataset_name(sha)
+    if dataset_name is None:
+        _write_store(content, sha, str(path))
+    return {"model_file": dataset_name or ATTACHED, "model_sha256": sha, "model_name": Path(path).name}
+
+
 def assign(recording, path: Path):
     """Make ``path`` the recording's model; returns the new snapshot (the same one when it is its
     model already). A dataset model is named by its path in the dataset; any other is attached.
@@ -127,7 +178,7 @@ def assign(recording, path: Path):
     check_for(recording, path)
     if meta.get("model_sha256") == sha:
         return recording
-    dataset_name = next((rel for rel in DATASET_MODELS.values() if model.sha256_file(data.path(rel)) == sha), None)
+    dataset_name = _dataset_name(sha)
     meta.update(model_file=dataset_name or ATTACHED, model_sha256=sha, model_name=Path(path).name)
     records = {k: dict(v) for k, v in recording.metadata.items()}
     records["recording"] = meta

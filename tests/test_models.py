@@ -189,7 +189,9 @@ def test_a_model_named_in_the_session_settings_is_the_ingested_recordings_model(
         result = run_cli("ingest", "ros2", str(bag), "--config", str(config), "--out", str(tmp_path / "other"))
         assert_one_line_error(result, *fragments)
         assert not (tmp_path / "other").exists() or not any((tmp_path / "other").iterdir())
-    # Live mode cannot keep the model in its recording, so it says so instead of ignoring it.
-    config.write_text('model = "models/patient.osim"\n')
-    result = run_cli("live", "--source", f"replay:{bag}", "--config", str(config), "--viewer", "none", "--duration", "1")
-    assert_one_line_error(result, "session setting 'model'", "live mode")
+    # Live mode checks it as ingest does, before it reads the bag or records anything
+    # (tests/test_live_models.py runs it with a model it can use).
+    config.write_text('model = "models/bad.osim"\n')
+    result = run_cli("live", "--source", f"replay:{bag}", "--config", str(config), "--record", str(tmp_path / "l.mcap"))
+    assert_one_line_error(result, "session setting 'model'", str(bad), "rotator-cuff element TeresMinor")
+    assert not (tmp_path / "l.mcap").exists()

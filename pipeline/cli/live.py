@@ -80,11 +80,6 @@ def cmd_live(args: argparse.Namespace) -> int:
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
 
     session = session_config(args.config)
-    if session is not None and session.model:
-        # A live recording is a journal, which cannot carry the model as a recording does (an
-        # attachment); a recording must name a model it can be solved with again.
-        raise PipelineError(f"{args.config}: session setting 'model': live mode solves with the dataset's model for "
-                            f"'load'; a patient's model goes in afterwards (ingest ros2 --config, or pipeline run --model)")
     with progress_display() as progress:
         task = progress.add_task("live", total=None)
 

@@ -336,6 +336,11 @@ def _session(meta: Mapping[str, str]) -> Session:
 # --- a robot's joints ----------------------------------------------------------------------
 
 
+class BraceMismatch(PipelineError):
+    """The arm's pose and the brace calibration put the elbow where the model's arm cannot be:
+    the calibration, or the model (a patient's with another upper arm), is not this session's."""
+
+
 class RobotKinematics:
     """The model's 17 coordinates from the arm's joint angles, one frame at a time: the forward
     kinematics of the session's LBR model to the flange, the session's brace calibration to the
@@ -392,7 +397,7 @@ class RobotKinematics:
 
     def check(self) -> None:
         if self.worst_rotation_deg > 1.0 or self.worst_elbow_m > ROBOT_ELBOW_TOLERANCE_M:
-            raise PipelineError(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
+            raise BraceMismatch(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
                                 f"(humerus orientation off by {self.worst_rotation_deg:.2f} deg, elbow centre by "
                                 f"{self.worst_elbow_m * 1000:.1f} mm; check the session's flange_to_elbow and "
                                 f"humerus_in_flange, and that the model's upper arm is the patient's: "

@@ -28,12 +28,13 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline import encoding
+from pipeline import encoding, model_input
 from pipeline.channel import Channel, channel_metadata
 from pipeline.errors import PipelineError
 from pipeline.mcap_io import FileWriter
 from pipeline.provenance import Provenance
-from pipeline.recording import PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, append, create, locked, own_attrs
+from pipeline.recording import (PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, create, locked, own_attrs,
+                                stage_writer)
 
 from .channels import Spec
 
@@ -104,6 +105,10 @@ class Journal:
             metadata.update(stage=RAW_PRODUCER if s.raw else STAGE, role="raw" if s.raw else "derived")
             self.writer.add_channel(channel_id, s.topic, encoding.MESSAGE_ENCODING, schema_ids[key], metadata)
             self.channels[s.topic] = channel
+        kept = model_input.stored(meta)
+        if kept is not None:
+            # Before the metadata that names it: a journal cut short never names a model it lacks.
+            self.writer.add_attachment(model_input.ATTACHMENT, model_input.MEDIA_TYPE, kept, time.time_ns())
         self.writer.add_metadata(RECORDING_META, dict(meta))
         self.writer.add_metadata(LIVE_META, dict(live_meta))
         # The recorder is a process the live process started (spawned): its parent is the writer.
@@ -204,6 +209,7 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
             live["interrupted"] = f"the writer stopped without closing the file ({journal.truncated}); recovered"
         meta[LIVE_META] = live
         file_digest = journal.file_digest
+        kept = model_input.attached(journal)  # the patient's model: the recording is solved with it again
         journal.close()
         ingest = Provenance(RAW_PRODUCER, "1", {"source": live.get("source", "")},
                             hashlib.sha256(file_digest.encode()).hexdigest()[:16], {"@live": file_digest}, {})
@@ -213,7 +219,11 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
             rec = create(work, raw, meta, ingest, overwrite=True)
             inputs = {c.topic: rec.info(c.topic).digest for c in raw}
             inputs["@recording"] = rec.metadata_digest()
-            append(rec, derived, Provenance(STAGE, code_version, dict(params), params_digest, inputs, {})).close()
+            with stage_writer(rec, STAGE) as writer:
+                writer.add(derived)
+                if kept is not None:
+                    writer.attach(model_input.ATTACHMENT, model_input.MEDIA_TYPE, kept, time.time_ns())
+                writer.commit(Provenance(STAGE, code_version, dict(params), params_digest, inputs, {})).close()
             rec.close()
             os.replace(work, path)
         except PipelineError as exc:

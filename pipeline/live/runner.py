@@ -54,8 +54,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from pipeline import catalogue, model, model_input, provenance
+from pipeline import catalogue, model, model_input, provenance, strain_tables
 from pipeline.errors import PipelineError
+from pipeline.kernels import kinematics as kin_kernel
 from pipeline.robot.session import Session
 
 from . import channels as live_channels
@@ -103,6 +104,10 @@ class _Session:
             meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
         self.session = Session.from_metadata(meta, getattr(source, "path", source_spec))
+        if not strain_tables.cache_path(meta["model_sha256"], strain_tables.Grid()).is_file():
+            # A patient's new model has none yet: say why the stream waits (once per model).
+            event(f"building the strain tables of model {meta.get('model_name') or meta['model_file']} "
+                  f"(once per model, before the stream starts)")
         self.engine = LiveEngine(meta, stage_params, live, source.rate_hz)  # a robot's rate: from its stamps
         self.engine.set_topics(catalogue.WRENCH.topic in source.raw_attrs,
                                catalogue.EXTERNAL_TORQUE.topic in source.raw_attrs)
@@ -211,6 +216,18 @@ class _Session:
         self.recorder.close()
 
 
+def _session_model(session: Session | None) -> dict[str, str]:
+    """The recording metadata naming the session's own model (``model``; {} without one), the
+    model checked as ingest checks it and put into the model store, where the engine's
+    resources, the recorder and the journal find it."""
+    if session is None or not session.model:
+        return {}
+    try:
+        return model_input.naming(Path(session.model))
+    except PipelineError as exc:
+        raise PipelineError(f"session setting 'model': {exc}") from None
+
+
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",
              rate: float = 1.0, duration: float | None = None, live: LiveParams = LiveParams(),
              stage_params: StageParams = StageParams(), finish: bool = True, save_view: Path | None = None,
@@ -225,14 +242,21 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
     event = on_event or (lambda text: None)
     trial = record.stem if record else "live"
+    patient = _session_model(session)  # before the source: a model it cannot use is refused first
     source = open_source(source_spec, session, rate, duration, live.rate_hz, trial)
+    source.meta.update(patient)  # the stages, the tables and the recording: the patient's model
     tmp_dir = None
     if record is None:
         tmp_dir = tempfile.TemporaryDirectory(prefix="pipeline-live-")
         record = Path(tmp_dir.name) / "live.mcap"
         finish = False
     run = _Session(source_spec, source, Path(record), viewer, rate, live, stage_params, save_view, event)
-    run.run(duration, on_status)
+    try:
+        run.run(duration, on_status)
+    except kin_kernel.BraceMismatch as exc:
+        if not patient or session is None:
+            raise
+        raise PipelineError(f"session setting 'model': {session.model}: {exc}") from None
     if not run.opened:
         event(f"no joint_states from {source_spec}: the stream's rate never showed, nothing was recorded")
     elif finish:
