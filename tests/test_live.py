@@ -521,6 +521,10 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     rec = _offline(out)
     assert rec.metadata["live"]["source"].startswith("zenoh:")
     assert len(rec.read("/robot/wrench")) == 401 and len(rec.read("/robot/external_torque")) > 350
+    # On the robot's clock: the stamps' ROS time, as the ingest of the same bag keeps it.
+    ingested = Recording.open(session_recording[1])
+    assert rec.clock == ingested.clock and rec.clock.name == "ROS time"
+    assert np.array_equal(rec.read("/robot/joint_position").log_time_ns, ingested.read("/robot/joint_position").log_time_ns)
     live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
     # The elbow wrench: the external torques, estimated the same way live and offline (but taken

@@ -2,10 +2,11 @@
 
 While live, the file is a *journal*, written by the one MCAP writer of the project
 (:class:`pipeline.mcap_io.FileWriter`) in the recordings' own encoding (protobuf frames,
-:mod:`pipeline.encoding`): schemas and channels first, the recording's metadata, then zstd
-chunks, each of one channel's messages, written through to the file at least every ``flush_s``
-seconds (and fsynced in the background). A writer killed at any moment leaves a file whose
-complete chunks :meth:`Recording.open(recover=True)` reads, so a crash loses at most the last
+:mod:`pipeline.encoding`): schemas and channels first, the recording's metadata (with its epoch:
+the stream's first sample's time on the source's clock, :mod:`pipeline.recording.clock`), then
+zstd chunks, each of one channel's messages, written through to the file at least every
+``flush_s`` seconds (and fsynced in the background). A writer killed at any moment leaves a file
+whose complete chunks :meth:`Recording.open(recover=True)` reads, so a crash loses at most the last
 ``flush_s`` of data (``pipeline info`` shows such a file; ``pipeline recover`` finishes it).
 
 Finishing (a clean stop, or ``pipeline recover``) rewrites the journal, atomically, into the
@@ -35,6 +36,7 @@ from pipeline.mcap_io import FileWriter
 from pipeline.provenance import Provenance
 from pipeline.recording import (PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, create, locked, own_attrs,
                                 stage_writer)
+from pipeline.recording.clock import CLOCK_KEY, EPOCH_KEY, NO_CLOCK, Clock
 
 from .channels import Spec
 
@@ -109,7 +111,10 @@ class Journal:
         if kept is not None:
             # Before the metadata that names it: a journal cut short never names a model it lacks.
             self.writer.add_attachment(model_input.ATTACHMENT, model_input.MEDIA_TYPE, kept, time.time_ns())
-        self.writer.add_metadata(RECORDING_META, dict(meta))
+        # The recording's metadata waits for the stream's first sample (:meth:`start`): it keeps
+        # the epoch, which the log times of every chunk after it are on.
+        self._meta: dict[str, str] | None = dict(meta)
+        self.clock = NO_CLOCK
         self.writer.add_metadata(LIVE_META, dict(live_meta))
         # The recorder is a process the live process started (spawned): its parent is the writer.
         self.writer.add_metadata(WRITER_META, writer_record(os.getppid()))
@@ -120,6 +125,21 @@ class Journal:
         self._file.flush()  # the channel records reach the file before the first second is over
         self._last_flush = time.monotonic()
         self.messages = 0
+
+    def start(self, clock: Clock) -> None:
+        """The stream's first sample: its time on the source's clock is session time 0 (a
+        replay's on its bag's ROS time, a robot's on its stamps'), the recording's epoch."""
+        if self._meta is None:
+            raise RuntimeError("live journal: the stream's clock came after its first samples were written")
+        self.clock = clock
+        self._write_meta()
+
+    def _write_meta(self) -> None:
+        if self._meta is not None:
+            # A replayed recording's own epoch is not the stream's.
+            meta = {k: v for k, v in self._meta.items() if k not in (EPOCH_KEY, CLOCK_KEY)}
+            self.writer.add_metadata(RECORDING_META, {**meta, **self.clock.record()})
+            self._meta = None
 
     def write(self, topic: str, t_ns: int, row: np.ndarray) -> None:
         # A copy: the recorder reuses some of its buffers (the unsafe-pose mask) for the next row.
@@ -146,10 +166,13 @@ class Journal:
         self._sync.set()
 
     def _write_pending(self) -> None:
+        if any(channel.rows for channel in self.channels.values()):
+            self._write_meta()  # before the first chunk (at the latest): a journal cut short keeps it
+        epoch = self.clock.epoch_ns
         for channel in self.channels.values():
             if not channel.rows:
                 continue
-            times = np.asarray(channel.times, dtype=np.int64)
+            times = np.asarray(channel.times, dtype=np.int64) + epoch  # log times on the source's clock
             self.writer.write_messages(channel.id, times, channel.frames(), channel.written)
             channel.written += len(times)
             channel.times, channel.rows = [], []
@@ -168,6 +191,7 @@ class Journal:
         self._sync.set()
         self._sync_thread.join(timeout=30)
         self._write_pending()
+        self._write_meta()  # a stream without a sample: the recording's metadata all the same
         self.writer.add_metadata(LIVE_META + "/summary", dict(summary))
         self.writer.finish()
         self._file.flush()

@@ -190,6 +190,9 @@ class FrameLoop:
             self.state_by_arrival = True
         if self.t0_ns is None:
             self.t0_ns = stamp
+            # The recording's epoch: this first sample's time on the source's clock (a replay's
+            # stamps count from its recording's, a robot's are ROS time).
+            self.batch.append(("clock", self.source.clock.at(stamp)))
         if stamp <= self.last_stamp.get(kind, -1) or stamp < self.t0_ns:
             self.summary.out_of_order += 1
             return None

@@ -64,7 +64,8 @@ class SinkConfig:
     every_s: float = 0.0
 
 
-# A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row).
+# A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row), and
+# once, before the first of them, ("clock", Clock): the recording's epoch (its session time 0).
 Frame = tuple[str, int, FrameOutputs, np.ndarray]
 
 
@@ -132,6 +133,8 @@ class Sink:
             if item[0] == "raw":
                 _, topic, t_ns, values = item
                 journal.write(topic, t_ns, values)
+            elif item[0] == "clock":
+                journal.start(item[1])
             else:
                 frames.append(item)
         if frames:
