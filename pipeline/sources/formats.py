@@ -142,6 +142,9 @@ class EmgSamples:
     rate_hz: float
     notes: list[str] = field(default_factory=list)
     header_line: int = 0  # the 'Frame #' line naming the channels (0: none, the names are the defaults)
+    # The header's 'Source file name and timestamp' after the name ("13-1-2010\t18:28:50:515"), and its line.
+    timestamp: str = ""
+    timestamp_line: int = 0
 
 
 # The Seth 2019 exports hold the amplifier's output in volts at a +-10 V converter (the largest
@@ -179,6 +182,7 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     notes = []
     duration: float | None = None
     rate_line = 0
+    timestamp, stamp_line = "", 0
     if header_at is None:
         columns = list(default_columns)
         rate = default_rate_hz
@@ -198,6 +202,10 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
                  for i, l in enumerate(lines[:header_at]) if "//" in l]
         tt.unique_keys(path, [(key, line_no) for key, _, line_no in keyed], "header")
         meta = {key: (value, line_no) for key, value, line_no in keyed}
+        if "Source file name and timestamp" in meta:
+            stamp_line = meta["Source file name and timestamp"][1]
+            fields = lines[stamp_line - 1].split("//")[0].split("\t")[1:]
+            timestamp = "\t".join(f.strip() for f in fields if f.strip())
         if "Measurement rate" not in meta:
             raise PipelineError(f"{path}: header lacks a 'Measurement rate'")
         text, line_no = meta["Measurement rate"]
@@ -236,7 +244,8 @@ def read_exp(path: str | Path, default_columns: list[str], default_rate_hz: floa
     if (n - 1) / rate > MAX_TIME_S:
         raise PipelineError(f"{path}: {n} samples at {rate:g} Hz last beyond {MAX_TIME_S:g} s; not a capture")
     time = np.arange(n) / rate
-    return EmgSamples(columns, time, samples, rate, notes, header_at + 1 if header_at is not None else 0)
+    return EmgSamples(columns, time, samples, rate, notes, header_at + 1 if header_at is not None else 0, timestamp,
+                      stamp_line)
 
 
 # --- OpenSim .mot / .sto -----------------------------------------------------------------

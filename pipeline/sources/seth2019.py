@@ -15,15 +15,18 @@ topic                           schema                                  unit    
 ``/reference/ik`` is the authors' IK solution (so later stages can run on exactly the published
 kinematics); ``/reference/rmr/*`` are the published MATLAB RMR solutions (repetitions 1 and 2
 only). The ``recording`` metadata record says what the trial is: task, load, repetition, the
-model file and its sha256, and the movement's phase times (start, peak, end).
+model file and its sha256, the movement's phase times (start, peak, end, in s of the trial), and
+when it was captured (its epoch: the EMG export's timestamp, :data:`EXPORT_STAMP`).
 """
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import inspect
 import json
 import os
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +37,7 @@ from .. import catalogue, data, model
 from ..channel import Channel
 from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
+from ..recording.clock import CLOCK_KEY, EPOCH_KEY
 from ..inputs import regular_file
 from .formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
 from .text_table import MAX_RATE_HZ, MAX_TIME_S
@@ -55,6 +59,21 @@ LICENCE = "CC BY 4.0"
 ATTRIBUTION = (
     "Seth A, Dong M, Matias R, Delp S. Frontiers in Neurorobotics 13:90, 2019 (model and data); "
     "Belli I et al. PLOS ONE 18(11):e0295003, 2023 (RMR model variant, IK and MATLAB RMR results)")
+
+# When a trial happened: the EMG system stamps each export with the date and time of its capture
+# ("AABD01  13-1-2010  18:28:50:515", day-month-year, milliseconds after the last colon), on the
+# lab's clock, which the set does not place in a time zone: read as UTC, and said so. The 17
+# stamped trials were all captured on 13 January 2010, 18:28 to 18:53, in the order of TRIALS.
+# The stamp is taken as the trial's time 0 (the export's capture period is the trial's marker
+# time, ABD01's 10.91 s both; whether it stamps the capture's start or its end the set does not
+# say, so it may be that much late).
+EXPORT_STAMP = re.compile(r"(\d{1,2})-(\d{1,2})-(\d{4})\t(\d{1,2}):(\d{2}):(\d{2}):(\d{3})\Z")
+DATASET_CLOCK = "dataset date: the EMG export's timestamp, on the lab's clock, read as UTC for want of a time zone"
+# shrug01.exp was exported without its header, so without its stamp. Its epoch is stated: the
+# date every other trial gives, 2010-01-13, at 00:00 UTC, so that the day is the session's and
+# the hour plainly not a measurement (its capture lies between FLX23's, 18:38, and SHRUG02's).
+STATED_EPOCH_NS = 1_263_340_800 * 1_000_000_000  # 2010-01-13T00:00:00Z
+STATED_CLOCK = "stated epoch: the session's date at 00:00 UTC, for want of the EMG export's timestamp"
 
 TOPIC_MARKERS = catalogue.MARKERS.topic
 TOPIC_EMG = catalogue.EMG_RAW.topic
@@ -124,6 +143,24 @@ def _ns(time_s: np.ndarray, path: Path) -> np.ndarray:
         raise PipelineError(f"{path}: times {float(time_s[i - 1])!r} s and {float(time_s[i])!r} s (data rows {i} and {i + 1}) "
                             "are less than 1 ns apart; recordings keep whole nanoseconds")
     return ns
+
+
+def _clock(timestamp: str, path: Path, line: int) -> dict[str, str]:
+    """The recording's epoch from the EMG export's stamp (see :data:`EXPORT_STAMP`), or the
+    stated one when the export has none."""
+    if not timestamp:
+        return {EPOCH_KEY: str(STATED_EPOCH_NS), CLOCK_KEY: STATED_CLOCK}
+    m = EXPORT_STAMP.match(timestamp)
+    try:
+        if m is None:
+            raise ValueError
+        day, month, year, hour, minute, second, ms = (int(g) for g in m.groups())
+        when = datetime.datetime(year, month, day, hour, minute, second, tzinfo=datetime.timezone.utc)
+    except ValueError:
+        raise PipelineError(f"{path}:{line}: header Source file name and timestamp {timestamp[:60]!r} is not a date "
+                            "and time (D-M-YYYY, then HH:MM:SS:mmm)") from None
+    seconds = int((when - datetime.datetime(1970, 1, 1, tzinfo=datetime.timezone.utc)).total_seconds())
+    return {EPOCH_KEY: str(seconds * 1_000_000_000 + ms * 1_000_000), CLOCK_KEY: DATASET_CLOCK}
 
 
 def _digest(path: Path, t: Trial) -> str:
@@ -199,6 +236,7 @@ def build(t: Trial, root: Path) -> tuple[list[Channel], dict[str, dict[str, str]
         "notes": "; ".join(notes),
         "licence": LICENCE,
         "attribution": ATTRIBUTION,
+        **_clock(emg.timestamp, root / files["emg"], emg.timestamp_line),
     }
     prov = Provenance(stage=SOURCE, code_version=code_version(), params={"trial": t.name},
                       params_digest=hashlib.sha256(t.name.encode()).hexdigest()[:16],
@@ -287,7 +325,12 @@ def ingest(name: str, out_dir: Path, *, overwrite: bool = False) -> tuple[Path, 
     root = data.root()
     out = Path(out_dir) / f"{t.name}.mcap"
     if out.exists() and not overwrite:
-        existing = Recording.open(out).provenance(SOURCE)
+        with Recording.open(out) as rec:
+            try:
+                rec.verify()  # a damaged recording is never reported unchanged
+            except PipelineError as exc:
+                raise PipelineError(f"{exc}; pass --overwrite to ingest it again") from None
+            existing = rec.provenance(SOURCE)
         files = set(_present(t, root).values())
         if existing and existing.code_version == code_version() and set(existing.inputs) == files and all(
                 _digest(root / rel, t) == d for rel, d in existing.inputs.items()):
