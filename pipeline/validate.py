@@ -30,7 +30,7 @@ Each returns a report (a JSON-ready dict); the CLI (:mod:`pipeline.cli.validate`
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -301,12 +301,30 @@ def session(recording: Path, truth: Path) -> dict:
     }
 
 
-def sessions_report(folder: Path) -> list[dict]:
-    """Per processed robot session in ``folder``: exercise, stiffness (N/m) and robot model (the
-    recording's metadata: the session config's, or the simulator's; None when unknown), peak
-    rotator-cuff strain (and its element) and peak interaction force on the arm (elbow frame, N)."""
+def session_labels(meta: Mapping[str, str]) -> dict[str, Any]:
+    """A robot recording's exercise, stiffness (N/m) and robot model, from its metadata: the
+    session config's, or the simulator's record (None when unknown)."""
     import json
 
+    sim = json.loads(meta.get("simulation", "{}"))
+    # Recordings ingested before the metadata had these keys: the simulator's record alone.
+    stiffness = meta.get("stiffness_n_per_m") or sim.get("stiffness")
+    robot = meta.get("robot") or sim.get("robot") or json.loads(meta.get("session", "{}")).get("robot")
+    return {"exercise": meta.get("exercise") or sim.get("exercise") or None,
+            "stiffness_N_per_m": float(stiffness) if stiffness not in (None, "") else None, "robot": robot or None}
+
+
+def session_start(rec: Recording) -> dict[str, Any] | None:
+    """When the session began (its epoch: UTC, ISO 8601, Unix ns, and the clock it is on), or
+    None for a recording that kept no clock (:mod:`pipeline.recording.clock`)."""
+    clock = rec.clock
+    return {"utc": clock.utc(), "epoch_ns": clock.epoch_ns, "clock": clock.name} if clock.known else None
+
+
+def sessions_report(folder: Path) -> list[dict]:
+    """Per processed robot session in ``folder``: when it began (:func:`session_start`),
+    exercise, stiffness and robot (:func:`session_labels`), peak rotator-cuff strain (and its
+    element) and peak interaction force on the arm (elbow frame, N)."""
     rows = []
     for path in sorted(Path(folder).glob("*.mcap")):
         rec = Recording.open(path)
@@ -314,18 +332,13 @@ def sessions_report(folder: Path) -> list[dict]:
         if meta.get("dataset") != "robot" or catalogue.TENDON_STRAIN.topic not in rec \
                 or catalogue.ELBOW_WRENCH.topic not in rec:
             continue
-        sim = json.loads(meta.get("simulation", "{}"))
         strain = rec.read(catalogue.TENDON_STRAIN.topic)
         w = rec.read(catalogue.ELBOW_WRENCH.topic)
         peak = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0)
         if not np.isfinite(peak).any():
             continue  # no solved frame: nothing to report
-        # Recordings ingested before the metadata had these keys: the simulator's record alone.
-        stiffness = meta.get("stiffness_n_per_m") or sim.get("stiffness")
-        robot = meta.get("robot") or sim.get("robot") or json.loads(meta.get("session", "{}")).get("robot")
-        rows.append({"recording": path.name, "exercise": meta.get("exercise") or sim.get("exercise") or None,
-                     "stiffness_N_per_m": float(stiffness) if stiffness not in (None, "") else None,
-                     "robot": robot or None, "force_source": w.attrs.get("source", ""),
+        rows.append({"recording": path.name, "start": session_start(rec), **session_labels(meta),
+                     "force_source": w.attrs.get("source", ""),
                      "peak_strain_pct": round(float(np.nanmax(peak)), 3), "peak_strain_element": strain.names[int(np.nanargmax(peak))],
                      "peak_force_N": round(float(np.hypot(w.column("force_y"), w.column("force_z")).max()), 3)})
     order = {"abduction": 0, "adduction": 1, "flexion": 2, "extension": 3}

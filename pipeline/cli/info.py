@@ -22,8 +22,11 @@ from .outputs import file_target, not_an_input
 
 
 def info_dict(rec: Recording) -> dict[str, Any]:
-    """Every channel of ``rec`` (topic, schema, count, span, stage, parameter digest, role,
+    """When the session began (``start``: UTC, Unix ns and the clock, or None), every channel of
+    ``rec`` (topic, schema, count, span in s of session time, stage, parameter digest, role,
     names, units, rate, digest), its metadata and every provenance record."""
+    from ..validate import session_start
+
     channels = []
     for c in rec.channels():
         prov = rec.provenance(c.stage) if c.stage else None
@@ -43,6 +46,7 @@ def info_dict(rec: Recording) -> dict[str, Any]:
         })
     return {
         "path": str(rec.path),
+        "start": session_start(rec),
         "channels": channels,
         "metadata": dict(rec.recording_metadata),
         "provenance": [{"stage": p.stage, "code_version": p.code_version, "params": p.params,
@@ -85,13 +89,34 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _what(meta: dict[str, str]) -> str:
+    """What the session was: a robot's exercise, stiffness and robot; a trial's movement and load."""
+    from ..validate import session_labels
+
+    if meta.get("dataset") == "robot":
+        s = session_labels(meta)
+        k = s["stiffness_N_per_m"]
+        return f": {s['exercise'] or '?'}, K = {'?' if k is None else f'{k:g}'} N/m, {s['robot'] or '?'}"
+    parts = [meta["movement"]] if meta.get("movement") else []
+    parts += [f"{meta['load_kg']} kg"] if meta.get("load_kg") else []
+    return f": {', '.join(parts)}" if parts else ""
+
+
+def _start(info: dict[str, Any]) -> str:
+    start = info["start"]
+    if start is None:
+        return "session start: unknown (the recording kept no clock: written before recordings did)"
+    return f"session start: {start['utc']} ({start['clock']})"
+
+
 def print_info(rec: Recording, info: dict[str, Any]) -> None:
     meta = info["metadata"]
     title = f"{rec.path}"
     if meta:
-        title += f"  ({meta.get('dataset', '')} {meta.get('trial', '')}: {meta.get('movement', '')}, {meta.get('load_kg', '?')} kg)"
-    table = Table("topic", "schema", "count", "start s", "end s", "rate Hz", "stage", "params", title=title,
-                  title_justify="left", box=None)
+        title += f"  ({meta.get('dataset', '')} {meta.get('trial', '')}{_what(meta)})"
+    out.print(title, highlight=False)
+    out.print(_start(info), highlight=False)
+    table = Table("topic", "schema", "count", "start s", "end s", "rate Hz", "stage", "params", box=None)
     for c in info["channels"]:
         table.add_row(c["topic"], c["schema"], str(c["count"]),
                       "-" if c["start"] is None else f"{c['start']:.3f}",

@@ -1,5 +1,6 @@
 """``pipeline report sessions``: exercise x stiffness across processed robot recordings, peak
-rotator-cuff strain and peak interaction force (:func:`pipeline.validate.sessions_report`)."""
+rotator-cuff strain and peak interaction force, and when each session began
+(:func:`pipeline.validate.sessions_report`)."""
 
 from __future__ import annotations
 
@@ -23,11 +24,13 @@ def cmd_report_sessions(args: argparse.Namespace) -> int:
         print_json(rows)
         return 0
     table = Table("exercise", "K (N/m)", "robot", "force from", "peak RC strain (%)", "element", "peak force (N)",
-                  "recording", title=f"robot sessions in {folder}")
+                  "started (UTC)", "recording", title=f"robot sessions in {folder}")
     for r in rows:
+        # The date to the second: the clock's name and its nanoseconds are in --json and `info`.
+        started = r["start"]["utc"][:19].replace("T", " ") if r["start"] else "?"
         table.add_row(r["exercise"] or "?", f"{r['stiffness_N_per_m']:g}" if r["stiffness_N_per_m"] is not None else "?",
                       r["robot"] or "?", r["force_source"] or "?", f"{r['peak_strain_pct']:.2f}", r["peak_strain_element"],
-                      f"{r['peak_force_N']:.2f}", r["recording"])
+                      f"{r['peak_force_N']:.2f}", started, r["recording"])
     out.print(table)
     return 0
 
