@@ -127,6 +127,12 @@ def test_a_humble_sqlite3_bag_without_definitions_is_decoded_with_the_stacks_own
     assert meta["lbr_state"] == "fri-2"  # told by the payload's size
     (warning,) = json.loads(meta["warnings"])
     assert "stores no message definition for /lbr/force_torque_broadcaster/wrench, /lbr/joint_states, /lbr/state" in warning
+    result = run_cli("ingest", "ros2", str(bag), "--out", str(tmp_path / "rec"))
+    assert result.returncode == 0 and ": the bag stores no message definition for" in result.stderr, result.stderr
+    shown = run_cli("info", str(tmp_path / "rec" / "humble.mcap"))
+    assert shown.returncode == 0, shown.stderr
+    assert "bag: humble (sqlite3, 1 file); stack: a release tag (humble-v2.1.2 or earlier)" in shown.stdout
+    assert "session start: 2023-11-14T22:13:20.000Z (ROS time)" in shown.stdout  # the simulator's ROS clock
 
 
 def test_the_simulators_storages_and_type_hashes(own, tmp_path):

@@ -116,6 +116,13 @@ def print_info(rec: Recording, info: dict[str, Any]) -> None:
         title += f"  ({meta.get('dataset', '')} {meta.get('trial', '')}{_what(meta)})"
     out.print(title, highlight=False)
     out.print(_start(info), highlight=False)
+    if meta.get("storage"):  # a robot session: how its bag was stored and which stack recorded it
+        try:
+            stack = json.loads(meta.get("stack_conventions") or "{}").get("stack")
+        except (ValueError, AttributeError, RecursionError):  # a hand-edited record: not worth refusing the listing
+            stack = None
+        out.print(f"bag: {meta.get('source_bag', '')} ({meta['storage']}){f'; stack: {stack}' if stack else ''}",
+                  highlight=False)
     table = Table("topic", "schema", "count", "start s", "end s", "rate Hz", "stage", "params", box=None)
     for c in info["channels"]:
         table.add_row(c["topic"], c["schema"], str(c["count"]),

@@ -360,8 +360,8 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
         others.append(session.wrench_topic)
     shipped = sorted(t for t in present.values() if t in stored.shipped_definitions)
     if shipped:
-        warnings.append(f"the bag stores no message definition for {', '.join(shipped)} (rosbag2's sqlite3 storage "
-                        f"before Iron): decoded with the stack's own")
+        warnings.append(f"the bag stores no message definition for {', '.join(shipped)} (as Humble's sqlite3 "
+                        f"storage records): decoded with the stack's own")
     for topic, c in counts.items():
         if c["undecodable"]:
             share = c["undecodable"] / max(c["messages"], 1)
