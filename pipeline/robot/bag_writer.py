@@ -160,7 +160,6 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
     topics = list(topics)
     by_name = {t.name: t for t in topics}
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
-    old = None
     try:
         files: list[_McapFile] = []
         counts = {t.name: 0 for t in topics}
@@ -197,20 +196,31 @@ def write_rosbag2(out: Path, topics: Iterable[Topic], messages: Iterable[Message
             "ros_distro": ros_distro,
         }
         (tmp / "metadata.yaml").write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
-        for p in [tmp, *tmp.iterdir()]:
-            os.chmod(p, 0o755 if p.is_dir() else 0o644)
-        if out.exists():  # replaced in two renames: the old folder stays whole until the new one is in
-            old = out.with_name(f".{out.name}.old.{os.getpid()}")
-            os.replace(out, old)
-        os.replace(tmp, out)
+        _swap_in(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and old.exists() and not out.exists():
+        raise
+    return out
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    """The finished folder ``tmp`` put at ``out`` with the modes a recorder leaves; an existing
+    ``out`` is replaced in two renames, the old folder whole until the new one is in (and back
+    in place if that fails)."""
+    for p in [tmp, *tmp.iterdir()]:
+        os.chmod(p, 0o755 if p.is_dir() else 0o644)
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old.{os.getpid()}")
+        os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if old is not None and not out.exists():
             os.replace(old, out)
         raise
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-    return out
 
 
 def write(out: Path, topics: Iterable[Topic], messages: Iterable[Message],
@@ -250,7 +260,6 @@ def write_rosbags(out: Path, topics: Iterable[Topic], messages: Iterable[Message
     by_name = {t.name: t for t in topics}
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
     tmp = staging / out.name  # rosbags names the files after the folder, as rosbag2 does
-    old = None
     try:
         plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
         writer = Writer(tmp, version=9, storage_plugin=plugin)
@@ -276,20 +285,9 @@ def write_rosbags(out: Path, topics: Iterable[Topic], messages: Iterable[Message
         finally:
             writer.close()
         _set_distro(tmp / "metadata.yaml", ros_distro)
-        for p in [tmp, *tmp.iterdir()]:
-            os.chmod(p, 0o755 if p.is_dir() else 0o644)
-        if out.exists():  # replaced in two renames: the old folder stays whole until the new one is in
-            old = out.with_name(f".{out.name}.old.{os.getpid()}")
-            os.replace(out, old)
-        os.replace(tmp, out)
-    except BaseException:
-        if old is not None and old.exists() and not out.exists():
-            os.replace(old, out)
-        raise
+        _swap_in(tmp, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
     return out
 
 
