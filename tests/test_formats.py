@@ -95,6 +95,19 @@ def test_trc_reads_metres_and_gaps(tmp_path):
     assert np.isnan(m.positions[1:]).all(axis=2).tolist() == [[True, True], [True, True]]
 
 
+@pytest.mark.parametrize("rows", [
+    ["0\t0\t\t\t\t\t\t", "1\t0.01\t\t\t\t\t\t", "2\t0.02\t\t\t\t\t\t"],  # every field blank
+    ["0\t0\tnan\tnan\tnan\tnan\tnan\tnan", "1\t0.01\t\t\t\t\t\t", "2\t0.02\tNaN\tNaN\tNaN\tNaN\tNaN\tNaN"],
+    # a coordinate of each marker missing in every frame: as missing as a blank marker
+    ["0\t0\t1\t2\t\t4\t\t6", "1\t0.01\t\t2\t3\tnan\t5\t6", "2\t0.02\t1\t\t3\t4\t5\t"],
+])
+def test_a_trc_in_which_no_marker_has_a_value_is_refused(tmp_path, rows):
+    refused(read_trc, trc(tmp_path, rows), "no marker has a value in any of its 3 frames")
+    ok = list(rows)
+    ok[1] = "1\t0.01\t\t\t\t4\t5\t6"  # one marker in one frame: a capture with gaps
+    assert np.isnan(read_trc(trc(tmp_path, ok)).positions).sum() == 15
+
+
 @pytest.mark.parametrize("field, fragments", [
     ("inf", [":7: 'inf' is not a finite number (Time)"]),
     ("nan", [":7: 'nan' is not a finite number (Time)"]),

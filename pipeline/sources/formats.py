@@ -65,8 +65,9 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     disagreement is a note: the published data has some); each key once. ``Frame#`` must be
     whole increasing numbers, ``Time`` from 0 to :data:`MAX_TIME_S` and increasing. A marker field that is blank or an explicit ``nan``
     (OpenSim's TRC writer writes NaN for a missing marker) is a gap, and a marker with any
-    coordinate missing is missing as a whole; ``inf`` is never accepted, and a coordinate beyond
-    :data:`MAX_COORDINATE_M` after unit scaling is refused.
+    coordinate missing is missing as a whole; ``inf`` is never accepted, a coordinate beyond
+    :data:`MAX_COORDINATE_M` after unit scaling is refused, and so is a file in which no marker
+    has a value in any frame.
     """
     path = Path(path)
     lines = tt.read_lines(path)
@@ -111,6 +112,11 @@ def read_trc(path: str | Path) -> MarkerTrajectories:
     positions = scaled.reshape(len(data), n_markers, 3)
     # A marker is missing as a whole; a partial triple is as missing as an empty one.
     positions[np.isnan(positions).any(axis=2)] = math.nan
+    if np.isnan(positions).all():
+        # Gaps are a marker's, for a while; a file of gaps only is no capture (every value lost or
+        # blanked), and would ingest as a trial of which IK can solve no frame.
+        raise PipelineError(f"{path}: no marker has a value in any of its {len(data)} frames (every marker is a "
+                            "gap, blank or nan, throughout)")
     notes = []
     if abs(len(data) - n_frames) > max(20, FRAME_COUNT_SLACK * len(data)):
         raise PipelineError(f"{path}:3: header NumFrames={n_frames} but the file has {len(data)} rows "
