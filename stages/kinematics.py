@@ -61,9 +61,28 @@ def _source(ctx: StageContext, params: Params) -> tuple[str, Channel]:
     return kind, ctx.channels[SOURCES[kind].topic]
 
 
+def _enough_markers(markers: Channel, params: Params) -> None:
+    """IK solves a frame from ``min_markers`` markers or more: a setting above the marker set,
+    or a marker set no frame of which has that many, leaves every frame unsolved, which is said
+    here, naming the setting or the channel, before the solver spends any time."""
+    total = len(markers.names)
+    if params.min_markers > total:
+        raise PipelineError(f"option --set kinematics.min_markers={params.min_markers}: more than the {total} markers "
+                            f"of channel {markers.topic} (at most {total}, or every frame is left unsolved)")
+    present = (~np.isnan(markers.values[:, :, 0])).sum(axis=1)
+    most = int(present.max()) if len(present) else 0
+    if most < params.min_markers:
+        source = markers.attrs.get("source")
+        raise PipelineError(f"channel {markers.topic}{f' (from {source})' if source else ''}: no frame has the "
+                            f"{params.min_markers} markers IK needs (kinematics.min_markers); at most {most} of its "
+                            f"{total} markers have a value in any frame")
+
+
 def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     kind, source = _source(ctx, params)
     topic = source.topic
+    if kind == "ik":
+        _enough_markers(source, params)
     if params.method == "kalman" and kind != "robot":
         raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
                             f"channel {topic} is not a robot's")

@@ -1,6 +1,7 @@
 """What a user sees when something goes wrong: one line, and no noise before it."""
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -138,3 +139,105 @@ def test_the_truth_of_another_simulated_session_is_refused(tmp_path):
                 load_truth(tmp_path / "s.truth.parquet", rec)
         else:
             assert len(load_truth(tmp_path / "s.truth.parquet", rec).time_s) == 2
+
+
+# --- the recordings folder a variable names ------------------------------------------------------
+
+
+def _recordings_error(capsys, monkeypatch, value: str, *argv: str) -> str:
+    from conftest import cli_error
+
+    monkeypatch.setenv("PIPELINE_RECORDINGS", value)
+    return cli_error(capsys, *argv)
+
+
+def test_a_recordings_variable_that_names_no_usable_folder_is_named(capsys, monkeypatch, tmp_path):
+    (tmp_path / "afile").write_text("a file, not a folder\n")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    cases = [("afile", "is a file, not a folder"), ("afile/sub", f"{tmp_path / 'afile'} on the way is a file, not a folder"),
+             ("dangling", "is a symbolic link to nothing"), ("loop", "is a symbolic link to nothing")]
+    for name, why in cases:
+        value = str(tmp_path / name)
+        for argv in (("run", "--stage", "kinematics", "--no-view"), ("ingest", "seth2019", "--trial", "ABD01"),
+                     ("validate", "ik", "--trial", "ABD01")):
+            line = _recordings_error(capsys, monkeypatch, value, *argv)
+            assert line.startswith(f"error: $PIPELINE_RECORDINGS={value}: {why}"), (argv, line)
+            assert "folder recordings are kept in" in line, line
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_a_recordings_folder_this_user_may_not_write_is_named(capsys, monkeypatch, tmp_path):
+    import os
+
+    from pipeline.cli import common
+
+    (tmp_path / "locked").mkdir()
+    # Permissions do not bind root (the tests may run as root): the system's answer is given here.
+    monkeypatch.setattr(common.os, "access", lambda path, mode: os.fspath(path) != str(tmp_path / "locked"))
+    line = _recordings_error(capsys, monkeypatch, str(tmp_path / "locked"), "run", "--stage", "kinematics", "--no-view")
+    assert line.startswith(f"error: $PIPELINE_RECORDINGS={tmp_path / 'locked'}: is a folder this user may not read "
+                           "and write"), line
+    line = _recordings_error(capsys, monkeypatch, str(tmp_path / "locked" / "new"), "ingest", "seth2019", "--trial", "ABD01")
+    assert f"does not exist, and {tmp_path / 'locked'} is not a folder this user may write in" in line, line
+    assert list((tmp_path / "locked").iterdir()) == []
+
+
+# --- settings the trial cannot meet ---------------------------------------------------------------
+
+
+def test_min_markers_beyond_the_trials_markers_names_the_setting(capsys, ingested, tmp_path):
+    from conftest import cli_error
+
+    rec = tmp_path / "ABD01.mcap"
+    rec.write_bytes((ingested / "ABD01.mcap").read_bytes())
+    before = rec.read_bytes()
+    line = cli_error(capsys, "run", str(rec), "--stage", "kinematics", "--set", "kinematics.min_markers=99", "--no-view")
+    assert line == (f"error: {rec}: option --set kinematics.min_markers=99: more than the 9 markers of channel /markers "
+                    "(at most 9, or every frame is left unsolved)"), line
+    # Beyond any marker set: the declared range.
+    line = cli_error(capsys, "run", str(rec), "--stage", "kinematics", "--set", "kinematics.min_markers=1001", "--no-view")
+    assert "option --set kinematics.min_markers=1001: 1001 is above the maximum 1000" in line, line
+    assert rec.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["ABD01.mcap"]
+
+
+def _dataset_with_markers(tmp_path: Path, data_root: Path, keep: int) -> Path:
+    """A dataset folder of links to the real one, but ABD01's marker file with only the first
+    ``keep`` marker fields of each row kept (the others blank)."""
+    ds = tmp_path / "dataset"
+    for p in Path(data_root).rglob("*"):
+        if p.is_file():
+            q = ds / p.relative_to(data_root)
+            q.parent.mkdir(parents=True, exist_ok=True)
+            q.symlink_to(p)
+    trc = ds / "markers" / "ABD01.trc"
+    lines = trc.read_text().splitlines()
+    rows = ["\t".join(f[:2 + keep] + [""] * (len(f) - 2 - keep)) for f in (line.split("\t") for line in lines[5:])]
+    trc.unlink()
+    trc.write_text("\n".join(lines[:5] + rows) + "\n")
+    return ds
+
+
+def test_a_marker_trial_without_a_value_is_refused_at_ingest(capsys, monkeypatch, data_root, tmp_path):
+    from conftest import cli_error
+
+    ds = _dataset_with_markers(tmp_path, data_root, 0)
+    monkeypatch.setenv("PIPELINE_DATA", str(ds))
+    line = cli_error(capsys, "ingest", "seth2019", "--trial", "ABD01", "--out", str(tmp_path / "out"))
+    assert line.startswith(f"error: {ds / 'markers' / 'ABD01.trc'}: no marker has a value in any of its "), line
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_marker_set_without_enough_markers_in_any_frame_names_the_channel(capsys, monkeypatch, data_root, tmp_path):
+    from conftest import cli_error
+
+    from pipeline.sources import seth2019
+
+    monkeypatch.setenv("PIPELINE_DATA", str(_dataset_with_markers(tmp_path, data_root, 2 * 3)))  # two markers
+    rec, _ = seth2019.ingest("ABD01", tmp_path / "out")
+    before = rec.read_bytes()
+    line = cli_error(capsys, "run", str(rec), "--stage", "kinematics", "--no-view")
+    assert line == (f"error: {rec}: channel /markers (from markers/ABD01.trc): no frame has the 6 markers IK needs "
+                    "(kinematics.min_markers); at most 2 of its 9 markers have a value in any frame"), line
+    assert rec.read_bytes() == before
