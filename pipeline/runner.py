@@ -300,6 +300,9 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
     channel that neither the recording nor an earlier stage provides) fails before any stage
     runs."""
     rec = Recording.open(recording)
+    # Every chunk, not only those of the channels the stages read: a damaged file is said before
+    # a stage runs on it or is reported fresh (a commit would refuse it only after the work).
+    rec.verify()
     with locked(rec.path):
         pass  # the lock's holder clears what a killed writer left beside the file (its spool, its lock)
     model_input.materialise(rec)  # an attached model into the store, where the resources find it

@@ -276,6 +276,7 @@ def session(recording: Path, truth: Path) -> dict:
     from .live.compare import load_truth
 
     rec = Recording.open(recording)
+    rec.verify()  # figures of a damaged file are not reported, whichever channel the damage is in
     topics = (catalogue.Q_UNFILTERED.topic, catalogue.Q.topic, catalogue.ELBOW_WRENCH.topic)
     for topic in topics:
         if topic not in rec:
@@ -332,6 +333,7 @@ def sessions_report(folder: Path) -> list[dict]:
         if meta.get("dataset") != "robot" or catalogue.TENDON_STRAIN.topic not in rec \
                 or catalogue.ELBOW_WRENCH.topic not in rec:
             continue
+        rec.verify()  # a row of a damaged file is not reported, whichever channel the damage is in
         strain = rec.read(catalogue.TENDON_STRAIN.topic)
         w = rec.read(catalogue.ELBOW_WRENCH.topic)
         peak = np.nanmax(np.where(np.isfinite(strain.values), strain.values, -np.inf), axis=0)
@@ -362,6 +364,7 @@ def estimators(recording: Path, truth: Path, progress: Callable[[str], None] | N
 
     joints = catalogue.JOINT_POSITION.topic
     rec = Recording.open(recording)
+    rec.verify()
     if joints not in rec:
         raise PipelineError(f"{rec.path}: no channel {joints} (not a robot recording)")
     t = load_truth(truth, rec)

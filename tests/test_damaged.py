@@ -171,6 +171,44 @@ def test_a_damaged_recording_is_one_line_for_run_view_and_recover(abd01, tmp_pat
     assert bad.read_bytes() == before and not (tmp_path / "x.rrd").exists()
 
 
+def test_a_damaged_chunk_of_a_channel_the_command_does_not_read_is_named(abd01, tmp_path, capsys):
+    """The kinematics read /markers only: a damaged /emg/raw chunk is still the file's damage, said
+    before any stage runs on it, before a fresh stage is reported fresh, and before a view is
+    written, naming the file, the chunk by its offset and its channel."""
+    from pipeline.sources import seth2019
+
+    from conftest import cli_error
+
+    good = tmp_path / "good" / "ABD01.mcap"
+    good.parent.mkdir()
+    good.write_bytes(abd01.read_bytes())
+    offset, at = chunk_payload_offset(good, "/emg/raw")
+    bad = flipped(good, tmp_path / "bad.mcap", at)
+    run = ("--stage", "kinematics", "--kinematics", "reference", "--no-view")
+    line = cli_error(capsys, "run", str(bad), *run)
+    # Said when the file is opened, not by the commit after the stage's work.
+    assert line == f"error: {bad}: channel /emg/raw: chunk at offset {offset} fails its CRC check", line
+    assert bad.read_bytes() == flipped(good, tmp_path / "again.mcap", at).read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again.mcap", "bad.mcap", "good"]
+    # Processed while sound, damaged after: not "fresh", and no view of it.
+    from pipeline.cli import main
+
+    assert main(["run", str(good), *run]) == 0
+    capsys.readouterr()
+    bad = flipped(good, bad, chunk_payload_offset(good, "/emg/raw")[1])
+    before = bad.read_bytes()
+    offset = chunk_payload_offset(bad, "/emg/raw")[0]
+    for command in (("run", str(bad), *run), ("view", str(bad), "--save", str(tmp_path / "v.rrd"), "--no-spawn")):
+        line = cli_error(capsys, *command)
+        assert line.startswith(f"error: {bad}: channel /emg/raw: chunk at offset {offset} ") and "CRC" in line, line
+    assert bad.read_bytes() == before and not (tmp_path / "v.rrd").exists()
+    # An existing recording is never reported unchanged by a second ingest when it is damaged.
+    flipped(good, good, chunk_payload_offset(good, "/emg/raw")[1])
+    with pytest.raises(PipelineError, match=f"^{good}: channel /emg/raw: chunk at offset .* fails its CRC check; "
+                                            "pass --overwrite to ingest it again"):
+        seth2019.ingest("ABD01", good.parent)
+
+
 def test_a_cut_live_journal_names_recover(tmp_path):
     from test_recording import _protobuf_journal
 
