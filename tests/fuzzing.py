@@ -42,6 +42,8 @@ from typing import Callable, Iterator, Sequence
 CLEAN = "clean"
 TIMEOUT_S = 60.0
 TRIAL = "ABD01"
+# The kinematics on the published IK (no solve, about a second): the `processed` base is fresh for it.
+FRESH_KINEMATICS = ("--stage", "kinematics", "--kinematics", "reference", "--no-view")
 SHORT_S = 1.0  # the fuzz dataset's trial: the first second of ABD01, its headers made to agree
 
 
@@ -240,6 +242,8 @@ class Bases:
     cache: Path
     bag_folder: Path  # a rosbag2 folder: metadata.yaml and its split .mcap files
     calibration: Path  # a shoulder calibration bag
+    processed: Path  # the trial's recording with the kinematics run (on the reference IK): fresh
+    few: Path  # the trial ingested from a marker file with two markers in each frame
 
 
 def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
@@ -278,6 +282,23 @@ def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
     (dst / files["ik"]).write_text("\n".join(mot[:end + 2 + n]) + "\n")
 
 
+FEW_MARKERS = 2  # in each frame of the `few` base: fewer than the kinematics' min_markers (6)
+
+
+def _few_markers(src: Path, dst: Path, markers: str) -> None:
+    """``dst``: the dataset in ``src`` (links), but its marker file with the first
+    :data:`FEW_MARKERS` markers of each row kept and the others blank (gaps)."""
+    for p in src.rglob("*"):
+        if p.is_file() or p.is_symlink():
+            (dst / p.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+            (dst / p.relative_to(src)).symlink_to(p.resolve())
+    lines = (src / markers).read_text().splitlines()
+    keep = 2 + 3 * FEW_MARKERS
+    rows = ["\t".join(f[:keep] + [""] * (len(f) - keep)) for f in (line.split("\t") for line in lines[5:])]
+    (dst / markers).unlink()
+    (dst / markers).write_text("\n".join(lines[:5] + rows) + "\n")
+
+
 def build_bases(root: Path) -> Bases:
     """The inputs every case damages a copy of, made once (about 10 s)."""
     from pipeline import data
@@ -299,6 +320,8 @@ def build_bases(root: Path) -> Bases:
     robot = base / "robot"
     bag_folder = base / "bagdir"
     calibration = base / "cal.mcap"
+    processed = base / "processed" / f"{TRIAL}.mcap"
+    few = base / "few" / f"{TRIAL}.mcap"
     old = os.environ.get("PIPELINE_DATA")
     os.environ["PIPELINE_DATA"] = str(dataset)
     try:
@@ -313,6 +336,17 @@ def build_bases(root: Path) -> Bases:
                   "1.5", "--out", str(bag_folder)])
         if not calibration.exists():
             _cli(["simulate", "calibration", "--center=-0.8,0,0.55", "--duration", "5", "--out", str(calibration)])
+        if not processed.exists():
+            processed.parent.mkdir(exist_ok=True)
+            shutil.copyfile(rec, processed)
+            _cli(["run", str(processed), *FRESH_KINEMATICS])
+        if not few.exists():
+            few_dataset = root / "dataset-few"
+            if not few_dataset.exists():
+                _few_markers(dataset, few_dataset, files["markers"])
+            os.environ["PIPELINE_DATA"] = str(few_dataset)
+            _cli(["ingest", "seth2019", "--trial", TRIAL, "--out", str(few.parent)])
+            os.environ["PIPELINE_DATA"] = str(dataset)
         _cli(["maps", "build"])  # the strain tables, built once (cached), so a case never waits for them
     finally:
         if old is None:
@@ -322,7 +356,8 @@ def build_bases(root: Path) -> Bases:
     defaults = dataclasses.asdict(Session())
     session = {k: list(map(list, v)) if k == "humerus_in_flange" else (list(v) if isinstance(v, tuple) else v)
                for k, v in defaults.items()}
-    return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache, bag_folder, calibration)
+    return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache, bag_folder, calibration,
+                 processed, few)
 
 
 def _cli(argv: list[str]) -> None:
@@ -387,7 +422,7 @@ class TextDamage:
         common = ["cut-mid-row", "not-a-number", "value-non-finite", "empty", "binary", "utf-16", "folder", "fifo",
                   "row-too-long", "value-python-number", "header-python-number", "header-key-twice"]
         return common + {"trc": ["time-non-finite", "time-backwards", "rate", "num-markers", "units", "no-magic",
-                                 "value-huge", "time-negative"],
+                                 "value-huge", "time-negative", "values-blank"],
                          "exp": ["rate", "capture-period", "value-huge", "rows-missing", "channel-twice"],
                          "mot": ["time-non-finite", "time-backwards", "n-columns", "n-rows", "no-endheader",
                                  "value-huge"]}[self.fmt]
@@ -494,6 +529,12 @@ class TextDamage:
                 a[0], b[0] = b[0], a[0]
                 swapped[j], swapped[k] = "\t".join(a), "\t".join(b)
             return "\n".join(swapped).encode()
+        if kind == "values-blank":  # every marker value a gap: no capture left, only its frames and times
+            gap = rng.choice(["", "nan", "NaN"])
+            blanked = list(lines)
+            for j, fields in self.rows:
+                blanked[j] = "\t".join(fields[:2] + [gap] * (len(fields) - 2))
+            return "\n".join(blanked).encode()
         if kind == "rows-missing":  # fewer samples than the header's capture period
             return "\n".join(lines[:self.first + len(self.rows) // 2]).encode()
         if self.fmt == "trc":
@@ -828,6 +869,10 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "rmr.theta_max_deg=1e308", "--no-view"), "theta_max_deg"),
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "maps.quantum_pct=1e-300", "--no-view"), "quantum_pct"),
     (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.filter_order=99999999999999999999", "--no-view"), "filter_order"),
+    # A setting within its range but beyond the trial: more markers than it has, more than any frame has.
+    (("run", "{rec}", "--stage", "kinematics", "--set", "kinematics.min_markers=99", "--no-view"), "kinematics.min_markers=99"),
+    (("run", "{rec}", "--stage", "kinematics", "--frames", "3", "--set", "kinematics.min_markers=10", "--no-view"), "min_markers"),
+    (("run", "{few}", "--stage", "kinematics", "--frames", "3", "--no-view"), "kinematics.min_markers"),
     (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.workers=99999999999999999999"), "workers"),
     (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.rehearse_frames=99999999999999999999"), "rehearse_frames"),
     (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--set", "live.realtime_priority=99999999999999999999"), "realtime_priority"),
@@ -867,7 +912,7 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
 def _fill(text: str) -> str:
     """An option template's placeholders: the files each option case's folder holds."""
     for key, value in {"{bag}": "bag.mcap", "{rec}": "rec.mcap", "{dir}": "adir", "{file}": "afile", "{cal}": "cal.mcap",
-                       "{deep}": DEEP_JSON}.items():
+                       "{few}": "few.mcap", "{deep}": DEEP_JSON}.items():
         text = text.replace(key, value)
     return text
 
@@ -901,13 +946,47 @@ def _damage_bag_yaml(rng: random.Random) -> tuple[str, str]:
     return kind, "".join(" " * i + f"k{i}:\n" for i in range(depth)) + " " * depth + "v: 1\n"
 
 
+RECORDINGS_ENV = "PIPELINE_RECORDINGS"
+
+
+def _damage_recordings_variable(folder: Path, rng: random.Random) -> tuple[str, str]:
+    """(kind, value): the recordings folder's variable naming a file, a path through one, a
+    dangling link or a link to itself (each made in ``folder``), relative or absolute."""
+    (folder / "afile").write_text("a file, not a folder\n")
+    (folder / "dangling").symlink_to(folder / "nowhere")
+    (folder / "loop").symlink_to(folder / "loop")
+    kind, name = rng.choice([("file", "afile"), ("through-file", "afile/sub"), ("dangling-link", "dangling"),
+                             ("looping-link", "loop")])
+    return kind, rng.choice([name, str(folder / name)])
+
+
+# A chunk of a channel the command does not read (the kinematics on the published IK, a view, an
+# export of /kinematics/q, info), damaged in the `processed` base: the file's damage all the same.
+UNREAD_KINDS = ["fresh-run", "view", "export-other", "info"]
+UNREAD_TOPICS = ["/emg/raw", "/reference/rmr/with_gh", "/reference/rmr/without_gh"]
+
+
+def damage_chunk_of(data: bytes, topic: str, rng: random.Random) -> bytes:
+    """``data`` with a bit flipped in the compressed payload of one chunk of ``topic``."""
+    import io
+
+    from mcap.reader import SeekingReader
+
+    summary = SeekingReader(io.BytesIO(data)).get_summary()
+    assert summary is not None
+    ids = {cid for cid, ch in summary.channels.items() if ch.topic == topic}
+    chunk = rng.choice([c for c in summary.chunk_indexes if ids & set(c.message_index_offsets) and c.compressed_size > 16])
+    at = chunk.chunk_start_offset + chunk.chunk_length - rng.randrange(1, chunk.compressed_size)
+    return data[:at] + bytes([data[at] ^ (1 << rng.randrange(8))]) + data[at + 1:]
+
+
 def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
     """``n`` cases drawn from ``seed``, each in its own folder under ``work`` (made here)."""
     rng = random.Random(seed)
     text = {key: TextDamage(fmt, (b.dataset / b.files[key]).read_text().splitlines())
             for key, fmt in (("markers", "trc"), ("emg", "exp"), ("ik", "mot"))}
     weights = {"trc": 0.17, "exp": 0.1, "mot": 0.1, "recording": 0.18, "bag": 0.11, "toml": 0.1, "option": 0.12,
-               "crafted": 0.07, "dataset": 0.03, "bagdir": 0.02}
+               "crafted": 0.07, "dataset": 0.03, "bagdir": 0.02, "env": 0.02, "unread": 0.03}
     families = rng.choices(list(weights), list(weights.values()), k=n)
     options = list(OPTIONS)
     rng.shuffle(options)
@@ -958,6 +1037,8 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             shutil.copyfile(b.bag, folder / "bag.mcap")
             if any("{cal}" in a for a in template):
                 shutil.copyfile(b.calibration, folder / "cal.mcap")
+            if any("{few}" in a for a in template):
+                shutil.copyfile(b.few, folder / "few.mcap")
             argv = tuple(_fill(a) for a in template)
             kind = " ".join(template)
             names = tuple(_fill(n) for n in ((name,) if isinstance(name, str) else name))
@@ -973,6 +1054,23 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             target, extra = _dataset_case(b, folder, rel, content)
             env = list(extra.items())
             argv = ("ingest", "seth2019", "--trial", TRIAL, "--out", "out")
+            names = (target.name,)
+        elif family == "env":
+            kind, value = _damage_recordings_variable(folder, rng)
+            env.append((RECORDINGS_ENV, value))
+            argv = rng.choice([("run", "--stage", "kinematics", "--frames", "3", "--no-view"),
+                               ("ingest", "seth2019", "--trial", TRIAL), ("validate", "ik", "--trial", TRIAL)])
+            names = (RECORDINGS_ENV,)
+        elif family == "unread":
+            kind = rng.choice(UNREAD_KINDS)
+            target = folder / b.processed.name
+            topic = rng.choice(UNREAD_TOPICS)
+            _place(target, damage_chunk_of(b.processed.read_bytes(), topic, rng))
+            argv = {"fresh-run": ("run", target.name, *FRESH_KINEMATICS),
+                    "view": ("view", target.name, "--save", "v.rrd", "--no-spawn"),
+                    "export-other": ("export", target.name, "--channel", "/kinematics/q", "--out", "q.csv"),
+                    "info": ("info", target.name)}[kind]
+            kind = f"{kind}-{topic.strip('/').replace('/', '-')}"
             names = (target.name,)
         elif family == "bagdir":
             kind, content = _damage_bag_yaml(rng)

@@ -94,3 +94,32 @@ def test_crafted_recordings_are_valid_mcap_but_for_what_was_crafted(tmp_path):
     for kind in fuzzing.CRAFTED_KINDS:  # every kind is made, and names a command
         src, content, commands = fuzzing.craft_recording(bases, kind, rng)
         assert content != src.read_bytes() and commands
+
+
+def test_unread_damage_and_the_few_markers_base_are_what_their_cases_say(tmp_path, capsys):
+    """An `unread` case's damage is in a chunk of its channel alone, in a recording that is fresh for
+    the case's run (so only a check of every chunk refuses it); the `few` base has fewer markers in
+    every frame than the kinematics need (so only that check names the setting)."""
+    import io
+    import random
+
+    import numpy as np
+
+    from pipeline import mcap_scan
+    from pipeline.cli import main
+    from pipeline.kernels.kinematics import Params
+    from pipeline.recording import Recording
+
+    bases = fuzzing.build_bases(tmp_path / "bases")
+    rng = random.Random(5)
+    for topic in fuzzing.UNREAD_TOPICS:
+        damage = mcap_scan.find_damage(io.BytesIO(fuzzing.damage_chunk_of(bases.processed.read_bytes(), topic, rng)))
+        assert damage is not None and damage.endswith(f"(messages of {topic})"), damage
+    copy = tmp_path / bases.processed.name
+    copy.write_bytes(bases.processed.read_bytes())
+    capsys.readouterr()
+    assert main(["run", str(copy), *fuzzing.FRESH_KINEMATICS]) == 0
+    assert " fresh " in capsys.readouterr().err
+    markers = Recording.open(bases.few).read("/markers")
+    present = (~np.isnan(markers.values[:, :, 0])).sum(axis=1)
+    assert present.max() == fuzzing.FEW_MARKERS < Params().min_markers
