@@ -236,6 +236,7 @@ def _read(path: Path, session: Session | None):
         raise PipelineError(f"option --source replay:{path}: {bag_storage.sniff(path)}, not a recording or a ROS 2 bag")
     if head.startswith(MAGIC) and PROFILE.encode() in head:
         rec = Recording.open(path)
+        rec.verify()  # every chunk, read or not: a damaged file is not replayed as if whole
         model_input.materialise(rec)  # a model it keeps, where the stages find it (as `pipeline run` does)
         channels = {t: rec.read(t) for t in RAW if t in rec}
         meta = {k: v for k, v in rec.recording_metadata.items() if k not in _INGEST_ONLY}
