@@ -298,7 +298,9 @@ def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_reco
     _, rec_path = session_recording
     out = tmp_path / "fast.mcap"
     live = LiveParams(max_lag_ms=5.0)
-    summary = run_live(f"replay:{rec_path}", record=out, rate=6.0, live=live)  # 600 frames/s of a 100 Hz session
+    # 2000 frames/s of a 100 Hz session: several times what a frame costs on any machine here (at
+    # 6x, 600 frames/s, an idle 2-core machine kept up on 2026-12-24 and skipped none).
+    summary = run_live(f"replay:{rec_path}", record=out, rate=20.0, live=live)
     # Every frame is accounted for: processed (solved or skipped) or, if even the catch-up fell
     # behind (a busy machine), dropped by the bounded queue.
     assert summary.frames + summary.dropped == 401 and summary.skipped > 0
