@@ -1,8 +1,8 @@
-"""A ROS 2 bag as ``ros2 bag record -s mcap`` writes it, read without ROS: its files, its topics
-and their schemas, the stored message definitions, and decoding one message with them.
+"""A ROS 2 bag read without ROS: the stored message definitions, and decoding one message with
+them; the MCAP files' opening and damage reporting.
 
-A bag is one .mcap file or a rosbag2 folder (:func:`bag_files`); a folder's files are read as one
-stream. Each message is decoded with the definition the bag stores (:class:`Decoders`: one
+Which files a bag has, in what storage and compression, and their messages in order:
+:mod:`pipeline.sources.bag_storage` (:func:`bag_files` lists them). Each message is decoded with the definition the bag stores (:class:`Decoders`: one
 decoder per schema of each file), and LBRState's stored definition is matched by its field names
 to a branch of lbr_fri_idl (:func:`lbr_state_branch`). What the ingest makes of the messages is
 :mod:`pipeline.sources.ros2`.
