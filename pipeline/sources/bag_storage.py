@@ -40,10 +40,10 @@ from mcap.records import Schema
 from .. import data
 from ..errors import PipelineError
 from ..inputs import open_regular
+from ..mcap_io import MAGIC as MCAP_MAGIC
 from ..recording.layout import PROFILE as RECORDING_PROFILE
 from ..robot import messages
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _OTHER_MAGIC = {b"PAR1": "a Parquet file", b"PK\x03\x04": "a zip archive", b"\x1f\x8b": "a gzip file",
@@ -94,7 +94,7 @@ def sniff(path: Path) -> str:
     return "not a ROS 2 bag file"
 
 
-def _storage_of(path: Path, kind: str) -> str:
+def _storage_of(path: Path) -> str:
     """The storage of a file-compressed file, from the name rosbag2 gives it (NAME.mcap.zstd)."""
     inner = Path(path.name.removesuffix(".zstd")).suffix
     return {".mcap": "mcap", ".db3": "sqlite3"}.get(inner, "")
@@ -130,7 +130,7 @@ def _single_file(path: Path) -> Layout:
     if kind in STORAGES:
         return Layout(path, (path,), kind, "none")
     if kind == "zstd":
-        storage = _storage_of(path, kind)
+        storage = _storage_of(path)
         if not storage:
             raise PipelineError(f"{path}: a zstd-compressed file whose name does not say its storage "
                                 f"(rosbag2 names them NAME.mcap.zstd or NAME.db3.zstd)")
@@ -155,7 +155,7 @@ def _split_files(bag: Path) -> Layout:
                             f"or restore metadata.yaml (ros2 bag reindex)")
     files = tuple(numbered[k] for k in sorted(numbered))
     compressed = files[0].name.endswith(".zstd")
-    return Layout(bag, files, _storage_of(files[0], "") or "mcap", "file" if compressed else "none")
+    return Layout(bag, files, _storage_of(files[0]) or "mcap", "file" if compressed else "none")
 
 
 def _from_metadata(bag: Path, meta_path: Path) -> Layout:
@@ -307,8 +307,19 @@ def _decompressor() -> Any:
     import zstandard
 
     d = zstandard.ZstdDecompressor()
-    # rosbag2 writes each payload as one zstd frame with its size in the header.
-    return lambda raw: d.decompress(raw)
+
+    def unpack(raw: bytes) -> bytes:
+        # rosbag2 writes each payload as one zstd frame with its size in the header, which the
+        # one-shot call needs; a frame written without it (another writer) is streamed.
+        try:
+            return d.decompress(raw)
+        except zstandard.ZstdError:
+            out = d.decompressobj().decompress(raw)
+            if not out:
+                raise
+            return out
+
+    return unpack
 
 
 def _topics_of(storage: str, stored: Path, path: Path,
