@@ -244,6 +244,8 @@ class Bases:
     calibration: Path  # a shoulder calibration bag
     processed: Path  # the trial's recording with the kinematics run (on the reference IK): fresh
     few: Path  # the trial ingested from a marker file with two markers in each frame
+    sqlite_bag: Path  # a rosbag2 folder in sqlite3 storage (as Humble records)
+    zstd_bag: Path  # a rosbag2 folder of zstd file-compressed MCAP
 
 
 def _short_trial(src: Path, dst: Path, files: dict[str, str]) -> None:
@@ -322,6 +324,7 @@ def build_bases(root: Path) -> Bases:
     calibration = base / "cal.mcap"
     processed = base / "processed" / f"{TRIAL}.mcap"
     few = base / "few" / f"{TRIAL}.mcap"
+    sqlite_bag, zstd_bag = base / "sqlite", base / "zstd"
     old = os.environ.get("PIPELINE_DATA")
     os.environ["PIPELINE_DATA"] = str(dataset)
     try:
@@ -334,6 +337,10 @@ def build_bases(root: Path) -> Bases:
         if not bag_folder.exists():
             _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3", "--split-s",
                   "1.5", "--out", str(bag_folder)])
+        for folder, form in ((sqlite_bag, ("--storage", "sqlite3")), (zstd_bag, ("--compression", "file"))):
+            if not folder.exists():
+                _cli(["simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3",
+                      "--stack", "humble-v2.1.2", *form, "--out", str(folder)])
         if not calibration.exists():
             _cli(["simulate", "calibration", "--center=-0.8,0,0.55", "--duration", "5", "--out", str(calibration)])
         if not processed.exists():
@@ -357,7 +364,7 @@ def build_bases(root: Path) -> Bases:
     session = {k: list(map(list, v)) if k == "humerus_in_flange" else (list(v) if isinstance(v, tuple) else v)
                for k, v in defaults.items()}
     return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache, bag_folder, calibration,
-                 processed, few)
+                 processed, few, sqlite_bag, zstd_bag)
 
 
 def _cli(argv: list[str]) -> None:
@@ -946,6 +953,41 @@ def _damage_bag_yaml(rng: random.Random) -> tuple[str, str]:
     return kind, "".join(" " * i + f"k{i}:\n" for i in range(depth)) + " " * depth + "v: 1\n"
 
 
+BAG_STORE_KINDS = ["joint-beyond-limit", "db3-truncated", "db3-not-sqlite", "zstd-truncated"]
+
+
+def _damage_bag_store(b: Bases, folder: Path, rng: random.Random) -> tuple[str, Path]:
+    """A copy of a sqlite3 or zstd file-compressed bag folder, damaged: a joint angle far beyond
+    the robot's limits (1e300, or a few radians past them) in one JointState, a database cut in
+    half or with another file's header, a compressed file cut short. Each is to be refused."""
+    kind = rng.choice(BAG_STORE_KINDS)
+    source = b.zstd_bag if kind.startswith("zstd") else b.sqlite_bag
+    target = folder / source.name
+    shutil.copytree(source, target)
+    stored = next(p for p in target.iterdir() if p.name != "metadata.yaml")
+    data = stored.read_bytes()
+    if kind in ("db3-truncated", "zstd-truncated"):
+        stored.write_bytes(data[: len(data) // 2])
+    elif kind == "db3-not-sqlite":
+        stored.write_bytes(b"this is not a database\n" + data[23:])
+    else:
+        import sqlite3
+
+        from rosbags.typesys import Stores, get_typestore
+
+        store = get_typestore(Stores.ROS2_JAZZY)
+        with sqlite3.connect(stored) as con:
+            (topic_id,) = con.execute("SELECT id FROM topics WHERE name = '/lbr/joint_states'").fetchone()
+            rows = con.execute("SELECT id, data FROM messages WHERE topic_id = ?", (topic_id,)).fetchall()
+            row_id, raw = rng.choice(rows)
+            m = store.deserialize_cdr(raw, "sensor_msgs/msg/JointState")
+            m.position = m.position.copy()  # rosbags' arrays are views of the payload, read-only
+            m.position[rng.randrange(7)] = rng.choice([1e300, -1e300, 7.5, -4.0])
+            con.execute("UPDATE messages SET data = ? WHERE id = ?",
+                        (bytes(store.serialize_cdr(m, "sensor_msgs/msg/JointState")), row_id))
+    return kind, target
+
+
 RECORDINGS_ENV = "PIPELINE_RECORDINGS"
 
 
@@ -986,7 +1028,7 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
     text = {key: TextDamage(fmt, (b.dataset / b.files[key]).read_text().splitlines())
             for key, fmt in (("markers", "trc"), ("emg", "exp"), ("ik", "mot"))}
     weights = {"trc": 0.17, "exp": 0.1, "mot": 0.1, "recording": 0.18, "bag": 0.11, "toml": 0.1, "option": 0.12,
-               "crafted": 0.07, "dataset": 0.03, "bagdir": 0.02, "env": 0.02, "unread": 0.03}
+               "crafted": 0.07, "dataset": 0.03, "bagdir": 0.02, "env": 0.02, "unread": 0.03, "bagstore": 0.03}
     families = rng.choices(list(weights), list(weights.values()), k=n)
     options = list(OPTIONS)
     rng.shuffle(options)
@@ -1071,6 +1113,11 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
                     "export-other": ("export", target.name, "--channel", "/kinematics/q", "--out", "q.csv"),
                     "info": ("info", target.name)}[kind]
             kind = f"{kind}-{topic.strip('/').replace('/', '-')}"
+            names = (target.name,)
+        elif family == "bagstore":
+            kind, target = _damage_bag_store(b, folder, rng)
+            argv = rng.choice([("ingest", "ros2", target.name, "--out", "out"),
+                               ("live", "--source", f"replay:{target.name}", "--duration", "0.3", "--viewer", "none")])
             names = (target.name,)
         elif family == "bagdir":
             kind, content = _damage_bag_yaml(rng)
