@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -19,7 +20,7 @@ import pytest
 from pipeline import model, model_input
 from pipeline.recording import Recording
 
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, run_cli, shared
 
 # Live mode's stage settings (its defaults), for the offline runs compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
@@ -29,18 +30,33 @@ EVERY_FRAME = ["--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=10000
 @pytest.fixture(scope="module")
 def patient(tmp_path_factory):
     """A patient's model with a longer upper arm than the generic model's (0.29 m against
-    0.2467 m), a session naming it, and a 4 s abduction simulated with that arm."""
-    folder = tmp_path_factory.mktemp("live-patient")
+    0.2467 m), a session naming it, and a 4 s abduction simulated with that arm (made once for
+    the run: parallel workers share it)."""
+    def build(folder: Path) -> None:
+        result = run_cli("model", "scale", "--out", str(folder / "patient.osim"), "--mass", "75",
+                         "--upper-arm-length", "0.29")
+        assert result.returncode == 0, result.stderr
+        (folder / "session.toml").write_text('model = "patient.osim"\n')  # relative to the session file's folder
+        result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
+                         "--config", str(folder / "session.toml"), "--out", str(folder / "abd.mcap"))
+        assert result.returncode == 0, result.stderr
+
+    folder = shared(tmp_path_factory, "live-patient", build)
     osim = folder / "patient.osim"
-    result = run_cli("model", "scale", "--out", str(osim), "--mass", "75", "--upper-arm-length", "0.29")
-    assert result.returncode == 0, result.stderr
-    config = folder / "session.toml"
-    config.write_text('model = "patient.osim"\n')  # relative to the session file's folder
-    bag = folder / "abd.mcap"
-    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
-                     "--config", str(config), "--out", str(bag))
-    assert result.returncode == 0, result.stderr
-    return SimpleNamespace(folder=folder, osim=osim, sha=model.sha256_file(osim), config=config, bag=bag)
+    return SimpleNamespace(folder=folder, osim=osim, sha=model.sha256_file(osim), config=folder / "session.toml",
+                           bag=folder / "abd.mcap")
+
+
+@pytest.fixture(scope="module")
+def patient_tables(tmp_path_factory, patient):
+    """The patient's strain tables, built once for the run into its shared cache: a scaled
+    model's wrapping makes them minutes of work (469 s alone here, against 23 s for the generic
+    model's), so two workers must not each build them, and the tests that need them run in
+    `make regression`."""
+    from pipeline import strain_tables
+
+    shared(tmp_path_factory, "live-patient-tables", lambda _: strain_tables.load_or_build(patient.osim))
+    return patient
 
 
 def _keeps_the_patients_model(rec: Recording, patient) -> None:
@@ -56,7 +72,9 @@ def _run_offline(path) -> Recording:
     return Recording.open(path)
 
 
+@pytest.mark.regression
 @pytest.mark.slow
+@pytest.mark.usefixtures("patient_tables")
 def test_live_with_the_patients_model_is_recorded_with_it_and_agrees_with_offline(patient, tmp_path):
     live_path = tmp_path / "live.mcap"
     result = run_cli("live", "--source", f"replay:{patient.bag}", "--config", str(patient.config), "--record",
@@ -103,7 +121,9 @@ def test_a_session_model_that_does_not_fit_the_bag_is_one_line_naming_the_settin
     assert not out.exists()
 
 
+@pytest.mark.regression
 @pytest.mark.slow
+@pytest.mark.usefixtures("patient_tables")
 def test_recover_keeps_the_patients_model(patient, tmp_path):
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"replay:{patient.bag}",
@@ -130,8 +150,9 @@ def test_recover_keeps_the_patients_model(patient, tmp_path):
     _keeps_the_patients_model(done, patient)
 
 
-@pytest.mark.alone
+@pytest.mark.regression
 @pytest.mark.slow
+@pytest.mark.usefixtures("patient_tables")
 def test_live_over_zenoh_keeps_the_patients_model(patient, tmp_path):
     """As tests/test_live.py's Zenoh session: a publisher playing the bag's CDR payloads on
     loopback, `pipeline live --source zenoh:` with the session, stopped by SIGINT."""
