@@ -105,7 +105,9 @@ def test_live_with_the_patients_model_is_recorded_with_it_and_agrees_with_offlin
     assert np.median(np.abs(live_s.values - off_s.values)) < 1e-3
 
 
+@pytest.mark.regression  # live builds the model's tables before the first frame shows the misfit
 @pytest.mark.slow
+@pytest.mark.usefixtures("patient_tables")
 def test_a_session_model_that_does_not_fit_the_bag_is_one_line_naming_the_setting(patient, tmp_path):
     # The generic arm's bag: its elbow is 43 mm from where the patient's longer arm puts it.
     bag = tmp_path / "generic.mcap"
