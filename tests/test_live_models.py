@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from pipeline import model, model_input
-from pipeline.recording import Recording
+from pipeline.errors import PipelineError
+from pipeline.recording import RECORDING_META, Recording
 
 from conftest import assert_one_line_error, run_cli, shared
 
@@ -123,6 +124,22 @@ def test_a_session_model_that_does_not_fit_the_bag_is_one_line_naming_the_settin
     assert not out.exists()
 
 
+def _until_robot_samples_are_written(path, deadline: float) -> None:
+    while time.monotonic() < deadline:
+        if path.exists():
+            try:
+                journal = Recording.open(path, recover=True)
+            except PipelineError:  # the first chunk half-written
+                journal = None
+            if journal is not None:
+                written = RECORDING_META in journal.metadata and any(i.raw and i.count for i in journal.channels())
+                journal.close()
+                if written:
+                    return
+        time.sleep(0.1)
+    raise AssertionError(f"{path}: no robot samples were written before the deadline")
+
+
 @pytest.mark.regression
 @pytest.mark.slow
 @pytest.mark.usefixtures("patient_tables")
@@ -133,14 +150,10 @@ def test_recover_keeps_the_patients_model(patient, tmp_path):
                             stderr=subprocess.DEVNULL, start_new_session=True,
                             env={**os.environ, "PIPELINE_PROGRESS": ""})
     try:
-        # Killed once the first robot samples are in the file (the strain tables may be built first).
-        deadline = time.monotonic() + 900
-        while time.monotonic() < deadline and not (out.exists() and out.stat().st_size > 0):
-            time.sleep(0.05)
-        header = out.stat().st_size
-        while time.monotonic() < deadline and out.stat().st_size <= header:
-            time.sleep(0.02)
-        time.sleep(0.5)
+        # Killed once the first robot samples are in the file (the strain tables may be built
+        # first). Read for them, not for the file's size: the model's attachment and the channel
+        # records make the file grow before the stream has started.
+        _until_robot_samples_are_written(out, deadline=time.monotonic() + 900)
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
