@@ -13,7 +13,7 @@ import stat
 from pathlib import Path
 from typing import BinaryIO
 
-from .errors import PipelineError, unreadable
+from pipeline.errors import PipelineError, unreadable
 
 
 def _kind(mode: int) -> str:
@@ -62,3 +62,14 @@ def regular_file(path: str | os.PathLike[str], missing: str = "file not found", 
     """``path``, after checking that it is a regular file (for readers that open by name)."""
     open_regular(path, missing, directory).close()
     return Path(path)
+
+
+def inside(relative: str) -> bool:
+    """Whether a path relative to a folder (the dataset's, a rosbag2 bag's) stays in it: not
+    absolute, no ``..`` above the folder, no NUL. Lexically: a folder made of symlinks (a copy
+    of the dataset to try a damaged file) is the folder's own business. Paths read from files (a
+    recording's ``model_file``, a bag's ``relative_file_paths``) are checked with this before
+    they are followed."""
+    if not relative or "\0" in relative or os.path.isabs(relative):
+        return False
+    return os.path.normpath(relative).split(os.sep)[0] != ".."

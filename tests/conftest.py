@@ -16,8 +16,8 @@ from typing import Callable, Iterator
 import numpy as np
 import pytest
 
-from pipeline import data
-from pipeline.channel import Channel
+from pipeline.models import data
+from pipeline.store.channel import Channel
 from pipeline.recording import Provenance, create
 
 
@@ -91,7 +91,7 @@ def processed_abd01(tmp_path_factory, table_cache):
     def build(folder: Path) -> None:
         # The command as `pipeline run --stage all` runs it, and afterwards what that process
         # built and decoded (tests/test_run_counts.py holds it to one of each).
-        code = ("import json, sys; from pipeline import cli, model, recording; code = cli.main(sys.argv[2:]); "
+        code = ("import json, sys; from pipeline import cli, recording; from pipeline.models import model; code = cli.main(sys.argv[2:]); "
                 "counts = {'loads': [[list(k), v] for k, v in model.LOADS.items()], 'decodes': dict(recording.DECODES)}; "
                 "open(sys.argv[1], 'w').write(json.dumps(counts)); sys.exit(code)")
         env = {**os.environ, "PIPELINE_RECORDINGS": str(folder)}

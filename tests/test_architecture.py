@@ -9,32 +9,63 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import catalogue, codeversion
+from pipeline import catalogue
+from pipeline.runner import codeversion
 
 ROOT = Path(__file__).resolve().parent.parent
 MAX_LINES = 500
 
-# Package (prefix of a module name) -> project modules it must not import (prefixes).
-FORBIDDEN: dict[str, tuple[str, ...]] = {
-    "schemas": ("pipeline", "stages"),
-    "pipeline.kernels": ("pipeline.recording", "pipeline.mcap_io", "pipeline.runner", "pipeline.stage",
-                         "pipeline.resources", "pipeline.data", "pipeline.sources", "pipeline.live",
-                         "pipeline.views", "pipeline.cli", "stages"),
-    "stages": ("pipeline.recording", "pipeline.mcap_io", "pipeline.runner", "pipeline.resources", "pipeline.data",
-               "pipeline.sources", "pipeline.live", "pipeline.views", "pipeline.cli"),
-    "pipeline.live": ("pipeline.cli", "stages"),
-    "pipeline.views": ("pipeline.cli", "pipeline.live", "stages"),
-    "pipeline.study": ("pipeline.cli", "pipeline.live"),
-    "pipeline.recording": ("pipeline.runner", "pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli",
-                           "stages"),
-    "pipeline.mcap_io": ("pipeline.recording", "pipeline.runner", "pipeline.kernels", "pipeline.live",
-                         "pipeline.views", "pipeline.cli", "stages"),
-    "pipeline.catalogue": ("pipeline.recording", "pipeline.runner", "pipeline.kernels", "pipeline.live",
-                           "pipeline.views", "pipeline.cli", "stages"),
-    "pipeline.runner": ("pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli", "stages"),
+# The layers, each a set of packages or modules (a module belongs to the longest prefix that
+# names it), and the layers each may import. An allow-list: a new package belongs nowhere (and
+# fails) until it is placed.
+LAYERS: dict[str, tuple[str, ...]] = {
+    "vocabulary": ("pipeline", "pipeline.errors", "pipeline.numbers", "pipeline.inputs", "pipeline.catalogue",
+                   "pipeline.store.channel"),
+    "parallel": ("pipeline.parallel",),
+    "store": ("pipeline.store", "pipeline.recording"),
+    "kernels": ("pipeline.kernels",),
+    "models": ("pipeline.models",),
+    "robot": ("pipeline.robot",),
+    "sources": ("pipeline.sources",),
+    "runner": ("pipeline.runner",),
+    "stages": ("stages",),
+    "views": ("pipeline.views",),
+    "live": ("pipeline.live",),
+    "reports": ("pipeline.reports",),
+    "cli": ("pipeline.cli", "pipeline.__main__"),
+    "schemas": ("schemas",),
 }
-# The one sanctioned crossing: live mode's comparison runs the offline stages on a live recording.
-ALLOWED = {("pipeline.live.compare", "stages")}
+MAY_IMPORT: dict[str, set[str]] = {
+    "schemas": set(),
+    "vocabulary": {"schemas"},
+    "parallel": {"vocabulary"},
+    "store": {"vocabulary", "schemas"},
+    "kernels": {"vocabulary"},
+    "models": {"vocabulary", "parallel", "store", "kernels"},
+    "robot": {"vocabulary", "store", "kernels", "models"},
+    "sources": {"vocabulary", "store", "kernels", "models", "robot"},
+    "runner": {"vocabulary", "parallel", "store", "models"},
+    "stages": {"vocabulary", "kernels", "models", "robot", "runner"},
+    # The offline view is a sink the runner runs, declared as a stage is (pipeline.runner.stage).
+    "views": {"vocabulary", "parallel", "store", "kernels", "models", "robot", "runner"},
+    "live": {"vocabulary", "parallel", "store", "kernels", "models", "robot", "sources", "runner", "stages", "views"},
+    "reports": {"vocabulary", "parallel", "store", "kernels", "models", "robot", "sources", "runner", "stages",
+                "views", "live"},
+    "cli": set(LAYERS) - {"cli"},
+}
+# Imports across the allow-list that issue 31 has not removed yet: each a kernel that still
+# reaches a model (its types, the strain tables' interpolation, or the OpenSim handle) or a
+# session. The list may only shrink; an entry that no longer happens fails the test below.
+NOT_YET_BELOW: set[tuple[str, str]] = {
+    ("pipeline.kernels.kinematics", "pipeline.models.model"),
+    ("pipeline.kernels.kinematics", "pipeline.models.shoulder"), ("pipeline.kernels.kinematics", "pipeline.robot.session"),
+    ("pipeline.kernels.maps", "pipeline.models.strain_tables"),
+    ("pipeline.kernels.strain", "pipeline.models.strain_tables"),
+    ("pipeline.kernels.rmr.dynamics", "pipeline.models.model"),
+    ("pipeline.kernels.rmr.workers", "pipeline.models.model"),
+    ("pipeline.kernels.rmr.workers", "pipeline.parallel.processes"),
+    ("pipeline.kernels.rmr.workers", "pipeline.parallel.workers"),
+}
 MODEL_LOADERS = {"load", "load_private", "load_for_rmr", "load_for_strain", "load_rotator_cuff_sliders"}
 
 
@@ -66,23 +97,82 @@ def _docstrings(tree: ast.AST) -> set[int]:
     return ids
 
 
-def test_every_package_imports_only_what_the_architecture_allows():
-    broken = []
+def layer(name: str) -> str | None:
+    best = max((p for prefixes in LAYERS.values() for p in prefixes if _under(name, p)), key=len, default=None)
+    return next((lay for lay, prefixes in LAYERS.items() if best in prefixes), None)
+
+
+def test_every_module_belongs_to_a_layer():
+    assert not [name for name, _ in MODULES if layer(name) is None]
+
+
+def _namespace(name: str) -> bool:
+    """A package whose ``__init__`` imports nothing: importing a module of it is no dependency on it."""
+    path = ROOT.joinpath(*name.split("."), "__init__.py")
+    return path.exists() and not codeversion.imports(name)
+
+
+def test_each_layer_imports_only_the_layers_below_it_that_it_is_allowed():
+    broken, tolerated = [], set()
     for name, _ in MODULES:
-        for package, forbidden in FORBIDDEN.items():
-            if not _under(name, package):
+        own = layer(name)
+        for dep in codeversion.imports(name):
+            theirs = layer(dep)
+            if theirs == own or theirs in MAY_IMPORT[own] or _namespace(dep):
                 continue
-            for dep in codeversion.imports(name):
-                for prefix in forbidden:
-                    if _under(dep, prefix) and not _under(dep, package) and (name, prefix) not in ALLOWED:
-                        broken.append(f"{name} imports {dep} ({package} may not import {prefix})")
+            if (name, dep) in NOT_YET_BELOW:
+                tolerated.add((name, dep))
+                continue
+            broken.append(f"{name} ({own}) imports {dep} ({theirs})")
+    broken += [f"{a} no longer imports {b}: take it off NOT_YET_BELOW" for a, b in sorted(NOT_YET_BELOW - tolerated)]
+    # Outside stages/, a stage is found through the registry (stages.registry, stages.stage).
+    broken += [f"{name} imports {dep} (outside stages/, stages come from the registry)" for name, _ in MODULES
+               if not _under(name, "stages") for dep in codeversion.imports(name) if _under(dep, "stages") and dep != "stages"]
     # A stage meets other stages only through channels.
     for name, _ in MODULES:
         if _under(name, "stages") and name != "stages":
-            own = ".".join(name.split(".")[:2])
+            own_stage = ".".join(name.split(".")[:2])
             broken += [f"{name} imports {dep} (a stage imports no other stage)" for dep in codeversion.imports(name)
-                       if _under(dep, "stages") and dep != "stages" and not _under(dep, own)]
+                       if _under(dep, "stages") and dep != "stages" and not _under(dep, own_stage)]
     assert not broken, "\n".join(sorted(set(broken)))
+
+
+def test_the_allowed_imports_have_no_cycle():
+    """The allow-list is a partial order, so that the layers have a bottom and a top."""
+    seen: dict[str, int] = {}
+
+    def visit(lay: str, path: tuple[str, ...]) -> None:
+        assert lay not in path, " -> ".join(path + (lay,))
+        if seen.get(lay) == 2:
+            return
+        for below in MAY_IMPORT[lay]:
+            visit(below, path + (lay,))
+        seen[lay] = 2
+
+    for lay in LAYERS:
+        visit(lay, ())
+
+
+def test_no_module_imports_itself_back_through_others():
+    graph = {name: {d for d in codeversion.imports(name) if d != name} for name, _ in MODULES}
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        stack.append(node)
+        for dep in graph.get(node, ()):
+            if state.get(dep) == 1 and not _under(node, dep):  # a package importing its own modules is no cycle
+                cycles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
+            elif dep not in state:
+                visit(dep, stack)
+        stack.pop()
+        state[node] = 2
+
+    for name in graph:
+        if name not in state:
+            visit(name, [])
+    assert not cycles, "\n".join(cycles)
 
 
 def test_only_the_catalogue_spells_a_topic():
@@ -107,7 +197,7 @@ def test_no_stage_or_kernel_loads_a_model():
             continue
         if name.endswith(".workers"):
             # A kernel's worker processes build their own model from a LoadedModel's file and
-            # digest (pipeline.workers factories): a worker's copy, not a stage opening a file.
+            # digest (pipeline.parallel.workers factories): a worker's copy, not a stage opening a file.
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Attribute) and node.attr in MODEL_LOADERS and \
@@ -126,11 +216,11 @@ def test_modules_are_small_enough_to_read_in_one_sitting(name, path):
 
 
 def test_only_the_model_module_imports_opensim():
-    """OpenSim is loaded one way (pipeline.model.opensim: its log file off, so that no load writes
+    """OpenSim is loaded one way (pipeline.models.model.opensim: its log file off, so that no load writes
     into the dataset); a module importing it directly could load it first."""
     found = []
     for name, path in MODULES:
-        if name == "pipeline.model":
+        if name == "pipeline.models.model":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \

@@ -10,15 +10,18 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipeline import bench, catalogue, resources, runner
-from pipeline.channel import Channel
+from pipeline.reports import bench
+from pipeline import catalogue
+from pipeline.runner import resources, run as runner
+from pipeline.store.channel import Channel
 from pipeline.kernels import forces as forces_kernel, kinematics as kin_kernel
 from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
-from pipeline.live.runner import run_live
+from pipeline.live.main import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
 from stages import registry
@@ -344,6 +347,28 @@ def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recor
 
 @pytest.mark.alone
 @pytest.mark.slow
+def test_bench_live_against_a_revision_runs_both_codes_side_by_side(session_recording):
+    _, rec_path = session_recording
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parent).stdout.strip()
+    result = run_cli("bench", "live", "--source", f"replay:{rec_path}", "--duration", "1", "--json",
+                     "--baseline-rev", "HEAD")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["revision"] == head
+    ours, theirs = report["ours"], report["baseline_revision"]
+    assert ours["frames"] == theirs["frames"] == 100 and "baseline" not in ours  # 1 s at 100 Hz, one run each
+    assert report["ratio_p99_ours_over_revision"] == pytest.approx(ours["p99_ms"] / theirs["p99_ms"])
+    assert report["skipped"] == {"ours": ours["skipped"], "revision": theirs["skipped"]}
+
+
+def test_bench_live_against_an_unknown_revision_is_one_line():
+    result = run_cli("bench", "live", "--source", "replay:x.mcap", "--baseline-rev", "no-such-revision")
+    assert_one_line_error(result, "option --baseline-rev no-such-revision: not a revision")
+
+
+@pytest.mark.alone
+@pytest.mark.slow
 def test_bench_live_prints_the_interface_json(session_recording):
     _, rec_path = session_recording
     result = run_cli("bench", "live", "--source", f"replay:{rec_path}", "--duration", "2", "--json", "--no-baseline")
@@ -502,7 +527,7 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     out = tmp_path / "zenoh.mcap"
     env = {**os.environ, "PIPELINE_PROGRESS": ""}
     # The publisher listens first: a peer that connects before anything listens backs off.
-    publisher = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(bag),
+    publisher = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_publish", "publish", str(bag),
                                   "--listen", f"tcp/127.0.0.1:{port}", "--rate", "1.0", "--wait", "240"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     time.sleep(2.0)

@@ -17,7 +17,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pipeline import model, model_input
+from pipeline.models import model, model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import RECORDING_META, Recording
 
@@ -54,7 +54,7 @@ def patient_tables(tmp_path_factory, patient):
     model's wrapping makes them minutes of work (469 s alone here, against 23 s for the generic
     model's), so two workers must not each build them, and the tests that need them run in
     `make regression`."""
-    from pipeline import strain_tables
+    from pipeline.models import strain_tables
 
     shared(tmp_path_factory, "live-patient-tables", lambda _: strain_tables.load_or_build(patient.osim))
     return patient
@@ -179,7 +179,7 @@ def test_live_over_zenoh_keeps_the_patients_model(patient, tmp_path):
     out = tmp_path / "zenoh.mcap"
     env = {**os.environ, "PIPELINE_PROGRESS": ""}
     # Subscribers come after the strain tables (built first if not cached): the publisher waits.
-    publisher = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(patient.bag),
+    publisher = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_publish", "publish", str(patient.bag),
                                   "--listen", f"tcp/127.0.0.1:{port}", "--rate", "1.0", "--wait", "900"],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     time.sleep(2.0)

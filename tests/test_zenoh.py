@@ -21,7 +21,7 @@ from pipeline.live.zenoh_io import (PLACEHOLDER_HASH, KeyExpressions, ZenohSourc
                                     encode_attachment, publisher_key, publisher_keys)
 from pipeline.live.zenoh_publish import publish_bag
 from pipeline.robot import messages
-from pipeline.robot.lbr import JOINTS
+from pipeline.kernels.lbr import JOINTS
 from pipeline.robot.session import Session
 from pipeline.robot.simulate import Simulation, write_bag
 
@@ -355,7 +355,7 @@ def test_client_without_a_router_is_a_clear_error():
 def test_publish_command_plays_a_bag_to_a_connecting_source(bag, expected):
     """The command line in another process, listening; the source connects (the live-mode set-up)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_io", "publish", str(bag), "--listen", endpoint,
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.live.zenoh_publish", "publish", str(bag), "--listen", endpoint,
                              "--rate", "4", "--duration", "1", "--wait", "20"], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     got, _arrivals, on_sample = collect()

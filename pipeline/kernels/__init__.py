@@ -6,16 +6,13 @@ the offline stage (``stages/``) is a thin adapter that reads channels, calls the
 builds the output channels, and live mode calls the same kernel one frame at a time. So the two
 cannot drift apart: there is one path from a sample to a number.
 
-What a kernel may import: numpy, scipy, opensim (on a model it is given), and the project's own
-pure modules (:mod:`pipeline.errors`, :mod:`pipeline.catalogue`, :mod:`pipeline.channel`,
-:mod:`pipeline.dsp`, :mod:`pipeline.kalman`, :mod:`pipeline.model` for its types, the robot's
-geometry under :mod:`pipeline.robot`, other kernels). What it may not: anything that opens a
-file or a recording or loads a model (:mod:`pipeline.recording`, :mod:`pipeline.data`,
-:mod:`pipeline.resources`, :mod:`pipeline.runner`, the loaders of :mod:`pipeline.model`), the
-stage machinery, live mode, the views and the CLI (``tests/test_architecture.py`` checks it).
-A model comes in as a :class:`pipeline.resources.LoadedModel` (or its ``.model`` and
-``.state``), provided by the runner or live mode.
+What a kernel may import: numpy, scipy, and the project's vocabulary (:mod:`pipeline.errors`,
+:mod:`pipeline.catalogue`, :mod:`pipeline.store.channel`) and other kernels. A kernel's inputs
+are typed: the robot and brace as :class:`pipeline.kernels.elbow.Setup` (which a session
+satisfies), a model as the runner's or live mode's ``LoadedModel``. The layers and what each may
+import are ``tests/test_architecture.py``'s allow-list; the few kernels that still reach the
+models layer are listed there until they take their inputs typed too.
 
 This package's ``__init__`` imports nothing, so a stage's code version covers only the kernels
-it uses (:mod:`pipeline.codeversion`).
+it uses (:mod:`pipeline.runner.codeversion`).
 """

@@ -44,12 +44,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from pipeline import catalogue, kalman
+from pipeline import catalogue
+from pipeline.kernels import kalman
 from pipeline.errors import PipelineError
-from pipeline.robot.estimator import THRESHOLDS
-from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
+from pipeline.kernels.estimator import THRESHOLDS
+from pipeline.kernels.elbow import Setup, elbow_axes, wrench_on_arm_in_elbow_frame
 
-from .filters import CausalLowpass, butter_sos, lowpass
+from pipeline.kernels.filters import CausalLowpass, butter_sos, lowpass
 
 WRENCH_NAMES = catalogue.WRENCH.names or ()  # force_x ... torque_z: the wrench topic's components, in this order
 METHODS = ("zero_phase", "causal", "kalman")
@@ -64,7 +65,7 @@ class Params:
     cutoff_hz: float = field(default=3.0, metadata={"minimum": 0, "maximum": 500.0})
     filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})  # Butterworth order of one pass
     # zero_phase: forward and backward (offline, the reference); causal: forward only; kalman: the
-    # low-delay estimator (pipeline.kalman, constant-velocity model, the session's wrench_noise
+    # low-delay estimator (pipeline.kernels.kalman, constant-velocity model, the session's wrench_noise
     # and wrench_accel_psd; cutoff_hz unused), live mode's default. As the kinematics' methods.
     method: str = field(default="zero_phase", metadata={"choices": ("zero_phase", "causal", "kalman")})
 
@@ -93,7 +94,7 @@ def estimator_signature(values: np.ndarray) -> str:
     return ""
 
 
-def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
+def choose_source(requested: str, session: Setup, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
     """(``wrench`` or ``torque``, why) for a requested source; offline and live mode both call this."""
     if requested not in ("auto", "wrench", "torque"):
         raise PipelineError(f"option --set forces.source={requested}: expected auto, wrench or torque")
@@ -120,7 +121,7 @@ def align_wrench(frame_ns: np.ndarray, sample_ns: np.ndarray, values: np.ndarray
     return values[np.maximum(index, 0)]
 
 
-def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use: str,
+def elbow_wrench(session: Setup, joints: np.ndarray, measured: np.ndarray, use: str,
                  flange: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(force_y, force_z, torque_x) on the arm in the elbow frame from one sample: the joint
     angles and either the flange wrench (force, torque; flange coordinates) or the external
@@ -165,9 +166,9 @@ def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_
 
 class KalmanLowpass:
     """``method="kalman"`` one sample at a time: the wrench estimate of a constant-velocity
-    tracker (:mod:`pipeline.kalman`)."""
+    tracker (:mod:`pipeline.kernels.kalman`)."""
 
-    def __init__(self, session: Session, rate_hz: float):
+    def __init__(self, session: Setup, rate_hz: float):
         self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3,
                                             names=("wrench_noise", "wrench_accel_psd"))
 
@@ -181,7 +182,7 @@ class KalmanLowpass:
         return self.tracker.describe()
 
 
-def live_filter(p: Params, session: Session, rate_hz: float) -> KalmanLowpass | CausalLowpass | None:
+def live_filter(p: Params, session: Setup, rate_hz: float) -> KalmanLowpass | CausalLowpass | None:
     """The per-sample elbow-wrench filter of ``p.method`` (causal or kalman; None: no filter),
     the stage's own recurrence: live mode's."""
     if p.method == "kalman":
@@ -196,7 +197,7 @@ def check_method(p: Params) -> None:
         raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase, causal or kalman")
 
 
-def smooth(wrench: np.ndarray, time_s: np.ndarray, rate_hz: float, p: Params, session: Session
+def smooth(wrench: np.ndarray, time_s: np.ndarray, rate_hz: float, p: Params, session: Setup
            ) -> tuple[np.ndarray, str]:
     """The elbow wrench of every frame (n, 3) filtered by ``p.method``, and a description of the
     filter for the channel's attributes ("none" when ``cutoff_hz`` is 0)."""

@@ -23,8 +23,8 @@ subscribers.
   rosbag2 folder) on the exact keys, at the bag's pace, with rmw_zenoh's attachment: a stand-in
   robot for tests and demos.
 
-Command line (:func:`pipeline.live.zenoh_publish.main`): ``python -m pipeline.live.zenoh_io publish
-BAG --listen tcp/127.0.0.1:7447 [--rate R]`` plays a bag; ``python -m pipeline.live.zenoh_io echo
+Command line (:func:`pipeline.live.zenoh_publish.main`): ``python -m pipeline.live.zenoh_publish publish
+BAG --listen tcp/127.0.0.1:7447 [--rate R]`` plays a bag; ``python -m pipeline.live.zenoh_publish echo
 --connect tcp/127.0.0.1:7447`` prints what arrives (rates, errors, and the publish-to-callback
 latency from the attachments' send times).
 """
@@ -34,7 +34,6 @@ from __future__ import annotations
 import json
 import re
 import struct
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -43,9 +42,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..robot.session import Session
-from .ros2_messages import KINDS, ROS_TYPES, DecodeError, Ros2Decoder, dds_type_name
+from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
+from pipeline.live.ros2_messages import KINDS, ROS_TYPES, DecodeError, Ros2Decoder, dds_type_name
 
 # Type hashes (REP-2016, RIHS01) of the standard types as rosidl generates them for Jazzy (from the
 # generated C type descriptions); LBRState's depends on the driver's lbr_fri_idl branch and
@@ -319,9 +318,3 @@ class ZenohSource:
                     self._error(f"on_sample ({kind}): {type(exc).__name__}: {exc}")
 
         return on_zenoh_sample
-
-
-if __name__ == "__main__":
-    from pipeline.live.zenoh_publish import main
-
-    sys.exit(main())

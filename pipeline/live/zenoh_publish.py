@@ -2,8 +2,8 @@
 payloads put on the exact rmw_zenoh keys at the bag's pace (:func:`publish_bag`, a stand-in robot
 for tests and demos), and ``echo``, which prints what arrives.
 
-``python -m pipeline.live.zenoh_io publish BAG --listen tcp/127.0.0.1:7447 [--rate R]`` (or
-``python -m pipeline.live.zenoh_publish ...``) plays a bag; ``... echo --connect
+``python -m pipeline.live.zenoh_publish publish BAG --listen tcp/127.0.0.1:7447 [--rate R]`` plays
+a bag; ``... echo --connect
 tcp/127.0.0.1:7447`` prints the rates of what arrives, errors, and the publish-to-callback latency
 from the attachments' send times.
 """
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..robot.session import Session
-from .ros2_messages import KINDS
-from .zenoh_io import KeyExpressions, ZenohSource, encode_attachment, open_session, publisher_keys
+from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
+from pipeline.live.ros2_messages import KINDS
+from pipeline.live.zenoh_io import KeyExpressions, ZenohSource, encode_attachment, open_session, publisher_keys
 
 def _matched(publisher) -> bool:
     # eclipse-zenoh 1.10's stub says bool, but the property is a MatchingStatus object, which is
@@ -169,7 +169,7 @@ def _echo(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m pipeline.live.zenoh_io",
+    parser = argparse.ArgumentParser(prog="python -m pipeline.live.zenoh_publish",
                                      description="ROS 2 robot topics over Zenoh (rmw_zenoh key expressions), without ROS")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("publish", "echo"):

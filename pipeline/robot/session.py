@@ -29,12 +29,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..inputs import read_regular
-from . import lbr
-from .lbr import JOINTS
-from .limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
-from .shoulder import rotation_x
+from pipeline.errors import PipelineError
+from pipeline.inputs import read_regular
+from pipeline.kernels import lbr
+from pipeline.kernels.lbr import JOINTS
+from pipeline.robot.limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
+from pipeline.models.shoulder import rotation_x
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class Session:
     exercise: str = ""  # what the session was (for reports): abduction, flexion, ...
     stiffness_n_per_m: float = 0.0  # the impedance controller's positional stiffness (for reports); 0: unknown
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
-    # The low-delay estimator (pipeline.kalman; kinematics.method and forces.method "kalman", live
+    # The low-delay estimator (pipeline.kernels.kalman; kinematics.method and forces.method "kalman", live
     # mode's default): measurement noise and process noise. The defaults are for the stack's
     # encoders and joint torque sensors as the simulator models them (2e-5 rad, 0.1 N m, 1 sigma).
     angle_noise_rad: float = 5e-5  # the glenohumeral angles' noise, 1 sigma (measured 3.1-4.5e-5 rad)
@@ -126,7 +126,7 @@ class Session:
 
     @cached_property
     def arm(self) -> "lbr.Arm":
-        """The arm's kinematics (:mod:`pipeline.robot.lbr`)."""
+        """The arm's kinematics (:mod:`pipeline.kernels.lbr`)."""
         return lbr.arm(self.robot)
 
     @cached_property
@@ -454,29 +454,3 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names] = {
     "wrench_accel_psd": Number(minimum=1e-3, maximum=1e9, unit=" N^2/s^3"),
 }
 assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross's generality costs ~20 us a call, on the live frame's path twice; same arithmetic.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def elbow_axes(elbow: np.ndarray, gh_centre: np.ndarray, humerus_z: np.ndarray) -> np.ndarray:
-    """The elbow frame's axes as columns (x_el, y_el, z_el), in the frame of the inputs."""
-    x = (gh_centre - elbow) / np.linalg.norm(gh_centre - elbow)
-    z = humerus_z - np.dot(humerus_z, x) * x
-    z /= np.linalg.norm(z)
-    return np.column_stack([x, _cross(z, x), z])
-
-
-def wrench_on_arm_in_elbow_frame(force_on_robot: np.ndarray, torque_on_robot: np.ndarray, p_flange: np.ndarray,
-                                 elbow: np.ndarray, axes: np.ndarray) -> np.ndarray:
-    """(force_y, force_z, torque_x) of the wrench the robot applies to the arm, in the elbow frame.
-
-    The robot measures the external wrench acting on it at the flange (force, torque about the
-    flange origin, all in one frame with the positions and axes); the arm receives the opposite,
-    which about the elbow centre has the torque -tau - (p_flange - elbow) x f.
-    """
-    f_arm = -np.asarray(force_on_robot)
-    tau_arm = -np.asarray(torque_on_robot) + _cross(np.asarray(p_flange) - np.asarray(elbow), f_arm)
-    return np.array([f_arm @ axes[:, 1], f_arm @ axes[:, 2], tau_arm @ axes[:, 0]])

@@ -4,7 +4,7 @@ their messages in log-time order as (topic, stored definition, raw CDR bytes).
 rosbag2 writes two storages and two compression modes, and a lab meets all four combinations:
 - **MCAP** (``-s mcap``; the default from Jazzy on), read with the ``mcap`` library, Foxglove's
   reference reader: summary CRC checked, chunks CRC-checked as they are read, a damaged chunk
-  named with its offset and topics (:func:`pipeline.sources.ros2_bag.read_error`).
+  named with its offset and topics (:func:`pipeline.sources.mcap_files.read_error`).
 - **sqlite3** (``.db3``; Humble's default), read with ``rosbags``' storage reader, the
   maintained pure-Python implementation of rosbag2's formats: it knows every schema version of
   the database (Humble's stores no message definitions, later ones a ``message_definitions``
@@ -37,12 +37,12 @@ from typing import Any, Collection, Iterator
 
 from mcap.records import Schema
 
-from .. import data
-from ..errors import PipelineError
-from ..inputs import open_regular
-from ..mcap_io import MAGIC as MCAP_MAGIC
-from ..recording.layout import PROFILE as RECORDING_PROFILE
-from ..robot import messages
+from pipeline.models import data
+from pipeline.errors import PipelineError
+from pipeline.inputs import open_regular
+from pipeline.store.mcap_io import MAGIC as MCAP_MAGIC
+from pipeline.recording.layout import PROFILE as RECORDING_PROFILE
+from pipeline.robot import messages
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
@@ -329,7 +329,7 @@ def _topics_of(storage: str, stored: Path, path: Path,
     if storage == "mcap":
         from mcap.reader import make_reader
 
-        from .ros2_bag import PARSE_ERRORS, open_file, read_error
+        from pipeline.sources.mcap_files import PARSE_ERRORS, open_file, read_error
 
         try:
             with open_file(path, stored) as f:
@@ -424,7 +424,7 @@ def _sqlite_messages(stored: Path, path: Path, topics: Collection[str]) -> Itera
 def _mcap_messages(stored: Path, path: Path, topics: Collection[str]) -> Iterator[_Raw]:
     from mcap.reader import make_reader
 
-    from .ros2_bag import PARSE_ERRORS, open_file, read_error
+    from pipeline.sources.mcap_files import PARSE_ERRORS, open_file, read_error
 
     none = Schema(id=0, name="", encoding="", data=b"")
     try:

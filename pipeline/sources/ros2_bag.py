@@ -1,5 +1,5 @@
 """A ROS 2 bag read without ROS: the stored message definitions, and decoding one message with
-them; the MCAP files' opening and damage reporting.
+them; the bag's files in order (an MCAP file's opening and damage reporting: :mod:`pipeline.sources.mcap_files`).
 
 Which files a bag has, in what storage and compression, and their messages in order:
 :mod:`pipeline.sources.bag_storage` (:func:`bag_files` lists them). Each message is decoded with the definition the bag stores (:class:`Decoders`: one
@@ -20,55 +20,14 @@ import re
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.exceptions import McapError
-
-from ..errors import PipelineError
-from ..inputs import open_regular
-from ..mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage
-from ..robot import messages
-from ..robot.bag_writer import SIMULATION_KEY
-from ..robot.session import Session
-from . import bag_storage
-from .bag_storage import MCAP_MAGIC
+from pipeline.errors import PipelineError
+from pipeline.robot import messages
+from pipeline.robot.bag_writer import SIMULATION_KEY
+from pipeline.robot.session import Session
+from pipeline.sources import bag_storage
+from pipeline.sources.bag_storage import MCAP_MAGIC
 
 EXPECTED = {"joint_states": messages.JOINT_STATE, "wrench": messages.WRENCH_STAMPED, "state": messages.LBR_STATE}
-
-
-def first_line(exc: BaseException) -> str:
-    """The first line of an exception's message ("" when it has none)."""
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else ""
-
-
-def open_file(path: Path, name: Path | None = None) -> BinaryIO:
-    """One of a bag's MCAP files, opened (a regular file only: a FIFO would never end the read),
-    its summary checked against the footer's CRC: the mcap library's readers find messages
-    through the summary's indexes and take its schemas and counts as they are, so a damaged one
-    is refused here rather than trusted (the raw data of a session is never guessed at).
-    ``name``: the file as the user knows it, for errors (a file-compressed bag's stored file)."""
-    f = open_regular(path, "no such file")
-    try:
-        check_summary_crc(f)
-        f.seek(0)
-    except McapError as exc:
-        f.close()
-        raise PipelineError(f"{name or path}: cannot read the bag ({exc})") from None
-    except BaseException:
-        f.close()
-        raise
-    return f
-
-
-def read_error(path: Path, exc: BaseException, name: Path | None = None) -> PipelineError:
-    """The one-line error for a bag file the mcap library's readers failed on: they report a
-    damaged chunk as a zstandard or struct error, so the file is read again, chunk by chunk, to
-    name the damage and where it is (a chunk: its offset and the topics of its messages)."""
-    try:
-        with open_file(path) as f:
-            where = find_damage(f)
-    except (PipelineError, OSError):
-        where = None
-    return PipelineError(f"{name or path}: cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")
 
 
 # --- the bag's files -------------------------------------------------------------------------
