@@ -38,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
+from pipeline import catalogue
 
 CLEAN = "clean"
 TIMEOUT_S = 60.0
@@ -756,7 +757,7 @@ def craft_recording(b: Bases, kind: str, rng: random.Random) -> tuple[Path, byte
             commands.append(("live", "--source", f"replay:{src.name}", "--duration", "0.3", "--viewer", "none"))
         return src, _metadata_value_byte(src.read_bytes(), key, rng), commands
     # A channel's own metadata: every command that opens the channel reads it.
-    topic = rng.choice(["/markers", "/emg/raw", "/reference/ik"])
+    topic = rng.choice([catalogue.MARKERS.topic, catalogue.EMG_RAW.topic, catalogue.REFERENCE_IK.topic])
 
     def change(t: str, md: dict) -> None:
         if t != topic:
@@ -812,7 +813,7 @@ def _dataset_case(b: Bases, folder: Path, key: str, content: bytes | str) -> tup
 
 
 def _recording_commands(path: str, folder: Path) -> list[tuple[str, ...]]:
-    channel = "/markers" if path == f"{TRIAL}.mcap" else "/robot/joint_position"  # one the recording has
+    channel = catalogue.MARKERS.topic if path == f"{TRIAL}.mcap" else catalogue.JOINT_POSITION.topic  # one the recording has
     return [("info", path), ("info", "--json", path), ("export", path, "--channel", channel, "--out", "t.csv"),
             ("run", path, "--stage", "kinematics", "--frames", "3", "--no-view"),
             ("view", path, "--save", "v.rrd", "--no-spawn"),
@@ -847,7 +848,7 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("maps", "render", "--ar", "nan", "--activation", "0.1", "--out", "m.png"), "--ar"),
     (("maps", "render", "--ar", "0", "--activation", "1.5", "--out", "m.png"), "--activation"),
     (("view", "{rec}", "--save", "{dir}", "--no-spawn"), "--save"),
-    (("export", "{rec}", "--channel", "/markers", "--out", "{dir}"), "--out"),
+    (("export", "{rec}", "--channel", catalogue.MARKERS.topic, "--out", "{dir}"), "--out"),
     (("export", "{rec}", "--channel", "/nope", "--out", "x.csv"), "/nope"),
     (("info", "{dir}"), "{dir}"),
     (("info", "missing.mcap"), "missing.mcap"),
@@ -896,8 +897,8 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "maps.threshold_pct={deep}", "--no-view"), "threshold_pct"),
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "rmr.hanging_free_rows={deep}", "--no-view"), "hanging_free_rows"),
     # An output whose folder is a file, an output that is the command's own input, a replay of a folder that is no bag.
-    (("export", "{rec}", "--channel", "/markers", "--out", "{file}/o.csv"), ("--out", "{file}/o.csv")),
-    (("export", "{rec}", "--channel", "/markers", "--out", "{file}/o.parquet"), ("--out", "{file}/o.parquet")),
+    (("export", "{rec}", "--channel", catalogue.MARKERS.topic, "--out", "{file}/o.csv"), ("--out", "{file}/o.csv")),
+    (("export", "{rec}", "--channel", catalogue.MARKERS.topic, "--out", "{file}/o.parquet"), ("--out", "{file}/o.parquet")),
     (("calibrate", "shoulder", "{cal}", "--out", "{file}/n.toml"), ("--out", "{file}/n.toml")),
     (("calibrate", "shoulder", "{cal}", "--out", "{cal}"), "--out"),
     (("maps", "render", "--ar", "0", "--activation", "0.1", "--out", "{file}/m.png"), ("--out", "{file}/m.png")),
@@ -908,7 +909,7 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("live", "--source", "replay:{bag}", "--duration", "0.3", "--viewer", "none", "--record", "{file}/x.mcap"), ("--record", "{file}/x.mcap")),
     (("live", "--source", "replay:.", "--duration", "0.3", "--viewer", "none"), ("--source", "replay:.")),
     # A place the system will not write, a name for another format, a calibration that does not move.
-    (("export", "{rec}", "--channel", "/markers", "--out", "/proc/o.csv"), "/proc/o.csv"),
+    (("export", "{rec}", "--channel", catalogue.MARKERS.topic, "--out", "/proc/o.csv"), "/proc/o.csv"),
     (("maps", "render", "--ar", "0", "--activation", "0.1", "--out", "/proc/m.png"), "/proc/m.png"),
     (("view", "{rec}", "--save", "{file}.txt", "--no-spawn"), ("--save", ".txt")),
     (("calibrate", "shoulder", "{cal}", "--out", "{file}.mcap"), ("--out", ".mcap")),
@@ -1005,7 +1006,7 @@ def _damage_recordings_variable(folder: Path, rng: random.Random) -> tuple[str, 
 # A chunk of a channel the command does not read (the kinematics on the published IK, a view, an
 # export of /kinematics/q, info), damaged in the `processed` base: the file's damage all the same.
 UNREAD_KINDS = ["fresh-run", "view", "export-other", "info"]
-UNREAD_TOPICS = ["/emg/raw", "/reference/rmr/with_gh", "/reference/rmr/without_gh"]
+UNREAD_TOPICS = [catalogue.EMG_RAW.topic, catalogue.REFERENCE_RMR['with_gh'].topic, catalogue.REFERENCE_RMR['without_gh'].topic]
 
 
 def damage_chunk_of(data: bytes, topic: str, rng: random.Random) -> bytes:
@@ -1110,7 +1111,7 @@ def draw_cases(b: Bases, n: int, seed: int, work: Path) -> list[Case]:
             _place(target, damage_chunk_of(b.processed.read_bytes(), topic, rng))
             argv = {"fresh-run": ("run", target.name, *FRESH_KINEMATICS),
                     "view": ("view", target.name, "--save", "v.rrd", "--no-spawn"),
-                    "export-other": ("export", target.name, "--channel", "/kinematics/q", "--out", "q.csv"),
+                    "export-other": ("export", target.name, "--channel", catalogue.Q.topic, "--out", "q.csv"),
                     "info": ("info", target.name)}[kind]
             kind = f"{kind}-{topic.strip('/').replace('/', '-')}"
             names = (target.name,)

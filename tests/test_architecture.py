@@ -176,9 +176,11 @@ def test_no_module_imports_itself_back_through_others():
 
 
 def test_only_the_catalogue_spells_a_topic():
+    """In the code and in the tests: a renamed channel is renamed in one place."""
     topics = set(catalogue.ALL)
     found = []
-    for name, path in MODULES:
+    tests = [(f"tests.{path.stem}", path) for path in sorted((ROOT / "tests").glob("*.py"))]
+    for name, path in MODULES + tests:
         if name == "pipeline.catalogue":
             continue
         tree = ast.parse(path.read_text())

@@ -25,6 +25,7 @@ from pipeline.robot import messages
 from pipeline.sources import ros2
 
 from conftest import assert_one_line_error, run_cli
+from pipeline import catalogue
 
 # LBRState.msg as lbr_fri_idl ships it (its comments are the package's; they change no byte of the
 # CDR, and a reader must parse past them). fri-1 has commanded_joint_position, fri-2 does not.
@@ -37,7 +38,7 @@ _LBR_HEADER = """# Message that holds states that are exposed through the
 """
 LBR_STATE_MSG = {branch: _LBR_HEADER + text for branch, text in messages.LBR_STATE_DEFINITIONS.items()}
 STACK_OF = {"rolling": "fri-1", "humble-v2.1.2": "fri-2"}  # both branches, one per convention
-RAW_TOPICS = ("/robot/joint_position", "/robot/wrench", "/robot/external_torque")
+RAW_TOPICS = (catalogue.JOINT_POSITION.topic, catalogue.WRENCH.topic, catalogue.EXTERNAL_TORQUE.topic)
 
 
 def typestore(branch: str):
@@ -178,7 +179,7 @@ def test_a_wrench_in_another_frame_is_a_warning_when_the_forces_come_from_the_to
                      "--out", str(bag))
     assert result.returncode == 0, result.stderr
     channels, meta, _ = ros2.read_session(bag, Session(wrench_frame="lbr_tool"))
-    assert "/robot/wrench" not in {c.topic for c in channels}
+    assert catalogue.WRENCH.topic not in {c.topic for c in channels}
     (warning,) = json.loads(meta["recording"]["warnings"])
     assert warning.startswith("topic /lbr/force_torque_broadcaster/wrench is in frame 'lbr_link_ee', expected lbr_tool")
     assert "not ingested, the forces come from /lbr/state" in warning

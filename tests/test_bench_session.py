@@ -12,6 +12,7 @@ from conftest import assert_one_line_error, run_cli
 from pipeline.runner import run as runner
 from pipeline.reports.bench.session import measure
 from pipeline.recording import Recording
+from pipeline import catalogue
 
 
 def _python(code: str) -> list[str]:
@@ -40,7 +41,7 @@ def test_bench_session_measures_every_command(tmp_path):
         assert c["per_session_s"] == pytest.approx(c["wall_s"] / 3.0, rel=1e-3)
 
     recording = folder / "session.mcap"
-    q = Recording.open(recording).read("/kinematics/q")
+    q = Recording.open(recording).read(catalogue.Q.topic)
     assert report["frames"] == len(q.log_time_ns) == 301
     assert report["session_s"] == 3.0
     assert report["recording_mb"] == pytest.approx(recording.stat().st_size / 1e6, abs=1e-3)

@@ -6,6 +6,7 @@ import pytest
 
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
+from pipeline import catalogue
 
 
 def _times(n):
@@ -26,11 +27,11 @@ def test_scalar_channel_round_trips_exactly():
 def test_vector_channel_keeps_gaps_as_nan():
     values = np.arange(4 * 2 * 3, dtype=float).reshape(4, 2, 3)
     values[1, 0] = np.nan
-    ch = Channel("/markers", "pipeline.MarkerPositions", ("m1", "m2"), "m", _times(4), values)
+    ch = Channel(catalogue.MARKERS.topic, "pipeline.MarkerPositions", ("m1", "m2"), "m", _times(4), values)
     messages = ch.encode()
     assert json.loads(messages[1])["m1"] is None
     assert json.loads(messages[2])["m2"] == {"x": 15.0, "y": 16.0, "z": 17.0}
-    back = Channel.decode("/markers", ch.schema, ch.channel_metadata(), ch.log_time_ns, messages)
+    back = Channel.decode(catalogue.MARKERS.topic, ch.schema, ch.channel_metadata(), ch.log_time_ns, messages)
     assert np.isnan(back.values[1, 0]).all()
     assert np.array_equal(back.values[~np.isnan(back.values)], values[~np.isnan(values)])
     frame = back.to_dataframe()

@@ -9,6 +9,7 @@ import pytest
 from pipeline.recording import Recording
 
 from conftest import assert_one_line_error, make_signal_recording, run_cli
+from pipeline import catalogue
 
 
 COMMANDS = ["run", "validate", "bench", "ingest", "report", "calibrate", "simulate", "live", "recover", "info",
@@ -43,18 +44,18 @@ def test_info_json_interface(ingested):
     result = run_cli("info", str(ingested / "ABD01.mcap"), "--json")
     assert result.returncode == 0, result.stderr
     info = json.loads(result.stdout)
-    markers = next(c for c in info["channels"] if c["topic"] == "/markers")
+    markers = next(c for c in info["channels"] if c["topic"] == catalogue.MARKERS.topic)
     assert markers["schema"] == "pipeline.MarkerPositions"
     assert markers["count"] == 1091 and markers["start"] == 0.0 and markers["end"] == pytest.approx(10.9)
     assert markers["stage"] == "ingest.seth2019" and len(markers["params_digest"]) == 16
     table = run_cli("info", str(ingested / "ABD01.mcap"))
-    assert "/reference/ik" in table.stdout and "pipeline.GeneralizedCoordinates" in table.stdout
+    assert catalogue.REFERENCE_IK.topic in table.stdout and "pipeline.GeneralizedCoordinates" in table.stdout
 
 
 def test_export_parquet_and_csv(ingested, tmp_path):
     rec = Recording.open(ingested / "ABD01.mcap")
-    ik = rec.read("/reference/ik")
-    assert run_cli("export", str(rec.path), "--channel", "/reference/ik", "--out", str(tmp_path / "ik.parquet")).returncode == 0
+    ik = rec.read(catalogue.REFERENCE_IK.topic)
+    assert run_cli("export", str(rec.path), "--channel", catalogue.REFERENCE_IK.topic, "--out", str(tmp_path / "ik.parquet")).returncode == 0
     table = pq.read_table(tmp_path / "ik.parquet")
     frame = table.to_pandas()
     assert list(frame.columns) == ["time", *ik.names]
@@ -63,17 +64,17 @@ def test_export_parquet_and_csv(ingested, tmp_path):
     assert frame["time"].iloc[-1] == pytest.approx(10.9)
     assert json.loads(table.schema.metadata[b"units"])[0] == "rad"
 
-    assert run_cli("export", str(rec.path), "--channel", "/markers", "--out", str(tmp_path / "m.csv")).returncode == 0
+    assert run_cli("export", str(rec.path), "--channel", catalogue.MARKERS.topic, "--out", str(tmp_path / "m.csv")).returncode == 0
     csv = pd.read_csv(tmp_path / "m.csv")
     assert csv.columns[1] == "gu.x" and csv.shape == (1091, 1 + 27)
-    assert csv["gu.x"].to_numpy() == pytest.approx(rec.read("/markers").values[:, 0, 0])
+    assert csv["gu.x"].to_numpy() == pytest.approx(rec.read(catalogue.MARKERS.topic).values[:, 0, 0])
 
 
 @pytest.mark.slow
 def test_bad_options_are_one_line_errors(ingested, tmp_path):
     rec = str(ingested / "ABD01.mcap")
     assert_one_line_error(run_cli("export", rec, "--channel", "/q", "--out", str(tmp_path / "x.csv")), "no channel '/q'")
-    assert_one_line_error(run_cli("export", rec, "--channel", "/markers", "--out", str(tmp_path / "x.xlsx")),
+    assert_one_line_error(run_cli("export", rec, "--channel", catalogue.MARKERS.topic, "--out", str(tmp_path / "x.xlsx")),
                           "--out", "unknown format .xlsx")
     assert_one_line_error(run_cli("info", str(tmp_path / "missing.mcap")), "missing.mcap", "no such recording")
     assert_one_line_error(run_cli("run", "--stage", "nonexistent", rec), "unknown stage 'nonexistent'")
@@ -99,7 +100,7 @@ def test_run_accepts_folders(tmp_path, ingested):
     result = run_cli("run", str(tmp_path), "--kinematics", "reference", "--frames", "40")
     assert result.returncode == 0, result.stderr
     for name in ("ABD01", "SHRUG01"):
-        assert len(Recording.open(tmp_path / f"{name}.mcap").read("/kinematics/q")) == 40
+        assert len(Recording.open(tmp_path / f"{name}.mcap").read(catalogue.Q.topic)) == 40
     assert_one_line_error(run_cli("run", str(tmp_path / "empty-or-missing")), "no such recording")
 
 

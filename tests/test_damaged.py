@@ -28,6 +28,7 @@ from pipeline.recording import Recording, append, layout
 from pipeline.sources import ros2
 
 from conftest import assert_one_line_error, make_signal_recording, run_cli
+from pipeline import catalogue
 
 WRENCH = "/lbr/force_torque_broadcaster/wrench"
 
@@ -116,8 +117,8 @@ def _damaged(kind: str, good: Path, folder: Path) -> tuple[Path, list[str]]:
         bad.write_bytes(raw[:-(8 + 29)])
         return bad, ["truncated MCAP file"]
     if kind == "chunk":
-        offset, at = chunk_payload_offset(good, "/markers")
-        return flipped(good, bad, at), ["/markers", f"chunk at offset {offset} "]
+        offset, at = chunk_payload_offset(good, catalogue.MARKERS.topic)
+        return flipped(good, bad, at), [catalogue.MARKERS.topic, f"chunk at offset {offset} "]
     if kind == "summary":
         return flipped(good, bad, summary_start(good) + 40), []  # then read front to back, or refused
     if kind == "provenance":
@@ -129,11 +130,11 @@ def _damaged(kind: str, good: Path, folder: Path) -> tuple[Path, list[str]]:
             meta["recording"]["model_file"] = "../../../etc/passwd"
         return rewrite(good, bad, metadata=edit), ["recording.model_file", "'../../../etc/passwd'", "not a path inside"]
     if kind == "nan":
-        return rewrite(good, bad, messages={"/reference/ik": _set_float(5, float("nan"))}), \
-            ["/reference/ik", "message 5", "NaN", "does not allow null"]
+        return rewrite(good, bad, messages={catalogue.REFERENCE_IK.topic: _set_float(5, float("nan"))}), \
+            [catalogue.REFERENCE_IK.topic, "message 5", "NaN", "does not allow null"]
     if kind == "inf":
-        return rewrite(good, bad, messages={"/reference/ik": _set_float(7, 1e999)}), \
-            ["/reference/ik", "message 7", "infinite"]
+        return rewrite(good, bad, messages={catalogue.REFERENCE_IK.topic: _set_float(7, 1e999)}), \
+            [catalogue.REFERENCE_IK.topic, "message 7", "infinite"]
     raise AssertionError(kind)
 
 
@@ -144,7 +145,7 @@ DAMAGES = ["truncated", "no-footer", "chunk", "summary", "provenance", "model-fi
 def test_a_damaged_recording_is_one_line_for_info_and_export(abd01, tmp_path, kind):
     bad, names = _damaged(kind, abd01, tmp_path)
     before = bad.read_bytes()
-    channel = "/reference/ik" if kind in ("nan", "inf") else "/markers"
+    channel = catalogue.REFERENCE_IK.topic if kind in ("nan", "inf") else catalogue.MARKERS.topic
     commands = [("info", str(bad)), ("info", "--json", str(bad)),
                 ("export", str(bad), "--channel", channel, "--out", str(tmp_path / "x.csv"))]
     for command in commands:
@@ -183,7 +184,7 @@ def test_a_damaged_chunk_of_a_channel_the_command_does_not_read_is_named(abd01, 
     good = tmp_path / "good" / "ABD01.mcap"
     good.parent.mkdir()
     good.write_bytes(abd01.read_bytes())
-    offset, at = chunk_payload_offset(good, "/emg/raw")
+    offset, at = chunk_payload_offset(good, catalogue.EMG_RAW.topic)
     bad = flipped(good, tmp_path / "bad.mcap", at)
     run = ("--stage", "kinematics", "--kinematics", "reference", "--no-view")
     line = cli_error(capsys, "run", str(bad), *run)
@@ -196,15 +197,15 @@ def test_a_damaged_chunk_of_a_channel_the_command_does_not_read_is_named(abd01, 
 
     assert main(["run", str(good), *run]) == 0
     capsys.readouterr()
-    bad = flipped(good, bad, chunk_payload_offset(good, "/emg/raw")[1])
+    bad = flipped(good, bad, chunk_payload_offset(good, catalogue.EMG_RAW.topic)[1])
     before = bad.read_bytes()
-    offset = chunk_payload_offset(bad, "/emg/raw")[0]
+    offset = chunk_payload_offset(bad, catalogue.EMG_RAW.topic)[0]
     for command in (("run", str(bad), *run), ("view", str(bad), "--save", str(tmp_path / "v.rrd"), "--no-spawn")):
         line = cli_error(capsys, *command)
         assert line.startswith(f"error: {bad}: channel /emg/raw: chunk at offset {offset} ") and "CRC" in line, line
     assert bad.read_bytes() == before and not (tmp_path / "v.rrd").exists()
     # An existing recording is never reported unchanged by a second ingest when it is damaged.
-    flipped(good, good, chunk_payload_offset(good, "/emg/raw")[1])
+    flipped(good, good, chunk_payload_offset(good, catalogue.EMG_RAW.topic)[1])
     with pytest.raises(PipelineError, match=f"^{good}: channel /emg/raw: chunk at offset .* fails its CRC check; "
                                             "pass --overwrite to ingest it again"):
         seth2019.ingest("ABD01", good.parent)
@@ -226,7 +227,7 @@ def test_a_cut_live_journal_names_recover(tmp_path):
     path.write_bytes(bytes(raw))
     with pytest.raises(PipelineError, match=f"chunk at offset {ends[1]} .*`pipeline recover {path}`"):
         Recording.open(path)
-    assert Recording.open(path, recover=True).info("/robot/joint_position").count == 400
+    assert Recording.open(path, recover=True).info(catalogue.JOINT_POSITION.topic).count == 400
 
 
 def test_a_fifo_is_refused_before_it_is_opened(tmp_path):

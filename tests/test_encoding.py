@@ -15,6 +15,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from pipeline.store.channel import Channel
 from pipeline.store.encoding import MESSAGE_ENCODING, SCHEMA_ENCODING, FrameCodec, codec, field_names
 from pipeline.errors import PipelineError
+from pipeline import catalogue
 
 # Names as the model spells them, a few that are not protobuf identifiers, and enough of them
 # (> 15) that field numbers 16.. need two-byte tags.
@@ -104,7 +105,7 @@ def test_scalar_round_trip_is_bit_exact():
     v = _scalars(40)
     m = c.encode(v)
     assert m.dtype == np.uint8 and m.shape == (40, c.message_size) and m.flags.c_contiguous
-    back = c.decode(m, "/rmr/activation")
+    back = c.decode(m, catalogue.ACTIVATION.topic)
     assert back.dtype == np.float64 and back.shape == v.shape
     assert np.array_equal(back.view(np.uint64), v.view(np.uint64))  # NaN, -0.0 and subnormals too
 
@@ -112,7 +113,7 @@ def test_scalar_round_trip_is_bit_exact():
 def test_vector3_round_trip_keeps_gaps():
     c = codec("pipeline.MarkerPositions", NAMES)
     v = _points(30)
-    back = c.decode(c.encode(v), "/markers")
+    back = c.decode(c.encode(v), catalogue.MARKERS.topic)
     assert back.shape == (30, K, 3)
     assert np.array_equal(back, v, equal_nan=True)
     assert np.isnan(back[2, 0]).all() and np.isfinite(back[2, 1:]).all()
@@ -187,8 +188,8 @@ def test_google_protobuf_reads_vectors_and_grids():
 
 def test_mcap_protobuf_reader_decodes_a_real_file():
     channels = {
-        "/rmr/activation": (codec("pipeline.ActuatorControls", NAMES), _scalars(25)),
-        "/markers": (codec("pipeline.MarkerPositions", NAMES), _points(25)),
+        catalogue.ACTIVATION.topic: (codec("pipeline.ActuatorControls", NAMES), _scalars(25)),
+        catalogue.MARKERS.topic: (codec("pipeline.MarkerPositions", NAMES), _points(25)),
         "/maps": (codec("pipeline.StrainMap", NAMES, (4, 6)),
                   np.random.default_rng(4).integers(0, 65535, size=(25, K, 4, 6), dtype=np.uint16)),
     }
@@ -281,11 +282,11 @@ def test_a_changed_tag_byte_is_refused():
     with pytest.raises(PipelineError, match=r"channel /rmr/activation: message 7 does not match its protobuf layout "
                                             r"of pipeline.ActuatorControls \(byte 135 is 0x89, the tag/length of "
                                             r"value 'muscle_15' is 0x81\)") as err:
-        c.decode(m, "/rmr/activation")
+        c.decode(m, catalogue.ACTIVATION.topic)
     _one_line(err)
     m[9, 0] = 0x0A  # field 1 claims wire type LEN: the first bad message is still 7
     with pytest.raises(PipelineError, match=r"message 7 "):
-        c.decode(m, "/rmr/activation")
+        c.decode(m, catalogue.ACTIVATION.topic)
 
 
 def test_a_changed_length_is_refused():
@@ -294,11 +295,11 @@ def test_a_changed_length_is_refused():
     m[4, 1] = 26  # the first point says 26 bytes
     with pytest.raises(PipelineError, match=r"channel /markers: message 4 does not match its protobuf layout .* value "
                                             r"'muscle_0'"):
-        vc.decode(m, "/markers")
+        vc.decode(m, catalogue.MARKERS.topic)
     m = vc.encode(_points(6))
     m[2, 2 + 9] = 0x19  # y's tag inside the first point says z
     with pytest.raises(PipelineError, match=r"message 2 does not match"):
-        vc.decode(m, "/markers")
+        vc.decode(m, catalogue.MARKERS.topic)
 
     gc = codec("pipeline.StrainMap", NAMES, (46, 37))
     m = gc.encode(np.zeros((3, K, 46, 37), dtype=np.uint16))

@@ -4,6 +4,7 @@ case an exit code 2 with one line naming the input, no traceback, nothing touche
 import pytest
 
 import fuzzing
+from pipeline import catalogue
 
 CASES = 300
 SEED = 2026
@@ -120,6 +121,6 @@ def test_unread_damage_and_the_few_markers_base_are_what_their_cases_say(tmp_pat
     capsys.readouterr()
     assert main(["run", str(copy), *fuzzing.FRESH_KINEMATICS]) == 0
     assert " fresh " in capsys.readouterr().err
-    markers = Recording.open(bases.few).read("/markers")
+    markers = Recording.open(bases.few).read(catalogue.MARKERS.topic)
     present = (~np.isnan(markers.values[:, :, 0])).sum(axis=1)
     assert present.max() == fuzzing.FEW_MARKERS < Params().min_markers

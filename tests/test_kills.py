@@ -106,9 +106,9 @@ def test_a_killed_live_recording_keeps_all_but_its_last_second(tmp_path):
         finally:
             _kill(proc)
         rec = Recording.open(out, recover=True)
-        joints = rec.read("/robot/joint_position")
+        joints = rec.read(catalogue.JOINT_POSITION.topic)
         assert joints.time[-1] >= elapsed - 1.0, (k, joints.time[-1], elapsed)
         result = run_cli("recover", str(out))
         assert result.returncode == 0, result.stderr
         done = Recording.open(out)
-        assert not done.truncated and len(done.read("/robot/joint_position")) == len(joints)
+        assert not done.truncated and len(done.read(catalogue.JOINT_POSITION.topic)) == len(joints)

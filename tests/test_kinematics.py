@@ -97,7 +97,7 @@ def _cut(ch: Channel, n: int) -> Channel:
 
 def _recording_with_markers(tmp_path, source: Recording, markers: Channel, name: str) -> Path:
     meta = {"recording": dict(source.recording_metadata)}
-    channels = [markers, source.read("/reference/ik")]
+    channels = [markers, source.read(catalogue.REFERENCE_IK.topic)]
     path = tmp_path / f"{name}.mcap"
     create(path, channels, meta, Provenance("test.modified", "1", {}, "0" * 16, {}, {}))
     return path
@@ -105,15 +105,15 @@ def _recording_with_markers(tmp_path, source: Recording, markers: Channel, name:
 
 def test_dropped_marker_gives_continuous_q_and_flagged_residuals(tmp_path, ingested):
     source = Recording.open(ingested / "ABD01.mcap")
-    markers = source.read("/markers")
+    markers = source.read(catalogue.MARKERS.topic)
     n = 260
     values = markers.values[:n].copy()
     aa = markers.names.index("aa")
     values[120:140, aa] = np.nan  # one marker dropped for 20 frames
     few = [markers.names.index(m) for m in ("aa", "ai", "ts", "gu")]
     values[200:203, few] = np.nan  # only 5 markers left for 3 frames: not solved
-    dropped = Channel("/markers", markers.schema, markers.names, markers.units, markers.log_time_ns[:n], values)
-    full = Channel("/markers", markers.schema, markers.names, markers.units, markers.log_time_ns[:n], markers.values[:n])
+    dropped = Channel(catalogue.MARKERS.topic, markers.schema, markers.names, markers.units, markers.log_time_ns[:n], values)
+    full = Channel(catalogue.MARKERS.topic, markers.schema, markers.names, markers.units, markers.log_time_ns[:n], markers.values[:n])
     results = {}
     for name, ch in (("full", full), ("dropped", dropped)):
         path = _recording_with_markers(tmp_path, source, ch, name)
@@ -149,7 +149,7 @@ def test_reference_source_filters_the_published_ik(tmp_path, ingested):
     result = run_cli("run", "--stage", "kinematics", str(path), "--kinematics", "reference", "--frames", "150")
     assert result.returncode == 0, result.stderr
     rec = Recording.open(path)
-    whole = rec.read("/reference/ik").values
+    whole = rec.read(catalogue.REFERENCE_IK.topic).values
     ref = whole[:150]
     assert np.array_equal(rec.read(catalogue.Q_UNFILTERED.topic).values, ref)
     # As MATLAB's filtfilt(b, a, x) did in the published pipeline: 3 (nfilt - 1) = 12 samples of
@@ -193,7 +193,7 @@ def test_frames_keeps_the_first_frames_of_a_whole_run(tmp_path, ingested, method
     if method == "zero_phase":
         # What filtering only the first 50 frames would have given: visibly not the same.
         b, a = signal.butter(4, 3.0, fs=100.0)
-        short = signal.filtfilt(b, a, whole.read("/reference/ik").values[:50], axis=0, padlen=12)
+        short = signal.filtfilt(b, a, whole.read(catalogue.REFERENCE_IK.topic).values[:50], axis=0, padlen=12)
         assert np.abs(short - whole.read(catalogue.Q.topic).values[:50]).max() > 1e-4
 
 
@@ -228,7 +228,7 @@ def test_bad_parameters_are_named(tmp_path, ingested):
     # A trial too short for the filter's padding is an error (--frames keeps frames of a whole trial).
     source = Recording.open(path)
     short = tmp_path / "short.mcap"
-    create(short, [_cut(source.read("/reference/ik"), 20)], {"recording": dict(source.recording_metadata)},
+    create(short, [_cut(source.read(catalogue.REFERENCE_IK.topic), 20)], {"recording": dict(source.recording_metadata)},
            Provenance("test.modified", "1", {}, "0" * 16, {}, {}))
     assert_one_line_error(run_cli("run", str(short), "--kinematics", "reference"), "20 frames are too few to filter")
     assert_one_line_error(run_cli("run", str(path), "--kinematics", "magic"), "--kinematics", "invalid choice")
@@ -287,11 +287,11 @@ def test_bench_kinematics_reports_both_sides(tmp_path, ingested):
 
 def test_a_marker_beyond_any_capture_volume_is_refused_before_ik(ingested):
     source = Recording.open(ingested / "ABD01.mcap")
-    markers = source.read("/markers")
+    markers = source.read(catalogue.MARKERS.topic)
     values = markers.values[:40].copy()
     values[17, markers.names.index("gu"), 1] = 1e308  # what a damaged file once slipped through
-    far = Channel("/markers", markers.schema, markers.names, markers.units, markers.log_time_ns[:40], values)
+    far = Channel(catalogue.MARKERS.topic, markers.schema, markers.names, markers.units, markers.log_time_ns[:40], values)
     with pytest.raises(PipelineError, match=r"channel /markers: marker gu at frame 17 \(t = 0\.170 s\) is 1e\+308 m "
                                             r"from the origin, beyond 100 m"):
-        runner.evaluate({"/markers": far, "/reference/ik": source.read("/reference/ik")},
+        runner.evaluate({catalogue.MARKERS.topic: far, catalogue.REFERENCE_IK.topic: source.read(catalogue.REFERENCE_IK.topic)},
                         source.recording_metadata, [kin.STAGE])

@@ -44,7 +44,7 @@ def session_recording(tmp_path_factory):
 
 def _elbow_wrench_difference(rec) -> np.ndarray:
     """|live - offline| of the elbow wrench, offline's interpolated to live's frame times."""
-    live_w, off_w = rec.read("/live/forces/elbow_wrench"), rec.read("/forces/elbow_wrench")
+    live_w, off_w = rec.read(catalogue.ELBOW_WRENCH.live.topic), rec.read(catalogue.ELBOW_WRENCH.topic)
     assert off_w.attrs["source"] == "torque" and np.abs(off_w.values).max() > 1.0
     off = np.column_stack([np.interp(live_w.time, off_w.time, off_w.values[:, k]) for k in range(3)])
     return np.abs(live_w.values - off)
@@ -66,18 +66,18 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(sessio
     assert summary.frames == 401 and summary.skipped == 0 and summary.dropped == 0 and summary.rate_hz == 100
     rec = Recording.open(out)
     assert rec.provenance("live") is not None and rec.provenance("ingest.live") is not None
-    assert rec.info("/robot/joint_position").raw and not rec.info("/live/rmr/activation").raw
+    assert rec.info(catalogue.JOINT_POSITION.topic).raw and not rec.info(catalogue.ACTIVATION.live.topic).raw
     # The raw channels are described as the ingest of the same bag describes them (rates,
     # source topics, frames), and hold the same samples.
     ingest = Recording.open(ingested)
-    for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
+    for topic in (catalogue.JOINT_POSITION.topic, catalogue.WRENCH.topic, catalogue.EXTERNAL_TORQUE.topic):
         live_raw, ingest_raw = rec.read(topic), ingest.read(topic)
         own = own_attrs(live_raw.attrs)
         assert own == own_attrs(ingest_raw.attrs), topic
         assert "source_topic" in own and "sample_rate_hz" in own and live_raw.attrs["stage"] == "ingest.live"
         assert np.array_equal(live_raw.values, ingest_raw.values)
     rec = _offline(out)
-    live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
+    live_a, off_a = rec.read(catalogue.ACTIVATION.live.topic), rec.read(catalogue.ACTIVATION.topic)
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
     assert np.isfinite(live_a.values).all() and np.isfinite(off_a.values).all()
     # The same settings both ways (the Kalman estimator of the angles and of the elbow wrench):
@@ -88,20 +88,20 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(sessio
     diff = np.abs(live_a.values - off_a.values)
     print("activation live - offline:", np.median(diff), diff.max())
     assert np.median(diff) < 2e-4 and diff.max() < 2e-3
-    live_s, off_s = rec.read("/live/strain/tendon_strain"), rec.read("/strain/tendon_strain")
+    live_s, off_s = rec.read(catalogue.TENDON_STRAIN.live.topic), rec.read(catalogue.TENDON_STRAIN.topic)
     diff = np.abs(live_s.values - off_s.values)
     print("strain live - offline, %:", np.median(diff), diff.max())
     assert np.median(diff) < 1e-3 and diff.max() < 1e-2
     assert live_s.values.max() > 0.5  # strains that could differ
-    live_q, off_q = rec.read("/live/kinematics/q"), rec.read("/kinematics/q")
+    live_q, off_q = rec.read(catalogue.Q.live.topic), rec.read(catalogue.Q.topic)
     assert np.abs(live_q.values - off_q.values).max() < 1e-10
     # The elbow wrench from the same source (the external torques), estimated the same way.
     err = _elbow_wrench_difference(rec)
     print("elbow wrench live - offline, N:", np.median(err), err.max())
     assert err.max() < 1e-9
     # The maps stage's own channels, at the same instants.
-    assert len(rec.read("/live/maps/strain")) == len(rec.read("/maps/strain"))
-    frames = rec.read("/live/frames")
+    assert len(rec.read(catalogue.MAP_STRAIN.live.topic)) == len(rec.read(catalogue.MAP_STRAIN.topic))
+    frames = rec.read(catalogue.LIVE_FRAMES.topic)
     assert len(frames) == 401 and (frames.column("skipped") == 0).all()
     assert (frames.column("latency") > 0).all()
     # Most frames' matrices were built ahead from the predicted pose, which was off by less than
@@ -284,15 +284,15 @@ def test_a_killed_live_process_leaves_a_readable_recording_missing_at_most_a_sec
     assert "interrupted" in result.stdout and "pipeline recover" in result.stdout
     rec = Recording.open(out, recover=True)
     assert rec.truncated
-    joints = rec.read("/robot/joint_position")
+    joints = rec.read(catalogue.JOINT_POSITION.topic)
     assert joints.time[-1] >= elapsed - 1.0 - 0.1, (joints.time[-1], elapsed)
-    assert len(rec.read("/live/rmr/activation")) >= 0.9 * len(joints) - 200
+    assert len(rec.read(catalogue.ACTIVATION.live.topic)) >= 0.9 * len(joints) - 200
     result = run_cli("recover", str(out))
     assert result.returncode == 0, result.stderr
     done = Recording.open(out)
     assert not done.truncated and done.provenance("live") is not None
     assert "interrupted" in done.metadata["live"]
-    assert len(done.read("/robot/joint_position")) == len(joints)
+    assert len(done.read(catalogue.JOINT_POSITION.topic)) == len(joints)
 
 
 @pytest.mark.alone
@@ -309,13 +309,13 @@ def test_overload_skips_solves_by_the_stated_policy_and_counts_them(session_reco
     assert summary.frames + summary.dropped == 401 and summary.skipped > 0
     assert summary.solved + summary.skipped == summary.frames
     rec = Recording.open(out)
-    frames = rec.read("/live/frames")
+    frames = rec.read(catalogue.LIVE_FRAMES.topic)
     skipped = frames.column("skipped") > 0
     assert skipped.sum() == summary.skipped and frames.column("dropped_before").sum() == summary.dropped
-    status = rec.read("/live/rmr/solver").column("status")
-    assert (status[skipped] == 3).all() and np.isnan(rec.read("/live/rmr/activation").values[skipped]).all()
-    assert np.isfinite(rec.read("/live/kinematics/q").values).all()  # every processed frame was filtered
-    assert len(rec.read("/robot/joint_position")) == 401  # raw samples are recorded, dropped or not
+    status = rec.read(catalogue.SOLVER.live.topic).column("status")
+    assert (status[skipped] == 3).all() and np.isnan(rec.read(catalogue.ACTIVATION.live.topic).values[skipped]).all()
+    assert np.isfinite(rec.read(catalogue.Q.live.topic).values).all()  # every processed frame was filtered
+    assert len(rec.read(catalogue.JOINT_POSITION.topic)) == 401  # raw samples are recorded, dropped or not
     # Bounded: no solved frame waited longer than the queue holds (queue_s of frames).
     assert summary.latency.max < 1000.0 * live.queue_s + 500
 
@@ -327,7 +327,7 @@ def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recor
     src = Recording.open(rec_path)
     gap_ns = 1_500_000_000
     channels = []
-    for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
+    for topic in (catalogue.JOINT_POSITION.topic, catalogue.WRENCH.topic, catalogue.EXTERNAL_TORQUE.topic):
         ch = src.read(topic)
         n = len(ch) // 2
         keep = np.r_[np.arange(100), np.arange(n, n + 100)]  # 1 s, a 1.5 s silence (plus the jump), 1 s
@@ -547,12 +547,12 @@ def test_a_session_over_zenoh_through_pipeline_live_matches_offline(session_reco
     assert summary["rate_hz"] == 100 and summary["decode_errors"] == {}
     rec = _offline(out)
     assert rec.metadata["live"]["source"].startswith("zenoh:")
-    assert len(rec.read("/robot/wrench")) == 401 and len(rec.read("/robot/external_torque")) > 350
+    assert len(rec.read(catalogue.WRENCH.topic)) == 401 and len(rec.read(catalogue.EXTERNAL_TORQUE.topic)) > 350
     # On the robot's clock: the stamps' ROS time, as the ingest of the same bag keeps it.
     ingested = Recording.open(session_recording[1])
     assert rec.clock == ingested.clock and rec.clock.name == "ROS time"
-    assert np.array_equal(rec.read("/robot/joint_position").log_time_ns, ingested.read("/robot/joint_position").log_time_ns)
-    live_a, off_a = rec.read("/live/rmr/activation"), rec.read("/rmr/activation")
+    assert np.array_equal(rec.read(catalogue.JOINT_POSITION.topic).log_time_ns, ingested.read(catalogue.JOINT_POSITION.topic).log_time_ns)
+    live_a, off_a = rec.read(catalogue.ACTIVATION.live.topic), rec.read(catalogue.ACTIVATION.topic)
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
     # The elbow wrench: the external torques, estimated the same way live and offline (but taken
     # live from the latest LBRState sample, which Zenoh may deliver after the frame).
@@ -665,8 +665,8 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     assert summary.rate_hz == rate_hz and summary.frames == n_frames and summary.skipped == 0, summary.as_dict()
     rec = Recording.open(out)
     # every good sample decoded and recorded; the wrong ones counted, reported, recorded
-    assert len(rec.read("/robot/joint_position")) == n_frames and len(rec.read("/robot/external_torque")) == n_frames
-    for topic in ("/robot/joint_position", "/live/kinematics/q", "/live/rmr/activation", "/live/frames"):
+    assert len(rec.read(catalogue.JOINT_POSITION.topic)) == n_frames and len(rec.read(catalogue.EXTERNAL_TORQUE.topic)) == n_frames
+    for topic in (catalogue.JOINT_POSITION.topic, catalogue.Q.live.topic, catalogue.ACTIVATION.live.topic, catalogue.LIVE_FRAMES.topic):
         assert rec.read(topic).attrs["sample_rate_hz"] == str(rate_hz), topic
     assert rec.metadata["live"]["rate_hz"] == repr(float(rate_hz))
     errors = rec.read(catalogue.DECODE_ERRORS.topic)

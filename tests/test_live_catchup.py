@@ -19,6 +19,7 @@ from pipeline.live.main import SLOW_FRAME_MS, run_live
 from pipeline.recording import Recording
 
 from conftest import run_cli
+from pipeline import catalogue
 
 # The loop held this long: a host hold of its size (36-127 ms in live runs here). With one of
 # the host's own (up to ~130 ms, every 120 s) landing in the same backlog, the longest wait is
@@ -72,11 +73,11 @@ def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samp
     # Every frame solved: none skipped, none dropped, whatever the backlog.
     assert summary.frames == 401 and summary.skipped == 0 and summary.dropped == 0 and summary.solved == 401
     rec, ref = Recording.open(held_path), Recording.open(reference)
-    frames = rec.read("/live/frames")
+    frames = rec.read(catalogue.LIVE_FRAMES.topic)
     t, latency = frames.time, frames.column("latency")
     assert (frames.column("skipped") == 0).all()
-    assert (rec.read("/live/rmr/solver").column("status") != 3).all()
-    assert np.isfinite(rec.read("/live/rmr/activation").values).all()
+    assert (rec.read(catalogue.SOLVER.live.topic).column("status") != 3).all()
+    assert np.isfinite(rec.read(catalogue.ACTIVATION.live.topic).values).all()
     # The catch-up's latency, per frame: the first frame after the hold waited through it, the
     # later ones less (they arrived later; the loop gains a period less its frame time in a
     # backlog, where the helper cannot build ahead: 1.5-8 ms a frame at 100 Hz on the machines
@@ -96,8 +97,8 @@ def test_a_held_loop_works_off_its_backlog_solving_every_frame_with_its_own_samp
     # Each backlog frame had its own wrench and torques: the elbow wrench, frame for frame,
     # is the unheld run's (the same deterministic arithmetic), and so are the activations (to
     # the solver's tolerance: matrices built ahead or here).
-    assert np.array_equal(rec.read("/live/forces/elbow_wrench").values, ref.read("/live/forces/elbow_wrench").values)
-    diff = np.abs(rec.read("/live/rmr/activation").values - ref.read("/live/rmr/activation").values)
+    assert np.array_equal(rec.read(catalogue.ELBOW_WRENCH.live.topic).values, ref.read(catalogue.ELBOW_WRENCH.live.topic).values)
+    diff = np.abs(rec.read(catalogue.ACTIVATION.live.topic).values - ref.read(catalogue.ACTIVATION.live.topic).values)
     print("activation held - unheld: median", np.median(diff), "max", diff.max())
     assert np.median(diff) < 1e-6 and diff.max() < 1e-3
 

@@ -22,6 +22,7 @@ from pipeline.errors import PipelineError
 from pipeline.recording import RECORDING_META, Recording
 
 from conftest import assert_one_line_error, run_cli, shared
+from pipeline import catalogue
 
 # Live mode's stage settings (its defaults), for the offline runs compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
@@ -94,15 +95,15 @@ def test_live_with_the_patients_model_is_recorded_with_it_and_agrees_with_offlin
     assert result.returncode == 0, result.stderr
     offline = _run_offline(tmp_path / "rec" / "abd.mcap")
     assert offline.recording_metadata["model_sha256"] == patient.sha
-    live_a, off_a = rerun.read("/live/rmr/activation"), offline.read("/rmr/activation")
+    live_a, off_a = rerun.read(catalogue.ACTIVATION.live.topic), offline.read(catalogue.ACTIVATION.topic)
     assert np.array_equal(live_a.log_time_ns, off_a.log_time_ns)
-    assert np.array_equal(rerun.read("/rmr/activation").values, off_a.values)  # the same inputs, the same model
+    assert np.array_equal(rerun.read(catalogue.ACTIVATION.topic).values, off_a.values)  # the same inputs, the same model
     # As for the generic model (tests/test_live.py): live's matrices are built ahead at the
     # estimator's prediction, which the frame's own sample corrects by about the encoders' noise.
     diff = np.abs(live_a.values - off_a.values)
     print("activation live - offline (patient's model):", np.median(diff), diff.max())
     assert np.isfinite(live_a.values).all() and np.median(diff) < 1e-4 and diff.max() < 2e-3
-    live_s, off_s = rerun.read("/live/strain/tendon_strain"), offline.read("/strain/tendon_strain")
+    live_s, off_s = rerun.read(catalogue.TENDON_STRAIN.live.topic), offline.read(catalogue.TENDON_STRAIN.topic)
     assert np.median(np.abs(live_s.values - off_s.values)) < 1e-3
 
 

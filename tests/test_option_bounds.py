@@ -14,6 +14,7 @@ from pipeline.errors import PipelineError
 from stages import registry
 
 from conftest import cli_error, listing
+from pipeline import catalogue
 
 
 
@@ -202,8 +203,8 @@ def _file(tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("argv, option", [
-    (["export", "x.mcap", "--channel", "/markers", "--out", "{f}/o.csv"], "--out"),
-    (["export", "x.mcap", "--channel", "/markers", "--out", "{f}/deeper/o.parquet"], "--out"),
+    (["export", "x.mcap", "--channel", catalogue.MARKERS.topic, "--out", "{f}/o.csv"], "--out"),
+    (["export", "x.mcap", "--channel", catalogue.MARKERS.topic, "--out", "{f}/deeper/o.parquet"], "--out"),
     (["calibrate", "shoulder", "cal.mcap", "--out", "{f}/n.toml"], "--out"),
     (["maps", "render", "--ar", "0", "--activation", "0.5", "--out", "{f}/m.png"], "--out"),
     (["model", "scale", "--out", "{f}/p.osim"], "--out"),
@@ -254,7 +255,7 @@ def test_model_scale_never_writes_over_the_model_it_scales(capsys, tmp_path):
 def test_export_never_writes_over_its_recording(capsys, tmp_path):
     rec = tmp_path / "r.csv"
     rec.write_text("not a recording, but the file export was given")
-    line = cli_error(capsys, "export", str(rec), "--channel", "/markers", "--out", str(rec))
+    line = cli_error(capsys, "export", str(rec), "--channel", catalogue.MARKERS.topic, "--out", str(rec))
     assert f"option --out {rec}: is the input {rec}" in line
 
 

@@ -18,6 +18,7 @@ from pipeline.errors import PipelineError
 from pipeline.recording import Provenance, Recording, append
 
 from conftest import assert_one_line_error, make_signal_recording, run_cli
+from pipeline import catalogue
 
 
 def _derived(topic, n, value, stage="test"):
@@ -343,7 +344,7 @@ def _protobuf_journal(path, blocks=4, per_block=200):
     from pipeline.recording import PROFILE, RECORDING_META
 
     n = blocks * per_block
-    ch = Channel("/robot/joint_position", "pipeline.GeneralizedCoordinates", tuple(f"A{i}" for i in range(1, 8)), "rad",
+    ch = Channel(catalogue.JOINT_POSITION.topic, "pipeline.GeneralizedCoordinates", tuple(f"A{i}" for i in range(1, 8)), "rad",
                  np.arange(n, dtype=np.int64) * 5_000_000, np.random.default_rng(4).normal(size=(n, 7)),
                  {"sample_rate_hz": "200"})
     codec = encoding.codec(ch.schema, ch.names)

@@ -13,6 +13,7 @@ from pipeline.recording import Recording
 from pipeline.robot import messages
 
 from conftest import assert_one_line_error, run_cli
+from pipeline import catalogue
 
 
 def _session(tmp_path, name, *extra, run_set=()):
@@ -147,14 +148,14 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     result = run_cli("run", "--stage", "rmr", "--no-view", "--set", "forces.cutoff_hz=0", str(rec_path))
     assert result.returncode == 0, result.stderr
     rec = Recording.open(rec_path)
-    q_ch = rec.read("/kinematics/q_unfiltered")
+    q_ch = rec.read(catalogue.Q_UNFILTERED.topic)
     assert np.allclose(np.degrees([q_ch.column(c)[0] for c in ("plane_elv", "shoulder_elv", "axial_rot")]), [0, 90, 60], atol=1e-4)
-    elbow = rec.read("/forces/elbow_wrench")
+    elbow = rec.read(catalogue.ELBOW_WRENCH.topic)
     # +Y ground on an arm elevated 90 deg (in the model's frame, with its default thorax tilt, about
     # 10 deg from horizontal): nearly all of it perpendicular to the humerus, in (y_el, z_el).
     perpendicular = np.hypot(elbow.column("force_y"), elbow.column("force_z"))
     assert 0.97 * 200 < perpendicular[-1] <= 200.0 + 1e-6 and perpendicular[0] < 1e-9
-    act = rec.read("/rmr/activation")
+    act = rec.read(catalogue.ACTIVATION.topic)
     deltoid = [act.names.index(m) for m in ("DeltoideusClavicle_A", "DeltoideusScapula_M", "DeltoideusScapula_P")]
     pectoralis = [act.names.index(m) for m in ("PectoralisMajorClavicle_S", "PectoralisMajorThorax_I", "PectoralisMajorThorax_M")]
     last = [40 * (k + 1) - 1 for k in range(len(steps))]
@@ -188,7 +189,7 @@ def test_rosbag2_folders_of_both_lbr_state_branches_run_all_stages_and_report(tm
     assert result.returncode == 0, result.stderr
     for k in ("10", "50"):
         rec = recs / f"abduction_K{k}.mcap"
-        assert Recording.open(rec).read("/forces/elbow_wrench").attrs["source"] == "torque"
+        assert Recording.open(rec).read(catalogue.ELBOW_WRENCH.topic).attrs["source"] == "torque"
         report = json.loads(run_cli("validate", "session", str(rec), "--truth", str(bags), "--json").stdout)
         assert 0.05 < report["force_error_N_max"] <= 1.0, report  # default noise is there, and within 1 N
         assert report["angle_error_deg_max"] < 0.1
@@ -208,7 +209,7 @@ def test_forces_default_to_the_external_torques_and_the_estimators_wrench_is_cut
     """Without noise the default (external torques through J) is within 0.05 N; the driver's
     estimate on the wrench topic, forced, loses its 2 N dead-band and says so."""
     rec, report = _session(tmp_path, "both", "--no-noise")
-    attrs = Recording.open(rec).read("/forces/elbow_wrench").attrs
+    attrs = Recording.open(rec).read(catalogue.ELBOW_WRENCH.topic).attrs
     assert attrs["source"] == "torque" and attrs["wrench_topic"].startswith("driver estimate (dead-band)")
     assert report["force_error_N_max"] < 0.05
     wrench_run = run_cli("run", "--stage", "forces", "--no-view", "--set", "forces.source=wrench", str(rec))
@@ -237,7 +238,7 @@ def test_bad_sessions_and_clock_edges_are_clear_errors(tmp_path):
                {"/lbr/joint_states": js, "/lbr/force_torque_broadcaster/wrench": ws})
     assert run_cli("ingest", "ros2", str(bag), "--out", str(tmp_path / "out")).returncode == 0
     rec = Recording.open(tmp_path / "out" / "hand.mcap")
-    assert rec.read("/robot/wrench").log_time_ns[0] == 0 and rec.read("/robot/joint_position").log_time_ns[0] == 2_000_000
+    assert rec.read(catalogue.WRENCH.topic).log_time_ns[0] == 0 and rec.read(catalogue.JOINT_POSITION.topic).log_time_ns[0] == 2_000_000
     # A bag folder, as `ros2 bag record` writes it, is named as such.
     assert_one_line_error(run_cli("ingest", "ros2", str(tmp_path / "out")), "bag folder")
 
@@ -319,10 +320,10 @@ def test_rosbag2_folders_are_one_recording_and_their_files_are_checked(tmp_path)
     channels, meta, prov = ros2.read_session(bag)
     rec = meta["recording"]
     assert json.loads(rec["source_files"]) == ["session_a_0.mcap", "session_a_1.mcap", "session_a_2.mcap", "session_a_3.mcap"]
-    joints = next(c for c in channels if c.topic == "/robot/joint_position")
+    joints = next(c for c in channels if c.topic == catalogue.JOINT_POSITION.topic)
     assert len(joints) == 300 and joints.attrs["sample_rate_hz"] == "100" and rec["rate_hz"] == "100"
     assert rec["lbr_state"] == "fri-1" and rec["trial"] == "session_a"
-    torque = next(c for c in channels if c.topic == "/robot/external_torque")
+    torque = next(c for c in channels if c.topic == catalogue.EXTERNAL_TORQUE.topic)
     assert np.allclose(torque.values[0], [0.01 * k for k in range(7)])  # LBRState's external_torque, not effort
     # The digest covers every file, in order.
     whole = b"".join((bag / f"session_a_{k}.mcap").read_bytes() for k in range(4))
@@ -333,7 +334,7 @@ def test_rosbag2_folders_are_one_recording_and_their_files_are_checked(tmp_path)
     with pytest.raises(PipelineError, match="lists gone_1.mcap, which is not in"):
         ros2.read_session(gone)
     bare = _rosbag2(tmp_path / "bare", _stack_schemas(), msgs, per_file=250, metadata=False)
-    assert len(next(c for c in ros2.read_session(bare)[0] if c.topic == "/robot/joint_position")) == 300
+    assert len(next(c for c in ros2.read_session(bare)[0] if c.topic == catalogue.JOINT_POSITION.topic)) == 300
     (bare / "bare_7.mcap").write_bytes((bare / "bare_0.mcap").read_bytes())  # a number missing
     with pytest.raises(PipelineError, match="bag folder without metadata.yaml"):
         ros2.read_session(bare)
@@ -349,8 +350,8 @@ def test_robot_name_is_recognised_from_the_topics_and_wrong_joint_names_are_one_
     channels, meta, _ = ros2.read_session(bag)
     assert meta["recording"]["robot_name"] == "lbr2" and meta["recording"]["robot_name_from"].startswith("the bag's topics")
     assert json.loads(meta["recording"]["session"])["state_topic"] == "/lbr2/state"
-    assert len(next(c for c in channels if c.topic == "/robot/joint_position")) == 50
-    assert next(c for c in channels if c.topic == "/robot/wrench").attrs["frame"] == "lbr2_link_ee"
+    assert len(next(c for c in channels if c.topic == catalogue.JOINT_POSITION.topic)) == 50
+    assert next(c for c in channels if c.topic == catalogue.WRENCH.topic).attrs["frame"] == "lbr2_link_ee"
     # Joints named for another robot than the topics: one line naming the topic and the names found.
     msgs = _stack_messages(50)
     for topic, _, m in msgs:
@@ -427,7 +428,7 @@ def test_the_estimators_dead_band_is_recognised_and_warned_when_its_wrench_is_us
     warning = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
     assert len(warning) == 1 and "source wrench topic /lbr/force_torque_broadcaster/wrench" in warning[0]
     assert "force_torque_sensor = true" in warning[0] and "driver's estimate" in warning[0]
-    attrs = Recording.open(out / "est.mcap").read("/forces/elbow_wrench").attrs
+    attrs = Recording.open(out / "est.mcap").read(catalogue.ELBOW_WRENCH.topic).attrs
     assert attrs["source"] == "wrench" and attrs["wrench_topic"].startswith("driver estimate (dead-band)")
     assert Session.from_dict(json.loads(Recording.open(out / "est.mcap").recording_metadata["session"])).force_torque_sensor
 

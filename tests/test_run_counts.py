@@ -4,6 +4,7 @@ runner provides models as resources and keeps what it decoded (issue 19)."""
 import json
 
 import pytest
+from pipeline import catalogue
 
 
 @pytest.mark.slow
@@ -16,7 +17,7 @@ def test_a_run_builds_each_model_and_decodes_each_channel_once(processed_abd01):
     assert {k: v for k, v in loads.items() if v != 1} == {}
     assert len({sha for _, sha in loads}) == 1  # one model file
     decodes = counts["decodes"]
-    assert "/kinematics/q" in decodes and "/rmr/activation" in decodes
+    assert catalogue.Q.topic in decodes and catalogue.ACTIVATION.topic in decodes
     assert {t: n for t, n in decodes.items() if n != 1} == {}
 
 
@@ -25,7 +26,7 @@ def test_the_decode_cache_sizes_a_channel_as_its_decoded_values(processed_abd01)
     from pipeline.runner import run as runner
 
     rec = processed_abd01
-    for topic in ("/markers", "/kinematics/q", "/maps/strain", "/maps/unsafe"):
+    for topic in (catalogue.MARKERS.topic, catalogue.Q.topic, catalogue.MAP_STRAIN.topic, catalogue.MAP_UNSAFE.topic):
         ch = rec.read(topic)
         decoded = ch.values.nbytes + ch.log_time_ns.nbytes
         assert 0.9 * decoded <= runner._estimate_bytes(rec.info(topic)) <= 1.1 * decoded, topic

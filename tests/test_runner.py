@@ -12,6 +12,7 @@ from pipeline.recording import Recording
 from pipeline.runner.stage import Stage
 
 from conftest import make_signal_recording
+from pipeline import catalogue
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,7 @@ def test_bad_overrides_and_outputs_are_clear_errors(tmp_path):
                  run=lambda ctx, p: {"/test/b": _like(ctx.channels["/signal"], "/test/b", ctx.channels["/signal"].values)})
     with pytest.raises(PipelineError, match=r"returned channels \['/test/b'\] but declares \['/test/a'\]"):
         runner.run(path, [liar])
-    needs = Stage("needs", reads=("/markers",), writes=("/test/n",), params=ScaleParams(), run=scale)
+    needs = Stage("needs", reads=(catalogue.MARKERS.topic,), writes=("/test/n",), params=ScaleParams(), run=scale)
     with pytest.raises(PipelineError, match="needs channel /markers, which the recording lacks"):
         runner.run(path, [needs])
     assert path.read_bytes() == before

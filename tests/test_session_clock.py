@@ -22,6 +22,7 @@ from pipeline.recording.clock import ROS_TIME, Clock, utc
 from pipeline.sources import seth2019
 
 from conftest import refused, run_cli, simulated_session
+from pipeline import catalogue
 
 EPOCH = 1_700_000_000_123_456_789  # a ROS time with nanoseconds
 PROV = Provenance("ingest.test", "1", {}, "0" * 16, {}, {})
@@ -124,8 +125,8 @@ def test_times_beyond_what_mcap_keeps_and_metadata_moving_the_epoch_are_refused(
 def test_a_seth2019_trial_keeps_its_emg_export_date(ingested):
     rec = Recording.open(ingested / "ABD01.mcap")
     assert rec.clock.utc() == "2010-01-13T18:28:50.515Z" and rec.clock.name.startswith("dataset date")
-    assert rec.read("/markers").log_time_ns[0] == 0
-    assert _log_times(rec.path)["/markers"][0][0] == rec.epoch_ns
+    assert rec.read(catalogue.MARKERS.topic).log_time_ns[0] == 0
+    assert _log_times(rec.path)[catalogue.MARKERS.topic][0][0] == rec.epoch_ns
     # shrug01.exp has no header: a stated epoch, the session's date; a stamp that is no date is refused.
     stated = seth2019._clock("", Path("shrug01.exp"), 0)
     assert utc(int(stated["epoch_ns"])) == "2010-01-13T00:00:00.000Z" and stated["clock"].startswith("stated epoch")
@@ -180,30 +181,30 @@ def test_a_processed_robot_recording_is_on_its_bags_ros_time_to_the_nanosecond(t
     in_bag, in_rec = _bag_times(bag), _log_times(rec_path)
     joints = [s for _, s in in_bag["/lbr/joint_states"]]
     wrench = [s for _, s in in_bag["/lbr/force_torque_broadcaster/wrench"]]
-    assert [t for t, _ in in_rec["/robot/joint_position"]] == joints
-    assert all(log == pub for log, pub in in_rec["/robot/joint_position"])
-    assert [t for t, _ in in_rec["/robot/wrench"]] == wrench
+    assert [t for t, _ in in_rec[catalogue.JOINT_POSITION.topic]] == joints
+    assert all(log == pub for log, pub in in_rec[catalogue.JOINT_POSITION.topic])
+    assert [t for t, _ in in_rec[catalogue.WRENCH.topic]] == wrench
     # LBRState has no header: its receive time on the ROS clock, less one latency for all.
-    late = {log - t for (log, _), (t, _) in zip(in_bag["/lbr/state"], in_rec["/robot/external_torque"])}
+    late = {log - t for (log, _), (t, _) in zip(in_bag["/lbr/state"], in_rec[catalogue.EXTERNAL_TORQUE.topic])}
     assert len(late) == 1 and 0 <= late.pop() < 10_000_000
-    for topic in ("/kinematics/q", "/forces/elbow_wrench", "/rmr/activation", "/strain/tendon_strain"):  # in windows
+    for topic in (catalogue.Q.topic, catalogue.ELBOW_WRENCH.topic, catalogue.ACTIVATION.topic, catalogue.TENDON_STRAIN.topic):  # in windows
         assert [t for t, _ in in_rec[topic]] == joints, topic
     rec = Recording.open(rec_path)
-    assert rec.epoch_ns == min(joints + wrench) and rec.read("/robot/joint_position").log_time_ns[0] == 0
+    assert rec.epoch_ns == min(joints + wrench) and rec.read(catalogue.JOINT_POSITION.topic).log_time_ns[0] == 0
 
     # The same raw channels in a recording without a clock: the stages give the same results.
     plain = tmp_path / "plain" / "abd.mcap"
     meta = {k: v for k, v in rec.recording_metadata.items() if k not in ("epoch_ns", "clock", "start_stamp_ns")}
-    raw = [rec.read(t) for t in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque")]
+    raw = [rec.read(t) for t in (catalogue.JOINT_POSITION.topic, catalogue.WRENCH.topic, catalogue.EXTERNAL_TORQUE.topic)]
     create(plain, raw, {"recording": meta}, rec.provenance("ingest.ros2")).close()
     result = run_cli("run", "--stage", "strain", "--window-s", "0.5", "--no-view", str(plain))
     assert result.returncode == 0, result.stderr
     without = Recording.open(plain)
-    assert _log_times(plain)["/rmr/activation"][0][0] == 0
+    assert _log_times(plain)[catalogue.ACTIVATION.topic][0][0] == 0
     for info in rec.channels():
         a, b = rec.read(info.topic), without.read(info.topic)
         assert np.array_equal(a.log_time_ns, b.log_time_ns), info.topic
-        if info.topic != "/rmr/solver":  # (its per-frame timings differ from run to run)
+        if info.topic != catalogue.SOLVER.topic:  # (its per-frame timings differ from run to run)
             assert np.array_equal(a.values, b.values, equal_nan=True), info.topic
 
     # `info` says when, on which clock, and what the session was.
@@ -222,7 +223,7 @@ def test_a_processed_robot_recording_is_on_its_bags_ros_time_to_the_nanosecond(t
     live = tmp_path / "live.mcap"
     run_live(f"replay:{bag}", record=live, rate=4.0)
     in_live = _log_times(live)
-    for topic in ("/robot/joint_position", "/robot/wrench", "/robot/external_torque"):
+    for topic in (catalogue.JOINT_POSITION.topic, catalogue.WRENCH.topic, catalogue.EXTERNAL_TORQUE.topic):
         assert in_live[topic] == in_rec[topic], topic
-    assert [t for t, _ in in_live["/live/rmr/activation"]] == joints
+    assert [t for t, _ in in_live[catalogue.ACTIVATION.live.topic]] == joints
     assert Recording.open(live).clock == rec.clock

@@ -17,6 +17,7 @@ from pipeline.sources import seth2019
 from pipeline.sources.formats import read_exp, read_mot, read_trc
 
 from conftest import assert_one_line_error, refused, run_cli
+from pipeline import catalogue
 
 
 def _sha(path):
@@ -41,20 +42,20 @@ def fake_root(tmp_path, data_root, replace):
 
 def test_abd01_channels_units_and_metadata(ingested, data_root):
     rec = Recording.open(ingested / "ABD01.mcap")
-    assert set(rec.topics) == {"/markers", "/emg/raw", "/reference/ik", "/reference/rmr/with_gh", "/reference/rmr/without_gh"}
+    assert set(rec.topics) == {catalogue.MARKERS.topic, catalogue.EMG_RAW.topic, catalogue.REFERENCE_IK.topic, catalogue.REFERENCE_RMR['with_gh'].topic, catalogue.REFERENCE_RMR['without_gh'].topic}
 
-    markers = rec.read("/markers")
+    markers = rec.read(catalogue.MARKERS.topic)
     assert markers.values.shape == (1091, 9, 3) and markers.units == ("m",) * 9
     # First row of ABD01.trc: gu = (-74.708, -22.067, 163.892) mm.
     assert markers.values[0, markers.names.index("gu")] == pytest.approx([-0.074708, -0.022067, 0.163892])
     assert markers.time[-1] == pytest.approx(10.9)
 
-    emg = rec.read("/emg/raw")
+    emg = rec.read(catalogue.EMG_RAW.topic)
     assert emg.values.shape == (10910, 14) and emg.attrs["sample_rate_hz"] == "1000"
     assert emg.names[:3] == ("AD", "MD", "PD") and emg.column("AD")[0] == -0.785217
     assert np.diff(emg.time) == pytest.approx(1e-3)
 
-    ik = rec.read("/reference/ik")
+    ik = rec.read(catalogue.REFERENCE_IK.topic)
     mot = read_mot(data_root / "reference/ik/ABD01.mot")
     assert ik.names[12:15] == ("plane_elv", "shoulder_elv", "axial_rot")
     assert ik.column("shoulder_elv") == pytest.approx(np.deg2rad(mot.values[:, mot.columns.index("shoulder_elv")]))
@@ -62,7 +63,7 @@ def test_abd01_channels_units_and_metadata(ingested, data_root):
     assert ik.column("ground_thorax_tx") == pytest.approx(mot.values[:, mot.columns.index("ground_thorax_tx")])
     assert ik.units[3] == "m" and ik.units[0] == "rad"
 
-    rmr = rec.read("/reference/rmr/with_gh")
+    rmr = rec.read(catalogue.REFERENCE_RMR['with_gh'].topic)
     assert rmr.values.shape == (1091, 50) and rmr.names[0] == "TrapeziusScapula_M" and rmr.names[-1] == "axial_rot_actuator"
     assert -1e-12 <= rmr.values[:, :33].min() and rmr.values[:, :33].max() <= 1  # fmincon: -1e-30 happens
 
@@ -85,7 +86,7 @@ def test_loaded_trials_use_the_2kg_model_and_repetition_3_has_no_matlab_referenc
     meta = Recording.open(ingested / "ABD21.mcap").recording_metadata
     assert meta["model_file"] == "model/TSM_subject_2kgWeight.osim" and meta["load_kg"] == "2"
     assert meta["model_sha256"] == _sha(data_root / "model/TSM_subject_2kgWeight.osim")
-    assert "/reference/rmr/with_gh" not in Recording.open(ingested / "ABD03.mcap")
+    assert catalogue.REFERENCE_RMR['with_gh'].topic not in Recording.open(ingested / "ABD03.mcap")
 
 
 def test_dataset_quirks_are_recorded_not_hidden(ingested):
@@ -93,10 +94,10 @@ def test_dataset_quirks_are_recorded_not_hidden(ingested):
     assert shrug01.recording_metadata["arm_hanging"] == "true"
     assert json.loads(shrug01.recording_metadata["ill_defined_coordinates"]) == ["plane_elv", "axial_rot"]
     assert "shrug01.exp: no header" in shrug01.recording_metadata["notes"]
-    assert shrug01.info("/emg/raw").count == 4620
+    assert shrug01.info(catalogue.EMG_RAW.topic).count == 4620
     shrug02 = Recording.open(ingested / "SHRUG02.mcap")
     assert "NumFrames=462 but the file has 444 rows" in shrug02.recording_metadata["notes"]
-    assert shrug02.info("/markers").count == shrug02.info("/reference/ik").count == 444
+    assert shrug02.info(catalogue.MARKERS.topic).count == shrug02.info(catalogue.REFERENCE_IK.topic).count == 444
 
 
 def test_reingest_is_a_no_op_and_changed_sources_need_overwrite(ingested, tmp_path, data_root, monkeypatch):
@@ -242,9 +243,9 @@ def test_ingest_all_writes_18_recordings_that_info_lists(tmp_path):
     for trial in ("FLX23", "SHRUG21"):
         info = json.loads(run_cli("info", str(out / f"{trial}.mcap"), "--json").stdout)
         topics = {c["topic"]: c for c in info["channels"]}
-        assert {"/markers", "/emg/raw", "/reference/ik"} <= set(topics)
-        assert topics["/markers"]["count"] == topics["/reference/ik"]["count"]
-        assert topics["/emg/raw"]["end"] == pytest.approx(topics["/markers"]["end"], abs=0.011)
+        assert {catalogue.MARKERS.topic, catalogue.EMG_RAW.topic, catalogue.REFERENCE_IK.topic} <= set(topics)
+        assert topics[catalogue.MARKERS.topic]["count"] == topics[catalogue.REFERENCE_IK.topic]["count"]
+        assert topics[catalogue.EMG_RAW.topic]["end"] == pytest.approx(topics[catalogue.MARKERS.topic]["end"], abs=0.011)
         assert info["metadata"]["trial"] == trial
 
 
@@ -288,7 +289,7 @@ INFO = SimpleNamespace(actuators=("m1", "m2", "r1"), muscles=("m1", "m2"))
 def test_rmr_reference_rate_and_values(tmp_path, freq, xsol, fragments):
     path = tmp_path / "rmr.mat"
     savemat(path, {"xsol": xsol, "frequency_solution": freq})
-    refused(lambda p: seth2019._reference_rmr(p, "rmr.mat", "/reference/rmr/with_gh", INFO, "with_gh"), path, *fragments)
+    refused(lambda p: seth2019._reference_rmr(p, "rmr.mat", catalogue.REFERENCE_RMR['with_gh'].topic, INFO, "with_gh"), path, *fragments)
 
 
 def test_times_closer_than_a_nanosecond_are_the_files_error(tmp_path):

@@ -19,6 +19,7 @@ from pipeline.recording import Provenance, Recording, create
 from stages import registry
 
 from conftest import assert_one_line_error, run_cli
+from pipeline import catalogue
 
 BLOCK_KEYS = ("activation_mae", "activation_mae_rotator_cuff", "strain_peak_error_pp", "strain_peak_error_pp_max")
 
@@ -74,7 +75,7 @@ def test_evaluate_in_memory_equals_run_stage_on_a_recording(live_session, tmp_pa
     runner.run(work, [s for s in runner.plan(registry(), "rmr") if s.name != "rmr"])  # kinematics, forces
     full = Recording.open(work)
     n = 25  # the sweep's first frames: enough for activation dynamics to carry over frames
-    topics = ("/kinematics/q", "/kinematics/qd", "/kinematics/qdd", "/forces/elbow_wrench")
+    topics = (catalogue.Q.topic, catalogue.QD.topic, catalogue.QDD.topic, catalogue.ELBOW_WRENCH.topic)
     tiny = {}
     for topic in topics:
         ch = full.read(topic)
@@ -92,15 +93,15 @@ def test_evaluate_in_memory_equals_run_stage_on_a_recording(live_session, tmp_pa
         assert ondisk.names == inmem.names and ondisk.units == inmem.units, topic
         assert np.array_equal(ondisk.log_time_ns, inmem.log_time_ns), topic
         values, expected = inmem.values, ondisk.values
-        if topic == "/rmr/solver":  # status, iterations, rank; not the solve's wall-clock times
+        if topic == catalogue.SOLVER.topic:  # status, iterations, rank; not the solve's wall-clock times
             keep = [inmem.names.index(c) for c in ("status", "iterations", "rank")]
             values, expected = values[:, keep], expected[:, keep]
         np.testing.assert_allclose(values, expected, rtol=1e-12, atol=1e-12, err_msg=topic)
-    activation = got["/rmr/activation"].values
+    activation = got[catalogue.ACTIVATION.topic].values
     assert np.isfinite(activation).all() and activation.max() > 0.01  # the frames were solved, not all NaN
     # A stage whose input is missing is told, as run_stage tells it.
     with pytest.raises(PipelineError, match="stage strain needs channel /rmr/activation"):
-        runner.evaluate({"/kinematics/q": tiny["/kinematics/q"]}, meta, [stages["strain"]])
+        runner.evaluate({catalogue.Q.topic: tiny[catalogue.Q.topic]}, meta, [stages["strain"]])
 
 
 @pytest.mark.slow

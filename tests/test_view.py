@@ -24,6 +24,7 @@ from pipeline.views.batch import BATCH_TOPICS, FRAME_TOPICS, auto_vmax
 from pipeline.views.live import LiveView
 
 from conftest import assert_one_line_error, run_cli
+from pipeline import catalogue
 
 OUTPUT = Path(os.environ.get("PIPELINE_TEST_OUTPUT", Path(__file__).resolve().parents[1] / "test-output"))
 
@@ -62,7 +63,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     rec = processed_abd01
     reader, ent = read_rrd(rrd)
     assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
-    n = len(rec.read("/kinematics/q"))
+    n = len(rec.read(catalogue.Q.topic))
     # Bones: one static mesh each, one transform per frame.
     for body in ("thorax", "clavicle", "scapula", "humerus"):
         frames, tr = column(ent[f"/shoulder/bones/{body}"], "Transform3D:translation")
@@ -74,7 +75,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     # Muscles: 33 strips a frame, coloured by activation.
     _, strips = column(ent["/shoulder/muscles"], "LineStrips3D:strips")
     assert len(strips) == n and all(len(s) == 33 for s in strips)
-    act = rec.read("/rmr/activation")
+    act = rec.read(catalogue.ACTIVATION.topic)
     _, colors = column(ent["/shoulder/muscles"], "LineStrips3D:colors")
     k = int(np.nanargmax(act.values.max(axis=0)))
     i = int(np.nanargmax(act.values[:, k]))
@@ -82,17 +83,17 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     packed = (expected[:, 0].astype(np.uint32) << 24) | (expected[:, 1].astype(np.uint32) << 16) | (expected[:, 2].astype(np.uint32) << 8) | 255
     assert list(colors[i]) == packed.tolist()
     # Time series equal the channels.
-    for topic, entity in (("/rmr/activation", "/plots/activation"), ("/strain/tendon_strain", "/plots/strain")):
+    for topic, entity in ((catalogue.ACTIVATION.topic, "/plots/activation"), (catalogue.TENDON_STRAIN.topic, "/plots/strain")):
         ch = rec.read(topic)
         for name in RC_ELEMENTS:
             frames, values = column(ent[f"{entity}/{name}"], "Scalars:scalars")
             assert len(values) == len(ch)
             assert np.allclose(np.array([v[0] for v in values], dtype=float), ch.column(name), equal_nan=True)
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     _, pe = column(ent["/plots/gh_angles/plane_elv"], "Scalars:scalars")
     assert np.allclose([v[0] for v in pe], np.degrees(q.column("plane_elv")))
     # Maps: one image per stored map, the pose marker every frame.
-    maps = rec.read("/maps/strain")
+    maps = rec.read(catalogue.MAP_STRAIN.topic)
     for name in ("max", "Supraspinatus_A"):
         _, images = column(ent[f"/maps/{name}/image"], "Image:buffer")
         assert len(images) == len(maps)
@@ -101,7 +102,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     assert any("map" in e for e in ent) and any("strain" in e for e in ent) and any("activation" in e for e in ent)
     # Events: one per threshold crossing, plus intervals of wrap repair and off-grid poses.
     _, text = column(ent["/events"], "TextLog:text")
-    crossings = rec.read("/maps/threshold_crossings")
+    crossings = rec.read(catalogue.THRESHOLD_CROSSINGS.topic)
     assert sum("threshold" in t[0] for t in text) == len(crossings)
     assert any("off" in t[0] or "outside" in t[0] for t in text)  # ABD01 starts with the arm below the grid
     # Two timelines: the recording's time and the frame index.
@@ -160,7 +161,7 @@ def test_the_view_is_fresh_by_its_provenance(pose_recording, tmp_path):
     assert (result.stage, result.status, summary.frames, summary.element) == ("view", "ran", 6, "max")
     prov = provenance.read_sidecar(out)
     assert prov is not None and prov.code_version == sink.VIEW.code_version and prov.params == {"element": None}
-    assert prov.inputs["/kinematics/q"] == rec.info("/kinematics/q").digest and prov.inputs["/rmr/activation"] == "absent"
+    assert prov.inputs[catalogue.Q.topic] == rec.info(catalogue.Q.topic).digest and prov.inputs[catalogue.ACTIVATION.topic] == "absent"
     assert prov.inputs["@resource/model"].startswith("model:")
     assert runner.sink_staleness(rec, sink.VIEW, out) == ""
     # Another element shown is another view; a file altered since is no longer the one written.
@@ -351,10 +352,10 @@ def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_hume
     path = tmp_path / "robot.mcap"
     path.write_bytes(processed_abd01.path.read_bytes())
     rec = Recording.open(path)
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     n = len(q)
     wrench = np.column_stack([np.full(n, 20.0), np.linspace(-10, 10, n), np.zeros(n)])  # N, N, N m
-    rec = append(rec, [Channel("/forces/elbow_wrench", "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
+    rec = append(rec, [Channel(catalogue.ELBOW_WRENCH.topic, "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
                                ("N", "N", "N m"), q.log_time_ns, wrench)],
                  Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
     _, summary = runner.run_sink(rec, sink.VIEW, tmp_path / "robot.rrd")
@@ -383,7 +384,7 @@ def _batches(rec, size=None, bounds=None):
     from pipeline.store.channel import Channel
 
     channels = {t: rec.read(t) for t in BATCH_TOPICS if t in rec}
-    q = channels["/kinematics/q"]
+    q = channels[catalogue.Q.topic]
 
     def rows(c, r):
         return Channel(c.topic, c.schema, c.names, c.units, c.log_time_ns[r], c.values[r], c.attrs)
@@ -416,11 +417,11 @@ def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, 
     rec = processed_abd01
     _, off = read_rrd(rrd)
     element = _offline_element(off)
-    maps = rec.read("/maps/strain")
+    maps = rec.read(catalogue.MAP_STRAIN.topic)
     out = tmp_path / "live.rrd"
     live = LiveView(rec.recording_metadata, "none", element=element, scene_hz=None, save=out,
                     vmax_pct=auto_vmax(maps))  # the offline file's colour scale
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     n = len(q)
     # 10 batches, of 1 to 461 frames, some without a map, some ending inside an interval event
     # (ABD01: off the grid at 2.85-3.16 s and from 9.18 s, a wrap repair at 4.85-4.91 s).
@@ -433,7 +434,7 @@ def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, 
     # The same entities as offline (the events aside, which are found per batch).
     assert set(ent) == set(off)
     # Time series: exactly the channels, one value a frame.
-    for topic, entity in (("/rmr/activation", "/plots/activation"), ("/strain/tendon_strain", "/plots/strain")):
+    for topic, entity in ((catalogue.ACTIVATION.topic, "/plots/activation"), (catalogue.TENDON_STRAIN.topic, "/plots/strain")):
         ch = rec.read(topic)
         for name in RC_ELEMENTS:
             frames, values = _scalars(ent[f"{entity}/{name}"])
@@ -491,7 +492,7 @@ def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processe
     import threading
 
     rec = processed_abd01
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     n, rate = len(q), float(q.attrs["sample_rate_hz"])
     out = tmp_path / "live20.rrd"
     live = LiveView(rec.recording_metadata, "none", scene_hz=20.0, save=out)
@@ -512,7 +513,7 @@ def test_live_view_draws_the_scene_at_scene_hz_from_a_thread_of_its_own(processe
         assert list(frames) == expected, entity
     # The numbers and the pose marker stay at every frame.
     frames, values = _scalars(ent["/plots/strain/Supraspinatus_A"])
-    assert frames == list(range(n)) and np.array_equal(values, rec.read("/strain/tendon_strain").column("Supraspinatus_A"), equal_nan=True)
+    assert frames == list(range(n)) and np.array_equal(values, rec.read(catalogue.TENDON_STRAIN.topic).column("Supraspinatus_A"), equal_nan=True)
     frames, _ = column(ent["/maps/max/pose"], "Points2D:positions")
     assert list(frames) == list(range(n))
     # The cost of one batch of 10 frames (the caller logs every ~50 ms).

@@ -13,6 +13,7 @@ from pipeline.views import offline as sink, style
 from pipeline.views.batch import FRAME_TOPICS
 
 from test_view import _rows, column, read_rrd
+from pipeline import catalogue
 
 
 class _Reads(runner.Decoded):
@@ -47,23 +48,23 @@ def _events(ent):
 @pytest.mark.slow
 def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_path, monkeypatch):
     rec = processed_abd01
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     n, rate = len(q), float(q.attrs["sample_rate_hz"])
     one, one_reads = _write(monkeypatch, rec, tmp_path / "one.rrd", 1e6)
     many, many_reads = _write(monkeypatch, rec, tmp_path / "many.rrd", 0.5)
     assert {r[1:3] for r in one_reads} == {(None, None)}
     # ABD01 (10.9 s): 22 windows of 0.5 s, each channel read once per window (the maps and strains
     # once more, for the colour scale's top and the default element), none more than a window.
-    windows = {r[1:3] for r in many_reads if r[0] == "/kinematics/q"}
+    windows = {r[1:3] for r in many_reads if r[0] == catalogue.Q.topic}
     assert len(windows) == int(np.ceil((q.log_time_ns[-1] - q.log_time_ns[0] + 1) / 0.5e9)) == 22
     assert all(start is not None or end is not None for _, start, end, _ in many_reads)
     assert max(count for topic, *_, count in many_reads if topic in FRAME_TOPICS) <= int(0.5 * rate) + 1
-    assert sum(count for topic, *_, count in many_reads if topic == "/kinematics/q") == n
-    assert sum(count for topic, *_, count in many_reads if topic == "/maps/strain") == 2 * len(rec.read("/maps/strain"))
+    assert sum(count for topic, *_, count in many_reads if topic == catalogue.Q.topic) == n
+    assert sum(count for topic, *_, count in many_reads if topic == catalogue.MAP_STRAIN.topic) == 2 * len(rec.read(catalogue.MAP_STRAIN.topic))
     # The whole session's choices, from the first pass over the windows.
-    strain = rec.read("/strain/tendon_strain").values
+    strain = rec.read(catalogue.TENDON_STRAIN.topic).values
     assert many.element == one.element == RC_ELEMENTS[int(np.argmax(np.nanmax(np.where(np.isfinite(strain), strain, -np.inf), axis=0)))]
-    assert (many.frames, many.maps, many.events) == (one.frames, one.maps, one.events) == (n, len(rec.read("/maps/strain")), one.events)
+    assert (many.frames, many.maps, many.events) == (one.frames, one.maps, one.events) == (n, len(rec.read(catalogue.MAP_STRAIN.topic)), one.events)
     assert one.events >= 3  # threshold crossings, a wrap repair, two spells off the grid
     # The same rows, entity by entity (the scene of the many windows sampled by a worker process,
     # that of the one window here).
@@ -89,19 +90,19 @@ def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_
     path = tmp_path / "robot.mcap"
     path.write_bytes(processed_abd01.path.read_bytes())
     rec = Recording.open(path)
-    q = rec.read("/kinematics/q")
+    q = rec.read(catalogue.Q.topic)
     # A wrench at another rate and phase than the frames (every 7th frame, 3 ms late), with a
     # 2.2 s gap longer than a window: the scene frames near each window's edges, and all those
     # in the gap, are interpolated between messages of other windows.
     t = q.log_time_ns[::7] + 3_000_000
     t = t[(t < 4_000_000_000) | (t > 6_200_000_000)]
     wrench = np.column_stack([np.sin(t / 1e9) * 20, np.cos(t / 3e9) * 10, np.zeros(len(t))])
-    rec = append(rec, [Channel("/forces/elbow_wrench", "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
+    rec = append(rec, [Channel(catalogue.ELBOW_WRENCH.topic, "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
                                ("N", "N", "N m"), t, wrench)],
                  Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
     one, _ = _write(monkeypatch, rec, tmp_path / "one.rrd", 1e6, element="TeresMinor")
     many, reads = _write(monkeypatch, rec, tmp_path / "many.rrd", 0.5, workers=0, element="TeresMinor")
-    assert max(count for topic, *_, count in reads if topic == "/forces/elbow_wrench") <= int(0.5 * 100 / 7) + 2
+    assert max(count for topic, *_, count in reads if topic == catalogue.ELBOW_WRENCH.topic) <= int(0.5 * 100 / 7) + 2
     _, ent_one = read_rrd(one.rrd)
     _, ent_many = read_rrd(many.rrd)
     frames, vectors = column(ent_many["/shoulder/elbow_force"], "Arrows3D:vectors")
@@ -123,7 +124,7 @@ def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over
     from pipeline.views.scene import Scene
 
     meta = processed_abd01.recording_metadata
-    q = processed_abd01.read("/kinematics/q")
+    q = processed_abd01.read(catalogue.Q.topic)
     rows = q.values[:2 * scene_sampler.SCENE_BLOCK + 17]
     scene = Scene(data.path(meta["model_file"]), meta.get("model_sha256"))
     here = scene.sample(q.names, rows)

@@ -14,9 +14,10 @@ import pytest
 from pipeline.recording import Recording
 
 from conftest import run_cli, simulated_session
+from pipeline import catalogue
 
 # Timing columns of the solver channel: how long a frame took, not what it is.
-TIMING = {"/rmr/solver": ("solve_time", "frame_time")}
+TIMING = {catalogue.SOLVER.topic: ("solve_time", "frame_time")}
 
 
 def assert_same_channels(a: Recording, b: Recording, skip_topics=()) -> int:
@@ -56,9 +57,9 @@ def test_a_session_in_windows_equals_it_whole(session, tmp_path):
     a = _run(whole, "--window-s", "1000")
     # 0.7 s: 12 windows whose edges fall between frames, maps and solver iterations alike.
     b = _run(windowed, "--window-s", "0.7")
-    assert len(a.read("/kinematics/q")) == 801
+    assert len(a.read(catalogue.Q.topic)) == 801
     assert assert_same_channels(a, b) == len(a.topics) >= 20
-    assert len(b.read("/maps/strain")) == 161  # the 20 Hz cadence counts from the session's start
+    assert len(b.read(catalogue.MAP_STRAIN.topic)) == 161  # the 20 Hz cadence counts from the session's start
 
 
 @pytest.mark.slow
@@ -66,7 +67,7 @@ def test_abd01_in_windows_equals_it_whole(processed_abd01, ingested, tmp_path):
     path = tmp_path / "ABD01.mcap"
     shutil.copy(ingested / "ABD01.mcap", path)
     windowed = _run(path, "--window-s", "0.5")
-    assert windowed.info("/kinematics/q").end_ns - windowed.info("/kinematics/q").start_ns > 5e9  # > 10 windows
+    assert windowed.info(catalogue.Q.topic).end_ns - windowed.info(catalogue.Q.topic).start_ns > 5e9  # > 10 windows
     assert assert_same_channels(processed_abd01, windowed) == len(windowed.topics)
 
 
@@ -93,7 +94,7 @@ def test_a_kill_in_the_middle_of_a_windowed_stage_leaves_the_recording_intact(se
         assert path.read_bytes() == before
         rec = Recording.open(path)
         assert rec.provenance("rmr").params["muscle_weight"] == 1.0
-        assert np.isfinite(rec.read("/rmr/activation").values).all()
+        assert np.isfinite(rec.read(catalogue.ACTIVATION.topic).values).all()
     # The next writer clears what the killed ones left, and completes.
     rec = _run(path, "--set", "rmr.muscle_weight=2.0", "--window-s", "0.5")
     assert rec.provenance("rmr").params["muscle_weight"] == 2.0
