@@ -284,7 +284,7 @@ def bench(duration_s: float, rate_hz: float, bag: Path | None = None, keep: Path
             raise PipelineError(f"option --keep {keep}: must be a new or empty folder (a recording already there "
                                 "would be reused, not measured)")
     # Both codes find the dataset where ours does: a revision's tree in a temporary folder has
-    # no ../shared next to it, so the locator's repository-relative default would miss it.
+    # no dataset beside it, so the locator's repository-relative default would miss it.
     env = {**os.environ, data.ENV_VAR: str(data.root())}
     env.pop("PIPELINE_PROGRESS", None)  # no progress bars in the logs
     stages = stage_names()

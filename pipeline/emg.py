@@ -1,5 +1,5 @@
 """EMG against estimated activations: the thesis' Table I protocol
-(../shared/docs/validation-protocol.md, section B).
+(docs/method/validation.md, "Activations against EMG").
 
 Envelope of a raw EMG channel (1000 Hz): divide by its MVC; 4th-order Butterworth high-pass at
 100 Hz, forward only; full-wave rectification; 2nd-order Butterworth low-pass at 2.5 Hz, forward

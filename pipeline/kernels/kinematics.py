@@ -1,6 +1,6 @@
 """The kinematics' maths: markers (or a robot's joints) -> model coordinates -> q, qd, qdd.
 
-As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, "Inputs"):
+As the published pipeline did (Belli et al. 2023; docs/method/estimators.md, "Marker trials"):
 
 - IK with OpenSim's own solver (``InverseKinematicsSolver``, accuracy 1e-5 as the IK tool), the
   marker weights of the dataset's IKSetup_2019.xml (recorded in the recording's metadata by the

@@ -1,4 +1,4 @@
-"""The active strain map of each frame (../shared/docs/rmr-method.md, "Strain maps"): kernels
+"""The active strain map of each frame (docs/method/strain.md, "Strain maps"): kernels
 shared by the ``maps`` stage and live mode.
 
 A map is a plane of elevation x shoulder elevation layer of the strain tables at the grid's axial

@@ -1,4 +1,4 @@
-"""Rotator-cuff tendon strain per frame (../shared/docs/rmr-method.md, "Tendon strain"): kernels
+"""Rotator-cuff tendon strain per frame (docs/method/strain.md, "Tendon strain"): kernels
 shared by the ``strain`` stage and live mode.
 
 For each frame and each of the eight rotator-cuff elements: the musculotendon length l_MT at the

@@ -1,1 +1,1 @@
-"""The robot side: KUKA LBR iiwa 7 R800 kinematics (../shared/docs/robot.md)."""
+"""The robot side: KUKA LBR iiwa 7 R800 kinematics (docs/method/robot.md)."""

@@ -20,7 +20,7 @@ commit 218d723f817c61314988833611effddc5333ca6c (2024-10-23; the xacro files las
 
 In all four models every origin ``rpy`` is 0 and every axis is +-z or +-y of its link; the iiwa 14
 and med 14 (R820) differ from the R800s in A2 and A3's origins, the med 14 also in A1's (0.147 m
-against 0.1475 m). The iiwa 7 numbers are the ones ../shared/docs/robot.md lists (checked).
+against 0.1475 m). The iiwa 7 numbers are the ones docs/method/robot.md lists (checked).
 Angles in rad, lengths in m, masses in kg, torques in N m, frames right-handed; the base is
 ``link_0``.
 """

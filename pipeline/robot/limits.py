@@ -1,5 +1,5 @@
 """What a robot session can physically be: the bounds the simulator, its options and the session
-settings share (../shared/docs/robot.md). A light module: the command line imports it to build
+settings share (docs/method/robot.md). A light module: the command line imports it to build
 its options without loading the robot's maths."""
 
 # An exercise or a calibration lasts seconds to minutes; an hour at 100 Hz is 360 000 poses to

@@ -11,7 +11,7 @@ Frames (all right-handed):
 - elbow frame (the model's convention, as the RMR stage applies it): origin the elbow centre,
   x_el towards the GH centre, z_el the humerus z made perpendicular to x_el, y_el = z_el x x_el.
 
-Defaults follow ../shared/docs/robot.md, except where the text is silent: the brace orientation
+Defaults follow docs/method/robot.md, except where the text is silent: the brace orientation
 (flange x along the humerus towards the shoulder, flange z into the arm from its front) and the
 offset 0.055 m (brace 0.02 m + sensor 0.035 m) along flange z.
 """
@@ -420,7 +420,7 @@ class Names:
 
 # Every session setting's type and range: what a session file and a recording's metadata are
 # checked against (Session.from_dict). A setting added to Session needs its row here.
-# The ranges (../shared/docs/robot.md): the iiwa reaches 0.80-0.82 m and the upper arm is 0.32 m,
+# The ranges (docs/method/robot.md): the iiwa reaches 0.80-0.82 m and the upper arm is 0.32 m,
 # so a shoulder beyond 2 m of the base cannot wear the brace; the brace and sensor are 0.055 m,
 # so an elbow beyond 0.5 m of the flange is no brace; the stack runs at 100 to 1000 Hz (10 kHz
 # allows for any rig); an angle is within one turn either way. The estimator's noises and psds

@@ -1,6 +1,6 @@
 """The RMR frame loop: each frame's SOCP, bounded by the last solved frame's activations.
 
-The method of Belli et al. (PLOS ONE 2023), ../shared/docs/rmr-method.md: for each frame, the
+The method of Belli et al. (PLOS ONE 2023), docs/method/rmr.md: for each frame, the
 muscle activations a (33) and reserve controls c (17) that minimise sum w x^2 while the model
 reproduces the frame's accelerations, the glenohumeral reaction stays inside the glenoid cone,
 and each activation stays within what first-order activation dynamics allows since the previous
