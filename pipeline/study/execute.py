@@ -4,7 +4,7 @@ Why Dask (distributed): it is the Python ecosystem's engine for many independent
 on one machine or a cluster, with the same client code for both. A ``LocalCluster`` is a
 scheduler and one worker process per core on this machine; ``tcp://HOST:PORT`` is any running
 scheduler, e.g. one that dask-jobqueue's ``SLURMCluster`` started with its workers as Slurm jobs
-(README, "Studies on a cluster"). A worker runs one task at a time (one thread), and a task runs
+(docs/guide/studies.md, "Schedulers"). A worker runs one task at a time (one thread), and a task runs
 in one process (:mod:`.tasks`), so one worker is one core.
 
 A task that raises is retried once (``retries=1``), then reported as failed with its error; a

@@ -2,7 +2,7 @@
 
 The Rerun view of a recording (.rrd): the shoulder, the muscles and the strain maps on one
 timeline, with a saved layout (blueprint). Timelines: ``time`` (the recording's own clock, s) and
-``frame`` (index of the kinematics frame). Entity paths (documented in the README; colours are
+``frame`` (index of the kinematics frame). Entity paths (docs/guide/viewing.md; colours are
 fixed so every recording looks alike):
 
 - ``/shoulder/bones/<body>``: the model's bone meshes (Geometry/*.vtp, scaled as in the model),
