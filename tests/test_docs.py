@@ -19,9 +19,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README_MAX_LINES = 250
 # The data locator's default is the dataset folder beside the repository: the one reference to a
-# folder outside it that has to stay (pipeline/data.py spells it).
+# folder outside it that has to stay (pipeline/models/data.py spells it).
 OUTSIDE = "../shared"
-OUTSIDE_ALLOWED = {"pipeline/data.py"}
+OUTSIDE_ALLOWED = {"pipeline/models/data.py"}
 
 _FENCE = re.compile(r"^(```|~~~).*?^\1[^\n]*$", re.M | re.S)
 _INLINE_CODE = re.compile(r"`[^`\n]*`")
@@ -112,7 +112,7 @@ def test_every_relative_link_resolves():
 
 def test_nothing_points_outside_the_repository_but_the_data_locator():
     assert outside_references(ROOT) == []
-    assert OUTSIDE in (ROOT / "pipeline" / "data.py").read_text(encoding="utf-8")
+    assert OUTSIDE in (ROOT / "pipeline" / "models" / "data.py").read_text(encoding="utf-8")
 
 
 def test_the_commands_reference_names_every_subcommand_and_option():
@@ -167,9 +167,9 @@ def test_the_settings_and_parameters_references_name_every_one():
 @pytest.fixture
 def tree(tmp_path: Path) -> Path:
     (tmp_path / "docs" / "guide").mkdir(parents=True)
-    (tmp_path / "pipeline").mkdir()
+    (tmp_path / "pipeline" / "models").mkdir(parents=True)
     (tmp_path / "stages").mkdir()
-    (tmp_path / "pipeline" / "data.py").write_text(f'"""{OUTSIDE}/data/thoracoscapular"""\n')
+    (tmp_path / "pipeline" / "models" / "data.py").write_text(f'"""{OUTSIDE}/data/thoracoscapular"""\n')
     (tmp_path / "README.md").write_text("# Title\n\nSee [the guide](docs/guide/a.md#the-part).\n")
     (tmp_path / "docs" / "guide" / "a.md").write_text("# A\n\n## The part\n\n`[not a link](nowhere.md)`\n"
                                                       "[back](../../README.md) [self](#a)\n")
