@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 import schemas
 
-from .errors import PipelineError
+from .errors import ChannelError, PipelineError
 
 if TYPE_CHECKING:  # pandas costs a command 0.4 s to import: only the table form needs it
     import pandas as pd
@@ -104,9 +104,9 @@ class Channel:
         spec = _spec(self.schema, self.topic)
         expected_ndim = 4 if spec.grid else 3 if spec.vector else 2
         if len(set(names)) != len(names):
-            raise PipelineError(f"channel {self.topic}: duplicate value names")
+            raise ChannelError(self.topic, "duplicate value names")
         if len(units) != len(names):
-            raise PipelineError(f"channel {self.topic}: {len(units)} units for {len(names)} names")
+            raise ChannelError(self.topic, f"{len(units)} units for {len(names)} names")
         bad_units = sorted(set(units) - set(spec.units))
         if bad_units:
             raise PipelineError(
@@ -124,9 +124,9 @@ class Channel:
                 quantum = float(self.attrs["quantum"])
                 assert quantum > 0
             except (KeyError, ValueError, AssertionError):
-                raise PipelineError(f"channel {self.topic}: a grid channel needs a positive 'quantum' attribute") from None
+                raise ChannelError(self.topic, "a grid channel needs a positive 'quantum' attribute") from None
         if t.size and np.any(np.diff(t) < 0):
-            raise PipelineError(f"channel {self.topic}: times are not in increasing order")
+            raise ChannelError(self.topic, "times are not in increasing order")
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "units", units)
         object.__setattr__(self, "log_time_ns", t)
@@ -151,7 +151,7 @@ class Channel:
 
     def flat_columns(self) -> list[str]:
         if self.values.ndim == 4:
-            raise PipelineError(f"channel {self.topic}: a grid channel ({self.schema}) has no table form")
+            raise ChannelError(self.topic, f"a grid channel ({self.schema}) has no table form")
         if self.values.ndim == 3:
             return [f"{n}.{a}" for n in self.names for a in _AXES]
         return list(self.names)
@@ -186,7 +186,7 @@ class Channel:
             names = tuple(json.loads(metadata["names"]))
             units = tuple(json.loads(metadata["units"]))
         except (KeyError, ValueError, TypeError):
-            raise PipelineError(f"channel {topic}: metadata lacks valid 'names'/'units'") from None
+            raise ChannelError(topic, "metadata lacks valid 'names'/'units'") from None
         spec = _spec(schema, topic)
         check = _validator(schema, names)
         n = len(messages)
@@ -216,7 +216,7 @@ class Channel:
             shape = tuple(json.loads(metadata["shape"]))
             quantum = float(metadata["quantum"])
         except (KeyError, ValueError, TypeError):
-            raise PipelineError(f"channel {topic}: grid metadata lacks valid 'shape'/'quantum'") from None
+            raise ChannelError(topic, "grid metadata lacks valid 'shape'/'quantum'") from None
         dtype = np.dtype(spec.dtype).newbyteorder("<")
         size = int(np.prod(shape)) * dtype.itemsize
         values = np.empty((len(messages), len(names)) + shape)
@@ -226,11 +226,11 @@ class Channel:
                 check(msg)
                 blobs = [base64.b64decode(msg[k], validate=True) for k in names]
             except (ValueError, binascii.Error) as exc:
-                raise PipelineError(f"channel {topic}: message {i} violates schema {schema}: {_why(exc)}") from None
+                raise ChannelError(topic, f"message {i} violates schema {schema}: {_why(exc)}") from None
             for j, blob in enumerate(blobs):
                 if len(blob) != size:
-                    raise PipelineError(f"channel {topic}: message {i}: grid {names[j]} has {len(blob)} bytes, "
-                                        f"shape {list(shape)} of {spec.dtype} needs {size}")
+                    raise ChannelError(topic, f"message {i}: grid {names[j]} has {len(blob)} bytes, "
+                                              f"shape {list(shape)} of {spec.dtype} needs {size}")
                 values[i, j] = np.frombuffer(blob, dtype=dtype).reshape(shape) * quantum
         attrs = {k: v for k, v in metadata.items() if k not in ("names", "units", "shape")}
         return cls(topic, schema, names, units, log_time_ns, values, attrs)
@@ -278,7 +278,7 @@ def _quantise(values: np.ndarray, quantum: float, dtype: str, topic: str) -> np.
     q = np.rint(values / quantum)
     info = np.iinfo(np.dtype(dtype))
     if not np.isfinite(q).all() or q.min(initial=0) < info.min or q.max(initial=0) > info.max:
-        raise PipelineError(f"channel {topic}: grid values outside what {dtype} steps of {quantum} can hold")
+        raise ChannelError(topic, f"grid values outside what {dtype} steps of {quantum} can hold")
     return q.astype(np.dtype(dtype).newbyteorder("<"))
 
 
@@ -316,7 +316,7 @@ def _spec_by_name(schema: str) -> _Spec | None:
 def _spec(schema: str, topic: str) -> _Spec:
     spec = _spec_by_name(schema)
     if spec is None:
-        raise PipelineError(f"channel {topic}: unknown schema {schema!r} (known: {', '.join(schemas.names())})")
+        raise ChannelError(topic, f"unknown schema {schema!r} (known: {', '.join(schemas.names())})")
     return spec
 
 
@@ -374,7 +374,7 @@ def _dump(check: Check, msg: dict[str, Any], topic: str, index: int) -> bytes:
         check(msg)
         return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
     except ValueError as exc:
-        raise PipelineError(f"channel {topic}: frame {index} violates its schema: {_why(exc)}") from None
+        raise ChannelError(topic, f"frame {index} violates its schema: {_why(exc)}") from None
 
 
 def _why(exc: Exception) -> str:

@@ -25,7 +25,7 @@ from functools import cache
 from pathlib import Path
 from typing import Callable
 
-from .errors import PipelineError
+from .errors import DatasetError, PipelineError
 
 ENV_VAR = "PIPELINE_DATA"
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +79,7 @@ def path(relative: str) -> Path:
         raise PipelineError(f"{relative!r}: not a path inside the dataset folder {folder} (relative, without '..')")
     p = folder / relative
     if not p.is_file():
-        raise PipelineError(f"{p}: missing from the dataset in {folder} (re-fetch with `pipeline data fetch`)")
+        raise DatasetError(p, f"missing from the dataset in {folder} (re-fetch with `pipeline data fetch`)")
     return p
 
 

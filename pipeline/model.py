@@ -16,7 +16,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any, Iterator
 
-from .errors import PipelineError
+from .errors import FileError, PipelineError
 
 MODEL_NO_LOAD = "model/TSM_subject_noWeight.osim"
 ROTATOR_CUFF = ("Infraspinatus_I", "Infraspinatus_S", "Subscapularis_S", "Subscapularis_M", "Subscapularis_I",
@@ -94,7 +94,7 @@ def _load(path: str, digest: str):
         state = model.initSystem()
     except Exception as exc:  # OpenSim raises RuntimeError subclasses with multi-line text
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise PipelineError(f"{path}: OpenSim cannot load the model ({first})") from None
+        raise FileError(path, f"OpenSim cannot load the model ({first})") from None
     return model, state
 
 
@@ -113,24 +113,24 @@ def _model_document(path: Path) -> None:
                 if len(tags) == 2 or tags[0] == "Model":
                     break
     except ET.ParseError as exc:
-        raise PipelineError(f"{path}: not an OpenSim model (not valid XML: {exc})") from None
+        raise FileError(path, f"not an OpenSim model (not valid XML: {exc})") from None
     except OSError as exc:
-        raise PipelineError(f"{path}: cannot read the model file ({exc.strerror or exc})") from None
+        raise FileError(path, f"cannot read the model file ({exc.strerror or exc})") from None
     if tags[:1] == ["Model"] or tags[:2] == ["OpenSimDocument", "Model"]:
         return
     found = " > ".join(f"<{t}>" for t in tags) or "no element"
-    raise PipelineError(f"{path}: not an OpenSim model (expected <OpenSimDocument> holding a <Model>, found {found})")
+    raise FileError(path, f"not an OpenSim model (expected <OpenSimDocument> holding a <Model>, found {found})")
 
 
 def _checked(path: str | os.PathLike, expected_sha256: str | None = None) -> tuple[str, str]:
     """The model file's resolved path and sha256, or a one-line error."""
     path = Path(path)
     if not path.is_file():
-        raise PipelineError(f"{path}: model file not found")
+        raise FileError(path, "model file not found")
     _model_document(path)
     digest = sha256_file(path)
     if expected_sha256 and digest != expected_sha256:
-        raise PipelineError(f"{path}: model digest {digest[:12]} differs from the recording's {expected_sha256[:12]}")
+        raise FileError(path, f"model digest {digest[:12]} differs from the recording's {expected_sha256[:12]}")
     return str(path.resolve()), digest
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from . import atomic, data, model
-from .errors import PipelineError
+from .errors import FileError, OptionError, PipelineError
 
 ATTACHMENT = "model.osim"
 ATTACHED = f"attachment:{ATTACHMENT}"  # pipeline.recording.layout's ATTACHED_PREFIX + the name
@@ -76,8 +76,8 @@ def attached(recording) -> bytes | None:
     sha = _digest_of(recording)
     content = recording.attachment(ATTACHMENT).data
     if hashlib.sha256(content).hexdigest() != sha:
-        raise PipelineError(f"{recording.path}: attachment {ATTACHMENT}: digest differs from the recording's "
-                            f"model_sha256 {sha[:12]}")
+        raise FileError(recording.path, f"attachment {ATTACHMENT}: digest differs from the recording's "
+                                        f"model_sha256 {sha[:12]}")
     return content
 
 
@@ -90,15 +90,15 @@ def stored(meta: Mapping[str, str]) -> bytes | None:
     path = path_of(meta)
     content = path.read_bytes()
     if hashlib.sha256(content).hexdigest() != meta["model_sha256"]:
-        raise PipelineError(f"{path}: the model store's copy differs from its digest (remove it; "
-                            f"`pipeline run` on a recording that keeps the model restores it)")
+        raise FileError(path, f"the model store's copy differs from its digest (remove it; "
+                              f"`pipeline run` on a recording that keeps the model restores it)")
     return content
 
 
 def _digest_of(recording) -> str:
     sha = recording.recording_metadata.get("model_sha256", "")
     if not _SHA256.match(sha):
-        raise PipelineError(f"{recording.path}: metadata recording.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
+        raise FileError(recording.path, f"metadata recording.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
     return sha
 
 
@@ -117,9 +117,9 @@ def resolve(value: str, option: str = "--model") -> Path:
         return data.path(DATASET_MODELS[value])
     p = Path(value)
     if p.is_dir():
-        raise PipelineError(f"option {option} {value}: is a folder, not an .osim file")
+        raise OptionError(option, "is a folder, not an .osim file", value)
     if not p.is_file():
-        raise PipelineError(f"option {option} {value}: no such file (an .osim file, or one of {', '.join(DATASET_MODELS)})")
+        raise OptionError(option, f"no such file (an .osim file, or one of {', '.join(DATASET_MODELS)})", value)
     return p
 
 
@@ -135,7 +135,7 @@ def check_usable(path: Path, markers: Sequence[str] = (), coordinates: Sequence[
     lacks += [f"marker {m}" for m in (*GH_MARKERS, *markers) if m not in info.markers]
     if lacks:
         more = f" (and {len(lacks) - 3} more)" if len(lacks) > 3 else ""
-        raise PipelineError(f"{path}: the stages cannot use this model: it has no {', '.join(lacks[:3])}{more}")
+        raise FileError(path, f"the stages cannot use this model: it has no {', '.join(lacks[:3])}{more}")
     return info
 
 

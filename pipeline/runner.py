@@ -25,7 +25,7 @@ import numpy as np
 from . import model_input, provenance
 from . import resources as stage_resources
 from .channel import Channel
-from .errors import PipelineError
+from .errors import FileError, OptionError, ParameterError, PipelineError
 from .recording import Provenance, Recording, locked, stage_writer
 from .stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
 
@@ -73,7 +73,7 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
     by_name = {s.name: s for s in ordered}
     if target not in by_name:
         known = ", ".join(by_name) or "none registered"
-        raise PipelineError(f"option --stage: unknown stage {target!r} (stages: {known}, or 'all')")
+        raise OptionError("--stage", f"unknown stage {target!r} (stages: {known}, or 'all')")
     producers = {t: s for s in ordered for t in s.writes}
     needed = {target}
     for s in reversed(ordered):
@@ -139,7 +139,7 @@ def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
         try:
             stage.check(rec.topics, stage.params)
         except PipelineError as exc:
-            raise PipelineError(f"{rec.path}: {exc}") from None
+            raise exc.within(rec.path) from None
     digests = {"@recording": rec.metadata_digest()}
     for topic in stage.reads:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing
@@ -195,7 +195,10 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
     if provided is None:
         provided = _resources(stage, meta, progress)
     ctx = StageContext(channels, meta, progress, provided, window, state)
-    outputs = dict(stage.run(ctx, stage.params))
+    try:
+        outputs = dict(stage.run(ctx, stage.params))
+    except ParameterError as exc:
+        raise stage_parameter(exc, stage) from None
     if warnings is not None:
         warnings.extend(w for w in ctx.warnings if w not in warnings)
     if set(outputs) != set(stage.writes):
@@ -205,6 +208,14 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
         if ch.topic != topic:
             raise PipelineError(f"stage {stage.name} returned channel {ch.topic} under topic {topic}")
     return outputs
+
+
+def stage_parameter(exc: ParameterError, stage: Stage) -> PipelineError:
+    """A kernel's error about its argument as the stage's about its parameter of that name
+    (what ``--set`` changes); an argument the stage does not have is said as the stage's."""
+    if exc.stage is not None or exc.name not in params_dict(stage.params):
+        return exc if exc.stage is not None else exc.within(f"stage {stage.name}")
+    return exc.of(stage.name)
 
 
 def _resources(stage: Stage | Sink, meta: Mapping[str, str], progress) -> dict[str, object]:
@@ -235,7 +246,7 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     recording as it comes."""
     missing = [t for t in stage.reads if t not in rec]
     if missing:
-        raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
+        raise FileError(rec.path, f"stage {stage.name} needs channel {missing[0]}, which the recording lacks")
     inputs = input_digests(rec, stage)
     prov = Provenance(
         stage=stage.name,
@@ -324,9 +335,9 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
             try:
                 rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
             except PipelineError as exc:
-                if str(rec.path) in str(exc):
+                if exc.names(rec.path):
                     raise
-                raise PipelineError(f"{rec.path}: {exc}") from None  # which recording, when many run
+                raise exc.within(rec.path) from None  # which recording, when many run
             rollback.committed.append(stage.name)
             results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
@@ -342,13 +353,13 @@ def preflight(rec: Recording, stages: Sequence[Stage]) -> None:
             continue
         missing = [t for t in stage.reads if t not in topics]
         if missing:
-            raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks "
-                                "and no stage of this run writes")
+            raise FileError(rec.path, f"stage {stage.name} needs channel {missing[0]}, which the recording lacks "
+                                      "and no stage of this run writes")
         if stage.check is not None:
             try:
                 stage.check(topics, stage.params)
             except PipelineError as exc:
-                raise PipelineError(f"{rec.path}: {exc}") from None
+                raise exc.within(rec.path) from None
         topics |= set(stage.writes)
 
 
@@ -386,8 +397,8 @@ def _before_run(path: Path) -> Iterator[_Rollback]:
             with locked(path):
                 os.replace(rollback.keep, path)
             if isinstance(exc, PipelineError):
-                raise PipelineError(f"{exc} (the recording is as it was before this run: its commits of "
-                                    f"{', '.join(rollback.committed)} were undone)") from None
+                raise exc.also(f" (the recording is as it was before this run: its commits of "
+                               f"{', '.join(rollback.committed)} were undone)") from None
         raise
     finally:
         rollback.keep.unlink(missing_ok=True)
@@ -436,13 +447,13 @@ def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[St
         key, sep, value = item.partition("=")
         stage_name, dot, field = key.partition(".")
         if not sep or not dot or not field:
-            raise PipelineError(f"option --set {item!r}: expected STAGE.PARAM=VALUE")
+            raise OptionError("--set", "expected STAGE.PARAM=VALUE", repr(item))
         if stage_name not in names:
-            raise PipelineError(f"option --set {item!r}: unknown stage {stage_name!r}")
+            raise OptionError("--set", f"unknown stage {stage_name!r}", repr(item), param=key)
         given = by_stage.setdefault(stage_name, {})
         if field in given:
             # One of the two would go unchecked and unused: say so rather than pick one.
-            raise PipelineError(f"option --set {key} given twice ({given[field]!r} and {value!r})")
+            raise OptionError.setting(key, f"given twice ({given[field]!r} and {value!r})", sep=" ")
         given[field] = value
     return [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
 

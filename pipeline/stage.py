@@ -44,7 +44,7 @@ import numpy as np
 
 from . import codeversion, provenance
 from .channel import Channel
-from .errors import PipelineError
+from .errors import OptionError, PipelineError
 from .numbers import parse_decimal, parse_int
 from .provenance import params_dict
 
@@ -230,8 +230,8 @@ def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owne
     changes = {}
     for key, text in overrides.items():
         if key not in fields:
-            raise PipelineError(f"option --set {prefix}.{key}: {owner} has no parameter {key!r} "
-                                f"(parameters: {', '.join(fields) or 'none'})")
+            raise OptionError.setting(f"{prefix}.{key}", f"{owner} has no parameter {key!r} "
+                                                         f"(parameters: {', '.join(fields) or 'none'})")
         changes[key] = _parse_value(prefix, key, text, getattr(params, key), _range(params, prefix, key))
     return dataclasses.replace(params, **changes)
 
@@ -321,7 +321,11 @@ def _choice(key: str, value: str, bounds: Mapping[str, Any] | None) -> str:
 
 
 def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[str, Any] | None = None) -> Any:
-    where = f"option --set {stage}.{key}={text if len(text) <= 60 else text[:60] + '...'}"
+    shown = text if len(text) <= 60 else text[:60] + "..."
+
+    def where(reason: str) -> OptionError:
+        return OptionError.setting(f"{stage}.{key}", reason, shown)
+
     try:
         if isinstance(current, bool):
             lowered = text.strip().lower()
@@ -332,12 +336,12 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[
             value: Any = parse_int(text) if isinstance(current, int) else parse_decimal(text)
             wrong = _number_in_range(value, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
             return value
         if isinstance(current, str):
             wrong = _choice(key, text, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
             return text
         if isinstance(current, tuple):
             value = _json(where, text, current)
@@ -349,40 +353,41 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[
         # The type's name, as the message has always said it, and what it means.
         kind = {int: "an int (a whole number)", float: "a float (a number)"}.get(type(current),
                                                                                 f"a {type(current).__name__}")
-        raise PipelineError(f"{where}: expected {kind}") from None
-    raise PipelineError(f"{where}: parameters of type {type(current).__name__} cannot be set from the command line")
+        raise where(f"expected {kind}") from None
+    raise where(f"parameters of type {type(current).__name__} cannot be set from the command line")
 
 
-def _json(where: str, text: str, current: Any) -> Any:
+def _json(where: Callable[[str], OptionError], text: str, current: Any) -> Any:
     """A --set value written as JSON; nesting deep enough to exhaust the parser's stack is not
     a list of numbers (or of strings) either."""
     try:
         return json.loads(text)
     except RecursionError:
         kind = "strings" if current and all(isinstance(x, str) for x in current) else "numbers"
-        raise PipelineError(f"{where}: expected a list of {kind} (not nested lists)") from None
+        raise where(f"expected a list of {kind} (not nested lists)") from None
 
 
-def _tuple_like(where: str, key: str, value: tuple, current: tuple, bounds: Mapping[str, Any] | None) -> tuple:
+def _tuple_like(where: Callable[[str], OptionError], key: str, value: tuple, current: tuple,
+                bounds: Mapping[str, Any] | None) -> tuple:
     """A tuple parameter's new value, its items of the default's kind: finite numbers (in the
     parameter's range) for a tuple of numbers, strings (of its choices) for one of strings, as
     many as its declared length."""
     length = (bounds or {}).get("length")
     if length is not None and len(value) != length:
-        raise PipelineError(f"{where}: expected a list of {length} values, got {len(value)}")
+        raise where(f"expected a list of {length} values, got {len(value)}")
     if current and all(isinstance(x, str) for x in current):
         if not all(isinstance(x, str) for x in value):
-            raise PipelineError(f"{where}: expected a list of strings")
+            raise where("expected a list of strings")
         for x in value:
             wrong = _choice(key, x, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
         return value
     if current and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in current):
         for x in value:
             wrong = _number_in_range(x, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
         return tuple(float(x) for x in value)
     return value
 

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Callable
 
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
 from .common import between, non_negative_int, positive, positive_int
 from .live import MAX_SPEED, MIN_SPEED
@@ -120,9 +120,9 @@ def cmd_bench_wakeups(args: argparse.Namespace) -> int:
     from .. import bench
 
     if args.duration <= 0:
-        raise PipelineError(f"option --duration {args.duration:g}: must be positive")
+        raise OptionError("--duration", "must be positive", f"{args.duration:g}")
     if args.holds_over <= 0:
-        raise PipelineError(f"option --holds-over {args.holds_over:g}: must be positive (ms)")
+        raise OptionError("--holds-over", "must be positive (ms)", f"{args.holds_over:g}")
     runs = bench.side_by_side(args.duration, args.realtime_priority, args.holds_over, progress=lambda text: err.print(text))
     if args.json:
         print_json({"runs": runs})
@@ -167,7 +167,7 @@ def cmd_bench_study(args: argparse.Namespace) -> int:
 
     workers = args.workers or processes.cores()
     if workers < 2:
-        raise PipelineError(f"option --workers {workers}: the parallel run needs at least 2 (the other run has 1)")
+        raise OptionError("--workers", "the parallel run needs at least 2 (the other run has 1)", workers)
     report = study(settings_of(args), workers, keep=folder_target("--keep", args.keep) if args.keep else None,
                    progress=lambda text: err.print(text, markup=False))
     if args.json:

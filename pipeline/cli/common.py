@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .. import data
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..numbers import NotANumber, parse_float, parse_int
 
 if TYPE_CHECKING:
@@ -162,12 +162,12 @@ def recordings(args_paths: Sequence[str]) -> list[Path]:
         if p.is_dir():
             found = sorted(p.glob("*.mcap"))
             if not found:
-                raise PipelineError(f"{p}: folder holds no .mcap recordings")
+                raise FileError(p, "folder holds no .mcap recordings")
             paths += found
         elif p.exists():
             paths.append(p)
         else:
-            raise PipelineError(f"{p}: no such recording")
+            raise FileError(p, "no such recording")
     return paths
 
 

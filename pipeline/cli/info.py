@@ -15,7 +15,7 @@ from typing import Any
 from rich.table import Table
 
 from ..atomic import replacing
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from ..recording import Recording
 from .common import Subparsers, err, out, print_json
 from .outputs import file_target, not_an_input
@@ -141,7 +141,7 @@ def table_format(target: Path) -> str:
     """The table format ``target``'s suffix names (``.parquet`` or ``.csv``)."""
     suffix = target.suffix.lower()
     if suffix not in (".parquet", ".csv"):
-        raise PipelineError(f"option --out {target}: unknown format {suffix or '(none)'}; use .parquet or .csv")
+        raise OptionError("--out", f"unknown format {suffix or '(none)'}; use .parquet or .csv", target)
     return suffix
 
 

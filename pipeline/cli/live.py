@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..errors import PipelineError
+from ..errors import FileError, OptionError, PipelineError
 from .common import Subparsers, between, out, positive, print_json, session_config
 from .common import progress as progress_display
 from .outputs import file_target
@@ -43,10 +43,10 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
         key, sep, value = item.partition("=")
         if key.startswith("live."):
             if not sep:
-                raise PipelineError(f"option --set {item}: expected live.NAME=VALUE")
+                raise OptionError("--set", "expected live.NAME=VALUE", item)
             name = key[len("live."):]
             if name in live_overrides:
-                raise PipelineError(f"option --set {key} given twice ({live_overrides[name]!r} and {value!r})")
+                raise OptionError.setting(key, f"given twice ({live_overrides[name]!r} and {value!r})", sep=" ")
             live_overrides[name] = value
         else:
             stage_settings.append(item)
@@ -66,8 +66,9 @@ def _replay_folder(spec: str) -> None:
     try:
         bag_files(path)
     except PipelineError as exc:
-        text = str(exc).removeprefix(f"{path}: ")
-        raise PipelineError(f"option --source {spec}: {text}") from None
+        if isinstance(exc, FileError) and exc.path == path:
+            raise OptionError("--source", exc.reason, spec) from None
+        raise exc.within(f"option --source {spec}") from None
 
 
 def cmd_live(args: argparse.Namespace) -> int:
@@ -77,7 +78,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     _replay_folder(args.source)
     record = file_target("--record", args.record, "a new .mcap file") if args.record else None
     if record is not None and record.exists():
-        raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")
+        raise OptionError("--record", "the file exists (a recording is never overwritten)", record)
 
     session = session_config(args.config)
     with progress_display() as progress:

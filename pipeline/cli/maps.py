@@ -11,7 +11,7 @@ from typing import Any
 
 from rich.table import Table
 
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from ..numbers import NotANumber, parse_float
 from .common import Subparsers, between, err, finite, group, out, print_json
 from .common import progress as progress_display
@@ -95,9 +95,9 @@ def cmd_maps_render(args: argparse.Namespace) -> int:
 
     names = strain_tables.RC_ELEMENTS + ("max",)
     if args.element not in names:
-        raise PipelineError(f"option --element: unknown element {args.element!r} (one of {', '.join(names)})")
+        raise OptionError("--element", f"unknown element {args.element!r} (one of {', '.join(names)})")
     if not 0.0 <= args.activation <= 1.0:
-        raise PipelineError(f"option --activation: {args.activation} is outside 0..1")
+        raise OptionError("--activation", f"{args.activation} is outside 0..1")
     mark = _pose(args.mark) if args.mark else None
     if mark is not None:
         _on_the_map(args.mark, mark, strain_tables.Grid())  # the tables' grid, known before they are loaded
@@ -127,7 +127,7 @@ def _pose(text: str) -> tuple[float, float]:
     except NotANumber:
         values = ()
     if len(values) != 2:
-        raise PipelineError(f"option --mark {text!r}: expected PE,SE (two finite angles in deg)")
+        raise OptionError("--mark", "expected PE,SE (two finite angles in deg)", f"{text!r}")
     return values[0], values[1]
 
 
@@ -145,7 +145,7 @@ def _png_target(target: Path) -> Path:
     (the plotting library would add .png to any other name, a folder's too)."""
     file_target("--out", target, "a .png file")
     if target.suffix.lower() != ".png":
-        raise PipelineError(f"option --out {target}: must name a .png file")
+        raise OptionError("--out", "must name a .png file", target)
     return target
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from rich.table import Table
 
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from .common import Subparsers, err, finite, group, out, print_json
 from .outputs import file_target, not_an_input
 
@@ -21,9 +21,9 @@ def _time_range(text: str | None) -> tuple[float, float] | None:
     try:
         t0, t1 = (float(p) for p in parts)
     except ValueError:
-        raise PipelineError(f"option --time-range {text!r}: expected T0,T1 in seconds") from None
+        raise OptionError("--time-range", "expected T0,T1 in seconds", f"{text!r}") from None
     if not (math.isfinite(t0) and math.isfinite(t1) and t0 < t1):
-        raise PipelineError(f"option --time-range {text!r}: expected T0,T1 with T0 < T1")
+        raise OptionError("--time-range", "expected T0,T1 with T0 < T1", f"{text!r}")
     return t0, t1
 
 
@@ -32,17 +32,17 @@ def cmd_model_scale(args: argparse.Namespace) -> int:
 
     out_path = Path(args.out)
     if out_path.suffix != ".osim":
-        raise PipelineError(f"option --out {args.out}: must name an .osim file")
+        raise OptionError("--out", "must name an .osim file", args.out)
     file_target("--out", out_path, "an .osim file")
     if out_path.exists() and not args.overwrite:
-        raise PipelineError(f"option --out {args.out}: exists (pass --overwrite to replace it)")
+        raise OptionError("--out", "exists (pass --overwrite to replace it)", args.out)
     span = _time_range(args.time_range)
     if (args.static is None) != (span is None):
         raise PipelineError("options --static and --time-range go together (a static pose and the seconds to average)")
     static = None
     if args.static is not None:
         if not Path(args.static).is_file():
-            raise PipelineError(f"option --static {args.static}: no such file")
+            raise OptionError("--static", "no such file", args.static)
         assert span is not None
         static = scaling.Static(Path(args.static), *span)
     patient = scaling.Patient(args.mass, args.height, args.upper_arm_length, args.forearm_length, static)

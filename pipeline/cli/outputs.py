@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import PipelineError
+from ..errors import OptionError
 
 
 def through_folders(option: str, path: Path) -> None:
@@ -17,9 +17,9 @@ def through_folders(option: str, path: Path) -> None:
     missing ones and fail on a file among them only after the work (FileExistsError)."""
     for parent in reversed(path.parents):
         if parent.is_symlink() and not parent.exists():
-            raise PipelineError(f"option {option} {path}: {parent} is a symbolic link to nothing (dangling, or a loop)")
+            raise OptionError(option, f"{parent} is a symbolic link to nothing (dangling, or a loop)", path)
         if parent.exists() and not parent.is_dir():
-            raise PipelineError(f"option {option} {path}: {parent} is a file, not a folder")
+            raise OptionError(option, f"{parent} is a file, not a folder", path)
         if not parent.exists():
             return  # the rest is made by the writer
 
@@ -31,9 +31,9 @@ def file_target(option: str, path: str | Path, expected: str = "a file", suffix:
     path = Path(path)
     through_folders(option, path)
     if path.is_dir():
-        raise PipelineError(f"option {option} {path}: is a folder, expected {expected}")
+        raise OptionError(option, f"is a folder, expected {expected}", path)
     if suffix is not None and path.suffix.lower() != suffix:
-        raise PipelineError(f"option {option} {path}: expected {expected}, a name ending in {suffix}")
+        raise OptionError(option, f"expected {expected}, a name ending in {suffix}", path)
     return path
 
 
@@ -43,7 +43,7 @@ def folder_target(option: str, path: str | Path) -> Path:
     path = Path(path)
     through_folders(option, path)
     if path.exists() and not path.is_dir():
-        raise PipelineError(f"option {option} {path}: is a file, expected a folder")
+        raise OptionError(option, "is a file, expected a folder", path)
     return path
 
 
@@ -61,7 +61,7 @@ def new_outputs(option: str, paths: list[Path], overwrite: bool) -> None:
         return
     for path in paths:
         if occupied(path):
-            raise PipelineError(f"option {option}: {path} exists (pass --overwrite to replace it)")
+            raise OptionError(option, f"{path} exists (pass --overwrite to replace it)")
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -78,5 +78,5 @@ def not_an_input(option: str, path: str | Path, inputs: list[Path] | tuple[Path,
     for source in inputs:
         source = Path(source)
         if _same(path, source):
-            raise PipelineError(f"option {option} {path}: is the input {source} (an input is never overwritten)")
+            raise OptionError(option, f"is the input {source} (an input is never overwritten)", path)
     return path

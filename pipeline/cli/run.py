@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence, cast
 
 from rich.table import Table
 
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
 from .common import progress as progress_display
 from .common import between, positive_int, recordings
@@ -43,10 +43,10 @@ def stage_settings(args: argparse.Namespace) -> list[str]:
     if args.kinematics:
         settings.append(f"kinematics.source={args.kinematics}")
     if args.window_s is not None and not (args.window_s > 0 and math.isfinite(args.window_s)):
-        raise PipelineError(f"option --window-s {args.window_s}: must be a positive number of seconds")
+        raise OptionError("--window-s", "must be a positive number of seconds", args.window_s)
     if args.frames is not None:
         if args.frames < 1:
-            raise PipelineError(f"option --frames {args.frames}: must be a positive number of frames")
+            raise OptionError("--frames", "must be a positive number of frames", args.frames)
         settings.append(f"kinematics.frames={args.frames}")
     return settings
 
@@ -98,7 +98,7 @@ def run_on_cluster(paths: Sequence[Path], planned: Sequence, args: argparse.Name
 
     execute.check_scheduler(args.scheduler)
     results: list[StageResult] = []
-    failed: list[tuple[Path, str]] = []
+    failed: list[tuple[Path, execute.Outcome]] = []
     with execute.connect(args.scheduler, args.workers) as client, study_progress("recordings") as progress:
         queue = execute.Tasks(client, progress)
         for i, path in enumerate(paths):
@@ -106,15 +106,27 @@ def run_on_cluster(paths: Sequence[Path], planned: Sequence, args: argparse.Name
                                                             not args.no_view), key=f"run-{i}-{path.stem}", tag=path)
         for path, outcome in queue:
             if outcome.failed:
-                failed.append((path, outcome.error))
+                failed.append((path, outcome))
             else:
                 results += outcome.value
     if failed:
         print_results(results)
-        path, error = failed[0]
-        raise PipelineError(f"{path}: {error.removeprefix('PipelineError: ')}" +
-                            (f" (and {len(failed) - 1} more recordings failed)" if len(failed) > 1 else ""))
+        path, outcome = failed[0]
+        more = f" (and {len(failed) - 1} more recordings failed)" if len(failed) > 1 else ""
+        raise _task_error(path, outcome).also(more)
     return results
+
+
+def _task_error(path: Path, outcome) -> PipelineError:
+    """A recording's failed task as the error of ``path`` as the user gave it: the worker's run
+    names the recording by its absolute path (a bug's error is its type and first line)."""
+    exc = outcome.exception
+    if not isinstance(exc, PipelineError):
+        return PipelineError(f"{path}: {outcome.error}")
+    absolute = path.resolve()
+    if exc.names(absolute):
+        return exc.relocated(path, lambda p: p == absolute)
+    return exc.within(path)
 
 
 def assign_model(paths: Sequence[Path], option: str) -> None:

@@ -10,7 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from ..errors import PipelineError
+from ..errors import OptionError, PipelineError
 from ..robot.limits import MAX_DURATION_S, MIN_RANGE_DEG, MIN_SPLIT_S
 from ..robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
 from ..robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
@@ -61,7 +61,7 @@ def _bag_outputs(option: str, out: Path, args: argparse.Namespace) -> list[Path]
 
     through_folders(option, out)
     if out.exists() and not out.is_dir() and bag_writer.is_folder_target(out):
-        raise PipelineError(f"option {option} {out}: is a file, expected BAG.mcap or a rosbag2 folder")
+        raise OptionError(option, "is a file, expected BAG.mcap or a rosbag2 folder", out)
     if not _plain_mcap(args) and not bag_writer.is_folder_target(out):
         raise PipelineError(f"option {option} {out}: a --storage {args.storage} --compression {args.compression} bag is "
                             f"a rosbag2 folder (as ros2 bag record writes it): give a folder name without .mcap")
@@ -125,9 +125,9 @@ def cmd_simulate_calibration(args: argparse.Namespace) -> int:
     except ValueError:
         center = ()
     if len(center) != 3:
-        raise PipelineError(f"option --center: {args.center!r}, expected X,Y,Z in m (robot base frame)")
+        raise OptionError("--center", f"{args.center!r}, expected X,Y,Z in m (robot base frame)")
     if not all(math.isfinite(c) for c in center):
-        raise PipelineError(f"option --center: {args.center!r}, expected finite X,Y,Z in m (robot base frame)")
+        raise OptionError("--center", f"{args.center!r}, expected finite X,Y,Z in m (robot base frame)")
     if math.dist(center, (0.0, 0.0, 0.0)) > MAX_CENTER_M:
         raise PipelineError(f"option --center: {args.center!r} is {math.dist(center, (0.0, 0.0, 0.0)):.3g} m from the "
                             f"robot base, expected at most {MAX_CENTER_M:g} m (the LBR reaches 0.8 to 0.82 m, the arm adds "

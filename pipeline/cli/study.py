@@ -13,7 +13,7 @@ from typing import Iterator
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ..errors import PipelineError
+from ..errors import OptionError
 from .common import Subparsers, err, group, non_negative_int, out, positive_int, print_json
 from .outputs import folder_target
 
@@ -28,9 +28,9 @@ MAX_MODELS = 100_000
 
 def _metres(value: float, option: str, maximum: float) -> float:
     if not math.isfinite(value):
-        raise PipelineError(f"option {option} {value}: must be a finite distance in metres")
+        raise OptionError(option, "must be a finite distance in metres", value)
     if value > maximum:
-        raise PipelineError(f"option {option} {value:g}: at most {maximum:g} m")
+        raise OptionError(option, f"at most {maximum:g} m", f"{value:g}")
     return value
 
 
@@ -38,7 +38,7 @@ def settings_of(args: argparse.Namespace):
     from .. import study
 
     if args.models > MAX_MODELS:
-        raise PipelineError(f"option --models {args.models}: at most {MAX_MODELS}")
+        raise OptionError("--models", f"at most {MAX_MODELS}", args.models)
     s = study.Settings(models=args.models, seed=args.seed, trials=study.trials(args.trials),
                        max_radius_m=_metres(args.max_radius, "--max-radius", MAX_RADIUS_M),
                        max_rmse_m=_metres(args.max_rmse, "--max-rmse", MAX_RMSE_M), gh_constraint=args.gh == "on")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
 import socket
 import threading
 import time
@@ -31,7 +30,7 @@ import numpy as np
 
 from pipeline import encoding, model_input
 from pipeline.channel import Channel, channel_metadata
-from pipeline.errors import PipelineError
+from pipeline.errors import FileError, OptionError, PipelineError
 from pipeline.mcap_io import FileWriter
 from pipeline.provenance import Provenance
 from pipeline.recording import (PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, create, locked, own_attrs,
@@ -92,7 +91,7 @@ class Journal:
         try:
             self._file = open(self.path, "xb")
         except FileExistsError:
-            raise PipelineError(f"option --record {self.path}: the file exists (a recording is never overwritten)") from None
+            raise OptionError("--record", "the file exists (a recording is never overwritten)", self.path) from None
         self.writer = FileWriter(self._file, PROFILE, library=LIBRARY)
         self.channels: dict[str, _Channel] = {}
         schema_ids: dict[tuple[str, bytes], int] = {}
@@ -209,15 +208,15 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
     being assembled."""
     path = Path(path)
     if not isinstance(params, Mapping):
-        raise PipelineError(f"{path}: metadata {LIVE_META}.params is not a JSON object")
+        raise FileError(path, f"metadata {LIVE_META}.params is not a JSON object")
     with locked(path):
         journal = Recording.open(path, recover=True)
         if LIVE_META not in journal.metadata:
-            raise PipelineError(f"{path}: not a live recording (no '{LIVE_META}' metadata)")
+            raise FileError(path, f"not a live recording (no '{LIVE_META}' metadata)")
         if not is_journal(journal):
-            raise PipelineError(f"{path}: a finished recording, not an unfinished live one (nothing to recover)")
+            raise FileError(path, "a finished recording, not an unfinished live one (nothing to recover)")
         if RECORDING_META not in journal.metadata:
-            raise PipelineError(f"{path}: the live recording lost its metadata (killed before the first flush?)")
+            raise FileError(path, "the live recording lost its metadata (killed before the first flush?)")
         raw: list[Channel] = []
         derived: list[Channel] = []
         for info in journal.channels():
@@ -226,7 +225,7 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
                               channel.values, own_attrs(channel.attrs))
             (raw if info.raw else derived).append(channel)
         if not raw:
-            raise PipelineError(f"{path}: the live recording holds no robot samples")
+            raise FileError(path, "the live recording holds no robot samples")
         meta = {k: dict(v) for k, v in journal.metadata.items() if not k.startswith(PROVENANCE_PREFIX)}
         live = dict(meta.get(LIVE_META, {}))
         if journal.truncated:
@@ -252,7 +251,7 @@ def finish(path: Path, code_version: str, params: Mapping[str, object], params_d
             os.replace(work, path)
         except PipelineError as exc:
             # The files being assembled (this one, and each commit's beside it) are not the user's.
-            raise PipelineError(re.sub(r"\S*" + re.escape(work.name) + r"[^\s:]*", str(path), str(exc))) from None
+            raise exc.relocated(path, lambda p: p.parent == work.parent and work.name in p.name) from None
         finally:
             work.unlink(missing_ok=True)
         _sync_folder(path.parent)

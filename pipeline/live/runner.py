@@ -225,7 +225,7 @@ def _session_model(session: Session | None) -> dict[str, str]:
     try:
         return model_input.naming(Path(session.model))
     except PipelineError as exc:
-        raise PipelineError(f"session setting 'model': {exc}") from None
+        raise exc.within("session setting 'model'") from None
 
 
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",

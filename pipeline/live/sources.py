@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import catalogue, data, model, model_input
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError
 from pipeline.recording import MAGIC, PROFILE, Recording, own_attrs
 from pipeline.recording.clock import ROS_TIME, Clock, of_source
 from pipeline.robot.channels import RAW
@@ -49,7 +49,7 @@ class ReplaySource:
     def __init__(self, path: Path, session: Session | None = None, rate: float = 1.0, duration: float | None = None,
                  configured_rate_hz: float = 0.0):
         if rate <= 0:
-            raise PipelineError(f"option --rate {rate}: must be positive")
+            raise OptionError("--rate", "must be positive", rate)
         self.path, self.rate, self.duration = Path(path), rate, duration
         if not self.path.exists():
             raise PipelineError(f"option --source replay:{path}: no such file")
@@ -66,7 +66,7 @@ class ReplaySource:
             self.rate_hz = stream_rate.recognise(joints.log_time_ns, topic, (("the session's rate_hz", replayed.rate_hz),
                                                                              ("live.rate_hz", configured_rate_hz)))
         except PipelineError as exc:
-            raise PipelineError(f"{self.path}: {exc}") from None
+            raise exc.within(self.path) from None
         _one_clock(self.path, joints, channels)
         # As the recording or bag describes them (rates, source topics), to be recorded so again.
         self.raw_attrs = {t: own_attrs(channels[t].attrs) for t in RAW if t in channels}
@@ -191,7 +191,7 @@ def _zenoh_options(spec: str) -> dict[str, str]:
     out = {}
     for part in filter(None, body.split(";")):
         if "=" not in part:
-            raise PipelineError(f"option --source {spec}: expected KEY=VALUE settings separated by ';', got {part!r}")
+            raise OptionError("--source", f"expected KEY=VALUE settings separated by ';', got {part!r}", spec)
         k, v = part.split("=", 1)
         out[k.strip()] = v.strip()
     return out
@@ -258,4 +258,4 @@ def open_source(spec: str, session: Session | None, rate: float, duration: float
         return ReplaySource(Path(spec[len("replay:"):]), session, rate, duration, rate_hz)
     if spec.startswith("zenoh:"):
         return ZenohLiveSource(spec, session or Session(), trial)
-    raise PipelineError(f"option --source {spec}: expected replay:FILE or zenoh:[SETTINGS]")
+    raise OptionError("--source", "expected replay:FILE or zenoh:[SETTINGS]", spec)

@@ -34,7 +34,7 @@ from typing import Callable, Mapping
 
 from .. import data, encoding
 from ..channel import strict_json
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..numbers import NotANumber, parse_float
 from . import clock
 from .digests import metadata_digest
@@ -206,9 +206,9 @@ def _digest_map(path: Path, records: Mapping[str, Mapping[str, str]], key: str, 
     try:
         stored = parse_json(text)
     except _Bad as exc:
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.{key} {exc}") from None
+        raise FileError(path, f"metadata {DIGESTS_META}.{key} {exc}") from None
     if not isinstance(stored, dict) or not all(isinstance(v, str) for v in stored.values()):
-        raise PipelineError(f"{path}: metadata {DIGESTS_META}.{key} is not an object of {of} -> digest")
+        raise FileError(path, f"metadata {DIGESTS_META}.{key} is not an object of {of} -> digest")
     return stored
 
 
@@ -225,13 +225,13 @@ def metadata_digests(path: Path, records: Mapping[str, Mapping[str, str]]) -> No
         return
     for name in sorted(set(records) - {DIGESTS_META} | set(stored)):
         if name not in records:
-            raise PipelineError(f"{path}: metadata record {name} is missing (the file was altered outside the pipeline)")
+            raise FileError(path, f"metadata record {name} is missing (the file was altered outside the pipeline)")
         if name not in stored:
-            raise PipelineError(f"{path}: metadata record {name} was not written with the recording (the file was "
-                                "altered outside the pipeline)")
+            raise FileError(path, f"metadata record {name} was not written with the recording (the file was "
+                                  "altered outside the pipeline)")
         if metadata_digest(records[name]) != stored[name]:
-            raise PipelineError(f"{path}: metadata record {name} differs from its stored digest (the file was altered "
-                                "outside the pipeline)")
+            raise FileError(path, f"metadata record {name} differs from its stored digest (the file was altered "
+                                  "outside the pipeline)")
 
 
 def metadata(path: Path, records: Mapping[str, Mapping[str, str]], entries: Mapping[str, Entry]) -> None:
@@ -241,11 +241,11 @@ def metadata(path: Path, records: Mapping[str, Mapping[str, str]], entries: Mapp
     _values(f"{path}: metadata {JOURNAL_META}", records.get(JOURNAL_META, {}), LIVE_KEYS)
     model_file = recording.get("model_file")
     if model_file is not None and not model_file.startswith(ATTACHED_PREFIX) and not data.inside(model_file):
-        raise PipelineError(f"{path}: metadata {RECORDING_META}.model_file {model_file!r} is not a path inside the "
-                            f"dataset folder (relative, without '..')")
+        raise FileError(path, f"metadata {RECORDING_META}.model_file {model_file!r} is not a path inside the "
+                              f"dataset folder (relative, without '..')")
     sha = recording.get("model_sha256")
     if sha and not _SHA256.match(sha):
-        raise PipelineError(f"{path}: metadata {RECORDING_META}.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
+        raise FileError(path, f"metadata {RECORDING_META}.model_sha256 {sha[:80]!r} is not a SHA-256 in hex")
     for topic, e in entries.items():
         _values(f"{path}: channel {topic}: metadata", e.metadata, CHANNEL_KEYS, dotted=False)
         _fields(path, e)

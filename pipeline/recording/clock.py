@@ -26,7 +26,7 @@ import datetime
 from dataclasses import dataclass
 from typing import Mapping
 
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 
 EPOCH_KEY = "epoch_ns"
 CLOCK_KEY = "clock"
@@ -99,6 +99,7 @@ def of_source(record: Mapping[str, str], where: str = "") -> Clock:
             try:
                 epoch = parse_ns(record[key])
             except ValueError as exc:
-                raise PipelineError(f"{where or 'metadata'}: recording.{key} {exc}") from None
+                what = f"recording.{key} {exc}"
+                raise (FileError(where, what) if where else PipelineError(f"metadata: {what}")) from None
             return Clock(epoch, record.get(CLOCK_KEY) or default)
     return NO_CLOCK

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import encoding
 from ..channel import Channel, _quantise, _spec
-from ..errors import PipelineError
+from ..errors import ChannelError
 from .digests import MessageData
 from .layout import Entry
 
@@ -24,7 +24,7 @@ def grid_shape(e: Entry) -> tuple[int, int] | None:
         assert min(rows, cols) > 0
         return rows, cols
     except (ValueError, TypeError, AssertionError):
-        raise PipelineError(f"channel {e.topic}: grid metadata lacks a valid 'shape'") from None
+        raise ChannelError(e.topic, "grid metadata lacks a valid 'shape'") from None
 
 
 def decode(e: Entry, times: np.ndarray, data: MessageData) -> Channel:
@@ -34,24 +34,24 @@ def decode(e: Entry, times: np.ndarray, data: MessageData) -> Channel:
         names = tuple(json.loads(meta["names"]))
         units = tuple(json.loads(meta["units"]))
     except (KeyError, ValueError, TypeError):
-        raise PipelineError(f"channel {topic}: metadata lacks valid 'names'/'units'") from None
+        raise ChannelError(topic, "metadata lacks valid 'names'/'units'") from None
     spec = _spec(e.schema.name, topic)
     shape = grid_shape(e) if spec.grid else None
     codec = encoding.codec(e.schema.name, names, shape)
     if bytes(e.schema.data) != codec.schema_data():
-        raise PipelineError(f"channel {topic}: stored schema {e.schema.name} differs from this version's")
+        raise ChannelError(topic, f"stored schema {e.schema.name} differs from this version's")
     if not isinstance(data, np.ndarray) or not len(data):
         data = codec.stack(list(data), topic)  # another writer's chunks: one message at a time
     elif data.shape[1] != codec.message_size:
-        raise PipelineError(f"channel {topic}: messages of {data.shape[1]} bytes, schema {e.schema.name} with "
-                            f"these names needs {codec.message_size}")
+        raise ChannelError(topic, f"messages of {data.shape[1]} bytes, schema {e.schema.name} with "
+                                  f"these names needs {codec.message_size}")
     values = codec.decode(data, topic)
     attrs = {k: v for k, v in meta.items() if k not in ("names", "units", "shape")}
     if spec.grid:
         try:
             quantum = float(meta["quantum"])
         except (KeyError, ValueError):
-            raise PipelineError(f"channel {topic}: grid metadata lacks a valid 'quantum'") from None
+            raise ChannelError(topic, "grid metadata lacks a valid 'quantum'") from None
         values = values * quantum
     return Channel(topic, e.schema.name, names, units, times, values, attrs)
 

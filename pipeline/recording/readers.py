@@ -23,7 +23,7 @@ from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
 from mcap.records import Attachment, DataEnd, Footer, Message, Metadata, Schema
 
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
 from ..mcap_scan import FOOTER_BYTES, first_line, footer_end, walk
 from .digests import MessageData
@@ -90,9 +90,9 @@ def indexed_entries(path: Path, reader: FileReader) -> dict[str, Entry] | None:
     for cid, ch in sorted(reader.channels.items()):
         schema = reader.schemas.get(ch.schema_id)
         if schema is None:
-            raise PipelineError(f"{path}: channel {ch.topic} refers to a missing schema")
+            raise FileError(path, f"channel {ch.topic} refers to a missing schema")
         if ch.topic in entries:
-            raise PipelineError(f"{path}: channel {ch.topic} appears twice")
+            raise FileError(path, f"channel {ch.topic} appears twice")
         start_ns, end_ns = reader.span(cid) or (None, None)
         entries[ch.topic] = Entry(ch.topic, cid, schema, ch.message_encoding, dict(ch.metadata),
                                   reader.counts.get(cid, 0), start_ns, end_ns)
@@ -129,16 +129,16 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
                     continue  # repeated in the summary section
                 schema = schemas_by_id.get(record.schema_id)
                 if schema is None:
-                    raise PipelineError(f"{path}: channel {record.topic} refers to a missing schema")
+                    raise FileError(path, f"channel {record.topic} refers to a missing schema")
                 if record.topic in found.entries:
-                    raise PipelineError(f"{path}: channel {record.topic} appears twice")
+                    raise FileError(path, f"channel {record.topic} appears twice")
                 e = Entry(record.topic, record.id, schema, record.message_encoding, dict(record.metadata), 0,
                           None, None)
                 found.entries[record.topic] = by_id[record.id] = e
                 found.messages[record.id] = ([], [])
             elif isinstance(record, Message):
                 if record.channel_id not in by_id:
-                    raise PipelineError(f"{path}: message for unknown channel id {record.channel_id}")
+                    raise FileError(path, f"message for unknown channel id {record.channel_id}")
                 times, datas = found.messages[record.channel_id]
                 times.append(record.log_time)
                 datas.append(bytes(record.data))
@@ -173,7 +173,7 @@ def read_stream(path: Path, data: bytes, recover: bool = False) -> Stream:
         return _counted(found, by_id)
     if not recover:
         kind = "corrupt or truncated MCAP file" if damage else "truncated MCAP file"
-        raise PipelineError(f"{path}: {kind} ({why}){_hint(path, found)}")
+        raise FileError(path, f"{kind} ({why}){_hint(path, found)}")
     found.truncated = f"{damage}; the records before it kept" if damage else cut or why
     return _counted(found, by_id)
 

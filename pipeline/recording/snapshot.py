@@ -22,7 +22,7 @@ from mcap.records import Attachment
 
 from .. import encoding
 from ..channel import Channel, digest_bytes
-from ..errors import PipelineError
+from ..errors import ChannelError, FileError, PipelineError
 from ..mcap_io import MAGIC, FileReader
 from ..inputs import open_regular
 from ..mcap_scan import first_line
@@ -79,8 +79,8 @@ class Recording:
             if topic not in stored and DIGESTS_META in metadata and not truncated:
                 # Every channel a commit writes has its digest kept with the others: one without
                 # was added to the file by something else, whatever it holds.
-                raise PipelineError(f"{path}: channel {topic} has no stored digest: the pipeline did not write "
-                                    "it (the file was altered outside the pipeline)")
+                raise FileError(path, f"channel {topic} has no stored digest: the pipeline did not write "
+                                      "it (the file was altered outside the pipeline)")
             digest = stored.get(topic) or self._legacy_digest(e)
             self._infos[topic] = ChannelInfo(topic, e.schema.name, e.count, None if e.start_ns is None else e.start_ns - epoch,
                                              None if e.end_ns is None else e.end_ns - epoch, dict(e.metadata), digest)
@@ -90,8 +90,8 @@ class Recording:
         try:
             times, data = self._source.messages(e.channel_id)
         except READ_ERRORS as exc:
-            raise PipelineError(f"{self.path}: channel {e.topic}: corrupt or truncated MCAP file "
-                                f"({first_line(exc)})") from None
+            raise FileError(self.path, f"channel {e.topic}: corrupt or truncated MCAP file "
+                                       f"({first_line(exc)})") from None
         return legacy_digest(e.topic, e.schema, e.metadata, times, data)
 
     @classmethod
@@ -112,7 +112,7 @@ class Recording:
             st = os.fstat(stream.fileno())
             identity = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
             if stream.read(len(MAGIC)) != MAGIC:
-                raise PipelineError(f"{path}: not an MCAP file (bad magic bytes)")
+                raise FileError(path, "not an MCAP file (bad magic bytes)")
             stream.seek(max(0, st.st_size - len(MAGIC)))
             complete = stream.read(len(MAGIC)) == MAGIC and st.st_size > 2 * len(MAGIC)
             if complete:
@@ -187,7 +187,7 @@ class Recording:
             return self._infos[topic]
         except KeyError:
             known = ", ".join(self._entries) or "none"
-            raise PipelineError(f"{self.path}: no channel {topic!r} (channels: {known})") from None
+            raise FileError(self.path, f"no channel {topic!r} (channels: {known})") from None
 
     def entry(self, topic: str) -> Entry:
         """How the file declares a channel (its id, schema record and metadata)."""
@@ -210,11 +210,11 @@ class Recording:
     def attachment(self, name: str) -> Attachment:
         """One kept file: its name, media type, time and bytes (its CRC checked)."""
         if name not in self._attachments:
-            raise PipelineError(f"{self.path}: no attachment {name!r} (attachments: {', '.join(self._attachments) or 'none'})")
+            raise FileError(self.path, f"no attachment {name!r} (attachments: {', '.join(self._attachments) or 'none'})")
         try:
             return self._attachments[name]()
         except READ_ERRORS as exc:
-            raise PipelineError(f"{self.path}: attachment {name!r} is damaged ({type(exc).__name__}: {exc})") from None
+            raise FileError(self.path, f"attachment {name!r} is damaged ({type(exc).__name__}: {exc})") from None
 
     @property
     def recording_metadata(self) -> Mapping[str, str]:
@@ -252,7 +252,7 @@ class Recording:
                 reader.checked_chunk(ref)
             except READ_ERRORS as exc:
                 topics = ", ".join(reader.channels[c].topic for c in ref.channels if c in reader.channels)
-                raise PipelineError(f"{self.path}: channel {topics}: {exc}") from None
+                raise FileError(self.path, f"channel {topics}: {exc}") from None
 
     @property
     def epoch_ns(self) -> int:
@@ -272,7 +272,7 @@ class Recording:
             times, data = self._source.messages(e.channel_id, None if start_ns is None else start_ns + epoch,
                                                 None if end_ns is None else end_ns + epoch)
         except READ_ERRORS as exc:
-            raise PipelineError(f"{self.path}: channel {topic}: corrupt or truncated MCAP file ({first_line(exc)})") from None
+            raise FileError(self.path, f"channel {topic}: corrupt or truncated MCAP file ({first_line(exc)})") from None
         session_times = times - epoch if epoch else times
         try:
             if e.message_encoding == encoding.MESSAGE_ENCODING:
@@ -285,9 +285,9 @@ class Recording:
                 if channel.schema_bytes() != bytes(e.schema.data):
                     # Decoding uses this version's schema; refuse to guess when the file's
                     # differs (a recording from another version of the project, or an edited file).
-                    raise PipelineError(f"channel {topic}: stored schema {info.schema} differs from this version's")
+                    raise ChannelError(topic, f"stored schema {info.schema} differs from this version's")
         except PipelineError as exc:
-            raise PipelineError(f"{self.path}: {exc}") from None
+            raise exc.within(self.path) from None
         if start_ns is None and end_ns is None and len(times) == info.count:
             self._check_digest(e, info, times, data)
         return channel
@@ -305,8 +305,8 @@ class Recording:
         else:
             actual = legacy_digest(e.topic, e.schema, e.metadata, times, data if isinstance(data, list) else list(data))
         if actual != info.digest:
-            raise PipelineError(f"{self.path}: channel {e.topic}: content differs from its stored digest "
-                                "(the file was altered outside the pipeline)")
+            raise FileError(self.path, f"channel {e.topic}: content differs from its stored digest "
+                                       "(the file was altered outside the pipeline)")
 
     def dataframe(self, topic: str) -> pd.DataFrame:
         return self.read(topic).to_dataframe()

@@ -27,7 +27,7 @@ from mcap.records import ChunkIndex, Schema
 
 from .. import encoding, mcap_io
 from ..channel import Channel
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..mcap_io import ChunkRef, FileWriter
 from ..provenance import Provenance
 from . import clock, frames
@@ -102,19 +102,19 @@ class StageWriter:
             self._declare(channels)
         topics = {ch.topic for ch in channels}
         if topics != set(self._new):
-            raise PipelineError(f"{path}: {self.stage} wrote channels {sorted(topics)} in a window, "
-                                f"{sorted(self._new)} in the first")
+            raise FileError(path, f"{self.stage} wrote channels {sorted(topics)} in a window, "
+                                  f"{sorted(self._new)} in the first")
         for ch in channels:
             new = self._new[ch.topic]
             if (ch.schema, ch.names, ch.units) != (new.schema, new.names, new.units) or (
                     ch.values.ndim == 4 and tuple(ch.values.shape[2:]) != new.grid_shape):
-                raise PipelineError(f"{path}: channel {ch.topic}: a window's names, units or shape differ from the first's")
+                raise FileError(path, f"channel {ch.topic}: a window's names, units or shape differ from the first's")
             if len(ch) and new.last_ns is not None and int(ch.log_time_ns[0]) <= new.last_ns:
-                raise PipelineError(f"{path}: channel {ch.topic}: windows overlap in time (at {int(ch.log_time_ns[0])} ns)")
+                raise FileError(path, f"channel {ch.topic}: windows overlap in time (at {int(ch.log_time_ns[0])} ns)")
             try:  # the values as the schema allows them (no infinity; NaN only where it means missing)
                 data = frames.encode(ch, new.codec)
             except PipelineError as exc:
-                raise PipelineError(f"{path}: {exc}") from None
+                raise exc.within(path) from None
             new.metadata = ch.channel_metadata()
             new.metadata.update(stage=self.stage, role=self.role)
             if len(ch):
@@ -131,9 +131,9 @@ class StageWriter:
         epoch = self.clock.epoch_ns
         first, last = int(ch.log_time_ns[0]) + epoch, int(ch.log_time_ns[-1]) + epoch
         if first < 0 or last > clock.MAX_NS:
-            raise PipelineError(f"{self.base.path}: channel {ch.topic}: times {int(ch.log_time_ns[0])} .. "
-                                f"{int(ch.log_time_ns[-1])} ns from the session's start at {epoch} ns fall outside "
-                                f"the log times an MCAP file keeps (0 to {clock.MAX_NS} ns)")
+            raise FileError(self.base.path, f"channel {ch.topic}: times {int(ch.log_time_ns[0])} .. "
+                                            f"{int(ch.log_time_ns[-1])} ns from the session's start at {epoch} ns "
+                                            f"fall outside the log times an MCAP file keeps (0 to {clock.MAX_NS} ns)")
         return ch.log_time_ns + epoch if epoch else ch.log_time_ns
 
     def _flush(self, new: NewChannel, final: bool) -> None:
@@ -162,12 +162,12 @@ class StageWriter:
         seen = set()
         for ch in channels:
             if ch.topic in seen:
-                raise PipelineError(f"{path}: channel {ch.topic} written twice")
+                raise FileError(path, f"channel {ch.topic} written twice")
             seen.add(ch.topic)
             if ch.topic in self.kept:
                 owner = self.base.info(ch.topic).stage
-                raise PipelineError(
-                    f"{path}: stage {self.stage} may not write channel {ch.topic}, owned by {owner or 'the recording'}")
+                raise FileError(path, f"stage {self.stage} may not write channel {ch.topic}, owned by "
+                                      f"{owner or 'the recording'}")
         used = {self.base.entry(t).channel_id for t in self.kept}
         free = (i for i in range(1, 1 << 16) if i not in used)
         for ch in channels:
@@ -182,8 +182,8 @@ class StageWriter:
         meta = {k: dict(v) for k, v in (metadata if metadata is not None else base.metadata).items()}
         if clock.of_recording(meta.get(RECORDING_META, {})) != self.clock:
             # The chunks kept, and those written, are on this clock: other metadata would move them.
-            raise PipelineError(f"{path}: {self.stage} gave metadata of another epoch than the recording's "
-                                f"({self.clock.epoch_ns} ns, {self.clock.name or 'none'})")
+            raise FileError(path, f"{self.stage} gave metadata of another epoch than the recording's "
+                                  f"({self.clock.epoch_ns} ns, {self.clock.name or 'none'})")
         schema_ids: dict[tuple[str, str, bytes], int] = {}
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
         tmp = Path(tmp_name)
@@ -267,8 +267,8 @@ class StageWriter:
                     try:
                         raw = source.reader.checked_chunk(ref)
                     except McapError as exc:
-                        raise PipelineError(f"{base.path}: channel {kept_ids[ref.channels[0]]}: {exc}; the recording is "
-                                            "left as it is (a damaged chunk is not copied on)") from None
+                        raise FileError(base.path, f"channel {kept_ids[ref.channels[0]]}: {exc}; the recording is "
+                                                   "left as it is (a damaged chunk is not copied on)") from None
                     w.copy_chunk(raw, ref)
             for cid, topic in kept_ids.items():
                 w.add_count(cid, base.info(topic).count)
@@ -299,7 +299,7 @@ def stage_writer(recording: Recording, stage: str, role: str = "derived") -> Ite
         except FileNotFoundError:
             on_disk = None
         if on_disk != recording.identity:
-            raise PipelineError(f"{path}: recording changed on disk while {stage} ran; run again")
+            raise FileError(path, f"recording changed on disk while {stage} ran; run again")
         writer = StageWriter(recording, stage, role)
         try:
             yield writer
@@ -318,7 +318,7 @@ def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: 
     path = Path(path)
     with locked(path):
         if path.exists() and not overwrite:
-            raise PipelineError(f"{path}: recording exists (raw channels are never rewritten; pass --overwrite to replace it)")
+            raise FileError(path, "recording exists (raw channels are never rewritten; pass --overwrite to replace it)")
         source_clock = clock.of_source(metadata.get(RECORDING_META, {}), str(path))
         records = {k: dict(v) for k, v in metadata.items()}
         if source_clock.known:

@@ -29,7 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError, SettingError
 from ..inputs import read_regular
 from . import lbr
 from .lbr import JOINTS
@@ -156,7 +156,7 @@ class Session:
             try:
                 values[key] = SETTINGS[key].parse(value)
             except _Bad as bad:
-                raise PipelineError(f"{where}: session setting {key!r}{bad}") from None
+                raise SettingError(key, str(bad), where) from None
         # Built afresh, not replaced in a default: the topics follow robot_name unless given.
         session = cls(**values)
         topics = ("joint_states_topic", "wrench_topic", "state_topic")
@@ -196,12 +196,12 @@ class Session:
             folder = path.parent.resolve()
             file = (folder / session.model).resolve()
             if not Path(session.model).is_absolute() and not file.is_relative_to(folder):
-                raise PipelineError(f"{path}: session setting 'model' {session.model!r} leaves the session file's folder "
-                                    f"({file}); give a path inside it, or an absolute one")
+                raise SettingError("model", f" {session.model!r} leaves the session file's folder ({file}); give a path "
+                                            "inside it, or an absolute one", path)
             if not file.is_file():
                 what = ("is a folder, not a model file" if file.is_dir() else "is not a regular file"
                         if file.exists() else "no such file")
-                raise PipelineError(f"{path}: session setting 'model' {session.model!r}: {what} ({file})")
+                raise SettingError("model", f" {session.model!r}: {what} ({file})", path)
             object.__setattr__(session, "model", str(file))
         return session
 
@@ -234,20 +234,20 @@ def _read_toml(path: Path) -> dict:
         text = raw.decode("utf-8-sig")  # a UTF-8 byte-order mark (Windows editors) is harmless
     except UnicodeDecodeError:
         utf16 = raw[:2] in (b"\xff\xfe", b"\xfe\xff")
-        raise PipelineError(f"{path}: not a session config: {'UTF-16' if utf16 else 'binary or non-UTF-8'} text "
-                            f"(a TOML file is UTF-8)") from None
+        raise FileError(path, f"not a session config: {'UTF-16' if utf16 else 'binary or non-UTF-8'} text "
+                              f"(a TOML file is UTF-8)") from None
     try:
         return tomllib.loads(text)
     except RecursionError:
         # tomllib parses nested arrays and inline tables recursively: x = [[[[... a few thousand
         # deep exhausts Python's stack. No session setting nests more than two deep.
-        raise PipelineError(f"{path}: not a session config: arrays or tables nested too deeply") from None
+        raise FileError(path, "not a session config: arrays or tables nested too deeply") from None
     except tomllib.TOMLDecodeError as exc:
-        # tomllib says "... (at line L, column C)": the line goes where every error puts it.
+        # tomllib says "... (at line L, column C)" and has no attribute for it (before Python
+        # 3.14): the line goes where every error puts it.
         found = re.search(r"\(at line (\d+), column \d+\)$", str(exc))
-        where = f"{path}:{found.group(1)}" if found else str(path)
         reason = str(exc)[:found.start()].strip() if found else str(exc)
-        raise PipelineError(f"{where}: not valid TOML ({reason})") from None
+        raise FileError(path, f"not valid TOML ({reason})", line=int(found.group(1)) if found else None) from None
 
 
 # --- the session settings' types and ranges --------------------------------------------

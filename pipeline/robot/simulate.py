@@ -231,7 +231,7 @@ def _arm_of(path: str) -> Glenohumeral:
     try:
         model_input.check_usable(Path(path))
     except PipelineError as exc:
-        raise PipelineError(f"session setting 'model': {exc}") from None
+        raise exc.within("session setting 'model'") from None
     return Glenohumeral(path)
 
 

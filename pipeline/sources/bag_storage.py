@@ -38,7 +38,7 @@ from typing import Any, Collection, Iterator
 from mcap.records import Schema
 
 from .. import data
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..inputs import open_regular
 from ..mcap_io import MAGIC as MCAP_MAGIC
 from ..recording.layout import PROFILE as RECORDING_PROFILE
@@ -106,7 +106,7 @@ def layout(bag: Path) -> Layout:
     if bag.is_file():
         return _single_file(bag)
     if not bag.is_dir():
-        raise PipelineError(f"{bag}: not a regular file or a rosbag2 folder" if bag.exists() else f"{bag}: no such bag")
+        raise FileError(bag, "not a regular file or a rosbag2 folder" if bag.exists() else "no such bag")
     meta_path = bag / "metadata.yaml"
     if meta_path.is_file():
         found = _from_metadata(bag, meta_path)
@@ -117,25 +117,25 @@ def layout(bag: Path) -> Layout:
         expected = "zstd" if found.compression == "file" else found.storage
         if kind != expected:
             what = {"mcap": "an MCAP file", "sqlite3": "a sqlite3 database", "zstd": "a zstd-compressed file"}
-            raise PipelineError(f"{p}: listed in the bag {bag.name} as {what[expected]}, but it is "
-                                f"{what.get(kind, kind)}")
+            raise FileError(p, f"listed in the bag {bag.name} as {what[expected]}, but it is "
+                               f"{what.get(kind, kind)}")
     return found
 
 
 def _single_file(path: Path) -> Layout:
     kind = sniff(path)
     if kind == "mcap" and mcap_profile(path) == RECORDING_PROFILE:
-        raise PipelineError(f"{path}: a recording of this pipeline (already ingested), not a ROS 2 bag: "
-                            f"`pipeline run {path}` processes it")
+        raise FileError(path, f"a recording of this pipeline (already ingested), not a ROS 2 bag: "
+                              f"`pipeline run {path}` processes it")
     if kind in STORAGES:
         return Layout(path, (path,), kind, "none")
     if kind == "zstd":
         storage = _storage_of(path)
         if not storage:
-            raise PipelineError(f"{path}: a zstd-compressed file whose name does not say its storage "
-                                f"(rosbag2 names them NAME.mcap.zstd or NAME.db3.zstd)")
+            raise FileError(path, f"a zstd-compressed file whose name does not say its storage "
+                                  f"(rosbag2 names them NAME.mcap.zstd or NAME.db3.zstd)")
         return Layout(path, (path,), storage, "file")
-    raise PipelineError(f"{path}: {kind}, not a ROS 2 bag (a .mcap or .db3 file, or a rosbag2 folder)")
+    raise FileError(path, f"{kind}, not a ROS 2 bag (a .mcap or .db3 file, or a rosbag2 folder)")
 
 
 def _split_files(bag: Path) -> Layout:
@@ -150,9 +150,9 @@ def _split_files(bag: Path) -> Layout:
     if (not found or len(numbered) != len(found) or sorted(numbered) != list(range(len(numbered))) or len(kinds) > 1
             or len({p.name.endswith(".zstd") for p in found}) > 1):
         names = ", ".join(p.name for p in found[:6]) + (" ..." if len(found) > 6 else "") or "none"
-        raise PipelineError(f"{bag}: a bag folder without metadata.yaml whose files ({names}) are not rosbag2's split "
-                            f"files {bag.name}_0.mcap, {bag.name}_1.mcap ... (or .db3); pass the files one at a time, "
-                            f"or restore metadata.yaml (ros2 bag reindex)")
+        raise FileError(bag, f"a bag folder without metadata.yaml whose files ({names}) are not rosbag2's split "
+                             f"files {bag.name}_0.mcap, {bag.name}_1.mcap ... (or .db3); pass the files one at a time, "
+                             f"or restore metadata.yaml (ros2 bag reindex)")
     files = tuple(numbered[k] for k in sorted(numbered))
     compressed = files[0].name.endswith(".zstd")
     return Layout(bag, files, _storage_of(files[0]) or "mcap", "file" if compressed else "none")
@@ -165,40 +165,40 @@ def _from_metadata(bag: Path, meta_path: Path) -> Layout:
         with open_regular(meta_path, "no such file") as f:
             doc = yaml.safe_load(f.read().decode())
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise PipelineError(f"{meta_path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        raise FileError(meta_path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     except OSError as exc:
-        raise PipelineError(f"{meta_path}: cannot read ({exc.strerror})") from None
+        raise FileError(meta_path, f"cannot read ({exc.strerror})") from None
     except RecursionError:
         # PyYAML composes nested collections recursively: a few thousand levels exhaust Python's
         # stack. rosbag2's metadata nests four deep.
-        raise PipelineError(f"{meta_path}: not a rosbag2 metadata file (YAML nested too deeply)") from None
+        raise FileError(meta_path, "not a rosbag2 metadata file (YAML nested too deeply)") from None
     info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
     if not isinstance(info, dict):
-        raise PipelineError(f"{meta_path}: no rosbag2_bagfile_information (not a rosbag2 metadata file)")
+        raise FileError(meta_path, "no rosbag2_bagfile_information (not a rosbag2 metadata file)")
     storage = info.get("storage_identifier", "mcap")
     if storage not in STORAGES:
-        raise PipelineError(f"{meta_path}: storage_identifier is {storage!r}; MCAP and sqlite3 bags are read: "
-                            f"{CONVERT}")
+        raise FileError(meta_path, f"storage_identifier is {storage!r}; MCAP and sqlite3 bags are read: "
+                                   f"{CONVERT}")
     mode = str(info.get("compression_mode") or "none").lower()
     fmt = str(info.get("compression_format") or "")
     if mode not in COMPRESSIONS:
-        raise PipelineError(f"{meta_path}: compression_mode is {info.get('compression_mode')!r}, expected message, "
-                            f"file or none")
+        raise FileError(meta_path, f"compression_mode is {info.get('compression_mode')!r}, expected message, "
+                                   f"file or none")
     if mode != "none" and fmt != "zstd":
-        raise PipelineError(f"{meta_path}: a {mode}-compressed bag in {fmt or 'no named'} format; zstd is read: "
-                            f"{CONVERT}")
+        raise FileError(meta_path, f"a {mode}-compressed bag in {fmt or 'no named'} format; zstd is read: "
+                                   f"{CONVERT}")
     paths = info.get("relative_file_paths")
     if not isinstance(paths, list) or not paths:
-        raise PipelineError(f"{meta_path}: relative_file_paths lists no files")
+        raise FileError(meta_path, "relative_file_paths lists no files")
     for p in paths:  # a path read from a file: followed only inside the bag's folder
         if not isinstance(p, str) or not data.inside(p):
-            raise PipelineError(f"{meta_path}: relative_file_paths lists {p!r}, which is not a path inside the bag "
-                                f"folder {bag} (relative, without '..')")
+            raise FileError(meta_path, f"relative_file_paths lists {p!r}, which is not a path inside the bag "
+                                       f"folder {bag} (relative, without '..')")
     files = tuple(bag / p for p in paths)
     missing = [p.name for p in files if not p.is_file()]
     if missing:
-        raise PipelineError(f"{meta_path}: lists {missing[0]}, which is not in {bag}"
-                            f"{f' ({len(missing)} files missing)' if len(missing) > 1 else ''}")
+        raise FileError(meta_path, f"lists {missing[0]}, which is not in {bag}"
+                                   f"{f' ({len(missing)} files missing)' if len(missing) > 1 else ''}")
     custom = info.get("custom_data")
     custom = {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
     return Layout(bag, files, storage, mode, custom, str(info.get("ros_distro") or ""))
@@ -269,7 +269,7 @@ class Bag:
                         with open_regular(p) as src, open(out, "wb") as dst:
                             zstandard.ZstdDecompressor().copy_stream(src, dst)
                     except zstandard.ZstdError as exc:
-                        raise PipelineError(f"{p}: cannot read the bag (a damaged zstd file: {exc})") from None
+                        raise FileError(p, f"cannot read the bag (a damaged zstd file: {exc})") from None
                     plain.append((p, out))
                 self._plain = plain
         return self._plain
@@ -278,8 +278,8 @@ class Bag:
         for stored, path in self.plain_files():
             for topic, ros_type, text in _topics_of(self.layout.storage, stored, path, self.metadata_records):
                 if self.topics.setdefault(topic, ros_type) != ros_type:
-                    raise PipelineError(f"{self.layout.where}: topic {topic} has schema {self.topics[topic]} in one file "
-                                        f"and {ros_type} in {stored.name}")
+                    raise FileError(self.layout.where, f"topic {topic} has schema {self.topics[topic]} in one file "
+                                                       f"and {ros_type} in {stored.name}")
                 if text and not self.definitions.get(topic):
                     self.definitions[topic] = text
                 self.definitions.setdefault(topic, "")
@@ -336,7 +336,7 @@ def _topics_of(storage: str, stored: Path, path: Path,
                 reader = make_reader(f)
                 summary = reader.get_summary()
                 if summary is None:
-                    raise PipelineError(f"{stored}: not a complete MCAP file (no summary: truncated?)")
+                    raise FileError(stored, "not a complete MCAP file (no summary: truncated?)")
                 for m in reader.iter_metadata():
                     records.setdefault(m.name, dict(m.metadata))
         except PARSE_ERRORS as exc:
@@ -349,7 +349,7 @@ def _topics_of(storage: str, stored: Path, path: Path,
             try:
                 text = schema.data.decode() if schema.encoding == "ros2msg" else ""
             except UnicodeDecodeError:
-                raise PipelineError(f"{stored}: topic {ch.topic}: its stored {schema.name} definition is not text") from None
+                raise FileError(stored, f"topic {ch.topic}: its stored {schema.name} definition is not text") from None
             yield ch.topic, schema.name, text
     else:
         with _sqlite_reader(stored, path) as reader:
@@ -377,12 +377,12 @@ def _sqlite_reader(stored: Path, path: Path) -> Iterator[Any]:
             reader = Reader(path)
             reader.open()
         except (ReaderError, sqlite3.Error, KeyError, ValueError) as exc:
-            raise PipelineError(f"{stored}: cannot read the bag (sqlite3 storage: {_line(exc)})") from None
+            raise FileError(stored, f"cannot read the bag (sqlite3 storage: {_line(exc)})") from None
         stack.callback(reader.close)
         try:
             yield reader
         except (ReaderError, sqlite3.Error) as exc:
-            raise PipelineError(f"{stored}: cannot read the bag (sqlite3 storage: {_line(exc)})") from None
+            raise FileError(stored, f"cannot read the bag (sqlite3 storage: {_line(exc)})") from None
 
 
 def _line(exc: BaseException) -> str:
@@ -470,4 +470,4 @@ def is_bag(path: Path) -> bool:
 
 def ingest_first(path: Path) -> PipelineError:
     """The error for a bag given where a recording belongs."""
-    return PipelineError(f"{path}: this is a ROS 2 bag, not a recording: run `pipeline ingest ros2 {path}` first")
+    return FileError(path, f"this is a ROS 2 bag, not a recording: run `pipeline ingest ros2 {path}` first")

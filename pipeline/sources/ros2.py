@@ -286,7 +286,7 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
         try:
             model_input.check_usable(Path(session.model))
         except PipelineError as exc:
-            raise PipelineError(f"session setting 'model': {exc}") from None
+            raise exc.within("session setting 'model'") from None
     channels, meta, prov = read_session(bag, session)
     out = Path(out_dir) / f"{recording_name(bag)}.mcap"
     create(out, channels, meta, prov, overwrite=overwrite)

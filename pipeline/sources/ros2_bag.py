@@ -22,7 +22,7 @@ from typing import Any, BinaryIO
 
 from mcap.exceptions import McapError
 
-from ..errors import PipelineError
+from ..errors import FileError, PipelineError
 from ..inputs import open_regular
 from ..mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage
 from ..robot import messages
@@ -52,7 +52,7 @@ def open_file(path: Path, name: Path | None = None) -> BinaryIO:
         f.seek(0)
     except McapError as exc:
         f.close()
-        raise PipelineError(f"{name or path}: cannot read the bag ({exc})") from None
+        raise FileError(name or path, f"cannot read the bag ({exc})") from None
     except BaseException:
         f.close()
         raise
@@ -68,7 +68,7 @@ def read_error(path: Path, exc: BaseException, name: Path | None = None) -> Pipe
             where = find_damage(f)
     except (PipelineError, OSError):
         where = None
-    return PipelineError(f"{name or path}: cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")
+    return FileError(name or path, f"cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")
 
 
 # --- the bag's files -------------------------------------------------------------------------
@@ -101,9 +101,9 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
         try:
             doc = json.loads(bag.layout.custom_data[SIMULATION_KEY])
         except (ValueError, RecursionError):
-            raise PipelineError(f"{where}: custom_data {SIMULATION_KEY} is not valid JSON") from None
+            raise FileError(where, f"custom_data {SIMULATION_KEY} is not valid JSON") from None
         if not isinstance(doc, dict):
-            raise PipelineError(f"{where}: custom_data {SIMULATION_KEY} is not a JSON object")
+            raise FileError(where, f"custom_data {SIMULATION_KEY} is not a JSON object")
         record = {k: json.dumps(v) for k, v in doc.items()}
     if record is None:
         return None
@@ -112,7 +112,7 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
         try:
             settings[key] = json.loads(text)
         except (ValueError, RecursionError):
-            raise PipelineError(f"{where}: metadata simulation.{key} is not valid JSON") from None
+            raise FileError(where, f"metadata simulation.{key} is not valid JSON") from None
     _check_simulation(where, settings)
     return settings
 
@@ -120,11 +120,11 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
 def _check_simulation(path: Path, settings: dict[str, Any]) -> None:
     for key in ("robot", "exercise"):
         if not isinstance(settings.get(key, ""), str):
-            raise PipelineError(f"{path}: metadata simulation.{key} is not text")
+            raise FileError(path, f"metadata simulation.{key} is not text")
     stiffness = settings.get("stiffness", 0.0)
     if stiffness is not None and (isinstance(stiffness, bool) or not isinstance(stiffness, (int, float))
                                   or not math.isfinite(stiffness) or stiffness < 0):
-        raise PipelineError(f"{path}: metadata simulation.stiffness {stiffness!r} is not a non-negative number")
+        raise FileError(path, f"metadata simulation.stiffness {stiffness!r} is not a non-negative number")
 
 
 # --- definitions ------------------------------------------------------------------------------
@@ -215,6 +215,6 @@ def recognise_robot_name(session: Session, topics: dict[str, str], where: str) -
                          if (m := re.fullmatch(r"/(\w+)/(joint_states|state)", topic))
                          and schema in (messages.JOINT_STATE, messages.LBR_STATE)})
     if len(candidates) > 1:
-        raise PipelineError(f"{where}: topics of several robots ({', '.join(f'/{c}/' for c in candidates)}); "
-                            f"set robot_name in the session config")
+        raise FileError(where, f"topics of several robots ({', '.join(f'/{c}/' for c in candidates)}); "
+                               f"set robot_name in the session config")
     return _with_robot_name(session, candidates[0]) if candidates else session

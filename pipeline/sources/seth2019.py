@@ -329,7 +329,7 @@ def ingest(name: str, out_dir: Path, *, overwrite: bool = False) -> tuple[Path, 
             try:
                 rec.verify()  # a damaged recording is never reported unchanged
             except PipelineError as exc:
-                raise PipelineError(f"{exc}; pass --overwrite to ingest it again") from None
+                raise exc.also("; pass --overwrite to ingest it again") from None
             existing = rec.provenance(SOURCE)
         files = set(_present(t, root).values())
         if existing and existing.code_version == code_version() and set(existing.inputs) == files and all(

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 from .. import processes
-from ..errors import PipelineError
+from ..errors import OptionError
 
 CONNECT_TIMEOUT_S = 10.0
 WORKERS_TIMEOUT_S = 60.0  # a scheduler with no worker after this long is an error, not a wait
@@ -30,7 +30,7 @@ WORKERS_TIMEOUT_S = 60.0  # a scheduler with no worker after this long is an err
 def check_scheduler(value: str, option: str = "--scheduler") -> str:
     if value == "local" or value.startswith(("tcp://", "tls://")):
         return value
-    raise PipelineError(f"option {option} {value!r}: expected local or a scheduler address tcp://HOST:PORT")
+    raise OptionError(option, "expected local or a scheduler address tcp://HOST:PORT", f"{value!r}")
 
 
 @contextmanager
@@ -43,7 +43,7 @@ def connect(scheduler: str, workers: int | None = None, option: str = "--schedul
     if scheduler == "local":
         n = workers or processes.cores()
         if n < 1:
-            raise PipelineError(f"option --workers {n}: must be at least 1")
+            raise OptionError("--workers", "must be at least 1", n)
         cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                            dashboard_address=None, silence_logs=logging.ERROR)
         try:
@@ -53,16 +53,16 @@ def connect(scheduler: str, workers: int | None = None, option: str = "--schedul
             cluster.close()
         return
     if workers is not None:
-        raise PipelineError(f"option --workers: only with --scheduler local (the scheduler {scheduler} has its own workers)")
+        raise OptionError("--workers", f"only with --scheduler local (the scheduler {scheduler} has its own workers)")
     try:
         client = distributed.Client(scheduler, timeout=f"{CONNECT_TIMEOUT_S}s")
     except (OSError, TimeoutError) as exc:
-        raise PipelineError(f"option {option} {scheduler}: no Dask scheduler answers there ({type(exc).__name__})") from None
+        raise OptionError(option, f"no Dask scheduler answers there ({type(exc).__name__})", scheduler) from None
     try:
         try:
             client.wait_for_workers(1, timeout=WORKERS_TIMEOUT_S)
         except TimeoutError:
-            raise PipelineError(f"option {option} {scheduler}: no worker joined the scheduler in {WORKERS_TIMEOUT_S:g} s") from None
+            raise OptionError(option, f"no worker joined the scheduler in {WORKERS_TIMEOUT_S:g} s", scheduler) from None
         yield client
     finally:
         client.close()
@@ -78,7 +78,8 @@ class Outcome:
 
     key: str
     value: Any = None
-    error: str = ""  # the last attempt's error, when it failed twice
+    error: str = ""  # the last attempt's error, when it failed twice, as one line for the study's results
+    exception: BaseException | None = None  # that error itself (None: cancelled), for code to decide by
 
     @property
     def failed(self) -> bool:
@@ -126,7 +127,7 @@ class Tasks:
                 self.done += 1
             else:
                 exc = future.exception()
-                outcome = Outcome(future.key, error=_one_line(exc))
+                outcome = Outcome(future.key, error=_one_line(exc), exception=exc)
                 self.failed += 1
             future.release()
             self._report()
