@@ -18,7 +18,7 @@ one, so no shorter input would give them.
 
 from __future__ import annotations
 
-from typing import Collection
+from typing import Collection, Mapping
 
 import json
 
@@ -28,6 +28,7 @@ from pipeline import catalogue
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import kinematics as kernel
+from pipeline.robot.session import Session
 from pipeline.stage import Stage, StageContext
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
@@ -78,6 +79,14 @@ def _enough_markers(markers: Channel, params: Params) -> None:
                             f"{total} markers have a value in any frame")
 
 
+def _marker_weights(meta: Mapping[str, str]) -> dict[str, float]:
+    """The IK weight of each marker, as the ingest recorded them (the dataset's IKSetup)."""
+    weights = json.loads(meta.get("ik_marker_weights", "{}"))
+    if not weights:
+        raise PipelineError("stage kinematics: the recording's metadata has no ik_marker_weights (re-ingest it)")
+    return weights
+
+
 def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     kind, source = _source(ctx, params)
     topic = source.topic
@@ -97,14 +106,16 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     if params.method != "kalman":  # a bad filter is said before the IK, not after it
         kernel.check_filter(params, rate)
     model = ctx.resources["model"]
+    session = Session.from_metadata(ctx.meta) if kind == "robot" else None  # the kernels take it parsed
 
     marker_names: tuple[str, ...]
-    if kind == "robot":
-        q_raw, coordinates = kernel.robot_coordinates(source.values, ctx.meta, model, ctx.progress)
+    if session is not None:
+        q_raw, coordinates = kernel.robot_coordinates(source.values, session, model, ctx.progress)
         errors, flags, marker_names = np.zeros((n, 0)), np.zeros(n, dtype=int), ()
         used = np.zeros(n)
     elif kind == "ik":
-        q_raw, errors, flags, coordinates = kernel.solve_ik(source, model, ctx.meta, params, ctx.progress)
+        q_raw, errors, flags, coordinates = kernel.solve_ik(source, model, _marker_weights(ctx.meta), params,
+                                                            ctx.progress, model_file=ctx.meta.get("model_file", ""))
         marker_names = source.names
         used = (~np.isnan(source.values[:, :, 0])).sum(axis=1)
     else:
@@ -119,7 +130,7 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
         raise PipelineError(f"channel {topic}: coordinates differ from the model's {ctx.meta['model_file']}")
     units = model.info.coordinate_units()
     q_filled = kernel.fill_unsolved(q_raw, time_s)
-    est = kernel.estimate(q_filled, time_s, rate, params, ctx.meta)
+    est = kernel.estimate(q_filled, time_s, rate, params, session)
     keep = slice(None) if params.frames == 0 else slice(0, params.frames)  # the whole trial computed, N frames kept
 
     def attrs(derivatives: int, what: str) -> dict[str, str]:

@@ -42,7 +42,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     # interpolation needs and the frame loop must not solve twice.
     q_ch, qd_ch, qdd_ch = (ctx.own(spec.topic) for spec in KINEMATICS)
     # One frame loop for the session: a window continues from the last solved frame of the one before.
-    loop = ctx.state.get("loop") or RmrFrameLoop(ctx.meta, p, ctx.resources["rmr_model"])
+    loop = ctx.state.get("loop") or RmrFrameLoop(ctx.meta.get("arm_hanging") == "true", p, ctx.resources["rmr_model"])
     ctx.state["loop"] = loop
     fd = loop.fd
     if q_ch.names != fd.coordinate_names:

@@ -38,7 +38,7 @@ def _frames(rec):
 def _loop(rec, p=rmr.Params()):
     """The frame loop on the recording's model prepared for the solve, as the stage gets it."""
     meta = rec.recording_metadata
-    return rmr.RmrFrameLoop(meta, p, resources.provide("rmr_model", meta))
+    return rmr.RmrFrameLoop(meta.get("arm_hanging") == "true", p, resources.provide("rmr_model", meta))
 
 
 @pytest.mark.parametrize("trial, frames", [("ABD01", (0, 420, 700)), ("FLX21", (300, 500)), ("SHRUG01", (150, 260))])

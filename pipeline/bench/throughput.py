@@ -12,6 +12,7 @@ the seed (51 dynamics solves, SLSQP), on the same frames.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import statistics
 import sys
@@ -57,7 +58,8 @@ def kinematics(recording: Path, frames: int, repeat: int, progress: Callable[[st
     for i in range(repeat):
         stamps: list[float] = []
         t0 = time.perf_counter()
-        kin.solve_ik(markers, loaded, meta, params, lambda done, total: None, stamps)
+        kin.solve_ik(markers, loaded, json.loads(meta["ik_marker_weights"]), params, lambda done, total: None, stamps,
+                     meta["model_file"])
         total = time.perf_counter() - t0
         per_frame = np.diff(np.array([t0] + stamps))
         runs["ours"].append(_summary(per_frame, total, n))
@@ -153,7 +155,7 @@ def rmr(recording: Path, frames: int, repeat: int, gh: bool = True, progress: Ca
 
     def one_run(solver: str) -> dict:
         params = rmr_kernel.Params(solver=solver, gh_constraint=gh)
-        loop = rmr_kernel.RmrFrameLoop(meta, params, rmr_model)
+        loop = rmr_kernel.RmrFrameLoop(meta.get("arm_hanging") == "true", params, rmr_model)
         t_start = time.perf_counter()
         sol = rmr_kernel.solve_frames(loop, times[:n], q.values[:n], qd.values[:n], qdd.values[:n])
         out = _summary(sol.status[:, 3] / 1e3, time.perf_counter() - t_start, n)
@@ -162,7 +164,7 @@ def rmr(recording: Path, frames: int, repeat: int, gh: bool = True, progress: Ca
 
     # Warm-up: model preparation, solver construction and the worker pool are per recording
     # (per process, even), not per frame.
-    warm = rmr_kernel.RmrFrameLoop(meta, rmr_kernel.Params(gh_constraint=gh), rmr_model)
+    warm = rmr_kernel.RmrFrameLoop(meta.get("arm_hanging") == "true", rmr_kernel.Params(gh_constraint=gh), rmr_model)
     rmr_kernel.solve_frames(warm, times[:2], q.values[:2], qd.values[:2], qdd.values[:2])
     runs: dict[str, list[dict]] = {"ours": [], "seed": []}
     for i in range(repeat):

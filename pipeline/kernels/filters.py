@@ -9,6 +9,10 @@ series (offline) and one sample at a time (live mode), with the same recurrences
 :class:`CausalLowpass` and :class:`CausalFilter` are ``causal`` one sample at a time: a stream
 fed to them gives, sample for sample, what :func:`lowpass` and :func:`differentiate` give on the
 whole series, so live mode and the offline stages compute the same numbers.
+
+The kinematics and the forces both call these, so an argument they cannot use is a
+:class:`~pipeline.errors.ParameterError` naming the argument: the stage that called says whose
+parameter it was (``--set forces.cutoff_hz``, not the kinematics').
 """
 
 from __future__ import annotations
@@ -17,13 +21,13 @@ import numpy as np
 from scipy import signal
 
 from pipeline.dsp import filtfilt_matlab
-from pipeline.errors import PipelineError
+from pipeline.errors import ParameterError
 
 # Causal three-point backward difference: exact for quadratics, (3 x_k - 4 x_{k-1} + x_{k-2}) / 2 dt.
 BACKWARD_DIFF = np.array([1.5, -2.0, 0.5])
 
 
-def butter_sos(order: int, cutoff_hz: float, rate_hz: float) -> np.ndarray:
+def butter_sos(filter_order: int, cutoff_hz: float, rate_hz: float) -> np.ndarray:
     """Second-order sections of a Butterworth low-pass.
 
     ``rate_hz`` is measured from the stamps (1 / median step), so 100 Hz data may say
@@ -31,11 +35,10 @@ def butter_sos(order: int, cutoff_hz: float, rate_hz: float) -> np.ndarray:
     half the rate would pass and make a filter with its pole on the unit circle."""
     nyquist = rate_hz / 2
     if not 0 < cutoff_hz < nyquist * (1 - 1e-9):
-        raise PipelineError(f"stage kinematics: cutoff_hz={cutoff_hz} must lie in (0, {nyquist:.6g}) Hz for "
-                            f"{rate_hz:.6g} Hz data (--set kinematics.cutoff_hz)")
-    if order < 1:
-        raise PipelineError(f"stage kinematics: filter_order={order} must be at least 1")
-    return signal.butter(order, cutoff_hz, btype="low", fs=rate_hz, output="sos")
+        raise ParameterError("cutoff_hz", f"must lie in (0, {nyquist:.6g}) Hz for {rate_hz:.6g} Hz data", cutoff_hz)
+    if filter_order < 1:
+        raise ParameterError("filter_order", "must be at least 1", filter_order)
+    return signal.butter(filter_order, cutoff_hz, btype="low", fs=rate_hz, output="sos")
 
 
 def lowpass(x: np.ndarray, sos: np.ndarray, method: str) -> np.ndarray:
@@ -47,7 +50,7 @@ def lowpass(x: np.ndarray, sos: np.ndarray, method: str) -> np.ndarray:
         zi = signal.sosfilt_zi(sos)[:, :, None] * x[0][None, None, :]
         y, _ = signal.sosfilt(sos, x, axis=0, zi=zi)
         return y
-    raise PipelineError(f"stage kinematics: unknown method {method!r} (zero_phase or causal)")
+    raise ParameterError("method", "is unknown (zero_phase or causal)", method)
 
 
 def differentiate(x: np.ndarray, time_s: np.ndarray, method: str) -> np.ndarray:

@@ -45,7 +45,7 @@ import numpy as np
 from scipy import signal
 
 from pipeline import catalogue, kalman
-from pipeline.errors import PipelineError
+from pipeline.errors import ParameterError, PipelineError
 from pipeline.robot.estimator import THRESHOLDS
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 
@@ -96,7 +96,7 @@ def estimator_signature(values: np.ndarray) -> str:
 def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
     """(``wrench`` or ``torque``, why) for a requested source; offline and live mode both call this."""
     if requested not in ("auto", "wrench", "torque"):
-        raise PipelineError(f"option --set forces.source={requested}: expected auto, wrench or torque")
+        raise ParameterError("source", "is unknown (auto, wrench or torque)", requested)
     if requested != "auto":
         return requested, f"forces.source={requested}"
     if session.force_torque_sensor:
@@ -187,13 +187,13 @@ def live_filter(p: Params, session: Session, rate_hz: float) -> KalmanLowpass | 
     if p.method == "kalman":
         return KalmanLowpass(session, rate_hz)
     if p.method != "causal":
-        raise PipelineError(f"option --set forces.method={p.method}: live mode filters causally (causal or kalman)")
+        raise ParameterError("method", "is not causal: live mode filters causally (causal or kalman)", p.method)
     return CausalLowpass(butter_sos(p.filter_order, p.cutoff_hz, rate_hz)) if p.cutoff_hz > 0 else None
 
 
 def check_method(p: Params) -> None:
     if p.method not in METHODS:
-        raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase, causal or kalman")
+        raise ParameterError("method", "is unknown (zero_phase, causal or kalman)", p.method)
 
 
 def smooth(wrench: np.ndarray, time_s: np.ndarray, rate_hz: float, p: Params, session: Session

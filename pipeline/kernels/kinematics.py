@@ -25,12 +25,14 @@ offline (:func:`robot_coordinates`) and in live mode alike; the causal estimator
 sample at a time too (:func:`live_filter`), with the recurrences of the whole-series methods.
 
 No I/O here: the model comes in as an argument (:class:`Model`: a
-:class:`pipeline.resources.LoadedModel`), the recording's metadata as a mapping.
+:class:`pipeline.resources.LoadedModel`), and what the recording's metadata says as typed values
+(the marker weights, the robot :class:`~pipeline.robot.session.Session`), which the caller reads
+from it. An argument the kernels cannot use is a :class:`~pipeline.errors.ParameterError` naming
+the argument; the caller says whose parameter it is.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -40,7 +42,7 @@ import numpy as np
 
 from pipeline import catalogue, kalman
 from pipeline.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import ModelMismatch, ParameterError, PipelineError
 from pipeline.model import ModelInfo
 
 from .filters import CausalFilter, butter_sos, differentiate, group_delay_s, lowpass
@@ -116,11 +118,13 @@ def _coordinate_q_index(osim: Any, mdl: Any, state: Any) -> np.ndarray:
     return np.array([int(np.flatnonzero(q == 1000.0 + i)[0]) for i in range(coords.getSize())])
 
 
-def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Params, progress: Progress,
-             frame_end_times: list[float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...]]:
+def solve_ik(markers: Channel, model: Model, weights: Mapping[str, float], params: Params, progress: Progress,
+             frame_end_times: list[float] | None = None, model_file: str = ""
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...]]:
     """OpenSim IK of every frame: q (n, coordinates), per-marker errors (n, markers), flags.
 
-    ``model``: the recording's model; ``meta``: the recording's metadata (the marker weights).
+    ``model``: the recording's model (``model_file``: its name, for errors); ``weights``: each
+    marker's IK weight (the recording's ``ik_marker_weights``; a marker without one weighs 0).
     Frame k is solved from frame k - 1's solution, so the IK of the first N frames does not
     depend on the frames after them. ``frame_end_times``, when given, receives
     ``time.perf_counter()`` after each frame (benchmarks).
@@ -131,14 +135,13 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
 
     mdl, default_state = model.model, model.state
     info = model.info
-    weights = json.loads(meta.get("ik_marker_weights", "{}"))
     if not weights:
-        raise PipelineError("stage kinematics: the recording's metadata has no ik_marker_weights (re-ingest it)")
+        raise ParameterError("weights", "is empty: IK needs the markers' weights")
     unknown = [m for m in markers.names if m not in info.markers]
     if unknown:
-        raise PipelineError(f"channel {markers.topic}: marker {unknown[0]} is not in the model {meta['model_file']}")
+        raise PipelineError(f"channel {markers.topic}: marker {unknown[0]} is not in the model {model_file}")
     if len(params.scapula_weights) != len(SCAPULA_COORDINATES):
-        raise PipelineError(f"stage kinematics: scapula_weights needs {len(SCAPULA_COORDINATES)} values")
+        raise ParameterError("scapula_weights", f"needs {len(SCAPULA_COORDINATES)} values")
 
     far = np.abs(np.nan_to_num(markers.values, nan=0.0)) > MAX_MARKER_M
     if far.any():
@@ -193,7 +196,7 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
                 first = k - failed_in_a_row + 1
                 raise PipelineError(
                     f"channel {markers.topic}: IK failed on {failed_in_a_row} frames in a row from frame {first} "
-                    f"(t = {times[first]:.3f} s): the markers are not a pose of the model {meta.get('model_file', '')} "
+                    f"(t = {times[first]:.3f} s): the markers are not a pose of the model {model_file} "
                     "(check their units and names)") from None
             continue
         failed_in_a_row = 0
@@ -262,15 +265,18 @@ def check_filter(params: Params, rate_hz: float) -> None:
     """Raise the error :func:`estimate` would raise for a bad filter design or method, before
     any frame is solved."""
     if params.method not in ("zero_phase", "causal", "kalman"):
-        raise PipelineError(f"stage kinematics: unknown method {params.method!r} (zero_phase or causal)")
+        raise ParameterError("method", "is unknown (zero_phase, causal or kalman)", params.method)
     butter_sos(params.filter_order, params.cutoff_hz, rate_hz)
 
 
 def estimate(q_filled: np.ndarray, time_s: np.ndarray, rate_hz: float, params: Params,
-             meta: Mapping[str, str]) -> Filtered:
-    """``params.method`` over the whole series (frames along axis 0)."""
+             session: Session | None) -> Filtered:
+    """``params.method`` over the whole series (frames along axis 0); ``session``: the robot
+    session's (its noise and band), which ``kalman`` needs."""
     if params.method == "kalman":
-        est = KalmanFilter(_session(meta), rate_hz, q_filled.shape[1])
+        if session is None:
+            raise ParameterError("method", "is for robot sessions (its noise is the encoders')", params.method)
+        est = KalmanFilter(session, rate_hz, q_filled.shape[1])
         q, qd, qdd = np.empty_like(q_filled), np.empty_like(q_filled), np.empty_like(q_filled)
         for k in range(len(q_filled)):
             q[k], qd[k], qdd[k] = est(q_filled[k])
@@ -317,28 +323,30 @@ class KalmanFilter:
         return self.tracker.describe()
 
 
-def live_filter(params: Params, meta: Mapping[str, str], rate_hz: float, n: int) -> KalmanFilter | CausalFilter:
+def live_filter(params: Params, session: Session, rate_hz: float, n: int) -> KalmanFilter | CausalFilter:
     """The per-sample estimator of ``params.method`` (causal or kalman) for ``n`` coordinates at
     ``rate_hz``: live mode's, the same recurrences as the stage's."""
     if params.method == "kalman":
-        return KalmanFilter(_session(meta), rate_hz, n)
+        return KalmanFilter(session, rate_hz, n)
     if params.method == "causal":
         return CausalFilter(butter_sos(params.filter_order, params.cutoff_hz, rate_hz), rate_hz, n)
-    raise PipelineError(f"option --set kinematics.method={params.method}: live mode filters causally (causal or kalman)")
-
-
-def _session(meta: Mapping[str, str]) -> Session:
-    from pipeline.robot.session import Session
-
-    return Session.from_metadata(meta)
+    raise ParameterError("method", "is not causal: live mode filters causally (causal or kalman)", params.method)
 
 
 # --- a robot's joints ----------------------------------------------------------------------
 
 
-class BraceMismatch(PipelineError):
+class BraceMismatch(ModelMismatch):
     """The arm's pose and the brace calibration put the elbow where the model's arm cannot be:
-    the calibration, or the model (a patient's with another upper arm), is not this session's."""
+    the calibration, or the model (a patient's with another upper arm), is not this session's
+    (``rotation_deg``, ``elbow_m``: the worst misfit over the frames)."""
+
+    def __init__(self, rotation_deg: float, elbow_m: float):
+        self.rotation_deg, self.elbow_m = rotation_deg, elbow_m
+        super().__init__(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
+                         f"(humerus orientation off by {rotation_deg:.2f} deg, elbow centre by {elbow_m * 1000:.1f} mm; "
+                         f"check the session's flange_to_elbow and humerus_in_flange, and that the model's upper arm "
+                         f"is the patient's: `pipeline model scale --upper-arm-length`)")
 
 
 class RobotKinematics:
@@ -349,14 +357,13 @@ class RobotKinematics:
     neither the scapula nor the thorax). Offline (:func:`robot_coordinates`) and live mode use
     this same object.
 
-    ``meta``: the recording's metadata (its ``session`` calibration); ``model``: the recording's
-    model (the glenohumeral angles are solved on a copy of its default state)."""
+    ``session``: the recording's (its brace calibration and LBR model); ``model``: the
+    recording's model (the glenohumeral angles are solved on a copy of its default state)."""
 
-    def __init__(self, meta: Mapping[str, str], model: Model):
-        from pipeline.robot.session import Session
+    def __init__(self, session: Session, model: Model):
         from pipeline.robot.shoulder import Glenohumeral
 
-        self.session = Session.from_metadata(meta)
+        self.session = session
         self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame
         self.gh = Glenohumeral.of(model.model, model.state)
         info = model.info
@@ -397,17 +404,13 @@ class RobotKinematics:
 
     def check(self) -> None:
         if self.worst_rotation_deg > 1.0 or self.worst_elbow_m > ROBOT_ELBOW_TOLERANCE_M:
-            raise BraceMismatch(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
-                                f"(humerus orientation off by {self.worst_rotation_deg:.2f} deg, elbow centre by "
-                                f"{self.worst_elbow_m * 1000:.1f} mm; check the session's flange_to_elbow and "
-                                f"humerus_in_flange, and that the model's upper arm is the patient's: "
-                                f"`pipeline model scale --upper-arm-length`)")
+            raise BraceMismatch(self.worst_rotation_deg, self.worst_elbow_m)
 
 
-def robot_coordinates(joints: np.ndarray, meta: Mapping[str, str], model: Model, progress: Progress
+def robot_coordinates(joints: np.ndarray, session: Session, model: Model, progress: Progress
                       ) -> tuple[np.ndarray, tuple[str, ...]]:
     """:class:`RobotKinematics` over every frame."""
-    kin = RobotKinematics(meta, model)
+    kin = RobotKinematics(session, model)
     q = np.empty((len(joints), len(kin.coordinates)))
     for i, qj in enumerate(joints):
         kin(qj, q[i])

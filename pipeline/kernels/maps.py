@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.catalogue import RC_ELEMENTS
-from pipeline.errors import PipelineError
+from pipeline.errors import ParameterError
 from pipeline.strain_tables import MIN_ACTIVATION, StrainTables
 
 
@@ -47,10 +47,10 @@ class Params:
 def check(p: Params) -> None:
     """A one-line error for parameters the maps cannot use."""
     if len(p.threshold_pct) != len(RC_ELEMENTS):
-        raise PipelineError(f"option --set maps.threshold_pct: expected {len(RC_ELEMENTS)} values "
-                            f"({', '.join(RC_ELEMENTS)}), got {len(p.threshold_pct)}")
+        raise ParameterError("threshold_pct", f"has {len(p.threshold_pct)} values, expected {len(RC_ELEMENTS)} "
+                                              f"({', '.join(RC_ELEMENTS)})")
     if p.quantum_pct <= 0:
-        raise PipelineError("option --set maps.quantum_pct: must be positive")
+        raise ParameterError("quantum_pct", "must be positive", p.quantum_pct)
 
 
 def map_frames(t_s: np.ndarray, rate_hz: float, origin_s: float | None = None,

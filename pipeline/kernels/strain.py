@@ -30,7 +30,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from pipeline.errors import PipelineError
+from pipeline.errors import ParameterError
 from pipeline.strain_tables import MIN_ACTIVATION, PATH_MODELS, RC_ELEMENTS, PathLengths, StrainTables, \
     equilibrium_strain
 
@@ -50,17 +50,17 @@ class Params:
 def check(p: Params) -> None:
     """A one-line error for parameters that do not go together."""
     if p.path_model not in PATH_MODELS:
-        raise PipelineError(f"option --set strain.path_model={p.path_model}: expected one of {', '.join(PATH_MODELS)}")
+        raise ParameterError("path_model", f"is unknown (one of {', '.join(PATH_MODELS)})", p.path_model)
     if p.girdle not in ("default", "frame"):
-        raise PipelineError(f"option --set strain.girdle={p.girdle}: expected default or frame")
+        raise ParameterError("girdle", "is unknown (default or frame)", p.girdle)
     if p.method not in ("equilibrium", "tables"):
-        raise PipelineError(f"option --set strain.method={p.method}: expected equilibrium or tables")
+        raise ParameterError("method", "is unknown (equilibrium or tables)", p.method)
     if p.girdle == "frame" and p.method == "tables":
-        raise PipelineError("option --set strain.girdle=frame: needs strain.method=equilibrium "
-                            "(the tables hold the girdle at its default pose)")
+        raise ParameterError("girdle", "needs method=equilibrium: the tables hold the girdle at its default pose",
+                             p.girdle)
     if p.girdle == "frame" and p.path_model != "opensim":
-        raise PipelineError("option --set strain.girdle=frame: needs strain.path_model=opensim "
-                            "(the repaired path model is defined with the girdle at its default pose)")
+        raise ParameterError("girdle", "needs path_model=opensim: the repaired path model is defined with the girdle "
+                                       "at its default pose", p.girdle)
 
 
 class FrameStrains(NamedTuple):

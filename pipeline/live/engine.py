@@ -51,12 +51,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from pipeline import resources
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError, parameters_of
 from pipeline.kernels import forces as forces_kernel
 from pipeline.kernels import kinematics as kin_kernel
 from pipeline.kernels import maps as maps_kernel
 from pipeline.kernels import rmr as rmr_kernel
 from pipeline.kernels import strain as strain_kernel
+from pipeline.robot.session import Session
 from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
 
 from .outputs import FrameOutputs
@@ -126,15 +127,15 @@ class StageParams:
 
     def check(self) -> None:
         if self.kinematics.method not in LIVE_METHODS:
-            raise PipelineError(f"option --set kinematics.method={self.kinematics.method}: live mode estimates causally "
-                                f"(kalman or causal)")
+            raise OptionError.setting("kinematics.method", "live mode estimates causally (kalman or causal)",
+                                      self.kinematics.method)
         if self.forces.method not in LIVE_METHODS:
-            raise PipelineError(f"option --set forces.method={self.forces.method}: live mode filters the elbow wrench "
-                                f"causally (kalman or causal)")
+            raise OptionError.setting("forces.method", "live mode filters the elbow wrench causally (kalman or causal)",
+                                      self.forces.method)
         if self.strain.method != "tables":
-            raise PipelineError("option --set strain.method: live mode takes strain from the tables (method=tables)")
+            raise OptionError.setting("strain.method", "live mode takes strain from the tables (method=tables)")
         if self.rmr.solver != "clarabel":
-            raise PipelineError("option --set rmr.solver: live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
+            raise OptionError.setting("rmr.solver", "live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
 
     def as_dict(self) -> dict[str, Any]:
         return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -163,16 +164,16 @@ class LiveEngine:
         self.model: resources.LoadedModel = resources.provide("model", meta)
         self.rmr_model: resources.LoadedModel = resources.provide("rmr_model", meta)
         self.tables = tables if tables is not None else resources.provide("strain_tables", meta)
-        self.kin = kin_kernel.RobotKinematics(meta, self.model)
+        self.kin = kin_kernel.RobotKinematics(Session.from_metadata(meta), self.model)
         self.rate_hz: float | None = None
         self.filter: kin_kernel.KalmanFilter | kin_kernel.CausalFilter | None = None
         self.wrench_filter: Any = None
         self.group_delay_s = float("nan")
         self.session = self.kin.session
         # The forces' source as the offline stage chooses it (the source's topics: set_topics).
-        self.force_source, self.force_source_why = forces_kernel.choose_source(params.forces.source, self.session,
-                                                                               True, True)
-        self.loop = rmr_kernel.RmrFrameLoop(meta, params.rmr, self.rmr_model)
+        self.set_topics(True, True)
+        with parameters_of("rmr"):
+            self.loop = rmr_kernel.RmrFrameLoop(meta.get("arm_hanging") == "true", params.rmr, self.rmr_model)
         fd = self.loop.fd
         if self.kin.coordinates != fd.coordinate_names:
             raise PipelineError("live mode: the model's coordinates differ between kinematics and RMR")
@@ -203,8 +204,10 @@ class LiveEngine:
         and the elbow wrench's (:func:`pipeline.kernels.forces.live_filter`), as the stages' methods; the
         state starts afresh."""
         self.rate_hz = float(rate_hz)
-        self.filter = kin_kernel.live_filter(self.params.kinematics, self.meta, rate_hz, len(self.kin.coordinates))
-        self.wrench_filter = forces_kernel.live_filter(self.params.forces, self.session, rate_hz)
+        with parameters_of("kinematics"):
+            self.filter = kin_kernel.live_filter(self.params.kinematics, self.session, rate_hz, len(self.kin.coordinates))
+        with parameters_of("forces"):
+            self.wrench_filter = forces_kernel.live_filter(self.params.forces, self.session, rate_hz)
         self.group_delay_s = self.filter.group_delay_s(1.0)
         self.restart()
 
@@ -220,8 +223,9 @@ class LiveEngine:
 
     def set_topics(self, have_wrench: bool, have_torque: bool) -> None:
         """Which force topics the source has: the forces' source is chosen as offline."""
-        self.force_source, self.force_source_why = forces_kernel.choose_source(
-            self.params.forces.source, self.session, have_wrench, have_torque)
+        with parameters_of("forces"):
+            self.force_source, self.force_source_why = forces_kernel.choose_source(
+                self.params.forces.source, self.session, have_wrench, have_torque)
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'

@@ -35,11 +35,11 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Mapping
+from typing import Callable, Iterator
 
 import numpy as np
 
-from pipeline.errors import PipelineError
+from pipeline.errors import ParameterError
 
 from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
 from .solvers import FAILED, SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver
@@ -109,18 +109,17 @@ class RmrFrameLoop:
 
     Parameters
     ----------
-    meta : mapping
-        The recording's metadata (``arm_hanging``).
+    hanging : bool
+        The arm hangs (the recording's ``arm_hanging``): the rows of ``p.hanging_free_rows`` are left out.
     p : Params
     rmr_model : PreparedModel
         The model prepared for the solve (the ``rmr_model`` resource, a
         :class:`pipeline.resources.LoadedModel`); shared, only a state of the loop's own changes.
     """
 
-    def __init__(self, meta: Mapping[str, str], p: Params, rmr_model: PreparedModel):
+    def __init__(self, hanging: bool, p: Params, rmr_model: PreparedModel):
         if p.solver not in ("clarabel", "slsqp"):
-            raise PipelineError(f"stage rmr: unknown solver {p.solver!r} (clarabel or slsqp)")
-        hanging = meta.get("arm_hanging") == "true"
+            raise ParameterError("solver", "is unknown (clarabel or slsqp)", p.solver)
         self.rmr_model = rmr_model
         mdl = rmr_model.model
         self.fd = fd = FrameDynamics(mdl, rmr_model.state)
@@ -129,7 +128,7 @@ class RmrFrameLoop:
         left_out = set(p.hanging_free_rows) if hanging else set()
         unknown = left_out - set(fd.coordinate_names)
         if unknown:
-            raise PipelineError(f"stage rmr: hanging_free_rows names unknown coordinate {sorted(unknown)[0]}")
+            raise ParameterError("hanging_free_rows", f"names unknown coordinate {sorted(unknown)[0]}")
         self.rows = np.array([i for i, c in enumerate(fd.coordinate_names) if c not in left_out])
         if p.theta_max_deg > 0:
             self.theta_max = math.radians(p.theta_max_deg)
