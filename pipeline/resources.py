@@ -13,16 +13,23 @@ returns the object, built once per process (:mod:`pipeline.model` keeps each pre
 
 Every :class:`LoadedModel` names its ``file`` and ``sha256`` so that worker processes can build
 the same model for themselves (:mod:`pipeline.workers`).
+
+A resource may take parameters, a frozen dataclass declared like a stage's (:data:`PARAMS`; set
+per run as ``--set NAME.PARAM=VALUE``, e.g. ``--set strain_tables.grid_step_deg=2``): they go into
+its ``key``, so that a stage whose resource was built otherwise is stale. ``key`` and ``provide``
+take them (None: the defaults).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from . import model, model_input
 from .errors import PipelineError
+from .provenance import params_dict
 
 Progress = Callable[[str, int, int], None]
 
@@ -54,30 +61,69 @@ def _loaded(loader: Callable[[Path, str], tuple[Any, Any]]) -> Callable[[Mapping
     return provide
 
 
-def _strain_tables_key(meta: Mapping[str, str]) -> str:
+@dataclass(frozen=True)
+class StrainTablesParams:
+    """The strain tables' parameters (``--set strain_tables.NAME=VALUE``)."""
+
+    # The pose grid's step on plane_elv, shoulder_elv and axial_rot (deg), over the grid's own
+    # ranges; the maps' resolution. 4 is the tables' own; below 1 the OpenSim paths take hours,
+    # above 30 an axis has too few nodes for the cubic spline between them.
+    grid_step_deg: float = field(default=4.0, metadata={"minimum": 1.0, "maximum": 30.0})
+
+    def grid(self) -> Any:
+        """The :class:`pipeline.strain_tables.Grid` of these parameters (the default's is
+        ``Grid()`` itself, so its tables keep their cache key)."""
+        from . import strain_tables
+
+        default = strain_tables.Grid()
+        if self.grid_step_deg == StrainTablesParams.grid_step_deg:
+            return default
+        step = float(self.grid_step_deg)
+
+        def axis(start: float, stop: float, _: float) -> tuple[float, float, float]:
+            # The last node at or before the range's end: a grid never reaches past the poses it covers.
+            return start, start + math.floor((stop - start) / step + 1e-9) * step, step
+
+        return replace(default, plane_elv=axis(*default.plane_elv), shoulder_elv=axis(*default.shoulder_elv),
+                       axial_rot=axis(*default.axial_rot))
+
+
+# Each resource's parameters, as their defaults; a resource not here takes none.
+PARAMS: dict[str, Any] = {"strain_tables": StrainTablesParams()}
+
+
+def _strain_tables_key(meta: Mapping[str, str], params: StrainTablesParams) -> str:
     from . import strain_tables
 
-    return strain_tables.cache_key(_sha(meta), strain_tables.Grid())
+    return strain_tables.cache_key(_sha(meta), params.grid())
 
 
-def _strain_tables(meta: Mapping[str, str], progress: Progress | None) -> Any:
+def _strain_tables(meta: Mapping[str, str], progress: Progress | None, params: StrainTablesParams) -> Any:
     from . import strain_tables
 
     path = _model_file(meta)
     model.verify(path, meta.get("model_sha256"))  # the recording's model (the tables load it only to build)
-    tables, _, _ = strain_tables.load_or_build(path, progress=progress)
+    tables, _, _ = strain_tables.load_or_build(path, params.grid(), progress=progress)
     return tables
 
 
-def _model_key(variant: str) -> Callable[[Mapping[str, str]], str]:
-    return lambda meta: f"{variant}:{_sha(meta)}"
+def _model_key(variant: str) -> Callable[[Mapping[str, str], Any], str]:
+    return lambda meta, params: f"{variant}:{_sha(meta)}"
 
 
-_REGISTRY: dict[str, tuple[Callable[[Mapping[str, str]], str], Callable[[Mapping[str, str], Progress | None], Any]]] = {
-    "model": (_model_key("model"), _loaded(lambda p, sha: model.load(p, sha))),
-    "rmr_model": (_model_key("rmr"), _loaded(lambda p, sha: model.load_for_rmr(p, sha))),
-    "strain_model": (_model_key("strain"), _loaded(lambda p, sha: (model.load_for_strain(p, sha), None))),
-    "strain_sliders": (_model_key("sliders"), _loaded(lambda p, sha: (model.load_rotator_cuff_sliders(p, sha), None))),
+def _no_params(provide: Callable[[Mapping[str, str], Progress | None], Any]
+               ) -> Callable[[Mapping[str, str], Progress | None, Any], Any]:
+    return lambda meta, progress, params: provide(meta, progress)
+
+
+Key = Callable[[Mapping[str, str], Any], str]
+Provide = Callable[[Mapping[str, str], Progress | None, Any], Any]
+_REGISTRY: dict[str, tuple[Key, Provide]] = {
+    "model": (_model_key("model"), _no_params(_loaded(lambda p, sha: model.load(p, sha)))),
+    "rmr_model": (_model_key("rmr"), _no_params(_loaded(lambda p, sha: model.load_for_rmr(p, sha)))),
+    "strain_model": (_model_key("strain"), _no_params(_loaded(lambda p, sha: (model.load_for_strain(p, sha), None)))),
+    "strain_sliders": (_model_key("sliders"),
+                       _no_params(_loaded(lambda p, sha: (model.load_rotator_cuff_sliders(p, sha), None)))),
     "strain_tables": (_strain_tables_key, _strain_tables),
 }
 
@@ -97,13 +143,22 @@ def _model_of(meta: Mapping[str, str], name: str) -> None:
         raise PipelineError(f"resource {name}: the recording's metadata names no model_file (re-ingest it)")
 
 
-def key(name: str, meta: Mapping[str, str]) -> str:
+def recorded(given: Iterable[tuple[str, Any]]) -> dict[str, object]:
+    """Resource parameters as a stage's provenance records them: ``@NAME``, where not the
+    defaults (absent means the defaults, so that a resource gaining a parameter leaves every
+    result made with its default fresh)."""
+    return {f"@{name}": params_dict(p) for name, p in given if p != PARAMS.get(name)}
+
+
+def key(name: str, meta: Mapping[str, str], params: Any = None) -> str:
+    """Which version of the resource a stage uses: from the content it is made of and its
+    parameters (``params``: None for the defaults)."""
     entry = _entry(name)  # a KeyError from the metadata is not an unknown resource
     _model_of(meta, name)
-    return entry[0](meta)
+    return entry[0](meta, PARAMS.get(name) if params is None else params)
 
 
-def provide(name: str, meta: Mapping[str, str], progress: Progress | None = None) -> Any:
+def provide(name: str, meta: Mapping[str, str], progress: Progress | None = None, params: Any = None) -> Any:
     entry = _entry(name)
     _model_of(meta, name)
-    return entry[1](meta, progress)
+    return entry[1](meta, progress, PARAMS.get(name) if params is None else params)

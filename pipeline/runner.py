@@ -11,6 +11,7 @@ reproduces the same channels leaves its downstream fresh (early cut-off).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -27,7 +28,7 @@ from . import resources as stage_resources
 from .channel import Channel
 from .errors import FileError, OptionError, ParameterError, PipelineError
 from .recording import Provenance, Recording, locked, stage_writer
-from .stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
+from .stage import Sink, SinkContext, Stage, StageContext, Window, override_params, params_dict
 
 ALL = "all"
 
@@ -145,9 +146,20 @@ def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing
     for topic in stage.optional_reads:
         digests[topic] = rec.info(topic).digest if topic in rec else "absent"
+    given = dict(getattr(stage, "resource_params", ()))
     for name in stage.resources:
-        digests[f"@resource/{name}"] = stage_resources.key(name, rec.recording_metadata)
+        digests[f"@resource/{name}"] = stage_resources.key(name, rec.recording_metadata, given.get(name))
     return digests
+
+
+def stage_params(stage: Stage | Sink) -> dict[str, object]:
+    """The parameters a stage's provenance records: its own, and its resources' where not their
+    defaults (:func:`pipeline.resources.recorded`)."""
+    return {**params_dict(stage.params), **stage_resources.recorded(getattr(stage, "resource_params", ()))}
+
+
+def params_digest(stage: Stage | Sink) -> str:
+    return provenance.params_digest(stage.name, stage_params(stage))
 
 
 def staleness(rec: Recording, stage: Stage) -> str:
@@ -213,14 +225,15 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
 def stage_parameter(exc: ParameterError, stage: Stage) -> PipelineError:
     """A kernel's error about its argument as the stage's about its parameter of that name
     (what ``--set`` changes); an argument the stage does not have is said as the stage's."""
-    if exc.stage is not None or exc.name not in params_dict(stage.params):
-        return exc if exc.stage is not None else exc.within(f"stage {stage.name}")
-    return exc.of(stage.name)
+    if exc.stage is not None:
+        return exc
+    return exc.of(stage.name) if exc.name in params_dict(stage.params) else exc.within(f"stage {stage.name}")
 
 
 def _resources(stage: Stage | Sink, meta: Mapping[str, str], progress) -> dict[str, object]:
     resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
-    return {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
+    given = dict(getattr(stage, "resource_params", ()))
+    return {name: stage_resources.provide(name, meta, resource_progress, given.get(name)) for name in stage.resources}
 
 
 def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[Window]:
@@ -251,7 +264,7 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     prov = Provenance(
         stage=stage.name,
         code_version=stage.code_version,
-        params=params_dict(stage.params),
+        params=stage_params(stage),
         params_digest=params_digest(stage),
         inputs=inputs,
         outputs={},
@@ -432,17 +445,20 @@ def run_sink(rec: Recording, sink: Sink, out: Path, progress: Callable[[int, int
     ctx = SinkContext(lambda t, a, b: decoded.read(rec, t, a, b), rec.info, present, rec.recording_metadata,
                       rec.path, rec.metadata_digest(), provided, progress)
     summary = sink.write(ctx, sink.params, out)
-    prov = Provenance(sink.name, sink.code_version, params_dict(sink.params), params_digest(sink), inputs,
+    prov = Provenance(sink.name, sink.code_version, stage_params(sink), params_digest(sink), inputs,
                       {out.name: provenance.file_digest(out)})
     provenance.write_sidecar(out, prov)
     return StageResult(rec.path, sink.name, "ran", time.perf_counter() - t0, f"wrote {out.name}"), summary
 
 
 def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[Stage]:
-    """Apply ``--set STAGE.PARAM=VALUE`` options to the registry."""
+    """Apply ``--set STAGE.PARAM=VALUE`` options to the registry, and ``--set RESOURCE.PARAM=VALUE``
+    to each stage that uses the resource (one setting for all of them: the maps are drawn on the
+    strain stage's tables)."""
     by_stage: dict[str, dict[str, str]] = {}
     stages = list(stages)
-    names = {s.name for s in stages}
+    settable = {r for s in stages for r in s.resources if r in stage_resources.PARAMS}
+    names = {s.name for s in stages} | settable
     for item in settings:
         key, sep, value = item.partition("=")
         stage_name, dot, field = key.partition(".")
@@ -455,13 +471,21 @@ def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[St
             # One of the two would go unchecked and unused: say so rather than pick one.
             raise OptionError.setting(key, f"given twice ({given[field]!r} and {value!r})", sep=" ")
         given[field] = value
-    return [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
+    resource_params = {r: override_params(stage_resources.PARAMS[r], by_stage[r], r, f"resource {r}")
+                       for r in settable if r in by_stage}
+    stages = [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
+    mine = {s.name: tuple((r, resource_params[r]) for r in s.resources if r in resource_params) for s in stages}
+    return [dataclasses.replace(s, resource_params=mine[s.name]) if mine[s.name] else s for s in stages]
 
 
 def describe(stages: Sequence[Stage]) -> list[Mapping[str, object]]:
+    def resource_params(s: Stage) -> dict[str, object]:
+        given = {**stage_resources.PARAMS, **dict(s.resource_params)}
+        return {r: params_dict(given[r]) for r in s.resources if r in given}
+
     return [
         {"name": s.name, "reads": list(s.reads), "optional_reads": list(s.optional_reads),
          "resources": list(s.resources), "writes": list(s.writes), "params": params_dict(s.params), "code_version": s.code_version,
-         "description": s.description}
+         "resource_params": resource_params(s), "description": s.description}
         for s in order(stages)
     ]

@@ -42,7 +42,7 @@ from typing import Any, Callable, Collection, Mapping, Sequence
 
 import numpy as np
 
-from . import codeversion, provenance
+from . import codeversion
 from .channel import Channel
 from .errors import OptionError, PipelineError
 from .numbers import parse_decimal, parse_int
@@ -185,6 +185,9 @@ class Stage(_Declared):
     resources : tuple of str
         Derived data the runner provides in ``ctx.resources`` (see :mod:`pipeline.resources`),
         e.g. the strain tables; their keys are inputs too.
+    resource_params : tuple of (str, frozen dataclass)
+        A resource's parameters for this run (``--set RESOURCE.PARAM=VALUE``), where not its
+        defaults.
     applies_when : tuple of str
         Raw topics that make the stage apply: on a recording with none of them the stage is
         skipped (e.g. the robot's forces stage on a motion-capture trial).
@@ -211,9 +214,11 @@ class Stage(_Declared):
     windows: Windows | None = None
     check: Callable[[Collection[str], Any], object] | None = None
     code_digest: str = field(default="", compare=False)
+    resource_params: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self):
         self._declare("stage", self.run)
+        hash(self.resource_params)
 
     def with_overrides(self, overrides: Mapping[str, str]) -> "Stage":
         """A copy whose params have the given fields replaced (values parsed from text)."""
@@ -255,10 +260,6 @@ def _source_digest(run: Callable) -> str:
     except (OSError, TypeError):
         source = repr(run)
     return hashlib.sha256(source.encode()).hexdigest()[:16]
-
-
-def params_digest(stage: "Stage | Sink") -> str:
-    return provenance.params_digest(stage.name, params_dict(stage.params))
 
 
 # A parameter's range is declared next to it, in its Params dataclass, as field metadata:

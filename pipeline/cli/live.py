@@ -51,7 +51,9 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
         else:
             stage_settings.append(item)
     live = override_params(LiveParams(), live_overrides, "live", "live mode")
-    stages = {s.name: s.params for s in runner.apply_overrides(live_stages, stage_settings)}
+    planned = runner.apply_overrides(live_stages, stage_settings)
+    stages: dict[str, Any] = {s.name: s.params for s in planned}
+    stages.update(r for s in planned for r in s.resource_params)  # the strain tables' grid, as offline
     return live, StageParams(**stages)
 
 

@@ -175,6 +175,9 @@ def cmd_stages(args: argparse.Namespace) -> int:
         out.print(f"  writes {', '.join(writes)}")
         for k, v in cast(dict[str, Any], s["params"]).items():
             out.print(f"  --set {s['name']}.{k}={json.dumps(v)}")
+        for resource, params in cast(dict[str, dict[str, Any]], s["resource_params"]).items():
+            for k, v in params.items():
+                out.print(f"  --set {resource}.{k}={json.dumps(v)} (the resource's, for every stage that uses it)")
     return 0
 
 

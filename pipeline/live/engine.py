@@ -124,6 +124,7 @@ class StageParams:
     rmr: rmr_kernel.Params = rmr_kernel.Params()
     strain: strain_kernel.Params = strain_kernel.Params(method="tables")
     maps: maps_kernel.Params = maps_kernel.Params()
+    strain_tables: resources.StrainTablesParams = resources.StrainTablesParams()  # a resource's (its grid)
 
     def check(self) -> None:
         if self.kinematics.method not in LIVE_METHODS:
@@ -138,7 +139,10 @@ class StageParams:
             raise OptionError.setting("rmr.solver", "live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
 
     def as_dict(self) -> dict[str, Any]:
-        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        # A resource's parameters as the offline stages record them (absent: the defaults).
+        own = {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)
+               if f.name not in resources.PARAMS}
+        return {**own, **resources.recorded((r, getattr(self, r)) for r in resources.PARAMS if hasattr(self, r))}
 
 
 N_RC = len(RC_ELEMENTS)
@@ -163,7 +167,8 @@ class LiveEngine:
         # process): the kinematics' model, the one prepared for the muscle solve.
         self.model: resources.LoadedModel = resources.provide("model", meta)
         self.rmr_model: resources.LoadedModel = resources.provide("rmr_model", meta)
-        self.tables = tables if tables is not None else resources.provide("strain_tables", meta)
+        self.tables = tables if tables is not None else resources.provide("strain_tables", meta,
+                                                                          params=params.strain_tables)
         self.kin = kin_kernel.RobotKinematics(Session.from_metadata(meta), self.model)
         self.rate_hz: float | None = None
         self.filter: kin_kernel.KalmanFilter | kin_kernel.CausalFilter | None = None

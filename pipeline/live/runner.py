@@ -104,7 +104,7 @@ class _Session:
             meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
         self.session = Session.from_metadata(meta, getattr(source, "path", source_spec))
-        if not strain_tables.cache_path(meta["model_sha256"], strain_tables.Grid()).is_file():
+        if not strain_tables.cache_path(meta["model_sha256"], stage_params.strain_tables.grid()).is_file():
             # A patient's new model has none yet: say why the stream waits (once per model).
             event(f"building the strain tables of model {meta.get('model_name') or meta['model_file']} "
                   f"(once per model, before the stream starts)")
@@ -121,7 +121,7 @@ class _Session:
         config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
                             info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
                             stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
-                            live.recorder_nice, live.recorder_every_ms / 1e3)
+                            live.recorder_nice, live.recorder_every_ms / 1e3, stage_params.strain_tables)
         try:
             self.recorder = RecorderClient(config)
         except PipelineError:

@@ -62,6 +62,7 @@ class SinkConfig:
     # (the map rows are computed for a whole batch). The viewer gets batches at view_hz and the
     # journal flushes at flush_s: neither notices 20 ms.
     every_s: float = 0.0
+    tables_params: Any = None  # the strain tables' resource parameters (None: the defaults), the engine's
 
 
 # A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row), and
@@ -74,7 +75,7 @@ class Sink:
         from pipeline import resources
 
         self.c = c
-        self.tables = resources.provide("strain_tables", c.tables_meta)
+        self.tables = resources.provide("strain_tables", c.tables_meta, params=c.tables_params)
         self.gh_cols = [c.coordinates.index(x) for x in GH_COORDINATES]
         self.rc = [c.actuators.index(x) for x in RC_ELEMENTS]
         self.thresholds = np.asarray(c.thresholds, dtype=float)
@@ -99,7 +100,8 @@ class Sink:
         if c.viewer != "none" or c.save_view:
             from pipeline.views.live import LiveView
 
-            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view)
+            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view,
+                                 grid=(self.tables.pe, self.tables.se))
             self.view_url = getattr(self.view, "url", "") or ""
             self._view_thread = threading.Thread(target=self._view_loop, name="live-view", daemon=True)
             self._view_thread.start()

@@ -51,7 +51,8 @@ class LiveView:
     def __init__(self, meta: Mapping[str, str], mode: str = "spawn", element: str = "max",
                  vmax_pct: float = LIVE_VMAX_PCT, scene_hz: float | None = 20.0, save: Path | None = None, *,
                  scene_every: int | None = None, recording_id: str | None = None, web_port: int | None = None,
-                 grpc_port: int | None = None, quiet: bool = False, startup_timeout_s: float = 30.0):
+                 grpc_port: int | None = None, quiet: bool = False, startup_timeout_s: float = 30.0,
+                 grid: tuple[np.ndarray, np.ndarray] | None = None):
         import rerun as rr
 
         if mode not in self.MODES:
@@ -71,7 +72,8 @@ class LiveView:
         self._closed = False
         self._next_frame = 0
         self._state = BatchState()
-        grid = (Grid().axis("plane_elv"), Grid().axis("shoulder_elv"))
+        if grid is None:  # the tables' default grid
+            grid = (Grid().axis("plane_elv"), Grid().axis("shoulder_elv"))
         self._state.grid = grid  # until the first map gives its own
         # Live mode has no sink context: the model is found from the session's metadata.
         self.scene = Scene(model_input.path_of(meta), meta.get("model_sha256"))
