@@ -577,8 +577,9 @@ def test_the_rate_is_recognised_from_the_stamps_and_checked_against_configuratio
         stream_rate.recognise(t[:2], "/x")
     # A replay's rate from its stamps; a configured rate that disagrees is a one-line error
     assert ReplaySource(bags_by_rate[200]).rate_hz == 200.0
-    # (a bag: the ingest's reading checks it first, in its own words)
-    with pytest.raises(PipelineError, match=r"topic /lbr/joint_states\b.* 200 Hz .*the session's rate_hz is 100 Hz"):
+    # (a bag: the ingest's reading checks it first, by the same rule and in the same words)
+    with pytest.raises(PipelineError, match=r"topic /lbr/joint_states: its stamps say 200 Hz, but the session's rate_hz "
+                                            r"is 100 Hz"):
         ReplaySource(bags_by_rate[200], Session(rate_hz=100.0))
     assert_one_line_error(run_cli("live", "--source", f"replay:{bags_by_rate[100]}", "--set", "live.rate_hz=200"),
                           "topic /lbr/joint_states", "100 Hz", "live.rate_hz is 200 Hz")

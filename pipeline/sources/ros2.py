@@ -27,7 +27,9 @@ Time is the ROS clock: the header stamps of joint_states and wrench, and for LBR
 log time (its ``time_stamp_sec``/``_nano_sec`` are the KUKA controller's own clock, not the
 ROS clock), less the median receive latency against the joint stamps when that is under one
 period (:func:`_to_cycle_time`); all relative to the session's first sample on any topic. The
-rate is measured from the joint stamps (median period); a configured ``rate_hz`` that differs by more than ``RATE_TOLERANCE`` is an error.
+rate is :mod:`pipeline.robot.rate`'s, as live mode takes it: the joint stamps' median period, the
+stack's rate when within 2 % of one; a configured ``rate_hz`` that differs by more is an error.
+Each topic's report keeps the rate its stamps measure.
 
 What the ingest also checks and reports: schemas that are not the expected message types
 (errors); other topics (listed, ignored); stamps that go backwards or repeat (duplicates are
@@ -51,18 +53,17 @@ from ..errors import PipelineError
 from ..recording import Provenance, Recording, create
 from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 from ..robot.lbr import JOINTS
-from ..robot.limits import STACK_RATES_HZ
+from ..robot import rate as stream_rate
 from ..robot.session import Session
 from . import bag_storage, ros2_bag
 from .ros2_bag import EXPECTED, MCAP_MAGIC, bag_files, definition_fields, first_line, lbr_state_branch, recognise_robot_name
 
-__all__ = ["EXPECTED", "INGEST_VERSION", "MCAP_MAGIC", "RATE_TOLERANCE", "UNDECODABLE_LIMIT", "bag_files",
+__all__ = ["EXPECTED", "INGEST_VERSION", "MCAP_MAGIC", "UNDECODABLE_LIMIT", "bag_files",
            "definition_fields", "ingest", "lbr_state_branch", "read_session", "recognise_robot_name", "recording_name"]
 
 INGEST_VERSION = "2"
 # Above this share of a topic's messages undecodable, the topic is broken, not a sample lost.
 UNDECODABLE_LIMIT = 0.02
-RATE_TOLERANCE = 0.02  # relative: measured against configured rate_hz
 
 
 # --- reading ----------------------------------------------------------------------------------
@@ -265,8 +266,8 @@ def _conventions(seen: dict[str, Any], rate_hz: float) -> dict[str, Any]:
     if "wrench_frame" in seen:
         frame = out["wrench_frame"] = seen["wrench_frame"]
         hints.add("release" if frame.endswith("/link_ee") else "rolling" if frame.endswith("_link_ee") else "")
-    stack = min(STACK_RATES_HZ, key=lambda r: abs(rate_hz - r) / r)
-    if abs(rate_hz - stack) <= RATE_TOLERANCE * stack:
+    stack = stream_rate.stack_rate(rate_hz)
+    if stack is not None:
         out["fri_send_period_ms"] = 1000.0 / stack
     hints.discard("")
     out["stack"] = ("rolling (2024-10 on)" if hints == {"rolling"} else "a release tag (humble-v2.1.2 or earlier)"
@@ -386,10 +387,12 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
     else:
         j_t, j_v, notes[session.state_topic] = _clean(where, session.state_topic, rows["state_joints"], session.max_gap_s)
         joint_source = session.state_topic
-    rate = notes[joint_source]["rate_hz"]
-    if session.rate_hz > 0 and abs(rate - session.rate_hz) > RATE_TOLERANCE * session.rate_hz:
-        raise PipelineError(f"{where}: topic {joint_source} runs at {rate:g} Hz (from its stamps), the session's rate_hz "
-                            f"is {session.rate_hz:g} Hz")
+    measured = notes[joint_source]["rate_hz"]
+    try:
+        stream_rate.check(measured, joint_source, (("the session's rate_hz", session.rate_hz),))
+    except PipelineError as exc:
+        raise exc.within(where) from None
+    rate = stream_rate.snapped(measured)
     starts = [j_t[0]]
     if "wrench" in present:
         w_t, w_v, w_report = _clean(where, session.wrench_topic, rows["wrench"], session.max_gap_s)
@@ -417,10 +420,11 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
 
     channels = [raw(JOINT_POSITION, j_t, j_v, rate, joint_source)]
     if "wrench" in present:
-        channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic,
+        channels.append(raw(WRENCH, w_t, w_v, stream_rate.snapped(w_report["rate_hz"]), session.wrench_topic,
                             frame=seen.get("wrench_frame") or session.link_ee_frame))
     if "state" in present:
-        channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, s_report["rate_hz"], session.state_topic, lbr_state=branch,
+        channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, stream_rate.snapped(s_report["rate_hz"]), session.state_topic,
+                            lbr_state=branch,
                             time_axis="bag log time (ROS clock) less the median receive latency "
                                       "(LBRState's own stamps are the controller's clock)"))
     model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
