@@ -10,7 +10,7 @@ they follow the names (``rad`` or ``m`` per coordinate).
 
 - ``source``: the raw samples, as recorded;
 - ``frame``: one message per kinematics frame (``/kinematics/q``'s clock);
-- ``map``: the strain maps' cadence (``maps.rate_hz``), a subset of the frames;
+- ``map``: the strain maps' cadence (``maps.cadence_hz``), a subset of the frames;
 - ``event``: a message per event (a threshold crossing).
 """
 

@@ -36,6 +36,7 @@ import inspect
 import json
 import math
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Collection, Mapping, Sequence
@@ -227,13 +228,35 @@ class Stage(_Declared):
         return dataclasses.replace(self, params=override_params(self.params, overrides, self.name, f"stage {self.name}"))
 
 
+class RenamedParameter(FutureWarning):
+    """A parameter set by its old name (a field's ``renamed_from``): taken, and said once, so
+    that a user's scripts keep working while they learn the new name (the CLI prints it as
+    ``warning: ...``)."""
+
+
+def _renamed(params: Any, overrides: Mapping[str, str], prefix: str) -> dict[str, str]:
+    """``overrides`` with each old name of a field (its metadata's ``renamed_from``) as the new."""
+    new_of = {f.metadata["renamed_from"]: f.name for f in dataclasses.fields(params) if "renamed_from" in f.metadata}
+    out = {}
+    for key, text in overrides.items():
+        if key in new_of:
+            new = new_of[key]
+            if new in overrides:
+                raise OptionError.setting(f"{prefix}.{key}", f"is the old name of {prefix}.{new}, given too: give one")
+            warnings.warn(f"option --set {prefix}.{key}: renamed {prefix}.{new} (the old name still works, for now)",
+                          RenamedParameter, stacklevel=3)
+            key = new
+        out[key] = text
+    return out
+
+
 def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owner: str) -> Any:
     """A copy of ``params`` (a frozen dataclass) with the named fields replaced, each value
     parsed from text as its field's type; ``--set PREFIX.NAME=VALUE`` with an unknown NAME is
     an error saying ``owner`` has no such parameter."""
     fields = [f.name for f in dataclasses.fields(params)]
     changes = {}
-    for key, text in overrides.items():
+    for key, text in _renamed(params, overrides, prefix).items():
         if key not in fields:
             raise OptionError.setting(f"{prefix}.{key}", f"{owner} has no parameter {key!r} "
                                                          f"(parameters: {', '.join(fields) or 'none'})")
@@ -269,6 +292,7 @@ def _source_digest(run: Callable) -> str:
 # tuple of strings) may take; ``length``: how many items a tuple must have. Every number must be
 # finite, and one with a range in it (a time constant of 0 divides by 0, a negative weight
 # rewards what it should cost, an order of 100000 or a priority of 1000 is a typing mistake).
+# ``renamed_from``: the name the field had before, still taken (with a RenamedParameter warning).
 RANGE_KEYS = ("minimum", "above", "maximum", "choices", "length")
 
 

@@ -5,7 +5,7 @@ A thin adapter: the frames' pose, activations and tendon strain in, the kernels 
 the catalogue's ``/maps/*`` channels out:
 
 - ``/maps/strain``: the 9 maps (8 elements + ``max``), quantised to ``quantum_pct`` and written at
-  ``rate_hz``;
+  ``cadence_hz`` maps a second;
 - ``/maps/unsafe``: at the same instants, per pose a bit mask of the elements whose strain there
   is above their threshold;
 - ``/maps/pose``: every frame, where it sits on its map (angles, layer, map value at the pose);
@@ -51,7 +51,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
 
     # A window of a session: map cadence and crossings continue from the window before.
     origin = None if ctx.window is None else ctx.window.origin_ns / 1e9
-    frames, ctx.state["period"] = map_frames(q.time, p.rate_hz, origin, ctx.state.get("period"))
+    frames, ctx.state["period"] = map_frames(q.time, p.cadence_hz, origin, ctx.state.get("period"))
     maps = np.empty((len(frames), len(catalogue.MAP_LAYERS), len(tables.pe), len(tables.se)), dtype=np.float32)
     unsafe = np.empty((len(frames), 1, len(tables.pe), len(tables.se)), dtype=np.float64)
     for m, i in enumerate(frames):
@@ -67,7 +67,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
               "elements": json.dumps(list(RC_ELEMENTS))}
     out = [
         catalogue.MAP_STRAIN.channel(t[frames], maps.astype(np.float64), {
-            **common, **axes, "quantum": repr(p.quantum_pct), "rate_hz": repr(p.rate_hz),
+            **common, **axes, "quantum": repr(p.quantum_pct), "cadence_hz": repr(p.cadence_hz),
             "description": "active strain maps (rows plane_elv, columns shoulder_elv) at the frame's "
                            "axial-rotation layer (see /maps/pose) and activations"}),
         catalogue.MAP_UNSAFE.channel(t[frames], unsafe, {

@@ -243,6 +243,26 @@ def test_stage_parameters_in_range_still_go_through():
     assert stages.kinematics.scapula_weights == (0.0, 1.0, 2.0, 3.0)
 
 
+def test_the_maps_cadence_is_cadence_hz_and_its_old_name_still_works_with_a_warning(capsys, monkeypatch, tmp_path):
+    from pipeline.cli.common import dispatch
+    from pipeline.errors import OptionError
+    from pipeline.stage import RenamedParameter
+
+    with pytest.warns(RenamedParameter, match=r"^option --set maps.rate_hz: renamed maps.cadence_hz "):
+        maps = next(s for s in runner.apply_overrides(registry(), ["maps.rate_hz=5"]) if s.name == "maps")
+    assert maps.params.cadence_hz == 5.0 and not hasattr(maps.params, "rate_hz")
+    with pytest.warns(RenamedParameter):
+        assert live_settings(["maps.rate_hz=5"])[1].maps.cadence_hz == 5.0
+    with pytest.raises(OptionError, match=r"^option --set maps.rate_hz: is the old name of maps.cadence_hz, given too"):
+        runner.apply_overrides(registry(), ["maps.rate_hz=5", "maps.cadence_hz=5"])
+    # On the terminal: one line, the command going on.
+    monkeypatch.setenv("PIPELINE_CACHE", str(tmp_path))
+    monkeypatch.delenv("PIPELINE_DEBUG", raising=False)
+    assert dispatch(lambda args: runner.apply_overrides(registry(), ["maps.rate_hz=5"]) and 0, None) == 0
+    assert capsys.readouterr().err == ("warning: option --set maps.rate_hz: renamed maps.cadence_hz (the old name "
+                                       "still works, for now)\n")
+
+
 def test_every_ranged_parameter_exists_and_its_default_is_in_range():
     from pipeline.live.engine import LiveParams
     from pipeline.stage import _number_in_range

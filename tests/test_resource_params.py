@@ -88,7 +88,7 @@ def _recording(path, n: int = 30):
 @pytest.mark.slow
 def test_a_coarser_grid_gives_coarser_maps_and_says_so_in_the_provenance(tmp_path):
     rec = _recording(tmp_path / "grid.mcap")
-    coarse = next(s for s in runner.apply_overrides(registry(), ["strain_tables.grid_step_deg=20", "maps.rate_hz=0"])
+    coarse = next(s for s in runner.apply_overrides(registry(), ["strain_tables.grid_step_deg=20", "maps.cadence_hz=0"])
                   if s.name == "maps")
     rec = runner.run_stage(rec, coarse)
     maps = rec.read(catalogue.MAP_STRAIN.topic)
@@ -99,5 +99,5 @@ def test_a_coarser_grid_gives_coarser_maps_and_says_so_in_the_provenance(tmp_pat
     assert prov.inputs["@resource/strain_tables"] == resources.key("strain_tables", _meta(),
                                                                    StrainTablesParams(grid_step_deg=20.0))
     assert runner.staleness(rec, coarse) == ""
-    default = maps_stage.STAGE.with_overrides({"rate_hz": "0"})
+    default = maps_stage.STAGE.with_overrides({"cadence_hz": "0"})
     assert runner.staleness(rec, default) == "parameters changed"  # the default grid's maps are others

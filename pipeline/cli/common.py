@@ -251,13 +251,19 @@ LOG_NAME = "pipeline.log"
 def log_warnings() -> Path:
     """Send Python's warnings (numpy's floating-point ones, a library's deprecation) to the
     project's log (``pipeline.log`` in the cache folder, made at the first one) instead of the
-    terminal: a command's output is its data, its progress and at most one error line. With
+    terminal: a command's output is its data, its progress and at most one error line. An option
+    given by its old name is the one said on the terminal (``warning: ...``, one line). With
     $PIPELINE_DEBUG set they are shown as they come. Returns the log's path."""
     path = data.cache_dir() / LOG_NAME
     if os.environ.get("PIPELINE_DEBUG"):
         return path
 
     def to_log(message, category, filename, lineno, file=None, line=None) -> None:
+        from ..stage import RenamedParameter
+
+        if issubclass(category, RenamedParameter):  # the user's own option: said to them, not the log
+            err.print(f"warning: {message}", markup=False)
+            return
         text = warnings.formatwarning(message, category, filename, lineno, line)
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
         try:  # a log that cannot be written is dropped: a warning never becomes a failure

@@ -7,8 +7,9 @@ element and their maximum (:data:`pipeline.catalogue.MAP_LAYERS`). The maps foll
 stage's path model, so the map's value at the frame's pose is the strain stage's value there (up
 to the grid's interpolation).
 
-- :func:`map_frames`: which frames get a map (the cadence, ``rate_hz``: a viewer shows 20-30
-  maps a second; the numbers stay at the frame rate);
+- :func:`map_frames`: which frames get a map (the cadence, ``cadence_hz``, maps per second of
+  recording time, not the frames' rate: a viewer shows 20-30 maps a second; the numbers stay at
+  the frame rate);
 - :func:`map_layer`: one frame's maps and the bit mask of the elements over their threshold;
 - :func:`pose_rows`: every frame on its map (``/maps/pose``);
 - :class:`CrossingTracker`: an event whenever an element's own strain rises above or falls
@@ -34,8 +35,9 @@ from pipeline.strain_tables import MIN_ACTIVATION, StrainTables
 
 @dataclass(frozen=True)
 class Params:
-    # maps per second of recording time (0: every frame)
-    rate_hz: float = field(default=20.0, metadata={"minimum": 0, "maximum": 1000.0})
+    # maps per second of recording time (0: every frame); was rate_hz, which is the frames' rate
+    # everywhere else (--set maps.rate_hz is still taken, with a warning)
+    cadence_hz: float = field(default=20.0, metadata={"minimum": 0, "maximum": 1000.0, "renamed_from": "rate_hz"})
     # storage step of map values: below 1e-6 % the stored integers overflow
     quantum_pct: float = field(default=0.001, metadata={"minimum": 1e-6, "maximum": 1.0})
     # one strain threshold (%) per rotator-cuff element
@@ -53,15 +55,15 @@ def check(p: Params) -> None:
         raise ParameterError("quantum_pct", "must be positive", p.quantum_pct)
 
 
-def map_frames(t_s: np.ndarray, rate_hz: float, origin_s: float | None = None,
+def map_frames(t_s: np.ndarray, cadence_hz: float, origin_s: float | None = None,
                last_period: int | None = None) -> tuple[np.ndarray, int | None]:
-    """Indices of the frames that get a map: the first frame of every 1/rate_hz period counted
+    """Indices of the frames that get a map: the first frame of every 1/cadence_hz period counted
     from ``origin_s`` (default the first frame), and the period of the last frame. A window of
     a session passes the session's origin and the period its previous window ended in."""
-    if rate_hz <= 0 or len(t_s) == 0:
+    if cadence_hz <= 0 or len(t_s) == 0:
         return np.arange(len(t_s)), last_period
     origin = t_s[0] if origin_s is None else origin_s
-    period = np.floor((t_s - origin) * rate_hz + 1e-9).astype(np.int64)
+    period = np.floor((t_s - origin) * cadence_hz + 1e-9).astype(np.int64)
     first = last_period is None or period[0] > last_period
     return np.nonzero(np.r_[first, np.diff(period) > 0])[0], int(period[-1])
 

@@ -120,7 +120,7 @@ class _Session:
         # The journal's channels and metadata wait for the stream's rate (:meth:`open_recording`).
         config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
                             info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
-                            stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
+                            stage_params.maps.cadence_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
                             live.recorder_nice, live.recorder_every_ms / 1e3, stage_params.strain_tables)
         try:
             self.recorder = RecorderClient(config)

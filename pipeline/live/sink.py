@@ -53,7 +53,7 @@ class SinkConfig:
     actuators: tuple[str, ...]
     n_muscles: int
     path_model: str
-    map_rate_hz: float
+    map_cadence_hz: float
     thresholds: tuple[float, ...]
     tables_meta: dict = field(default_factory=dict)
     nice: int = 0  # the recorder's scheduling niceness (live.recorder_nice)
@@ -178,10 +178,10 @@ class Sink:
             for event in self.crossings.update(strain_row):
                 j.write(CROSSINGS, t_ns, np.array(event))
         pose = maps_kernel.pose_rows(self.tables, c.path_model, gh_deg, act_rc, strain, self.thresholds)
-        # The maps' cadence as the maps stage's: periods of 1/rate_hz from the first frame.
+        # The maps' cadence as the maps stage's: periods of 1/cadence_hz from the first frame.
         assert self.t0_ns is not None
         t_s = np.array([f[1] for f in frames], dtype=np.int64) / 1e9
-        mapped, self.last_period = maps_kernel.map_frames(t_s, c.map_rate_hz, self.t0_ns / 1e9, self.last_period)
+        mapped, self.last_period = maps_kernel.map_frames(t_s, c.map_cadence_hz, self.t0_ns / 1e9, self.last_period)
         has_map = np.zeros(n, dtype=bool)
         has_map[mapped] = True
         map_times, map_rows = [], []
