@@ -38,7 +38,19 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
 E = TypeVar("E", bound="PipelineError")
-_NO_VALUE: Any = type("_NoValue", (), {"__repr__": lambda self: "<no value>"})()
+
+
+class _NoValue:
+    """The value of an argument wrong as a whole (a ParameterError shows none)."""
+
+    def __repr__(self) -> str:
+        return "<no value>"
+
+    def __reduce__(self) -> str:
+        return "_NO_VALUE"  # one of it, in a pickled error too
+
+
+_NO_VALUE: Any = _NoValue()
 
 
 def _one_line(text: object) -> str:
@@ -137,7 +149,7 @@ class FileError(PipelineError):
 
 
 class DatasetError(FileError):
-    """The dataset lacks a file (or is not where the data locator looks: ``path`` its folder)."""
+    """The dataset (the data locator's folder) lacks the file ``path``."""
 
 
 def unreadable(path: object, exc: OSError, missing: str, directory: str | None = None) -> FileError:

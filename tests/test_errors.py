@@ -65,6 +65,7 @@ def test_context_keeps_the_type_and_says_which_file():
     FileError("x.trc", "bad", line=3),
     OptionError.setting("maps.cadence_hz", "is above the maximum 1000", "2000"),
     ParameterError("cutoff_hz", "must lie in (0, 50) Hz", 80.0).of("forces"),
+    ParameterError("threshold_pct", "has 3 values, expected 8"),
     ChannelError("/q", "bad").within("r.mcap").also(" (undone)"),
     SettingError("model", ": no such file", "s.toml"),
     PipelineError("plain"),

@@ -53,6 +53,16 @@ def test_a_grid_step_is_one_setting_for_every_stage_that_uses_the_tables():
     assert described["maps"]["resource_params"] == {"strain_tables": {"grid_step_deg": 4.0}}
 
 
+def test_live_mode_takes_the_same_setting_and_records_it_as_offline():
+    from pipeline.cli.live import live_settings
+    from pipeline.live.engine import StageParams
+
+    _, stage_params = live_settings(["strain_tables.grid_step_deg=20"])
+    assert stage_params.strain_tables == StrainTablesParams(grid_step_deg=20.0)
+    assert stage_params.as_dict()["@strain_tables"] == {"grid_step_deg": 20.0}
+    assert not any(k.startswith("@") or k == "strain_tables" for k in StageParams().as_dict())  # as before
+
+
 @pytest.mark.parametrize("setting, line", [
     ("strain_tables.grid_step_deg=0.1", "option --set strain_tables.grid_step_deg=0.1: 0.1 is not at least 1 "
                                         "(expected 1 to 30)"),
