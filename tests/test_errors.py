@@ -115,3 +115,20 @@ def test_no_code_decides_by_an_errors_text():
         for path in sorted((ROOT / package).rglob("*.py")):
             found += [f"{path.relative_to(ROOT)}:{n}" for n in _inspected_text(ast.parse(path.read_text()))]
     assert not found, "an error's text is inspected (decide by its type and attributes):\n" + "\n".join(found)
+
+
+def test_a_failed_cluster_task_is_said_as_the_recording_the_user_named(tmp_path, monkeypatch):
+    from pipeline.cli.run import _task_error
+    from pipeline.study.execute import Outcome
+
+    monkeypatch.chdir(tmp_path)
+    given = Path("a.mcap")
+    worker_side = FileError(given.resolve(), "stage rmr needs channel /kinematics/q, which the recording lacks")
+    said = _task_error(given, Outcome("run-0-a", error=f"FileError: {worker_side}", exception=worker_side))
+    assert str(said) == "a.mcap: stage rmr needs channel /kinematics/q, which the recording lacks"
+    assert isinstance(said, FileError) and said.path == given
+    other = _task_error(given, Outcome("run-0-a", error="ChannelError: channel /q: bad",
+                                       exception=ChannelError("/q", "bad")))
+    assert str(other) == "a.mcap: channel /q: bad" and isinstance(other, ChannelError)
+    bug = _task_error(given, Outcome("run-0-a", error="KeyError: 'x'", exception=KeyError("x")))
+    assert str(bug) == "a.mcap: KeyError: 'x'" and type(bug) is PipelineError
