@@ -17,7 +17,7 @@ text (a reworded message must not change what the program does)::
     │   └── TopicError       a bag's or a stream's topic (the stamps' rate, a gap)
     ├── SettingError         a session setting: setting, and the file or record it came from
     ├── ModelMismatch        a model that does not fit the data (kernels.kinematics.BraceMismatch)
-    ├── WorkerError          a helper process (pipeline.workers)
+    ├── WorkerError          a helper process (pipeline.parallel.workers)
     └── DecodeError          a payload that does not decode (pipeline.live.ros2_messages)
 
 A new kind is a subclass here whose constructor takes the thing it is about as attributes and

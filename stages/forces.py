@@ -19,11 +19,11 @@ import json
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import forces as kernel
 from pipeline.robot.session import Session
-from pipeline.stage import Stage, StageContext
+from pipeline.runner.stage import Stage, StageContext
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
 

@@ -119,7 +119,7 @@ def test_no_code_decides_by_an_errors_text():
 
 def test_a_failed_cluster_task_is_said_as_the_recording_the_user_named(tmp_path, monkeypatch):
     from pipeline.cli.run import _task_error
-    from pipeline.study.execute import Outcome
+    from pipeline.reports.study.execute import Outcome
 
     monkeypatch.chdir(tmp_path)
     given = Path("a.mcap")

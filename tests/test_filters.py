@@ -6,10 +6,10 @@ from dataclasses import dataclass
 
 import pytest
 
-from pipeline import runner
+from pipeline.runner import run as runner
 from pipeline.errors import ParameterError, PipelineError
 from pipeline.kernels.filters import butter_sos
-from pipeline.stage import Stage
+from pipeline.runner.stage import Stage
 
 
 def test_cutoff_at_nyquist_of_a_measured_rate_is_refused():

@@ -8,11 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import catalogue, data, model, provenance, resources, runner, strain_tables
+from pipeline import catalogue
+from pipeline.models import data, model, strain_tables
+from pipeline.store import provenance
+from pipeline.runner import resources, run as runner
 from pipeline.errors import OptionError
 from pipeline.recording import Provenance, create
-from pipeline.resources import StrainTablesParams
-from pipeline.stage import params_dict
+from pipeline.runner.resources import StrainTablesParams
+from pipeline.runner.stage import params_dict
 from stages import maps as maps_stage
 from stages import registry
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import OptionError
+from pipeline.errors import OptionError
 
 
 def through_folders(option: str, path: Path) -> None:

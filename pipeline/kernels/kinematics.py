@@ -15,7 +15,7 @@ As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, 
 ``method="causal"`` is the same filter forward only (its group delay at 1 Hz goes into the
 channels' ``group_delay_s_at_1hz``) and a causal three-point backward-difference
 differentiator, exact for quadratics. ``method="kalman"`` (robot sessions; live mode's default)
-is the low-delay estimator of :mod:`pipeline.kalman`: a steady-state Kalman filter on a
+is the low-delay estimator of :mod:`pipeline.kernels.kalman`: a steady-state Kalman filter on a
 constant-acceleration model per coordinate, with the noise and band of the session's settings
 (``angle_noise_rad``, ``angle_jerk_psd``), which gives q, qd and qdd from one state and lags the
 motion by none of the Butterworth's ~140 ms.
@@ -25,7 +25,7 @@ offline (:func:`robot_coordinates`) and in live mode alike; the causal estimator
 sample at a time too (:func:`live_filter`), with the recurrences of the whole-series methods.
 
 No I/O here: the model comes in as an argument (:class:`Model`: a
-:class:`pipeline.resources.LoadedModel`), and what the recording's metadata says as typed values
+:class:`pipeline.runner.resources.LoadedModel`), and what the recording's metadata says as typed values
 (the marker weights, the robot :class:`~pipeline.robot.session.Session`), which the caller reads
 from it. An argument the kernels cannot use is a :class:`~pipeline.errors.ParameterError` naming
 the argument; the caller says whose parameter it is.
@@ -40,12 +40,13 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
 
 import numpy as np
 
-from pipeline import catalogue, kalman
-from pipeline.channel import Channel
+from pipeline import catalogue
+from pipeline.kernels import kalman
+from pipeline.store.channel import Channel
 from pipeline.errors import ModelMismatch, ParameterError, PipelineError
-from pipeline.model import ModelInfo
+from pipeline.models.model import ModelInfo
 
-from .filters import CausalFilter, butter_sos, differentiate, group_delay_s, lowpass
+from pipeline.kernels.filters import CausalFilter, butter_sos, differentiate, group_delay_s, lowpass
 
 if TYPE_CHECKING:
     from pipeline.robot.session import Session
@@ -93,7 +94,7 @@ class Params:
 
 
 class Model(Protocol):
-    """What the kinematics take of a loaded model (:class:`pipeline.resources.LoadedModel`)."""
+    """What the kinematics take of a loaded model (:class:`pipeline.runner.resources.LoadedModel`)."""
 
     @property
     def info(self) -> ModelInfo: ...
@@ -129,7 +130,7 @@ def solve_ik(markers: Channel, model: Model, weights: Mapping[str, float], param
     depend on the frames after them. ``frame_end_times``, when given, receives
     ``time.perf_counter()`` after each frame (benchmarks).
     """
-    from pipeline.model import opensim
+    from pipeline.models.model import opensim
 
     osim = opensim()
 
@@ -361,7 +362,7 @@ class RobotKinematics:
     recording's model (the glenohumeral angles are solved on a copy of its default state)."""
 
     def __init__(self, session: Session, model: Model):
-        from pipeline.robot.shoulder import Glenohumeral
+        from pipeline.models.shoulder import Glenohumeral
 
         self.session = session
         self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame
