@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Callable
 
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError
 from pipeline.cli.common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
 from pipeline.cli.common import between, non_negative_int, positive, positive_int
 from pipeline.cli.live import MAX_SPEED, MIN_SPEED
@@ -67,7 +67,7 @@ def cmd_bench_live(args: argparse.Namespace) -> int:
     from pipeline.cli.live import live_settings
 
     if args.baseline_rev:
-        from pipeline.reports.bench.live_latency import against_revision
+        from pipeline.reports.bench.session import against_revision
 
         argv = ["--source", args.source, "--duration", repr(args.duration), "--rate", repr(args.rate)]
         argv += ["--config", args.config] if args.config else []
@@ -137,9 +137,9 @@ def cmd_bench_wakeups(args: argparse.Namespace) -> int:
     from pipeline.reports import bench
 
     if args.duration <= 0:
-        raise PipelineError(f"option --duration {args.duration:g}: must be positive")
+        raise OptionError("--duration", "must be positive", f"{args.duration:g}")
     if args.holds_over <= 0:
-        raise PipelineError(f"option --holds-over {args.holds_over:g}: must be positive (ms)")
+        raise OptionError("--holds-over", "must be positive (ms)", f"{args.holds_over:g}")
     runs = bench.side_by_side(args.duration, args.realtime_priority, args.holds_over, progress=lambda text: err.print(text))
     if args.json:
         print_json({"runs": runs})
@@ -184,7 +184,7 @@ def cmd_bench_study(args: argparse.Namespace) -> int:
 
     workers = args.workers or processes.cores()
     if workers < 2:
-        raise PipelineError(f"option --workers {workers}: the parallel run needs at least 2 (the other run has 1)")
+        raise OptionError("--workers", "the parallel run needs at least 2 (the other run has 1)", workers)
     report = study(settings_of(args), workers, keep=folder_target("--keep", args.keep) if args.keep else None,
                    progress=lambda text: err.print(text, markup=False))
     if args.json:

@@ -53,7 +53,7 @@ class SinkConfig:
     actuators: tuple[str, ...]
     n_muscles: int
     path_model: str
-    map_rate_hz: float
+    map_cadence_hz: float
     thresholds: tuple[float, ...]
     tables_meta: dict = field(default_factory=dict)
     nice: int = 0  # the recorder's scheduling niceness (live.recorder_nice)
@@ -62,6 +62,7 @@ class SinkConfig:
     # (the map rows are computed for a whole batch). The viewer gets batches at view_hz and the
     # journal flushes at flush_s: neither notices 20 ms.
     every_s: float = 0.0
+    tables_params: Any = None  # the strain tables' resource parameters (None: the defaults), the engine's
 
 
 # A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row), and
@@ -74,7 +75,7 @@ class Sink:
         from pipeline.runner import resources
 
         self.c = c
-        self.tables = resources.provide("strain_tables", c.tables_meta)
+        self.tables = resources.provide("strain_tables", c.tables_meta, params=c.tables_params)
         self.gh_cols = [c.coordinates.index(x) for x in GH_COORDINATES]
         self.rc = [c.actuators.index(x) for x in RC_ELEMENTS]
         self.thresholds = np.asarray(c.thresholds, dtype=float)
@@ -99,7 +100,8 @@ class Sink:
         if c.viewer != "none" or c.save_view:
             from pipeline.views.live import LiveView
 
-            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view)
+            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view,
+                                 grid=(self.tables.pe, self.tables.se))
             self.view_url = getattr(self.view, "url", "") or ""
             self._view_thread = threading.Thread(target=self._view_loop, name="live-view", daemon=True)
             self._view_thread.start()
@@ -176,10 +178,10 @@ class Sink:
             for event in self.crossings.update(strain_row):
                 j.write(CROSSINGS, t_ns, np.array(event))
         pose = maps_kernel.pose_rows(self.tables, c.path_model, gh_deg, act_rc, strain, self.thresholds)
-        # The maps' cadence as the maps stage's: periods of 1/rate_hz from the first frame.
+        # The maps' cadence as the maps stage's: periods of 1/cadence_hz from the first frame.
         assert self.t0_ns is not None
         t_s = np.array([f[1] for f in frames], dtype=np.int64) / 1e9
-        mapped, self.last_period = maps_kernel.map_frames(t_s, c.map_rate_hz, self.t0_ns / 1e9, self.last_period)
+        mapped, self.last_period = maps_kernel.map_frames(t_s, c.map_cadence_hz, self.t0_ns / 1e9, self.last_period)
         has_map = np.zeros(n, dtype=bool)
         has_map[mapped] = True
         map_times, map_rows = [], []

@@ -107,7 +107,7 @@ class _Session:
             meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
         self.session = Session.from_metadata(meta, getattr(source, "path", source_spec))
-        if not strain_tables.cache_path(meta["model_sha256"], strain_tables.Grid()).is_file():
+        if not strain_tables.cache_path(meta["model_sha256"], stage_params.strain_tables.grid()).is_file():
             # A patient's new model has none yet: say why the stream waits (once per model).
             event(f"building the strain tables of model {meta.get('model_name') or meta['model_file']} "
                   f"(once per model, before the stream starts)")
@@ -123,8 +123,8 @@ class _Session:
         # The journal's channels and metadata wait for the stream's rate (:meth:`open_recording`).
         config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
                             info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
-                            stage_params.maps.rate_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
-                            live.recorder_nice, live.recorder_every_ms / 1e3)
+                            stage_params.maps.cadence_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
+                            live.recorder_nice, live.recorder_every_ms / 1e3, stage_params.strain_tables)
         try:
             self.recorder = RecorderClient(config)
         except PipelineError:
@@ -228,7 +228,7 @@ def _session_model(session: Session | None) -> dict[str, str]:
     try:
         return model_input.naming(Path(session.model))
     except PipelineError as exc:
-        raise PipelineError(f"session setting 'model': {exc}") from None
+        raise exc.within("session setting 'model'") from None
 
 
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",

@@ -25,7 +25,7 @@ from functools import cache
 from pathlib import Path
 from typing import Callable
 
-from pipeline.errors import PipelineError
+from pipeline.errors import DatasetError, PipelineError
 from pipeline.inputs import inside
 
 ENV_VAR = "PIPELINE_DATA"
@@ -69,7 +69,7 @@ def path(relative: str) -> Path:
         raise PipelineError(f"{relative!r}: not a path inside the dataset folder {folder} (relative, without '..')")
     p = folder / relative
     if not p.is_file():
-        raise PipelineError(f"{p}: missing from the dataset in {folder} (re-fetch with `pipeline data fetch`)")
+        raise DatasetError(p, f"missing from the dataset in {folder} (re-fetch with `pipeline data fetch`)")
     return p
 
 

@@ -11,6 +11,7 @@ reproduces the same channels leaves its downstream fresh (early cut-off).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -26,9 +27,9 @@ from pipeline.models import model_input
 from pipeline.store import provenance
 from pipeline.runner import resources as stage_resources
 from pipeline.store.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import FileError, OptionError, ParameterError, PipelineError
 from pipeline.recording import Provenance, Recording, locked, stage_writer
-from pipeline.runner.stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
+from pipeline.runner.stage import Sink, SinkContext, Stage, StageContext, Window, override_params, params_dict
 
 ALL = "all"
 
@@ -74,7 +75,7 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
     by_name = {s.name: s for s in ordered}
     if target not in by_name:
         known = ", ".join(by_name) or "none registered"
-        raise PipelineError(f"option --stage: unknown stage {target!r} (stages: {known}, or 'all')")
+        raise OptionError("--stage", f"unknown stage {target!r} (stages: {known}, or 'all')")
     producers = {t: s for s in ordered for t in s.writes}
     needed = {target}
     for s in reversed(ordered):
@@ -140,15 +141,26 @@ def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
         try:
             stage.check(rec.topics, stage.params)
         except PipelineError as exc:
-            raise PipelineError(f"{rec.path}: {exc}") from None
+            raise exc.within(rec.path) from None
     digests = {"@recording": rec.metadata_digest()}
     for topic in stage.reads:
         digests[topic] = rec.info(topic).digest  # raises a clear error when missing
     for topic in stage.optional_reads:
         digests[topic] = rec.info(topic).digest if topic in rec else "absent"
+    given = dict(getattr(stage, "resource_params", ()))
     for name in stage.resources:
-        digests[f"@resource/{name}"] = stage_resources.key(name, rec.recording_metadata)
+        digests[f"@resource/{name}"] = stage_resources.key(name, rec.recording_metadata, given.get(name))
     return digests
+
+
+def stage_params(stage: Stage | Sink) -> dict[str, object]:
+    """The parameters a stage's provenance records: its own, and its resources' where not their
+    defaults (:func:`pipeline.runner.resources.recorded`)."""
+    return {**params_dict(stage.params), **stage_resources.recorded(getattr(stage, "resource_params", ()))}
+
+
+def params_digest(stage: Stage | Sink) -> str:
+    return provenance.params_digest(stage.name, stage_params(stage))
 
 
 def staleness(rec: Recording, stage: Stage) -> str:
@@ -196,7 +208,10 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
     if provided is None:
         provided = _resources(stage, meta, progress)
     ctx = StageContext(channels, meta, progress, provided, window, state)
-    outputs = dict(stage.run(ctx, stage.params))
+    try:
+        outputs = dict(stage.run(ctx, stage.params))
+    except ParameterError as exc:
+        raise stage_parameter(exc, stage) from None
     if warnings is not None:
         warnings.extend(w for w in ctx.warnings if w not in warnings)
     if set(outputs) != set(stage.writes):
@@ -208,9 +223,18 @@ def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str
     return outputs
 
 
+def stage_parameter(exc: ParameterError, stage: Stage) -> PipelineError:
+    """A kernel's error about its argument as the stage's about its parameter of that name
+    (what ``--set`` changes); an argument the stage does not have is said as the stage's."""
+    if exc.stage is not None:
+        return exc
+    return exc.of(stage.name) if exc.name in params_dict(stage.params) else exc.within(f"stage {stage.name}")
+
+
 def _resources(stage: Stage | Sink, meta: Mapping[str, str], progress) -> dict[str, object]:
     resource_progress = (lambda what, done, total: progress(done, total)) if progress else None
-    return {name: stage_resources.provide(name, meta, resource_progress) for name in stage.resources}
+    given = dict(getattr(stage, "resource_params", ()))
+    return {name: stage_resources.provide(name, meta, resource_progress, given.get(name)) for name in stage.resources}
 
 
 def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[Window]:
@@ -236,12 +260,12 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     recording as it comes."""
     missing = [t for t in stage.reads if t not in rec]
     if missing:
-        raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks")
+        raise FileError(rec.path, f"stage {stage.name} needs channel {missing[0]}, which the recording lacks")
     inputs = input_digests(rec, stage)
     prov = Provenance(
         stage=stage.name,
         code_version=stage.code_version,
-        params=params_dict(stage.params),
+        params=stage_params(stage),
         params_digest=params_digest(stage),
         inputs=inputs,
         outputs={},
@@ -325,9 +349,9 @@ def run(recording: Path, stages: Sequence[Stage], *, force: bool = False,
             try:
                 rec = run_stage(rec, stage, progress(stage.name) if progress else None, warnings, window_s, decoded)
             except PipelineError as exc:
-                if str(rec.path) in str(exc):
+                if exc.names(rec.path):
                     raise
-                raise PipelineError(f"{rec.path}: {exc}") from None  # which recording, when many run
+                raise exc.within(rec.path) from None  # which recording, when many run
             rollback.committed.append(stage.name)
             results.append(StageResult(rec.path, stage.name, "ran", time.perf_counter() - t0, reason, tuple(warnings)))
     return results
@@ -343,13 +367,13 @@ def preflight(rec: Recording, stages: Sequence[Stage]) -> None:
             continue
         missing = [t for t in stage.reads if t not in topics]
         if missing:
-            raise PipelineError(f"{rec.path}: stage {stage.name} needs channel {missing[0]}, which the recording lacks "
-                                "and no stage of this run writes")
+            raise FileError(rec.path, f"stage {stage.name} needs channel {missing[0]}, which the recording lacks "
+                                      "and no stage of this run writes")
         if stage.check is not None:
             try:
                 stage.check(topics, stage.params)
             except PipelineError as exc:
-                raise PipelineError(f"{rec.path}: {exc}") from None
+                raise exc.within(rec.path) from None
         topics |= set(stage.writes)
 
 
@@ -387,8 +411,8 @@ def _before_run(path: Path) -> Iterator[_Rollback]:
             with locked(path):
                 os.replace(rollback.keep, path)
             if isinstance(exc, PipelineError):
-                raise PipelineError(f"{exc} (the recording is as it was before this run: its commits of "
-                                    f"{', '.join(rollback.committed)} were undone)") from None
+                raise exc.also(f" (the recording is as it was before this run: its commits of "
+                               f"{', '.join(rollback.committed)} were undone)") from None
         raise
     finally:
         rollback.keep.unlink(missing_ok=True)
@@ -422,36 +446,47 @@ def run_sink(rec: Recording, sink: Sink, out: Path, progress: Callable[[int, int
     ctx = SinkContext(lambda t, a, b: decoded.read(rec, t, a, b), rec.info, present, rec.recording_metadata,
                       rec.path, rec.metadata_digest(), provided, progress)
     summary = sink.write(ctx, sink.params, out)
-    prov = Provenance(sink.name, sink.code_version, params_dict(sink.params), params_digest(sink), inputs,
+    prov = Provenance(sink.name, sink.code_version, stage_params(sink), params_digest(sink), inputs,
                       {out.name: provenance.file_digest(out)})
     provenance.write_sidecar(out, prov)
     return StageResult(rec.path, sink.name, "ran", time.perf_counter() - t0, f"wrote {out.name}"), summary
 
 
 def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[Stage]:
-    """Apply ``--set STAGE.PARAM=VALUE`` options to the registry."""
+    """Apply ``--set STAGE.PARAM=VALUE`` options to the registry, and ``--set RESOURCE.PARAM=VALUE``
+    to each stage that uses the resource (one setting for all of them: the maps are drawn on the
+    strain stage's tables)."""
     by_stage: dict[str, dict[str, str]] = {}
     stages = list(stages)
-    names = {s.name for s in stages}
+    settable = {r for s in stages for r in s.resources if r in stage_resources.PARAMS}
+    names = {s.name for s in stages} | settable
     for item in settings:
         key, sep, value = item.partition("=")
         stage_name, dot, field = key.partition(".")
         if not sep or not dot or not field:
-            raise PipelineError(f"option --set {item!r}: expected STAGE.PARAM=VALUE")
+            raise OptionError("--set", "expected STAGE.PARAM=VALUE", repr(item))
         if stage_name not in names:
-            raise PipelineError(f"option --set {item!r}: unknown stage {stage_name!r}")
+            raise OptionError("--set", f"unknown stage {stage_name!r}", repr(item), param=key)
         given = by_stage.setdefault(stage_name, {})
         if field in given:
             # One of the two would go unchecked and unused: say so rather than pick one.
-            raise PipelineError(f"option --set {key} given twice ({given[field]!r} and {value!r})")
+            raise OptionError.setting(key, f"given twice ({given[field]!r} and {value!r})", sep=" ")
         given[field] = value
-    return [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
+    resource_params = {r: override_params(stage_resources.PARAMS[r], by_stage[r], r, f"resource {r}")
+                       for r in settable if r in by_stage}
+    stages = [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
+    mine = {s.name: tuple((r, resource_params[r]) for r in s.resources if r in resource_params) for s in stages}
+    return [dataclasses.replace(s, resource_params=mine[s.name]) if mine[s.name] else s for s in stages]
 
 
 def describe(stages: Sequence[Stage]) -> list[Mapping[str, object]]:
+    def resource_params(s: Stage) -> dict[str, object]:
+        given = {**stage_resources.PARAMS, **dict(s.resource_params)}
+        return {r: params_dict(given[r]) for r in s.resources if r in given}
+
     return [
         {"name": s.name, "reads": list(s.reads), "optional_reads": list(s.optional_reads),
          "resources": list(s.resources), "writes": list(s.writes), "params": params_dict(s.params), "code_version": s.code_version,
-         "description": s.description}
+         "resource_params": resource_params(s), "description": s.description}
         for s in order(stages)
     ]

@@ -36,6 +36,7 @@ import inspect
 import json
 import math
 import sys
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Collection, Mapping, Sequence
@@ -43,9 +44,8 @@ from typing import Any, Callable, Collection, Mapping, Sequence
 import numpy as np
 
 from pipeline.runner import codeversion
-from pipeline.store import provenance
 from pipeline.store.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError
 from pipeline.numbers import parse_decimal, parse_int
 from pipeline.store.provenance import params_dict
 
@@ -186,6 +186,9 @@ class Stage(_Declared):
     resources : tuple of str
         Derived data the runner provides in ``ctx.resources`` (see :mod:`pipeline.runner.resources`),
         e.g. the strain tables; their keys are inputs too.
+    resource_params : tuple of (str, frozen dataclass)
+        A resource's parameters for this run (``--set RESOURCE.PARAM=VALUE``), where not its
+        defaults.
     applies_when : tuple of str
         Raw topics that make the stage apply: on a recording with none of them the stage is
         skipped (e.g. the robot's forces stage on a motion-capture trial).
@@ -212,9 +215,11 @@ class Stage(_Declared):
     windows: Windows | None = None
     check: Callable[[Collection[str], Any], object] | None = None
     code_digest: str = field(default="", compare=False)
+    resource_params: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self):
         self._declare("stage", self.run)
+        hash(self.resource_params)
 
     def with_overrides(self, overrides: Mapping[str, str]) -> "Stage":
         """A copy whose params have the given fields replaced (values parsed from text)."""
@@ -223,16 +228,38 @@ class Stage(_Declared):
         return dataclasses.replace(self, params=override_params(self.params, overrides, self.name, f"stage {self.name}"))
 
 
+class RenamedParameter(FutureWarning):
+    """A parameter set by its old name (a field's ``renamed_from``): taken, and said once, so
+    that a user's scripts keep working while they learn the new name (the CLI prints it as
+    ``warning: ...``)."""
+
+
+def _renamed(params: Any, overrides: Mapping[str, str], prefix: str) -> dict[str, str]:
+    """``overrides`` with each old name of a field (its metadata's ``renamed_from``) as the new."""
+    new_of = {f.metadata["renamed_from"]: f.name for f in dataclasses.fields(params) if "renamed_from" in f.metadata}
+    out = {}
+    for key, text in overrides.items():
+        if key in new_of:
+            new = new_of[key]
+            if new in overrides:
+                raise OptionError.setting(f"{prefix}.{key}", f"is the old name of {prefix}.{new}, given too: give one")
+            warnings.warn(f"option --set {prefix}.{key}: renamed {prefix}.{new} (the old name still works, for now)",
+                          RenamedParameter, stacklevel=3)
+            key = new
+        out[key] = text
+    return out
+
+
 def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owner: str) -> Any:
     """A copy of ``params`` (a frozen dataclass) with the named fields replaced, each value
     parsed from text as its field's type; ``--set PREFIX.NAME=VALUE`` with an unknown NAME is
     an error saying ``owner`` has no such parameter."""
     fields = [f.name for f in dataclasses.fields(params)]
     changes = {}
-    for key, text in overrides.items():
+    for key, text in _renamed(params, overrides, prefix).items():
         if key not in fields:
-            raise PipelineError(f"option --set {prefix}.{key}: {owner} has no parameter {key!r} "
-                                f"(parameters: {', '.join(fields) or 'none'})")
+            raise OptionError.setting(f"{prefix}.{key}", f"{owner} has no parameter {key!r} "
+                                                         f"(parameters: {', '.join(fields) or 'none'})")
         changes[key] = _parse_value(prefix, key, text, getattr(params, key), _range(params, prefix, key))
     return dataclasses.replace(params, **changes)
 
@@ -258,10 +285,6 @@ def _source_digest(run: Callable) -> str:
     return hashlib.sha256(source.encode()).hexdigest()[:16]
 
 
-def params_digest(stage: "Stage | Sink") -> str:
-    return provenance.params_digest(stage.name, params_dict(stage.params))
-
-
 # A parameter's range is declared next to it, in its Params dataclass, as field metadata:
 #     filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})
 # ``minimum`` / ``maximum``: the bounds of a number (of each item of a tuple of numbers);
@@ -269,6 +292,7 @@ def params_digest(stage: "Stage | Sink") -> str:
 # tuple of strings) may take; ``length``: how many items a tuple must have. Every number must be
 # finite, and one with a range in it (a time constant of 0 divides by 0, a negative weight
 # rewards what it should cost, an order of 100000 or a priority of 1000 is a typing mistake).
+# ``renamed_from``: the name the field had before, still taken (with a RenamedParameter warning).
 RANGE_KEYS = ("minimum", "above", "maximum", "choices", "length")
 
 
@@ -322,7 +346,11 @@ def _choice(key: str, value: str, bounds: Mapping[str, Any] | None) -> str:
 
 
 def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[str, Any] | None = None) -> Any:
-    where = f"option --set {stage}.{key}={text if len(text) <= 60 else text[:60] + '...'}"
+    shown = text if len(text) <= 60 else text[:60] + "..."
+
+    def where(reason: str) -> OptionError:
+        return OptionError.setting(f"{stage}.{key}", reason, shown)
+
     try:
         if isinstance(current, bool):
             lowered = text.strip().lower()
@@ -333,12 +361,12 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[
             value: Any = parse_int(text) if isinstance(current, int) else parse_decimal(text)
             wrong = _number_in_range(value, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
             return value
         if isinstance(current, str):
             wrong = _choice(key, text, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
             return text
         if isinstance(current, tuple):
             value = _json(where, text, current)
@@ -350,40 +378,41 @@ def _parse_value(stage: str, key: str, text: str, current: Any, bounds: Mapping[
         # The type's name, as the message has always said it, and what it means.
         kind = {int: "an int (a whole number)", float: "a float (a number)"}.get(type(current),
                                                                                 f"a {type(current).__name__}")
-        raise PipelineError(f"{where}: expected {kind}") from None
-    raise PipelineError(f"{where}: parameters of type {type(current).__name__} cannot be set from the command line")
+        raise where(f"expected {kind}") from None
+    raise where(f"parameters of type {type(current).__name__} cannot be set from the command line")
 
 
-def _json(where: str, text: str, current: Any) -> Any:
+def _json(where: Callable[[str], OptionError], text: str, current: Any) -> Any:
     """A --set value written as JSON; nesting deep enough to exhaust the parser's stack is not
     a list of numbers (or of strings) either."""
     try:
         return json.loads(text)
     except RecursionError:
         kind = "strings" if current and all(isinstance(x, str) for x in current) else "numbers"
-        raise PipelineError(f"{where}: expected a list of {kind} (not nested lists)") from None
+        raise where(f"expected a list of {kind} (not nested lists)") from None
 
 
-def _tuple_like(where: str, key: str, value: tuple, current: tuple, bounds: Mapping[str, Any] | None) -> tuple:
+def _tuple_like(where: Callable[[str], OptionError], key: str, value: tuple, current: tuple,
+                bounds: Mapping[str, Any] | None) -> tuple:
     """A tuple parameter's new value, its items of the default's kind: finite numbers (in the
     parameter's range) for a tuple of numbers, strings (of its choices) for one of strings, as
     many as its declared length."""
     length = (bounds or {}).get("length")
     if length is not None and len(value) != length:
-        raise PipelineError(f"{where}: expected a list of {length} values, got {len(value)}")
+        raise where(f"expected a list of {length} values, got {len(value)}")
     if current and all(isinstance(x, str) for x in current):
         if not all(isinstance(x, str) for x in value):
-            raise PipelineError(f"{where}: expected a list of strings")
+            raise where("expected a list of strings")
         for x in value:
             wrong = _choice(key, x, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
         return value
     if current and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in current):
         for x in value:
             wrong = _number_in_range(x, bounds)
             if wrong:
-                raise PipelineError(f"{where}: {wrong}")
+                raise where(wrong)
         return tuple(float(x) for x in value)
     return value
 

@@ -9,7 +9,7 @@ from typing import BinaryIO
 
 from mcap.exceptions import McapError
 
-from pipeline.errors import PipelineError
+from pipeline.errors import FileError, PipelineError
 from pipeline.inputs import open_regular
 from pipeline.store.mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage, first_line
 
@@ -28,7 +28,7 @@ def open_file(path: Path, name: Path | None = None) -> BinaryIO:
         f.seek(0)
     except McapError as exc:
         f.close()
-        raise PipelineError(f"{name or path}: cannot read the bag ({exc})") from None
+        raise FileError(name or path, f"cannot read the bag ({exc})") from None
     except BaseException:
         f.close()
         raise
@@ -44,4 +44,4 @@ def read_error(path: Path, exc: BaseException, name: Path | None = None) -> Pipe
             where = find_damage(f)
     except (PipelineError, OSError):
         where = None
-    return PipelineError(f"{name or path}: cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")
+    return FileError(name or path, f"cannot read the bag ({where or f'{type(exc).__name__}: {first_line(exc)}'})")

@@ -20,7 +20,7 @@ import re
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from pipeline.errors import PipelineError
+from pipeline.errors import FileError, PipelineError
 from pipeline.robot import messages
 from pipeline.robot.bag_writer import SIMULATION_KEY
 from pipeline.robot.session import Session
@@ -60,9 +60,9 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
         try:
             doc = json.loads(bag.layout.custom_data[SIMULATION_KEY])
         except (ValueError, RecursionError):
-            raise PipelineError(f"{where}: custom_data {SIMULATION_KEY} is not valid JSON") from None
+            raise FileError(where, f"custom_data {SIMULATION_KEY} is not valid JSON") from None
         if not isinstance(doc, dict):
-            raise PipelineError(f"{where}: custom_data {SIMULATION_KEY} is not a JSON object")
+            raise FileError(where, f"custom_data {SIMULATION_KEY} is not a JSON object")
         record = {k: json.dumps(v) for k, v in doc.items()}
     if record is None:
         return None
@@ -71,7 +71,7 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
         try:
             settings[key] = json.loads(text)
         except (ValueError, RecursionError):
-            raise PipelineError(f"{where}: metadata simulation.{key} is not valid JSON") from None
+            raise FileError(where, f"metadata simulation.{key} is not valid JSON") from None
     _check_simulation(where, settings)
     return settings
 
@@ -79,11 +79,11 @@ def simulation(bag: bag_storage.Bag) -> dict[str, Any] | None:
 def _check_simulation(path: Path, settings: dict[str, Any]) -> None:
     for key in ("robot", "exercise"):
         if not isinstance(settings.get(key, ""), str):
-            raise PipelineError(f"{path}: metadata simulation.{key} is not text")
+            raise FileError(path, f"metadata simulation.{key} is not text")
     stiffness = settings.get("stiffness", 0.0)
     if stiffness is not None and (isinstance(stiffness, bool) or not isinstance(stiffness, (int, float))
                                   or not math.isfinite(stiffness) or stiffness < 0):
-        raise PipelineError(f"{path}: metadata simulation.stiffness {stiffness!r} is not a non-negative number")
+        raise FileError(path, f"metadata simulation.stiffness {stiffness!r} is not a non-negative number")
 
 
 # --- definitions ------------------------------------------------------------------------------
@@ -174,6 +174,6 @@ def recognise_robot_name(session: Session, topics: dict[str, str], where: str) -
                          if (m := re.fullmatch(r"/(\w+)/(joint_states|state)", topic))
                          and schema in (messages.JOINT_STATE, messages.LBR_STATE)})
     if len(candidates) > 1:
-        raise PipelineError(f"{where}: topics of several robots ({', '.join(f'/{c}/' for c in candidates)}); "
-                            f"set robot_name in the session config")
+        raise FileError(where, f"topics of several robots ({', '.join(f'/{c}/' for c in candidates)}); "
+                               f"set robot_name in the session config")
     return _with_robot_name(session, candidates[0]) if candidates else session

@@ -65,33 +65,3 @@ def live(source: str, duration_s: float, rate: float, live_params: Any, stage_pa
             report["ratio_p99_baseline_over_ours"] = base["p99_ms"] / report["p99_ms"]
     return report
 
-
-def against_revision(rev: str, argv: list[str], progress: Callable[[str], None] | None = None) -> dict:
-    """``pipeline bench live ARGV --no-baseline --json`` with our code and with revision ``rev``'s,
-    one after the other in this run, each in a fresh process (the revision's own tree first on
-    its path); the report has both under ``ours`` and ``revision`` with the ratios of their p99
-    latency and of their skipped frames. What a refactoring must not cost live mode."""
-    import json
-    import subprocess
-
-    from pipeline.errors import PipelineError
-    from pipeline.reports.bench.session import baseline, ours
-
-    args = ["bench", "live", *argv, "--no-baseline", "--json"]
-    runs: dict[str, dict] = {}
-    with baseline(rev, "--baseline-rev") as theirs:
-        for code in (ours(), theirs):
-            label = "ours" if code.revision is None else "revision"
-            if progress:
-                progress(f"bench live ({label}{'' if code.revision is None else ' ' + code.revision[:10]}) ...")
-            done = subprocess.run(code.argv(args), capture_output=True, text=True)
-            if done.returncode != 0:
-                last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-                raise PipelineError(f"option --baseline-rev {rev}: bench live with {label} code failed: {last}")
-            runs[label] = json.loads(done.stdout)
-    report: dict[str, Any] = {"revision": theirs.revision, "ours": runs["ours"], "baseline_revision": runs["revision"]}
-    a, b = runs["ours"], runs["revision"]
-    if a.get("p99_ms") and b.get("p99_ms"):
-        report["ratio_p99_ours_over_revision"] = a["p99_ms"] / b["p99_ms"]
-    report["skipped"] = {"ours": a.get("skipped"), "revision": b.get("skipped")}
-    return report
