@@ -177,7 +177,7 @@ REFRESH = """
 import json, sys
 from pathlib import Path
 from rich.progress import Progress
-from pipeline import runner
+from pipeline.runner import run as runner
 from pipeline.cli.view import refresh_view
 from pipeline.recording import Recording
 from pipeline.views.offline import VIEW, default_rrd_path
