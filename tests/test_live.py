@@ -345,7 +345,7 @@ def test_a_silent_source_is_reported_and_picked_up_again(tmp_path, session_recor
     assert len(silent) == 1 and len(resumed) == 1, events
 
 
-@pytest.mark.alone
+@pytest.mark.regression  # two live runs and a revision's tree: a tool's check, kept out of make test's 10 minutes
 @pytest.mark.slow
 def test_bench_live_against_a_revision_runs_both_codes_side_by_side(session_recording):
     _, rec_path = session_recording

@@ -112,7 +112,10 @@ def against_revision(rev: str, argv: list[str], progress: Callable[[str], None] 
             label = "ours" if code.revision is None else "revision"
             if progress:
                 progress(f"bench live ({label}{'' if code.revision is None else ' ' + code.revision[:10]}) ...")
-            done = subprocess.run(code.argv(args), capture_output=True, text=True)
+            # As bench session's: the revision's tree is elsewhere, its data locator must be told.
+            env = {**os.environ, data.ENV_VAR: str(data.root())}
+            env.pop("PIPELINE_PROGRESS", None)
+            done = subprocess.run(code.argv(args), capture_output=True, text=True, cwd=code.root, env=env)
             if done.returncode != 0:
                 last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
                 raise PipelineError(f"option --baseline-rev {rev}: bench live with {label} code failed: {last}")
