@@ -27,7 +27,7 @@ from . import resources as stage_resources
 from .channel import Channel
 from .errors import PipelineError
 from .recording import Provenance, Recording, locked, stage_writer
-from .stage import Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
+from .stage import Extent, Sink, SinkContext, Stage, StageContext, Window, params_dict, params_digest
 
 ALL = "all"
 
@@ -189,12 +189,12 @@ ProgressFactory = Callable[[str], Callable[[int, int], None]]
 def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str],
            progress: Callable[[int, int], None] | None, warnings: list[str] | None,
            provided: Mapping[str, object] | None = None, window: Window | None = None,
-           state: dict | None = None) -> dict[str, Channel]:
+           state: dict | None = None, extents: Mapping[str, Extent] | None = None) -> dict[str, Channel]:
     """The stage on its input channels, with the resources it declares for ``meta``: its outputs,
     checked against its declaration. What ``run_stage`` and ``evaluate`` share."""
     if provided is None:
         provided = _resources(stage, meta, progress)
-    ctx = StageContext(channels, meta, progress, provided, window, state)
+    ctx = StageContext(channels, meta, progress, provided, window, state, extents)
     outputs = dict(stage.run(ctx, stage.params))
     if warnings is not None:
         warnings.extend(w for w in ctx.warnings if w not in warnings)
@@ -217,13 +217,25 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
     (default the stage's) of its clock channel, from the clock's first frame."""
     spec = stage.windows
     assert spec is not None
-    clock = rec.info(spec.clock or stage.reads[0])
+    clock = rec.info(spec.clock_topic(stage, rec.topics))
     if not clock.count or clock.start_ns is None or clock.end_ns is None:
         return [Window(0, None, 0, True, True, 0)]
     seconds = seconds or spec.seconds
     if not seconds > 0:
         raise PipelineError(f"stage {stage.name}: window length {seconds} s must be positive")
     return Window.split(clock.start_ns, clock.end_ns, seconds)
+
+
+def context_ns(rec: Recording, stage: Stage) -> int:
+    """The input a windowed stage is given beyond each side of a window (ns), for its
+    parameters and its clock's rate (frames over their span)."""
+    spec = stage.windows
+    assert spec is not None
+    clock = rec.info(spec.clock_topic(stage, rec.topics))
+    span = (clock.end_ns - clock.start_ns) / 1e9 if clock.count > 1 and clock.start_ns is not None \
+        and clock.end_ns is not None else 0.0
+    rate = (clock.count - 1) / span if span > 0 else 0.0
+    return int(round(spec.context_for(stage.params, rate) * 1e9))
 
 
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
@@ -247,21 +259,23 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     )
     present = [t for t in stage.inputs if t in rec]
     decoded = decoded or DECODED
+    extents = {t: Extent(i.count, i.start_ns, i.end_ns) for t in present for i in (rec.info(t),)}
     with stage_writer(rec, stage.name) as writer:
         if stage.windows is None:
-            outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings)
+            outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings,
+                             extents=extents)
             writer.add([outputs[t] for t in stage.writes])
         else:
             provided = _resources(stage, rec.recording_metadata, progress)
             spans = windows(rec, stage, window_s)
             state: dict = {}
-            context = int(round(stage.windows.context_s * 1e9))
+            context = context_ns(rec, stage)
             for w in spans:
                 start = None if w.first else w.start_ns - context
                 end = None if w.end_ns is None else w.end_ns + context
                 channels = {t: decoded.read(rec, t, start, end) for t in present}
                 step = _window_progress(progress, w.index, len(spans))
-                outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state)
+                outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state, extents)
                 writer.add([w.own(outputs[t]) for t in stage.writes])  # what it computed beyond the window is dropped
                 del channels, outputs
         return writer.commit(prov)

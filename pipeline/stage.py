@@ -25,7 +25,9 @@ and :attr:`StageContext.state`, one dict kept from window to window (an activati
 stage keeps its last solved frame there); what it returns outside the window is dropped. Its
 output must not depend on where the windows fall: the runner's tests run such stages in windows
 of a few frames and hold the result to a whole-recording run. A channel's attributes are those
-the last window returns (where totals over the session belong).
+the last window returns (where totals over the session belong). Whole or windowed, a stage
+also sees each input channel's :class:`Extent` in the recording (how many frames, from when to
+when), which a window alone does not show.
 """
 
 from __future__ import annotations
@@ -57,16 +59,41 @@ class Windows:
     ----------
     seconds : float
         Window length in seconds of the clock channel's time.
-    context_s : float
+    context_s : float or callable ``(params, clock rate Hz) -> float``
         Input given beyond each side of the window (what a filter needs); 0 for a stage that
-        carries its state instead.
-    clock : str
-        The topic whose frames the windows split ("" : the stage's first read).
+        carries its state instead. A callable for a context that depends on the parameters and
+        the data's rate (a filter's reach).
+    clock : str or callable ``(present topics, params) -> str``
+        The topic whose frames the windows split ("" : the stage's first read); a callable for
+        a stage whose source depends on the recording and its parameters.
     """
 
     seconds: float = 60.0
-    context_s: float = 0.0
-    clock: str = ""
+    context_s: float | Callable[[Any, float], float] = 0.0
+    clock: str | Callable[[Collection[str], Any], str] = ""
+
+    def clock_topic(self, stage: "Stage", present: Collection[str]) -> str:
+        if callable(self.clock):
+            return self.clock(present, stage.params)
+        return self.clock or stage.reads[0]
+
+    def context_for(self, params: Any, rate_hz: float) -> float:
+        return self.context_s(params, rate_hz) if callable(self.context_s) else self.context_s
+
+
+@dataclass(frozen=True)
+class Extent:
+    """A channel's extent in the whole recording: its count of frames, its first and last times
+    (ns; None when it has none)."""
+
+    count: int
+    start_ns: int | None
+    end_ns: int | None
+
+    @classmethod
+    def of(cls, ch: Channel) -> "Extent":
+        t = ch.log_time_ns
+        return cls(len(t), int(t[0]) if len(t) else None, int(t[-1]) if len(t) else None)
 
 
 @dataclass(frozen=True)
@@ -112,7 +139,8 @@ class StageContext:
     def __init__(self, channels: Mapping[str, Channel], meta: Mapping[str, str],
                  progress: Callable[[int, int], None] | None = None,
                  resources: Mapping[str, Any] | None = None,
-                 window: Window | None = None, state: dict | None = None):
+                 window: Window | None = None, state: dict | None = None,
+                 extents: Mapping[str, Extent] | None = None):
         self.channels = channels
         self.meta = meta
         self.resources = resources or {}
@@ -120,6 +148,16 @@ class StageContext:
         self.warnings: list[str] = []
         self.window = window
         self.state: dict = state if state is not None else {}
+        self._extents = extents
+
+    def extent(self, topic: str) -> Extent:
+        """An input channel's extent in the whole recording (the channel's own when the stage
+        runs whole)."""
+        if self._extents is not None and topic in self._extents:
+            return self._extents[topic]
+        if self.window is not None:
+            raise PipelineError(f"channel {topic}: no extent given to a windowed stage")
+        return Extent.of(self.channels[topic])
 
     def own(self, topic: str) -> Channel:
         """An input channel's messages in the window being computed, without the context (the
