@@ -10,9 +10,16 @@ from the recording's published IK instead of solving IK, so that comparisons wit
 MATLAB solutions use identical kinematics (it is filtered the same way); ``robot`` asks for the
 joints. All three are declared inputs, so the provenance records which were there.
 
+It runs in windows of its source's frames, as the later stages do, so that its memory is a
+window's: every frame's coordinates are computed once, in order, by the IK solver or the arm's
+kinematics carried from window to window, and filtered by
+:class:`pipeline.kernels.streams.SeriesFilter` (the zero-phase filter within a proven 1e-9 of
+the whole session's: its blocks, not the windows, decide the result). The window's context is
+what the filter needs after it (two of its blocks, about 15 s at 3 Hz).
+
 ``frames=N`` keeps the first N frames of every output. The whole trial is solved and filtered
 first, so those frames have exactly the values of a whole run: a zero-phase filter's output at
-frame k depends on every frame after k, and an unsolved frame's interpolation on the next solved
+frame k depends on the frames after k, and an unsolved frame's interpolation on the next solved
 one, so no shorter input would give them.
 """
 
@@ -28,7 +35,8 @@ from pipeline import catalogue
 from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import kinematics as kernel
-from pipeline.stage import Stage, StageContext
+from pipeline.kernels import streams
+from pipeline.stage import Stage, StageContext, Windows
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
 
@@ -56,99 +64,194 @@ def _source_kind(present: Collection[str], params: Params) -> str:
     return kind
 
 
+def _clock(present: Collection[str], params: Params) -> str:
+    """The windows split the source's frames."""
+    return SOURCES[_source_kind(present, params)].topic
+
+
 def _source(ctx: StageContext, params: Params) -> tuple[str, Channel]:
     kind = _source_kind(ctx.channels, params)
     return kind, ctx.channels[SOURCES[kind].topic]
 
 
-def _enough_markers(markers: Channel, params: Params) -> None:
+def _enough_markers(markers: Channel, params: Params, whole: bool) -> None:
     """IK solves a frame from ``min_markers`` markers or more: a setting above the marker set,
     or a marker set no frame of which has that many, leaves every frame unsolved, which is said
-    here, naming the setting or the channel, before the solver spends any time."""
+    here, naming the setting or the channel, before the solver spends any time (the second
+    when the first window holds the ``whole`` session; else a window without a solvable frame
+    says it)."""
     total = len(markers.names)
     if params.min_markers > total:
         raise PipelineError(f"option --set kinematics.min_markers={params.min_markers}: more than the {total} markers "
                             f"of channel {markers.topic} (at most {total}, or every frame is left unsolved)")
     present = (~np.isnan(markers.values[:, :, 0])).sum(axis=1)
     most = int(present.max()) if len(present) else 0
-    if most < params.min_markers:
+    if whole and most < params.min_markers:
         source = markers.attrs.get("source")
         raise PipelineError(f"channel {markers.topic}{f' (from {source})' if source else ''}: no frame has the "
                             f"{params.min_markers} markers IK needs (kinematics.min_markers); at most {most} of its "
                             f"{total} markers have a value in any frame")
 
 
+class _Session:
+    """What the stage keeps from one window of a session to the next: the source's solver (IK,
+    the arm's kinematics), the frames computed ahead of the window (its context), those not yet
+    filled (an unsolved run not yet ended), and the filter."""
+
+    def __init__(self, ctx: StageContext, params: Params, kind: str, source: Channel, n: int):
+        topic = source.topic
+        if kind == "ik":
+            _enough_markers(source, params, len(source) == n)
+        if params.method == "kalman" and kind != "robot":
+            raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
+                                f"channel {topic} is not a robot's")
+        if params.frames < 0:
+            raise PipelineError(f"stage kinematics: frames={params.frames} must be 0 (all) or positive")
+        if n < 3 * (2 * params.filter_order + 1):
+            raise PipelineError(f"channel {topic}: {n} frames are too few to filter (need {3 * (2 * params.filter_order + 1)})")
+        time_s = source.time
+        step = streams.prefix_step(time_s)
+        self.rate = 1.0 / step
+        if params.method != "kalman":  # a bad filter is said before the IK, not after it
+            kernel.check_filter(params, self.rate)
+        model = ctx.resources["model"]
+        self.kind, self.params, self.topic, self.n = kind, params, topic, n
+        self.robot = kernel.RobotKinematics(ctx.meta, model) if kind == "robot" else None
+        self.ik = kernel.InverseKinematics(source, model, ctx.meta, params) if kind == "ik" else None
+        if kind == "reference":
+            coordinates = source.names
+            markers = ctx.channels.get(MARKERS)  # no IK: the residuals channel only carries flags
+            self.marker_names: tuple[str, ...] = markers.names if markers is not None else ()
+        else:
+            coordinates = model.info.coordinates
+            self.marker_names = source.names if kind == "ik" else ()
+        if tuple(coordinates) != model.info.coordinates:
+            raise PipelineError(f"channel {topic}: coordinates differ from the model's {ctx.meta['model_file']}")
+        self.coordinates, self.units = tuple(coordinates), model.info.coordinate_units()
+        steps = np.diff(time_s)
+        uniform = len(source) == n and bool((steps == steps[0]).all())  # what np.gradient sees on the whole
+        self.filter, self.design, self.delay = kernel.series_filter(params, ctx.meta, n, len(coordinates), step, uniform)
+        self.unsolved = kernel.Unsolved()
+        self.emitted = self.computed = self.filled = 0
+        width = len(self.marker_names)
+        # Frames [emitted, computed): residual rows; [filled, computed): coordinates not yet filled.
+        self.errors, self.flags, self.used = np.zeros((0, width)), np.zeros(0, dtype=int), np.zeros(0)
+        self.raw, self.raw_t = np.zeros((0, len(coordinates))), np.zeros(0)
+        self.q_filled = np.zeros((0, len(coordinates)))  # frames [emitted, filled)
+
+    def _compute(self, data: Channel, rows: slice, progress) -> None:
+        """The source's coordinates of data's frames ``rows`` (the session's next), in order."""
+        t, values = data.time[rows], data.values[rows]
+        k = len(t)
+        if self.robot is not None:
+            q = np.empty((k, len(self.coordinates)))
+            for i, qj in enumerate(values):
+                self.robot(qj, q[i])
+                if i % 200 == 0:
+                    progress(i + 1, k)
+            errors, flags, used = np.zeros((k, 0)), np.zeros(k, dtype=int), np.zeros(k)
+        elif self.ik is not None:
+            part = Channel(data.topic, data.schema, data.names, data.units, data.log_time_ns[rows], values, data.attrs)
+            q, errors, flags = self.ik(part, self.computed, progress)
+            used = (~np.isnan(values[:, :, 0])).sum(axis=1)
+        else:
+            q = values
+            errors, flags, used = np.full((k, len(self.marker_names)), np.nan), np.zeros(k, dtype=int), np.zeros(k)
+        self.errors, self.flags = np.concatenate([self.errors, errors]), np.concatenate([self.flags, flags])
+        self.used = np.concatenate([self.used, used])
+        self.raw, self.raw_t = np.concatenate([self.raw, q]), np.concatenate([self.raw_t, t])
+        self.computed += k
+
+    def _fill(self) -> None:
+        """Fill what can be filled of the frames computed, and filter it."""
+        filled = self.unsolved(self.raw, self.raw_t, self.computed == self.n)
+        m = len(filled)
+        self.filter.feed(filled, self.raw_t[:m])
+        self.q_filled = np.concatenate([self.q_filled, filled])
+        self.raw, self.raw_t = self.raw[m:], self.raw_t[m:]
+        self.filled += m
+
+    def window(self, ctx: StageContext, data: Channel, last: bool) -> dict[str, Channel]:
+        own = ctx.own(self.topic)
+        a, b = self.emitted, self.emitted + len(own)
+        w = ctx.window
+        if len(own):
+            left = int(np.searchsorted(data.log_time_ns, own.log_time_ns[0]))
+        else:
+            left = 0 if w is None or w.first else int(np.searchsorted(data.log_time_ns, w.start_ns))
+        base = a - left  # the session's index of data's first frame
+        if self.computed < base + len(data):
+            self._compute(data, slice(self.computed - base, len(data)), ctx.progress)
+        self._fill()
+        need = self.filter.needs(b)
+        if self.filter.fed < need:
+            self._short(data, b, need)
+        q, qd, qdd = self.filter.take(a, b) if b > a else [np.zeros((0, len(self.coordinates)))] * 3
+        rows = slice(0, b - a)
+        q_unfiltered = self.q_filled[rows]
+        names, units, values = kernel.residuals(self.errors[rows], self.used[rows], self.flags[rows], self.marker_names)
+        self.q_filled, self.errors, self.flags, self.used = (x[b - a:] for x in
+                                                             (self.q_filled, self.errors, self.flags, self.used))
+        self.emitted = b
+        if last:
+            if self.robot is not None:
+                self.robot.check()
+            self.filter.check(f"channel {self.topic}")
+        keep = slice(None) if self.params.frames == 0 else slice(0, max(0, min(b, self.params.frames) - a))
+        return self._channels(own.log_time_ns[keep], q_unfiltered[keep], q[keep], qd[keep], qdd[keep],
+                              names, units, values[keep])
+
+    def _short(self, data: Channel, b: int, need: int) -> None:
+        """Why the frames after the window are not at hand: an unsolved run not ended within them,
+        or a context too short for the filter (the session's rate far above its clock's)."""
+        if self.filled < self.computed:
+            t = self.raw_t[0]
+            raise PipelineError(f"channel {self.topic}: no frame from t = {t:.3f} s to {data.time[-1]:.3f} s could be "
+                                f"solved (too few markers, or IK failed): an unsolved run longer than the kinematics' "
+                                f"windows reach; run it in one window (--window-s longer than the session)")
+        raise PipelineError(f"channel {self.topic}: the window ending at frame {b} has frames up to {self.filled}, its "
+                            f"filter needs {need}; run it in one window (--window-s longer than the session)")
+
+    def _channels(self, t_ns: np.ndarray, q_filled: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                  res_names: tuple[str, ...], res_units: tuple[str, ...], res_values: np.ndarray) -> dict[str, Channel]:
+        params, rate, coordinates, units = self.params, self.rate, self.coordinates, self.units
+
+        def attrs(derivatives: int, what: str) -> dict[str, str]:
+            return {"sample_rate_hz": f"{rate:g}", "description": what, "filter": params.method,
+                    "group_delay_s_at_1hz": repr(self.delay(1.0, derivatives)), **self.design}
+
+        rot = np.array([u == "rad" for u in units])
+        marker_names = self.marker_names
+        return {
+            Q_UNFILTERED: catalogue.Q_UNFILTERED.channel(
+                t_ns, q_filled, {"sample_rate_hz": f"{rate:g}", "source": self.kind,
+                                 "description": "inverse kinematics before filtering (unsolved frames interpolated, see flags)"},
+                names=coordinates, units=units),
+            Q: catalogue.Q.channel(t_ns, q, attrs(0, "filtered generalized coordinates"), names=coordinates, units=units),
+            QD: catalogue.QD.channel(t_ns, qd, attrs(1, "generalized speeds"),
+                                     names=coordinates, units=tuple(np.where(rot, "rad/s", "m/s"))),
+            QDD: catalogue.QDD.channel(t_ns, qdd, attrs(2, "generalized accelerations"),
+                                       names=coordinates, units=tuple(np.where(rot, "rad/s^2", "m/s^2"))),
+            RESIDUALS: catalogue.MARKER_RESIDUALS.channel(
+                t_ns, res_values,
+                {"sample_rate_hz": f"{rate:g}", "markers": json.dumps(list(marker_names)),
+                 "flag_bits": json.dumps({"marker_missing": kernel.FLAG_MARKER_MISSING,
+                                          "too_few_markers": kernel.FLAG_TOO_FEW_MARKERS,
+                                          "solver_failed": kernel.FLAG_SOLVER_FAILED}),
+                 "description": "per-frame IK marker errors (distance model marker to measured, m)"},
+                names=res_names, units=res_units),
+        }
+
+
 def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
-    kind, source = _source(ctx, params)
-    topic = source.topic
-    if kind == "ik":
-        _enough_markers(source, params)
-    if params.method == "kalman" and kind != "robot":
-        raise PipelineError(f"stage kinematics: method=kalman is for robot sessions (its noise is the encoders'); "
-                            f"channel {topic} is not a robot's")
-    if params.frames < 0:
-        raise PipelineError(f"stage kinematics: frames={params.frames} must be 0 (all) or positive")
-    n = len(source)
-    if n < 3 * (2 * params.filter_order + 1):
-        raise PipelineError(f"channel {topic}: {n} frames are too few to filter (need {3 * (2 * params.filter_order + 1)})")
-    time_s = source.time
-    t_ns = source.log_time_ns
-    rate = 1.0 / float(np.median(np.diff(time_s)))
-    if params.method != "kalman":  # a bad filter is said before the IK, not after it
-        kernel.check_filter(params, rate)
-    model = ctx.resources["model"]
-
-    marker_names: tuple[str, ...]
-    if kind == "robot":
-        q_raw, coordinates = kernel.robot_coordinates(source.values, ctx.meta, model, ctx.progress)
-        errors, flags, marker_names = np.zeros((n, 0)), np.zeros(n, dtype=int), ()
-        used = np.zeros(n)
-    elif kind == "ik":
-        q_raw, errors, flags, coordinates = kernel.solve_ik(source, model, ctx.meta, params, ctx.progress)
-        marker_names = source.names
-        used = (~np.isnan(source.values[:, :, 0])).sum(axis=1)
-    else:
-        q_raw = source.values
-        coordinates = source.names
-        markers = ctx.channels.get(MARKERS)  # no IK: the residuals channel only carries flags
-        marker_names = markers.names if markers is not None else ()
-        errors, flags = np.full((n, len(marker_names)), np.nan), np.zeros(n, dtype=int)
-        used = np.zeros(n)
-
-    if tuple(coordinates) != model.info.coordinates:
-        raise PipelineError(f"channel {topic}: coordinates differ from the model's {ctx.meta['model_file']}")
-    units = model.info.coordinate_units()
-    q_filled = kernel.fill_unsolved(q_raw, time_s)
-    est = kernel.estimate(q_filled, time_s, rate, params, ctx.meta)
-    keep = slice(None) if params.frames == 0 else slice(0, params.frames)  # the whole trial computed, N frames kept
-
-    def attrs(derivatives: int, what: str) -> dict[str, str]:
-        return {"sample_rate_hz": f"{rate:g}", "description": what, "filter": params.method,
-                "group_delay_s_at_1hz": repr(est.delay(1.0, derivatives)), **est.design}
-
-    rot = np.array([u == "rad" for u in units])
-    t_kept = t_ns[keep]
-    res_names, res_units, res_values = kernel.residuals(errors, used, flags, marker_names)
-    return {
-        Q_UNFILTERED: catalogue.Q_UNFILTERED.channel(
-            t_kept, q_filled[keep], {"sample_rate_hz": f"{rate:g}", "source": kind,
-                                     "description": "inverse kinematics before filtering (unsolved frames interpolated, see flags)"},
-            names=coordinates, units=units),
-        Q: catalogue.Q.channel(t_kept, est.q[keep], attrs(0, "filtered generalized coordinates"),
-                               names=coordinates, units=units),
-        QD: catalogue.QD.channel(t_kept, est.qd[keep], attrs(1, "generalized speeds"),
-                                 names=coordinates, units=tuple(np.where(rot, "rad/s", "m/s"))),
-        QDD: catalogue.QDD.channel(t_kept, est.qdd[keep], attrs(2, "generalized accelerations"),
-                                   names=coordinates, units=tuple(np.where(rot, "rad/s^2", "m/s^2"))),
-        RESIDUALS: catalogue.MARKER_RESIDUALS.channel(
-            t_kept, res_values[keep],
-            {"sample_rate_hz": f"{rate:g}", "markers": json.dumps(list(marker_names)),
-             "flag_bits": json.dumps({"marker_missing": kernel.FLAG_MARKER_MISSING,
-                                      "too_few_markers": kernel.FLAG_TOO_FEW_MARKERS,
-                                      "solver_failed": kernel.FLAG_SOLVER_FAILED}),
-             "description": "per-frame IK marker errors (distance model marker to measured, m)"},
-            names=res_names, units=res_units),
-    }
+    kind, data = _source(ctx, params)
+    # A whole run (no window) keeps nothing: the context may be used again.
+    session = ctx.state.get("session") if ctx.window is not None else None
+    if session is None:  # the session's first window, or the whole session
+        session = _Session(ctx, params, kind, data, ctx.extent(data.topic).count)
+        if ctx.window is not None:
+            ctx.state["session"] = session
+    return session.window(ctx, data, ctx.window is None or ctx.window.last)
 
 
 STAGE = Stage(
@@ -161,4 +264,7 @@ STAGE = Stage(
     resources=("model",),
     check=_source_kind,
     description="OpenSim IK of the markers (or the reference IK, or the robot's joints), Butterworth low-pass, q, qd, qdd",
+    # The source's frames in order, each solved from the one before (the solver carried); the
+    # context gives the zero-phase filter the frames it needs after a window.
+    windows=Windows(seconds=60.0, context_s=kernel.context_s, clock=_clock),
 )

@@ -10,7 +10,8 @@ As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, 
   neighbours (the flag says so);
 - a 4th-order Butterworth low-pass at 3 Hz, zero phase (forward-backward, second-order
   sections), then central differences for qd and qdd (second order inside, one-sided at the
-  ends, as MATLAB's ``gradient``) (:mod:`pipeline.kernels.filters`).
+  ends, as MATLAB's ``gradient``) (:mod:`pipeline.kernels.filters`); over a session fed window
+  by window (:func:`series_filter`, :mod:`pipeline.kernels.streams`).
 
 ``method="causal"`` is the same filter forward only (its group delay at 1 Hz goes into the
 channels' ``group_delay_s_at_1hz``) and a causal three-point backward-difference
@@ -43,7 +44,9 @@ from pipeline.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.model import ModelInfo
 
-from .filters import CausalFilter, butter_sos, differentiate, group_delay_s, lowpass
+from . import streams
+from .filters import CausalFilter, butter_sos, group_delay_s
+from .streams import SeriesFilter
 
 if TYPE_CHECKING:
     from pipeline.robot.session import Session
@@ -125,104 +128,150 @@ def solve_ik(markers: Channel, model: Model, meta: Mapping[str, str], params: Pa
     depend on the frames after them. ``frame_end_times``, when given, receives
     ``time.perf_counter()`` after each frame (benchmarks).
     """
-    from pipeline.model import opensim
+    ik = InverseKinematics(markers, model, meta, params)
+    q, errors, flags = ik(markers, 0, progress, frame_end_times)
+    return q, errors, flags, model.info.coordinates
 
-    osim = opensim()
 
-    mdl, default_state = model.model, model.state
-    info = model.info
-    weights = json.loads(meta.get("ik_marker_weights", "{}"))
-    if not weights:
-        raise PipelineError("stage kinematics: the recording's metadata has no ik_marker_weights (re-ingest it)")
-    unknown = [m for m in markers.names if m not in info.markers]
-    if unknown:
-        raise PipelineError(f"channel {markers.topic}: marker {unknown[0]} is not in the model {meta['model_file']}")
-    if len(params.scapula_weights) != len(SCAPULA_COORDINATES):
-        raise PipelineError(f"stage kinematics: scapula_weights needs {len(SCAPULA_COORDINATES)} values")
+class InverseKinematics:
+    """:func:`solve_ik` continued from one window of markers to the next: each call solves the
+    next frames from the last one solved (its state carried), so a session in windows gets the
+    whole session's IK bit for bit (a solver assembled afresh from that state, as each window's
+    is, takes the step ``track`` would: measured on ABD01 in windows of 37 frames)."""
 
-    far = np.abs(np.nan_to_num(markers.values, nan=0.0)) > MAX_MARKER_M
-    if far.any():
-        k, m, _ = np.argwhere(far)[0]
-        raise PipelineError(f"channel {markers.topic}: marker {markers.names[m]} at frame {k} (t = {markers.time[k]:.3f} s) "
-                            f"is {np.abs(markers.values[k, m]).max():.3g} m from the origin, beyond {MAX_MARKER_M:g} m: "
-                            "not a motion-capture coordinate")
+    def __init__(self, markers: Channel, model: Model, meta: Mapping[str, str], params: Params):
+        from pipeline.model import opensim
 
-    table = osim.TimeSeriesTableVec3()
-    table.setColumnLabels(list(markers.names))
-    for t, row in zip(markers.time.tolist(), markers.values.tolist()):
-        table.appendRow(t, osim.RowVectorVec3([osim.Vec3(*p) for p in row]))
-    weight_set = osim.SetMarkerWeights()
-    for name in markers.names:
-        weight_set.cloneAndAppend(osim.MarkerWeight(name, float(weights.get(name, 0.0))))
-    coordinate_tasks = osim.SimTKArrayCoordinateReference()
-    coords = mdl.getCoordinateSet()
-    for name, w in zip(SCAPULA_COORDINATES, params.scapula_weights):
-        ref = osim.CoordinateReference(name, osim.Constant(coords.get(name).getDefaultValue()))
-        ref.setWeight(float(w))
-        coordinate_tasks.push_back(ref)
-    solver = osim.InverseKinematicsSolver(mdl, osim.MarkersReference(table, weight_set), coordinate_tasks, math.inf)
-    solver.setAccuracy(params.ik_accuracy)
+        self.osim, self.model, self.meta, self.params = opensim(), model, meta, params
+        self.weights = json.loads(meta.get("ik_marker_weights", "{}"))
+        if not self.weights:
+            raise PipelineError("stage kinematics: the recording's metadata has no ik_marker_weights (re-ingest it)")
+        unknown = [m for m in markers.names if m not in model.info.markers]
+        if unknown:
+            raise PipelineError(f"channel {markers.topic}: marker {unknown[0]} is not in the model {meta['model_file']}")
+        if len(params.scapula_weights) != len(SCAPULA_COORDINATES):
+            raise PipelineError(f"stage kinematics: scapula_weights needs {len(SCAPULA_COORDINATES)} values")
+        self.q_index = _coordinate_q_index(self.osim, model.model, model.state)
+        self.state = self.osim.State(model.state)
+        self.failed_in_a_row = 0
+        self.failed_from = (0, 0.0)  # where the failing run began (frame, t): perhaps a window before
 
-    n, n_markers = len(markers), len(markers.names)
-    q_index = _coordinate_q_index(osim, mdl, default_state)
-    solver_order = None
-    present = ~np.isnan(markers.values[:, :, 0])
-    q = np.full((n, len(q_index)), np.nan)
-    errors = np.full((n, n_markers), np.nan)
-    flags = np.where(present.all(axis=1), 0, FLAG_MARKER_MISSING)
-    state = osim.State(default_state)
-    marker_errors = osim.SimTKArrayDouble()
-    assembled = False
-    failed_in_a_row = 0
-    times = markers.time.tolist()
-    for k in range(n):
-        if present[k].sum() < params.min_markers:
-            flags[k] |= FLAG_TOO_FEW_MARKERS
-            continue
-        state.setTime(times[k])
-        try:
-            if not assembled:
-                solver.assemble(state)
-                assembled = True
-            else:
-                solver.track(state)
-        except RuntimeError:
-            flags[k] |= FLAG_SOLVER_FAILED
-            failed_in_a_row += 1
-            if failed_in_a_row >= MAX_FAILED_IN_A_ROW:
-                first = k - failed_in_a_row + 1
-                raise PipelineError(
-                    f"channel {markers.topic}: IK failed on {failed_in_a_row} frames in a row from frame {first} "
-                    f"(t = {times[first]:.3f} s): the markers are not a pose of the model {meta.get('model_file', '')} "
-                    "(check their units and names)") from None
-            continue
-        failed_in_a_row = 0
-        q[k] = state.getQ().to_numpy()[q_index]
-        solver.computeCurrentMarkerErrors(marker_errors)
-        if solver_order is None:
-            names = [solver.getMarkerNameForIndex(i) for i in range(solver.getNumMarkersInUse())]
-            solver_order = np.array([names.index(m) for m in markers.names])
-        errors[k] = np.array([marker_errors.getElt(i) for i in range(marker_errors.size())])[solver_order]
-        if frame_end_times is not None:
-            frame_end_times.append(time.perf_counter())
-        if k % 50 == 0:
-            progress(k, n)
-    progress(n, n)
-    errors[~present] = np.nan  # the solver reports 0 for a marker it did not see
-    return q, errors, flags, info.coordinates
+    def _solver(self, markers: Channel) -> Any:
+        osim, mdl, params = self.osim, self.model.model, self.params
+        table = osim.TimeSeriesTableVec3()
+        table.setColumnLabels(list(markers.names))
+        for t, row in zip(markers.time.tolist(), markers.values.tolist()):
+            table.appendRow(t, osim.RowVectorVec3([osim.Vec3(*p) for p in row]))
+        weight_set = osim.SetMarkerWeights()
+        for name in markers.names:
+            weight_set.cloneAndAppend(osim.MarkerWeight(name, float(self.weights.get(name, 0.0))))
+        coordinate_tasks = osim.SimTKArrayCoordinateReference()
+        coords = mdl.getCoordinateSet()
+        for name, w in zip(SCAPULA_COORDINATES, params.scapula_weights):
+            ref = osim.CoordinateReference(name, osim.Constant(coords.get(name).getDefaultValue()))
+            ref.setWeight(float(w))
+            coordinate_tasks.push_back(ref)
+        solver = osim.InverseKinematicsSolver(mdl, osim.MarkersReference(table, weight_set), coordinate_tasks, math.inf)
+        solver.setAccuracy(params.ik_accuracy)
+        return solver
+
+    def __call__(self, markers: Channel, first: int, progress: Progress,
+                 frame_end_times: list[float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q, errors and flags of the next frames (``first``: the session's index of the first)."""
+        params, meta = self.params, self.meta
+        far = np.abs(np.nan_to_num(markers.values, nan=0.0)) > MAX_MARKER_M
+        if far.any():
+            k, m, _ = np.argwhere(far)[0]
+            raise PipelineError(f"channel {markers.topic}: marker {markers.names[m]} at frame {first + k} (t = "
+                                f"{markers.time[k]:.3f} s) is {np.abs(markers.values[k, m]).max():.3g} m from the origin, "
+                                f"beyond {MAX_MARKER_M:g} m: not a motion-capture coordinate")
+        n, n_markers = len(markers), len(markers.names)
+        present = ~np.isnan(markers.values[:, :, 0])
+        q = np.full((n, len(self.q_index)), np.nan)
+        errors = np.full((n, n_markers), np.nan)
+        flags = np.where(present.all(axis=1), 0, FLAG_MARKER_MISSING)
+        if not n:
+            return q, errors, flags
+        solver = self._solver(markers)
+        solver_order = None
+        state, marker_errors = self.state, self.osim.SimTKArrayDouble()
+        assembled = False  # a new solver assembles first; from the state carried, that is track's step
+        times = markers.time.tolist()
+        for k in range(n):
+            if present[k].sum() < params.min_markers:
+                flags[k] |= FLAG_TOO_FEW_MARKERS
+                continue
+            state.setTime(times[k])
+            try:
+                if not assembled:
+                    solver.assemble(state)
+                    assembled = True
+                else:
+                    solver.track(state)
+            except RuntimeError:
+                flags[k] |= FLAG_SOLVER_FAILED
+                if not self.failed_in_a_row:
+                    self.failed_from = (first + k, times[k])
+                self.failed_in_a_row += 1
+                if self.failed_in_a_row >= MAX_FAILED_IN_A_ROW:
+                    frame, t = self.failed_from
+                    raise PipelineError(
+                        f"channel {markers.topic}: IK failed on {self.failed_in_a_row} frames in a row from frame {frame} "
+                        f"(t = {t:.3f} s): the markers are not a pose of the model {meta.get('model_file', '')} "
+                        "(check their units and names)") from None
+                continue
+            self.failed_in_a_row = 0
+            q[k] = state.getQ().to_numpy()[self.q_index]
+            solver.computeCurrentMarkerErrors(marker_errors)
+            if solver_order is None:
+                names = [solver.getMarkerNameForIndex(i) for i in range(solver.getNumMarkersInUse())]
+                solver_order = np.array([names.index(m) for m in markers.names])
+            errors[k] = np.array([marker_errors.getElt(i) for i in range(marker_errors.size())])[solver_order]
+            if frame_end_times is not None:
+                frame_end_times.append(time.perf_counter())
+            if k % 50 == 0:
+                progress(k, n)
+        progress(n, n)
+        errors[~present] = np.nan  # the solver reports 0 for a marker it did not see
+        return q, errors, flags
 
 
 def fill_unsolved(q: np.ndarray, time_s: np.ndarray) -> np.ndarray:
     """q with each unsolved frame (NaN) interpolated between its solved neighbours."""
-    solved = ~np.isnan(q[:, 0])
-    if not solved.any():
-        raise PipelineError("stage kinematics: no frame could be solved (too few markers in every frame)")
-    if solved.all():
-        return q
-    out = q.copy()
-    for j in range(q.shape[1]):
-        out[~solved, j] = np.interp(time_s[~solved], time_s[solved], q[solved, j])
-    return out
+    return Unsolved()(q, time_s, True)
+
+
+class Unsolved:
+    """:func:`fill_unsolved` over a session fed window by window: each call is given the frames
+    after those already filled, and fills those it can: up to the last solved one, or all of
+    them at the session's end (``at_end``). Each frame is interpolated between the same two
+    solved frames as on the whole session (before the first, held at it; after the last, at
+    it), so with the same arithmetic."""
+
+    def __init__(self) -> None:
+        self.last: tuple[float, np.ndarray] | None = None  # the last solved frame filled (t, q)
+
+    def __call__(self, q: np.ndarray, time_s: np.ndarray, at_end: bool) -> np.ndarray:
+        solved = ~np.isnan(q[:, 0])
+        where = np.flatnonzero(solved)
+        m = len(q) if at_end else (int(where[-1]) + 1 if len(where) else 0)
+        xp, fp = time_s[solved], q[solved]
+        if self.last is not None:
+            xp, fp = np.r_[self.last[0], xp], np.vstack([self.last[1], fp])
+        if not len(xp):
+            if at_end:
+                raise PipelineError("stage kinematics: no frame could be solved (too few markers in every frame)")
+            return q[:0]
+        if len(where) and where[0] < m:
+            k = int(where[where < m][-1])
+            self.last = (float(time_s[k]), q[k].copy())
+        if solved[:m].all():
+            return q[:m]
+        out = q[:m].copy()
+        miss = ~solved[:m]
+        for j in range(q.shape[1]):
+            out[miss, j] = np.interp(time_s[:m][miss], xp, fp[:, j])
+        return out
 
 
 def residuals(errors: np.ndarray, used: np.ndarray, flags: np.ndarray, marker_names: tuple[str, ...]
@@ -247,43 +296,39 @@ def residuals(errors: np.ndarray, used: np.ndarray, flags: np.ndarray, marker_na
 # --- filtering -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class Filtered:
-    """q, qd, qdd of every frame and how they were estimated."""
-
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    design: dict[str, str]  # the estimator's design for the channels' attributes ({} for the Butterworth)
-    delay: Callable[[float, int], float]  # group delay (s) at a frequency (Hz), after n derivatives
-
-
 def check_filter(params: Params, rate_hz: float) -> None:
-    """Raise the error :func:`estimate` would raise for a bad filter design or method, before
-    any frame is solved."""
+    """Raise the error :func:`series_filter` would raise for a bad filter design or method,
+    before any frame is solved."""
     if params.method not in ("zero_phase", "causal", "kalman"):
         raise PipelineError(f"stage kinematics: unknown method {params.method!r} (zero_phase or causal)")
     butter_sos(params.filter_order, params.cutoff_hz, rate_hz)
 
 
-def estimate(q_filled: np.ndarray, time_s: np.ndarray, rate_hz: float, params: Params,
-             meta: Mapping[str, str]) -> Filtered:
-    """``params.method`` over the whole series (frames along axis 0)."""
+def series_filter(params: Params, meta: Mapping[str, str], frames: int, width: int, step_s: float, uniform: bool
+                  ) -> tuple[SeriesFilter, dict[str, str], Callable[[float, int], float]]:
+    """``params.method`` over a session of ``frames`` frames of ``width`` coordinates, ``step_s``
+    apart (the session's median step), fed window by window: the filter giving q, qd, qdd, the
+    estimator's design for the channels' attributes ({} for the Butterworth) and its group delay
+    (s) at a frequency (Hz) after n derivatives."""
+    rate_hz = 1.0 / step_s
     if params.method == "kalman":
-        est = KalmanFilter(_session(meta), rate_hz, q_filled.shape[1])
-        q, qd, qdd = np.empty_like(q_filled), np.empty_like(q_filled), np.empty_like(q_filled)
-        for k in range(len(q_filled)):
-            q[k], qd[k], qdd[k] = est(q_filled[k])
-        return Filtered(q, qd, qdd, {"design": est.tracker.describe()}, est.tracker.group_delay_s)
+        est = KalmanFilter(_session(meta), rate_hz, width)
+        return (SeriesFilter("kalman", frames, rate_hz, 2, per_sample=est),
+                {"design": est.tracker.describe()}, est.tracker.group_delay_s)
+    check_filter(params, rate_hz)
     sos = butter_sos(params.filter_order, params.cutoff_hz, rate_hz)
-    q = lowpass(q_filled, sos, params.method)
-    qd = differentiate(q, time_s, params.method)
-    qdd = differentiate(qd, time_s, params.method)
 
     def delay(at_hz: float, derivatives: int) -> float:
         return group_delay_s(sos, rate_hz, params.method, derivatives, at_hz)
 
-    return Filtered(q, qd, qdd, {}, delay)
+    return SeriesFilter(params.method, frames, rate_hz, 2, sos, dt=step_s, uniform=uniform), {}, delay
+
+
+def context_s(params: Params, rate_hz: float) -> float:
+    """The context the stage's windows need at ``rate_hz`` (:func:`pipeline.kernels.streams.context_s`)."""
+    if params.method != "zero_phase":
+        return streams.context_s(None, rate_hz, 2)
+    return streams.context_s(lambda rate: butter_sos(params.filter_order, params.cutoff_hz, rate), rate_hz, 2)
 
 
 class KalmanFilter:
