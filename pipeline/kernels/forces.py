@@ -24,7 +24,7 @@ wrench on the robot (about the flange origin) is turned into the opposite wrench
 the elbow centre, in the elbow frame (x_el towards the GH centre, z_el the humerus z made
 perpendicular, y_el = z_el x x_el): force_y, force_z and the torque about x_el.
 
-Then it is low-passed (:func:`smooth`; ``cutoff_hz``, zero phase, :func:`zero_phase_lowpass`)
+Then it is low-passed (:func:`series_filter`; ``cutoff_hz``, zero phase, :func:`zero_phase_lowpass`)
 with the design the kinematics use for the angles the RMR stage combines it with (Butterworth,
 order 4, 3 Hz): the equations of motion then see forces and accelerations of one band. Measured
 why (`pipeline simulate session`, 10 s at 100 Hz, 0.1 N m of noise on each joint torque, the
@@ -49,7 +49,9 @@ from pipeline.errors import PipelineError
 from pipeline.robot.estimator import THRESHOLDS
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 
-from .filters import CausalLowpass, butter_sos, lowpass
+from . import streams
+from .filters import CausalLowpass, butter_sos
+from .streams import SeriesFilter
 
 WRENCH_NAMES = catalogue.WRENCH.names or ()  # force_x ... torque_z: the wrench topic's components, in this order
 METHODS = ("zero_phase", "causal", "kalman")
@@ -81,16 +83,43 @@ def estimator_signature(values: np.ndarray) -> str:
     """What in a wrench series (n, 6; WRENCH_NAMES' order) shows the driver's dead-band, or ""
     when nothing does: a component exactly 0 in at least ``ZERO_SHARE`` of the samples, or
     jumps between 0 and about the threshold (a dead-band that clips instead of subtracting)."""
-    for k, name in enumerate(WRENCH_NAMES):
-        x = values[:, k]
-        zero = x == 0.0
-        if zero.mean() >= ZERO_SHARE:
-            return f"{name} exactly 0 in {zero.mean():.0%} of the samples"
-        edges = zero[1:] != zero[:-1]
-        jumps = np.abs(np.diff(x))[edges]
-        if len(jumps) >= 3 and np.median(jumps) >= 0.8 * DEAD_BAND[k]:
-            return f"{name} steps of {np.median(jumps):.2g} between 0 and the threshold {DEAD_BAND[k]:g}"
-    return ""
+    tally = SignatureTally()
+    tally.add(values)
+    return tally.signature()
+
+
+class SignatureTally:
+    """:func:`estimator_signature` of a series added window by window (each sample once, in
+    order): per component its zeros and the jumps at the edges between 0 and not 0."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.zeros = np.zeros(len(WRENCH_NAMES), dtype=np.int64)
+        self.jumps: list[list[np.ndarray]] = [[] for _ in WRENCH_NAMES]
+        self.last: np.ndarray | None = None  # the sample before the next window's first
+
+    def add(self, values: np.ndarray) -> None:
+        if not len(values):
+            return
+        both = values if self.last is None else np.vstack([self.last, values])
+        for k in range(len(WRENCH_NAMES)):
+            x = both[:, k]
+            zero = x == 0.0
+            edges = zero[1:] != zero[:-1]
+            self.jumps[k].append(np.abs(np.diff(x))[edges])
+            self.zeros[k] += int(zero[0 if self.last is None else 1:].sum())
+        self.count += len(values)
+        self.last = values[-1:].copy()
+
+    def signature(self) -> str:
+        for k, name in enumerate(WRENCH_NAMES):
+            share = self.zeros[k] / self.count if self.count else float("nan")
+            if share >= ZERO_SHARE:
+                return f"{name} exactly 0 in {share:.0%} of the samples"
+            jumps = np.concatenate(self.jumps[k]) if self.jumps[k] else np.zeros(0)
+            if len(jumps) >= 3 and np.median(jumps) >= 0.8 * DEAD_BAND[k]:
+                return f"{name} steps of {np.median(jumps):.2g} between 0 and the threshold {DEAD_BAND[k]:g}"
+        return ""
 
 
 def choose_source(requested: str, session: Session, have_wrench: bool, have_torque: bool) -> tuple[str, str]:
@@ -144,22 +173,36 @@ def elbow_wrench(session: Session, joints: np.ndarray, measured: np.ndarray, use
 # --- filtering -----------------------------------------------------------------------------
 
 
-def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    """Forward and backward along axis 0, each end extended by its odd reflection about the
-    straight line fitted over the filter's time scale (1 / cutoff). The usual reflection about
-    the end sample itself pins the output to that one sample, noise and all (measured: 1.03 N at
-    t = 0 of a torque-route session, 0.41 N elsewhere)."""
-    n = len(x)
+def _extension_sizes(n: int, rate_hz: float, cutoff_hz: float) -> tuple[int, int]:
+    """(m, pad): the frames the end line is fitted over (the filter's time scale, 1 / cutoff),
+    and the samples each end is extended by."""
     m = min(n, max(3, int(round(rate_hz / cutoff_hz))))
-    pad = min(n - 1, 3 * m)
+    return m, min(n - 1, 3 * m)
 
+
+def _line_extension(m: int, pad: int):
+    """An end's odd reflection about the straight line fitted over its first ``m`` frames."""
     def end_value(values: np.ndarray, t: np.ndarray) -> np.ndarray:
         A = np.column_stack([np.ones(len(t)), t - t[0]])
         return np.linalg.lstsq(A, values, rcond=None)[0][0]
 
-    first = end_value(x[:m], time_s[:m])
-    last = end_value(x[::-1][:m], time_s[::-1][:m])
-    extended = np.concatenate([2 * first - x[pad:0:-1], x, 2 * last - x[-2:-pad - 2:-1]])
+    def extend(x: np.ndarray, t: np.ndarray, at_start: bool) -> np.ndarray:
+        if at_start:
+            return 2 * end_value(x[:m], t[:m]) - x[pad:0:-1]
+        return 2 * end_value(x[::-1][:m], t[::-1][:m]) - x[-2:-pad - 2:-1]
+    return extend
+
+
+def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
+    """Forward and backward along axis 0, each end extended by its odd reflection about the
+    straight line fitted over the filter's time scale (1 / cutoff). The usual reflection about
+    the end sample itself pins the output to that one sample, noise and all (measured: 1.03 N at
+    t = 0 of a torque-route session, 0.41 N elsewhere). The whole session at once: the stage
+    feeds :func:`series_filter`'s, window by window."""
+    n = len(x)
+    m, pad = _extension_sizes(n, rate_hz, cutoff_hz)
+    extend = _line_extension(m, pad)
+    extended = np.concatenate([extend(x, time_s, True), x, extend(x, time_s, False)])
     return signal.sosfiltfilt(sos, extended, axis=0, padtype=None)[pad:pad + n]
 
 
@@ -196,22 +239,26 @@ def check_method(p: Params) -> None:
         raise PipelineError(f"option --set forces.method={p.method}: expected zero_phase, causal or kalman")
 
 
-def smooth(wrench: np.ndarray, time_s: np.ndarray, rate_hz: float, p: Params, session: Session
-           ) -> tuple[np.ndarray, str]:
-    """The elbow wrench of every frame (n, 3) filtered by ``p.method``, and a description of the
-    filter for the channel's attributes ("none" when ``cutoff_hz`` is 0)."""
+def series_filter(p: Params, session: Session, n: int, rate_hz: float) -> tuple[SeriesFilter, str]:
+    """The filter of ``p.method`` for the elbow wrench of a session of ``n`` frames, fed window
+    by window, and a description of it for the channel's attributes ("none" when ``cutoff_hz``
+    is 0)."""
     check_method(p)
     if p.method == "kalman":
-        out = wrench.copy()
         kalman_filter = KalmanLowpass(session, rate_hz)
-        for i in range(len(out)):
-            out[i] = kalman_filter(out[i])
-        return out, kalman_filter.describe()
+        return SeriesFilter("kalman", n, rate_hz, 0, per_sample=lambda x: (kalman_filter(x),)), kalman_filter.describe()
     if not p.cutoff_hz > 0:
-        return wrench, "none"
+        return SeriesFilter("none", n, rate_hz, 0), "none"
     sos = butter_sos(p.filter_order, p.cutoff_hz, rate_hz)
+    described = f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, {p.method.replace('_', ' ')}"
     if p.method == "zero_phase":
-        out = zero_phase_lowpass(wrench, time_s, sos, rate_hz, p.cutoff_hz)
-    else:
-        out = lowpass(wrench, sos, "causal")
-    return out, f"butterworth order {p.filter_order} at {p.cutoff_hz:g} Hz, {p.method.replace('_', ' ')}"
+        m, pad = _extension_sizes(n, rate_hz, p.cutoff_hz)
+        return SeriesFilter("zero_phase", n, rate_hz, 0, sos, extend=_line_extension(m, pad), edge=max(m, pad + 1)), described
+    return SeriesFilter("causal", n, rate_hz, 0, sos), described
+
+
+def context_s(p: Params, rate_hz: float) -> float:
+    """The context the stage's windows need at ``rate_hz`` (:func:`pipeline.kernels.streams.context_s`)."""
+    if p.method != "zero_phase" or not p.cutoff_hz > 0:
+        return streams.context_s(None, rate_hz, 0)
+    return streams.context_s(lambda rate: butter_sos(p.filter_order, p.cutoff_hz, rate), rate_hz, 0)
