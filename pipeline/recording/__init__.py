@@ -47,10 +47,10 @@ from .digests import DIGEST_V2
 from .layout import (DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, OWNER_ATTRS, PROFILE, PROVENANCE_PREFIX,
                      RECORDING_META, ZSTD_LEVEL, ChannelInfo, own_attrs)
 from .snapshot import DECODES, Recording
-from .writer import StageWriter, append, create, locked, stage_writer
+from .writer import StageWriter, append, create, create_in_windows, locked, stage_writer
 
 __all__ = [
     "DECODES", "DIGESTS_META", "DIGEST_V2", "GRID_CHUNK_BYTES", "GRID_ZSTD_LEVEL", "MAGIC", "OWNER_ATTRS", "PROFILE",
     "PROVENANCE_PREFIX", "RECORDING_META", "ZSTD_LEVEL", "ChannelInfo", "Provenance", "Recording", "StageWriter",
-    "append", "create", "locked", "own_attrs", "stage_writer",
+    "append", "create", "create_in_windows", "locked", "own_attrs", "stage_writer",
 ]

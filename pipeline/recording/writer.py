@@ -19,7 +19,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -155,7 +155,8 @@ class StageWriter:
                                      level=GRID_ZSTD_LEVEL if grid else ZSTD_LEVEL, chunk_bytes=chunk_bytes)
         self._spool_chunks += [(i, new.channel_id) for i in range(before, len(self._spooled.chunk_indexes))]
         new.written += take
-        new.pending = [(times[take:], data[take:])] if take < pending else []
+        # A copy: a view would keep the chunk just written in memory until the next one.
+        new.pending = [(times[take:].copy(), data[take:].copy())] if take < pending else []
 
     def _declare(self, channels: Sequence[Channel]) -> None:
         path = self.base.path
@@ -315,6 +316,15 @@ def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: 
     Refuses to replace an existing file unless ``overwrite``: raw channels are never
     rewritten behind the user's back.
     """
+    return create_in_windows(path, [channels], metadata, provenance, overwrite=overwrite)
+
+
+def create_in_windows(path: str | os.PathLike[str], windows: Iterable[Sequence[Channel]],
+                      metadata: Mapping[str, Mapping[str, str]], provenance: Provenance, *,
+                      overwrite: bool = False) -> Recording:
+    """:func:`create` from the channels' windows, in time order (each window every channel's
+    messages of one span of time), so that an ingest holds one window, not the session. The
+    chunks, and so the channels' digests, are those of one :func:`create` of the whole."""
     path = Path(path)
     with locked(path):
         if path.exists() and not overwrite:
@@ -326,7 +336,8 @@ def create(path: str | os.PathLike[str], channels: Sequence[Channel], metadata: 
         writer = StageWriter(Recording.empty(path), provenance.stage, "raw")
         writer.clock = source_clock
         try:
-            writer.add(channels)
+            for channels in windows:
+                writer.add(channels)
             return writer.commit(provenance, records)
         finally:
             writer.discard()
