@@ -48,18 +48,20 @@ import numpy as np
 from .. import data, model, model_input
 from ..channel import Channel
 from ..errors import PipelineError
-from ..recording import Provenance, Recording, create
+from ..recording import Provenance, Recording, create_in_windows
 from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
 from ..robot.lbr import JOINTS
 from ..robot.limits import STACK_RATES_HZ
 from ..robot.session import Session
 from . import bag_storage, ros2_bag
+from .samples import SpooledChannel, Samples, windows
 from .ros2_bag import EXPECTED, MCAP_MAGIC, bag_files, definition_fields, first_line, lbr_state_branch, recognise_robot_name
 
 __all__ = ["EXPECTED", "INGEST_VERSION", "MCAP_MAGIC", "RATE_TOLERANCE", "UNDECODABLE_LIMIT", "bag_files",
            "definition_fields", "ingest", "lbr_state_branch", "read_session", "recognise_robot_name", "recording_name"]
 
 INGEST_VERSION = "2"
+WINDOW_S = 60.0  # the recording is written in windows of this much of the joint angles' time
 # Above this share of a topic's messages undecodable, the topic is broken, not a sample lost.
 UNDECODABLE_LIMIT = 0.02
 RATE_TOLERANCE = 0.02  # relative: measured against configured rate_hz
@@ -68,25 +70,29 @@ RATE_TOLERANCE = 0.02  # relative: measured against configured rate_hz
 # --- reading ----------------------------------------------------------------------------------
 
 
-# Per kind, (stamp ns, values) rows; LBRState's kinds "state_joints"/"state_torque" by log time.
-Rows: TypeAlias = dict[str, list[tuple[int, Any]]]
+# Per kind, the (stamp ns, values) samples; LBRState's kinds "state_joints"/"state_torque" by log time.
+Rows: TypeAlias = dict[str, Samples]
 Counts: TypeAlias = dict[str, dict[str, Any]]  # per topic: messages, undecodable, the first reason
 
 
-def _read(bag: ros2_bag.bag_storage.Bag, where: str, session: Session,
-          present: dict[str, str]) -> tuple[Rows, Counts, set[str], dict[str, str]]:
+def _read(bag: ros2_bag.bag_storage.Bag, where: str, session: Session, present: dict[str, str],
+          spool: Path | None) -> tuple[Rows, Counts, set[str], dict[str, str]]:
     """Every message of the session's topics, decoded (the undecodable counted, with the index
     of the first in its file); a value that is not finite, or a joint angle beyond the arm's
     limits, is an error naming the file, the topic and the message. Also the stack's conventions
     seen (``joint_names``: the names of the first JointState; ``wrench_frame``: the first
     wrench's frame; ``unexpected_frame``: the first that is not the session's flange, whose
-    meaning depends on the force source, :func:`read_session`)."""
+    meaning depends on the force source, :func:`read_session`). The samples' values are kept in
+    ``spool`` (a folder; None: in memory)."""
     kinds = {topic: kind for kind, topic in present.items()}
     names = session.joint_names
     frames = session.wrench_frames
     limits = session.arm.limits + JOINT_LIMIT_SLACK_RAD
     orders: dict[tuple[str, ...], list[int]] = {}
-    rows: Rows = {"joint_states": [], "wrench": [], "state_joints": [], "state_torque": []}
+    topic_of = {"joint_states": session.joint_states_topic, "wrench": session.wrench_topic,
+                "state_joints": session.state_topic, "state_torque": session.state_topic}
+    rows: Rows = {kind: Samples(f"{where}: topic {topic}", spool) for kind, topic in topic_of.items()}
+    joints_from_state = "joint_states" not in present  # else LBRState's positions are not a channel
     counts: Counts = {t: {"messages": 0, "undecodable": 0, "reason": ""} for t in kinds}
     branches: set[str] = set()
     seen: dict[str, Any] = {}
@@ -132,11 +138,12 @@ def _read(bag: ros2_bag.bag_storage.Bag, where: str, session: Session,
         if kind == "state":
             # The controller stamps LBRState with its own clock; the log time is on the
             # ROS clock the other topics' header stamps use.
-            rows["state_joints"].append((msg.log_time, row[0]))
-            rows["state_torque"].append((msg.log_time, row[1]))
+            if joints_from_state:
+                rows["state_joints"].append(msg.log_time, row[0])
+            rows["state_torque"].append(msg.log_time, row[1])
         else:
             stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-            rows[kind].append((stamp, row))
+            rows[kind].append(stamp, row)
     return rows, counts, branches, seen
 
 
@@ -193,19 +200,19 @@ def _joint_order(found: tuple[str, ...], session: Session, topic: str, where: st
     raise PipelineError(f"{where}: topic {topic} has no joint {missing} (names: {', '.join(found) or 'none'}; {hint})")
 
 
-def _clean(where: str, topic: str, rows: list[tuple[int, Any]],
+def _clean(where: str, topic: str, rows: Samples,
            max_gap_s: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """Sorted by stamp, duplicates dropped; counts of what was found; error on a long gap."""
+    """Sorted by stamp, duplicates dropped (the stamps, and where each one's values are among
+    the samples); counts of what was found; error on a long gap."""
     if len(rows) < 2:
         raise PipelineError(f"{where}: topic {topic} has {len(rows)} messages")
-    stamps = np.array([r[0] for r in rows], dtype=np.int64)
-    values = np.array([r[1] for r in rows], dtype=float)
+    stamps = rows.stamps()
     backwards = int((np.diff(stamps) < 0).sum())
     order = np.argsort(stamps, kind="stable")
-    stamps, values = stamps[order], values[order]
+    stamps = stamps[order]
     keep = np.r_[True, np.diff(stamps) > 0]
     duplicates = int((~keep).sum())
-    stamps, values = stamps[keep], values[keep]
+    stamps, index = stamps[keep], order[keep]
     if len(stamps) < 2:
         raise PipelineError(f"{where}: topic {topic} has {len(rows)} messages but only {len(stamps)} distinct stamps")
     gaps = np.diff(stamps) / 1e9
@@ -218,7 +225,7 @@ def _clean(where: str, topic: str, rows: list[tuple[int, Any]],
         raise PipelineError(f"{where}: topic {topic} has a gap of {gaps[i]:.3f} s at t = {(stamps[i] - stamps[0]) / 1e9:.3f} s "
                             f"(longer than the session's max_gap_s {max_gap_s:g} s)")
     dropped = int(np.sum(np.round(gaps / period) - 1)) if period > 0 else 0
-    return stamps, values, {"messages": len(rows), "backwards": backwards, "duplicates": duplicates,
+    return stamps, index, {"messages": len(rows), "backwards": backwards, "duplicates": duplicates,
                             "dropped": max(dropped, 0), "rate_hz": round(1.0 / period, 3)}
 
 
@@ -287,9 +294,17 @@ def ingest(bag: str | Path, out_dir: str | Path, session: Session | None = None,
             model_input.check_usable(Path(session.model))
         except PipelineError as exc:
             raise PipelineError(f"session setting 'model': {exc}") from None
-    channels, meta, prov = read_session(bag, session)
     out = Path(out_dir) / f"{recording_name(bag)}.mcap"
-    create(out, channels, meta, prov, overwrite=overwrite)
+    # The samples' values wait beside the recording (in the nearest folder there is: a bag
+    # refused leaves no folder made for it).
+    spool = next(p for p in (out.parent, *out.parent.parents) if p.is_dir())
+    with bag_storage.Bag(bag) as stored:
+        raw, meta, prov = _read_session(stored, bag, str(bag), session, spool)
+    try:
+        create_in_windows(out, windows(raw, WINDOW_S), meta, prov, overwrite=overwrite)
+    finally:
+        for ch in raw:
+            ch.samples.close()
     if session is not None and session.model:
         model_input.assign(Recording.open(out), Path(session.model))  # nothing when it is the model already
     return out
@@ -313,13 +328,18 @@ def read_session(bag: str | Path,
     checked as described above (what ``ingest`` writes, and what live mode replays).
     ``session`` None: the defaults, with the robot model of a simulated bag."""
     bag = Path(bag)
-    where = str(bag)
     with bag_storage.Bag(bag) as stored:
-        return _read_session(stored, bag, where, session)
+        raw, meta, prov = _read_session(stored, bag, str(bag), session, None)
+    channels = [ch.channel() for ch in raw]
+    for ch in raw:
+        ch.samples.close()
+    return channels, meta, prov
 
 
-def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
-                  session: Session | None) -> tuple[list[Channel], dict[str, dict[str, str]], Provenance]:
+def _read_session(stored: bag_storage.Bag, bag: Path, where: str, session: Session | None,
+                  spool: Path | None) -> tuple[list[SpooledChannel], dict[str, dict[str, str]], Provenance]:
+    """What :func:`read_session` reads, its channels' values still in their samples (kept in
+    ``spool``, a folder, or in memory)."""
     files = list(stored.files)
     topics = stored.topics
     simulation = ros2_bag.simulation(stored)
@@ -344,7 +364,8 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
     if "wrench" not in present and "state" not in present:
         raise PipelineError(f"{where}: topic {session.wrench_topic} is missing, and so is {session.state_topic} "
                             f"(external torques; topics: {listing})")
-    rows, counts, branches, seen = _read(stored, where, session, present)
+    # The samples no channel takes are closed with ``rows``; those it does, by the caller.
+    rows, counts, branches, seen = _read(stored, where, session, present, spool)
     warnings = []
     if "unexpected_frame" in seen:
         frame = seen["unexpected_frame"]
@@ -379,24 +400,20 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
                         f"says {session.lbr_state} (decoded with the bag's)")
 
     notes = {}
-    if "joint_states" in present:
-        j_t, j_v, notes[session.joint_states_topic] = _clean(where, session.joint_states_topic, rows["joint_states"],
-                                                            session.max_gap_s)
-        joint_source = session.joint_states_topic
-    else:
-        j_t, j_v, notes[session.state_topic] = _clean(where, session.state_topic, rows["state_joints"], session.max_gap_s)
-        joint_source = session.state_topic
+    j_rows = rows["joint_states" if "joint_states" in present else "state_joints"]
+    joint_source = session.joint_states_topic if "joint_states" in present else session.state_topic
+    j_t, j_i, notes[joint_source] = _clean(where, joint_source, j_rows, session.max_gap_s)
     rate = notes[joint_source]["rate_hz"]
     if session.rate_hz > 0 and abs(rate - session.rate_hz) > RATE_TOLERANCE * session.rate_hz:
         raise PipelineError(f"{where}: topic {joint_source} runs at {rate:g} Hz (from its stamps), the session's rate_hz "
                             f"is {session.rate_hz:g} Hz")
     starts = [j_t[0]]
     if "wrench" in present:
-        w_t, w_v, w_report = _clean(where, session.wrench_topic, rows["wrench"], session.max_gap_s)
+        w_t, w_i, w_report = _clean(where, session.wrench_topic, rows["wrench"], session.max_gap_s)
         notes[session.wrench_topic] = w_report
         starts.append(w_t[0])
     if "state" in present:
-        s_t, s_v, s_report = _clean(where, session.state_topic, rows["state_torque"], session.max_gap_s)
+        s_t, s_i, s_report = _clean(where, session.state_topic, rows["state_torque"], session.max_gap_s)
         if "joint_states" in present:
             s_t, s_report["receive_latency_ms"] = _to_cycle_time(s_t, j_t)
         notes.setdefault(session.state_topic, s_report)
@@ -410,19 +427,20 @@ def _read_session(stored: bag_storage.Bag, bag: Path, where: str,
                session.max_gap_s)
     t0 = min(starts)  # the session's clock starts with its first sample on any topic
 
-    def raw(topic: str, t: np.ndarray, v: np.ndarray, rate_hz: float, source_topic: str, **extra: str) -> Channel:
+    def raw(topic: str, t: np.ndarray, samples: Samples, index: np.ndarray, rate_hz: float, source_topic: str,
+            **extra: str) -> SpooledChannel:
         spec = RAW[topic]
         attrs = {**spec.attrs(rate_hz, source_topic), **extra}
-        return Channel(topic, spec.schema, spec.names, spec.units, t - t0, v, attrs)
+        return SpooledChannel(topic, spec.schema, tuple(spec.names), tuple(spec.units), t - t0, samples, index, attrs)
 
-    channels = [raw(JOINT_POSITION, j_t, j_v, rate, joint_source)]
+    channels = [raw(JOINT_POSITION, j_t, j_rows, j_i, rate, joint_source)]
     if "wrench" in present:
-        channels.append(raw(WRENCH, w_t, w_v, w_report["rate_hz"], session.wrench_topic,
+        channels.append(raw(WRENCH, w_t, rows["wrench"], w_i, w_report["rate_hz"], session.wrench_topic,
                             frame=seen.get("wrench_frame") or session.link_ee_frame))
     if "state" in present:
-        channels.append(raw(EXTERNAL_TORQUE, s_t, s_v, s_report["rate_hz"], session.state_topic, lbr_state=branch,
-                            time_axis="bag log time (ROS clock) less the median receive latency "
-                                      "(LBRState's own stamps are the controller's clock)"))
+        channels.append(raw(EXTERNAL_TORQUE, s_t, rows["state_torque"], s_i, s_report["rate_hz"], session.state_topic,
+                            lbr_state=branch, time_axis="bag log time (ROS clock) less the median receive latency "
+                                                        "(LBRState's own stamps are the controller's clock)"))
     model_file = model.MODEL_2KG if session.load == "2kg" else model.MODEL_NO_LOAD
     bag_sha = ros2_bag.digest(files)
     sim = simulation or {}
