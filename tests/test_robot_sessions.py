@@ -519,3 +519,29 @@ def test_a_definition_that_does_not_parse_is_one_line_once_not_a_print_per_messa
     assert_one_line_error(run_cli("ingest", "ros2", str(bag), "--out", str(tmp_path / "out")),
                           "/lbr/joint_states", "100 of 100 messages cannot be decoded", "InvalidResourceName")
     assert not (tmp_path / "out").exists()
+
+
+def test_ingest_writes_a_session_in_windows_as_it_would_whole(tmp_path, monkeypatch):
+    """ingest ros2 holds one window of the session (its samples' values wait in an unlinked file
+    beside the recording): windows of a third of a second give the recording one window gives,
+    and what read_session returns whole."""
+    from pipeline.sources import ros2
+
+    bag = tmp_path / "abd"  # a rosbag2 folder, as Humble records: sqlite3, its payloads compressed
+    result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3",
+                     "--storage", "sqlite3", "--compression", "message", "--out", str(bag))
+    assert result.returncode == 0, result.stderr
+    whole = ros2.ingest(bag, tmp_path / "whole")  # 3 s: one window
+    monkeypatch.setattr(ros2, "WINDOW_S", 0.35)
+    out = ros2.ingest(bag, tmp_path / "windows")
+    a, b = Recording.open(whole), Recording.open(out)
+    assert a.topics == b.topics and len(a.topics) == 3
+    for topic in a.topics:
+        assert a.info(topic).digest == b.info(topic).digest, topic
+    assert dict(a.metadata) == dict(b.metadata)
+    channels, meta, _ = ros2.read_session(bag)
+    assert all(b.metadata["recording"][k] == v for k, v in meta["recording"].items())  # the clock's added
+    for ch in channels:
+        got = b.read(ch.topic)
+        assert np.array_equal(ch.values, got.values) and np.array_equal(ch.log_time_ns, got.log_time_ns)
+    assert sorted(p.name for p in (tmp_path / "windows").iterdir()) == [out.name]  # no spool left behind
