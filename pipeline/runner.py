@@ -85,12 +85,13 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
 class Decoded:
     """Channels decoded in this process, by content digest: each is decoded once, whole, and
     windows are cut from it. At most ``budget_bytes`` are kept (the oldest dropped first); a
-    channel larger than that is read window by window from the file, so that memory stays
-    bounded on long sessions. Keyed by digest, an entry is never stale: a changed channel has
-    another digest."""
+    channel larger than that, or a window of one larger than ``window_bytes``, is read window
+    by window from the file, so that memory stays bounded on long sessions (a window's, not the
+    session's, once its channels outgrow a few chunks). Keyed by digest, an entry is never
+    stale: a changed channel has another digest."""
 
-    def __init__(self, budget_bytes: int = 256 << 20):
-        self.budget = budget_bytes
+    def __init__(self, budget_bytes: int = 256 << 20, window_bytes: int = 4 << 20):
+        self.budget, self.window_bytes = budget_bytes, window_bytes
         self._have: dict[str, tuple[Channel, int]] = {}
         self._bytes = 0
 
@@ -99,7 +100,8 @@ class Decoded:
         got = self._have.get(info.digest)
         if got is None:
             size = _estimate_bytes(info)
-            if size > self.budget:
+            window = start_ns is not None or end_ns is not None
+            if size > self.budget or (window and size > self.window_bytes):
                 return rec.read(topic, start_ns, end_ns)
             while self._have and self._bytes + size > self.budget:
                 oldest = next(iter(self._have))
