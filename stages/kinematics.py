@@ -15,7 +15,8 @@ window's: every frame's coordinates are computed once, in order, by the IK solve
 kinematics carried from window to window, and filtered by
 :class:`pipeline.kernels.streams.SeriesFilter` (the zero-phase filter within a proven 1e-9 of
 the whole session's: its blocks, not the windows, decide the result). The window's context is
-what the filter needs after it (two of its blocks, about 15 s at 3 Hz).
+what the filter needs after it (two of its blocks: 15 s at 3 Hz), and at least the 20 s its rate
+is measured over (:mod:`pipeline.kernels.streams`).
 
 ``frames=N`` keeps the first N frames of every output. The whole trial is solved and filtered
 first, so those frames have exactly the values of a whole run: a zero-phase filter's output at
