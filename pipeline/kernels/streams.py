@@ -94,6 +94,7 @@ class SeriesFilter:
         self.out_start = 0
         self._t: np.ndarray = np.zeros(0)  # zero_phase: times of frames [t_start, fed)
         self._t_start = 0
+        self._first: tuple[np.ndarray, np.ndarray] | None = None  # frames waiting for the start extension
 
     @property
     def block(self) -> int:
@@ -107,8 +108,17 @@ class SeriesFilter:
         """The session's next frames (values along axis 0, times in s), each once, in order."""
         if not len(x):
             return
-        if self.zero_phase is not None:
-            self.zero_phase.feed(x, t)
+        zp = self.zero_phase
+        if zp is not None and zp.zf is None:
+            # Its start extension is made of the session's first frames: wait for enough of them.
+            if self._first is not None:
+                x, t = np.concatenate([self._first[0], x]), np.concatenate([self._first[1], t])
+                self._first = None
+            if len(x) < min(zp.n, zp.edge):
+                self._first = (x, t)
+                return
+        if zp is not None:
+            zp.feed(x, t)
             self._t = np.concatenate([self._t, t]) if len(self._t) else np.asarray(t, dtype=float)
         else:
             self._out.append(self._recur(x))

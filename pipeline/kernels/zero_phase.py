@@ -122,7 +122,8 @@ def gradient(f: np.ndarray, t: np.ndarray, uniform: bool) -> np.ndarray:
         return np.gradient(f, t, axis=0, edge_order=1) if len(f) >= 2 else np.zeros_like(f)
     out = np.empty_like(f)
     dx = np.diff(t)
-    dx1, dx2 = dx[:-1, None], dx[1:, None]
+    shape = (-1,) + (1,) * (f.ndim - 1)  # steps along axis 0, broadcast over the values
+    dx1, dx2 = dx[:-1].reshape(shape), dx[1:].reshape(shape)
     a = -(dx2) / (dx1 * (dx1 + dx2))
     b = (dx2 - dx1) / (dx1 * dx2)
     c = dx1 / (dx2 * (dx1 + dx2))
