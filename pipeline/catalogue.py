@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .channel import Channel
+from pipeline.store.channel import Channel
 
 LIVE_PREFIX = "/live"
 

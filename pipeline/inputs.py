@@ -13,7 +13,7 @@ import stat
 from pathlib import Path
 from typing import BinaryIO
 
-from .errors import PipelineError, unreadable
+from pipeline.errors import PipelineError, unreadable
 
 
 def _kind(mode: int) -> str:

@@ -24,12 +24,12 @@ import json
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import forces as kernel
 from pipeline.robot.session import Session
 from pipeline.kernels import streams
-from pipeline.stage import Stage, StageContext, Windows
+from pipeline.runner.stage import Stage, StageContext, Windows
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
 

@@ -33,11 +33,11 @@ import json
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import kinematics as kernel
 from pipeline.kernels import streams
-from pipeline.stage import Stage, StageContext, Windows
+from pipeline.runner.stage import Stage, StageContext, Windows
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
 

@@ -23,11 +23,11 @@ import json
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels.maps import CrossingTracker, Params, check, crossings, map_frames, map_layer, pose_rows
-from pipeline.stage import Stage, StageContext, Windows
-from pipeline.strain_tables import GH_COORDINATES
+from pipeline.runner.stage import Stage, StageContext, Windows
+from pipeline.models.strain_tables import GH_COORDINATES
 
 __all__ = ["Params", "STAGE", "run"]
 

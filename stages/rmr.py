@@ -15,10 +15,10 @@ import json
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels.rmr import STATUS_NAMES, Params, RmrFrameLoop, solve_frames
-from pipeline.stage import Stage, StageContext, Windows
+from pipeline.runner.stage import Stage, StageContext, Windows
 
 __all__ = ["Params", "STAGE", "run"]
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline import catalogue
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels.strain import FrameStrains, Params, check, equilibrium_frames, frame_girdle_lengths, \
     table_frames
-from pipeline.stage import Stage, StageContext, Windows
-from pipeline.strain_tables import GH_COORDINATES, MIN_ACTIVATION, PathLengths
+from pipeline.runner.stage import Stage, StageContext, Windows
+from pipeline.models.strain_tables import GH_COORDINATES, MIN_ACTIVATION, PathLengths
 
 __all__ = ["Params", "STAGE", "run"]
 

@@ -16,8 +16,8 @@ from typing import Callable, Iterator
 import numpy as np
 import pytest
 
-from pipeline import data
-from pipeline.channel import Channel
+from pipeline.models import data
+from pipeline.store.channel import Channel
 from pipeline.recording import Provenance, create
 
 

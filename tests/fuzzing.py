@@ -303,7 +303,7 @@ def _few_markers(src: Path, dst: Path, markers: str) -> None:
 
 def build_bases(root: Path) -> Bases:
     """The inputs every case damages a copy of, made once (about 10 s)."""
-    from pipeline import data
+    from pipeline.models import data
     from pipeline.robot.session import Session
     from pipeline.sources import seth2019
 

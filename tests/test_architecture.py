@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import catalogue, codeversion
+from pipeline import catalogue
+from pipeline.runner import codeversion
 
 ROOT = Path(__file__).resolve().parent.parent
 MAX_LINES = 500
@@ -17,21 +18,21 @@ MAX_LINES = 500
 # Package (prefix of a module name) -> project modules it must not import (prefixes).
 FORBIDDEN: dict[str, tuple[str, ...]] = {
     "schemas": ("pipeline", "stages"),
-    "pipeline.kernels": ("pipeline.recording", "pipeline.mcap_io", "pipeline.runner", "pipeline.stage",
-                         "pipeline.resources", "pipeline.data", "pipeline.sources", "pipeline.live",
+    "pipeline.kernels": ("pipeline.recording", "pipeline.store.mcap_io", "pipeline.runner.run", "pipeline.runner.stage",
+                         "pipeline.runner.resources", "pipeline.models.data", "pipeline.sources", "pipeline.live",
                          "pipeline.views", "pipeline.cli", "stages"),
-    "stages": ("pipeline.recording", "pipeline.mcap_io", "pipeline.runner", "pipeline.resources", "pipeline.data",
+    "stages": ("pipeline.recording", "pipeline.store.mcap_io", "pipeline.runner.run", "pipeline.runner.resources", "pipeline.models.data",
                "pipeline.sources", "pipeline.live", "pipeline.views", "pipeline.cli"),
     "pipeline.live": ("pipeline.cli", "stages"),
     "pipeline.views": ("pipeline.cli", "pipeline.live", "stages"),
-    "pipeline.study": ("pipeline.cli", "pipeline.live"),
-    "pipeline.recording": ("pipeline.runner", "pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli",
+    "pipeline.reports.study": ("pipeline.cli", "pipeline.live"),
+    "pipeline.recording": ("pipeline.runner.run", "pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli",
                            "stages"),
-    "pipeline.mcap_io": ("pipeline.recording", "pipeline.runner", "pipeline.kernels", "pipeline.live",
+    "pipeline.store.mcap_io": ("pipeline.recording", "pipeline.runner.run", "pipeline.kernels", "pipeline.live",
                          "pipeline.views", "pipeline.cli", "stages"),
-    "pipeline.catalogue": ("pipeline.recording", "pipeline.runner", "pipeline.kernels", "pipeline.live",
+    "pipeline.catalogue": ("pipeline.recording", "pipeline.runner.run", "pipeline.kernels", "pipeline.live",
                            "pipeline.views", "pipeline.cli", "stages"),
-    "pipeline.runner": ("pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli", "stages"),
+    "pipeline.runner.run": ("pipeline.kernels", "pipeline.live", "pipeline.views", "pipeline.cli", "stages"),
 }
 # The one sanctioned crossing: live mode's comparison runs the offline stages on a live recording.
 ALLOWED = {("pipeline.live.compare", "stages")}
@@ -107,7 +108,7 @@ def test_no_stage_or_kernel_loads_a_model():
             continue
         if name.endswith(".workers"):
             # A kernel's worker processes build their own model from a LoadedModel's file and
-            # digest (pipeline.workers factories): a worker's copy, not a stage opening a file.
+            # digest (pipeline.parallel.workers factories): a worker's copy, not a stage opening a file.
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Attribute) and node.attr in MODEL_LOADERS and \
@@ -126,11 +127,11 @@ def test_modules_are_small_enough_to_read_in_one_sitting(name, path):
 
 
 def test_only_the_model_module_imports_opensim():
-    """OpenSim is loaded one way (pipeline.model.opensim: its log file off, so that no load writes
+    """OpenSim is loaded one way (pipeline.models.model.opensim: its log file off, so that no load writes
     into the dataset); a module importing it directly could load it first."""
     found = []
     for name, path in MODULES:
-        if name == "pipeline.model":
+        if name == "pipeline.models.model":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \

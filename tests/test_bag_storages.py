@@ -209,8 +209,8 @@ def test_bags_where_recordings_belong_and_other_files_where_bags_belong(own, tmp
 def test_joint_angles_beyond_the_arms_limits_are_refused_naming_the_message(tmp_path):
     from pipeline.robot import simulate
     from pipeline.robot.session import Session
-    from pipeline.robot.shoulder import Glenohumeral
-    from pipeline import data, model
+    from pipeline.models.shoulder import Glenohumeral
+    from pipeline.models import data, model
 
     session = Session()
     settings = simulate.Settings(exercise="flexion", stiffness=50.0, duration=3.0)
@@ -285,7 +285,7 @@ def test_a_humble_session_over_zenoh_at_200_hz(own, tmp_path):
     import socket
 
     from pipeline.live.engine import LiveParams
-    from pipeline.live.runner import run_live
+    from pipeline.live.main import run_live
     from pipeline.live.zenoh_publish import publish_bag
 
     bag = rewrite(own["humble-v2.1.2"], tmp_path / "humble", "sqlite3", "message", "fri-2")

@@ -9,8 +9,8 @@ import sys
 import pytest
 
 from conftest import assert_one_line_error, run_cli
-from pipeline import runner
-from pipeline.bench_session import measure
+from pipeline.runner import run as runner
+from pipeline.reports.bench.session import measure
 from pipeline.recording import Recording
 
 

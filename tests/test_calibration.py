@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import PipelineError
-from pipeline.robot import calibration, messages
+from pipeline.sources import calibration
+from pipeline.robot import messages
 from pipeline.robot.session import Session
 
 from conftest import assert_one_line_error, run_cli
@@ -19,7 +20,7 @@ CENTER = (-0.78, 0.04, 0.53)
 def _movement(center, seconds=20.0, rate_hz=100.0, elevation=(30.0, 70.0), plane=(0.0, 90.0), axial=-30.0):
     """Joint angles of an arm swung about ``center`` (base frame): shoulder elevation and plane of
     elevation swept together (two planes), the brace following the elbow. Returns (session, q)."""
-    from pipeline.robot.shoulder import rotation_x
+    from pipeline.models.shoulder import rotation_x
 
     session = Session(shoulder_in_base=tuple(center))
     n = int(seconds * rate_hz) + 1

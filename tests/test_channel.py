@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 
 

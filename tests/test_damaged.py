@@ -17,12 +17,13 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from pipeline import data, mcap_scan, model_input
-from pipeline.channel import schema_bytes
+from pipeline.models import data, model_input
+from pipeline.store import mcap_scan
+from pipeline.store.channel import schema_bytes
 from pipeline.errors import PipelineError
 from pipeline.live.ros2_messages import DecodeError, Ros2Decoder, Ros2Encoder
-from pipeline.mcap_io import FileReader, FileWriter
-from pipeline.provenance import Provenance
+from pipeline.store.mcap_io import FileReader, FileWriter
+from pipeline.store.provenance import Provenance
 from pipeline.recording import Recording, append, layout
 from pipeline.sources import ros2
 
@@ -274,7 +275,7 @@ def test_nan_is_a_missing_value_only_where_the_schema_says_so(tmp_path):
 
 
 def test_writing_a_value_the_schema_does_not_allow_names_the_recording_and_frame(tmp_path):
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
 
     rec = make_signal_recording(tmp_path / "r.mcap")
     before = (tmp_path / "r.mcap").read_bytes()

@@ -2,7 +2,7 @@ import hashlib
 
 import pytest
 
-from pipeline import data
+from pipeline.models import data
 from pipeline.errors import PipelineError
 
 from conftest import assert_one_line_error, run_cli

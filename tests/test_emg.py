@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import emg
+from pipeline.kernels import emg
 
 from conftest import run_cli
 

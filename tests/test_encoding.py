@@ -1,4 +1,4 @@
-"""The protobuf frame codec (pipeline.encoding), checked against the real protobuf runtime and
+"""The protobuf frame codec (pipeline.store.encoding), checked against the real protobuf runtime and
 the real MCAP protobuf reader, not against itself."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from pipeline.channel import Channel
-from pipeline.encoding import MESSAGE_ENCODING, SCHEMA_ENCODING, FrameCodec, codec, field_names
+from pipeline.store.channel import Channel
+from pipeline.store.encoding import MESSAGE_ENCODING, SCHEMA_ENCODING, FrameCodec, codec, field_names
 from pipeline.errors import PipelineError
 
 # Names as the model spells them, a few that are not protobuf identifiers, and enough of them

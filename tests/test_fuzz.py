@@ -105,7 +105,7 @@ def test_unread_damage_and_the_few_markers_base_are_what_their_cases_say(tmp_pat
 
     import numpy as np
 
-    from pipeline import mcap_scan
+    from pipeline.store import mcap_scan
     from pipeline.cli import main
     from pipeline.kernels.kinematics import Params
     from pipeline.recording import Recording

@@ -1,4 +1,4 @@
-"""The low-delay estimator (pipeline/kalman.py) and its use by the kinematics and forces stages."""
+"""The low-delay estimator (pipeline/kernels/kalman.py) and its use by the kinematics and forces stages."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import kalman
+from pipeline.kernels import kalman
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 

@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from pipeline import catalogue, runner
+from pipeline import catalogue
+from pipeline.runner import run as runner
 from pipeline.recording import Recording
 from stages import registry
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from pipeline import catalogue, runner
-from pipeline.channel import Channel
+from pipeline import catalogue
+from pipeline.runner import run as runner
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels import filters
 from pipeline.kernels import kinematics as kernel
@@ -259,7 +260,7 @@ def _validate_ik_within_bounds(folder: Path, trials: list[str]) -> None:
         for coord, value in row["rms_deg"].items():
             if coord in ("plane_elv", "axial_rot"):
                 # Judged one by one only where shoulder_elv >= 20 deg (none with the arm hanging),
-                # below it by their sum (pipeline/validate.py says why).
+                # below it by their sum (pipeline/reports/validate.py says why).
                 if row["arm_hanging"]:
                     continue
                 value = row["rms_deg_elevated"][coord]

@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import PipelineError
-from pipeline.robot import lbr
+from pipeline.kernels import lbr
 
 # Per model: the joints' (origin xyz, origin rpy, axis) as the xacro's <joint> elements give them,
 # the fixed joint_ee's origin, each link's (mass, inertial origin xyz) for links 1..7, and the
@@ -271,11 +271,11 @@ def test_a_simulated_iiwa14_session_round_trips():
     import json
     from dataclasses import asdict
 
-    from pipeline import data, model
+    from pipeline.models import data, model
     from pipeline.robot.session import Session
-    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.models.shoulder import Glenohumeral
     from pipeline.robot.simulate import EXERCISES, Settings, simulate
-    from pipeline import resources
+    from pipeline.runner import resources
     from pipeline.kernels.kinematics import RobotKinematics, robot_coordinates
 
     session = Session(robot="iiwa14")

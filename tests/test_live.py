@@ -14,11 +14,13 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import bench, catalogue, resources, runner
-from pipeline.channel import Channel
+from pipeline.reports import bench
+from pipeline import catalogue
+from pipeline.runner import resources, run as runner
+from pipeline.store.channel import Channel
 from pipeline.kernels import forces as forces_kernel, kinematics as kin_kernel
 from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
-from pipeline.live.runner import run_live
+from pipeline.live.main import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
 from stages import registry

@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import bench
+from pipeline.reports import bench
 from pipeline.live import sources
 from pipeline.live.engine import LiveParams
 from pipeline.live.queues import ForceSamples
-from pipeline.live.runner import SLOW_FRAME_MS, run_live
+from pipeline.live.main import SLOW_FRAME_MS, run_live
 from pipeline.recording import Recording
 
 from conftest import run_cli

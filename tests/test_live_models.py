@@ -17,7 +17,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pipeline import model, model_input
+from pipeline.models import model, model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import RECORDING_META, Recording
 
@@ -54,7 +54,7 @@ def patient_tables(tmp_path_factory, patient):
     model's wrapping makes them minutes of work (469 s alone here, against 23 s for the generic
     model's), so two workers must not each build them, and the tests that need them run in
     `make regression`."""
-    from pipeline import strain_tables
+    from pipeline.models import strain_tables
 
     shared(tmp_path_factory, "live-patient-tables", lambda _: strain_tables.load_or_build(patient.osim))
     return patient

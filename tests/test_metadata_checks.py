@@ -16,10 +16,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.live import journal
-from pipeline.mcap_io import FileReader, FileWriter
-from pipeline.provenance import Provenance
+from pipeline.store.mcap_io import FileReader, FileWriter
+from pipeline.store.provenance import Provenance
 from pipeline.recording import Recording, create, layout
 
 from conftest import refused

@@ -4,7 +4,7 @@ failed with an IndexError far from the file (hostile round 21, osim_other_xml)."
 
 import pytest
 
-from pipeline import data, model
+from pipeline.models import data, model
 from pipeline.errors import PipelineError
 
 

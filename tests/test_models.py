@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import catalogue, data, model, model_input, scaling
+from pipeline import catalogue
+from pipeline.models import data, model, model_input, scaling
 from pipeline.recording import Recording
 
 from conftest import assert_one_line_error, run_cli, simulated_session

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import runner
+from pipeline.runner import run as runner
 from pipeline.cli.live import live_settings
 from pipeline.errors import PipelineError
 from stages import registry
@@ -176,7 +176,7 @@ def test_ranges_are_declared_in_the_params_dataclasses():
 
     from pipeline.kernels.kinematics import Params
     from pipeline.live.engine import LiveParams
-    from pipeline.stage import override_params
+    from pipeline.runner.stage import override_params
 
     meta = {f.name: f.metadata for f in dataclasses.fields(Params)}
     assert meta["filter_order"]["maximum"] == 8 and "ik" in meta["source"]["choices"]

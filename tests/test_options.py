@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import runner
+from pipeline.runner import run as runner
 from pipeline.cli import main
 from pipeline.cli.live import live_settings
 from pipeline.errors import PipelineError
 from pipeline.robot import simulate
 from pipeline.robot.session import SETTINGS, Session
-from pipeline.stage import ranges
+from pipeline.runner.stage import ranges
 from stages import registry
 
 from conftest import assert_one_line_error, cli_error, listing, run_cli
@@ -245,7 +245,7 @@ def test_stage_parameters_in_range_still_go_through():
 
 def test_every_ranged_parameter_exists_and_its_default_is_in_range():
     from pipeline.live.engine import LiveParams
-    from pipeline.stage import _number_in_range
+    from pipeline.runner.stage import _number_in_range
 
     params = {s.name: s.params for s in registry()} | {"live": LiveParams()}
     declared = {k: v for owner, p in params.items() for k, v in ranges(p, owner).items()}
@@ -281,7 +281,7 @@ def _journal(path: Path, writer_pid: int, monkeypatch) -> None:
 
 
 def test_a_live_run_that_fails_removes_its_own_recording_and_lock(capsys, monkeypatch, tmp_path):
-    import pipeline.live.runner as live_runner
+    import pipeline.live.main as live_runner
 
     out = tmp_path / "live.mcap"
 
@@ -304,7 +304,7 @@ def test_a_live_run_that_fails_removes_its_own_recording_and_lock(capsys, monkey
 
 
 def test_a_failing_live_run_keeps_a_recording_another_run_writes(capsys, monkeypatch, tmp_path):
-    import pipeline.live.runner as live_runner
+    import pipeline.live.main as live_runner
 
     out = tmp_path / "live.mcap"
 

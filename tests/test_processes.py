@@ -1,6 +1,6 @@
 import os
 
-from pipeline import processes
+from pipeline.parallel import processes
 
 
 def _blas_threads(conn):

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 import schemas
-from pipeline.channel import Channel, schema_bytes
+from pipeline.store.channel import Channel, schema_bytes
 from pipeline.errors import PipelineError
 from pipeline.recording import Provenance, Recording, append
 
@@ -195,7 +195,7 @@ WRITER = textwrap.dedent("""
     import sys, numpy as np
     sys.path.insert(0, {tests!r})
     from pipeline.recording import Recording, append, Provenance
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
     rec = Recording.open({path!r})
     n = 100_000
     ch = Channel("/big", "pipeline.GeneralizedCoordinates", ("a", "b", "c"), "rad",
@@ -276,7 +276,7 @@ def test_a_recording_of_the_json_era_opens_and_takes_new_stages(tmp_path):
 
 
 def test_reading_a_window_reads_only_its_chunks(tmp_path, monkeypatch):
-    from pipeline import mcap_io
+    from pipeline.store import mcap_io
 
     monkeypatch.setattr(mcap_io, "CHUNK_BYTES", 4096)  # ~100 frames a chunk
     rec = make_signal_recording(tmp_path / "r.mcap", n=5000)
@@ -336,10 +336,10 @@ def test_a_damaged_compressed_chunk_is_a_one_line_error(tmp_path):
 
 
 def _protobuf_journal(path, blocks=4, per_block=200):
-    """A live journal as a writer on :class:`pipeline.mcap_io.FileWriter` leaves it: schema,
+    """A live journal as a writer on :class:`pipeline.store.mcap_io.FileWriter` leaves it: schema,
     channel and metadata records first, then a zstd chunk of protobuf frames per flush, no
     summary. Returns the channel and the file offset after each chunk."""
-    from pipeline import encoding, mcap_io
+    from pipeline.store import encoding, mcap_io
     from pipeline.recording import PROFILE, RECORDING_META
 
     n = blocks * per_block
@@ -406,7 +406,8 @@ def test_pipeline_recover_finishes_a_killed_protobuf_journal(tmp_path):
 def test_the_recording_api_is_one_module():
     """pipeline.recording is the store's one API: what other modules import from it is there,
     the same objects its parts define (one decode counter, one Provenance)."""
-    from pipeline import provenance, recording
+    from pipeline.store import provenance
+    from pipeline import recording
     from pipeline.recording import layout, snapshot, writer
 
     for name in ("Recording", "Provenance", "create", "append", "stage_writer", "own_attrs", "PROFILE",

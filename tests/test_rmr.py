@@ -9,7 +9,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from pipeline import catalogue, resources, runner
+from pipeline import catalogue
+from pipeline.runner import resources, run as runner
 from pipeline.kernels import rmr
 from pipeline.recording import Recording
 from stages import kinematics
@@ -235,11 +236,11 @@ def test_the_ahead_helper_builds_the_frame_matrices_bit_for_bit(reference_kinema
 def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
     """The analytic effect of the elbow wrench equals OpenSim's own dynamics with the same
     wrench applied to the humerus as a PrescribedForce."""
-    from pipeline.model import opensim
+    from pipeline.models.model import opensim
 
     osim = opensim()
 
-    from pipeline import model
+    from pipeline.models import model
 
     rec = reference_kinematics["ABD01"]
     q, qd, _ = _frames(rec)

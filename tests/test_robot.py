@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from pipeline.robot import lbr
+from pipeline.kernels import lbr
 
 IIWA7 = lbr.arm("iiwa7")
 
@@ -57,8 +57,8 @@ def test_inverse_reaches_poses_and_follows_a_path_smoothly():
 
 
 def test_glenohumeral_angles_round_trip_through_the_models_own_joint():
-    from pipeline import data
-    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.models import data
+    from pipeline.models.shoulder import Glenohumeral
 
     gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
     rng = np.random.default_rng(4)
@@ -73,9 +73,9 @@ def test_glenohumeral_angles_round_trip_through_the_models_own_joint():
 
 
 def test_glenohumeral_rotation_product_is_opensims_and_the_coarse_start_is_the_grid_best():
-    from pipeline import data
-    from pipeline.robot.lbr import rotation_error
-    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.models import data
+    from pipeline.kernels.lbr import rotation_error
+    from pipeline.models.shoulder import Glenohumeral
 
     gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
     # This model's joint is a product of axis rotations, so the fast path is the one taken...
@@ -97,7 +97,7 @@ def test_glenohumeral_rotation_product_is_opensims_and_the_coarse_start_is_the_g
 
 def test_session_geometry_round_trips_and_elbow_wrench_signs(tmp_path):
     from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
-    from pipeline.robot.shoulder import rotation_x
+    from pipeline.models.shoulder import rotation_x
 
     s = Session()
     R_sh = rotation_x(30.0) @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
@@ -171,11 +171,11 @@ def test_simulate_reads_the_sessions_own_model_and_refuses_one_it_cannot(tmp_pat
 
 
 def test_a_first_pose_out_of_reach_names_the_session_settings():
-    from pipeline import data
+    from pipeline.models import data
     from pipeline.errors import PipelineError
     from pipeline.robot import simulate
     from pipeline.robot.session import Session
-    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.models.shoulder import Glenohumeral
 
     gh = Glenohumeral(data.path("model/TSM_subject_noWeight.osim"))
     settings = simulate.Settings(exercise="abduction", stiffness=30.0, duration=3.0)

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import data
+from pipeline.models import data
 from pipeline.recording import Recording
 from pipeline.robot import messages
 
@@ -125,7 +125,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     each step to the next the mean deltoid activation falls and pectoralis major rises (last frame
     of each step), and no activation moves faster than its dynamics allow."""
     from pipeline.robot.session import Session
-    from pipeline.robot.shoulder import Glenohumeral
+    from pipeline.models.shoulder import Glenohumeral
     from pipeline.kernels.rmr import activation_bounds
 
     session = Session()
@@ -447,7 +447,7 @@ def test_align_wrench_holds_the_latest_sample_at_or_before_each_frame():
 def _robot_channels(offset_ns: int, n: int = 120):
     """Joint angles at 100 Hz and external torques stamped ``offset_ns`` after each joint sample."""
     from pipeline import catalogue
-    from pipeline.robot.lbr import JOINTS
+    from pipeline.kernels.lbr import JOINTS
 
     t_ns = np.arange(n, dtype=np.int64) * 10_000_000
     phase = np.linspace(0.0, 2.0, n)[:, None]
@@ -467,7 +467,7 @@ def test_forces_are_on_the_frames_clock_each_frame_with_the_latest_sample(offset
     from pipeline import catalogue
     from pipeline.kernels.forces import elbow_wrench
     from pipeline.robot.session import Session
-    from pipeline.stage import StageContext
+    from pipeline.runner.stage import StageContext
     from stages import forces
 
     session = Session()

@@ -22,7 +22,7 @@ def test_a_run_builds_each_model_and_decodes_each_channel_once(processed_abd01):
 
 @pytest.mark.slow
 def test_the_decode_cache_sizes_a_channel_as_its_decoded_values(processed_abd01):
-    from pipeline import runner
+    from pipeline.runner import run as runner
 
     rec = processed_abd01
     for topic in ("/markers", "/kinematics/q", "/maps/strain", "/maps/unsafe"):

@@ -5,11 +5,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from pipeline import runner
-from pipeline.channel import Channel
+from pipeline.runner import run as runner
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
-from pipeline.stage import Stage
+from pipeline.runner.stage import Stage
 
 from conftest import make_signal_recording
 
@@ -155,7 +155,7 @@ def test_a_package_stage_digests_all_its_files(tmp_path, monkeypatch):
     pkg = tmp_path / "pkgstage"
     pkg.mkdir()
     (pkg / "__init__.py").write_text(
-        "from dataclasses import dataclass\nfrom pipeline.stage import Stage\nfrom .helper import K\n"
+        "from dataclasses import dataclass\nfrom pipeline.runner.stage import Stage\nfrom .helper import K\n"
         "@dataclass(frozen=True)\nclass P:\n    k: int = K\n"
         "STAGE = Stage('pkg', reads=(), writes=(), params=P(), run=lambda ctx, p: {})\n")
     (pkg / "helper.py").write_text("K = 1\n")
@@ -168,7 +168,7 @@ def test_a_package_stage_digests_all_its_files(tmp_path, monkeypatch):
 
 
 def test_a_resource_of_a_recording_without_a_model_says_so():
-    from pipeline import resources
+    from pipeline.runner import resources
     from pipeline.errors import PipelineError
 
     with pytest.raises(PipelineError, match="resource strain_tables: the recording's metadata names no model_file"):

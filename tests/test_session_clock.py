@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from pipeline.channel import Channel
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.live.channels import Spec
 from pipeline.live.journal import Journal, finish
-from pipeline.provenance import Provenance
+from pipeline.store.provenance import Provenance
 from pipeline.recording import Recording, append, create, stage_writer
 from pipeline.recording.clock import ROS_TIME, Clock, utc
 from pipeline.sources import seth2019
@@ -172,7 +172,7 @@ def _bag_times(bag: Path) -> dict[str, list[tuple[int, int | None]]]:
 
 @pytest.mark.slow
 def test_a_processed_robot_recording_is_on_its_bags_ros_time_to_the_nanosecond(tmp_path):
-    from pipeline.live.runner import run_live
+    from pipeline.live.main import run_live
 
     bag, rec_path = simulated_session(tmp_path, 3.0)
     result = run_cli("run", "--stage", "strain", "--window-s", "0.5", "--no-view", str(rec_path))

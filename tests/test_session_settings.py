@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from pipeline import kalman
+from pipeline.kernels import kalman
 from pipeline.errors import PipelineError
 from pipeline.robot.session import Session
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.io import loadmat, savemat
 
-from pipeline import data
+from pipeline.models import data
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 from pipeline.sources import seth2019

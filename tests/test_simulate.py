@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import data
-from pipeline import model as model_files
+from pipeline.models import data
+from pipeline.models import model as model_files
 from pipeline.errors import PipelineError
-from pipeline.robot import bag_writer, estimator, lbr, messages, simulate
+from pipeline.robot import bag_writer, messages, simulate
+from pipeline.kernels import estimator, lbr
 from pipeline.robot.session import Session
-from pipeline.robot.shoulder import Glenohumeral
+from pipeline.models.shoulder import Glenohumeral
 
 from conftest import assert_one_line_error, run_cli
 

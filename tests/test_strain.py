@@ -6,7 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import catalogue, data, model, runner, strain_tables
+from pipeline import catalogue
+from pipeline.models import data, model, strain_tables
+from pipeline.runner import run as runner
 from pipeline.recording import Provenance, Recording, create
 from stages import maps as maps_stage
 from stages import strain as strain_stage

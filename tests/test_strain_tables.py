@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline import data, strain_tables
+from pipeline.models import data, strain_tables
 
 from conftest import assert_one_line_error, run_cli
 
@@ -39,7 +39,7 @@ def test_table_equals_the_full_model_at_random_grid_points(tables, path_model):
     if path_model == "opensim":
         direct = strain_tables.full_model_strain(data.path(MODEL), poses, a)
     else:
-        from pipeline import model
+        from pipeline.models import model
 
         sliders = model.load_rotator_cuff_sliders(data.path(MODEL))
         direct = np.array([strain_tables.equilibrium_strain(sliders, lmt[r], np.full(8, a[r])) for r in range(n)])
@@ -124,7 +124,8 @@ def test_wrap_census_finds_the_jumps_and_none_after_repair(tables):
 
 
 def test_the_element_order_is_the_catalogues():
-    from pipeline import catalogue, model
+    from pipeline import catalogue
+    from pipeline.models import model
 
     assert strain_tables.RC_ELEMENTS == catalogue.RC_ELEMENTS == model.ROTATOR_CUFF
     assert catalogue.MAP_LAYERS == catalogue.RC_ELEMENTS + ("max",)
@@ -134,7 +135,7 @@ def test_path_lengths_on_the_shared_strain_model_are_those_of_a_private_copy():
     """OpenSim's wrap objects seed each path from their previous call, kept in the model: the
     lengths on the shared strain model (a state of their own) must still be a function of the
     pose alone, in any order, and equal those of a fresh private model, bit for bit."""
-    from pipeline import model
+    from pipeline.models import model
 
     path = data.path(MODEL)
     # A line through a two-wrap artefact (Subscapularis_I, PE 100, AR -90) at 0.25 deg, then random poses.

@@ -19,8 +19,8 @@ import pandas as pd
 import pytest
 
 from conftest import assert_one_line_error, run_cli
-from pipeline import data, model, model_input
-from pipeline.study import driver, perturbed
+from pipeline.models import data, model, model_input
+from pipeline.reports.study import driver, perturbed
 
 SHORT_TRIALS = ("SHRUG21", "SHRUG02")  # the two shortest (433 and 444 frames)
 

@@ -118,9 +118,9 @@ def test_the_truth_of_another_simulated_session_is_refused(tmp_path):
     import pyarrow.parquet as pq
     import pytest
 
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
     from pipeline.live.compare import TRUTH_COLUMNS, load_truth
-    from pipeline.provenance import Provenance
+    from pipeline.store.provenance import Provenance
     from pipeline.recording import Recording, create
 
     ch = Channel("/signal", "pipeline.GeneralizedCoordinates", ("a",), ("rad",), np.array([0, 10_000_000]),

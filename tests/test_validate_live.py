@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import runner
-from pipeline.channel import Channel
+from pipeline.runner import run as runner
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.live.compare import lag_s, load_truth
 from pipeline.recording import Provenance, Recording, create

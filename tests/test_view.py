@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import runner
+from pipeline.runner import run as runner
 from pipeline.errors import PipelineError
-from pipeline.strain_tables import RC_ELEMENTS
-from pipeline.views import sink, style
+from pipeline.models.strain_tables import RC_ELEMENTS
+from pipeline.views import offline as sink, style
 from pipeline.views.batch import BATCH_TOPICS, FRAME_TOPICS, auto_vmax
 from pipeline.views.live import LiveView
 
@@ -130,7 +130,8 @@ def test_view_writes_the_file_and_exits(processed_abd01, tmp_path):
 def pose_recording(tmp_path_factory):
     """A recording with only /kinematics/q (six frames of the model's default pose): all the view
     needs, made in a second without running the stages."""
-    from pipeline import catalogue, data, model
+    from pipeline import catalogue
+    from pipeline.models import data, model
     from pipeline.recording import Provenance, create
 
     model_file = data.path(data.SENTINEL)
@@ -149,7 +150,7 @@ def pose_recording(tmp_path_factory):
 def test_the_view_is_fresh_by_its_provenance(pose_recording, tmp_path):
     import dataclasses
 
-    from pipeline import provenance
+    from pipeline.store import provenance
     from pipeline.recording import Recording
 
     rec = Recording.open(pose_recording)
@@ -178,7 +179,7 @@ from rich.progress import Progress
 from pipeline import runner
 from pipeline.cli.view import refresh_view
 from pipeline.recording import Recording
-from pipeline.views.sink import VIEW, default_rrd_path
+from pipeline.views.offline import VIEW, default_rrd_path
 path = Path(sys.argv[1])
 reason = runner.sink_staleness(Recording.open(path), VIEW, default_rrd_path(path))
 with Progress(disable=True) as progress:
@@ -194,7 +195,7 @@ def test_editing_a_module_the_view_imports_makes_it_stale(pose_recording, tmp_pa
     is edited, and not for an edit of one outside it (live mode's view)."""
     import shutil
 
-    from pipeline import data
+    from pipeline.models import data
 
     root = Path(__file__).resolve().parents[1]
     copy = tmp_path / "project"
@@ -212,7 +213,7 @@ def test_editing_a_module_the_view_imports_makes_it_stale(pose_recording, tmp_pa
 
     # The copy really is what runs: its view's code version is this checkout's (read now, not at
     # this session's import: the checkout may have changed since).
-    version = subprocess.run([sys.executable, "-c", "from pipeline.views.sink import VIEW; print(VIEW.code_version)"],
+    version = subprocess.run([sys.executable, "-c", "from pipeline.views.offline import VIEW; print(VIEW.code_version)"],
                              cwd=root, capture_output=True, text=True, timeout=120)
     first = refresh()
     assert first["code"] == version.stdout.strip(), version.stderr
@@ -344,7 +345,7 @@ def _rerun_processes_on(port: int, wait_s: float = 10.0) -> list[int]:
 
 @pytest.mark.slow
 def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_humerus(processed_abd01, tmp_path):
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
     from pipeline.recording import Provenance, Recording, append
 
     path = tmp_path / "robot.mcap"
@@ -379,7 +380,7 @@ def _batches(rec, size=None, bounds=None):
     """(first frame, channels) of consecutive batches of `size` frames (or between the frame
     `bounds`), as a live session delivers them: frame-aligned channels cut by rows, the others
     (maps, crossings) by time."""
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
 
     channels = {t: rec.read(t) for t in BATCH_TOPICS if t in rec}
     q = channels["/kinematics/q"]

@@ -6,10 +6,10 @@ import time
 import numpy as np
 import pytest
 
-from pipeline import runner
-from pipeline.strain_tables import RC_ELEMENTS
+from pipeline.runner import run as runner
+from pipeline.models.strain_tables import RC_ELEMENTS
 from pipeline.views import sampler as scene_sampler
-from pipeline.views import sink, style
+from pipeline.views import offline as sink, style
 from pipeline.views.batch import FRAME_TOPICS
 
 from test_view import _rows, column, read_rrd
@@ -83,7 +83,7 @@ def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_p
 
 @pytest.mark.slow
 def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_abd01, tmp_path, monkeypatch):
-    from pipeline.channel import Channel
+    from pipeline.store.channel import Channel
     from pipeline.recording import Provenance, Recording, append
 
     path = tmp_path / "robot.mcap"
@@ -119,7 +119,7 @@ def test_the_elbow_force_is_interpolated_across_window_edges_and_gaps(processed_
 
 @pytest.mark.slow
 def test_a_scene_worker_gives_this_process_geometry_and_a_dead_one_is_taken_over(processed_abd01):
-    from pipeline import data
+    from pipeline.models import data
     from pipeline.views.scene import Scene
 
     meta = processed_abd01.recording_metadata

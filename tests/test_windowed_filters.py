@@ -8,8 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline import runner
-from pipeline.dsp import filtfilt_matlab
+from pipeline.runner import run as runner
+from pipeline.kernels.dsp import filtfilt_matlab
 from pipeline.errors import PipelineError
 from pipeline.kernels import forces as forces_kernel
 from pipeline.kernels.filters import butter_sos

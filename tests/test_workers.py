@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from pipeline.workers import Worker, WorkerError
+from pipeline.parallel.workers import Worker, WorkerError
 
 
 def square_factory(offset):

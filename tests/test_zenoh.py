@@ -21,7 +21,7 @@ from pipeline.live.zenoh_io import (PLACEHOLDER_HASH, KeyExpressions, ZenohSourc
                                     encode_attachment, publisher_key, publisher_keys)
 from pipeline.live.zenoh_publish import publish_bag
 from pipeline.robot import messages
-from pipeline.robot.lbr import JOINTS
+from pipeline.kernels.lbr import JOINTS
 from pipeline.robot.session import Session
 from pipeline.robot.simulate import Simulation, write_bag
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Sequence
 
-from .. import __version__
-from . import bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, study, validate, view
-from .common import Parser, Subparsers, dispatch
+from pipeline import __version__
+from pipeline.cli import (bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, study, validate, view)
+from pipeline.cli.common import Parser, Subparsers, dispatch
 
 # In `pipeline --help`'s order.
 REGISTER: tuple[Callable[[Subparsers], None], ...] = (

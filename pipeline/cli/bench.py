@@ -1,6 +1,6 @@
 """``pipeline bench ...``: benchmarks, ours against the baseline in the same run.
 
-The measurements are :mod:`pipeline.bench`'s (and :mod:`pipeline.bench_session`'s); this module
+The measurements are :mod:`pipeline.reports.bench`'s (and :mod:`pipeline.reports.bench.session`'s); this module
 checks the options, hands over progress lines and renders each report (``--json``: as it is).
 """
 
@@ -10,18 +10,18 @@ import argparse
 from pathlib import Path
 from typing import Callable
 
-from ..errors import PipelineError
-from .common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
-from .common import between, non_negative_int, positive, positive_int
-from .live import MAX_SPEED, MIN_SPEED
-from .simulate import MAX_DURATION_S
-from .outputs import folder_target
+from pipeline.errors import PipelineError
+from pipeline.cli.common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
+from pipeline.cli.common import between, non_negative_int, positive, positive_int
+from pipeline.cli.live import MAX_SPEED, MIN_SPEED
+from pipeline.cli.simulate import MAX_DURATION_S
+from pipeline.cli.outputs import folder_target
 
 
 def _bench_recording(args: argparse.Namespace) -> Path:
     """Checks the common bench options and returns the trial's recording (ingested if missing)."""
-    from .. import validate
-    from ..sources import seth2019
+    from pipeline.reports import validate
+    from pipeline.sources import seth2019
 
     if args.repeat < 1 or args.frames < 0:
         raise PipelineError("options --repeat and --frames: --repeat must be >= 1 and --frames >= 0")
@@ -30,7 +30,7 @@ def _bench_recording(args: argparse.Namespace) -> Path:
 
 
 def cmd_bench_kinematics(args: argparse.Namespace) -> int:
-    from .. import bench
+    from pipeline.reports import bench
 
     path = _bench_recording(args)
     result = bench.kinematics(path, args.frames, args.repeat, progress=lambda text: err.print(text))
@@ -46,7 +46,7 @@ def cmd_bench_kinematics(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_rmr(args: argparse.Namespace) -> int:
-    from .. import bench
+    from pipeline.reports import bench
 
     path = _bench_recording(args)
     result = bench.rmr(path, args.frames, args.repeat, gh=args.gh == "on", progress=lambda text: err.print(text))
@@ -63,8 +63,8 @@ def cmd_bench_rmr(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_live(args: argparse.Namespace) -> int:
-    from .. import bench
-    from .live import live_settings
+    from pipeline.reports import bench
+    from pipeline.cli.live import live_settings
 
     live, stage_params = live_settings(args.set or [])
     report = bench.live(args.source, args.duration, args.rate, live, stage_params, config=args.config,
@@ -77,8 +77,8 @@ def cmd_bench_live(args: argparse.Namespace) -> int:
 
 
 def print_live(source: str, rate: float, duration: float, report: dict) -> None:
-    from .. import bench
-    from ..live.runner import SLOW_FRAME_MS
+    from pipeline.reports import bench
+    from pipeline.live.main import SLOW_FRAME_MS
 
     rows = [("ours", report)] + ([("baseline (frame by frame)", report["baseline"])] if "baseline" in report else [])
     out.print(f"live on {source}, rate {rate:g}, {duration:g} s")
@@ -117,7 +117,7 @@ def print_live(source: str, rate: float, duration: float, report: dict) -> None:
 
 
 def cmd_bench_wakeups(args: argparse.Namespace) -> int:
-    from .. import bench
+    from pipeline.reports import bench
 
     if args.duration <= 0:
         raise PipelineError(f"option --duration {args.duration:g}: must be positive")
@@ -145,7 +145,7 @@ def cmd_bench_wakeups(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_session(args: argparse.Namespace) -> int:
-    from .. import bench_session
+    from pipeline.reports.bench import session as bench_session
 
     report = bench_session.bench(args.duration, args.rate_hz, bag=Path(args.bag) if args.bag else None,
                                  keep=folder_target("--keep", args.keep) if args.keep else None, baseline_rev=args.baseline,
@@ -161,9 +161,9 @@ def cmd_bench_session(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_study(args: argparse.Namespace) -> int:
-    from .. import processes
-    from ..bench.study import study
-    from .study import settings_of
+    from pipeline.parallel import processes
+    from pipeline.reports.bench.study import study
+    from pipeline.cli.study import settings_of
 
     workers = args.workers or processes.cores()
     if workers < 2:

@@ -1,5 +1,5 @@
 """``pipeline calibrate shoulder``: the glenohumeral centre in the robot's base frame from a
-calibration movement (a sphere fit of the elbow positions, :mod:`pipeline.robot.calibration`),
+calibration movement (a sphere fit of the elbow positions, :mod:`pipeline.sources.calibration`),
 optionally written into a session config."""
 
 from __future__ import annotations
@@ -7,12 +7,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import Subparsers, err, group, out, print_json, session
-from .outputs import file_target, not_an_input
+from pipeline.cli.common import Subparsers, err, group, out, print_json, session
+from pipeline.cli.outputs import file_target, not_an_input
 
 
 def cmd_calibrate_shoulder(args: argparse.Namespace) -> int:
-    from ..robot import calibration
+    from pipeline.sources import calibration
 
     config = session(args) if args.config else None
     if args.out:

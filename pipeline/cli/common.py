@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from .. import data
-from ..errors import PipelineError
-from ..numbers import NotANumber, parse_float, parse_int
+from pipeline.models import data
+from pipeline.errors import PipelineError
+from pipeline.numbers import NotANumber, parse_float, parse_int
 
 if TYPE_CHECKING:
-    from ..robot.session import Session
+    from pipeline.robot.session import Session
 
 # Where `pipeline run` with no recording, and `pipeline ingest` without --out, put recordings
 # (the help texts show it; commands take it from default_recordings(), which checks it).
@@ -152,7 +152,7 @@ def print_json(value: Any) -> None:
 
 def recordings(args_paths: Sequence[str]) -> list[Path]:
     """The recordings a command was given: files as they are, folders as their .mcap files."""
-    from ..sources import bag_storage
+    from pipeline.sources import bag_storage
 
     paths: list[Path] = []
     for item in args_paths:
@@ -175,7 +175,7 @@ def recordings_folder(option: str | None, name: str = "--recordings") -> Path:
     """``--recordings DIR`` (or ``--out DIR``, ``name`` saying which), else the default
     recordings folder; a file there, or on the way to it, is the error naming the option
     (recordings are written into it)."""
-    from .outputs import folder_target
+    from pipeline.cli.outputs import folder_target
 
     return folder_target(name, option) if option else default_recordings()
 
@@ -221,7 +221,7 @@ def _unusable_folder(folder: Path) -> str:
 
 def ensure_default_recording() -> Path:
     """The default trial's recording, ingested first when it is missing."""
-    from ..sources import seth2019
+    from pipeline.sources import seth2019
 
     folder = default_recordings()
     path = folder / f"{DEFAULT_TRIAL}.mcap"
@@ -233,14 +233,14 @@ def ensure_default_recording() -> Path:
 
 def session_config(path: str | None) -> Session | None:
     """``--config SESSION.toml`` as a robot :class:`~pipeline.robot.session.Session`, or None."""
-    from ..robot.session import Session
+    from pipeline.robot.session import Session
 
     return Session.from_toml(path) if path else None
 
 
 def session(args: argparse.Namespace) -> Session:
     """``--config``'s session, or the built-in one."""
-    from ..robot.session import Session
+    from pipeline.robot.session import Session
 
     return Session.from_toml(args.config) if getattr(args, "config", None) else Session()
 

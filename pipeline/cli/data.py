@@ -1,15 +1,15 @@
 """``pipeline data where | fetch``: the dataset folder the locator finds, and downloading the
-dataset from its public source with every file's sha256 checked (:mod:`pipeline.data`)."""
+dataset from its public source with every file's sha256 checked (:mod:`pipeline.models.data`)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from .. import data
-from .common import Subparsers, err, group
-from .common import progress as progress_display
-from .outputs import folder_target
+from pipeline.models import data
+from pipeline.cli.common import Subparsers, err, group
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import folder_target
 
 
 def cmd_data_where(args: argparse.Namespace) -> int:

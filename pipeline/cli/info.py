@@ -14,18 +14,18 @@ from typing import Any
 
 from rich.table import Table
 
-from ..atomic import replacing
-from ..errors import PipelineError
-from ..recording import Recording
-from .common import Subparsers, err, out, print_json
-from .outputs import file_target, not_an_input
+from pipeline.store.atomic import replacing
+from pipeline.errors import PipelineError
+from pipeline.recording import Recording
+from pipeline.cli.common import Subparsers, err, out, print_json
+from pipeline.cli.outputs import file_target, not_an_input
 
 
 def info_dict(rec: Recording) -> dict[str, Any]:
     """When the session began (``start``: UTC, Unix ns and the clock, or None), every channel of
     ``rec`` (topic, schema, count, span in s of session time, stage, parameter digest, role,
     names, units, rate, digest), its metadata and every provenance record."""
-    from ..validate import session_start
+    from pipeline.reports.validate import session_start
 
     channels = []
     for c in rec.channels():
@@ -58,7 +58,7 @@ def info_dict(rec: Recording) -> dict[str, Any]:
 def _open(path: str) -> Recording:
     """The recording, or a live recording whose writer was killed, read up to its last complete
     chunk; any other damaged file stays an error."""
-    from ..live import journal
+    from pipeline.live import journal
 
     try:
         return Recording.open(path)
@@ -73,7 +73,7 @@ def _open(path: str) -> Recording:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from ..live import journal
+    from pipeline.live import journal
 
     rec = _open(args.recording)
     rec.verify()  # every chunk, not only those a channel read would touch
@@ -91,7 +91,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def _what(meta: dict[str, str]) -> str:
     """What the session was: a robot's exercise, stiffness and robot; a trial's movement and load."""
-    from ..validate import session_labels
+    from pipeline.reports.validate import session_labels
 
     if meta.get("dataset") == "robot":
         s = session_labels(meta)

@@ -8,16 +8,16 @@ import argparse
 import json
 from pathlib import Path
 
-from ..errors import PipelineError
-from ..recording import Recording
-from .common import DEFAULT_RECORDINGS, ROBOT_RECORDINGS, Subparsers, err, group, recordings_folder, session
-from .common import progress as progress_display
-from .outputs import folder_target, not_an_input
+from pipeline.errors import PipelineError
+from pipeline.recording import Recording
+from pipeline.cli.common import DEFAULT_RECORDINGS, ROBOT_RECORDINGS, Subparsers, err, group, recordings_folder, session
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import folder_target, not_an_input
 
 
 def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
-    from .. import data
-    from ..sources import seth2019
+    from pipeline.models import data
+    from pipeline.sources import seth2019
 
     if args.all == bool(args.trial):
         raise PipelineError("pipeline ingest seth2019: give --trial T (repeatable) or --all")
@@ -34,7 +34,7 @@ def cmd_ingest_seth2019(args: argparse.Namespace) -> int:
 
 
 def cmd_ingest_ros2(args: argparse.Namespace) -> int:
-    from ..sources import ros2
+    from pipeline.sources import ros2
 
     # No --config: the defaults, and a simulated bag's own robot model (ros2.read_session).
     config = session(args) if args.config else None

@@ -14,10 +14,10 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..errors import PipelineError
-from .common import Subparsers, between, out, positive, print_json, session_config
-from .common import progress as progress_display
-from .outputs import file_target
+from pipeline.errors import PipelineError
+from pipeline.cli.common import Subparsers, between, out, positive, print_json, session_config
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import file_target
 
 
 # Replay speeds: below 1/100 a 10 s session takes a quarter of an hour (1e-300 never ends);
@@ -31,9 +31,9 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
     low-delay estimator, strain from the tables)."""
     from stages import registry
 
-    from .. import runner
-    from ..live.engine import LiveParams, StageParams
-    from ..stage import override_params
+    from pipeline.runner import run as runner
+    from pipeline.live.engine import LiveParams, StageParams
+    from pipeline.runner.stage import override_params
 
     defaults = StageParams()
     live_stages = [dataclasses.replace(s, params=getattr(defaults, s.name)) for s in registry() if hasattr(defaults, s.name)]
@@ -58,7 +58,7 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
 def _replay_folder(spec: str) -> None:
     """``--source replay:FOLDER``: the folder must be a rosbag2 bag; its error names the option
     (the reader's own names only the folder, which reads as a problem with a file in it)."""
-    from ..sources.ros2_bag import bag_files
+    from pipeline.sources.ros2_bag import bag_files
 
     path = Path(spec[len("replay:"):]) if spec.startswith("replay:") else None
     if path is None or not path.is_dir():
@@ -71,7 +71,7 @@ def _replay_folder(spec: str) -> None:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
-    from ..live.runner import run_live
+    from pipeline.live.main import run_live
 
     live, stage_params = live_settings(args.set or [])
     _replay_folder(args.source)
@@ -101,7 +101,7 @@ def cmd_live(args: argparse.Namespace) -> int:
             # and `pipeline info` would call it "being written"). A killed run cannot get here:
             # its journal stays, for `pipeline recover`.
             if record is not None:
-                from ..live import journal
+                from pipeline.live import journal
 
                 journal.discard_own(record)
             raise
@@ -130,9 +130,9 @@ def print_summary(source: str, record: Path | None, report: dict) -> None:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from ..live import journal
-    from ..live.runner import code_version, params_digest
-    from ..recording import Recording
+    from pipeline.live import journal
+    from pipeline.live.main import code_version, params_digest
+    from pipeline.recording import Recording
 
     path = Path(args.recording)
     rec = Recording.open(path, recover=True)

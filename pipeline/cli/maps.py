@@ -1,6 +1,6 @@
 """``pipeline maps ...``: the rotator-cuff strain tables of a model (build or load the cache),
 the census of OpenSim's wrapping jumps before and after the repair, and one strain map drawn as
-a PNG (:mod:`pipeline.strain_tables`, :mod:`pipeline.wraps`, :mod:`pipeline.views.strain_map`)."""
+a PNG (:mod:`pipeline.models.strain_tables`, :mod:`pipeline.models.wraps`, :mod:`pipeline.views.strain_map`)."""
 
 from __future__ import annotations
 
@@ -11,23 +11,23 @@ from typing import Any
 
 from rich.table import Table
 
-from ..errors import PipelineError
-from ..numbers import NotANumber, parse_float
-from .common import Subparsers, between, err, finite, group, out, print_json
-from .common import progress as progress_display
-from .outputs import file_target
+from pipeline.errors import PipelineError
+from pipeline.numbers import NotANumber, parse_float
+from pipeline.cli.common import Subparsers, between, err, finite, group, out, print_json
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import file_target
 
 
 def _model_for(args: argparse.Namespace) -> Path:
-    from .. import data
-    from .. import model as model_files
+    from pipeline.models import data
+    from pipeline.models import model as model_files
 
     return data.path(model_files.MODEL_2KG if args.model == "2kg" else model_files.MODEL_NO_LOAD)
 
 
 def _tables(args: argparse.Namespace, force: bool = False) -> tuple[Path, Any, Path, bool]:
     """(model file, its strain tables, the cache file, whether they were built now)."""
-    from .. import strain_tables
+    from pipeline.models import strain_tables
 
     path = _model_for(args)
     with progress_display() as progress:
@@ -43,7 +43,7 @@ def _tables(args: argparse.Namespace, force: bool = False) -> tuple[Path, Any, P
 
 
 def cmd_maps_build(args: argparse.Namespace) -> int:
-    from .. import strain_tables
+    from pipeline.models import strain_tables
 
     t0 = time.perf_counter()
     path, tables, cache, built = _tables(args, force=args.force)
@@ -61,7 +61,7 @@ def cmd_maps_build(args: argparse.Namespace) -> int:
 
 
 def cmd_maps_wraps(args: argparse.Namespace) -> int:
-    from .. import wraps
+    from pipeline.models import wraps
 
     path, tables, _, _ = _tables(args)
     with progress_display() as progress:
@@ -90,8 +90,8 @@ def cmd_maps_wraps(args: argparse.Namespace) -> int:
 def cmd_maps_render(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .. import strain_tables
-    from ..views import strain_map
+    from pipeline.models import strain_tables
+    from pipeline.views import strain_map
 
     names = strain_tables.RC_ELEMENTS + ("max",)
     if args.element not in names:

@@ -1,4 +1,4 @@
-"""``pipeline model scale``: a patient-specific model (OpenSim's ScaleTool, :mod:`pipeline.scaling`);
+"""``pipeline model scale``: a patient-specific model (OpenSim's ScaleTool, :mod:`pipeline.models.scaling`);
 ``pipeline run --model`` then makes it a recording's model."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from pathlib import Path
 
 from rich.table import Table
 
-from ..errors import PipelineError
-from .common import Subparsers, err, finite, group, out, print_json
-from .outputs import file_target, not_an_input
+from pipeline.errors import PipelineError
+from pipeline.cli.common import Subparsers, err, finite, group, out, print_json
+from pipeline.cli.outputs import file_target, not_an_input
 
 
 def _time_range(text: str | None) -> tuple[float, float] | None:
@@ -28,7 +28,7 @@ def _time_range(text: str | None) -> tuple[float, float] | None:
 
 
 def cmd_model_scale(args: argparse.Namespace) -> int:
-    from .. import model_input, scaling
+    from pipeline.models import model_input, scaling
 
     out_path = Path(args.out)
     if out_path.suffix != ".osim":

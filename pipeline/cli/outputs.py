@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import PipelineError
+from pipeline.errors import PipelineError
 
 
 def through_folders(option: str, path: Path) -> None:

@@ -1,6 +1,6 @@
 """``pipeline report sessions``: exercise x stiffness across processed robot recordings, peak
 rotator-cuff strain and peak interaction force, and when each session began
-(:func:`pipeline.validate.sessions_report`)."""
+(:func:`pipeline.reports.validate.sessions_report`)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ from pathlib import Path
 
 from rich.table import Table
 
-from ..errors import PipelineError
-from .common import ROBOT_RECORDINGS, Subparsers, group, out, print_json
+from pipeline.errors import PipelineError
+from pipeline.cli.common import ROBOT_RECORDINGS, Subparsers, group, out, print_json
 
 
 def cmd_report_sessions(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     folder = Path(args.folder) if args.folder else ROBOT_RECORDINGS
     rows = validate.sessions_report(folder)

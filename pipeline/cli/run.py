@@ -2,7 +2,7 @@
 and ``pipeline stages``: what is registered.
 
 The command turns its shorthands (``--kinematics``, ``--frames``) into ordinary stage parameters,
-plans the stages, and hands each recording to :func:`pipeline.runner.run`; what ran and why is
+plans the stages, and hands each recording to :func:`pipeline.runner.run.run`; what ran and why is
 one table on stderr, followed by the stages' warnings.
 """
 
@@ -16,17 +16,17 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence, cast
 
 from rich.table import Table
 
-from ..errors import PipelineError
-from .common import DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json
-from .common import progress as progress_display
-from .common import between, positive_int, recordings
+from pipeline.errors import PipelineError
+from pipeline.cli.common import (DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json)
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.common import between, positive_int, recordings
 
 # --window-s: a tenth of a second is 10 frames at 100 Hz (shorter windows multiply the runner's
 # work per frame, and 1e-300 s rounds to no window at all); a day is more than any session.
 MIN_WINDOW_S, MAX_WINDOW_S = 0.1, 86400.0
 
 if TYPE_CHECKING:
-    from ..runner import StageResult
+    from pipeline.runner.run import StageResult
 
 
 def stage_settings(args: argparse.Namespace) -> list[str]:
@@ -54,8 +54,8 @@ def stage_settings(args: argparse.Namespace) -> list[str]:
 def cmd_run(args: argparse.Namespace) -> int:
     from stages import registry
 
-    from .. import runner
-    from .view import refresh_view
+    from pipeline.runner import run as runner
+    from pipeline.cli.view import refresh_view
 
     stages = runner.apply_overrides(registry(), stage_settings(args))
     planned = runner.plan(stages, args.stage)
@@ -91,10 +91,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def run_on_cluster(paths: Sequence[Path], planned: Sequence, args: argparse.Namespace) -> list[StageResult]:
-    """``--scheduler``: one Dask task per recording (:mod:`pipeline.study.execute`); a recording
+    """``--scheduler``: one Dask task per recording (:mod:`pipeline.reports.study.execute`); a recording
     whose task failed twice is an error naming it, after the others are done."""
-    from ..study import execute, tasks
-    from .study import study_progress
+    from pipeline.reports.study import execute, tasks
+    from pipeline.cli.study import study_progress
 
     execute.check_scheduler(args.scheduler)
     results: list[StageResult] = []
@@ -119,8 +119,8 @@ def run_on_cluster(paths: Sequence[Path], planned: Sequence, args: argparse.Name
 
 def assign_model(paths: Sequence[Path], option: str) -> None:
     """``--model``: make it every recording's model (checked against each before any changes)."""
-    from .. import model_input
-    from ..recording import Recording
+    from pipeline.models import model_input
+    from pipeline.recording import Recording
 
     file = model_input.resolve(option)
     for path in paths:
@@ -145,7 +145,7 @@ def print_results(results: Sequence[StageResult]) -> None:
 def cmd_stages(args: argparse.Namespace) -> int:
     from stages import registry
 
-    from .. import runner
+    from pipeline.runner import run as runner
 
     described = runner.describe(registry())
     if args.json:

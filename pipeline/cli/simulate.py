@@ -10,20 +10,20 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from ..errors import PipelineError
-from ..robot.limits import MAX_DURATION_S, MIN_RANGE_DEG, MIN_SPLIT_S
-from ..robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
-from ..robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
-from .common import ROBOT_RECORDINGS, Subparsers, between, err, group, non_negative_int, session
-from .common import progress as progress_display
-from .outputs import file_target, folder_target, new_outputs, not_an_input, through_folders
+from pipeline.errors import PipelineError
+from pipeline.robot.limits import MAX_DURATION_S, MIN_RANGE_DEG, MIN_SPLIT_S
+from pipeline.robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
+from pipeline.robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
+from pipeline.cli.common import ROBOT_RECORDINGS, Subparsers, between, err, group, non_negative_int, session
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import file_target, folder_target, new_outputs, not_an_input, through_folders
 
 
 
 
 def _not_the_config(option: str, out: Path, args: argparse.Namespace) -> None:
     """The bag (or its truth) is never the session config it was simulated with."""
-    from ..robot import simulate
+    from pipeline.robot import simulate
 
     if getattr(args, "config", None):
         for path in (out, simulate.truth_path(out)):
@@ -33,16 +33,16 @@ def _not_the_config(option: str, out: Path, args: argparse.Namespace) -> None:
 def _simulation_inputs(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     """(session, glenohumeral model, base settings) for `pipeline simulate ...`: the session
     config's robot unless --robot gives one."""
-    from .. import data
-    from .. import model as model_files
-    from ..robot import simulate
-    from ..robot.shoulder import Glenohumeral
+    from pipeline.models import data
+    from pipeline.models import model as model_files
+    from pipeline.robot import simulate
+    from pipeline.models.shoulder import Glenohumeral
 
     config = session(args)
     if args.robot:
         config = replace(config, robot=args.robot)
     gh = Glenohumeral(data.path(model_files.MODEL_2KG if config.load == "2kg" else model_files.MODEL_NO_LOAD))
-    from ..robot.stack import RELEASES
+    from pipeline.robot.stack import RELEASES
 
     rate = args.rate_hz if args.rate_hz is not None else RELEASES[args.stack].rate_hz
     settings = simulate.Settings(rate_hz=rate, fri=f"fri-{args.fri}", seed=args.seed, stack=args.stack)
@@ -57,7 +57,7 @@ def _bag_outputs(option: str, out: Path, args: argparse.Namespace) -> list[Path]
     """The bag and the truth beside it, checked before anything is simulated: ``out`` may be a
     .mcap file or a rosbag2 folder (sqlite3 and compressed bags: a folder only), and neither it
     nor its truth is replaced without --overwrite."""
-    from ..robot import bag_writer, simulate
+    from pipeline.robot import bag_writer, simulate
 
     through_folders(option, out)
     if out.exists() and not out.is_dir() and bag_writer.is_folder_target(out):
@@ -76,7 +76,7 @@ def _bag_outputs(option: str, out: Path, args: argparse.Namespace) -> list[Path]
 
 
 def cmd_simulate_session(args: argparse.Namespace) -> int:
-    from ..robot import simulate
+    from pipeline.robot import simulate
 
     exercises = list(simulate.EXERCISES) if args.all else [args.exercise]
     stiffnesses = [10.0, 30.0, 50.0] if args.all else [args.stiffness]
@@ -118,7 +118,7 @@ def cmd_simulate_session(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate_calibration(args: argparse.Namespace) -> int:
-    from ..robot import simulate
+    from pipeline.robot import simulate
 
     try:
         center = tuple(float(c) for c in args.center.split(","))

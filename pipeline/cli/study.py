@@ -1,5 +1,5 @@
 """``pipeline study perturb``: the published model-uncertainty study on a Dask cluster
-(:mod:`pipeline.study`)."""
+(:mod:`pipeline.reports.study`)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from typing import Iterator
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ..errors import PipelineError
-from .common import Subparsers, err, group, non_negative_int, out, positive_int, print_json
-from .outputs import folder_target
+from pipeline.errors import PipelineError
+from pipeline.cli.common import Subparsers, err, group, non_negative_int, out, positive_int, print_json
+from pipeline.cli.outputs import folder_target
 
 
 # The study's bounds: the published study drew offsets of up to 1 cm and kept models within 1 cm
@@ -35,7 +35,7 @@ def _metres(value: float, option: str, maximum: float) -> float:
 
 
 def settings_of(args: argparse.Namespace):
-    from .. import study
+    from pipeline.reports import study
 
     if args.models > MAX_MODELS:
         raise PipelineError(f"option --models {args.models}: at most {MAX_MODELS}")
@@ -61,8 +61,9 @@ def study_progress(title: str) -> Iterator:
 
 
 def cmd_study_perturb(args: argparse.Namespace) -> int:
-    from .. import data, study
-    from ..study import execute
+    from pipeline.models import data
+    from pipeline.reports import study
+    from pipeline.reports.study import execute
 
     settings = settings_of(args)
     execute.check_scheduler(args.scheduler)

@@ -1,7 +1,7 @@
 """``pipeline validate ...``: the results against the published ones (ik, matlab, emg), a robot
 session against the simulator's truth (session, estimators), live against offline (live).
 
-The comparisons are :mod:`pipeline.validate`'s; this module parses the options, shows progress
+The comparisons are :mod:`pipeline.reports.validate`'s; this module parses the options, shows progress
 and renders each report (``--json``: the report as it is). ``ik``, ``matlab`` and ``emg`` exit
 with 1 when a bound is broken.
 """
@@ -14,14 +14,14 @@ from typing import Callable
 
 from rich.table import Table
 
-from .. import data
-from .common import DEFAULT_RECORDINGS, Subparsers, group, out, print_json, recordings_folder
-from .common import progress as progress_display
-from .outputs import folder_target
+from pipeline.models import data
+from pipeline.cli.common import DEFAULT_RECORDINGS, Subparsers, group, out, print_json, recordings_folder
+from pipeline.cli.common import progress as progress_display
+from pipeline.cli.outputs import folder_target
 
 
 def cmd_validate_ik(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     trials = validate.ik_trials(args.trial)
     folder = recordings_folder(args.recordings)
@@ -37,7 +37,7 @@ def cmd_validate_ik(args: argparse.Namespace) -> int:
 
 
 def print_ik(report: dict) -> None:
-    from ..validate import IK_BOUNDS_TEXT
+    from pipeline.reports.validate import IK_BOUNDS_TEXT
 
     first = next(iter(report["trials"].values()))
     coords = list(first["rms_deg"])
@@ -53,7 +53,7 @@ def print_ik(report: dict) -> None:
 
 
 def cmd_validate_matlab(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     trials = validate.matlab_trials(args.trial)
     folder = recordings_folder(args.recordings)
@@ -69,7 +69,7 @@ def cmd_validate_matlab(args: argparse.Namespace) -> int:
 
 
 def print_matlab(reports: dict) -> None:
-    from ..validate import MATLAB_BOUNDS
+    from pipeline.reports.validate import MATLAB_BOUNDS
 
     for setting, report in reports.items():
         table = Table("trial", "frames", "MAE", "worst muscle", "its MAE", "max |error|", "unsolved", "pass",
@@ -83,7 +83,7 @@ def print_matlab(reports: dict) -> None:
 
 
 def cmd_validate_emg(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     folder = recordings_folder(args.recordings)
     figures = folder_target("--figures", args.figures) if args.figures else folder / "validation"
@@ -101,7 +101,7 @@ def cmd_validate_emg(args: argparse.Namespace) -> int:
 
 
 def print_emg(report: dict, kinematics: str, as_published: bool) -> None:
-    from ..validate import EMG_CELL_TOLERANCE
+    from pipeline.reports.validate import EMG_CELL_TOLERANCE
 
     reading = ", shrug01.exp read as published" if as_published else ""
     table = Table("task", "src", *report["muscles"], title=f"Table I: MAE of activation vs EMG ({kinematics} kinematics, GH on{reading})",
@@ -124,7 +124,7 @@ def print_emg(report: dict, kinematics: str, as_published: bool) -> None:
 
 
 def cmd_validate_session(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     report = validate.session(Path(args.recording), Path(args.truth))
     if args.json:
@@ -140,7 +140,7 @@ def cmd_validate_session(args: argparse.Namespace) -> int:
 
 
 def cmd_validate_estimators(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     with progress_display() as progress:
         task = progress.add_task("estimators", total=len(validate.ESTIMATORS))
@@ -163,7 +163,7 @@ def cmd_validate_estimators(args: argparse.Namespace) -> int:
 
 
 def cmd_validate_live(args: argparse.Namespace) -> int:
-    from .. import validate
+    from pipeline.reports import validate
 
     path = Path(args.recording)
     with progress_display() as progress:

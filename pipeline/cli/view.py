@@ -1,5 +1,5 @@
 """``pipeline view`` and the view step of ``pipeline run``: a recording's Rerun view (.rrd),
-written by the view sink (:data:`pipeline.views.sink.VIEW`) with its provenance beside it, and
+written by the view sink (:data:`pipeline.views.offline.VIEW`) with its provenance beside it, and
 opened in the native or the web viewer."""
 
 from __future__ import annotations
@@ -13,15 +13,15 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 from rich.progress import Progress
 
-from .. import runner
-from ..errors import PipelineError
-from ..recording import Recording
-from ..runner import StageResult
-from .common import Subparsers, err, positive_int, progress as _progress
-from .outputs import file_target, not_an_input
+from pipeline.runner import run as runner
+from pipeline.errors import PipelineError
+from pipeline.recording import Recording
+from pipeline.runner.run import StageResult
+from pipeline.cli.common import Subparsers, err, positive_int, progress as _progress
+from pipeline.cli.outputs import file_target, not_an_input
 
 if TYPE_CHECKING:
-    from ..views.sink import ViewSummary
+    from pipeline.views.offline import ViewSummary
 
 # The view's modules (Rerun, the scene, scipy through the tables) load when a view is written,
 # not at every command's start.
@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 
 def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[StageResult, ViewSummary]:
-    from ..views.sink import ViewSummary
+    from pipeline.views.offline import ViewSummary
 
     task = progress.add_task(f"{rec.path.stem} rerun view", total=None)
     result, summary = runner.run_sink(rec, sink, out, lambda done, total: progress.update(task, completed=done, total=total))
@@ -40,9 +40,9 @@ def _write(rec: Recording, sink: Any, out: Path, progress: Progress) -> tuple[St
 
 def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> list[StageResult]:
     """The last step of `pipeline run`: the recording's Rerun view beside it when stale
-    (:func:`pipeline.views.sink.refresh`; a stage in ``ran`` that changed a channel shows there).
+    (:func:`pipeline.views.offline.refresh`; a stage in ``ran`` that changed a channel shows there).
     A recording with nothing to view (no kinematics) gets no row."""
-    from ..views.sink import refresh
+    from pipeline.views.offline import refresh
 
     task = progress.add_task(f"{path.stem} rerun view", total=None)
     try:
@@ -53,13 +53,13 @@ def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> 
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from ..views import viewer
-    from ..views.sink import VIEW, ViewParams, default_rrd_path
+    from pipeline.views import viewer
+    from pipeline.views.offline import VIEW, ViewParams, default_rrd_path
 
     save = file_target("--save", args.save, "an .rrd file", ".rrd") if args.save else None  # options before the file's work
     if save is not None:
         not_an_input("--save", save, [Path(args.recording)])
-    from ..sources import bag_storage
+    from pipeline.sources import bag_storage
 
     if bag_storage.is_bag(Path(args.recording)):
         raise bag_storage.ingest_first(Path(args.recording))
@@ -84,7 +84,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def _serve(rrd: Path, web_port: int, grpc_port: int) -> int:
     """Serve the web viewer until Ctrl-C or SIGTERM, which stop it with this command."""
-    from ..views import viewer
+    from pipeline.views import viewer
 
 
     # A shell that starts this in the background leaves SIGINT ignored, so SIGINT's handler is

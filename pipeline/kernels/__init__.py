@@ -7,15 +7,15 @@ builds the output channels, and live mode calls the same kernel one frame at a t
 cannot drift apart: there is one path from a sample to a number.
 
 What a kernel may import: numpy, scipy, opensim (on a model it is given), and the project's own
-pure modules (:mod:`pipeline.errors`, :mod:`pipeline.catalogue`, :mod:`pipeline.channel`,
-:mod:`pipeline.dsp`, :mod:`pipeline.kalman`, :mod:`pipeline.model` for its types, the robot's
+pure modules (:mod:`pipeline.errors`, :mod:`pipeline.catalogue`, :mod:`pipeline.store.channel`,
+:mod:`pipeline.kernels.dsp`, :mod:`pipeline.kernels.kalman`, :mod:`pipeline.models.model` for its types, the robot's
 geometry under :mod:`pipeline.robot`, other kernels). What it may not: anything that opens a
-file or a recording or loads a model (:mod:`pipeline.recording`, :mod:`pipeline.data`,
-:mod:`pipeline.resources`, :mod:`pipeline.runner`, the loaders of :mod:`pipeline.model`), the
+file or a recording or loads a model (:mod:`pipeline.recording`, :mod:`pipeline.models.data`,
+:mod:`pipeline.runner.resources`, :mod:`pipeline.runner.run`, the loaders of :mod:`pipeline.models.model`), the
 stage machinery, live mode, the views and the CLI (``tests/test_architecture.py`` checks it).
-A model comes in as a :class:`pipeline.resources.LoadedModel` (or its ``.model`` and
+A model comes in as a :class:`pipeline.runner.resources.LoadedModel` (or its ``.model`` and
 ``.state``), provided by the runner or live mode.
 
 This package's ``__init__`` imports nothing, so a stage's code version covers only the kernels
-it uses (:mod:`pipeline.codeversion`).
+it uses (:mod:`pipeline.runner.codeversion`).
 """

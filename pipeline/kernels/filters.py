@@ -1,7 +1,7 @@
 """The Butterworth low-pass and the differentiators the kinematics and the forces share, whole
 series (offline) and one sample at a time (live mode), with the same recurrences and start.
 
-- ``zero_phase``: forward and backward (:func:`pipeline.dsp.filtfilt_matlab`, as the published
+- ``zero_phase``: forward and backward (:func:`pipeline.kernels.dsp.filtfilt_matlab`, as the published
   pipeline filtered), the magnitude response squared and no delay; central differences.
 - ``causal``: forward only, started in the steady state of the first sample; a three-point
   backward difference (exact for quadratics). Its group delay is :func:`group_delay_s`.
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import signal
 
-from pipeline.dsp import filtfilt_matlab
+from pipeline.kernels.dsp import filtfilt_matlab
 from pipeline.errors import PipelineError
 
 # Causal three-point backward difference: exact for quadratics, (3 x_k - 4 x_{k-1} + x_{k-2}) / 2 dt.

@@ -44,14 +44,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from pipeline import catalogue, kalman
+from pipeline import catalogue
+from pipeline.kernels import kalman
 from pipeline.errors import PipelineError
-from pipeline.robot.estimator import THRESHOLDS
+from pipeline.kernels.estimator import THRESHOLDS
 from pipeline.robot.session import Session, elbow_axes, wrench_on_arm_in_elbow_frame
 
-from . import streams
-from .filters import CausalLowpass, butter_sos
-from .streams import SeriesFilter
+from pipeline.kernels import streams
+from pipeline.kernels.filters import CausalLowpass, butter_sos
+from pipeline.kernels.streams import SeriesFilter
 
 WRENCH_NAMES = catalogue.WRENCH.names or ()  # force_x ... torque_z: the wrench topic's components, in this order
 METHODS = ("zero_phase", "causal", "kalman")
@@ -66,7 +67,7 @@ class Params:
     cutoff_hz: float = field(default=3.0, metadata={"minimum": 0, "maximum": 500.0})
     filter_order: int = field(default=4, metadata={"minimum": 1, "maximum": 8})  # Butterworth order of one pass
     # zero_phase: forward and backward (offline, the reference); causal: forward only; kalman: the
-    # low-delay estimator (pipeline.kalman, constant-velocity model, the session's wrench_noise
+    # low-delay estimator (pipeline.kernels.kalman, constant-velocity model, the session's wrench_noise
     # and wrench_accel_psd; cutoff_hz unused), live mode's default. As the kinematics' methods.
     method: str = field(default="zero_phase", metadata={"choices": ("zero_phase", "causal", "kalman")})
 
@@ -208,7 +209,7 @@ def zero_phase_lowpass(x: np.ndarray, time_s: np.ndarray, sos: np.ndarray, rate_
 
 class KalmanLowpass:
     """``method="kalman"`` one sample at a time: the wrench estimate of a constant-velocity
-    tracker (:mod:`pipeline.kalman`)."""
+    tracker (:mod:`pipeline.kernels.kalman`)."""
 
     def __init__(self, session: Session, rate_hz: float):
         self.tracker = kalman.KalmanTracker(1, rate_hz, session.wrench_noise, session.wrench_accel_psd, 3,

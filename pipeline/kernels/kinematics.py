@@ -16,7 +16,7 @@ As the published pipeline did (Belli et al. 2023; ../shared/docs/rmr-method.md, 
 ``method="causal"`` is the same filter forward only (its group delay at 1 Hz goes into the
 channels' ``group_delay_s_at_1hz``) and a causal three-point backward-difference
 differentiator, exact for quadratics. ``method="kalman"`` (robot sessions; live mode's default)
-is the low-delay estimator of :mod:`pipeline.kalman`: a steady-state Kalman filter on a
+is the low-delay estimator of :mod:`pipeline.kernels.kalman`: a steady-state Kalman filter on a
 constant-acceleration model per coordinate, with the noise and band of the session's settings
 (``angle_noise_rad``, ``angle_jerk_psd``), which gives q, qd and qdd from one state and lags the
 motion by none of the Butterworth's ~140 ms.
@@ -26,7 +26,7 @@ offline (:func:`robot_coordinates`) and in live mode alike; the causal estimator
 sample at a time too (:func:`live_filter`), with the recurrences of the whole-series methods.
 
 No I/O here: the model comes in as an argument (:class:`Model`: a
-:class:`pipeline.resources.LoadedModel`), the recording's metadata as a mapping.
+:class:`pipeline.runner.resources.LoadedModel`), the recording's metadata as a mapping.
 """
 
 from __future__ import annotations
@@ -39,14 +39,15 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
 
 import numpy as np
 
-from pipeline import catalogue, kalman
-from pipeline.channel import Channel
+from pipeline import catalogue
+from pipeline.kernels import kalman
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.model import ModelInfo
+from pipeline.models.model import ModelInfo
 
-from . import streams
-from .filters import CausalFilter, butter_sos, group_delay_s
-from .streams import SeriesFilter
+from pipeline.kernels import streams
+from pipeline.kernels.filters import CausalFilter, butter_sos, group_delay_s
+from pipeline.kernels.streams import SeriesFilter
 
 if TYPE_CHECKING:
     from pipeline.robot.session import Session
@@ -94,7 +95,7 @@ class Params:
 
 
 class Model(Protocol):
-    """What the kinematics take of a loaded model (:class:`pipeline.resources.LoadedModel`)."""
+    """What the kinematics take of a loaded model (:class:`pipeline.runner.resources.LoadedModel`)."""
 
     @property
     def info(self) -> ModelInfo: ...
@@ -140,7 +141,7 @@ class InverseKinematics:
     is, takes the step ``track`` would: measured on ABD01 in windows of 37 frames)."""
 
     def __init__(self, markers: Channel, model: Model, meta: Mapping[str, str], params: Params):
-        from pipeline.model import opensim
+        from pipeline.models.model import opensim
 
         self.osim, self.model, self.meta, self.params = opensim(), model, meta, params
         self.weights = json.loads(meta.get("ik_marker_weights", "{}"))
@@ -399,7 +400,7 @@ class RobotKinematics:
 
     def __init__(self, meta: Mapping[str, str], model: Model):
         from pipeline.robot.session import Session
-        from pipeline.robot.shoulder import Glenohumeral
+        from pipeline.models.shoulder import Glenohumeral
 
         self.session = Session.from_metadata(meta)
         self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame

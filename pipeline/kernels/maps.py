@@ -29,7 +29,7 @@ import numpy as np
 
 from pipeline.catalogue import RC_ELEMENTS
 from pipeline.errors import PipelineError
-from pipeline.strain_tables import MIN_ACTIVATION, StrainTables
+from pipeline.models.strain_tables import MIN_ACTIVATION, StrainTables
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 
 from pipeline.errors import PipelineError
-from pipeline.strain_tables import MIN_ACTIVATION, PATH_MODELS, RC_ELEMENTS, PathLengths, StrainTables, \
-    equilibrium_strain
+from pipeline.models.strain_tables import (MIN_ACTIVATION, PATH_MODELS, RC_ELEMENTS, PathLengths, StrainTables, equilibrium_strain)
 
 ELEMENT_INDEX = np.arange(len(RC_ELEMENTS))
 FLOOR = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
@@ -124,7 +123,7 @@ def equilibrium_frames(sliders: Any, tables: StrainTables, path_model: str, gh_d
                        activation: np.ndarray, lmt_own: np.ndarray,
                        progress: Callable[[int, int], None] = lambda done, total: None) -> FrameStrains:
     """Frames (n) by OpenSim's equilibrium on the rotator-cuff ``sliders``
-    (:func:`pipeline.model.load_rotator_cuff_sliders`) at the path model's l_MT, given OpenSim's
+    (:func:`pipeline.models.model.load_rotator_cuff_sliders`) at the path model's l_MT, given OpenSim's
     own l_MT ``lmt_own`` (n, 8) at the frames: the ``opensim`` path model, and the reference the
     repair is reported against. The repair has no data beyond the grid: there the path is
     OpenSim's own."""

@@ -26,8 +26,8 @@ from scipy import signal
 
 from pipeline.errors import PipelineError
 
-from .filters import BACKWARD_DIFF
-from .zero_phase import TOLERANCE, Reach, ZeroPhaseStream, gradient
+from pipeline.kernels.filters import BACKWARD_DIFF
+from pipeline.kernels.zero_phase import TOLERANCE, Reach, ZeroPhaseStream, gradient
 
 RATE_PREFIX_S = 20.0
 CONTEXT_MARGIN = 1.25  # the context holds this many times the frames the filter needs (dropped samples), plus 1 s
@@ -60,7 +60,7 @@ def _odd(pad: int) -> Callable[[np.ndarray, np.ndarray, bool], np.ndarray]:
 
 
 def matlab_padlen(sos: np.ndarray) -> int:
-    """:func:`pipeline.dsp.filtfilt_matlab`'s padding: 3 x the filter's order."""
+    """:func:`pipeline.kernels.dsp.filtfilt_matlab`'s padding: 3 x the filter's order."""
     return 3 * (2 * len(sos) - int(sos[-1, 2] == 0 and sos[-1, 5] == 0))
 
 

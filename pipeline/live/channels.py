@@ -27,10 +27,10 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from pipeline import catalogue
 from pipeline.catalogue import ChannelSpec
-from pipeline.robot.lbr import JOINTS
+from pipeline.kernels.lbr import JOINTS
 
 if TYPE_CHECKING:
-    from .engine import StageParams
+    from pipeline.live.engine import StageParams
 
 
 @dataclass(frozen=True)

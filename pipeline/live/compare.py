@@ -19,7 +19,7 @@ strain are the stages' own results on the true motion: q is the model's default 
 plane_elv, shoulder_elv and axial_rot from the truth (deg -> rad) interpolated to the recording's
 frame times (those of ``/kinematics/q``), qd and qdd their central differences (``np.gradient``;
 the true angles have no noise to filter), ``/forces/elbow_wrench`` the truth's force_y, force_z
-and torque_x. On these, in memory (:func:`pipeline.runner.evaluate`), the ``rmr`` stage and the
+and torque_x. On these, in memory (:func:`pipeline.runner.run.evaluate`), the ``rmr`` stage and the
 ``strain`` stage run with the parameters the live run recorded (metadata ``live`` -> ``params``;
 ``strain.method`` = tables), and the strain stage once more with the offline strain stage's
 parameters (``equilibrium`` by default), since the offline strain is to be judged by its own
@@ -38,7 +38,7 @@ frames of |peak RC strain - true peak RC strain|, percentage points) and
 ``strain_peak_error_pp_max`` (its largest).
 
 The one place of live mode that imports ``stages``: the comparison runs the offline stages
-(``stages.registry()``, through :func:`pipeline.runner.evaluate`) on the truth; live mode's own
+(``stages.registry()``, through :func:`pipeline.runner.run.evaluate`) on the truth; live mode's own
 frames go through the kernels only (``tests/test_architecture.py`` allows this crossing alone).
 """
 
@@ -52,12 +52,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline import catalogue, resources
-from pipeline.channel import Channel
+from pipeline import catalogue
+from pipeline.runner import resources
+from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
-from pipeline.stage import Stage
-from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
+from pipeline.runner.stage import Stage
+from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
 
 Q, QD, QDD = catalogue.Q.topic, catalogue.QD.topic, catalogue.QDD.topic
 ACTIVATION, STRAIN, ELBOW_WRENCH = catalogue.ACTIVATION.topic, catalogue.TENDON_STRAIN.topic, catalogue.ELBOW_WRENCH.topic
@@ -192,7 +193,7 @@ def truth_results(rec: Recording, truth: Truth, offline_strain: Stage, rmr: Stag
     """The truth's activation, its strain by live's method and its strain by the offline
     ``offline_strain`` stage's, from the true motion at the frames of the recording's
     ``/kinematics/q`` (the ``rmr`` and ``strain`` stages carry live's parameters)."""
-    from pipeline import runner
+    from pipeline.runner import run as runner
 
     q_off, w_off = rec.read(Q), rec.read(ELBOW_WRENCH)
     t = q_off.time

@@ -11,7 +11,7 @@ configured); the filter, the differentiators and the prediction are designed for
    frame;
 2. the kinematics' estimator (:func:`pipeline.kernels.kinematics.live_filter`,
    ``kinematics.method``): by
-   default the low-delay Kalman estimator (:mod:`pipeline.kalman`, the session's noise and band),
+   default the low-delay Kalman estimator (:mod:`pipeline.kernels.kalman`, the session's noise and band),
    or the causal Butterworth and backward differentiators; the same recurrences as the stage's
    method of that name offline;
 3. the elbow wrench from the latest force sample of the source the forces stage would choose
@@ -37,7 +37,7 @@ A *skipped* frame (the runner falls behind) does 1-3 only: the estimator needs e
 the muscle solve does not (the next solved frame's activation bounds span the gap).
 
 The kernels are the offline stages' own code (``stages/`` are adapters over them); the models
-and tables come from :mod:`pipeline.resources`, provided once, here, when the engine is built.
+and tables come from :mod:`pipeline.runner.resources`, provided once, here, when the engine is built.
 """
 
 from __future__ import annotations
@@ -50,16 +50,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from pipeline import resources
+from pipeline.runner import resources
 from pipeline.errors import PipelineError
 from pipeline.kernels import forces as forces_kernel
 from pipeline.kernels import kinematics as kin_kernel
 from pipeline.kernels import maps as maps_kernel
 from pipeline.kernels import rmr as rmr_kernel
 from pipeline.kernels import strain as strain_kernel
-from pipeline.strain_tables import GH_COORDINATES, RC_ELEMENTS
+from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
 
-from .outputs import FrameOutputs
+from pipeline.live.outputs import FrameOutputs
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
 """The live recording on disk: an MCAP file written as frames arrive, and its finishing.
 
 While live, the file is a *journal*, written by the one MCAP writer of the project
-(:class:`pipeline.mcap_io.FileWriter`) in the recordings' own encoding (protobuf frames,
-:mod:`pipeline.encoding`): schemas and channels first, the recording's metadata (with its epoch:
+(:class:`pipeline.store.mcap_io.FileWriter`) in the recordings' own encoding (protobuf frames,
+:mod:`pipeline.store.encoding`): schemas and channels first, the recording's metadata (with its epoch:
 the stream's first sample's time on the source's clock, :mod:`pipeline.recording.clock`), then
 zstd chunks, each of one channel's messages, written through to the file at least every
 ``flush_s`` seconds (and fsynced in the background). A writer killed at any moment leaves a file
@@ -29,16 +29,17 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline import encoding, model_input
-from pipeline.channel import Channel, channel_metadata
+from pipeline.store import encoding
+from pipeline.models import model_input
+from pipeline.store.channel import Channel, channel_metadata
 from pipeline.errors import PipelineError
-from pipeline.mcap_io import FileWriter
-from pipeline.provenance import Provenance
+from pipeline.store.mcap_io import FileWriter
+from pipeline.store.provenance import Provenance
 from pipeline.recording import (PROFILE, PROVENANCE_PREFIX, RECORDING_META, Recording, create, locked, own_attrs,
                                 stage_writer)
 from pipeline.recording.clock import CLOCK_KEY, EPOCH_KEY, NO_CLOCK, Clock
 
-from .channels import Spec
+from pipeline.live.channels import Spec
 
 LIVE_META = "live"  # metadata record: how the session ran (written at the start, completed at the stop)
 # Metadata record: which process's recorder wrote the journal (host, pid of the live process), so

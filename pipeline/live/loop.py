@@ -18,11 +18,11 @@ import numpy as np
 from pipeline import catalogue
 from pipeline.robot.session import Session
 
-from . import rate as stream_rate
-from .engine import LiveEngine, LiveParams
-from .queues import DecodeErrorReport, ForceSamples, Sample, SampleQueue
-from .ros2_messages import REASONS
-from .summary import MAX_SLOW_FRAMES, SLOW_FRAME_MS, GcClock, LiveSummary, SlowFrame
+from pipeline.live import rate as stream_rate
+from pipeline.live.engine import LiveEngine, LiveParams
+from pipeline.live.queues import DecodeErrorReport, ForceSamples, Sample, SampleQueue
+from pipeline.live.ros2_messages import REASONS
+from pipeline.live.summary import MAX_SLOW_FRAMES, SLOW_FRAME_MS, GcClock, LiveSummary, SlowFrame
 
 RAW_TOPIC = {"joint_states": catalogue.JOINT_POSITION.topic, "wrench": catalogue.WRENCH.topic,
              "state": catalogue.EXTERNAL_TORQUE.topic}  # by sample kind

@@ -1,5 +1,5 @@
-"""The recorder process: a worker of the one protocol (:mod:`pipeline.workers`), started as
-``Worker(RECORDER, config)``, that does with each frame what :class:`pipeline.live.sink.Sink`
+"""The recorder process: a worker of the one protocol (:mod:`pipeline.parallel.workers`), started as
+``Worker(RECORDER, config)``, that does with each frame what :class:`pipeline.live.delivery.Sink`
 says (journal, maps, view) on the machine's second core (the muscle helper uses a quarter of it).
 The frame loop's process only computes; it *posts* each batch of results here and *calls* the
 rest.
@@ -25,11 +25,11 @@ from multiprocessing import util as mp_util
 from typing import Any, Callable
 
 from pipeline.errors import PipelineError
-from pipeline.workers import Worker, WorkerError
+from pipeline.parallel.workers import Worker, WorkerError
 
-from .sink import Sink, SinkConfig
+from pipeline.live.delivery import Sink, SinkConfig
 
-RECORDER = "pipeline.live.recorder.recorder"  # the worker factory (pipeline.workers)
+RECORDER = "pipeline.live.recorder.recorder"  # the worker factory (pipeline.parallel.workers)
 
 
 # Items (frames and raw samples, ~4 a frame: ~10 s at 200 Hz, ~10 MB) read from the pipe and

@@ -42,10 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..robot import messages
-from ..robot.lbr import JOINTS
-from ..robot.session import Session
+from pipeline.errors import PipelineError
+from pipeline.robot import messages
+from pipeline.kernels.lbr import JOINTS
+from pipeline.robot.session import Session
 
 KINDS = ("joint_states", "wrench", "state")
 ROS_TYPES = {"joint_states": messages.JOINT_STATE, "wrench": messages.WRENCH_STAMPED, "state": messages.LBR_STATE}
@@ -110,7 +110,7 @@ def definitions_from_bag(bag: str | Path, session: Session | None = None) -> dic
     """The message definitions a ROS 2 bag (an MCAP file or a rosbag2 folder) stores for the
     session's three topics (only those present), keyed by kind: to decode live payloads of the
     same driver as that bag."""
-    from ..sources import bag_storage
+    from pipeline.sources import bag_storage
 
     session = session or Session()
     wanted = {session.joint_states_topic: "joint_states", session.wrench_topic: "wrench", session.state_topic: "state"}

@@ -23,14 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import catalogue, data, model, model_input
+from pipeline import catalogue
+from pipeline.models import data, model, model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import MAGIC, PROFILE, Recording, own_attrs
 from pipeline.recording.clock import ROS_TIME, Clock, of_source
 from pipeline.robot.channels import RAW
 from pipeline.robot.session import Session
 
-from . import rate as stream_rate
+from pipeline.live import rate as stream_rate
 
 JOINT_POSITION, WRENCH, EXTERNAL_TORQUE = (s.topic for s in catalogue.ROBOT_RAW)
 
@@ -142,7 +143,7 @@ class ZenohLiveSource:
     kind = "zenoh"
 
     def __init__(self, spec: str, session: Session, trial: str):
-        from .zenoh_io import KeyExpressions, ZenohSource
+        from pipeline.live.zenoh_io import KeyExpressions, ZenohSource
 
         options = _zenoh_options(spec)
         keys = KeyExpressions.from_session(session)

@@ -8,7 +8,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-from pipeline.latency import LatencyStats
+from pipeline.live.latency import LatencyStats
 
 # Frames slower than this are kept (arrival, latency, phases): the frame loop's own target (p99
 # at most 5 ms), so `bench live` can tell when the latency is back under it after a host hold

@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..robot.session import Session
-from .ros2_messages import KINDS, ROS_TYPES, DecodeError, Ros2Decoder, dds_type_name
+from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
+from pipeline.live.ros2_messages import KINDS, ROS_TYPES, DecodeError, Ros2Decoder, dds_type_name
 
 # Type hashes (REP-2016, RIHS01) of the standard types as rosidl generates them for Jazzy (from the
 # generated C type descriptions); LBRState's depends on the driver's lbr_fri_idl branch and

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..robot.session import Session
-from .ros2_messages import KINDS
-from .zenoh_io import KeyExpressions, ZenohSource, encode_attachment, open_session, publisher_keys
+from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
+from pipeline.live.ros2_messages import KINDS
+from pipeline.live.zenoh_io import KeyExpressions, ZenohSource, encode_attachment, open_session, publisher_keys
 
 def _matched(publisher) -> bool:
     # eclipse-zenoh 1.10's stub says bool, but the property is a MatchingStatus object, which is

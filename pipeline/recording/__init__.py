@@ -8,23 +8,23 @@ its one API (everything here is what other modules import); its modules are the 
   clock, the channels' times count from the session's start);
 - :mod:`.readers`: where a snapshot's messages are (chunks read on demand, or every message of a
   file read front to back: a live journal, possibly cut short, or an earlier layout);
-- :mod:`.frames`: protobuf frames to and from :class:`pipeline.channel.Channel`;
+- :mod:`.frames`: protobuf frames to and from :class:`pipeline.store.channel.Channel`;
 - :mod:`.snapshot`: :class:`Recording`, an immutable snapshot of one file;
 - :mod:`.writer`: a producer's channels written window by window, atomically, under a lock.
 
-A recording holds typed channels (see :mod:`pipeline.channel`) and metadata records:
+A recording holds typed channels (see :mod:`pipeline.store.channel`) and metadata records:
 
 - ``recording``: what the recording is (dataset, trial, task, model file and digest, ...);
 - ``provenance/<stage>``: for every stage that wrote channels, its name, code version,
   parameters and their digest, and the digests of the channels it read and wrote
-  (:class:`Provenance`, :mod:`pipeline.provenance`);
+  (:class:`Provenance`, :mod:`pipeline.store.provenance`);
 - ``channel_digests``: every channel's digest, computed once, when the channel is written.
 
 Channels are *raw* (written by an ingest or a live source; never rewritten) or *derived*
 (written by a stage; replaced as a whole when that stage is recomputed).
 
 Layout, for a session of an hour: each chunk holds one channel's messages
-(:mod:`pipeline.mcap_io`), numeric messages are protobuf frames (:mod:`pipeline.encoding`), so
+(:mod:`pipeline.store.mcap_io`), numeric messages are protobuf frames (:mod:`pipeline.store.encoding`), so
 opening a recording reads its summary only, and reading a channel (or a time window of it) reads
 that channel's chunks only (:class:`Recording`). A stage's output goes in through
 :func:`stage_writer`, window by window: its chunks are compressed once, into a spool file; on
@@ -41,13 +41,12 @@ recover=True)``: every complete chunk, JSON or protobuf messages alike.
 
 from __future__ import annotations
 
-from ..mcap_io import MAGIC
-from ..provenance import Provenance
-from .digests import DIGEST_V2
-from .layout import (DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, OWNER_ATTRS, PROFILE, PROVENANCE_PREFIX,
-                     RECORDING_META, ZSTD_LEVEL, ChannelInfo, own_attrs)
-from .snapshot import DECODES, Recording
-from .writer import StageWriter, append, create, create_in_windows, locked, stage_writer
+from pipeline.store.mcap_io import MAGIC
+from pipeline.store.provenance import Provenance
+from pipeline.recording.digests import DIGEST_V2
+from pipeline.recording.layout import (DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, OWNER_ATTRS, PROFILE, PROVENANCE_PREFIX, RECORDING_META, ZSTD_LEVEL, ChannelInfo, own_attrs)
+from pipeline.recording.snapshot import DECODES, Recording
+from pipeline.recording.writer import StageWriter, append, create, create_in_windows, locked, stage_writer
 
 __all__ = [
     "DECODES", "DIGESTS_META", "DIGEST_V2", "GRID_CHUNK_BYTES", "GRID_ZSTD_LEVEL", "MAGIC", "OWNER_ATTRS", "PROFILE",

@@ -15,13 +15,13 @@ kind of value its readers take:
   and ``simulation`` (JSON objects), the rates, phases and other numbers its readers convert,
   its JSON lists, its epoch (``epoch_ns``, and the robot ingest's ``start_stamp_ns``: a time in
   ns, :mod:`pipeline.recording.clock`); ``model_file`` names a file *inside* the dataset folder
-  (:func:`pipeline.data.inside`) or one of the recording's attachments (``attachment:NAME``),
+  (:func:`pipeline.models.data.inside`) or one of the recording's attachments (``attachment:NAME``),
   and ``model_sha256`` is a SHA-256 in hex (it names the model's file in the model store and
-  keys every model resource, :mod:`pipeline.model_input`);
+  keys every model resource, :mod:`pipeline.models.model_input`);
 - the ``live`` record's ``params`` (a JSON object: the live run's parameters).
 
 Each record is then checked against the digest the writer stored of it, where it stored one
-(:func:`metadata_digests`: MCAP gives metadata no CRC). Provenance records are checked as they are read (:meth:`pipeline.provenance.Provenance.from_record`).
+(:func:`metadata_digests`: MCAP gives metadata no CRC). Provenance records are checked as they are read (:meth:`pipeline.store.provenance.Provenance.from_record`).
 """
 
 from __future__ import annotations
@@ -32,13 +32,14 @@ import re
 from pathlib import Path
 from typing import Callable, Mapping
 
-from .. import data, encoding
-from ..channel import strict_json
-from ..errors import PipelineError
-from ..numbers import NotANumber, parse_float
-from . import clock
-from .digests import metadata_digest
-from .layout import ATTACHED_PREFIX, DIGESTS_META, JOURNAL_META, RECORDING_META, Entry
+from pipeline.models import data
+from pipeline.store import encoding
+from pipeline.store.channel import strict_json
+from pipeline.errors import PipelineError
+from pipeline.numbers import NotANumber, parse_float
+from pipeline.recording import clock
+from pipeline.recording.digests import metadata_digest
+from pipeline.recording.layout import ATTACHED_PREFIX, DIGESTS_META, JOURNAL_META, RECORDING_META, Entry
 
 _SHA256 = re.compile(r"[0-9a-f]{64}\Z")
 MAX_DEPTH = 32  # of a JSON value in metadata (the deepest the pipeline writes is 3)

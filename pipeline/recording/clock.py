@@ -1,6 +1,6 @@
 """When a session happened: a recording's *epoch*, the source clock's time of session time 0.
 
-Channels count time from the session's start (:attr:`pipeline.channel.Channel.log_time_ns`):
+Channels count time from the session's start (:attr:`pipeline.store.channel.Channel.log_time_ns`):
 the stages compute in float seconds, where a Unix time (~1.7e9 s) would keep only ~0.2 us and
 change their results. The file keeps the source's own clock instead: each message's log and
 publish time is the epoch plus its session time, so Foxglove and any MCAP tool show the real
@@ -26,7 +26,7 @@ import datetime
 from dataclasses import dataclass
 from typing import Mapping
 
-from ..errors import PipelineError
+from pipeline.errors import PipelineError
 
 EPOCH_KEY = "epoch_ns"
 CLOCK_KEY = "clock"

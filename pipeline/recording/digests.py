@@ -23,7 +23,7 @@ from typing import Iterable, Mapping, TypeAlias
 import numpy as np
 from mcap.records import Schema
 
-from ..channel import digest_bytes
+from pipeline.store.channel import digest_bytes
 
 DIGEST_V2 = "2:"  # digests of this layout: header, then each message (time, size, bytes)
 

@@ -1,4 +1,4 @@
-"""Protobuf frames (:mod:`pipeline.encoding`) to and from :class:`pipeline.channel.Channel`: a
+"""Protobuf frames (:mod:`pipeline.store.encoding`) to and from :class:`pipeline.store.channel.Channel`: a
 channel's values as the fixed-size messages a recording stores, and back, checked against its
 schema. A grid channel (a strain map) is stored quantised: integers x its ``quantum``."""
 
@@ -8,11 +8,11 @@ import json
 
 import numpy as np
 
-from .. import encoding
-from ..channel import Channel, _quantise, _spec
-from ..errors import PipelineError
-from .digests import MessageData
-from .layout import Entry
+from pipeline.store import encoding
+from pipeline.store.channel import Channel, _quantise, _spec
+from pipeline.errors import PipelineError
+from pipeline.recording.digests import MessageData
+from pipeline.recording.layout import Entry
 
 
 def grid_shape(e: Entry) -> tuple[int, int] | None:

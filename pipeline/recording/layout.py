@@ -18,7 +18,7 @@ DIGESTS_META = "channel_digests"
 # that has it and is damaged or cut short is a live journal, which `pipeline recover` finishes.
 JOURNAL_META = "live"
 # A recording's metadata names a file kept in it (an MCAP attachment) as ATTACHED_PREFIX + its
-# name (pipeline.model_input: ``attachment:model.osim``), any other file by its path in the dataset.
+# name (pipeline.models.model_input: ``attachment:model.osim``), any other file by its path in the dataset.
 ATTACHED_PREFIX = "attachment:"
 # What a recording adds to each channel's attributes: which stage wrote it, raw or derived.
 OWNER_ATTRS = ("stage", "role")

@@ -6,7 +6,7 @@ A file without a usable summary (a live journal, possibly cut short by a killed 
 channels sharing chunks (an earlier version's layout) is read front to back once
 (:func:`read_stream`), its messages kept in memory (:class:`MemorySource`). Reading a stream
 with ``recover`` keeps every record before the damage: the complete chunks of a killed writer,
-whichever writer made them (this project's :class:`pipeline.mcap_io.FileWriter` or the mcap
+whichever writer made them (this project's :class:`pipeline.store.mcap_io.FileWriter` or the mcap
 library's), with their JSON or protobuf messages.
 """
 
@@ -23,11 +23,11 @@ from mcap.opcode import Opcode
 from mcap.records import Channel as McapChannel
 from mcap.records import Attachment, DataEnd, Footer, Message, Metadata, Schema
 
-from ..errors import PipelineError
-from ..mcap_io import MAGIC, PARSE_ERRORS, FileReader
-from ..mcap_scan import FOOTER_BYTES, first_line, footer_end, walk
-from .digests import MessageData
-from .layout import JOURNAL_META, PROVENANCE_PREFIX, Entry
+from pipeline.errors import PipelineError
+from pipeline.store.mcap_io import MAGIC, PARSE_ERRORS, FileReader
+from pipeline.store.mcap_scan import FOOTER_BYTES, first_line, footer_end, walk
+from pipeline.recording.digests import MessageData
+from pipeline.recording.layout import JOURNAL_META, PROVENANCE_PREFIX, Entry
 
 # What a damaged or cut-short MCAP file raises while it is parsed.
 READ_ERRORS = PARSE_ERRORS

@@ -20,17 +20,17 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Callable, Mapping
 import numpy as np
 from mcap.records import Attachment
 
-from .. import encoding
-from ..channel import Channel, digest_bytes
-from ..errors import PipelineError
-from ..mcap_io import MAGIC, FileReader
-from ..inputs import open_regular
-from ..mcap_scan import first_line
-from ..provenance import Provenance
-from . import checks, clock, frames
-from .digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
-from .layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
-from .readers import READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream
+from pipeline.store import encoding
+from pipeline.store.channel import Channel, digest_bytes
+from pipeline.errors import PipelineError
+from pipeline.store.mcap_io import MAGIC, FileReader
+from pipeline.inputs import open_regular
+from pipeline.store.mcap_scan import first_line
+from pipeline.store.provenance import Provenance
+from pipeline.recording import checks, clock, frames
+from pipeline.recording.digests import DIGEST_V2, BodyDigest, MessageData, header, legacy_digest
+from pipeline.recording.layout import DIGESTS_META, PROVENANCE_PREFIX, RECORDING_META, ChannelInfo, Entry, Identity
+from pipeline.recording.readers import (READ_ERRORS, IndexedSource, MemorySource, MessageSource, indexed_entries, read_stream)
 
 if TYPE_CHECKING:  # pandas costs a command 0.4 s to import: only the table form needs it
     import pandas as pd
@@ -204,7 +204,7 @@ class Recording:
 
     @property
     def attachments(self) -> tuple[str, ...]:
-        """The names of the files kept in the recording (e.g. its model, :mod:`pipeline.model_input`)."""
+        """The names of the files kept in the recording (e.g. its model, :mod:`pipeline.models.model_input`)."""
         return tuple(self._attachments)
 
     def attachment(self, name: str) -> Attachment:

@@ -25,16 +25,16 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import ChunkIndex, Schema
 
-from .. import encoding, mcap_io
-from ..channel import Channel
-from ..errors import PipelineError
-from ..mcap_io import ChunkRef, FileWriter
-from ..provenance import Provenance
-from . import clock, frames
-from .digests import BodyDigest, header, metadata_digests
-from .layout import DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, RECORDING_META, ZSTD_LEVEL
-from .snapshot import Recording
-from .readers import IndexedSource
+from pipeline.store import encoding, mcap_io
+from pipeline.store.channel import Channel
+from pipeline.errors import PipelineError
+from pipeline.store.mcap_io import ChunkRef, FileWriter
+from pipeline.store.provenance import Provenance
+from pipeline.recording import clock, frames
+from pipeline.recording.digests import BodyDigest, header, metadata_digests
+from pipeline.recording.layout import (DIGESTS_META, GRID_CHUNK_BYTES, GRID_ZSTD_LEVEL, PROFILE, PROVENANCE_PREFIX, RECORDING_META, ZSTD_LEVEL)
+from pipeline.recording.snapshot import Recording
+from pipeline.recording.readers import IndexedSource
 
 
 @dataclass

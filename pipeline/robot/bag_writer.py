@@ -29,9 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from ..atomic import replacing
-from ..errors import PipelineError
-from .limits import MIN_SPLIT_S  # rosbag2's --max-bag-duration counts whole seconds
+from pipeline.store.atomic import replacing
+from pipeline.errors import PipelineError
+from pipeline.robot.limits import MIN_SPLIT_S  # rosbag2's --max-bag-duration counts whole seconds
 
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
 RELIABLE_QOS = [{"history": 3, "depth": 0, "reliability": 1, "durability": 2, "deadline": _INFINITE,

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .. import catalogue
-from ..catalogue import ChannelSpec
-from .lbr import JOINTS
+from pipeline import catalogue
+from pipeline.catalogue import ChannelSpec
+from pipeline.kernels.lbr import JOINTS
 
 JOINT_POSITION = catalogue.JOINT_POSITION.topic
 WRENCH = catalogue.WRENCH.topic

@@ -29,12 +29,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..inputs import read_regular
-from . import lbr
-from .lbr import JOINTS
-from .limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
-from .shoulder import rotation_x
+from pipeline.errors import PipelineError
+from pipeline.inputs import read_regular
+from pipeline.kernels import lbr
+from pipeline.kernels.lbr import JOINTS
+from pipeline.robot.limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
+from pipeline.models.shoulder import rotation_x
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class Session:
     exercise: str = ""  # what the session was (for reports): abduction, flexion, ...
     stiffness_n_per_m: float = 0.0  # the impedance controller's positional stiffness (for reports); 0: unknown
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
-    # The low-delay estimator (pipeline.kalman; kinematics.method and forces.method "kalman", live
+    # The low-delay estimator (pipeline.kernels.kalman; kinematics.method and forces.method "kalman", live
     # mode's default): measurement noise and process noise. The defaults are for the stack's
     # encoders and joint torque sensors as the simulator models them (2e-5 rad, 0.1 N m, 1 sigma).
     angle_noise_rad: float = 5e-5  # the glenohumeral angles' noise, 1 sigma (measured 3.1-4.5e-5 rad)
@@ -126,7 +126,7 @@ class Session:
 
     @cached_property
     def arm(self) -> "lbr.Arm":
-        """The arm's kinematics (:mod:`pipeline.robot.lbr`)."""
+        """The arm's kinematics (:mod:`pipeline.kernels.lbr`)."""
         return lbr.arm(self.robot)
 
     @cached_property

@@ -3,7 +3,7 @@
 The subject moves the arm along a prescribed, smooth glenohumeral trajectory; the brace makes the
 flange follow the elbow; the robot's Cartesian impedance controller, with the start pose as its
 reference, pushes back. The robot model is the session's (``session.robot``, kinematics and
-gravity from :mod:`pipeline.robot.lbr`). What the bag holds is what the stack publishes, at
+gravity from :mod:`pipeline.kernels.lbr`). What the bag holds is what the stack publishes, at
 ``rate_hz`` (the controller_manager's update_rate, 100 Hz by default); its settings and the
 reasons are in the source (lbr-stack/lbr_fri_ros2_stack 218d723, lbr-stack/lbr_fri_idl fri-1
 e422bff / fri-2 a54bc11, the FRI SDK's friClientIf.h):
@@ -31,7 +31,7 @@ e422bff / fri-2 a54bc11, the FRI SDK's friClientIf.h):
   ``receive_latency_s`` after the cycle) is its only ROS-clock time.
 - ``/<robot_name>/force_torque_broadcaster/wrench`` (geometry_msgs/WrenchStamped, frame
   ``<robot_name>_link_ee``, the cycle's joint_states stamp): the driver's estimate
-  (:mod:`pipeline.robot.estimator`: damped pseudo-inverse, dead-band subtracted, one cycle late)
+  (:mod:`pipeline.kernels.estimator`: damped pseudo-inverse, dead-band subtracted, one cycle late)
   from the filtered external torques, not a sensor.
 
 Sign convention: external_torque = J^T w, w the wrench on the robot at the flange (base frame),
@@ -66,14 +66,15 @@ from pathlib import Path
 import numpy as np
 from scipy import linalg
 
-from ..atomic import replacing
-from ..errors import PipelineError
-from . import bag_writer, estimator, lbr, messages
-from .limits import MAX_DURATION_S, MIN_RANGE_DEG
-from .limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
-from .session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
-from .stack import RELEASES
-from .shoulder import Glenohumeral
+from pipeline.store.atomic import replacing
+from pipeline.errors import PipelineError
+from pipeline.robot import bag_writer, messages
+from pipeline.kernels import estimator, lbr
+from pipeline.robot.limits import MAX_DURATION_S, MIN_RANGE_DEG
+from pipeline.robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
+from pipeline.robot.session import SETTINGS, Session, _Bad, elbow_axes, wrench_on_arm_in_elbow_frame
+from pipeline.robot.stack import RELEASES
+from pipeline.models.shoulder import Glenohumeral
 
 EXERCISES = {
     # plane_elv, axial_rot (deg), shoulder_elv from -> to (deg): robot.md's instructions
@@ -226,7 +227,7 @@ def _patients_arm(session: Session, gh: Glenohumeral) -> Glenohumeral:
 
 @cache
 def _arm_of(path: str) -> Glenohumeral:
-    from .. import model_input
+    from pipeline.models import model_input
 
     try:
         model_input.check_usable(Path(path))

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .lbr import JOINTS
+from pipeline.kernels.lbr import JOINTS
 
 
 @dataclass(frozen=True)

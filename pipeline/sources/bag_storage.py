@@ -37,12 +37,12 @@ from typing import Any, Collection, Iterator
 
 from mcap.records import Schema
 
-from .. import data
-from ..errors import PipelineError
-from ..inputs import open_regular
-from ..mcap_io import MAGIC as MCAP_MAGIC
-from ..recording.layout import PROFILE as RECORDING_PROFILE
-from ..robot import messages
+from pipeline.models import data
+from pipeline.errors import PipelineError
+from pipeline.inputs import open_regular
+from pipeline.store.mcap_io import MAGIC as MCAP_MAGIC
+from pipeline.recording.layout import PROFILE as RECORDING_PROFILE
+from pipeline.robot import messages
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
@@ -329,7 +329,7 @@ def _topics_of(storage: str, stored: Path, path: Path,
     if storage == "mcap":
         from mcap.reader import make_reader
 
-        from .ros2_bag import PARSE_ERRORS, open_file, read_error
+        from pipeline.sources.ros2_bag import PARSE_ERRORS, open_file, read_error
 
         try:
             with open_file(path, stored) as f:
@@ -424,7 +424,7 @@ def _sqlite_messages(stored: Path, path: Path, topics: Collection[str]) -> Itera
 def _mcap_messages(stored: Path, path: Path, topics: Collection[str]) -> Iterator[_Raw]:
     from mcap.reader import make_reader
 
-    from .ros2_bag import PARSE_ERRORS, open_file, read_error
+    from pipeline.sources.ros2_bag import PARSE_ERRORS, open_file, read_error
 
     none = Schema(id=0, name="", encoding="", data=b"")
     try:

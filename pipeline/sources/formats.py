@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import PipelineError, unreadable
-from ..inputs import open_regular
-from ..numbers import NotANumber, parse_float
-from . import text_table as tt
-from .text_table import MAX_TIME_S
+from pipeline.errors import PipelineError, unreadable
+from pipeline.inputs import open_regular
+from pipeline.numbers import NotANumber, parse_float
+from pipeline.sources import text_table as tt
+from pipeline.sources.text_table import MAX_TIME_S
 
 # --- TRC ---------------------------------------------------------------------------------
 

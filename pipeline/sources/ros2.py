@@ -45,17 +45,17 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
-from .. import data, model, model_input
-from ..channel import Channel
-from ..errors import PipelineError
-from ..recording import Provenance, Recording, create_in_windows
-from ..robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
-from ..robot.lbr import JOINTS
-from ..robot.limits import STACK_RATES_HZ
-from ..robot.session import Session
-from . import bag_storage, ros2_bag
-from .samples import SpooledChannel, Samples, windows
-from .ros2_bag import EXPECTED, MCAP_MAGIC, bag_files, definition_fields, first_line, lbr_state_branch, recognise_robot_name
+from pipeline.models import data, model, model_input
+from pipeline.store.channel import Channel
+from pipeline.errors import PipelineError
+from pipeline.recording import Provenance, Recording, create_in_windows
+from pipeline.robot.channels import EXTERNAL_TORQUE, JOINT_POSITION, RAW, WRENCH
+from pipeline.kernels.lbr import JOINTS
+from pipeline.robot.limits import STACK_RATES_HZ
+from pipeline.robot.session import Session
+from pipeline.sources import bag_storage, ros2_bag
+from pipeline.sources.samples import SpooledChannel, Samples, windows
+from pipeline.sources.ros2_bag import (EXPECTED, MCAP_MAGIC, bag_files, definition_fields, first_line, lbr_state_branch, recognise_robot_name)
 
 __all__ = ["EXPECTED", "INGEST_VERSION", "MCAP_MAGIC", "RATE_TOLERANCE", "UNDECODABLE_LIMIT", "bag_files",
            "definition_fields", "ingest", "lbr_state_branch", "read_session", "recognise_robot_name", "recording_name"]

@@ -22,14 +22,14 @@ from typing import Any, BinaryIO
 
 from mcap.exceptions import McapError
 
-from ..errors import PipelineError
-from ..inputs import open_regular
-from ..mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage
-from ..robot import messages
-from ..robot.bag_writer import SIMULATION_KEY
-from ..robot.session import Session
-from . import bag_storage
-from .bag_storage import MCAP_MAGIC
+from pipeline.errors import PipelineError
+from pipeline.inputs import open_regular
+from pipeline.store.mcap_scan import PARSE_ERRORS, check_summary_crc, find_damage
+from pipeline.robot import messages
+from pipeline.robot.bag_writer import SIMULATION_KEY
+from pipeline.robot.session import Session
+from pipeline.sources import bag_storage
+from pipeline.sources.bag_storage import MCAP_MAGIC
 
 EXPECTED = {"joint_states": messages.JOINT_STATE, "wrench": messages.WRENCH_STAMPED, "state": messages.LBR_STATE}
 

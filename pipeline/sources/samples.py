@@ -17,8 +17,8 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from ..channel import Channel
-from ..errors import PipelineError
+from pipeline.store.channel import Channel
+from pipeline.errors import PipelineError
 
 BLOCK_ROWS = 4096  # rows decoded before they are packed (and written)
 

@@ -33,14 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import catalogue, data, model
-from ..channel import Channel
-from ..errors import PipelineError
-from ..recording import Provenance, Recording, create
-from ..recording.clock import CLOCK_KEY, EPOCH_KEY
-from ..inputs import regular_file
-from .formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
-from .text_table import MAX_RATE_HZ, MAX_TIME_S
+from pipeline import catalogue
+from pipeline.models import data, model
+from pipeline.store.channel import Channel
+from pipeline.errors import PipelineError
+from pipeline.recording import Provenance, Recording, create
+from pipeline.recording.clock import CLOCK_KEY, EPOCH_KEY
+from pipeline.inputs import regular_file
+from pipeline.sources.formats import read_exp, read_ik_marker_weights, read_mat, read_mot, read_trc
+from pipeline.sources.text_table import MAX_RATE_HZ, MAX_TIME_S
 
 SOURCE = "ingest.seth2019"
 VERSION = "1"

@@ -16,9 +16,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..inputs import read_regular
-from ..numbers import NotANumber, parse_decimal, parse_float, parse_int
+from pipeline.errors import PipelineError
+from pipeline.inputs import read_regular
+from pipeline.numbers import NotANumber, parse_decimal, parse_float, parse_int
 
 # Times are seconds from the start of a capture. A million seconds (11.6 days) is far beyond any
 # trial and keeps times well inside the int64 nanoseconds recordings store (9.2e9 s), so an

@@ -25,7 +25,7 @@ fixed so every recording looks alike):
 
 The modules:
 
-- :mod:`~pipeline.views.sink`: the offline view, a sink with provenance (``VIEW``), written window
+- :mod:`~pipeline.views.offline`: the offline view, a sink with provenance (``VIEW``), written window
   by window with the 3-D scene sampled ahead in worker processes (:mod:`~pipeline.views.sampler`);
 - :mod:`~pipeline.views.live`: ``LiveView``, the view that grows while a live session runs;
 - :mod:`~pipeline.views.batch`: the logging both share, one function per kind of data, with

@@ -15,14 +15,14 @@ from typing import Any, Hashable, Mapping
 
 import numpy as np
 
-from .. import catalogue
-from ..channel import Channel
-from ..strain_tables import GH_COORDINATES, RC_ELEMENTS
-from . import events as ev
-from . import shapes
-from .scene import Geometry, Scene, mesh_arrays
-from .style import BONE_COLOR, LARGER_MUSCLES, MAP_BLOCK, MAP_UPSCALE, legend_png, viridis_rgb
-from .timeline import scene_frames, times
+from pipeline import catalogue
+from pipeline.store.channel import Channel
+from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
+from pipeline.views import events as ev
+from pipeline.views import shapes
+from pipeline.views.scene import Geometry, Scene, mesh_arrays
+from pipeline.views.style import BONE_COLOR, LARGER_MUSCLES, MAP_BLOCK, MAP_UPSCALE, legend_png, viridis_rgb
+from pipeline.views.timeline import scene_frames, times
 
 # The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
 # the crossings and the elbow wrench) hold one row per kinematics frame, from the batch's first.

@@ -10,8 +10,8 @@ from typing import Any, Callable, Hashable
 
 import numpy as np
 
-from ..channel import Channel
-from ..strain_tables import RC_ELEMENTS
+from pipeline.store.channel import Channel
+from pipeline.models.strain_tables import RC_ELEMENTS
 
 Event = tuple[int, float, str, str]  # (frame, time in s, level, text)
 

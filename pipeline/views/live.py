@@ -13,21 +13,22 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .. import catalogue, model_input
-from ..channel import Channel
-from ..errors import PipelineError
-from ..strain_tables import Grid
-from .batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static
-from .scene import Scene
-from .style import APPLICATION_ID, blueprint, check_element, viridis_rgb
-from .viewer import ViewerProcess, free_port, start_viewer
+from pipeline import catalogue
+from pipeline.models import model_input
+from pipeline.store.channel import Channel
+from pipeline.errors import PipelineError
+from pipeline.models.strain_tables import Grid
+from pipeline.views.batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static
+from pipeline.views.scene import Scene
+from pipeline.views.style import APPLICATION_ID, blueprint, check_element, viridis_rgb
+from pipeline.views.viewer import ViewerProcess, free_port, start_viewer
 
 LIVE_VMAX_PCT = 10.0  # live colour scale top (%): the peak is not known in advance; twice the maps' default 5 % threshold
 
 
 class LiveView:
     """A view that grows while a session runs: the same entities and layout as the offline view
-    (:mod:`pipeline.views.sink`), logged batch by batch (:meth:`log`) to a Rerun viewer and/or
+    (:mod:`pipeline.views.offline`), logged batch by batch (:meth:`log`) to a Rerun viewer and/or
     an .rrd file.
 
     ``mode``: ``"spawn"`` starts the native viewer (``rerun --port P``, analytics off through

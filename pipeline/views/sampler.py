@@ -1,4 +1,4 @@
-"""The 3-D scene sampled ahead in worker processes (:mod:`pipeline.workers`), while the view
+"""The 3-D scene sampled ahead in worker processes (:mod:`pipeline.parallel.workers`), while the view
 logs the batch before.
 
 The model's calls hold the GIL, so threads would not run side by side: each worker is a process
@@ -19,8 +19,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ..workers import Worker, WorkerError
-from .scene import Geometry, Scene
+from pipeline.parallel.workers import Worker, WorkerError
+from pipeline.views.scene import Geometry, Scene
 
 SCENE_BLOCK = 250  # frames per job: small, so that the workers and this process share even a short window
 FACTORY = f"{__name__}.scene_worker"
@@ -28,7 +28,7 @@ _TICK_S = 0.1  # how often the dispatcher looks whether it is to stop
 
 
 def scene_worker(model_file: str, sha: str | None) -> Callable[[tuple[tuple[str, ...], np.ndarray]], Geometry]:
-    """A worker's handler (:class:`pipeline.workers.Worker` factory): the geometry of a block
+    """A worker's handler (:class:`pipeline.parallel.workers.Worker` factory): the geometry of a block
     of poses ``(names, rows)``. A failing block raises; the caller then samples it itself and
     meets the error there."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it closes the workers

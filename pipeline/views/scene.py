@@ -2,9 +2,9 @@
 through their wrap points, the glenohumeral centre and the glenoid's axis) at given poses.
 
 :class:`Scene` holds an OpenSim model of its own and samples :class:`Geometry` at rows of
-``/kinematics/q`` (~1 ms a pose). Its model is a private copy (:func:`pipeline.model.load_private`)
+``/kinematics/q`` (~1 ms a pose). Its model is a private copy (:func:`pipeline.models.model.load_private`)
 because the scene initialises its own system and poses its own state frame after frame: the
-shared model of :func:`pipeline.model.load` (the stages' ``model`` resource) and its state are
+shared model of :func:`pipeline.models.model.load` (the stages' ``model`` resource) and its state are
 used by the stages of the same process, whose states another ``initSystem`` would invalidate.
 Worker processes (:mod:`pipeline.views.sampler`) build the same private copy from the model's
 file; OpenSim is deterministic, so their geometry is this process's to the bit.
@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .. import data, model
+from pipeline.models import data, model
 
 
 def mesh_arrays(path: Path, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from ..channel import Channel
-from .scene import Geometry, Scene
-from .style import ELBOW_MM_PER_N, FORCE_MM_PER_N, activation_colors
-from .timeline import times
+from pipeline.store.channel import Channel
+from pipeline.views.scene import Geometry, Scene
+from pipeline.views.style import ELBOW_MM_PER_N, FORCE_MM_PER_N, activation_colors
+from pipeline.views.timeline import times
 
 CONE_STRIPS = (25, 2, 2, 2, 2)  # points of the strips of a cone: the rim, then four lines from the apex to it
 

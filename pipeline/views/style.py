@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import PipelineError
-from ..strain_tables import RC_ELEMENTS
+from pipeline.errors import PipelineError
+from pipeline.models.strain_tables import RC_ELEMENTS
 
 APPLICATION_ID = "shoulder-strain"
 BONE_COLOR = (227, 218, 201)

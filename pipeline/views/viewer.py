@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-from ..errors import PipelineError
-from ..data import cache_dir
+from pipeline.errors import PipelineError
+from pipeline.models.data import cache_dir
 
 
 class ViewerProcess(subprocess.Popen):

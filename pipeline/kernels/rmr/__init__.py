@@ -10,10 +10,10 @@ No I/O: the prepared model comes in as an argument (:class:`PreparedModel`, whic
 ``rmr_model`` resource is); only worker processes build their own copy of it.
 """
 
-from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
-from .loop import FREE_RESERVES, Params, RmrFrameLoop, Solution, activation_bounds, gh_angle, solve_frames, weights
-from .solvers import FAILED, INFEASIBLE, SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver
-from .workers import AHEAD_OUTPUTS, AheadWorker, MatrixWorkers, default_workers
+from pipeline.kernels.rmr.dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
+from pipeline.kernels.rmr.loop import (FREE_RESERVES, Params, RmrFrameLoop, Solution, activation_bounds, gh_angle, solve_frames, weights)
+from pipeline.kernels.rmr.solvers import (FAILED, INFEASIBLE, SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver)
+from pipeline.kernels.rmr.workers import AHEAD_OUTPUTS, AheadWorker, MatrixWorkers, default_workers
 
 __all__ = ["AHEAD_OUTPUTS", "FAILED", "FREE_RESERVES", "INFEASIBLE", "SOLVED", "STATUS_NAMES", "AheadWorker",
            "ClarabelFrameSolver", "FrameDynamics", "FrameMatrices", "FrameProblem", "MatrixWorkers", "Params",

@@ -23,7 +23,7 @@ solve per actuator, as the reference that tests compare against and the seed sol
 
 :func:`frame_matrices` is what the frame loop, its worker processes and live mode's helper call:
 one frame's :class:`FrameMatrices` from a :class:`FrameDynamics`. The model comes in prepared
-(:func:`pipeline.model.load_for_rmr`, as the runner's ``rmr_model`` resource provides it); this
+(:func:`pipeline.models.model.load_for_rmr`, as the runner's ``rmr_model`` resource provides it); this
 module opens nothing.
 """
 
@@ -41,7 +41,7 @@ GLENOID_CENTER, HUMHEAD_CENTER, GLENOID_EDGE = "Glenoid_Center", "HumHead_Center
 
 
 class PreparedModel(Protocol):
-    """A model as the kernels take it (what :class:`pipeline.resources.LoadedModel` is): the
+    """A model as the kernels take it (what :class:`pipeline.runner.resources.LoadedModel` is): the
     OpenSim model and its default state, and the file and digest it was built from, which worker
     processes use to build the same model for themselves."""
 
@@ -86,7 +86,7 @@ class FrameDynamics:
     """One prepared model and state, with everything the frame loop reuses."""
 
     def __init__(self, model, default_state):
-        from pipeline.model import opensim
+        from pipeline.models.model import opensim
 
         osim = opensim()
 

@@ -41,9 +41,9 @@ import numpy as np
 
 from pipeline.errors import PipelineError
 
-from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
-from .solvers import FAILED, SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver
-from .workers import MatrixWorkers, default_workers
+from pipeline.kernels.rmr.dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
+from pipeline.kernels.rmr.solvers import (FAILED, SOLVED, ClarabelFrameSolver, FrameProblem, FrameResult, SlsqpFrameSolver)
+from pipeline.kernels.rmr.workers import MatrixWorkers, default_workers
 
 FREE_RESERVES = ("ground_thorax_rot_x", "ground_thorax_rot_y", "ground_thorax_rot_z",
                  "ground_thorax_tx", "ground_thorax_ty", "ground_thorax_tz", "elbow_flexion", "pro_sup")
@@ -114,7 +114,7 @@ class RmrFrameLoop:
     p : Params
     rmr_model : PreparedModel
         The model prepared for the solve (the ``rmr_model`` resource, a
-        :class:`pipeline.resources.LoadedModel`); shared, only a state of the loop's own changes.
+        :class:`pipeline.runner.resources.LoadedModel`); shared, only a state of the loop's own changes.
     """
 
     def __init__(self, meta: Mapping[str, str], p: Params, rmr_model: PreparedModel):

@@ -1,4 +1,4 @@
-"""Frame matrices built by worker processes (:mod:`pipeline.workers`) while this one solves.
+"""Frame matrices built by worker processes (:mod:`pipeline.parallel.workers`) while this one solves.
 
 The OpenSim part of a frame (state update, muscle equilibrium, one dynamics solve, the path
 forces) takes about three times as long as the SOCP, and it does not depend on the previous
@@ -25,11 +25,11 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from pipeline import processes
+from pipeline.parallel import processes
 from pipeline.errors import PipelineError
-from pipeline.workers import Worker, WorkerError
+from pipeline.parallel.workers import Worker, WorkerError
 
-from .dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
+from pipeline.kernels.rmr.dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
 
 LOOKAHEAD_PER_WORKER = 4
 Layout = dict[str, tuple[int, ...]]
@@ -43,7 +43,7 @@ def default_workers() -> int:
 
 def _frame_dynamics(model_file: str, sha256: str) -> FrameDynamics:
     """In a worker: its own prepared model (the same one the main process has)."""
-    from pipeline import model
+    from pipeline.models import model
 
     mdl, state = model.load_for_rmr(model_file, sha256)
     return FrameDynamics(mdl, state)
@@ -220,7 +220,7 @@ class AheadWorker:
 
     def _collect(self, timeout_s: float | None) -> bool:
         """Receive one reply (within ``timeout_s``; None: wait); False if none came. A failed
-        pose raises :class:`~pipeline.workers.WorkerError` ("live mode: the matrix helper failed (...)")."""
+        pose raises :class:`~pipeline.parallel.workers.WorkerError` ("live mode: the matrix helper failed (...)")."""
         if timeout_s is not None and not self.worker.poll(max(timeout_s, 0.0)):
             return False
         try:
