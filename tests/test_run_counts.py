@@ -23,10 +23,10 @@ def test_a_run_builds_each_model_and_decodes_each_channel_once(processed_abd01):
 
 @pytest.mark.slow
 def test_the_decode_cache_sizes_a_channel_as_its_decoded_values(processed_abd01):
-    from pipeline.runner import run as runner
+    from pipeline.runner.decoded import estimate_bytes
 
     rec = processed_abd01
     for topic in (catalogue.MARKERS.topic, catalogue.Q.topic, catalogue.MAP_STRAIN.topic, catalogue.MAP_UNSAFE.topic):
         ch = rec.read(topic)
         decoded = ch.values.nbytes + ch.log_time_ns.nbytes
-        assert 0.9 * decoded <= runner._estimate_bytes(rec.info(topic)) <= 1.1 * decoded, topic
+        assert 0.9 * decoded <= estimate_bytes(rec.info(topic)) <= 1.1 * decoded, topic

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
 import os
 import shutil
 import time
@@ -21,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
-import numpy as np
 
 from pipeline.models import model_input
 from pipeline.store import provenance
@@ -29,6 +26,7 @@ from pipeline.runner import resources as stage_resources
 from pipeline.store.channel import Channel
 from pipeline.errors import FileError, OptionError, ParameterError, PipelineError
 from pipeline.recording import Provenance, Recording, locked, stage_writer
+from pipeline.runner.decoded import DECODED, Decoded
 from pipeline.runner.stage import Extent, Sink, SinkContext, Stage, StageContext, Window, override_params, params_dict
 
 ALL = "all"
@@ -82,60 +80,6 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
         if s.name in needed:
             needed |= {producers[t].name for t in s.inputs if t in producers}
     return [s for s in ordered if s.name in needed]
-
-
-class Decoded:
-    """Channels decoded in this process, by content digest: each is decoded once, whole, and
-    windows are cut from it. At most ``budget_bytes`` are kept (the oldest dropped first); a
-    channel larger than that, or a window of one larger than ``window_bytes``, is read window
-    by window from the file, so that memory stays bounded on long sessions (a window's, not the
-    session's, once its channels outgrow a few chunks). Keyed by digest, an entry is never
-    stale: a changed channel has another digest."""
-
-    def __init__(self, budget_bytes: int = 256 << 20, window_bytes: int = 4 << 20):
-        self.budget, self.window_bytes = budget_bytes, window_bytes
-        self._have: dict[str, tuple[Channel, int]] = {}
-        self._bytes = 0
-
-    def read(self, rec: Recording, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
-        info = rec.info(topic)
-        got = self._have.get(info.digest)
-        if got is None:
-            size = _estimate_bytes(info)
-            window = start_ns is not None or end_ns is not None
-            if size > self.budget or (window and size > self.window_bytes):
-                return rec.read(topic, start_ns, end_ns)
-            while self._have and self._bytes + size > self.budget:
-                oldest = next(iter(self._have))
-                self._bytes -= self._have.pop(oldest)[1]
-            got = self._have[info.digest] = (rec.read(topic), size)
-            self._bytes += size
-        ch = got[0]
-        return ch if start_ns is None and end_ns is None else _cut(ch, start_ns, end_ns)
-
-
-DECODED = Decoded()  # the process's: `pipeline run` and the view it refreshes share it
-
-
-def _estimate_bytes(info) -> int:
-    per_value = 8 * (3 if info.schema == "pipeline.MarkerPositions" else 1)
-    if "plane_elv_deg" in info.metadata:  # a map: each named value is a layer of the pose grid
-        axes = (json.loads(info.metadata.get(a, "[]")) for a in ("plane_elv_deg", "shoulder_elv_deg"))
-        per_value *= math.prod(max(len(a), 1) for a in axes)
-    return info.count * (8 + per_value * max(len(info.names), 1))
-
-
-def _cut(ch: Channel, start_ns: int | None, end_ns: int | None) -> Channel:
-    """The messages of ``ch`` timed in ``[start_ns, end_ns)`` (what ``Recording.read`` gives)."""
-    t = ch.log_time_ns
-    keep = np.ones(len(t), bool)
-    if start_ns is not None:
-        keep &= t >= start_ns
-    if end_ns is not None:
-        keep &= t < end_ns
-    if keep.all():
-        return ch
-    return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
 
 
 def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:

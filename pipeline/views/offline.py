@@ -9,7 +9,7 @@ the code version over the view's import closure, the parameters and the digests 
 
 The session is read (``ctx.read``) and logged window by window (:data:`WINDOW_S` of recording
 time): the runner decodes each channel once and cuts the windows from it while it fits its budget,
-and reads it window by window from the file beyond (:class:`pipeline.runner.run.Decoded`), so the
+and reads it window by window from the file beyond (:class:`pipeline.runner.decoded.Decoded`), so the
 view's memory is bounded by a window, not the session. The file holds what logging the whole
 session as one batch gives. What needs the whole session (the colour scale's top, the default element: the one
 with the highest peak strain) comes from a first pass over the windows of only those channels.
