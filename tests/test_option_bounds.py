@@ -177,7 +177,7 @@ def test_ranges_are_declared_in_the_params_dataclasses():
 
     from pipeline.kernels.kinematics import Params
     from pipeline.live.engine import LiveParams
-    from pipeline.runner.stage import override_params
+    from pipeline.runner.parameters import override_params
 
     meta = {f.name: f.metadata for f in dataclasses.fields(Params)}
     assert meta["filter_order"]["maximum"] == 8 and "ik" in meta["source"]["choices"]

@@ -16,7 +16,7 @@ from pipeline.cli.live import live_settings
 from pipeline.errors import PipelineError
 from pipeline.robot import simulate
 from pipeline.robot.session import SETTINGS, Session
-from pipeline.runner.stage import ranges
+from pipeline.runner.parameters import ranges
 from stages import registry
 
 from conftest import assert_one_line_error, cli_error, listing, run_cli
@@ -246,7 +246,7 @@ def test_stage_parameters_in_range_still_go_through():
 def test_the_maps_cadence_is_cadence_hz_and_its_old_name_still_works_with_a_warning(capsys, monkeypatch, tmp_path):
     from pipeline.cli.common import dispatch
     from pipeline.errors import OptionError
-    from pipeline.runner.stage import RenamedParameter
+    from pipeline.runner.parameters import RenamedParameter
 
     with pytest.warns(RenamedParameter, match=r"^option --set maps.rate_hz: renamed maps.cadence_hz "):
         maps = next(s for s in runner.apply_overrides(registry(), ["maps.rate_hz=5"]) if s.name == "maps")
@@ -265,7 +265,7 @@ def test_the_maps_cadence_is_cadence_hz_and_its_old_name_still_works_with_a_warn
 
 def test_every_ranged_parameter_exists_and_its_default_is_in_range():
     from pipeline.live.engine import LiveParams
-    from pipeline.runner.stage import _number_in_range
+    from pipeline.runner.parameters import _number_in_range
 
     params = {s.name: s.params for s in registry()} | {"live": LiveParams()}
     declared = {k: v for owner, p in params.items() for k, v in ranges(p, owner).items()}

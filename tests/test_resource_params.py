@@ -15,7 +15,7 @@ from pipeline.runner import resources, run as runner
 from pipeline.errors import OptionError
 from pipeline.recording import Provenance, create
 from pipeline.runner.resources import StrainTablesParams
-from pipeline.runner.stage import params_dict
+from pipeline.store.provenance import params_dict
 from stages import maps as maps_stage
 from stages import registry
 

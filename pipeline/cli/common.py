@@ -259,7 +259,7 @@ def log_warnings() -> Path:
         return path
 
     def to_log(message, category, filename, lineno, file=None, line=None) -> None:
-        from pipeline.runner.stage import RenamedParameter
+        from pipeline.runner.parameters import RenamedParameter
 
         if issubclass(category, RenamedParameter):  # the user's own option: said to them, not the log
             err.print(f"warning: {message}", markup=False)

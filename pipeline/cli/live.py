@@ -33,7 +33,7 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
 
     from pipeline.runner import run as runner
     from pipeline.live.engine import LiveParams, StageParams
-    from pipeline.runner.stage import override_params
+    from pipeline.runner.parameters import override_params
 
     defaults = StageParams()
     live_stages = [dataclasses.replace(s, params=getattr(defaults, s.name)) for s in registry() if hasattr(defaults, s.name)]

@@ -27,7 +27,9 @@ from pipeline.store.channel import Channel
 from pipeline.errors import FileError, OptionError, ParameterError, PipelineError
 from pipeline.recording import Provenance, Recording, locked, stage_writer
 from pipeline.runner.decoded import DECODED, Decoded
-from pipeline.runner.stage import Extent, Sink, SinkContext, Stage, StageContext, Window, override_params, params_dict
+from pipeline.runner.parameters import override_params
+from pipeline.runner.stage import Extent, Sink, SinkContext, Stage, StageContext, Window
+from pipeline.store.provenance import params_dict
 
 ALL = "all"
 
