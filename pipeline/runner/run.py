@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
 import os
 import shutil
 import time
@@ -21,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
-import numpy as np
 
 from pipeline.models import model_input
 from pipeline.store import provenance
@@ -29,7 +26,10 @@ from pipeline.runner import resources as stage_resources
 from pipeline.store.channel import Channel
 from pipeline.errors import FileError, OptionError, ParameterError, PipelineError
 from pipeline.recording import Provenance, Recording, locked, stage_writer
-from pipeline.runner.stage import Sink, SinkContext, Stage, StageContext, Window, override_params, params_dict
+from pipeline.runner.decoded import DECODED, Decoded
+from pipeline.runner.parameters import override_params
+from pipeline.runner.stage import Extent, Sink, SinkContext, Stage, StageContext, Window
+from pipeline.store.provenance import params_dict
 
 ALL = "all"
 
@@ -82,58 +82,6 @@ def plan(stages: Sequence[Stage], target: str) -> list[Stage]:
         if s.name in needed:
             needed |= {producers[t].name for t in s.inputs if t in producers}
     return [s for s in ordered if s.name in needed]
-
-
-class Decoded:
-    """Channels decoded in this process, by content digest: each is decoded once, whole, and
-    windows are cut from it. At most ``budget_bytes`` are kept (the oldest dropped first); a
-    channel larger than that is read window by window from the file, so that memory stays
-    bounded on long sessions. Keyed by digest, an entry is never stale: a changed channel has
-    another digest."""
-
-    def __init__(self, budget_bytes: int = 256 << 20):
-        self.budget = budget_bytes
-        self._have: dict[str, tuple[Channel, int]] = {}
-        self._bytes = 0
-
-    def read(self, rec: Recording, topic: str, start_ns: int | None = None, end_ns: int | None = None) -> Channel:
-        info = rec.info(topic)
-        got = self._have.get(info.digest)
-        if got is None:
-            size = _estimate_bytes(info)
-            if size > self.budget:
-                return rec.read(topic, start_ns, end_ns)
-            while self._have and self._bytes + size > self.budget:
-                oldest = next(iter(self._have))
-                self._bytes -= self._have.pop(oldest)[1]
-            got = self._have[info.digest] = (rec.read(topic), size)
-            self._bytes += size
-        ch = got[0]
-        return ch if start_ns is None and end_ns is None else _cut(ch, start_ns, end_ns)
-
-
-DECODED = Decoded()  # the process's: `pipeline run` and the view it refreshes share it
-
-
-def _estimate_bytes(info) -> int:
-    per_value = 8 * (3 if info.schema == "pipeline.MarkerPositions" else 1)
-    if "plane_elv_deg" in info.metadata:  # a map: each named value is a layer of the pose grid
-        axes = (json.loads(info.metadata.get(a, "[]")) for a in ("plane_elv_deg", "shoulder_elv_deg"))
-        per_value *= math.prod(max(len(a), 1) for a in axes)
-    return info.count * (8 + per_value * max(len(info.names), 1))
-
-
-def _cut(ch: Channel, start_ns: int | None, end_ns: int | None) -> Channel:
-    """The messages of ``ch`` timed in ``[start_ns, end_ns)`` (what ``Recording.read`` gives)."""
-    t = ch.log_time_ns
-    keep = np.ones(len(t), bool)
-    if start_ns is not None:
-        keep &= t >= start_ns
-    if end_ns is not None:
-        keep &= t < end_ns
-    if keep.all():
-        return ch
-    return Channel(ch.topic, ch.schema, ch.names, ch.units, t[keep], ch.values[keep], ch.attrs)
 
 
 def input_digests(rec: Recording, stage: Stage | Sink) -> dict[str, str]:
@@ -202,12 +150,12 @@ ProgressFactory = Callable[[str], Callable[[int, int], None]]
 def _apply(stage: Stage, channels: Mapping[str, Channel], meta: Mapping[str, str],
            progress: Callable[[int, int], None] | None, warnings: list[str] | None,
            provided: Mapping[str, object] | None = None, window: Window | None = None,
-           state: dict | None = None) -> dict[str, Channel]:
+           state: dict | None = None, extents: Mapping[str, Extent] | None = None) -> dict[str, Channel]:
     """The stage on its input channels, with the resources it declares for ``meta``: its outputs,
     checked against its declaration. What ``run_stage`` and ``evaluate`` share."""
     if provided is None:
         provided = _resources(stage, meta, progress)
-    ctx = StageContext(channels, meta, progress, provided, window, state)
+    ctx = StageContext(channels, meta, progress, provided, window, state, extents)
     try:
         outputs = dict(stage.run(ctx, stage.params))
     except ParameterError as exc:
@@ -242,13 +190,25 @@ def windows(rec: Recording, stage: Stage, seconds: float | None = None) -> list[
     (default the stage's) of its clock channel, from the clock's first frame."""
     spec = stage.windows
     assert spec is not None
-    clock = rec.info(spec.clock or stage.reads[0])
+    clock = rec.info(spec.clock_topic(stage, rec.topics))
     if not clock.count or clock.start_ns is None or clock.end_ns is None:
         return [Window(0, None, 0, True, True, 0)]
     seconds = seconds or spec.seconds
     if not seconds > 0:
         raise PipelineError(f"stage {stage.name}: window length {seconds} s must be positive")
     return Window.split(clock.start_ns, clock.end_ns, seconds)
+
+
+def context_ns(rec: Recording, stage: Stage) -> int:
+    """The input a windowed stage is given beyond each side of a window (ns), for its
+    parameters and its clock's rate (frames over their span)."""
+    spec = stage.windows
+    assert spec is not None
+    clock = rec.info(spec.clock_topic(stage, rec.topics))
+    span = (clock.end_ns - clock.start_ns) / 1e9 if clock.count > 1 and clock.start_ns is not None \
+        and clock.end_ns is not None else 0.0
+    rate = (clock.count - 1) / span if span > 0 else 0.0
+    return int(round(spec.context_for(stage.params, rate) * 1e9))
 
 
 def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None] | None = None,
@@ -272,21 +232,23 @@ def run_stage(rec: Recording, stage: Stage, progress: Callable[[int, int], None]
     )
     present = [t for t in stage.inputs if t in rec]
     decoded = decoded or DECODED
+    extents = {t: Extent(i.count, i.start_ns, i.end_ns) for t in present for i in (rec.info(t),)}
     with stage_writer(rec, stage.name) as writer:
         if stage.windows is None:
-            outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings)
+            outputs = _apply(stage, {t: decoded.read(rec, t) for t in present}, rec.recording_metadata, progress, warnings,
+                             extents=extents)
             writer.add([outputs[t] for t in stage.writes])
         else:
             provided = _resources(stage, rec.recording_metadata, progress)
             spans = windows(rec, stage, window_s)
             state: dict = {}
-            context = int(round(stage.windows.context_s * 1e9))
+            context = context_ns(rec, stage)
             for w in spans:
                 start = None if w.first else w.start_ns - context
                 end = None if w.end_ns is None else w.end_ns + context
                 channels = {t: decoded.read(rec, t, start, end) for t in present}
                 step = _window_progress(progress, w.index, len(spans))
-                outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state)
+                outputs = _apply(stage, channels, rec.recording_metadata, step, warnings, provided, w, state, extents)
                 writer.add([w.own(outputs[t]) for t in stage.writes])  # what it computed beyond the window is dropped
                 del channels, outputs
         return writer.commit(prov)
