@@ -164,10 +164,6 @@ DECODE_ERRORS = _spec("/live/decode_errors", "pipeline.DecodeErrors", DECODE_ERR
                       "(count: since the previous report)")
 
 ROBOT_RAW = (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE)
-# What live mode records of the stages' results, in writing order (the intermediate channels are
-# left to the offline run, which recomputes them exactly).
-LIVE_RESULTS = (Q, ELBOW_WRENCH, ACTIVATION, RESERVE_CONTROL, GH_FORCE, SOLVER, TENDON_STRAIN, MAP_POSE, MAP_STRAIN,
-                MAP_UNSAFE, THRESHOLD_CROSSINGS)
 
 ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     MARKERS, EMG_RAW, REFERENCE_IK, *REFERENCE_RMR.values(), *ROBOT_RAW,
@@ -175,7 +171,9 @@ ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     ACTIVATION, RESERVE_CONTROL, GH_FORCE, ACCELERATION_RESIDUAL, ACCELERATION_REMOVED, SOLVER,
     TENDON_STRAIN, PASSIVE_STRAIN, SLACK, MUSCULOTENDON_LENGTH, PATH_REPAIR,
     MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS, LIVE_FRAMES, DECODE_ERRORS)}
-ALL.update({s.live.topic: s.live for s in LIVE_RESULTS})
+# A stage's output as live mode records it, under LIVE_PREFIX (which outputs it records, each
+# stage's live step says: pipeline.runner.live_step).
+ALL.update({s.live.topic: s.live for s in list(ALL.values()) if s.clock != "source" and not s.topic.startswith(LIVE_PREFIX + "/")})
 
 
 def spec(topic: str) -> ChannelSpec:

@@ -25,10 +25,11 @@ import numpy as np
 
 from pipeline import catalogue
 from pipeline.store.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError, parameters_of
 from pipeline.kernels import forces as kernel
 from pipeline.robot.session import Session
 from pipeline.kernels import streams
+from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
@@ -157,6 +158,60 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     return session.window(ctx, joints, ctx.window is None or ctx.window.last)
 
 
+# --- live: the latest force sample of each frame ---------------------------------------------------
+
+def _live_needs(p: Params) -> None:
+    if p.method not in ("kalman", "causal"):
+        raise OptionError.setting("forces.method", "live mode filters the elbow wrench causally (kalman or causal)",
+                                  p.method)
+
+
+class LiveForces(Step):
+    """The frame's elbow wrench from the latest sample of the source the stage would choose
+    (:func:`~pipeline.kernels.forces.choose_source`, :func:`~pipeline.kernels.forces.elbow_wrench`
+    at the flange pose the kinematics found), filtered causally by ``method``
+    (:func:`~pipeline.kernels.forces.live_filter`); zero without a sample."""
+
+    phases = ("forces",)
+
+    def __init__(self, ctx: LiveContext, p: Params):
+        self.p = p
+        self.session = Session.from_metadata(ctx.meta)
+        self.filter: kernel.KalmanLowpass | kernel.CausalLowpass | None = None
+        self.zero = np.zeros(len(catalogue.ELBOW_WRENCH_NAMES))
+        self.present(frozenset((WRENCH, TORQUE)))
+
+    def present(self, topics: frozenset[str]) -> None:
+        with parameters_of("forces"):
+            self.source, self.why = kernel.choose_source(self.p.source, self.session, WRENCH in topics, TORQUE in topics)
+
+    def design(self, rate_hz: float) -> None:
+        with parameters_of("forces"):
+            self.filter = kernel.live_filter(self.p, self.session, rate_hz)
+
+    def __call__(self, frame: LiveFrame) -> None:
+        measured = frame.wrench if self.source == "wrench" else frame.torque
+        if measured is None:
+            frame.values[ELBOW_WRENCH] = self.zero
+        else:
+            elbow = kernel.elbow_wrench(self.session, frame.joints, measured, self.source, frame.scratch.get("flange"))
+            frame.values[ELBOW_WRENCH] = self.filter(elbow) if self.filter is not None else elbow
+        frame.mark()
+
+    def restart(self) -> None:
+        if self.filter is not None:
+            self.filter.reset()
+
+    forget = restart
+
+    def provenance(self) -> dict:
+        return {"forces_source": self.source}
+
+
+def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
+    return [LiveChannel(catalogue.ELBOW_WRENCH, {"sample_rate_hz": f"{rate_hz:g}", "frame": "elbow"})]
+
+
 STAGE = Stage(
     name="forces",
     reads=(JOINTS,),
@@ -170,4 +225,6 @@ STAGE = Stage(
     # Frames on their own but for the filter, whose zero-phase pass needs the frames after a
     # window (the context), and the hold, the sample before a window's first frame.
     windows=Windows(seconds=60.0, context_s=kernel.context_s),
+    live=Live(build=LiveForces, channels=_live_channels, defaults=(("method", "kalman"),), needs=_live_needs,
+              every_frame=True),
 )

@@ -34,10 +34,11 @@ import numpy as np
 
 from pipeline import catalogue
 from pipeline.store.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError, parameters_of
 from pipeline.kernels import kinematics as kernel
 from pipeline.kernels import streams
 from pipeline.robot.session import Session
+from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
 
 Params = kernel.Params  # the stage's parameters (cli, bench and validate take them from here)
@@ -266,6 +267,112 @@ def run(ctx: StageContext, params: Params) -> dict[str, Channel]:
     return session.window(ctx, data, ctx.window is None or ctx.window.last)
 
 
+# --- live: a robot's joints, one frame at a time ------------------------------------------------
+
+LIVE_METHODS = ("kalman", "causal")  # the causal estimators: the low-delay one, and the Butterworth
+
+
+def _live_needs(p: Params) -> None:
+    if p.method not in LIVE_METHODS:
+        raise OptionError.setting("kinematics.method", "live mode estimates causally (kalman or causal)", p.method)
+
+
+class LiveKinematics(Step):
+    """The robot's joints to the model's coordinates (:class:`~pipeline.kernels.kinematics.RobotKinematics`:
+    forward kinematics, the brace calibration, the glenohumeral angles from the previous frame),
+    then the estimator of ``method`` (:func:`~pipeline.kernels.kinematics.live_filter`: the same
+    recurrences as the stage's method of that name). It offers the later steps the estimator's
+    prediction of the next frame (``shared["predict_next"]``), and the flange's pose this frame."""
+
+    phases = ("kinematics", "filter")
+
+    def __init__(self, ctx: LiveContext, p: Params):
+        self.p = p
+        self.model = ctx.resource("model")
+        self.session = Session.from_metadata(ctx.meta)
+        self.kin = kernel.RobotKinematics(self.session, self.model)
+        self.coordinates = self.kin.coordinates
+        self.filter: kernel.KalmanFilter | kernel.CausalFilter | None = None
+        self.q_raw: np.ndarray | None = None
+        self.q_raw_prev: np.ndarray | None = None
+        ctx.shared.update(coordinates=self.coordinates, default_pose=self.kin.defaults, predict_next=self.predict_next,
+                          estimator=self, rehearsal_joints=self.rehearsal_joints, session=self.session)
+
+    def design(self, rate_hz: float) -> None:
+        with parameters_of("kinematics"):
+            self.filter = kernel.live_filter(self.p, self.session, rate_hz, len(self.coordinates))
+        self.restart()
+
+    def __call__(self, frame: LiveFrame) -> None:
+        estimator = self.filter
+        if estimator is None:
+            raise PipelineError("live mode: a frame needs the stream's rate (the estimator is designed for it)")
+        self.q_raw_prev, self.q_raw = self.q_raw, self.kin(frame.joints)
+        self.kin.check()
+        frame.scratch["flange"] = self.kin.flange
+        frame.mark()
+        frame.values[Q], frame.values[QD], frame.values[QDD] = estimator(self.q_raw)
+        frame.mark()
+
+    def predict_next(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(q, qd) the estimator expects at the next frame, from this frame's sample (None
+        before it has three samples since a restart)."""
+        f = self.filter
+        if f is None or self.q_raw is None or self.q_raw_prev is None or f.count < 3:
+            return None
+        return f.predict_next(self.q_raw, self.q_raw_prev)
+
+    def group_delay_s(self, at_hz: float = 1.0) -> float:
+        return self.filter.group_delay_s(at_hz) if self.filter is not None else float("nan")
+
+    def describe(self) -> str:
+        if self.filter is None:
+            raise PipelineError("live mode: the estimator needs the stream's rate")
+        return self.filter.describe()
+
+    def warm_up(self) -> None:
+        self.kin.gh.coarse_angles(np.eye(3))  # builds its grid: the first frame's pose search (35 ms)
+
+    def restart(self) -> None:
+        if self.filter is not None:
+            self.filter.reset()
+        self.kin.reset()
+        self.q_raw = self.q_raw_prev = None
+
+    def forget(self) -> None:
+        self.restart()
+        self.kin.worst_rotation_deg, self.kin.worst_elbow_m = 0.0, 0.0
+
+    def rehearsal_joints(self, frames: int, rate_hz: float) -> np.ndarray | None:
+        """The joints of ``frames`` frames of a slow abduction (45 +- 5 deg at 0.5 Hz) at
+        ``rate_hz``, as the session's robot would hold the brace (None if it cannot reach it)."""
+        gh, session = self.kin.gh, self.session
+        t = np.arange(frames) / rate_hz
+        angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
+        joints = np.empty((frames, 7))
+        for i in range(frames):
+            R_sh = gh.humerus_rotation(np.radians(angles[i]))
+            p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
+            try:
+                if i == 0:
+                    joints[i], ok = session.arm.inverse_from_scratch(p, R, restarts=8), True
+                else:
+                    joints[i], ok = session.arm.inverse(p, R, joints[i - 1])
+            except PipelineError:
+                ok = False
+            if not ok:
+                return None
+        return joints
+
+
+def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
+    # The filter attribute says "causal" whatever the estimator, as live recordings always have.
+    info = ctx.resource("model").info
+    attrs = {"sample_rate_hz": f"{rate_hz:g}", "filter": "causal", "cutoff_hz": repr(p.cutoff_hz),
+             "filter_order": str(p.filter_order)}
+    return [LiveChannel(catalogue.Q, attrs, info.coordinates, info.coordinate_units())]
+
+
 STAGE = Stage(
     name="kinematics",
     reads=(),
@@ -279,4 +386,7 @@ STAGE = Stage(
     # The source's frames in order, each solved from the one before (the solver carried); the
     # context gives the zero-phase filter the frames it needs after a window.
     windows=Windows(seconds=60.0, context_s=kernel.context_s, clock=_clock),
+    # Live: the robot's joints; the low-delay estimator by default (offline: zero-phase).
+    live=Live(build=LiveKinematics, channels=_live_channels, defaults=(("method", "kalman"),), needs=_live_needs,
+              every_frame=True),
 )

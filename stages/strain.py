@@ -13,9 +13,10 @@ import numpy as np
 
 from pipeline import catalogue
 from pipeline.store.channel import Channel
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError
 from pipeline.kernels.strain import FrameStrains, Params, check, equilibrium_frames, frame_girdle_lengths, \
-    table_frames
+    table_frames, table_strain
+from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
 from pipeline.models.strain_tables import GH_COORDINATES, MIN_ACTIVATION, PathLengths
 
@@ -24,6 +25,7 @@ __all__ = ["Params", "STAGE", "run"]
 RC_ELEMENTS = catalogue.RC_ELEMENTS
 OUTPUTS = (catalogue.TENDON_STRAIN, catalogue.PASSIVE_STRAIN, catalogue.SLACK, catalogue.MUSCULOTENDON_LENGTH,
            catalogue.PATH_REPAIR)
+TENDON_STRAIN = catalogue.TENDON_STRAIN.topic
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
@@ -75,6 +77,53 @@ def _channels(q: Channel, p: Params, outside: int, f: FrameStrains) -> dict[str,
     return {ch.topic: ch for ch in out}
 
 
+# --- live: strain from the tables -------------------------------------------------------------------
+
+def _live_needs(p: Params) -> None:
+    if p.method != "tables":
+        raise OptionError.setting("strain.method", "live mode takes strain from the tables (method=tables)")
+
+
+class LiveStrain(Step):
+    """The frame's tendon strain from the strain tables (:func:`~pipeline.kernels.strain.table_strain`,
+    as ``method=tables`` offline) at its pose and solved activations."""
+
+    phases = ("strain",)
+
+    def __init__(self, ctx: LiveContext, p: Params):
+        self.p = p
+        self.tables = ctx.resource("strain_tables")
+        coordinates, actuators = ctx.shared.get("coordinates"), ctx.shared.get("actuators")
+        if coordinates is None or actuators is None:
+            raise PipelineError("live mode: the strain step needs the kinematics' coordinates and the RMR's muscles")
+        self.gh_cols = [coordinates.index(c) for c in GH_COORDINATES]
+        self.rc = [actuators.index(n) for n in RC_ELEMENTS]
+        self.rows = np.empty((3, len(RC_ELEMENTS)))  # strain, slack, l_MT
+        self.unsolved = np.full(len(RC_ELEMENTS), np.nan)
+
+    def warm_up(self) -> None:
+        # The tables' spline coefficients (~0.2 s), before the stream rather than at its first frame.
+        rows = self.rows
+        table_strain(self.tables, np.array([0.0, 45.0, 0.0]), np.full(len(RC_ELEMENTS), 0.1), self.p.path_model,
+                     rows[0], None, rows[1], rows[2], None)
+
+    def __call__(self, frame: LiveFrame) -> None:
+        v, rows = frame.values, self.rows
+        q = v[catalogue.Q.topic]
+        table_strain(self.tables, np.degrees(q[self.gh_cols]), v[catalogue.ACTIVATION.topic][self.rc],
+                     self.p.path_model, rows[0], None, rows[1], rows[2], None)
+        v[TENDON_STRAIN] = rows[0].copy()
+        frame.mark()
+
+    def skip(self, frame: LiveFrame) -> None:
+        frame.values[TENDON_STRAIN] = self.unsolved
+
+
+def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
+    return [LiveChannel(catalogue.TENDON_STRAIN, {"sample_rate_hz": f"{rate_hz:g}", "path_model": p.path_model,
+                                                  "girdle": "default", "method": "tables"})]
+
+
 STAGE = Stage(
     name="strain",
     reads=(catalogue.Q.topic, catalogue.ACTIVATION.topic),
@@ -84,4 +133,5 @@ STAGE = Stage(
     run=run,
     description="rotator-cuff tendon strain per frame (OpenSim's compliant-tendon equilibrium at the frame's l_MT and activation)",
     windows=Windows(seconds=60.0),  # each frame on its own
+    live=Live(build=LiveStrain, channels=_live_channels, defaults=(("method", "tables"),), needs=_live_needs),
 )

@@ -20,7 +20,7 @@ from pipeline import catalogue
 from pipeline.runner import resources, run as runner
 from pipeline.store.channel import Channel
 from pipeline.kernels import forces as forces_kernel, kinematics as kin_kernel
-from pipeline.live.engine import PHASES, LiveEngine, LiveParams, StageParams
+from pipeline.live.engine import LiveEngine, LiveParams, LiveStages
 from pipeline.live.main import run_live
 from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
@@ -40,6 +40,19 @@ def session_recording(tmp_path_factory):
     """A 4 s simulated abduction session at the simulator's default rate (100 Hz, as the stack's
     default), ingested (raw robot channels only)."""
     return simulated_session(tmp_path_factory.mktemp("live-session"), 4.0)
+
+
+# Where a live frame's time goes: the live steps' phases, in pipeline order.
+PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices", "solve", "strain")
+
+
+def _x(r) -> np.ndarray:
+    """A live frame's activations then reserve controls."""
+    return np.concatenate([r.values[catalogue.ACTIVATION.topic], r.values[catalogue.RESERVE_CONTROL.topic]])
+
+
+def _strain(r) -> np.ndarray:
+    return r.values[catalogue.TENDON_STRAIN.topic]
 
 
 def _elbow_wrench_difference(rec) -> np.ndarray:
@@ -129,7 +142,7 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     # A deadline within the 10 ms frame period: on a busy machine the helper's job can take a
     # few ms, and this test is of what happens when it does not answer at all.
     deadline = 8.0
-    live, alone = (LiveEngine(meta, StageParams(), LiveParams(workers=w, helper_deadline_ms=deadline), src.rate_hz, tables)
+    live, alone = (LiveEngine(meta, LiveStages.default(), LiveParams(workers=w, helper_deadline_ms=deadline), src.rate_hz, tables)
                    for w in (1, 0))
     helper = live.helper_process().pid
     # Warm, as live mode is before a stream (run_live rehearses): a new helper's first second of
@@ -157,7 +170,7 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
             took = time.monotonic() - start
             phases = live.phases_ms()
             ref = alone.frame((t - t0) / 1e9, values, wrench, None)
-            rows.append((r.ahead, r.helper_late, took, r.x, ref.x, phases))
+            rows.append((r.ahead, r.helper_late, took, _x(r), _x(ref), phases))
             # At the stream's own pace, as live: back to back, a cold helper falls behind the
             # loop and the ahead counts measure the machine, not the fallback.
             time.sleep(max(0.0, start + period - time.monotonic()))
@@ -183,7 +196,7 @@ def test_a_held_helper_never_holds_the_frame_loop(session_recording):
     # helper's deadline (which counts from the request, a frame earlier) and then built its
     # matrices here, which the frames built ahead skipped.
     phases = [r[5] for r in rows]
-    assert list(phases[0]) == list(PHASES)
+    assert list(phases[0]) == list(PHASES) == list(live.phases)
     accounted = np.array([sum(p.values()) for p in phases]) / 1e3
     # (the median: a preemption between the call and its first mark can come at any frame)
     assert np.all(accounted <= took) and np.median(took - accounted) < 1e-4
@@ -206,10 +219,10 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
     src = ReplaySource(rec_path)
     meta = dict(src.meta)
     tables = resources.provide("strain_tables", meta)
-    fresh, rehearsed, stopped = (LiveEngine(meta, StageParams(), LiveParams(workers=0), src.rate_hz, tables)
+    fresh, rehearsed, stopped = (LiveEngine(meta, LiveStages.default(), LiveParams(workers=0), src.rate_hz, tables)
                                  for _ in range(3))
     assert rehearsed.rehearse(40)
-    assert rehearsed.solved_frames == 0 and rehearsed.kin.worst_elbow_m == 0.0
+    assert rehearsed.solved_frames == 0 and rehearsed.steps[0].kin.worst_elbow_m == 0.0
 
     class StopAfter:  # SIGTERM arriving at the rehearsal's 50th frame
         calls = 0
@@ -227,8 +240,8 @@ def test_a_rehearsal_leaves_no_trace_in_the_frames_that_follow(session_recording
         if kind != "joint_states":
             continue
         a, b, c = (e.frame((t - t0) / 1e9, values, wrench, None) for e in (fresh, rehearsed, stopped))
-        assert np.array_equal(a.x, c.x) and np.array_equal(a.strain, c.strain)
-        rows.append((a.q, b.q, a.x, b.x, a.strain, b.strain))
+        assert np.array_equal(_x(a), _x(c)) and np.array_equal(_strain(a), _strain(c))
+        rows.append((a.values[catalogue.Q.topic], b.values[catalogue.Q.topic], _x(a), _x(b), _strain(a), _strain(b)))
         if len(rows) == 60:
             break
     for k in range(0, 6, 2):
@@ -659,7 +672,7 @@ def test_a_zenoh_stream_at_its_own_rate_and_its_undecodable_samples(bags_by_rate
     stopper = threading.Thread(target=lambda: (player.join(240), time.sleep(1.0), os.kill(os.getpid(), signal.SIGINT)),
                                daemon=True)
     stopper.start()
-    causal = StageParams(kinematics=kin_kernel.Params(method="causal"), forces=forces_kernel.Params(method="causal"))
+    causal = LiveStages.default().replace(kinematics=kin_kernel.Params(method="causal"), forces=forces_kernel.Params(method="causal"))
     summary = run_live(f"zenoh:listen={endpoint}", record=out, live=EVERY_FRAME, stage_params=causal, on_event=on_event)
     bad.join(10)
     n_frames = int(4 * rate_hz) + 1

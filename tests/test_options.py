@@ -239,8 +239,8 @@ def test_a_stage_parameter_out_of_its_range_is_refused(setting, fragment):
 def test_stage_parameters_in_range_still_go_through():
     live, stages = live_settings(["rmr.tau_act=0.02", "forces.cutoff_hz=0", "live.cpu_latency_us=-1",
                                   "kinematics.scapula_weights=[0, 1, 2, 3]"])
-    assert stages.rmr.tau_act == 0.02 and stages.forces.cutoff_hz == 0.0 and live.cpu_latency_us == -1
-    assert stages.kinematics.scapula_weights == (0.0, 1.0, 2.0, 3.0)
+    assert stages.params("rmr").tau_act == 0.02 and stages.params("forces").cutoff_hz == 0.0 and live.cpu_latency_us == -1
+    assert stages.params("kinematics").scapula_weights == (0.0, 1.0, 2.0, 3.0)
 
 
 def test_the_maps_cadence_is_cadence_hz_and_its_old_name_still_works_with_a_warning(capsys, monkeypatch, tmp_path):
@@ -252,7 +252,7 @@ def test_the_maps_cadence_is_cadence_hz_and_its_old_name_still_works_with_a_warn
         maps = next(s for s in runner.apply_overrides(registry(), ["maps.rate_hz=5"]) if s.name == "maps")
     assert maps.params.cadence_hz == 5.0 and not hasattr(maps.params, "rate_hz")
     with pytest.warns(RenamedParameter):
-        assert live_settings(["maps.rate_hz=5"])[1].maps.cadence_hz == 5.0
+        assert live_settings(["maps.rate_hz=5"])[1].params("maps").cadence_hz == 5.0
     with pytest.raises(OptionError, match=r"^option --set maps.rate_hz: is the old name of maps.cadence_hz, given too"):
         runner.apply_overrides(registry(), ["maps.rate_hz=5", "maps.cadence_hz=5"])
     # On the terminal: one line, the command going on.

@@ -58,12 +58,12 @@ def test_a_grid_step_is_one_setting_for_every_stage_that_uses_the_tables():
 
 def test_live_mode_takes_the_same_setting_and_records_it_as_offline():
     from pipeline.cli.live import live_settings
-    from pipeline.live.engine import StageParams
+    from pipeline.live.engine import LiveStages
 
     _, stage_params = live_settings(["strain_tables.grid_step_deg=20"])
-    assert stage_params.strain_tables == StrainTablesParams(grid_step_deg=20.0)
+    assert stage_params.resource("strain_tables") == StrainTablesParams(grid_step_deg=20.0)
     assert stage_params.as_dict()["@strain_tables"] == {"grid_step_deg": 20.0}
-    assert not any(k.startswith("@") or k == "strain_tables" for k in StageParams().as_dict())  # as before
+    assert not any(k.startswith("@") or k == "strain_tables" for k in LiveStages.default().as_dict())  # as before
 
 
 @pytest.mark.parametrize("setting, line", [

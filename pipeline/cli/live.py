@@ -27,16 +27,13 @@ MIN_SPEED, MAX_SPEED = 0.01, 100.0
 
 def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
     """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
-    on top of live mode's stage defaults (:class:`~pipeline.live.engine.StageParams`: the
-    low-delay estimator, strain from the tables)."""
-    from stages import registry
-
+    on top of live mode's stage defaults (declared on each stage's live step: the low-delay
+    estimator, strain from the tables; :class:`~pipeline.live.engine.LiveStages`)."""
     from pipeline.runner import run as runner
-    from pipeline.live.engine import LiveParams, StageParams
+    from pipeline.live.engine import LiveParams, LiveStages
     from pipeline.runner.parameters import override_params
 
-    defaults = StageParams()
-    live_stages = [dataclasses.replace(s, params=getattr(defaults, s.name)) for s in registry() if hasattr(defaults, s.name)]
+    live_stages = LiveStages.default().stages
     live_overrides: dict[str, str] = {}
     stage_settings: list[str] = []
     for item in settings:
@@ -52,9 +49,8 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
             stage_settings.append(item)
     live = override_params(LiveParams(), live_overrides, "live", "live mode")
     planned = runner.apply_overrides(live_stages, stage_settings)
-    stages: dict[str, Any] = {s.name: s.params for s in planned}
-    stages.update(r for s in planned for r in s.resource_params)  # the strain tables' grid, as offline
-    return live, StageParams(**stages)
+    resource_params = dict(r for s in planned for r in s.resource_params)  # the strain tables' grid, as offline
+    return live, LiveStages(tuple(planned), tuple(resource_params.items()))
 
 
 def _replay_folder(spec: str) -> None:

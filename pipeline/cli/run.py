@@ -173,6 +173,11 @@ def cmd_stages(args: argparse.Namespace) -> int:
         if resources:
             out.print(f"  uses   {', '.join(resources)} (provided by the runner)")
         out.print(f"  writes {', '.join(writes)}")
+        live = cast(dict[str, Any] | None, s["live"])
+        if live is not None:
+            where = "in the recorder" if live["process"] == "recorder" else "in the frame loop"
+            own = ", ".join(f"{s['name']}.{k}={json.dumps(v)}" for k, v in live["defaults"].items())
+            out.print(f"  live   {where}" + (f", with {own}" if own else ""))
         for k, v in cast(dict[str, Any], s["params"]).items():
             out.print(f"  --set {s['name']}.{k}={json.dumps(v)}")
         for resource, params in cast(dict[str, dict[str, Any]], s["resource_params"]).items():

@@ -2,11 +2,10 @@
 results under ``/live/`` with the same names, schemas and units as the offline stages' channels.
 
 Every channel's identity (topic, schema, names, units, description) is the catalogue's
-(:mod:`pipeline.catalogue`: :data:`~pipeline.catalogue.ROBOT_RAW`,
-:data:`~pipeline.catalogue.LIVE_RESULTS` as ``spec.live``, :data:`~pipeline.catalogue.LIVE_FRAMES`,
-:data:`~pipeline.catalogue.DECODE_ERRORS`); what is computed here is only what a session adds to
-it: the names the model gives (coordinates, muscles), the stream's rate, the filter, the grid's
-axes.
+(:mod:`pipeline.catalogue`: :data:`~pipeline.catalogue.ROBOT_RAW`, each live step's outputs as ``spec.live``, :data:`~pipeline.catalogue.LIVE_FRAMES`,
+:data:`~pipeline.catalogue.DECODE_ERRORS`); what a session adds to it (the names the model gives,
+the stream's rate, the filter, the grid's axes) each stage's live step says
+(:attr:`pipeline.runner.live_step.Live.channels`).
 
 Live mode records the results a therapist acts on (filtered pose, elbow wrench, activations and
 reserves, GH force, solver status, tendon strain, maps) and how each frame was handled; the
@@ -23,14 +22,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 from pipeline import catalogue
 from pipeline.catalogue import ChannelSpec
 from pipeline.kernels.lbr import JOINTS
-
-if TYPE_CHECKING:
-    from pipeline.live.engine import StageParams
+from pipeline.runner.live_step import LiveChannel
 
 
 @dataclass(frozen=True)
@@ -63,48 +60,21 @@ class Spec:
         return catalogue.offline_topic(self.topic)
 
 
-def specs(coordinates: tuple[str, ...], coordinate_units: tuple[str, ...], actuators: tuple[str, ...],
-          n_muscles: int, rate_hz: float, tables: Any, stage_params: "StageParams",
-          raw_attrs: Mapping[str, Mapping[str, str]], source_topics: tuple[str, ...] = (),
-          reasons: tuple[str, ...] = ()) -> list[Spec]:
-    """Every channel of a live recording, in writing order. ``raw_attrs``: the source's raw
-    channels (of :data:`pipeline.catalogue.ROBOT_RAW`) and their attributes; ``rate_hz``: the
-    stream's frame rate, as recognised from its stamps; ``tables``: the strain tables (their
-    grid's axes); ``source_topics`` and ``reasons``: the indices of
-    :data:`pipeline.catalogue.DECODE_ERRORS` (the channel is there when a source decodes topics)."""
+def specs(steps: Sequence[LiveChannel], rate_hz: float, raw_attrs: Mapping[str, Mapping[str, str]],
+          source_topics: tuple[str, ...] = (), reasons: tuple[str, ...] = ()) -> list[Spec]:
+    """Every channel of a live recording, in writing order: the source's raw channels (of
+    :data:`pipeline.catalogue.ROBOT_RAW`, ``raw_attrs``: those it has and their attributes),
+    what the live steps fill (``steps``: :meth:`pipeline.live.engine.LiveEngine.channels`),
+    recorded under :data:`pipeline.catalogue.LIVE_PREFIX`, and live mode's own: the frames' account
+    at the stream's ``rate_hz`` and, when a source decodes topics, its decode errors
+    (``source_topics`` and ``reasons``: the indices of :data:`pipeline.catalogue.DECODE_ERRORS`)."""
     rate = {"sample_rate_hz": f"{rate_hz:g}"}
-    kp, sp, mp = stage_params.kinematics, stage_params.strain, stage_params.maps
     out = [Spec.of(s, raw_attrs[s.topic], s.names or JOINTS, raw=True) for s in catalogue.ROBOT_RAW
            if s.topic in raw_attrs]
-    # The filter attribute says "causal" whatever the estimator, as live recordings always have.
-    filt = {**rate, "filter": "causal", "cutoff_hz": repr(kp.cutoff_hz), "filter_order": str(kp.filter_order)}
-    solver = {**rate, "solver": "clarabel"}
-    strain_common = {**rate, "path_model": sp.path_model, "girdle": "default", "method": "tables"}
-    grid_axes = {"plane_elv_deg": json.dumps(tables.pe.tolist()), "shoulder_elv_deg": json.dumps(tables.se.tolist())}
-    map_common = {"path_model": sp.path_model, "threshold_pct": json.dumps(list(mp.threshold_pct)),
-                  "elements": json.dumps(list(catalogue.RC_ELEMENTS))}
-    grid = (len(tables.pe), len(tables.se))
-    # Per result of catalogue.LIVE_RESULTS: (attributes, names where the model gives them, units).
-    results: dict[ChannelSpec, tuple[dict[str, str], Sequence[str] | None, Sequence[str] | None]] = {
-        catalogue.Q: (filt, coordinates, coordinate_units),
-        catalogue.ELBOW_WRENCH: ({**rate, "frame": "elbow"}, None, None),
-        catalogue.ACTIVATION: (solver, actuators[:n_muscles], None),
-        catalogue.RESERVE_CONTROL: (solver, actuators[n_muscles:], None),
-        catalogue.GH_FORCE: ({**rate, "frame": "ground"}, None, None),
-        catalogue.SOLVER: (rate, None, None),
-        catalogue.TENDON_STRAIN: (strain_common, None, None),
-        catalogue.MAP_POSE: (map_common, None, None),
-        catalogue.MAP_STRAIN: ({**map_common, **grid_axes, "quantum": repr(mp.quantum_pct),
-                                "cadence_hz": repr(mp.cadence_hz)}, None, None),
-        catalogue.MAP_UNSAFE: ({**map_common, **grid_axes, "quantum": "1",
-                                "bits": json.dumps(list(catalogue.RC_ELEMENTS))}, None, None),
-        catalogue.THRESHOLD_CROSSINGS: (map_common, None, None),
-    }
-    for offline in catalogue.LIVE_RESULTS:
-        attrs, names, units = results[offline]
-        live = offline.live
-        grid_shape = grid if offline in (catalogue.MAP_STRAIN, catalogue.MAP_UNSAFE) else None
-        out.append(Spec.of(live, {**attrs, "description": live.description}, names, units, grid_shape=grid_shape))
+    for ch in steps:
+        live = ch.spec.live
+        out.append(Spec.of(live, {**ch.attrs, "description": live.description}, ch.names, ch.units,
+                           grid_shape=ch.grid_shape))
     frames = catalogue.LIVE_FRAMES
     out.append(Spec.of(frames, {**rate, "description": frames.description}))
     if source_topics:

@@ -3,10 +3,9 @@
 
 - write the raw samples and the results into the live MCAP journal (:mod:`.journal`), flushing
   its chunks at least every ``flush_s``;
-- place each frame on its strain map (``/live/maps/pose``), draw the maps at the maps stage's
-  cadence (:func:`pipeline.kernels.maps.map_frames`, :func:`~pipeline.kernels.maps.map_layer`,
-  with the latest solved activations) and track threshold crossings
-  (:class:`~pipeline.kernels.maps.CrossingTracker`): the maps stage's own functions;
+- run the live steps of the stages that run here (``Live.process="recorder"``: the maps stage,
+  which places each frame on its strain map, draws the maps at its cadence with the latest
+  solved activations and tracks threshold crossings), on batches of frames;
 - feed the live Rerun view on a thread of its own, which drops batches rather than fall behind.
 """
 
@@ -15,28 +14,24 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pipeline import catalogue
+from pipeline.errors import parameters_of
+from pipeline.runner.live_step import LiveBatch, LiveContext
+from pipeline.runner.stage import Stage
 from pipeline.store.channel import Channel
-from pipeline.kernels import maps as maps_kernel
-from pipeline.models.strain_tables import GH_COORDINATES, MIN_ACTIVATION
 
 from pipeline.live.channels import Spec, by_offline_topic
 from pipeline.live.journal import Journal
 from pipeline.live.outputs import FrameOutputs
 
-SKIPPED = 3  # /live/rmr/solver status of a frame whose muscle solve was skipped
-RC_ELEMENTS = catalogue.RC_ELEMENTS
-N_RC = len(RC_ELEMENTS)
-# The live results' topics, in the order each frame writes them.
-(Q, ELBOW_WRENCH, ACTIVATION, RESERVE_CONTROL, GH_FORCE, SOLVER, TENDON_STRAIN, MAP_POSE, MAP_STRAIN, MAP_UNSAFE,
- CROSSINGS) = (s.live.topic for s in catalogue.LIVE_RESULTS)
 FRAMES = catalogue.LIVE_FRAMES.topic
+FRAME_CLOCK = catalogue.Q.topic  # every frame has one: the viewer counts frames by it
 
 
 @dataclass
@@ -49,20 +44,14 @@ class SinkConfig:
     viewer: str  # spawn | web | none
     view_hz: float
     save_view: Path | None
-    coordinates: tuple[str, ...]
-    actuators: tuple[str, ...]
-    n_muscles: int
-    path_model: str
-    map_cadence_hz: float
-    thresholds: tuple[float, ...]
-    tables_meta: dict = field(default_factory=dict)
+    stages: tuple[Stage, ...]  # the stages whose live steps run here (with the run's parameters)
+    resource_params: dict  # the resources' parameters of the run (the strain grid)
     nice: int = 0  # the recorder's scheduling niceness (live.recorder_nice)
     # At most this often (s) the recorder handles what has come in (live.recorder_every_ms). At
     # 200 Hz the loop sends every frame on its own; gathered, they cost the recorder's core less
     # (the map rows are computed for a whole batch). The viewer gets batches at view_hz and the
     # journal flushes at flush_s: neither notices 20 ms.
     every_s: float = 0.0
-    tables_params: Any = None  # the strain tables' resource parameters (None: the defaults), the engine's
 
 
 # A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row), and
@@ -75,17 +64,9 @@ class Sink:
         from pipeline.runner import resources
 
         self.c = c
-        self.tables = resources.provide("strain_tables", c.tables_meta, params=c.tables_params)
-        self.gh_cols = [c.coordinates.index(x) for x in GH_COORDINATES]
-        self.rc = [c.actuators.index(x) for x in RC_ELEMENTS]
-        self.thresholds = np.asarray(c.thresholds, dtype=float)
-        self.crossings = maps_kernel.CrossingTracker(self.thresholds)
-        self.t0_ns: int | None = None
-        self.last_period: int | None = None  # the map period of the last frame (the maps' cadence)
-        self.latest_activation = np.full(N_RC, MIN_ACTIVATION)
-        shape = (len(catalogue.MAP_LAYERS), len(self.tables.pe), len(self.tables.se))
-        self.maps = np.empty(shape, dtype=np.float32)
-        self.unsafe = np.empty((1,) + shape[1:])
+        self.ctx = LiveContext(c.meta, lambda name, meta, params=None: resources.provide(name, meta, params=params),
+                               None, {r: c.resource_params.get(r, p) for r, p in resources.PARAMS.items()})
+        self.steps: list[Any] = []  # built once the channels are known (open_journal)
         self.frames = 0
         self.map_count = 0
         self.view: Any = None  # pipeline.views.live.LiveView
@@ -93,15 +74,15 @@ class Sink:
         self.view_dropped = 0
         self._view_queue: queue.Queue = queue.Queue(maxsize=8)
         self._view_thread: threading.Thread | None = None
-        self._pending: list = []
+        self._pending: list[dict[str, tuple[np.ndarray, np.ndarray]]] = []
         self._last_view = 0.0
         self._view_frames = 0
         self._specs: dict[str, Spec] = {}
         if c.viewer != "none" or c.save_view:
             from pipeline.views.live import LiveView
 
-            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view,
-                                 grid=(self.tables.pe, self.tables.se))
+            tables = self.ctx.resource("strain_tables")
+            self.view = LiveView(c.meta, c.viewer, scene_hz=c.view_hz, save=c.save_view, grid=(tables.pe, tables.se))
             self.view_url = getattr(self.view, "url", "") or ""
             self._view_thread = threading.Thread(target=self._view_loop, name="live-view", daemon=True)
             self._view_thread.start()
@@ -115,16 +96,15 @@ class Sink:
     def open_journal(self, specs: list[Spec], live_meta: dict, warm: bool = True) -> None:
         self.c.specs, self.c.live_meta = specs, live_meta
         self._specs = by_offline_topic(specs)
+        self.ctx.recorded.update((t, (s.names, s.attrs)) for t, s in self._specs.items())
+        for s in self.c.stages:
+            assert s.live is not None
+            with parameters_of(s.name):
+                self.steps.append(s.live.build(self.ctx, s.params))
         self.journal = Journal(self.c.journal, self.c.meta, live_meta, specs, self.c.flush_s)
-        if not warm:
-            return
-        # The first map layer and pose rows, computed and forgotten now: done at the stream's
-        # first frames, their first-time work (tens of ms) kept this core busy while the stream
-        # began, and the first 0.5 s of 200 Hz frames took twice their usual time.
-        maps_kernel.map_layer(self.tables, 0.0, np.full(N_RC, 0.1), self.c.path_model, self.thresholds,
-                              np.empty_like(self.maps), np.empty_like(self.unsafe[0]))
-        maps_kernel.pose_rows(self.tables, self.c.path_model, np.array([[0.0, 45.0, 0.0]]), np.full((1, N_RC), 0.1),
-                              np.zeros((1, N_RC)), self.thresholds)
+        if warm:
+            for step in self.steps:
+                step.warm_up()
 
     # -- frames ----------------------------------------------------------------------------
 
@@ -148,108 +128,56 @@ class Sink:
         return self.journal
 
     def _frames(self, frames: list[Frame]) -> None:
-        c, j = self.c, self._journal()
-        n = len(frames)
-        nm = c.n_muscles
-        gh_deg = np.empty((n, 3))
-        act_rc = np.empty((n, N_RC))
-        strain = np.empty((n, N_RC))
-        for i, (_, t_ns, r, stats) in enumerate(frames):
-            if self.t0_ns is None:
-                self.t0_ns = t_ns
-            j.write(Q, t_ns, r.q)
-            j.write(ELBOW_WRENCH, t_ns, r.elbow_wrench)
-            if r.skipped or r.x is None or r.gh is None or r.status is None or r.strain is None:
-                x = np.full(len(c.actuators), np.nan)
-                gh = np.full(5, np.nan)
-                status = np.array([SKIPPED, 0, 0, stats[1], 0])
-                strain_row = np.full(N_RC, np.nan)
-            else:
-                x, gh, status, strain_row = r.x, r.gh, r.status, r.strain
-            j.write(ACTIVATION, t_ns, x[:nm])
-            j.write(RESERVE_CONTROL, t_ns, x[nm:])
-            j.write(GH_FORCE, t_ns, gh)
-            j.write(SOLVER, t_ns, status)
-            j.write(TENDON_STRAIN, t_ns, strain_row)
+        j = self._journal()
+        prefix = catalogue.LIVE_PREFIX
+        for _, t_ns, r, stats in frames:
+            for topic, row in r.values.items():
+                j.write(prefix + topic, t_ns, row)
             j.write(FRAMES, t_ns, stats)
-            gh_deg[i] = np.degrees(r.q[self.gh_cols])
-            act_rc[i] = x[self.rc]
-            strain[i] = strain_row
-            for event in self.crossings.update(strain_row):
-                j.write(CROSSINGS, t_ns, np.array(event))
-        pose = maps_kernel.pose_rows(self.tables, c.path_model, gh_deg, act_rc, strain, self.thresholds)
-        # The maps' cadence as the maps stage's: periods of 1/cadence_hz from the first frame.
-        assert self.t0_ns is not None
-        t_s = np.array([f[1] for f in frames], dtype=np.int64) / 1e9
-        mapped, self.last_period = maps_kernel.map_frames(t_s, c.map_cadence_hz, self.t0_ns / 1e9, self.last_period)
-        has_map = np.zeros(n, dtype=bool)
-        has_map[mapped] = True
-        map_times, map_rows = [], []
-        for i, (_, t_ns, r, _) in enumerate(frames):
-            j.write(MAP_POSE, t_ns, pose[i])
-            if np.isfinite(act_rc[i]).all():
-                self.latest_activation = act_rc[i]
-            if has_map[i]:
-                # A skipped frame shows the map of the latest solved activations.
-                maps_kernel.map_layer(self.tables, gh_deg[i, 2], self.latest_activation, c.path_model,
-                                      self.thresholds, self.maps, self.unsafe[0])
-                layer = self.maps.astype(np.float64)
-                j.write(MAP_STRAIN, t_ns, layer)
-                j.write(MAP_UNSAFE, t_ns, self.unsafe)
-                map_times.append(t_ns)
-                map_rows.append(layer)
-                self.map_count += 1
+        # The frames' rows by topic, for the steps here and the viewer.
+        t = np.array([f[1] for f in frames], dtype=np.int64)
+        first = frames[0][2].values
+        columns = {topic: (t, np.array([f[2].values[topic] for f in frames])) for topic in first}
+        batch = LiveBatch(t, {topic: rows for topic, (_, rows) in columns.items()})
+        for step in self.steps:
+            for topic, (times, rows) in step(batch).items():
+                for k in range(len(times)):
+                    j.write(prefix + topic, int(times[k]), rows[k])
+                columns[topic] = (times, rows)
+        if catalogue.MAP_STRAIN.topic in columns:
+            self.map_count += len(columns[catalogue.MAP_STRAIN.topic][0])
         if self.view is not None:
             # The viewer gets batches at view_hz: each call is tens of chunks (an entity each).
-            self._pending.append((frames, pose, map_times, map_rows))
+            self._pending.append(columns)
             now = time.monotonic()
             if now - self._last_view >= 1.0 / self.c.view_hz:
                 self._send_view()
                 self._last_view = now
-        self.frames += n
+        self.frames += len(frames)
 
     def _send_view(self) -> None:
         if not self._pending:
             return
-        frames = [f for p in self._pending for f in p[0]]
-        pose = np.vstack([p[1] for p in self._pending])
-        map_times = [t for p in self._pending for t in p[2]]
-        map_rows = [m for p in self._pending for m in p[3]]
+        pending, self._pending = self._pending, []
+        n = sum(len(p[FRAME_CLOCK][0]) for p in pending if FRAME_CLOCK in p)
         first = self._view_frames
-        self._view_frames += len(frames)
-        self._pending = []
+        self._view_frames += n
         try:
-            self._view_queue.put_nowait((first, self._view_batch(frames, pose, map_times, map_rows)))
+            self._view_queue.put_nowait((first, self._view_batch(pending)))
         except queue.Full:
             self.view_dropped += 1
 
-    def _view_batch(self, frames: list[Frame], pose: np.ndarray, map_times: list[int],
-                    map_rows: list[np.ndarray]) -> dict[str, Channel]:
-        """The batch as the offline view's channels (the same entity paths and layout)."""
-        t = np.array([f[1] for f in frames], dtype=np.int64)
-        nm = self.c.n_muscles
-
-        def channel(offline: catalogue.ChannelSpec, values: Any, times: np.ndarray = t) -> Channel:
-            s = self._specs[offline.topic]
-            return Channel(offline.topic, s.schema, s.names, s.units, times, np.asarray(values), s.attrs)
-
-        skipped_x = np.full(len(self.c.actuators), np.nan)
-
-        def solved(r: FrameOutputs, value: np.ndarray | None, missing: np.ndarray) -> np.ndarray:
-            return missing if r.skipped or value is None else value
-
-        outputs = [f[2] for f in frames]
-        out = {
-            catalogue.Q.topic: channel(catalogue.Q, [r.q for r in outputs]),
-            catalogue.ACTIVATION.topic: channel(catalogue.ACTIVATION, [solved(r, r.x, skipped_x)[:nm] for r in outputs]),
-            catalogue.GH_FORCE.topic: channel(catalogue.GH_FORCE, [solved(r, r.gh, np.full(5, np.nan)) for r in outputs]),
-            catalogue.TENDON_STRAIN.topic: channel(catalogue.TENDON_STRAIN,
-                                                   [solved(r, r.strain, np.full(N_RC, np.nan)) for r in outputs]),
-            catalogue.ELBOW_WRENCH.topic: channel(catalogue.ELBOW_WRENCH, [r.elbow_wrench for r in outputs]),
-            catalogue.MAP_POSE.topic: channel(catalogue.MAP_POSE, pose),
-        }
-        if map_times:
-            out[catalogue.MAP_STRAIN.topic] = channel(catalogue.MAP_STRAIN, map_rows, np.array(map_times, dtype=np.int64))
+    def _view_batch(self, pending: list[dict[str, tuple[np.ndarray, np.ndarray]]]) -> dict[str, Channel]:
+        """The batches as the offline view's channels (the same entity paths and layout)."""
+        out = {}
+        for topic in pending[0]:
+            s = self._specs.get(topic)
+            parts = [p[topic] for p in pending if topic in p and len(p[topic][0])]
+            if s is None or not parts:
+                continue
+            times = np.concatenate([p[0] for p in parts])
+            rows = np.concatenate([p[1] for p in parts])
+            out[topic] = Channel(topic, s.schema, s.names, s.units, times, rows, s.attrs)
         return out
 
     def _view_loop(self) -> None:

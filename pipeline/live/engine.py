@@ -1,43 +1,27 @@
-"""One live frame: the offline stages' own per-frame code, run causally, in this process and one
+"""One live frame: the registered stages' own live steps, run causally, in this process and one
 helper process.
 
 A frame is one joint-angle sample of the robot, at the stream's own rate (recognised from its
-stamps, :mod:`pipeline.live.rate`: 100 Hz by the stack's default, 200, 500 or 1000 Hz as
-configured); the filter, the differentiators and the prediction are designed for that rate
-(:meth:`LiveEngine.design`). For each frame, in order:
+stamps, :mod:`pipeline.robot.rate`: 100 Hz by the stack's default, 200, 500 or 1000 Hz as
+configured). Live mode composes the registry as the offline runner does: every stage that
+declares a live step (:class:`pipeline.runner.live_step.Live`) takes part, in pipeline order,
+with live mode's defaults for its parameters (declared on the stage) under the run's ``--set``.
+Today that is, for each frame:
 
-1. robot kinematics (:class:`pipeline.kernels.kinematics.RobotKinematics`): iiwa forward
-   kinematics, the brace calibration, the model's glenohumeral angles solved from the previous
-   frame;
-2. the kinematics' estimator (:func:`pipeline.kernels.kinematics.live_filter`,
-   ``kinematics.method``): by
-   default the low-delay Kalman estimator (:mod:`pipeline.kernels.kalman`, the session's noise and band),
-   or the causal Butterworth and backward differentiators; the same recurrences as the stage's
-   method of that name offline;
-3. the elbow wrench from the latest force sample of the source the forces stage would choose
-   (:func:`pipeline.kernels.forces.choose_source`: the external joint torques unless the session
-   has a force-torque sensor; :func:`pipeline.kernels.forces.elbow_wrench`), estimated causally
-   by the forces stage's ``method`` (:func:`pipeline.kernels.forces.live_filter`: Kalman by
-   default);
-4. the RMR frame (:meth:`pipeline.kernels.rmr.RmrFrameLoop.step`). Its matrices are built *before the
-   frame arrives*, at the estimator's prediction of its pose (``predict_next``: the Kalman
-   filter's a-priori state; the Butterworth's output for the raw samples' linear
-   extrapolation), by a helper process (:class:`pipeline.kernels.rmr.AheadWorker`) while this one
-   finishes the previous frame and waits for the next; this process keeps only what needs the
-   frame's own samples. The frame's own sample moves the estimate from the prediction by about
-   the encoders' noise (Kalman: p50 3e-5 rad, which moves activations by p50 2e-5; Butterworth:
-   below 1e-8 rad, its feed-through is small). Each frame checks: a pose more than
-   ``prediction_tol_rad`` (or its speeds more than 300 times that, in rad/s) from the prediction
-   has its matrices built afresh, here. The elbow wrench enters through its basis (the
-   matrices are linear in it); the SOCP solver is built once and updated with each frame's values;
-5. tendon strain from the strain tables (:func:`pipeline.kernels.strain.table_strain`, as
-   ``strain.method=tables`` offline).
+1. ``kinematics``: the robot's joints to the model's coordinates, and the low-delay Kalman
+   estimator (or the causal Butterworth);
+2. ``forces``: the elbow wrench from the frame's latest force sample, filtered causally;
+3. ``rmr``: the muscle solve, its matrices built ahead at the estimator's prediction of the
+   frame by a helper process (the stage's live step says how, and what it checks);
+4. ``strain``: tendon strain from the strain tables;
 
-A *skipped* frame (the runner falls behind) does 1-3 only: the estimator needs every sample,
-the muscle solve does not (the next solved frame's activation bounds span the gap).
+and, in the recorder process, ``maps``: the pose on its map, the maps at their cadence, the
+threshold crossings (:mod:`pipeline.live.delivery`).
 
-The kernels are the offline stages' own code (``stages/`` are adapters over them); the models
-and tables come from :mod:`pipeline.runner.resources`, provided once, here, when the engine is built.
+A *skipped* frame (the loop falls behind) runs only the steps that need every sample
+(``every_frame``: the estimators); the others write their rows unsolved (the next solved frame's
+activation bounds span the gap). The models and tables come from
+:mod:`pipeline.runner.resources`, provided once per process.
 """
 
 from __future__ import annotations
@@ -46,22 +30,17 @@ import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from pipeline.errors import PipelineError, parameters_of
 from pipeline.runner import resources
-from pipeline.errors import OptionError, PipelineError, parameters_of
-from pipeline.kernels import forces as forces_kernel
-from pipeline.kernels import kinematics as kin_kernel
-from pipeline.kernels import maps as maps_kernel
-from pipeline.kernels import rmr as rmr_kernel
-from pipeline.kernels import strain as strain_kernel
-from pipeline.robot.session import Session
-from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
+from pipeline.runner.live_step import FRAME, RECORDER, LiveContext, LiveFrame
+from pipeline.runner.run import order
+from pipeline.runner.stage import Stage
 
 from pipeline.live.outputs import FrameOutputs
-
 
 @dataclass(frozen=True)
 class LiveParams:
@@ -111,144 +90,149 @@ class LiveParams:
     rehearse_frames: int = field(default=40, metadata={"minimum": 0, "maximum": 10_000})
 
 
-LIVE_METHODS = ("kalman", "causal")  # the stages' causal estimators: the low-delay one, and the Butterworth
-
-
 @dataclass(frozen=True)
-class StageParams:
-    """The offline stages' parameters that live mode uses (the kernels' own ``Params``, which
-    the stages take too), with live mode's defaults."""
+class LiveStages:
+    """The stages live mode runs: the registry's stages that declare a live step, in pipeline
+    order, with live mode's parameter defaults and the run's settings; and the resources'
+    parameters (the strain grid) of the run."""
 
-    kinematics: kin_kernel.Params = kin_kernel.Params(method="kalman")
-    forces: forces_kernel.Params = forces_kernel.Params(method="kalman")
-    rmr: rmr_kernel.Params = rmr_kernel.Params()
-    strain: strain_kernel.Params = strain_kernel.Params(method="tables")
-    maps: maps_kernel.Params = maps_kernel.Params()
-    strain_tables: resources.StrainTablesParams = resources.StrainTablesParams()  # a resource's (its grid)
+    stages: tuple[Stage, ...]
+    resource_params: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def default(cls) -> "LiveStages":
+        """The registry's live stages, in the order the offline runner runs them."""
+        from stages import registry
+
+        return cls(tuple(dataclasses.replace(s, params=s.live.live_params(s.params))
+                         for s in order(registry()) if s.live is not None))
+
+    def params(self, name: str) -> Any:
+        """A stage's parameters for this run."""
+        for s in self.stages:
+            if s.name == name:
+                return s.params
+        raise KeyError(f"no live stage {name!r} (live stages: {', '.join(s.name for s in self.stages)})")
+
+    def replace(self, **params: Any) -> "LiveStages":
+        """These stages' parameters replaced (``kinematics=Params(...)``)."""
+        unknown = set(params) - {s.name for s in self.stages}
+        if unknown:
+            raise KeyError(f"no live stage {sorted(unknown)[0]!r}")
+        return dataclasses.replace(self, stages=tuple(
+            dataclasses.replace(s, params=params[s.name]) if s.name in params else s for s in self.stages))
+
+    def resource(self, name: str) -> Any:
+        """A resource's parameters for this run (its defaults unless set)."""
+        return dict(self.resource_params).get(name, resources.PARAMS.get(name))
 
     def check(self) -> None:
-        if self.kinematics.method not in LIVE_METHODS:
-            raise OptionError.setting("kinematics.method", "live mode estimates causally (kalman or causal)",
-                                      self.kinematics.method)
-        if self.forces.method not in LIVE_METHODS:
-            raise OptionError.setting("forces.method", "live mode filters the elbow wrench causally (kalman or causal)",
-                                      self.forces.method)
-        if self.strain.method != "tables":
-            raise OptionError.setting("strain.method", "live mode takes strain from the tables (method=tables)")
-        if self.rmr.solver != "clarabel":
-            raise OptionError.setting("rmr.solver", "live mode needs the clarabel solver (slsqp takes ~30 ms a frame)")
+        for s in self.stages:
+            if s.live is not None and s.live.needs is not None:
+                s.live.needs(s.params)
+
+    def in_process(self, process: str) -> tuple[Stage, ...]:
+        return tuple(s for s in self.stages if s.live is not None and s.live.process == process)
 
     def as_dict(self) -> dict[str, Any]:
         # A resource's parameters as the offline stages record them (absent: the defaults).
-        own = {f.name: dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)
-               if f.name not in resources.PARAMS}
-        return {**own, **resources.recorded((r, getattr(self, r)) for r in resources.PARAMS if hasattr(self, r))}
+        return {**{s.name: dataclasses.asdict(s.params) for s in self.stages},
+                **resources.recorded(self.resource_params)}
 
 
-N_RC = len(RC_ELEMENTS)
+def context(meta: Mapping[str, str], plan: LiveStages, live: Any, overrides: Mapping[str, Any] | None = None
+            ) -> LiveContext:
+    """The context the live steps are built in; ``overrides``: resources given (a test's tables)."""
+    given = dict(overrides or {})
 
-# Where a frame's time goes, in order: what :attr:`LiveEngine.marks` brackets. A stall's phases
-# say which part stretched (the runner keeps them for slow frames only).
-PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices", "solve", "strain")
+    def provide(name: str, meta: Mapping[str, str], params: Any = None) -> Any:
+        return given[name] if name in given else resources.provide(name, meta, params=params)
+
+    return LiveContext(meta, provide, live, {r: plan.resource(r) for r in resources.PARAMS})
 
 
 class LiveEngine:
-    """Everything a live session reuses frame after frame: models, filter, solver, tables.
+    """The frame loop's live steps, built once for the session: models, estimators, solver,
+    tables; then one :meth:`frame` per joint sample.
 
     ``meta``: the recording's metadata (its model and session); ``rate_hz``: the stream's rate
     if known (a replay's), else None until :meth:`design` is called with the rate the stream's
     stamps show; ``tables``: the strain tables (default: the ``strain_tables`` resource)."""
 
-    def __init__(self, meta: Mapping[str, str], params: StageParams, live: LiveParams, rate_hz: float | None,
+    def __init__(self, meta: Mapping[str, str], plan: LiveStages, live: LiveParams, rate_hz: float | None,
                  tables: Any = None):
-        params.check()
-        self.meta, self.params, self.live = meta, params, live
-        # The models and tables, provided once for the session (each resource is built once per
-        # process): the kinematics' model, the one prepared for the muscle solve.
-        self.model: resources.LoadedModel = resources.provide("model", meta)
-        self.rmr_model: resources.LoadedModel = resources.provide("rmr_model", meta)
-        self.tables = tables if tables is not None else resources.provide("strain_tables", meta,
-                                                                          params=params.strain_tables)
-        self.kin = kin_kernel.RobotKinematics(Session.from_metadata(meta), self.model)
+        plan.check()
+        self.meta, self.plan, self.live = meta, plan, live
+        self.ctx = context(meta, plan, live, {"strain_tables": tables} if tables is not None else None)
+        self.stages = plan.in_process(FRAME)
+        self.steps: list[Any] = []
+        try:
+            for s in self.stages:
+                assert s.live is not None
+                with parameters_of(s.name):
+                    self.steps.append(s.live.build(self.ctx, s.params))
+        except BaseException:
+            self.close()
+            raise
+        self.every_frame = [s.live is not None and s.live.every_frame for s in self.stages]
+        # Where a frame's time goes: each step's phases, in order (the slow frames keep them).
+        self.phases = tuple(p for step in self.steps for p in step.phases)
+        self.phase_end = []
+        end = 0
+        for step in self.steps:
+            end += len(step.phases)
+            self.phase_end.append(end)
+        self.estimator = self.ctx.shared.get("estimator")
         self.rate_hz: float | None = None
-        self.filter: kin_kernel.KalmanFilter | kin_kernel.CausalFilter | None = None
-        self.wrench_filter: Any = None
+        self.recorded: frozenset[str] = frozenset()
         self.group_delay_s = float("nan")
-        self.session = self.kin.session
-        # The forces' source as the offline stage chooses it (the source's topics: set_topics).
-        self.set_topics(True, True)
-        with parameters_of("rmr"):
-            self.loop = rmr_kernel.RmrFrameLoop(meta.get("arm_hanging") == "true", params.rmr, self.rmr_model)
-        fd = self.loop.fd
-        if self.kin.coordinates != fd.coordinate_names:
-            raise PipelineError("live mode: the model's coordinates differ between kinematics and RMR")
-        self.fd = fd
-        self.rc = [fd.actuator_names.index(n) for n in RC_ELEMENTS]
-        self.gh_cols = [self.kin.coordinates.index(c) for c in GH_COORDINATES]
-        self.path_model = params.strain.path_model
-        self.worker: rmr_kernel.AheadWorker | None = None
-        if live.workers > 0:
-            self.worker = rmr_kernel.AheadWorker(self.rmr_model, fd.n_coords, fd.n_x)
-        self._prediction: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, q, qd) of the next frame, as predicted
-        self._q_raw_prev: np.ndarray | None = None
-        self.prediction_error = float("nan")
-        self._strain_rows = np.empty((3, N_RC))  # strain, slack, l_MT
-        self.warm_up()
-        self._sol = rmr_kernel.Solution.empty(1, fd.n_x, fd.n_coords)
-        self._zero_wrench = np.zeros(3)
-        # Monotonic ns at the start of the last frame and at the end of each of its PHASES;
-        # a phase a frame did not run takes no time. A list of ints: no allocation per mark.
-        self.marks = [0] * (len(PHASES) + 1)
-        self.phase_totals_ns = [0] * len(PHASES)  # over the solved frames: what a frame typically takes
+        self._frame = LiveFrame(len(self.phases))
+        self.phase_totals_ns = [0] * len(self.phases)  # over the solved frames: what a frame typically takes
         self.solved_frames = 0
+        self.warm_up()
         if rate_hz is not None:
             self.design(rate_hz)
 
+    @property
+    def marks(self) -> list[int]:
+        return self._frame.marks
+
     def design(self, rate_hz: float) -> None:
-        """The estimators for frames at ``rate_hz``: the kinematics' (:func:`pipeline.kernels.kinematics.live_filter`)
-        and the elbow wrench's (:func:`pipeline.kernels.forces.live_filter`), as the stages' methods; the
-        state starts afresh."""
+        """Every step for frames at ``rate_hz`` (the estimators designed for it); the state starts afresh."""
         self.rate_hz = float(rate_hz)
-        with parameters_of("kinematics"):
-            self.filter = kin_kernel.live_filter(self.params.kinematics, self.session, rate_hz, len(self.kin.coordinates))
-        with parameters_of("forces"):
-            self.wrench_filter = forces_kernel.live_filter(self.params.forces, self.session, rate_hz)
-        self.group_delay_s = self.filter.group_delay_s(1.0)
+        for s, step in zip(self.stages, self.steps):
+            with parameters_of(s.name):
+                step.design(self.rate_hz)
+        if self.estimator is not None:
+            self.group_delay_s = self.estimator.group_delay_s(1.0)
+        # What the steps record; the rest of a frame's values (qd, qdd) stay here, as their
+        # channels are left to the offline run.
+        self.recorded = frozenset(ch.spec.topic for ch in self.channels(self.rate_hz, recorder=False))
         self.restart()
 
     def describe_filter(self) -> str:
         """The kinematics' estimator, in words (once designed)."""
-        if self.filter is None:
+        if self.rate_hz is None or self.estimator is None:
             raise PipelineError("live mode: the estimator needs the stream's rate (LiveEngine.design)")
-        return self.filter.describe()
+        return str(self.estimator.describe())
 
     def helper_process(self) -> Any:
         """The matrix helper's process (None without one)."""
-        return self.worker.worker.proc if self.worker is not None else None
+        return self.ctx.shared.get("helper_process")
 
-    def set_topics(self, have_wrench: bool, have_torque: bool) -> None:
-        """Which force topics the source has: the forces' source is chosen as offline."""
-        with parameters_of("forces"):
-            self.force_source, self.force_source_why = forces_kernel.choose_source(
-                self.params.forces.source, self.session, have_wrench, have_torque)
+    def set_topics(self, topics: Sequence[str]) -> None:
+        """The raw topics the source has (the forces' source is chosen among them as offline)."""
+        present = frozenset(topics)
+        for s, step in zip(self.stages, self.steps):
+            with parameters_of(s.name):
+                step.present(present)
 
     def warm_up(self) -> None:
         """Do once, before the stream, what the first frame would otherwise pay for: the tables'
-        spline coefficients (~0.2 s), the solver's first solve, the first model realisations, the
-        pose search's grid (35 ms)."""
-        fd, nm = self.fd, self.fd.n_muscles
-        q0 = self.kin.defaults.copy()
-        zeros = np.zeros(fd.n_coords)
-        mats = rmr_kernel.frame_matrices(fd, 0.0, q0, zeros, wrench=np.ones(3))
-        self.loop.frame(0.0, q0, zeros, zeros, np.zeros(nm), np.ones(nm), np.zeros(fd.n_x), mats)
-        rows = self._strain_rows
-        strain_kernel.table_strain(self.tables, np.degrees(q0[self.gh_cols]), np.full(N_RC, 0.1), self.path_model,
-                                   rows[0], None, rows[1], rows[2], None)
-        self.kin.gh.coarse_angles(np.eye(3))  # builds its grid: the first frame's pose search
-        if self.worker is not None:
-            for _ in range(3):  # the helper's first frames are slow too
-                self.worker.submit(0.0, q0, zeros)
-                self.worker.result()
+        spline coefficients, the solver's first solve, the first model realisations, the pose
+        search's grid."""
+        for step in self.steps:
+            step.warm_up()
 
     def rehearse(self, frames: int = 40, stop: threading.Event | None = None) -> bool:
         """Run ``frames`` whole frames of a slow synthetic abduction (the helper predicting, the
@@ -260,162 +244,83 @@ class LiveEngine:
         while it warms up is not kept waiting for the rehearsal."""
         if self.rate_hz is None:
             raise PipelineError("live mode: the rehearsal needs the stream's rate (LiveEngine.design)")
-        gh, session = self.kin.gh, self.session
-        arm = session.arm
-        t = np.arange(frames) / self.rate_hz
-        angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
-        joints = np.empty((frames, 7))
-        for i in range(frames):
-            if stop is not None and stop.is_set():
-                frames = i
-                break
-            R_sh = gh.humerus_rotation(np.radians(angles[i]))
-            p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
-            try:
-                joints[i], ok = (arm.inverse_from_scratch(p, R, restarts=8), True) if i == 0 else arm.inverse(p, R, joints[i - 1])
-            except PipelineError:
-                ok = False
-            if not ok:
-                return False
+        pose = self.ctx.shared.get("rehearsal_joints")
+        joints = pose(frames, self.rate_hz) if pose is not None else None
+        if joints is None:
+            return False
         wrench, torque = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), np.zeros(7)
         for i in range(frames):
             if stop is not None and stop.is_set():
                 break
-            self.frame(float(t[i]), joints[i], wrench, torque)
-        # Forget it all: filter, pose search, prediction, activation history, counts.
+            self.frame(i / self.rate_hz, joints[i], wrench, torque)
+        # Forget it all: estimators, pose search, prediction, activation history, counts.
         self.restart()
-        self.loop.reset()
-        self.kin.worst_rotation_deg, self.kin.worst_elbow_m = 0.0, 0.0
-        self.phase_totals_ns = [0] * len(PHASES)
+        for step in self.steps:
+            step.forget()
+        self.phase_totals_ns = [0] * len(self.phases)
         self.solved_frames = 0
-        self.prediction_error = float("nan")
         return True
 
     def close(self) -> None:
-        worker = self.worker
-        if worker is not None:
-            # The last frame asked for the next one's matrices: take that reply first (waiting
-            # at most a second), so the helper does not send it into a closed pipe.
-            if worker.in_flight:
-                try:
-                    worker.result(1000.0)
-                except PipelineError:
-                    pass
-            worker.close()
-            self.worker = None
+        steps, self.steps = self.steps, []
+        for step in steps:
+            step.close()
 
     def restart(self) -> None:
-        """After a gap in the stream: start the filter afresh (its state is of another time)."""
-        if self.filter is not None:
-            self.filter.reset()
-        if self.wrench_filter is not None:
-            self.wrench_filter.reset()
-        self.kin.reset()
-        self._q_raw_prev = None
-        self._drop_prediction()
+        """After a gap in the stream: the steps start afresh (their state is of another time)."""
+        for step in self.steps:
+            step.restart()
 
     def frame(self, t_s: float, joints: np.ndarray, wrench: np.ndarray | None, torque: np.ndarray | None,
-              solve: bool = True, predict_next: bool = True) -> FrameOutputs:
-        """One frame. ``solve``: False to skip the muscle solve and strain (the runner's overload
-        policy). ``predict_next``: have the helper start on the next frame's matrices."""
-        estimator, rate_hz = self.filter, self.rate_hz
-        if estimator is None or rate_hz is None:
+              solve: bool = True, predict_next: bool = True, waited_ms: float = 0.0) -> FrameOutputs:
+        """One frame. ``solve``: False to skip the muscle solve and what follows it (the loop's
+        overload policy). ``predict_next``: have the helper start on the next frame's matrices.
+        ``waited_ms``: how long the frame waited in the queue (a skipped frame's solver row says it)."""
+        if self.rate_hz is None:
             raise PipelineError("live mode: a frame needs the stream's rate (LiveEngine.design)")
-        marks, clock = self.marks, time.monotonic_ns
-        marks[0] = clock()
-        q_raw = self.kin(joints)
-        self.kin.check()
-        marks[1] = clock()
-        q, qd, qdd = estimator(q_raw)
-        marks[2] = clock()
-        measured = wrench if self.force_source == "wrench" else torque
-        if measured is not None:
-            elbow = forces_kernel.elbow_wrench(self.session, joints, measured, self.force_source, self.kin.flange)
-            if self.wrench_filter is not None:
-                elbow = self.wrench_filter(elbow)
-        else:
-            elbow = self._zero_wrench
-        result = FrameOutputs(q, elbow)
-        marks[3] = clock()
-        mats = self._matrices_ahead(t_s, q, qd, elbow, result) if solve else None
-        if not solve:
-            self._drop_prediction()
-        result.ahead = mats is not None
-        marks[4] = clock()
-        worker = self.worker
-        if (predict_next and worker is not None and worker.ready() and self._q_raw_prev is not None
-                and estimator.count >= 3):
-            q_next, qd_next = estimator.predict_next(q_raw, self._q_raw_prev)
-            self._prediction = (t_s + 1.0 / rate_hz, q_next, qd_next)
-            worker.submit(*self._prediction)  # its matrices, on the other core, now
-        self._q_raw_prev = q_raw
-        marks[5] = clock()
-        if not solve:
-            marks[6] = marks[7] = marks[8] = marks[5]
-            result.skipped = True
-            return result
-        if mats is None:
-            mats = rmr_kernel.frame_matrices(self.fd, t_s, q, qd, wrench=elbow)
-        marks[6] = clock()
-        sol = self._sol
-        result.solved = self.loop.step(t_s, q, qd, qdd, mats, sol, 0)
-        result.x, result.gh, result.status = sol.x[0].copy(), sol.gh[0].copy(), sol.status[0].copy()
-        marks[7] = clock()
-        rows = self._strain_rows
-        strain_kernel.table_strain(self.tables, np.degrees(q[self.gh_cols]), result.x[self.rc], self.path_model,
-                                   rows[0], None, rows[1], rows[2], None)
-        result.strain = rows[0].copy()
-        marks[8] = clock()
-        totals = self.phase_totals_ns
-        for i in range(len(totals)):
-            totals[i] += marks[i + 1] - marks[i]
-        self.solved_frames += 1
-        return result
+        f = self._frame
+        f.start(t_s, joints, wrench, torque, solve, predict_next, waited_ms)
+        for step, every, end in zip(self.steps, self.every_frame, self.phase_end):
+            if solve or every:
+                step(f)
+            else:
+                step.skip(f)
+            f.marks_to(end)
+        recorded = self.recorded
+        out = FrameOutputs({t: v for t, v in f.values.items() if t in recorded}, skipped=not solve, solved=f.solved, ahead=f.ahead, helper_late=f.helper_late,
+                           prediction_error=f.prediction_error)
+        if solve:
+            marks, totals = f.marks, self.phase_totals_ns
+            for i in range(len(totals)):
+                totals[i] += marks[i + 1] - marks[i]
+            self.solved_frames += 1
+        return out
 
     def phases_ms(self) -> dict[str, float]:
-        """The last frame's time in each of :data:`PHASES`, ms."""
-        m = self.marks
-        return {name: round((m[i + 1] - m[i]) / 1e6, 3) for i, name in enumerate(PHASES)}
+        """The last frame's time in each of :attr:`phases`, ms."""
+        m = self._frame.marks
+        return {name: round((m[i + 1] - m[i]) / 1e6, 3) for i, name in enumerate(self.phases)}
 
     def typical_phases_ms(self) -> dict[str, float]:
-        """A solved frame's mean time in each of :data:`PHASES` so far, ms."""
+        """A solved frame's mean time in each of :attr:`phases` so far, ms."""
         n = max(self.solved_frames, 1)
-        return {name: round(total / n / 1e6, 4) for name, total in zip(PHASES, self.phase_totals_ns)}
+        return {name: round(total / n / 1e6, 4) for name, total in zip(self.phases, self.phase_totals_ns)}
 
-    def _drop_prediction(self) -> None:
-        # The helper's result, when it comes, is collected (and ignored) by the next submit.
-        self._prediction = None
-
-    def _matrices_ahead(self, t_s: float, q: np.ndarray, qd: np.ndarray, elbow: np.ndarray,
-                        result: FrameOutputs) -> rmr_kernel.FrameMatrices | None:
-        """The frame's matrices from the prediction, if it predicted this pose and the helper has
-        them within ``helper_deadline_ms`` of the request (else None; ``result.helper_late``
-        says which)."""
-        pred, worker = self._prediction, self.worker
-        assert self.rate_hz is not None
-        if pred is None or worker is None or abs(pred[0] - t_s) > 0.25 / self.rate_hz:
-            self._drop_prediction()
-            return None
-        self.prediction_error = float(np.max(np.abs(q - pred[1])))
-        tol = self.live.prediction_tol_rad
-        if self.prediction_error > tol or np.max(np.abs(qd - pred[2])) > 300.0 * tol:
-            self._drop_prediction()
-            return None
-        # Never wait long for the other core. On this VM it is sometimes held for 10-100 ms (the
-        # helper's 1.3 ms job then takes that long in its own CPU time, with no fault or switch
-        # in the guest), and the loop waiting for it was most stalls of over 20 ms in 60 s runs.
-        # The deadline counts from the request, about 3 jobs' time: a helper that late is held,
-        # while one asked moments ago (frames back to back, at rate 2) is worth waiting for, as
-        # building the matrices here costs ~3 ms. While the helper is busy no new prediction is
-        # submitted, so only this frame waits.
-        got = worker.result(self.live.helper_deadline_ms)
-        self._prediction = None
-        if got is None:
-            result.helper_late = True
-            return None
-        udot0, A_acc, F0, A_f, E_udot, E_F, axis = got
-        return rmr_kernel.FrameMatrices(udot0 + E_udot @ elbow, A_acc, F0 + E_F @ elbow, A_f, axis)
+    def channels(self, rate_hz: float, recorder: bool = True) -> list[Any]:
+        """What the live steps fill (:class:`~pipeline.runner.live_step.LiveChannel`), in pipeline
+        order: the frame loop's, then (``recorder``) the recorder's, with this run's attributes."""
+        out = []
+        stages = self.stages + (self.plan.in_process(RECORDER) if recorder else ())
+        for s in stages:
+            assert s.live is not None
+            for ch in s.live.channels(self.ctx, s.params, rate_hz):
+                out.append(ch)
+                names = tuple(ch.names if ch.names is not None else ch.spec.names or ())
+                self.ctx.recorded[ch.spec.topic] = (names, ch.attrs)
+        return out
 
     def provenance_params(self) -> dict[str, Any]:
-        return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, "forces_source": self.force_source,
-                **self.params.as_dict()}
+        extra: dict[str, Any] = {}
+        for step in self.steps:
+            extra.update(step.provenance())
+        return {"live": dataclasses.asdict(self.live), "rate_hz": self.rate_hz, **extra, **self.plan.as_dict()}

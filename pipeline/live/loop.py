@@ -259,7 +259,7 @@ class FrameLoop:
         solve = waiting == 0 or waited <= self.max_lag_ns or arrival - self.last_solve_arrival >= self.max_lag_ns
         t_s = (stamp - self.t0_ns) / 1e9
         cpu_start = time.thread_time_ns()
-        result = engine.frame(t_s, values, latest_wrench, latest_torque, solve=solve)
+        result = engine.frame(t_s, values, latest_wrench, latest_torque, solve=solve, waited_ms=waited / 1e6)
         done_ns = time.monotonic_ns()
         cpu_ns = time.thread_time_ns() - cpu_start
         latency = (done_ns - arrival) / 1e6
@@ -267,7 +267,7 @@ class FrameLoop:
         summary = self.summary
         summary.dropped = q.dropped_frames
         stats = np.array([latency, waited / 1e6, waiting, 0.0 if solve else 1.0, dropped_now, self.pending_gap,
-                          1.0 if result.ahead else 0.0, engine.prediction_error if result.ahead else np.nan,
+                          1.0 if result.ahead else 0.0, result.prediction_error if result.ahead else np.nan,
                           1.0 if result.helper_late else 0.0])
         self.dropped_reported = q.dropped_frames
         self.pending_gap = 0.0

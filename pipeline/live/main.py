@@ -54,7 +54,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from pipeline import catalogue
 from pipeline.models import model, model_input, strain_tables
 from pipeline.store import provenance
 from pipeline.runner import codeversion
@@ -66,7 +65,8 @@ from pipeline.live import channels as live_channels
 from pipeline.live import journal as live_journal
 from pipeline.live import rate as stream_rate
 from pipeline.live import realtime
-from pipeline.live.engine import LiveEngine, LiveParams, StageParams
+from pipeline.live.engine import LiveEngine, LiveParams, LiveStages
+from pipeline.runner.live_step import RECORDER
 from pipeline.live.loop import FrameLoop
 from pipeline.live.queues import DecodeErrorReport, ForceSamples, SampleQueue
 from pipeline.live.recorder import RecorderClient
@@ -99,7 +99,7 @@ class _Session:
     """One run of live mode's parts: source, engine, recorder, queue (built by :func:`run_live`)."""
 
     def __init__(self, source_spec: str, source: Any, record: Path, viewer: str, rate: float, live: LiveParams,
-                 stage_params: StageParams, save_view: Path | None, event: Callable[[str], None]):
+                 stage_params: LiveStages, save_view: Path | None, event: Callable[[str], None]):
         self.source_spec, self.source, self.record, self.rate = source_spec, source, record, rate
         self.live, self.stage_params, self.event = live, stage_params, event
         meta = dict(source.meta)
@@ -107,24 +107,23 @@ class _Session:
             meta["model_sha256"] = model.sha256_file(model_input.path_of(meta))
         self.meta = meta
         self.session = Session.from_metadata(meta, getattr(source, "path", source_spec))
-        if not strain_tables.cache_path(meta["model_sha256"], stage_params.strain_tables.grid()).is_file():
+        if not strain_tables.cache_path(meta["model_sha256"], stage_params.resource("strain_tables").grid()).is_file():
             # A patient's new model has none yet: say why the stream waits (once per model).
             event(f"building the strain tables of model {meta.get('model_name') or meta['model_file']} "
                   f"(once per model, before the stream starts)")
         self.engine = LiveEngine(meta, stage_params, live, source.rate_hz)  # a robot's rate: from its stamps
-        self.engine.set_topics(catalogue.WRENCH.topic in source.raw_attrs,
-                               catalogue.EXTERNAL_TORQUE.topic in source.raw_attrs)
+        self.engine.set_topics(tuple(source.raw_attrs))
         self.summary = LiveSummary(source=source_spec, record=str(record))
         self.version = code_version()  # once: the journal and the finished recording say the same
         self.errors = DecodeErrorReport() if hasattr(source, "decode_errors") else None
         s = self.session
         self.decoded_topics = (s.joint_states_topic, s.wrench_topic, s.state_topic) if self.errors else ()
-        fd, info = self.engine.fd, self.engine.model.info
         # The journal's channels and metadata wait for the stream's rate (:meth:`open_recording`).
+        # The recorder builds the steps that run there (the maps): only their stages travel, so
+        # that it imports neither the models nor the other stages.
         config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
-                            info.coordinates, fd.actuator_names, fd.n_muscles, stage_params.strain.path_model,
-                            stage_params.maps.cadence_hz, tuple(stage_params.maps.threshold_pct), dict(meta),
-                            live.recorder_nice, live.recorder_every_ms / 1e3, stage_params.strain_tables)
+                            stage_params.in_process(RECORDER), dict(stage_params.resource_params),
+                            live.recorder_nice, live.recorder_every_ms / 1e3)
         try:
             self.recorder = RecorderClient(config)
         except PipelineError:
@@ -147,10 +146,7 @@ class _Session:
             source.describe(rate_hz)
         self.summary.rate_hz = rate_hz
         self.q.resize(_queue_frames(live, rate_hz))
-        fd, info = engine.fd, engine.model.info
-        specs = live_channels.specs(info.coordinates, info.coordinate_units(), fd.actuator_names, fd.n_muscles,
-                                    rate_hz, engine.tables, self.stage_params, source.raw_attrs, self.decoded_topics,
-                                    REASONS)
+        specs = live_channels.specs(engine.channels(rate_hz), rate_hz, source.raw_attrs, self.decoded_topics, REASONS)
         params = {"rate": self.rate, **engine.provenance_params()}
         describe = engine.describe_filter()
         live_meta = {"source": self.source_spec, "rate": repr(self.rate), "rate_hz": repr(rate_hz), "rate_from": told_by,
@@ -233,13 +229,14 @@ def _session_model(session: Session | None) -> dict[str, str]:
 
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",
              rate: float = 1.0, duration: float | None = None, live: LiveParams = LiveParams(),
-             stage_params: StageParams = StageParams(), finish: bool = True, save_view: Path | None = None,
+             stage_params: LiveStages | None = None, finish: bool = True, save_view: Path | None = None,
              on_status: Callable[[dict], None] | None = None, on_event: Callable[[str], None] | None = None) -> LiveSummary:
     """Run a live session until the source ends, ``duration`` passes, or SIGINT/SIGTERM."""
     from pipeline.live.sources import open_source
 
     if viewer not in ("spawn", "web", "none"):
         raise PipelineError(f"option --viewer {viewer}: expected spawn, web or none")
+    stage_params = stage_params if stage_params is not None else LiveStages.default()
     stage_params.check()
     if record is not None and Path(record).exists():  # before seconds of model loading, not after
         raise PipelineError(f"option --record {record}: the file exists (a recording is never overwritten)")

@@ -11,15 +11,14 @@ import numpy as np
 
 @dataclass
 class FrameOutputs:
-    """One frame's outputs: what the live recording and viewer get (the rest stays here)."""
+    """One frame's outputs: what the live recording and viewer get (the rest stays here).
 
-    q: np.ndarray
-    elbow_wrench: np.ndarray
+    ``values``: the frame's row of each channel the live steps filled, by catalogue topic, in
+    the steps' order (a skipped frame's solve rows are NaN)."""
+
+    values: dict[str, np.ndarray]
     skipped: bool = False
     solved: bool = False
-    x: np.ndarray | None = None  # activations then reserve controls
-    gh: np.ndarray | None = None  # force on the glenoid (3), angle, limit
-    status: np.ndarray | None = None  # solver status row
-    strain: np.ndarray | None = None  # tendon strain of the 8 rotator-cuff elements (%)
     ahead: bool = False  # matrices built ahead by the helper from the predicted pose
     helper_late: bool = False  # the helper had not built them in time; built here instead
+    prediction_error: float = float("nan")  # rad, the pose's distance from its prediction (when ahead)

@@ -28,8 +28,8 @@ class SlowFrame(NamedTuple):
     skipped: bool
     # ms: queued (arrival to the loop taking it: earlier frames' work, waits); since the
     # previous frame was done, send (handing results to the recorder), wrench_wait and gc
-    # (the interpreter's collections); then the engine's PHASES, and cpu (this thread's CPU
-    # time in them: far below their sum, the thread was not running).
+    # (the interpreter's collections); then the live steps' phases (LiveEngine.phases), and cpu
+    # (this thread's CPU time in them: far below their sum, the thread was not running).
     phases_ms: dict
 
 

@@ -446,9 +446,15 @@ def describe(stages: Sequence[Stage]) -> list[Mapping[str, object]]:
         given = {**stage_resources.PARAMS, **dict(s.resource_params)}
         return {r: params_dict(given[r]) for r in s.resources if r in given}
 
+    def live(s: Stage) -> dict[str, object] | None:
+        # Where its live step runs and the parameters live mode gives it (None: offline only).
+        if s.live is None:
+            return None
+        return {"process": s.live.process, "every_frame": s.live.every_frame, "defaults": dict(s.live.defaults)}
+
     return [
         {"name": s.name, "reads": list(s.reads), "optional_reads": list(s.optional_reads),
          "resources": list(s.resources), "writes": list(s.writes), "params": params_dict(s.params), "code_version": s.code_version,
-         "resource_params": resource_params(s), "description": s.description}
+         "resource_params": resource_params(s), "live": live(s), "description": s.description}
         for s in order(stages)
     ]

@@ -45,6 +45,7 @@ import numpy as np
 from pipeline.runner import codeversion
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
+from pipeline.runner.live_step import Live
 from pipeline.runner.parameters import override_params
 
 
@@ -234,6 +235,8 @@ class Stage(_Declared):
         Raises a :class:`PipelineError` when the recording lacks what the stage needs with these
         parameters (a stage whose inputs are all optional); the runner calls it before it
         provides any resource, so the error names the missing channel, not a model.
+    live : Live, optional
+        The stage's per-frame step for live mode (:mod:`pipeline.runner.live_step`).
     """
 
     name: str
@@ -250,6 +253,7 @@ class Stage(_Declared):
     check: Callable[[Collection[str], Any], object] | None = None
     code_digest: str = field(default="", compare=False)
     resource_params: tuple[tuple[str, Any], ...] = ()
+    live: Live | None = None
 
     def __post_init__(self):
         self._declare("stage", self.run)

@@ -10,6 +10,8 @@ from typing import Any, Callable, Hashable
 
 import numpy as np
 
+from pipeline.kernels.rmr.solvers import SKIPPED, SOLVED
+
 from pipeline.store.channel import Channel
 from pipeline.models.strain_tables import RC_ELEMENTS
 
@@ -73,10 +75,11 @@ def run_text(key: Any, run: Run) -> str:
 
 
 def solver_events(status: np.ndarray, frame_offset: int, times: np.ndarray) -> list[Event]:
-    """A warning at every frame whose muscle-redundancy problem is not solved."""
+    """A warning at every frame whose muscle-redundancy problem is not solved (a frame live mode
+    skipped is not a failed solve: the live status line counts those)."""
     return [(frame_offset + int(i), float(times[i]), "WARN",
              f"frame {frame_offset + int(i)}: the RMR problem is not solved (status {int(status[i])})")
-            for i in np.nonzero(status != 0)[0]]
+            for i in np.nonzero((status != SOLVED) & (status != SKIPPED))[0]]
 
 
 def outside_events(open_runs: dict[Hashable, Run], outside: np.ndarray, frame_offset: int, times: np.ndarray,

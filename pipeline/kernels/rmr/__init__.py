@@ -12,10 +12,10 @@ No I/O: the prepared model comes in as an argument (:class:`PreparedModel`, whic
 
 from pipeline.kernels.rmr.dynamics import FrameDynamics, FrameMatrices, PreparedModel, frame_matrices
 from pipeline.kernels.rmr.loop import (FREE_RESERVES, Params, RmrFrameLoop, Solution, activation_bounds, gh_angle, solve_frames, weights)
-from pipeline.kernels.rmr.solvers import (FAILED, INFEASIBLE, SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver)
+from pipeline.kernels.rmr.solvers import (FAILED, INFEASIBLE, SKIPPED, SOLVED, STATUS_NAMES, ClarabelFrameSolver, FrameProblem, SlsqpFrameSolver)
 from pipeline.kernels.rmr.workers import AHEAD_OUTPUTS, AheadWorker, MatrixWorkers, default_workers
 
-__all__ = ["AHEAD_OUTPUTS", "FAILED", "FREE_RESERVES", "INFEASIBLE", "SOLVED", "STATUS_NAMES", "AheadWorker",
+__all__ = ["AHEAD_OUTPUTS", "FAILED", "SKIPPED", "FREE_RESERVES", "INFEASIBLE", "SOLVED", "STATUS_NAMES", "AheadWorker",
            "ClarabelFrameSolver", "FrameDynamics", "FrameMatrices", "FrameProblem", "MatrixWorkers", "Params",
            "PreparedModel", "RmrFrameLoop", "SlsqpFrameSolver", "Solution", "activation_bounds", "default_workers",
            "frame_matrices", "gh_angle", "solve_frames", "weights"]

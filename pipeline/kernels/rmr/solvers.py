@@ -22,6 +22,7 @@ import scipy.sparse as sp
 
 SOLVED, INFEASIBLE, FAILED = 0, 1, 2
 STATUS_NAMES = {SOLVED: "solved", INFEASIBLE: "infeasible", FAILED: "failed"}
+SKIPPED = 3  # live mode's: the frame's solve was skipped (the loop fell behind); not a solver's outcome
 
 
 @dataclass
