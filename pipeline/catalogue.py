@@ -12,18 +12,28 @@ they follow the names (``rad`` or ``m`` per coordinate).
 - ``frame``: one message per kinematics frame (``/kinematics/q``'s clock);
 - ``map``: the strain maps' cadence (``maps.cadence_hz``), a subset of the frames;
 - ``event``: a message per event (a threshold crossing).
+
+``view`` says how the generic view draws a channel the views do not draw specially (a plugin
+stage's, see :func:`register`): ``""`` not at all, ``series`` each of its names as a scalar time
+series.
+
+A stage added by a plugin (``$PIPELINE_STAGES``, :mod:`stages`) names its channels with
+:func:`register`, in its own module: that call is the channel's catalogue entry.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
+import schemas
 from pipeline.store.channel import Channel
 
 LIVE_PREFIX = "/live"
+VIEWS = ("", "series")  # a spec's ``view``
 
 # The rotator-cuff elements whose tendon strain is estimated, in the order of every strain
 # channel (the eight Millard muscles of the thoracoscapular model).
@@ -61,6 +71,8 @@ class ChannelSpec:
     clock : str
         ``source``, ``frame``, ``map`` or ``event`` (see the module's docstring).
     description : str
+    view : str
+        ``""`` or ``series`` (see the module's docstring).
     """
 
     topic: str
@@ -69,12 +81,24 @@ class ChannelSpec:
     units: tuple[str, ...] | str | None
     clock: str
     description: str = ""
+    view: str = ""
+
+    def __post_init__(self) -> None:
+        if self.view not in VIEWS:
+            raise ValueError(f"channel {self.topic}: view {self.view!r} is not one of {list(VIEWS)}")
+        if self.view == "series" and self.clock == "source":
+            # The view's series are on the frame timeline too; raw samples have no frame.
+            raise ValueError(f"channel {self.topic}: a series is drawn on the frames; a source channel has none")
+        if self.view == "series" and (self.schema not in schemas.names()
+                                      or schemas.load(self.schema).get("x-value") != "scalar"):
+            raise ValueError(f"channel {self.topic}: a series is of numbers; {self.schema} is no schema of scalars")
 
     @property
     def live(self) -> "ChannelSpec":
         """The same channel as live mode records it (under :data:`LIVE_PREFIX`)."""
-        return ChannelSpec(LIVE_PREFIX + self.topic, self.schema, self.names, self.units, self.clock,
-                           f"live mode: {self.topic}")
+        # Not drawn as itself: the live view is handed live results under their offline topics.
+        return dataclasses.replace(self, topic=LIVE_PREFIX + self.topic, description=f"live mode: {self.topic}",
+                                   view="")
 
     def channel(self, log_time_ns: np.ndarray, values: np.ndarray, attrs: Mapping[str, Any] | None = None, *,
                 names: tuple[str, ...] | None = None, units: tuple[str, ...] | str | None = None) -> Channel:
@@ -176,6 +200,19 @@ ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     TENDON_STRAIN, PASSIVE_STRAIN, SLACK, MUSCULOTENDON_LENGTH, PATH_REPAIR,
     MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS, LIVE_FRAMES, DECODE_ERRORS)}
 ALL.update({s.live.topic: s.live for s in LIVE_RESULTS})
+
+
+def register(new: ChannelSpec) -> ChannelSpec:
+    """Add a plugin stage's channel (and its live twin, as :data:`LIVE_RESULTS` have) to
+    :data:`ALL`; returns it. A topic already known as another channel is refused (ValueError
+    naming it); registering the same spec again is nothing (a module imported twice)."""
+    for s in (new, new.live):
+        known = ALL.get(s.topic)
+        if known is not None and known != s:
+            differ = ", ".join(f.name for f in dataclasses.fields(s) if getattr(s, f.name) != getattr(known, f.name))
+            raise ValueError(f"channel {s.topic} is already in the catalogue with another {differ}")
+    ALL.update({new.topic: new, new.live.topic: new.live})
+    return new
 
 
 def spec(topic: str) -> ChannelSpec:
