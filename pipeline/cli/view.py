@@ -1,5 +1,5 @@
 """``pipeline view`` and the view step of ``pipeline run``: a recording's Rerun view (.rrd),
-written by the view sink (:data:`pipeline.views.offline.VIEW`) with its provenance beside it, and
+written by the view sink (:func:`pipeline.views.offline.view_sink`) with its provenance beside it, and
 opened in the native or the web viewer."""
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ def refresh_view(path: Path, ran: Sequence[StageResult], progress: Progress) -> 
 
 def cmd_view(args: argparse.Namespace) -> int:
     from pipeline.views import viewer
-    from pipeline.views.offline import VIEW, ViewParams, default_rrd_path
+    from pipeline.views.offline import ViewParams, default_rrd_path, view_sink
+    from stages import registry
 
     save = file_target("--save", args.save, "an .rrd file", ".rrd") if args.save else None  # options before the file's work
     if save is not None:
@@ -65,9 +66,11 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise bag_storage.ingest_first(Path(args.recording))
     rec = Recording.open(Path(args.recording))
     rec.verify()  # a view of a damaged file is not written, whichever channel the damage is in
-    if VIEW.requires not in rec:
-        raise PipelineError(f"{rec.path}: no {VIEW.requires} channel to view (run `pipeline run` first)")
-    sink = dataclasses.replace(VIEW, params=ViewParams(element=args.element))  # an unknown element is refused here
+    registry()  # the plugins' channels registered, for the view to draw their series
+    view = view_sink()
+    if view.requires not in rec:
+        raise PipelineError(f"{rec.path}: no {view.requires} channel to view (run `pipeline run` first)")
+    sink = dataclasses.replace(view, params=ViewParams(element=args.element))  # an unknown element is refused here
     out = save or default_rrd_path(rec.path)
     with _progress() as progress:
         _, summary = _write(rec, sink, out, progress)

@@ -22,6 +22,7 @@ fixed so every recording looks alike):
   current pose; ``/maps/legend``: the colour scale and axes (Rerun's colour-mapped images show
   no legend, so one is rendered).
 - ``/events``: infeasible frames, threshold crossings, wrap repairs in use, frames off the grid.
+- ``/<topic>/<name>``: a plugin stage's channels whose catalogue ``view`` is ``series``: time series.
 
 The modules:
 

@@ -11,7 +11,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Hashable, Mapping
+from typing import Any, Hashable, Iterable, Mapping
 
 import numpy as np
 
@@ -32,6 +32,13 @@ BATCH_TOPICS = tuple(s.topic for s in (
     catalogue.ELBOW_WRENCH))
 FRAME_TOPICS = tuple(t for t in BATCH_TOPICS if t not in (
     catalogue.MAP_STRAIN.topic, catalogue.THRESHOLD_CROSSINGS.topic, catalogue.ELBOW_WRENCH.topic))
+
+
+def series_topics(topics: Iterable[str]) -> list[str]:
+    """Those of ``topics`` drawn as generic time series: the catalogue's ``view="series"``
+    channels (a plugin stage's) that :data:`BATCH_TOPICS` do not draw specially; looked up now,
+    as a plugin registers its channels when the stage registry is imported."""
+    return [t for t in topics if t not in BATCH_TOPICS and (s := catalogue.ALL.get(t)) is not None and s.view == "series"]
 
 
 @dataclass
@@ -112,8 +119,9 @@ class _Clock:
 def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 0, *, element: str = "max",
               vmax: float | None = None, scene: Scene | None = None, scene_every: int = 1,
               state: BatchState | None = None, final: bool = True, geometry: Geometry | None = None) -> int:
-    """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`) hold only
-    the batch's frames, the first of them being frame ``frame_offset`` of the recording.
+    """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`, and any
+    :func:`series_topics`) hold only the batch's frames, the first of them being frame
+    ``frame_offset`` of the recording.
 
     Every frame gets its numbers (time series, sent as columns) and its map pose marker; the
     3-D scene (bone transforms, muscle strips, GH force arrow and cone, elbow force) is drawn
@@ -168,6 +176,9 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
     if solver is not None and len(solver):
         _log_solver(stream, clock, solver)
         events += ev.solver_events(solver.column("status"), frame_offset, clock.time)
+    for topic in series_topics(channels):
+        if len(channels[topic]):
+            _log_series(stream, clock, channels[topic])
 
     # Maps: RGB on a fixed scale at the frames that have one, the pose marker every frame, a legend.
     shown = _log_maps(stream, clock, maps, state, element, vmax)
@@ -225,6 +236,17 @@ def _log_strain(stream: Any, clock: _Clock, strain: Channel, state: BatchState) 
 def _log_solver(stream: Any, clock: _Clock, solver: Channel) -> None:
     for name in ("status", "iterations", "solve_time"):
         _scalars(stream, f"/plots/solver/{name}", clock.index(solver), solver.column(name))
+
+
+def _log_series(stream: Any, clock: _Clock, c: Channel) -> None:
+    """Each of a channel's values at ``<topic>/<name>``; a channel not on the frames (map,
+    event) at the frame of each message, as the maps are."""
+    if catalogue.ALL[c.topic].clock == "frame":
+        index = clock.index(c)
+    else:
+        index = times(c.time, np.array([clock.at(t, s)[0] for t, s in zip(c.log_time_ns, c.time)], dtype=np.int64))
+    for j, name in enumerate(c.names):
+        _scalars(stream, f"{c.topic}/{name}", index, c.values[:, j])
 
 
 def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchState, element: str,

@@ -18,7 +18,7 @@ from pipeline.models import model_input
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.models.strain_tables import Grid
-from pipeline.views.batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static
+from pipeline.views.batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static, series_topics
 from pipeline.views.scene import Scene
 from pipeline.views.style import APPLICATION_ID, blueprint, check_element, viridis_rgb
 from pipeline.views.viewer import ViewerProcess, free_port, start_viewer
@@ -93,7 +93,9 @@ class LiveView:
             self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id,
                                              batcher_config=rr.ChunkBatcherConfig(flush_tick=0.05))
             self.stream.set_log_time_enabled(False)  # two timelines only: the recording's time and the frame
-            self.stream.set_sinks(*sinks, default_blueprint=blueprint(element, look_at))  # no sink: data dropped
+            # A plot for every series channel registered: which of them the session has is not known yet.
+            layout = blueprint(element, look_at, series_topics(catalogue.ALL))
+            self.stream.set_sinks(*sinks, default_blueprint=layout)  # no sink: data dropped
             log_static(self.stream, meta, meta.get("trial", "live"), self.scene)
             # The legend now (re-drawn if the first map has another grid), and matplotlib's
             # colour map loaded: the first batches cost what the others do.

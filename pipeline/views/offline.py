@@ -2,7 +2,8 @@
 provenance beside it (:data:`VIEW`, run by :func:`pipeline.runner.run.run_sink`).
 
 Like a stage, the view declares what it reads (``/kinematics/q``, and every channel it shows when
-the recording has it), its parameters and the model it draws; the runner hands it those through
+the recording has it: :data:`VIEW` the built-in ones, :func:`view_sink` also the plugins' series
+channels), its parameters and the model it draws; the runner hands it those through
 a :class:`~pipeline.runner.stage.SinkContext`, and whether an .rrd is fresh is decided by provenance:
 the code version over the view's import closure, the parameters and the digests of its inputs
 (:func:`pipeline.runner.run.sink_staleness`), not by file times.
@@ -19,6 +20,7 @@ one logs (:class:`pipeline.views.sampler.SceneSampler`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import tempfile
@@ -34,7 +36,7 @@ from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.runner.stage import Sink, SinkContext, Window
 from pipeline.models.strain_tables import RC_ELEMENTS
-from pipeline.views.batch import BATCH_TOPICS, BatchState, log_batch, log_static
+from pipeline.views.batch import BATCH_TOPICS, BatchState, log_batch, log_static, series_topics
 from pipeline.views.sampler import SceneSampler
 from pipeline.views.scene import Scene
 from pipeline.views.style import APPLICATION_ID, blueprint, check_element
@@ -84,7 +86,8 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
     if element is not None:
         check_element(element)
     meta = ctx.meta
-    topics = [t for t in BATCH_TOPICS if t in ctx.topics]
+    series = series_topics(ctx.topics)
+    topics = [t for t in BATCH_TOPICS if t in ctx.topics] + series
     windows = _windows(ctx, WINDOW_S)
     loaded = ctx.resources["model"]
     scene = Scene(loaded.file, loaded.sha256)  # a private copy of the model (pipeline.views.scene says why)
@@ -107,7 +110,7 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
             raise PipelineError(f"{out}: cannot be written there ({exc.strerror or exc})") from None
         os.close(fd)
         try:
-            stream.save(tmp, default_blueprint=blueprint(element, look_at))
+            stream.save(tmp, default_blueprint=blueprint(element, look_at, series))
             log_static(stream, meta, ctx.recording_path.stem, scene)
             state, wrench = BatchState(), None
             if catalogue.ELBOW_WRENCH.topic in ctx.topics:
@@ -229,6 +232,17 @@ VIEW = Sink(
 )
 
 
+def view_sink() -> Sink:
+    """:data:`VIEW` as it reads now: also every ``series`` channel the catalogue has at this call
+    (a plugin's, registered when the stage registry was imported, maybe after this module)."""
+    # Every registered series channel is an optional read, present or not: the runner keeps an
+    # absent one as "absent" among the view's input digests, so a view written before a plugin was
+    # registered (or after one was removed) differs in its inputs and is written again, and one
+    # whose series channel changed differs in that channel's digest. None registered: VIEW itself.
+    extra = tuple(series_topics(catalogue.ALL))
+    return dataclasses.replace(VIEW, optional_reads=VIEW.optional_reads + extra) if extra else VIEW
+
+
 VIEW_ROW = "view (.rrd)"  # the view's row among a run's stage results
 
 
@@ -237,16 +251,15 @@ def refresh(path: Path, progress=None):
     provenance says it is stale (its code, its parameters or a channel it shows changed).
     Returns the view's :class:`pipeline.runner.run.StageResult`, or None for a recording with
     nothing to view (no kinematics). ``progress(done, total)``, when given, follows the writing."""
-    import dataclasses
-
     from pipeline.runner import run as runner
     from pipeline.recording import Recording
 
     rec = Recording.open(path)
-    if VIEW.requires not in rec:
+    view = view_sink()
+    if view.requires not in rec:
         return None
     out = default_rrd_path(path)
-    if not runner.sink_staleness(rec, VIEW, out):
+    if not runner.sink_staleness(rec, view, out):
         return runner.StageResult(rec.path, VIEW_ROW, "fresh", 0.0)
-    result, _ = runner.run_sink(rec, VIEW, out, progress)
+    result, _ = runner.run_sink(rec, view, out, progress)
     return dataclasses.replace(result, stage=VIEW_ROW)

@@ -4,7 +4,7 @@ layout (blueprint). Fixed, so that every recording's view looks alike and two vi
 from __future__ import annotations
 
 import io
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -68,9 +68,10 @@ def legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def blueprint(element: str, look_at: np.ndarray | None = None) -> Any:
-    """The saved layout: the 3-D shoulder, the time series, the two strain maps (``element``'s
-    and the max), their legend and the events; the camera aimed at ``look_at`` (m, ground)."""
+def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[str] = ()) -> Any:
+    """The saved layout: the 3-D shoulder, the time series (and one plot per topic of ``series``,
+    the plugins' channels drawn as series), the two strain maps (``element``'s and the max), their
+    legend and the events; the camera aimed at ``look_at`` (m, ground)."""
     import rerun.blueprint as rrb
 
     eye = None
@@ -87,6 +88,7 @@ def blueprint(element: str, look_at: np.ndarray | None = None) -> Any:
                 rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain"),
                 rrb.TimeSeriesView(name="GH force angle vs cone limit (deg)", origin="/plots/gh_cone"),
                 rrb.TimeSeriesView(name="solver", origin="/plots/solver"),
+                *(rrb.TimeSeriesView(name=topic, origin=topic) for topic in series),  # auto_views off: unlisted, unseen
             ),
             rrb.Vertical(
                 rrb.Spatial2DView(name=f"strain map: {element}", origin=f"/maps/{element}"),
