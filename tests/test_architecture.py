@@ -175,21 +175,66 @@ def test_no_module_imports_itself_back_through_others():
     assert not cycles, "\n".join(cycles)
 
 
+# The calls that make a catalogue entry: a plugin stage's module names its own channels with
+# them (``catalogue.register(catalogue.ChannelSpec("/a/topic", ...))``).
+ENTRY_CALLS = {"register", "ChannelSpec"}
+
+
+def _called(node: ast.AST) -> str | None:
+    """The name a call calls (``f(...)``, ``module.f(...)``), None for anything else."""
+    if not isinstance(node, ast.Call):
+        return None
+    return getattr(node.func, "attr", None) or getattr(node.func, "id", None)
+
+
+def _entry_strings(tree: ast.AST) -> set[int]:
+    """ids of the string constants inside a catalogue entry's call."""
+    return {id(n) for call in ast.walk(tree) if _called(call) in ENTRY_CALLS for n in ast.walk(call)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+
+
+def _entry_topics(tree: ast.AST) -> set[str]:
+    """The topics a module's catalogue entries name (a ChannelSpec's first argument)."""
+    topics = set()
+    for call in ast.walk(tree):
+        if isinstance(call, ast.Call) and _called(call) == "ChannelSpec":
+            given = call.args[:1] + [k.value for k in call.keywords if k.arg == "topic"]
+            topics |= {a.value for a in given if isinstance(a, ast.Constant) and isinstance(a.value, str)}
+    return topics
+
+
+def _may_make_entries(name: str) -> bool:
+    """A stage's module, or a test's plugin stage (tests/plugin_*.py): the catalogue entries of a
+    stage a plugin adds are in its own module."""
+    return (_under(name, "stages") and name != "stages") or name.startswith("tests.plugin_")
+
+
 def test_only_the_catalogue_spells_a_topic():
-    """In the code and in the tests: a renamed channel is renamed in one place."""
-    topics = set(catalogue.ALL)
-    found = []
+    """In the code and in the tests: a renamed channel is renamed in one place (the catalogue, or
+    the plugin stage's module whose entry it is)."""
     tests = [(f"tests.{path.stem}", path) for path in sorted((ROOT / "tests").glob("*.py"))]
-    for name, path in MODULES + tests:
-        if name == "pipeline.catalogue":
-            continue
-        tree = ast.parse(path.read_text())
-        docs = _docstrings(tree)
+    trees = {name: (path, ast.parse(path.read_text())) for name, path in MODULES + tests if name != "pipeline.catalogue"}
+    plugins = {name for name in trees if _may_make_entries(name)}
+    entries = {name: _entry_strings(tree) if name in plugins else set() for name, (_, tree) in trees.items()}
+    # A plugin's topics count whether or not this process imported the plugin.
+    topics = set(catalogue.ALL).union(*(_entry_topics(trees[name][1]) for name in plugins))
+    found = []
+    for name, (path, tree) in trees.items():
+        skip = _docstrings(tree) | entries[name]
         for node in ast.walk(tree):
-            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs \
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in skip \
                     and node.value in topics:
                 found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.value!r}")
-    assert not found, "topics spelled outside pipeline/catalogue.py:\n" + "\n".join(found)
+    assert not found, "topics spelled outside pipeline/catalogue.py and plugins' entries:\n" + "\n".join(found)
+
+
+def test_a_plugins_entry_is_the_one_place_outside_the_catalogue_a_topic_may_be_spelled():
+    entry = 'EFFORT = catalogue.register(catalogue.ChannelSpec("/example/total", "pipeline.Scalars", ("sum",), "1", "frame"))'
+    strays = ['x = "/example/total"', 'f(catalogue.spec("/example/total"))']
+    assert _entry_strings(ast.parse(entry)) and all(not _entry_strings(ast.parse(s)) for s in strays)
+    assert _entry_topics(ast.parse(entry)) == {"/example/total"}
+    assert _may_make_entries("stages.effort") and _may_make_entries("tests.plugin_effort")
+    assert not any(_may_make_entries(n) for n in ("stages", "pipeline.views.batch", "tests.test_view"))
 
 
 def test_no_stage_or_kernel_loads_a_model():
