@@ -195,30 +195,41 @@ ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     ACTIVATION, RESERVE_CONTROL, GH_FORCE, ACCELERATION_RESIDUAL, ACCELERATION_REMOVED, SOLVER,
     TENDON_STRAIN, PASSIVE_STRAIN, SLACK, MUSCULOTENDON_LENGTH, PATH_REPAIR,
     MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS, LIVE_FRAMES, DECODE_ERRORS)}
-# A stage's output as live mode records it, under LIVE_PREFIX (which outputs it records, each
-# stage's live step says: pipeline.runner.live_step).
-ALL.update({s.live.topic: s.live for s in list(ALL.values()) if s.clock != "source" and not s.topic.startswith(LIVE_PREFIX + "/")})
+# A stage's output as live mode records it is its live twin (ChannelSpec.live), under
+# LIVE_PREFIX: which outputs live mode records, each stage's live step says
+# (pipeline.runner.live_step), so the twins are not listed here; spec() knows them.
 
 
 def register(new: ChannelSpec) -> ChannelSpec:
-    """Add a plugin stage's channel (and its live twin, as :data:`LIVE_RESULTS` have) to
-    :data:`ALL`; returns it. A topic already known as another channel is refused (ValueError
+    """Add a plugin stage's channel to :data:`ALL` (its live twin is known through it, as every
+    stage output's); returns it. A topic already known as another channel is refused (ValueError
     naming it); registering the same spec again is nothing (a module imported twice)."""
     for s in (new, new.live):
-        known = ALL.get(s.topic)
+        known = _known(s.topic)
         if known is not None and known != s:
             differ = ", ".join(f.name for f in dataclasses.fields(s) if getattr(s, f.name) != getattr(known, f.name))
             raise ValueError(f"channel {s.topic} is already in the catalogue with another {differ}")
-    ALL.update({new.topic: new, new.live.topic: new.live})
+    ALL[new.topic] = new
     return new
 
 
+def _known(topic: str) -> ChannelSpec | None:
+    if topic in ALL:
+        return ALL[topic]
+    offline = ALL.get(topic[len(LIVE_PREFIX):]) if topic.startswith(LIVE_PREFIX + "/") else None
+    return offline.live if offline is not None and offline.clock != "source" else None
+
+
 def spec(topic: str) -> ChannelSpec:
-    """The spec of a topic (a KeyError names it when the pipeline does not know it)."""
-    return ALL[topic]
+    """The spec of a topic, a live result's (its live twin) too (a KeyError names a topic the
+    pipeline does not know)."""
+    known = _known(topic)
+    if known is None:
+        raise KeyError(topic)
+    return known
 
 
 def offline_topic(topic: str) -> str:
     """A live result's topic without the live prefix (others unchanged)."""
     offline = topic[len(LIVE_PREFIX):]
-    return offline if topic.startswith(LIVE_PREFIX + "/") and offline in ALL else topic
+    return offline if topic.startswith(LIVE_PREFIX + "/") and topic not in ALL and offline in ALL else topic

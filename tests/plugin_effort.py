@@ -1,7 +1,7 @@
 """A stage added by a plugin, as a lab adds one without editing the pipeline
 (``PIPELINE_STAGES=plugin_effort``, this folder on ``sys.path``): its kernel, its stage and its
-catalogue entry, nothing else. The muscles' total effort per frame, drawn by the generic view as a
-time series (tests/test_stage_plugins.py)."""
+catalogue entry, nothing else. The muscles' total effort per frame, offline and live, drawn by the
+generic view as a time series (tests/test_stage_plugins.py)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import catalogue
+from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext
 from pipeline.store.channel import Channel
 
@@ -36,5 +37,26 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     return {EFFORT.topic: EFFORT.channel(act.log_time_ns, total_effort(act.values), attrs)}
 
 
+class LiveEffort(Step):
+    """The same kernel, one frame at a time in live mode's frame loop (after the muscle solve)."""
+
+    phases = ("effort",)
+
+    def __init__(self, ctx: LiveContext, p: Params):
+        self.unsolved = np.full(len(EFFORT.names or ()), np.nan)
+
+    def __call__(self, frame: LiveFrame) -> None:
+        frame.values[EFFORT.topic] = total_effort(frame.values[catalogue.ACTIVATION.topic][None, :])[0]
+        frame.mark()
+
+    def skip(self, frame: LiveFrame) -> None:
+        frame.values[EFFORT.topic] = self.unsolved
+
+
+def live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
+    return [LiveChannel(EFFORT, {"sample_rate_hz": f"{rate_hz:g}"})]
+
+
 STAGE = Stage(name="effort", reads=(catalogue.ACTIVATION.topic,), writes=(EFFORT.topic,), params=Params(), run=run,
-              description="the muscles' total effort per frame (a plugin's)")
+              description="the muscles' total effort per frame (a plugin's)",
+              live=Live(build=LiveEffort, channels=live_channels))

@@ -218,6 +218,7 @@ def test_only_the_catalogue_spells_a_topic():
     entries = {name: _entry_strings(tree) if name in plugins else set() for name, (_, tree) in trees.items()}
     # A plugin's topics count whether or not this process imported the plugin.
     topics = set(catalogue.ALL).union(*(_entry_topics(trees[name][1]) for name in plugins))
+    topics |= {catalogue.LIVE_PREFIX + t for t in topics if not t.startswith(catalogue.LIVE_PREFIX + "/")}  # live twins
     found = []
     for name, (path, tree) in trees.items():
         skip = _docstrings(tree) | entries[name]

@@ -246,3 +246,54 @@ def _rows(c, rows: slice):
     from pipeline.store.channel import Channel
 
     return Channel(c.topic, c.schema, c.names, c.units, c.log_time_ns[rows], c.values[rows], c.attrs)
+
+
+# --- live -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow  # a simulated session, a live replay and an offline run: about a minute
+def test_the_plugin_runs_live_after_the_muscle_solve_and_offline_on_the_same_recording(effort, tmp_path, monkeypatch):
+    """Written as kernel, stage and catalogue entry only, the plugin's live step runs in the frame
+    loop after the muscle solve (its phase in the frame's account); its channel is recorded under
+    /live with the kernel's values of each frame's activations and drawn by the live view; the
+    offline run of the same recording computes the offline channel beside it."""
+    from conftest import simulated_session
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.recording import Recording
+    from pipeline.runner import run as runner
+
+    folder = tmp_path / "session"
+    folder.mkdir()
+    bag, _ = simulated_session(folder, 3.0)
+    monkeypatch.setenv(stages.ENV_VAR, "plugin_effort")
+    out, view = tmp_path / "live.mcap", tmp_path / "live.rrd"
+    every_frame = LiveParams(max_lag_ms=1e9, queue_frames=100_000)
+    summary = run_live(f"replay:{bag}", record=out, rate=2.0, live=every_frame, save_view=view)
+    assert summary.frames == 301 and summary.skipped == 0, summary.as_dict()
+    phases = list(summary.typical_phases_ms)
+    assert phases[phases.index("solve"):] == ["solve", "strain", "effort"]
+    spec = effort.EFFORT
+    rec = Recording.open(out)
+    live_act, live_effort = rec.read(catalogue.ACTIVATION.live.topic), rec.read(spec.live.topic)
+    assert len(live_effort) == summary.frames and np.array_equal(live_effort.log_time_ns, live_act.log_time_ns)
+    assert np.array_equal(live_effort.values, effort.total_effort(live_act.values))
+    assert live_effort.names == spec.names and live_effort.attrs["sample_rate_hz"] == "100"
+    assert np.isfinite(live_effort.values).all() and live_effort.column("sum").min() > 0
+    # The live view (fed under the offline topics) draws it at the frames it was given, in a plot
+    # of its own (the recorder, which imports no stage but the maps, was told the entry).
+    reader, ent = read_rrd(view)
+    frames, got = scalars(ent[f"{spec.topic}/sum"])
+    assert len(frames) > summary.frames // 2 and np.array_equal(got, live_effort.column("sum")[frames])
+    origins = [row.get("ViewBlueprint:space_origin") for chunk in reader.stream(store=reader.blueprints()[0])
+               for row in chunk.to_record_batch().to_pylist()]
+    assert [spec.topic] in origins, "no plot of the series in the live view's layout"
+    # Offline, the registry with the plugin: its stage after rmr, beside the live result.
+    results = runner.run(out, runner.apply_overrides(stages.registry(), ["kinematics.method=kalman",
+                                                                           "forces.method=kalman"]))
+    assert [r.stage for r in results].index("effort") > [r.stage for r in results].index("rmr")
+    rec = Recording.open(out)
+    off_act, off_effort = rec.read(catalogue.ACTIVATION.topic), rec.read(spec.topic)
+    assert np.array_equal(off_effort.values, effort.total_effort(off_act.values))
+    # Live solves at the matrices' predicted pose: the same effort within the activations' difference.
+    assert np.abs(off_effort.column("sum") - live_effort.column("sum")).max() < 0.05

@@ -52,6 +52,9 @@ class SinkConfig:
     # (the map rows are computed for a whole batch). The viewer gets batches at view_hz and the
     # journal flushes at flush_s: neither notices 20 ms.
     every_s: float = 0.0
+    # The catalogue entries of what the live stages write: this process imports no stage but
+    # its own, so a plugin's channels are registered here from these (its viewer draws them).
+    entries: tuple[catalogue.ChannelSpec, ...] = ()
 
 
 # A batch item: ("raw", topic, t_ns, values) or ("frame", t_ns, FrameOutputs, /live/frames row), and
@@ -64,6 +67,9 @@ class Sink:
         from pipeline.runner import resources
 
         self.c = c
+        for entry in c.entries:
+            if entry.topic not in catalogue.ALL:
+                catalogue.register(entry)
         self.ctx = LiveContext(c.meta, lambda name, meta, params=None: resources.provide(name, meta, params=params),
                                None, {r: c.resource_params.get(r, p) for r, p in resources.PARAMS.items()})
         self.steps: list[Any] = []  # built once the channels are known (open_journal)

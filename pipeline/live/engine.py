@@ -34,6 +34,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from pipeline import catalogue
+from pipeline.catalogue import ChannelSpec
 from pipeline.errors import PipelineError, parameters_of
 from pipeline.runner import resources
 from pipeline.runner.live_step import FRAME, RECORDER, LiveContext, LiveFrame
@@ -133,6 +135,10 @@ class LiveStages:
 
     def in_process(self, process: str) -> tuple[Stage, ...]:
         return tuple(s for s in self.stages if s.live is not None and s.live.process == process)
+
+    def entries(self) -> tuple[ChannelSpec, ...]:
+        """The catalogue entries of what these stages write."""
+        return tuple(catalogue.spec(t) for s in self.stages for t in s.writes)
 
     def as_dict(self) -> dict[str, Any]:
         # A resource's parameters as the offline stages record them (absent: the defaults).

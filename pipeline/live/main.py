@@ -123,7 +123,7 @@ class _Session:
         # that it imports neither the models nor the other stages.
         config = SinkConfig(record, meta, None, None, live.flush_s, viewer, live.view_hz, save_view,
                             stage_params.in_process(RECORDER), dict(stage_params.resource_params),
-                            live.recorder_nice, live.recorder_every_ms / 1e3)
+                            live.recorder_nice, live.recorder_every_ms / 1e3, stage_params.entries())
         try:
             self.recorder = RecorderClient(config)
         except PipelineError:
