@@ -16,7 +16,7 @@ text (a reworded message must not change what the program does)::
     ├── ChannelError         a recording's channel: topic
     │   └── TopicError       a bag's or a stream's topic (the stamps' rate, a gap)
     ├── SettingError         a session setting: setting, and the file or record it came from
-    ├── ModelMismatch        a model that does not fit the data (kernels.kinematics.BraceMismatch)
+    ├── ModelMismatch        a model that does not fit the data (kernels.robot.BraceMismatch)
     ├── WorkerError          a helper process (pipeline.parallel.workers)
     └── DecodeError          a payload that does not decode (pipeline.live.ros2_messages)
 

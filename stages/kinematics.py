@@ -36,7 +36,9 @@ from pipeline import catalogue
 from pipeline.store.channel import Channel
 from pipeline.errors import OptionError, PipelineError, parameters_of
 from pipeline.kernels import kinematics as kernel
+from pipeline.kernels import robot as robot_kernel
 from pipeline.kernels import streams
+from pipeline.models.shoulder import Glenohumeral
 from pipeline.robot.session import Session
 from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
@@ -128,7 +130,8 @@ class _Session:
         model = ctx.resources["model"]
         self.kind, self.params, self.topic, self.n = kind, params, topic, n
         session = Session.from_metadata(ctx.meta) if kind == "robot" else None  # the kernels take it parsed
-        self.robot = kernel.RobotKinematics(session, model) if session is not None else None
+        self.robot = robot_kernel.RobotKinematics(session, model, Glenohumeral.of(model.model, model.state)) \
+            if session is not None else None
         self.ik = kernel.InverseKinematics(source, model, _marker_weights(ctx.meta), params,
                                            model_file=ctx.meta.get("model_file", "")) if kind == "ik" else None
         if kind == "reference":
@@ -278,7 +281,7 @@ def _live_needs(p: Params) -> None:
 
 
 class LiveKinematics(Step):
-    """The robot's joints to the model's coordinates (:class:`~pipeline.kernels.kinematics.RobotKinematics`:
+    """The robot's joints to the model's coordinates (:class:`~pipeline.kernels.robot.RobotKinematics`:
     forward kinematics, the brace calibration, the glenohumeral angles from the previous frame),
     then the estimator of ``method`` (:func:`~pipeline.kernels.kinematics.live_filter`: the same
     recurrences as the stage's method of that name). It offers the later steps the estimator's
@@ -290,7 +293,7 @@ class LiveKinematics(Step):
         self.p = p
         self.model = ctx.resource("model")
         self.session = Session.from_metadata(ctx.meta)
-        self.kin = kernel.RobotKinematics(self.session, self.model)
+        self.kin = robot_kernel.RobotKinematics(self.session, self.model, Glenohumeral.of(self.model.model, self.model.state))
         self.coordinates = self.kin.coordinates
         self.filter: kernel.KalmanFilter | kernel.CausalFilter | None = None
         self.q_raw: np.ndarray | None = None

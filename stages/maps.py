@@ -26,7 +26,8 @@ from pipeline import catalogue
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
 from pipeline.kernels.maps import CrossingTracker, Params, check, crossings, map_frames, map_layer, pose_rows
-from pipeline.models.strain_tables import GH_COORDINATES, MIN_ACTIVATION
+from pipeline.kernels.tables import MIN_ACTIVATION
+from pipeline.models.strain_tables import GH_COORDINATES
 from pipeline.runner.live_step import RECORDER, Live, LiveBatch, LiveChannel, LiveContext, Messages, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
 

@@ -9,6 +9,8 @@ grid, and the ``tables`` method) as resources.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from pipeline import catalogue
@@ -18,7 +20,8 @@ from pipeline.kernels.strain import FrameStrains, Params, check, equilibrium_fra
     table_frames, table_strain
 from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
-from pipeline.models.strain_tables import GH_COORDINATES, MIN_ACTIVATION, PathLengths
+from pipeline.kernels.tables import MIN_ACTIVATION
+from pipeline.models.strain_tables import GH_COORDINATES, PathLengths, equilibrium_strain
 
 __all__ = ["Params", "STAGE", "run"]
 
@@ -50,8 +53,9 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
             strain_model = ctx.resources["strain_model"].model
             paths = ctx.state["paths"] = PathLengths(strain_model.model, strain_model.state)
         lmt_own = frame_girdle_lengths(paths, q.names, q.values) if p.girdle == "frame" else paths(gh_deg)
-        frames = equilibrium_frames(ctx.resources["strain_sliders"].model, tables, p.path_model, gh_deg, a, lmt_own,
-                                    ctx.progress)
+        sliders = ctx.resources["strain_sliders"].model
+        frames = equilibrium_frames(functools.partial(equilibrium_strain, sliders), tables, p.path_model, gh_deg, a,
+                                    lmt_own, ctx.progress)
     # Frames off the grid up to this window's end (the last window's count is the session's).
     ctx.state["outside"] = ctx.state.get("outside", 0) + int(outside.sum())
     return _channels(q, p, ctx.state["outside"], frames)

@@ -40,7 +40,9 @@ MAY_IMPORT: dict[str, set[str]] = {
     "vocabulary": {"schemas"},
     "parallel": {"vocabulary"},
     "store": {"vocabulary", "schemas"},
-    "kernels": {"vocabulary"},
+    # The kernels take typed inputs (a loaded model hands them OpenSim, a session its arm and
+    # calibration); their matrix helpers run in processes of the one protocol.
+    "kernels": {"vocabulary", "parallel"},
     "models": {"vocabulary", "parallel", "store", "kernels"},
     "robot": {"vocabulary", "store", "kernels", "models"},
     "sources": {"vocabulary", "store", "kernels", "models", "robot"},
@@ -53,19 +55,9 @@ MAY_IMPORT: dict[str, set[str]] = {
                 "views", "live"},
     "cli": set(LAYERS) - {"cli"},
 }
-# Imports across the allow-list that issue 31 has not removed yet: each a kernel that still
-# reaches a model (its types, the strain tables' interpolation, or the OpenSim handle) or a
-# session. The list may only shrink; an entry that no longer happens fails the test below.
-NOT_YET_BELOW: set[tuple[str, str]] = {
-    ("pipeline.kernels.kinematics", "pipeline.models.model"),
-    ("pipeline.kernels.kinematics", "pipeline.models.shoulder"), ("pipeline.kernels.kinematics", "pipeline.robot.session"),
-    ("pipeline.kernels.maps", "pipeline.models.strain_tables"),
-    ("pipeline.kernels.strain", "pipeline.models.strain_tables"),
-    ("pipeline.kernels.rmr.dynamics", "pipeline.models.model"),
-    ("pipeline.kernels.rmr.workers", "pipeline.models.model"),
-    ("pipeline.kernels.rmr.workers", "pipeline.parallel.processes"),
-    ("pipeline.kernels.rmr.workers", "pipeline.parallel.workers"),
-}
+# Imports across the allow-list still to be removed: none. The list may only shrink; an entry
+# that no longer happens fails the test below.
+NOT_YET_BELOW: set[tuple[str, str]] = set()
 MODEL_LOADERS = {"load", "load_private", "load_for_rmr", "load_for_strain", "load_rotator_cuff_sliders"}
 
 

@@ -276,7 +276,7 @@ def test_a_simulated_iiwa14_session_round_trips():
     from pipeline.models.shoulder import Glenohumeral
     from pipeline.robot.simulate import EXERCISES, Settings, simulate
     from pipeline.runner import resources
-    from pipeline.kernels.kinematics import RobotKinematics, robot_coordinates
+    from pipeline.kernels.robot import RobotKinematics, robot_coordinates
 
     session = Session(robot="iiwa14")
     gh = Glenohumeral(data.path(model.MODEL_NO_LOAD))
@@ -285,12 +285,13 @@ def test_a_simulated_iiwa14_session_round_trips():
     for exercise in EXERCISES:
         sim = simulate(session, gh, Settings(exercise=exercise, duration=4.0))
         assert np.degrees(np.abs(sim.joints[:, 3])).min() > 45.0  # far from the stretched arm
-        q, names = robot_coordinates(sim.joints_measured, session, loaded, lambda *a: None)
+        kin = RobotKinematics(session, loaded, Glenohumeral.of(loaded.model, loaded.state))
+        q, names = robot_coordinates(sim.joints_measured, kin, lambda *a: None)
         cols = [names.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
         assert np.abs(np.degrees(q[:, cols]) - sim.angles_deg).max() < 0.1, exercise
     # The same joints taken as an iiwa 7's: the orientation is the same (same axes, no turned
     # origins), but the elbow lands 36 mm off, and the stage says so.
-    wrong = RobotKinematics(Session(robot="iiwa7"), loaded)
+    wrong = RobotKinematics(Session(robot="iiwa7"), loaded, Glenohumeral.of(loaded.model, loaded.state))
     for joints in sim.joints_measured[::20]:
         wrong(joints)
     with pytest.raises(PipelineError, match="elbow centre by 3[0-9].[0-9] mm"):

@@ -2,6 +2,7 @@
 against cvxpy and against the seed solver, and regression against the published MATLAB
 solutions on short slices of one trial of each task (one loaded)."""
 
+import dataclasses
 import json
 import math
 
@@ -247,7 +248,7 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
     k, wrench = 500, np.array([15.0, -8.0, 1.5])
     prepared = resources.provide("rmr_model", rec.recording_metadata)
     path = prepared.file
-    fd = rmr.FrameDynamics(prepared.model, prepared.state)
+    fd = rmr.FrameDynamics(prepared)
     fd.set_frame(5.0, q[k], qd[k])
     base = fd.fast_matrices()
     dudot, dF = fd.elbow_wrench_effect(wrench)
@@ -270,7 +271,7 @@ def test_elbow_wrench_acts_as_an_opensim_prescribed_force(reference_kinematics):
         actuator = osim.ScalarActuator.safeDownCast(other.getForceSet().get(i))
         if actuator is not None:
             actuator.overrideActuation(state2, True)
-    fd2 = rmr.FrameDynamics(other, state2)
+    fd2 = rmr.FrameDynamics(dataclasses.replace(prepared, model=other, state=state2, rebuild=""))
     fd2.set_frame(5.0, q[k], qd[k])
     with_force = fd2.fast_matrices()
     assert np.abs(base[0] + dudot - with_force[0]).max() <= 1e-9 * np.abs(with_force[0] - base[0]).max()

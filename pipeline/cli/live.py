@@ -9,7 +9,6 @@ running status and renders the summary.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any, Sequence

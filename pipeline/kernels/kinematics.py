@@ -21,13 +21,13 @@ constant-acceleration model per coordinate, with the noise and band of the sessi
 (``angle_noise_rad``, ``angle_jerk_psd``), which gives q, qd and qdd from one state and lags the
 motion by none of the Butterworth's ~140 ms.
 
-A robot's joints become coordinates through :class:`RobotKinematics`, one frame at a time,
-offline (:func:`robot_coordinates`) and in live mode alike; the causal estimators run one
+A robot's joints become coordinates through :class:`pipeline.kernels.robot.RobotKinematics`, one
+frame at a time, offline and in live mode alike; the causal estimators run one
 sample at a time too (:func:`live_filter`), with the recurrences of the whole-series methods.
 
 No I/O here: the model comes in as an argument (:class:`Model`: a
 :class:`pipeline.runner.resources.LoadedModel`), and what the recording's metadata says as typed values
-(the marker weights, the robot :class:`~pipeline.robot.session.Session`), which the caller reads
+(the marker weights, the robot session's noise: :class:`Session`), which the caller reads
 from it. An argument the kernels cannot use is a :class:`~pipeline.errors.ParameterError` naming
 the argument; the caller says whose parameter it is.
 """
@@ -37,27 +37,23 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
 from pipeline import catalogue
 from pipeline.kernels import kalman
 from pipeline.store.channel import Channel
-from pipeline.errors import ModelMismatch, ParameterError, PipelineError
-from pipeline.models.model import ModelInfo
+from pipeline.errors import ParameterError, PipelineError
 
 from pipeline.kernels import streams
 from pipeline.kernels.filters import CausalFilter, butter_sos, group_delay_s
 from pipeline.kernels.streams import SeriesFilter
 
-if TYPE_CHECKING:
-    from pipeline.robot.session import Session
 
 Progress = Callable[[int, int], None]
 
 SCAPULA_COORDINATES = ("scapula_abduction", "scapula_elevation", "scapula_upward_rot", "scapula_winging")
-ROBOT_ELBOW_TOLERANCE_M = 0.03  # flange-implied elbow centre vs the model's: beyond it the brace calibration is wrong
 
 # Bits of the residual channel's ``flags``.
 FLAG_MARKER_MISSING = 1  # solved without one or more markers
@@ -96,11 +92,35 @@ class Params:
     min_markers: int = field(default=6, metadata={"minimum": 0, "maximum": 1000})
 
 
+class Session(Protocol):
+    """What the estimators take of a robot session (:class:`pipeline.robot.session.Session`): the
+    encoders' noise and the motion's band."""
+
+    @property
+    def angle_noise_rad(self) -> float: ...
+
+    @property
+    def angle_jerk_psd(self) -> float: ...
+
+
+class Names(Protocol):
+    """The model's names the kinematics use (:class:`pipeline.models.model.ModelInfo`)."""
+
+    @property
+    def coordinates(self) -> tuple[str, ...]: ...
+
+    @property
+    def markers(self) -> tuple[str, ...]: ...
+
+
 class Model(Protocol):
     """What the kinematics take of a loaded model (:class:`pipeline.runner.resources.LoadedModel`)."""
 
     @property
-    def info(self) -> ModelInfo: ...
+    def info(self) -> Names: ...
+
+    @property
+    def opensim(self) -> Any: ...  # the opensim module, as the models load it
 
     @property
     def model(self) -> Any: ...  # opensim.Model, initialised (shared: its topology is not changed)
@@ -146,9 +166,7 @@ class InverseKinematics:
 
     def __init__(self, markers: Channel, model: Model, weights: Mapping[str, float], params: Params,
                  model_file: str = ""):
-        from pipeline.models.model import opensim
-
-        self.osim, self.model, self.params, self.model_file = opensim(), model, params, model_file
+        self.osim, self.model, self.params, self.model_file = model.opensim, model, params, model_file
         self.weights = dict(weights)
         if not self.weights:
             raise ParameterError("weights", "is empty: IK needs the markers' weights")
@@ -379,90 +397,3 @@ def live_filter(params: Params, session: Session, rate_hz: float, n: int) -> Kal
     if params.method == "causal":
         return CausalFilter(butter_sos(params.filter_order, params.cutoff_hz, rate_hz), rate_hz, n)
     raise ParameterError("method", "is not causal: live mode filters causally (causal or kalman)", params.method)
-
-
-# --- a robot's joints ----------------------------------------------------------------------
-
-
-class BraceMismatch(ModelMismatch):
-    """The arm's pose and the brace calibration put the elbow where the model's arm cannot be:
-    the calibration, or the model (a patient's with another upper arm), is not this session's
-    (``rotation_deg``, ``elbow_m``: the worst misfit over the frames)."""
-
-    def __init__(self, rotation_deg: float, elbow_m: float):
-        self.rotation_deg, self.elbow_m = rotation_deg, elbow_m
-        super().__init__(f"channel {catalogue.JOINT_POSITION.topic}: the brace calibration does not fit the model "
-                         f"(humerus orientation off by {rotation_deg:.2f} deg, elbow centre by {elbow_m * 1000:.1f} mm; "
-                         f"check the session's flange_to_elbow and humerus_in_flange, and that the model's upper arm "
-                         f"is the patient's: `pipeline model scale --upper-arm-length`)")
-
-
-class RobotKinematics:
-    """The model's 17 coordinates from the arm's joint angles, one frame at a time: the forward
-    kinematics of the session's LBR model to the flange, the session's brace calibration to the
-    humerus, the model's own glenohumeral joint to plane_elv, shoulder_elv and axial_rot (solved
-    from the previous frame); every other coordinate at the model's default (the robot sees
-    neither the scapula nor the thorax). Offline (:func:`robot_coordinates`) and live mode use
-    this same object.
-
-    ``session``: the recording's (its brace calibration and LBR model); ``model``: the
-    recording's model (the glenohumeral angles are solved on a copy of its default state)."""
-
-    def __init__(self, session: Session, model: Model):
-        from pipeline.models.shoulder import Glenohumeral
-
-        self.session = session
-        self.forward = self.session.arm.forward  # the session's LBR model; bound once, called every frame
-        self.gh = Glenohumeral.of(model.model, model.state)
-        info = model.info
-        self.coordinates = info.coordinates
-        cs = model.model.getCoordinateSet()
-        self.defaults = np.array([cs.get(i).getDefaultValue() for i in range(cs.getSize())])
-        self.cols = [info.coordinates.index(c) for c in ("plane_elv", "shoulder_elv", "axial_rot")]
-        self.arm = self.gh.elbow_in_humerus - self.gh.gh_in_humerus
-        self.guess: np.ndarray | None = None
-        self.previous: np.ndarray | None = None
-        self.flange: tuple[np.ndarray, np.ndarray] | None = None  # the last frame's flange pose (base frame), for the forces
-        self.worst_rotation_deg, self.worst_elbow_m = 0.0, 0.0
-
-    def reset(self) -> None:
-        """Forget the previous frames (after a gap in the stream)."""
-        self.guess, self.previous = None, None
-
-    def __call__(self, joints: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        self.flange = self.forward(joints)
-        R_sh, elbow = self.session.humerus_from_flange(*self.flange)
-        if self.guess is None:
-            start = self.gh.coarse_angles(R_sh)
-        elif self.previous is None:
-            start = self.guess
-        else:
-            start = 2.0 * self.guess - self.previous  # the motion is smooth at 200 Hz: extrapolate
-        self.previous = self.guess
-        self.guess, residual = self.gh.angles(R_sh, start)
-        q = self.defaults.copy() if out is None else out
-        if out is not None:
-            q[:] = self.defaults
-        q[self.cols] = self.guess
-        # The brace calibration must agree with the model: the elbow the flange implies against
-        # the model's elbow at the fitted angles.
-        self.worst_rotation_deg = max(self.worst_rotation_deg, math.degrees(residual))
-        self.worst_elbow_m = max(self.worst_elbow_m, float(np.linalg.norm(elbow - R_sh @ self.arm)))
-        return q
-
-    def check(self) -> None:
-        if self.worst_rotation_deg > 1.0 or self.worst_elbow_m > ROBOT_ELBOW_TOLERANCE_M:
-            raise BraceMismatch(self.worst_rotation_deg, self.worst_elbow_m)
-
-
-def robot_coordinates(joints: np.ndarray, session: Session, model: Model, progress: Progress
-                      ) -> tuple[np.ndarray, tuple[str, ...]]:
-    """:class:`RobotKinematics` over every frame."""
-    kin = RobotKinematics(session, model)
-    q = np.empty((len(joints), len(kin.coordinates)))
-    for i, qj in enumerate(joints):
-        kin(qj, q[i])
-        if i % 200 == 0:
-            progress(i + 1, len(joints))
-    kin.check()
-    return q, kin.coordinates

@@ -30,7 +30,7 @@ import numpy as np
 
 from pipeline.catalogue import RC_ELEMENTS
 from pipeline.errors import ParameterError
-from pipeline.models.strain_tables import MIN_ACTIVATION, StrainTables
+from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,13 @@ in as arguments.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
 from pipeline.errors import ParameterError
-from pipeline.models.strain_tables import (MIN_ACTIVATION, PATH_MODELS, RC_ELEMENTS, PathLengths, StrainTables, equilibrium_strain)
+from pipeline.catalogue import RC_ELEMENTS
+from pipeline.kernels.tables import MIN_ACTIVATION, PATH_MODELS, StrainTables
 
 ELEMENT_INDEX = np.arange(len(RC_ELEMENTS))
 FLOOR = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
@@ -106,7 +107,16 @@ def table_frames(tables: StrainTables, gh_deg: np.ndarray, activation: np.ndarra
     return out
 
 
-def frame_girdle_lengths(paths: PathLengths, names: Sequence[str], q: np.ndarray) -> np.ndarray:
+class Paths(Protocol):
+    """The rotator-cuff elements' paths on a model with a state of their own
+    (:class:`pipeline.models.strain_tables.PathLengths`)."""
+
+    model: Any  # opensim.Model
+    state: Any  # opensim.State
+    paths: list  # the 8 elements' opensim.Muscle, in RC_ELEMENTS order
+
+
+def frame_girdle_lengths(paths: Paths, names: Sequence[str], q: np.ndarray) -> np.ndarray:
     """OpenSim's l_MT (n, 8) at each frame's whole pose ``q`` (n, coordinates ``names``), the
     measured scapula and clavicle included (``girdle=frame``), on ``paths``' model and state."""
     out = np.empty((len(q), len(RC_ELEMENTS)))
@@ -119,11 +129,12 @@ def frame_girdle_lengths(paths: PathLengths, names: Sequence[str], q: np.ndarray
     return out
 
 
-def equilibrium_frames(sliders: Any, tables: StrainTables, path_model: str, gh_deg: np.ndarray,
-                       activation: np.ndarray, lmt_own: np.ndarray,
+def equilibrium_frames(equilibrium: Callable[[np.ndarray, np.ndarray], np.ndarray], tables: StrainTables,
+                       path_model: str, gh_deg: np.ndarray, activation: np.ndarray, lmt_own: np.ndarray,
                        progress: Callable[[int, int], None] = lambda done, total: None) -> FrameStrains:
-    """Frames (n) by OpenSim's equilibrium on the rotator-cuff ``sliders``
-    (:func:`pipeline.models.model.load_rotator_cuff_sliders`) at the path model's l_MT, given OpenSim's
+    """Frames (n) by OpenSim's ``equilibrium``: the raw strain (%) of the 8 elements at l_MT (8,)
+    and activation (8,) (:func:`pipeline.models.strain_tables.equilibrium_strain` on the
+    rotator-cuff sliders), at the path model's l_MT, given OpenSim's
     own l_MT ``lmt_own`` (n, 8) at the frames: the ``opensim`` path model, and the reference the
     repair is reported against. The repair has no data beyond the grid: there the path is
     OpenSim's own."""
@@ -136,9 +147,9 @@ def equilibrium_frames(sliders: Any, tables: StrainTables, path_model: str, gh_d
     raw_passive = np.empty((n, len(RC_ELEMENTS)))
     floor = np.full(len(RC_ELEMENTS), MIN_ACTIVATION)
     for i in range(n):
-        raw_passive[i] = equilibrium_strain(sliders, lmt[i], floor)
+        raw_passive[i] = equilibrium(lmt[i], floor)
         if np.isfinite(activation[i]).all():
-            raw[i] = equilibrium_strain(sliders, lmt[i], activation[i])
+            raw[i] = equilibrium(lmt[i], activation[i])
         if i % 200 == 0 or i == n - 1:
             progress(i + 1, n)
     strain = np.where(np.isnan(raw), np.nan, np.maximum(raw, 0.0))

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 

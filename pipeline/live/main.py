@@ -58,7 +58,7 @@ from pipeline.models import model, model_input, strain_tables
 from pipeline.store import provenance
 from pipeline.runner import codeversion
 from pipeline.errors import PipelineError
-from pipeline.kernels import kinematics as kin_kernel
+from pipeline.kernels import robot as robot_kernel
 from pipeline.robot.session import Session
 
 from pipeline.live import channels as live_channels
@@ -253,7 +253,7 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
     run = _Session(source_spec, source, Path(record), viewer, rate, live, stage_params, save_view, event)
     try:
         run.run(duration, on_status)
-    except kin_kernel.BraceMismatch as exc:
+    except robot_kernel.BraceMismatch as exc:
         if not patient or session is None:
             raise
         raise PipelineError(f"session setting 'model': {session.model}: {exc}") from None

@@ -33,165 +33,26 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import hashlib
-import json
 import math
 import os
 import tempfile
 import zipfile
-from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.sparse import linalg as sparse_linalg
 
 from pipeline import catalogue
 from pipeline.models import model
 from pipeline.parallel import processes
 from pipeline.models.data import cache_dir
-from pipeline.errors import PipelineError
+from pipeline.kernels.tables import MIN_ACTIVATION, Grid, StrainTables
 
 RC_ELEMENTS = catalogue.RC_ELEMENTS  # the order of every table's element axis (model.ROTATOR_CUFF's)
 GH_COORDINATES = model.GLENOHUMERAL
-MIN_ACTIVATION = 0.01  # the model muscles' minimum activation: below it strain does not change
-PATH_MODELS = ("repaired", "opensim")
-TABLE_VERSION = "2"
-
-
-@dataclass(frozen=True)
-class Grid:
-    """Pose grid (deg), the strain table's resolution and the path repair's parameters."""
-
-    plane_elv: tuple[float, float, float] = (-20.0, 160.0, 4.0)  # start, stop (inclusive), step
-    shoulder_elv: tuple[float, float, float] = (0.0, 144.0, 4.0)
-    axial_rot: tuple[float, float, float] = (-90.0, 98.0, 4.0)
-    activation_step: float = 0.005
-    lmt_step_m: float = 0.00025  # interpolation error <= 0.005 percentage points (measured)
-    lmt_margin_m: float = 0.002
-    repair_smoothing: float = 0.1  # weight of the second differences against the data (see repair)
-    repair_threshold_m: float = 0.001  # a node this far from the smooth fit is an artefact
-
-    def axis(self, name: str) -> np.ndarray:
-        start, stop, step = getattr(self, name)
-        return np.arange(start, stop + step / 2, step)
-
-    @property
-    def activations(self) -> np.ndarray:
-        return np.round(np.arange(0.0, 1.0 + self.activation_step / 2, self.activation_step), 10)
-
-    def digest(self) -> str:
-        return hashlib.sha256(json.dumps([TABLE_VERSION, asdict(self)], sort_keys=True).encode()).hexdigest()[:12]
-
-
-@dataclass
-class StrainTables:
-    grid: Grid
-    pe: np.ndarray  # deg
-    se: np.ndarray
-    ar: np.ndarray
-    lmt: np.ndarray  # (n_pe, n_se, n_ar, 8) m, OpenSim's paths
-    lmt_repaired: np.ndarray  # (n_pe, n_se, n_ar, 8) m
-    replaced: np.ndarray  # (n_pe, n_se, n_ar, 8) bool: node value is the repair's fill
-    lmt_axis: np.ndarray  # (8, n_l) m
-    activations: np.ndarray  # (n_a,)
-    strain: np.ndarray  # (8, n_l, n_a) %, clamped at 0, float32
-    slack_length: np.ndarray  # (8,) m: tendon slack length of each element
-    _splines: dict[Any, np.ndarray] = field(default_factory=dict, repr=False)
-
-    def nodes(self, path_model: str) -> np.ndarray:
-        if path_model == "repaired":
-            return self.lmt_repaired
-        if path_model == "opensim":
-            return self.lmt
-        raise PipelineError(f"path model {path_model!r}: expected one of {', '.join(PATH_MODELS)}")
-
-    def _spline(self, path_model: str) -> np.ndarray:
-        """Cubic B-spline coefficients of the node lengths, (n_pe, n_se, n_ar, 8). The element
-        axis is filtered too, so that one interpolation call serves all eight elements: at an
-        integer position along it the spline returns that element's own 3-D spline."""
-        if path_model not in self._splines:
-            nodes = self.nodes(path_model).astype(np.float64)
-            self._splines[path_model] = ndimage.spline_filter(nodes, order=3, mode="nearest")
-        return self._splines[path_model]
-
-    def _layers(self, path_model: str) -> np.ndarray:
-        """Node lengths as (n_ar, 8, n_pe, n_se), contiguous per layer and element."""
-        key = ("layers", path_model)
-        if key not in self._splines:
-            self._splines[key] = np.ascontiguousarray(self.nodes(path_model).transpose(2, 3, 0, 1), dtype=np.float64)
-        return self._splines[key]
-
-    def grid_index(self, gh_deg: np.ndarray) -> np.ndarray:
-        """Fractional grid indices (3, n) of poses (n, 3) in degrees (PE, SE, AR)."""
-        gh = np.atleast_2d(np.asarray(gh_deg, dtype=np.float64))
-        return np.stack([(gh[:, d] - ax[0]) / (ax[1] - ax[0]) for d, ax in enumerate((self.pe, self.se, self.ar))])
-
-    def inside(self, gh_deg: np.ndarray) -> np.ndarray:
-        gh = np.atleast_2d(gh_deg)
-        return np.all([(gh[:, d] >= ax[0] - 1e-9) & (gh[:, d] <= ax[-1] + 1e-9)
-                       for d, ax in enumerate((self.pe, self.se, self.ar))], axis=0)
-
-    def lengths(self, gh_deg: np.ndarray, path_model: str = "repaired") -> np.ndarray:
-        """l_MT (m) of the 8 elements at poses (n, 3) in degrees: the cubic B-spline through the
-        path model's node values (exact at nodes; poses outside the grid take the edge value)."""
-        idx = self.grid_index(gh_deg)  # (3, n)
-        n, n_e = idx.shape[1], len(RC_ELEMENTS)
-        coords = np.empty((4, n, n_e))
-        coords[:3] = idx[:, :, None]
-        coords[3] = np.arange(n_e)
-        out = ndimage.map_coordinates(self._spline(path_model), coords.reshape(4, -1), order=3, prefilter=False,
-                                      mode="nearest")
-        return out.reshape(n, n_e)
-
-    def strain_at(self, element: int, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
-        """Strain (%) of one element at given l_MT (m) and activation (bilinear interpolation)."""
-        e = np.full(np.shape(lmt), element)
-        return self.strain_of(e, np.asarray(lmt, dtype=float), np.asarray(activation, dtype=float))
-
-    def strain_of(self, element: np.ndarray, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
-        """Strain (%) at l_MT (m) and activation, element by element (arrays of one shape, or
-        broadcastable): bilinear in the table, as :meth:`strain_at`, for all elements at once."""
-        la0 = self.lmt_axis[element, 0]
-        step = self.lmt_axis[element, 1] - self.lmt_axis[element, 0]
-        n_l = self.lmt_axis.shape[1]
-        fl = np.clip((lmt - la0) / step, 0, n_l - 1.000001)
-        il = fl.astype(int)
-        wl = fl - il
-        a = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0)
-        fa = np.clip(a / self.grid.activation_step, 0, len(self.activations) - 1.000001)
-        ia = fa.astype(int)
-        wa = fa - ia
-        s = self.strain
-        return ((1 - wl) * ((1 - wa) * s[element, il, ia] + wa * s[element, il, ia + 1])
-                + wl * ((1 - wa) * s[element, il + 1, ia] + wa * s[element, il + 1, ia + 1]))
-
-    def layer_index(self, ar_deg: float) -> int:
-        return int(np.argmin(np.abs(self.ar - ar_deg)))
-
-    def layer(self, ar_deg: float, activation: np.ndarray, path_model: str = "repaired",
-              out: np.ndarray | None = None) -> np.ndarray:
-        """The (8 + max) x n_pe x n_se strain maps (%) at the grid's axial rotation nearest
-        ``ar_deg`` and each element's activation (8,)."""
-        k = self.layer_index(ar_deg)
-        lmt = self._layers(path_model)[k]
-        if out is None:
-            out = np.empty((len(RC_ELEMENTS) + 1, len(self.pe), len(self.se)), dtype=np.float32)
-        step = self.grid.activation_step
-        for e in range(len(RC_ELEMENTS)):
-            # One activation for the whole layer: interpolate the table's column once, then
-            # l_MT by np.interp (the same bilinear value as strain_at, 5x faster).
-            fa = min(max(float(activation[e]), MIN_ACTIVATION, 0.0), 1.0) / step
-            ia = min(int(fa), len(self.activations) - 2)
-            wa = fa - ia
-            column = (1 - wa) * self.strain[e, :, ia] + wa * self.strain[e, :, ia + 1]
-            out[e] = np.interp(lmt[e], self.lmt_axis[e], column)
-        np.max(out[:-1], axis=0, out=out[-1])
-        return out
-
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.lmt, self.lmt_repaired, self.replaced, self.strain, self.lmt_axis))
 
 
 # --- strain at equilibrium -----------------------------------------------------------------

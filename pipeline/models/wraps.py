@@ -16,7 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.models.strain_tables import RC_ELEMENTS, StrainTables, opensim_lengths
+from pipeline.kernels.tables import StrainTables
+from pipeline.models.strain_tables import RC_ELEMENTS, opensim_lengths
 
 SCAN_STEP_DEG = 0.25
 JUMP_M = 0.001

@@ -9,7 +9,7 @@ returns the object, built once per process (:mod:`pipeline.models.model` keeps e
 - ``rmr_model``: the model prepared for the muscle-redundancy solve (:func:`pipeline.models.model.load_for_rmr`).
 - ``strain_model``: the model prepared for tendon strain (:func:`pipeline.models.model.load_for_strain`).
 - ``strain_sliders``: the rotator-cuff sliders (:func:`pipeline.models.model.load_rotator_cuff_sliders`).
-- ``strain_tables``: :class:`pipeline.models.strain_tables.StrainTables` of the recording's model.
+- ``strain_tables``: :class:`pipeline.kernels.tables.StrainTables` of the recording's model.
 
 Every :class:`LoadedModel` names its ``file`` and ``sha256`` so that worker processes can build
 the same model for themselves (:mod:`pipeline.parallel.workers`).
@@ -43,6 +43,22 @@ class LoadedModel:
     info: model.ModelInfo
     model: Any  # opensim.Model (or StrainModel for the strain variants)
     state: Any  # its default opensim.State (None for the strain variants)
+    # How another process builds this same model: the dotted name of a ``(file, sha256) ->
+    # LoadedModel`` (the kernels' matrix helpers, which load nothing themselves); "" for none.
+    rebuild: str = ""
+
+    @property
+    def opensim(self) -> Any:
+        """The opensim module the model's objects belong to, as the models load it (kernels
+        take OpenSim's classes from here rather than import it)."""
+        return model.opensim()
+
+
+def rmr_model_of(file: str | Path, sha256: str) -> LoadedModel:
+    """The ``rmr_model`` resource of a model file (in a helper process, :attr:`LoadedModel.rebuild`)."""
+    path = Path(file)
+    mdl, state = model.load_for_rmr(path, sha256)
+    return LoadedModel(path, sha256, model.info(path), mdl, state, f"{__name__}.rmr_model_of")
 
 
 def _model_file(meta: Mapping[str, str]) -> Path:
@@ -120,7 +136,7 @@ Key = Callable[[Mapping[str, str], Any], str]
 Provide = Callable[[Mapping[str, str], Progress | None, Any], Any]
 _REGISTRY: dict[str, tuple[Key, Provide]] = {
     "model": (_model_key("model"), _no_params(_loaded(lambda p, sha: model.load(p, sha)))),
-    "rmr_model": (_model_key("rmr"), _no_params(_loaded(lambda p, sha: model.load_for_rmr(p, sha)))),
+    "rmr_model": (_model_key("rmr"), _no_params(lambda meta, progress: rmr_model_of(_model_file(meta), _sha(meta)))),
     "strain_model": (_model_key("strain"), _no_params(_loaded(lambda p, sha: (model.load_for_strain(p, sha), None)))),
     "strain_sliders": (_model_key("sliders"),
                        _no_params(_loaded(lambda p, sha: (model.load_rotator_cuff_sliders(p, sha), None)))),

@@ -17,7 +17,7 @@ from pipeline import catalogue
 from pipeline.models import model_input
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
-from pipeline.models.strain_tables import Grid
+from pipeline.kernels.tables import Grid
 from pipeline.views.batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static, series_topics
 from pipeline.views.scene import Scene
 from pipeline.views.style import APPLICATION_ID, blueprint, check_element, viridis_rgb

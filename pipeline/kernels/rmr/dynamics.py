@@ -57,6 +57,12 @@ class PreparedModel(Protocol):
     @property
     def state(self) -> Any: ...
 
+    @property
+    def opensim(self) -> Any: ...  # the opensim module, as the models load it
+
+    @property
+    def rebuild(self) -> str: ...  # the dotted name of a (file, sha256) -> PreparedModel, for helper processes
+
 
 class FrameMatrices(NamedTuple):
     """One frame's linearisation (coordinates in model order, forces in ground)."""
@@ -85,14 +91,10 @@ class MusclePart(NamedTuple):
 class FrameDynamics:
     """One prepared model and state, with everything the frame loop reuses."""
 
-    def __init__(self, model, default_state):
-        from pipeline.models.model import opensim
-
-        osim = opensim()
-
-        self.osim = osim
-        self.model = model
-        self.state = osim.State(default_state)
+    def __init__(self, prepared: PreparedModel):
+        osim = self.osim = prepared.opensim
+        model = self.model = prepared.model
+        self.state = osim.State(prepared.state)
         self.matter = model.getMatterSubsystem()
         self.coords = model.getCoordinateSet()
         self.n_coords = self.coords.getSize()
@@ -143,7 +145,8 @@ class FrameDynamics:
         self._M = osim.Matrix()
         self._G = osim.Matrix()
         self._J = osim.Matrix()
-        self._operators_key, self._operators = None, None
+        self._operators_key: Any = None
+        self._operators: tuple[np.ndarray, np.ndarray] | None = None
         self._no_forces = np.zeros(self.n_x)
         # The fast path brings the muscles in through their columns, never through a dynamics
         # solve: switched off, they cost the solve nothing (their wrapped paths made up two
@@ -232,7 +235,7 @@ class FrameDynamics:
         """The constrained response operator P and the distal bodies' mass-weighted COM Jacobian
         of the current pose, computed once per frame (fast_matrices and the wrench share them)."""
         key = (self.state.getTime(), self.state.getQ().to_numpy().tobytes())
-        if self._operators_key == key:
+        if self._operators_key == key and self._operators is not None:
             return self._operators
         s, matter = self.state, self.matter
         matter.calcM(s, self._M)

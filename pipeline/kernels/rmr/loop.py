@@ -122,7 +122,7 @@ class RmrFrameLoop:
             raise ParameterError("solver", "is unknown (clarabel or slsqp)", p.solver)
         self.rmr_model = rmr_model
         mdl = rmr_model.model
-        self.fd = fd = FrameDynamics(mdl, rmr_model.state)
+        self.fd = fd = FrameDynamics(rmr_model)
         self.p = p
         self.w = weights(fd, p)
         left_out = set(p.hanging_free_rows) if hanging else set()

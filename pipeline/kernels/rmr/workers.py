@@ -19,6 +19,7 @@ building the matrices in the main process.
 from __future__ import annotations
 
 import atexit
+import importlib
 import time
 from multiprocessing import shared_memory
 from typing import Any, Callable, Iterator
@@ -41,20 +42,25 @@ def default_workers() -> int:
     return max(cores - 1, 1) if cores >= 2 else 0
 
 
-def _frame_dynamics(model_file: str, sha256: str) -> FrameDynamics:
-    """In a worker: its own prepared model (the same one the main process has)."""
-    from pipeline.models import model
+def _frame_dynamics(rebuild: str, model_file: str, sha256: str) -> FrameDynamics:
+    """In a worker: its own prepared model (the same one the main process has), built by the
+    function the model names (:attr:`~.dynamics.PreparedModel.rebuild`): the kernels load nothing."""
+    module, _, function = rebuild.rpartition(".")
+    if not module:
+        raise PipelineError("stage rmr: the prepared model cannot be rebuilt in a helper process (no rebuild)")
+    return FrameDynamics(getattr(importlib.import_module(module), function)(model_file, sha256))
 
-    mdl, state = model.load_for_rmr(model_file, sha256)
-    return FrameDynamics(mdl, state)
+
+def _rebuild_args(rmr_model: PreparedModel) -> tuple[str, str, str]:
+    return rmr_model.rebuild, str(rmr_model.file), rmr_model.sha256
 
 
 # --- offline: a pool building the coming frames' matrices -----------------------------------
 
 
-def matrix_handler(model_file: str, sha256: str) -> Callable[[tuple], tuple]:
+def matrix_handler(rebuild: str, model_file: str, sha256: str) -> Callable[[tuple], tuple]:
     """Worker factory: a handler of (k, t, q, qd, wrench) -> (k, the frame's matrices)."""
-    fd = _frame_dynamics(model_file, sha256)
+    fd = _frame_dynamics(rebuild, model_file, sha256)
 
     def handle(request: tuple) -> tuple:
         k, t, q, qd, wrench = request
@@ -80,7 +86,7 @@ class MatrixWorkers:
     def __init__(self, rmr_model: PreparedModel, workers: int):
         factory = f"{__name__}.matrix_handler"
         # Started together, then waited for: the models load in parallel.
-        self.workers = [Worker(factory, str(rmr_model.file), rmr_model.sha256, name="stage rmr: a matrix worker",
+        self.workers = [Worker(factory, *_rebuild_args(rmr_model), name="stage rmr: a matrix worker",
                                wait=False) for _ in range(workers)]
         self.pending = [0] * workers  # requests sent to each worker whose reply is not received
         try:
@@ -154,10 +160,10 @@ def _views(buf: Any, layout: Layout) -> dict[str, np.ndarray]:
     return out
 
 
-def ahead_handler(model_file: str, sha256: str, shm_name: str, layout: Layout) -> Callable[[Any], bool]:
+def ahead_handler(rebuild: str, model_file: str, sha256: str, shm_name: str, layout: Layout) -> Callable[[Any], bool]:
     """Worker factory: a handler that builds the pose in the shared memory ``shm_name`` into it
     (:data:`AHEAD_OUTPUTS`)."""
-    fd = _frame_dynamics(model_file, sha256)
+    fd = _frame_dynamics(rebuild, model_file, sha256)
     shm = shared_memory.SharedMemory(name=shm_name)
 
     def handle(request: Any) -> bool:
@@ -195,8 +201,7 @@ class AheadWorker:
         size = 8 * sum(int(np.prod(s)) for s in self.layout.values())
         self.shm = shared_memory.SharedMemory(create=True, size=size)
         self.views = _views(self.shm.buf, self.layout)
-        self.worker = Worker(f"{__name__}.ahead_handler", str(rmr_model.file), rmr_model.sha256, self.shm.name,
-                             self.layout, name="live mode: the matrix helper", wait=False)
+        self.worker = Worker(f"{__name__}.ahead_handler", *_rebuild_args(rmr_model), self.shm.name, self.layout, name="live mode: the matrix helper", wait=False)
         try:
             started = self.worker.ready(timeout_s=120)
         except WorkerError:
