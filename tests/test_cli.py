@@ -1,5 +1,7 @@
 import argparse
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -108,3 +110,16 @@ def test_run_accepts_folders(tmp_path, ingested):
 def test_run_names_the_missing_channel(tmp_path):
     make_signal_recording(tmp_path / "a.mcap")
     assert_one_line_error(run_cli("run", str(tmp_path / "a.mcap")), "needs channel /markers")
+
+
+def test_a_reader_that_closes_the_pipe_early_is_no_error():
+    """``pipeline stages --json | head``: a command whose reader goes away stops quietly, with a
+    closed pipe's status (128 + SIGPIPE), not an internal error. (A megabyte of output: more
+    than the pipe holds, so the write meets the closed pipe whatever the timing.)"""
+    code = ("import sys; from pipeline.cli.common import dispatch; "
+            "sys.exit(dispatch(lambda args: print('x' * 1_000_000), None))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stdout.read(1) == b"x"
+    proc.stdout.close()  # the reader is gone before the rest is written
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 141 and stderr == b"", stderr

@@ -598,7 +598,7 @@ def bags_by_rate(tmp_path_factory):
 @pytest.mark.slow
 def test_the_rate_is_recognised_from_the_stamps_and_checked_against_configuration(bags_by_rate):
     from pipeline.errors import PipelineError
-    from pipeline.live import rate as stream_rate
+    from pipeline.robot import rate as stream_rate
     from pipeline.robot.session import Session
 
     t = np.cumsum(np.r_[0, np.full(15, 10_000_000)])  # 100 Hz

@@ -32,7 +32,7 @@ def test_the_rate_is_the_stacks_when_the_stamps_are_near_it():
 
 
 def test_the_ingest_takes_a_sessions_rate_by_the_same_rule_as_live_mode(tmp_path):
-    from pipeline.live import rate as live_rate
+    from pipeline.robot import rate as live_rate  # live mode's rule (pipeline.live.sources) is this one
 
     period_ns = 9_950_000
     messages = _stack_messages(120, rate_hz=1e9 / period_ns)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -289,6 +290,12 @@ def dispatch(func: Callable[[argparse.Namespace], int | None], args: argparse.Na
     except KeyboardInterrupt:
         err.print("interrupted: recordings are left as they were before the interrupted write")
         return 130
+    except BrokenPipeError:
+        # The reader went away (``pipeline stages --json | head``): nothing wrong to say. Quiet,
+        # with the status of a tool the pipe's signal ends (128 + SIGPIPE); stdout is pointed
+        # at /dev/null so that the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except OSError as exc:
         if exc.filename is None or os.environ.get("PIPELINE_DEBUG"):
             return _internal(exc)

@@ -18,7 +18,7 @@ import numpy as np
 from pipeline import catalogue
 from pipeline.robot.session import Session
 
-from pipeline.live import rate as stream_rate
+from pipeline.robot import rate as stream_rate
 from pipeline.live.engine import LiveEngine, LiveParams
 from pipeline.live.queues import DecodeErrorReport, ForceSamples, Sample, SampleQueue
 from pipeline.live.ros2_messages import REASONS

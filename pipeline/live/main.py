@@ -63,7 +63,7 @@ from pipeline.robot.session import Session
 
 from pipeline.live import channels as live_channels
 from pipeline.live import journal as live_journal
-from pipeline.live import rate as stream_rate
+from pipeline.robot import rate as stream_rate
 from pipeline.live import realtime
 from pipeline.live.engine import LiveEngine, LiveParams, LiveStages
 from pipeline.runner.live_step import RECORDER

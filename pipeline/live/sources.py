@@ -8,7 +8,7 @@ robot at the flange, flange coordinates) and ``state`` (LBRState: 7 measured joi
 
 A source's ``clock`` is what its stamps count from (:class:`pipeline.recording.clock.Clock`: a
 replay's from its recording's epoch, a robot's are ROS time). Its ``rate_hz`` is its frame rate
-from its own stamps (:func:`pipeline.live.rate.recognise`): a replay's at once, from all of
+from its own stamps (:func:`pipeline.robot.rate.recognise`): a replay's at once, from all of
 them; a robot's None until the frame loop has seen its first joint_states stamps
 (``describe(rate_hz)`` then completes the raw channels' description).
 """
@@ -31,7 +31,7 @@ from pipeline.recording.clock import ROS_TIME, Clock, of_source
 from pipeline.robot.channels import RAW
 from pipeline.robot.session import Session
 
-from pipeline.live import rate as stream_rate
+from pipeline.robot import rate as stream_rate
 
 JOINT_POSITION, WRENCH, EXTERNAL_TORQUE = (s.topic for s in catalogue.ROBOT_RAW)
 

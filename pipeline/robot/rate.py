@@ -11,7 +11,7 @@ disagree by more than :data:`TOLERANCE` are an error naming the topic and the se
 (:class:`RateMismatch`), not a rate silently taken from either side.
 
 A bag's ingest measures all its stamps; live mode the first :data:`FIRST_SAMPLES` of the stream
-(:mod:`pipeline.live.rate`), since its frames are filtered from the start.
+(:mod:`pipeline.live.sources`), since its frames are filtered from the start.
 """
 
 from __future__ import annotations
