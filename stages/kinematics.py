@@ -26,7 +26,7 @@ one, so no shorter input would give them.
 
 from __future__ import annotations
 
-from typing import Collection, Mapping
+from typing import Any, Collection, Mapping
 
 import json
 
@@ -346,14 +346,17 @@ class LiveKinematics(Step):
         self.restart()
         self.kin.worst_rotation_deg, self.kin.worst_elbow_m = 0.0, 0.0
 
-    def rehearsal_joints(self, frames: int, rate_hz: float) -> np.ndarray | None:
+    def rehearsal_joints(self, frames: int, rate_hz: float, stop: Any = None) -> np.ndarray | None:
         """The joints of ``frames`` frames of a slow abduction (45 +- 5 deg at 0.5 Hz) at
-        ``rate_hz``, as the session's robot would hold the brace (None if it cannot reach it)."""
+        ``rate_hz``, as the session's robot would hold the brace (None if it cannot reach it);
+        fewer once ``stop`` (an Event) is set."""
         gh, session = self.kin.gh, self.session
         t = np.arange(frames) / rate_hz
         angles = np.column_stack([np.zeros(frames), 45.0 + 5.0 * np.sin(2 * np.pi * 0.5 * t), np.zeros(frames)])
         joints = np.empty((frames, 7))
         for i in range(frames):
+            if stop is not None and stop.is_set():
+                return joints[:i]
             R_sh = gh.humerus_rotation(np.radians(angles[i]))
             p, R = session.flange_from_humerus(R_sh, R_sh @ (gh.elbow_in_humerus - gh.gh_in_humerus))
             try:

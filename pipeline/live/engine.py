@@ -250,11 +250,11 @@ class LiveEngine:
         if self.rate_hz is None:
             raise PipelineError("live mode: the rehearsal needs the stream's rate (LiveEngine.design)")
         pose = self.ctx.shared.get("rehearsal_joints")
-        joints = pose(frames, self.rate_hz) if pose is not None else None
+        joints = pose(frames, self.rate_hz, stop) if pose is not None else None
         if joints is None:
             return False
         wrench, torque = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), np.zeros(7)
-        for i in range(frames):
+        for i in range(len(joints)):
             if stop is not None and stop.is_set():
                 break
             self.frame(i / self.rate_hz, joints[i], wrench, torque)

@@ -151,7 +151,7 @@ class LiveFrame:
               solve: bool, predict_next: bool, waited_ms: float) -> None:
         self.t_s, self.joints, self.wrench, self.torque = t_s, joints, wrench, torque
         self.solve, self.predict_next, self.waited_ms = solve, predict_next, waited_ms
-        self.values = {}
+        self.values.clear()  # what the frame hands on is a copy (LiveEngine.frame)
         self.ahead = self.helper_late = self.solved = False
         self.prediction_error = float("nan")
         self.mark_index = 0
