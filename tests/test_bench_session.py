@@ -100,3 +100,28 @@ def test_bad_options_are_one_line_errors(tmp_path):
     assert_one_line_error(run_cli("bench", "session", "--duration", "1", "--baseline", "no-such-revision"),
                           "--baseline", "no-such-revision")
 
+
+
+def test_passes_over_a_session_are_reported_as_each_commands_median():
+    from pipeline.reports.bench.session import median_report
+
+    def one(walls: dict) -> dict:
+        commands = {n: {"wall_s": w, "cpu_s": w / 2, "peak_rss_mb": 100.0 + w, "peak_tree_mb": 200.0 + w,
+                        "per_session_s": w / 10, "args": ["pipeline", n]} for n, w in walls.items()}
+        return {"session_s": 10.0, "commands": commands, "ingest_to_view_s": 0.0, "recording_mb": 1.0}
+
+    first = one({"simulate": 9.0, "ingest": 1.0, "run kinematics": 4.0, "view": 3.0, "info": 0.5})
+    later = [one({"ingest": 3.0, "run kinematics": 2.0, "view": 9.0, "info": 0.7}),
+             one({"ingest": 2.0, "run kinematics": 3.0, "view": 6.0, "info": 0.6})]
+    merged = median_report([first, *later])
+    assert merged["passes"] == 3 and list(merged["commands"]) == list(first["commands"])
+    k = merged["commands"]["run kinematics"]
+    assert k["wall_s"] == 3.0 and k["cpu_s"] == 1.5 and k["peak_rss_mb"] == 103.0 and k["wall_s_passes"] == [4.0, 2.0, 3.0]
+    assert k["per_session_s"] == 0.3
+    assert merged["commands"]["simulate"]["wall_s_passes"] == [9.0]  # simulated once, in the first pass
+    assert merged["ingest_to_view_s"] == 2.0 + 3.0 + 6.0  # the medians' sum, ingest through the view
+    assert median_report([first]) is first
+
+
+def test_bench_session_repeat_out_of_range_is_one_line():
+    assert_one_line_error(run_cli("bench", "session", "--repeat", "0"), "--repeat")

@@ -166,7 +166,7 @@ def cmd_bench_session(args: argparse.Namespace) -> int:
 
     report = bench_session.bench(args.duration, args.rate_hz, bag=Path(args.bag) if args.bag else None,
                                  keep=folder_target("--keep", args.keep) if args.keep else None, baseline_rev=args.baseline,
-                                 progress=lambda text: err.print(text, markup=False))
+                                 progress=lambda text: err.print(text, markup=False), repeat=int(args.repeat))
     if args.json:
         print_json(report)
         return 0
@@ -255,6 +255,9 @@ def register(sub: Subparsers) -> None:
     bs.add_argument("--bag", metavar="BAG", help="take this bag (BAG.mcap or a rosbag2 folder) instead of simulating")
     bs.add_argument("--keep", metavar="DIR", help="keep the files and each command's logs in this new or empty folder")
     bs.add_argument("--baseline", metavar="REV", help="also run the same commands with this git revision's code")
+    bs.add_argument("--repeat", type=between(1, 20, integer=True), default=1, metavar="N",
+                    help="passes over the session, each code's commands interleaved; the medians are reported "
+                         "(1 to 20, default 1)")
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_session)
 

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
+import numpy as np
+
 from pipeline import catalogue
 from pipeline.models import data, model
 from pipeline.reports.bench.measure import MB, SAMPLE_INTERVAL_S, Measurement, measure, tree_rss_bytes
@@ -285,15 +287,39 @@ def _ratios(ours_report: dict, base: dict) -> dict:
     return out
 
 
+def median_report(reports: Sequence[dict]) -> dict:
+    """Passes of one code over the same session as one report: each command's median wall and
+    CPU time and peak memory over the passes that ran it, with every pass's wall time
+    (``wall_s_passes``); the sizes are the first pass's. One pass is returned as it is."""
+    if len(reports) == 1:
+        return reports[0]
+    out = {**reports[0], "passes": len(reports)}
+    commands = {}
+    for name, first in reports[0]["commands"].items():
+        runs = [r["commands"][name] for r in reports if name in r["commands"]]
+        merged = {**first, **{key: round(float(np.median([c[key] for c in runs])), 4)
+                              for key in ("wall_s", "cpu_s", "peak_rss_mb", "peak_tree_mb")}}
+        merged["per_session_s"] = round(merged["wall_s"] / out["session_s"], 5)
+        merged["wall_s_passes"] = [c["wall_s"] for c in runs]
+        commands[name] = merged
+    out["commands"] = commands
+    total = sum(commands[n]["wall_s"] for n in ingest_to_view(list(commands)))
+    out["ingest_to_view_s"] = round(total, 4)
+    out["ingest_to_view_per_session_s"] = round(total / out["session_s"], 5)
+    return out
+
+
 def bench(duration_s: float, rate_hz: float, bag: Path | None = None, keep: Path | None = None,
-          baseline_rev: str | None = None, progress: Progress | None = None) -> dict:
+          baseline_rev: str | None = None, progress: Progress | None = None, repeat: int = 1) -> dict:
     """Simulate (or take ``bag``) and process a session command by command, measuring each.
 
     ``duration_s``/``rate_hz``: the simulated session's length (s) and controller rate (Hz);
     ignored with ``bag``, whose length is then the span of its ``/kinematics/q``. ``keep``: an
     empty (or new) folder that keeps every file and each command's stdout/stderr under
     ``logs/``; default a temporary folder, removed after. ``baseline_rev``: also run the same
-    commands with that revision's code (see the module's description).
+    commands with that revision's code (see the module's description). ``repeat``: passes over
+    the session (each code's commands interleaved as in one pass), reported as their medians
+    (:func:`median_report`): a VM's run-to-run noise is larger than the differences looked for.
 
     Returns the report: ``frames``, ``commands`` ({name: {wall_s, cpu_s, peak_rss_mb,
     peak_tree_mb, per_session_s, args}}), ``recording_mb``, ``rrd_mb``, ``bag_mb``,
@@ -301,6 +327,8 @@ def bench(duration_s: float, rate_hz: float, bag: Path | None = None, keep: Path
     its code) and ``ratios`` ({name: {wall, cpu, peak_rss, peak_tree}}, ours / baseline).
     """
     progress = progress or (lambda text: None)
+    if not 1 <= repeat <= 20:
+        raise PipelineError(f"option --repeat {repeat}: expected 1 to 20 passes")
     if bag is None and (not duration_s > 0 or not rate_hz > 0):
         raise PipelineError(f"options --duration {duration_s:g} and --rate-hz {rate_hz:g}: both must be positive")
     if bag is not None:
@@ -325,30 +353,39 @@ def bench(duration_s: float, rate_hz: float, bag: Path | None = None, keep: Path
             codes.append(stack.enter_context(baseline(baseline_rev)))
             progress(f"baseline: {baseline_rev} = {codes[1].revision}, extracted to {codes[1].root}")
         runner = _Bench(env, progress)
-        mine = _Run(codes[0], folder, [])
         session_s: float | None = None
+        simulated = _Run(codes[0], folder, [])
         if bag is None:
             bag = folder / "bags" / "session.mcap"
             bag.parent.mkdir(parents=True, exist_ok=True)
-            runner.run(mine, SIMULATE, ["simulate", "session", "--exercise", "abduction", "--stiffness", "30",
-                                        "--duration", f"{duration_s:g}", "--rate-hz", f"{rate_hz:g}",
-                                        "--out", str(bag)])
+            runner.run(simulated, SIMULATE, ["simulate", "session", "--exercise", "abduction", "--stiffness", "30",
+                                             "--duration", f"{duration_s:g}", "--rate-hz", f"{rate_hz:g}",
+                                             "--out", str(bag)])
             session_s = float(duration_s)
-        runs = [mine] + [_Run(code, folder / code.label, []) for code in codes[1:]]
-        for run in runs:
-            run.folder.mkdir(parents=True, exist_ok=True)
-            run.commands = session_commands(bag, run.folder, stages)
-        # Command by command, ours then the baseline's, so both meet the same machine load.
-        for i, (name, _) in enumerate(mine.commands):
+        passes: list[list[_Run]] = []
+        for r in range(repeat):
+            # Each pass its own files (a stage fresh from the pass before would be skipped, not timed).
+            here = folder if r == 0 else folder / f"repeat-{r + 1}"
+            runs = [_Run(codes[0], here, [])] + [_Run(code, here / code.label, []) for code in codes[1:]]
+            if r == 0:
+                runs[0].measured.update(simulated.measured)
             for run in runs:
-                runner.run(run, name, run.commands[i][1])
-                if name == INGEST:
-                    runner.warm_up(run, recording_for(bag, run.folder))
-        report = _report(mine, session_s, bag)
+                run.folder.mkdir(parents=True, exist_ok=True)
+                run.commands = session_commands(bag, run.folder, stages)
+            if repeat > 1:
+                progress(f"pass {r + 1} of {repeat}")
+            # Command by command, ours then the baseline's, so both meet the same machine load.
+            for i, (name, _) in enumerate(runs[0].commands):
+                for run in runs:
+                    runner.run(run, name, run.commands[i][1])
+                    if name == INGEST:
+                        runner.warm_up(run, recording_for(bag, run.folder))
+            passes.append(runs)
+        report = median_report([_report(p[0], session_s, bag) for p in passes])
         if keep is not None:
             report["folder"] = str(folder)
-        if len(runs) > 1:
-            report["baseline"] = _report(runs[1], session_s, bag)
+        if len(codes) > 1:
+            report["baseline"] = median_report([_report(p[1], session_s, bag) for p in passes])
             report["ratios"] = _ratios(report, report["baseline"])
             if report["baseline"]["ingest_to_view_s"]:
                 report["ingest_to_view_ratio"] = round(report["ingest_to_view_s"] / report["baseline"]["ingest_to_view_s"], 4)
