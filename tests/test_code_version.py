@@ -49,3 +49,36 @@ def test_editing_a_helper_makes_exactly_its_dependent_stages_stale(project, help
     finally:
         path.write_text(original)
     assert {name for name in before if before[name] != after[name]} == stale
+
+
+def test_the_imports_parsed_are_kept_by_module_and_content(tmp_path, monkeypatch):
+    """A module's imports are parsed once and kept between processes, under its name and the
+    digest of its source: a kept entry is used as it is, and a source that changed is parsed again."""
+    from pipeline.runner import codeversion
+
+    monkeypatch.setattr(codeversion, "_scan_file", lambda: tmp_path / "code-imports.json")
+    monkeypatch.setattr(codeversion, "_SCANNED", None)
+    monkeypatch.setattr(codeversion, "_CURRENT", {})
+    codeversion.imports.cache_clear()
+    try:
+        parsed = codeversion.imports("pipeline.kernels.maps")
+        assert "pipeline.kernels.tables" in parsed and "pipeline.catalogue" in parsed
+        codeversion.closure.cache_clear()
+        codeversion.closure("pipeline.kernels.maps")  # saves what it parsed
+        kept = json.loads((tmp_path / "code-imports.json").read_text())
+        key = next(k for k in kept if k.startswith("pipeline.kernels.maps:"))
+        assert set(kept[key]) >= parsed
+        # Another process finds the entry and takes it without parsing (here: an entry changed by hand).
+        kept[key] = ["pipeline.catalogue"]
+        (tmp_path / "code-imports.json").write_text(json.dumps(kept))
+        monkeypatch.setattr(codeversion, "_SCANNED", None)
+        codeversion.imports.cache_clear()
+        assert codeversion.imports("pipeline.kernels.maps") == {"pipeline.catalogue"}
+        # An entry under another digest (the module as it was before an edit) is not this source's.
+        (tmp_path / "code-imports.json").write_text(json.dumps({key.rpartition(":")[0] + ":" + "x" * 24: ["pipeline.catalogue"]}))
+        monkeypatch.setattr(codeversion, "_SCANNED", None)
+        codeversion.imports.cache_clear()
+        assert codeversion.imports("pipeline.kernels.maps") == parsed
+    finally:
+        codeversion.imports.cache_clear()
+        codeversion.closure.cache_clear()

@@ -12,6 +12,9 @@ from __future__ import annotations
 import ast
 import hashlib
 import importlib.util
+import json
+import os
+import tempfile
 from functools import cache
 from pathlib import Path
 
@@ -41,14 +44,72 @@ def _parents(name: str) -> list[str]:
     return [".".join(parts[:i]) for i in range(1, len(parts) + 1)]
 
 
-def imports(name: str) -> set[str]:
+# What each module's source imports, by its name and content digest, kept between processes:
+# parsing the ~80 modules a run's stages reach cost 0.6 s of every `pipeline run` (measured).
+# An entry is a function of its key, so a stale or shared file can only be incomplete, never wrong.
+_SCANNED: dict[str, list[str]] | None = None
+_CHANGED = False
+_CURRENT: dict[str, str] = {}  # module -> its key in this process (older keys of it are dropped on saving)
+
+
+def _scanned() -> dict[str, list[str]]:
+    global _SCANNED
+    if _SCANNED is None:
+        try:
+            loaded = json.loads(_scan_file().read_text())
+            _SCANNED = loaded if isinstance(loaded, dict) else {}
+        except (OSError, ValueError):
+            _SCANNED = {}
+    return _SCANNED
+
+
+def _scan_file() -> Path:
+    from pipeline.models.data import cache_dir
+
+    return cache_dir() / "code-imports.json"
+
+
+def _save_scanned() -> None:
+    """Keep the parsed imports for the next process (a cache that cannot be written is skipped)."""
+    global _CHANGED
+    if not _CHANGED or _SCANNED is None:
+        return
+    _CHANGED = False
+    for key in [k for k in _SCANNED if k.rpartition(":")[0] in _CURRENT and _CURRENT[k.rpartition(":")[0]] != k]:
+        del _SCANNED[key]  # an edited module's earlier versions
+    target = _scan_file()
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".code-imports-")
+        with os.fdopen(fd, "w") as f:
+            json.dump(_SCANNED, f)
+        os.replace(tmp, target)
+    except OSError:
+        pass
+
+
+@cache  # each stage's closure meets the same modules
+def imports(name: str) -> frozenset[str]:
     """The project modules module ``name`` imports directly (with their parent packages)."""
+    global _CHANGED
     path = _file(name)
     if path is None:
-        return set()
+        return frozenset()
+    source = path.read_bytes()
+    key = f"{name}:{hashlib.sha256(source).hexdigest()[:24]}"
+    scanned = _scanned()
+    _CURRENT[name] = key
+    if key not in scanned:
+        scanned[key] = sorted(_imported_names(name, path, source))
+        _CHANGED = True
+    return frozenset(m for m in scanned[key] if _file(m) is not None) - {name}
+
+
+def _imported_names(name: str, path: Path, source: bytes) -> set[str]:
+    """Every module name the source imports (and its parents), project or not."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in ast.walk(ast.parse(source, str(path))):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 found.update(_parents(alias.name))
@@ -61,7 +122,7 @@ def imports(name: str) -> set[str]:
             found.update(_parents(base))
             for alias in node.names:
                 found.add(f"{base}.{alias.name}")
-    return {m for m in found if _file(m) is not None} - {name}
+    return found
 
 
 @cache
@@ -73,6 +134,7 @@ def closure(name: str) -> tuple[str, ...]:
             if dep not in seen:
                 seen.add(dep)
                 todo.append(dep)
+    _save_scanned()
     return tuple(sorted(m for m in seen if _file(m) is not None))
 
 
