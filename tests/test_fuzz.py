@@ -6,18 +6,28 @@ import pytest
 import fuzzing
 from pipeline import catalogue
 
-CASES = 300
-SEED = 2026
+# make test draws a quick run; make regression a longer one on another seed, so that CI sees
+# 720 cases a run (make test holds the 10-minute aim with the first alone).
+CASES, SEED = 120, 2026
+LONG_CASES, LONG_SEED = 600, 2027
+
+
+def _clean(report: fuzzing.Report, cases: int) -> None:
+    print(f"{len(report.outcomes)} cases: {report.counts()} by family {report.families()}")
+    assert len(report.outcomes) == cases
+    failures = [f"{o.verdict}: {o.case.kind}: pipeline {' '.join(o.case.argv)}: {o.err[:200]}"
+                for o in report.failures()]
+    assert not failures, "\n".join(failures)
 
 
 @pytest.mark.slow
 def test_hostile_input_gets_one_clean_line_and_touches_nothing(tmp_path):
-    report = fuzzing.fuzz(CASES, SEED, tmp_path, workers=2)
-    print(f"{len(report.outcomes)} cases: {report.counts()} by family {report.families()}")
-    assert len(report.outcomes) == CASES
-    failures = [f"{o.verdict}: {o.case.kind}: pipeline {' '.join(o.case.argv)}: {o.err[:200]}"
-                for o in report.failures()]
-    assert not failures, "\n".join(failures)
+    _clean(fuzzing.fuzz(CASES, SEED, tmp_path, workers=2), CASES)
+
+
+@pytest.mark.regression
+def test_a_longer_hostile_run_gets_one_clean_line_and_touches_nothing(tmp_path):
+    _clean(fuzzing.fuzz(LONG_CASES, LONG_SEED, tmp_path, workers=2), LONG_CASES)
 
 
 def test_the_fuzz_judge_tells_a_clean_error_from_each_failure(tmp_path):

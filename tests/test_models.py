@@ -82,7 +82,7 @@ def _copy(recording: Path, folder: Path) -> Path:
     return Path(shutil.copy(recording, folder / recording.name))
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_a_model_scaled_by_one_reproduces_the_generic_activations(tmp_path, processed_abd01):
     _scale(tmp_path / "one.osim")
     rec_path = _copy(processed_abd01.path, tmp_path / "rec")

@@ -167,7 +167,7 @@ def test_appendix_a_upward_elbow_force_through_the_robot_path(tmp_path):
     assert (a[1:] >= lower - 1e-6).all() and (a[1:] <= upper + 1e-6).all()
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_rosbag2_folders_of_both_lbr_state_branches_run_all_stages_and_report(tmp_path):
     """Bags as the stack records them (rosbag2 folders split every 1.5 s, fri-1 and fri-2, 100 Hz,
     the estimator's wrench): ingest, `run --stage all`, the forces from the external torques

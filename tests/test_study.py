@@ -181,7 +181,7 @@ def test_a_study_on_a_scheduler_survives_a_killed_worker_and_matches_a_local_run
     pd.testing.assert_frame_equal(a, b)
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_run_on_a_local_cluster_gives_each_recording_what_a_run_here_gives(ingested, tmp_path):
     import shutil
 

@@ -412,7 +412,7 @@ def _scalars(batches):
     return list(frames), np.array([v[0] for v in values], dtype=float)
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, rrd, tmp_path):
     rec = processed_abd01
     _, off = read_rrd(rrd)

@@ -45,7 +45,7 @@ def _events(ent):
     return sorted(zip(frames, (t[0] for t in text)))
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_path, monkeypatch):
     rec = processed_abd01
     q = rec.read(catalogue.Q.topic)

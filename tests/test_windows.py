@@ -71,7 +71,7 @@ def test_abd01_in_windows_equals_it_whole(processed_abd01, ingested, tmp_path):
     assert assert_same_channels(processed_abd01, windowed) == len(windowed.topics)
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 15-30 s: make regression, to keep make test under 10 minutes
 def test_a_kill_in_the_middle_of_a_windowed_stage_leaves_the_recording_intact(session, tmp_path):
     path = tmp_path / "rec.mcap"
     shutil.copy(session, path)
