@@ -50,6 +50,10 @@ CROSSING_NAMES = ("element", "direction", "strain", "threshold")
 LIVE_FRAME_NAMES = ("latency", "waited", "queue", "skipped", "dropped_before", "source_gap", "matrices_ahead",
                     "prediction_error", "helper_late")
 LIVE_FRAME_UNITS = ("ms", "ms", "count", "flag", "count", "s", "flag", "rad", "flag")
+GUIDANCE_WAY_BACK_NAMES = ("target_plane_elv", "target_shoulder_elv", "distance", "direction_plane_elv",
+                           "direction_shoulder_elv", "level")
+GUIDANCE_WAY_BACK_UNITS = ("deg", "deg", "deg", "1", "1", "1")
+GUIDANCE_FORCE_NAMES = ("force_x", "force_y", "force_z")
 DECODE_ERROR_NAMES = ("topic", "count", "reason")
 DECODE_ERROR_UNITS = ("index", "count", "index")
 
@@ -178,6 +182,19 @@ MAP_POSE = _spec("/maps/pose", "pipeline.MapPose", MAP_POSE_NAMES, MAP_POSE_UNIT
 THRESHOLD_CROSSINGS = _spec("/maps/threshold_crossings", "pipeline.ThresholdCrossings", CROSSING_NAMES,
                             ("index", "sign", "%", "%"), "event", "threshold crossings of each element's strain")
 
+# --- guidance ------------------------------------------------------------------------------------
+GUIDANCE_MARGIN = ChannelSpec("/guidance/margin", "pipeline.StrainMargin", RC_ELEMENTS, "pp", "frame",
+                              "each element's threshold minus its strain", view="series")
+GUIDANCE_ZONE = _spec("/guidance/zone", "pipeline.ElementZones", RC_ELEMENTS, "zone", "frame",
+                      "each element's zone: 0 safe, 1 warning, 2 over its threshold")
+GUIDANCE_TIME_TO_THRESHOLD = ChannelSpec("/guidance/time_to_threshold", "pipeline.TimeToThreshold", RC_ELEMENTS, "s",
+                                         "frame", "time until each element's threshold at the current velocity",
+                                         view="series")
+GUIDANCE_WAY_BACK = _spec("/guidance/way_back", "pipeline.WayBack", GUIDANCE_WAY_BACK_NAMES, GUIDANCE_WAY_BACK_UNITS,
+                          "frame", "the nearest pose on the active map's threshold contour and the direction back")
+GUIDANCE_FORCE = ChannelSpec("/guidance/restoring_force", "pipeline.RestoringForce", GUIDANCE_FORCE_NAMES, "N",
+                             "frame", "the restoring force at the elbow (shoulder frame)", view="series")
+
 # --- live mode's own -----------------------------------------------------------------------------
 LIVE_FRAMES = _spec("/live/frames", "pipeline.LiveFrame", LIVE_FRAME_NAMES, LIVE_FRAME_UNITS, "frame",
                     "per frame: latency from arrival to result, wait in the queue, frames waiting, skipped muscle "
@@ -194,7 +211,9 @@ ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     Q_UNFILTERED, Q, QD, QDD, MARKER_RESIDUALS, ELBOW_WRENCH,
     ACTIVATION, RESERVE_CONTROL, GH_FORCE, ACCELERATION_RESIDUAL, ACCELERATION_REMOVED, SOLVER,
     TENDON_STRAIN, PASSIVE_STRAIN, SLACK, MUSCULOTENDON_LENGTH, PATH_REPAIR,
-    MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS, LIVE_FRAMES, DECODE_ERRORS)}
+    MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS,
+    GUIDANCE_MARGIN, GUIDANCE_ZONE, GUIDANCE_TIME_TO_THRESHOLD, GUIDANCE_WAY_BACK, GUIDANCE_FORCE,
+    LIVE_FRAMES, DECODE_ERRORS)}
 # A stage's output as live mode records it is its live twin (ChannelSpec.live), under
 # LIVE_PREFIX: which outputs live mode records, each stage's live step says
 # (pipeline.runner.live_step), so the twins are not listed here; spec() knows them.

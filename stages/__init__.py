@@ -22,7 +22,7 @@ from pipeline.runner.stage import Stage
 
 # Module names under stages/, in the order of the pipeline (the runner re-derives the order
 # from reads/writes; this list only decides what exists and breaks ties).
-MODULES: tuple[str, ...] = ("kinematics", "forces", "rmr", "strain", "maps")
+MODULES: tuple[str, ...] = ("kinematics", "forces", "rmr", "strain", "maps", "guidance")
 ENV_VAR = "PIPELINE_STAGES"
 
 

@@ -93,6 +93,28 @@ def cmd_bench_live(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_guidance(args: argparse.Namespace) -> int:
+    from pipeline.cli.live import live_settings
+    from pipeline.reports.bench.guidance import guidance
+
+    live, stage_params = live_settings(args.set or [])
+    report = guidance(args.source, args.duration, args.rate, live, stage_params, config=args.config,
+                      repeat=int(args.repeat), progress=lambda text: err.print(text))
+    if args.json:
+        print_json(report)
+        return 0
+    out.print(f"guidance on {args.source}, rate {args.rate:g}, {args.duration:g} s, {args.repeat} run(s) of each")
+    for name in ("without", "with"):
+        for r in report[name]:
+            out.print(f"  live {name:7s} the stage: frames {r['frames']}  skipped {r['skipped']}  p50 {r['p50_ms']:.2f} ms  "
+                      f"p99 {r['p99_ms']:.2f} ms  max {r['max_ms']:.2f} ms  host holds {r['host_holds']}")
+    added = report["added_ms"]
+    out.print(f"  the guidance step per solved frame: p50 {report['guidance_phase_p50_ms']:.2f} ms  "
+              f"p99 {report['guidance_phase_p99_ms']:.2f} ms")
+    out.print(f"  added to a frame (with - without, median): p50 {added['p50_ms']:+.2f} ms  p99 {added['p99_ms']:+.2f} ms")
+    return 0
+
+
 def print_live(source: str, rate: float, duration: float, report: dict) -> None:
     from pipeline.reports import bench
     from pipeline.live.main import SLOW_FRAME_MS
@@ -234,6 +256,19 @@ def register(sub: Subparsers) -> None:
                          "--baseline); the one-process frame loop is then left out")
     bl.add_argument("--json", action="store_true")
     bl.set_defaults(func=cmd_bench_live)
+
+    bg = b_sub.add_parser("guidance", help="what the guidance stage adds to a live frame: the same replay without it "
+                                           "and with it, in one run")
+    bg.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
+    bg.add_argument("--duration", type=positive, default=30.0, metavar="S")
+    bg.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
+                    help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
+    bg.add_argument("--config", metavar="SESSION.TOML")
+    bg.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+    bg.add_argument("--repeat", type=between(1, 20, integer=True), default=1, metavar="N",
+                    help="runs of each, in turn (the added time is their median)")
+    bg.add_argument("--json", action="store_true")
+    bg.set_defaults(func=cmd_bench_guidance)
 
     bw = b_sub.add_parser("wakeups", help="how late this machine wakes a 1 ms sleeper on each core, idle states as "
                                            "configured and as live mode holds them")

@@ -32,6 +32,8 @@ from pipeline.catalogue import RC_ELEMENTS
 from pipeline.errors import ParameterError
 from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
 
+DEFAULT_THRESHOLD_PCT = (5.0,) * len(RC_ELEMENTS)  # the maps' and the guidance's (see above)
+
 
 @dataclass(frozen=True)
 class Params:
@@ -41,7 +43,7 @@ class Params:
     # storage step of map values: below 1e-6 % the stored integers overflow
     quantum_pct: float = field(default=0.001, metadata={"minimum": 1e-6, "maximum": 1.0})
     # one strain threshold (%) per rotator-cuff element
-    threshold_pct: tuple[float, ...] = field(default=(5.0,) * len(RC_ELEMENTS),
+    threshold_pct: tuple[float, ...] = field(default=DEFAULT_THRESHOLD_PCT,
                                              metadata={"minimum": 0, "above": True, "maximum": 100.0,
                                                        "length": len(RC_ELEMENTS)})
 

@@ -134,6 +134,11 @@ class StrainTables:
     def layer_index(self, ar_deg: float) -> int:
         return int(np.argmin(np.abs(self.ar - ar_deg)))
 
+    def layer_lengths(self, ar_deg: float, path_model: str = "repaired") -> np.ndarray:
+        """l_MT (m) of the 8 elements at the nodes (8, n_pe, n_se) of the grid's axial-rotation
+        layer nearest ``ar_deg`` (read only: the tables' own array)."""
+        return self._layers(path_model)[self.layer_index(ar_deg)]
+
     def layer(self, ar_deg: float, activation: np.ndarray, path_model: str = "repaired",
               out: np.ndarray | None = None) -> np.ndarray:
         """The (8 + max) x n_pe x n_se strain maps (%) at the grid's axial rotation nearest

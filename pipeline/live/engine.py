@@ -14,6 +14,8 @@ Today that is, for each frame:
 3. ``rmr``: the muscle solve, its matrices built ahead at the estimator's prediction of the
    frame by a helper process (the stage's live step says how, and what it checks);
 4. ``strain``: tendon strain from the strain tables;
+5. ``guidance``: each tendon's margin, zone and time to its threshold, the way back and the
+   restoring force;
 
 and, in the recorder process, ``maps``: the pose on its map, the maps at their cadence, the
 threshold crossings (:mod:`pipeline.live.delivery`).
@@ -41,7 +43,10 @@ from pipeline.runner.live_step import FRAME, RECORDER, LiveContext, LiveFrame
 from pipeline.runner.run import order
 from pipeline.runner.stage import Stage
 
+from pipeline.live.latency import LatencyStats
 from pipeline.live.outputs import FrameOutputs
+
+PHASE_MAX_MS = 100.0  # a phase's histogram (0.01 ms bins, 80 kB): longer phases fall in its last bin
 
 @dataclass(frozen=True)
 class LiveParams:
@@ -193,6 +198,7 @@ class LiveEngine:
         self.group_delay_s = float("nan")
         self._frame = LiveFrame(len(self.phases))
         self.phase_totals_ns = [0] * len(self.phases)  # over the solved frames: what a frame typically takes
+        self.phase_stats = [LatencyStats(PHASE_MAX_MS) for _ in self.phases]  # and its percentiles
         self.solved_frames = 0
         self.warm_up()
         if rate_hz is not None:
@@ -263,6 +269,7 @@ class LiveEngine:
         for step in self.steps:
             step.forget()
         self.phase_totals_ns = [0] * len(self.phases)
+        self.phase_stats = [LatencyStats(PHASE_MAX_MS) for _ in self.phases]
         self.solved_frames = 0
         return True
 
@@ -295,9 +302,11 @@ class LiveEngine:
         out = FrameOutputs({t: v for t, v in f.values.items() if t in recorded}, skipped=not solve, solved=f.solved, ahead=f.ahead, helper_late=f.helper_late,
                            prediction_error=f.prediction_error)
         if solve:
-            marks, totals = f.marks, self.phase_totals_ns
+            marks, totals, stats = f.marks, self.phase_totals_ns, self.phase_stats
             for i in range(len(totals)):
-                totals[i] += marks[i + 1] - marks[i]
+                ns = marks[i + 1] - marks[i]
+                totals[i] += ns
+                stats[i].add(ns / 1e6)
             self.solved_frames += 1
         return out
 
@@ -310,6 +319,10 @@ class LiveEngine:
         """A solved frame's mean time in each of :attr:`phases` so far, ms."""
         n = max(self.solved_frames, 1)
         return {name: round(total / n / 1e6, 4) for name, total in zip(self.phases, self.phase_totals_ns)}
+
+    def phase_percentiles_ms(self, p: float) -> dict[str, float | None]:
+        """The ``p``-th percentile of a solved frame's time in each of :attr:`phases`, ms (to 0.01 ms)."""
+        return {name: stats.percentile(p) for name, stats in zip(self.phases, self.phase_stats)}
 
     def channels(self, rate_hz: float, recorder: bool = True) -> list[Any]:
         """What the live steps fill (:class:`~pipeline.runner.live_step.LiveChannel`), in pipeline

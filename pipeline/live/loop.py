@@ -90,6 +90,8 @@ class FrameLoop:
         self.recorder.post(self.batch)
         self.summary.seconds = time.monotonic() - self.started
         self.summary.typical_phases_ms = self.engine.typical_phases_ms()
+        self.summary.phases_p50_ms = self.engine.phase_percentiles_ms(50)
+        self.summary.phases_p99_ms = self.engine.phase_percentiles_ms(99)
 
     def step(self) -> bool:
         """One sample (or a wait for one); False when the loop is done."""

@@ -71,6 +71,8 @@ class LiveSummary:
     fast_max_ms: float = 0.0  # the worst latency of the solved frames not in slow_frames (at most SLOW_FRAME_MS)
     started_s: float = 0.0  # when the loop started, s on the monotonic clock
     typical_phases_ms: dict = field(default_factory=dict)  # a solved frame's mean time per engine phase
+    phases_p50_ms: dict = field(default_factory=dict)  # and its median and 99th percentile
+    phases_p99_ms: dict = field(default_factory=dict)
     rate_hz: float | None = None  # the stream's frame rate, from its stamps
     decode_errors: dict = field(default_factory=dict)  # topic -> reason -> samples not decoded
 
@@ -84,7 +86,8 @@ class LiveSummary:
                 "stalls": self.stalls, "scheduling": self.scheduling, "seconds": round(self.seconds, 3),
                 "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source,
                 "rate_hz": self.rate_hz, "decode_errors": self.decode_errors,
-                "slow_frames_unkept": self.slow_frames_unkept}
+                "slow_frames_unkept": self.slow_frames_unkept, "phases_p50_ms": self.phases_p50_ms,
+                "phases_p99_ms": self.phases_p99_ms}
 
 
 def rss_mb(pids: list[int]) -> float:

@@ -1,0 +1,247 @@
+"""Strain-aware guidance, one frame at a time: how near each rotator-cuff tendon is to its
+threshold, how soon the current movement would take it there, the way back on the active strain
+map, and a restoring force at the elbow (docs/method/guidance.md).
+
+Per frame, from the pose and velocity of the glenohumeral angles, the activations and the tendon
+strain of the eight elements (:data:`pipeline.catalogue.RC_ELEMENTS`):
+
+- **margin** (percentage points): threshold minus strain;
+- **time to threshold** (s): the strain predicted along the current velocity, held constant over
+  ``horizon_s`` (the strain tables at the predicted poses and the current activations, at
+  ``horizon_steps`` instants), and the first instant it reaches the threshold, linearly between
+  them; 0 when the element is over it, NaN when the horizon ends first;
+- **zone**: 2 (over) when the strain is above its threshold (as the maps' unsafe bits); 1
+  (warning) when the margin is below ``warning_margin_pp`` or the threshold is reached within
+  the horizon; 0 (safe) otherwise;
+- **the way back**: the threshold contour of the active map (every element's map at the current
+  axial rotation and activations, against its own threshold: a pose is unsafe where any element
+  is over), found on the grid's edges by linear interpolation, and its point nearest the pose in
+  the map's plane (plane of elevation, elevation, degrees): its distance and the direction back
+  (towards it from an unsafe pose, away from it from a safe one);
+- **the restoring force** (N, shoulder frame, at the elbow): along the direction back, as the
+  elbow moves for it (the joint's own kinematics), of magnitude ``max_force_n`` times the frame's
+  level of danger (0 when safe, rising to 1 as the margin falls to 0 or the time to threshold to
+  0), changed at most ``max_force_n / ramp_s`` per second, so that it is continuous, never above
+  ``max_force_n``, and back to exactly zero within ``ramp_s`` of the last unsafe frame. A frame
+  with no activations (its solve skipped) ramps the force towards zero.
+
+:class:`Guide` holds the force between frames: offline, the stage steps it through a recording's
+frames; live, the same object steps through the stream's. No I/O, no model loading: the strain
+tables and the elbow's kinematics come in as arguments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from pipeline.catalogue import GUIDANCE_WAY_BACK_NAMES, RC_ELEMENTS
+from pipeline.errors import ParameterError
+from pipeline.kernels.maps import DEFAULT_THRESHOLD_PCT
+from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
+
+SAFE, WARNING, OVER = 0.0, 1.0, 2.0
+_N = len(RC_ELEMENTS)
+_DIFFERENCE_RAD = 1e-6  # the elbow's Jacobian by central differences (error ~1e-12 of the arm's length)
+
+
+@dataclass(frozen=True)
+class Params:
+    # one strain threshold (%) per rotator-cuff element, as the maps' (the same default)
+    threshold_pct: tuple[float, ...] = field(default=DEFAULT_THRESHOLD_PCT,
+                                             metadata={"minimum": 0, "above": True, "maximum": 100.0,
+                                                       "length": _N})
+    # a margin below this (percentage points) is a warning
+    warning_margin_pp: float = field(default=1.0, metadata={"minimum": 0, "above": True, "maximum": 50.0})
+    # how far ahead the current velocity is followed (s), and at how many instants
+    horizon_s: float = field(default=1.0, metadata={"minimum": 0, "above": True, "maximum": 10.0})
+    horizon_steps: int = field(default=10, metadata={"minimum": 1, "maximum": 1000})
+    # the largest restoring force (N) and the least time (s) from none to it
+    max_force_n: float = field(default=10.0, metadata={"minimum": 0, "maximum": 50.0})
+    ramp_s: float = field(default=0.25, metadata={"minimum": 0.001, "maximum": 10.0})
+
+
+def check(p: Params) -> None:
+    if len(p.threshold_pct) != _N:
+        raise ParameterError("threshold_pct", f"has {len(p.threshold_pct)} values, expected {_N} "
+                                              f"({', '.join(RC_ELEMENTS)})")
+
+
+@dataclass
+class FrameGuidance:
+    """One frame's guidance rows (each overwritten by :meth:`Guide.step`)."""
+
+    margin: np.ndarray = field(default_factory=lambda: np.full(_N, np.nan))  # pp
+    zone: np.ndarray = field(default_factory=lambda: np.full(_N, np.nan))
+    time_to_threshold: np.ndarray = field(default_factory=lambda: np.full(_N, np.nan))  # s
+    way_back: np.ndarray = field(default_factory=lambda: np.full(len(GUIDANCE_WAY_BACK_NAMES), np.nan))
+    force: np.ndarray = field(default_factory=lambda: np.zeros(3))  # N, shoulder frame
+
+
+def contour_points(values: np.ndarray, pe: np.ndarray, se: np.ndarray) -> np.ndarray:
+    """Points (n, 2: plane of elevation, elevation in deg) where ``values`` (n_pe, n_se; positive:
+    unsafe) changes sign along the grid's edges, each by linear interpolation along its edge."""
+    unsafe = values > 0
+    points = []
+    for axis in (0, 1):
+        a = values[:-1, :] if axis == 0 else values[:, :-1]
+        b = values[1:, :] if axis == 0 else values[:, 1:]
+        i, j = np.nonzero(unsafe[:-1, :] != unsafe[1:, :] if axis == 0 else unsafe[:, :-1] != unsafe[:, 1:])
+        frac = a[i, j] / (a[i, j] - b[i, j])
+        if axis == 0:
+            points.append(np.column_stack([pe[i] + frac * (pe[i + 1] - pe[i]), se[j]]))
+        else:
+            points.append(np.column_stack([pe[i], se[j] + frac * (se[j + 1] - se[j])]))
+    return np.concatenate(points)
+
+
+def threshold_lengths(tables: StrainTables, activation: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Per element, the musculotendon length (m) at which its strain first reaches its threshold at
+    its activation (the table's column there, as the maps interpolate it); +inf where it never
+    does, -inf where it does from the table's shortest length. Tendon strain rises with l_MT but
+    for a dip of up to 0.02 pp near 1.9 % at high activations: the first length is taken, so such
+    a pose counts as over."""
+    step = tables.grid.activation_step
+    fa = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0) / step
+    ia = np.minimum(fa.astype(int), len(tables.activations) - 2)
+    wa = (fa - ia)[:, None]
+    e = np.arange(_N)
+    column = (1 - wa) * tables.strain[e, :, ia] + wa * tables.strain[e, :, ia + 1]  # (8, n_l)
+    highest = np.maximum.accumulate(column, axis=1)
+    first = (highest < thresholds[:, None]).sum(axis=1)  # first index at or above the threshold
+    n_l = column.shape[1]
+    out = np.full(_N, np.inf)
+    out[first == 0] = -np.inf
+    k = np.nonzero((first > 0) & (first < n_l))[0]
+    i = first[k]
+    s0, s1 = highest[k, i - 1], highest[k, i]
+    frac = (thresholds[k] - s0) / np.where(s1 > s0, s1 - s0, 1.0)
+    axis = tables.lmt_axis
+    out[k] = axis[k, i - 1] + frac * (axis[k, i] - axis[k, i - 1])
+    return out
+
+
+class Guide:
+    """The guidance of one session's frames, in order (:meth:`step`); holds the restoring force
+    between them.
+
+    Parameters
+    ----------
+    tables : StrainTables
+        The recording model's strain tables (predictions and the active map).
+    path_model : str
+        The strain channel's path model (``repaired`` or ``opensim``).
+    elbow_at : callable ``(gh_rad (3,)) -> (3,)``
+        The elbow centre in the shoulder frame (m) at the glenohumeral angles: the model's joint.
+    p : Params
+    """
+
+    def __init__(self, tables: StrainTables, path_model: str, elbow_at: Callable[[np.ndarray], np.ndarray],
+                 p: Params):
+        check(p)
+        self.tables, self.path_model, self.elbow_at, self.p = tables, path_model, elbow_at, p
+        self.thresholds = np.asarray(p.threshold_pct, dtype=float)
+        k = p.horizon_steps
+        self.tau = p.horizon_s * np.arange(1, k + 1) / k  # (k,) s
+        self.elements = np.broadcast_to(np.arange(_N), (k, _N))
+        self.unsafe_by = np.empty((len(tables.pe), len(tables.se)))  # m: > 0 where some element is over
+        self.out = FrameGuidance()
+        self.restart()
+
+    def restart(self) -> None:
+        """A new stream (or a gap in it): no force, no frame before."""
+        self.force = np.zeros(3)
+        self.t_prev: float | None = None
+
+    def step(self, t_s: float, gh_deg: np.ndarray, gh_velocity_deg_s: np.ndarray, activation: np.ndarray,
+             strain: np.ndarray) -> FrameGuidance:
+        """The frame at ``t_s`` (s): angles (3, deg), their velocity (3, deg/s), the eight
+        elements' activations and tendon strain (%). Returns the rows (overwritten next frame)."""
+        out, p = self.out, self.p
+        dt = 0.0 if self.t_prev is None else max(t_s - self.t_prev, 0.0)
+        self.t_prev = t_s
+        target = np.zeros(3)
+        if np.isfinite(activation).all() and np.isfinite(strain).all() and np.isfinite(gh_deg).all():
+            level = self._assess(gh_deg, np.nan_to_num(gh_velocity_deg_s), activation, strain)
+            if level > 0 and np.isfinite(out.way_back[3]):
+                target = p.max_force_n * level * self._elbow_direction(gh_deg, out.way_back[3:5])
+        else:
+            for row in (out.margin, out.zone, out.time_to_threshold, out.way_back):
+                row.fill(np.nan)
+        # At most max_force/ramp_s per second towards the target: inside the ball of max_force
+        # (both ends are), continuous, and exactly zero ramp_s after the target is.
+        change = target - self.force
+        most = p.max_force_n / p.ramp_s * dt
+        size = float(np.sqrt(change @ change))
+        force = self.force + (change if size <= most else change * (most / size))
+        norm = float(np.sqrt(force @ force))
+        if norm > p.max_force_n:  # rounding at the bound
+            force *= p.max_force_n / norm
+        self.force = force
+        out.force[:] = force
+        return out
+
+    def _assess(self, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray, strain: np.ndarray) -> float:
+        out, p, tables, theta = self.out, self.p, self.tables, self.thresholds
+        np.subtract(theta, strain, out=out.margin)
+        # The strain along the current velocity, at the current activations.
+        poses = gh_deg + self.tau[:, None] * velocity
+        predicted = tables.strain_of(self.elements, tables.lengths(poses, self.path_model),
+                                     np.broadcast_to(activation, self.elements.shape))  # (k, 8)
+        before = np.vstack([strain, predicted[:-1]])
+        reached = predicted > theta
+        first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
+        ttt = out.time_to_threshold
+        ttt.fill(np.nan)
+        cols = np.nonzero(first >= 0)[0]
+        if len(cols):
+            k = first[cols]
+            s0, s1 = before[k, cols], predicted[k, cols]
+            t0 = np.where(k > 0, self.tau[np.maximum(k - 1, 0)], 0.0)
+            frac = np.clip((theta[cols] - s0) / np.where(s1 > s0, s1 - s0, 1.0), 0.0, 1.0)
+            ttt[cols] = t0 + frac * (self.tau[k] - t0)
+        over = strain > theta
+        ttt[over] = 0.0
+        warned = (out.margin < p.warning_margin_pp) | np.isfinite(ttt)
+        out.zone[:] = np.where(over, OVER, np.where(warned, WARNING, SAFE))
+        # The danger level: 0 safe, 1 at the threshold (by the margin, or by the time to it).
+        by_margin = np.clip(1.0 - out.margin / p.warning_margin_pp, 0.0, 1.0)
+        by_time = np.where(np.isfinite(ttt), 1.0 - ttt / p.horizon_s, 0.0)
+        level = float(np.max(np.maximum(by_margin, by_time)))
+        self._way_back(gh_deg, activation, bool(over.any()))
+        out.way_back[5] = level
+        return level
+
+    def _way_back(self, gh_deg: np.ndarray, activation: np.ndarray, inside: bool) -> None:
+        tables, wb = self.tables, self.out.way_back
+        # A node is unsafe where some element's l_MT is at least the length at which its strain
+        # reaches its threshold at its activation: the map's own test, without the map.
+        lmt = tables.layer_lengths(float(gh_deg[2]), self.path_model)
+        reach = threshold_lengths(tables, activation, self.thresholds)
+        np.max(lmt - reach[:, None, None], axis=0, out=self.unsafe_by)
+        points = contour_points(self.unsafe_by, tables.pe, tables.se)
+        if not len(points):  # the whole layer on one side: no way back to show
+            wb[:5] = np.nan
+            return
+        offset = points - gh_deg[:2]
+        d2 = np.einsum("ij,ij->i", offset, offset)
+        k = int(np.argmin(d2))
+        distance = float(np.sqrt(d2[k]))
+        wb[0:2] = points[k]
+        wb[2] = distance
+        if distance > 0:
+            wb[3:5] = offset[k] / distance if inside else -offset[k] / distance
+        else:
+            wb[3:5] = np.nan
+
+    def _elbow_direction(self, gh_deg: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """The unit direction the elbow moves (shoulder frame) for the angles to move along
+        ``direction`` (plane of elevation, elevation) at ``gh_deg``."""
+        q = np.radians(gh_deg)
+        step = np.zeros(3)
+        step[:2] = direction * _DIFFERENCE_RAD
+        move = self.elbow_at(q + step) - self.elbow_at(q - step)
+        size = float(np.sqrt(move @ move))
+        return move / size if size > 0 else np.zeros(3)

@@ -1,0 +1,222 @@
+"""The guidance kernel and stage: margins and zones against the thresholds, the time to a
+threshold against a fine walk along the same velocity, the way back against the maps' own unsafe
+poses, and the restoring force's bound, ramp, direction and return to zero."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline import catalogue
+from pipeline.kernels import guidance
+from pipeline.kernels.maps import map_layer
+from pipeline.models import data, strain_tables
+from pipeline.models.shoulder import Glenohumeral
+from pipeline.recording import Recording
+from pipeline.runner import run as runner
+from stages import guidance as guidance_stage
+
+MODEL = "model/TSM_subject_noWeight.osim"
+N = len(catalogue.RC_ELEMENTS)
+
+
+@pytest.fixture(scope="module")
+def tables():
+    return strain_tables.load_or_build(data.path(MODEL))[0]
+
+
+@pytest.fixture(scope="module")
+def elbow_at():
+    gh = Glenohumeral(data.path(MODEL))
+    arm = gh.elbow_in_humerus - gh.gh_in_humerus
+    return lambda q: gh.humerus_rotation(q) @ arm
+
+
+def _strain(tables, pose, a):
+    lmt = tables.lengths(np.atleast_2d(pose), "repaired")
+    return tables.strain_of(np.broadcast_to(np.arange(N), lmt.shape), lmt, np.broadcast_to(a, lmt.shape))
+
+
+def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_at):
+    a = np.full(N, 0.2)
+    pose, velocity = np.array([30.0, 40.0, 10.0]), np.array([5.0, 40.0, 0.0])  # elevating at 40 deg/s
+    now = _strain(tables, pose, a)[0]
+    # Each element's threshold a little above its strain now, so that some are reached ahead.
+    ahead = _strain(tables, pose + 0.6 * velocity, a)[0]
+    theta = np.where(ahead > now + 0.05, (now + ahead) / 2, now + 3.0)
+    p = guidance.Params(threshold_pct=tuple(theta), warning_margin_pp=0.01, horizon_s=1.0, horizon_steps=10)
+    out = guidance.Guide(tables, "repaired", elbow_at, p).step(0.0, pose, velocity, a, now)
+    assert np.allclose(out.margin, theta - now)
+    fine_t = np.linspace(0, 1.0, 2001)
+    walk = _strain(tables, pose + fine_t[:, None] * velocity, a)  # (2001, 8)
+    for e in range(N):
+        over = np.nonzero(walk[:, e] > theta[e])[0]
+        if len(over):
+            # Within the horizon: the kernel's instant within its step's linear interpolation.
+            assert abs(out.time_to_threshold[e] - fine_t[over[0]]) < 0.03, e
+            assert out.zone[e] == guidance.WARNING
+        else:
+            assert np.isnan(out.time_to_threshold[e]) and out.zone[e] == guidance.SAFE, e
+    assert np.isfinite(out.time_to_threshold).sum() >= 2  # the walk reaches some thresholds, not all
+    assert np.isnan(out.time_to_threshold).sum() >= 1
+    # Over a threshold now: time 0 and zone over.
+    over = guidance.Guide(tables, "repaired", elbow_at, guidance.Params(threshold_pct=tuple(now - 0.1))).step(
+        0.0, pose, velocity, a, now)
+    assert (over.zone == guidance.OVER).all() and (over.time_to_threshold == 0).all() and (over.margin < 0).all()
+
+
+def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_at):
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(40):
+        a = rng.uniform(0.02, 0.5, N)
+        pose = np.array([rng.uniform(0, 120), rng.uniform(20, 120), rng.uniform(-40, 40)])
+        now = _strain(tables, pose, a)[0]
+        theta = np.full(N, 50.0)  # one element's threshold near its strain here: its contour is near
+        theta[rng.integers(N)] = now.max() + rng.uniform(-0.3, 0.3)
+        out = guidance.Guide(tables, "repaired", elbow_at, guidance.Params(threshold_pct=tuple(theta))).step(
+            0.0, pose, np.zeros(3), a, now)
+        if not np.isfinite(out.way_back[0]):
+            continue
+        # The maps' own unsafe mask at this layer (their interpolation of the map, not ours).
+        maps = np.empty((N + 1, len(tables.pe), len(tables.se)), dtype=np.float32)
+        unsafe = np.empty((len(tables.pe), len(tables.se)))
+        map_layer(tables, pose[2], a, "repaired", theta, maps, unsafe)
+        target = out.way_back[:2]
+        i = np.searchsorted(tables.pe, target[0]) - 1
+        j = np.searchsorted(tables.se, target[1]) - 1
+        cell = unsafe[max(i, 0):i + 2, max(j, 0):j + 2] > 0
+        assert cell.any() and not cell.all(), (pose, target)  # a safe and an unsafe node around it
+        # No node of the other side is nearer than the contour point (up to a grid step).
+        inside = out.zone.max() == guidance.OVER
+        pe, se = np.meshgrid(tables.pe, tables.se, indexing="ij")
+        other = (unsafe == 0) if inside else (unsafe > 0)
+        d_other = np.sqrt((pe[other] - pose[0]) ** 2 + (se[other] - pose[1]) ** 2).min()
+        assert out.way_back[2] <= d_other + 1e-9
+        assert abs(out.way_back[2] - np.hypot(*(target - pose[:2]))) < 1e-9
+        assert abs(np.hypot(*out.way_back[3:5]) - 1) < 1e-9
+        checked += 1
+    assert checked >= 20
+
+
+def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(tables, elbow_at):
+    a = np.full(N, 0.15)
+    pose = np.array([40.0, 100.0, 0.0])
+    now = _strain(tables, pose, a)[0]
+    theta = np.full(N, 50.0)
+    worst = int(np.argmax(now))
+    theta[worst] = now[worst] - 0.1  # over: the full level
+    p = guidance.Params(threshold_pct=tuple(theta), max_force_n=8.0, ramp_s=0.2)
+    g = guidance.Guide(tables, "repaired", elbow_at, p)
+    dt, forces = 0.005, []
+    for k in range(100):
+        forces.append(g.step(k * dt, pose, np.zeros(3), a, now).force.copy())
+    f = np.array(forces)
+    norm = np.linalg.norm(f, axis=1)
+    assert norm[0] == 0 and norm.max() <= p.max_force_n + 1e-12
+    steps = np.linalg.norm(np.diff(f, axis=0), axis=1)
+    assert steps.max() <= p.max_force_n / p.ramp_s * dt + 1e-9
+    assert abs(norm[-1] - p.max_force_n) < 1e-9  # full force after the ramp
+    # The force moves the elbow the way back: towards the contour, where strain falls.
+    direction = g.out.way_back[3:5]
+    q = np.radians(pose)
+    move = elbow_at(q + np.radians(np.r_[direction, 0.0]) * 1e-3) - elbow_at(q)
+    assert f[-1] @ move > 0
+    back = pose + np.r_[direction, 0.0] * (g.out.way_back[2] + 2.0)
+    assert _strain(tables, back, a)[0][worst] < theta[worst] < now[worst]
+    # Safe again: exactly zero within ramp_s; frames without activations ramp it down too.
+    safe = guidance.Params(threshold_pct=(50.0,) * N, max_force_n=8.0, ramp_s=0.2)
+    g.p, g.thresholds = safe, np.asarray(safe.threshold_pct)
+    after = [np.linalg.norm(g.step(0.5 + k * dt, pose, np.zeros(3), a, now).force) for k in range(1, 60)]
+    assert after[int(0.2 / dt)] == 0.0 and max(after) < p.max_force_n
+    g.p, g.thresholds = p, np.asarray(p.threshold_pct)
+    for k in range(60):
+        g.step(1.0 + k * dt, pose, np.zeros(3), a, now)
+    none = g.step(1.3 + dt, pose, np.zeros(3), np.full(N, np.nan), now)
+    assert np.isnan(none.margin).all() and np.isnan(none.zone).all()
+    assert np.linalg.norm(none.force) < p.max_force_n
+
+
+def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
+    """Offline over ABD01 (strain up to 1.8 %) with thresholds of 1.5 %: zones follow the strain
+    channel, the force stays within its bound and its ramp, and is zero after ramp_s of safety."""
+    import shutil
+    path = shutil.copy(processed_abd01, tmp_path / "ABD01.mcap")
+    p = {"threshold_pct": json.dumps([1.5] * N), "max_force_n": "6", "ramp_s": "0.2"}
+    rec = runner.run_stage(Recording.open(path), guidance_stage.STAGE.with_overrides(p))
+    strain = rec.read(catalogue.TENDON_STRAIN.topic).values
+    zone = rec.read(catalogue.GUIDANCE_ZONE.topic)
+    force = rec.read(catalogue.GUIDANCE_FORCE.topic)
+    assert zone.attrs["threshold_pct"] == repr([1.5] * N)
+    assert ((zone.values == guidance.OVER) == (strain > 1.5)).all()
+    assert (zone.values == guidance.OVER).sum() > 50 and (zone.values == guidance.SAFE).sum() > 50
+    norm = np.linalg.norm(force.values, axis=1)
+    assert norm.max() <= 6 + 1e-12 and norm.max() > 5
+    dt = np.diff(force.time)
+    assert (np.linalg.norm(np.diff(force.values, axis=0), axis=1) <= 6 / 0.2 * dt + 1e-9).all()
+    safe = (zone.values == guidance.SAFE).all(axis=1)
+    run = 0
+    for k in range(len(safe)):
+        run = run + 1 if safe[k] else 0
+        if run > 21:  # 0.2 s at 100 Hz: the ramp is over
+            assert norm[k] == 0, k
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    from conftest import simulated_session
+
+    return simulated_session(tmp_path_factory.mktemp("guidance-session"), 4.0)
+
+
+@pytest.mark.slow
+def test_bench_guidance_runs_live_without_and_with_the_stage(session):
+    from conftest import run_cli
+
+    _, rec_path = session
+    result = run_cli("bench", "guidance", "--source", f"replay:{rec_path}", "--duration", "2", "--rate", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    without, with_ = report["without"][0], report["with"][0]
+    assert without["frames"] == with_["frames"] == 200
+    assert "guidance" in with_["phases_p99_ms"] and "guidance" not in without["phases_p99_ms"]
+    assert 0 < report["guidance_phase_p50_ms"] <= report["guidance_phase_p99_ms"] == with_["phases_p99_ms"]["guidance"]
+    assert report["added_ms"]["p99_ms"] == pytest.approx(with_["p99_ms"] - without["p99_ms"])
+
+
+@pytest.mark.slow
+def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(session, tmp_path):
+    """A live replay records the five guidance channels; the offline stage over the same raw
+    channels with live's settings agrees as far as its inputs do (live solves its muscles from
+    matrices built ahead, so activations and strain differ by about 1e-4)."""
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.runner.run import apply_overrides
+    from stages import registry
+
+    bag, _ = session
+    out = tmp_path / "live.mcap"
+    thresholds = json.dumps([0.4] * N)  # the simulated abduction's strains reach 0.5-1 %
+    summary = run_live(f"replay:{bag}", record=out, rate=2.0, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
+                       stage_params=_live_stages([f"guidance.threshold_pct={thresholds}"]))
+    assert summary.skipped == 0
+    settings = {"kinematics.method": "kalman", "forces.method": "kalman", "strain.method": "tables",
+                "guidance.threshold_pct": thresholds}
+    runner.run(out, apply_overrides(registry(), [f"{k}={v}" for k, v in settings.items()]))
+    rec = Recording.open(out)
+    for spec in (catalogue.GUIDANCE_MARGIN, catalogue.GUIDANCE_ZONE, catalogue.GUIDANCE_TIME_TO_THRESHOLD,
+                 catalogue.GUIDANCE_WAY_BACK, catalogue.GUIDANCE_FORCE):
+        live, offline = rec.read(spec.live.topic), rec.read(spec.topic)
+        assert live.names == offline.names and np.array_equal(live.log_time_ns, offline.log_time_ns), spec.topic
+    live_m, off_m = rec.read(catalogue.GUIDANCE_MARGIN.live.topic), rec.read(catalogue.GUIDANCE_MARGIN.topic)
+    assert np.abs(live_m.values - off_m.values).max() < 1e-2
+    zone = rec.read(catalogue.GUIDANCE_ZONE.live.topic).values
+    assert (zone == guidance.OVER).any() and (zone == guidance.SAFE).any()
+    force = np.linalg.norm(rec.read(catalogue.GUIDANCE_FORCE.live.topic).values, axis=1)
+    assert 0 < force.max() <= guidance.Params().max_force_n + 1e-12
+
+
+def _live_stages(settings):
+    from pipeline.cli.live import live_settings
+
+    return live_settings(settings)[1]
