@@ -129,7 +129,7 @@ def test_calibrate_shoulder_refuses_a_small_movement(tmp_path):
     assert_one_line_error(run_cli("calibrate", "shoulder", str(bag)), "small.mcap", "under 20 deg", "swing the arm further")
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_the_simulators_calibration_movement_gives_back_its_centre(tmp_path):
     """`pipeline simulate calibration` (20 s, default noise, a rosbag2 folder) -> within 5 mm; its
     12 deg movement is refused."""

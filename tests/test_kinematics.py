@@ -197,7 +197,7 @@ def test_frames_keeps_the_first_frames_of_a_whole_run(tmp_path, ingested, method
         assert np.abs(short - whole.read(catalogue.Q.topic).values[:50]).max() > 1e-4
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_frames_keeps_the_first_frames_of_a_whole_ik_run(tmp_path, ingested):
     first, whole = _first_frames_and_whole(tmp_path, ingested / "ABD01.mcap", {}, 50)
     for spec in KINEMATICS_TOPICS:
@@ -241,7 +241,7 @@ def test_validate_ik_all_trials_within_bounds(all_trials):
     _validate_ik_within_bounds(all_trials, [])
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_validate_ik_of_a_raised_and_a_hanging_arm_within_bounds(ingested, tmp_path):
     # The suite's share of the regression above: an elevated arm and one hanging (singular).
     for trial in ("ABD21", "SHRUG01"):

@@ -162,6 +162,7 @@ def test_a_smaller_and_a_larger_patient_solve_a_session_with_their_own_strains_a
             assert not np.allclose(a, b, atol=1e-3, equal_nan=True), (name, topic)
 
 
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_a_model_named_in_the_session_settings_is_the_ingested_recordings_model(tmp_path):
     bag = tmp_path / "abd.mcap"
     result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "3",

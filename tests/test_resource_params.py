@@ -98,7 +98,7 @@ def _recording(path, n: int = 30):
     return create(path, channels, meta, Provenance("ingest.test", "1", {}, "0" * 16, {}, {}))
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_a_coarser_grid_gives_coarser_maps_and_says_so_in_the_provenance(tmp_path):
     rec = _recording(tmp_path / "grid.mcap")
     coarse = next(s for s in runner.apply_overrides(registry(), ["strain_tables.grid_step_deg=20", "maps.cadence_hz=0"])

@@ -162,7 +162,7 @@ def test_stage_channels_and_an_infeasible_frame_is_recorded(reference_kinematics
     assert rec.read(catalogue.RESERVE_CONTROL.topic).names[-1] == "axial_rot_actuator"
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_validate_matlab_and_bench_interfaces(reference_kinematics, tmp_path):
     folder = reference_kinematics["FLX21"].path.parent
     result = run_cli("validate", "matlab", "--gh", "off", "--trial", "FLX21", "--json", "--recordings", str(folder))

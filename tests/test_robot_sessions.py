@@ -46,7 +46,7 @@ def test_round_trip_without_noise_recovers_angles_and_forces(tmp_path):
     assert json.loads(meta["simulation"])["exercise"] == "flexion"
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_round_trip_with_default_noise_stays_within_a_degree_and_a_newton(tmp_path):
     _, report = _session(tmp_path, "noisy")
     assert report["angle_error_deg_max"] < 1.0 and report["force_error_N_max"] < 1.0
@@ -204,7 +204,7 @@ def test_rosbag2_folders_of_both_lbr_state_branches_run_all_stages_and_report(tm
     assert_one_line_error(run_cli("report", "sessions", str(tmp_path / "bags")), "no processed robot recordings")
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_forces_default_to_the_external_torques_and_the_estimators_wrench_is_cut(tmp_path):
     """Without noise the default (external torques through J) is within 0.05 N; the driver's
     estimate on the wrench topic, forced, loses its 2 N dead-band and says so."""

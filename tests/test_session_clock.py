@@ -171,7 +171,7 @@ def _bag_times(bag: Path) -> dict[str, list[tuple[int, int | None]]]:
     return out
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_a_processed_robot_recording_is_on_its_bags_ros_time_to_the_nanosecond(tmp_path):
     from pipeline.live.main import run_live
 

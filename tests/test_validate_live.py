@@ -104,7 +104,7 @@ def test_evaluate_in_memory_equals_run_stage_on_a_recording(live_session, tmp_pa
         runner.evaluate({catalogue.Q.topic: tiny[catalogue.Q.topic]}, meta, [stages["strain"]])
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_validate_live_against_the_truth(live_session):
     bag, truth, record = live_session
     # The folder form: the bag's folder holds abd.truth.parquet for the recording abd.mcap.

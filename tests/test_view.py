@@ -110,7 +110,7 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     assert timelines == {"time", "frame"}
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_view_writes_the_file_and_exits(processed_abd01, tmp_path):
     out = tmp_path / "abd01.rrd"
     result = run_cli("view", str(processed_abd01.path), "--save", str(out), "--no-spawn", "--element", "TeresMinor")

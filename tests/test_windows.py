@@ -49,7 +49,7 @@ def _run(path, *options):
     return Recording.open(path)
 
 
-@pytest.mark.slow
+@pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
 def test_a_session_in_windows_equals_it_whole(session, tmp_path):
     whole, windowed = tmp_path / "whole.mcap", tmp_path / "windowed.mcap"
     shutil.copy(session, whole)
