@@ -183,17 +183,16 @@ THRESHOLD_CROSSINGS = _spec("/maps/threshold_crossings", "pipeline.ThresholdCros
                             ("index", "sign", "%", "%"), "event", "threshold crossings of each element's strain")
 
 # --- guidance ------------------------------------------------------------------------------------
-GUIDANCE_MARGIN = ChannelSpec("/guidance/margin", "pipeline.StrainMargin", RC_ELEMENTS, "pp", "frame",
-                              "each element's threshold minus its strain", view="series")
+GUIDANCE_MARGIN = _spec("/guidance/margin", "pipeline.StrainMargin", RC_ELEMENTS, "pp", "frame",
+                        "each element's threshold minus its strain")
 GUIDANCE_ZONE = _spec("/guidance/zone", "pipeline.ElementZones", RC_ELEMENTS, "zone", "frame",
                       "each element's zone: 0 safe, 1 warning, 2 over its threshold")
-GUIDANCE_TIME_TO_THRESHOLD = ChannelSpec("/guidance/time_to_threshold", "pipeline.TimeToThreshold", RC_ELEMENTS, "s",
-                                         "frame", "time until each element's threshold at the current velocity",
-                                         view="series")
+GUIDANCE_TIME_TO_THRESHOLD = _spec("/guidance/time_to_threshold", "pipeline.TimeToThreshold", RC_ELEMENTS, "s", "frame",
+                                   "time until each element's threshold at the current velocity")
 GUIDANCE_WAY_BACK = _spec("/guidance/way_back", "pipeline.WayBack", GUIDANCE_WAY_BACK_NAMES, GUIDANCE_WAY_BACK_UNITS,
                           "frame", "the nearest pose on the active map's threshold contour and the direction back")
-GUIDANCE_FORCE = ChannelSpec("/guidance/restoring_force", "pipeline.RestoringForce", GUIDANCE_FORCE_NAMES, "N",
-                             "frame", "the restoring force at the elbow (shoulder frame)", view="series")
+GUIDANCE_FORCE = _spec("/guidance/restoring_force", "pipeline.RestoringForce", GUIDANCE_FORCE_NAMES, "N", "frame",
+                       "the restoring force at the elbow (shoulder frame)")
 
 # --- live mode's own -----------------------------------------------------------------------------
 LIVE_FRAMES = _spec("/live/frames", "pipeline.LiveFrame", LIVE_FRAME_NAMES, LIVE_FRAME_UNITS, "frame",

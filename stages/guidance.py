@@ -105,7 +105,7 @@ class LiveGuidance(Step):
             raise PipelineError("live mode: the guidance step needs the kinematics' coordinates and the RMR's muscles")
         self.gh = [coordinates.index(c) for c in GH_COORDINATES]
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
-        self.path_model = ctx.attrs(TENDON_STRAIN).get("path_model", "repaired")
+        self.path_model = ctx.shared.get("strain_path_model", "repaired")  # the strain step's
         self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_at(ctx.resource("model")), p)
         self.no_activation = np.full(len(RC_ELEMENTS), np.nan)
 
@@ -136,7 +136,7 @@ class LiveGuidance(Step):
 
 
 def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
-    attrs = _attrs(p, ctx.attrs(TENDON_STRAIN).get("path_model", "repaired"), f"{rate_hz:g}")
+    attrs = _attrs(p, ctx.shared.get("strain_path_model", "repaired"), f"{rate_hz:g}")
     return [LiveChannel(spec, attrs) for spec in OUTPUTS]
 
 
@@ -150,5 +150,6 @@ STAGE = Stage(
     description="per frame: each tendon's margin to its threshold, its zone and time to it at the current velocity, "
                 "the way back on the active map, a bounded restoring force at the elbow",
     windows=Windows(seconds=60.0),  # frames in order: the force goes on from the frame before
-    live=Live(build=LiveGuidance, channels=_live_channels),
+    # Live only when asked for (pipeline live --guide record): 0.5 ms a frame at p50 (bench guidance).
+    live=Live(build=LiveGuidance, channels=_live_channels, opt_in=True),
 )

@@ -103,6 +103,7 @@ class LiveStrain(Step):
         self.gh_cols = [coordinates.index(c) for c in GH_COORDINATES]
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
         self.rows = np.empty((3, len(RC_ELEMENTS)))  # strain, slack, l_MT
+        ctx.shared["strain_path_model"] = p.path_model  # what later steps read the tables with
         self.unsolved = np.full(len(RC_ELEMENTS), np.nan)
 
     def warm_up(self) -> None:

@@ -33,8 +33,8 @@ def project(tmp_path_factory) -> Path:
 @pytest.mark.parametrize("helper, stale", [
     ("pipeline/kernels/dsp.py", {"kinematics", "forces"}),  # the filters
     ("pipeline/robot/session.py", {"kinematics", "forces"}),  # the brace calibration
-    ("pipeline/models/strain_tables.py", {"kinematics", "forces", "strain", "maps"}),  # tables; the robot shoulder takes its GH coordinate names
-    ("pipeline/store/channel.py", {"kinematics", "forces", "rmr", "strain", "maps"}),  # every stage's data type
+    ("pipeline/models/strain_tables.py", {"kinematics", "forces", "strain", "maps", "guidance"}),  # tables; the robot shoulder takes its GH coordinate names
+    ("pipeline/store/channel.py", {"kinematics", "forces", "rmr", "strain", "maps", "guidance"}),  # every stage's data type
     ("pipeline/views/batch.py", set()),  # no stage draws
 ])
 def test_editing_a_helper_makes_exactly_its_dependent_stages_stale(project, helper, stale):

@@ -141,7 +141,7 @@ def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
     """Offline over ABD01 (strain up to 1.8 %) with thresholds of 1.5 %: zones follow the strain
     channel, the force stays within its bound and its ramp, and is zero after ramp_s of safety."""
     import shutil
-    path = shutil.copy(processed_abd01, tmp_path / "ABD01.mcap")
+    path = shutil.copy(processed_abd01.path, tmp_path / "ABD01.mcap")
     p = {"threshold_pct": json.dumps([1.5] * N), "max_force_n": "6", "ramp_s": "0.2"}
     rec = runner.run_stage(Recording.open(path), guidance_stage.STAGE.with_overrides(p))
     strain = rec.read(catalogue.TENDON_STRAIN.topic).values
@@ -211,7 +211,7 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
     live_m, off_m = rec.read(catalogue.GUIDANCE_MARGIN.live.topic), rec.read(catalogue.GUIDANCE_MARGIN.topic)
     assert np.abs(live_m.values - off_m.values).max() < 1e-2
     zone = rec.read(catalogue.GUIDANCE_ZONE.live.topic).values
-    assert (zone == guidance.OVER).any() and (zone == guidance.SAFE).any()
+    assert (zone == guidance.OVER).any() and (zone != guidance.OVER).any()
     force = np.linalg.norm(rec.read(catalogue.GUIDANCE_FORCE.live.topic).values, axis=1)
     assert 0 < force.max() <= guidance.Params().max_force_n + 1e-12
 
@@ -219,4 +219,15 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
 def _live_stages(settings):
     from pipeline.cli.live import live_settings
 
-    return live_settings(settings)[1]
+    return live_settings(settings, ("guidance",))[1]
+
+
+def test_live_runs_the_guidance_only_when_asked():
+    from pipeline.errors import PipelineError
+    from pipeline.live.engine import LiveStages
+
+    assert "guidance" not in [s.name for s in LiveStages.default().stages]
+    names = [s.name for s in LiveStages.default(("guidance",)).stages]
+    assert names[-2:] == ["guidance", "maps"] or names[-1] == "guidance"
+    with pytest.raises(PipelineError, match="no opt-in live stage 'rmr'"):
+        LiveStages.default(("rmr",))

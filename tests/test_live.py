@@ -43,7 +43,7 @@ def session_recording(tmp_path_factory):
 
 
 # Where a live frame's time goes: the live steps' phases, in pipeline order.
-PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices", "solve", "strain", "guidance")
+PHASES = ("kinematics", "filter", "forces", "helper_wait", "submit", "matrices", "solve", "strain")
 
 
 def _x(r) -> np.ndarray:

@@ -13,7 +13,7 @@ from typing import Callable
 from pipeline.errors import OptionError, PipelineError
 from pipeline.cli.common import DEFAULT_RECORDINGS, Subparsers, err, group, out, print_json, recordings_folder
 from pipeline.cli.common import between, non_negative_int, positive, positive_int
-from pipeline.cli.live import MAX_SPEED, MIN_SPEED
+from pipeline.cli.live import GUIDE_STAGES, MAX_SPEED, MIN_SPEED
 from pipeline.cli.simulate import MAX_DURATION_S
 from pipeline.cli.outputs import folder_target
 
@@ -97,7 +97,7 @@ def cmd_bench_guidance(args: argparse.Namespace) -> int:
     from pipeline.cli.live import live_settings
     from pipeline.reports.bench.guidance import guidance
 
-    live, stage_params = live_settings(args.set or [])
+    live, stage_params = live_settings(args.set or [], GUIDE_STAGES["record"])
     report = guidance(args.source, args.duration, args.rate, live, stage_params, config=args.config,
                       repeat=int(args.repeat), progress=lambda text: err.print(text))
     if args.json:

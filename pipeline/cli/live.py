@@ -22,9 +22,12 @@ from pipeline.cli.outputs import file_target
 # Replay speeds: below 1/100 a 10 s session takes a quarter of an hour (1e-300 never ends);
 # above 100 the frames come faster than any solve, and all but the newest are skipped.
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
+# --guide: which opt-in live stages each choice runs (advise and wrench, which tell the robot, come
+# with their watchdog).
+GUIDE_STAGES: dict[str, tuple[str, ...]] = {"off": (), "record": ("guidance",)}
 
 
-def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
+def live_settings(settings: Sequence[str], opted_in: Sequence[str] = ()) -> tuple[Any, Any]:
     """``--set`` for live mode: ``live.NAME=VALUE`` (LiveParams) and the stages' own parameters,
     on top of live mode's stage defaults (declared on each stage's live step: the low-delay
     estimator, strain from the tables; :class:`~pipeline.live.engine.LiveStages`)."""
@@ -32,7 +35,7 @@ def live_settings(settings: Sequence[str]) -> tuple[Any, Any]:
     from pipeline.live.engine import LiveParams, LiveStages
     from pipeline.runner.parameters import override_params
 
-    live_stages = LiveStages.default().stages
+    live_stages = LiveStages.default(opted_in).stages
     live_overrides: dict[str, str] = {}
     stage_settings: list[str] = []
     for item in settings:
@@ -71,7 +74,7 @@ def _replay_folder(spec: str) -> None:
 def cmd_live(args: argparse.Namespace) -> int:
     from pipeline.live.main import run_live
 
-    live, stage_params = live_settings(args.set or [])
+    live, stage_params = live_settings(args.set or [], GUIDE_STAGES[args.guide])
     _replay_folder(args.source)
     record = file_target("--record", args.record, "a new .mcap file") if args.record else None
     if record is not None and record.exists():
@@ -155,6 +158,9 @@ def register(sub: Subparsers) -> None:
                     help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
     lv.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (of the session's time)")
     lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
+    lv.add_argument("--guide", choices=tuple(GUIDE_STAGES), default="off",
+                    help="strain-aware guidance: off (default), or record (computed per frame and recorded; nothing is "
+                         "sent to the robot)")
     lv.add_argument("--json", action="store_true")
     lv.set_defaults(func=cmd_live)
     rc = sub.add_parser("recover", help="finish a live recording whose writer was killed")

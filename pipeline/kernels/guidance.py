@@ -44,7 +44,7 @@ from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
 
 SAFE, WARNING, OVER = 0.0, 1.0, 2.0
 _N = len(RC_ELEMENTS)
-_DIFFERENCE_RAD = 1e-6  # the elbow's Jacobian by central differences (error ~1e-12 of the arm's length)
+_DIFFERENCE_RAD = 1e-6  # the elbow's motion by a forward difference (its direction within ~1e-6 rad)
 
 
 @dataclass(frozen=True)
@@ -97,30 +97,57 @@ def contour_points(values: np.ndarray, pe: np.ndarray, se: np.ndarray) -> np.nda
     return np.concatenate(points)
 
 
-def threshold_lengths(tables: StrainTables, activation: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Per element, the musculotendon length (m) at which its strain first reaches its threshold at
-    its activation (the table's column there, as the maps interpolate it); +inf where it never
-    does, -inf where it does from the table's shortest length. Tendon strain rises with l_MT but
-    for a dip of up to 0.02 pp near 1.9 % at high activations: the first length is taken, so such
-    a pose counts as over."""
-    step = tables.grid.activation_step
-    fa = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0) / step
-    ia = np.minimum(fa.astype(int), len(tables.activations) - 2)
-    wa = (fa - ia)[:, None]
-    e = np.arange(_N)
-    column = (1 - wa) * tables.strain[e, :, ia] + wa * tables.strain[e, :, ia + 1]  # (8, n_l)
-    highest = np.maximum.accumulate(column, axis=1)
-    first = (highest < thresholds[:, None]).sum(axis=1)  # first index at or above the threshold
-    n_l = column.shape[1]
-    out = np.full(_N, np.inf)
-    out[first == 0] = -np.inf
-    k = np.nonzero((first > 0) & (first < n_l))[0]
-    i = first[k]
-    s0, s1 = highest[k, i - 1], highest[k, i]
-    frac = (thresholds[k] - s0) / np.where(s1 > s0, s1 - s0, 1.0)
-    axis = tables.lmt_axis
-    out[k] = axis[k, i - 1] + frac * (axis[k, i] - axis[k, i - 1])
-    return out
+class Columns:
+    """The strain tables' columns for one frame: each element's strain over l_MT at its
+    activation (bilinear, as :meth:`StrainTables.strain_of` and the maps interpolate), and its
+    running maximum, from rows laid out once so that a frame gathers eight contiguous rows."""
+
+    def __init__(self, tables: StrainTables):
+        self.tables = tables
+        self.rows = np.ascontiguousarray(tables.strain.transpose(0, 2, 1), dtype=np.float64)  # (8, n_a, n_l)
+        self.highest_rows = np.maximum.accumulate(self.rows, axis=2)
+        self.start = tables.lmt_axis[:, 0].copy()
+        self.step = tables.lmt_axis[:, 1] - tables.lmt_axis[:, 0]
+        self.e = np.arange(_N)
+        self.strain = np.empty((_N, tables.lmt_axis.shape[1]))
+        self.highest = np.empty_like(self.strain)
+
+    def at(self, activation: np.ndarray) -> None:
+        """This frame's columns (``strain``, ``highest``: (8, n_l) %) at the activations (8,)."""
+        t = self.tables
+        fa = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0) / t.grid.activation_step
+        ia = np.minimum(fa.astype(int), len(t.activations) - 2)
+        wa = (fa - ia)[:, None]
+        e = self.e
+        np.add((1 - wa) * self.rows[e, ia], wa * self.rows[e, ia + 1], out=self.strain)
+        np.add((1 - wa) * self.highest_rows[e, ia], wa * self.highest_rows[e, ia + 1], out=self.highest)
+
+    def strain_of(self, lmt: np.ndarray) -> np.ndarray:
+        """Strain (%) at l_MT (k, 8) m, linear along each element's column."""
+        n_l = self.strain.shape[1]
+        fl = np.clip((lmt - self.start) / self.step, 0, n_l - 1.000001)
+        il = fl.astype(int)
+        wl = fl - il
+        e = self.e
+        return (1 - wl) * self.strain[e, il] + wl * self.strain[e, il + 1]
+
+    def threshold_lengths(self, thresholds: np.ndarray) -> np.ndarray:
+        """Per element, the musculotendon length (m) at which its strain first reaches its
+        threshold; +inf where it never does, -inf where it does from the table's shortest length.
+        Tendon strain rises with l_MT but for a dip of up to 0.02 pp near 1.9 % at high
+        activations: the first length is taken (the columns' running maximum, interpolated
+        between activations, which reaches it no later), so such a pose counts as over."""
+        highest = self.highest
+        first = (highest < thresholds[:, None]).sum(axis=1)  # first index at or above the threshold
+        n_l = highest.shape[1]
+        out = np.full(_N, np.inf)
+        out[first == 0] = -np.inf
+        k = np.nonzero((first > 0) & (first < n_l))[0]
+        i = first[k]
+        s0, s1 = highest[k, i - 1], highest[k, i]
+        frac = (thresholds[k] - s0) / np.where(s1 > s0, s1 - s0, 1.0)
+        out[k] = self.start[k] + (i - 1 + frac) * self.step[k]
+        return out
 
 
 class Guide:
@@ -145,8 +172,8 @@ class Guide:
         self.thresholds = np.asarray(p.threshold_pct, dtype=float)
         k = p.horizon_steps
         self.tau = p.horizon_s * np.arange(1, k + 1) / k  # (k,) s
-        self.elements = np.broadcast_to(np.arange(_N), (k, _N))
         self.unsafe_by = np.empty((len(tables.pe), len(tables.se)))  # m: > 0 where some element is over
+        self.columns = Columns(tables)
         self.out = FrameGuidance()
         self.restart()
 
@@ -186,10 +213,12 @@ class Guide:
     def _assess(self, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray, strain: np.ndarray) -> float:
         out, p, tables, theta = self.out, self.p, self.tables, self.thresholds
         np.subtract(theta, strain, out=out.margin)
-        # The strain along the current velocity, at the current activations.
+        # The strain along the current velocity, at the current activations: l_MT as the strain
+        # stage reads it (the cubic spline), strain along the frame's columns.
+        columns = self.columns
+        columns.at(activation)
         poses = gh_deg + self.tau[:, None] * velocity
-        predicted = tables.strain_of(self.elements, tables.lengths(poses, self.path_model),
-                                     np.broadcast_to(activation, self.elements.shape))  # (k, 8)
+        predicted = columns.strain_of(tables.lengths(poses, self.path_model))  # (k, 8)
         before = np.vstack([strain, predicted[:-1]])
         reached = predicted > theta
         first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
@@ -219,7 +248,7 @@ class Guide:
         # A node is unsafe where some element's l_MT is at least the length at which its strain
         # reaches its threshold at its activation: the map's own test, without the map.
         lmt = tables.layer_lengths(float(gh_deg[2]), self.path_model)
-        reach = threshold_lengths(tables, activation, self.thresholds)
+        reach = self.columns.threshold_lengths(self.thresholds)
         np.max(lmt - reach[:, None, None], axis=0, out=self.unsafe_by)
         points = contour_points(self.unsafe_by, tables.pe, tables.se)
         if not len(points):  # the whole layer on one side: no way back to show
@@ -242,6 +271,6 @@ class Guide:
         q = np.radians(gh_deg)
         step = np.zeros(3)
         step[:2] = direction * _DIFFERENCE_RAD
-        move = self.elbow_at(q + step) - self.elbow_at(q - step)
+        move = self.elbow_at(q + step) - self.elbow_at(q)  # a direction: forward differences do
         size = float(np.sqrt(move @ move))
         return move / size if size > 0 else np.zeros(3)

@@ -14,8 +14,8 @@ Today that is, for each frame:
 3. ``rmr``: the muscle solve, its matrices built ahead at the estimator's prediction of the
    frame by a helper process (the stage's live step says how, and what it checks);
 4. ``strain``: tendon strain from the strain tables;
-5. ``guidance``: each tendon's margin, zone and time to its threshold, the way back and the
-   restoring force;
+5. ``guidance`` (opt-in: ``pipeline live --guide record``): each tendon's margin, zone and time
+   to its threshold, the way back and the restoring force;
 
 and, in the recorder process, ``maps``: the pose on its map, the maps at their cadence, the
 threshold crossings (:mod:`pipeline.live.delivery`).
@@ -106,12 +106,17 @@ class LiveStages:
     resource_params: tuple[tuple[str, Any], ...] = ()
 
     @classmethod
-    def default(cls) -> "LiveStages":
-        """The registry's live stages, in the order the offline runner runs them."""
+    def default(cls, opted_in: Sequence[str] = ()) -> "LiveStages":
+        """The registry's live stages, in the order the offline runner runs them: those whose
+        live step is opt-in only when named in ``opted_in``."""
         from stages import registry
 
+        live = [s for s in order(registry()) if s.live is not None]
+        unknown = sorted(set(opted_in) - {s.name for s in live if s.live is not None and s.live.opt_in})
+        if unknown:
+            raise PipelineError(f"live mode: no opt-in live stage {unknown[0]!r}")
         return cls(tuple(dataclasses.replace(s, params=s.live.live_params(s.params))
-                         for s in order(registry()) if s.live is not None))
+                         for s in live if s.live is not None and (not s.live.opt_in or s.name in opted_in)))
 
     def params(self, name: str) -> Any:
         """A stage's parameters for this run."""

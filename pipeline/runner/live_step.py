@@ -71,6 +71,9 @@ class Live:
     every_frame : bool
         The step runs on a frame whose solve is skipped too (an estimator needs every sample);
         otherwise such a frame calls its ``skip``.
+    opt_in : bool
+        Live mode runs the step only when the run asks for the stage by name (``pipeline live
+        --guide record`` for the guidance); offline the stage runs as every other.
     """
 
     build: Callable[["LiveContext", Any], Any]
@@ -79,6 +82,7 @@ class Live:
     needs: Callable[[Any], None] | None = None
     process: str = FRAME
     every_frame: bool = False
+    opt_in: bool = False
 
     def __post_init__(self) -> None:
         if self.process not in (FRAME, RECORDER):
