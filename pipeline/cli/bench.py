@@ -242,13 +242,18 @@ def register(sub: Subparsers) -> None:
                       "frames from the start (default 200)", cmd_bench_rmr)
     br.add_argument("--gh", choices=("on", "off"), default="on", help="GH stability constraint")
 
-    bl = b_sub.add_parser("live", help="live mode's latency on a replayed session: ours vs one process, same run")
-    bl.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
-    bl.add_argument("--duration", type=positive, default=60.0, metavar="S")
-    bl.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
-                    help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
-    bl.add_argument("--config", metavar="SESSION.TOML")
-    bl.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+    def replay_parser(name: str, text: str, duration_s: float) -> argparse.ArgumentParser:
+        """A bench of live mode on a replayed session: the options live's benches share."""
+        parser = b_sub.add_parser(name, help=text)
+        parser.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
+        parser.add_argument("--duration", type=positive, default=duration_s, metavar="S")
+        parser.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
+                            help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
+        parser.add_argument("--config", metavar="SESSION.TOML")
+        parser.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+        return parser
+
+    bl = replay_parser("live", "live mode's latency on a replayed session: ours vs one process, same run", 60.0)
     bl.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
                     help="also run the one-process frame loop (default on)")
     bl.add_argument("--baseline-rev", metavar="REV",
@@ -257,14 +262,8 @@ def register(sub: Subparsers) -> None:
     bl.add_argument("--json", action="store_true")
     bl.set_defaults(func=cmd_bench_live)
 
-    bg = b_sub.add_parser("guidance", help="what the guidance stage adds to a live frame: the same replay without it "
-                                           "and with it, in one run")
-    bg.add_argument("--source", required=True, metavar="SOURCE", help="replay:FILE")
-    bg.add_argument("--duration", type=positive, default=30.0, metavar="S")
-    bg.add_argument("--rate", type=between(MIN_SPEED, MAX_SPEED), default=1.0,
-                    help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
-    bg.add_argument("--config", metavar="SESSION.TOML")
-    bg.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE")
+    bg = replay_parser("guidance", "what the guidance stage adds to a live frame: the same replay without it and "
+                                   "with it, in one run", 30.0)
     bg.add_argument("--repeat", type=between(1, 20, integer=True), default=1, metavar="N",
                     help="runs of each, in turn (the added time is their median)")
     bg.add_argument("--json", action="store_true")
