@@ -146,7 +146,10 @@ def test_the_allowed_imports_have_no_cycle():
 
 
 def test_no_module_imports_itself_back_through_others():
-    graph = {name: {d for d in codeversion.imports(name) if d != name} for name, _ in MODULES}
+    # A module importing from its own package (``from pkg.sibling import x`` runs ``pkg``'s
+    # __init__ first) is how packages work, not a cycle: those edges are left out here, so that
+    # the answer does not depend on which module the walk starts from.
+    graph = {name: {d for d in codeversion.imports(name) if not _under(name, d)} for name, _ in MODULES}
     state: dict[str, int] = {}
     cycles = []
 
@@ -154,7 +157,7 @@ def test_no_module_imports_itself_back_through_others():
         state[node] = 1
         stack.append(node)
         for dep in graph.get(node, ()):
-            if state.get(dep) == 1 and not _under(node, dep):  # a package importing its own modules is no cycle
+            if state.get(dep) == 1:
                 cycles.append(" -> ".join(stack[stack.index(dep):] + [dep]))
             elif dep not in state:
                 visit(dep, stack)
