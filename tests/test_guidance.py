@@ -196,7 +196,7 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
 
     bag, _ = session
     out = tmp_path / "live.mcap"
-    thresholds = json.dumps([0.4] * N)  # the simulated abduction's strains reach 0.5-1 %
+    thresholds = json.dumps([0.9] * N)  # the simulated abduction's strains: 0.2-1.3 % (p5-p95)
     summary = run_live(f"replay:{bag}", record=out, rate=2.0, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
                        stage_params=_live_stages([f"guidance.threshold_pct={thresholds}"]))
     assert summary.skipped == 0
