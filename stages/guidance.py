@@ -33,12 +33,11 @@ OUTPUTS = (catalogue.GUIDANCE_MARGIN, catalogue.GUIDANCE_ZONE, catalogue.GUIDANC
 MARGIN, ZONE, TIME_TO_THRESHOLD, WAY_BACK, FORCE = (s.topic for s in OUTPUTS)
 
 
-def elbow_at(model: Any) -> Callable[[np.ndarray], np.ndarray]:
-    """The elbow centre in the shoulder frame (m) at glenohumeral angles (rad): the model's own
-    joint (:class:`~pipeline.models.shoulder.Glenohumeral`), the girdle at its defaults."""
-    gh = Glenohumeral.of(model.model, model.state)
-    arm = gh.elbow_in_humerus - gh.gh_in_humerus
-    return lambda q: gh.humerus_rotation(q) @ arm
+def elbow_motion(model: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """How the elbow centre moves in the shoulder frame with each glenohumeral angle (m/rad) at
+    angles (rad): the model's own joint (:class:`~pipeline.models.shoulder.Glenohumeral`), the
+    girdle at its defaults."""
+    return Glenohumeral.of(model.model, model.state).elbow_jacobian
 
 
 def _columns(names: tuple[str, ...], wanted: tuple[str, ...], topic: str) -> list[int]:
@@ -51,7 +50,7 @@ def _columns(names: tuple[str, ...], wanted: tuple[str, ...], topic: str) -> lis
 def _attrs(p: Params, path_model: str, rate: str) -> dict[str, str]:
     return {"sample_rate_hz": rate, "path_model": path_model, "threshold_pct": repr(list(p.threshold_pct)),
             "warning_margin_pp": repr(p.warning_margin_pp), "horizon_s": repr(p.horizon_s),
-            "max_force_n": repr(p.max_force_n), "ramp_s": repr(p.ramp_s)}
+            "max_force_n": repr(p.max_force_n), "ramp_s": repr(p.ramp_s), "renew_hz": repr(p.renew_hz)}
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
@@ -68,7 +67,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     path_model = strain.attrs.get("path_model", "repaired")
     guide = ctx.state.get("guide")  # a window of a session: the force goes on from the window before
     if guide is None:
-        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_at(ctx.resources["model"]), p)
+        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p)
         if ctx.window is not None:
             ctx.state["guide"] = guide
     n = len(q)
@@ -106,7 +105,7 @@ class LiveGuidance(Step):
         self.gh = [coordinates.index(c) for c in GH_COORDINATES]
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
         self.path_model = ctx.shared.get("strain_path_model", "repaired")  # the strain step's
-        self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_at(ctx.resource("model")), p)
+        self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_motion(ctx.resource("model")), p)
         self.no_activation = np.full(len(RC_ELEMENTS), np.nan)
 
     def warm_up(self) -> None:

@@ -26,10 +26,74 @@ def tables():
 
 
 @pytest.fixture(scope="module")
-def elbow_at():
-    gh = Glenohumeral(data.path(MODEL))
-    arm = gh.elbow_in_humerus - gh.gh_in_humerus
-    return lambda q: gh.humerus_rotation(q) @ arm
+def joint():
+    return Glenohumeral(data.path(MODEL))
+
+
+@pytest.fixture(scope="module")
+def elbow_at(joint):
+    arm = joint.elbow_in_humerus - joint.gh_in_humerus
+    return lambda q: joint.humerus_rotation(q) @ arm
+
+
+@pytest.fixture(scope="module")
+def elbow_motion(joint):
+    return joint.elbow_jacobian
+
+
+def test_the_elbows_motion_is_that_of_opensims_own_elbow_centre(joint):
+    """The joint's analytic Jacobian against central differences of the elbow centre as OpenSim
+    places it in ground (the model realised at each pose, not our chain)."""
+    rng = np.random.default_rng(5)
+    elbow = joint.elbow_in_humerus
+    h = 1e-6
+    for q in rng.uniform(joint.ranges[:, 0], joint.ranges[:, 1], size=(8, 3)):
+        expected = np.empty((3, 3))
+        for i in range(3):
+            up, down = q.copy(), q.copy()
+            up[i] += h
+            down[i] -= h
+            at = []
+            for x in (up, down):
+                for c, v in zip(joint.coords, x):
+                    c.setValue(joint.state, float(v), False)
+                joint.model.realizePosition(joint.state)
+                at.append(joint._station_in_ground(elbow))
+            expected[:, i] = (at[0] - at[1]) / (2 * h)
+        got = joint.elbow_jacobian(q)
+        assert np.abs(got - expected).max() < 1e-7 * max(1.0, np.abs(expected).max()), q
+        assert np.abs(expected).max() > 0.05  # a 0.3 m arm moves by cm per rad
+
+
+def test_renewals_alternate_and_count_down_between_them(tables, elbow_motion):
+    """At 200 Hz with renew_hz 50 each frame after the first renews one part in turn; the time to
+    threshold between renewals is the last prediction less the time since; with renew_hz at half
+    the rate or more, every frame renews one part, and a prediction renewed at the same pose and
+    velocity is the first one again."""
+    a = np.full(N, 0.2)
+    pose, velocity = np.array([30.0, 40.0, 10.0]), np.array([5.0, 40.0, 0.0])
+    now = _strain(tables, pose, a)[0]
+    theta = tuple(now + 0.3)
+    slow = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=theta, renew_hz=50.0))
+    first = slow.step(0.0, pose, velocity, a, now).time_to_threshold.copy()
+    assert np.isfinite(first).any() and np.isfinite(slow.contour).all()
+    predicted_at, contour_at = [], []
+    for k in range(1, 9):
+        before = (slow.predicted_s, slow.contour)
+        out = slow.step(k * 0.005, pose, velocity, a, now)
+        if slow.predicted_s != before[0]:
+            predicted_at.append(k)
+        if slow.contour is not before[1]:
+            contour_at.append(k)
+        if k == 1:  # not renewed: counted down
+            assert np.allclose(out.time_to_threshold[np.isfinite(first)], np.maximum(first - 0.005, 0)[np.isfinite(first)])
+    assert contour_at == [2, 6] and predicted_at == [4, 8]  # the first frame did both
+    fast = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=theta, renew_hz=1000.0))
+    for k in range(2):
+        fast.step(k * 0.005, pose, velocity, a, now)
+    again = fast.step(0.01, pose, velocity, a, now).time_to_threshold
+    assert fast.predicted_s == 0.01
+    assert np.allclose(again, first, equal_nan=True)  # the same pose and velocity: predicted afresh
 
 
 def _strain(tables, pose, a):
@@ -37,7 +101,7 @@ def _strain(tables, pose, a):
     return tables.strain_of(np.broadcast_to(np.arange(N), lmt.shape), lmt, np.broadcast_to(a, lmt.shape))
 
 
-def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_at):
+def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_motion):
     a = np.full(N, 0.2)
     pose, velocity = np.array([30.0, 40.0, 10.0]), np.array([5.0, 40.0, 0.0])  # elevating at 40 deg/s
     now = _strain(tables, pose, a)[0]
@@ -45,7 +109,7 @@ def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_at)
     ahead = _strain(tables, pose + 0.6 * velocity, a)[0]
     theta = np.where(ahead > now + 0.05, (now + ahead) / 2, now + 3.0)
     p = guidance.Params(threshold_pct=tuple(theta), warning_margin_pp=0.01, horizon_s=1.0, horizon_steps=10)
-    out = guidance.Guide(tables, "repaired", elbow_at, p).step(0.0, pose, velocity, a, now)
+    out = guidance.Guide(tables, "repaired", elbow_motion, p).step(0.0, pose, velocity, a, now)
     assert np.allclose(out.margin, theta - now)
     fine_t = np.linspace(0, 1.0, 2001)
     walk = _strain(tables, pose + fine_t[:, None] * velocity, a)  # (2001, 8)
@@ -60,12 +124,12 @@ def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_at)
     assert np.isfinite(out.time_to_threshold).sum() >= 2  # the walk reaches some thresholds, not all
     assert np.isnan(out.time_to_threshold).sum() >= 1
     # Over a threshold now: time 0 and zone over.
-    over = guidance.Guide(tables, "repaired", elbow_at, guidance.Params(threshold_pct=tuple(now - 0.1))).step(
+    over = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=tuple(now - 0.1))).step(
         0.0, pose, velocity, a, now)
     assert (over.zone == guidance.OVER).all() and (over.time_to_threshold == 0).all() and (over.margin < 0).all()
 
 
-def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_at):
+def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_motion):
     rng = np.random.default_rng(3)
     checked = 0
     for _ in range(40):
@@ -74,7 +138,7 @@ def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_at):
         now = _strain(tables, pose, a)[0]
         theta = np.full(N, 50.0)  # one element's threshold near its strain here: its contour is near
         theta[rng.integers(N)] = now.max() + rng.uniform(-0.3, 0.3)
-        out = guidance.Guide(tables, "repaired", elbow_at, guidance.Params(threshold_pct=tuple(theta))).step(
+        out = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=tuple(theta))).step(
             0.0, pose, np.zeros(3), a, now)
         if not np.isfinite(out.way_back[0]):
             continue
@@ -99,7 +163,7 @@ def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_at):
     assert checked >= 20
 
 
-def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(tables, elbow_at):
+def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(tables, elbow_at, elbow_motion):
     a = np.full(N, 0.15)
     pose = np.array([40.0, 100.0, 0.0])
     now = _strain(tables, pose, a)[0]
@@ -107,7 +171,7 @@ def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(t
     worst = int(np.argmax(now))
     theta[worst] = now[worst] - 0.1  # over: the full level
     p = guidance.Params(threshold_pct=tuple(theta), max_force_n=8.0, ramp_s=0.2)
-    g = guidance.Guide(tables, "repaired", elbow_at, p)
+    g = guidance.Guide(tables, "repaired", elbow_motion, p)
     dt, forces = 0.005, []
     for k in range(100):
         forces.append(g.step(k * dt, pose, np.zeros(3), a, now).force.copy())

@@ -90,6 +90,27 @@ def test_spline_path_model_is_exact_at_nodes(tables):
         assert np.abs(tables.lengths(poses, path_model) - tables.nodes(path_model)[i, j, k]).max() < 1e-6
 
 
+def test_spline_lengths_are_scipys_cubic_spline_between_nodes_and_beyond_the_grid(tables):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(8)
+    axes = (tables.pe, tables.se, tables.ar)
+    # Between nodes, on the edges and up to 15 deg beyond them (the edge value).
+    poses = np.column_stack([rng.uniform(ax[0] - 15, ax[-1] + 15, 400) for ax in axes])
+    poses[:50, 0] = tables.pe[-1]
+    idx = np.stack([(poses[:, d] - ax[0]) / (ax[1] - ax[0]) for d, ax in enumerate(axes)])
+    for path_model in ("opensim", "repaired"):
+        nodes = tables.nodes(path_model).astype(np.float64)
+        # Each element's own spline, filtered and evaluated by scipy ("nearest" beyond the edges:
+        # map_coordinates' own prefilter pads the grid first, a different spline near them).
+        reference = np.column_stack([
+            ndimage.map_coordinates(ndimage.spline_filter(nodes[..., e], order=3, mode="nearest"), idx, order=3,
+                                    mode="nearest", prefilter=False) for e in range(nodes.shape[3])])
+        ours = tables.lengths(poses, path_model)
+        assert np.abs(ours - reference).max() < 1e-12
+        assert np.ptp(reference, axis=0).min() > 0.005  # the poses span lengths that differ
+
+
 @pytest.mark.slow
 def test_render_writes_a_labelled_png(tables, table_cache, tmp_path):
     out = tmp_path / "map.png"

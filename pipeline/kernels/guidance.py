@@ -13,6 +13,10 @@ strain of the eight elements (:data:`pipeline.catalogue.RC_ELEMENTS`):
 - **zone**: 2 (over) when the strain is above its threshold (as the maps' unsafe bits); 1
   (warning) when the margin is below ``warning_margin_pp`` or the threshold is reached within
   the horizon; 0 (safe) otherwise;
+- **renewals**: the prediction and the contour below are the step's dearest parts; each is
+  renewed ``renew_hz`` times a second, in turn, on frames chosen by their stamps (offline and
+  live alike). Between renewals the time to threshold counts down from its last prediction and
+  the way back is taken from the last contour, at the frame's own pose;
 - **the way back**: the threshold contour of the active map (every element's map at the current
   axial rotation and activations, against its own threshold: a pose is unsafe where any element
   is over), found on the grid's edges by linear interpolation, and its point nearest the pose in
@@ -32,6 +36,7 @@ tables and the elbow's kinematics come in as arguments.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -44,7 +49,6 @@ from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
 
 SAFE, WARNING, OVER = 0.0, 1.0, 2.0
 _N = len(RC_ELEMENTS)
-_DIFFERENCE_RAD = 1e-6  # the elbow's motion by a forward difference (its direction within ~1e-6 rad)
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,12 @@ class Params:
     # the largest restoring force (N) and the least time (s) from none to it
     max_force_n: float = field(default=10.0, metadata={"minimum": 0, "maximum": 50.0})
     ramp_s: float = field(default=0.25, metadata={"minimum": 0.001, "maximum": 10.0})
+    # The prediction along the velocity and the threshold contour are each renewed this often
+    # (Hz), in turn, on frames of their own: together they are four fifths of the step, which at
+    # the robot's rate would leave the frame loop too little room (bench guidance). In between,
+    # the time to threshold counts down from its prediction and the way back is the nearest point
+    # of the last contour. Every frame has its own margin, zone, level and force.
+    renew_hz: float = field(default=50.0, metadata={"minimum": 0, "above": True, "maximum": 10_000.0})
 
 
 def check(p: Params) -> None:
@@ -160,27 +170,36 @@ class Guide:
         The recording model's strain tables (predictions and the active map).
     path_model : str
         The strain channel's path model (``repaired`` or ``opensim``).
-    elbow_at : callable ``(gh_rad (3,)) -> (3,)``
-        The elbow centre in the shoulder frame (m) at the glenohumeral angles: the model's joint.
+    elbow_motion : callable ``(gh_rad (3,)) -> (3, 3)``
+        How the elbow centre moves in the shoulder frame with each glenohumeral angle (m/rad,
+        column per angle): the model's joint
+        (:meth:`~pipeline.models.shoulder.Glenohumeral.elbow_jacobian`).
     p : Params
     """
 
-    def __init__(self, tables: StrainTables, path_model: str, elbow_at: Callable[[np.ndarray], np.ndarray],
+    def __init__(self, tables: StrainTables, path_model: str, elbow_motion: Callable[[np.ndarray], np.ndarray],
                  p: Params):
         check(p)
-        self.tables, self.path_model, self.elbow_at, self.p = tables, path_model, elbow_at, p
+        self.tables, self.path_model, self.elbow_motion, self.p = tables, path_model, elbow_motion, p
         self.thresholds = np.asarray(p.threshold_pct, dtype=float)
         k = p.horizon_steps
         self.tau = p.horizon_s * np.arange(1, k + 1) / k  # (k,) s
         self.unsafe_by = np.empty((len(tables.pe), len(tables.se)))  # m: > 0 where some element is over
         self.columns = Columns(tables)
         self.out = FrameGuidance()
+        self.still = np.zeros(3)
         self.restart()
 
     def restart(self) -> None:
-        """A new stream (or a gap in it): no force, no frame before."""
+        """A new stream (or a gap in it): no force, no frame before, nothing predicted."""
         self.force = np.zeros(3)
         self.t_prev: float | None = None
+        self.renewed_s = -np.inf  # when the last renewal was due
+        self.renew_contour = False  # which renewal comes next: the prediction, then the contour
+        self.predicted_ttt = np.full(_N, np.nan)  # s, as predicted at predicted_s
+        self.predicted_s = np.nan
+        self.contour = np.empty((0, 2))  # the last threshold contour's points (deg)
+        self.elbow_jacobian = np.zeros((3, 2))  # m/rad: the elbow's motion per (plane, elevation)
 
     def step(self, t_s: float, gh_deg: np.ndarray, gh_velocity_deg_s: np.ndarray, activation: np.ndarray,
              strain: np.ndarray) -> FrameGuidance:
@@ -190,10 +209,12 @@ class Guide:
         dt = 0.0 if self.t_prev is None else max(t_s - self.t_prev, 0.0)
         self.t_prev = t_s
         target = np.zeros(3)
-        if np.isfinite(activation).all() and np.isfinite(strain).all() and np.isfinite(gh_deg).all():
-            level = self._assess(gh_deg, np.nan_to_num(gh_velocity_deg_s), activation, strain)
+        # One sum is finite only if every term is (NaN and +-inf propagate): 3 checks in one.
+        if math.isfinite(float(activation.sum() + strain.sum() + gh_deg.sum())):
+            velocity = gh_velocity_deg_s if math.isfinite(float(gh_velocity_deg_s.sum())) else self.still
+            level = self._assess(t_s, gh_deg, velocity, activation, strain)
             if level > 0 and np.isfinite(out.way_back[3]):
-                target = p.max_force_n * level * self._elbow_direction(gh_deg, out.way_back[3:5])
+                target = p.max_force_n * level * self._elbow_direction(out.way_back[3:5])
         else:
             for row in (out.margin, out.zone, out.time_to_threshold, out.way_back):
                 row.fill(np.nan)
@@ -210,27 +231,25 @@ class Guide:
         out.force[:] = force
         return out
 
-    def _assess(self, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray, strain: np.ndarray) -> float:
-        out, p, tables, theta = self.out, self.p, self.tables, self.thresholds
+    def _assess(self, t_s: float, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray,
+                strain: np.ndarray) -> float:
+        out, p, theta = self.out, self.p, self.thresholds
         np.subtract(theta, strain, out=out.margin)
-        # The strain along the current velocity, at the current activations: l_MT as the strain
-        # stage reads it (the cubic spline), strain along the frame's columns.
-        columns = self.columns
-        columns.at(activation)
-        poses = gh_deg + self.tau[:, None] * velocity
-        predicted = columns.strain_of(tables.lengths(poses, self.path_model))  # (k, 8)
-        before = np.vstack([strain, predicted[:-1]])
-        reached = predicted > theta
-        first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
+        # A renewal is due every 1 / (2 renew_hz) s of the stamps (so offline and live renew on
+        # the same frames), the prediction and the contour in turn; after a restart, both.
+        first = not np.isfinite(self.renewed_s)
+        if first or t_s - self.renewed_s >= 0.5 / p.renew_hz - 1e-9:
+            self.renewed_s = t_s
+            self.columns.at(activation)
+            if first or not self.renew_contour:
+                self._predict(t_s, gh_deg, velocity, strain)
+                self._renew_elbow_jacobian(gh_deg)
+            if first or self.renew_contour:
+                self._renew_contour(gh_deg)
+            self.renew_contour = not self.renew_contour
         ttt = out.time_to_threshold
-        ttt.fill(np.nan)
-        cols = np.nonzero(first >= 0)[0]
-        if len(cols):
-            k = first[cols]
-            s0, s1 = before[k, cols], predicted[k, cols]
-            t0 = np.where(k > 0, self.tau[np.maximum(k - 1, 0)], 0.0)
-            frac = np.clip((theta[cols] - s0) / np.where(s1 > s0, s1 - s0, 1.0), 0.0, 1.0)
-            ttt[cols] = t0 + frac * (self.tau[k] - t0)
+        np.subtract(self.predicted_ttt, t_s - self.predicted_s, out=ttt)  # NaN stays NaN
+        np.maximum(ttt, 0.0, out=ttt)
         over = strain > theta
         ttt[over] = 0.0
         warned = (out.margin < p.warning_margin_pp) | np.isfinite(ttt)
@@ -239,18 +258,44 @@ class Guide:
         by_margin = np.clip(1.0 - out.margin / p.warning_margin_pp, 0.0, 1.0)
         by_time = np.where(np.isfinite(ttt), 1.0 - ttt / p.horizon_s, 0.0)
         level = float(np.max(np.maximum(by_margin, by_time)))
-        self._way_back(gh_deg, activation, bool(over.any()))
+        self._way_back(gh_deg, bool(over.any()))
         out.way_back[5] = level
         return level
 
-    def _way_back(self, gh_deg: np.ndarray, activation: np.ndarray, inside: bool) -> None:
-        tables, wb = self.tables, self.out.way_back
-        # A node is unsafe where some element's l_MT is at least the length at which its strain
-        # reaches its threshold at its activation: the map's own test, without the map.
+    def _predict(self, t_s: float, gh_deg: np.ndarray, velocity: np.ndarray, strain: np.ndarray) -> None:
+        """The time to each threshold along the current velocity, at the current activations
+        (the frame's columns): l_MT as the strain stage reads it (the cubic spline)."""
+        theta = self.thresholds
+        poses = gh_deg + self.tau[:, None] * velocity
+        predicted = self.columns.strain_of(self.tables.lengths(poses, self.path_model))  # (k, 8)
+        before = np.vstack([strain, predicted[:-1]])
+        reached = predicted > theta
+        first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
+        ttt = self.predicted_ttt
+        ttt.fill(np.nan)
+        cols = np.nonzero(first >= 0)[0]
+        if len(cols):
+            k = first[cols]
+            s0, s1 = before[k, cols], predicted[k, cols]
+            t0 = np.where(k > 0, self.tau[np.maximum(k - 1, 0)], 0.0)
+            frac = np.clip((theta[cols] - s0) / np.where(s1 > s0, s1 - s0, 1.0), 0.0, 1.0)
+            ttt[cols] = t0 + frac * (self.tau[k] - t0)
+        self.predicted_s = t_s
+
+    def _renew_contour(self, gh_deg: np.ndarray) -> None:
+        """The active map's threshold contour at the current axial rotation and activations (the
+        frame's columns). A node is unsafe where some element's l_MT is at least the length at
+        which its strain reaches its threshold at its activation: the map's own test, without
+        the map."""
+        tables = self.tables
         lmt = tables.layer_lengths(float(gh_deg[2]), self.path_model)
         reach = self.columns.threshold_lengths(self.thresholds)
         np.max(lmt - reach[:, None, None], axis=0, out=self.unsafe_by)
-        points = contour_points(self.unsafe_by, tables.pe, tables.se)
+        self.contour = contour_points(self.unsafe_by, tables.pe, tables.se)
+
+    def _way_back(self, gh_deg: np.ndarray, inside: bool) -> None:
+        """The last contour's point nearest the pose, its distance and the direction back."""
+        wb, points = self.out.way_back, self.contour
         if not len(points):  # the whole layer on one side: no way back to show
             wb[:5] = np.nan
             return
@@ -265,12 +310,15 @@ class Guide:
         else:
             wb[3:5] = np.nan
 
-    def _elbow_direction(self, gh_deg: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    def _renew_elbow_jacobian(self, gh_deg: np.ndarray) -> None:
+        """How the elbow moves with the plane of elevation and the elevation (m/rad), renewed
+        with the prediction: between renewals the pose moves by well under a degree, and the
+        direction with it by less than a hundredth."""
+        self.elbow_jacobian[:] = self.elbow_motion(np.radians(gh_deg))[:, :2]
+
+    def _elbow_direction(self, direction: np.ndarray) -> np.ndarray:
         """The unit direction the elbow moves (shoulder frame) for the angles to move along
-        ``direction`` (plane of elevation, elevation) at ``gh_deg``."""
-        q = np.radians(gh_deg)
-        step = np.zeros(3)
-        step[:2] = direction * _DIFFERENCE_RAD
-        move = self.elbow_at(q + step) - self.elbow_at(q)  # a direction: forward differences do
+        ``direction`` (plane of elevation, elevation)."""
+        move = self.elbow_jacobian @ direction
         size = float(np.sqrt(move @ move))
         return move / size if size > 0 else np.zeros(3)

@@ -134,6 +134,33 @@ class Glenohumeral:
         R = self.humerus_rotation(gh_rad)
         return R @ (self.elbow_in_humerus - self.gh_in_humerus)
 
+    def elbow_jacobian(self, gh_rad: np.ndarray) -> np.ndarray:
+        """How the elbow centre moves (shoulder frame) with each angle at ``gh_rad``: (3, 3), m/rad,
+        column i for angle i. By the chain, analytically (d Rot(a, q)/dq = [a]x Rot(a, q)):
+        column i is A R1..R(i-1) (a_i x R_i..R3 B arm); by forward differences without it."""
+        arm = self.elbow_in_humerus - self.gh_in_humerus
+        out = np.empty((3, 3))
+        if self._chain is None:
+            at = self.humerus_rotation(gh_rad) @ arm
+            for i in range(3):
+                step = np.array(gh_rad, dtype=float)
+                step[i] += 1e-7
+                out[:, i] = (self.humerus_rotation(step) @ arm - at) / 1e-7
+            return out
+        A, axes, B = self._chain
+        rotations = [axis_rotation(a, float(q)) for a, q in zip(axes, gh_rad)]
+        v = B @ arm
+        tail = [v, v, v]  # R_i..R3 B arm, from the last angle back
+        for i in (2, 1, 0):
+            v = rotations[i] @ v
+            tail[i] = v
+        head = A
+        for i in range(3):
+            (x, y, z), (u, v, w) = axes[i], tail[i]
+            out[:, i] = head @ np.array([y * w - z * v, z * u - x * w, x * v - y * u])  # a_i x tail (np.cross: 10 us)
+            head = head @ rotations[i]
+        return out
+
     def coarse_angles(self, R_target: np.ndarray) -> np.ndarray:
         """A starting point for :meth:`angles` with no previous frame: the best of a 30 deg grid.
 

@@ -31,7 +31,7 @@ def guidance(source: str, duration_s: float, rate: float, live_params: Any, stag
             r = live(source, duration_s, rate, live_params, stages, config=config, baseline=False)
             runs[name].append({key: r.get(key) for key in ("frames", "skipped", "dropped", "p50_ms", "p99_ms", "max_ms",
                                                            "max_ms_outside_holds", "rate_hz", "phases_p50_ms",
-                                                           "phases_p99_ms", "typical_phases_ms")}
+                                                           "phases_p99_ms", "typical_phases_ms", "stalls", "recorder_cpu_s")}
                               | {"host_holds": len(r.get("host_holds") or [])})
 
     def median(values: list[float]) -> float:
