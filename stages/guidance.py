@@ -2,25 +2,27 @@
 the movement would take it there, the way back on the active map, and a restoring force.
 
 A thin adapter: the frames' pose and velocity, activations and tendon strain in, the kernel of
-:mod:`pipeline.kernels.guidance` (the maths and the parameters are described there), the
-catalogue's ``/guidance/*`` channels out. Offline it steps the kernel through a recording's
+:mod:`pipeline.kernels.guidance` (the maths and the parameters are described there) against the
+patient's safety profile (the ``safety`` resource), the catalogue's ``/guidance/*`` channels out. Offline it steps the kernel through a recording's
 frames (windows continue the force from the window before); live, the same kernel steps through
 the stream's frames in the frame loop, after the strain.
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any, Callable
 
 import numpy as np
 
 from pipeline import catalogue
 from pipeline.errors import PipelineError
-from pipeline.kernels.guidance import FrameGuidance, Guide, Params, check
+from pipeline.kernels.guidance import FrameGuidance, Guide, Params
 from pipeline.models.shoulder import Glenohumeral
 from pipeline.models.strain_tables import GH_COORDINATES
 from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
+from pipeline.safety import Safety
 from pipeline.store.channel import Channel
 
 __all__ = ["Params", "STAGE", "run"]
@@ -47,14 +49,16 @@ def _columns(names: tuple[str, ...], wanted: tuple[str, ...], topic: str) -> lis
     return [names.index(n) for n in wanted]
 
 
-def _attrs(p: Params, path_model: str, rate: str) -> dict[str, str]:
-    return {"sample_rate_hz": rate, "path_model": path_model, "threshold_pct": repr(list(p.threshold_pct)),
-            "warning_margin_pp": repr(p.warning_margin_pp), "horizon_s": repr(p.horizon_s),
-            "max_force_n": repr(p.max_force_n), "ramp_s": repr(p.ramp_s), "renew_hz": repr(p.renew_hz)}
+def _attrs(p: Params, safety: Safety, path_model: str, rate: str) -> dict[str, str]:
+    # threshold_pct as the maps write it (JSON): a view reads either
+    return {"sample_rate_hz": rate, "path_model": path_model, "threshold_pct": json.dumps(list(safety.per_element())),
+            "elements": json.dumps(list(RC_ELEMENTS)), "warning_margin_pp": repr(safety.warning_margin_pp),
+            "horizon_s": repr(safety.horizon_s), "max_force_n": repr(safety.max_force_n),
+            "ramp_s": repr(p.ramp_s), "renew_hz": repr(p.renew_hz)}
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
-    check(p)
+    safety = ctx.resources["safety"]
     q, qd = ctx.channels[Q], ctx.channels[QD]
     act, strain = ctx.channels[ACTIVATION], ctx.channels[TENDON_STRAIN]
     for ch in (qd, act, strain):
@@ -67,7 +71,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     path_model = strain.attrs.get("path_model", "repaired")
     guide = ctx.state.get("guide")  # a window of a session: the force goes on from the window before
     if guide is None:
-        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p)
+        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p, safety)
         if ctx.window is not None:
             ctx.state["guide"] = guide
     n = len(q)
@@ -79,7 +83,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
         _rows(guide.step(float(t[i]), gh_deg[i], ghd_deg[i], a[i], s[i]), rows, i)
         if i % 500 == 0 or i == n - 1:
             ctx.progress(i + 1, n)
-    attrs = _attrs(p, path_model, q.attrs.get("sample_rate_hz", ""))
+    attrs = _attrs(p, safety, path_model, q.attrs.get("sample_rate_hz", ""))
     return {spec.topic: spec.channel(q.log_time_ns, rows[spec.topic], attrs) for spec in OUTPUTS}
 
 
@@ -97,7 +101,6 @@ class LiveGuidance(Step):
     phases = ("guidance",)
 
     def __init__(self, ctx: LiveContext, p: Params):
-        check(p)
         self.p = p
         coordinates, actuators = ctx.shared.get("coordinates"), ctx.shared.get("actuators")
         if coordinates is None or actuators is None:
@@ -105,7 +108,8 @@ class LiveGuidance(Step):
         self.gh = [coordinates.index(c) for c in GH_COORDINATES]
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
         self.path_model = ctx.shared.get("strain_path_model", "repaired")  # the strain step's
-        self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_motion(ctx.resource("model")), p)
+        self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_motion(ctx.resource("model")), p,
+                           ctx.resource("safety"))
         self.no_activation = np.full(len(RC_ELEMENTS), np.nan)
 
     def warm_up(self) -> None:
@@ -135,7 +139,7 @@ class LiveGuidance(Step):
 
 
 def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
-    attrs = _attrs(p, ctx.shared.get("strain_path_model", "repaired"), f"{rate_hz:g}")
+    attrs = _attrs(p, ctx.resource("safety"), ctx.shared.get("strain_path_model", "repaired"), f"{rate_hz:g}")
     return [LiveChannel(spec, attrs) for spec in OUTPUTS]
 
 
@@ -143,7 +147,7 @@ STAGE = Stage(
     name="guidance",
     reads=(Q, QD, ACTIVATION, TENDON_STRAIN),
     writes=tuple(spec.topic for spec in OUTPUTS),
-    resources=("model", "strain_tables"),
+    resources=("model", "strain_tables", "safety"),
     params=Params(),
     run=run,
     description="per frame: each tendon's margin to its threshold, its zone and time to it at the current velocity, "

@@ -12,7 +12,8 @@ the catalogue's ``/maps/*`` channels out:
 - ``/maps/threshold_crossings``: an event whenever an element's own strain (``/strain/tendon_strain``)
   rises above or falls below its threshold.
 
-The strain tables are the runner's ``strain_tables`` resource. In windows, the map cadence and
+The strain tables are the runner's ``strain_tables`` resource, the thresholds the patient's
+safety profile (the ``safety`` resource, :mod:`pipeline.safety`). In windows, the map cadence and
 the crossings' state continue from the window before.
 """
 
@@ -50,7 +51,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
                             f"{list(RC_ELEMENTS)}")
     gh_deg = np.degrees(q.values[:, [q.names.index(c) for c in GH_COORDINATES]])
     a = act.values[:, [act.names.index(n) for n in RC_ELEMENTS]]
-    thresholds = np.asarray(p.threshold_pct, dtype=float)
+    thresholds = np.asarray(ctx.resources["safety"].per_element(), dtype=float)
     t = q.log_time_ns
 
     # A window of a session: map cadence and crossings continue from the window before.
@@ -101,7 +102,7 @@ class LiveMaps(Step):
         self.path_model = ctx.attrs(catalogue.TENDON_STRAIN.topic).get("path_model", "repaired")
         self.gh_cols = [ctx.names(Q).index(c) for c in GH_COORDINATES]
         self.rc = [ctx.names(ACTIVATION).index(n) for n in RC_ELEMENTS]
-        self.thresholds = np.asarray(p.threshold_pct, dtype=float)
+        self.thresholds = np.asarray(ctx.resource("safety").per_element(), dtype=float)
         self.crossings = CrossingTracker(self.thresholds)
         self.origin_s: float | None = None
         self.last_period: int | None = None
@@ -158,7 +159,8 @@ class LiveMaps(Step):
 def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
     tables = ctx.resource("strain_tables")
     common = {"path_model": ctx.attrs(catalogue.TENDON_STRAIN.topic).get("path_model", "repaired"),
-              "threshold_pct": json.dumps(list(p.threshold_pct)), "elements": json.dumps(list(RC_ELEMENTS))}
+              "threshold_pct": json.dumps(list(ctx.resource("safety").per_element())),
+              "elements": json.dumps(list(RC_ELEMENTS))}
     axes = {"plane_elv_deg": json.dumps(tables.pe.tolist()), "shoulder_elv_deg": json.dumps(tables.se.tolist())}
     grid = (len(tables.pe), len(tables.se))
     return [LiveChannel(catalogue.MAP_POSE, common),
@@ -173,7 +175,7 @@ STAGE = Stage(
     name="maps",
     reads=(catalogue.Q.topic, catalogue.ACTIVATION.topic, catalogue.TENDON_STRAIN.topic),
     writes=tuple(spec.topic for spec in OUTPUTS),
-    resources=("strain_tables",),
+    resources=("strain_tables", "safety"),
     params=Params(),
     run=run,
     windows=Windows(seconds=30.0),  # each frame (and map) on its own; the cadence counts from the session's start

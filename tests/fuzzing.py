@@ -894,7 +894,7 @@ OPTIONS: list[tuple[tuple[str, ...], str | tuple[str, ...]]] = [
     (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.source=bogus", "--no-view"), "source"),
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "strain.path_model=bogus", "--no-view"), "path_model"),
     (("run", "{rec}", "--stage", "kinematics", "--kinematics", "reference", "--set", "kinematics.scapula_weights={deep}", "--no-view"), "scapula_weights"),
-    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "maps.threshold_pct={deep}", "--no-view"), "threshold_pct"),
+    (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "safety.thresholds_pct={deep}", "--no-view"), "thresholds_pct"),
     (("run", "{rec}", "--stage", "rmr", "--kinematics", "reference", "--frames", "3", "--set", "rmr.hanging_free_rows={deep}", "--no-view"), "hanging_free_rows"),
     # An output whose folder is a file, an output that is the command's own input, a replay of a folder that is no bag.
     (("export", "{rec}", "--channel", catalogue.MARKERS.topic, "--out", "{file}/o.csv"), ("--out", "{file}/o.csv")),

@@ -14,6 +14,7 @@ from pipeline.models import data, strain_tables
 from pipeline.models.shoulder import Glenohumeral
 from pipeline.recording import Recording
 from pipeline.runner import run as runner
+from pipeline.safety import Safety
 from stages import guidance as guidance_stage
 
 MODEL = "model/TSM_subject_noWeight.osim"
@@ -74,7 +75,7 @@ def test_renewals_alternate_and_count_down_between_them(tables, elbow_motion):
     pose, velocity = np.array([30.0, 40.0, 10.0]), np.array([5.0, 40.0, 0.0])
     now = _strain(tables, pose, a)[0]
     theta = tuple(now + 0.3)
-    slow = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=theta, renew_hz=50.0))
+    slow = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(renew_hz=50.0), _profile(theta))
     first = slow.step(0.0, pose, velocity, a, now).time_to_threshold.copy()
     assert np.isfinite(first).any() and np.isfinite(slow.contour).all()
     predicted_at, contour_at = [], []
@@ -88,12 +89,17 @@ def test_renewals_alternate_and_count_down_between_them(tables, elbow_motion):
         if k == 1:  # not renewed: counted down
             assert np.allclose(out.time_to_threshold[np.isfinite(first)], np.maximum(first - 0.005, 0)[np.isfinite(first)])
     assert contour_at == [2, 6] and predicted_at == [4, 8]  # the first frame did both
-    fast = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=theta, renew_hz=1000.0))
+    fast = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(renew_hz=1000.0), _profile(theta))
     for k in range(2):
         fast.step(k * 0.005, pose, velocity, a, now)
     again = fast.step(0.01, pose, velocity, a, now).time_to_threshold
     assert fast.predicted_s == 0.01
     assert np.allclose(again, first, equal_nan=True)  # the same pose and velocity: predicted afresh
+
+
+def _profile(theta, **settings):
+    """A safety profile with each element's own threshold (%)."""
+    return Safety(thresholds_pct=tuple(zip(catalogue.RC_ELEMENTS, map(float, theta))), **settings)
 
 
 def _strain(tables, pose, a):
@@ -108,8 +114,9 @@ def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_mot
     # Each element's threshold a little above its strain now, so that some are reached ahead.
     ahead = _strain(tables, pose + 0.6 * velocity, a)[0]
     theta = np.where(ahead > now + 0.05, (now + ahead) / 2, now + 3.0)
-    p = guidance.Params(threshold_pct=tuple(theta), warning_margin_pp=0.01, horizon_s=1.0, horizon_steps=10)
-    out = guidance.Guide(tables, "repaired", elbow_motion, p).step(0.0, pose, velocity, a, now)
+    p = guidance.Params(horizon_steps=10)
+    out = guidance.Guide(tables, "repaired", elbow_motion, p, _profile(theta, warning_margin_pp=0.01, horizon_s=1.0)).step(
+        0.0, pose, velocity, a, now)
     assert np.allclose(out.margin, theta - now)
     fine_t = np.linspace(0, 1.0, 2001)
     walk = _strain(tables, pose + fine_t[:, None] * velocity, a)  # (2001, 8)
@@ -124,7 +131,7 @@ def test_margin_zone_and_time_to_threshold_against_a_fine_walk(tables, elbow_mot
     assert np.isfinite(out.time_to_threshold).sum() >= 2  # the walk reaches some thresholds, not all
     assert np.isnan(out.time_to_threshold).sum() >= 1
     # Over a threshold now: time 0 and zone over.
-    over = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=tuple(now - 0.1))).step(
+    over = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(), _profile(now - 0.1)).step(
         0.0, pose, velocity, a, now)
     assert (over.zone == guidance.OVER).all() and (over.time_to_threshold == 0).all() and (over.margin < 0).all()
 
@@ -138,7 +145,7 @@ def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_motion)
         now = _strain(tables, pose, a)[0]
         theta = np.full(N, 50.0)  # one element's threshold near its strain here: its contour is near
         theta[rng.integers(N)] = now.max() + rng.uniform(-0.3, 0.3)
-        out = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(threshold_pct=tuple(theta))).step(
+        out = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(), _profile(theta)).step(
             0.0, pose, np.zeros(3), a, now)
         if not np.isfinite(out.way_back[0]):
             continue
@@ -170,17 +177,17 @@ def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(t
     theta = np.full(N, 50.0)
     worst = int(np.argmax(now))
     theta[worst] = now[worst] - 0.1  # over: the full level
-    p = guidance.Params(threshold_pct=tuple(theta), max_force_n=8.0, ramp_s=0.2)
-    g = guidance.Guide(tables, "repaired", elbow_motion, p)
+    p, profile = guidance.Params(ramp_s=0.2), _profile(theta, max_force_n=8.0)
+    g = guidance.Guide(tables, "repaired", elbow_motion, p, profile)
     dt, forces = 0.005, []
     for k in range(100):
         forces.append(g.step(k * dt, pose, np.zeros(3), a, now).force.copy())
     f = np.array(forces)
     norm = np.linalg.norm(f, axis=1)
-    assert norm[0] == 0 and norm.max() <= p.max_force_n + 1e-12
+    assert norm[0] == 0 and norm.max() <= profile.max_force_n + 1e-12
     steps = np.linalg.norm(np.diff(f, axis=0), axis=1)
-    assert steps.max() <= p.max_force_n / p.ramp_s * dt + 1e-9
-    assert abs(norm[-1] - p.max_force_n) < 1e-9  # full force after the ramp
+    assert steps.max() <= profile.max_force_n / p.ramp_s * dt + 1e-9
+    assert abs(norm[-1] - profile.max_force_n) < 1e-9  # full force after the ramp
     # The force moves the elbow the way back: towards the contour, where strain falls.
     direction = g.out.way_back[3:5]
     q = np.radians(pose)
@@ -189,16 +196,15 @@ def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(t
     back = pose + np.r_[direction, 0.0] * (g.out.way_back[2] + 2.0)
     assert _strain(tables, back, a)[0][worst] < theta[worst] < now[worst]
     # Safe again: exactly zero within ramp_s; frames without activations ramp it down too.
-    safe = guidance.Params(threshold_pct=(50.0,) * N, max_force_n=8.0, ramp_s=0.2)
-    g.p, g.thresholds = safe, np.asarray(safe.threshold_pct)
+    g.thresholds = np.full(N, 50.0)
     after = [np.linalg.norm(g.step(0.5 + k * dt, pose, np.zeros(3), a, now).force) for k in range(1, 60)]
-    assert after[int(0.2 / dt)] == 0.0 and max(after) < p.max_force_n
-    g.p, g.thresholds = p, np.asarray(p.threshold_pct)
+    assert after[int(0.2 / dt)] == 0.0 and max(after) < profile.max_force_n
+    g.thresholds = np.asarray(profile.per_element())
     for k in range(60):
         g.step(1.0 + k * dt, pose, np.zeros(3), a, now)
     none = g.step(1.3 + dt, pose, np.zeros(3), np.full(N, np.nan), now)
     assert np.isnan(none.margin).all() and np.isnan(none.zone).all()
-    assert np.linalg.norm(none.force) < p.max_force_n
+    assert np.linalg.norm(none.force) < profile.max_force_n
 
 
 def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
@@ -206,12 +212,13 @@ def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
     channel, the force stays within its bound and its ramp, and is zero after ramp_s of safety."""
     import shutil
     path = shutil.copy(processed_abd01.path, tmp_path / "ABD01.mcap")
-    p = {"threshold_pct": json.dumps([1.5] * N), "max_force_n": "6", "ramp_s": "0.2"}
-    rec = runner.run_stage(Recording.open(path), guidance_stage.STAGE.with_overrides(p))
+    stage = runner.apply_overrides([guidance_stage.STAGE], ["safety.threshold_pct=1.5", "safety.max_force_n=6",
+                                                            "guidance.ramp_s=0.2"])[0]
+    rec = runner.run_stage(Recording.open(path), stage)
     strain = rec.read(catalogue.TENDON_STRAIN.topic).values
     zone = rec.read(catalogue.GUIDANCE_ZONE.topic)
     force = rec.read(catalogue.GUIDANCE_FORCE.topic)
-    assert zone.attrs["threshold_pct"] == repr([1.5] * N)
+    assert json.loads(zone.attrs["threshold_pct"]) == [1.5] * N
     assert ((zone.values == guidance.OVER) == (strain > 1.5)).all()
     assert (zone.values == guidance.OVER).sum() > 50 and (zone.values == guidance.SAFE).sum() > 50
     norm = np.linalg.norm(force.values, axis=1)
@@ -260,12 +267,12 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
 
     bag, _ = session
     out = tmp_path / "live.mcap"
-    thresholds = json.dumps([0.9] * N)  # the simulated abduction's strains: 0.2-1.3 % (p5-p95)
+    thresholds = "0.9"  # every element's; the simulated abduction's strains: 0.2-1.3 % (p5-p95)
     summary = run_live(f"replay:{bag}", record=out, rate=2.0, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
-                       stage_params=_live_stages([f"guidance.threshold_pct={thresholds}"]))
+                       stage_params=_live_stages([f"safety.threshold_pct={thresholds}"]))
     assert summary.skipped == 0
     settings = {"kinematics.method": "kalman", "forces.method": "kalman", "strain.method": "tables",
-                "guidance.threshold_pct": thresholds}
+                "safety.threshold_pct": thresholds}
     runner.run(out, apply_overrides(registry(), [f"{k}={v}" for k, v in settings.items()]))
     rec = Recording.open(out)
     for spec in (catalogue.GUIDANCE_MARGIN, catalogue.GUIDANCE_ZONE, catalogue.GUIDANCE_TIME_TO_THRESHOLD,
@@ -277,7 +284,7 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
     zone = rec.read(catalogue.GUIDANCE_ZONE.live.topic).values
     assert (zone == guidance.OVER).any() and (zone != guidance.OVER).any()
     force = np.linalg.norm(rec.read(catalogue.GUIDANCE_FORCE.live.topic).values, axis=1)
-    assert 0 < force.max() <= guidance.Params().max_force_n + 1e-12
+    assert 0 < force.max() <= Safety().max_force_n + 1e-12
 
 
 def _live_stages(settings):

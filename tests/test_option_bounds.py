@@ -137,8 +137,13 @@ DEEP = "[" * 100_000 + "]" * 100_000
     ("kinematics.scapula_weights=[]", "expected a list of 4 values, got 0"),
     ("kinematics.scapula_weights=[1, 2, 3, 4, 5]", "expected a list of 4 values, got 5"),
     (f"kinematics.scapula_weights={DEEP}", "expected a list of numbers"),
-    ("maps.threshold_pct=[]", "expected a list of 8 values, got 0"),
-    ("maps.threshold_pct=[0, 5, 5, 5, 5, 5, 5, 5]", "0 is not above 0"),
+    ("safety.threshold_pct=0", "must be above 0 and at most 100, got 0"),
+    ("safety.threshold_pct=101", "must be above 0 and at most 100, got 101"),
+    ('safety.thresholds_pct={"Deltoid": 3}', "names 'Deltoid', no rotator-cuff muscle (Infraspinatus"),
+    ('safety.thresholds_pct={"Supraspinatus_A": -1}', ": Supraspinatus_A must be above 0"),
+    ("safety.max_force_n=51", "must be from 0 to 50, got 51"),
+    ("safety.max_estimate_age_ms=0", "must be from 1 to 1000, got 0"),
+    (f"safety.thresholds_pct={DEEP}", "not a JSON value"),
     ("rmr.hanging_free_rows=" + DEEP, "expected a list of strings"),
 ])
 def test_a_set_value_beyond_its_range_or_choices_is_refused(setting, fragment):
@@ -149,6 +154,13 @@ def test_a_set_value_beyond_its_range_or_choices_is_refused(setting, fragment):
         message = str(exc.value)
         assert message.startswith(f"option --set {key}="), message
         assert fragment in message and len(message) < 300 and "\n" not in message, message
+
+
+@pytest.mark.parametrize("old", ["maps.threshold_pct", "guidance.threshold_pct", "guidance.max_force_n"])
+def test_a_threshold_set_on_a_stage_says_where_it_is_set_now(old):
+    with pytest.raises(PipelineError) as exc:
+        runner.apply_overrides(registry(), [f"{old}=[5, 5, 5, 5, 5, 5, 5, 5]"])
+    assert str(exc.value).startswith(f"option --set {old}: is now the patient's safety profile's: --set safety.")
 
 
 @pytest.mark.parametrize("setting, fragment", [

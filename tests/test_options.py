@@ -4,6 +4,7 @@ line naming the option, key or file, and nothing written. The CLI runs in this p
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -82,7 +83,10 @@ def test_every_default_session_setting_passes_its_own_check():
     # written from a session, reads back).
     defaults = Session()
     for name, spec in SETTINGS.items():
-        spec.parse(list(getattr(defaults, name)) if isinstance(getattr(defaults, name), tuple) else getattr(defaults, name))
+        value = getattr(defaults, name)
+        # as a recording's metadata holds it: lists, and a table for the safety profile
+        spec.parse(list(value) if isinstance(value, tuple) else dataclasses.asdict(value)
+                   if dataclasses.is_dataclass(value) else value)
     with pytest.raises(PipelineError, match=r"recording: session setting 'wrench_noise': nan is not a finite number"):
         Session.from_dict({"wrench_noise": math.nan}, "recording")
 
@@ -220,7 +224,7 @@ def test_simulation_settings_refuse_nan_and_negative_seeds():
     ("kinematics.filter_order=0", "0 is not at least 1"),
     ("kinematics.frames=1.5", "expected an int"),
     ("kinematics.scapula_weights=[1e-4, NaN, 1e-4, 1e-4]", "nan is not a finite number"),
-    ("maps.threshold_pct=[\"a\", 5, 5, 5, 5, 5, 5, 5]", "\"a\" is not a number"),
+    ("safety.threshold_pct=\"a\"", "expected a number, got 'a'"),
     ("forces.cutoff_hz=-3", "-3 is not at least 0"),
     ("live.max_lag_ms=nan", "nan is not a finite number"),
     ("live.flush_s=0", "0 is not above 0"),

@@ -105,7 +105,7 @@ def test_map_value_at_the_pose_is_the_frames_strain(tmp_path):
     gh = np.column_stack([rng.choice(tables.pe[5:40], n), rng.choice(tables.se[3:30], n), rng.choice(tables.ar[5:40], n)])
     a = np.repeat(rng.choice(tables.activations[2:120], n)[:, None], 8, axis=1)
     rec = runner.run_stage(_synthetic(tmp_path / "m.mcap", gh, a), strain_stage.STAGE)
-    rec = runner.run_stage(rec, maps_stage.STAGE.with_overrides({"cadence_hz": "0", "threshold_pct": json.dumps([2.0] * 8)}))
+    rec = runner.run_stage(rec, runner.apply_overrides([maps_stage.STAGE], ["maps.cadence_hz=0", "safety.threshold_pct=2"])[0])
     strain = rec.read(catalogue.TENDON_STRAIN.topic).values
     pose = rec.read(catalogue.MAP_POSE.topic)
     assert np.abs(pose.column("map_strain_max") - strain.max(axis=1)).max() < 0.02

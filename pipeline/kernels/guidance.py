@@ -3,7 +3,9 @@ threshold, how soon the current movement would take it there, the way back on th
 map, and a restoring force at the elbow (docs/method/guidance.md).
 
 Per frame, from the pose and velocity of the glenohumeral angles, the activations and the tendon
-strain of the eight elements (:data:`pipeline.catalogue.RC_ELEMENTS`):
+strain of the eight elements (:data:`pipeline.catalogue.RC_ELEMENTS`), against the patient's
+safety profile (:class:`pipeline.safety.Safety`: the thresholds, ``warning_margin_pp``,
+``horizon_s``, ``max_force_n``):
 
 - **margin** (percentage points): threshold minus strain;
 - **time to threshold** (s): the strain predicted along the current velocity, held constant over
@@ -43,9 +45,8 @@ from typing import Callable
 import numpy as np
 
 from pipeline.catalogue import GUIDANCE_WAY_BACK_NAMES, RC_ELEMENTS
-from pipeline.errors import ParameterError
-from pipeline.kernels.maps import DEFAULT_THRESHOLD_PCT
 from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
+from pipeline.safety import Safety
 
 SAFE, WARNING, OVER = 0.0, 1.0, 2.0
 _N = len(RC_ELEMENTS)
@@ -53,17 +54,12 @@ _N = len(RC_ELEMENTS)
 
 @dataclass(frozen=True)
 class Params:
-    # one strain threshold (%) per rotator-cuff element, as the maps' (the same default)
-    threshold_pct: tuple[float, ...] = field(default=DEFAULT_THRESHOLD_PCT,
-                                             metadata={"minimum": 0, "above": True, "maximum": 100.0,
-                                                       "length": _N})
-    # a margin below this (percentage points) is a warning
-    warning_margin_pp: float = field(default=1.0, metadata={"minimum": 0, "above": True, "maximum": 50.0})
-    # how far ahead the current velocity is followed (s), and at how many instants
-    horizon_s: float = field(default=1.0, metadata={"minimum": 0, "above": True, "maximum": 10.0})
+    """How the guidance works it out; what it guards (thresholds, margin, horizon, force bound)
+    is the patient's :class:`~pipeline.safety.Safety` profile."""
+
+    # instants along the horizon at which the strain is predicted
     horizon_steps: int = field(default=10, metadata={"minimum": 1, "maximum": 1000})
-    # the largest restoring force (N) and the least time (s) from none to it
-    max_force_n: float = field(default=10.0, metadata={"minimum": 0, "maximum": 50.0})
+    # the least time (s) from no force to the profile's largest
     ramp_s: float = field(default=0.25, metadata={"minimum": 0.001, "maximum": 10.0})
     # The prediction along the velocity and the threshold contour are each renewed this often
     # (Hz), in turn, on frames of their own: together they are four fifths of the step, which at
@@ -71,12 +67,6 @@ class Params:
     # the time to threshold counts down from its prediction and the way back is the nearest point
     # of the last contour. Every frame has its own margin, zone, level and force.
     renew_hz: float = field(default=50.0, metadata={"minimum": 0, "above": True, "maximum": 10_000.0})
-
-
-def check(p: Params) -> None:
-    if len(p.threshold_pct) != _N:
-        raise ParameterError("threshold_pct", f"has {len(p.threshold_pct)} values, expected {_N} "
-                                              f"({', '.join(RC_ELEMENTS)})")
 
 
 @dataclass
@@ -175,15 +165,17 @@ class Guide:
         column per angle): the model's joint
         (:meth:`~pipeline.models.shoulder.Glenohumeral.elbow_jacobian`).
     p : Params
+    safety : Safety
+        The patient's profile: thresholds, warning margin, horizon and the largest force.
     """
 
     def __init__(self, tables: StrainTables, path_model: str, elbow_motion: Callable[[np.ndarray], np.ndarray],
-                 p: Params):
-        check(p)
+                 p: Params, safety: Safety):
         self.tables, self.path_model, self.elbow_motion, self.p = tables, path_model, elbow_motion, p
-        self.thresholds = np.asarray(p.threshold_pct, dtype=float)
+        self.safety = safety
+        self.thresholds = np.asarray(safety.per_element(), dtype=float)
         k = p.horizon_steps
-        self.tau = p.horizon_s * np.arange(1, k + 1) / k  # (k,) s
+        self.tau = safety.horizon_s * np.arange(1, k + 1) / k  # (k,) s
         self.unsafe_by = np.empty((len(tables.pe), len(tables.se)))  # m: > 0 where some element is over
         self.columns = Columns(tables)
         self.out = FrameGuidance()
@@ -206,6 +198,7 @@ class Guide:
         """The frame at ``t_s`` (s): angles (3, deg), their velocity (3, deg/s), the eight
         elements' activations and tendon strain (%). Returns the rows (overwritten next frame)."""
         out, p = self.out, self.p
+        most_force = self.safety.max_force_n
         dt = 0.0 if self.t_prev is None else max(t_s - self.t_prev, 0.0)
         self.t_prev = t_s
         target = np.zeros(3)
@@ -214,26 +207,26 @@ class Guide:
             velocity = gh_velocity_deg_s if math.isfinite(float(gh_velocity_deg_s.sum())) else self.still
             level = self._assess(t_s, gh_deg, velocity, activation, strain)
             if level > 0 and np.isfinite(out.way_back[3]):
-                target = p.max_force_n * level * self._elbow_direction(out.way_back[3:5])
+                target = most_force * level * self._elbow_direction(out.way_back[3:5])
         else:
             for row in (out.margin, out.zone, out.time_to_threshold, out.way_back):
                 row.fill(np.nan)
         # At most max_force/ramp_s per second towards the target: inside the ball of max_force
         # (both ends are), continuous, and exactly zero ramp_s after the target is.
         change = target - self.force
-        most = p.max_force_n / p.ramp_s * dt
+        most = most_force / p.ramp_s * dt
         size = float(np.sqrt(change @ change))
         force = self.force + (change if size <= most else change * (most / size))
         norm = float(np.sqrt(force @ force))
-        if norm > p.max_force_n:  # rounding at the bound
-            force *= p.max_force_n / norm
+        if norm > most_force:  # rounding at the bound
+            force *= most_force / norm
         self.force = force
         out.force[:] = force
         return out
 
     def _assess(self, t_s: float, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray,
                 strain: np.ndarray) -> float:
-        out, p, theta = self.out, self.p, self.thresholds
+        out, p, theta, safety = self.out, self.p, self.thresholds, self.safety
         np.subtract(theta, strain, out=out.margin)
         # A renewal is due every 1 / (2 renew_hz) s of the stamps (so offline and live renew on
         # the same frames), the prediction and the contour in turn; after a restart, both.
@@ -252,11 +245,11 @@ class Guide:
         np.maximum(ttt, 0.0, out=ttt)
         over = strain > theta
         ttt[over] = 0.0
-        warned = (out.margin < p.warning_margin_pp) | np.isfinite(ttt)
+        warned = (out.margin < safety.warning_margin_pp) | np.isfinite(ttt)
         out.zone[:] = np.where(over, OVER, np.where(warned, WARNING, SAFE))
         # The danger level: 0 safe, 1 at the threshold (by the margin, or by the time to it).
-        by_margin = np.clip(1.0 - out.margin / p.warning_margin_pp, 0.0, 1.0)
-        by_time = np.where(np.isfinite(ttt), 1.0 - ttt / p.horizon_s, 0.0)
+        by_margin = np.clip(1.0 - out.margin / safety.warning_margin_pp, 0.0, 1.0)
+        by_time = np.where(np.isfinite(ttt), 1.0 - ttt / safety.horizon_s, 0.0)
         level = float(np.max(np.maximum(by_margin, by_time)))
         self._way_back(gh_deg, bool(over.any()))
         out.way_back[5] = level

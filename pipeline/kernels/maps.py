@@ -15,9 +15,10 @@ to the grid's interpolation).
 - :class:`CrossingTracker`: an event whenever an element's own strain rises above or falls
   below its threshold.
 
-Thresholds (``threshold_pct``, one per element in the order of the strain channel) default to 5 %
-for every element: the thesis sets none; 5 % is above the passive strain of most of the range
-(which reaches 5.5 % only at the ends of it) and well below reported rotator-cuff tendon failure
+Thresholds (one per element in the order of the strain channel) are the patient's safety
+profile's (:mod:`pipeline.safety`); they come in as an argument. Its default, 5 % for every
+element: the thesis sets none; 5 % is above the passive strain of most of the range (which
+reaches 5.5 % only at the ends of it) and well below reported rotator-cuff tendon failure
 strains, so crossings mark effortful poses rather than every pose. A clinician sets their own.
 No I/O: the strain tables come in as an argument.
 """
@@ -32,9 +33,6 @@ from pipeline.catalogue import RC_ELEMENTS
 from pipeline.errors import ParameterError
 from pipeline.kernels.tables import MIN_ACTIVATION, StrainTables
 
-DEFAULT_THRESHOLD_PCT = (5.0,) * len(RC_ELEMENTS)  # the maps' and the guidance's (see above)
-
-
 @dataclass(frozen=True)
 class Params:
     # maps per second of recording time (0: every frame); was rate_hz, which is the frames' rate
@@ -42,17 +40,10 @@ class Params:
     cadence_hz: float = field(default=20.0, metadata={"minimum": 0, "maximum": 1000.0, "renamed_from": "rate_hz"})
     # storage step of map values: below 1e-6 % the stored integers overflow
     quantum_pct: float = field(default=0.001, metadata={"minimum": 1e-6, "maximum": 1.0})
-    # one strain threshold (%) per rotator-cuff element
-    threshold_pct: tuple[float, ...] = field(default=DEFAULT_THRESHOLD_PCT,
-                                             metadata={"minimum": 0, "above": True, "maximum": 100.0,
-                                                       "length": len(RC_ELEMENTS)})
 
 
 def check(p: Params) -> None:
     """A one-line error for parameters the maps cannot use."""
-    if len(p.threshold_pct) != len(RC_ELEMENTS):
-        raise ParameterError("threshold_pct", f"has {len(p.threshold_pct)} values, expected {len(RC_ELEMENTS)} "
-                                              f"({', '.join(RC_ELEMENTS)})")
     if p.quantum_pct <= 0:
         raise ParameterError("quantum_pct", "must be positive", p.quantum_pct)
 

@@ -35,6 +35,7 @@ from pipeline.kernels import lbr
 from pipeline.kernels.lbr import JOINTS
 from pipeline.robot.limits import MAX_ELBOW_FROM_FLANGE_M, MAX_SHOULDER_FROM_BASE_M, MAX_STIFFNESS_N_PER_M
 from pipeline.models.shoulder import rotation_x
+from pipeline.safety import Safety, SafetyError
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,9 @@ class Session:
     wrench_noise: float = 0.3  # N, N m: the elbow wrench from one torque sample, 1 sigma (measured 0.14-0.28)
     # White change of force rate, N^2/s^3: -3 dB at 9.8 Hz (100 Hz), group delay 3.7 ms at 1 Hz.
     wrench_accel_psd: float = 1000.0
+    # The patient's safety profile (a [safety] table): each tendon's strain threshold, the
+    # warning margin and horizon, the force the robot may add (pipeline.safety).
+    safety: Safety = Safety()
 
     def __post_init__(self):
         ns = f"/{self.robot_name}"
@@ -156,7 +160,7 @@ class Session:
             try:
                 values[key] = SETTINGS[key].parse(value)
             except _Bad as bad:
-                raise SettingError(key, str(bad), where) from None
+                raise SettingError(bad.setting or key, str(bad), where) from None
         # Built afresh, not replaced in a default: the topics follow robot_name unless given.
         session = cls(**values)
         topics = ("joint_states_topic", "wrench_topic", "state_topic")
@@ -254,7 +258,12 @@ def _read_toml(path: Path) -> dict:
 
 
 class _Bad(Exception):
-    """What is wrong with a setting's value, as the rest of its one-line error (after the key)."""
+    """What is wrong with a setting's value, as the rest of its one-line error (after the key;
+    ``setting``: the key itself where it is one of a table's, ``safety.horizon_s``)."""
+
+    def __init__(self, detail: str, setting: str | None = None):
+        super().__init__(detail)
+        self.setting = setting
 
 
 def _shown(value: object) -> str:
@@ -418,6 +427,17 @@ class Names:
         return names
 
 
+@dataclass(frozen=True)
+class SafetyTable:
+    """The ``[safety]`` table (:class:`pipeline.safety.Safety`), each of its settings checked."""
+
+    def parse(self, value: object) -> Safety:
+        try:
+            return Safety.from_table(value)
+        except SafetyError as bad:
+            raise _Bad(bad.detail, f"safety.{bad.name}" if bad.name else "safety") from None
+
+
 # Every session setting's type and range: what a session file and a recording's metadata are
 # checked against (Session.from_dict). A setting added to Session needs its row here.
 # The ranges (docs/method/robot.md): the iiwa reaches 0.80-0.82 m and the upper arm is 0.32 m,
@@ -427,7 +447,7 @@ class Names:
 # span many decades around the stack's sensors (encoders 2e-5 rad, torques 0.1 N m) and the
 # steady-state Kalman design solves over all of them at 1 Hz to 10 kHz (measured); far outside,
 # the covariances overflow or vanish in double precision.
-SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names] = {
+SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names | SafetyTable] = {
     "shoulder_in_base": Vector(3, max_norm=MAX_SHOULDER_FROM_BASE_M, origin="the robot base", note=" (the shoulder must be within the arm's reach)"),
     "shoulder_rotation_x_deg": Number(minimum=-360, maximum=360, unit=" deg"),
     "flange_to_elbow": Vector(3, max_norm=MAX_ELBOW_FROM_FLANGE_M, origin="the flange", note=" (the brace holds the elbow near it)"),
@@ -452,5 +472,6 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names] = {
     "angle_jerk_psd": Number(minimum=1e-6, maximum=1e6, unit=" rad^2/s^5"),
     "wrench_noise": Number(minimum=1e-3, maximum=100, unit=" N, N m"),
     "wrench_accel_psd": Number(minimum=1e-3, maximum=1e9, unit=" N^2/s^3"),
+    "safety": SafetyTable(),
 }
 assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"

@@ -37,6 +37,16 @@ def _renamed(params: Any, overrides: Mapping[str, str], prefix: str) -> dict[str
     return out
 
 
+# Stage parameters that became the safety profile's (pipeline.safety), where each is set now.
+MOVED_TO_SAFETY = {
+    "maps.threshold_pct": 'safety.threshold_pct=PCT (every element) or safety.thresholds_pct={"NAME": PCT}',
+    "guidance.threshold_pct": 'safety.threshold_pct=PCT (every element) or safety.thresholds_pct={"NAME": PCT}',
+    "guidance.warning_margin_pp": "safety.warning_margin_pp=PP",
+    "guidance.horizon_s": "safety.horizon_s=S",
+    "guidance.max_force_n": "safety.max_force_n=N",
+}
+
+
 def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owner: str) -> Any:
     """A copy of ``params`` (a frozen dataclass) with the named fields replaced, each value
     parsed from text as its field's type; ``--set PREFIX.NAME=VALUE`` with an unknown NAME is
@@ -44,6 +54,10 @@ def override_params(params: Any, overrides: Mapping[str, str], prefix: str, owne
     fields = [f.name for f in dataclasses.fields(params)]
     changes = {}
     for key, text in _renamed(params, overrides, prefix).items():
+        if f"{prefix}.{key}" in MOVED_TO_SAFETY:
+            raise OptionError.setting(f"{prefix}.{key}", f"is now the patient's safety profile's: --set "
+                                                         f"{MOVED_TO_SAFETY[f'{prefix}.{key}']}, or the session file's "
+                                                         "[safety] table")
         if key not in fields:
             raise OptionError.setting(f"{prefix}.{key}", f"{owner} has no parameter {key!r} "
                                                          f"(parameters: {', '.join(fields) or 'none'})")

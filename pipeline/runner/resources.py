@@ -10,6 +10,8 @@ returns the object, built once per process (:mod:`pipeline.models.model` keeps e
 - ``strain_model``: the model prepared for tendon strain (:func:`pipeline.models.model.load_for_strain`).
 - ``strain_sliders``: the rotator-cuff sliders (:func:`pipeline.models.model.load_rotator_cuff_sliders`).
 - ``strain_tables``: :class:`pipeline.kernels.tables.StrainTables` of the recording's model.
+- ``safety``: the patient's :class:`pipeline.safety.Safety` profile, from the recording's session
+  (the defaults without one), with the run's ``--set safety.NAME=VALUE`` over it.
 
 Every :class:`LoadedModel` names its ``file`` and ``sha256`` so that worker processes can build
 the same model for themselves (:mod:`pipeline.parallel.workers`).
@@ -27,7 +29,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
+from pipeline import safety
 from pipeline.models import model, model_input
+from pipeline.safety import Safety, SafetySettings
 from pipeline.errors import PipelineError
 from pipeline.store.provenance import params_dict
 
@@ -104,8 +108,14 @@ class StrainTablesParams:
                        axial_rot=axis(*default.axial_rot))
 
 
-# Each resource's parameters, as their defaults; a resource not here takes none.
-PARAMS: dict[str, Any] = {"strain_tables": StrainTablesParams()}
+# Each resource's parameters, as their defaults; a resource not here takes none. A parameters'
+# class with a ``parse(settings)`` takes its ``--set`` options as given (the safety profile's are
+# laid over each recording's own, not over defaults).
+PARAMS: dict[str, Any] = {"strain_tables": StrainTablesParams(), "safety": SafetySettings()}
+
+
+def _safety(meta: Mapping[str, str], settings: SafetySettings) -> Safety:
+    return settings.over(safety.of_metadata(meta))
 
 
 def _strain_tables_key(meta: Mapping[str, str], params: StrainTablesParams) -> str:
@@ -141,6 +151,8 @@ _REGISTRY: dict[str, tuple[Key, Provide]] = {
     "strain_sliders": (_model_key("sliders"),
                        _no_params(_loaded(lambda p, sha: (model.load_rotator_cuff_sliders(p, sha), None)))),
     "strain_tables": (_strain_tables_key, _strain_tables),
+    "safety": (lambda meta, settings: f"safety:{_safety(meta, settings).digest()}",
+               lambda meta, progress, settings: _safety(meta, settings)),
 }
 
 

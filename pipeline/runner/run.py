@@ -17,7 +17,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 
 from pipeline.models import model_input
@@ -28,6 +28,7 @@ from pipeline.errors import FileError, OptionError, ParameterError, PipelineErro
 from pipeline.recording import Provenance, Recording, locked, stage_writer
 from pipeline.runner.decoded import DECODED, Decoded
 from pipeline.runner.parameters import override_params
+from pipeline.safety import SafetyError
 from pipeline.runner.stage import Extent, Sink, SinkContext, Stage, StageContext, Window
 from pipeline.store.provenance import params_dict
 
@@ -434,11 +435,28 @@ def apply_overrides(stages: Iterable[Stage], settings: Sequence[str]) -> list[St
             # One of the two would go unchecked and unused: say so rather than pick one.
             raise OptionError.setting(key, f"given twice ({given[field]!r} and {value!r})", sep=" ")
         given[field] = value
-    resource_params = {r: override_params(stage_resources.PARAMS[r], by_stage[r], r, f"resource {r}")
-                       for r in settable if r in by_stage}
+    resource_params = {r: _resource_params(r, by_stage[r]) for r in settable if r in by_stage}
     stages = [s.with_overrides(by_stage.get(s.name, {})) for s in stages]
     mine = {s.name: tuple((r, resource_params[r]) for r in s.resources if r in resource_params) for s in stages}
     return [dataclasses.replace(s, resource_params=mine[s.name]) if mine[s.name] else s for s in stages]
+
+
+def _resource_params(name: str, settings: Mapping[str, str]) -> Any:
+    default = stage_resources.PARAMS[name]
+    if not hasattr(default, "parse"):
+        return override_params(default, settings, name, f"resource {name}")
+    try:
+        return default.parse(settings)
+    except SafetyError as bad:
+        # "thresholds_pct.Supraspinatus_A": the option is thresholds_pct's, the rest of the name its line's
+        key, _, within = bad.name.partition(".")
+        text = settings.get(key)
+        if text is not None and len(text) > 60:  # a value of 200 kB is not repeated in a line
+            text = text[:40] + "..."
+        if within:
+            raise OptionError.setting(f"{name}.{key}", f"{within}{bad.detail}", text) from None
+        raise OptionError.setting(f"{name}.{key}", bad.detail.lstrip(": "), text,
+                                  sep=": " if bad.detail.startswith(":") else " ") from None
 
 
 def describe(stages: Sequence[Stage]) -> list[Mapping[str, object]]:
