@@ -56,6 +56,11 @@ GUIDANCE_WAY_BACK_UNITS = ("deg", "deg", "deg", "1", "1", "1")
 GUIDANCE_FORCE_NAMES = ("force_x", "force_y", "force_z")
 DECODE_ERROR_NAMES = ("topic", "count", "reason")
 DECODE_ERROR_UNITS = ("index", "count", "index")
+# A command sent to the robot (pipeline.live.commands): the LBRWrenchCommand's wrench (flange
+# frame), the same force in the robot's base frame, the estimate's age and why it was sent.
+GUIDANCE_COMMAND_NAMES = ("force_x", "force_y", "force_z", "torque_x", "torque_y", "torque_z",
+                          "base_force_x", "base_force_y", "base_force_z", "estimate_age_ms", "cause")
+GUIDANCE_COMMAND_UNITS = ("N", "N", "N", "N m", "N m", "N m", "N", "N", "N", "ms", "index")
 
 
 @dataclass(frozen=True)
@@ -202,6 +207,11 @@ LIVE_FRAMES = _spec("/live/frames", "pipeline.LiveFrame", LIVE_FRAME_NAMES, LIVE
 DECODE_ERRORS = _spec("/live/decode_errors", "pipeline.DecodeErrors", DECODE_ERROR_NAMES, DECODE_ERROR_UNITS, "event",
                       "samples that did not decode, per topic and reason, reported at most once a second per topic "
                       "(count: since the previous report)")
+GUIDANCE_COMMAND = _spec("/live/guidance/command", "pipeline.WrenchCommand", GUIDANCE_COMMAND_NAMES,
+                         GUIDANCE_COMMAND_UNITS, "event",
+                         "each wrench command sent to the robot (--guide wrench), as sent: the wrench in the flange "
+                         "frame, the force in the base frame, the estimate's age (NaN: none) and the cause (an index "
+                         "into the channel's 'causes')")
 
 ROBOT_RAW = (JOINT_POSITION, WRENCH, EXTERNAL_TORQUE)
 
@@ -212,7 +222,7 @@ ALL: dict[str, ChannelSpec] = {s.topic: s for s in (
     TENDON_STRAIN, PASSIVE_STRAIN, SLACK, MUSCULOTENDON_LENGTH, PATH_REPAIR,
     MAP_STRAIN, MAP_UNSAFE, MAP_POSE, THRESHOLD_CROSSINGS,
     GUIDANCE_MARGIN, GUIDANCE_ZONE, GUIDANCE_TIME_TO_THRESHOLD, GUIDANCE_WAY_BACK, GUIDANCE_FORCE,
-    LIVE_FRAMES, DECODE_ERRORS)}
+    LIVE_FRAMES, DECODE_ERRORS, GUIDANCE_COMMAND)}
 # A stage's output as live mode records it is its live twin (ChannelSpec.live), under
 # LIVE_PREFIX: which outputs live mode records, each stage's live step says
 # (pipeline.runner.live_step), so the twins are not listed here; spec() knows them.

@@ -24,7 +24,9 @@ from pipeline.cli.outputs import file_target
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 # --guide: which opt-in live stages each choice runs (advise and wrench, which tell the robot, come
 # with their watchdog).
-GUIDE_STAGES: dict[str, tuple[str, ...]] = {"off": (), "record": ("guidance",)}
+# --guide: which opt-in stages run. advise and wrench also send (pipeline.live.commands).
+GUIDE_STAGES: dict[str, tuple[str, ...]] = {"off": (), "record": ("guidance",), "advise": ("guidance",),
+                                            "wrench": ("guidance",)}
 
 
 def live_settings(settings: Sequence[str], opted_in: Sequence[str] = ()) -> tuple[Any, Any]:
@@ -96,7 +98,7 @@ def cmd_live(args: argparse.Namespace) -> int:
         try:
             summary = run_live(args.source, session=session, record=record, viewer=args.viewer,
                                rate=args.rate, duration=args.duration, live=live, stage_params=stage_params,
-                               on_status=on_status, on_event=on_event)
+                               on_status=on_status, on_event=on_event, guide=args.guide, publish=args.publish)
         except Exception:
             # A failure this process handles leaves no half-made recording (it would block a rerun
             # and `pipeline info` would call it "being written"). A killed run cannot get here:
@@ -159,8 +161,13 @@ def register(sub: Subparsers) -> None:
     lv.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (of the session's time)")
     lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
     lv.add_argument("--guide", choices=tuple(GUIDE_STAGES), default="off",
-                    help="strain-aware guidance: off (default), or record (computed per frame and recorded; nothing is "
-                         "sent to the robot)")
+                    help="strain-aware guidance: off (default); record (computed per frame and recorded, nothing "
+                         "sent); advise (also published on /<robot_name>/strain_guidance); wrench (also the restoring "
+                         "force as the stack's LBRWrenchCommand on /<robot_name>/command/wrench, bounded, zero on any "
+                         "doubt: a research tool, not a safety function)")
+    lv.add_argument("--publish", metavar="zenoh:SETTINGS",
+                    help="with --guide advise|wrench and a replay: the Zenoh session to publish on "
+                         "(zenoh:connect=ENDPOINT or listen=ENDPOINT; default: a zenoh: source's own)")
     lv.add_argument("--json", action="store_true")
     lv.set_defaults(func=cmd_live)
     rc = sub.add_parser("recover", help="finish a live recording whose writer was killed")

@@ -61,13 +61,15 @@ class Spec:
 
 
 def specs(steps: Sequence[LiveChannel], rate_hz: float, raw_attrs: Mapping[str, Mapping[str, str]],
-          source_topics: tuple[str, ...] = (), reasons: tuple[str, ...] = ()) -> list[Spec]:
+          source_topics: tuple[str, ...] = (), reasons: tuple[str, ...] = (),
+          commands: Mapping[str, str] | None = None) -> list[Spec]:
     """Every channel of a live recording, in writing order: the source's raw channels (of
     :data:`pipeline.catalogue.ROBOT_RAW`, ``raw_attrs``: those it has and their attributes),
     what the live steps fill (``steps``: :meth:`pipeline.live.engine.LiveEngine.channels`),
     recorded under :data:`pipeline.catalogue.LIVE_PREFIX`, and live mode's own: the frames' account
     at the stream's ``rate_hz`` and, when a source decodes topics, its decode errors
-    (``source_topics`` and ``reasons``: the indices of :data:`pipeline.catalogue.DECODE_ERRORS`)."""
+    (``source_topics`` and ``reasons``: the indices of :data:`pipeline.catalogue.DECODE_ERRORS`),
+    and with ``commands`` (its attributes: the causes, the topic) the commands sent to the robot."""
     rate = {"sample_rate_hz": f"{rate_hz:g}"}
     out = [Spec.of(s, raw_attrs[s.topic], s.names or JOINTS, raw=True) for s in catalogue.ROBOT_RAW
            if s.topic in raw_attrs]
@@ -81,6 +83,9 @@ def specs(steps: Sequence[LiveChannel], rate_hz: float, raw_attrs: Mapping[str, 
         errors = catalogue.DECODE_ERRORS
         out.append(Spec.of(errors, {"topics": json.dumps(list(source_topics)), "reasons": json.dumps(list(reasons)),
                                     "description": errors.description}))
+    if commands is not None:
+        command = catalogue.GUIDANCE_COMMAND
+        out.append(Spec.of(command, {**commands, "description": command.description}))
     return out
 
 

@@ -27,6 +27,7 @@ from pipeline.live.summary import MAX_SLOW_FRAMES, SLOW_FRAME_MS, GcClock, LiveS
 RAW_TOPIC = {"joint_states": catalogue.JOINT_POSITION.topic, "wrench": catalogue.WRENCH.topic,
              "state": catalogue.EXTERNAL_TORQUE.topic}  # by sample kind
 DECODE_ERRORS = catalogue.DECODE_ERRORS.topic
+COMMAND = catalogue.GUIDANCE_COMMAND.topic
 BATCH_FRAMES = 40  # a batch goes to the recorder when the queue is empty or it holds this many items
 
 
@@ -44,11 +45,13 @@ class FrameLoop:
                  live: LiveParams, session: Session, stop: threading.Event, duration: float | None,
                  on_status: Callable[[dict], None] | None, event: Callable[[str], None], gc_clock: GcClock,
                  errors: DecodeErrorReport | None = None, decoded_topics: tuple[str, ...] = (),
-                 open_recording: Callable[[float, str], None] | None = None):
+                 open_recording: Callable[[float, str], None] | None = None, commander: Any = None):
         self.source, self.q, self.engine, self.recorder, self.summary = source, q, engine, recorder, summary
         self.live, self.session, self.stop, self.duration = live, session, stop, duration
         self.on_status, self.event, self.gc_clock = on_status, event, gc_clock
         self.errors, self.decoded_topics, self.open_recording = errors, decoded_topics, open_recording
+        self.commander = commander  # pipeline.live.commands.Commander (--guide advise|wrench), or None
+        self.last_command_t = -1
         self.t0_ns: int | None = None  # the stream's first stamp: recording time 0
         self.last_stamp: dict[str, int] = {}
         # Received, not yet older than the frames. Bounded as the queue (its bound before the rate
@@ -83,8 +86,25 @@ class FrameLoop:
             self.source.start(self.q.put, self.errors.add)
         else:
             self.source.start(self.q.put)
-        while self.step():
-            pass
+        commander = self.commander
+        ended = False
+        try:
+            if commander is not None:
+                commander.start(getattr(self.source, "zenoh_session", None))
+            while self.step():
+                pass
+            ended = True
+        finally:
+            if commander is not None:
+                # The zero command of every exit (the stream's end, a signal's stop, an error),
+                # recorded with the rest when the recorder can still take it.
+                commander.close()
+                self.take_commands()
+                if not ended:
+                    try:
+                        self.recorder.post(self.batch)
+                    except Exception:
+                        pass
         if self.errors is not None:
             self.report_errors(force=True)  # what came since the last report, before the recording closes
         self.recorder.post(self.batch)
@@ -118,6 +138,7 @@ class FrameLoop:
             if self.stopping or (source.finished.is_set() and len(q) == 0):
                 return False
             self._check_silence(now)
+            self.take_commands()  # the watchdog's, meanwhile
             self.sent_ns += self.recorder.post(self.batch)
             return True
         if self.silent_since is not None:
@@ -226,6 +247,18 @@ class FrameLoop:
                                    np.array([index, count, reason_index], dtype=float)))
             self.error_rows.clear()
 
+    def take_commands(self) -> None:
+        """The commands sent since the last call into the batch (their send times on the
+        stream's clock, by the latest joint sample's offset)."""
+        if self.commander is None or self.t0_ns is None or self.clock_offset is None:
+            return
+        for sent_ns, row in self.commander.take_sent():
+            # The offset moves with each joint sample (a replay off real time moves it steadily):
+            # kept in order, as a channel's times must be.
+            t = max(sent_ns + self.clock_offset - self.t0_ns, self.last_command_t + 1)
+            self.last_command_t = t
+            self.batch.append(("raw", COMMAND, t, row))
+
     # -- a frame -----------------------------------------------------------------------------
 
     def frame(self, stamp: int, values: np.ndarray, arrival: int, dropped_now: int, now: float) -> None:
@@ -262,6 +295,8 @@ class FrameLoop:
         t_s = (stamp - self.t0_ns) / 1e9
         cpu_start = time.thread_time_ns()
         result = engine.frame(t_s, values, latest_wrench, latest_torque, solve=solve, waited_ms=waited / 1e6)
+        if self.commander is not None:
+            self.commander.frame(stamp, arrival, values, result.values)
         done_ns = time.monotonic_ns()
         cpu_ns = time.thread_time_ns() - cpu_start
         latency = (done_ns - arrival) / 1e6
@@ -274,6 +309,7 @@ class FrameLoop:
         self.dropped_reported = q.dropped_frames
         self.pending_gap = 0.0
         self.batch.append(("frame", stamp - self.t0_ns, result, stats))
+        self.take_commands()
         if len(q) == 0 or len(self.batch) >= BATCH_FRAMES:
             self.sent_ns += self.recorder.post(self.batch)
         if self.on_status is not None and now - self.last_status > 0.25:

@@ -65,7 +65,9 @@ from pipeline.live import channels as live_channels
 from pipeline.live import journal as live_journal
 from pipeline.robot import rate as stream_rate
 from pipeline.live import realtime
+from pipeline.live.commands import CAUSES as COMMAND_CAUSES, MODES as COMMAND_MODES, Commander
 from pipeline.live.engine import LiveEngine, LiveParams, LiveStages
+from pipeline.runner import resources
 from pipeline.runner.live_step import RECORDER
 from pipeline.live.loop import FrameLoop
 from pipeline.live.queues import DecodeErrorReport, ForceSamples, SampleQueue
@@ -99,7 +101,8 @@ class _Session:
     """One run of live mode's parts: source, engine, recorder, queue (built by :func:`run_live`)."""
 
     def __init__(self, source_spec: str, source: Any, record: Path, viewer: str, rate: float, live: LiveParams,
-                 stage_params: LiveStages, save_view: Path | None, event: Callable[[str], None]):
+                 stage_params: LiveStages, save_view: Path | None, event: Callable[[str], None],
+                 guide: str = "off", publish: Mapping[str, Any] | None = None):
         self.source_spec, self.source, self.record, self.rate = source_spec, source, record, rate
         self.live, self.stage_params, self.event = live, stage_params, event
         meta = dict(source.meta)
@@ -132,6 +135,11 @@ class _Session:
         self.summary.view_url = self.recorder.view_url
         if self.summary.view_url:
             event(f"viewer: {self.summary.view_url}")
+        self.commander: Commander | None = None
+        if guide in COMMAND_MODES:
+            safety = resources.provide("safety", meta, params=stage_params.resource("safety"))
+            self.commander = Commander(guide, self.session, safety, 1 / source.rate_hz if source.rate_hz else None,
+                                       **(publish or {}))
         self.q = SampleQueue(_queue_frames(live, max(stream_rate.STACK_RATES_HZ)))  # until the rate is known
         self.opened: dict = {}
         self.stop = threading.Event()  # set by SIGINT/SIGTERM while run() runs
@@ -146,7 +154,13 @@ class _Session:
             source.describe(rate_hz)
         self.summary.rate_hz = rate_hz
         self.q.resize(_queue_frames(live, rate_hz))
-        specs = live_channels.specs(engine.channels(rate_hz), rate_hz, source.raw_attrs, self.decoded_topics, REASONS)
+        commands = None
+        if self.commander is not None:
+            self.commander.period_s = 1 / rate_hz
+            commands = {"causes": json.dumps(list(COMMAND_CAUSES)), "topic": self.commander.topics["wrench"],
+                        "guide": self.commander.mode}
+        specs = live_channels.specs(engine.channels(rate_hz), rate_hz, source.raw_attrs, self.decoded_topics, REASONS,
+                                    commands)
         params = {"rate": self.rate, **engine.provenance_params()}
         describe = engine.describe_filter()
         live_meta = {"source": self.source_spec, "rate": repr(self.rate), "rate_hz": repr(rate_hz), "rate_from": told_by,
@@ -189,7 +203,7 @@ class _Session:
             try:
                 FrameLoop(self.source, self.q, engine, self.recorder, summary, self.live, self.session, stop, duration,
                           on_status, self.event, gc_clock, self.errors, self.decoded_topics,
-                          self.open_recording).run()
+                          self.open_recording, self.commander).run()
             finally:
                 gc.callbacks.remove(gc_clock)
                 summary.rss_mb_end = rss_mb(live_pids)
@@ -204,6 +218,8 @@ class _Session:
     def close(self) -> None:
         """Source, engine and recorder stopped; the recorder's journal closed with the counts."""
         summary = self.summary
+        if self.commander is not None:
+            self.commander.close()  # the loop's own finally did, unless it never started
         self.source.close()
         self.engine.close()
         if self.errors is not None:
@@ -213,6 +229,35 @@ class _Session:
             "decode_errors": json.dumps(summary.decode_errors),
             "stopped_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
         self.recorder.close()
+
+
+def _publish_endpoints(guide: str, publish: str | None, source_spec: str, stage_params: LiveStages) -> dict | None:
+    """Where ``--guide advise|wrench`` publishes: the Zenoh source's session (None), or the
+    endpoints of ``--publish zenoh:SETTINGS``."""
+    from pipeline.live.sources import zenoh_options
+
+    if guide not in ("off", "record", *COMMAND_MODES):
+        raise PipelineError(f"option --guide {guide}: expected off, record, {', '.join(COMMAND_MODES)}")
+    if guide not in COMMAND_MODES:
+        if publish:
+            raise PipelineError(f"option --publish {publish}: only with --guide {' or '.join(COMMAND_MODES)}")
+        return None
+    if not any(s.name == "guidance" for s in stage_params.stages):
+        raise PipelineError(f"option --guide {guide}: the guidance stage is not among the live stages")
+    if publish is None:
+        if not source_spec.startswith("zenoh:"):
+            raise PipelineError(f"option --guide {guide}: a replay has no robot to tell; give --publish "
+                                "zenoh:connect=ENDPOINT (or listen=ENDPOINT) to publish its guidance")
+        return None
+    if not publish.startswith("zenoh:"):
+        raise PipelineError(f"option --publish {publish}: expected zenoh:[connect=...;listen=...;mode=peer|client]")
+    options = zenoh_options(publish, "--publish")
+    connect = [v for v in options.pop("connect", "").split(",") if v]
+    listen = [v for v in options.pop("listen", "").split(",") if v]
+    mode = options.pop("mode", "peer")
+    if options:
+        raise PipelineError(f"option --publish {publish}: unknown setting {sorted(options)[0]!r} (connect, listen, mode)")
+    return {"connect": connect, "listen": listen, "zenoh_mode": mode}
 
 
 def _session_model(session: Session | None) -> dict[str, str]:
@@ -230,8 +275,13 @@ def _session_model(session: Session | None) -> dict[str, str]:
 def run_live(source_spec: str, *, session: Session | None = None, record: Path | None = None, viewer: str = "none",
              rate: float = 1.0, duration: float | None = None, live: LiveParams = LiveParams(),
              stage_params: LiveStages | None = None, finish: bool = True, save_view: Path | None = None,
-             on_status: Callable[[dict], None] | None = None, on_event: Callable[[str], None] | None = None) -> LiveSummary:
-    """Run a live session until the source ends, ``duration`` passes, or SIGINT/SIGTERM."""
+             on_status: Callable[[dict], None] | None = None, on_event: Callable[[str], None] | None = None,
+             guide: str = "off", publish: str | None = None) -> LiveSummary:
+    """Run a live session until the source ends, ``duration`` passes, or SIGINT/SIGTERM.
+
+    ``guide``: ``off`` or ``record`` send nothing; ``advise`` and ``wrench`` send the guidance
+    (:mod:`pipeline.live.commands`; the guidance stage must be among ``stage_params``), on the
+    Zenoh source's session or, with a replay, on ``publish`` (``zenoh:connect=...;listen=...``)."""
     from pipeline.live.sources import open_source
 
     if viewer not in ("spawn", "web", "none"):
@@ -250,7 +300,9 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         tmp_dir = tempfile.TemporaryDirectory(prefix="pipeline-live-")
         record = Path(tmp_dir.name) / "live.mcap"
         finish = False
-    run = _Session(source_spec, source, Path(record), viewer, rate, live, stage_params, save_view, event)
+    publish_to = _publish_endpoints(guide, publish, source_spec, stage_params)
+    run = _Session(source_spec, source, Path(record), viewer, rate, live, stage_params, save_view, event, guide,
+                   publish_to)
     try:
         run.run(duration, on_status)
     except robot_kernel.BraceMismatch as exc:

@@ -145,7 +145,7 @@ class ZenohLiveSource:
     def __init__(self, spec: str, session: Session, trial: str):
         from pipeline.live.zenoh_io import KeyExpressions, ZenohSource
 
-        options = _zenoh_options(spec)
+        options = zenoh_options(spec)
         keys = KeyExpressions.from_session(session)
         overrides = {k: options.pop(k) for k in ("joint_states", "wrench", "state") if k in options}
         if overrides:
@@ -182,17 +182,21 @@ class ZenohLiveSource:
     def start(self, on_sample, on_error=None) -> None:
         self.source.start(on_sample, on_error)
 
+    @property
+    def zenoh_session(self):
+        return self.source.zenoh_session
+
     def close(self) -> None:
         self.source.close()
 
 
-def _zenoh_options(spec: str) -> dict[str, str]:
+def zenoh_options(spec: str, option: str = "--source") -> dict[str, str]:
     """``zenoh:`` or ``zenoh:connect=tcp/127.0.0.1:7447;joint_states=*/lbr/joint_states/**``."""
     body = spec[len("zenoh:"):]
     out = {}
     for part in filter(None, body.split(";")):
         if "=" not in part:
-            raise OptionError("--source", f"expected KEY=VALUE settings separated by ';', got {part!r}", spec)
+            raise OptionError(option, f"expected KEY=VALUE settings separated by ';', got {part!r}", spec)
         k, v = part.split("=", 1)
         out[k.strip()] = v.strip()
     return out

@@ -250,6 +250,11 @@ class ZenohSource:
         self.close()
 
     @property
+    def zenoh_session(self) -> Any:
+        """The Zenoh session once started (None before): live mode's commands go out on it."""
+        return self._zsession
+
+    @property
     def peers(self) -> int:
         """How many Zenoh peers and routers the session is connected to now."""
         if self._zsession is None:

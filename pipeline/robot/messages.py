@@ -7,6 +7,10 @@ lbr-stack/lbr_fri_idl repository on its two branches (``fri-1``, the default for
 builtin_interfaces/Time, geometry_msgs/Wrench, geometry_msgs/Vector3). The .msg files' comments
 are left out: they do not change a byte of the CDR, and a decoder reads a bag's own stored text.
 
+Live mode's guidance sends ``lbr_fri_idl/msg/LBRWrenchCommand`` (the stack's wrench command)
+and ``shoulder_strain_msgs/msg/StrainGuidance``, whose .msg file is shipped in
+``schemas/ros2/shoulder_strain_msgs`` (read from there, comments and all).
+
 A bag stores a type's definition as rosbag2 joins it (:func:`joined`): the type's own text, then
 for each dependency, depth first and each once, a line of 80 ``=``, ``MSG: pkg/Name`` and its
 text.
@@ -19,10 +23,17 @@ encapsulation header included).
 from __future__ import annotations
 
 from functools import cache
+from pathlib import Path
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 LBR_STATE = "lbr_fri_idl/msg/LBRState"
+# What live mode sends (--guide wrench, --guide advise): the stack's wrench command, and this
+# project's own guidance message (schemas/ros2/shoulder_strain_msgs, a ROS 2 package a lab's
+# workspace builds).
+LBR_WRENCH_COMMAND = "lbr_fri_idl/msg/LBRWrenchCommand"
+STRAIN_GUIDANCE = "shoulder_strain_msgs/msg/StrainGuidance"
+STRAIN_GUIDANCE_MSG = Path(__file__).resolve().parents[2] / "schemas" / "ros2" / "shoulder_strain_msgs" / "msg" / "StrainGuidance.msg"
 
 # Each type's own fields, and the types it refers to (in the order its fields name them).
 _OWN: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -33,6 +44,11 @@ _OWN: dict[str, tuple[str, tuple[str, ...]]] = {
     "geometry_msgs/msg/Vector3": ("float64 x\nfloat64 y\nfloat64 z\n", ()),
     "geometry_msgs/msg/Wrench": ("Vector3  force\nVector3  torque\n", ("geometry_msgs/msg/Vector3",)),
     WRENCH_STAMPED: ("std_msgs/Header header\nWrench wrench\n", ("std_msgs/msg/Header", "geometry_msgs/msg/Wrench")),
+    # The same two fields on both lbr_fri_idl branches (fri-1 e422bff2, fri-2 a54bc110): the
+    # joint positions the overlay holds (the stack's own demo sends the measured ones) and the
+    # wrench, N and N m.
+    LBR_WRENCH_COMMAND: ("float64[7] joint_position\nfloat64[6] wrench\n", ()),
+    STRAIN_GUIDANCE: (STRAIN_GUIDANCE_MSG.read_text(), ("std_msgs/msg/Header", "geometry_msgs/msg/Vector3")),
 }
 
 _LBR_STATE_HEAD = """float64 sample_time

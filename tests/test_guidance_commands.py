@@ -1,0 +1,247 @@
+"""What live mode tells the robot: each message received over Zenoh on its rmw_zenoh key and
+decoded by an independent decoder (rosbags) from the lbr_fri_idl definitions of both branches and
+from the shipped StrainGuidance.msg; the force bounded, in the flange frame, zero on a stale
+estimate, a NaN, a stalled stream and every exit; every command sent recorded."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import catalogue
+from pipeline.live.commands import CAUSES, Commander, topics
+from pipeline.live.zenoh_io import decode_attachment, open_session, subscription_key
+from pipeline.robot import messages
+from pipeline.robot.session import Session
+from pipeline.safety import Safety
+
+from conftest import simulated_session
+
+REPO = Path(__file__).resolve().parents[1]
+
+SESSION = Session()
+FRI_IDL_WRENCH_COMMAND = {  # lbr_fri_idl's msg/LBRWrenchCommand.msg, as on its two branches
+    "fri-1": "float64[7] joint_position\nfloat64[6] wrench\n",
+    "fri-2": "float64[7] joint_position\nfloat64[6] wrench\n",
+}
+JOINTS = np.radians([10.0, 35.0, -5.0, -60.0, 8.0, 40.0, 3.0])
+
+
+def _port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _store(branch: str):
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)  # std_msgs, geometry_msgs: rosbags' own
+    types = get_types_from_msg(FRI_IDL_WRENCH_COMMAND[branch], messages.LBR_WRENCH_COMMAND)
+    types.update(get_types_from_msg((REPO / "schemas/ros2/shoulder_strain_msgs/msg/StrainGuidance.msg").read_text(),
+                                    messages.STRAIN_GUIDANCE))
+    store.register(types)
+    return store
+
+
+class Listener:
+    """A Zenoh peer listening on 127.0.0.1: the robot's side, keeping what arrives on the two topics."""
+
+    def __init__(self, session: Session = SESSION):
+        self.endpoint = f"tcp/127.0.0.1:{_port()}"
+        self.z = open_session("peer", (), (self.endpoint,))
+        self.got: dict[str, list] = {"advise": [], "wrench": []}
+        self.keys: dict[str, set] = {"advise": set(), "wrench": set()}
+        self.lock = threading.Lock()
+        self.subs = [self.z.declare_subscriber(subscription_key(t), self._keep(name))
+                     for name, t in topics(session).items()]
+
+    def _keep(self, name):
+        def on(sample):
+            with self.lock:
+                self.got[name].append((time.monotonic_ns(), sample.payload.to_bytes(),
+                                       decode_attachment(sample.attachment.to_bytes())))
+                self.keys[name].add(str(sample.key_expr))
+        return on
+
+    def wait(self, name: str, n: int, timeout: float = 10.0) -> list:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                if len(self.got[name]) >= n:
+                    return list(self.got[name])
+            time.sleep(0.005)
+        with self.lock:
+            return list(self.got[name])
+
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+        self.z.close()
+
+
+@pytest.fixture
+def listener():
+    robot = Listener()
+    yield robot
+    robot.close()
+
+
+def _values(force) -> dict:
+    n = len(catalogue.RC_ELEMENTS)
+    return {catalogue.GUIDANCE_FORCE.topic: np.asarray(force, dtype=float),
+            catalogue.TENDON_STRAIN.topic: np.linspace(0.5, 1.2, n),
+            catalogue.GUIDANCE_MARGIN.topic: np.full(n, 0.3), catalogue.GUIDANCE_ZONE.topic: np.array([0, 1] * 4, float),
+            catalogue.GUIDANCE_TIME_TO_THRESHOLD.topic: np.array([np.nan, 0.4] * 4),
+            catalogue.GUIDANCE_WAY_BACK.topic: np.array([40.0, 70.0, 5.0, 0.6, -0.8, 0.7])}
+
+
+def _commander(listener, mode="wrench", period_s=0.005, **profile) -> Commander:
+    c = Commander(mode, SESSION, Safety(**profile), period_s, connect=[listener.endpoint])
+    c.start()
+    time.sleep(0.5)  # the peers meet before the first put
+    return c
+
+
+@pytest.mark.parametrize("branch", ["fri-1", "fri-2"])
+def test_a_frames_force_goes_out_bounded_in_the_flange_frame_and_decodes_with_the_stacks_definitions(listener, branch):
+    c = _commander(listener, max_force_n=6.0)
+    try:
+        c.frame(123_456_789_000, time.monotonic_ns(), JOINTS, _values([0.0, 9.0, 0.0]))  # 9 N asked, 6 allowed
+        wrench = listener.wait("wrench", 1)
+        advise = listener.wait("advise", 1)
+    finally:
+        c.close()
+    store = _store(branch)
+    command = store.deserialize_cdr(wrench[0][1], messages.LBR_WRENCH_COMMAND)
+    _, R_flange = SESSION.arm.forward(JOINTS)
+    expected_base = SESSION.R_base_shoulder @ np.array([0.0, 6.0, 0.0])
+    assert np.allclose(command.joint_position, JOINTS)
+    assert np.allclose(command.wrench[:3], R_flange.T @ expected_base) and np.allclose(command.wrench[3:], 0)
+    assert abs(np.linalg.norm(command.wrench[:3]) - 6.0) < 1e-9
+    assert wrench[0][2][0] == 1  # the rmw_zenoh attachment's sequence, from 1
+    key = next(iter(listener.keys["wrench"]))
+    assert key == f"0/lbr/command/wrench/lbr_fri_idl::msg::dds_::LBRWrenchCommand_/{messages.type_hash(messages.LBR_WRENCH_COMMAND)}"
+    guidance = store.deserialize_cdr(advise[0][1], messages.STRAIN_GUIDANCE)
+    assert guidance.header.stamp.sec == 123 and guidance.header.stamp.nanosec == 456_789_000
+    assert guidance.header.frame_id == "lbr_link_0" and list(guidance.elements) == list(catalogue.RC_ELEMENTS)
+    assert list(guidance.zone) == [0, 1] * 4 and np.isnan(guidance.time_to_threshold_s[0])
+    assert np.allclose([guidance.restoring_force.x, guidance.restoring_force.y, guidance.restoring_force.z], expected_base)
+    assert guidance.force_commanded and guidance.way_back_distance_deg == 5.0
+    assert list(guidance.threshold_pct) == [5.0] * 8
+
+
+def test_no_force_from_a_stale_estimate_or_a_nan_and_advise_sends_no_command(listener):
+    c = _commander(listener, max_estimate_age_ms=20.0)
+    try:
+        c.frame(1, time.monotonic_ns() - 30_000_000, JOINTS, _values([3.0, 0.0, 0.0]))  # 30 ms old
+        c.frame(2, time.monotonic_ns(), JOINTS, _values([np.nan, 1.0, 0.0]))
+        got = listener.wait("wrench", 2)
+        sent = c.take_sent()
+    finally:
+        c.close()
+    store = _store("fri-1")
+    assert [np.abs(store.deserialize_cdr(p, messages.LBR_WRENCH_COMMAND).wrench).max() for _, p, _ in got[:2]] == [0, 0]
+    assert [CAUSES[int(row[-1])] for _, row in sent] == ["stale", "frame"]
+    assert sent[0][1][9] > 20.0  # the estimate's age, ms, as recorded
+    advise = _commander(listener, mode="advise")
+    try:
+        advise.frame(3, time.monotonic_ns(), JOINTS, _values([3.0, 0.0, 0.0]))
+        time.sleep(0.3)
+    finally:
+        advise.close()
+    assert len(listener.got["wrench"]) == len(got) + 1  # the first commander's exit zero, none from advise
+    assert not store.deserialize_cdr(listener.got["advise"][-1][1], messages.STRAIN_GUIDANCE).force_commanded
+
+
+def test_the_watchdog_zeroes_a_stalled_stream_within_a_cycle_and_every_exit_sends_zero(listener):
+    period = 0.01
+    c = _commander(listener, period_s=period)
+    try:
+        last = time.monotonic_ns()
+        c.frame(1, last, JOINTS, _values([0.0, 4.0, 0.0]))
+        got = listener.wait("wrench", 3, timeout=2.0)  # the frame's, then the watchdog's
+        stalled = len(got)
+    finally:
+        c.close()
+    store = _store("fri-1")
+    forces = [np.linalg.norm(store.deserialize_cdr(p, messages.LBR_WRENCH_COMMAND).wrench[:3]) for _, p, _ in got]
+    assert abs(forces[0] - 4.0) < 1e-9 and all(f == 0 for f in forces[1:])
+    # The first zero within one cycle after the missed frame was due (arrival here, not send).
+    assert (got[1][0] - last) / 1e9 < 2 * period + 0.005
+    # Once a period while it lasts, not faster.
+    gaps = np.diff([t for t, _, _ in got[1:]]) / 1e9
+    assert stalled >= 3 and gaps.min() > 0.5 * period
+    final = listener.wait("wrench", stalled + 1, timeout=2.0)[-1]
+    assert np.abs(store.deserialize_cdr(final[1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
+    causes = [CAUSES[int(row[-1])] for _, row in c.take_sent()]
+    assert causes[0] == "frame" and causes[-1] == "exit" and set(causes[1:-1]) == {"stalled"}
+
+
+@pytest.fixture(scope="module")
+def replay(tmp_path_factory):
+    return simulated_session(tmp_path_factory.mktemp("commands"), 3.0)[0]
+
+
+@pytest.mark.slow
+def test_live_sends_each_frames_command_records_every_one_and_ends_on_zero(replay, tmp_path, listener):
+    from pipeline.cli.live import live_settings
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.recording import Recording
+
+    out = tmp_path / "live.mcap"
+    _, stages = live_settings(["safety.threshold_pct=0.6", "safety.max_force_n=5"], ("guidance",))
+    summary = run_live(f"replay:{replay}", record=out, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
+                       stage_params=stages, guide="wrench", publish=f"zenoh:connect={listener.endpoint}")
+    got = listener.wait("wrench", summary.frames + 1, timeout=5.0)
+    rec = Recording.open(out)
+    recorded = rec.read(catalogue.GUIDANCE_COMMAND.topic)
+    assert json.loads(recorded.attrs["causes"]) == list(CAUSES) and recorded.attrs["topic"] == "/lbr/command/wrench"
+    # Every command sent is recorded; the peers met after the first few were sent.
+    assert len(recorded) >= summary.frames + 1 and len(got) >= summary.frames - 50
+    causes = [CAUSES[int(c)] for c in recorded.values[:, -1]]
+    assert causes[-1] == "exit" and causes.count("frame") == summary.frames
+    store = _store("fri-2")
+    received = np.array([store.deserialize_cdr(p, messages.LBR_WRENCH_COMMAND).wrench for _, p, _ in got])
+    assert np.allclose(received, recorded.values[-len(received):, :6])  # as sent, in order
+    norms = np.linalg.norm(recorded.values[:, :3], axis=1)
+    assert norms.max() <= 5.0 + 1e-9 and norms.max() > 1.0  # the thresholds put the abduction over
+    assert norms[-1] == 0
+    live_force = rec.read(catalogue.GUIDANCE_FORCE.live.topic).values
+    assert np.allclose(np.linalg.norm(live_force, axis=1)[-10:], norms[-11:-1], atol=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_live_with_a_zero_command_and_a_finished_recording(replay, tmp_path, listener, sig):
+    out = tmp_path / "live.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"replay:{replay}", "--rate", "0.2",
+                             "--guide", "wrench", "--publish", f"zenoh:connect={listener.endpoint}", "--record",
+                             str(out), "--set", "safety.threshold_pct=0.6"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        listener.wait("wrench", 20, timeout=240.0)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    store = _store("fri-1")
+    last = store.deserialize_cdr(listener.got["wrench"][-1][1], messages.LBR_WRENCH_COMMAND)
+    assert np.abs(last.wrench).max() == 0
+    from pipeline.recording import Recording
+
+    causes = Recording.open(out).read(catalogue.GUIDANCE_COMMAND.topic).values[:, -1]
+    assert CAUSES[int(causes[-1])] == "exit"
