@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from pipeline.catalogue import RC_ELEMENTS
+from pipeline.errors import PipelineError
 
 MUSCLES = tuple(dict.fromkeys(e.split("_")[0] for e in RC_ELEMENTS))  # Infraspinatus, Subscapularis, ...
 
@@ -145,12 +146,23 @@ def _in_range(name: str, value: float, meta: Mapping[str, Any]) -> None:
 
 
 def of_metadata(meta: Mapping[str, str]) -> Safety:
-    """The profile a recording carries in its session (the defaults without one)."""
-    if "session" not in meta:
+    """The profile a recording carries in its session's JSON (the defaults without one, or
+    without a ``safety`` table in it). Read here rather than through the session's own reader,
+    which the layers below the robot's may not import; what it finds wrong is one line."""
+    text = meta.get("session")
+    if text is None:
         return Safety()
-    from pipeline.robot.session import Session
-
-    return Session.from_metadata(meta).safety
+    where = "metadata recording.session"
+    try:
+        doc = json.loads(text)
+    except (ValueError, TypeError, RecursionError):
+        raise PipelineError(f"{where}: not valid JSON session settings") from None
+    if not isinstance(doc, dict) or "safety" not in doc:
+        return Safety()
+    try:
+        return Safety.from_table(doc["safety"])
+    except SafetyError as bad:
+        raise PipelineError(f"{where}: session setting 'safety{'.' + bad.name if bad.name else ''}'{bad.detail}") from None
 
 
 @dataclass(frozen=True)

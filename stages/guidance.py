@@ -153,6 +153,6 @@ STAGE = Stage(
     description="per frame: each tendon's margin to its threshold, its zone and time to it at the current velocity, "
                 "the way back on the active map, a bounded restoring force at the elbow",
     windows=Windows(seconds=60.0),  # frames in order: the force goes on from the frame before
-    # Live only when asked for (pipeline live --guide record): 0.5 ms a frame at p50 (bench guidance).
+    # Live only when asked for (pipeline live --guide record|advise|wrench): bench guidance measures its cost.
     live=Live(build=LiveGuidance, channels=_live_channels, opt_in=True),
 )

@@ -20,7 +20,7 @@ MAX_LINES = 500
 # fails) until it is placed.
 LAYERS: dict[str, tuple[str, ...]] = {
     "vocabulary": ("pipeline", "pipeline.errors", "pipeline.numbers", "pipeline.inputs", "pipeline.catalogue",
-                   "pipeline.store.channel"),
+                   "pipeline.safety", "pipeline.store.channel"),
     "parallel": ("pipeline.parallel",),
     "store": ("pipeline.store", "pipeline.recording"),
     "kernels": ("pipeline.kernels",),

@@ -155,6 +155,9 @@ def test_the_settings_and_parameters_references_name_every_one():
 
     settings = (ROOT / "docs" / "reference" / "session-settings.md").read_text(encoding="utf-8")
     assert [f.name for f in dataclasses.fields(Session) if f"`{f.name}`" not in settings] == []
+    from pipeline.safety import Safety
+
+    assert [f.name for f in dataclasses.fields(Safety) if f"| `{f.name}` |" not in settings] == []
     params = (ROOT / "docs" / "reference" / "parameters.md").read_text(encoding="utf-8")
     names = [f"{s.name}.{f.name}" for s in registry() for f in dataclasses.fields(s.params)]
     names += [f"live.{f.name}" for f in dataclasses.fields(LiveParams)]

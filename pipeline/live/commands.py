@@ -160,9 +160,9 @@ class Commander:
         age_ns = now - arrival_ns
         force = values.get(FORCE)
         fresh = age_ns <= self.max_age_ns
-        usable = force is not None and bool(np.isfinite(force).all())
-        f_shoulder = force if (fresh and usable) else np.zeros(3)
-        f_shoulder = _bounded(f_shoulder, self.safety.max_force_n)
+        f_shoulder = np.zeros(3)
+        if fresh and force is not None and bool(np.isfinite(force).all()):
+            f_shoulder = _bounded(np.asarray(force, dtype=float), self.safety.max_force_n)
         f_base = self.R_base_shoulder @ f_shoulder
         with self._lock:
             if self._closed:

@@ -14,8 +14,9 @@ Today that is, for each frame:
 3. ``rmr``: the muscle solve, its matrices built ahead at the estimator's prediction of the
    frame by a helper process (the stage's live step says how, and what it checks);
 4. ``strain``: tendon strain from the strain tables;
-5. ``guidance`` (opt-in: ``pipeline live --guide record``): each tendon's margin, zone and time
-   to its threshold, the way back and the restoring force;
+5. ``guidance`` (opt-in: ``pipeline live --guide record|advise|wrench``): each tendon's margin,
+   zone and time to its threshold, the way back and the restoring force (sent to the robot by
+   :mod:`pipeline.live.commands`);
 
 and, in the recorder process, ``maps``: the pose on its map, the maps at their cadence, the
 threshold crossings (:mod:`pipeline.live.delivery`).
