@@ -364,6 +364,7 @@ def build_bases(root: Path) -> Bases:
     defaults = dataclasses.asdict(Session())
     session = {k: list(map(list, v)) if k == "humerus_in_flange" else (list(v) if isinstance(v, tuple) else v)
                for k, v in defaults.items()}
+    session["safety"] = Session().safety.as_table()  # a [safety] table as a session file writes it
     return Bases(root, dataset, files, [rec, robot / "session.mcap"], bag, session, cache, bag_folder, calibration,
                  processed, few, sqlite_bag, zstd_bag)
 
@@ -1162,7 +1163,7 @@ def _damage_toml(settings: dict, rng: random.Random) -> tuple[str, bytes | str, 
     if kind == "wrong-type":
         key = rng.choice(list(doc))
         v = doc[key]
-        doc[key] = {"str": 1.5, "float": "0.05", "bool": "yes", "list": "1, 2, 3"}[type(v).__name__]
+        doc[key] = {"str": 1.5, "float": "0.05", "bool": "yes", "list": "1, 2, 3", "dict": "5 %"}[type(v).__name__]
     elif kind == "bool-for-number":
         key = rng.choice(numbers)
         doc[key] = True

@@ -211,7 +211,11 @@ def test_live_sends_each_frames_command_records_every_one_and_ends_on_zero(repla
     # Every command sent is recorded; the peers met after the first few were sent.
     assert len(recorded) >= summary.frames + 1 and len(got) >= summary.frames - 50
     causes = [CAUSES[int(c)] for c in recorded.values[:, -1]]
-    assert causes[-1] == "exit" and causes.count("frame") == summary.frames
+    # A frame's command, stale when the frame waited (the stream's first frames queue while the
+    # loop warms up; a loaded machine holds more back): never a force from those.
+    assert causes[-1] == "exit" and causes.count("frame") + causes.count("stale") == summary.frames
+    stale = np.array([c == "stale" for c in causes])
+    assert (recorded.values[stale, :6] == 0).all() and (recorded.values[stale, 9] > 50.0).all()
     store = _store("fri-2")
     received = np.array([store.deserialize_cdr(p, messages.LBR_WRENCH_COMMAND).wrench for _, p, _ in got])
     assert np.allclose(received, recorded.values[-len(received):, :6])  # as sent, in order

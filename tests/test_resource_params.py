@@ -53,7 +53,7 @@ def test_a_grid_step_is_one_setting_for_every_stage_that_uses_the_tables():
     assert (grid.plane_elv, grid.shoulder_elv, grid.axial_rot) == ((-20.0, 160.0, 20.0), (0.0, 140.0, 20.0),
                                                                    (-90.0, 90.0, 20.0))
     described = {d["name"]: d for d in runner.describe(registry())}
-    assert described["maps"]["resource_params"] == {"strain_tables": {"grid_step_deg": 4.0}}
+    assert described["maps"]["resource_params"] == {"strain_tables": {"grid_step_deg": 4.0}, "safety": {"given": []}}
 
 
 def test_live_mode_takes_the_same_setting_and_records_it_as_offline():

@@ -174,7 +174,7 @@ def test_a_resource_of_a_recording_without_a_model_says_so():
 
     with pytest.raises(PipelineError, match="resource strain_tables: the recording's metadata names no model_file"):
         resources.key("strain_tables", {})
-    with pytest.raises(PipelineError, match=r"unknown resource 'nope' \(known: model, rmr_model, strain_model, strain_sliders, strain_tables\)"):
+    with pytest.raises(PipelineError, match=r"unknown resource 'nope' \(known: model, rmr_model, strain_model, strain_sliders, strain_tables, safety\)"):
         resources.key("nope", {"model_file": "x"})
 
 

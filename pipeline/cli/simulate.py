@@ -166,6 +166,21 @@ def _simulation_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace the bag and its truth when they exist")
 
 
+def cmd_simulate_closed_loop(args: argparse.Namespace) -> int:
+    from pipeline.live.closed_loop import run_closed_loop
+    from pipeline.robot.closed_loop import Patient
+
+    out_dir = folder_target("--out", args.out)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise OptionError("--out", "the folder is not empty (a closed-loop run writes a folder of its own)", out_dir)
+    patient = Patient(stiffness_n_per_m=args.patient_stiffness, max_speed_deg_s=args.max_speed)
+    plan = run_closed_loop(args.episodes, args.seed, out_dir, tuple(args.mode or ("off", "advise", "wrench")), patient,
+                           args.threshold, args.warning_margin, args.stiffness, progress=lambda text: err.print(text))
+    err.print(f"wrote {out_dir}: {len(plan['episodes'])} episodes x {', '.join(plan['modes'])} "
+              f"(`pipeline validate guidance {out_dir}` compares them)")
+    return 0
+
+
 def register(sub: Subparsers) -> None:
     sim_sub = group(sub, "simulate", "synthetic robot sessions", "what")
     ss = sim_sub.add_parser("session", help="a KUKA LBR session bag as the lbr_fri_ros2_stack records it (a .mcap file "
@@ -194,3 +209,22 @@ def register(sub: Subparsers) -> None:
                     help=f"elevation and plane of elevation swing, peak to peak, {MIN_RANGE_DEG:g} to 90 (default 40)")
     _simulation_options(sc)
     sc.set_defaults(func=cmd_simulate_calibration)
+    cl = sim_sub.add_parser("closed-loop", help="a simulated patient in a simulated robot's brace, live mode in the loop "
+                                                "over Zenoh: seeded episodes, each with guidance off, advise and wrench")
+    cl.add_argument("--episodes", type=between(1, 1000, integer=True), default=20, metavar="N", help="episodes (default 20)")
+    cl.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="the episodes' seed (default 0)")
+    cl.add_argument("--out", required=True, metavar="DIR", help="a new folder: one live recording per mode")
+    cl.add_argument("--mode", action="append", choices=("off", "advise", "wrench"),
+                    help="run only these modes (repeatable; default all three)")
+    cl.add_argument("--threshold", type=between(0.0, 100.0, above=True, unit="%"), default=0.9, metavar="PCT",
+                    help="the simulated patient's threshold for every element, %% (default 0.9: the simulated "
+                         "movements' strains are 0.2-1.3 %%)")
+    cl.add_argument("--warning-margin", type=between(0.0, 50.0, above=True, unit="pp"), default=0.1, metavar="PP",
+                    help="the profile's warning margin, percentage points (default 0.1, for thresholds near 1 %%)")
+    cl.add_argument("--stiffness", type=between(0.0, MAX_STIFFNESS, above=True, unit="N/m"), default=30.0, metavar="K",
+                    help="the robot's positional stiffness (default 30 N/m)")
+    cl.add_argument("--patient-stiffness", type=between(1.0, 5000.0, unit="N/m"), default=100.0, metavar="K",
+                    help="the patient's arm stiffness about the intended path (default 100 N/m)")
+    cl.add_argument("--max-speed", type=between(1.0, 360.0, unit="deg/s"), default=60.0, metavar="DEG_S",
+                    help="the episodes' largest peak speed (default 60 deg/s)")
+    cl.set_defaults(func=cmd_simulate_closed_loop)

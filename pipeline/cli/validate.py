@@ -198,6 +198,24 @@ def print_live(path: Path, report: dict) -> None:
                       f"(max {e['strain_peak_error_pp_max']:.4f} pp)")
 
 
+def cmd_validate_guidance(args: argparse.Namespace) -> int:
+    from pipeline.reports.guidance_validation import validate as validate_guidance
+
+    report = validate_guidance(Path(args.folder))
+    if args.json:
+        print_json(report)
+    else:
+        out.print(f"{args.folder}: {report['episodes']} episodes, threshold {report['threshold_pct']:g} %")
+        for mode, m in report["modes"].items():
+            wf = "-" if m["warned_fraction"] is None else f"{m['warned_fraction']:.2f}"
+            ff = "-" if m["false_warning_fraction"] is None else f"{m['false_warning_fraction']:.3f}"
+            out.print(f"  {mode:7s} crossings {m['crossings']}  warned >= 300 ms {wf}  false warnings {ff}  "
+                      f"time over {m['time_over_s']:.2f} s  peak over {m['peak_over_pp']:.3f} pp")
+        for name, c in report["criteria"].items():
+            out.print(f"  {'met    ' if c['met'] else 'not met' if c['met'] is False else 'n/a    '} {name}: {c['value']}")
+    return 0 if all(c["met"] is not False for c in report["criteria"].values()) else 1
+
+
 def register(sub: Subparsers) -> None:
     v_sub = group(sub, "validate", "compare results with the published ones", "what")
     vi = v_sub.add_parser("ik", help="unfiltered IK against reference/ik, RMS per coordinate (exit 1 when a bound is broken)")
@@ -232,6 +250,11 @@ def register(sub: Subparsers) -> None:
     vx.add_argument("--json", action="store_true")
     vx.set_defaults(func=cmd_validate_estimators)
 
+    vg = v_sub.add_parser("guidance", help="a closed-loop folder (pipeline simulate closed-loop): warnings ahead, false "
+                                           "warnings, time and peak over the thresholds per mode (exit 1 when a bound is broken)")
+    vg.add_argument("folder", metavar="DIR")
+    vg.add_argument("--json", action="store_true")
+    vg.set_defaults(func=cmd_validate_guidance)
     vl = v_sub.add_parser("live", help="a finished live recording against the offline pipeline on its raw data")
     vl.add_argument("recording", metavar="RECORDING")
     vl.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="offline stage parameters")

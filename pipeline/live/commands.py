@@ -74,9 +74,15 @@ class _Publisher:
         self.gid = os.urandom(16)
         self.sequence = 0
 
-    def put(self, message: dict) -> None:
+    def put(self, message: dict) -> bool:
+        """Sent (False: the session is gone; the command is still recorded, and said so)."""
         self.sequence += 1
-        self.publisher.put(self.encode(message), attachment=encode_attachment(self.sequence, time.time_ns(), self.gid))
+        try:
+            self.publisher.put(self.encode(message), attachment=encode_attachment(self.sequence, time.time_ns(),
+                                                                                  self.gid))
+        except Exception:  # zenoh.ZError: the session closed under it; nothing else may stop the watchdog
+            return False
+        return True
 
     def close(self) -> None:
         try:
@@ -112,6 +118,7 @@ class Commander:
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
         self._closed = False
+        self.unsent = 0  # messages the session did not take (it had closed)
 
     # -- life cycle ----------------------------------------------------------------------------
 
@@ -208,7 +215,8 @@ class Commander:
         _, R_flange = self.session.arm.forward(joints)
         f_flange = R_flange.T @ f_base
         wrench = [float(f_flange[0]), float(f_flange[1]), float(f_flange[2]), 0.0, 0.0, 0.0]
-        self._publishers["wrench"].put({"joint_position": [float(v) for v in joints], "wrench": wrench})
+        if not self._publishers["wrench"].put({"joint_position": [float(v) for v in joints], "wrench": wrench}):
+            self.unsent += 1
         self._last_force = f_base
         self._sent.append((time.monotonic_ns(), np.array(
             [*wrench, *f_base, age_ns / 1e6 if age_ns >= 0 else np.nan, float(cause)])))
@@ -223,7 +231,7 @@ class Commander:
         wb = values.get(WAY_BACK)
         wb = [float(x) for x in wb] if wb is not None else [math.nan] * 6
         zone = values.get(ZONE)
-        self._publishers["advise"].put({
+        if not self._publishers["advise"].put({
             "header": {"stamp": {"sec": int(stamp_ns // 1_000_000_000), "nanosec": int(stamp_ns % 1_000_000_000)},
                        "frame_id": self.base_frame},
             "estimate_age_ms": age_ns / 1e6,
@@ -238,7 +246,8 @@ class Commander:
             "way_back_direction_elevation": wb[4], "danger_level": wb[5],
             "restoring_force": {"x": float(f_base[0]), "y": float(f_base[1]), "z": float(f_base[2])},
             "force_commanded": commanded,
-        })
+        }):
+            self.unsent += 1
 
 
 def _bounded(force: np.ndarray, most: float) -> np.ndarray:

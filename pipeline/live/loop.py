@@ -119,8 +119,11 @@ class FrameLoop:
         if not self.stopping and (self.stop.is_set() or (self.duration is not None and source.kind != "replay"
                                                          and time.monotonic() - self.started > self.duration)):
             # A clean stop: no new samples, but what has arrived is still processed (the queue
-            # is bounded, so this ends). A replay stops by itself at its duration.
+            # is bounded, so this ends). A replay stops by itself at its duration. The robot is
+            # told first: its zero command goes out on the source's session, before that closes.
             self.stopping = True
+            if self.commander is not None:
+                self.commander.close()
             source.close()
         if self.errors is not None and (self.errors.waiting or self.error_rows):
             self.report_errors()
