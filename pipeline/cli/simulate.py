@@ -216,11 +216,11 @@ def register(sub: Subparsers) -> None:
     cl.add_argument("--out", required=True, metavar="DIR", help="a new folder: one live recording per mode")
     cl.add_argument("--mode", action="append", choices=("off", "advise", "wrench"),
                     help="run only these modes (repeatable; default all three)")
-    cl.add_argument("--threshold", type=between(0.0, 100.0, above=True, unit="%"), default=0.9, metavar="PCT",
-                    help="the simulated patient's threshold for every element, %% (default 0.9: the simulated "
-                         "movements' strains are 0.2-1.3 %%)")
-    cl.add_argument("--warning-margin", type=between(0.0, 50.0, above=True, unit="pp"), default=0.1, metavar="PP",
-                    help="the profile's warning margin, percentage points (default 0.1, for thresholds near 1 %%)")
+    cl.add_argument("--threshold", type=between(0.0, 100.0, above=True, unit="%"), default=1.4, metavar="PCT",
+                    help="the simulated patient's threshold for every element, %% (default 1.4: the raises' strain "
+                         "is about 1 %% at rest mid-range, more towards the end of the range and with effort)")
+    cl.add_argument("--warning-margin", type=between(0.0, 50.0, above=True, unit="pp"), default=0.2, metavar="PP",
+                    help="the profile's warning margin, percentage points (default 0.2, for thresholds near 1 %%)")
     cl.add_argument("--stiffness", type=between(0.0, MAX_STIFFNESS, above=True, unit="N/m"), default=30.0, metavar="K",
                     help="the robot's positional stiffness (default 30 N/m)")
     cl.add_argument("--patient-stiffness", type=between(1.0, 5000.0, unit="N/m"), default=100.0, metavar="K",

@@ -166,7 +166,7 @@ def serve(job: dict) -> dict:
 # --- the driver ------------------------------------------------------------------------------------
 
 def run_closed_loop(n: int, seed: int, out: Path, modes: tuple[str, ...] = MODES, patient: Patient = Patient(),
-                    threshold_pct: float = 0.9, warning_margin_pp: float = 0.1, stiffness_n_per_m: float = 30.0,
+                    threshold_pct: float = 1.4, warning_margin_pp: float = 0.2, stiffness_n_per_m: float = 30.0,
                     progress: Callable[[str], None] | None = None) -> dict:
     """``n`` seeded episodes, each run with every mode of ``modes``, into ``out``: per mode the
     live recording ``MODE.mcap`` and the robot's index ``MODE.episodes.json``; ``closed-loop.json``
