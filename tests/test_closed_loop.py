@@ -51,7 +51,7 @@ def test_episodes_are_seeded_and_within_their_ranges():
     a, b = episodes(30, 4), episodes(30, 4)
     assert a == b and a != episodes(30, 5)
     for ep in a:
-        assert 20 <= ep.start_deg[1] <= 40 and 50 <= ep.target_deg[1] <= 120 and ep.peak_speed_deg_s <= 60
+        assert 55 <= ep.start_deg[1] <= 75 and 80 <= ep.target_deg[1] <= 130 and 20 <= ep.peak_speed_deg_s <= 60
         want, rate = ep.intent(ep.lead_s + ep.move_s / 2)
         assert np.hypot(*rate) == pytest.approx(ep.peak_speed_deg_s, rel=1e-9)  # the peak, mid-way
 

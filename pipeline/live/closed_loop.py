@@ -108,7 +108,9 @@ def serve(job: dict) -> dict:
     period = 1.0 / rate_hz
     stiffness = session.stiffness_n_per_m or 30.0
     q_prev: np.ndarray | None = None
-    next_t = time.monotonic()
+    # The controller's cycles: cycle c is stamped start + c periods (ROS time, as the stack stamps
+    # its joint states) and sent then; the gaps between episodes are cycles without messages.
+    start_wall_ns, start_mono, c = time.time_ns(), time.monotonic(), 0
     for k, ep in enumerate(eps):
         arm = Arm(gh, patient, stiffness, ep, rate_hz)
         cycles = int(math.ceil(ep.duration_s * rate_hz))
@@ -143,19 +145,19 @@ def serve(job: dict) -> dict:
             wrench = np.concatenate([R_fl.T @ w_base, R_fl.T @ tau_base]) + rng.normal(scale=0.05, size=6)
             external = session.arm.jacobian(q).T @ np.concatenate([w_base, tau_base])
             q_meas = q + rng.normal(scale=2e-5, size=7)
-            stamp = time.time_ns()
+            stamp = start_wall_ns + int(round(c * period * 1e9))
             first_ns = first_ns or stamp
             last_ns = stamp
             put(session.joint_states_topic, encoder.joint_state(stamp, q_meas))
             put(session.wrench_topic, encoder.wrench(stamp, wrench))
             put(session.state_topic, encoder.state(q_meas, external))
-            next_t += period
-            time.sleep(max(0.0, next_t - time.monotonic()))
+            c += 1
+            time.sleep(max(0.0, start_mono + c * period - time.monotonic()))
         index["episodes"].append({**ep.as_dict(), "first_ns": first_ns, "last_ns": last_ns,
                                   "max_applied_n": max(applied) if applied else 0.0})
         q_prev = None
-        time.sleep(GAP_S)
-        next_t = time.monotonic()
+        c += int(round(GAP_S * rate_hz))
+        time.sleep(max(0.0, start_mono + c * period - time.monotonic()))
     sub.undeclare()
     for p in pubs.values():
         p.undeclare()

@@ -113,7 +113,6 @@ class Commander:
         self._own_session = False
         self._last_frame_ns: int | None = None
         self._last_joints: np.ndarray | None = None
-        self._last_force = np.zeros(3)
         self._last_zero_ns: int | None = None
         self._stop = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -217,7 +216,6 @@ class Commander:
         wrench = [float(f_flange[0]), float(f_flange[1]), float(f_flange[2]), 0.0, 0.0, 0.0]
         if not self._publishers["wrench"].put({"joint_position": [float(v) for v in joints], "wrench": wrench}):
             self.unsent += 1
-        self._last_force = f_base
         self._sent.append((time.monotonic_ns(), np.array(
             [*wrench, *f_base, age_ns / 1e6 if age_ns >= 0 else np.nan, float(cause)])))
 

@@ -220,6 +220,9 @@ class _Session:
         summary = self.summary
         if self.commander is not None:
             self.commander.close()  # the loop's own finally did, unless it never started
+            if self.commander.unsent:
+                self.event(f"warning: {self.commander.unsent} guidance messages were not sent (the Zenoh session had "
+                           f"closed); they are recorded as made")
         self.source.close()
         self.engine.close()
         if self.errors is not None:
