@@ -92,7 +92,8 @@ def _episode_metrics(e: dict[str, Any]) -> dict[str, Any]:
     # A frame is falsely warned when any of its warned elements has no crossing ahead.
     false_frames = 0
     for i in np.nonzero(warned.any(axis=1))[0]:
-        if any(not np.any((rises_of[k] > t[i]) & (rises_of[k] <= t[i] + reach)) for k in np.nonzero(warned[i])[0]):
+        if any(not np.any((rises_of[int(k)] > t[i]) & (rises_of[int(k)] <= t[i] + reach))
+               for k in np.nonzero(warned[i])[0]):
             false_frames += 1
     margin = np.where(valid[:, None], s - theta, -np.inf)
     tail = t >= t[-1] - 0.5
