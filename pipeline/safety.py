@@ -44,6 +44,9 @@ class SafetyError(ValueError):
         self.name, self.detail = name, detail
         super().__init__(f"{name}{detail}")
 
+    def __reduce__(self):  # whole across processes (a worker's error reaches its caller as raised)
+        return (SafetyError, (self.name, self.detail))
+
 
 @dataclass(frozen=True)
 class Safety:

@@ -59,6 +59,14 @@ def test_a_wrong_safety_setting_is_one_line_naming_the_file_and_the_setting(tmp_
     assert message.startswith(f"{path}: ") and fragment in message and "\n" not in message, message
 
 
+def test_a_safety_error_pickles_whole():
+    import pickle
+
+    back = pickle.loads(pickle.dumps(SafetyError("horizon_s", " must be above 0 and at most 10, got 0")))
+    assert (back.name, back.detail, str(back)) == ("horizon_s", " must be above 0 and at most 10, got 0",
+                                                  "horizon_s must be above 0 and at most 10, got 0")
+
+
 def test_a_runs_settings_lie_over_the_recordings_profile():
     own = Safety(threshold_pct=4.0, thresholds_pct=(("Supraspinatus", 2.0),), horizon_s=0.5)
     run = SafetySettings.parse({"threshold_pct": "3", "max_force_n": "5"})
