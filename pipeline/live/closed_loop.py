@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 import threading
@@ -73,7 +74,7 @@ def serve(job: dict) -> dict:
     zs = open_session("peer", (), (job["listen"],))
     keys = publisher_keys(session)
     pubs = {t: zs.declare_publisher(k) for t, k in keys.items()}
-    gids = {t: np.random.default_rng(len(t)).bytes(16) for t in keys}
+    gids = {t: os.urandom(16) for t in keys}  # one publisher GID per topic, as rmw_zenoh gives each
     seqs = dict.fromkeys(keys, 0)
     decode = generate_dynamic(messages.LBR_WRENCH_COMMAND, messages.joined(messages.LBR_WRENCH_COMMAND))[
         messages.LBR_WRENCH_COMMAND]
