@@ -23,9 +23,13 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto -m "not slow and not alone and not regression"
 
-# The whole-dataset regression against the published values (CI runs it after make test).
+# The whole-dataset regression against the published values (CI runs it after make test): on
+# every core, then its tests marked alone by themselves, as make test does.
 regression: $(STAMP)
-	$(BIN)/python -m pytest -q -n auto -m regression
+	@status=0; \
+	$(BIN)/python -m pytest -q -n auto -m "regression and not alone" || status=1; \
+	$(BIN)/python -m pytest -q -m "regression and alone" || status=1; \
+	exit $$status
 
 # The type checker CI runs (configured in pyproject.toml: pipeline/, stages/, schemas/).
 typecheck: $(STAMP)

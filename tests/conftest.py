@@ -128,6 +128,11 @@ def make_signal_recording(path: Path, n: int = 50, rate_hz: float = 100.0, seed:
     return create(path, [ch], {"recording": {"dataset": "test", "trial": f"seed{seed}"}}, prov)
 
 
+# `pipeline live` solving every frame however far behind it falls (a check of what it computes,
+# not of its pace: beside other tests on two cores a 200 Hz replay at rate 1 falls behind).
+EVERY_FRAME_CLI = ["--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=100000"]
+
+
 def run_cli(*args: str, env: dict | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
     """The real command, in a fresh interpreter, as a user runs it."""
     full_env = dict(os.environ)

@@ -24,7 +24,7 @@ import pytest
 from pipeline.robot import messages
 from pipeline.sources import ros2
 
-from conftest import assert_one_line_error, run_cli
+from conftest import EVERY_FRAME_CLI, assert_one_line_error, run_cli
 from pipeline import catalogue
 
 # LBRState.msg as lbr_fri_idl ships it (its comments are the package's; they change no byte of the
@@ -256,10 +256,11 @@ def test_every_storage_runs_the_whole_pipeline_and_live_as_the_own_bag(own, tmp_
             truth_copy = bag.with_name(f"{name}.truth.parquet")
             truth_copy.write_bytes(truth.read_bytes())
             _same_figures(reference, _pipeline_figures(bag, truth_copy, tmp_path / storage / compression / "rec"))
-            result = run_cli("live", "--source", f"replay:{bag}", "--duration", "2", "--viewer", "none", "--json")
+            result = run_cli("live", "--source", f"replay:{bag}", "--duration", "2", "--viewer", "none",
+                             *EVERY_FRAME_CLI, "--json")
             assert result.returncode == 0, result.stderr
             summary = json.loads(result.stdout)
-            assert summary["frames"] >= 2 * summary["rate_hz"] and summary["skipped"] == 0, summary
+            assert summary["frames"] >= 2 * summary["rate_hz"] and summary["skipped"] == summary["dropped"] == 0, summary
 
 
 @pytest.mark.regression

@@ -81,6 +81,7 @@ def test_the_metrics_count_crossings_time_ahead_false_warnings_and_time_over():
 
 
 @pytest.mark.regression
+@pytest.mark.alone  # a robot process on its own cycle clock and live at its pace: beside other tests both fall behind
 def test_a_short_closed_loop_runs_live_in_the_loop_and_the_robot_applies_what_it_is_sent(tmp_path):
     """Two episodes with guidance off and wrench: each mode's live recording and the robot's
     index; the robot applied a force only when sent one, no more than the profile allows; the

@@ -21,12 +21,11 @@ from pipeline.models import model, model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import RECORDING_META, Recording
 
-from conftest import assert_one_line_error, run_cli, shared
+from conftest import EVERY_FRAME_CLI, assert_one_line_error, run_cli, shared
 from pipeline import catalogue
 
 # Live mode's stage settings (its defaults), for the offline runs compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
-EVERY_FRAME = ["--set", "live.max_lag_ms=1e9", "--set", "live.queue_frames=100000"]
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +79,7 @@ def _run_offline(path) -> Recording:
 def test_live_with_the_patients_model_is_recorded_with_it_and_agrees_with_offline(patient, tmp_path):
     live_path = tmp_path / "live.mcap"
     result = run_cli("live", "--source", f"replay:{patient.bag}", "--config", str(patient.config), "--record",
-                     str(live_path), "--rate", "2", *EVERY_FRAME, "--json")
+                     str(live_path), "--rate", "2", *EVERY_FRAME_CLI, "--json")
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["frames"] == 401 and summary["skipped"] == 0 and summary["dropped"] == 0
@@ -185,7 +184,7 @@ def test_live_over_zenoh_keeps_the_patients_model(patient, tmp_path):
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     time.sleep(2.0)
     live = subprocess.Popen([sys.executable, "-m", "pipeline", "live", "--source", f"zenoh:connect=tcp/127.0.0.1:{port}",
-                             "--config", str(patient.config), "--record", str(out), *EVERY_FRAME,
+                             "--config", str(patient.config), "--record", str(out), *EVERY_FRAME_CLI,
                              "--set", "live.wrench_wait_ms=50", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     _, pub_err = publisher.communicate(timeout=1200)
