@@ -84,17 +84,19 @@ def test_the_metrics_count_crossings_time_ahead_false_warnings_and_time_over():
 @pytest.mark.alone  # a robot process on its own cycle clock and live at its pace: beside other tests both fall behind
 def test_a_short_closed_loop_runs_live_in_the_loop_and_the_robot_applies_what_it_is_sent(tmp_path):
     """Two episodes with guidance off and wrench: each mode's live recording and the robot's
-    index; the robot applied a force only when sent one, no more than the profile allows; the
+    index; the robot applied a force only when sent one, no more than the profile allows (8 N
+    here, not its default 10); the
     validation measures every quantity and says which bound is not met (exit 1)."""
     out = tmp_path / "loop"
     result = run_cli("simulate", "closed-loop", "--episodes", "2", "--seed", "3", "--mode", "off", "--mode", "wrench",
-                     "--threshold", "1.4", "--warning-margin", "0.2", "--out", str(out))
+                     "--threshold", "1.4", "--warning-margin", "0.2", "--max-force", "8", "--out", str(out))
     assert result.returncode == 0, result.stderr
     for f in ("closed-loop.json", "off.mcap", "wrench.mcap", "off.episodes.json", "wrench.episodes.json"):
         assert (out / f).is_file(), f
     applied = {m: [e["max_applied_n"] for e in json.loads((out / f"{m}.episodes.json").read_text())["episodes"]]
                for m in ("off", "wrench")}
-    assert max(applied["off"]) == 0 and 1.0 < max(applied["wrench"]) <= 10.0 + 1e-9
+    assert max(applied["off"]) == 0 and 1.0 < max(applied["wrench"]) <= 8.0 + 1e-9
+    assert json.loads((out / "closed-loop.json").read_text())["max_force_n"] == 8.0
     result = run_cli("validate", "guidance", str(out), "--json")
     assert result.returncode == 1, result.stderr  # 2 episodes: the bound of 20 is not met, at least
     report = json.loads(result.stdout)

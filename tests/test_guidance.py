@@ -207,6 +207,80 @@ def test_the_restoring_force_is_bounded_ramped_points_back_and_returns_to_zero(t
     assert np.linalg.norm(none.force) < profile.max_force_n
 
 
+def test_rising_activations_are_carried_along_the_horizon(tables, elbow_motion):
+    """The arm still, every activation rising at 0.4/s: the time to threshold is when the strain at
+    this pose and the activations then reaches it (a fine walk), within the renewals' 20 ms; with
+    the activations held (activation_rate_s 0) a still arm reaches no threshold."""
+    pose, rate = np.array([40.0, 80.0, 0.0]), np.full(N, 0.4)
+    a0, dt, frames = np.full(N, 0.1), 0.005, 80  # 0.4 s: the smoothing (50 ms) settled
+    end = a0 + rate * (frames - 1) * dt
+    ahead = _strain(tables, pose, end + 0.3 * rate)[0]
+    now = _strain(tables, pose, end)[0]
+    theta = (now + ahead) / 2  # reached about 0.15 s after the last frame
+    assert (ahead > now + 0.02).all()
+    guides = {s: guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(activation_rate_s=s),
+                                _profile(theta, warning_margin_pp=0.001)) for s in (0.05, 0.0)}
+    for k in range(frames):
+        a = a0 + rate * k * dt
+        strain = _strain(tables, pose, a)[0]
+        outs = {s: g.step(k * dt, pose, np.zeros(3), a, strain) for s, g in guides.items()}
+    fine_t = np.linspace(0, 1.0, 4001)
+    walk = np.array([_strain(tables, pose, end + t * rate)[0] for t in fine_t])
+    for e in range(N):
+        expected = fine_t[np.nonzero(walk[:, e] > theta[e])[0][0]]
+        assert abs(outs[0.05].time_to_threshold[e] - expected) < 0.02, (e, outs[0.05].time_to_threshold[e], expected)
+        assert outs[0.05].zone[e] == guidance.WARNING
+    assert np.isnan(outs[0.0].time_to_threshold).all() and (outs[0.0].zone == guidance.SAFE).all()
+
+
+def test_over_everywhere_the_force_goes_back_along_the_path_and_holds_until_safe(tables, elbow_at, elbow_motion):
+    """Over at every pose of the layer at these activations (no contour): the way back is the
+    path's last safe pose, and the force points there; just under the threshold again the level
+    stays 1 (no settling at the threshold); safe, the force is back to zero within ramp_s."""
+    safe_pose, pose = np.array([30.0, 50.0, 0.0]), np.array([35.0, 100.0, 0.0])
+    low, high = np.full(N, 0.01), np.full(N, 0.8)
+    layer = tables.layer_lengths(0.0, "repaired")  # (8, n_pe, n_se)
+    lowest = np.array([tables.strain_of(np.full(layer[e].size, e), layer[e].ravel(), np.full(layer[e].size, 0.8)).min()
+                       for e in range(N)])
+    calm = _strain(tables, safe_pose, low)[0]
+    e = int(np.argmax(lowest - calm))  # the element most over everywhere at 0.8 and least at rest
+    theta = np.full(N, 50.0)
+    theta[e] = lowest[e] - 0.1
+    assert calm[e] < theta[e] - 0.5
+    p, profile = guidance.Params(ramp_s=0.1, activation_rate_s=0.0), _profile(theta, max_force_n=6.0, warning_margin_pp=0.3)
+    g = guidance.Guide(tables, "repaired", elbow_motion, p, profile)
+    dt, t = 0.005, 0.0
+    for _ in range(10):
+        g.step(t, safe_pose, np.zeros(3), low, calm)
+        t += dt
+    assert g.out.way_back[5] == 0.0 and np.linalg.norm(g.out.force) == 0.0
+    over = _strain(tables, pose, high)[0]
+    for _ in range(40):
+        out = g.step(t, pose, np.zeros(3), high, over)
+        t += dt
+    assert out.zone[e] == guidance.OVER and len(g.contour) == 0
+    assert np.allclose(out.way_back[:2], safe_pose[:2]) and abs(out.way_back[2] - np.hypot(*(safe_pose - pose)[:2])) < 1e-9
+    q = np.radians(pose)
+    move = elbow_at(q + np.radians(np.r_[out.way_back[3:5], 0.0]) * 1e-3) - elbow_at(q)
+    assert abs(np.linalg.norm(out.force) - 6.0) < 1e-9 and out.force @ move / np.linalg.norm(move) > 0.999 * 6.0
+    # Just under the threshold (within the warning margin, no time to it: still): held at 1.
+    near = over.copy()
+    near[e] = theta[e] - 0.1
+    for _ in range(10):
+        out = g.step(t, pose, np.zeros(3), high, near)
+        t += dt
+    assert out.zone[e] == guidance.WARNING and out.way_back[5] == 1.0 and abs(np.linalg.norm(out.force) - 6.0) < 1e-9
+    # Safe: zero within ramp_s, and the hold released (a warning now has its own level).
+    after = []
+    for _ in range(30):
+        after.append(np.linalg.norm(g.step(t, safe_pose, np.zeros(3), low, calm).force))
+        t += dt
+    assert after[int(0.1 / dt)] == 0.0 and not g.holding
+    near_again = calm.copy()
+    near_again[e] = theta[e] - 0.15
+    assert g.step(t, safe_pose, np.zeros(3), low, near_again).way_back[5] == pytest.approx(0.5)
+
+
 def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
     """Offline over ABD01 (strain up to 1.8 %) with thresholds of 1.5 %: zones follow the strain
     channel, the force stays within its bound and its ramp, and is zero after ramp_s of safety."""

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import OptionError, PipelineError
+from pipeline.safety import Safety
 from pipeline.robot.limits import MAX_DURATION_S, MIN_RANGE_DEG, MIN_SPLIT_S
 from pipeline.robot.limits import MAX_SHOULDER_FROM_BASE_M as MAX_CENTER_M
 from pipeline.robot.limits import MAX_STIFFNESS_N_PER_M as MAX_STIFFNESS
@@ -175,7 +176,8 @@ def cmd_simulate_closed_loop(args: argparse.Namespace) -> int:
         raise OptionError("--out", "the folder is not empty (a closed-loop run writes a folder of its own)", out_dir)
     patient = Patient(stiffness_n_per_m=args.patient_stiffness, max_speed_deg_s=args.max_speed)
     plan = run_closed_loop(args.episodes, args.seed, out_dir, tuple(args.mode or ("off", "advise", "wrench")), patient,
-                           args.threshold, args.warning_margin, args.stiffness, progress=lambda text: err.print(text))
+                           args.threshold, args.warning_margin, args.stiffness, max_force_n=args.max_force,
+                           progress=lambda text: err.print(text))
     err.print(f"wrote {out_dir}: {len(plan['episodes'])} episodes x {', '.join(plan['modes'])} "
               f"(`pipeline validate guidance {out_dir}` compares them)")
     return 0
@@ -221,6 +223,9 @@ def register(sub: Subparsers) -> None:
                          "is about 1 %% at rest mid-range, more towards the end of the range and with effort)")
     cl.add_argument("--warning-margin", type=between(0.0, 50.0, above=True, unit="pp"), default=0.2, metavar="PP",
                     help="the profile's warning margin, percentage points (default 0.2, for thresholds near 1 %%)")
+    most = next(f.metadata["maximum"] for f in fields(Safety) if f.name == "max_force_n")  # the profile's own bound
+    cl.add_argument("--max-force", type=between(0.0, most, above=True, unit="N"), default=Safety.max_force_n, metavar="N",
+                    help="the profile's largest force the robot may add (default 10 N, the profile's default)")
     cl.add_argument("--stiffness", type=between(0.0, MAX_STIFFNESS, above=True, unit="N/m"), default=30.0, metavar="K",
                     help="the robot's positional stiffness (default 30 N/m)")
     cl.add_argument("--patient-stiffness", type=between(1.0, 5000.0, unit="N/m"), default=100.0, metavar="K",

@@ -9,8 +9,9 @@ safety profile (:class:`pipeline.safety.Safety`: the thresholds, ``warning_margi
 
 - **margin** (percentage points): threshold minus strain;
 - **time to threshold** (s): the strain predicted along the current velocity, held constant over
-  ``horizon_s`` (the strain tables at the predicted poses and the current activations, at
-  ``horizon_steps`` instants), and the first instant it reaches the threshold, linearly between
+  ``horizon_s``, the activations carried along at their current rate (smoothed over
+  ``activation_rate_s``): the strain tables at the predicted poses and activations, at
+  ``horizon_steps`` instants, and the first instant it reaches the threshold, linearly between
   them; 0 when the element is over it, NaN when the horizon ends first;
 - **zone**: 2 (over) when the strain is above its threshold (as the maps' unsafe bits); 1
   (warning) when the margin is below ``warning_margin_pp`` or the threshold is reached within
@@ -23,12 +24,15 @@ safety profile (:class:`pipeline.safety.Safety`: the thresholds, ``warning_margi
   axial rotation and activations, against its own threshold: a pose is unsafe where any element
   is over), found on the grid's edges by linear interpolation, and its point nearest the pose in
   the map's plane (plane of elevation, elevation, degrees): its distance and the direction back
-  (towards it from an unsafe pose, away from it from a safe one);
+  (towards it from an unsafe pose, away from it from a safe one). When the whole layer is over
+  at these activations (the strain is the effort's, and a map at one activation cannot say where
+  the effort is less), the way back is the path's own: its latest pose where every element was
+  safe;
 - **the restoring force** (N, shoulder frame, at the elbow): along the direction back, as the
   elbow moves for it (the joint's own kinematics), of magnitude ``max_force_n`` times the frame's
   level of danger (0 when safe, rising to 1 as the margin falls to 0 or the time to threshold to
-  0), changed at most ``max_force_n / ramp_s`` per second, so that it is continuous, never above
-  ``max_force_n``, and back to exactly zero within ``ramp_s`` of the last unsafe frame. A frame
+  0, and held at 1 from an over frame until every element is safe again), changed at most ``max_force_n / ramp_s`` per second, so that it is continuous, never above
+  ``max_force_n``, and back to exactly zero within ``ramp_s`` of the first safe frame. A frame
   with no activations (its solve skipped) ramps the force towards zero.
 
 :class:`Guide` holds the force between frames: offline, the stage steps it through a recording's
@@ -67,6 +71,10 @@ class Params:
     # the time to threshold counts down from its prediction and the way back is the nearest point
     # of the last contour. Every frame has its own margin, zone, level and force.
     renew_hz: float = field(default=50.0, metadata={"minimum": 0, "above": True, "maximum": 10_000.0})
+    # The activations' rate (smoothed over this time constant, s) carries them along the horizon
+    # with the pose: a raise against the robot needs more effort the higher it goes, which the
+    # strain at the current activations does not see coming. 0: activations held.
+    activation_rate_s: float = field(default=0.05, metadata={"minimum": 0, "maximum": 10.0})
 
 
 @dataclass
@@ -131,6 +139,22 @@ class Columns:
         e = self.e
         return (1 - wl) * self.strain[e, il] + wl * self.strain[e, il + 1]
 
+    def strain_at(self, lmt: np.ndarray, activation: np.ndarray) -> np.ndarray:
+        """Strain (%) at l_MT (k, 8) m and activations (k, 8), bilinear in the tables (as
+        :meth:`at` then :meth:`strain_of`, with an activation per row)."""
+        t = self.tables
+        n_l = self.strain.shape[1]
+        fa = np.clip(np.maximum(activation, MIN_ACTIVATION), 0.0, 1.0) / t.grid.activation_step
+        ia = np.minimum(fa.astype(int), len(t.activations) - 2)
+        wa = fa - ia
+        fl = np.clip((lmt - self.start) / self.step, 0, n_l - 1.000001)
+        il = fl.astype(int)
+        wl = fl - il
+        rows, e = self.rows, self.e
+        low = (1 - wl) * rows[e, ia, il] + wl * rows[e, ia, il + 1]
+        high = (1 - wl) * rows[e, ia + 1, il] + wl * rows[e, ia + 1, il + 1]
+        return (1 - wa) * low + wa * high
+
     def threshold_lengths(self, thresholds: np.ndarray) -> np.ndarray:
         """Per element, the musculotendon length (m) at which its strain first reaches its
         threshold; +inf where it never does, -inf where it does from the table's shortest length.
@@ -191,6 +215,10 @@ class Guide:
         self.predicted_ttt = np.full(_N, np.nan)  # s, as predicted at predicted_s
         self.predicted_s = np.nan
         self.contour = np.empty((0, 2))  # the last threshold contour's points (deg)
+        self.last_safe = np.full(2, np.nan)  # the path's latest pose with every element safe (deg)
+        self.holding = False  # over since the last safe frame: the level held at 1
+        self.activation_prev, self.activation_prev_s = np.full(_N, np.nan), np.nan
+        self.activation_rate = np.zeros(_N)  # 1/s, smoothed over activation_rate_s
         self.elbow_jacobian = np.zeros((3, 2))  # m/rad: the elbow's motion per (plane, elevation)
 
     def step(self, t_s: float, gh_deg: np.ndarray, gh_velocity_deg_s: np.ndarray, activation: np.ndarray,
@@ -205,6 +233,7 @@ class Guide:
         # One sum is finite only if every term is (NaN and +-inf propagate): 3 checks in one.
         if math.isfinite(float(activation.sum() + strain.sum() + gh_deg.sum())):
             velocity = gh_velocity_deg_s if math.isfinite(float(gh_velocity_deg_s.sum())) else self.still
+            self._activation_rate(t_s, activation)
             level = self._assess(t_s, gh_deg, velocity, activation, strain)
             if level > 0 and np.isfinite(out.way_back[3]):
                 target = most_force * level * self._elbow_direction(out.way_back[3:5])
@@ -235,7 +264,7 @@ class Guide:
             self.renewed_s = t_s
             self.columns.at(activation)
             if first or not self.renew_contour:
-                self._predict(t_s, gh_deg, velocity, strain)
+                self._predict(t_s, gh_deg, velocity, activation, strain)
                 self._renew_elbow_jacobian(gh_deg)
             if first or self.renew_contour:
                 self._renew_contour(gh_deg)
@@ -251,16 +280,41 @@ class Guide:
         by_margin = np.clip(1.0 - out.margin / safety.warning_margin_pp, 0.0, 1.0)
         by_time = np.where(np.isfinite(ttt), 1.0 - ttt / safety.horizon_s, 0.0)
         level = float(np.max(np.maximum(by_margin, by_time)))
+        # From an over frame the level holds at 1 until every element is safe again: a force
+        # falling with the margin would let the arm settle at the threshold, half its frames over.
+        if over.any():
+            self.holding = True
+        elif level == 0.0:
+            self.holding = False
+        if self.holding:
+            level = 1.0
+        else:
+            if level == 0.0:
+                self.last_safe[:] = gh_deg[:2]
         self._way_back(gh_deg, bool(over.any()))
         out.way_back[5] = level
         return level
 
-    def _predict(self, t_s: float, gh_deg: np.ndarray, velocity: np.ndarray, strain: np.ndarray) -> None:
-        """The time to each threshold along the current velocity, at the current activations
-        (the frame's columns): l_MT as the strain stage reads it (the cubic spline)."""
+    def _activation_rate(self, t_s: float, activation: np.ndarray) -> None:
+        """The activations' rate since the last frame that had them, smoothed (first order)."""
+        smoothing, dt = self.p.activation_rate_s, t_s - self.activation_prev_s
+        if smoothing > 0 and dt > 0:  # NaN before the first frame with activations
+            gain = 1.0 - math.exp(-dt / smoothing)
+            self.activation_rate += gain * ((activation - self.activation_prev) / dt - self.activation_rate)
+        self.activation_prev[:] = activation
+        self.activation_prev_s = t_s
+
+    def _predict(self, t_s: float, gh_deg: np.ndarray, velocity: np.ndarray, activation: np.ndarray,
+                 strain: np.ndarray) -> None:
+        """The time to each threshold along the current velocity, the activations carried along
+        by their rate: l_MT as the strain stage reads it (the cubic spline)."""
         theta = self.thresholds
         poses = gh_deg + self.tau[:, None] * velocity
-        predicted = self.columns.strain_of(self.tables.lengths(poses, self.path_model))  # (k, 8)
+        lengths = self.tables.lengths(poses, self.path_model)
+        if self.p.activation_rate_s > 0:
+            predicted = self.columns.strain_at(lengths, activation + self.tau[:, None] * self.activation_rate)
+        else:
+            predicted = self.columns.strain_of(lengths)  # (k, 8)
         before = np.vstack([strain, predicted[:-1]])
         reached = predicted > theta
         first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
@@ -287,10 +341,20 @@ class Guide:
         self.contour = contour_points(self.unsafe_by, tables.pe, tables.se)
 
     def _way_back(self, gh_deg: np.ndarray, inside: bool) -> None:
-        """The last contour's point nearest the pose, its distance and the direction back."""
+        """The last contour's point nearest the pose, its distance and the direction back; with
+        no contour while over or held (:attr:`holding`), the path's last safe pose."""
         wb, points = self.out.way_back, self.contour
-        if not len(points):  # the whole layer on one side: no way back to show
-            wb[:5] = np.nan
+        if not len(points):
+            # The whole layer on one side. Over everywhere at these activations: the strain is the
+            # effort's, and the effort changes with the pose, which the map at one activation
+            # cannot say. The path can: its last pose where every element was safe, with the
+            # activations the arm needed there.
+            offset = self.last_safe - gh_deg[:2]
+            distance = float(np.sqrt(offset @ offset))
+            if (inside or self.holding) and distance > 0:  # NaN (no safe pose since the restart) is not > 0
+                wb[0:2], wb[2], wb[3:5] = self.last_safe, distance, offset / distance
+            else:
+                wb[:5] = np.nan
             return
         offset = points - gh_deg[:2]
         d2 = np.einsum("ij,ij->i", offset, offset)

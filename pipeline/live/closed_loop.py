@@ -170,7 +170,7 @@ def serve(job: dict) -> dict:
 
 def run_closed_loop(n: int, seed: int, out: Path, modes: tuple[str, ...] = MODES, patient: Patient = Patient(),
                     threshold_pct: float = 1.4, warning_margin_pp: float = 0.2, stiffness_n_per_m: float = 30.0,
-                    progress: Callable[[str], None] | None = None) -> dict:
+                    max_force_n: float = 10.0, progress: Callable[[str], None] | None = None) -> dict:
     """``n`` seeded episodes, each run with every mode of ``modes``, into ``out``: per mode the
     live recording ``MODE.mcap`` and the robot's index ``MODE.episodes.json``; ``closed-loop.json``
     says what was run (episodes, patient, profile, modes)."""
@@ -185,9 +185,10 @@ def run_closed_loop(n: int, seed: int, out: Path, modes: tuple[str, ...] = MODES
     eps = make_episodes(n, seed, patient.max_speed_deg_s)
     session = Session.from_dict({"exercise": "closed-loop", "stiffness_n_per_m": stiffness_n_per_m,
                                  "force_torque_sensor": True,
-                                 "safety": {"threshold_pct": threshold_pct, "warning_margin_pp": warning_margin_pp}})
+                                 "safety": {"threshold_pct": threshold_pct, "warning_margin_pp": warning_margin_pp,
+                                            "max_force_n": max_force_n}})
     plan = {"episodes": [e.as_dict() for e in eps], "patient": asdict(patient), "seed": seed,
-            "threshold_pct": threshold_pct, "warning_margin_pp": warning_margin_pp,
+            "threshold_pct": threshold_pct, "warning_margin_pp": warning_margin_pp, "max_force_n": max_force_n,
             "robot_stiffness_n_per_m": stiffness_n_per_m, "modes": list(modes)}
     (out / "closed-loop.json").write_text(json.dumps(plan, indent=2))
     session_dict = {**asdict(session), "safety": session.safety.as_table()}
