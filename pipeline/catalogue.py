@@ -51,8 +51,9 @@ LIVE_FRAME_NAMES = ("latency", "waited", "queue", "skipped", "dropped_before", "
                     "prediction_error", "helper_late")
 LIVE_FRAME_UNITS = ("ms", "ms", "count", "flag", "count", "s", "flag", "rad", "flag")
 GUIDANCE_WAY_BACK_NAMES = ("target_plane_elv", "target_shoulder_elv", "distance", "direction_plane_elv",
-                           "direction_shoulder_elv", "level")
-GUIDANCE_WAY_BACK_UNITS = ("deg", "deg", "deg", "1", "1", "1")
+                           "direction_shoulder_elv", "level", "contour_plane_elv", "contour_shoulder_elv",
+                           "contour_distance", "from_path")
+GUIDANCE_WAY_BACK_UNITS = ("deg", "deg", "deg", "1", "1", "1", "deg", "deg", "deg", "1")
 GUIDANCE_FORCE_NAMES = ("force_x", "force_y", "force_z")
 DECODE_ERROR_NAMES = ("topic", "count", "reason")
 DECODE_ERROR_UNITS = ("index", "count", "index")
@@ -195,7 +196,8 @@ GUIDANCE_ZONE = _spec("/guidance/zone", "pipeline.ElementZones", RC_ELEMENTS, "z
 GUIDANCE_TIME_TO_THRESHOLD = _spec("/guidance/time_to_threshold", "pipeline.TimeToThreshold", RC_ELEMENTS, "s", "frame",
                                    "time until each element's threshold at the current velocity")
 GUIDANCE_WAY_BACK = _spec("/guidance/way_back", "pipeline.WayBack", GUIDANCE_WAY_BACK_NAMES, GUIDANCE_WAY_BACK_UNITS,
-                          "frame", "the nearest pose on the active map's threshold contour and the direction back")
+                          "frame", "the way back (the path's last safe pose, else the nearest contour pose), the danger level, "
+                          "and the active map's threshold contour pose nearest the arm")
 GUIDANCE_FORCE = _spec("/guidance/restoring_force", "pipeline.RestoringForce", GUIDANCE_FORCE_NAMES, "N", "frame",
                        "the restoring force at the elbow (shoulder frame)")
 

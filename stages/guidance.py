@@ -10,7 +10,9 @@ the stream's frames in the frame loop, after the strain.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from typing import Any, Callable
 
 import numpy as np
@@ -42,6 +44,19 @@ def elbow_motion(model: Any) -> Callable[[np.ndarray], np.ndarray]:
     return Glenohumeral.of(model.model, model.state).elbow_jacobian
 
 
+def max_gap_s(meta: Any) -> float:
+    """The session's ``max_gap_s`` (live mode restarts at such a gap, and so does the guidance
+    offline); no session (a trial's recording): no restarts. Read from the session's JSON as
+    :func:`pipeline.safety.of_metadata` reads the profile (the session's own reader is the
+    robot's layer)."""
+    try:
+        doc = json.loads(meta.get("session", "null"))
+    except (ValueError, TypeError, RecursionError):
+        return math.inf  # said by the safety resource, which reads the same JSON first
+    gap = doc.get("max_gap_s") if isinstance(doc, dict) else None
+    return float(gap) if isinstance(gap, (int, float)) and gap > 0 else math.inf
+
+
 def _columns(names: tuple[str, ...], wanted: tuple[str, ...], topic: str) -> list[int]:
     missing = [n for n in wanted if n not in names]
     if missing:
@@ -54,7 +69,7 @@ def _attrs(p: Params, safety: Safety, path_model: str, rate: str) -> dict[str, s
     return {"sample_rate_hz": rate, "path_model": path_model, "threshold_pct": json.dumps(list(safety.per_element())),
             "elements": json.dumps(list(RC_ELEMENTS)), "warning_margin_pp": repr(safety.warning_margin_pp),
             "horizon_s": repr(safety.horizon_s), "max_force_n": repr(safety.max_force_n),
-            "ramp_s": repr(p.ramp_s), "renew_hz": repr(p.renew_hz)}
+            **{f.name: repr(getattr(p, f.name)) for f in dataclasses.fields(p)}}
 
 
 def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
@@ -71,7 +86,8 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     path_model = strain.attrs.get("path_model", "repaired")
     guide = ctx.state.get("guide")  # a window of a session: the force goes on from the window before
     if guide is None:
-        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p, safety)
+        guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p, safety,
+                      max_gap_s(ctx.meta))
         if ctx.window is not None:
             ctx.state["guide"] = guide
     n = len(q)
@@ -109,7 +125,7 @@ class LiveGuidance(Step):
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
         self.path_model = ctx.shared.get("strain_path_model", "repaired")  # the strain step's
         self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_motion(ctx.resource("model")), p,
-                           ctx.resource("safety"))
+                           ctx.resource("safety"), max_gap_s(ctx.meta))
         self.no_activation = np.full(len(RC_ELEMENTS), np.nan)
 
     def warm_up(self) -> None:
@@ -135,12 +151,17 @@ class LiveGuidance(Step):
         self.guide.restart()
 
     def forget(self) -> None:
-        self.guide.restart()
+        self.guide.forget()  # the rehearsal's strains are no patient's
 
 
 def _live_channels(ctx: LiveContext, p: Params, rate_hz: float) -> list[LiveChannel]:
     attrs = _attrs(p, ctx.resource("safety"), ctx.shared.get("strain_path_model", "repaired"), f"{rate_hz:g}")
-    return [LiveChannel(spec, attrs) for spec in OUTPUTS]
+    # The velocity the guidance predicted along, which live mode otherwise leaves to the offline
+    # run: with it the stage replays live's guidance from live's own inputs (pipeline.live.replay).
+    info = ctx.resource("model").info
+    speeds = LiveChannel(catalogue.QD, {"sample_rate_hz": f"{rate_hz:g}", "filter": "causal"}, info.coordinates,
+                         tuple(f"{u}/s" for u in info.coordinate_units()))
+    return [speeds, *(LiveChannel(spec, attrs) for spec in OUTPUTS)]
 
 
 STAGE = Stage(

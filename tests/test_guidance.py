@@ -17,6 +17,8 @@ from pipeline.runner import run as runner
 from pipeline.safety import Safety
 from stages import guidance as guidance_stage
 
+from conftest import run_cli
+
 MODEL = "model/TSM_subject_noWeight.osim"
 N = len(catalogue.RC_ELEMENTS)
 
@@ -147,13 +149,14 @@ def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_motion)
         theta[rng.integers(N)] = now.max() + rng.uniform(-0.3, 0.3)
         out = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(), _profile(theta)).step(
             0.0, pose, np.zeros(3), a, now)
-        if not np.isfinite(out.way_back[0]):
+        if not np.isfinite(out.way_back[6]):
             continue
+        assert out.way_back[9] == 0.0 and np.array_equal(out.way_back[:3], out.way_back[6:9])  # no path behind
         # The maps' own unsafe mask at this layer (their interpolation of the map, not ours).
         maps = np.empty((N + 1, len(tables.pe), len(tables.se)), dtype=np.float32)
         unsafe = np.empty((len(tables.pe), len(tables.se)))
         map_layer(tables, pose[2], a, "repaired", theta, maps, unsafe)
-        target = out.way_back[:2]
+        target = out.way_back[6:8]
         i = np.searchsorted(tables.pe, target[0]) - 1
         j = np.searchsorted(tables.se, target[1]) - 1
         cell = unsafe[max(i, 0):i + 2, max(j, 0):j + 2] > 0
@@ -163,8 +166,8 @@ def test_the_way_back_is_on_the_maps_own_threshold_contour(tables, elbow_motion)
         pe, se = np.meshgrid(tables.pe, tables.se, indexing="ij")
         other = (unsafe == 0) if inside else (unsafe > 0)
         d_other = np.sqrt((pe[other] - pose[0]) ** 2 + (se[other] - pose[1]) ** 2).min()
-        assert out.way_back[2] <= d_other + 1e-9
-        assert abs(out.way_back[2] - np.hypot(*(target - pose[:2]))) < 1e-9
+        assert out.way_back[8] <= d_other + 1e-9
+        assert abs(out.way_back[8] - np.hypot(*(target - pose[:2]))) < 1e-9
         assert abs(np.hypot(*out.way_back[3:5]) - 1) < 1e-9
         checked += 1
     assert checked >= 20
@@ -258,8 +261,8 @@ def test_over_everywhere_the_force_goes_back_along_the_path_and_holds_until_safe
     for _ in range(40):
         out = g.step(t, pose, np.zeros(3), high, over)
         t += dt
-    assert out.zone[e] == guidance.OVER and len(g.contour) == 0
-    assert np.allclose(out.way_back[:2], safe_pose[:2]) and abs(out.way_back[2] - np.hypot(*(safe_pose - pose)[:2])) < 1e-9
+    assert out.zone[e] == guidance.OVER and len(g.contour) == 0 and np.isnan(out.way_back[6:9]).all()
+    assert out.way_back[9] == 1.0 and np.allclose(out.way_back[:2], safe_pose[:2]) and abs(out.way_back[2] - np.hypot(*(safe_pose - pose)[:2])) < 1e-9
     q = np.radians(pose)
     move = elbow_at(q + np.radians(np.r_[out.way_back[3:5], 0.0]) * 1e-3) - elbow_at(q)
     assert abs(np.linalg.norm(out.force) - 6.0) < 1e-9 and out.force @ move / np.linalg.norm(move) > 0.999 * 6.0
@@ -279,6 +282,34 @@ def test_over_everywhere_the_force_goes_back_along_the_path_and_holds_until_safe
     near_again = calm.copy()
     near_again[e] = theta[e] - 0.15
     assert g.step(t, safe_pose, np.zeros(3), low, near_again).way_back[5] == pytest.approx(0.5)
+
+
+def test_with_a_safe_pose_behind_the_way_back_is_the_path_and_the_contour_is_kept_beside_it(tables, elbow_motion):
+    """Over at a pose whose map has a contour, after a safe pose: the target is the path's (the
+    safe pose, from_path 1), the contour's nearest point is in its own columns, and a restart
+    (a gap in the stream) forgets the path but not the strains seen."""
+    a = np.full(N, 0.2)
+    pose_a, pose_b = np.array([60.0, 40.0, 0.0]), np.array([10.0, 110.0, 0.0])
+    at_a, at_b = _strain(tables, pose_a, a)[0], _strain(tables, pose_b, a)[0]
+    worst = int(np.argmax(at_b - at_a))  # Subscapularis_M: 1.1 pp more at pose_b
+    theta = np.full(N, 50.0)
+    theta[worst] = at_b[worst] - 0.1
+    assert at_a[worst] < theta[worst] - 0.2
+    g = guidance.Guide(tables, "repaired", elbow_motion, guidance.Params(), _profile(theta, warning_margin_pp=0.05),
+                       max_gap_s=0.05)
+    g.step(0.0, pose_a, np.zeros(3), a, at_a)
+    for k in range(1, 6):
+        out = g.step(k * 0.005, pose_b, np.zeros(3), a, at_b)
+    assert out.zone[worst] == guidance.OVER and len(g.contour) > 0
+    assert out.way_back[9] == 1.0 and np.array_equal(out.way_back[:2], pose_a[:2])
+    assert np.allclose(out.way_back[3:5], (pose_a - pose_b)[:2] / np.hypot(*(pose_a - pose_b)[:2]))
+    assert np.isfinite(out.way_back[6:9]).all() and out.way_back[8] < out.way_back[2]  # the contour is nearer
+    seen = g.seen.copy()
+    out = g.step(0.2, pose_b, np.zeros(3), a, at_b)  # 175 ms after the last frame: a restart
+    assert out.way_back[9] == 0.0 and np.array_equal(out.way_back[:3], out.way_back[6:9])
+    assert np.array_equal(g.seen, seen) and np.isfinite(seen).sum() == 2 * N  # two nodes seen, kept
+    g.forget()
+    assert np.isneginf(g.seen).all()
 
 
 def test_the_stage_over_a_trial_follows_its_strain(processed_abd01, tmp_path):
@@ -330,10 +361,12 @@ def test_bench_guidance_runs_live_without_and_with_the_stage(session):
 
 
 @pytest.mark.slow
-def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(session, tmp_path):
-    """A live replay records the five guidance channels; the offline stage over the same raw
-    channels with live's settings agrees as far as its inputs do (live solves its muscles from
-    matrices built ahead, so activations and strain differ by about 1e-4)."""
+def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(session, tmp_path, monkeypatch):
+    """A live replay records the five guidance channels; the offline stage over live's own inputs
+    gives them again to 1e-9 (`validate replay`), and not with another ramp; over the raw
+    channels, through the offline chain, it agrees as far as its inputs do (live solves its
+    muscles from matrices built ahead, so activations and strain differ by about 1e-4)."""
+    from pipeline.live import replay
     from pipeline.live.engine import LiveParams
     from pipeline.live.main import run_live
     from pipeline.runner.run import apply_overrides
@@ -345,6 +378,17 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
     summary = run_live(f"replay:{bag}", record=out, rate=2.0, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
                        stage_params=_live_stages([f"safety.threshold_pct={thresholds}"]))
     assert summary.skipped == 0
+    result = run_cli("validate", "replay", str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["met"] and report["max_abs_difference"] <= 1e-9 and report["only_one_has"] == 0, report
+    assert all(c["values_compared"] > 100 for c in report["channels"].values()), report
+    recorded = replay._recorded_params
+    monkeypatch.setattr(replay, "_recorded_params",
+                        lambda rec: {**recorded(rec), "guidance": {**recorded(rec)["guidance"], "ramp_s": 0.1}})
+    other = replay.guidance(str(out))["channels"]
+    assert other["/live/guidance/restoring_force"]["max_abs_difference"] > 0.1
+    assert other["/live/guidance/margin"]["max_abs_difference"] <= 1e-9  # the ramp moves only the force
     settings = {"kinematics.method": "kalman", "forces.method": "kalman", "strain.method": "tables",
                 "safety.threshold_pct": thresholds}
     runner.run(out, apply_overrides(registry(), [f"{k}={v}" for k, v in settings.items()]))

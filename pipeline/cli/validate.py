@@ -216,6 +216,27 @@ def cmd_validate_guidance(args: argparse.Namespace) -> int:
     return 0 if all(c["met"] is not False for c in report["criteria"].values()) else 1
 
 
+REPLAY_BOUND = 1e-9  # the stage is the live step's code: only the last bits of the arithmetic may differ
+
+
+def cmd_validate_replay(args: argparse.Namespace) -> int:
+    from pipeline.live.replay import guidance as replay_guidance
+
+    report = replay_guidance(args.recording)
+    report["bound"] = REPLAY_BOUND
+    report["met"] = report["max_abs_difference"] <= REPLAY_BOUND and report["only_one_has"] == 0
+    if args.json:
+        print_json(report)
+    else:
+        out.print(f"{args.recording}: the guidance stage over live's own inputs, {report['frames']} frames, "
+                  f"{report['restarts']} restarts")
+        for topic, c in report["channels"].items():
+            out.print(f"  {topic}: largest difference {c['max_abs_difference']:.3g} over {c['values_compared']} values, "
+                      f"{c['only_one_has']} only in one")
+        out.print(f"  {'met' if report['met'] else 'not met'}: within {REPLAY_BOUND:g}, the same values present")
+    return 0 if report["met"] else 1
+
+
 def register(sub: Subparsers) -> None:
     v_sub = group(sub, "validate", "compare results with the published ones", "what")
     vi = v_sub.add_parser("ik", help="unfiltered IK against reference/ik, RMS per coordinate (exit 1 when a bound is broken)")
@@ -255,6 +276,11 @@ def register(sub: Subparsers) -> None:
     vg.add_argument("folder", metavar="DIR")
     vg.add_argument("--json", action="store_true")
     vg.set_defaults(func=cmd_validate_guidance)
+    vr = v_sub.add_parser("replay", help="a live recording made with --guide: the offline guidance stage over live's own "
+                                         "inputs reproduces live's guidance (exit 1 when it differs by more than 1e-9)")
+    vr.add_argument("recording", metavar="RECORDING")
+    vr.add_argument("--json", action="store_true")
+    vr.set_defaults(func=cmd_validate_replay)
     vl = v_sub.add_parser("live", help="a finished live recording against the offline pipeline on its raw data")
     vl.add_argument("recording", metavar="RECORDING")
     vl.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="offline stage parameters")

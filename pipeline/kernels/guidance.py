@@ -75,6 +75,11 @@ class Params:
     # with the pose: a raise against the robot needs more effort the higher it goes, which the
     # strain at the current activations does not see coming. 0: activations held.
     activation_rate_s: float = field(default=0.05, metadata={"minimum": 0, "maximum": 10.0})
+    # The session's own strains join the prediction: each element's highest strain seen at each
+    # node of the strain tables' grid (the nearest to the frame's pose) since the session began.
+    # Where the effort of being there is what raises the strain, the pose's last visit says so,
+    # and a map at the current activations cannot. False: the tables alone.
+    remember: bool = True
 
 
 @dataclass
@@ -191,11 +196,16 @@ class Guide:
     p : Params
     safety : Safety
         The patient's profile: thresholds, warning margin, horizon and the largest force.
+    max_gap_s : float
+        Frames further apart than this are of two stretches of the stream: the guidance restarts
+        between them (:meth:`restart`), as live mode restarts its estimators at such a gap (the
+        session's ``max_gap_s``), so that offline and live restart on the same frames.
     """
 
     def __init__(self, tables: StrainTables, path_model: str, elbow_motion: Callable[[np.ndarray], np.ndarray],
-                 p: Params, safety: Safety):
+                 p: Params, safety: Safety, max_gap_s: float = math.inf):
         self.tables, self.path_model, self.elbow_motion, self.p = tables, path_model, elbow_motion, p
+        self.max_gap_s = max_gap_s
         self.safety = safety
         self.thresholds = np.asarray(safety.per_element(), dtype=float)
         k = p.horizon_steps
@@ -204,10 +214,25 @@ class Guide:
         self.columns = Columns(tables)
         self.out = FrameGuidance()
         self.still = np.zeros(3)
+        self.seen = np.full((len(tables.ar), len(tables.pe), len(tables.se), _N), -np.inf)  # %
+        self.axes = [(ax[0], ax[1] - ax[0], len(ax) - 1) for ax in (tables.ar, tables.pe, tables.se)]
         self.restart()
 
+    def forget(self) -> None:
+        """A new session: :meth:`restart`, and the strains seen forgotten."""
+        self.seen.fill(-np.inf)
+        self.restart()
+
+    def _nodes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grid's nearest node (ar, pe, se indices) of each pose (k, 3: pe, se, ar deg)."""
+        out = []
+        for (start, step, last), col in zip(self.axes, (2, 0, 1)):
+            out.append(np.clip(np.rint((poses[:, col] - start) / step), 0, last).astype(np.intp))
+        return out[0], out[1], out[2]
+
     def restart(self) -> None:
-        """A new stream (or a gap in it): no force, no frame before, nothing predicted."""
+        """A new stream (or a gap in it): no force, no frame before, nothing predicted; the
+        strains seen (``remember``) are the session's and stay (:meth:`forget` clears them)."""
         self.force = np.zeros(3)
         self.t_prev: float | None = None
         self.renewed_s = -np.inf  # when the last renewal was due
@@ -227,6 +252,8 @@ class Guide:
         elements' activations and tendon strain (%). Returns the rows (overwritten next frame)."""
         out, p = self.out, self.p
         most_force = self.safety.max_force_n
+        if self.t_prev is not None and t_s - self.t_prev > self.max_gap_s:
+            self.restart()
         dt = 0.0 if self.t_prev is None else max(t_s - self.t_prev, 0.0)
         self.t_prev = t_s
         target = np.zeros(3)
@@ -234,6 +261,10 @@ class Guide:
         if math.isfinite(float(activation.sum() + strain.sum() + gh_deg.sum())):
             velocity = gh_velocity_deg_s if math.isfinite(float(gh_velocity_deg_s.sum())) else self.still
             self._activation_rate(t_s, activation)
+            if p.remember:
+                node = self._nodes(gh_deg[None, :])
+                seen = self.seen[node[0][0], node[1][0], node[2][0]]
+                np.maximum(seen, strain, out=seen)
             level = self._assess(t_s, gh_deg, velocity, activation, strain)
             if level > 0 and np.isfinite(out.way_back[3]):
                 target = most_force * level * self._elbow_direction(out.way_back[3:5])
@@ -315,6 +346,8 @@ class Guide:
             predicted = self.columns.strain_at(lengths, activation + self.tau[:, None] * self.activation_rate)
         else:
             predicted = self.columns.strain_of(lengths)  # (k, 8)
+        if self.p.remember:
+            np.maximum(predicted, self.seen[self._nodes(poses)], out=predicted)
         before = np.vstack([strain, predicted[:-1]])
         reached = predicted > theta
         first = np.where(reached.any(axis=0), reached.argmax(axis=0), -1)
@@ -341,31 +374,27 @@ class Guide:
         self.contour = contour_points(self.unsafe_by, tables.pe, tables.se)
 
     def _way_back(self, gh_deg: np.ndarray, inside: bool) -> None:
-        """The last contour's point nearest the pose, its distance and the direction back; with
-        no contour while over or held (:attr:`holding`), the path's last safe pose."""
+        """The way back (the force's target) and the last contour's point nearest the pose."""
         wb, points = self.out.way_back, self.contour
-        if not len(points):
-            # The whole layer on one side. Over everywhere at these activations: the strain is the
-            # effort's, and the effort changes with the pose, which the map at one activation
-            # cannot say. The path can: its last pose where every element was safe, with the
-            # activations the arm needed there.
-            offset = self.last_safe - gh_deg[:2]
-            distance = float(np.sqrt(offset @ offset))
-            if (inside or self.holding) and distance > 0:  # NaN (no safe pose since the restart) is not > 0
-                wb[0:2], wb[2], wb[3:5] = self.last_safe, distance, offset / distance
-            else:
-                wb[:5] = np.nan
-            return
-        offset = points - gh_deg[:2]
-        d2 = np.einsum("ij,ij->i", offset, offset)
-        k = int(np.argmin(d2))
-        distance = float(np.sqrt(d2[k]))
-        wb[0:2] = points[k]
-        wb[2] = distance
-        if distance > 0:
-            wb[3:5] = offset[k] / distance if inside else -offset[k] / distance
+        if len(points):
+            offset = points - gh_deg[:2]
+            d2 = np.einsum("ij,ij->i", offset, offset)
+            k = int(np.argmin(d2))
+            distance = float(np.sqrt(d2[k]))
+            wb[6:8], wb[8] = points[k], distance
+        else:  # the whole layer on one side
+            wb[6:9] = np.nan
+        # The path's last safe pose, where there is one and the arm has left it: the arm was
+        # there with the activations it needed there, which a map at one activation cannot say.
+        offset = self.last_safe - gh_deg[:2]
+        distance = float(np.sqrt(offset @ offset))
+        if distance > 0:  # NaN (no safe pose since the restart) is not > 0
+            wb[0:2], wb[2], wb[3:5], wb[9] = self.last_safe, distance, offset / distance, 1.0
+        elif len(points) and wb[8] > 0:
+            toward = (wb[6:8] - gh_deg[:2]) / wb[8]
+            wb[0:3], wb[3:5], wb[9] = wb[6:9], toward if inside else -toward, 0.0
         else:
-            wb[3:5] = np.nan
+            wb[0:5], wb[9] = np.nan, np.nan
 
     def _renew_elbow_jacobian(self, gh_deg: np.ndarray) -> None:
         """How the elbow moves with the plane of elevation and the elevation (m/rad), renewed
