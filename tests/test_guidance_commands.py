@@ -249,3 +249,111 @@ def test_a_signal_ends_live_with_a_zero_command_and_a_finished_recording(replay,
 
     causes = Recording.open(out).read(catalogue.GUIDANCE_COMMAND.topic).values[:, -1]
     assert CAUSES[int(causes[-1])] == "exit"
+
+
+LOST_S = (1.5, 1.65)  # bag time: every sample of these 150 ms is lost (3 x the session's max_gap_s)
+
+
+def _lossy_publisher(bag: Path, endpoint: str, period_s: float, done: threading.Event) -> dict:
+    """The bag's three topics put on Zenoh as the robot would, at its pace, but with joint
+    samples lost (every 17th), duplicated (every 23rd, the same payload and sequence twice) and
+    swapped with the next one (every 31st), and all of LOST_S lost."""
+    from pipeline.live.zenoh_io import encode_attachment, publisher_keys
+    from pipeline.live.zenoh_publish import _matched
+    from pipeline.sources import bag_storage
+
+    keys = publisher_keys()
+    stored = bag_storage.Bag(bag)
+    z = open_session("peer", (endpoint,), ())
+    counts = {"lost": 0, "duplicated": 0, "swapped": 0}
+    try:
+        pubs = {t: z.declare_publisher(k) for t, k in keys.items() if t in stored.topics}
+        deadline = time.monotonic() + 60
+        while not all(_matched(p) for p in pubs.values()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        seq = dict.fromkeys(pubs, 0)
+        joint = next(t for t in pubs if t.endswith("joint_states"))
+        held, i, first, t0 = None, 0, None, time.monotonic()
+        for m in stored.messages(list(pubs)):
+            first = m.log_time if first is None else first
+            bag_t = (m.log_time - first) / 1e9
+            time.sleep(max(0.0, t0 + bag_t - time.monotonic()))
+            if LOST_S[0] <= bag_t < LOST_S[1]:
+                continue
+            seq[m.topic] += 1
+            put = (m.data, encode_attachment(seq[m.topic], time.time_ns(), b"\x01" * 16))
+            if m.topic != joint:
+                pubs[m.topic].put(put[0], attachment=put[1])
+                continue
+            i += 1
+            if i % 17 == 5:
+                counts["lost"] += 1
+                continue
+            if i % 31 == 11:
+                held = put  # goes out after the next one
+                counts["swapped"] += 1
+                continue
+            pubs[joint].put(put[0], attachment=put[1])
+            if i % 23 == 7:
+                pubs[joint].put(put[0], attachment=put[1])
+                counts["duplicated"] += 1
+            if held is not None:
+                pubs[joint].put(held[0], attachment=held[1])
+                held = None
+        time.sleep(0.5)
+    finally:
+        z.close()
+        stored.close()
+        done.set()
+    return counts
+
+
+@pytest.mark.alone
+@pytest.mark.slow
+def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_path, listener):
+    """Over Zenoh, a stream that loses, repeats and swaps joint samples and then loses 150 ms of
+    everything: live goes on without a crash, the repeated and late samples are refused (no
+    frame, no command of theirs), no force goes out from an estimate older than the profile's
+    limit, the watchdog sends zero within a cycle of the stretch's first missed frame, and the
+    guidance resumes after it."""
+    import os
+
+    from pipeline.cli.live import live_settings
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.recording import Recording
+
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    out, done, counts = tmp_path / "live.mcap", threading.Event(), {}
+    player = threading.Thread(target=lambda: counts.update(_lossy_publisher(replay, endpoint, 0.01, done)), daemon=True)
+    player.start()
+    threading.Thread(target=lambda: (done.wait(120), time.sleep(0.5), os.kill(os.getpid(), signal.SIGINT)),
+                     daemon=True).start()
+    _, stages = live_settings(["safety.threshold_pct=0.6", "safety.max_force_n=5"], ("guidance",))
+    summary = run_live(f"zenoh:listen={endpoint}", record=out, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
+                       stage_params=stages, guide="wrench", publish=f"zenoh:connect={listener.endpoint}")
+    player.join(10)
+    assert counts["lost"] > 5 and counts["duplicated"] > 5 and counts["swapped"] > 5, counts
+    # 3 s at 100 Hz, less the lost: each duplicate and each swapped-late sample refused.
+    assert summary.out_of_order >= counts["duplicated"] + counts["swapped"], summary.as_dict()
+    assert summary.frames <= 301 - counts["lost"] - 15 and summary.frames > 200, summary.as_dict()
+    rec = Recording.open(out)
+    commands = rec.read(catalogue.GUIDANCE_COMMAND.topic)
+    causes = [CAUSES[int(c)] for c in commands.values[:, -1]]
+    assert causes.count("frame") + causes.count("stale") == summary.frames and causes[-1] == "exit"
+    force = np.linalg.norm(commands.values[:, :3], axis=1)
+    age = commands.values[:, 9]
+    assert force.max() > 1.0 and (age[force > 0] <= Safety().max_estimate_age_ms).all()
+    # The lost stretch: the last frame's command before it, then zero within a cycle of the next
+    # frame's due time, once a period while it lasts; frames' commands again after it.
+    t = commands.log_time_ns / 1e9
+    frames = np.array([c == "frame" for c in causes])
+    gaps = np.diff(t[frames])
+    k = int(np.argmax(gaps))
+    assert 0.14 < gaps[k] < 0.3, gaps[k]
+    before, after = t[frames][k], t[frames][k + 1]
+    stalled = t[(t > before) & (t < after)]
+    assert len(stalled) >= 5 and all(causes[i] == "stalled" for i in np.nonzero((t > before) & (t < after))[0])
+    assert stalled[0] - before < 2 * 0.01 + 0.005 and (force[(t > before) & (t < after)] == 0).all()
+    assert frames[t > after].sum() > 50  # the guidance went on after the gap
+    assert np.abs(_store("fri-1").deserialize_cdr(listener.got["wrench"][-1][1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
