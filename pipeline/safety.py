@@ -148,6 +148,19 @@ def _in_range(name: str, value: float, meta: Mapping[str, Any]) -> None:
         raise SafetyError(name, f" must be {span}, got {value:g}")
 
 
+def session_max_gap_s(meta: Mapping[str, str]) -> float:
+    """The session's ``max_gap_s`` from a recording's metadata: at a gap that long live mode
+    restarts its estimators and its guidance, and the guidance stage restarts on the same
+    frames. No session (a trial's recording), or none given: infinite (no restarts). What is
+    wrong in the session's JSON is said by :func:`of_metadata`, which reads it first."""
+    try:
+        doc = json.loads(meta.get("session", "null"))
+    except (ValueError, TypeError, RecursionError):
+        return math.inf
+    gap = doc.get("max_gap_s") if isinstance(doc, dict) else None
+    return float(gap) if isinstance(gap, (int, float)) and not isinstance(gap, bool) and gap > 0 else math.inf
+
+
 def of_metadata(meta: Mapping[str, str]) -> Safety:
     """The profile a recording carries in its session's JSON (the defaults without one, or
     without a ``safety`` table in it). Read here rather than through the session's own reader,

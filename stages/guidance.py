@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from typing import Any, Callable
 
 import numpy as np
@@ -24,7 +23,7 @@ from pipeline.models.shoulder import Glenohumeral
 from pipeline.models.strain_tables import GH_COORDINATES
 from pipeline.runner.live_step import Live, LiveChannel, LiveContext, LiveFrame, Step
 from pipeline.runner.stage import Stage, StageContext, Windows
-from pipeline.safety import Safety
+from pipeline.safety import Safety, session_max_gap_s
 from pipeline.store.channel import Channel
 
 __all__ = ["Params", "STAGE", "run"]
@@ -42,19 +41,6 @@ def elbow_motion(model: Any) -> Callable[[np.ndarray], np.ndarray]:
     angles (rad): the model's own joint (:class:`~pipeline.models.shoulder.Glenohumeral`), the
     girdle at its defaults."""
     return Glenohumeral.of(model.model, model.state).elbow_jacobian
-
-
-def max_gap_s(meta: Any) -> float:
-    """The session's ``max_gap_s`` (live mode restarts at such a gap, and so does the guidance
-    offline); no session (a trial's recording): no restarts. Read from the session's JSON as
-    :func:`pipeline.safety.of_metadata` reads the profile (the session's own reader is the
-    robot's layer)."""
-    try:
-        doc = json.loads(meta.get("session", "null"))
-    except (ValueError, TypeError, RecursionError):
-        return math.inf  # said by the safety resource, which reads the same JSON first
-    gap = doc.get("max_gap_s") if isinstance(doc, dict) else None
-    return float(gap) if isinstance(gap, (int, float)) and gap > 0 else math.inf
 
 
 def _columns(names: tuple[str, ...], wanted: tuple[str, ...], topic: str) -> list[int]:
@@ -87,7 +73,7 @@ def run(ctx: StageContext, p: Params) -> dict[str, Channel]:
     guide = ctx.state.get("guide")  # a window of a session: the force goes on from the window before
     if guide is None:
         guide = Guide(ctx.resources["strain_tables"], path_model, elbow_motion(ctx.resources["model"]), p, safety,
-                      max_gap_s(ctx.meta))
+                      session_max_gap_s(ctx.meta))
         if ctx.window is not None:
             ctx.state["guide"] = guide
     n = len(q)
@@ -125,7 +111,7 @@ class LiveGuidance(Step):
         self.rc = [actuators.index(n) for n in RC_ELEMENTS]
         self.path_model = ctx.shared.get("strain_path_model", "repaired")  # the strain step's
         self.guide = Guide(ctx.resource("strain_tables"), self.path_model, elbow_motion(ctx.resource("model")), p,
-                           ctx.resource("safety"), max_gap_s(ctx.meta))
+                           ctx.resource("safety"), session_max_gap_s(ctx.meta))
         self.no_activation = np.full(len(RC_ELEMENTS), np.nan)
 
     def warm_up(self) -> None:

@@ -387,8 +387,8 @@ def test_live_records_the_guidance_the_offline_stage_gives_on_its_own_inputs(ses
     monkeypatch.setattr(replay, "_recorded_params",
                         lambda rec: {**recorded(rec), "guidance": {**recorded(rec)["guidance"], "ramp_s": 0.1}})
     other = replay.guidance(str(out))["channels"]
-    assert other["/live/guidance/restoring_force"]["max_abs_difference"] > 0.1
-    assert other["/live/guidance/margin"]["max_abs_difference"] <= 1e-9  # the ramp moves only the force
+    assert other[catalogue.GUIDANCE_FORCE.live.topic]["max_abs_difference"] > 0.1
+    assert other[catalogue.GUIDANCE_MARGIN.live.topic]["max_abs_difference"] <= 1e-9  # the ramp moves only the force
     settings = {"kinematics.method": "kalman", "forces.method": "kalman", "strain.method": "tables",
                 "safety.threshold_pct": thresholds}
     runner.run(out, apply_overrides(registry(), [f"{k}={v}" for k, v in settings.items()]))

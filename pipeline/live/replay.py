@@ -28,6 +28,7 @@ from pipeline import catalogue
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 from pipeline.runner import resources
+from pipeline.safety import session_max_gap_s
 from pipeline.store.channel import Channel
 
 INPUTS = (catalogue.Q, catalogue.QD, catalogue.ACTIVATION, catalogue.TENDON_STRAIN)
@@ -70,13 +71,13 @@ def _on_frames(frames_ns: np.ndarray, ch: Channel) -> Channel:
 def guidance(path: str, progress: Any = None) -> dict[str, Any]:
     """The guidance stage over the live recording ``path``'s own inputs, against what live recorded."""
     from pipeline.runner import run as runner
-    from stages import guidance as guidance_stage
+    from stages import registry
 
     rec = Recording.open(path)
     params = _recorded_params(rec)
     where = f"{rec.path}: metadata live.params"
-    stage = dataclasses.replace(guidance_stage.STAGE,
-                                params=_as_params(guidance_stage.Params, params["guidance"], f"{where} guidance"))
+    stage = next(s for s in registry() if s.name == "guidance")
+    stage = dataclasses.replace(stage, params=_as_params(type(stage.params), params["guidance"], f"{where} guidance"))
     safety = params.get("@safety")
     if safety is not None:
         settings = _as_params(type(resources.PARAMS["safety"]), safety, f"{where} @safety")
@@ -90,7 +91,7 @@ def guidance(path: str, progress: Any = None) -> dict[str, Any]:
     inputs = {s.topic: _on_frames(frames_ns, rec.read(s.live.topic)) for s in INPUTS}
     meta = rec.recording_metadata
     out = runner.evaluate(inputs, meta, [stage], progress)
-    gaps = int((np.diff(frames_ns) > guidance_stage.max_gap_s(meta) * 1e9).sum())
+    gaps = int((np.diff(frames_ns) > session_max_gap_s(meta) * 1e9).sum())
     report: dict[str, Any] = {"recording": str(rec.path), "frames": int(len(frames_ns)), "restarts": gaps,
                               "channels": {}}
     for s in OUTPUTS:
