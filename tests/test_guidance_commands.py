@@ -254,10 +254,11 @@ def test_a_signal_ends_live_with_a_zero_command_and_a_finished_recording(replay,
 LOST_S = (1.5, 1.65)  # bag time: every sample of these 150 ms is lost (3 x the session's max_gap_s)
 
 
-def _lossy_publisher(bag: Path, endpoint: str, period_s: float, done: threading.Event) -> dict:
-    """The bag's three topics put on Zenoh as the robot would, at its pace, but with joint
-    samples lost (every 17th), duplicated (every 23rd, the same payload and sequence twice) and
-    swapped with the next one (every 31st), and all of LOST_S lost."""
+def _lossy_robot(bag: Path, endpoint: str, done: threading.Event, commands: list) -> dict:
+    """The robot's side: the bag's three topics put on Zenoh at its pace, but with joint samples
+    lost (every 17th), duplicated (every 23rd, the same payload and sequence twice) and swapped
+    with the next one (every 31st), and all of LOST_S lost; the wrench commands that arrive kept
+    in ``commands``."""
     from pipeline.live.zenoh_io import encode_attachment, publisher_keys
     from pipeline.live.zenoh_publish import _matched
     from pipeline.sources import bag_storage
@@ -266,6 +267,8 @@ def _lossy_publisher(bag: Path, endpoint: str, period_s: float, done: threading.
     stored = bag_storage.Bag(bag)
     z = open_session("peer", (endpoint,), ())
     counts = {"lost": 0, "duplicated": 0, "swapped": 0}
+    sub = z.declare_subscriber(subscription_key(topics(SESSION)["wrench"]),
+                               lambda sample: commands.append(sample.payload.to_bytes()))
     try:
         pubs = {t: z.declare_publisher(k) for t, k in keys.items() if t in stored.topics}
         deadline = time.monotonic() + 60
@@ -301,16 +304,19 @@ def _lossy_publisher(bag: Path, endpoint: str, period_s: float, done: threading.
                 pubs[joint].put(held[0], attachment=held[1])
                 held = None
         time.sleep(0.5)
+        done.set()  # the session ends (SIGINT): its exit zero follows
+        time.sleep(1.5)
     finally:
+        done.set()
+        sub.undeclare()
         z.close()
         stored.close()
-        done.set()
     return counts
 
 
 @pytest.mark.alone
 @pytest.mark.slow
-def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_path, listener):
+def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_path):
     """Over Zenoh, a stream that loses, repeats and swaps joint samples and then loses 150 ms of
     everything: live goes on without a crash, the repeated and late samples are refused (no
     frame, no command of theirs), no force goes out from an estimate older than the profile's
@@ -324,15 +330,15 @@ def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_pa
     from pipeline.recording import Recording
 
     endpoint = f"tcp/127.0.0.1:{_port()}"
-    out, done, counts = tmp_path / "live.mcap", threading.Event(), {}
-    player = threading.Thread(target=lambda: counts.update(_lossy_publisher(replay, endpoint, 0.01, done)), daemon=True)
-    player.start()
-    threading.Thread(target=lambda: (done.wait(120), time.sleep(0.5), os.kill(os.getpid(), signal.SIGINT)),
-                     daemon=True).start()
+    out, streamed, counts, received = tmp_path / "live.mcap", threading.Event(), {}, []
+    robot = threading.Thread(target=lambda: counts.update(_lossy_robot(replay, endpoint, streamed, received)), daemon=True)
+    robot.start()
+    # The stream's end (the robot's last put and half a second) ends the session, as Ctrl-C would.
+    threading.Thread(target=lambda: (streamed.wait(120), os.kill(os.getpid(), signal.SIGINT)), daemon=True).start()
     _, stages = live_settings(["safety.threshold_pct=0.6", "safety.max_force_n=5"], ("guidance",))
     summary = run_live(f"zenoh:listen={endpoint}", record=out, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
-                       stage_params=stages, guide="wrench", publish=f"zenoh:connect={listener.endpoint}")
-    player.join(10)
+                       stage_params=stages, guide="wrench")
+    robot.join(10)
     assert counts["lost"] > 5 and counts["duplicated"] > 5 and counts["swapped"] > 5, counts
     # 3 s at 100 Hz, less the lost: each duplicate and each swapped-late sample refused.
     assert summary.out_of_order >= counts["duplicated"] + counts["swapped"], summary.as_dict()
@@ -356,4 +362,7 @@ def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_pa
     assert len(stalled) >= 5 and all(causes[i] == "stalled" for i in np.nonzero((t > before) & (t < after))[0])
     assert stalled[0] - before < 2 * 0.01 + 0.005 and (force[(t > before) & (t < after)] == 0).all()
     assert frames[t > after].sum() > 50  # the guidance went on after the gap
-    assert np.abs(_store("fri-1").deserialize_cdr(listener.got["wrench"][-1][1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
+    # The robot got them on the source's own session, the last one zero.
+    store = _store("fri-1")
+    assert len(received) >= summary.frames - 20
+    assert np.abs(store.deserialize_cdr(received[-1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
