@@ -366,3 +366,132 @@ def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_pa
     store = _store("fri-1")
     assert len(received) >= summary.frames - 20
     assert np.abs(store.deserialize_cdr(received[-1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
+
+
+ROUTER = """
+import json, sys, time
+import zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"router"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+session = zenoh.open(conf)
+print("up", flush=True)
+time.sleep(3600)
+"""
+
+
+def _router(endpoint: str) -> subprocess.Popen:
+    """A Zenoh router (zenohd's role, zenoh-python's own) listening on ``endpoint``."""
+    proc = subprocess.Popen([sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
+    return proc
+
+
+@pytest.mark.alone
+@pytest.mark.slow
+def test_a_zenoh_router_restarted_mid_session_zeroes_the_force_and_live_resumes(replay, tmp_path):
+    """Robot and live mode both clients of one router, which is killed in the middle of a session
+    and started again 0.5 s later: the watchdog's zeros while it is down (recorded, a cycle after
+    the first missed frame), no crash, the clients reconnect by themselves, frames and commands
+    resume, and the robot's last command is the exit's zero."""
+    import os
+
+    from pipeline.cli.live import live_settings
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.live.zenoh_publish import publish_bag
+    from pipeline.recording import Recording
+
+    endpoint = f"tcp/127.0.0.1:{_port()}"
+    routers = [_router(endpoint)]
+    robot = open_session("client", (endpoint,), ())
+    received: list = []
+    commands = robot.declare_subscriber(subscription_key(topics(SESSION)["wrench"]),
+                                        lambda s: received.append((time.monotonic(), s.payload.to_bytes())))
+    outage: dict = {}
+
+    def restart_router() -> None:
+        end = time.monotonic() + 120
+        while len(received) < 60 and time.monotonic() < end:  # the session under way, commands flowing
+            time.sleep(0.005)
+        outage["down"] = time.monotonic()
+        routers[0].kill()
+        routers[0].wait()
+        time.sleep(0.5)
+        routers.append(_router(endpoint))
+        outage["up"] = time.monotonic()
+
+    def play() -> None:
+        try:
+            publish_bag(replay, mode="client", connect=[endpoint], wait_for_subscribers=120.0)
+        finally:
+            time.sleep(1.0)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=restart_router, daemon=True).start()
+    player = threading.Thread(target=play, daemon=True)
+    player.start()
+    out = tmp_path / "live.mcap"
+    _, stages = live_settings(["safety.threshold_pct=0.6", "safety.max_force_n=5"], ("guidance",))
+    try:
+        summary = run_live(f"zenoh:mode=client;connect={endpoint}", record=out,
+                           live=LiveParams(max_lag_ms=1e9, queue_frames=100_000), stage_params=stages, guide="wrench")
+        player.join(10)
+        time.sleep(0.3)
+    finally:
+        commands.undeclare()
+        robot.close()
+        for r in routers:
+            r.kill()
+    assert "up" in outage and summary.frames > 150, (outage, summary.as_dict())
+    rec = Recording.open(out)
+    sent = rec.read(catalogue.GUIDANCE_COMMAND.topic)
+    causes = [CAUSES[int(c)] for c in sent.values[:, -1]]
+    force = np.linalg.norm(sent.values[:, :3], axis=1)
+    assert (sent.values[force > 0, 9] <= Safety().max_estimate_age_ms).all()
+    t = sent.log_time_ns / 1e9
+    frames = np.array([c == "frame" for c in causes])
+    gaps = np.diff(t[frames])
+    k = int(np.argmax(gaps))
+    assert 0.45 < gaps[k] < 2.0, gaps[k]  # the outage, as the frames saw it
+    between = (t > t[frames][k]) & (t < t[frames][k + 1])
+    assert between.sum() >= 10 and {causes[i] for i in np.nonzero(between)[0]} == {"stalled"}
+    assert (force[between] == 0).all() and t[between][0] - t[frames][k] < 2 * 0.01 + 0.005
+    assert frames[t > t[frames][k + 1]].sum() > 50  # the frames resumed, each with its command
+    store = _store("fri-2")
+    assert any(at > outage["up"] for at, _ in received)  # commands reach the robot again
+    assert np.abs(store.deserialize_cdr(received[-1][1], messages.LBR_WRENCH_COMMAND).wrench).max() == 0
+
+
+@pytest.mark.slow
+def test_an_error_in_the_frame_loop_ends_live_on_a_zero_command(replay, tmp_path, listener, monkeypatch):
+    """A step that raises in the middle of a session (here the strain's, after 100 frames): live
+    ends with the error, and the last command the robot got, and the last recorded, is zero."""
+    from pipeline.cli.live import live_settings
+    from pipeline.live.engine import LiveParams
+    from pipeline.live.main import run_live
+    from pipeline.recording import Recording
+    from stages import strain
+
+    calls = {"n": 0}
+    real = strain.LiveStrain.__call__
+
+    def failing(self, frame):
+        calls["n"] += 1
+        if calls["n"] == 100:
+            raise RuntimeError("a step failed")
+        return real(self, frame)
+
+    monkeypatch.setattr(strain.LiveStrain, "__call__", failing)
+    out = tmp_path / "live.mcap"
+    _, stages = live_settings(["safety.threshold_pct=0.6"], ("guidance",))
+    with pytest.raises(Exception, match="a step failed"):
+        run_live(f"replay:{replay}", record=out, live=LiveParams(max_lag_ms=1e9, queue_frames=100_000),
+                 stage_params=stages, guide="wrench", publish=f"zenoh:connect={listener.endpoint}")
+    got = listener.wait("wrench", 60, timeout=5.0)
+    time.sleep(0.3)
+    last = _store("fri-1").deserialize_cdr(listener.got["wrench"][-1][1], messages.LBR_WRENCH_COMMAND)
+    assert len(got) >= 50 and np.abs(last.wrench).max() == 0
+    sent = Recording.open(out).read(catalogue.GUIDANCE_COMMAND.topic)
+    assert CAUSES[int(sent.values[-1, -1])] == "exit" and np.abs(sent.values[-1, :6]).max() == 0
