@@ -103,4 +103,5 @@ def test_a_short_closed_loop_runs_live_in_the_loop_and_the_robot_applies_what_it
     assert report["criteria"]["episodes >= 20"] == {"value": 2, "met": False}
     off = report["modes"]["off"]
     assert off["crossings"] >= 1 and off["time_over_s"] > 0 and 0 <= off["warned_fraction"] <= 1
-    assert 0 <= off["false_warning_fraction"] <= 1 and report["modes"]["wrench"]["time_over_s"] > 0
+    assert 0 <= off["false_warning_fraction"] <= 1
+    assert report["modes"]["wrench"]["time_over_s"] < 0.5 * off["time_over_s"]  # the force held the arm back
