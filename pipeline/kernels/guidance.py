@@ -20,20 +20,26 @@ safety profile (:class:`pipeline.safety.Safety`: the thresholds, ``warning_margi
   renewed ``renew_hz`` times a second, in turn, on frames chosen by their stamps (offline and
   live alike). Between renewals the time to threshold counts down from its last prediction and
   the way back is taken from the last contour, at the frame's own pose;
-- **the way back**: the threshold contour of the active map (every element's map at the current
-  axial rotation and activations, against its own threshold: a pose is unsafe where any element
-  is over), found on the grid's edges by linear interpolation, and its point nearest the pose in
-  the map's plane (plane of elevation, elevation, degrees): its distance and the direction back
-  (towards it from an unsafe pose, away from it from a safe one). When the whole layer is over
-  at these activations (the strain is the effort's, and a map at one activation cannot say where
-  the effort is less), the way back is the path's own: its latest pose where every element was
-  safe;
-- **the restoring force** (N, shoulder frame, at the elbow): along the direction back, as the
-  elbow moves for it (the joint's own kinematics), of magnitude ``max_force_n`` times the frame's
-  level of danger (0 when safe, rising to 1 as the margin falls to 0 or the time to threshold to
-  0, and held at 1 from an over frame until every element is safe again), changed at most ``max_force_n / ramp_s`` per second, so that it is continuous, never above
-  ``max_force_n``, and back to exactly zero within ``ramp_s`` of the first safe frame. A frame
-  with no activations (its solve skipped) ramps the force towards zero.
+- **the threshold contour** of the active map (every element's map at the current axial rotation
+  and activations, against its own threshold: a pose is unsafe where any element is over), found
+  on the grid's edges by linear interpolation, and its point nearest the pose in the map's plane
+  (plane of elevation, elevation, degrees) with its distance;
+- **the way back**, the force's target: the path's latest pose where every element was safe, once
+  the arm has left it (the arm was there with the activations it needed there, which a map at
+  one activation cannot say; when a tendon is over from effort the map is often over
+  everywhere); with no such pose since the last restart, the contour's nearest point (towards it
+  from an unsafe pose, away from it from a safe one);
+- **the strains seen** (``remember``): each element's highest strain at each grid node the arm
+  has been nearest to, this session; the prediction takes the higher of it and the tables';
+- **the restoring force** (N, shoulder frame, at the elbow): along the way back, as the elbow
+  moves for it (the joint's own kinematics), of magnitude ``max_force_n`` times the frame's level
+  of danger (0 when safe, rising to 1 as the margin falls to 0 or the time to threshold to 0, and
+  held at 1 from an over frame until every element is safe again), changed at most
+  ``max_force_n / ramp_s`` per second, so that it is continuous, never above ``max_force_n``, and
+  back to exactly zero within ``ramp_s`` of the first safe frame. A frame with no activations
+  (its solve skipped) ramps the force towards zero;
+- **restarts**: frames further apart than ``max_gap_s`` (the session's) restart the guidance, as
+  live mode does at such a gap.
 
 :class:`Guide` holds the force between frames: offline, the stage steps it through a recording's
 frames; live, the same object steps through the stream's. No I/O, no model loading: the strain
