@@ -117,7 +117,7 @@ class LiveGuidance(Step):
     def warm_up(self) -> None:
         self.guide.step(0.0, np.array([0.0, 45.0, 0.0]), np.zeros(3), np.full(len(RC_ELEMENTS), 0.1),
                         np.zeros(len(RC_ELEMENTS)))
-        self.guide.restart()
+        self.guide.forget()
 
     def __call__(self, frame: LiveFrame) -> None:
         self._step(frame, frame.values[ACTIVATION][self.rc])

@@ -23,7 +23,7 @@ from pipeline.robot import messages
 from pipeline.robot.session import Session
 from pipeline.safety import Safety
 
-from conftest import simulated_session
+from conftest import run_cli, simulated_session
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -362,6 +362,10 @@ def test_lost_duplicated_and_reordered_samples_and_a_lost_stretch(replay, tmp_pa
     assert len(stalled) >= 5 and all(causes[i] == "stalled" for i in np.nonzero((t > before) & (t < after))[0])
     assert stalled[0] - before < 2 * 0.01 + 0.005 and (force[(t > before) & (t < after)] == 0).all()
     assert frames[t > after].sum() > 50  # the guidance went on after the gap
+    # The stage over live's own inputs gives live's guidance again, restarting where live did.
+    result = run_cli("validate", "replay", str(out), "--json")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert json.loads(result.stdout)["restarts"] == 1
     # The robot got them on the source's own session, the last one zero.
     store = _store("fri-1")
     assert len(received) >= summary.frames - 20

@@ -9,8 +9,9 @@ The inputs are live's own channels: ``/live/kinematics/q`` and ``/live/kinematic
 estimator's angles and speeds), ``/live/rmr/activation`` and ``/live/strain/tendon_strain``, on
 the frames of ``/live/guidance/zone`` (every frame; one whose solve was skipped has no
 activations, as live gave it none). At a gap in the stream longer than the session's
-``max_gap_s`` live restarts, and the stage restarts on the same frames. Its parameters and the safety profile are those the live run recorded
-(metadata ``live`` -> ``params``: ``guidance`` and ``@safety``), over the session's profile.
+``max_gap_s`` live restarts, and the stage restarts on the same frames. Its parameters and the
+safety profile are those the live run recorded (metadata ``live`` -> ``params``: ``guidance``
+and ``@safety``), over the session's profile.
 
 Reported per guidance channel: the largest absolute difference over the values both have, and
 the values only one of them has (NaN in the other).
