@@ -105,3 +105,12 @@ def test_a_short_closed_loop_runs_live_in_the_loop_and_the_robot_applies_what_it
     assert off["crossings"] >= 1 and off["time_over_s"] > 0 and 0 <= off["warned_fraction"] <= 1
     assert 0 <= off["false_warning_fraction"] <= 1
     assert report["modes"]["wrench"]["time_over_s"] < 0.5 * off["time_over_s"]  # the force held the arm back
+    # The off run's guidance again over its own inputs: with the recorded settings it warns as it
+    # did; with a wider margin (and the recorded thresholds kept under it) on more frames.
+    same = json.loads(run_cli("validate", "guidance", str(out), "--set", "guidance.renew_hz=50", "--json").stdout)
+    assert same["replayed"] == {"settings": ["guidance.renew_hz=50"], "modes": ["off"]}
+    assert same["modes"] == {"off": off} and same["criteria"]["reductions.time_over_s >= 0.8"]["met"] is None
+    wider = json.loads(run_cli("validate", "guidance", str(out), "--set", "safety.warning_margin_pp=0.6", "--json").stdout)
+    assert wider["modes"]["off"]["crossings"] == off["crossings"]  # still the 1.4 % threshold
+    w = wider["modes"]["off"]
+    assert w["warned_ahead_ms_p5"] > off["warned_ahead_ms_p5"] and w["false_warning_fraction"] > off["false_warning_fraction"]

@@ -201,11 +201,14 @@ def print_live(path: Path, report: dict) -> None:
 def cmd_validate_guidance(args: argparse.Namespace) -> int:
     from pipeline.reports.guidance_validation import validate as validate_guidance
 
-    report = validate_guidance(Path(args.folder))
+    report = validate_guidance(Path(args.folder), None if args.set is None else list(args.set))
     if args.json:
         print_json(report)
     else:
         out.print(f"{args.folder}: {report['episodes']} episodes, threshold {report['threshold_pct']:g} %")
+        if "replayed" in report:
+            out.print(f"  the guidance of {' and '.join(report['replayed']['modes'])} replayed with "
+                      f"{' '.join(report['replayed']['settings'])} (wrench is not: its arm moved with its force)")
         for mode, m in report["modes"].items():
             wf = "-" if m["warned_fraction"] is None else f"{m['warned_fraction']:.2f}"
             ff = "-" if m["false_warning_fraction"] is None else f"{m['false_warning_fraction']:.3f}"
@@ -274,6 +277,9 @@ def register(sub: Subparsers) -> None:
     vg = v_sub.add_parser("guidance", help="a closed-loop folder (pipeline simulate closed-loop): warnings ahead, false "
                                            "warnings, time and peak over the thresholds per mode (exit 1 when a bound is broken)")
     vg.add_argument("folder", metavar="DIR")
+    vg.add_argument("--set", action="append", metavar="guidance.PARAM=VALUE|safety.NAME=VALUE",
+                    help="replay the off and advise runs' guidance over their own inputs with this setting over "
+                         "the recorded ones (repeatable): how they would have warned")
     vg.add_argument("--json", action="store_true")
     vg.set_defaults(func=cmd_validate_guidance)
     vr = v_sub.add_parser("replay", help="a live recording made with --guide: the offline guidance stage over live's own "

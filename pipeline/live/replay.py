@@ -15,13 +15,18 @@ and ``@safety``), over the session's profile.
 
 Reported per guidance channel: the largest absolute difference over the values both have, and
 the values only one of them has (NaN in the other).
+
+:func:`rerun` is the replay itself, with other settings over the recorded ones if asked
+(``pipeline validate guidance DIR --set ...``: how a run's warnings would have been with another
+horizon or margin, where the guidance did not move the arm).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any
+from pathlib import Path
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -69,20 +74,40 @@ def _on_frames(frames_ns: np.ndarray, ch: Channel) -> Channel:
     return Channel(offline, ch.schema, ch.names, ch.units, frames_ns, values, dict(ch.attrs))
 
 
-def guidance(path: str, progress: Any = None) -> dict[str, Any]:
-    """The guidance stage over the live recording ``path``'s own inputs, against what live recorded."""
+def _recorded_stage(rec: Recording, settings: Sequence[str] = ()) -> Any:
+    """The guidance stage with the parameters and the safety profile the live run recorded, and
+    ``settings`` (``guidance.PARAM=VALUE``, ``safety.NAME=VALUE``) over them."""
     from pipeline.runner import run as runner
     from stages import registry
 
-    rec = Recording.open(path)
     params = _recorded_params(rec)
     where = f"{rec.path}: metadata live.params"
     stage = next(s for s in registry() if s.name == "guidance")
     stage = dataclasses.replace(stage, params=_as_params(type(stage.params), params["guidance"], f"{where} guidance"))
-    safety = params.get("@safety")
-    if safety is not None:
-        settings = _as_params(type(resources.PARAMS["safety"]), safety, f"{where} @safety")
-        stage = dataclasses.replace(stage, resource_params=(("safety", settings),))
+    recorded = params.get("@safety")
+    if recorded is not None:
+        recorded = _as_params(type(resources.PARAMS["safety"]), recorded, f"{where} @safety")
+        stage = dataclasses.replace(stage, resource_params=(("safety", recorded),))
+    if not settings:
+        return stage
+    (changed,) = runner.apply_overrides([stage], settings)  # guidance.* over the recorded parameters
+    given = dict(changed.resource_params).get("safety")
+    if recorded is not None and given is not None and given is not recorded:
+        # The recorded profile, with this run's names over it (apply_overrides replaces it whole).
+        merged = type(recorded)(tuple(sorted({**dict(recorded.given), **dict(given.given)}.items())))
+        changed = dataclasses.replace(changed, resource_params=(("safety", merged),))
+    return changed
+
+
+def rerun(path: str | Path, settings: Sequence[str] = (), progress: Any = None
+          ) -> tuple[Recording, dict[str, Channel], dict[str, Channel]]:
+    """The guidance stage over the live recording ``path``'s own inputs, with the parameters it
+    recorded and ``settings`` over them: the recording, live's guidance channels and the stage's
+    (each by its offline topic, on the same frames)."""
+    from pipeline.runner import run as runner
+
+    rec = Recording.open(path)
+    stage = _recorded_stage(rec, settings)
     missing = [s.live.topic for s in (*INPUTS, *OUTPUTS) if s.live.topic not in rec]
     if missing:
         raise PipelineError(f"{rec.path}: no channel {missing[0]} (a live recording made with --guide "
@@ -90,9 +115,14 @@ def guidance(path: str, progress: Any = None) -> dict[str, Any]:
     live_out = {s.topic: rec.read(s.live.topic) for s in OUTPUTS}
     frames_ns = live_out[catalogue.GUIDANCE_ZONE.topic].log_time_ns
     inputs = {s.topic: _on_frames(frames_ns, rec.read(s.live.topic)) for s in INPUTS}
-    meta = rec.recording_metadata
-    out = runner.evaluate(inputs, meta, [stage], progress)
-    gaps = int((np.diff(frames_ns) > session_max_gap_s(meta) * 1e9).sum())
+    return rec, live_out, runner.evaluate(inputs, rec.recording_metadata, [stage], progress)
+
+
+def guidance(path: str, progress: Any = None) -> dict[str, Any]:
+    """The guidance stage over the live recording ``path``'s own inputs, against what live recorded."""
+    rec, live_out, out = rerun(path, (), progress)
+    frames_ns = live_out[catalogue.GUIDANCE_ZONE.topic].log_time_ns
+    gaps = int((np.diff(frames_ns) > session_max_gap_s(rec.recording_metadata) * 1e9).sum())
     report: dict[str, Any] = {"recording": str(rec.path), "frames": int(len(frames_ns)), "restarts": gaps,
                               "channels": {}}
     for s in OUTPUTS:

@@ -21,23 +21,31 @@ zones and the profile's thresholds (the channels' ``threshold_pct``):
   with ``wrench`` over that without (worst of them, and all).
 
 ``criteria`` says, for each of the issue's bounds, the value and whether it is met.
+
+With ``settings`` (``guidance.PARAM=VALUE``, ``safety.NAME=VALUE``), the guidance of the ``off``
+and ``advise`` runs is computed again over their own inputs with those settings over the recorded
+ones (:func:`pipeline.live.replay.rerun`): in those runs the guidance did not move the arm, so
+the replay is what the run would have warned. The ``wrench`` run's arm moved with its own force
+and is not replayed: its metrics, the reductions and the range of motion are left out.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from pipeline import catalogue
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
+from pipeline.store.channel import Channel
 
 WARNED_AHEAD_MS = 300.0
 AFTER_HORIZON_S = 0.5
 MODES = ("off", "advise", "wrench")
+REPLAYABLE = ("off", "advise")  # the modes whose guidance does not move the arm
 SE = 1  # shoulder_elv among the glenohumeral coordinates
 
 
@@ -49,11 +57,12 @@ def _episodes_of(folder: Path, mode: str) -> tuple[Recording, list[dict]]:
     return Recording.open(record), json.loads(index.read_text())["episodes"]
 
 
-def _series(rec: Recording, first_ns: int, last_ns: int) -> dict[str, Any]:
-    """One episode's frames of a live recording: time (s), strain, zones, elevation (deg)."""
+def _series(rec: Recording, first_ns: int, last_ns: int, zone: Channel | None = None) -> dict[str, Any]:
+    """One episode's frames of a live recording: time (s), strain, zones (the recording's, or
+    ``zone`` on its frames), elevation (deg)."""
     epoch = int(rec.recording_metadata.get("epoch_ns", "0"))
     strain = rec.read(catalogue.TENDON_STRAIN.live.topic)
-    zone = rec.read(catalogue.GUIDANCE_ZONE.live.topic)
+    zone = zone if zone is not None else rec.read(catalogue.GUIDANCE_ZONE.live.topic)
     q = rec.read(catalogue.Q.live.topic)
     lo, hi = first_ns - epoch, last_ns - epoch
 
@@ -103,20 +112,27 @@ def _episode_metrics(e: dict[str, Any]) -> dict[str, Any]:
             "elevation_gain_deg": float(np.nanmax(e["se"]) - e["se"][0]) if len(e["se"]) else float("nan")}
 
 
-def validate(folder: str | Path) -> dict[str, Any]:
+def validate(folder: str | Path, settings: Sequence[str] | None = None) -> dict[str, Any]:
     folder = Path(folder)
     plan_file = folder / "closed-loop.json"
     if not plan_file.is_file():
         raise PipelineError(f"{folder}: not a closed-loop folder (no closed-loop.json; `pipeline simulate closed-loop "
                             f"--out {folder}` makes one)")
     plan = json.loads(plan_file.read_text())
-    modes = [m for m in MODES if m in plan["modes"]]
+    modes = [m for m in MODES if m in plan["modes"] and (settings is None or m in REPLAYABLE)]
     per_mode: dict[str, list[dict]] = {}
     for mode in modes:
         rec, index = _episodes_of(folder, mode)
-        per_mode[mode] = [_episode_metrics(_series(rec, ep["first_ns"], ep["last_ns"])) for ep in index]
+        zone = None
+        if settings is not None:
+            from pipeline.live.replay import rerun
+
+            zone = rerun(rec.path, settings)[2][catalogue.GUIDANCE_ZONE.topic]
+        per_mode[mode] = [_episode_metrics(_series(rec, ep["first_ns"], ep["last_ns"], zone)) for ep in index]
     report: dict[str, Any] = {"folder": str(folder), "episodes": len(plan["episodes"]), "seed": plan["seed"],
                               "threshold_pct": plan["threshold_pct"], "patient": plan["patient"], "modes": {}}
+    if settings is not None:
+        report["replayed"] = {"settings": list(settings), "modes": modes}
     off = per_mode.get("off")
     over_in_off = [i for i, m in enumerate(off) if m["peak_over_pp"] > 0] if off else []
     for mode, eps in per_mode.items():
