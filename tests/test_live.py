@@ -26,7 +26,7 @@ from pipeline.live.sources import ReplaySource
 from pipeline.recording import Provenance, Recording, create, own_attrs
 from stages import registry
 
-from conftest import assert_one_line_error, run_cli, simulated_session
+from conftest import EVERY_FRAME_CLI, assert_one_line_error, run_cli, simulated_session
 
 # Live mode's stage settings (its defaults), for the offline run that is compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
@@ -127,6 +127,32 @@ def test_replay_gives_what_the_offline_stages_give_with_the_same_settings(sessio
     # longer than the loop's frame; at 200 Hz, before, over 90 %. A 4 s session at 100 Hz has
     # half the frames over which that first second is spread.)
     assert ahead.mean() > 0.5 and np.nanmax(frames.column("prediction_error")[ahead]) < LiveParams().prediction_tol_rad
+
+
+@pytest.mark.slow
+def test_live_says_each_tendons_peak_and_time_over_its_threshold_as_the_recording_has_them(session_recording, tmp_path):
+    """The status (to a log, stderr not being a terminal) names the most strained element and its
+    zone; the summary's peaks and times over a 0.5 % threshold are the live recording's."""
+    bag, _ = session_recording
+    out = tmp_path / "live.mcap"
+    result = run_cli("live", "--source", f"replay:{bag}", "--rate", "4", *EVERY_FRAME_CLI,
+                     "--set", "safety.threshold_pct=0.5", "--record", str(out), "--json")
+    assert result.returncode == 0, result.stderr
+    status = [line for line in result.stderr.splitlines() if line.startswith("live ") and " peak " in line]
+    assert status and any(f"peak {e} " in status[0] for e in catalogue.RC_ELEMENTS), result.stderr
+    got = json.loads(result.stdout)["strain"]
+    strain = Recording.open(out).read(catalogue.TENDON_STRAIN.live.topic)
+    assert np.isfinite(strain.values).all()
+    peaks = strain.values.max(axis=0)
+    assert [got["peak_strain_pct"][e] for e in catalogue.RC_ELEMENTS] == pytest.approx(peaks, abs=1e-4)
+    # Each frame's interval to the next counted as the frame's state (the gaps are 10 ms).
+    over = strain.values[:-1] > 0.5
+    dt = np.diff(strain.time)[:, None]
+    expected = (dt * over).sum(axis=0)
+    assert [got["time_over_s"][e] for e in catalogue.RC_ELEMENTS] == pytest.approx(expected, abs=2e-3)
+    assert got["time_over_any_s"] == pytest.approx(float((dt[:, 0] * over.any(axis=1)).sum()), abs=2e-3)
+    assert any(0 < x < strain.time[-1] - strain.time[0] for x in expected)  # some element over for part of it
+    assert set(got["threshold_pct"].values()) == {0.5}
 
 
 @pytest.mark.alone

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
 from pipeline.errors import FileError, OptionError, PipelineError
-from pipeline.cli.common import Subparsers, between, out, positive, print_json, session_config
+from rich.table import Table
+
+from pipeline.cli.common import Subparsers, between, err, out, positive, print_json, session_config
 from pipeline.cli.common import progress as progress_display
 from pipeline.cli.outputs import file_target
 
@@ -86,11 +89,16 @@ def cmd_live(args: argparse.Namespace) -> int:
     with progress_display() as progress:
         task = progress.add_task("live", total=None)
 
+        shown = not progress.disable
+        logged = [-math.inf]
+
         def on_status(s: dict) -> None:
-            undecoded = f"  not decoded {s['decode_errors']}" if s.get("decode_errors") else ""
-            progress.update(task, description=f"live {s['rate_hz']:g} Hz t={s['t']:.1f} s  frames {s['frames']}  "
-                                              f"skipped {s['skipped']}  latency {s['latency_ms']:.1f} ms  "
-                                              f"queue {s['queue']}{undecoded}")
+            line = status_line(s)
+            if shown:
+                progress.update(task, description=line)
+            elif s["t"] - logged[0] >= LOG_STATUS_S:  # a log (not a terminal) gets a line now and then
+                logged[0] = s["t"]
+                err.print(line, markup=False, highlight=False)
 
         def on_event(text: str) -> None:
             progress.console.print(text, markup=False)
@@ -116,6 +124,18 @@ def cmd_live(args: argparse.Namespace) -> int:
     return 0
 
 
+LOG_STATUS_S = 10.0  # how often the status reaches a log (stderr not a terminal), s of the stream
+
+
+def status_line(s: dict) -> str:
+    """The running status: the stream, and the most strained tendon against its threshold."""
+    undecoded = f"  not decoded {s['decode_errors']}" if s.get("decode_errors") else ""
+    tendon = s.get("tendon")
+    strain = f"  peak {tendon[0]} {tendon[1]:.2f} % ({tendon[2]})" if tendon else ""
+    return (f"live {s['rate_hz']:g} Hz t={s['t']:.1f} s{strain}  latency {s['latency_ms']:.1f} ms  frames {s['frames']}  "
+            f"skipped {s['skipped']}  queue {s['queue']}{undecoded}")
+
+
 def print_summary(source: str, record: Path | None, report: dict) -> None:
     rate_hz = f" at {report['rate_hz']:g} Hz" if report["rate_hz"] else ""
     out.print(f"live from {source}{rate_hz}: {report['frames']} frames in {report['seconds']:.1f} s, "
@@ -127,6 +147,15 @@ def print_summary(source: str, record: Path | None, report: dict) -> None:
     if report["p50_ms"] is not None:
         out.print(f"  latency arrival to result: p50 {report['p50_ms']:.2f} ms  p99 {report['p99_ms']:.2f} ms  "
                   f"max {report['max_ms']:.2f} ms; memory {report['rss_mb_start']:.0f} -> {report['rss_mb_end']:.0f} MB")
+    strain = report.get("strain")
+    if strain and any(v is not None for v in strain["peak_strain_pct"].values()):
+        table = Table("element", "peak strain %", "threshold %", "time over s", box=None, title_justify="left",
+                      title=f"tendon strain: {strain['time_over_any_s']:.1f} s with an element over its threshold")
+        for element, peak in strain["peak_strain_pct"].items():
+            over = strain["time_over_s"][element]
+            table.add_row(element, "-" if peak is None else f"{peak:.2f}", f"{strain['threshold_pct'][element]:g}",
+                          f"{over:.1f}" if over else "0")
+        out.print(table)
     if record is not None:
         out.print(f"  recorded {record} (`pipeline run {record}` adds the offline reference; "
                   f"`pipeline validate live {record}` compares)")

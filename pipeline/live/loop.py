@@ -29,6 +29,8 @@ RAW_TOPIC = {"joint_states": catalogue.JOINT_POSITION.topic, "wrench": catalogue
 DECODE_ERRORS = catalogue.DECODE_ERRORS.topic
 COMMAND = catalogue.GUIDANCE_COMMAND.topic
 BATCH_FRAMES = 40  # a batch goes to the recorder when the queue is empty or it holds this many items
+STATUS_S = 1.0  # the status line's period (s): a person reads it, once a second is enough
+STRAIN, ZONE = catalogue.TENDON_STRAIN.topic, catalogue.GUIDANCE_ZONE.topic
 
 
 class Recorder(Protocol):
@@ -305,6 +307,8 @@ class FrameLoop:
         latency = (done_ns - arrival) / 1e6
         self._account(result, solve, arrival, latency, waited, cpu_ns)
         summary = self.summary
+        if summary.strain is not None:
+            summary.strain.add(t_s, result.values.get(STRAIN), result.values.get(ZONE))
         summary.dropped = q.dropped_frames
         stats = np.array([latency, waited / 1e6, waiting, 0.0 if solve else 1.0, dropped_now, self.pending_gap,
                           1.0 if result.ahead else 0.0, result.prediction_error if result.ahead else np.nan,
@@ -315,12 +319,14 @@ class FrameLoop:
         self.take_commands()
         if len(q) == 0 or len(self.batch) >= BATCH_FRAMES:
             self.sent_ns += self.recorder.post(self.batch)
-        if self.on_status is not None and now - self.last_status > 0.25:
+        if self.on_status is not None and now - self.last_status >= STATUS_S:
             self.last_status = now
             errors = self.errors
+            tendon = summary.strain.current if summary.strain is not None else None
             self.on_status({"t": t_s, "frames": summary.frames, "skipped": summary.skipped, "latency_ms": latency,
                             "queue": waiting, "rate_hz": engine.rate_hz,
-                            "decode_errors": sum(errors.totals.values()) if errors is not None else 0})
+                            "decode_errors": sum(errors.totals.values()) if errors is not None else 0,
+                            "tendon": tendon})
 
     def _account(self, result: Any, solve: bool, arrival: int, latency: float, waited: int, cpu_ns: int) -> None:
         """The frame in the summary's counts, latencies and slow frames."""

@@ -54,6 +54,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+import numpy as np
+
 from pipeline.models import model, model_input, strain_tables
 from pipeline.store import provenance
 from pipeline.runner import codeversion
@@ -74,7 +76,7 @@ from pipeline.live.queues import DecodeErrorReport, ForceSamples, SampleQueue
 from pipeline.live.recorder import RecorderClient
 from pipeline.live.ros2_messages import REASONS
 from pipeline.live.delivery import SinkConfig
-from pipeline.live.summary import MAX_SLOW_FRAMES, SLOW_FRAME_MS, GcClock, LiveSummary, SlowFrame, rss_mb
+from pipeline.live.summary import MAX_SLOW_FRAMES, SLOW_FRAME_MS, GcClock, LiveSummary, SlowFrame, StrainWatch, rss_mb
 
 LIVE_VERSION = "1"
 
@@ -136,8 +138,10 @@ class _Session:
         if self.summary.view_url:
             event(f"viewer: {self.summary.view_url}")
         self.commander: Commander | None = None
+        safety = resources.provide("safety", meta, params=stage_params.resource("safety"))
+        self.summary.strain = StrainWatch(np.asarray(safety.per_element()), safety.warning_margin_pp,
+                                          self.session.max_gap_s)
         if guide in COMMAND_MODES:
-            safety = resources.provide("safety", meta, params=stage_params.resource("safety"))
             self.commander = Commander(guide, self.session, safety, 1 / source.rate_hz if source.rate_hz else None,
                                        **(publish or {}))
         self.q = SampleQueue(_queue_frames(live, max(stream_rate.STACK_RATES_HZ)))  # until the rate is known

@@ -8,6 +8,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+import numpy as np
+
+from pipeline.catalogue import RC_ELEMENTS
 from pipeline.live.latency import LatencyStats
 
 # Frames slower than this are kept (arrival, latency, phases): the frame loop's own target (p99
@@ -75,6 +78,7 @@ class LiveSummary:
     phases_p99_ms: dict = field(default_factory=dict)
     rate_hz: float | None = None  # the stream's frame rate, from its stamps
     decode_errors: dict = field(default_factory=dict)  # topic -> reason -> samples not decoded
+    strain: StrainWatch | None = None  # the tendons' peaks and time over their thresholds
 
     def as_dict(self) -> dict:
         lat = self.latency
@@ -87,7 +91,54 @@ class LiveSummary:
                 "recorder_cpu_s": self.sink.get("cpu_s"), "record": self.record, "source": self.source,
                 "rate_hz": self.rate_hz, "decode_errors": self.decode_errors,
                 "slow_frames_unkept": self.slow_frames_unkept, "phases_p50_ms": self.phases_p50_ms,
-                "phases_p99_ms": self.phases_p99_ms}
+                "phases_p99_ms": self.phases_p99_ms,
+                "strain": self.strain.as_dict() if self.strain is not None else None}
+
+
+ZONES = ("safe", "warning", "over")
+
+
+class StrainWatch:
+    """The tendons' state as the session goes, for the status line and the summary: each
+    element's peak strain and its time over its threshold, and the frame's most strained element
+    against its threshold (its zone: the guidance's when it runs, else by the margin alone).
+
+    Per frame a few operations on rows of eight, into arrays made once (the frame loop's)."""
+
+    def __init__(self, thresholds_pct: np.ndarray, warning_margin_pp: float, max_gap_s: float):
+        self.thresholds = np.asarray(thresholds_pct, dtype=float)
+        self.warning_margin_pp, self.max_gap_s = warning_margin_pp, max_gap_s
+        self.peak = np.full(len(RC_ELEMENTS), np.nan)  # %
+        self.over_s = np.zeros(len(RC_ELEMENTS))
+        self.any_over_s = 0.0
+        self.over = np.zeros(len(RC_ELEMENTS), dtype=bool)  # at the last frame with a strain
+        self.t_prev: float | None = None
+        self.current: tuple[str, float, str] | None = None  # element, strain %, zone
+
+    def add(self, t_s: float, strain: np.ndarray | None, zone: np.ndarray | None) -> None:
+        """A frame's tendon strain (%; NaN when its solve was skipped) and guidance zones (or None)."""
+        if strain is None or not np.isfinite(strain).all():
+            return
+        if self.t_prev is not None and 0 < t_s - self.t_prev <= self.max_gap_s:
+            # The time since the last frame counts as the last frame's state (over or not).
+            dt = t_s - self.t_prev
+            self.over_s += dt * self.over
+            self.any_over_s += dt * bool(self.over.any())
+        self.t_prev = t_s
+        np.fmax(self.peak, strain, out=self.peak)
+        np.greater(strain, self.thresholds, out=self.over)
+        k = int(np.argmax(strain - self.thresholds))  # the nearest its threshold, or the most over
+        if zone is not None and np.isfinite(zone[k]):
+            z = int(zone[k])
+        else:
+            z = 2 if self.over[k] else 1 if self.thresholds[k] - strain[k] < self.warning_margin_pp else 0
+        self.current = (RC_ELEMENTS[k], float(strain[k]), ZONES[z])
+
+    def as_dict(self) -> dict:
+        return {"threshold_pct": dict(zip(RC_ELEMENTS, self.thresholds.tolist())),
+                "peak_strain_pct": {e: (None if np.isnan(v) else round(float(v), 4)) for e, v in zip(RC_ELEMENTS, self.peak)},
+                "time_over_s": {e: round(float(v), 3) for e, v in zip(RC_ELEMENTS, self.over_s)},
+                "time_over_any_s": round(self.any_over_s, 3)}
 
 
 def rss_mb(pids: list[int]) -> float:
