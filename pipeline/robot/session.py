@@ -78,6 +78,9 @@ class Session:
     # Which lbr_fri_idl branch the driver was built with: fri-1, fri-2, or auto (a live stream's
     # LBRState is recognised by its size; a bag is decoded by the definition it stores).
     lbr_state: str = "auto"
+    # Whose session it was, as the lab codes its patients (for reports: a code, not a name; the
+    # recordings travel with it).
+    patient: str = ""
     exercise: str = ""  # what the session was (for reports): abduction, flexion, ...
     stiffness_n_per_m: float = 0.0  # the impedance controller's positional stiffness (for reports); 0: unknown
     max_gap_s: float = 0.05  # a longer gap in a topic is an error
@@ -464,6 +467,7 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names | SafetyTab
     "force_torque_sensor": Flag(),
     "rate_hz": Number(minimum=1, maximum=10000, or_zero=True, unit=" Hz", note=" (from the stamps)"),
     "lbr_state": Text(choices=("auto", "fri-1", "fri-2")),
+    "patient": Text(),
     "exercise": Text(),
     "stiffness_n_per_m": Number(minimum=0, maximum=MAX_STIFFNESS_N_PER_M, unit=" N/m", note=" (0: unknown)"),
     # A gap shorter than a sample period at the stack's fastest rate (1 ms) is every step.
