@@ -192,3 +192,49 @@ def test_bad_report_options_are_one_line_errors(robot_session, tmp_path):
     assert_one_line_error(run_cli("report", "session", str(unprocessed), "--out", str(page)), "/strain/tendon_strain",
                           "pipeline run")
     assert not page.exists()
+
+
+@NEEDS_CHROMIUM
+def test_the_patient_report_follows_one_patients_sessions_with_each_sessions_numbers(robot_session, tmp_path):
+    """Two more sessions beside the first: the same patient at 10 N/m, another at 50 N/m. The
+    trend has the patient's two, each with its own report's numbers."""
+    folder = robot_session.parent
+    for code, stiffness in (("P07", "10"), ("P08", "50")):
+        config = tmp_path / f"{code}.toml"
+        config.write_text(SESSION.replace('"P07"', f'"{code}"').replace("= 30", f"= {stiffness}"))
+        bag = tmp_path / f"{code}-k{stiffness}.mcap"
+        for args in (("simulate", "session", "--exercise", "abduction", "--stiffness", stiffness, "--duration", "3",
+                      "--config", str(config), "--out", str(bag)),
+                     ("ingest", "ros2", str(bag), "--config", str(config), "--out", str(folder)),
+                     ("run", str(folder / bag.name))):
+            result = run_cli(*args)
+            assert result.returncode == 0, result.stderr
+    page = tmp_path / "trend.html"
+    result = run_cli("report", "patient", str(folder), "--patient", "P07", "--out", str(page), "--json")
+    assert result.returncode == 0, result.stderr
+    trend = json.loads(result.stdout)
+    assert trend["patient"] == "P07" and [s["recording"] for s in trend["sessions"]] == ["P07-k10.mcap", "abd.mcap"]
+    assert [s["stiffness_n_per_m"] for s in trend["sessions"]] == [10.0, 30.0]
+    for s in trend["sessions"]:
+        one, _, _ = _report(folder / s["recording"], tmp_path)
+        assert s["peak_strain_pct"] == {e["element"]: e["peak_strain_pct"] for e in one["elements"]}
+        assert s["time_over_s"] == {e["element"]: e["time_over_s"] for e in one["elements"]}
+    everyone = json.loads(run_cli("report", "patient", str(folder), "--out", str(tmp_path / "all.html"), "--json").stdout)
+    assert everyone["patients"] == ["P07", "P08"] and everyone["patient"] is None and len(everyone["sessions"]) == 3
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = shutil.which("chromium")
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tempfile.mkdtemp(prefix='chromium-')}"):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(shutil.which("chromedriver")), options=options)
+    try:
+        driver.get(page.resolve().as_uri())
+        rows = driver.execute_script("return document.querySelectorAll('table')[1].rows.length")
+        image = driver.execute_script("return [document.images[0].complete, document.images[0].naturalWidth]")
+    finally:
+        driver.quit()
+    assert rows == 3 and image[0] and image[1] > 500  # a header row and the two sessions; the plot drawn
+    assert_one_line_error(run_cli("report", "patient", str(folder), "--patient", "P99", "--out", str(page)),
+                          "no processed sessions of patient P99")

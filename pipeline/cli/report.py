@@ -78,6 +78,26 @@ def cmd_report_session(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report_patient(args: argparse.Namespace) -> int:
+    from pipeline.reports import session_report
+
+    target = file_target("--out", args.out, "an .html file")
+    if target.suffix.lower() not in (".html", ".htm"):
+        raise OptionError("--out", "expected an .html file", target)
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise OptionError("FOLDER", "not a folder of recordings", folder)
+    trend = session_report.patient(folder, args.patient)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp")
+    tmp.write_text(session_report.patient_html(trend, session_report.patient_figure(trend)), encoding="utf-8")
+    tmp.replace(target)
+    err.print(f"wrote {target} ({len(trend['sessions'])} sessions)")
+    if args.json:
+        print_json(trend)
+    return 0
+
+
 def register(sub: Subparsers) -> None:
     rp_sub = group(sub, "report", "summaries across recordings", "what")
     rs = rp_sub.add_parser("sessions", help="exercise x stiffness: peak rotator-cuff strain and peak interaction force")
@@ -93,3 +113,10 @@ def register(sub: Subparsers) -> None:
                     help="a range-of-motion goal, the angle to reach (plane_elv, shoulder_elv, axial_rot; repeatable)")
     ro.add_argument("--json", action="store_true", help="print the report's numbers as JSON")
     ro.set_defaults(func=cmd_report_session)
+    rt = rp_sub.add_parser("patient", help="the trend across a patient's processed sessions: peak strain per element, "
+                                          "time over the thresholds, range of motion, stiffness, per session")
+    rt.add_argument("folder", metavar="FOLDER")
+    rt.add_argument("--out", required=True, metavar="FILE.html", help="the page (self-contained: no network)")
+    rt.add_argument("--patient", metavar="CODE", help="only this patient's sessions (the session file's patient)")
+    rt.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    rt.set_defaults(func=cmd_report_patient)

@@ -342,3 +342,83 @@ def pdf(page: Path, out: Path, timeout_s: float = 120.0) -> Path:
             raise PipelineError(f"--pdf {out}: Chromium did not print the page ({last})")
         tmp.replace(out)
     return out
+
+
+def patient(folder: str | Path, code: str | None = None) -> dict[str, Any]:
+    """The trend across a patient's sessions: each processed session in ``folder`` (of patient
+    ``code`` when given), in the order they began, with the numbers of its own report."""
+    folder = Path(folder)
+    sessions = []
+    for path in sorted(folder.glob("*.mcap")):
+        rec = Recording.open(path)
+        if catalogue.TENDON_STRAIN.topic not in rec:
+            continue  # not processed: not a session to report
+        one = numbers(path)
+        if code is not None and one["header"]["patient"] != code:
+            continue
+        h = one["header"]
+        sessions.append({"recording": h["recording"], "patient": h["patient"],
+                         "start_utc": h["start"]["utc"] if h["start"] else None, "exercise": h["exercise"],
+                         "stiffness_n_per_m": h["stiffness_n_per_m"], "duration_s": h["duration_s"],
+                         "peak_strain_pct": {e["element"]: e["peak_strain_pct"] for e in one["elements"]},
+                         "threshold_pct": {e["element"]: e["threshold_pct"] for e in one["elements"]},
+                         "time_over_s": {e["element"]: e["time_over_s"] for e in one["elements"]},
+                         "range_of_motion_deg": {m["coordinate"]: m["range_deg"] for m in one["range_of_motion"]},
+                         "max_deg": {m["coordinate"]: m["max_deg"] for m in one["range_of_motion"]}})
+    if not sessions:
+        who = f" of patient {code}" if code else ""
+        raise PipelineError(f"{folder}: no processed sessions{who} (`pipeline run {folder}` processes them)")
+    sessions.sort(key=lambda s: (s["start_utc"] or "", s["recording"]))
+    patients = sorted({s["patient"] for s in sessions if s["patient"]})
+    return {"folder": str(folder), "patient": code or (patients[0] if len(patients) == 1 else None),
+            "patients": patients, "sessions": sessions}
+
+
+def patient_figure(trend: Mapping[str, Any]) -> str:
+    """Peak strain per element and the largest elevation, session after session (base64 PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sessions = trend["sessions"]
+    x = np.arange(1, len(sessions) + 1)
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for k, element in enumerate(catalogue.RC_ELEMENTS):
+        top.plot(x, [s["peak_strain_pct"][element] for s in sessions], color=COLOURS[k], linestyle=STYLES[k],
+                 marker="o", markersize=4, label=element.replace("_", " "))
+    top.set_ylabel("peak tendon strain (%)")
+    top.legend(ncol=4, fontsize=8, frameon=False, loc="upper left", bbox_to_anchor=(0, 1.28))
+    bottom.plot(x, [s["max_deg"]["shoulder_elv"] for s in sessions], color="#333333", marker="o", label="elevation")
+    bottom.set_ylabel("largest elevation (deg)")
+    bottom.set_xlabel("session")
+    bottom.set_xticks(x)
+    fig.tight_layout()
+    image = _png(fig)
+    plt.close(fig)
+    return image
+
+
+def patient_html(trend: Mapping[str, Any], image: str) -> str:
+    who = trend["patient"] or ", ".join(trend["patients"]) or "not recorded"
+    parts = ["<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
+             f"<title>Patient report: {html_text.escape(who)}</title><style>{CSS}</style></head><body>",
+             "<h1>Rotator-cuff strain across sessions</h1>",
+             f"<table class='header'><tr><th>Patient</th><td>{html_text.escape(who)}</td></tr>"
+             f"<tr><th>Sessions</th><td>{len(trend['sessions'])} in {html_text.escape(trend['folder'])}</td></tr></table>",
+             f"<figure><img alt='trend across sessions' src='data:image/png;base64,{image}'>"
+             "<figcaption>Each element's peak strain and the largest elevation, session after session.</figcaption></figure>",
+             "<h2>Sessions</h2><table><tr><th>#</th><th>began (UTC)</th><th>exercise</th><th>K N/m</th>"
+             "<th>peak strain % (element)</th><th>time over s</th><th>elevation range deg</th></tr>"]
+    for n, s in enumerate(trend["sessions"], 1):
+        element = max(s["peak_strain_pct"], key=lambda e: s["peak_strain_pct"][e])
+        over = sum(s["time_over_s"].values())
+        began = (s["start_utc"] or "not recorded")[:19].replace("T", " ")
+        parts.append(f"<tr{' class=over' if over > 0 else ''}><td>{n}</td><td>{began}</td>"
+                     f"<td>{_cell(s['exercise'])}</td><td>{_cell(s['stiffness_n_per_m'], 0)}</td>"
+                     f"<td>{s['peak_strain_pct'][element]:.2f} ({element.replace('_', ' ')})</td><td>{over:.2f}</td>"
+                     f"<td>{s['range_of_motion_deg']['shoulder_elv']:.1f}</td></tr>")
+    parts.append("</table><p class='note'>Time over: summed over the elements. Estimated by a musculoskeletal "
+                 "model: a research tool, not a diagnosis or a certified measurement.</p>")
+    parts.append(f"<script type='application/json' id='numbers'>{json.dumps(trend)}</script></body></html>")
+    return "".join(parts)
