@@ -72,7 +72,8 @@ def _check_against_export(report: dict, rec: Path, folder: Path, thresholds: dic
         s = strain[e["element"]].to_numpy()
         th = thresholds[e["element"]]
         assert e["threshold_pct"] == th
-        assert e["peak_strain_pct"] == pytest.approx(s.max(), abs=1e-9)
+        assert e["peak_strain_pct"] == pytest.approx(np.nanmax(s), abs=1e-9)
+        assert e["mean_strain_pct"] == pytest.approx(np.nanmean(s), abs=1e-9)
         assert e["peak_time_s"] == pytest.approx(t[int(np.argmax(s))] - t[0], abs=1e-6)
         assert e["time_over_s"] == pytest.approx((s > th).sum() * period, abs=1e-9)
         assert e["time_in_margin_s"] == pytest.approx(((s <= th) & (th - s < margin_pp)).sum() * period, abs=1e-9)

@@ -15,14 +15,14 @@ import argparse
 from typing import Callable, Sequence
 
 from pipeline import __version__
-from pipeline.cli import (bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, study, validate, view)
+from pipeline.cli import (advise, bench, calibrate, data, info, ingest, live, maps, model, report, run, simulate, study, validate, view)
 from pipeline.cli.common import Parser, Subparsers, dispatch
 
 # In `pipeline --help`'s order.
 REGISTER: tuple[Callable[[Subparsers], None], ...] = (
     run.register, validate.register, bench.register, ingest.register, report.register, calibrate.register,
     simulate.register, live.register, info.register, view.register, maps.register, model.register, study.register, run.register_stages,
-    data.register,
+    data.register, advise.register,
 )
 
 

@@ -11,6 +11,7 @@ with a real browser engine (headless Chromium).
 Per element, over the frames with a strain (a frame whose solve failed has none):
 
 - ``peak_strain_pct`` and ``peak_time_s``: the largest strain and when (s from the first frame);
+  ``mean_strain_pct``: the mean;
 - ``time_over_s``: the frames above the element's threshold times the frame period (the median
   interval of the channel's stamps), and ``share_over``: their fraction of the frames;
 - ``time_in_margin_s``, ``share_in_margin``: the frames at or under the threshold by less than
@@ -103,6 +104,7 @@ def numbers(path: str | Path, goals: Mapping[str, float] | None = None) -> dict[
         i = int(np.argmax(s[:, k]))
         elements.append({"element": name, "threshold_pct": float(thresholds[k]),
                          "peak_strain_pct": float(s[i, k]), "peak_time_s": float(t[i] - t0),
+                         "mean_strain_pct": float(s[:, k].mean()),
                          "time_over_s": float(over[:, k].sum() * period), "share_over": float(over[:, k].mean()),
                          "time_in_margin_s": float(in_margin[:, k].sum() * period),
                          "share_in_margin": float(in_margin[:, k].mean())})
