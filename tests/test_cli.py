@@ -15,7 +15,7 @@ from pipeline import catalogue
 
 
 COMMANDS = ["run", "validate", "bench", "ingest", "report", "calibrate", "simulate", "live", "recover", "info",
-            "export", "view", "maps", "model", "study", "stages", "data"]
+            "export", "view", "maps", "model", "study", "stages", "data", "advise"]
 
 
 def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -65,10 +65,12 @@ def test_export_parquet_and_csv(ingested, tmp_path):
     assert np.array_equal(frame["axial_rot"].to_numpy(), ik.column("axial_rot"))
     assert frame["time"].iloc[-1] == pytest.approx(10.9)
     assert json.loads(table.schema.metadata[b"units"])[0] == "rad"
+    assert [f.metadata[b"unit"] for f in table.schema][:2] == [b"s", b"rad"]  # each field's own
 
     assert run_cli("export", str(rec.path), "--channel", catalogue.MARKERS.topic, "--out", str(tmp_path / "m.csv")).returncode == 0
-    csv = pd.read_csv(tmp_path / "m.csv")
-    assert csv.columns[1] == "gu.x" and csv.shape == (1091, 1 + 27)
+    csv = pd.read_csv(tmp_path / "m.csv", header=[0, 1])  # names, then units
+    assert list(csv.columns[:2]) == [("time", "s"), ("gu.x", "m")] and csv.shape == (1091, 1 + 27)
+    csv = pd.read_csv(tmp_path / "m.csv", skiprows=[1])
     assert csv["gu.x"].to_numpy() == pytest.approx(rec.read(catalogue.MARKERS.topic).values[:, 0, 0])
 
 

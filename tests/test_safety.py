@@ -123,3 +123,33 @@ def test_a_wrong_run_setting_is_refused_before_the_recording_is_touched(profiled
     assert_one_line_error(run_cli("run", "--stage", "maps", "--set", 'safety.thresholds_pct={"Deltoid": 2}', "--no-view",
                                   str(profiled)), "option --set safety.thresholds_pct=", "names 'Deltoid'")
     assert profiled.read_bytes() == before
+
+
+def test_thresholds_by_name_are_the_profiles_settings():
+    from pipeline.cli.common import threshold_settings
+
+    assert threshold_settings(["Supraspinatus_A=3", "2.5", "Infraspinatus=4"], ["rmr.x=1"]) == \
+        ["rmr.x=1", "safety.threshold_pct=2.5", 'safety.thresholds_pct={"Supraspinatus_A": 3.0, "Infraspinatus": 4.0}']
+    assert threshold_settings(None, ["a.b=1"]) == ["a.b=1"]
+    profile = SafetySettings.parse({"thresholds_pct": '{"Supraspinatus_A": 3.0, "Infraspinatus": 4.0}'}).over(Safety())
+    per = dict(zip(catalogue.RC_ELEMENTS, profile.per_element()))
+    assert per["Supraspinatus_A"] == 3.0 and per["Infraspinatus_S"] == 4.0 and per["TeresMinor"] == 5.0
+
+
+@pytest.mark.slow
+def test_a_run_takes_thresholds_by_name_and_refuses_wrong_ones_in_one_line(profiled):
+    before = profiled.read_bytes()
+    for args, fragments in ((["--threshold", "Deltoid=2"], ("--threshold", "'Deltoid' is no rotator-cuff")),
+                            (["--threshold", "Supraspinatus_A=abc"], ("--threshold", "a number")),
+                            (["--threshold", "Supraspinatus_A=0"], ("--threshold", "above 0")),
+                            (["--threshold", "2", "--threshold", "3"], ("--threshold", "given twice")),
+                            (["--threshold", "2", "--set", "safety.threshold_pct=3"], ("--threshold", "not both"))):
+        assert_one_line_error(run_cli("run", "--stage", "maps", "--no-view", *args, str(profiled)), *fragments)
+    assert profiled.read_bytes() == before
+    result = run_cli("run", "--stage", "maps", "--no-view", "--threshold", "Supraspinatus_A=0.7", "--threshold", "1.1",
+                     str(profiled))
+    assert result.returncode == 0, result.stderr
+    expected = Safety(threshold_pct=1.1, thresholds_pct=(("Supraspinatus", 0.6), ("Supraspinatus_A", 0.7))).per_element()
+    got = json.loads(Recording.open(profiled).read(catalogue.MAP_UNSAFE.topic).attrs["threshold_pct"])
+    assert got == list(expected) and got[catalogue.RC_ELEMENTS.index("Supraspinatus_A")] == 0.7
+    assert got[catalogue.RC_ELEMENTS.index("Supraspinatus_P")] == 0.6  # the session's muscle value kept under it

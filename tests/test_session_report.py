@@ -54,7 +54,7 @@ def robot_session(tmp_path_factory) -> Path:
 def _export(rec: Path, topic: str, out: Path) -> pd.DataFrame:
     result = run_cli("export", str(rec), "--channel", topic, "--out", str(out))
     assert result.returncode == 0, result.stderr
-    return pd.read_csv(out)
+    return pd.read_csv(out, skiprows=[1])  # the second header row: the units
 
 
 def _report(rec: Path, folder: Path, *options: str) -> tuple[dict, Path, Path]:
@@ -190,7 +190,7 @@ def test_bad_report_options_are_one_line_errors(robot_session, tmp_path):
     assert not page.exists()
     # A recording that has not been processed says which channel is missing and how to make it.
     unprocessed = robot_session.parent.parent / "unprocessed.mcap"
-    assert_one_line_error(run_cli("report", "session", str(unprocessed), "--out", str(page)), "/strain/tendon_strain",
+    assert_one_line_error(run_cli("report", "session", str(unprocessed), "--out", str(page)), catalogue.TENDON_STRAIN.topic,
                           "pipeline run")
     assert not page.exists()
 

@@ -122,6 +122,14 @@ def test_view_writes_the_file_and_exits(processed_abd01, tmp_path):
                                   "--element", "Deltoid"), "option --element", "Deltoid")
     assert not (tmp_path / "x.rrd").exists()
     assert_one_line_error(run_cli("view", str(tmp_path / "missing.mcap"), "--no-spawn"), "missing.mcap")
+    # Asked again with the same settings, the view is up to date and kept as it is (its digest
+    # too); with another element it is written again.
+    before = (out.read_bytes(), out.stat().st_mtime_ns)
+    again = run_cli("view", str(processed_abd01.path), "--save", str(out), "--no-spawn", "--element", "TeresMinor")
+    assert again.returncode == 0 and "up to date" in again.stderr, again.stderr
+    assert (out.read_bytes(), out.stat().st_mtime_ns) == before
+    other = run_cli("view", str(processed_abd01.path), "--save", str(out), "--no-spawn", "--element", "Supraspinatus_A")
+    assert other.returncode == 0 and "wrote" in other.stderr and "/maps/Supraspinatus_A/image" in read_rrd(out)[1]
 
 
 # --- the view as a sink: its freshness from provenance -----------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -20,7 +21,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from pipeline.models import data
-from pipeline.errors import FileError, PipelineError
+from pipeline.errors import FileError, OptionError, PipelineError
 from pipeline.numbers import NotANumber, parse_float, parse_int
 
 if TYPE_CHECKING:
@@ -313,3 +314,49 @@ def _internal(exc: Exception) -> int:
     first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
     err.print(f"internal error: {type(exc).__name__}: {first} (set PIPELINE_DEBUG=1 for the traceback)", markup=False)
     return 1
+
+
+def add_threshold(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--threshold", action="append", metavar="[NAME=]PCT",
+                   help="a strain threshold, %%: NAME=PCT for a muscle or element (Supraspinatus_A=3, Infraspinatus=4), "
+                        "PCT alone for every other element (repeatable; over the session's safety profile)")
+
+
+def threshold_settings(items: Sequence[str] | None, settings: Sequence[str]) -> list[str]:
+    """``--threshold [NAME=]PCT`` options as the safety profile's ``--set`` settings, appended
+    to ``settings``: by a muscle's or an element's name, never by a position in a list."""
+    from pipeline.catalogue import RC_ELEMENTS
+    from pipeline.safety import MUSCLES
+
+    if not items:
+        return list(settings)
+    keys = {item.partition("=")[0].strip() for item in settings}
+    for key in ("safety.threshold_pct", "safety.thresholds_pct"):
+        if key in keys:
+            raise OptionError("--threshold", f"give it or --set {key}, not both (they set the same thresholds)")
+    every, named = None, {}
+    for item in items:
+        name, sep, text = item.rpartition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            raise OptionError("--threshold", "expected [NAME=]PCT, PCT a number (percent strain)", item) from None
+        if not (math.isfinite(value) and 0 < value <= 100):
+            raise OptionError("--threshold", "must be above 0 and at most 100 %", item)
+        if not sep:
+            if every is not None:
+                raise OptionError("--threshold", f"a threshold for every element given twice ({every:g} and {value:g})", item)
+            every = value
+            continue
+        if name not in RC_ELEMENTS and name not in MUSCLES:
+            raise OptionError("--threshold", f"{name!r} is no rotator-cuff muscle ({', '.join(MUSCLES)}) or element "
+                                             f"({', '.join(RC_ELEMENTS)})", item)
+        if name in named:
+            raise OptionError("--threshold", f"{name} given twice", item)
+        named[name] = value
+    out = list(settings)
+    if every is not None:
+        out.append(f"safety.threshold_pct={every:g}")
+    if named:
+        out.append(f"safety.thresholds_pct={json.dumps(named)}")
+    return out

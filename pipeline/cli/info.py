@@ -150,19 +150,28 @@ def export_channel(rec: Recording, topic: str, target: Path) -> tuple[int, int]:
     schema, units and recording in its metadata, or .csv at full precision), atomically: a
     failure leaves no file. Returns (rows, columns)."""
     suffix = table_format(target)
-    frame = rec.dataframe(topic)
+    channel = rec.read(topic)
+    frame = channel.to_dataframe()
+    units = ["s", *channel.flat_units()]  # time first
     with replacing(target) as tmp:
         if suffix == ".parquet":
             import pyarrow as pa
             import pyarrow.parquet as pq
 
             table = pa.Table.from_pandas(frame, preserve_index=False)
+            # Each field's unit in its own metadata, as a reader of one column finds it.
+            table = table.cast(pa.schema([f.with_metadata({b"unit": u.encode()}) for f, u in zip(table.schema, units)]))
             info = rec.info(topic)
             table = table.replace_schema_metadata({
                 b"topic": info.topic.encode(), b"schema": info.schema.encode(),
                 b"units": info.metadata.get("units", "[]").encode(), b"recording": str(rec.path).encode()})
             pq.write_table(table, tmp, compression="zstd")
         else:
+            # Two header rows, names then units, as motion-capture exports have them
+            # (pandas: read_csv(path, header=[0, 1]), or skiprows=[1] for the names alone).
+            import pandas as pd
+
+            frame.columns = pd.MultiIndex.from_arrays([frame.columns, units])
             frame.to_csv(tmp, index=False, float_format="%.17g")
     return len(frame), frame.shape[1]
 

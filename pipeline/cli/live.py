@@ -17,7 +17,8 @@ from typing import Any, Sequence
 from pipeline.errors import FileError, OptionError, PipelineError
 from rich.table import Table
 
-from pipeline.cli.common import Subparsers, between, err, out, positive, print_json, session_config
+from pipeline.cli.common import Subparsers, add_threshold, between, err, out, positive, print_json, session_config
+from pipeline.cli.common import threshold_settings
 from pipeline.cli.common import progress as progress_display
 from pipeline.cli.outputs import file_target
 
@@ -79,7 +80,7 @@ def _replay_folder(spec: str) -> None:
 def cmd_live(args: argparse.Namespace) -> int:
     from pipeline.live.main import run_live
 
-    live, stage_params = live_settings(args.set or [], GUIDE_STAGES[args.guide])
+    live, stage_params = live_settings(threshold_settings(args.threshold, args.set or []), GUIDE_STAGES[args.guide])
     _replay_folder(args.source)
     record = file_target("--record", args.record, "a new .mcap file") if args.record else None
     if record is not None and record.exists():
@@ -189,6 +190,7 @@ def register(sub: Subparsers) -> None:
                     help=f"replay speed, {MIN_SPEED:g} to {MAX_SPEED:g} (1.0 = real time)")
     lv.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds (of the session's time)")
     lv.add_argument("--set", action="append", metavar="NAME.PARAM=VALUE", help="live.PARAM or a stage's parameter")
+    add_threshold(lv)
     lv.add_argument("--guide", choices=tuple(GUIDE_STAGES), default="off",
                     help="strain-aware guidance: off (default); record (computed per frame and recorded, nothing "
                          "sent); advise (also published on /<robot_name>/strain_guidance); wrench (also the restoring "

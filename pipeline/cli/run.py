@@ -19,7 +19,7 @@ from rich.table import Table
 from pipeline.errors import OptionError, PipelineError
 from pipeline.cli.common import (DEFAULT_RECORDINGS, DEFAULT_TRIAL, Subparsers, ensure_default_recording, err, out, print_json)
 from pipeline.cli.common import progress as progress_display
-from pipeline.cli.common import between, positive_int, recordings
+from pipeline.cli.common import add_threshold, between, positive_int, recordings, threshold_settings
 
 # --window-s: a tenth of a second is 10 frames at 100 Hz (shorter windows multiply the runner's
 # work per frame, and 1e-300 s rounds to no window at all); a day is more than any session.
@@ -48,7 +48,7 @@ def stage_settings(args: argparse.Namespace) -> list[str]:
         if args.frames < 1:
             raise OptionError("--frames", "must be a positive number of frames", args.frames)
         settings.append(f"kinematics.frames={args.frames}")
-    return settings
+    return threshold_settings(getattr(args, "threshold", None), settings)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -193,6 +193,7 @@ def register(sub: Subparsers) -> None:
     r.add_argument("--stage", default="all", help="stage to bring up to date (with whatever it needs upstream), or 'all'")
     r.add_argument("--force", action="store_true", help="recompute even fresh stages")
     r.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="override a stage parameter")
+    add_threshold(r)
     r.add_argument("--kinematics", choices=("ik", "reference"),
                    help="solve IK on the markers (default) or take the published IK (= --set kinematics.source=...)")
     r.add_argument("--frames", type=positive_int, metavar="N", help="first N frames only, for quick checks (= --set kinematics.frames=N)")

@@ -72,15 +72,22 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise PipelineError(f"{rec.path}: no {view.requires} channel to view (run `pipeline run` first)")
     sink = dataclasses.replace(view, params=ViewParams(element=args.element))  # an unknown element is refused here
     out = save or default_rrd_path(rec.path)
-    with _progress() as progress:
-        _, summary = _write(rec, sink, out, progress)
-    err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "
-              f"map shown: {summary.element} and max)")
+    if not runner.sink_staleness(rec, sink, out):
+        # Its provenance says it is this recording's view with these settings: kept as it is,
+        # with its digest (a rewrite would give the same view a new one).
+        err.print(f"{out}: up to date with {rec.path.name} (not written again)")
+        rrd = out
+    else:
+        with _progress() as progress:
+            _, summary = _write(rec, sink, out, progress)
+        err.print(f"wrote {summary.rrd} ({summary.frames} frames, {summary.maps} maps, {summary.events} events; "
+                  f"map shown: {summary.element} and max)")
+        rrd = summary.rrd
     if args.no_spawn:
         return 0
     if args.web:
-        return _serve(summary.rrd, args.web_port, args.grpc_port)
-    viewer.spawn_native(summary.rrd)
+        return _serve(rrd, args.web_port, args.grpc_port)
+    viewer.spawn_native(rrd)
     err.print("opened the Rerun viewer")
     return 0
 

@@ -316,11 +316,15 @@ def run_live(source_spec: str, *, session: Session | None = None, record: Path |
         if not patient or session is None:
             raise
         raise PipelineError(f"session setting 'model': {session.model}: {exc}") from None
-    if not run.opened:
-        event(f"no joint_states from {source_spec}: the stream's rate never showed, nothing was recorded")
-    elif finish:
+    if run.opened and finish:
         event(f"finishing {record}")
         live_journal.finish(Path(record), run.version, run.opened["params"], run.opened["digest"])
     if tmp_dir is not None:
         tmp_dir.cleanup()
+    if not run.opened:
+        # A session that received nothing is a failure to say, not a run of 0 frames.
+        waited = f" in {run.summary.seconds:.1f} s" if run.summary.seconds else ""
+        hint = " (is the robot publishing, and do connect=/listen= reach it?)" if source_spec.startswith("zenoh:") else ""
+        raise PipelineError(f"{source_spec}: no {run.session.joint_states_topic} samples arrived{waited}; nothing was "
+                            f"recorded{hint}")
     return run.summary

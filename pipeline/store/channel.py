@@ -156,6 +156,12 @@ class Channel:
             return [f"{n}.{a}" for n in self.names for a in _AXES]
         return list(self.names)
 
+    def flat_units(self) -> list[str]:
+        """The unit of each of :meth:`flat_columns` (a vector's three take its unit)."""
+        if self.values.ndim == 3:
+            return [u for u in self.units for _ in _AXES]
+        return list(self.units)
+
     def to_dataframe(self) -> pd.DataFrame:
         """One row per frame: ``time`` (s) and one numeric column per named value.
 
