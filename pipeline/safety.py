@@ -106,7 +106,11 @@ class Safety:
         values: dict[str, Any] = {}
         for name, value in doc.items():
             if name == "thresholds_pct":
-                values[name] = _thresholds(value)
+                # Laid over base's names: those given change, the others stay (a run's
+                # --threshold Supraspinatus_A=3 keeps the session's Infraspinatus = 4).
+                given = dict(_thresholds(value))
+                kept = [(n, v) for n, v in (base.thresholds_pct if base else ()) if n not in given]
+                values[name] = tuple(kept) + tuple(given.items())
             else:
                 values[name] = _number(name, value)
         return dataclasses.replace(base or cls(), **values)

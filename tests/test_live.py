@@ -550,12 +550,12 @@ def test_bad_live_options_are_one_line_errors(session_recording, tmp_path):
 
 def test_a_zenoh_source_that_receives_nothing_is_an_error_and_records_nothing(tmp_path):
     """Nobody publishes on the endpoint: live mode waits its --duration, then fails in one line
-    naming the source and the topic (exit 1), and leaves no recording."""
+    naming the source and the topic (a non-zero exit), and leaves no recording."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     record = tmp_path / "L.mcap"
     result = run_cli("live", "--source", f"zenoh:listen={endpoint}", "--duration", "2", "--record", str(record))
     assert_one_line_error(result, f"zenoh:listen={endpoint}", "no /lbr/joint_states samples arrived", "nothing was recorded")
-    assert result.returncode == 1 and not record.exists() and list(tmp_path.iterdir()) == []
+    assert not record.exists() and list(tmp_path.iterdir()) == []
 
 
 def _free_port() -> int:

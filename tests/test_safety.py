@@ -71,9 +71,10 @@ def test_a_runs_settings_lie_over_the_recordings_profile():
     own = Safety(threshold_pct=4.0, thresholds_pct=(("Supraspinatus", 2.0),), horizon_s=0.5)
     run = SafetySettings.parse({"threshold_pct": "3", "max_force_n": "5"})
     assert run.over(own) == dataclasses.replace(own, threshold_pct=3.0, max_force_n=5.0)
-    # A table given replaces the recording's table, not adds to it: what the run names is all there is.
-    named = SafetySettings.parse({"thresholds_pct": '{"TeresMinor": 1.5}'})
-    assert named.over(own).per_element()[catalogue.RC_ELEMENTS.index("Supraspinatus_A")] == 4.0
+    # A table given is laid over the recording's: the names it gives change, the others stay.
+    named = SafetySettings.parse({"thresholds_pct": '{"TeresMinor": 1.5, "Supraspinatus_P": 2.5}'})
+    per = dict(zip(catalogue.RC_ELEMENTS, named.over(own).per_element()))
+    assert (per["Supraspinatus_A"], per["Supraspinatus_P"], per["TeresMinor"], per["Infraspinatus_I"]) == (2.0, 2.5, 1.5, 4.0)
     with pytest.raises(SafetyError, match="must be above 0"):
         SafetySettings.parse({"threshold_pct": "0"})
 
