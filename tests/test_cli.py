@@ -125,3 +125,27 @@ def test_a_reader_that_closes_the_pipe_early_is_no_error():
     proc.stdout.close()  # the reader is gone before the rest is written
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 141 and stderr == b"", stderr
+
+
+def test_long_work_reaches_a_log_now_and_then_and_short_work_says_nothing():
+    import io
+
+    from rich.console import Console
+
+    from pipeline.cli.common import LogProgress
+
+    clock = [0.0]
+    text = io.StringIO()
+    progress = LogProgress(console=Console(file=text, width=200), get_time=lambda: clock[0])
+    with progress:
+        quick = progress.add_task("quick", total=10)
+        clock[0] = 5.0
+        progress.update(quick, completed=10)  # done within 10 s: nothing
+        slow = progress.add_task("maps build", total=100)
+        for t, done in ((9.0, 5), (16.0, 10), (20.0, 20), (27.0, 30), (30.0, 100), (31.0, 100)):
+            clock[0] = t
+            progress.update(slow, completed=done)
+    lines = text.getvalue().splitlines()
+    assert [line.split(" in ")[0] for line in lines] == ["maps build: 10/100 (10 %)", "maps build: 30/100 (30 %)",
+                                                          "maps build: 100/100 (100 %)"]
+    assert lines[0].startswith("maps build: 10/100 (10 %) in 11 s") and lines[-1].endswith("in 25 s, done")

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, NoReturn, Sequence
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from pipeline.models import data
 from pipeline.errors import FileError, OptionError, PipelineError
@@ -142,10 +142,55 @@ def group(sub: Subparsers, name: str, help_text: str, dest: str) -> Subparsers:
     return parser.add_subparsers(dest=dest, required=True, parser_class=Parser)
 
 
+LOG_PROGRESS_S = 10.0  # how often long work reaches a log (stderr not a terminal)
+
+
+class LogProgress(Progress):
+    """Progress for a log (stderr not a terminal): no bar, but for work that lasts, a line every
+    ``LOG_PROGRESS_S`` (the first that long after the task began) and one when it is done, so
+    that piped or logged long work (``maps build | tee``) is never silent for long. Work done
+    sooner says nothing: a command that fails at once still writes its one line."""
+
+    def __init__(self, *columns: Any, **kwargs: Any):
+        super().__init__(*columns, **{**kwargs, "disable": True})
+        self._logged: dict[Any, float] = {}  # task -> when it was last logged (inf: its end was)
+
+    def _log(self, task_id: Any) -> None:
+        with self._lock:
+            task = self._tasks.get(task_id)
+        if task is None or not task.description or task.start_time is None:
+            return
+        now = self.get_time()
+        last = self._logged.get(task_id)
+        done = task.total is not None and task.completed >= task.total
+        if last == math.inf or (last is None and now - task.start_time < LOG_PROGRESS_S):
+            return
+        if not done and last is not None and now - last < LOG_PROGRESS_S:
+            return
+        self._logged[task_id] = math.inf if done else now
+        count = f"{task.completed:g}" + (f"/{task.total:g}" if task.total else "")
+        percent = f" ({100 * task.completed / task.total:.0f} %)" if task.total else ""
+        left = f", about {task.time_remaining:.0f} s left" if task.time_remaining is not None and not done else ""
+        self.console.print(f"{task.description}: {count}{percent} in {now - task.start_time:.0f} s{left}"
+                           + (", done" if done else ""), markup=False, highlight=False)
+
+    def update(self, task_id: Any, *args: Any, **kwargs: Any) -> None:
+        super().update(task_id, *args, **kwargs)
+        self._log(task_id)
+
+    def advance(self, task_id: Any, advance: float = 1) -> None:
+        super().advance(task_id, advance)
+        self._log(task_id)
+
+
 def progress() -> Progress:
-    """The progress display on stderr: shown on a terminal (or with $PIPELINE_PROGRESS set)."""
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    console=err, transient=False, disable=not err.is_terminal and not os.environ.get("PIPELINE_PROGRESS"))
+    """The progress display on stderr: bars on a terminal (or with $PIPELINE_PROGRESS set), with
+    the time left where the total is known; else a line now and then (:class:`LogProgress`)."""
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("eta"), TimeRemainingColumn())
+    if not err.is_terminal and not os.environ.get("PIPELINE_PROGRESS"):
+        return LogProgress(*columns, console=err, transient=False)
+    return Progress(*columns, console=err, transient=False)
 
 
 def print_json(value: Any) -> None:

@@ -75,6 +75,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             tasks: dict[str, Any] = {}
 
             def factory(stage_name: str, _path: Path = path) -> Callable[[int, int], None]:
+                # A stage begins when the one before has ended: that one's bar is shown done, not
+                # left where its last report put it (the forces stage reports by window).
+                for before in tasks.values():
+                    total = next(t.total for t in progress.tasks if t.id == before) or 1
+                    progress.update(before, completed=total, total=total)
                 task = progress.add_task(f"{_path.stem} {stage_name}", total=None)
                 tasks[stage_name] = task
                 return lambda done, total: progress.update(task, completed=done, total=total)

@@ -14,7 +14,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from pipeline.errors import OptionError
-from pipeline.cli.common import Subparsers, err, group, non_negative_int, out, positive_int, print_json
+from pipeline.cli.common import LogProgress, Subparsers, err, group, non_negative_int, out, positive_int, print_json
 from pipeline.cli.outputs import folder_target
 
 
@@ -49,9 +49,10 @@ def settings_of(args: argparse.Namespace):
 @contextmanager
 def study_progress(title: str) -> Iterator:
     """Tasks done (and failed) of those submitted so far, with the time left."""
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tasks"),
-                   TextColumn("{task.fields[failed]}"), TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
-                   console=err, transient=False, disable=not err.is_terminal and not os.environ.get("PIPELINE_PROGRESS"))
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} tasks"),
+               TextColumn("{task.fields[failed]}"), TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn())
+    shown = err.is_terminal or os.environ.get("PIPELINE_PROGRESS")
+    bar = Progress(*columns, console=err, transient=False) if shown else LogProgress(*columns, console=err, transient=False)
     with bar:
         task = bar.add_task(title, total=0, failed="")
 
