@@ -20,7 +20,8 @@ from pipeline.runner import run as runner
 from pipeline.errors import PipelineError
 from pipeline.models.strain_tables import RC_ELEMENTS
 from pipeline.views import offline as sink, style
-from pipeline.views.batch import BATCH_TOPICS, FRAME_TOPICS, auto_vmax
+from pipeline.views.batch import BATCH_TOPICS, FRAME_TOPICS
+from pipeline.views.style import MAP_SCALE_PCT
 from pipeline.views.live import LiveView
 
 from conftest import assert_one_line_error, run_cli
@@ -108,6 +109,76 @@ def test_rrd_has_the_entities_with_the_recordings_values(processed_abd01, rrd):
     # Two timelines: the recording's time and the frame index.
     timelines = {c for b in ent["/plots/strain/Infraspinatus_I"] for c in b.schema.names if c in ("time", "frame", "log_time", "log_tick")}
     assert timelines == {"time", "frame"}
+
+
+def _origins(container) -> list:
+    out = []
+    for c in container.contents:
+        out += _origins(c) if hasattr(c, "contents") and not hasattr(c, "origin") else [str(c.origin)]
+    return out
+
+
+def test_the_physiotherapists_layout_comes_first_and_the_engineers_keeps_every_panel():
+    bp = style.blueprint("Supraspinatus_A")
+    tabs = bp.root_container
+    assert type(tabs).__name__ == "Tabs" and tabs.active_tab == 0
+    clinician, engineer = tabs.contents
+    assert (clinician.name, engineer.name) == ("for the physiotherapist", "for the engineer")
+    assert _origins(clinician) == ["/shoulder", "/recording", "/plots/strain", "/plots/force", "/maps/Supraspinatus_A",
+                                   "/maps/legend", "/events"]
+    assert {"/plots/solver", "/plots/gh_cone", "/plots/activation", "/maps/max"} <= set(_origins(engineer))
+    assert not {"/plots/solver", "/plots/gh_cone"} & set(_origins(clinician))
+
+
+def test_thresholds_are_one_line_per_value_and_say_whose():
+    from pipeline.views.batch import threshold_groups
+
+    assert threshold_groups([5.0] * 8) == [(5.0, "every element")]
+    assert threshold_groups([1.0] * 6 + [0.8, 1.0]) == [(1.0, "the others"), (0.8, "Supraspinatus A")]
+    assert threshold_groups([]) == []
+
+
+def test_the_unsafe_zones_edge_is_drawn_white_around_the_cells_over():
+    from pipeline.views.batch import _outline, _unsafe
+    from pipeline.views.style import MAP_UPSCALE as U
+
+    maps = np.zeros((1, 9, 6, 5))  # one map: 8 elements and the max, 6 x 5 nodes
+    maps[0, 2, 2:4, 1:3] = 3.0  # element 2 over its 2 % in a 2 x 2 block
+    maps[0, 8] = maps[0, :8].max(axis=0)
+    thresholds = [5.0, 5.0, 2.0, 5.0, 5.0, 5.0, 5.0, 5.0]
+    assert _unsafe(maps, 8, thresholds)[0].sum() == 4 and _unsafe(maps, 0, thresholds)[0].sum() == 0
+    assert _unsafe(maps, 8, thresholds[:3]) is None
+    unsafe = _unsafe(maps, 2, thresholds)
+    rgb = np.zeros((1, 6 * U, 5 * U, 3), dtype=np.uint8)
+    _outline(rgb, unsafe)
+    white = (rgb[0] == 255).all(axis=-1)
+    # The block's cells span rows 2U..4U and columns U..3U: its edge is white, its inside and the
+    # far cells are not.
+    assert white[2 * U, U + 1] and white[4 * U - 1, 2 * U] and white[2 * U + 1, U] and white[3 * U, 3 * U - 1]
+    assert white[2 * U - 1, U + 1] and white[4 * U, 2 * U]  # the neighbours' side of the edge too
+    assert not white[3 * U - 1, 2 * U] and not white[0, 0] and not white[-1, -1]
+    assert white.sum() < 0.3 * white.size
+
+
+@pytest.mark.slow
+def test_the_view_has_the_header_the_element_colours_and_the_thresholds(processed_abd01, rrd):
+    _, ent = read_rrd(rrd)
+    _, text = column(ent["/recording"], "TextDocument:text")
+    header = text[0][0]
+    for fragment in ("**patient**: not recorded", "**exercise**: ", "ABD01", "**thresholds**: 5 % (every element)",
+                     "**robot**: none (motion capture)"):
+        assert fragment in header, header
+    for k, e in enumerate(RC_ELEMENTS):
+        _, colours = column(ent[f"/plots/strain/{e}"], "SeriesLines:colors")
+        _, names = column(ent[f"/plots/strain/{e}"], "SeriesLines:names")
+        r, g, b = style.ELEMENT_COLOURS[k]
+        assert colours[0] == [(r << 24) | (g << 16) | (b << 8) | 255] and names[0] == [e.replace("_", " ")]
+    assert len({tuple(c) for c in style.ELEMENT_COLOURS}) == 8
+    _, values = column(ent["/plots/strain/threshold_5"], "Scalars:scalars")
+    assert {v[0] for v in values} == {5.0}
+    assert "/plots/force/magnitude" not in ent  # a motion-capture trial has no interaction force
+    _, ring = column(ent["/maps/max/pose_ring"], "Points2D:positions")
+    assert len(ring) == len(processed_abd01.read(catalogue.Q.topic))
 
 
 @pytest.mark.regression  # 8-20 s: make regression, to keep make test under 10 minutes
@@ -428,7 +499,7 @@ def test_live_view_in_batches_logs_what_the_offline_file_holds(processed_abd01, 
     maps = rec.read(catalogue.MAP_STRAIN.topic)
     out = tmp_path / "live.rrd"
     live = LiveView(rec.recording_metadata, "none", element=element, scene_hz=None, save=out,
-                    vmax_pct=auto_vmax(maps))  # the offline file's colour scale
+                    vmax_pct=MAP_SCALE_PCT)  # the offline file's colour scale
     q = rec.read(catalogue.Q.topic)
     n = len(q)
     # 10 batches, of 1 to 461 frames, some without a map, some ending inside an interval event

@@ -40,12 +40,13 @@ from pipeline import catalogue, safety
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
 from pipeline.reports.validate import session_labels, session_start
+from pipeline.views.style import ELEMENT_COLOURS
 
 GH = ("plane_elv", "shoulder_elv", "axial_rot")
 GH_LABELS = {"plane_elv": "plane of elevation", "shoulder_elv": "elevation", "axial_rot": "axial rotation"}
-# Okabe & Ito's eight colours (2008), distinct for colour-blind readers; the two elements of a
-# muscle that share a hue family are kept apart by line style as well.
-COLOURS = ("#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00", "#CC79A7", "#000000")
+# The views' element colours (Okabe & Ito's eight); the elements of one muscle are kept apart by
+# line style as well.
+COLOURS = tuple("#%02X%02X%02X" % c for c in ELEMENT_COLOURS)
 STYLES = ("-", "--", "-", "--", ":", "-", "--", "-")
 
 

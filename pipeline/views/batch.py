@@ -8,7 +8,6 @@ functions, so that a live view holds what the offline file holds.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Hashable, Iterable, Mapping
@@ -21,7 +20,8 @@ from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
 from pipeline.views import events as ev
 from pipeline.views import shapes
 from pipeline.views.scene import Geometry, Scene, mesh_arrays
-from pipeline.views.style import BONE_COLOR, LARGER_MUSCLES, MAP_BLOCK, MAP_UPSCALE, legend_png, viridis_rgb
+from pipeline.views.style import (BONE_COLOR, ELEMENT_COLOURS, FORCE_COLOUR, LARGER_MUSCLES, MAP_BLOCK, MAP_SCALE_PCT,
+                                  MAP_UPSCALE, THRESHOLD_COLOUR, legend_png, viridis_rgb)
 from pipeline.views.timeline import scene_frames, times
 
 # The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
@@ -54,11 +54,25 @@ class BatchState:
     runs: dict[Hashable, ev.Run] = field(default_factory=dict)  # interval events still open at the last batch's end
 
 
-def auto_vmax(maps: Channel | None) -> float | None:
-    """The offline colour scale's top: the peak of the max map, rounded up to a whole percent."""
-    if maps is None or not len(maps):
-        return None
-    return max(1.0, math.ceil(float(maps.values[:, -1].max())))
+def header_markdown(meta: Mapping[str, str], name: str) -> str:
+    """Whose session, when, which exercise and stiffness, the model and the thresholds: the
+    view's header (what a recording does not say: "not recorded")."""
+    from pipeline import safety
+    from pipeline.recording.clock import of_recording as clock_of
+    from pipeline.reports.validate import session_labels
+
+    labels = session_labels(meta)
+    session = json.loads(meta.get("session", "{}")) if meta.get("dataset") == "robot" else {}
+    clock = clock_of(meta)
+    when = clock.utc()[:19].replace("T", " ") + " UTC" if clock.known else "not recorded"
+    stiffness = f"{labels['stiffness_N_per_m']:g} N/m" if labels["stiffness_N_per_m"] else "not recorded"
+    shown = "; ".join(f"{v:g} % ({who})" for v, who in threshold_groups(list(safety.of_metadata(meta).per_element())))
+    rows = [("patient", session.get("patient") or "not recorded"), ("session", when),
+            ("exercise", labels["exercise"] or meta.get("task_label") or "not recorded"),
+            ("robot", f"{labels['robot']}, stiffness {stiffness}" if labels["robot"] else "none (motion capture)"),
+            ("recording", f"{meta.get('trial', name)}, model {meta.get('model_name') or meta.get('model_file', '')}"),
+            ("thresholds", shown)]
+    return "\n".join(f"**{k}**: {v}  " for k, v in rows)
 
 
 def log_static(stream: Any, meta: Mapping[str, str], name: str, scene: Scene | None) -> None:
@@ -67,9 +81,7 @@ def log_static(stream: Any, meta: Mapping[str, str], name: str, scene: Scene | N
     import rerun as rr
 
     stream.log("/", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)  # OpenSim: y up, x forward
-    stream.log("/recording", rr.TextDocument(
-        f"{meta.get('dataset', '')} {meta.get('trial', name)} ({meta.get('task', '')}), "
-        f"model {meta.get('model_file', '')}"), static=True)
+    stream.log("/recording", rr.TextDocument(header_markdown(meta, name), media_type=rr.MediaType.MARKDOWN), static=True)
     if scene is None:
         return
     geometry = scene.geometry_dir
@@ -117,7 +129,7 @@ class _Clock:
 
 
 def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 0, *, element: str = "max",
-              vmax: float | None = None, scene: Scene | None = None, scene_every: int = 1,
+              vmax: float = MAP_SCALE_PCT, scene: Scene | None = None, scene_every: int = 1,
               state: BatchState | None = None, final: bool = True, geometry: Geometry | None = None) -> int:
     """Log a batch of consecutive frames: ``channels`` (any of :data:`BATCH_TOPICS`, and any
     :func:`series_topics`) hold only the batch's frames, the first of them being frame
@@ -128,7 +140,7 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
     at the frames whose index is a multiple of ``scene_every`` (1: every frame), and only with
     ``scene`` and ``/kinematics/q``; ``geometry``: the scene's geometry at those frames
     (:func:`scene_frames`), sampled beforehand (None: sampled here). Map images are drawn at
-    the frames that have one, on a colour scale from 0 to ``vmax`` (None: this batch's peak).
+    the frames that have one, on a colour scale from 0 to ``vmax`` (every view's, by default).
 
     Events are logged with the batch that has them; an interval (pose off the grid, a wrap
     repair in use) that reaches the batch's end is held open in ``state`` and logged, at its
@@ -173,6 +185,8 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
         state.thresholds = json.loads(pose.attrs.get("threshold_pct", "[]"))
     if strain is not None and len(strain):
         _log_strain(stream, clock, strain, state)
+    if wrench is not None and len(wrench):
+        _log_force(stream, clock, wrench, state)
     if solver is not None and len(solver):
         _log_solver(stream, clock, solver)
         events += ev.solver_events(solver.column("status"), frame_offset, clock.time)
@@ -217,20 +231,47 @@ def _log_activation(stream: Any, clock: _Clock, act: Channel) -> None:
         _scalars(stream, f"/plots/activation/{m}", clock.index(act), act.column(m))
 
 
-def _log_strain(stream: Any, clock: _Clock, strain: Channel, state: BatchState) -> None:
-    """Each element's tendon strain, and a line at each threshold of the maps (styled once)."""
+def _style(stream: Any, state: BatchState, entity: str, colour: tuple[int, int, int], name: str, width: float) -> None:
+    """A series' colour, label and width, logged once per stream (static)."""
     import rerun as rr
 
-    for e in RC_ELEMENTS:
+    if entity not in state.static_logged:
+        stream.log(entity, rr.SeriesLines(colors=colour, names=name, widths=width), static=True)
+        state.static_logged.add(entity)
+
+
+def _log_strain(stream: Any, clock: _Clock, strain: Channel, state: BatchState) -> None:
+    """Each element's tendon strain in its own colour and name, and its threshold: one line when
+    every element has the same, else each element's in its colour."""
+    for k, e in enumerate(RC_ELEMENTS):
+        _style(stream, state, f"/plots/strain/{e}", ELEMENT_COLOURS[k], e.replace("_", " "), 2.0)
         _scalars(stream, f"/plots/strain/{e}", clock.index(strain), strain.column(e))
-    distinct = sorted(set(state.thresholds))
-    for value in distinct:
-        name = "threshold" if len(distinct) == 1 else f"threshold_{value:g}"
-        entity = f"/plots/strain/{name}"
-        if entity not in state.static_logged:
-            stream.log(entity, rr.SeriesLines(colors=(200, 60, 60), names=f"threshold {value:g} %", widths=1.0), static=True)
-            state.static_logged.add(entity)
+    for value, label in threshold_groups(list(state.thresholds)):
+        entity = f"/plots/strain/threshold_{value:g}".replace(".", "_")
+        _style(stream, state, entity, THRESHOLD_COLOUR, f"threshold {value:g} % ({label})", 1.0)
         _scalars(stream, entity, clock.index(strain), np.full(len(strain), value))
+
+
+def threshold_groups(thresholds: list[float]) -> list[tuple[float, str]]:
+    """The distinct thresholds and whose they are, the most common first: ``every element``,
+    or ``the others`` beside those named (one line per value, not per element)."""
+    if not thresholds:
+        return []
+    values = sorted(set(thresholds), key=lambda v: (-thresholds.count(v), v))
+    out = []
+    for i, v in enumerate(values):
+        names = [e.replace("_", " ") for e, t in zip(RC_ELEMENTS, thresholds) if t == v]
+        label = "every element" if len(values) == 1 else "the others" if i == 0 and len(names) > 2 else ", ".join(names)
+        out.append((v, label))
+    return out
+
+
+def _log_force(stream: Any, clock: _Clock, wrench: Channel, state: BatchState) -> None:
+    """The interaction force's magnitude at the elbow (N), at the frame of each sample."""
+    entity = "/plots/force/magnitude"
+    _style(stream, state, entity, FORCE_COLOUR, "force on the arm (N)", 2.0)
+    index = times(wrench.time, np.array([clock.at(t, s)[0] for t, s in zip(wrench.log_time_ns, wrench.time)], dtype=np.int64))
+    _scalars(stream, entity, index, np.hypot(wrench.column("force_y"), wrench.column("force_z")))
 
 
 def _log_solver(stream: Any, clock: _Clock, solver: Channel) -> None:
@@ -250,7 +291,7 @@ def _log_series(stream: Any, clock: _Clock, c: Channel) -> None:
 
 
 def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchState, element: str,
-              vmax: float | None) -> dict[str, int | None]:
+              vmax: float) -> dict[str, int | None]:
     """The batch's maps (``element``'s and the max) as images, each grid node MAP_UPSCALE x
     MAP_UPSCALE pixels, a block of maps at a time (bounded memory); the legend. Returns the maps
     shown: name -> layer (None: no map in this batch)."""
@@ -262,8 +303,7 @@ def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchStat
     if maps is None or not len(maps) or state.grid is None:
         return shown
     pe, se = state.grid
-    top = vmax if vmax is not None else auto_vmax(maps)
-    assert top is not None  # the batch has maps
+    top = vmax
     log_legend(stream, state, top, pe, se)
     shown = {"max": len(maps.names) - 1, element: maps.names.index(element)}
     frames, map_times = np.array([clock.at(t, s)[0] for t, s in zip(maps.log_time_ns, maps.time)]), maps.time
@@ -274,8 +314,11 @@ def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchStat
             grids = maps.values[a:b, j].transpose(0, 2, 1)[:, ::-1]  # rows: shoulder elevation from the top down
             rgb = viridis_rgb(grids, top)
             m, h, w = rgb.shape[:3]
-            rgb = np.broadcast_to(rgb[:, :, None, :, None], (m, h, MAP_UPSCALE, w, MAP_UPSCALE, 3)).reshape(
-                m, h * MAP_UPSCALE, w * MAP_UPSCALE, 3)
+            rgb = np.ascontiguousarray(np.broadcast_to(rgb[:, :, None, :, None], (m, h, MAP_UPSCALE, w, MAP_UPSCALE, 3)).reshape(
+                m, h * MAP_UPSCALE, w * MAP_UPSCALE, 3))
+            unsafe = None if j is None else _unsafe(maps.values[a:b], j, state.thresholds)
+            if unsafe is not None:
+                _outline(rgb, unsafe.transpose(0, 2, 1)[:, ::-1])
             # The format of one image, as rr.Image gives it, repeated: the rows are what logging each gave.
             image_format = rr.Image(rgb[0]).format
             assert image_format is not None
@@ -283,6 +326,30 @@ def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchStat
             stream.send_columns(f"/maps/{name}/image", indexes=map_index, columns=rr.Image.columns(
                 buffer=rgb.reshape(b - a, -1), format=fmt.take(np.zeros(b - a, dtype=np.int64))))
     return shown
+
+
+def _unsafe(maps: np.ndarray, layer: int, thresholds: list) -> np.ndarray | None:
+    """(m, n_pe, n_se) where the map ``layer`` is over: an element's map over its threshold, the
+    max where any element is over its own (the maps stage's unsafe poses); None without
+    thresholds."""
+    if len(thresholds) != maps.shape[1] - 1:
+        return None
+    if layer == maps.shape[1] - 1:
+        return np.asarray((maps[:, :-1] > np.asarray(thresholds)[None, :, None, None]).any(axis=1))
+    return np.asarray(maps[:, layer] > thresholds[layer])
+
+
+def _outline(rgb: np.ndarray, unsafe: np.ndarray) -> None:
+    """The unsafe zone's edge drawn white into the images (m, h*U, w*U, 3): the pixels of a cell
+    whose neighbour on the other side of the threshold lies next to them."""
+    U = MAP_UPSCALE
+    cells = np.repeat(np.repeat(unsafe, U, axis=1), U, axis=2)
+    edge = np.zeros_like(cells)
+    edge[:, 1:, :] |= cells[:, 1:, :] != cells[:, :-1, :]
+    edge[:, :-1, :] |= cells[:, 1:, :] != cells[:, :-1, :]
+    edge[:, :, 1:] |= cells[:, :, 1:] != cells[:, :, :-1]
+    edge[:, :, :-1] |= cells[:, :, 1:] != cells[:, :, :-1]
+    rgb[edge] = 255
 
 
 def _log_pose(stream: Any, clock: _Clock, pose: Channel, grid: tuple[np.ndarray, np.ndarray],
@@ -295,7 +362,10 @@ def _log_pose(stream: Any, clock: _Clock, pose: Channel, grid: tuple[np.ndarray,
     px = ((np.clip(pose.column("plane_elv"), pe[0], pe[-1]) - pe[0]) / step_pe + 0.5) * MAP_UPSCALE
     py = ((se[-1] - np.clip(pose.column("shoulder_elv"), se[0], se[-1])) / step_se + 0.5) * MAP_UPSCALE
     xy = np.column_stack([px, py])
+    n = len(pose)
     for name in shown:
-        stream.send_columns(f"/maps/{name}/pose", indexes=clock.index(pose),
-                            columns=rr.Points2D.columns(positions=xy, radii=np.full(len(pose), 2.5 * MAP_UPSCALE / 4),
-                                                        colors=np.tile([[255, 40, 40]], (len(pose), 1)).astype(np.uint8)))
+        # A red dot in a white ring: seen on the dark and the bright end of the scale alike.
+        for entity, radius, colour in (("pose_ring", 2.2, (255, 255, 255)), ("pose", 1.5, (230, 20, 20))):
+            stream.send_columns(f"/maps/{name}/{entity}", indexes=clock.index(pose),
+                                columns=rr.Points2D.columns(positions=xy, radii=np.full(n, radius * MAP_UPSCALE),
+                                                            colors=np.tile([colour], (n, 1)).astype(np.uint8)))

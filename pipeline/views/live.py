@@ -20,10 +20,10 @@ from pipeline.errors import PipelineError
 from pipeline.kernels.tables import Grid
 from pipeline.views.batch import FRAME_TOPICS, BatchState, log_batch, log_legend, log_static, series_topics
 from pipeline.views.scene import Scene
-from pipeline.views.style import APPLICATION_ID, blueprint, check_element, viridis_rgb
+from pipeline.views.style import APPLICATION_ID, MAP_SCALE_PCT, blueprint, check_element, viridis_rgb
 from pipeline.views.viewer import ViewerProcess, free_port, start_viewer
 
-LIVE_VMAX_PCT = 10.0  # live colour scale top (%): the peak is not known in advance; twice the maps' default 5 % threshold
+LIVE_VMAX_PCT = MAP_SCALE_PCT  # the colour scale every view has (the peak is not known in advance anyway)
 
 
 class LiveView:

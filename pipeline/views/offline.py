@@ -12,8 +12,9 @@ The session is read (``ctx.read``) and logged window by window (:data:`WINDOW_S`
 time): the runner decodes each channel once and cuts the windows from it while it fits its budget,
 and reads it window by window from the file beyond (:class:`pipeline.runner.decoded.Decoded`), so the
 view's memory is bounded by a window, not the session. The file holds what logging the whole
-session as one batch gives. What needs the whole session (the colour scale's top, the default element: the one
-with the highest peak strain) comes from a first pass over the windows of only those channels.
+session as one batch gives. What needs the whole session (the default element: the one with the highest peak strain)
+comes from a first pass over the windows of the strains. The maps' colour scale is fixed
+(:data:`pipeline.views.style.MAP_SCALE_PCT`), the same in every view.
 With more than one window, worker processes sample the 3-D scene of the next window while this
 one logs (:class:`pipeline.views.sampler.SceneSampler`).
 """
@@ -21,7 +22,6 @@ one logs (:class:`pipeline.views.sampler.SceneSampler`).
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -39,7 +39,7 @@ from pipeline.models.strain_tables import RC_ELEMENTS
 from pipeline.views.batch import BATCH_TOPICS, BatchState, log_batch, log_static, series_topics
 from pipeline.views.sampler import SceneSampler
 from pipeline.views.scene import Scene
-from pipeline.views.style import APPLICATION_ID, blueprint, check_element
+from pipeline.views.style import APPLICATION_ID, MAP_SCALE_PCT, blueprint, check_element
 
 WINDOW_S = 30.0  # recording time (s) logged at a time: the view logs one window's channels, not the session's
 MAX_SCENE_WORKERS = 3  # processes that sample the 3-D scene beside this one: one per further core, at most this
@@ -96,7 +96,7 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
         # The first window's scene is under way while the first pass reads the session.
         ahead = [ctx.read(Q, *windows[0])]
         ahead_jobs = [sampler.submit(ahead[0].names, ahead[0].values)]
-        peak_map, peak_element = _session_peaks(ctx, windows, element is None)
+        peak_element = _session_peaks(ctx, windows, element is None)
         if element is None:
             element = peak_element
         q0 = ahead[0]
@@ -125,8 +125,8 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
                 ch = {t: ctx.read(t, start, end) for t in topics if t not in (Q, catalogue.ELBOW_WRENCH.topic)}
                 if wrench is not None:
                     ch[catalogue.ELBOW_WRENCH.topic] = wrench.window(k)
-                # Every frame gets the 3-D scene; the colour scale tops at the session's peak map value.
-                events += log_batch(stream, {Q: q, **ch}, frame, element=element, vmax=peak_map,
+                # Every frame gets the 3-D scene; the maps' colour scale is every view's.
+                events += log_batch(stream, {Q: q, **ch}, frame, element=element, vmax=MAP_SCALE_PCT,
                                     scene=scene, scene_every=1, state=state, final=k == len(windows) - 1,
                                     geometry=sampler.result(jobs))
                 frame += len(q)
@@ -156,30 +156,19 @@ def _windows(ctx: SinkContext, window_s: float) -> list[Bounds]:
     return [(None if w.first else w.start_ns, w.end_ns) for w in Window.split(info.start_ns, info.end_ns, window_s)]
 
 
-def _session_peaks(ctx: SinkContext, windows: Sequence[Bounds], want_element: bool) -> tuple[float | None, str]:
-    """The first pass of :func:`write`, over the windows of the maps and the strains only:
-    (the colour scale's top, :func:`pipeline.views.batch.auto_vmax` of the session's maps; the
-    element with the highest peak tendon strain, "max" when there is none)."""
-    maps_topic, strain_topic = catalogue.MAP_STRAIN.topic, catalogue.TENDON_STRAIN.topic
-    top = None  # the peak of the "max" map so far (%)
+def _session_peaks(ctx: SinkContext, windows: Sequence[Bounds], want_element: bool) -> str:
+    """The first pass of :func:`write`, over the windows of the strains only: the element with
+    the highest peak tendon strain ("max" when there is none)."""
+    strain_topic = catalogue.TENDON_STRAIN.topic
     peaks = None  # each element's peak strain so far (%)
-    for start, end in windows:
-        if maps_topic in ctx.topics:
-            maps = ctx.read(maps_topic, start, end)
-            if len(maps):
-                value = float(maps.values[:, -1].max())
-                if math.isnan(value):
-                    raise PipelineError(f"{ctx.recording_path}: channel {maps_topic}: NaN in the max map")
-                top = value if top is None else max(top, value)
-        if want_element and strain_topic in ctx.topics:
+    if want_element and strain_topic in ctx.topics:
+        for start, end in windows:
             strain = ctx.read(strain_topic, start, end)
             if len(strain):
                 v = strain.values
                 window_peaks = np.where(np.isfinite(v), v, -np.inf).max(axis=0)
                 peaks = window_peaks if peaks is None else np.maximum(peaks, window_peaks)
-    vmax = None if top is None else max(1.0, math.ceil(top))
-    element = RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
-    return vmax, element
+    return RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
 
 
 class _Neighbours:

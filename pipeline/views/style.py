@@ -21,6 +21,16 @@ LARGER_MUSCLES = ("DeltoideusClavicle_A", "DeltoideusScapula_M", "DeltoideusScap
                   "PectoralisMajorThorax_M", "LatissimusDorsi_M", "TeresMajor", "TrapeziusScapula_M",
                   "SerratusAnterior_M", "BIC_long", "TRIlong")
 ELEMENTS = RC_ELEMENTS + ("max",)  # the maps a view can show beside the max
+# Each rotator-cuff element's colour in every view and report: Okabe & Ito's eight (2008),
+# distinct for colour-blind readers, in RC_ELEMENTS' order (the two infraspinatus elements
+# orange and sky blue, never two near shades).
+ELEMENT_COLOURS = ((230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178), (213, 94, 0),
+                   (204, 121, 167), (0, 0, 0))
+# The strain maps' colour scale, 0 to this (%), in every view, offline and live: fixed, so that
+# two sessions compare by eye (a strain above it shows as its top colour).
+MAP_SCALE_PCT = 6.0
+THRESHOLD_COLOUR = (176, 0, 32)
+FORCE_COLOUR = (60, 60, 60)
 
 
 def check_element(element: str) -> None:
@@ -61,7 +71,8 @@ def legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
     ax.set_title("tendon strain (%)", fontsize=11, pad=3)
     ax.tick_params(labelsize=10)
     fig.text(0.06, 0.2, f"x: plane of elevation {pe[0]:g} to {pe[-1]:g} deg", fontsize=9)
-    fig.text(0.06, 0.05, f"y: shoulder elevation {se[0]:g} to {se[-1]:g} deg (up); red: current pose", fontsize=9)
+    fig.text(0.06, 0.05, f"y: elevation {se[0]:g} to {se[-1]:g} deg (up); dot: the pose; white line: unsafe edge",
+             fontsize=9)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
@@ -69,36 +80,60 @@ def legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
 
 
 def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[str] = ()) -> Any:
-    """The saved layout: the 3-D shoulder, the time series (and one plot per topic of ``series``,
-    the plugins' channels drawn as series), the two strain maps (``element``'s and the max), their
-    legend and the events; the camera aimed at ``look_at`` (m, ground)."""
+    """The saved layout, two tabs. The physiotherapist's, shown first: the 3-D shoulder, the
+    session's header, the tendon strains against their thresholds, the interaction force, the
+    map of ``element`` with its legend, and the events. The engineer's: the 3-D shoulder, every
+    time series (angles, activations, strains, the GH cone, the solver, and one plot per topic of
+    ``series``, the plugins' channels), both maps (``element``'s and the max), legend and events.
+    The camera is aimed at ``look_at`` (m, ground)."""
     import rerun.blueprint as rrb
 
-    eye = None
-    if look_at is not None:
+    def eye() -> Any:
+        if look_at is None:
+            return None
         # From the front, right and a little above the shoulder (OpenSim: x anterior, y up, z right).
-        eye = rrb.EyeControls3D(position=look_at + np.array([0.42, 0.08, 0.5]), look_target=look_at + np.array([0.0, -0.12, 0.0]),
-                                eye_up=(0.0, 1.0, 0.0))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="shoulder", origin="/shoulder", eye_controls=eye),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="glenohumeral angles (deg)", origin="/plots/gh_angles"),
-                rrb.TimeSeriesView(name="activation", origin="/plots/activation"),
-                rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain"),
-                rrb.TimeSeriesView(name="GH force angle vs cone limit (deg)", origin="/plots/gh_cone"),
-                rrb.TimeSeriesView(name="solver", origin="/plots/solver"),
-                *(rrb.TimeSeriesView(name=topic, origin=topic) for topic in series),  # auto_views off: unlisted, unseen
-            ),
-            rrb.Vertical(
-                rrb.Spatial2DView(name=f"strain map: {element}", origin=f"/maps/{element}"),
-                rrb.Spatial2DView(name="strain map: max of the 8", origin="/maps/max"),
-                rrb.Spatial2DView(name="strain scale", origin="/maps/legend"),
-                rrb.TextLogView(name="events", origin="/events"),
-                row_shares=[4, 4, 1.8, 3],
-            ),
-            column_shares=[4, 3, 2.2],
+        return rrb.EyeControls3D(position=look_at + np.array([0.42, 0.08, 0.5]),
+                                 look_target=look_at + np.array([0.0, -0.12, 0.0]), eye_up=(0.0, 1.0, 0.0))
+
+    clinician = rrb.Horizontal(
+        rrb.Spatial3DView(name="shoulder", origin="/shoulder", eye_controls=eye()),
+        rrb.Vertical(
+            rrb.TextDocumentView(name="session", origin="/recording"),
+            rrb.TimeSeriesView(name="tendon strain (%) and thresholds", origin="/plots/strain"),
+            rrb.TimeSeriesView(name="interaction force at the elbow (N)", origin="/plots/force"),
+            row_shares=[1.7, 4.6, 1.7],
         ),
+        rrb.Vertical(
+            rrb.Spatial2DView(name=f"strain map: {element}", origin=f"/maps/{element}"),
+            rrb.Spatial2DView(name="strain scale", origin="/maps/legend"),
+            rrb.TextLogView(name="events", origin="/events"),
+            row_shares=[4, 1.8, 3],
+        ),
+        column_shares=[4, 3, 2.2],
+        name="for the physiotherapist",
+    )
+    engineer = rrb.Horizontal(
+        rrb.Spatial3DView(name="shoulder", origin="/shoulder", eye_controls=eye()),
+        rrb.Vertical(
+            rrb.TimeSeriesView(name="glenohumeral angles (deg)", origin="/plots/gh_angles"),
+            rrb.TimeSeriesView(name="activation", origin="/plots/activation"),
+            rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain"),
+            rrb.TimeSeriesView(name="GH force angle vs cone limit (deg)", origin="/plots/gh_cone"),
+            rrb.TimeSeriesView(name="solver", origin="/plots/solver"),
+            *(rrb.TimeSeriesView(name=topic, origin=topic) for topic in series),  # auto_views off: unlisted, unseen
+        ),
+        rrb.Vertical(
+            rrb.Spatial2DView(name=f"strain map: {element}", origin=f"/maps/{element}"),
+            rrb.Spatial2DView(name="strain map: max of the 8", origin="/maps/max"),
+            rrb.Spatial2DView(name="strain scale", origin="/maps/legend"),
+            rrb.TextLogView(name="events", origin="/events"),
+            row_shares=[4, 4, 1.8, 3],
+        ),
+        column_shares=[4, 3, 2.2],
+        name="for the engineer",
+    )
+    return rrb.Blueprint(
+        rrb.Tabs(clinician, engineer, active_tab=0),
         rrb.TimePanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
