@@ -60,7 +60,9 @@ def test_half_second_windows_write_what_one_window_writes(processed_abd01, tmp_p
     assert all(start is not None or end is not None for _, start, end, _ in many_reads)
     assert max(count for topic, *_, count in many_reads if topic in FRAME_TOPICS) <= int(0.5 * rate) + 1
     assert sum(count for topic, *_, count in many_reads if topic == catalogue.Q.topic) == n
-    assert sum(count for topic, *_, count in many_reads if topic == catalogue.MAP_STRAIN.topic) == 2 * len(rec.read(catalogue.MAP_STRAIN.topic))
+    # The maps are read once: their colour scale is fixed, so the first pass reads the strains alone.
+    assert sum(count for topic, *_, count in many_reads if topic == catalogue.MAP_STRAIN.topic) == len(rec.read(catalogue.MAP_STRAIN.topic))
+    assert sum(count for topic, *_, count in many_reads if topic == catalogue.TENDON_STRAIN.topic) == 2 * n
     # The whole session's choices, from the first pass over the windows.
     strain = rec.read(catalogue.TENDON_STRAIN.topic).values
     assert many.element == one.element == RC_ELEMENTS[int(np.argmax(np.nanmax(np.where(np.isfinite(strain), strain, -np.inf), axis=0)))]

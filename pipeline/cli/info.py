@@ -91,7 +91,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def _what(meta: dict[str, str]) -> str:
     """What the session was: a robot's exercise, stiffness and robot; a trial's movement and load."""
-    from pipeline.reports.validate import session_labels
+    from pipeline.robot.session import session_labels
 
     if meta.get("dataset") == "robot":
         s = session_labels(meta)

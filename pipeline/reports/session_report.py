@@ -39,7 +39,8 @@ import numpy as np
 from pipeline import catalogue, safety
 from pipeline.errors import PipelineError
 from pipeline.recording import Recording
-from pipeline.reports.validate import session_labels, session_start
+from pipeline.reports.validate import session_start
+from pipeline.robot.session import session_labels
 from pipeline.views.style import ELEMENT_COLOURS
 
 GH = ("plane_elv", "shoulder_elv", "axial_rot")

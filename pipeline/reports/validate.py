@@ -37,6 +37,7 @@ import numpy as np
 from pipeline import catalogue
 from pipeline.runner import run as runner
 from pipeline.recording import Recording
+from pipeline.robot.session import session_labels
 
 IK_BOUND_DEG = 0.6
 IK_BOUNDS_DEG = {"axial_rot": 1.5}
@@ -299,19 +300,6 @@ def session(recording: Path, truth: Path) -> dict:
         "torque_error_Nm_max": round(float(werr[:, 2].max()), 6),
         "peak_force_N": round(float(np.hypot(wref[:, 0], wref[:, 1]).max()), 4),
     }
-
-
-def session_labels(meta: Mapping[str, str]) -> dict[str, Any]:
-    """A robot recording's exercise, stiffness (N/m) and robot model, from its metadata: the
-    session config's, or the simulator's record (None when unknown)."""
-    import json
-
-    sim = json.loads(meta.get("simulation", "{}"))
-    # Recordings ingested before the metadata had these keys: the simulator's record alone.
-    stiffness = meta.get("stiffness_n_per_m") or sim.get("stiffness")
-    robot = meta.get("robot") or sim.get("robot") or json.loads(meta.get("session", "{}")).get("robot")
-    return {"exercise": meta.get("exercise") or sim.get("exercise") or None,
-            "stiffness_N_per_m": float(stiffness) if stiffness not in (None, "") else None, "robot": robot or None}
 
 
 def session_start(rec: Recording) -> dict[str, Any] | None:

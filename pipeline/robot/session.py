@@ -479,3 +479,15 @@ SETTINGS: dict[str, Number | Vector | Rotation | Flag | Text | Names | SafetyTab
     "safety": SafetyTable(),
 }
 assert set(SETTINGS) == {f.name for f in fields(Session)}, "every session setting needs its row in SETTINGS"
+
+
+def session_labels(meta: Mapping[str, str]) -> dict[str, Any]:
+    """A robot recording's exercise, stiffness (N/m) and robot model, from its metadata: the
+    session config's, or the simulator's record (None when unknown). The one reading of them,
+    for the reports and the views."""
+    sim = json.loads(meta.get("simulation", "{}"))
+    # Recordings ingested before the metadata had these keys: the simulator's record alone.
+    stiffness = meta.get("stiffness_n_per_m") or sim.get("stiffness")
+    robot = meta.get("robot") or sim.get("robot") or json.loads(meta.get("session", "{}")).get("robot")
+    return {"exercise": meta.get("exercise") or sim.get("exercise") or None,
+            "stiffness_N_per_m": float(stiffness) if stiffness not in (None, "") else None, "robot": robot or None}

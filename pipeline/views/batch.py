@@ -59,7 +59,7 @@ def header_markdown(meta: Mapping[str, str], name: str) -> str:
     view's header (what a recording does not say: "not recorded")."""
     from pipeline import safety
     from pipeline.recording.clock import of_recording as clock_of
-    from pipeline.reports.validate import session_labels
+    from pipeline.robot.session import session_labels
 
     labels = session_labels(meta)
     session = json.loads(meta.get("session", "{}")) if meta.get("dataset") == "robot" else {}
@@ -185,8 +185,8 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
         state.thresholds = json.loads(pose.attrs.get("threshold_pct", "[]"))
     if strain is not None and len(strain):
         _log_strain(stream, clock, strain, state)
-    if wrench is not None and len(wrench):
-        _log_force(stream, clock, wrench, state)
+    if wrench is not None and len(wrench) and q is not None and len(q):
+        _log_force(stream, clock, wrench, q, state)
     if solver is not None and len(solver):
         _log_solver(stream, clock, solver)
         events += ev.solver_events(solver.column("status"), frame_offset, clock.time)
@@ -266,12 +266,14 @@ def threshold_groups(thresholds: list[float]) -> list[tuple[float, str]]:
     return out
 
 
-def _log_force(stream: Any, clock: _Clock, wrench: Channel, state: BatchState) -> None:
-    """The interaction force's magnitude at the elbow (N), at the frame of each sample."""
+def _log_force(stream: Any, clock: _Clock, wrench: Channel, q: Channel, state: BatchState) -> None:
+    """The interaction force's magnitude at the elbow (N) at every frame, the wrench interpolated
+    there as the 3-D arrow is (a window's wrench holds its neighbours' edge samples: each frame
+    is logged once, by its own window)."""
     entity = "/plots/force/magnitude"
     _style(stream, state, entity, FORCE_COLOUR, "force on the arm (N)", 2.0)
-    index = times(wrench.time, np.array([clock.at(t, s)[0] for t, s in zip(wrench.log_time_ns, wrench.time)], dtype=np.int64))
-    _scalars(stream, entity, index, np.hypot(wrench.column("force_y"), wrench.column("force_z")))
+    fy, fz = (np.interp(q.time, wrench.time, wrench.column(c)) for c in ("force_y", "force_z"))
+    _scalars(stream, entity, clock.index(q), np.hypot(fy, fz))
 
 
 def _log_solver(stream: Any, clock: _Clock, solver: Channel) -> None:
