@@ -130,6 +130,30 @@ def test_the_physiotherapists_layout_comes_first_and_the_engineers_keeps_every_p
     assert not {"/plots/solver", "/plots/gh_cone"} & set(_origins(clinician))
 
 
+def test_the_strain_axis_is_fixed_to_the_sessions_peak_and_thresholds_before_any_data():
+    from pipeline.views.offline import strain_axis_top
+
+    assert strain_axis_top(1.81, [5.0] * 8) == 5.5  # ABD01: the 5 % line in sight, with room above
+    assert strain_axis_top(1.81, []) == 2.0 and strain_axis_top(3.1, [0.8, 1.0]) == 3.5
+    assert strain_axis_top(None, []) is None
+    bp = style.blueprint("max", None, (), 2.0)
+    clinician, engineer = bp.root_container.contents
+    views = [v for tab in (clinician, engineer) for v in _views(tab) if str(v.origin) == "/plots/strain"]
+    assert len(views) == 2
+    for v in views:
+        assert v.properties["ScalarAxis"].range.as_arrow_array().to_pylist() == [[0.0, 2.0]]
+    free = style.blueprint("max")
+    assert all("ScalarAxis" not in v.properties for tab in free.root_container.contents for v in _views(tab)
+               if str(v.origin) == "/plots/strain")
+
+
+def _views(container) -> list:
+    out = []
+    for c in container.contents:
+        out += _views(c) if hasattr(c, "contents") and not hasattr(c, "origin") else [c]
+    return out
+
+
 def test_thresholds_are_one_line_per_value_and_say_whose():
     from pipeline.views.batch import threshold_groups
 
@@ -139,16 +163,16 @@ def test_thresholds_are_one_line_per_value_and_say_whose():
 
 
 def test_the_unsafe_zones_edge_is_drawn_white_around_the_cells_over():
-    from pipeline.views.batch import _outline, _unsafe
+    from pipeline.views.map_canvas import _outline, unsafe_zone
     from pipeline.views.style import MAP_UPSCALE as U
 
     maps = np.zeros((1, 9, 6, 5))  # one map: 8 elements and the max, 6 x 5 nodes
     maps[0, 2, 2:4, 1:3] = 3.0  # element 2 over its 2 % in a 2 x 2 block
     maps[0, 8] = maps[0, :8].max(axis=0)
     thresholds = [5.0, 5.0, 2.0, 5.0, 5.0, 5.0, 5.0, 5.0]
-    assert _unsafe(maps, 8, thresholds)[0].sum() == 4 and _unsafe(maps, 0, thresholds)[0].sum() == 0
-    assert _unsafe(maps, 8, thresholds[:3]) is None
-    unsafe = _unsafe(maps, 2, thresholds)
+    assert unsafe_zone(maps, 8, thresholds)[0].sum() == 4 and unsafe_zone(maps, 0, thresholds)[0].sum() == 0
+    assert unsafe_zone(maps, 8, thresholds[:3]) is None
+    unsafe = unsafe_zone(maps, 2, thresholds)
     rgb = np.zeros((1, 6 * U, 5 * U, 3), dtype=np.uint8)
     _outline(rgb, unsafe)
     white = (rgb[0] == 255).all(axis=-1)
@@ -158,6 +182,34 @@ def test_the_unsafe_zones_edge_is_drawn_white_around_the_cells_over():
     assert white[2 * U - 1, U + 1] and white[4 * U, 2 * U]  # the neighbours' side of the edge too
     assert not white[3 * U - 1, 2 * U] and not white[0, 0] and not white[-1, -1]
     assert white.sum() < 0.3 * white.size
+
+
+def test_a_framed_map_has_its_cells_where_its_axes_say_and_the_pose_on_its_cell():
+    from pipeline.views.map_canvas import MapCanvas
+    from pipeline.views.style import MAP_UPSCALE as U, viridis_rgb
+
+    pe, se = np.arange(-20.0, 161.0, 4.0), np.arange(0.0, 145.0, 4.0)  # the strain tables' grid
+    maps = np.zeros((2, len(pe), len(se)))
+    i, j = int(np.searchsorted(pe, 60.0)), int(np.searchsorted(se, 100.0))
+    maps[1, i, j] = 6.0  # one hot node at (60, 100) deg on the second map
+    canvas = MapCanvas(pe, se)
+    images = canvas.images(maps, 6.0)
+    assert images.shape == (2, canvas.height, canvas.width, 3) and images.dtype == np.uint8
+    x, y = canvas.pixels(np.array([60.0]), np.array([100.0]))[0]
+    hot, cold = viridis_rgb(np.array([6.0]), 6.0)[0], viridis_rgb(np.array([0.0]), 6.0)[0]
+    assert (images[1, int(y), int(x)] == hot).all() and (images[0, int(y), int(x)] == cold).all()
+    # The neighbouring cells (one node away, U pixels) are cold: the pixel maps to that node only.
+    assert (images[1, int(y), int(x) + U] == cold).all() and (images[1, int(y) - U, int(x)] == cold).all()
+    # The frame is not map: white margins with dark tick labels (text) left of and below the map.
+    left = images[0, :, : int(x) - i * U - U // 2]
+    assert (left == 255).all(axis=-1).mean() > 0.6 and (left.sum(axis=-1) < 200).any()
+    assert (images[0, -1] == 255).all()  # the bottom row is margin
+    # Poses off the grid are clipped to its edge; the marker is drawn over the map.
+    edge = canvas.pixels(np.array([-90.0, 400.0]), np.array([-5.0, 170.0]))
+    assert np.allclose(edge, canvas.pixels(np.array([-20.0, 160.0]), np.array([0.0, 144.0])))
+    marked = images[:1].copy()
+    canvas.mark(marked, np.array([[x, y]]))
+    assert (marked[0, int(y), int(x)] == (230, 20, 20)).all() and (marked[0, int(y) - 8, int(x)] == 255).all()
 
 
 @pytest.mark.slow

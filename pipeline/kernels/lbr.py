@@ -177,6 +177,13 @@ class Arm:
         p, (c0, c1, c2) = self._frames(q.tolist() if isinstance(q, np.ndarray) else q)
         return np.array(p), np.array([[c0[0], c1[0], c2[0]], [c0[1], c1[1], c2[1]], [c0[2], c1[2], c2[2]]])
 
+    def link_origins(self, q: np.ndarray) -> np.ndarray:
+        """The arm as a chain of points in the base (9, 3; m): the base's origin, the seven
+        joints' origins, the flange (what a view draws of the arm)."""
+        points: list = []
+        p, _ = self._frames(q.tolist() if isinstance(q, np.ndarray) else q, points, [])
+        return np.array([[0.0, 0.0, 0.0], *points, p])
+
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Geometric Jacobian (6, 7) of the flange in the base frame: rows linear velocity, then
         angular velocity."""

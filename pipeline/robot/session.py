@@ -194,6 +194,13 @@ class Session:
         return cls.from_dict(doc, where)
 
     @classmethod
+    def of_recording(cls, meta: Mapping[str, str], source: str | Path | None = None) -> "Session | None":
+        """A robot recording's session (:meth:`from_metadata`); None for a motion-capture trial."""
+        if meta.get("dataset") != "robot":
+            return None
+        return cls.from_metadata(meta, source)
+
+    @classmethod
     def from_toml(cls, path: str | Path) -> "Session":
         path = Path(path)
         session = cls.from_dict(_read_toml(path), str(path))

@@ -20,8 +20,9 @@ from pipeline.models.strain_tables import GH_COORDINATES, RC_ELEMENTS
 from pipeline.views import events as ev
 from pipeline.views import shapes
 from pipeline.views.scene import Geometry, Scene, mesh_arrays
+from pipeline.views.map_canvas import POSE_DOT, POSE_DOT_PX, POSE_RING, POSE_RING_PX, MapCanvas, unsafe_zone
 from pipeline.views.style import (BONE_COLOR, ELEMENT_COLOURS, FORCE_COLOUR, LARGER_MUSCLES, MAP_BLOCK, MAP_SCALE_PCT,
-                                  MAP_UPSCALE, THRESHOLD_COLOUR, legend_png, viridis_rgb)
+                                  THRESHOLD_COLOUR, legend_png)
 from pipeline.views.timeline import scene_frames, times
 
 # The channels a batch may hold (any may be missing); the frame-aligned ones (all but the maps,
@@ -29,9 +30,10 @@ from pipeline.views.timeline import scene_frames, times
 BATCH_TOPICS = tuple(s.topic for s in (
     catalogue.Q, catalogue.ACTIVATION, catalogue.GH_FORCE, catalogue.SOLVER, catalogue.TENDON_STRAIN,
     catalogue.PATH_REPAIR, catalogue.MAP_STRAIN, catalogue.MAP_POSE, catalogue.THRESHOLD_CROSSINGS,
-    catalogue.ELBOW_WRENCH))
+    catalogue.ELBOW_WRENCH, catalogue.JOINT_POSITION))
 FRAME_TOPICS = tuple(t for t in BATCH_TOPICS if t not in (
-    catalogue.MAP_STRAIN.topic, catalogue.THRESHOLD_CROSSINGS.topic, catalogue.ELBOW_WRENCH.topic))
+    catalogue.MAP_STRAIN.topic, catalogue.THRESHOLD_CROSSINGS.topic, catalogue.ELBOW_WRENCH.topic,
+    catalogue.JOINT_POSITION.topic))
 
 
 def series_topics(topics: Iterable[str]) -> list[str]:
@@ -52,6 +54,16 @@ class BatchState:
     grid: tuple[np.ndarray, np.ndarray] | None = None  # (plane_elv_deg, shoulder_elv_deg)
     legend: tuple | None = None  # (vmax, grid) of the legend logged
     runs: dict[Hashable, ev.Run] = field(default_factory=dict)  # interval events still open at the last batch's end
+    session: Any = None  # a robot session's settings (pipeline.robot.session.Session): the arm is drawn
+    _canvas: MapCanvas | None = None
+
+    def canvas(self) -> MapCanvas:
+        """The frame of the maps of :attr:`grid` (drawn again only when the grid changes)."""
+        assert self.grid is not None
+        c = self._canvas
+        if c is None or not (np.array_equal(c.pe, self.grid[0]) and np.array_equal(c.se, self.grid[1])):
+            c = self._canvas = MapCanvas(*self.grid)
+        return c
 
 
 def header_markdown(meta: Mapping[str, str], name: str) -> str:
@@ -175,6 +187,9 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
         _log_gh_cone(stream, clock, gh)
     if wrench is not None and len(wrench) and geo is not None and q is not None:
         shapes.log_elbow_force(stream, wrench, q, sel, frame_offset, geo)
+    joints = channels.get(catalogue.JOINT_POSITION.topic)
+    if joints is not None and len(joints) and geo is not None and q is not None and state.session is not None:
+        shapes.log_robot_arm(stream, state.session, joints, q, sel, frame_offset, geo)
 
     # Time series, every frame.
     if q is not None and len(q):
@@ -197,7 +212,7 @@ def log_batch(stream: Any, channels: Mapping[str, Channel], frame_offset: int = 
     # Maps: RGB on a fixed scale at the frames that have one, the pose marker every frame, a legend.
     shown = _log_maps(stream, clock, maps, state, element, vmax)
     if pose is not None and len(pose) and state.grid is not None:
-        _log_pose(stream, clock, pose, state.grid, shown)
+        _log_pose(stream, clock, pose, state, shown)
         events += ev.outside_events(state.runs, pose.column("outside_grid") > 0, frame_offset, clock.time, final)
     if crossings is not None and len(crossings):
         events += ev.crossing_events(crossings, clock.at)
@@ -294,9 +309,10 @@ def _log_series(stream: Any, clock: _Clock, c: Channel) -> None:
 
 def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchState, element: str,
               vmax: float) -> dict[str, int | None]:
-    """The batch's maps (``element``'s and the max) as images, each grid node MAP_UPSCALE x
-    MAP_UPSCALE pixels, a block of maps at a time (bounded memory); the legend. Returns the maps
-    shown: name -> layer (None: no map in this batch)."""
+    """The batch's maps (``element``'s and the max) as framed images with their axes in degrees
+    and the unsafe zone's edge (:class:`~pipeline.views.map_canvas.MapCanvas`), a block of maps
+    at a time (bounded memory); the legend. Returns the maps shown: name -> layer (None: no map
+    in this batch)."""
     import rerun as rr
 
     if maps is not None:
@@ -307,20 +323,15 @@ def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchStat
     pe, se = state.grid
     top = vmax
     log_legend(stream, state, top, pe, se)
+    canvas = state.canvas()
     shown = {"max": len(maps.names) - 1, element: maps.names.index(element)}
     frames, map_times = np.array([clock.at(t, s)[0] for t, s in zip(maps.log_time_ns, maps.time)]), maps.time
     for a in range(0, len(maps), MAP_BLOCK):
         b = min(a + MAP_BLOCK, len(maps))
         map_index = times(map_times[a:b], frames[a:b], rounded=True)
         for name, j in shown.items():
-            grids = maps.values[a:b, j].transpose(0, 2, 1)[:, ::-1]  # rows: shoulder elevation from the top down
-            rgb = viridis_rgb(grids, top)
-            m, h, w = rgb.shape[:3]
-            rgb = np.ascontiguousarray(np.broadcast_to(rgb[:, :, None, :, None], (m, h, MAP_UPSCALE, w, MAP_UPSCALE, 3)).reshape(
-                m, h * MAP_UPSCALE, w * MAP_UPSCALE, 3))
-            unsafe = None if j is None else _unsafe(maps.values[a:b], j, state.thresholds)
-            if unsafe is not None:
-                _outline(rgb, unsafe.transpose(0, 2, 1)[:, ::-1])
+            assert j is not None
+            rgb = canvas.images(maps.values[a:b, j], top, unsafe_zone(maps.values[a:b], j, state.thresholds))
             # The format of one image, as rr.Image gives it, repeated: the rows are what logging each gave.
             image_format = rr.Image(rgb[0]).format
             assert image_format is not None
@@ -330,44 +341,18 @@ def _log_maps(stream: Any, clock: _Clock, maps: Channel | None, state: BatchStat
     return shown
 
 
-def _unsafe(maps: np.ndarray, layer: int, thresholds: list) -> np.ndarray | None:
-    """(m, n_pe, n_se) where the map ``layer`` is over: an element's map over its threshold, the
-    max where any element is over its own (the maps stage's unsafe poses); None without
-    thresholds."""
-    if len(thresholds) != maps.shape[1] - 1:
-        return None
-    if layer == maps.shape[1] - 1:
-        return np.asarray((maps[:, :-1] > np.asarray(thresholds)[None, :, None, None]).any(axis=1))
-    return np.asarray(maps[:, layer] > thresholds[layer])
-
-
-def _outline(rgb: np.ndarray, unsafe: np.ndarray) -> None:
-    """The unsafe zone's edge drawn white into the images (m, h*U, w*U, 3): the pixels of a cell
-    whose neighbour on the other side of the threshold lies next to them."""
-    U = MAP_UPSCALE
-    cells = np.repeat(np.repeat(unsafe, U, axis=1), U, axis=2)
-    edge = np.zeros_like(cells)
-    edge[:, 1:, :] |= cells[:, 1:, :] != cells[:, :-1, :]
-    edge[:, :-1, :] |= cells[:, 1:, :] != cells[:, :-1, :]
-    edge[:, :, 1:] |= cells[:, :, 1:] != cells[:, :, :-1]
-    edge[:, :, :-1] |= cells[:, :, 1:] != cells[:, :, :-1]
-    rgb[edge] = 255
-
-
-def _log_pose(stream: Any, clock: _Clock, pose: Channel, grid: tuple[np.ndarray, np.ndarray],
-              shown: Mapping[str, int | None]) -> None:
+def _log_pose(stream: Any, clock: _Clock, pose: Channel, state: BatchState, shown: Mapping[str, int | None]) -> None:
     """The pose marker on each shown map, every frame (clipped to the grid's edge)."""
     import rerun as rr
 
-    pe, se = grid
-    step_pe, step_se = pe[1] - pe[0], se[1] - se[0]
-    px = ((np.clip(pose.column("plane_elv"), pe[0], pe[-1]) - pe[0]) / step_pe + 0.5) * MAP_UPSCALE
-    py = ((se[-1] - np.clip(pose.column("shoulder_elv"), se[0], se[-1])) / step_se + 0.5) * MAP_UPSCALE
-    xy = np.column_stack([px, py])
+    xy = state.canvas().pixels(pose.column("plane_elv"), pose.column("shoulder_elv"))
     n = len(pose)
     for name in shown:
         # A red dot in a white ring: seen on the dark and the bright end of the scale alike.
-        for entity, radius, colour in (("pose_ring", 2.2, (255, 255, 255)), ("pose", 1.5, (230, 20, 20))):
+        # Drawn in that order (draw order: the dot above the ring, both above the image).
+        for entity, radius, colour, order in (("pose_ring", POSE_RING_PX, POSE_RING, 20.0),
+                                              ("pose", POSE_DOT_PX, POSE_DOT, 30.0)):
             stream.send_columns(f"/maps/{name}/{entity}", indexes=clock.index(pose),
-                                columns=rr.Points2D.columns(positions=xy, radii=np.full(n, radius * MAP_UPSCALE),
-                                                            colors=np.tile([colour], (n, 1)).astype(np.uint8)))
+                                columns=rr.Points2D.columns(positions=xy, radii=np.full(n, radius),
+                                                            colors=np.tile([colour], (n, 1)).astype(np.uint8),
+                                                            draw_order=np.full(n, order, np.float32)))

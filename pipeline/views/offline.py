@@ -22,6 +22,7 @@ one logs (:class:`pipeline.views.sampler.SceneSampler`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import tempfile
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from pipeline import catalogue
 from pipeline.parallel import processes
 from pipeline.store.channel import Channel
 from pipeline.errors import PipelineError
+from pipeline.robot.session import Session
 from pipeline.runner.stage import Sink, SinkContext, Window
 from pipeline.models.strain_tables import RC_ELEMENTS
 from pipeline.views.batch import BATCH_TOPICS, BatchState, log_batch, log_static, series_topics
@@ -96,9 +98,11 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
         # The first window's scene is under way while the first pass reads the session.
         ahead = [ctx.read(Q, *windows[0])]
         ahead_jobs = [sampler.submit(ahead[0].names, ahead[0].values)]
-        peak_element = _session_peaks(ctx, windows, element is None)
+        peak_element, peak = session_peaks(ctx, windows)
         if element is None:
             element = peak_element
+        thresholds = (json.loads(ctx.info(catalogue.MAP_POSE.topic).metadata.get("threshold_pct", "[]"))
+                      if catalogue.MAP_POSE.topic in ctx.topics else [])
         q0 = ahead[0]
         look_at = scene.look_at(q0.names, q0.values[0]) if len(q0) else None
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -110,11 +114,12 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
             raise PipelineError(f"{out}: cannot be written there ({exc.strerror or exc})") from None
         os.close(fd)
         try:
-            stream.save(tmp, default_blueprint=blueprint(element, look_at, series))
+            stream.save(tmp, default_blueprint=blueprint(element, look_at, series, strain_axis_top(peak, thresholds)))
             log_static(stream, meta, ctx.recording_path.stem, scene)
-            state, wrench = BatchState(), None
-            if catalogue.ELBOW_WRENCH.topic in ctx.topics:
-                wrench = _Neighbours(ctx, catalogue.ELBOW_WRENCH.topic, windows)
+            state = BatchState(session=Session.of_recording(ctx.meta, ctx.recording_path))
+            # Sampled at the scene's frames: each window with its neighbours (np.interp at its edges).
+            between = {t: _Neighbours(ctx, t, windows) for t in (catalogue.ELBOW_WRENCH.topic, catalogue.JOINT_POSITION.topic)
+                       if t in ctx.topics}
             frame, events = 0, 0
             for k, (start, end) in enumerate(windows):
                 if k + 1 < len(windows):  # the next window's scene, sampled while this one is logged
@@ -122,9 +127,8 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
                     ahead.append(q_next)
                     ahead_jobs.append(sampler.submit(q_next.names, q_next.values))
                 q, jobs = ahead.pop(0), ahead_jobs.pop(0)
-                ch = {t: ctx.read(t, start, end) for t in topics if t not in (Q, catalogue.ELBOW_WRENCH.topic)}
-                if wrench is not None:
-                    ch[catalogue.ELBOW_WRENCH.topic] = wrench.window(k)
+                ch = {t: ctx.read(t, start, end) for t in topics if t != Q and t not in between}
+                ch.update((t, n.window(k)) for t, n in between.items())
                 # Every frame gets the 3-D scene; the maps' colour scale is every view's.
                 events += log_batch(stream, {Q: q, **ch}, frame, element=element, vmax=MAP_SCALE_PCT,
                                     scene=scene, scene_every=1, state=state, final=k == len(windows) - 1,
@@ -156,19 +160,32 @@ def _windows(ctx: SinkContext, window_s: float) -> list[Bounds]:
     return [(None if w.first else w.start_ns, w.end_ns) for w in Window.split(info.start_ns, info.end_ns, window_s)]
 
 
-def _session_peaks(ctx: SinkContext, windows: Sequence[Bounds], want_element: bool) -> str:
-    """The first pass of :func:`write`, over the windows of the strains only: the element with
-    the highest peak tendon strain ("max" when there is none)."""
+def session_peaks(ctx: SinkContext, windows: Sequence[Bounds]) -> tuple[str, float | None]:
+    """The first pass of a view, over the windows of the strains only: the element with the
+    highest peak tendon strain ("max" when there is none) and that peak (%; None without one)."""
     strain_topic = catalogue.TENDON_STRAIN.topic
     peaks = None  # each element's peak strain so far (%)
-    if want_element and strain_topic in ctx.topics:
+    if strain_topic in ctx.topics:
         for start, end in windows:
             strain = ctx.read(strain_topic, start, end)
             if len(strain):
                 v = strain.values
                 window_peaks = np.where(np.isfinite(v), v, -np.inf).max(axis=0)
                 peaks = window_peaks if peaks is None else np.maximum(peaks, window_peaks)
-    return RC_ELEMENTS[int(np.argmax(peaks))] if peaks is not None and np.isfinite(peaks).any() else "max"
+    if peaks is None or not np.isfinite(peaks).any():
+        return "max", None
+    k = int(np.argmax(peaks))
+    return RC_ELEMENTS[k], float(peaks[k])
+
+
+def strain_axis_top(peak_pct: float | None, thresholds: Sequence[float]) -> float | None:
+    """The top of the strain plot's axis (%): the session's peak and its thresholds, with room
+    above (None: neither known, the viewer's own range). Fixed from the start, so that the plot
+    never shows a range the session's data does not have while the page loads."""
+    tops = [v for v in (peak_pct, *thresholds) if v is not None and np.isfinite(v)]
+    if not tops:
+        return None
+    return float(np.ceil(max(tops) * 1.1 * 2.0) / 2.0)  # to the half percent above
 
 
 class _Neighbours:

@@ -180,3 +180,13 @@ class Scene:
             elbow[i], gh_centre[i], hz[i] = p.frame_origin(p.elbow_frame), p.frame_origin(p.gh_frame), p.humerus_z()
         return Geometry(translations, rotations, np.array(points, dtype=np.float32).reshape(-1, 3), lengths,
                         head, axis, elbow, gh_centre, hz)
+
+
+def robot_arm(session: Any, joints: np.ndarray, gh_centre: np.ndarray) -> np.ndarray:
+    """Robot sessions: the arm's chain of points (:meth:`pipeline.kernels.lbr.Arm.link_origins`)
+    at k frames, in the model's ground (k, 9, 3; m). The session's shoulder frame sits at the
+    glenohumeral centre with the ground's axes (docs/method/robot.md): a base point p is at
+    ``gh_centre + R_base_shoulder^T (p - shoulder_in_base)``."""
+    arm, R = session.arm, session.R_base_shoulder
+    base = np.stack([arm.link_origins(j) for j in joints])  # (k, 9, 3), base frame
+    return gh_centre[:, None, :] + (base - np.asarray(session.shoulder_in_base)) @ R

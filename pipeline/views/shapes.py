@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.store.channel import Channel
-from pipeline.views.scene import Geometry, Scene
+from pipeline.views.scene import Geometry, Scene, robot_arm
 from pipeline.views.style import ELBOW_MM_PER_N, FORCE_MM_PER_N, activation_colors
 from pipeline.views.timeline import times
 
@@ -107,20 +107,48 @@ def log_gh_force(stream: Any, gh: Channel, sel: np.ndarray, frame_offset: int, g
                                  radii=np.full(len(g), 0.0005, np.float32))])
 
 
-def log_elbow_force(stream: Any, wrench: Channel, q: Channel, sel: np.ndarray, frame_offset: int,
-                    geo: Geometry) -> None:
-    """Robot sessions: the interaction force at the elbow, perpendicular to the humerus, the
-    wrench interpolated at the scene frames."""
-    import rerun as rr
-
-    ts = q.time[sel]
-    fy, fz = (np.interp(ts, wrench.time, wrench.values[:, wrench.names.index(c)]) for c in ("force_y", "force_z"))
+def elbow_force(wrench: Channel, t_s: np.ndarray, geo: Geometry) -> np.ndarray:
+    """Robot sessions: the interaction force at the elbow (k, 3; N, ground) at times ``t_s`` of
+    the scene frames whose geometry is ``geo``, perpendicular to the humerus (the elbow frame's
+    y and z; the wrench interpolated)."""
+    fy, fz = (np.interp(t_s, wrench.time, wrench.values[:, wrench.names.index(c)]) for c in ("force_y", "force_z"))
     x = geo.gh_centre - geo.elbow
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     z = geo.humerus_z - np.sum(geo.humerus_z * x, axis=1, keepdims=True) * x
     z /= np.linalg.norm(z, axis=1, keepdims=True)
     y = np.cross(z, x)
-    f = fy[:, None] * y + fz[:, None] * z
+    return fy[:, None] * y + fz[:, None] * z
+
+
+def log_elbow_force(stream: Any, wrench: Channel, q: Channel, sel: np.ndarray, frame_offset: int,
+                    geo: Geometry) -> None:
+    """Robot sessions: the interaction force at the elbow (:func:`elbow_force`) as an arrow."""
+    import rerun as rr
+
+    ts = q.time[sel]
+    f = elbow_force(wrench, ts, geo)
     stream.send_columns("/shoulder/elbow_force", indexes=times(ts, frame_offset + sel),
                         columns=rr.Arrows3D.columns(origins=geo.elbow, vectors=f * ELBOW_MM_PER_N / 1000,
                                                     colors=np.tile([[240, 160, 20]], (len(sel), 1)).astype(np.uint8)))
+
+
+ARM_RADIUS_M = 0.01  # an LBR's links are 10-13 cm across: drawn as a thin line, so that it hides no bone
+
+
+def joints_at(joints: Channel, t_s: np.ndarray) -> np.ndarray:
+    """The arm's joint angles (k, 7; rad) interpolated at times ``t_s``."""
+    return np.column_stack([np.interp(t_s, joints.time, joints.values[:, c]) for c in range(joints.values.shape[1])])
+
+
+def log_robot_arm(stream: Any, session: Any, joints: Channel, q: Channel, sel: np.ndarray, frame_offset: int,
+                  geo: Geometry) -> None:
+    """Robot sessions: the arm (:func:`pipeline.views.scene.robot_arm`) at the scene frames, one
+    line through its base, joints and flange."""
+    import rerun as rr
+
+    ts = q.time[sel]
+    points = robot_arm(session, joints_at(joints, ts), geo.gh_centre)
+    stream.send_columns("/shoulder/robot_arm", indexes=times(ts, frame_offset + sel, rounded=True), columns=[
+        *rr.LineStrips3D.columns(strips=strips_array(points.reshape(-1, 3), np.full(len(sel), points.shape[1]))),
+        *rr.LineStrips3D.columns(colors=np.tile([[140, 148, 158]], (len(sel), 1)).astype(np.uint8),
+                                 radii=np.full(len(sel), ARM_RADIUS_M, np.float32))])

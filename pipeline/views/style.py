@@ -79,13 +79,15 @@ def legend_png(vmax: float, pe: np.ndarray, se: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[str] = ()) -> Any:
+def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[str] = (),
+              strain_top_pct: float | None = None) -> Any:
     """The saved layout, two tabs. The physiotherapist's, shown first: the 3-D shoulder, the
     session's header, the tendon strains against their thresholds, the interaction force, the
     map of ``element`` with its legend, and the events. The engineer's: the 3-D shoulder, every
     time series (angles, activations, strains, the GH cone, the solver, and one plot per topic of
     ``series``, the plugins' channels), both maps (``element``'s and the max), legend and events.
-    The camera is aimed at ``look_at`` (m, ground)."""
+    The camera is aimed at ``look_at`` (m, ground); the strain plots' axis runs from 0 to
+    ``strain_top_pct`` (None: the viewer's own range)."""
     import rerun.blueprint as rrb
 
     def eye() -> Any:
@@ -95,11 +97,14 @@ def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[
         return rrb.EyeControls3D(position=look_at + np.array([0.42, 0.08, 0.5]),
                                  look_target=look_at + np.array([0.0, -0.12, 0.0]), eye_up=(0.0, 1.0, 0.0))
 
+    def strain_axis() -> Any:
+        return None if strain_top_pct is None else rrb.ScalarAxis(range=(0.0, strain_top_pct))
+
     clinician = rrb.Horizontal(
         rrb.Spatial3DView(name="shoulder", origin="/shoulder", eye_controls=eye()),
         rrb.Vertical(
             rrb.TextDocumentView(name="session", origin="/recording"),
-            rrb.TimeSeriesView(name="tendon strain (%) and thresholds", origin="/plots/strain"),
+            rrb.TimeSeriesView(name="tendon strain (%) and thresholds", origin="/plots/strain", axis_y=strain_axis()),
             rrb.TimeSeriesView(name="interaction force at the elbow (N)", origin="/plots/force"),
             row_shares=[1.7, 4.6, 1.7],
         ),
@@ -117,7 +122,7 @@ def blueprint(element: str, look_at: np.ndarray | None = None, series: Sequence[
         rrb.Vertical(
             rrb.TimeSeriesView(name="glenohumeral angles (deg)", origin="/plots/gh_angles"),
             rrb.TimeSeriesView(name="activation", origin="/plots/activation"),
-            rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain"),
+            rrb.TimeSeriesView(name="tendon strain (%)", origin="/plots/strain", axis_y=strain_axis()),
             rrb.TimeSeriesView(name="GH force angle vs cone limit (deg)", origin="/plots/gh_cone"),
             rrb.TimeSeriesView(name="solver", origin="/plots/solver"),
             *(rrb.TimeSeriesView(name=topic, origin=topic) for topic in series),  # auto_views off: unlisted, unseen
