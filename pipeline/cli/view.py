@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 from rich.progress import Progress
 
 from pipeline.runner import run as runner
-from pipeline.errors import PipelineError
+from pipeline.errors import OptionError, PipelineError
 from pipeline.recording import Recording
 from pipeline.runner.run import StageResult
 from pipeline.cli.common import Subparsers, err, positive_int, progress as _progress
@@ -57,6 +57,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     from pipeline.views.offline import ViewParams, default_rrd_path, view_sink
     from stages import registry
 
+    if args.foxglove:
+        return _foxglove(args)
     save = file_target("--save", args.save, "an .rrd file", ".rrd") if args.save else None  # options before the file's work
     if save is not None:
         not_an_input("--save", save, [Path(args.recording)])
@@ -89,6 +91,41 @@ def cmd_view(args: argparse.Namespace) -> int:
         return _serve(rrd, args.web_port, args.grpc_port)
     viewer.spawn_native(rrd)
     err.print("opened the Rerun viewer")
+    return 0
+
+
+def _foxglove(args: argparse.Namespace) -> int:
+    """``pipeline view REC --foxglove``: the Foxglove view beside the recording (or ``--save``),
+    written when stale; Foxglove is a separate application, so nothing is opened."""
+    from pipeline.views.foxglove import FoxgloveParams, FoxgloveSummary, default_path, foxglove_sink
+    from stages import registry
+
+    if args.web:
+        raise OptionError("--web", "serves the Rerun view; a Foxglove view (--foxglove) is opened in Foxglove")
+    save = file_target("--save", args.save, "an .mcap file", ".mcap") if args.save else None
+    if save is not None:
+        not_an_input("--save", save, [Path(args.recording)])
+    from pipeline.sources import bag_storage
+
+    if bag_storage.is_bag(Path(args.recording)):
+        raise bag_storage.ingest_first(Path(args.recording))
+    rec = Recording.open(Path(args.recording))
+    rec.verify()
+    registry()  # the plugins' channels registered, to be copied too
+    sink = foxglove_sink(FoxgloveParams(element=args.element))
+    if sink.requires not in rec:
+        raise PipelineError(f"{rec.path}: no {sink.requires} channel to view (run `pipeline run` first)")
+    out = save or default_path(rec.path)
+    if not runner.sink_staleness(rec, sink, out):
+        err.print(f"{out}: up to date with {rec.path.name} (not written again)")
+        return 0
+    with _progress() as progress:
+        task = progress.add_task(f"{rec.path.stem} foxglove view", total=None)
+        _, summary = runner.run_sink(rec, sink, out, lambda done, total: progress.update(task, completed=done, total=total))
+        progress.remove_task(task)
+    assert isinstance(summary, FoxgloveSummary)
+    err.print(f"wrote {summary.path} ({summary.frames} frames, {summary.scenes} scenes, {summary.images} map images, "
+              f"{summary.channels} channels; map shown: {summary.element} and max); open it in Foxglove")
     return 0
 
 
@@ -135,7 +172,10 @@ def register(subparsers: Subparsers) -> None:
     """Add the ``view`` command to ``pipeline``'s subcommands."""
     v = subparsers.add_parser("view", help="write a recording's Rerun view (.rrd) and open it")
     v.add_argument("recording", metavar="RECORDING")
-    v.add_argument("--save", metavar="FILE.rrd", help="where to write it (default: beside the recording)")
+    v.add_argument("--save", metavar="FILE", help="where to write it (.rrd; with --foxglove .mcap; default: beside "
+                                                  "the recording)")
+    v.add_argument("--foxglove", action="store_true", help="write the Foxglove view instead (REC.foxglove.mcap: the "
+                                                           "channels, the 3-D scene and the map images)")
     v.add_argument("--element", metavar="NAME", help="the element whose map is shown beside the max "
                                                      "(default: the one with the highest strain)")
     v.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
