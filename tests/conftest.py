@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Callable, Iterator
 
 import numpy as np
@@ -195,3 +196,37 @@ def simulated_session(folder: Path, duration_s: float = 4.0, *options: str) -> t
     result = run_cli("ingest", "ros2", str(bag), "--out", str(folder / "rec"))
     assert result.returncode == 0, result.stderr
     return bag, folder / "rec" / "abd.mcap"
+
+
+@pytest.fixture(scope="session")
+def patient(tmp_path_factory):
+    """A patient's model with a longer upper arm than the generic model's (0.29 m against
+    0.2467 m), a session naming it, and a 4 s abduction simulated with that arm (made once for
+    the run: parallel workers share it)."""
+    def build(folder: Path) -> None:
+        result = run_cli("model", "scale", "--out", str(folder / "patient.osim"), "--mass", "75",
+                         "--upper-arm-length", "0.29")
+        assert result.returncode == 0, result.stderr
+        (folder / "session.toml").write_text('model = "patient.osim"\n')  # relative to the session file's folder
+        result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
+                         "--config", str(folder / "session.toml"), "--out", str(folder / "abd.mcap"))
+        assert result.returncode == 0, result.stderr
+
+    from pipeline.models import model
+
+    folder = shared(tmp_path_factory, "live-patient", build)
+    osim = folder / "patient.osim"
+    return SimpleNamespace(folder=folder, osim=osim, sha=model.sha256_file(osim), config=folder / "session.toml",
+                           bag=folder / "abd.mcap")
+
+
+@pytest.fixture(scope="session")
+def patient_tables(tmp_path_factory, patient):
+    """The patient's strain tables, built once for the run into its shared cache: a scaled
+    model's wrapping makes them minutes of work (469 s alone here, against 23 s for the generic
+    model's), so two workers must not each build them, and the tests that need them run in
+    `make regression`."""
+    from pipeline.models import strain_tables
+
+    shared(tmp_path_factory, "live-patient-tables", lambda _: strain_tables.load_or_build(patient.osim))
+    return patient

@@ -11,53 +11,19 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from pipeline.models import model, model_input
+from pipeline.models import model_input
 from pipeline.errors import PipelineError
 from pipeline.recording import RECORDING_META, Recording
 
-from conftest import EVERY_FRAME_CLI, assert_one_line_error, run_cli, shared
+from conftest import EVERY_FRAME_CLI, assert_one_line_error, run_cli
 from pipeline import catalogue
 
 # Live mode's stage settings (its defaults), for the offline runs compared with it.
 LIVE = ["kinematics.method=kalman", "forces.method=kalman", "strain.method=tables"]
-
-
-@pytest.fixture(scope="module")
-def patient(tmp_path_factory):
-    """A patient's model with a longer upper arm than the generic model's (0.29 m against
-    0.2467 m), a session naming it, and a 4 s abduction simulated with that arm (made once for
-    the run: parallel workers share it)."""
-    def build(folder: Path) -> None:
-        result = run_cli("model", "scale", "--out", str(folder / "patient.osim"), "--mass", "75",
-                         "--upper-arm-length", "0.29")
-        assert result.returncode == 0, result.stderr
-        (folder / "session.toml").write_text('model = "patient.osim"\n')  # relative to the session file's folder
-        result = run_cli("simulate", "session", "--exercise", "abduction", "--stiffness", "30", "--duration", "4",
-                         "--config", str(folder / "session.toml"), "--out", str(folder / "abd.mcap"))
-        assert result.returncode == 0, result.stderr
-
-    folder = shared(tmp_path_factory, "live-patient", build)
-    osim = folder / "patient.osim"
-    return SimpleNamespace(folder=folder, osim=osim, sha=model.sha256_file(osim), config=folder / "session.toml",
-                           bag=folder / "abd.mcap")
-
-
-@pytest.fixture(scope="module")
-def patient_tables(tmp_path_factory, patient):
-    """The patient's strain tables, built once for the run into its shared cache: a scaled
-    model's wrapping makes them minutes of work (469 s alone here, against 23 s for the generic
-    model's), so two workers must not each build them, and the tests that need them run in
-    `make regression`."""
-    from pipeline.models import strain_tables
-
-    shared(tmp_path_factory, "live-patient-tables", lambda _: strain_tables.load_or_build(patient.osim))
-    return patient
 
 
 def _keeps_the_patients_model(rec: Recording, patient) -> None:

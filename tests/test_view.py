@@ -489,7 +489,9 @@ def test_robot_interaction_force_is_drawn_at_the_elbow_perpendicular_to_the_hume
     rec = append(rec, [Channel(catalogue.ELBOW_WRENCH.topic, "pipeline.ElbowWrench", ("force_y", "force_z", "torque_x"),
                                ("N", "N", "N m"), q.log_time_ns, wrench)],
                  Provenance("forces.test", "1", {}, "0" * 16, {}, {}))
-    _, summary = runner.run_sink(rec, sink.VIEW, tmp_path / "robot.rrd")
+    counted: list[tuple[int, int]] = []
+    _, summary = runner.run_sink(rec, sink.VIEW, tmp_path / "robot.rrd", lambda done, total: counted.append((done, total)))
+    assert counted[0] == (0, n) and counted[-1] == (n, n)  # the view step counts the frames it logs
     _, ent = read_rrd(summary.rrd)
     _, origins = column(ent["/shoulder/elbow_force"], "Arrows3D:origins")
     _, vectors = column(ent["/shoulder/elbow_force"], "Arrows3D:vectors")

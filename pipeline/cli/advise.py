@@ -33,8 +33,12 @@ def cmd_advise_stiffness(args: argparse.Namespace) -> int:
             raise OptionError("--stiffness", f"must be above 0 and at most {MAX_STIFFNESS_N_PER_M:g} N/m", f"{k:g}")
     if not (math.isfinite(args.threshold) and 0 < args.threshold <= 100):
         raise OptionError("--threshold", "must be above 0 and at most 100 %", f"{args.threshold:g}")
-    if not (math.isfinite(args.duration) and 1.0 <= args.duration <= 600.0):
-        raise OptionError("--duration", "must be 1 to 600 s", f"{args.duration:g}")
+    if not (math.isfinite(args.duration) and args.duration <= 600.0):  # many sessions: each at most 10 minutes
+        raise OptionError("--duration", "must be 3 to 600 s", f"{args.duration:g}")
+    from pipeline.robot import simulate
+
+    for k in ks:  # each session's simulation settings as `simulate session` checks them, before any cluster starts
+        simulate.Settings(exercise=args.exercise, stiffness=k, duration=args.duration, seed=args.seed).check()
     base = session(args)
     if args.model:
         model = Path(args.model)

@@ -121,6 +121,8 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
             between = {t: _Neighbours(ctx, t, windows) for t in (catalogue.ELBOW_WRENCH.topic, catalogue.JOINT_POSITION.topic)
                        if t in ctx.topics}
             frame, events = 0, 0
+            total = ctx.info(Q).count
+            ctx.progress(0, total)  # the frames to log, counted window by window
             for k, (start, end) in enumerate(windows):
                 if k + 1 < len(windows):  # the next window's scene, sampled while this one is logged
                     q_next = ctx.read(Q, *windows[k + 1])
@@ -134,6 +136,7 @@ def write(ctx: SinkContext, params: ViewParams, out: Path) -> ViewSummary:
                                     scene=scene, scene_every=1, state=state, final=k == len(windows) - 1,
                                     geometry=sampler.result(jobs))
                 frame += len(q)
+                ctx.progress(frame, total)
             stream.flush()
             stream.disconnect()
             os.chmod(tmp, 0o644)
