@@ -426,24 +426,45 @@ def _watch_in_chromium(url: str, shot: Path, deadline: float, settle: bool = Tru
         driver.quit()
 
 
-@pytest.mark.alone
-@pytest.mark.slow
-@NEEDS_CHROMIUM
-def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
+def _count(region: np.ndarray, colour, tol: int) -> int:
+    return int((np.abs(region.astype(int) - np.array(colour)).max(axis=-1) <= tol).sum())
+
+
+def _clinicians_tab_on(shot: Path) -> dict:
+    """What the physiotherapist's tab shows on a screenshot (1600 px wide), region by region:
+    each element's colour and the threshold's in the strain plot, the map's white frame with its
+    dark tick labels, the robot arm's grey in the 3-D view, the force plot's line."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(shot).convert("RGB"))
+    h, w = rgb.shape[:2]
+    strain = rgb[int(0.25 * h):int(0.78 * h), int(0.43 * w):int(0.76 * w)]
+    map_view = rgb[int(0.08 * h):int(0.45 * h), int(0.76 * w):]
+    return {"elements": [_count(strain, c, 10) for c in style.ELEMENT_COLOURS],
+            "threshold": _count(strain, style.THRESHOLD_COLOUR, 20),
+            "map_white": float((map_view == 255).all(axis=-1).mean()), "map_dark": int((map_view.sum(axis=-1) < 150).sum()),
+            "arm": _count(rgb[int(0.06 * h):int(0.95 * h), :int(0.42 * w)], (140, 148, 158), 6),
+            "force": _count(rgb[int(0.78 * h):int(0.95 * h), int(0.43 * w):int(0.76 * w)], style.FORCE_COLOUR, 15)}
+
+
+def _screenshot_loaded_view(recording: Path, rrd: Path, name: str) -> dict:
+    """Serve `pipeline view --web` to headless Chromium, wait until loading completes, and read
+    the screenshot (:func:`_clinicians_tab_on`); the viewer must stop with the command."""
     web, grpc = _free_port(), _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "pipeline", "view", str(rrd.with_suffix(".mcap")), "--web",
+    server = subprocess.Popen([sys.executable, "-m", "pipeline", "view", str(recording), "--web",
                                "--web-port", str(web), "--grpc-port", str(grpc), "--save", str(rrd)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     OUTPUT.mkdir(parents=True, exist_ok=True)
-    shot = OUTPUT / "viewer-ABD01.png"
+    shot = OUTPUT / f"viewer-{name}.png"
     try:
         deadline = time.time() + 120
         _wait_for_http(f"http://127.0.0.1:{web}/", server, deadline)
         bones, maps, polls = _watch_in_chromium(f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy",
                                                 shot, deadline + 60)
-        (OUTPUT / "viewer-ABD01.json").write_text(json.dumps(polls, indent=1))
+        (OUTPUT / f"viewer-{name}.json").write_text(json.dumps(polls, indent=1))
         assert bones > 5000, f"3-D view shows {bones} bone pixels; screenshot {shot}"
         assert maps > 30, f"map view has {maps} colours; screenshot {shot}"
+        seen = _clinicians_tab_on(shot)
     finally:
         server.send_signal(signal.SIGINT)  # `pipeline view --web` stops its viewer on Ctrl-C (a SIGTERM would orphan it)
         try:
@@ -452,6 +473,39 @@ def test_web_viewer_shows_bones_and_maps_in_headless_chromium(rrd):
             server.kill()
             server.wait()
     assert not _rerun_processes_on(grpc), "the web viewer outlived `pipeline view`"
+    # Every element's colour (its trace and its legend entry) and the threshold line; the map
+    # framed by its axes (white margins, dark tick labels).
+    assert min(seen["elements"]) > 100 and seen["threshold"] > 20, (seen, shot)
+    assert 0.2 < seen["map_white"] < 0.6 and seen["map_dark"] > 500, (seen, shot)
+    return seen
+
+
+@pytest.mark.alone
+@pytest.mark.slow
+@NEEDS_CHROMIUM
+def test_web_viewer_shows_abd01s_clinicians_tab_in_headless_chromium(rrd):
+    seen = _screenshot_loaded_view(rrd.with_suffix(".mcap"), rrd, "ABD01")
+    assert seen["arm"] < 50  # no robot in a motion-capture trial
+
+
+@pytest.fixture(scope="module")
+def robot_recording(tmp_path_factory) -> Path:
+    """A 4 s simulated abduction (K = 30 N/m), ingested and run (its view written beside it)."""
+    from conftest import simulated_session
+
+    _, rec = simulated_session(tmp_path_factory.mktemp("robot-view"), 4.0)
+    result = run_cli("run", str(rec))
+    assert result.returncode == 0, result.stderr
+    return rec
+
+
+@pytest.mark.alone
+@pytest.mark.slow
+@NEEDS_CHROMIUM
+def test_web_viewer_shows_a_robot_sessions_arm_and_force_in_headless_chromium(robot_recording):
+    seen = _screenshot_loaded_view(robot_recording, robot_recording.with_suffix(".rrd"), "robot-session")
+    assert seen["arm"] > 2000, seen  # the arm in the 3-D view
+    assert seen["force"] > 500, seen  # the interaction force's trace
 
 
 def _rerun_processes_on(port: int, wait_s: float = 10.0) -> list[int]:
