@@ -163,3 +163,25 @@ def test_live_over_zenoh_keeps_the_patients_model(patient, tmp_path):
     rec = Recording.open(out)
     assert rec.metadata["live"]["source"].startswith("zenoh:")
     _keeps_the_patients_model(rec, patient)
+
+
+@pytest.mark.regression  # the patient's strain tables take minutes to build (the same as the live tests', built once)
+@pytest.mark.slow
+@pytest.mark.usefixtures("patient_tables")
+def test_advise_with_the_patients_model_simulates_and_processes_every_session_on_it(patient, tmp_path):
+    from pipeline.recording import Recording
+
+    def advise(*model: str) -> dict:
+        result = run_cli("advise", "stiffness", "--exercise", "extension", "--element", "Infraspinatus_I", "--threshold", "3.0",
+                         "--stiffness", "30", "--duration", "3", "--workers", "1", "--out", str(tmp_path / f"a{len(model)}"),
+                         "--json", *model)
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout)
+
+    theirs, generic = advise("--model", str(patient.osim)), advise()
+    rec = Recording.open(theirs["table"][0]["recording"])
+    assert rec.recording_metadata["model_sha256"] == patient.sha  # ingested and run on the patient's model
+    # A longer upper arm moved through the same exercise: another session, other strains.
+    assert theirs["table"][0]["peak_strain_pct"] != generic["table"][0]["peak_strain_pct"]
+    assert_one_line_error(run_cli("advise", "stiffness", "--exercise", "extension", "--element", "Infraspinatus_I", "--threshold",
+                                  "3", "--model", str(tmp_path / "none.osim")), "--model", "no such file")
